@@ -1,0 +1,12 @@
+"""Device-portable Warp kernels for Gaussian-based 3D occupancy, wrapped as torch ops.
+
+This package knows nothing of the ST-GS model (``stgs``); it can be dropped into any pipeline.
+"""
+
+from . import _warp  # noqa: F401  (configures Warp before any kernel module loads)
+from .grid import GridSpec
+from .splat import splat_gaussians, splat_gaussians_cov
+
+__version__ = "0.1.0"
+
+__all__ = ["GridSpec", "splat_gaussians", "splat_gaussians_cov", "__version__"]

@@ -1,0 +1,1 @@
+"""Drop-in adapters with the call signatures of other projects' CUDA ops."""

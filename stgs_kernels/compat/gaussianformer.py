@@ -1,0 +1,131 @@
+"""Drop-in replacements for GaussianFormer's and GaussianFormer-2's ``LocalAggregator``.
+
+Same constructors and forward signatures, computed by :func:`stgs_kernels.splat_gaussians_cov` with
+GaussianFormer's cube support, on CPU or CUDA, without their limits: any batch size (``pts [B, N, 3]``),
+any channel count, Gaussians partly outside the grid. Swap the import::
+
+    # from model.head.localagg.local_aggregate import LocalAggregator
+    from stgs_kernels.compat.gaussianformer import LocalAggregator
+
+Behaviour carried over from GaussianFormer (facts of its public code, reimplemented here): ``cov3D`` is
+the *inverse* covariance ``[.., 3, 3]`` (the head inverts before calling); a Gaussian touches the cube of
+``radii = ceil(max(scales) * scale_multiplier / grid_size)`` voxels around its mean's voxel; scales carry
+no gradient (they only size the support). ``pts`` must be the voxel centres of the grid (``pc_min``,
+``grid_size``, ``H x W x D``), as in GaussianFormer's head; any order and subset of them is accepted.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+import torch.nn as nn
+
+from ..grid import GridSpec
+from ..splat.op import inverse_covariance_6, splat_gaussians_cov
+
+
+def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
+    return t.unsqueeze(0) if t.dim() == rank - 1 else t
+
+
+class _Aggregator(nn.Module):
+    def __init__(self, scale_multiplier: float, H: int, W: int, D: int, pc_min: Sequence[float], grid_size: float,
+                 radii_min: int):
+        super().__init__()
+        self.scale_multiplier = float(scale_multiplier)
+        self.H, self.W, self.D = int(H), int(W), int(D)
+        self.grid_size = float(grid_size)
+        self.radii_min = int(radii_min)
+        self.register_buffer("pc_min", torch.tensor(pc_min, dtype=torch.float).unsqueeze(0))
+        self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
+                             shape=(self.H, self.W, self.D))
+
+    def _voxel_index(self, pts: torch.Tensor) -> torch.Tensor:
+        if pts.requires_grad:
+            raise ValueError("pts must not require grad (the voxel centres are fixed)")
+        idx = ((pts - self.pc_min.to(pts)) / self.grid_size).floor().long()
+        bounds = torch.tensor([self.H, self.W, self.D], device=pts.device)
+        if bool(((idx < 0) | (idx >= bounds)).any()):
+            raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
+        centres = self.pc_min.to(pts) + (idx.to(pts.dtype) + 0.5) * self.grid_size
+        if bool(((pts - centres).abs() > 1e-3 * self.grid_size).any()):
+            raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
+        return idx
+
+    def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
+        pts = _batched(pts, 3)
+        means3D = _batched(means3D, 3)
+        semantics = _batched(semantics, 3)
+        scales = _batched(scales, 3)
+        cov3D = _batched(cov3D, 4)
+        if opacities.dim() == means3D.dim() and opacities.shape[-1] == 1:
+            opacities = opacities[..., 0]
+        opacities = _batched(opacities, 2)
+        if pts.shape[0] != means3D.shape[0]:
+            raise ValueError(f"pts has batch size {pts.shape[0]} but means3D has {means3D.shape[0]}")
+        inv6 = inverse_covariance_6(cov3D)
+        return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
+
+    def _gather(self, grid_values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+        """``[B, C, X, Y, Z]`` (or ``[B, X, Y, Z]``) at ``idx [B, N, 3]`` -> ``[B, N, C]`` (or ``[B, N]``)."""
+        b = torch.arange(idx.shape[0], device=idx.device)[:, None]
+        if grid_values.dim() == 5:
+            return grid_values.permute(0, 2, 3, 4, 1)[b, idx[..., 0], idx[..., 1], idx[..., 2]]
+        return grid_values[b, idx[..., 0], idx[..., 1], idx[..., 2]]
+
+
+class LocalAggregator(_Aggregator):
+    """GaussianFormer's additive ``LocalAggregator(scale_multiplier, H, W, D, pc_min, grid_size)``.
+
+    ``forward(pts [B, N, 3], means3D [B, K, 3], opacities [B, K] or [B, K, 1], semantics [B, K, C],
+    scales [B, K, 3], cov3D [B, K, 3, 3] inverse covariance)`` -> logits ``[N, C]`` when B == 1 (as
+    GaussianFormer), ``[B, N, C]`` otherwise; ``logits[n] = sum_k a_k g_k(pts[n]) semantics[k]``.
+    """
+
+    def __init__(self, scale_multiplier, H, W, D, pc_min, grid_size, inv_softmax=False):
+        if inv_softmax:
+            raise ValueError("inv_softmax=True is not supported (GaussianFormer asserts it is False too)")
+        super().__init__(scale_multiplier, H, W, D, pc_min, grid_size, radii_min=1)
+
+    def forward(self, pts, means3D, opacities, semantics, scales, cov3D):
+        single = pts.dim() == 2 or pts.shape[0] == 1
+        pts, means3D, opacities, semantics, max_scales, inv6 = self._inputs(
+            pts, means3D, opacities, semantics, scales, cov3D)
+        idx = self._voxel_index(pts)
+        dense = splat_gaussians_cov(means3D, inv6, opacities, semantics, self.grid, mode="additive",
+                                    support="cube", sigma=self.scale_multiplier, max_scales=max_scales,
+                                    min_cube_radius=self.radii_min)
+        out = self._gather(dense, idx)
+        return out[0] if single else out
+
+
+class ProbLocalAggregator(_Aggregator):
+    """GaussianFormer-2's probabilistic ``LocalAggregator(scale_multiplier, H, W, D, pc_min, grid_size,
+    radii_min=1)``.
+
+    ``forward(pts, means3D, opas, semantics, scales, cov3D)`` -> ``(logits [N, C], bin_logits [N],
+    density [N])`` (a leading B for B > 1): ``logits = sum_k p_k c_k / sum_k p_k`` with
+    ``p_k = a_k g_k (2 pi)^-3/2 |cov3D_k|^1/2`` (GaussianFormer-2 sets the first C - 1 channels to
+    1 / (C - 1) and the last to 0 where ``sum_k p_k <= 1e-9``, and so does this), ``bin_logits =
+    1 - prod_k (1 - g_k)`` (opacity left out, as GaussianFormer-2), ``density = sum_k g_k``.
+    """
+
+    def __init__(self, scale_multiplier, H, W, D, pc_min, grid_size, radii_min=1):
+        super().__init__(scale_multiplier, H, W, D, pc_min, grid_size, radii_min=radii_min)
+
+    def forward(self, pts, means3D, opas, semantics, scales, cov3D):
+        single = pts.dim() == 2 or pts.shape[0] == 1
+        pts, means3D, opas, semantics, max_scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
+        idx = self._voxel_index(pts)
+        occ, sem, density, prob = splat_gaussians_cov(
+            means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
+            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True)
+        C = semantics.shape[-1]
+        logits = self._gather(sem, idx)
+        empty = (self._gather(prob, idx) <= 1e-9)[..., None]
+        fallback = torch.full_like(logits, 1.0 / max(C - 1, 1))
+        fallback[..., -1] = 0.0
+        logits = torch.where(empty, fallback, logits)
+        out = (logits, self._gather(occ, idx), self._gather(density, idx))
+        return tuple(o[0] for o in out) if single else out

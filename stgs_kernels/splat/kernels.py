@@ -1,0 +1,508 @@
+"""Warp kernels for Gaussian-to-voxel splatting.
+
+Work is split into *chunks*: a chunk is up to ``chunk_size`` consecutive voxels (z fastest) of one
+Gaussian's support box. Every launch is a grid-stride loop over chunks whose total is read on the device
+from the inclusive prefix sum of chunks per Gaussian, so nothing is sized by the sum of box volumes and no
+launch waits on the host. A thread finds its Gaussian by binary search in that prefix sum.
+
+Per-Gaussian inverse covariance ``A`` is stored as its 6 unique entries ``(xx, xy, xz, yy, yz, zz)``.
+The splatting kernels compute, for voxel centre ``x`` and ``d = x - m``:
+``g = exp(-q / 2)``, ``q = d^T A d``, then ``lin[b, v, c] += g * F[n, c]`` and, when ``with_log``,
+``log_t[b, v] += log(1 - min(o_n g, 1 - LOG_CLAMP))``.
+Every kernel is generic in the float type (float32 in production, float64 for gradient checks).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+# 1 - o*g is clamped to at least this before its log, so a fully opaque Gaussian at its own centre
+# leaves a finite log-transmittance (and gradient); the reference applies the same clamp.
+LOG_CLAMP = 1.0e-6
+# quaternions shorter than this are treated as the identity rotation
+QUAT_EPS = 1.0e-12
+
+SUPPORT_ELLIPSOID = 0
+SUPPORT_CUBE = 1
+
+
+@wp.kernel
+def inverse_covariance_kernel(
+    scales: wp.array2d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    min_scale: Any,
+    inv_cov: wp.array2d(dtype=Any),
+):
+    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped below."""
+    i = wp.tid()
+    one = type(min_scale)(1.0)
+    two = type(min_scale)(2.0)
+    sx = wp.max(scales[i, 0], min_scale)
+    sy = wp.max(scales[i, 1], min_scale)
+    sz = wp.max(scales[i, 2], min_scale)
+    qw = rotations[i, 0]
+    qx = rotations[i, 1]
+    qy = rotations[i, 2]
+    qz = rotations[i, 3]
+    norm = wp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+    valid = norm > type(min_scale)(QUAT_EPS)
+    safe = wp.where(valid, norm, one)
+    w = wp.where(valid, qw / safe, one)
+    x = wp.where(valid, qx / safe, type(min_scale)(0.0))
+    y = wp.where(valid, qy / safe, type(min_scale)(0.0))
+    z = wp.where(valid, qz / safe, type(min_scale)(0.0))
+    r00 = one - two * (y * y + z * z)
+    r01 = two * (x * y - w * z)
+    r02 = two * (x * z + w * y)
+    r10 = two * (x * y + w * z)
+    r11 = one - two * (x * x + z * z)
+    r12 = two * (y * z - w * x)
+    r20 = two * (x * z - w * y)
+    r21 = two * (y * z + w * x)
+    r22 = one - two * (x * x + y * y)
+    ix = one / (sx * sx)
+    iy = one / (sy * sy)
+    iz = one / (sz * sz)
+    inv_cov[i, 0] = r00 * r00 * ix + r01 * r01 * iy + r02 * r02 * iz
+    inv_cov[i, 1] = r00 * r10 * ix + r01 * r11 * iy + r02 * r12 * iz
+    inv_cov[i, 2] = r00 * r20 * ix + r01 * r21 * iy + r02 * r22 * iz
+    inv_cov[i, 3] = r10 * r10 * ix + r11 * r11 * iy + r12 * r12 * iz
+    inv_cov[i, 4] = r10 * r20 * ix + r11 * r21 * iy + r12 * r22 * iz
+    inv_cov[i, 5] = r20 * r20 * ix + r21 * r21 * iy + r22 * r22 * iz
+
+
+@wp.func
+def axis_range_ellipsoid(m: Any, half: Any, origin: Any, voxel: Any, n: int):
+    """First and last voxel index whose centre lies within ``half`` of ``m`` (clamped to the grid)."""
+    h = type(m)(0.5)
+    lo = wp.ceil((m - half - origin) / voxel - h)
+    hi = wp.floor((m + half - origin) / voxel - h)
+    lo = wp.max(lo, type(m)(0.0))
+    hi = wp.min(hi, type(m)(n - 1))
+    return wp.vec2i(int(lo), int(hi))
+
+
+@wp.func
+def axis_range_cube(m: Any, radius: Any, origin: Any, voxel: Any, n: int):
+    """GaussianFormer's cube: the mean's voxel index +- ceil(radius / voxel) voxels (clamped)."""
+    centre = wp.floor((m - origin) / voxel)
+    r = wp.ceil(radius / voxel)
+    lo = wp.max(centre - r, type(m)(0.0))
+    hi = wp.min(centre + r, type(m)(n - 1))
+    return wp.vec2i(int(lo), int(hi))
+
+
+@wp.kernel(enable_backward=False)
+def support_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    cube_radius: wp.array(dtype=Any),
+    valid: wp.array(dtype=wp.int32),
+    support: int,
+    sigma: Any,
+    min_cube_voxels: int,
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    voxel: Any,
+    nx: int,
+    ny: int,
+    nz: int,
+    chunk_size: int,
+    box: wp.array2d(dtype=wp.int32),
+    chunks: wp.array(dtype=wp.int64),
+):
+    """Support box (first index and size per axis) and chunk count of each Gaussian.
+
+    Gaussians flagged invalid, with non-finite mean or inverse covariance, or whose inverse covariance
+    is not positive definite get an empty box.
+    """
+    i = wp.tid()
+    zero = type(sigma)(0.0)
+    mx = means[i, 0]
+    my = means[i, 1]
+    mz = means[i, 2]
+    a00 = inv_cov[i, 0]
+    a01 = inv_cov[i, 1]
+    a02 = inv_cov[i, 2]
+    a11 = inv_cov[i, 3]
+    a12 = inv_cov[i, 4]
+    a22 = inv_cov[i, 5]
+    c00 = a11 * a22 - a12 * a12
+    c11 = a00 * a22 - a02 * a02
+    c22 = a00 * a11 - a01 * a01
+    det = a00 * c00 - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+    finite = wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(mz) and wp.isfinite(det)
+    finite = finite and wp.isfinite(a00) and wp.isfinite(a01) and wp.isfinite(a02)
+    finite = finite and wp.isfinite(a11) and wp.isfinite(a12) and wp.isfinite(a22)
+    ok = valid[i] != 0 and finite and a00 > zero and c22 > zero and det > zero
+    rx = wp.vec2i(0, -1)
+    ry = wp.vec2i(0, -1)
+    rz = wp.vec2i(0, -1)
+    if ok:
+        if support == SUPPORT_CUBE:
+            rad = cube_radius[i] * sigma
+            rmin = type(sigma)(min_cube_voxels) * voxel
+            rad = wp.max(rad, rmin)
+            rx = axis_range_cube(mx, rad, ox, voxel, nx)
+            ry = axis_range_cube(my, rad, oy, voxel, ny)
+            rz = axis_range_cube(mz, rad, oz, voxel, nz)
+        else:
+            rx = axis_range_ellipsoid(mx, sigma * wp.sqrt(c00 / det), ox, voxel, nx)
+            ry = axis_range_ellipsoid(my, sigma * wp.sqrt(c11 / det), oy, voxel, ny)
+            rz = axis_range_ellipsoid(mz, sigma * wp.sqrt(c22 / det), oz, voxel, nz)
+    sx = wp.max(rx[1] - rx[0] + 1, 0)
+    sy = wp.max(ry[1] - ry[0] + 1, 0)
+    sz = wp.max(rz[1] - rz[0] + 1, 0)
+    box[i, 0] = rx[0]
+    box[i, 1] = ry[0]
+    box[i, 2] = rz[0]
+    box[i, 3] = sx
+    box[i, 4] = sy
+    box[i, 5] = sz
+    count = wp.int64(sx) * wp.int64(sy) * wp.int64(sz)
+    chunks[i] = (count + wp.int64(chunk_size - 1)) / wp.int64(chunk_size)
+
+
+@wp.func
+def find_gaussian(chunk_end: wp.array(dtype=wp.int64), chunk: wp.int64, n: int):
+    """Index of the Gaussian owning ``chunk``: the first i with chunk_end[i] > chunk."""
+    lo = int(0)
+    hi = n - 1
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if chunk_end[mid] > chunk:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@wp.func
+def chunk_first_voxel(chunk_end: wp.array(dtype=wp.int64), gaussian: int, chunk: wp.int64, chunk_size: int):
+    start = wp.int64(0)
+    if gaussian > 0:
+        start = chunk_end[gaussian - 1]
+    return int(chunk - start) * chunk_size
+
+
+@wp.func
+def mahalanobis(inv_cov: wp.array2d(dtype=Any), n: int, dx: Any, dy: Any, dz: Any):
+    two = type(dx)(2.0)
+    return (
+        inv_cov[n, 0] * dx * dx
+        + inv_cov[n, 3] * dy * dy
+        + inv_cov[n, 5] * dz * dz
+        + two * (inv_cov[n, 1] * dx * dy + inv_cov[n, 2] * dx * dz + inv_cov[n, 4] * dy * dz)
+    )
+
+
+@wp.kernel(enable_backward=False)
+def splat_forward_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    feats: wp.array2d(dtype=Any),
+    geo_opacity: wp.array(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    chunk_end: wp.array(dtype=wp.int64),
+    gaussians_per_batch: int,
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    voxel: Any,
+    ny: int,
+    nz: int,
+    chunk_size: int,
+    channel_groups: int,
+    with_log: int,
+    num_threads: int,
+    lin: wp.array3d(dtype=Any),
+    log_t: wp.array2d(dtype=Any),
+):
+    """Scatter ``g * F`` (and the log-transmittance) of every chunk into the grid with atomics.
+
+    Work item = (chunk, channel group); a group handles channels ``c = group, group + channel_groups, ...``
+    so that neighbouring threads of one chunk write neighbouring channels.
+    """
+    tid = wp.tid()
+    n_gauss = means.shape[0]
+    n_chan = feats.shape[1]
+    half = type(voxel)(0.5)
+    one = type(voxel)(1.0)
+    total = chunk_end[n_gauss - 1] * wp.int64(channel_groups)
+    item = wp.int64(tid)
+    while item < total:
+        chunk = item / wp.int64(channel_groups)
+        group = int(item - chunk * wp.int64(channel_groups))
+        n = find_gaussian(chunk_end, chunk, n_gauss)
+        b = n / gaussians_per_batch
+        sx = box[n, 3]
+        sy = box[n, 4]
+        sz = box[n, 5]
+        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
+        last = wp.min(first + chunk_size, sx * sy * sz)
+        iz = first % sz
+        iy = (first / sz) % sy
+        ix = first / (sz * sy)
+        mx = means[n, 0]
+        my = means[n, 1]
+        mz = means[n, 2]
+        o = geo_opacity[n]
+        for _k in range(first, last):
+            gx = box[n, 0] + ix
+            gy = box[n, 1] + iy
+            gz = box[n, 2] + iz
+            dx = ox + (type(voxel)(gx) + half) * voxel - mx
+            dy = oy + (type(voxel)(gy) + half) * voxel - my
+            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
+            v = (gx * ny + gy) * nz + gz
+            c = group
+            while c < n_chan:
+                wp.atomic_add(lin, b, v, c, g * feats[n, c])
+                c += channel_groups
+            if with_log != 0 and group == 0:
+                t = wp.max(one - o * g, type(voxel)(LOG_CLAMP))
+                wp.atomic_add(log_t, b, v, wp.log(t))
+            iz += 1
+            if iz == sz:
+                iz = 0
+                iy += 1
+                if iy == sy:
+                    iy = 0
+                    ix += 1
+        item += wp.int64(num_threads)
+
+
+@wp.kernel(enable_backward=False)
+def splat_backward_geometry_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    feats: wp.array2d(dtype=Any),
+    geo_opacity: wp.array(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    chunk_end: wp.array(dtype=wp.int64),
+    grad_lin: wp.array3d(dtype=Any),
+    grad_log: wp.array2d(dtype=Any),
+    gaussians_per_batch: int,
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    voxel: Any,
+    ny: int,
+    nz: int,
+    chunk_size: int,
+    with_log: int,
+    fuse_feature_grad: int,
+    num_threads: int,
+    grad_means: wp.array2d(dtype=Any),
+    grad_inv_cov: wp.array2d(dtype=Any),
+    grad_feats: wp.array2d(dtype=Any),
+    grad_geo_opacity: wp.array(dtype=Any),
+):
+    """Gradients of mean, inverse covariance and geometry opacity, one chunk per work item.
+
+    Sums are kept in registers over the chunk and added once per chunk. With ``fuse_feature_grad`` the
+    feature gradient is accumulated here too (the CPU path); otherwise ``splat_backward_feature_kernel``
+    computes it with one thread per (chunk, channel).
+    """
+    tid = wp.tid()
+    n_gauss = means.shape[0]
+    n_chan = feats.shape[1]
+    zero = type(voxel)(0.0)
+    half = type(voxel)(0.5)
+    one = type(voxel)(1.0)
+    two = type(voxel)(2.0)
+    total = chunk_end[n_gauss - 1]
+    chunk = wp.int64(tid)
+    while chunk < total:
+        n = find_gaussian(chunk_end, chunk, n_gauss)
+        b = n / gaussians_per_batch
+        sx = box[n, 3]
+        sy = box[n, 4]
+        sz = box[n, 5]
+        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
+        last = wp.min(first + chunk_size, sx * sy * sz)
+        iz = first % sz
+        iy = (first / sz) % sy
+        ix = first / (sz * sy)
+        mx = means[n, 0]
+        my = means[n, 1]
+        mz = means[n, 2]
+        a00 = inv_cov[n, 0]
+        a01 = inv_cov[n, 1]
+        a02 = inv_cov[n, 2]
+        a11 = inv_cov[n, 3]
+        a12 = inv_cov[n, 4]
+        a22 = inv_cov[n, 5]
+        o = geo_opacity[n]
+        gmx = zero
+        gmy = zero
+        gmz = zero
+        g00 = zero
+        g01 = zero
+        g02 = zero
+        g11 = zero
+        g12 = zero
+        g22 = zero
+        go = zero
+        for _k in range(first, last):
+            gx = box[n, 0] + ix
+            gy = box[n, 1] + iy
+            gz = box[n, 2] + iz
+            dx = ox + (type(voxel)(gx) + half) * voxel - mx
+            dy = oy + (type(voxel)(gy) + half) * voxel - my
+            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            adx = a00 * dx + a01 * dy + a02 * dz
+            ady = a01 * dx + a11 * dy + a12 * dz
+            adz = a02 * dx + a12 * dy + a22 * dz
+            g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
+            v = (gx * ny + gy) * nz + gz
+            dg = zero
+            for c in range(n_chan):
+                gc = grad_lin[b, v, c]
+                dg += gc * feats[n, c]
+                if fuse_feature_grad != 0:
+                    wp.atomic_add(grad_feats, n, c, g * gc)
+            if with_log != 0:
+                t = one - o * g
+                if t > type(voxel)(LOG_CLAMP):
+                    gl = grad_log[b, v] / t
+                    dg -= gl * o
+                    go -= gl * g
+            # dL/dq = -g/2 dL/dg; q = d^T A d with d = x - m
+            dq = -half * g * dg
+            gmx -= two * dq * adx
+            gmy -= two * dq * ady
+            gmz -= two * dq * adz
+            g00 += dq * dx * dx
+            g01 += two * dq * dx * dy
+            g02 += two * dq * dx * dz
+            g11 += dq * dy * dy
+            g12 += two * dq * dy * dz
+            g22 += dq * dz * dz
+            iz += 1
+            if iz == sz:
+                iz = 0
+                iy += 1
+                if iy == sy:
+                    iy = 0
+                    ix += 1
+        wp.atomic_add(grad_means, n, 0, gmx)
+        wp.atomic_add(grad_means, n, 1, gmy)
+        wp.atomic_add(grad_means, n, 2, gmz)
+        wp.atomic_add(grad_inv_cov, n, 0, g00)
+        wp.atomic_add(grad_inv_cov, n, 1, g01)
+        wp.atomic_add(grad_inv_cov, n, 2, g02)
+        wp.atomic_add(grad_inv_cov, n, 3, g11)
+        wp.atomic_add(grad_inv_cov, n, 4, g12)
+        wp.atomic_add(grad_inv_cov, n, 5, g22)
+        if with_log != 0:
+            wp.atomic_add(grad_geo_opacity, n, go)
+        chunk += wp.int64(num_threads)
+
+
+@wp.kernel(enable_backward=False)
+def splat_backward_feature_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    chunk_end: wp.array(dtype=wp.int64),
+    grad_lin: wp.array3d(dtype=Any),
+    gaussians_per_batch: int,
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    voxel: Any,
+    ny: int,
+    nz: int,
+    chunk_size: int,
+    num_threads: int,
+    grad_feats: wp.array2d(dtype=Any),
+):
+    """dL/dF[n, c] = sum over the support of g * dL/dlin[v, c]; work item = (chunk, channel)."""
+    tid = wp.tid()
+    n_gauss = means.shape[0]
+    n_chan = grad_feats.shape[1]
+    half = type(voxel)(0.5)
+    total = chunk_end[n_gauss - 1] * wp.int64(n_chan)
+    item = wp.int64(tid)
+    while item < total:
+        chunk = item / wp.int64(n_chan)
+        c = int(item - chunk * wp.int64(n_chan))
+        n = find_gaussian(chunk_end, chunk, n_gauss)
+        b = n / gaussians_per_batch
+        sx = box[n, 3]
+        sy = box[n, 4]
+        sz = box[n, 5]
+        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
+        last = wp.min(first + chunk_size, sx * sy * sz)
+        iz = first % sz
+        iy = (first / sz) % sy
+        ix = first / (sz * sy)
+        mx = means[n, 0]
+        my = means[n, 1]
+        mz = means[n, 2]
+        acc = type(voxel)(0.0)
+        for _k in range(first, last):
+            gx = box[n, 0] + ix
+            gy = box[n, 1] + iy
+            gz = box[n, 2] + iz
+            dx = ox + (type(voxel)(gx) + half) * voxel - mx
+            dy = oy + (type(voxel)(gy) + half) * voxel - my
+            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
+            acc += g * grad_lin[b, (gx * ny + gy) * nz + gz, c]
+            iz += 1
+            if iz == sz:
+                iz = 0
+                iy += 1
+                if iy == sy:
+                    iy = 0
+                    ix += 1
+        wp.atomic_add(grad_feats, n, c, acc)
+        item += wp.int64(num_threads)
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64, so that ahead-of-time compilation
+    (``wp.compile_aot_module``) and first calls see the same set of kernels."""
+    for scalar in (wp.float32, wp.float64):
+        a1 = wp.array(dtype=scalar)
+        a2 = wp.array2d(dtype=scalar)
+        a3 = wp.array3d(dtype=scalar)
+        wp.overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
+        coords = {"ox": scalar, "oy": scalar, "oz": scalar, "voxel": scalar}
+        wp.overload(
+            support_kernel,
+            {"means": a2, "inv_cov": a2, "cube_radius": a1, "sigma": scalar, **coords},
+        )
+        wp.overload(
+            splat_forward_kernel,
+            {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "lin": a3, "log_t": a2, **coords},
+        )
+        wp.overload(
+            splat_backward_geometry_kernel,
+            {
+                "means": a2,
+                "inv_cov": a2,
+                "feats": a2,
+                "geo_opacity": a1,
+                "grad_lin": a3,
+                "grad_log": a2,
+                "grad_means": a2,
+                "grad_inv_cov": a2,
+                "grad_feats": a2,
+                "grad_geo_opacity": a1,
+                **coords,
+            },
+        )
+        wp.overload(
+            splat_backward_feature_kernel,
+            {"means": a2, "inv_cov": a2, "grad_lin": a3, "grad_feats": a2, **coords},
+        )
+
+
+_register_overloads()
