@@ -46,9 +46,10 @@ def inverse_covariance_kernel(
     qx = rotations[i, 1]
     qy = rotations[i, 2]
     qz = rotations[i, 3]
-    norm = wp.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
-    valid = norm > type(min_scale)(QUAT_EPS)
-    safe = wp.where(valid, norm, one)
+    # sqrt only of a safe value: its adjoint at 0 would be infinite (0 * inf = NaN for a zero quaternion)
+    norm2 = qw * qw + qx * qx + qy * qy + qz * qz
+    valid = norm2 > type(min_scale)(QUAT_EPS * QUAT_EPS)
+    safe = wp.sqrt(wp.where(valid, norm2, one))
     w = wp.where(valid, qw / safe, one)
     x = wp.where(valid, qx / safe, type(min_scale)(0.0))
     y = wp.where(valid, qy / safe, type(min_scale)(0.0))

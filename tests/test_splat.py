@@ -1,0 +1,337 @@
+"""splat_gaussians / splat_gaussians_cov against the pure-torch reference."""
+
+import math
+
+import pytest
+import torch
+
+from stgs_kernels import GridSpec, splat_gaussians, splat_gaussians_cov
+from stgs_kernels.splat import reference as ref
+from stgs_kernels.splat.op import _inverse_covariance, _splat_support
+
+from helpers import as_tuple, assert_close, random_gaussians, weighted_sum
+
+SMALL = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
+ODD = GridSpec(origin=(1.3, -2.1, 0.4), voxel_size=0.37, shape=(9, 14, 5))
+MODES = ["additive", "probabilistic"]
+SUPPORTS = ["ellipsoid", "cube"]
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("support", SUPPORTS)
+@pytest.mark.parametrize("B,K,C,grid", [(1, 1, 1, SMALL), (2, 37, 5, SMALL), (3, 120, 18, ODD)])
+def test_forward_matches_reference(device, mode, support, B, K, C, grid):
+    ins = random_gaussians(B, K, C, grid, device)
+    out = splat_gaussians(*ins, grid, mode=mode, support=support)
+    expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what=f"{mode}/{support}")
+    for o in as_tuple(out):
+        assert o.dtype == torch.float32 and o.device.type == device.type
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_probabilistic_opacity_in_geometry_and_extras(device, mode):
+    ins = random_gaussians(2, 30, 4, SMALL, device)
+    kw = dict(mode=mode) if mode == "additive" else dict(mode=mode, opacity_in_geometry=True, extras=True)
+    out = splat_gaussians(*ins, SMALL, **kw)
+    expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], SMALL, **kw)
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what=mode)
+    if mode == "probabilistic":
+        occ, sem, density, prob = out
+        assert ((occ >= 0) & (occ <= 1)).all()
+        # semantics are a convex combination of the features: within their per-channel range
+        f = ins[4].detach()
+        lo = f.min(1).values[:, :, None, None, None] - 1e-5
+        hi = f.max(1).values[:, :, None, None, None] + 1e-5
+        assert ((sem >= lo) & (sem <= hi)).all()
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_gradients_match_reference(device, mode, support):
+    # sigma = 5: a voxel on a support face has g <= exp(-12.5), so a one-ulp difference in where the face
+    # falls cannot show at this tolerance
+    ins = random_gaussians(2, 60, 6, SMALL, device)
+    out = splat_gaussians(*ins, SMALL, mode=mode, support=support, sigma=5.0)
+    grads = torch.autograd.grad(weighted_sum(out), ins)
+    ins64 = [t.detach().double().cpu().requires_grad_() for t in ins]
+    expected = torch.autograd.grad(weighted_sum(ref.splat_gaussians(*ins64, SMALL, mode=mode, support=support,
+                                                                   sigma=5.0)), ins64)
+    for name, g, e in zip(["means", "scales", "rotations", "opacities", "features"], grads, expected):
+        scale = e.abs().max().item() + 1e-12
+        assert_close(g / scale, e / scale, rtol=1e-3, atol=2e-4, what=f"grad {name}")
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gradients_realistic_size(device, mode):
+    grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)
+    ins = random_gaussians(1, 3000, 18, grid, device, scale=(0.08, 0.64))
+    out = splat_gaussians(*ins, grid, mode=mode, sigma=5.0)
+    grads = torch.autograd.grad(weighted_sum(out), ins)
+    ins64 = [t.detach().double().cpu().requires_grad_() for t in ins]
+    expected = torch.autograd.grad(weighted_sum(ref.splat_gaussians(*ins64, grid, mode=mode, sigma=5.0)), ins64)
+    for name, g, e in zip(["means", "scales", "rotations", "opacities", "features"], grads, expected):
+        rel = (g.double().cpu() - e).norm() / e.norm()
+        assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_gradcheck_float64(device, mode, support):
+    grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
+    ins = random_gaussians(2, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+
+    def fn(*args):
+        return splat_gaussians(*args, grid, mode=mode, support=support)
+
+    assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+@pytest.mark.parametrize("layout", ["3x3", "6"])
+@pytest.mark.parametrize("mode", MODES)
+def test_cov_entry_matches_scale_rotation_entry(device, mode, layout):
+    m, s, r, a, f = random_gaussians(2, 40, 3, SMALL, device)
+    inv6 = ref.inverse_covariance(s, r)
+    inv = ref.full_matrix(inv6) if layout == "3x3" else inv6
+    for support in SUPPORTS:
+        got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support=support,
+                                  max_scales=s.detach().amax(-1))
+        want = splat_gaussians(m, s, r, a, f, SMALL, mode=mode, support=support)
+        assert_close(got, tuple(w.detach() for w in as_tuple(want)), rtol=1e-4, atol=1e-5, what=support)
+    # without max_scales the cube radius comes from the eigenvalues of inv_cov
+    got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support="cube")
+    want = ref.splat_gaussians_cov(m.double().cpu(), inv.double().cpu(), a.double().cpu(), f.double().cpu(),
+                                   SMALL, mode=mode, support="cube")
+    assert_close(got, want, rtol=1e-4, atol=1e-5, what="cube from eigenvalues")
+
+
+def test_gradcheck_cov_entry(device):
+    grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
+    m, s, r, a, f = random_gaussians(1, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+    inv = ref.inverse_covariance(s, r).detach().requires_grad_()
+    for mode in MODES:
+        assert torch.autograd.gradcheck(lambda *x: splat_gaussians_cov(*x, grid, mode=mode), (m, inv, a, f),
+                                        eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_inverse_covariance_and_support_rows_all_written(device):
+    """Kernel outputs start as NaN / -1 inside the op; every row must come back equal to the reference."""
+    m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)
+    n = 257
+    inv = _inverse_covariance(s.detach().reshape(n, 3), r.detach().reshape(n, 4), 1e-4)
+    assert_close(inv, ref.inverse_covariance(s.detach().double().cpu(), r.detach().double().cpu()).reshape(n, 6),
+                 rtol=1e-5, atol=1e-5, what="inverse covariance")
+    radius = s.detach().amax(-1).reshape(n)
+    valid = torch.ones(n, dtype=torch.int32, device=device)
+    box, chunk_end = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
+                                    ODD.voxel_size, list(ODD.shape), 7)
+    lo, size = ref.support_boxes(m.detach().reshape(n, 3).cpu(), inv.cpu(), radius.cpu(), ODD, "cube", 3.0)
+    assert torch.equal(box[:, :3].long().cpu() * (size > 0), lo * (size > 0))
+    assert torch.equal(box[:, 3:].long().cpu(), size)
+    chunks = (size.prod(-1) + 6) // 7
+    assert torch.equal(chunk_end.cpu(), torch.cumsum(chunks, 0))
+
+
+def test_empty_and_outside(device):
+    # K = 0
+    ins = random_gaussians(2, 0, 3, SMALL, device)
+    out = splat_gaussians(*ins, SMALL)
+    assert out.shape == (2, 3, 16, 12, 8) and (out == 0).all()
+    occ, sem = splat_gaussians(*ins, SMALL, mode="probabilistic")
+    assert (occ == 0).all() and torch.allclose(sem, torch.full_like(sem, 1 / 3))
+    out.sum().backward()
+    assert ins[0].grad.shape == (2, 0, 3)
+    # a Gaussian far outside the grid contributes nothing; one straddling a face contributes its inside part
+    m = torch.tensor([[[100.0, 0.0, 0.0], [-4.0, 0.0, 0.0]]], device=device)
+    s = torch.full((1, 2, 3), 0.5, device=device)
+    r = torch.tensor([[[1.0, 0, 0, 0]] * 2], device=device)
+    a = torch.ones(1, 2, device=device)
+    f = torch.ones(1, 2, 1, device=device)
+    out = splat_gaussians(m, s, r, a, f, SMALL)
+    expected = ref.splat_gaussians(m.cpu(), s.cpu(), r.cpu(), a.cpu(), f.cpu(), SMALL)
+    assert_close(out, expected, rtol=1e-5, atol=1e-6)
+    assert out.sum() > 0
+    assert out[0, 0, 8:].abs().max() == 0  # the far Gaussian and the edge one reach nowhere near x >= 0
+
+
+def test_batches_are_independent(device):
+    ins = random_gaussians(3, 25, 4, SMALL, device)
+    full = splat_gaussians(*ins, SMALL)
+    for b in range(3):
+        single = splat_gaussians(*[t[b:b + 1] for t in ins], SMALL)
+        assert_close(full[b:b + 1], single.detach(), rtol=1e-6, atol=1e-6, what=f"batch {b}")
+
+
+def test_non_contiguous_and_half_inputs(device):
+    m, s, r, a, f = random_gaussians(2, 30, 6, SMALL, device)
+    expected = splat_gaussians(m, s, r, a, f, SMALL).detach()
+    # views with odd strides holding the same values
+    mt = m.detach().transpose(0, 1).contiguous().transpose(0, 1)
+    ft = torch.stack([f.detach(), -f.detach()], -1).flatten(-2)[..., ::2]
+    assert not mt.is_contiguous() and not ft.is_contiguous()
+    assert_close(splat_gaussians(mt, s, r, a[..., None], ft, SMALL), expected, rtol=1e-6, atol=1e-6)
+    half = splat_gaussians(m.half(), s.half(), r.half(), a.half(), f.half(), SMALL)
+    assert half.dtype == torch.float32
+    want = ref.splat_gaussians(*[t.detach().half().double().cpu() for t in (m, s, r, a, f)], SMALL)
+    assert_close(half, want, rtol=1e-4, atol=1e-5)
+
+
+def test_bad_values_are_dropped_or_clamped(device):
+    m, s, r, a, f = [t.detach() for t in random_gaussians(1, 6, 3, SMALL, device)]
+    m[0, 0, 1] = float("nan")
+    f[0, 1, 2] = float("inf")
+    a[0, 2] = float("nan")
+    s[0, 3] = torch.tensor([0.0, -1.0, 0.3])  # clamped to min_scale
+    r[0, 4] = 0.0  # identity rotation
+    ins = [t.requires_grad_() for t in (m, s, r, a, f)]
+    for mode in MODES:
+        out = splat_gaussians(*ins, SMALL, mode=mode)
+        for o in as_tuple(out):
+            assert torch.isfinite(o).all()
+        expected = ref.splat_gaussians(*[t.detach().double().cpu() for t in ins], SMALL, mode=mode)
+        assert_close(out, expected, rtol=1e-4, atol=1e-5, what=mode)
+        grads = torch.autograd.grad(weighted_sum(out), ins)
+        for g in grads:
+            assert torch.isfinite(g).all()
+        for g in grads:
+            assert (g[0, :3] == 0).all(), "dropped Gaussians must get zero gradient"
+    # the dropped Gaussians contribute exactly nothing
+    keep = [3, 4, 5]
+    alone = splat_gaussians(*[t.detach()[:, keep] for t in ins], SMALL)
+    assert_close(splat_gaussians(*ins, SMALL), alone, rtol=1e-6, atol=1e-6)
+    # a non positive-definite inverse covariance is dropped too
+    inv = torch.eye(3, device=device).repeat(1, 2, 1, 1)
+    inv[0, 0, 2, 2] = -1.0
+    out = splat_gaussians_cov(m[:, 4:6].contiguous(), inv, a[:, 4:6].detach(), f[:, 4:6].detach(), SMALL)
+    alone = splat_gaussians_cov(m[:, 5:6].contiguous(), inv[:, 1:], a[:, 5:6].detach(), f[:, 5:6].detach(), SMALL)
+    assert torch.isfinite(out).all() and torch.equal(out, alone)
+
+
+def test_huge_gaussians_and_many_gaussians_fit(device):
+    grid = GridSpec.from_pc_range([-50, -50, -5, 50, 50, 3], 0.5)
+    # three 10 m Gaussians each cover the whole grid (640,000 voxels per box)
+    m = torch.tensor([[[0.0, 0.0, 0.0], [30.0, -20.0, 1.0], [-49.0, 49.0, -4.0]]], device=device)
+    s = torch.full((1, 3, 3), 10.0, device=device)
+    r = torch.tensor([[[1.0, 0.2, 0.0, 0.1]] * 3], device=device)
+    a = torch.full((1, 3), 0.5, device=device)
+    f = torch.randn(1, 3, 2, device=device)
+    out = splat_gaussians(m, s, r, a, f, grid)
+    expected = ref.splat_gaussians(m.cpu().double(), s.cpu().double(), r.cpu().double(), a.cpu().double(),
+                                   f.cpu().double(), grid)
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what="huge")
+
+
+@pytest.mark.slow
+def test_k144000(device):
+    grid = GridSpec.from_pc_range([-50, -50, -5, 50, 50, 3], 0.5)
+    ins = [t.detach() for t in random_gaussians(1, 144_000, 2, grid, device, scale=(0.08, 0.32), seed=3)]
+    # sigma = 5 keeps one-ulp differences in where a support face falls below tolerance (see above)
+    out = splat_gaussians(*ins, grid, sigma=5.0)
+    expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, sigma=5.0)
+    assert_close(out, expected, rtol=1e-4, atol=1e-4, what="K=144000")
+
+
+def test_cpu_and_cuda_agree():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)
+    ins = random_gaussians(2, 2000, 18, grid, "cpu", scale=(0.08, 0.64), seed=5)
+    for mode in MODES:
+        cpu = splat_gaussians(*ins, grid, mode=mode)
+        gc = torch.autograd.grad(weighted_sum(cpu), ins)
+        ins_c = [t.detach().cuda().requires_grad_() for t in ins]
+        cuda = splat_gaussians(*ins_c, grid, mode=mode)
+        gg = torch.autograd.grad(weighted_sum(cuda), ins_c)
+        assert_close(cuda, tuple(c.detach() for c in as_tuple(cpu)), rtol=1e-4, atol=1e-5, what=mode)
+        for a, b in zip(gg, gc):
+            assert ((a.cpu() - b).norm() / b.norm()) < 1e-4
+
+
+def test_torch_compile_and_opcheck(device):
+    ins = [t.detach() for t in random_gaussians(1, 20, 3, SMALL, device)]
+
+    def fn(m, s, r, a, f):
+        return splat_gaussians(m, s, r, a, f, SMALL, mode="additive").sum(1)
+
+    eager = fn(*ins)
+    compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)(*ins)
+    assert_close(compiled, eager, rtol=1e-6, atol=1e-6)
+    n = 20
+    s = ins[1].reshape(n, 3).contiguous().requires_grad_()
+    r = ins[2].reshape(n, 4).contiguous().requires_grad_()
+    torch.library.opcheck(torch.ops.stgs.inverse_covariance.default, (s, r, 1e-4))
+
+
+def test_bad_input_raises_clear_errors(device):
+    m, s, r, a, f = [t.detach() for t in random_gaussians(2, 5, 3, SMALL, device)]
+    cases = [
+        ((m[0], s, r, a, f, SMALL), {}, ValueError, "means"),
+        ((m, s[..., :2], r, a, f, SMALL), {}, ValueError, "scales"),
+        ((m, s, r[..., :3], a, f, SMALL), {}, ValueError, "rotations"),
+        ((m, s, r, a[:1], f, SMALL), {}, ValueError, "opacities"),
+        ((m, s, r, a, f[:, :4], SMALL), {}, ValueError, "features"),
+        ((m, s, r, a, f[..., :0], SMALL), {}, ValueError, "features"),
+        ((m.long(), s, r, a, f, SMALL), {}, TypeError, "means"),
+        ((m, s, r, a, f.int(), SMALL), {}, TypeError, "features"),
+        ((m.tolist(), s, r, a, f, SMALL), {}, TypeError, "means"),
+        ((m, s, r, a, f, (200, 200, 16)), {}, TypeError, "grid"),
+        ((m, s, r, a, f, SMALL), {"mode": "max"}, ValueError, "mode"),
+        ((m, s, r, a, f, SMALL), {"support": "sphere"}, ValueError, "support"),
+        ((m, s, r, a, f, SMALL), {"sigma": 0.0}, ValueError, "sigma"),
+        ((m, s, r, a, f, SMALL), {"sigma": float("nan")}, ValueError, "sigma"),
+        ((m, s, r, a, f, SMALL), {"min_scale": 0.0}, ValueError, "min_scale"),
+        ((m, s, r, a, f, SMALL), {"min_cube_radius": -1}, ValueError, "min_cube_radius"),
+    ]
+    for args, kw, err, word in cases:
+        with pytest.raises(err, match=word):
+            splat_gaussians(*args, **kw)
+    with pytest.raises(ValueError, match="inv_cov"):
+        splat_gaussians_cov(m, torch.zeros(2, 5, 3, 4, device=device), a, f, SMALL)
+    with pytest.raises(ValueError, match="inv_cov"):
+        splat_gaussians_cov(m, torch.zeros(2, 5, 5, device=device), a, f, SMALL)
+    if torch.cuda.is_available():
+        other = "cpu" if device.type == "cuda" else "cuda"
+        with pytest.raises(ValueError, match="features"):
+            splat_gaussians(m, s, r, a, f.to(other), SMALL)
+
+
+@pytest.mark.parametrize("kwargs,word", [
+    (dict(origin=(0, 0), voxel_size=0.5, shape=(2, 2, 2)), "origin"),
+    (dict(origin=(0, 0, 0), voxel_size=0.0, shape=(2, 2, 2)), "voxel_size"),
+    (dict(origin=(0, 0, 0), voxel_size=-1.0, shape=(2, 2, 2)), "voxel_size"),
+    (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 0, 2)), "shape"),
+    (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 2)), "shape"),
+    (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 2.5, 2)), "shape"),
+    (dict(origin=(0, float("inf"), 0), voxel_size=0.5, shape=(2, 2, 2)), "origin"),
+])
+def test_gridspec_rejects_bad_grids(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        GridSpec(**kwargs)
+
+
+def test_gridspec_from_pc_range_and_centers():
+    g = GridSpec.from_pc_range([-50, -50, -5, 50, 50, 3], 0.5)
+    assert g.shape == (200, 200, 16) and g.origin == (-50.0, -50.0, -5.0) and g.num_voxels == 640_000
+    c = g.centers()
+    assert c.shape == (200, 200, 16, 3)
+    assert torch.allclose(c[0, 0, 0], torch.tensor([-49.75, -49.75, -4.75]))
+    assert torch.allclose(c[199, 3, 15], torch.tensor([49.75, -48.25, 2.75]))
+    with pytest.raises(ValueError, match="whole number"):
+        GridSpec.from_pc_range([0, 0, 0, 1, 1, 1.2], 0.5)
+    assert g.pc_range == (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+
+
+def test_additive_value_by_hand(device):
+    """One axis-aligned Gaussian at a voxel centre: its value there is a * c, one voxel over a * c * e^-2."""
+    grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(5, 5, 5))
+    m = torch.tensor([[[2.5, 2.5, 2.5]]], device=device)
+    s = torch.tensor([[[0.5, 1.0, 2.0]]], device=device)
+    r = torch.tensor([[[1.0, 0.0, 0.0, 0.0]]], device=device)
+    a = torch.tensor([[0.8]], device=device)
+    f = torch.tensor([[[2.0]]], device=device)
+    out = splat_gaussians(m, s, r, a, f, grid)[0, 0]
+    assert math.isclose(out[2, 2, 2].item(), 1.6, rel_tol=1e-6)
+    assert math.isclose(out[3, 2, 2].item(), 1.6 * math.exp(-0.5 * 4), rel_tol=1e-5)
+    assert math.isclose(out[2, 2, 4].item(), 1.6 * math.exp(-0.5 * (2.0 / 2.0) ** 2), rel_tol=1e-5)
+    # 3 sigma along x is 1.5 m: voxels 1..3 are inside, 0 and 4 outside
+    assert out[0, 2, 2] == 0 and out[4, 2, 2] == 0 and out[1, 2, 2] > 0
