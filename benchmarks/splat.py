@@ -1,0 +1,161 @@
+"""Benchmark Gaussian-to-voxel splatting against the pure-torch reference, in one run.
+
+    python benchmarks/splat.py                      # CPU, or CUDA when present
+    python benchmarks/splat.py --device cuda --json benchmarks/results/splat_cuda.json
+
+Workloads (B = 1, 200 x 200 x 16 grid of 0.5 m, C = 18, additive, ellipsoid support):
+  a: K = 25,600, scales U[0.08, 0.64] m, 3 sigma   (GaussianFormer's 25600 config)
+  b: K = 144,000, scales U[0.08, 0.32] m, 3 sigma  (GaussianFormer's 144000 config)
+  c: K = 25,600, scales U[0.08, 1.8] m, 4 sigma    (GaussianFormer-2's large Gaussians)
+Prints a table of median times (ms) and, on CUDA, peak extra memory (MB, above the inputs), and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+
+from stgs_kernels import GridSpec, splat_gaussians  # noqa: E402
+from stgs_kernels.splat import reference  # noqa: E402
+
+PC_RANGE = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
+WORKLOADS = {
+    "a": dict(K=25_600, scale=(0.08, 0.64), sigma=3.0),
+    "b": dict(K=144_000, scale=(0.08, 0.32), sigma=3.0),
+    "c": dict(K=25_600, scale=(0.08, 1.8), sigma=4.0),
+}
+
+
+def make_inputs(K, scale, device, C=18, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    lo = torch.tensor(PC_RANGE[:3])
+    hi = torch.tensor(PC_RANGE[3:])
+    m = torch.rand(1, K, 3, generator=gen) * (hi - lo) + lo
+    s = torch.rand(1, K, 3, generator=gen) * (scale[1] - scale[0]) + scale[0]
+    r = torch.nn.functional.normalize(torch.randn(1, K, 4, generator=gen), dim=-1)
+    a = torch.rand(1, K, generator=gen)
+    f = torch.randn(1, K, C, generator=gen)
+    return [t.to(device).requires_grad_() for t in (m, s, r, a, f)]
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, repeats, warmup):
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize(device)
+            times.append(start.elapsed_time(end))
+        else:
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times), times
+
+
+def peak_extra_mb(fn, device):
+    if device.type != "cuda":
+        return None
+    sync(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    base = torch.cuda.memory_allocated(device)
+    fn()
+    sync(device)
+    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+
+
+def bench_impl(splat, ins, grid, sigma, device, repeats, warmup):
+    grad = None
+
+    def fwd():
+        with torch.no_grad():
+            return splat(*ins, grid, sigma=sigma)
+
+    def fwd_bwd():
+        nonlocal grad
+        out = splat(*ins, grid, sigma=sigma)
+        if grad is None:
+            grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
+        torch.autograd.grad(out, ins, grad)
+
+    f_ms, f_all = timed(fwd, device, repeats, warmup)
+    fb_ms, fb_all = timed(fwd_bwd, device, repeats, warmup)
+    return {
+        "forward_ms": f_ms,
+        "forward_backward_ms": fb_ms,
+        "forward_all_ms": f_all,
+        "forward_backward_all_ms": fb_all,
+        "forward_peak_extra_mb": peak_extra_mb(fwd, device),
+        "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device),
+    }
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--workloads", default="abc")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 30 on CUDA, 7 on CPU)")
+    p.add_argument("--reference-repeats", type=int, default=3)
+    p.add_argument("--reference-workloads", default=None,
+                   help="workloads to also time the torch reference on (default: all on CUDA, 'a' on CPU)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    repeats = args.repeats or (30 if device.type == "cuda" else 7)
+    ref_workloads = args.reference_workloads
+    if ref_workloads is None:
+        ref_workloads = "abc" if device.type == "cuda" else "a"
+    grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
+    for key in args.workloads:
+        w = WORKLOADS[key]
+        ins = make_inputs(w["K"], w["scale"], device)
+        row = {"workload": key, **{k: v for k, v in w.items()}}
+        row["warp"] = bench_impl(splat_gaussians, ins, grid, w["sigma"], device, repeats, warmup=2)
+        if key in ref_workloads:
+            row["reference"] = bench_impl(reference.splat_gaussians, ins, grid, w["sigma"], device,
+                                          args.reference_repeats, warmup=1)
+        results["rows"].append(row)
+        print(f"workload {key} done", file=sys.stderr, flush=True)
+
+    def fmt(x, unit=""):
+        return "-" if x is None else f"{x:.2f}{unit}"
+
+    print(f"\nsplatting on {name}, median of {repeats} (reference: {args.reference_repeats})")
+    print(f"{'wl':<3}{'impl':<10}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
+    for row in results["rows"]:
+        for impl in ("warp", "reference"):
+            if impl in row:
+                r = row[impl]
+                print(f"{row['workload']:<3}{impl:<10}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
+                      f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,94 @@
+"""GaussianFormer / GaussianFormer-2 LocalAggregator adapters against a reference of their documented behaviour."""
+
+import math
+
+import pytest
+import torch
+
+from stgs_kernels import GridSpec
+from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
+from stgs_kernels.splat import reference as ref
+
+from helpers import random_gaussians
+
+H, W, D = 12, 10, 6
+PC_MIN = [-3.0, -2.5, -1.5]
+VOX = 0.5
+GRID = GridSpec(origin=tuple(PC_MIN), voxel_size=VOX, shape=(H, W, D))
+
+
+def _gf_reference(pts, means, opac, sem, scales, inv_cov, mult, radii_min, prob):
+    """Per query point, the sum over Gaussians whose cube (GaussianFormer's rule) holds the point's voxel."""
+    pc_min = torch.tensor(PC_MIN, dtype=pts.dtype)
+    p_int = ((pts - pc_min) / VOX).floor()
+    m_int = ((means - pc_min) / VOX).floor()
+    radii = torch.ceil(scales.amax(-1) * mult / VOX).clamp_min(radii_min)
+    inside = ((p_int[:, None, :] - m_int[None]).abs() <= radii[None, :, None]).all(-1)  # [N, K]
+    d = pts[:, None, :] - means[None]
+    g = torch.exp(-0.5 * torch.einsum("nki,kij,nkj->nk", d, inv_cov, d)) * inside
+    if not prob:
+        return (g * opac[None]) @ sem
+    p = g * opac[None] * (2 * math.pi) ** -1.5 * torch.det(inv_cov).sqrt()[None]
+    s = p.sum(1, keepdim=True)
+    logits = (p @ sem) / s.clamp_min(1e-9)
+    C = sem.shape[-1]
+    fallback = torch.full_like(logits, 1 / (C - 1))
+    fallback[:, -1] = 0
+    logits = torch.where(s > 1e-9, logits, fallback)
+    bin_logits = 1 - torch.prod(1 - g, dim=1)
+    return logits, bin_logits, g.sum(1)
+
+
+def _inputs(device, B, K, C):
+    m, s, r, a, f = [t.detach() for t in random_gaussians(B, K, C, GRID, device, scale=(0.2, 0.6), margin=-0.3)]
+    inv = ref.full_matrix(ref.inverse_covariance(s, r))
+    centres = GRID.centers(device=device).reshape(-1, 3)
+    pts = centres[torch.randperm(centres.shape[0], device=device)[:300]].expand(B, -1, -1).contiguous()
+    return pts, m, a, f, s, inv
+
+
+@pytest.mark.parametrize("C", [18, 4])
+def test_local_aggregator_matches_gaussianformer_rule(device, C):
+    pts, m, a, f, s, inv = _inputs(device, 1, 50, C)
+    agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
+    out = agg(pts, m, a[..., None], f, s, inv)
+    assert out.shape == (300, C)
+    want = _gf_reference(pts[0].double().cpu(), m[0].double().cpu(), a[0].double().cpu(), f[0].double().cpu(),
+                         s[0].double().cpu(), inv[0].double().cpu(), 3.0, 1, prob=False)
+    torch.testing.assert_close(out.double().cpu(), want, rtol=1e-4, atol=1e-5)
+
+
+def test_local_aggregator_batched_and_differentiable(device):
+    pts, m, a, f, s, inv = _inputs(device, 2, 30, 5)
+    m.requires_grad_()
+    f.requires_grad_()
+    agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
+    out = agg(pts, m, a, f, s, inv)
+    assert out.shape == (2, 300, 5)
+    for b in range(2):
+        single = agg(pts[b:b + 1], m[b:b + 1], a[b:b + 1], f[b:b + 1], s[b:b + 1], inv[b:b + 1])
+        torch.testing.assert_close(out[b], single, rtol=1e-6, atol=1e-6)
+    out.sum().backward()
+    assert m.grad.abs().sum() > 0 and f.grad.abs().sum() > 0
+
+
+@pytest.mark.parametrize("radii_min", [1, 2])
+def test_prob_local_aggregator_matches_gaussianformer2_rule(device, radii_min):
+    pts, m, a, f, s, inv = _inputs(device, 1, 40, 6)
+    agg = ProbLocalAggregator(3.0, H, W, D, PC_MIN, VOX, radii_min=radii_min).to(device)
+    logits, bins, density = agg(pts, m, a, f, s, inv)
+    want = _gf_reference(pts[0].double().cpu(), m[0].double().cpu(), a[0].double().cpu(), f[0].double().cpu(),
+                         s[0].double().cpu(), inv[0].double().cpu(), 3.0, radii_min, prob=True)
+    for got, w in zip((logits, bins, density), want):
+        torch.testing.assert_close(got.double().cpu(), w, rtol=1e-4, atol=1e-5)
+
+
+def test_compat_rejects_points_off_the_grid(device):
+    pts, m, a, f, s, inv = _inputs(device, 1, 5, 3)
+    agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
+    with pytest.raises(ValueError, match="outside"):
+        agg(pts + 100.0, m, a, f, s, inv)
+    with pytest.raises(ValueError, match="voxel centres"):
+        agg(pts + 0.1, m, a, f, s, inv)
+    with pytest.raises(ValueError, match="batch"):
+        agg(pts.expand(2, -1, -1), m, a, f, s, inv)
