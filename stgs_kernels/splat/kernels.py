@@ -190,6 +190,45 @@ def chunk_first_voxel(chunk_end: wp.array(dtype=wp.int64), gaussian: int, chunk:
 
 
 @wp.func
+def chunk_span(chunk_end: wp.array(dtype=wp.int64), box: wp.array2d(dtype=wp.int32), chunk: wp.int64,
+               n_gauss: int, chunk_size: int):
+    """Gaussian of ``chunk``, its first and one-past-last voxel (linear, z fastest) and the first cell."""
+    n = find_gaussian(chunk_end, chunk, n_gauss)
+    sy = box[n, 4]
+    sz = box[n, 5]
+    first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
+    last = wp.min(first + chunk_size, box[n, 3] * sy * sz)
+    return n, first, last, wp.vec3i(first / (sz * sy), (first / sz) % sy, first % sz)
+
+
+@wp.func
+def next_cell(cell: wp.vec3i, sy: int, sz: int):
+    """The next cell of a box in z-fastest order."""
+    c = wp.vec3i(cell[0], cell[1], cell[2] + 1)
+    if c[2] == sz:
+        c = wp.vec3i(c[0], c[1] + 1, 0)
+        if c[1] == sy:
+            c = wp.vec3i(c[0] + 1, 0, 0)
+    return c
+
+
+@wp.func
+def grid_cell(box: wp.array2d(dtype=wp.int32), n: int, cell: wp.vec3i):
+    return wp.vec3i(box[n, 0] + cell[0], box[n, 1] + cell[1], box[n, 2] + cell[2])
+
+
+@wp.func
+def centre_minus(g: wp.vec3i, ox: Any, oy: Any, oz: Any, voxel: Any, mx: Any, my: Any, mz: Any):
+    """Voxel centre of grid cell ``g`` minus the mean."""
+    half = type(voxel)(0.5)
+    return (
+        ox + (type(voxel)(g[0]) + half) * voxel - mx,
+        oy + (type(voxel)(g[1]) + half) * voxel - my,
+        oz + (type(voxel)(g[2]) + half) * voxel - mz,
+    )
+
+
+@wp.func
 def mahalanobis(inv_cov: wp.array2d(dtype=Any), n: int, dx: Any, dy: Any, dz: Any):
     two = type(dx)(2.0)
     return (
@@ -237,29 +276,19 @@ def splat_forward_kernel(
     while item < total:
         chunk = item / wp.int64(channel_groups)
         group = int(item - chunk * wp.int64(channel_groups))
-        n = find_gaussian(chunk_end, chunk, n_gauss)
+        n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
         b = n / gaussians_per_batch
-        sx = box[n, 3]
         sy = box[n, 4]
         sz = box[n, 5]
-        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
-        last = wp.min(first + chunk_size, sx * sy * sz)
-        iz = first % sz
-        iy = (first / sz) % sy
-        ix = first / (sz * sy)
         mx = means[n, 0]
         my = means[n, 1]
         mz = means[n, 2]
         o = geo_opacity[n]
         for _k in range(first, last):
-            gx = box[n, 0] + ix
-            gy = box[n, 1] + iy
-            gz = box[n, 2] + iz
-            dx = ox + (type(voxel)(gx) + half) * voxel - mx
-            dy = oy + (type(voxel)(gy) + half) * voxel - my
-            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            at = grid_cell(box, n, cell)
+            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
+            v = (at[0] * ny + at[1]) * nz + at[2]
             g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
-            v = (gx * ny + gy) * nz + gz
             c = group
             while c < n_chan:
                 wp.atomic_add(lin, b, v, c, g * feats[n, c])
@@ -267,13 +296,7 @@ def splat_forward_kernel(
             if with_log != 0 and group == 0:
                 t = wp.max(one - o * g, type(voxel)(LOG_CLAMP))
                 wp.atomic_add(log_t, b, v, wp.log(t))
-            iz += 1
-            if iz == sz:
-                iz = 0
-                iy += 1
-                if iy == sy:
-                    iy = 0
-                    ix += 1
+            cell = next_cell(cell, sy, sz)
         item += wp.int64(num_threads)
 
 
@@ -319,16 +342,10 @@ def splat_backward_geometry_kernel(
     total = chunk_end[n_gauss - 1]
     chunk = wp.int64(tid)
     while chunk < total:
-        n = find_gaussian(chunk_end, chunk, n_gauss)
+        n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
         b = n / gaussians_per_batch
-        sx = box[n, 3]
         sy = box[n, 4]
         sz = box[n, 5]
-        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
-        last = wp.min(first + chunk_size, sx * sy * sz)
-        iz = first % sz
-        iy = (first / sz) % sy
-        ix = first / (sz * sy)
         mx = means[n, 0]
         my = means[n, 1]
         mz = means[n, 2]
@@ -350,17 +367,13 @@ def splat_backward_geometry_kernel(
         g22 = zero
         go = zero
         for _k in range(first, last):
-            gx = box[n, 0] + ix
-            gy = box[n, 1] + iy
-            gz = box[n, 2] + iz
-            dx = ox + (type(voxel)(gx) + half) * voxel - mx
-            dy = oy + (type(voxel)(gy) + half) * voxel - my
-            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            at = grid_cell(box, n, cell)
+            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
+            v = (at[0] * ny + at[1]) * nz + at[2]
             adx = a00 * dx + a01 * dy + a02 * dz
             ady = a01 * dx + a11 * dy + a12 * dz
             adz = a02 * dx + a12 * dy + a22 * dz
             g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
-            v = (gx * ny + gy) * nz + gz
             dg = zero
             for c in range(n_chan):
                 gc = grad_lin[b, v, c]
@@ -384,13 +397,7 @@ def splat_backward_geometry_kernel(
             g11 += dq * dy * dy
             g12 += two * dq * dy * dz
             g22 += dq * dz * dz
-            iz += 1
-            if iz == sz:
-                iz = 0
-                iy += 1
-                if iy == sy:
-                    iy = 0
-                    ix += 1
+            cell = next_cell(cell, sy, sz)
         wp.atomic_add(grad_means, n, 0, gmx)
         wp.atomic_add(grad_means, n, 1, gmy)
         wp.atomic_add(grad_means, n, 2, gmz)
@@ -433,36 +440,21 @@ def splat_backward_feature_kernel(
     while item < total:
         chunk = item / wp.int64(n_chan)
         c = int(item - chunk * wp.int64(n_chan))
-        n = find_gaussian(chunk_end, chunk, n_gauss)
+        n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
         b = n / gaussians_per_batch
-        sx = box[n, 3]
         sy = box[n, 4]
         sz = box[n, 5]
-        first = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
-        last = wp.min(first + chunk_size, sx * sy * sz)
-        iz = first % sz
-        iy = (first / sz) % sy
-        ix = first / (sz * sy)
         mx = means[n, 0]
         my = means[n, 1]
         mz = means[n, 2]
         acc = type(voxel)(0.0)
         for _k in range(first, last):
-            gx = box[n, 0] + ix
-            gy = box[n, 1] + iy
-            gz = box[n, 2] + iz
-            dx = ox + (type(voxel)(gx) + half) * voxel - mx
-            dy = oy + (type(voxel)(gy) + half) * voxel - my
-            dz = oz + (type(voxel)(gz) + half) * voxel - mz
+            at = grid_cell(box, n, cell)
+            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
+            v = (at[0] * ny + at[1]) * nz + at[2]
             g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
-            acc += g * grad_lin[b, (gx * ny + gy) * nz + gz, c]
-            iz += 1
-            if iz == sz:
-                iz = 0
-                iy += 1
-                if iy == sy:
-                    iy = 0
-                    ix += 1
+            acc += g * grad_lin[b, v, c]
+            cell = next_cell(cell, sy, sz)
         wp.atomic_add(grad_feats, n, c, acc)
         item += wp.int64(num_threads)
 
