@@ -335,3 +335,14 @@ def test_additive_value_by_hand(device):
     assert math.isclose(out[2, 2, 4].item(), 1.6 * math.exp(-0.5 * (2.0 / 2.0) ** 2), rel_tol=1e-5)
     # 3 sigma along x is 1.5 m: voxels 1..3 are inside, 0 and 4 outside
     assert out[0, 2, 2] == 0 and out[4, 2, 2] == 0 and out[1, 2, 2] > 0
+
+
+def test_gradcheck_opacity_in_geometry(device):
+    """The geometry-opacity gradient (log-transmittance through o = a) only runs with this option."""
+    grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
+    ins = random_gaussians(1, 4, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+
+    def fn(*args):
+        return splat_gaussians(*args, grid, mode="probabilistic", opacity_in_geometry=True, extras=True)
+
+    assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
