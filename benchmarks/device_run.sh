@@ -10,3 +10,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out
 python3 -c "import torch, warp as wp; wp.init(); print('torch', torch.__version__, 'warp', wp.__version__, wp.get_cuda_devices())"
 python3 -m pytest -q -x tests 2>&1 | tee "$out/pytest.log" | tail -15
 python3 benchmarks/splat.py --device cuda --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
+# chunk-size sweep of the Warp op alone (the default above is the op's own choice)
+for c in 16 64 128; do
+  python3 benchmarks/splat.py --device cuda --chunk-size $c --reference-workloads "" \
+    --json "$out/splat_cuda_chunk$c.json" 2>&1 | tail -4 | tee -a "$out/bench_chunks.log"
+done

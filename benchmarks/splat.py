@@ -13,6 +13,7 @@ Prints a table of median times (ms) and, on CUDA, peak extra memory (MB, above t
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -116,6 +117,8 @@ def main():
     p.add_argument("--reference-repeats", type=int, default=3)
     p.add_argument("--reference-workloads", default=None,
                    help="workloads to also time the torch reference on (default: all on CUDA, 'a' on CPU)")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="voxels per work item of the Warp op (default: the op's own choice per device)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -128,12 +131,13 @@ def main():
         name = torch.cuda.get_device_name(device)
     else:
         name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
-    results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
+    results = {"device": name, "chunk_size": args.chunk_size, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
     for key in args.workloads:
         w = WORKLOADS[key]
         ins = make_inputs(w["K"], w["scale"], device)
         row = {"workload": key, **{k: v for k, v in w.items()}}
-        row["warp"] = bench_impl(splat_gaussians, ins, grid, w["sigma"], device, repeats, warmup=2)
+        fast = functools.partial(splat_gaussians, chunk_size=args.chunk_size)
+        row["warp"] = bench_impl(fast, ins, grid, w["sigma"], device, repeats, warmup=2)
         if key in ref_workloads:
             row["reference"] = bench_impl(reference.splat_gaussians, ins, grid, w["sigma"], device,
                                           args.reference_repeats, warmup=1)
