@@ -32,9 +32,12 @@ def device_of(t: torch.Tensor):
 
 
 def warp_array(t: torch.Tensor):
-    """Zero-copy Warp view of a torch tensor (any strides)."""
+    """Zero-copy Warp array descriptor of a torch tensor (any strides), for launching concrete kernels.
+
+    A descriptor (``return_ctype=True``) costs a fraction of a ``wp.array`` to build; it does not keep ``t``
+    alive, so the caller holds the tensor until the launch is queued."""
     ensure_init()
-    return wp.from_torch(t, requires_grad=False)
+    return wp.from_torch(t, requires_grad=False, return_ctype=True)
 
 
 def grid_stride_threads(t: torch.Tensor) -> int:

@@ -459,24 +459,39 @@ def splat_backward_feature_kernel(
         item += wp.int64(num_threads)
 
 
+_OVERLOADS: dict = {}
+
+
+def for_scalar(kernel, scalar):
+    """The concrete ``scalar`` (``wp.float32`` or ``wp.float64``) instance of a generic kernel of this module.
+
+    Launching the instance directly lets callers pass low-level array descriptors (cheap to build) instead of
+    ``wp.array`` objects that Warp would inspect to pick the overload."""
+    return _OVERLOADS[(kernel.key, scalar)]
+
+
 def _register_overloads() -> None:
     """Instantiate every generic kernel for float32 and float64, so that ahead-of-time compilation
     (``wp.compile_aot_module``) and first calls see the same set of kernels."""
+
+    def overload(kernel, types):
+        _OVERLOADS[(kernel.key, scalar)] = wp.overload(kernel, types)
+
     for scalar in (wp.float32, wp.float64):
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
-        wp.overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
+        overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         coords = {"ox": scalar, "oy": scalar, "oz": scalar, "voxel": scalar}
-        wp.overload(
+        overload(
             support_kernel,
             {"means": a2, "inv_cov": a2, "cube_radius": a1, "sigma": scalar, **coords},
         )
-        wp.overload(
+        overload(
             splat_forward_kernel,
             {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "lin": a3, "log_t": a2, **coords},
         )
-        wp.overload(
+        overload(
             splat_backward_geometry_kernel,
             {
                 "means": a2,
@@ -492,7 +507,7 @@ def _register_overloads() -> None:
                 **coords,
             },
         )
-        wp.overload(
+        overload(
             splat_backward_feature_kernel,
             {"means": a2, "inv_cov": a2, "grad_lin": a3, "grad_feats": a2, **coords},
         )

@@ -35,9 +35,21 @@ def _scalar(dtype: torch.dtype, value: float):
     return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
 
 
+def _kernel(kernel, dtype: torch.dtype):
+    return K.for_scalar(kernel, wp.float64 if dtype == torch.float64 else wp.float32)
+
+
+def _dense(t: torch.Tensor) -> torch.Tensor:
+    """``t`` itself, or a compact copy when it has broadcast (zero) strides, as autograd's gradients may."""
+    if t.numel() > 0 and 0 in t.stride():
+        return t.contiguous()
+    return t
+
+
 def _wa(t: torch.Tensor):
-    if any(s == 0 for s in t.stride()) and t.numel() > 0:
-        t = t.contiguous()
+    """Warp descriptor of ``t``; the caller keeps ``t`` referenced until the launch is queued."""
+    if t.numel() > 0 and 0 in t.stride():
+        raise AssertionError("internal: broadcast tensor passed to a kernel; call _dense first")
     return _warp.warp_array(t)
 
 
@@ -51,10 +63,11 @@ def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> lis
 
 @torch.library.custom_op("stgs::inverse_covariance", mutates_args=())
 def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
+    scales, rotations = _dense(scales), _dense(rotations)
     out = scales.new_full((scales.shape[0], 6), float("nan"))
     if scales.shape[0] > 0:
         _warp.launch(
-            K.inverse_covariance_kernel,
+            _kernel(K.inverse_covariance_kernel, scales.dtype),
             scales.shape[0],
             [_wa(scales), _wa(rotations), _scalar(scales.dtype, min_scale), _wa(out)],
             like=scales,
@@ -71,6 +84,7 @@ def _(scales, rotations, min_scale):
 def _inverse_covariance_backward(
     grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    grad, scales, rotations = _dense(grad), _dense(scales), _dense(rotations)
     grad_scales = torch.zeros_like(scales)
     grad_rotations = torch.zeros_like(rotations)
     n = scales.shape[0]
@@ -78,12 +92,12 @@ def _inverse_covariance_backward(
         out = scales.new_empty(n, 6)
         ms = _scalar(scales.dtype, min_scale)
         _warp.launch(
-            K.inverse_covariance_kernel,
+            _kernel(K.inverse_covariance_kernel, scales.dtype),
             n,
             [_wa(scales), _wa(rotations), ms, _wa(out)],
             like=scales,
             adjoint=True,
-            adj_inputs=[_wa(grad_scales), _wa(grad_rotations), _scalar(scales.dtype, 0.0), _wa(grad.contiguous())],
+            adj_inputs=[_wa(grad_scales), _wa(grad_rotations), _scalar(scales.dtype, 0.0), _wa(grad)],
         )
     return grad_scales, grad_rotations
 
@@ -126,6 +140,7 @@ def _splat_support(
     shape: Sequence[int],
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    means, inv_cov, cube_radius, valid = (_dense(t) for t in (means, inv_cov, cube_radius, valid))
     n = means.shape[0]
     # filled with -1 so that a row the kernel failed to write is visible, never silently reused
     box = torch.full((n, 6), -1, dtype=torch.int32, device=means.device)
@@ -133,7 +148,7 @@ def _splat_support(
     if n > 0:
         dt = means.dtype
         _warp.launch(
-            K.support_kernel,
+            _kernel(K.support_kernel, means.dtype),
             n,
             [
                 _wa(means),
@@ -188,6 +203,8 @@ def _splat_forward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    means, inv_cov, feats, geo_opacity, box, chunk_end = (
+        _dense(t) for t in (means, inv_cov, feats, geo_opacity, box, chunk_end))
     n, channels = feats.shape
     num_voxels = shape[0] * shape[1] * shape[2]
     lin = feats.new_zeros(batch, num_voxels, channels)
@@ -196,7 +213,7 @@ def _splat_forward(
         groups = _channel_groups(feats, channels)
         threads = _warp.grid_stride_threads(feats)
         _warp.launch(
-            K.splat_forward_kernel,
+            _kernel(K.splat_forward_kernel, means.dtype),
             threads,
             [
                 _wa(means),
@@ -244,6 +261,8 @@ def _splat_backward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end = (
+        _dense(t) for t in (grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end))
     n = means.shape[0]
     grad_means = torch.zeros_like(means)
     grad_inv_cov = torch.zeros_like(inv_cov)
@@ -257,7 +276,7 @@ def _splat_backward(
     g_lin = _wa(grad_lin)
     common = [_wa(means), _wa(inv_cov)]
     _warp.launch(
-        K.splat_backward_geometry_kernel,
+        _kernel(K.splat_backward_geometry_kernel, means.dtype),
         threads,
         [
             *common,
@@ -284,7 +303,7 @@ def _splat_backward(
     )
     if not on_cpu:
         _warp.launch(
-            K.splat_backward_feature_kernel,
+            _kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
             [*common, _wa(box), _wa(chunk_end), g_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
              int(chunk_size), threads, _wa(grad_feats)],
@@ -383,11 +402,13 @@ def _finite_rows(*tensors: torch.Tensor) -> torch.Tensor:
     return ok
 
 
-def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill) -> torch.Tensor:
-    """Replace rows of dropped Gaussians so that their (zero) gradients stay finite."""
-    fill_t = torch.as_tensor(fill, dtype=t.dtype, device=t.device)
+def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Tensor:
+    """Replace rows of dropped Gaussians by ``fill`` so that their (zero) gradients stay finite.
+
+    ``fill`` is a Python number on purpose: a tensor fill would be copied from the host, which makes
+    torch wait for the GPU on every call."""
     mask = valid.reshape(valid.shape + (1,) * (t.dim() - valid.dim()))
-    return torch.where(mask, t, fill_t)
+    return torch.where(mask, t, fill)
 
 
 def _chunk_size(t: torch.Tensor, chunk_size: Optional[int]) -> int:
@@ -522,7 +543,7 @@ def splat_gaussians(
     valid = _finite_rows(means, scales, rotations, opacities, features)
     means = _where_valid(means, valid, 0.0)
     scales = _where_valid(scales, valid, 1.0)
-    rotations = _where_valid(rotations, valid, torch.tensor([1.0, 0.0, 0.0, 0.0]))
+    rotations = _where_valid(rotations, valid, 0.0)  # the zero quaternion counts as the identity
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
     N = B * K_
@@ -579,7 +600,7 @@ def splat_gaussians_cov(
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features)
     means = _where_valid(means, valid, 0.0)
-    inv6 = _where_valid(inv6, valid, torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0, 1.0]))
+    inv6 = _where_valid(inv6, valid, 0.0)  # dropped by the support kernel (not positive definite)
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
     if support == "cube":
