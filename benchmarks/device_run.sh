@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
-# One call on the GPU machine: the whole test suite (CPU and CUDA) and the splatting benchmark.
+# One call on the GPU machine: the whole test suite (CPU and CUDA), the splatting benchmark and a profile.
 # Usage there (after the Warp wheel is unpacked, see ../shared/tools/warp-for-device):
-#   . /root/devwarp/env && bash benchmarks/device_run.sh
+#   . /root/devwarp/env && bash benchmarks/device_run.sh [chunk sizes to sweep...]
 set -uo pipefail
 out=${OUT:-/tmp/out}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
-python3 -c "import torch, warp as wp; wp.init(); print('torch', torch.__version__, 'warp', wp.__version__, wp.get_cuda_devices())"
+lscpu | grep -m1 "Model name" | tee -a "$out/gpu.txt"
+python3 benchmarks/profile_splat.py --workload a > "$out/profile_a.txt" 2>&1
+python3 benchmarks/profile_splat.py --workload a --mode probabilistic > "$out/profile_a_prob.txt" 2>&1
+grep -h "^==" "$out"/profile_a*.txt
 python3 -m pytest -q tests 2>&1 | tee "$out/pytest.log" | tail -15
 python3 benchmarks/splat.py --device cuda --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
-# chunk-size sweep of the Warp op alone (the default above is the op's own choice)
-for c in 16 64 128; do
-  python3 benchmarks/splat.py --device cuda --chunk-size $c --reference-workloads "" \
+# optional chunk-size sweep of the Warp op alone (the run above uses the op's own choice)
+for c in "$@"; do
+  python3 benchmarks/splat.py --device cuda --chunk-size "$c" --reference-workloads "" \
     --json "$out/splat_cuda_chunk$c.json" 2>&1 | tail -4 | tee -a "$out/bench_chunks.log"
 done
