@@ -395,11 +395,9 @@ def _check_min_cube_radius(r) -> None:
 
 
 def _finite_rows(*tensors: torch.Tensor) -> torch.Tensor:
-    ok = None
-    for t in tensors:
-        f = torch.isfinite(t).flatten(2).all(-1) if t.dim() > 2 else torch.isfinite(t)
-        ok = f if ok is None else ok & f
-    return ok
+    """``[B, K]``: True where every value of Gaussian (b, k) in every tensor ``[B, K, ...]`` is finite."""
+    rows = [t.flatten(2) if t.dim() > 2 else t[..., None] for t in tensors]
+    return torch.isfinite(torch.cat(rows, dim=-1)).all(-1)
 
 
 def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Tensor:
@@ -440,8 +438,10 @@ def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, m
     op = opacities.reshape(N)
     f = features.reshape(N, C)
     cs = _chunk_size(features, chunk_size)
+    # the support kernel reads the cube radius only for cube support
+    radius = m.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
     box, chunk_end = _splat_support(
-        m.detach(), a.detach(), cube_radius.reshape(N).detach().to(dt).contiguous(),
+        m.detach(), a.detach(), radius,
         valid.reshape(N).to(torch.int32).contiguous(), SUPPORTS.index(support), float(sigma),
         int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), cs,
     )
@@ -541,7 +541,8 @@ def splat_gaussians(
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, scales, rotations, opacities, features)
-    means = _where_valid(means, valid, 0.0)
+    # means need no filling: dropped rows are never read by the kernels, and their gradient is the
+    # kernels' zero; scales, rotations, opacities and features feed products whose gradients would be NaN
     scales = _where_valid(scales, valid, 1.0)
     rotations = _where_valid(rotations, valid, 0.0)  # the zero quaternion counts as the identity
     opacities = _where_valid(opacities, valid, 0.0)
@@ -549,7 +550,7 @@ def splat_gaussians(
     N = B * K_
     inv_cov = _inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
-    cube_radius = scales.detach().clamp_min(min_scale).amax(-1)
+    cube_radius = scales.detach().clamp_min(min_scale).amax(-1) if support == "cube" else None
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,
                        opacity_in_geometry, extras, chunk_size, min_cube_radius)
 
@@ -599,7 +600,6 @@ def splat_gaussians_cov(
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features)
-    means = _where_valid(means, valid, 0.0)
     inv6 = _where_valid(inv6, valid, 0.0)  # dropped by the support kernel (not positive definite)
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
@@ -611,6 +611,6 @@ def splat_gaussians_cov(
             max_scales = lam_min.clamp_min(torch.finfo(dt).tiny).rsqrt()
         cube_radius = max_scales.detach().to(dt)
     else:
-        cube_radius = means.new_zeros(B, K_)
+        cube_radius = None
     return _splat_core(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,
                        opacity_in_geometry, extras, chunk_size, min_cube_radius)
