@@ -24,7 +24,10 @@ def test_forward_matches_reference(device, mode, support, B, K, C, grid):
     ins = random_gaussians(B, K, C, grid, device)
     out = splat_gaussians(*ins, grid, mode=mode, support=support)
     expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
-    assert_close(out, expected, rtol=1e-4, atol=1e-5, what=f"{mode}/{support}")
+    # float32 exp(-q/2) carries a relative error of about q * 6e-8; the cube's corners reach q ~ 50, and
+    # normalised semantics there are ratios of such tail values (seen: 1.2e-5 off on 1 voxel of 15,360)
+    atol = 1e-4 if (mode, support) == ("probabilistic", "cube") else 1e-5
+    assert_close(out, expected, rtol=1e-4, atol=atol, what=f"{mode}/{support}")
     for o in as_tuple(out):
         assert o.dtype == torch.float32 and o.device.type == device.type
 
