@@ -10,6 +10,8 @@ import os
 import torch
 import warp as wp
 
+from ._overloads import concrete
+
 _ready = False
 # quiet by default; set before any kernel module touches Warp
 if os.environ.get("STGS_WARP_VERBOSE", "0") != "1":
@@ -38,6 +40,11 @@ def warp_array(t: torch.Tensor):
     alive, so the caller holds the tensor until the launch is queued."""
     ensure_init()
     return wp.from_torch(t, requires_grad=False, return_ctype=True)
+
+
+def concrete_kernel(kernel, dtype: torch.dtype):
+    """The float32 or float64 instance (matching ``dtype``) of a generic kernel."""
+    return concrete(kernel, wp.float64 if dtype == torch.float64 else wp.float32)
 
 
 def grid_stride_threads(t: torch.Tensor) -> int:

@@ -18,6 +18,8 @@ from typing import Any
 
 import warp as wp
 
+from .._overloads import SCALARS, register
+
 # 1 - o*g is clamped to at least this before its log, so a fully opaque Gaussian at its own centre
 # leaves a finite log-transmittance (and gradient); the reference applies the same clamp.
 LOG_CLAMP = 1.0e-6
@@ -459,25 +461,13 @@ def splat_backward_feature_kernel(
         item += wp.int64(num_threads)
 
 
-_OVERLOADS: dict = {}
-
-
-def for_scalar(kernel, scalar):
-    """The concrete ``scalar`` (``wp.float32`` or ``wp.float64``) instance of a generic kernel of this module.
-
-    Launching the instance directly lets callers pass low-level array descriptors (cheap to build) instead of
-    ``wp.array`` objects that Warp would inspect to pick the overload."""
-    return _OVERLOADS[(kernel.key, scalar)]
-
-
 def _register_overloads() -> None:
-    """Instantiate every generic kernel for float32 and float64, so that ahead-of-time compilation
-    (``wp.compile_aot_module``) and first calls see the same set of kernels."""
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
 
     def overload(kernel, types):
-        _OVERLOADS[(kernel.key, scalar)] = wp.overload(kernel, types)
+        register(kernel, scalar, types)
 
-    for scalar in (wp.float32, wp.float64):
+    for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)

@@ -35,10 +35,6 @@ def _scalar(dtype: torch.dtype, value: float):
     return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
 
 
-def _kernel(kernel, dtype: torch.dtype):
-    return K.for_scalar(kernel, wp.float64 if dtype == torch.float64 else wp.float32)
-
-
 def _dense(t: torch.Tensor) -> torch.Tensor:
     """``t`` itself, or a compact copy when it has broadcast (zero) strides, as autograd's gradients may."""
     if t.numel() > 0 and 0 in t.stride():
@@ -67,7 +63,7 @@ def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale
     out = scales.new_full((scales.shape[0], 6), float("nan"))
     if scales.shape[0] > 0:
         _warp.launch(
-            _kernel(K.inverse_covariance_kernel, scales.dtype),
+            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
             scales.shape[0],
             [_wa(scales), _wa(rotations), _scalar(scales.dtype, min_scale), _wa(out)],
             like=scales,
@@ -92,7 +88,7 @@ def _inverse_covariance_backward(
         out = scales.new_empty(n, 6)
         ms = _scalar(scales.dtype, min_scale)
         _warp.launch(
-            _kernel(K.inverse_covariance_kernel, scales.dtype),
+            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
             n,
             [_wa(scales), _wa(rotations), ms, _wa(out)],
             like=scales,
@@ -148,7 +144,7 @@ def _splat_support(
     if n > 0:
         dt = means.dtype
         _warp.launch(
-            _kernel(K.support_kernel, means.dtype),
+            _warp.concrete_kernel(K.support_kernel, means.dtype),
             n,
             [
                 _wa(means),
@@ -213,7 +209,7 @@ def _splat_forward(
         groups = _channel_groups(feats, channels)
         threads = _warp.grid_stride_threads(feats)
         _warp.launch(
-            _kernel(K.splat_forward_kernel, means.dtype),
+            _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
             threads,
             [
                 _wa(means),
@@ -276,7 +272,7 @@ def _splat_backward(
     g_lin = _wa(grad_lin)
     common = [_wa(means), _wa(inv_cov)]
     _warp.launch(
-        _kernel(K.splat_backward_geometry_kernel, means.dtype),
+        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
         threads,
         [
             *common,
@@ -303,7 +299,7 @@ def _splat_backward(
     )
     if not on_cpu:
         _warp.launch(
-            _kernel(K.splat_backward_feature_kernel, means.dtype),
+            _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
             [*common, _wa(box), _wa(chunk_end), g_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
              int(chunk_size), threads, _wa(grad_feats)],
