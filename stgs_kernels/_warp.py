@@ -34,12 +34,26 @@ def device_of(t: torch.Tensor):
 
 
 def warp_array(t: torch.Tensor):
-    """Zero-copy Warp array descriptor of a torch tensor (any strides), for launching concrete kernels.
+    """Zero-copy Warp array descriptor of a torch tensor (any non-zero strides), for concrete kernels.
 
     A descriptor (``return_ctype=True``) costs a fraction of a ``wp.array`` to build; it does not keep ``t``
     alive, so the caller holds the tensor until the launch is queued."""
+    if t.numel() > 0 and 0 in t.stride():
+        raise AssertionError("internal: broadcast tensor passed to a kernel; call dense() first")
     ensure_init()
     return wp.from_torch(t, requires_grad=False, return_ctype=True)
+
+
+def dense(t: torch.Tensor) -> torch.Tensor:
+    """``t`` itself, or a compact copy when it has broadcast (zero) strides, as autograd's gradients may."""
+    if t.numel() > 0 and 0 in t.stride():
+        return t.contiguous()
+    return t
+
+
+def scalar(dtype: torch.dtype, value: float):
+    """A Warp scalar of the kernel precision matching ``dtype``."""
+    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
 
 
 def concrete_kernel(kernel, dtype: torch.dtype):

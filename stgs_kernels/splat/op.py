@@ -16,7 +16,6 @@ import math
 from typing import Optional, Sequence
 
 import torch
-import warp as wp
 
 from .. import _warp
 from ..grid import GridSpec
@@ -31,22 +30,9 @@ CHUNK_CPU = 256
 CHUNK_CUDA = 32
 
 
-def _scalar(dtype: torch.dtype, value: float):
-    return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
-
-
-def _dense(t: torch.Tensor) -> torch.Tensor:
-    """``t`` itself, or a compact copy when it has broadcast (zero) strides, as autograd's gradients may."""
-    if t.numel() > 0 and 0 in t.stride():
-        return t.contiguous()
-    return t
-
-
-def _wa(t: torch.Tensor):
-    """Warp descriptor of ``t``; the caller keeps ``t`` referenced until the launch is queued."""
-    if t.numel() > 0 and 0 in t.stride():
-        raise AssertionError("internal: broadcast tensor passed to a kernel; call _dense first")
-    return _warp.warp_array(t)
+_scalar = _warp.scalar
+_dense = _warp.dense
+_wa = _warp.warp_array
 
 
 def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> list:
