@@ -1,0 +1,5 @@
+"""Multi-camera multi-scale deformable sampling with the projection fused in, forward and backward."""
+
+from .op import flatten_levels, project_points, sample_locations, sample_multiview
+
+__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels"]

@@ -1,0 +1,411 @@
+"""Warp kernels of multi-camera multi-scale deformable sampling, with the projection fused in.
+
+A *sample* is one (query row, point p, camera n). Its location is either the projection of a 3D point
+through the camera's ``lidar2img`` (``LOCATE_PROJECT``) or a given normalised image location
+(``LOCATE_GIVEN``, Sparse4D's interface). A visible sample is read bilinearly on every level
+(align_corners=False, zeros outside the level) and added, scaled by its weight of (level, channel group),
+into the query row's output.
+
+Layouts (all contiguous, flattened by the op):
+  feats   [B * N, S, C]     channels last, S = sum over levels of H_l * W_l, level l starting at start[l]
+  shapes  [L, 2] int32      (H_l, W_l);   start [L] int32
+  points  [R, 3]            R = B * Q * P rows, point-major within a query (LOCATE_PROJECT)
+  cams    [B * N, 16]       lidar2img, row-major (LOCATE_PROJECT)
+  locs    [R * N, 2]        normalised (u / W, v / H) (LOCATE_GIVEN)
+  weights [R * N, L * G]
+  out     [B * Q, C]
+Channel c belongs to group c / (C / G).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+
+LOCATE_PROJECT = wp.constant(0)
+LOCATE_GIVEN = wp.constant(1)
+
+
+@wp.func
+def project(cams: wp.array2d(dtype=Any), cam: int, x: Any, y: Any, z: Any):
+    """Camera-frame ``(u * d, v * d, d)`` of a point (homogeneous row-major 4x4 times (x, y, z, 1))."""
+    pu = cams[cam, 0] * x + cams[cam, 1] * y + cams[cam, 2] * z + cams[cam, 3]
+    pv = cams[cam, 4] * x + cams[cam, 5] * y + cams[cam, 6] * z + cams[cam, 7]
+    d = cams[cam, 8] * x + cams[cam, 9] * y + cams[cam, 10] * z + cams[cam, 11]
+    return pu, pv, d
+
+
+@wp.func
+def inside_unit(xn: Any, yn: Any):
+    """Sparse4D's and GaussianFormer's rule: a location counts only strictly inside the image."""
+    zero = type(xn)(0.0)
+    one = type(xn)(1.0)
+    return wp.isfinite(xn) and wp.isfinite(yn) and xn > zero and xn < one and yn > zero and yn < one
+
+
+@wp.func
+def locate(
+    mode: int,
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    locs: wp.array2d(dtype=Any),
+    row: int,
+    cam: int,
+    sample: int,
+    inv_w: Any,
+    inv_h: Any,
+    depth_eps: Any,
+):
+    """Normalised location ``(u / W, v / H)`` of a sample and whether it is visible."""
+    zero = type(inv_w)(0.0)
+    if mode == LOCATE_GIVEN:
+        xn = locs[sample, 0]
+        yn = locs[sample, 1]
+        return xn, yn, inside_unit(xn, yn)
+    pu, pv, d = project(cams, cam, points[row, 0], points[row, 1], points[row, 2])
+    if not (d > depth_eps):  # also catches NaN
+        return zero, zero, False
+    xn = pu / d * inv_w
+    yn = pv / d * inv_h
+    return xn, yn, inside_unit(xn, yn)
+
+
+@wp.func
+def bilinear_taps(xn: Any, yn: Any, shapes: wp.array2d(dtype=wp.int32), start: wp.array(dtype=wp.int32), level: int,
+                  n_pix: int):
+    """Pixel indices (into S; -1 where outside the level) and weights of the 4 bilinear taps, ordered
+    (top-left, top-right, bottom-left, bottom-right), plus the fractional offsets (lh, lw).
+
+    Every index is also bounded by ``n_pix`` (= S), so level tables that disagree with the features (they
+    may come from the device unchecked) can never make a kernel read or write out of bounds."""
+    half = type(xn)(0.5)
+    one = type(xn)(1.0)
+    h = shapes[level, 0]
+    w = shapes[level, 1]
+    s0 = start[level]
+    him = yn * type(xn)(h) - half
+    wim = xn * type(xn)(w) - half
+    fh = wp.floor(him)
+    fw = wp.floor(wim)
+    h0 = int(fh)
+    w0 = int(fw)
+    lh = him - fh
+    lw = wim - fw
+    hh = one - lh
+    hw = one - lw
+    i00 = -1
+    i01 = -1
+    i10 = -1
+    i11 = -1
+    top = h0 >= 0 and h0 < h
+    bottom = h0 + 1 >= 0 and h0 + 1 < h
+    left = w0 >= 0 and w0 < w
+    right = w0 + 1 >= 0 and w0 + 1 < w
+    if top and left:
+        i00 = s0 + h0 * w + w0
+    if top and right:
+        i01 = s0 + h0 * w + w0 + 1
+    if bottom and left:
+        i10 = s0 + (h0 + 1) * w + w0
+    if bottom and right:
+        i11 = s0 + (h0 + 1) * w + w0 + 1
+    if i00 >= n_pix:
+        i00 = -1
+    if i01 >= n_pix:
+        i01 = -1
+    if i10 >= n_pix:
+        i10 = -1
+    if i11 >= n_pix:
+        i11 = -1
+    return wp.vec4i(i00, i01, i10, i11), wp.vector(hh * hw, hh * lw, lh * hw, lh * lw), lh, lw
+
+
+@wp.func
+def tap_value(feats: wp.array3d(dtype=Any), image: int, i: int, c: int):
+    if i < 0:
+        return type(feats[image, 0, c])(0.0)
+    return feats[image, i, c]
+
+
+@wp.kernel(enable_backward=False)
+def sample_forward_kernel(
+    feats: wp.array3d(dtype=Any),
+    shapes: wp.array2d(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    mode: int,
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    locs: wp.array2d(dtype=Any),
+    weights: wp.array2d(dtype=Any),
+    queries_per_batch: int,
+    points_per_query: int,
+    num_cams: int,
+    num_groups: int,
+    channels_per_thread: int,
+    inv_w: Any,
+    inv_h: Any,
+    depth_eps: Any,
+    out: wp.array2d(dtype=Any),
+):
+    """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
+
+    One thread per (query row, block of ``channels_per_thread`` channels): on the GPU a block is one
+    channel, so neighbouring threads read neighbouring channels of a tap; on the serial CPU a block is
+    every channel, so the projection and the taps are computed once per sample. Each thread owns its
+    outputs (no atomics)."""
+    tid = wp.tid()
+    n_chan = out.shape[1]
+    n_pix = feats.shape[1]
+    blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
+    row = tid / blocks
+    c0 = (tid - row * blocks) * channels_per_thread
+    c1 = wp.min(c0 + channels_per_thread, n_chan)
+    b = row / queries_per_batch
+    n_levels = shapes.shape[0]
+    group_size = n_chan / num_groups
+    for c in range(c0, c1):
+        out[row, c] = type(inv_w)(0.0)
+    for p in range(points_per_query):
+        r = row * points_per_query + p
+        for n in range(num_cams):
+            sample = r * num_cams + n
+            image = b * num_cams + n
+            xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+            if vis:
+                for level in range(n_levels):
+                    idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                    for c in range(c0, c1):
+                        v = bw[0] * tap_value(feats, image, idx[0], c) + bw[1] * tap_value(feats, image, idx[1], c)
+                        v += bw[2] * tap_value(feats, image, idx[2], c) + bw[3] * tap_value(feats, image, idx[3], c)
+                        out[row, c] += weights[sample, level * num_groups + c / group_size] * v
+
+
+@wp.func
+def scatter_tap(grad_feats: wp.array3d(dtype=Any), image: int, i: int, c: int, value: Any):
+    if i >= 0:
+        wp.atomic_add(grad_feats, image, i, c, value)
+
+
+@wp.kernel(enable_backward=False)
+def sample_backward_features_kernel(
+    shapes: wp.array2d(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    mode: int,
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    locs: wp.array2d(dtype=Any),
+    weights: wp.array2d(dtype=Any),
+    grad_out: wp.array2d(dtype=Any),
+    queries_per_batch: int,
+    points_per_query: int,
+    num_cams: int,
+    num_groups: int,
+    channels_per_thread: int,
+    inv_w: Any,
+    inv_h: Any,
+    depth_eps: Any,
+    grad_feats: wp.array3d(dtype=Any),
+):
+    """dL/dfeats: the forward's walk, scattering ``weight * tap weight * dL/dout`` with atomics (threads as in
+    the forward, so neighbouring threads add to neighbouring channels)."""
+    tid = wp.tid()
+    n_chan = grad_out.shape[1]
+    n_pix = grad_feats.shape[1]
+    blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
+    row = tid / blocks
+    c0 = (tid - row * blocks) * channels_per_thread
+    c1 = wp.min(c0 + channels_per_thread, n_chan)
+    b = row / queries_per_batch
+    n_levels = shapes.shape[0]
+    group_size = n_chan / num_groups
+    for p in range(points_per_query):
+        r = row * points_per_query + p
+        for n in range(num_cams):
+            sample = r * num_cams + n
+            image = b * num_cams + n
+            xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+            if vis:
+                for level in range(n_levels):
+                    idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                    for c in range(c0, c1):
+                        gw = weights[sample, level * num_groups + c / group_size] * grad_out[row, c]
+                        scatter_tap(grad_feats, image, idx[0], c, bw[0] * gw)
+                        scatter_tap(grad_feats, image, idx[1], c, bw[1] * gw)
+                        scatter_tap(grad_feats, image, idx[2], c, bw[2] * gw)
+                        scatter_tap(grad_feats, image, idx[3], c, bw[3] * gw)
+
+
+@wp.kernel(enable_backward=False)
+def sample_backward_weights_kernel(
+    feats: wp.array3d(dtype=Any),
+    shapes: wp.array2d(dtype=wp.int32),
+    start: wp.array(dtype=wp.int32),
+    mode: int,
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    locs: wp.array2d(dtype=Any),
+    weights: wp.array2d(dtype=Any),
+    grad_out: wp.array2d(dtype=Any),
+    points_per_query: int,
+    queries_per_batch: int,
+    num_cams: int,
+    num_groups: int,
+    inv_w: Any,
+    inv_h: Any,
+    depth_eps: Any,
+    grad_weights: wp.array2d(dtype=Any),
+    grad_points: wp.array2d(dtype=Any),
+    grad_locs: wp.array2d(dtype=Any),
+):
+    """dL/dweights and dL/d(location), one thread per (sample, group), summing over the group's channels.
+
+    The location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian, to
+    ``grad_points``. Visibility is a step: its boundary gets no gradient. Invisible samples' weights get 0."""
+    tid = wp.tid()
+    sample = tid / num_groups
+    g = tid - sample * num_groups
+    r = sample / num_cams
+    n = sample - r * num_cams
+    row = r / points_per_query
+    b = row / queries_per_batch
+    image = b * num_cams + n
+    n_chan = grad_out.shape[1]
+    n_pix = feats.shape[1]
+    n_levels = shapes.shape[0]
+    group_size = n_chan / num_groups
+    zero = type(inv_w)(0.0)
+    one = type(inv_w)(1.0)
+    xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+    if not vis:
+        for level in range(n_levels):
+            grad_weights[sample, level * num_groups + g] = zero
+        return
+    gx = zero
+    gy = zero
+    for level in range(n_levels):
+        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+        hh = one - lh
+        hw = one - lw
+        w = weights[sample, level * num_groups + g]
+        acc = zero
+        d_lw = zero
+        d_lh = zero
+        for c in range(g * group_size, (g + 1) * group_size):
+            go = grad_out[row, c]
+            v00 = tap_value(feats, image, idx[0], c)
+            v01 = tap_value(feats, image, idx[1], c)
+            v10 = tap_value(feats, image, idx[2], c)
+            v11 = tap_value(feats, image, idx[3], c)
+            acc += go * (bw[0] * v00 + bw[1] * v01 + bw[2] * v10 + bw[3] * v11)
+            d_lw += go * (hh * (v01 - v00) + lh * (v11 - v10))
+            d_lh += go * (hw * (v10 - v00) + lw * (v11 - v01))
+        grad_weights[sample, level * num_groups + g] = acc
+        # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False: pixel = xn * W_l - 0.5)
+        gx += w * d_lw * type(inv_w)(shapes[level, 1])
+        gy += w * d_lh * type(inv_w)(shapes[level, 0])
+    if mode == LOCATE_GIVEN:
+        wp.atomic_add(grad_locs, sample, 0, gx)
+        wp.atomic_add(grad_locs, sample, 1, gy)
+        return
+    # xn = (pu / d) / W: d xn / d X_j = (M[0, j] - u M[2, j]) / (d W), likewise for yn
+    x = points[r, 0]
+    y = points[r, 1]
+    z = points[r, 2]
+    pu, pv, d = project(cams, image, x, y, z)
+    u = pu / d
+    v = pv / d
+    su = gx * inv_w / d
+    sv = gy * inv_h / d
+    for j in range(3):
+        dj = su * (cams[image, j] - u * cams[image, 8 + j]) + sv * (cams[image, 4 + j] - v * cams[image, 8 + j])
+        wp.atomic_add(grad_points, r, j, dj)
+
+
+@wp.kernel(enable_backward=False)
+def project_kernel(
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    rows_per_batch: int,
+    num_cams: int,
+    inv_w: Any,
+    inv_h: Any,
+    depth_eps: Any,
+    pixels: wp.array3d(dtype=Any),
+    visible: wp.array2d(dtype=wp.uint8),
+):
+    """pixels = (p_0, p_1) / max(p_2, eps) and the sampling kernels' visibility, per (row, camera)."""
+    tid = wp.tid()
+    r = tid / num_cams
+    n = tid - r * num_cams
+    image = (r / rows_per_batch) * num_cams + n
+    pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
+    dc = wp.max(d, depth_eps)
+    pixels[r, n, 0] = pu / dc
+    pixels[r, n, 1] = pv / dc
+    xn, yn, vis = locate(LOCATE_PROJECT, points, cams, points, r, image, 0, inv_w, inv_h, depth_eps)
+    visible[r, n] = wp.uint8(0)
+    if vis:
+        visible[r, n] = wp.uint8(1)
+
+
+@wp.kernel(enable_backward=False)
+def project_backward_kernel(
+    points: wp.array2d(dtype=Any),
+    cams: wp.array2d(dtype=Any),
+    grad_pixels: wp.array3d(dtype=Any),
+    rows_per_batch: int,
+    num_cams: int,
+    depth_eps: Any,
+    grad_points: wp.array2d(dtype=Any),
+):
+    """dL/dpoints of ``project_kernel``'s pixels, one thread per row (it owns its gradient)."""
+    r = wp.tid()
+    x = points[r, 0]
+    y = points[r, 1]
+    z = points[r, 2]
+    g0 = type(x)(0.0)
+    g1 = type(x)(0.0)
+    g2 = type(x)(0.0)
+    for n in range(num_cams):
+        image = (r / rows_per_batch) * num_cams + n
+        pu, pv, d = project(cams, image, x, y, z)
+        gu = grad_pixels[r, n, 0]
+        gv = grad_pixels[r, n, 1]
+        if d > depth_eps:
+            # u = pu / d: du/dX_j = (M[0, j] - u M[2, j]) / d
+            u = pu / d
+            v = pv / d
+            g0 += (gu * (cams[image, 0] - u * cams[image, 8]) + gv * (cams[image, 4] - v * cams[image, 8])) / d
+            g1 += (gu * (cams[image, 1] - u * cams[image, 9]) + gv * (cams[image, 5] - v * cams[image, 9])) / d
+            g2 += (gu * (cams[image, 2] - u * cams[image, 10]) + gv * (cams[image, 6] - v * cams[image, 10])) / d
+        else:
+            # the depth is clamped to eps: a constant
+            g0 += (gu * cams[image, 0] + gv * cams[image, 4]) / depth_eps
+            g1 += (gu * cams[image, 1] + gv * cams[image, 5]) / depth_eps
+            g2 += (gu * cams[image, 2] + gv * cams[image, 6]) / depth_eps
+    grad_points[r, 0] = g0
+    grad_points[r, 1] = g1
+    grad_points[r, 2] = g2
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        a3 = wp.array3d(dtype=scalar)
+        common = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "inv_w": scalar, "inv_h": scalar,
+                  "depth_eps": scalar}
+        register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common})
+        register(sample_backward_features_kernel, scalar, {"grad_out": a2, "grad_feats": a3, **common})
+        register(sample_backward_weights_kernel, scalar,
+                 {"feats": a3, "grad_out": a2, "grad_weights": a2, "grad_points": a2, "grad_locs": a2, **common})
+        scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
+        register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
+        register(project_backward_kernel, scalar,
+                 {"points": a2, "cams": a2, "grad_pixels": a3, "depth_eps": scalar, "grad_points": a2})
+
+
+_register_overloads()

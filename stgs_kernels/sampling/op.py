@@ -1,0 +1,505 @@
+"""Torch ops of multi-camera multi-scale deformable sampling (Warp kernels in ``kernels.py``).
+
+Public: :func:`project_points` and :func:`sample_multiview`. The custom ops ``stgs::sample_forward`` /
+``stgs::sample_backward`` take either 3D points with cameras (projection fused into the kernels) or given
+normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Optional, Sequence, Union
+
+import torch
+
+from .. import _warp
+from . import kernels as K
+
+DEPTH_EPS = 1e-5
+LOCATE_PROJECT = 0
+LOCATE_GIVEN = 1
+
+_wa = _warp.warp_array
+_dense = _warp.dense
+_scalar = _warp.scalar
+
+
+def _channels_per_thread(t: torch.Tensor, channels: int) -> int:
+    # GPU: one channel per thread (neighbouring threads read neighbouring channels of a tap);
+    # serial CPU: all channels, so that projection and taps are computed once per sample
+    return channels if t.device.type == "cpu" else 1
+
+
+# ----------------------------------------------------------------------------------------------------
+# sampling
+
+
+@torch.library.custom_op("stgs::sample_forward", mutates_args=())
+def _sample_forward(
+    feats: torch.Tensor,
+    shapes: torch.Tensor,
+    start: torch.Tensor,
+    mode: int,
+    points: torch.Tensor,
+    cams: torch.Tensor,
+    locs: torch.Tensor,
+    weights: torch.Tensor,
+    num_queries: int,
+    points_per_query: int,
+    num_cams: int,
+    num_groups: int,
+    image_size: Sequence[float],
+    depth_eps: float,
+) -> torch.Tensor:
+    """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
+    weights [R*N, L*G] -> out [B*Q, C] (B*Q = R / points_per_query)."""
+    feats, points, cams, locs, weights = (_dense(t) for t in (feats, points, cams, locs, weights))
+    C = feats.shape[-1]
+    rows = weights.shape[0] // max(1, num_cams * points_per_query)
+    out = feats.new_empty(rows, C)
+    if rows > 0:
+        dt = feats.dtype
+        cpt = _channels_per_thread(feats, C)
+        _warp.launch(
+            _warp.concrete_kernel(K.sample_forward_kernel, dt),
+            rows * ((C + cpt - 1) // cpt),
+            [_wa(feats), _wa(shapes), _wa(start), int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights),
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt,
+             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), _wa(out)],
+            like=feats,
+        )
+    return out
+
+
+@_sample_forward.register_fake
+def _(feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query, num_cams,
+      num_groups, image_size, depth_eps):
+    rows = weights.shape[0] // max(1, num_cams * points_per_query)
+    return feats.new_empty(rows, feats.shape[-1])
+
+
+@torch.library.custom_op("stgs::sample_backward", mutates_args=())
+def _sample_backward(
+    grad_out: torch.Tensor,
+    feats: torch.Tensor,
+    shapes: torch.Tensor,
+    start: torch.Tensor,
+    mode: int,
+    points: torch.Tensor,
+    cams: torch.Tensor,
+    locs: torch.Tensor,
+    weights: torch.Tensor,
+    num_queries: int,
+    points_per_query: int,
+    num_cams: int,
+    num_groups: int,
+    image_size: Sequence[float],
+    depth_eps: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of (feats, points, locs, weights) of ``stgs::sample_forward``."""
+    grad_out, feats, points, cams, locs, weights = (
+        _dense(t) for t in (grad_out, feats, points, cams, locs, weights))
+    grad_feats = torch.zeros_like(feats)
+    grad_points = torch.zeros_like(points)
+    grad_locs = torch.zeros_like(locs)
+    grad_weights = torch.empty_like(weights)  # every element written by the weights kernel
+    rows, C = grad_out.shape
+    if rows > 0:
+        dt = feats.dtype
+        cpt = _channels_per_thread(feats, C)
+        geometry = [int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights), _wa(grad_out)]
+        scalars = [_scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps)]
+        g_out = _wa(grad_out)
+        _warp.launch(
+            _warp.concrete_kernel(K.sample_backward_features_kernel, dt),
+            rows * ((C + cpt - 1) // cpt),
+            [_wa(shapes), _wa(start), int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights), g_out,
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt, *scalars,
+             _wa(grad_feats)],
+            like=feats,
+        )
+        _warp.launch(
+            _warp.concrete_kernel(K.sample_backward_weights_kernel, dt),
+            weights.shape[0] * num_groups,
+            [_wa(feats), _wa(shapes), _wa(start), *geometry, int(points_per_query), int(num_queries),
+             int(num_cams), int(num_groups), *scalars, _wa(grad_weights), _wa(grad_points), _wa(grad_locs)],
+            like=feats,
+        )
+    else:
+        grad_weights.zero_()
+    return grad_feats, grad_points, grad_locs, grad_weights
+
+
+@_sample_backward.register_fake
+def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query,
+      num_cams, num_groups, image_size, depth_eps):
+    return torch.empty_like(feats), torch.empty_like(points), torch.empty_like(locs), torch.empty_like(weights)
+
+
+def _sample_setup(ctx, inputs, output):
+    feats, shapes, start, mode, points, cams, locs, weights, *rest = inputs
+    ctx.save_for_backward(feats, shapes, start, points, cams, locs, weights)
+    ctx.mode = mode
+    ctx.rest = rest
+
+
+def _sample_grad(ctx, grad_out):
+    feats, shapes, start, points, cams, locs, weights = ctx.saved_tensors
+    gf, gp, gl, gw = _sample_backward(grad_out, feats, shapes, start, ctx.mode, points, cams, locs, weights,
+                                      *ctx.rest)
+    none = [None] * len(ctx.rest)
+    return gf, None, None, None, gp, None, gl, gw, *none
+
+
+_sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# projection
+
+
+@torch.library.custom_op("stgs::project_points", mutates_args=())
+def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size: Sequence[float],
+             depth_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """points [R, 3], cams [B*N, 16] -> pixels [R, N, 2], visible [R, N] (uint8)."""
+    points, cams = _dense(points), _dense(cams)
+    R = points.shape[0]
+    pixels = points.new_empty(R, num_cams, 2)
+    visible = torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
+    if R > 0:
+        dt = points.dtype
+        batch = cams.shape[0] // num_cams
+        _warp.launch(
+            _warp.concrete_kernel(K.project_kernel, dt),
+            R * num_cams,
+            [_wa(points), _wa(cams), R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
+             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), _wa(pixels), _wa(visible)],
+            like=points,
+        )
+    return pixels, visible
+
+
+@_project.register_fake
+def _(points, cams, num_cams, image_size, depth_eps):
+    R = points.shape[0]
+    return points.new_empty(R, num_cams, 2), torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
+
+
+@torch.library.custom_op("stgs::project_points_backward", mutates_args=())
+def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: torch.Tensor, num_cams: int,
+                      depth_eps: float) -> torch.Tensor:
+    grad_pixels, points, cams = _dense(grad_pixels), _dense(points), _dense(cams)
+    grad_points = torch.zeros_like(points)
+    R = points.shape[0]
+    if R > 0:
+        dt = points.dtype
+        batch = cams.shape[0] // num_cams
+        _warp.launch(
+            _warp.concrete_kernel(K.project_backward_kernel, dt),
+            R,
+            [_wa(points), _wa(cams), _wa(grad_pixels), R // batch, int(num_cams), _scalar(dt, depth_eps),
+             _wa(grad_points)],
+            like=points,
+        )
+    return grad_points
+
+
+@_project_backward.register_fake
+def _(grad_pixels, points, cams, num_cams, depth_eps):
+    return torch.empty_like(points)
+
+
+def _project_setup(ctx, inputs, output):
+    points, cams, num_cams, image_size, depth_eps = inputs
+    ctx.save_for_backward(points, cams)
+    ctx.args = (num_cams, depth_eps)
+
+
+def _project_grad(ctx, grad_pixels, grad_visible):
+    points, cams = ctx.saved_tensors
+    if grad_pixels is None:
+        return None, None, None, None, None
+    return _project_backward(grad_pixels, points, cams, *ctx.args), None, None, None, None
+
+
+_project.register_autograd(_project_grad, setup_context=_project_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# input checks and layout
+
+
+def _check_float(name: str, t) -> None:
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
+
+
+def _check_image_size(image_size) -> tuple[int, int]:
+    try:
+        H, W = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
+    if H <= 0 or W <= 0:
+        raise ValueError(f"image_size must be positive, got {image_size!r}")
+    return H, W
+
+
+def _check_points_and_cameras(points, lidar2img, check_cameras: bool) -> tuple[int, int, int, int]:
+    _check_float("points", points)
+    _check_float("lidar2img", lidar2img)
+    if points.dim() != 4 or points.shape[-1] != 3:
+        raise ValueError(f"points must have shape [B, Q, P, 3], got {tuple(points.shape)}")
+    if lidar2img.dim() != 4 or tuple(lidar2img.shape[-2:]) != (4, 4):
+        raise ValueError(f"lidar2img must have shape [B, N, 4, 4], got {tuple(lidar2img.shape)}")
+    B, Q, P, _ = points.shape
+    if lidar2img.shape[0] != B:
+        raise ValueError(f"lidar2img has batch size {lidar2img.shape[0]} but points has {B}")
+    if lidar2img.shape[1] < 1:
+        raise ValueError("lidar2img must hold at least one camera")
+    if lidar2img.device != points.device:
+        raise ValueError(f"lidar2img is on {lidar2img.device} but points is on {points.device}")
+    if check_cameras and lidar2img.numel() > 0:
+        _check_cameras(lidar2img)
+    return B, Q, P, lidar2img.shape[1]
+
+
+def _check_cameras(lidar2img: torch.Tensor) -> None:
+    m = lidar2img.detach().double()
+    a = m[..., :3, :3]
+    det = (a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
+           - a[..., 0, 1] * (a[..., 1, 0] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 0])
+           + a[..., 0, 2] * (a[..., 1, 0] * a[..., 2, 1] - a[..., 1, 1] * a[..., 2, 0]))
+    scale = a.norm(dim=-1).prod(-1)
+    finite = torch.isfinite(m).flatten(-2).all(-1)
+    singular = ~(det.abs() > 1e-12 * scale)
+    # one device-to-host transfer for both checks (this is the op's only synchronisation)
+    bad = torch.stack([~finite.all(), singular.any()]).tolist()
+    if bad[0]:
+        raise ValueError("lidar2img holds non-finite values")
+    if bad[1]:
+        raise ValueError("lidar2img is singular (its 3x3 block has zero determinant) for some camera")
+
+
+@functools.lru_cache(maxsize=256)
+def _level_table_cached(shapes: tuple, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
+    table = torch.tensor(shapes, dtype=torch.int32).reshape(-1, 2)
+    start = torch.cat([table.new_zeros(1), (table[:, 0] * table[:, 1]).cumsum(0)[:-1].to(torch.int32)])
+    return table.to(device), start.to(device)
+
+
+def _level_table(shapes: Sequence[Sequence[int]], device: torch.device):
+    """Device tables (shapes [L, 2], starts [L]) of a level list; cached, so no copy per call."""
+    return _level_table_cached(tuple((int(h), int(w)) for h, w in shapes), device)
+
+
+def flatten_levels(levels: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
+    """One ``[B, N, C, H_l, W_l]`` per level -> ``([B, N, sum H_l W_l, C], [(H_l, W_l), ...])``."""
+    B, N, C = levels[0].shape[:3]
+    flat = torch.cat([f.reshape(B, N, C, -1) for f in levels], dim=-1).transpose(-1, -2)
+    return flat, [tuple(f.shape[-2:]) for f in levels]
+
+
+def unflatten_levels(flat: torch.Tensor, spatial_shapes) -> list[torch.Tensor]:
+    """Inverse of :func:`flatten_levels`: ``[B, N, sum H_l W_l, C]`` -> one ``[B, N, C, H_l, W_l]`` per level."""
+    shapes = [(int(h), int(w)) for h, w in torch.as_tensor(spatial_shapes).tolist()]
+    B, N, _, C = flat.shape
+    parts = flat.split([h * w for h, w in shapes], dim=2)
+    return [t.transpose(-1, -2).reshape(B, N, C, h, w) for t, (h, w) in zip(parts, shapes)]
+
+
+def _features_layout(features, spatial_shapes, level_start_index):
+    """(flat [B, N, S, C], shapes table [L, 2] int32, starts [L] int32, L) for either accepted layout."""
+    if isinstance(features, (list, tuple)):
+        if len(features) == 0:
+            raise ValueError("features must hold at least one level")
+        for i, f in enumerate(features):
+            _check_float(f"features[{i}]", f)
+            if f.dim() != 5:
+                raise ValueError(f"features[{i}] must have shape [B, N, C, H, W], got {tuple(f.shape)}")
+            if tuple(f.shape[:3]) != tuple(features[0].shape[:3]):
+                raise ValueError(f"features[{i}] has leading dims {tuple(f.shape[:3])}, level 0 has "
+                                 f"{tuple(features[0].shape[:3])} (B, N, C must agree)")
+            if f.device != features[0].device:
+                raise ValueError(f"features[{i}] is on {f.device} but features[0] is on {features[0].device}")
+        if spatial_shapes is not None or level_start_index is not None:
+            raise ValueError("spatial_shapes / level_start_index are for the flattened [B, N, S, C] layout only")
+        flat, shapes = flatten_levels(features)
+        table, start = _level_table(shapes, flat.device)
+        return flat, table, start, len(shapes)
+    _check_float("features", features)
+    if features.dim() != 4:
+        raise ValueError("features must be a list of [B, N, C, H_l, W_l] tensors or one [B, N, sum(H_l W_l), C] "
+                         f"tensor, got shape {tuple(features.shape)}")
+    if spatial_shapes is None:
+        raise ValueError("spatial_shapes [L, 2] is required with the flattened features layout")
+    shapes_t = torch.as_tensor(spatial_shapes)
+    if shapes_t.dim() != 2 or shapes_t.shape[-1] != 2 or shapes_t.shape[0] < 1:
+        raise ValueError(f"spatial_shapes must have shape [L, 2], got {tuple(shapes_t.shape)}")
+    L = shapes_t.shape[0]
+    if shapes_t.device.type == "cpu":
+        shapes = [tuple(int(v) for v in hw) for hw in shapes_t.tolist()]
+        if any(h <= 0 or w <= 0 for h, w in shapes):
+            raise ValueError(f"spatial_shapes must be positive, got {shapes}")
+        total = sum(h * w for h, w in shapes)
+        if total != features.shape[2]:
+            raise ValueError(f"spatial_shapes cover {total} pixels but features has {features.shape[2]} per camera")
+        table, start = _level_table(shapes, features.device)
+        if level_start_index is not None:
+            given = torch.as_tensor(level_start_index)
+            if given.device.type == "cpu" and given.tolist() != start.cpu().tolist():
+                raise ValueError(f"level_start_index {given.tolist()} does not match spatial_shapes "
+                                 f"(expected {start.cpu().tolist()})")
+        return features, table, start, L
+    # device tables are used as given (reading them would synchronise); the kernels bound every tap by S
+    table = shapes_t.to(device=features.device, dtype=torch.int32).contiguous()
+    if level_start_index is None:
+        sizes = table[:, 0] * table[:, 1]
+        start = (sizes.cumsum(0) - sizes).to(torch.int32)
+    else:
+        start = torch.as_tensor(level_start_index).to(device=features.device, dtype=torch.int32).contiguous()
+    return features, table, start, L
+
+
+def _check_weights(weights, B, Q, P, N, L, C, device) -> int:
+    _check_float("weights", weights)
+    if weights.dim() != 6 or tuple(weights.shape[:5]) != (B, Q, P, N, L):
+        raise ValueError(f"weights must have shape [B, Q, P, N, L, G] = [{B}, {Q}, {P}, {N}, {L}, G], "
+                         f"got {tuple(weights.shape)}")
+    G = weights.shape[-1]
+    if G < 1 or C % G != 0:
+        raise ValueError(f"the {C} feature channels must split into G = {G} equal groups")
+    if weights.device != device:
+        raise ValueError(f"weights is on {weights.device} but the features are on {device}")
+    return G
+
+
+def _dtype(*tensors: torch.Tensor) -> torch.dtype:
+    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
+
+
+# ----------------------------------------------------------------------------------------------------
+# public functions
+
+
+def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Sequence[int], *,
+                   depth_eps: float = DEPTH_EPS, check_cameras: bool = True):
+    """Project 3D points into every camera.
+
+    Args:
+        points: ``[B, Q, P, 3]`` points in the LiDAR frame (metres).
+        lidar2img: ``[B, N, 4, 4]`` intrinsics @ extrinsics (after image augmentation).
+        image_size: ``(H, W)`` of the images, pixels.
+        depth_eps: smallest depth that counts as in front of a camera (GaussianFormer's 1e-5).
+        check_cameras: raise ``ValueError`` for non-finite or singular ``lidar2img`` (costs one GPU sync).
+
+    Returns:
+        ``pixels [B, Q, P, N, 2]``: ``(u, v) = (p_0, p_1) / max(p_2, depth_eps)`` with
+        ``p = lidar2img @ (x, y, z, 1)``, differentiable with respect to ``points``;
+        ``visible [B, Q, P, N]`` bool: ``p_2 > depth_eps`` and ``0 < u / W < 1`` and ``0 < v / H < 1``
+        (strictly, as Sparse4D and GaussianFormer), and the point finite. This is exactly the visibility
+        that :func:`sample_multiview` uses, so a softmax masked with it weighs exactly the samples read.
+        Non-finite points give non-finite pixels and ``visible = False``.
+    """
+    B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
+    H, W = _check_image_size(image_size)
+    dt = _dtype(points, lidar2img)
+    pts = points.to(dt).reshape(B * Q * P, 3)
+    cams = lidar2img.detach().to(dt).reshape(B * N, 16)
+    pixels, visible = _project(pts, cams, N, [float(H), float(W)], float(depth_eps))
+    return pixels.reshape(B, Q, P, N, 2), visible.reshape(B, Q, P, N).bool()
+
+
+def sample_multiview(
+    features: Union[Sequence[torch.Tensor], torch.Tensor],
+    points: torch.Tensor,
+    lidar2img: torch.Tensor,
+    image_size: Sequence[int],
+    weights: torch.Tensor,
+    *,
+    spatial_shapes: Optional[Union[torch.Tensor, Sequence[Sequence[int]]]] = None,
+    level_start_index: Optional[torch.Tensor] = None,
+    depth_eps: float = DEPTH_EPS,
+    check_cameras: bool = True,
+) -> torch.Tensor:
+    """Lift multi-camera multi-scale image features onto 3D query points (projection fused in).
+
+    ``out[b, q, c] = sum over p, visible n, l of weights[b, q, p, n, l, c // (C / G)] *
+    bilinear(features[l][b, n, c], pixel of point (b, q, p) in camera n)``.
+
+    Args:
+        features: the FPN output, one ``[B, N, C, H_l, W_l]`` tensor per level (each level spans the whole
+            image), or the flattened ``[B, N, sum(H_l W_l), C]`` with ``spatial_shapes``.
+        points: ``[B, Q, P, 3]`` P reference points per query, LiDAR frame.
+        lidar2img: ``[B, N, 4, 4]``; image_size: ``(H, W)`` pixels.
+        weights: ``[B, Q, P, N, L, G]`` per (point, camera, level, channel group); group g owns channels
+            ``g * C / G ... (g + 1) * C / G - 1``. Weights of invisible samples are ignored (and get zero
+            gradient), so mask your softmax with :func:`project_points`'s ``visible``.
+        spatial_shapes: ``[L, 2]`` (H_l, W_l) of the flattened layout; level_start_index ``[L]`` optional.
+            Given as a CUDA tensor they are used without reading them back (no sync); every tap is still
+            bounded by the features' pixel count.
+        depth_eps, check_cameras: as in :func:`project_points`.
+
+    Sampling is bilinear with align_corners=False (pixel centres at +0.5) and zeros outside a level, as
+    ``grid_sample``. Visibility is :func:`project_points`'s. Points behind every camera, outside every
+    image or non-finite contribute nothing and get zero gradient; Q = 0 gives ``[B, 0, C]``.
+
+    Returns:
+        ``[B, Q, C]`` (float32; float64 if any input is). Differentiable with respect to features,
+        points (through the projection) and weights; not with respect to lidar2img.
+    """
+    flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
+    B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
+    H, W = _check_image_size(image_size)
+    if tuple(flat.shape[:2]) != (B, N):
+        raise ValueError(f"features have (B, N) = {tuple(flat.shape[:2])} but points/lidar2img give {(B, N)}")
+    if flat.device != points.device:
+        raise ValueError(f"features are on {flat.device} but points is on {points.device}")
+    C = flat.shape[-1]
+    G = _check_weights(weights, B, Q, P, N, L, C, flat.device)
+    dt = _dtype(flat, points, lidar2img, weights)
+    S = flat.shape[2]
+    out = _sample_forward(
+        flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
+        points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
+        flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G),
+        Q, P, N, G, [float(H), float(W)], float(depth_eps),
+    )
+    return out.reshape(B, Q, C)
+
+
+def sample_locations(
+    features: torch.Tensor,
+    spatial_shapes,
+    level_start_index,
+    locations: torch.Tensor,
+    weights: torch.Tensor,
+) -> torch.Tensor:
+    """Sparse4D's deformable aggregation: ``features [B, N, S, C]``, ``locations [B, P, N, 2]`` normalised
+    ``(u / W, v / H)``, ``weights [B, P, N, L, G]`` -> ``[B, P, C]``; a (point, camera) counts only where
+    ``0 < u < 1`` and ``0 < v < 1`` (non-finite locations never count). Differentiable with respect to
+    features, locations and weights."""
+    flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
+    _check_float("sampling_location", locations)
+    B, N, S, C = flat.shape
+    if locations.dim() != 4 or locations.shape[0] != B or locations.shape[2] != N or locations.shape[3] != 2:
+        raise ValueError(f"sampling_location must have shape [bs, num_pts, {N}, 2] (bs = {B}), "
+                         f"got {tuple(locations.shape)}")
+    P = locations.shape[1]
+    if locations.device != flat.device:
+        raise ValueError(f"sampling_location is on {locations.device} but the features are on {flat.device}")
+    if weights.dim() != 5:
+        raise ValueError(f"weights must have shape [bs, num_pts, N, L, G], got {tuple(weights.shape)}")
+    G = _check_weights(weights[:, :, None], B, P, 1, N, L, C, flat.device)
+    dt = _dtype(flat, locations, weights)
+    out = _sample_forward(
+        flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
+        flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
+        locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
+        P, 1, N, G, [1.0, 1.0], 0.0,
+    )
+    return out.reshape(B, P, C)
+
+
+__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels", "unflatten_levels", "DEPTH_EPS"]
