@@ -7,7 +7,6 @@ normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse
 
 from __future__ import annotations
 
-import functools
 from typing import Optional, Sequence, Union
 
 import torch
@@ -282,16 +281,17 @@ def _check_cameras(lidar2img: torch.Tensor) -> None:
         raise ValueError("lidar2img is singular (its 3x3 block has zero determinant) for some camera")
 
 
-@functools.lru_cache(maxsize=256)
-def _level_table_cached(shapes: tuple, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    table = torch.tensor(shapes, dtype=torch.int32).reshape(-1, 2)
-    start = torch.cat([table.new_zeros(1), (table[:, 0] * table[:, 1]).cumsum(0)[:-1].to(torch.int32)])
-    return table.to(device), start.to(device)
+_TABLES: dict = {}
 
 
 def _level_table(shapes: Sequence[Sequence[int]], device: torch.device):
-    """Device tables (shapes [L, 2], starts [L]) of a level list; cached, so no copy per call."""
-    return _level_table_cached(tuple((int(h), int(w)) for h, w in shapes), device)
+    """Device tables (shapes [L, 2], starts [L], int32) of a level list; cached, so no copy per call."""
+    key = (tuple((int(h), int(w)) for h, w in shapes), str(device))
+    if key not in _TABLES:
+        table = torch.tensor(key[0], dtype=torch.int32).reshape(-1, 2)
+        sizes = table[:, 0] * table[:, 1]
+        _TABLES[key] = (table.to(device), (sizes.cumsum(0) - sizes).to(device=device, dtype=torch.int32))
+    return _TABLES[key]
 
 
 def flatten_levels(levels: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[tuple[int, int]]]:

@@ -1,0 +1,117 @@
+"""Benchmark multi-camera deformable sampling (projection included) against the grid_sample reference.
+
+    python benchmarks/sampling.py                    # CPU, or CUDA when present
+    python benchmarks/sampling.py --device cuda --json benchmarks/results/sampling_cuda.json
+
+Workload (GaussianFormer's nuScenes config): B = 1, K = 25,600 Gaussians x 13 points, 6 cameras of
+1600 x 864 (W x H), 4 levels of 128 channels (108x200, 54x100, 27x50, 14x25),
+4 groups; the Gaussians fill the 100 m x 100 m x 8 m grid, so each point is seen by one or two cameras.
+Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from cameras import surround_lidar2img  # noqa: E402
+from splat import peak_extra_mb, timed  # noqa: E402
+
+from stgs_kernels import project_points, sample_multiview  # noqa: E402
+from stgs_kernels.sampling import reference  # noqa: E402
+
+IMAGE = (864, 1600)
+SHAPES = [(108, 200), (54, 100), (27, 50), (14, 25)]
+
+
+def make_inputs(K, P, device, N=6, C=128, G=4, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    lo = torch.tensor([-50.0, -50.0, -5.0])
+    hi = torch.tensor([50.0, 50.0, 3.0])
+    centres = torch.rand(1, K, 1, 3, generator=gen) * (hi - lo) + lo
+    pts = centres + 0.5 * torch.randn(1, K, P, 3, generator=gen)
+    cams = surround_lidar2img(1, N, IMAGE, fov_deg=70.0).float()
+    levels = [torch.randn(1, N, C, h, w, generator=gen) for h, w in SHAPES]
+    w = torch.rand(1, K, P, N, len(SHAPES), G, generator=gen)
+    return ([t.to(device).requires_grad_() for t in levels], pts.to(device).requires_grad_(), cams.to(device),
+            w.to(device).requires_grad_())
+
+
+def bench_impl(fn, ins, device, repeats, warmup):
+    levels, pts, cams, w = ins
+    grad = None
+
+    def fwd():
+        with torch.no_grad():
+            return fn(levels, pts, cams, IMAGE, w)
+
+    def fwd_bwd():
+        nonlocal grad
+        out = fn(levels, pts, cams, IMAGE, w)
+        if grad is None:
+            grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
+        torch.autograd.grad(out, [pts, w, *levels], grad)
+
+    f_ms, f_all = timed(fwd, device, repeats, warmup)
+    fb_ms, fb_all = timed(fwd_bwd, device, repeats, warmup)
+    return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
+            "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
+            "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--queries", type=int, default=25_600)
+    p.add_argument("--points", type=int, default=13)
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 30 on CUDA, 3 on CPU)")
+    p.add_argument("--reference-repeats", type=int, default=3)
+    p.add_argument("--no-reference", action="store_true")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    repeats = args.repeats or (30 if device.type == "cuda" else 3)
+    ins = make_inputs(args.queries, args.points, device)
+    _, visible = project_points(ins[1].detach(), ins[2], IMAGE)
+    seen = visible.sum(-1).float()
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+               "queries": args.queries, "points": args.points,
+               "cameras_per_point": {k: float((seen == k).float().mean()) for k in range(4)}}
+    results["warp"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    if not args.no_reference:
+        results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
+
+    def fmt(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
+          f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
+          + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
+    print(f"{'impl':<10}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
+    for impl in ("warp", "reference"):
+        if impl in results:
+            r = results[impl]
+            print(f"{impl:<10}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
+                  f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,309 @@
+"""Multi-camera deformable sampling: fast ops against the grid_sample reference, gradients, edge cases."""
+
+import pytest
+import torch
+
+from cameras import random_levels, random_points, surround_lidar2img
+from helpers import assert_close
+from stgs_kernels import project_points, sample_multiview
+from stgs_kernels.sampling import flatten_levels, reference as ref
+from stgs_kernels.sampling.op import unflatten_levels
+
+IMG = (32, 48)
+SHAPES = [(8, 12), (4, 6), (3, 3)]
+
+
+def make_inputs(B, Q, P, N, C, G, device, shapes=SHAPES, dtype=torch.float32, seed=None, extent=20.0):
+    gen = torch.Generator().manual_seed(seed) if seed is not None else None
+    cams = surround_lidar2img(B, N, IMG, jitter=0.3, generator=gen)
+    pts = random_points(B, Q, P, extent=extent, generator=gen)
+    levels = random_levels(B, N, C, shapes, generator=gen)
+    w = torch.rand(B, Q, P, N, len(shapes), G, generator=gen, dtype=torch.float64)
+    move = dict(device=device, dtype=dtype)
+    return ([t.to(**move).requires_grad_() for t in levels], pts.to(**move).requires_grad_(), cams.to(**move),
+            w.to(**move).requires_grad_())
+
+
+def as_double_cpu(levels, pts, cams, w):
+    return [t.detach().double().cpu().requires_grad_() for t in levels], pts.detach().double().cpu().requires_grad_(), \
+        cams.double().cpu(), w.detach().double().cpu().requires_grad_()
+
+
+@pytest.mark.parametrize("B,Q,P,N,C,G,shapes", [
+    (1, 1, 1, 1, 1, 1, [(5, 7)]),
+    (2, 40, 3, 4, 8, 2, SHAPES),
+    (1, 200, 2, 6, 12, 3, SHAPES),
+    (3, 17, 4, 2, 16, 16, [(6, 9), (1, 1)]),
+])
+def test_forward_matches_reference(device, B, Q, P, N, C, G, shapes):
+    levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, shapes)
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    expected = ref.sample_multiview(*as_double_cpu(levels, pts, cams, w)[:3], IMG, w.detach().double().cpu())
+    assert out.shape == (B, Q, C) and out.dtype == torch.float32 and out.device.type == device.type
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what="sample_multiview")
+
+
+def test_inputs_exercise_visibility_and_overlap():
+    # guards the other tests: the random scenes must hold invisible points, points seen by one camera
+    # and points seen by two (overlapping cameras)
+    levels, pts, cams, w = make_inputs(1, 2000, 1, 6, 4, 1, "cpu", seed=0)
+    _, visible = ref.project_points(pts.detach(), cams, IMG)
+    seen = visible.sum(-1)
+    for k in (0, 1, 2):
+        assert (seen == k).any(), f"no point seen by {k} cameras"
+
+
+def test_project_points_matches_reference(device):
+    _, pts, cams, _ = make_inputs(2, 300, 3, 5, 1, 1, device)
+    pixels, visible = project_points(pts, cams, IMG)
+    exp_pixels, exp_visible = ref.project_points(pts.detach().double().cpu(), cams.double().cpu(), IMG)
+    assert visible.dtype == torch.bool and tuple(visible.shape) == (2, 300, 3, 5)
+    assert torch.equal(visible.cpu(), exp_visible)
+    # behind a camera the depth is clamped to eps: pixels reach 1e8 and carry the float32 cancellation
+    # of the projection divided by eps, so those are compared loosely
+    m = cams.double().cpu()[:, None, None]
+    depth = (m[..., 2, :3] * pts.detach().double().cpu()[..., None, :]).sum(-1) + m[..., 2, 3]
+    front = (depth > 0.1)[..., None].expand_as(exp_pixels)
+    assert_close(pixels.cpu()[front], exp_pixels[front], rtol=1e-4, atol=1e-3, what="pixels in front")
+    assert_close(pixels.cpu()[~front], exp_pixels[~front], rtol=2e-3, atol=1e-3, what="pixels behind")
+    go = torch.randn(pixels.shape, dtype=torch.float64)
+    grad = torch.autograd.grad(pixels, pts, go.to(pixels))[0]
+    p64 = pts.detach().double().cpu().requires_grad_()
+    exp_grad = torch.autograd.grad(ref.project_points(p64, cams.double().cpu(), IMG)[0], p64, go)[0]
+    scale = exp_grad.abs().amax(dim=-1, keepdim=True).clamp_min(1.0)
+    # relative to each point's largest component: depths near eps make the Jacobian ill-conditioned in float32
+    assert_close(grad.double().cpu() / scale, exp_grad / scale, rtol=1e-3, atol=1e-3, what="pixel grad")
+
+
+def test_gradients_match_reference(device):
+    levels, pts, cams, w = make_inputs(2, 60, 3, 4, 8, 2, device)
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64)
+    grads = torch.autograd.grad(out, [pts, w, *levels], go.to(out))
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = ref.sample_multiview(l64, p64, c64, IMG, w64)
+    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go)
+    names = ["points", "weights"] + [f"features[{i}]" for i in range(len(levels))]
+    for name, a, e in zip(names, grads, exp_grads):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
+
+
+def test_gradients_realistic_size(device):
+    # 2,000 queries x 4 points, 6 cameras, 3 levels of 32 channels in 4 groups
+    levels, pts, cams, w = make_inputs(1, 2000, 4, 6, 32, 4, device, shapes=[(16, 24), (8, 12), (4, 6)])
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, generator=torch.Generator().manual_seed(3)).to(out)
+    grads = torch.autograd.grad(out, [pts, w, *levels], go)
+    ref_in = [[t.detach().requires_grad_() for t in levels], pts.detach().requires_grad_(), cams,
+              w.detach().requires_grad_()]
+    exp = ref.sample_multiview(ref_in[0], ref_in[1], ref_in[2], IMG, ref_in[3])
+    assert_close(out, exp, rtol=1e-4, atol=1e-4, what="forward")
+    exp_grads = torch.autograd.grad(exp, [ref_in[1], ref_in[3], *ref_in[0]], go)
+    for i, (a, e) in enumerate(zip(grads, exp_grads)):
+        assert_close(a, e, rtol=1e-3, atol=1e-3, what=f"grad {i}")
+
+
+def test_gradcheck_float64(device):
+    levels, pts, cams, w = make_inputs(1, 3, 2, 3, 4, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
+                                       extent=6.0, seed=1)
+
+    def fn(p, weights, l0, l1):
+        return sample_multiview([l0, l1], p, cams, IMG, weights)
+
+    assert torch.autograd.gradcheck(fn, (pts, w, *levels), eps=1e-6, atol=1e-6)
+
+
+def test_gradcheck_project_points(device):
+    _, pts, cams, _ = make_inputs(1, 4, 2, 3, 1, 1, device, dtype=torch.float64, extent=6.0, seed=2)
+    assert torch.autograd.gradcheck(lambda p: project_points(p, cams, IMG)[0], (pts,), eps=1e-6, atol=1e-5)
+
+
+def test_flattened_layout_matches_level_list(device):
+    levels, pts, cams, w = make_inputs(2, 30, 2, 3, 8, 4, device)
+    flat, shapes = flatten_levels(levels)
+    assert tuple(flat.shape) == (2, 3, sum(h * w for h, w in SHAPES), 8)
+    back = unflatten_levels(flat, shapes)
+    for a, b in zip(back, levels):
+        assert torch.equal(a, b)
+    out_list = sample_multiview(levels, pts, cams, IMG, w)
+    out_flat = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=torch.tensor(shapes))
+    out_dev = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=torch.tensor(shapes, device=device),
+                               level_start_index=torch.tensor([0, 96, 120], device=device))
+    assert_close(out_flat, out_list, rtol=1e-6, atol=1e-6)
+    assert_close(out_dev, out_list, rtol=1e-6, atol=1e-6)
+
+
+def test_invisible_nan_behind_and_empty(device):
+    levels, pts, cams, w = make_inputs(1, 6, 2, 4, 4, 2, device, seed=4)
+    p = pts.detach().clone()
+    p[0, 0, 0] = float("nan")
+    p[0, 1, :, 2] = float("inf")
+    p[0, 2] = 0.0  # at the cameras' ring centre below them: depth ~0 in every camera
+    p[0, 2, :, 2] = 1.5
+    p = p.requires_grad_()
+    out = sample_multiview(levels, p, cams, IMG, w)
+    assert torch.isfinite(out).all()
+    _, visible = project_points(p, cams, IMG)
+    assert not visible[0, 0, 0].any() and not visible[0, 1].any() and not visible[0, 2].any()
+    assert torch.count_nonzero(out[0, 1]) == 0 and torch.count_nonzero(out[0, 2]) == 0
+    go = torch.randn_like(out)
+    gp, gw = torch.autograd.grad(out, [p, w], go)
+    assert torch.isfinite(gp).all() and torch.isfinite(gw).all()
+    assert torch.count_nonzero(gp[0, 0, 0]) == 0 and torch.count_nonzero(gw[0, 1]) == 0
+    # NaN point -> the other point of the query still counts, as in the reference without it
+    expected = ref.sample_multiview([t.detach() for t in levels], p.detach(), cams, IMG, w.detach())
+    assert_close(out, expected, rtol=1e-4, atol=1e-5)
+    # Q = 0
+    empty = sample_multiview(levels, p[:, :0], cams, IMG, w[:, :0])
+    assert tuple(empty.shape) == (1, 0, 4)
+    pix, vis = project_points(p[:, :0], cams, IMG)
+    assert tuple(pix.shape) == (1, 0, 2, 4, 2) and tuple(vis.shape) == (1, 0, 2, 4)
+
+
+def test_points_near_image_borders(device):
+    # points whose pixels sit 0.01 px inside and outside every border, on every level's edge taps
+    B, N, C, G = 1, 2, 4, 1
+    cams = surround_lidar2img(B, N, IMG).to(device=device, dtype=torch.float32)
+    H, W = IMG
+    inv = torch.linalg.inv(cams[0, 0].double().cpu())
+    us = torch.tensor([0.01, -0.01, W - 0.01, W + 0.01, 0.5, W - 0.5, W / 2])
+    vs = torch.tensor([0.01, H - 0.01, H + 0.01, -0.01, 0.5, H - 0.5, H / 2])
+    uu, vv = torch.meshgrid(us, vs, indexing="ij")
+    d = 5.0
+    pix = torch.stack([uu.flatten() * d, vv.flatten() * d, torch.full_like(uu.flatten(), d),
+                       torch.ones_like(uu.flatten())], -1).double()
+    pts = (inv @ pix.T).T[:, :3].reshape(1, -1, 1, 3).to(device=device, dtype=torch.float32)
+    Q = pts.shape[1]
+    gen = torch.Generator().manual_seed(5)
+    levels = [torch.randn(B, N, C, h, w, generator=gen).to(device) for h, w in SHAPES]
+    w = torch.rand(B, Q, 1, N, len(SHAPES), G, generator=gen).to(device)
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    expected = ref.sample_multiview([t.double().cpu() for t in levels], pts.double().cpu(), cams.double().cpu(),
+                                    IMG, w.double().cpu())
+    _, visible = project_points(pts, cams, IMG)
+    assert visible[..., 0].any() and not visible[..., 0].all()
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what="borders")
+
+
+def test_poisoned_output_is_overwritten(device):
+    # the forward kernel writes every output element itself (no reliance on zeroed memory)
+    from stgs_kernels.sampling import op
+
+    levels, pts, cams, w = make_inputs(1, 20, 2, 3, 8, 2, device, seed=6)
+    original = torch.Tensor.new_empty
+
+    def poisoned(self, *size, **kw):
+        return original(self, *size, **kw).fill_(float("nan"))
+
+    torch.Tensor.new_empty = poisoned
+    try:
+        out = sample_multiview(levels, pts, cams, IMG, w)
+    finally:
+        torch.Tensor.new_empty = original
+    assert torch.isfinite(out).all()
+    expected = ref.sample_multiview([t.detach() for t in levels], pts.detach(), cams, IMG, w.detach())
+    assert_close(out, expected, rtol=1e-4, atol=1e-5)
+    assert op is not None
+
+
+def test_batches_are_independent(device):
+    levels, pts, cams, w = make_inputs(3, 25, 2, 3, 8, 2, device, seed=7)
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    for b in range(3):
+        one = sample_multiview([t[b:b + 1] for t in levels], pts[b:b + 1], cams[b:b + 1], IMG, w[b:b + 1])
+        assert_close(out[b:b + 1], one, rtol=1e-6, atol=1e-6)
+
+
+def test_non_contiguous_and_half_inputs(device):
+    levels, pts, cams, w = make_inputs(1, 30, 2, 3, 8, 2, device, seed=8)
+    expected = sample_multiview(levels, pts, cams, IMG, w)
+    nc_levels = [t.detach().transpose(-1, -2).contiguous().transpose(-1, -2) for t in levels]
+    nc_pts = pts.detach().transpose(1, 2).contiguous().transpose(1, 2)
+    assert not nc_pts.is_contiguous()
+    out = sample_multiview(nc_levels, nc_pts, cams, IMG, w.detach())
+    assert_close(out, expected, rtol=1e-6, atol=1e-6)
+    half = sample_multiview([t.detach().half() for t in levels], pts.detach(), cams, IMG, w.detach().half())
+    assert half.dtype == torch.float32
+    assert_close(half, expected, rtol=1e-2, atol=2e-2)
+
+
+def test_cpu_and_cuda_agree():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    levels, pts, cams, w = make_inputs(2, 500, 4, 6, 32, 4, "cpu", seed=9)
+    out_cpu = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out_cpu.shape, generator=torch.Generator().manual_seed(1))
+    g_cpu = torch.autograd.grad(out_cpu, [pts, w, *levels], go)
+    cu = [[t.detach().cuda().requires_grad_() for t in levels], pts.detach().cuda().requires_grad_(), cams.cuda(),
+          w.detach().cuda().requires_grad_()]
+    out_cuda = sample_multiview(cu[0], cu[1], cu[2], IMG, cu[3])
+    g_cuda = torch.autograd.grad(out_cuda, [cu[1], cu[3], *cu[0]], go.cuda())
+    assert_close(out_cuda, out_cpu, rtol=1e-5, atol=1e-5)
+    for a, e in zip(g_cuda, g_cpu):
+        assert_close(a, e, rtol=1e-4, atol=1e-4)
+
+
+def test_torch_compile_and_opcheck(device):
+    levels, pts, cams, w = make_inputs(1, 10, 2, 3, 8, 2, device, seed=10)
+    levels = [t.detach() for t in levels]
+
+    def fn(p, weights):
+        return sample_multiview(levels, p, cams, IMG, weights, check_cameras=False)
+
+    compiled = torch.compile(fn, backend="aot_eager", fullgraph=True)
+    assert_close(compiled(pts.detach(), w.detach()), fn(pts.detach(), w.detach()), rtol=1e-6, atol=1e-6)
+    from stgs_kernels.sampling import op
+
+    flat, shapes = flatten_levels(levels)
+    table, start = op._level_table(shapes, flat.device)
+    B, Q, P, N = 1, 10, 2, 3
+    args = (flat.reshape(B * N, -1, 8), table, start, op.LOCATE_PROJECT, pts.detach().reshape(-1, 3),
+            cams.reshape(N, 16), flat.new_empty(0, 2), w.detach().reshape(B * Q * P * N, -1), Q, P, N, 2,
+            [float(IMG[0]), float(IMG[1])], 1e-5)
+    torch.library.opcheck(torch.ops.stgs.sample_forward.default, args)
+    torch.library.opcheck(torch.ops.stgs.project_points.default,
+                          (pts.detach().reshape(-1, 3), cams.reshape(N, 16), N, [32.0, 48.0], 1e-5))
+
+
+def test_bad_input_raises_clear_errors(device):
+    levels, pts, cams, w = make_inputs(1, 4, 2, 3, 8, 2, device, seed=11)
+    levels = [t.detach() for t in levels]
+    pts, w = pts.detach(), w.detach()
+    cases = [
+        ((levels, pts[0], cams, IMG, w), {}, ValueError, "points"),
+        ((levels, pts, cams[0], IMG, w), {}, ValueError, "lidar2img"),
+        ((levels, pts, cams[:, :2], IMG, w), {}, ValueError, "features"),
+        ((levels, pts, cams, IMG, w[..., :1, :]), {}, ValueError, "weights"),
+        ((levels, pts, cams, IMG, w[..., :2, :]), {}, ValueError, "weights"),
+        ((levels, pts, cams, IMG, torch.rand(1, 4, 2, 3, 3, 3, device=device)), {}, ValueError, "groups"),
+        ((levels, pts.long(), cams, IMG, w), {}, TypeError, "points"),
+        ((levels, pts, cams.int(), IMG, w), {}, TypeError, "lidar2img"),
+        (([t.int() for t in levels], pts, cams, IMG, w), {}, TypeError, "features"),
+        (([], pts, cams, IMG, w), {}, ValueError, "features"),
+        (([levels[0], levels[1][:, :2]], pts, cams, IMG, w[..., :2, :]), {}, ValueError, "features"),
+        ((levels, pts, cams, (0, 48), w), {}, ValueError, "image_size"),
+        ((levels, pts, cams, 32, w), {}, ValueError, "image_size"),
+        ((flatten_levels(levels)[0], pts, cams, IMG, w), {}, ValueError, "spatial_shapes"),
+        ((flatten_levels(levels)[0], pts, cams, IMG, w), {"spatial_shapes": [[8, 12], [4, 6], [3, 4]]},
+         ValueError, "spatial_shapes"),
+        ((flatten_levels(levels)[0], pts, cams, IMG, w),
+         {"spatial_shapes": torch.tensor(SHAPES), "level_start_index": torch.tensor([0, 90, 120])},
+         ValueError, "level_start_index"),
+    ]
+    bad = cams.clone()
+    bad[0, 1, 0, 0] = float("nan")
+    cases.append(((levels, pts, bad, IMG, w), {}, ValueError, "non-finite"))
+    singular = cams.clone()
+    singular[0, 2, 1, :3] = singular[0, 2, 0, :3]
+    cases.append(((levels, pts, singular, IMG, w), {}, ValueError, "singular"))
+    for args, kw, err, word in cases:
+        with pytest.raises(err, match=word):
+            sample_multiview(*args, **kw)
+    with pytest.raises(ValueError, match="singular"):
+        project_points(pts, singular, IMG)
+    if torch.cuda.is_available():
+        other = "cpu" if device.type == "cuda" else "cuda"
+        with pytest.raises(ValueError, match="weights"):
+            sample_multiview(levels, pts, cams, IMG, w.to(other))
+        with pytest.raises(ValueError, match="lidar2img"):
+            sample_multiview(levels, pts, cams.to(other), IMG, w)
