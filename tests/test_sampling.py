@@ -53,26 +53,34 @@ def test_inputs_exercise_visibility_and_overlap():
         assert (seen == k).any(), f"no point seen by {k} cameras"
 
 
-def test_project_points_matches_reference(device):
-    _, pts, cams, _ = make_inputs(2, 300, 3, 5, 1, 1, device)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_project_points_matches_reference(device, dtype):
+    _, pts, cams, _ = make_inputs(2, 300, 3, 5, 1, 1, device, dtype=dtype)
     pixels, visible = project_points(pts, cams, IMG)
-    exp_pixels, exp_visible = ref.project_points(pts.detach().double().cpu(), cams.double().cpu(), IMG)
+    p64, c64 = pts.detach().double().cpu().requires_grad_(), cams.double().cpu()
+    exp_pixels, exp_visible = ref.project_points(p64, c64, IMG)
     assert visible.dtype == torch.bool and tuple(visible.shape) == (2, 300, 3, 5)
     assert torch.equal(visible.cpu(), exp_visible)
-    # behind a camera the depth is clamped to eps: pixels reach 1e8 and carry the float32 cancellation
-    # of the projection divided by eps, so those are compared loosely
-    m = cams.double().cpu()[:, None, None]
-    depth = (m[..., 2, :3] * pts.detach().double().cpu()[..., None, :]).sum(-1) + m[..., 2, 3]
-    front = (depth > 0.1)[..., None].expand_as(exp_pixels)
-    assert_close(pixels.cpu()[front], exp_pixels[front], rtol=1e-4, atol=1e-3, what="pixels in front")
-    assert_close(pixels.cpu()[~front], exp_pixels[~front], rtol=2e-3, atol=1e-3, what="pixels behind")
+    assert pixels.dtype == dtype
     go = torch.randn(pixels.shape, dtype=torch.float64)
-    grad = torch.autograd.grad(pixels, pts, go.to(pixels))[0]
-    p64 = pts.detach().double().cpu().requires_grad_()
-    exp_grad = torch.autograd.grad(ref.project_points(p64, cams.double().cpu(), IMG)[0], p64, go)[0]
-    scale = exp_grad.abs().amax(dim=-1, keepdim=True).clamp_min(1.0)
-    # relative to each point's largest component: depths near eps make the Jacobian ill-conditioned in float32
-    assert_close(grad.double().cpu() / scale, exp_grad / scale, rtol=1e-3, atol=1e-3, what="pixel grad")
+    if dtype == torch.float64:
+        grad = torch.autograd.grad(pixels, pts, go.to(pixels))[0]
+        exp_grad = torch.autograd.grad(exp_pixels, p64, go)[0]
+        assert_close(pixels, exp_pixels, rtol=1e-9, atol=1e-9, what="pixels")
+        assert_close(grad, exp_grad, rtol=1e-9, atol=1e-6, what="pixel grad")
+        return
+    # float32: behind a camera the depth is clamped to eps, so pixels carry the projection's cancellation
+    # error divided by eps (tens of pixels); compare where the depth is well away from 0 (float64 covers
+    # the rest exactly), and only let those pixels carry gradient
+    m = c64[:, None, None]
+    depth = (m[..., 2, :3] * p64.detach()[..., None, :]).sum(-1) + m[..., 2, 3]  # [B, Q, P, N]
+    front = depth > 0.1
+    assert front.float().mean() > 0.2 and (~front).any()
+    assert_close(pixels.cpu()[front], exp_pixels.detach()[front], rtol=1e-4, atol=1e-3, what="pixels in front")
+    go = go * front[..., None]
+    grad = torch.autograd.grad(pixels, pts, go.to(pixels))[0].double().cpu()
+    exp_grad = torch.autograd.grad(exp_pixels, p64, go)[0]
+    assert_close(grad, exp_grad, rtol=1e-3, atol=1e-3, what="pixel grad")
 
 
 def test_gradients_match_reference(device):

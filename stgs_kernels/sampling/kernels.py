@@ -177,16 +177,13 @@ def sample_forward_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    for c in range(c0, c1):
-                        v = bw[0] * tap_value(feats, image, idx[0], c) + bw[1] * tap_value(feats, image, idx[1], c)
-                        v += bw[2] * tap_value(feats, image, idx[2], c) + bw[3] * tap_value(feats, image, idx[3], c)
-                        out[row, c] += weights[sample, level * num_groups + c / group_size] * v
-
-
-@wp.func
-def scatter_tap(grad_feats: wp.array3d(dtype=Any), image: int, i: int, c: int, value: Any):
-    if i >= 0:
-        wp.atomic_add(grad_feats, image, i, c, value)
+                    for t in range(4):
+                        i = idx[t]
+                        if i >= 0:
+                            for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                                wt = weights[sample, level * num_groups + g] * bw[t]
+                                for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                    out[row, c] += wt * feats[image, i, c]
 
 
 @wp.kernel(enable_backward=False)
@@ -230,12 +227,13 @@ def sample_backward_features_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    for c in range(c0, c1):
-                        gw = weights[sample, level * num_groups + c / group_size] * grad_out[row, c]
-                        scatter_tap(grad_feats, image, idx[0], c, bw[0] * gw)
-                        scatter_tap(grad_feats, image, idx[1], c, bw[1] * gw)
-                        scatter_tap(grad_feats, image, idx[2], c, bw[2] * gw)
-                        scatter_tap(grad_feats, image, idx[3], c, bw[3] * gw)
+                    for t in range(4):
+                        i = idx[t]
+                        if i >= 0:
+                            for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                                wt = weights[sample, level * num_groups + g] * bw[t]
+                                for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                    wp.atomic_add(grad_feats, image, i, c, wt * grad_out[row, c])
 
 
 @wp.kernel(enable_backward=False)
