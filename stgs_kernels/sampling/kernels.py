@@ -155,7 +155,7 @@ def sample_forward_kernel(
     One thread per (query row, block of ``channels_per_thread`` channels): on the GPU a block is one
     channel, so neighbouring threads read neighbouring channels of a tap; on the serial CPU a block is
     every channel, so the projection and the taps are computed once per sample. Each thread owns its
-    outputs (no atomics)."""
+    outputs (no atomics; a one-channel thread sums in a register)."""
     tid = wp.tid()
     n_chan = out.shape[1]
     n_pix = feats.shape[1]
@@ -166,8 +166,10 @@ def sample_forward_kernel(
     b = row / queries_per_batch
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
+    single = c1 - c0 == 1
+    acc = type(inv_w)(0.0)  # the single channel's sum, in a register
     for c in range(c0, c1):
-        out[row, c] = type(inv_w)(0.0)
+        out[row, c] = acc
     for p in range(points_per_query):
         r = row * points_per_query + p
         for n in range(num_cams):
@@ -177,13 +179,21 @@ def sample_forward_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    for t in range(4):
-                        i = idx[t]
-                        if i >= 0:
-                            for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                                wt = weights[sample, level * num_groups + g] * bw[t]
-                                for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                    out[row, c] += wt * feats[image, i, c]
+                    if single:
+                        v = bw[0] * tap_value(feats, image, idx[0], c0) + bw[1] * tap_value(feats, image, idx[1], c0)
+                        v += bw[2] * tap_value(feats, image, idx[2], c0) + bw[3] * tap_value(feats, image, idx[3], c0)
+                        acc += weights[sample, level * num_groups + c0 / group_size] * v
+                    else:
+                        for t in range(4):
+                            i = idx[t]
+                            if i >= 0:
+                                for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                                    wt = weights[sample, level * num_groups + g] * bw[t]
+                                    for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                        # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+                                        out[row, c] = out[row, c] + wt * feats[image, i, c]
+    if single:
+        out[row, c0] = acc
 
 
 @wp.kernel(enable_backward=False)
