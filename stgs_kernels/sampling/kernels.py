@@ -112,15 +112,24 @@ def bilinear_taps(xn: Any, yn: Any, shapes: wp.array2d(dtype=wp.int32), start: w
         i10 = s0 + (h0 + 1) * w + w0
     if bottom and right:
         i11 = s0 + (h0 + 1) * w + w0 + 1
-    if i00 >= n_pix:
+    zero = type(xn)(0.0)
+    w00 = hh * hw
+    w01 = hh * lw
+    w10 = lh * hw
+    w11 = lh * lw
+    if i00 >= n_pix or i00 < 0:
         i00 = -1
-    if i01 >= n_pix:
+        w00 = zero
+    if i01 >= n_pix or i01 < 0:
         i01 = -1
-    if i10 >= n_pix:
+        w01 = zero
+    if i10 >= n_pix or i10 < 0:
         i10 = -1
-    if i11 >= n_pix:
+        w10 = zero
+    if i11 >= n_pix or i11 < 0:
         i11 = -1
-    return wp.vec4i(i00, i01, i10, i11), wp.vector(hh * hw, hh * lw, lh * hw, lh * lw), lh, lw
+        w11 = zero
+    return wp.vec4i(i00, i01, i10, i11), wp.vector(w00, w01, w10, w11), lh, lw
 
 
 @wp.func
@@ -184,14 +193,16 @@ def sample_forward_kernel(
                         v += bw[2] * tap_value(feats, image, idx[2], c0) + bw[3] * tap_value(feats, image, idx[3], c0)
                         acc += weights[sample, level * num_groups + c0 / group_size] * v
                     else:
-                        for t in range(4):
-                            i = idx[t]
-                            if i >= 0:
-                                for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                                    wt = weights[sample, level * num_groups + g] * bw[t]
-                                    for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                        # a plain read-modify-write: Warp's ``+=`` on an array is atomic
-                                        out[row, c] = out[row, c] + wt * feats[image, i, c]
+                        # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
+                        # would leak in, as it would into any sampler that multiplies instead of skipping)
+                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                            wt = weights[sample, level * num_groups + g]
+                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
+                                v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
+                                # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+                                out[row, c] = out[row, c] + wt * v
     if single:
         out[row, c0] = acc
 
@@ -237,13 +248,22 @@ def sample_backward_features_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    for t in range(4):
-                        i = idx[t]
-                        if i >= 0:
-                            for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                                wt = weights[sample, level * num_groups + g] * bw[t]
-                                for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                    wp.atomic_add(grad_feats, image, i, c, wt * grad_out[row, c])
+                    if c1 - c0 == 1:
+                        gw = weights[sample, level * num_groups + c0 / group_size] * grad_out[row, c0]
+                        for t in range(4):
+                            if idx[t] >= 0:
+                                wp.atomic_add(grad_feats, image, idx[t], c0, bw[t] * gw)
+                    else:
+                        # taps outside the level add an exact 0 to pixel 0
+                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                            wt = weights[sample, level * num_groups + g]
+                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                gw = wt * grad_out[row, c]
+                                wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                                wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                                wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                                wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
 
 
 @wp.kernel(enable_backward=False)
@@ -261,6 +281,7 @@ def sample_backward_weights_kernel(
     queries_per_batch: int,
     num_cams: int,
     num_groups: int,
+    groups_per_thread: int,
     inv_w: Any,
     inv_h: Any,
     depth_eps: Any,
@@ -268,13 +289,16 @@ def sample_backward_weights_kernel(
     grad_points: wp.array2d(dtype=Any),
     grad_locs: wp.array2d(dtype=Any),
 ):
-    """dL/dweights and dL/d(location), one thread per (sample, group), summing over the group's channels.
+    """dL/dweights and dL/d(location), one thread per (sample, block of ``groups_per_thread`` groups), summing
+    over the groups' channels (GPU: one group per thread; serial CPU: all groups, one projection per sample).
 
     The location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian, to
     ``grad_points``. Visibility is a step: its boundary gets no gradient. Invisible samples' weights get 0."""
     tid = wp.tid()
-    sample = tid / num_groups
-    g = tid - sample * num_groups
+    blocks = (num_groups + groups_per_thread - 1) / groups_per_thread
+    sample = tid / blocks
+    g0 = (tid - sample * blocks) * groups_per_thread
+    g1 = wp.min(g0 + groups_per_thread, num_groups)
     r = sample / num_cams
     n = sample - r * num_cams
     row = r / points_per_query
@@ -289,7 +313,8 @@ def sample_backward_weights_kernel(
     xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
     if not vis:
         for level in range(n_levels):
-            grad_weights[sample, level * num_groups + g] = zero
+            for g in range(g0, g1):
+                grad_weights[sample, level * num_groups + g] = zero
         return
     gx = zero
     gy = zero
@@ -297,23 +322,35 @@ def sample_backward_weights_kernel(
         idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
         hh = one - lh
         hw = one - lw
-        w = weights[sample, level * num_groups + g]
-        acc = zero
-        d_lw = zero
-        d_lh = zero
-        for c in range(g * group_size, (g + 1) * group_size):
-            go = grad_out[row, c]
-            v00 = tap_value(feats, image, idx[0], c)
-            v01 = tap_value(feats, image, idx[1], c)
-            v10 = tap_value(feats, image, idx[2], c)
-            v11 = tap_value(feats, image, idx[3], c)
-            acc += go * (bw[0] * v00 + bw[1] * v01 + bw[2] * v10 + bw[3] * v11)
-            d_lw += go * (hh * (v01 - v00) + lh * (v11 - v10))
-            d_lh += go * (hw * (v10 - v00) + lw * (v11 - v01))
-        grad_weights[sample, level * num_groups + g] = acc
-        # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False: pixel = xn * W_l - 0.5)
-        gx += w * d_lw * type(inv_w)(shapes[level, 1])
-        gy += w * d_lh * type(inv_w)(shapes[level, 0])
+        # branch-free taps: outside ones read pixel 0 and are masked to 0
+        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+        m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
+                      wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))
+        sx = type(inv_w)(shapes[level, 1])
+        sy = type(inv_w)(shapes[level, 0])
+        for g in range(g0, g1):
+            w = weights[sample, level * num_groups + g]
+            # everything below is linear in the four taps' dot products with dL/dout over the group
+            s00 = zero
+            s01 = zero
+            s10 = zero
+            s11 = zero
+            for c in range(g * group_size, (g + 1) * group_size):
+                go = grad_out[row, c]
+                s00 += go * feats[image, j[0], c]
+                s01 += go * feats[image, j[1], c]
+                s10 += go * feats[image, j[2], c]
+                s11 += go * feats[image, j[3], c]
+            s00 *= m[0]
+            s01 *= m[1]
+            s10 *= m[2]
+            s11 *= m[3]
+            grad_weights[sample, level * num_groups + g] = bw[0] * s00 + bw[1] * s01 + bw[2] * s10 + bw[3] * s11
+            d_lw = hh * (s01 - s00) + lh * (s11 - s10)
+            d_lh = hw * (s10 - s00) + lw * (s11 - s01)
+            # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False: pixel = xn * W_l - 0.5)
+            gx += w * d_lw * sx
+            gy += w * d_lh * sy
     if mode == LOCATE_GIVEN:
         wp.atomic_add(grad_locs, sample, 0, gx)
         wp.atomic_add(grad_locs, sample, 1, gy)

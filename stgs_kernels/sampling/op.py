@@ -117,11 +117,12 @@ def _sample_backward(
              _wa(grad_feats)],
             like=feats,
         )
+        gpt = int(num_groups) if feats.device.type == "cpu" else 1
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_weights_kernel, dt),
-            weights.shape[0] * num_groups,
+            weights.shape[0] * ((num_groups + gpt - 1) // gpt),
             [_wa(feats), _wa(shapes), _wa(start), *geometry, int(points_per_query), int(num_queries),
-             int(num_cams), int(num_groups), *scalars, _wa(grad_weights), _wa(grad_points), _wa(grad_locs)],
+             int(num_cams), int(num_groups), gpt, *scalars, _wa(grad_weights), _wa(grad_points), _wa(grad_locs)],
             like=feats,
         )
     else:
