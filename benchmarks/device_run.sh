@@ -12,7 +12,7 @@ python3 benchmarks/profile_splat.py --workload a > "$out/profile_a.txt" 2>&1
 python3 benchmarks/profile_splat.py --workload a --mode probabilistic > "$out/profile_a_prob.txt" 2>&1
 grep -h "^==" "$out"/profile_a*.txt
 python3 -m pytest -q -p no:cacheprovider tests 2>&1 | tee "$out/pytest.log" | tail -15
-python3 benchmarks/splat.py --device cuda --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
+python3 benchmarks/splat.py --device cuda --reference-workloads ab --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
 python3 benchmarks/sampling.py --device cuda --json "$out/sampling_cuda.json" 2>&1 | tee "$out/bench_sampling.log"
 # optional chunk-size sweep of the Warp op alone (the run above uses the op's own choice)
 for c in "$@"; do
