@@ -6,8 +6,12 @@ This package knows nothing of the ST-GS model (``stgs``); it can be dropped into
 from . import _warp  # noqa: F401  (configures Warp before any kernel module loads)
 from .grid import GridSpec
 from .sampling import project_points, sample_multiview
+from .sparse_conv import GaussianNeighbours, SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
 from .splat import splat_gaussians, splat_gaussians_cov
 
 __version__ = "0.1.0"
 
-__all__ = ["GridSpec", "splat_gaussians", "splat_gaussians_cov", "project_points", "sample_multiview", "__version__"]
+__all__ = [
+    "GridSpec", "splat_gaussians", "splat_gaussians_cov", "project_points", "sample_multiview",
+    "GaussianNeighbours", "gaussian_neighbours", "submanifold_conv3d", "SubmanifoldConv3d", "__version__",
+]

@@ -1,0 +1,227 @@
+"""Warp kernels of the Gaussian submanifold sparse convolution: voxel keys, rulebook, gathers, scatters,
+and the implicit (gather-multiply) products used on the GPU.
+
+Terms: a Gaussian's *voxel* is ``floor((mean - pc_min) / grid_size)``; Gaussians are sorted by voxel key and
+a voxel's *slot* is the sorted position of its first Gaussian, so slots index rows of an ``[N, C]`` table
+(N = B * K; rows that are no voxel's slot stay zero). Offset o of a kernel of size k is
+``(a_x * k + a_y) * k + a_z`` and points to voxel ``v + (a - (k - 1) / 2)``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+
+DROPPED = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+
+
+@wp.func
+def voxel_key(b: int, x: int, y: int, z: int, nx: int, ny: int, nz: int):
+    return ((wp.int64(b) * wp.int64(nx) + wp.int64(x)) * wp.int64(ny) + wp.int64(y)) * wp.int64(nz) + wp.int64(z)
+
+
+@wp.kernel(enable_backward=False)
+def voxel_keys_kernel(
+    means: wp.array2d(dtype=Any),
+    gaussians_per_batch: int,
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    vx: Any,
+    vy: Any,
+    vz: Any,
+    nx: int,
+    ny: int,
+    nz: int,
+    coords: wp.array2d(dtype=wp.int32),
+    keys: wp.array(dtype=wp.int64),
+):
+    """Voxel coordinates and sort key of every Gaussian; ``DROPPED`` (sorts last) outside the grid or NaN."""
+    i = wp.tid()
+    fx = wp.floor((means[i, 0] - ox) / vx)
+    fy = wp.floor((means[i, 1] - oy) / vy)
+    fz = wp.floor((means[i, 2] - oz) / vz)
+    zero = type(ox)(0.0)
+    inside = fx >= zero and fy >= zero and fz >= zero  # False for NaN
+    inside = inside and fx < type(ox)(nx) and fy < type(ox)(ny) and fz < type(ox)(nz)
+    if inside:
+        x = int(fx)
+        y = int(fy)
+        z = int(fz)
+        coords[i, 0] = x
+        coords[i, 1] = y
+        coords[i, 2] = z
+        keys[i] = voxel_key(i / gaussians_per_batch, x, y, z, nx, ny, nz)
+    else:
+        coords[i, 0] = -1
+        coords[i, 1] = -1
+        coords[i, 2] = -1
+        keys[i] = DROPPED
+
+
+@wp.func
+def first_position(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64):
+    """Lower bound of ``key`` in ``sorted_keys``; -1 when absent."""
+    lo = int(0)
+    hi = sorted_keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) / 2
+        if sorted_keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < sorted_keys.shape[0]:
+        if sorted_keys[lo] == key:
+            return lo
+    return -1
+
+
+@wp.kernel(enable_backward=False)
+def rulebook_kernel(
+    coords: wp.array2d(dtype=wp.int32),
+    keys: wp.array(dtype=wp.int64),
+    sorted_keys: wp.array(dtype=wp.int64),
+    gaussians_per_batch: int,
+    kernel_size: int,
+    nx: int,
+    ny: int,
+    nz: int,
+    slot: wp.array(dtype=wp.int32),
+    nbr: wp.array2d(dtype=wp.int32),
+):
+    """Per (Gaussian, offset): the slot of the neighbouring voxel, or -1; offset 0 also writes the
+    Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1)."""
+    tid = wp.tid()
+    k3 = kernel_size * kernel_size * kernel_size
+    i = tid / k3
+    o = tid - i * k3
+    if o == 0:
+        own = -1
+        if keys[i] != DROPPED:
+            own = first_position(sorted_keys, keys[i])
+        slot[i] = own
+    result = -1
+    if keys[i] != DROPPED:
+        r = (kernel_size - 1) / 2
+        ax = o / (kernel_size * kernel_size)
+        ay = (o / kernel_size) % kernel_size
+        az = o % kernel_size
+        x = coords[i, 0] + ax - r
+        y = coords[i, 1] + ay - r
+        z = coords[i, 2] + az - r
+        if x >= 0 and y >= 0 and z >= 0 and x < nx and y < ny and z < nz:
+            result = first_position(sorted_keys, voxel_key(i / gaussians_per_batch, x, y, z, nx, ny, nz))
+    nbr[i, o] = result
+
+
+@wp.kernel(enable_backward=False)
+def scatter_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    index: wp.array(dtype=wp.int32),
+    dst: wp.array2d(dtype=Any),
+):
+    """dst[index[r], c] += src[r, c] for every row r with index[r] >= 0 (one thread per (row, channel))."""
+    tid = wp.tid()
+    n_chan = src.shape[1]
+    r = tid / n_chan
+    c = tid - r * n_chan
+    j = index[r]
+    if j >= 0:
+        wp.atomic_add(dst, j, c, src[r, c])
+
+
+@wp.kernel(enable_backward=False)
+def gather_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    index: wp.array(dtype=wp.int32),
+    dst: wp.array2d(dtype=Any),
+):
+    """dst[r, c] = src[index[r], c], or 0 where index[r] < 0 (one thread per (row, channel))."""
+    tid = wp.tid()
+    n_chan = dst.shape[1]
+    r = tid / n_chan
+    c = tid - r * n_chan
+    j = index[r]
+    if j >= 0:
+        dst[r, c] = src[j, c]
+    else:
+        dst[r, c] = type(src[0, 0])(0.0)
+
+
+@wp.kernel(enable_backward=False)
+def implicit_conv_kernel(
+    table: wp.array2d(dtype=Any),
+    nbr: wp.array2d(dtype=wp.int32),
+    rows: wp.array(dtype=wp.int32),
+    weight: wp.array3d(dtype=Any),
+    flip: int,
+    out: wp.array2d(dtype=Any),
+):
+    """out[r, co] = sum over offsets o with a neighbour j = nbr[rows[r], o'] of table[j, :] @ weight[o, :, co],
+    where o' = o, or the opposite offset k^3 - 1 - o when ``flip`` (the transposed convolution of the
+    backward pass). Rows with rows[r] < 0 get 0. One thread per (row, output channel): neighbouring threads
+    read neighbouring columns of the weight and the same table row."""
+    tid = wp.tid()
+    c_out = out.shape[1]
+    r = tid / c_out
+    co = tid - r * c_out
+    k3 = nbr.shape[1]
+    c_in = table.shape[1]
+    acc = type(weight[0, 0, 0])(0.0)
+    i = rows[r]
+    if i >= 0:
+        for o in range(k3):
+            oo = o
+            if flip != 0:
+                oo = k3 - 1 - o
+            j = nbr[i, oo]
+            if j >= 0:
+                for ci in range(c_in):
+                    acc += table[j, ci] * weight[o, ci, co]
+    out[r, co] = acc
+
+
+@wp.kernel(enable_backward=False)
+def weight_grad_kernel(
+    x: wp.array2d(dtype=Any),
+    gy: wp.array2d(dtype=Any),
+    chunk_first: wp.array(dtype=wp.int32),
+    chunk_last: wp.array(dtype=wp.int32),
+    chunk_offset: wp.array(dtype=wp.int32),
+    grad_weight: wp.array3d(dtype=Any),
+):
+    """grad_weight[o, ci, co] += sum over the pairs p of a chunk (all of offset o) of x[p, ci] * gy[p, co].
+
+    One thread per (chunk, ci, co); chunks hold a bounded number of pairs so that the big centre offset is
+    split across threads."""
+    tid = wp.tid()
+    c_in = x.shape[1]
+    c_out = gy.shape[1]
+    per_chunk = c_in * c_out
+    chunk = tid / per_chunk
+    rest = tid - chunk * per_chunk
+    ci = rest / c_out
+    co = rest - ci * c_out
+    acc = type(x[0, 0])(0.0)
+    for p in range(chunk_first[chunk], chunk_last[chunk]):
+        acc += x[p, ci] * gy[p, co]
+    wp.atomic_add(grad_weight, chunk_offset[chunk], ci, co, acc)
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        a3 = wp.array3d(dtype=scalar)
+        register(voxel_keys_kernel, scalar, {"means": a2, "ox": scalar, "oy": scalar, "oz": scalar,
+                                             "vx": scalar, "vy": scalar, "vz": scalar})
+        register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(implicit_conv_kernel, scalar, {"table": a2, "weight": a3, "out": a2})
+        register(weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a3})
+
+
+_register_overloads()

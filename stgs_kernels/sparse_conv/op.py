@@ -1,0 +1,386 @@
+"""Torch ops of the Gaussian submanifold sparse convolution (Warp kernels in ``kernels.py``).
+
+Public: :func:`gaussian_neighbours` (the reusable rulebook), :func:`submanifold_conv3d` and the module
+:class:`SubmanifoldConv3d`.
+
+Two ways to form the products, same results: on CUDA an *implicit* Warp kernel multiplies each Gaussian's
+neighbour rows by the weight without materialising pairs (one launch instead of one matmul per offset);
+on the CPU the pairs are gathered per offset and multiplied with torch's (multi-threaded) matmul, since
+Warp's CPU backend runs one thread. Gathers and scatters are Warp kernels on both.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Optional, Sequence
+
+import torch
+
+from .. import _warp
+from . import kernels as K
+
+IMPLICIT = 0
+PER_OFFSET = 1
+PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
+
+_wa = _warp.warp_array
+_dense = _warp.dense
+
+
+@dataclass(frozen=True)
+class GaussianNeighbours:
+    """Rulebook of one set of Gaussian means (reusable by every convolution over the same means).
+
+    Attributes (N = batch * num_gaussians, k3 = kernel_size ** 3, P = number of (Gaussian, offset) pairs
+    that meet an occupied voxel):
+        batch, num_gaussians, kernel_size: sizes.
+        grid_shape: (X, Y, Z) voxels.
+        slot: ``[N]`` int32, row of the Gaussian's voxel in a voxel table, -1 for dropped Gaussians
+            (mean outside ``pc_range`` or not finite).
+        nbr: ``[N, k3]`` int32, slot of the voxel at each kernel offset from the Gaussian's voxel, or -1.
+        representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is (-1 for rows that are
+            no voxel's slot).
+        pair_out, pair_in: ``[P]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset.
+        offset_bounds: ``k3 + 1`` ints, pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
+        chunk_first, chunk_last, chunk_offset: int32 chunks of at most 256 pairs of one offset.
+        rows: ``[N]`` int32 ``0 .. N - 1``.
+    """
+
+    batch: int
+    num_gaussians: int
+    kernel_size: int
+    grid_shape: tuple
+    slot: torch.Tensor
+    nbr: torch.Tensor
+    representative: torch.Tensor
+    pair_out: torch.Tensor
+    pair_in: torch.Tensor
+    offset_bounds: tuple
+    chunk_first: torch.Tensor
+    chunk_last: torch.Tensor
+    chunk_offset: torch.Tensor
+    rows: torch.Tensor
+
+    @property
+    def device(self) -> torch.device:
+        return self.slot.device
+
+    @property
+    def num_pairs(self) -> int:
+        return self.offset_bounds[-1]
+
+
+def _triple(name: str, v, cast) -> tuple:
+    if isinstance(v, (int, float)):
+        v = (v, v, v)
+    try:
+        t = tuple(cast(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or 3 numbers, got {v!r}") from None
+    if len(t) != 3:
+        raise ValueError(f"{name} must be a number or 3 numbers, got {v!r}")
+    return t
+
+
+def _grid(grid_size, pc_range) -> tuple[tuple, tuple, tuple]:
+    size = _triple("grid_size", grid_size, float)
+    if not all(s > 0 for s in size):
+        raise ValueError(f"grid_size must be positive, got {grid_size!r}")
+    try:
+        rng = tuple(float(x) for x in pc_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"pc_range must be 6 numbers [x0, y0, z0, x1, y1, z1], got {pc_range!r}") from None
+    if len(rng) != 6 or not all(rng[i + 3] > rng[i] for i in range(3)):
+        raise ValueError(f"pc_range must be [x0, y0, z0, x1, y1, z1] with x1 > x0 etc., got {pc_range!r}")
+    # GaussianFormer's spatial shape: int((max - min) / grid_size) per axis
+    shape = tuple(int((rng[i + 3] - rng[i]) / size[i] + 1e-6) for i in range(3))
+    if not all(s >= 1 for s in shape):
+        raise ValueError(f"pc_range {pc_range!r} holds no voxel of size {grid_size!r}")
+    return rng[:3], size, shape
+
+
+def _kernel_size(kernel_size) -> int:
+    if isinstance(kernel_size, (tuple, list)):
+        if len(set(kernel_size)) != 1 or len(kernel_size) != 3:
+            raise ValueError(f"kernel_size must be one odd integer (a cube), got {kernel_size!r}")
+        kernel_size = kernel_size[0]
+    if isinstance(kernel_size, bool) or not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+        raise ValueError(f"kernel_size must be an odd integer >= 1, got {kernel_size!r}")
+    return kernel_size
+
+
+def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float], kernel_size: int = 5) -> GaussianNeighbours:
+    """Build the rulebook of a submanifold convolution over Gaussian means.
+
+    Args:
+        means: ``[B, K, 3]`` Gaussian centres (metres, same frame as ``pc_range``).
+        grid_size: voxel size (one number or three).
+        pc_range: ``[x0, y0, z0, x1, y1, z1]``; the grid has ``int((x1 - x0) / grid_size)`` voxels per axis
+            (GaussianFormer's spatial shape), voxel index ``floor((m - x0) / grid_size)``.
+        kernel_size: odd cube size (GaussianFormer: 5).
+
+    Gaussians whose mean is outside the grid or not finite are *dropped*: they occupy no voxel, see none,
+    and their convolution output is 0. Batches never see each other. Memory is O(B K k^3) int32.
+    The build synchronises with the GPU once (to size the pair list); reuse the result for every
+    convolution over the same means.
+    """
+    if not isinstance(means, torch.Tensor) or not means.is_floating_point():
+        raise TypeError(f"means must be a floating-point torch.Tensor, got {type(means).__name__}"
+                        + (f" of dtype {means.dtype}" if isinstance(means, torch.Tensor) else ""))
+    if means.dim() != 3 or means.shape[-1] != 3:
+        raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
+    k = _kernel_size(kernel_size)
+    origin, size, shape = _grid(grid_size, pc_range)
+    B, Kg, _ = means.shape
+    N = B * Kg
+    k3 = k ** 3
+    dev = means.device
+    dt = torch.float64 if means.dtype == torch.float64 else torch.float32
+    m = means.detach().to(dt).reshape(N, 3).contiguous()
+    coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
+    keys = torch.empty(N, dtype=torch.int64, device=dev)
+    slot = torch.empty(N, dtype=torch.int32, device=dev)
+    nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
+    if N > 0:
+        s = _warp.scalar
+        _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N,
+                     [_wa(m), Kg, *(s(dt, v) for v in origin), *(s(dt, v) for v in size), *shape, _wa(coords),
+                      _wa(keys)], like=m)
+        sorted_keys, order = torch.sort(keys)
+        _warp.launch(K.rulebook_kernel, N * k3,
+                     [_wa(coords), _wa(keys), _wa(sorted_keys), Kg, k, *shape, _wa(slot), _wa(nbr)], like=m)
+        positions = torch.arange(N, device=dev, dtype=torch.int32)
+        order32 = order.to(torch.int32)
+        representative = torch.where(slot[order] == positions, order32, torch.full_like(order32, -1))
+    else:
+        positions = torch.empty(0, dtype=torch.int32, device=dev)
+        representative = positions
+    pairs = torch.nonzero(nbr.t() >= 0)  # (offset, gaussian), grouped by offset: the one synchronisation
+    offset = pairs[:, 0]
+    pair_out = pairs[:, 1].to(torch.int32).contiguous()
+    pair_in = nbr[pairs[:, 1], offset].contiguous()
+    counts = torch.bincount(offset, minlength=k3).cpu().tolist()
+    bounds = [0]
+    for c in counts:
+        bounds.append(bounds[-1] + c)
+    firsts, lasts, offs = [], [], []
+    for o in range(k3):
+        for a in range(bounds[o], bounds[o + 1], PAIRS_PER_CHUNK):
+            firsts.append(a)
+            lasts.append(min(a + PAIRS_PER_CHUNK, bounds[o + 1]))
+            offs.append(o)
+    chunks = torch.tensor([firsts, lasts, offs], dtype=torch.int32).reshape(3, -1).to(dev)
+    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
+                              tuple(bounds), chunks[0].contiguous(), chunks[1].contiguous(),
+                              chunks[2].contiguous(), positions)
+
+
+# ----------------------------------------------------------------------------------------------------
+# custom ops
+
+
+def _launch_rows(kernel, rows: int, cols: int, inputs: list, like: torch.Tensor) -> None:
+    if rows * cols > 0:
+        _warp.launch(_warp.concrete_kernel(kernel, like.dtype), rows * cols, inputs, like=like)
+
+
+def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.Tensor:
+    dst = src.new_zeros(num_rows, src.shape[1])
+    _launch_rows(K.scatter_rows_kernel, src.shape[0], src.shape[1], [_wa(src), _wa(index), _wa(dst)], src)
+    return dst
+
+
+def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    dst = src.new_empty(index.shape[0], src.shape[1])
+    _launch_rows(K.gather_rows_kernel, index.shape[0], src.shape[1], [_wa(src), _wa(index), _wa(dst)], src)
+    return dst
+
+
+def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
+    out = table.new_empty(rows.shape[0], weight.shape[2])
+    _launch_rows(K.implicit_conv_kernel, rows.shape[0], weight.shape[2],
+                 [_wa(table), _wa(nbr), _wa(rows), _wa(weight), int(flip), _wa(out)], table)
+    return out
+
+
+def _per_offset_products(x: torch.Tensor, weight: torch.Tensor, bounds: Sequence[int], transpose: bool) -> torch.Tensor:
+    """Row block o of ``x`` (pairs of offset o) times weight[o] (or its transpose)."""
+    y = x.new_zeros(x.shape[0], weight.shape[1] if transpose else weight.shape[2])
+    for o in range(weight.shape[0]):
+        a, b = bounds[o], bounds[o + 1]
+        if b > a:
+            w = weight[o].t() if transpose else weight[o]
+            torch.mm(x[a:b], w, out=y[a:b])
+    return y
+
+
+@torch.library.custom_op("stgs::submanifold_conv", mutates_args=())
+def _subm_conv(features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor, nbr: torch.Tensor,
+               rows: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor, pair_in: torch.Tensor,
+               chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
+               bounds: Sequence[int], algorithm: int) -> torch.Tensor:
+    """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
+    (see :class:`GaussianNeighbours`) so that autograd hands it to the backward."""
+    features, weight = _dense(features).contiguous(), _dense(weight).contiguous()
+    N = features.shape[0]
+    table = _scatter_rows(features, slot, N)  # voxel sums, one row per slot
+    if algorithm == IMPLICIT:
+        return _implicit(table, nbr, rows, weight, flip=False)
+    y = _per_offset_products(_gather_rows(table, pair_in), weight, bounds, transpose=False)
+    return _scatter_rows(y, pair_out, N)
+
+
+@_subm_conv.register_fake
+def _(features, weight, slot, nbr, rows, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset,
+      bounds, algorithm):
+    return features.new_empty(features.shape[0], weight.shape[2])
+
+
+@torch.library.custom_op("stgs::submanifold_conv_backward", mutates_args=())
+def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor,
+                        nbr: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor,
+                        pair_in: torch.Tensor, bounds: Sequence[int], chunk_first: torch.Tensor,
+                        chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
+                        algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
+    grad_out = _dense(grad_out).contiguous()
+    features, weight = _dense(features).contiguous(), _dense(weight).contiguous()
+    N = features.shape[0]
+    table = _scatter_rows(features, slot, N)
+    x = _gather_rows(table, pair_in)  # [P, C_in]
+    gy = _gather_rows(grad_out, pair_out)  # [P, C_out]
+    if algorithm == IMPLICIT:
+        grad_table = _implicit(_scatter_rows(grad_out, slot, N), nbr, representative,
+                               weight.transpose(1, 2).contiguous(), flip=True)
+        grad_weight = torch.zeros_like(weight)
+        n_chunks = chunk_first.shape[0]
+        if n_chunks > 0:
+            _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype), n_chunks * weight.shape[1] * weight.shape[2],
+                         [_wa(x), _wa(gy), _wa(chunk_first), _wa(chunk_last), _wa(chunk_offset), _wa(grad_weight)],
+                         like=x)
+    else:
+        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N)
+        grad_weight = torch.zeros_like(weight)
+        for o in range(weight.shape[0]):
+            a, b = bounds[o], bounds[o + 1]
+            if b > a:
+                torch.mm(x[a:b].t(), gy[a:b], out=grad_weight[o])
+    return _gather_rows(grad_table, slot), grad_weight
+
+
+@_subm_conv_backward.register_fake
+def _(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in, bounds, chunk_first, chunk_last,
+      chunk_offset, algorithm):
+    return torch.empty_like(features), torch.empty_like(weight)
+
+
+def _subm_setup(ctx, inputs, output):
+    (features, weight, slot, nbr, rows, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset,
+     bounds, algorithm) = inputs
+    ctx.save_for_backward(features, weight, slot, nbr, representative, pair_out, pair_in, chunk_first, chunk_last,
+                          chunk_offset)
+    ctx.bounds, ctx.algorithm = bounds, algorithm
+
+
+def _subm_grad(ctx, grad_out):
+    features, weight, slot, nbr, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset = \
+        ctx.saved_tensors
+    gf, gw = _subm_conv_backward(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in,
+                                 ctx.bounds, chunk_first, chunk_last, chunk_offset, ctx.algorithm)
+    return (gf, gw) + (None,) * 11
+
+
+# ----------------------------------------------------------------------------------------------------
+# public
+
+
+def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.Tensor,
+                       bias: Optional[torch.Tensor] = None, *, algorithm: Optional[str] = None) -> torch.Tensor:
+    """Submanifold sparse 3D convolution over Gaussians.
+
+    ``out[i] = sum over offsets o of (sum of the features of the Gaussians in voxel(i) + d_o) @ weight[o]``
+    (+ bias), with ``d_o`` running over the k^3 cube around voxel(i). Gaussians sharing a voxel are summed
+    into it and share its output (spconv leaves duplicate indices undefined; this is the rule here).
+    Equals a dense ``conv3d`` (cross-correlation, padding (k - 1) / 2) of the voxelised features,
+    read back at the occupied voxels. Dropped Gaussians (see :func:`gaussian_neighbours`) output 0.
+
+    Args:
+        features: ``[B, K, C_in]``.
+        neighbours: from :func:`gaussian_neighbours` on the same ``B, K``.
+        weight: ``[k^3, C_in, C_out]`` (offset o = (a_x * k + a_y) * k + a_z).
+        bias: optional ``[C_out]``.
+        algorithm: ``"implicit"`` (default on CUDA) or ``"per_offset"`` (default on CPU), for testing.
+
+    Returns ``[B, K, C_out]``, differentiable with respect to features, weight and bias.
+    """
+    if not isinstance(neighbours, GaussianNeighbours):
+        raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
+    for name, t in (("features", features), ("weight", weight)):
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
+            raise TypeError(f"{name} must be a floating-point torch.Tensor")
+    B, Kg = neighbours.batch, neighbours.num_gaussians
+    if features.dim() != 3 or tuple(features.shape[:2]) != (B, Kg):
+        raise ValueError(f"features must have shape [B, K, C_in] = [{B}, {Kg}, C_in] (the neighbours' sizes), "
+                         f"got {tuple(features.shape)}")
+    k3 = neighbours.kernel_size ** 3
+    C_in = features.shape[-1]
+    if weight.dim() != 3 or weight.shape[0] != k3 or weight.shape[1] != C_in:
+        raise ValueError(f"weight must have shape [k^3, C_in, C_out] = [{k3}, {C_in}, C_out], got {tuple(weight.shape)}")
+    C_out = weight.shape[2]
+    if bias is not None and (not isinstance(bias, torch.Tensor) or tuple(bias.shape) != (C_out,)):
+        raise ValueError(f"bias must have shape [{C_out}]")
+    for name, t in (("features", features), ("weight", weight), ("bias", bias)):
+        if t is not None and t.device != neighbours.device:
+            raise ValueError(f"{name} is on {t.device} but the neighbours are on {neighbours.device}")
+    if algorithm is None:
+        algo = PER_OFFSET if features.device.type == "cpu" else IMPLICIT
+    elif algorithm in ("implicit", "per_offset"):
+        algo = IMPLICIT if algorithm == "implicit" else PER_OFFSET
+    else:
+        raise ValueError(f"algorithm must be 'implicit' or 'per_offset', got {algorithm!r}")
+    dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
+    nb = neighbours
+    out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), nb.slot, nb.nbr, nb.rows,
+                     nb.representative, nb.pair_out, nb.pair_in, nb.chunk_first, nb.chunk_last, nb.chunk_offset,
+                     list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
+    if bias is not None:
+        out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
+    return out
+
+
+_subm_conv.register_autograd(_subm_grad, setup_context=_subm_setup)
+
+
+class SubmanifoldConv3d(torch.nn.Module):
+    """Submanifold convolution over Gaussians, a drop-in for GaussianFormer's ``spconv.SubMConv3d`` layer.
+
+    ``weight`` has spconv 2.x's ``SubMConv3d`` layout ``[C_out, k, k, k, C_in]`` (kernel axes in the order
+    of the index axes x, y, z), so GaussianFormer's self-encoding weights load unchanged. ``forward(features
+    [B, K, C_in], means [B, K, 3])`` voxelises the means (``grid_size``, ``pc_range``) and returns
+    ``[B, K, C_out]``; pass ``neighbours=`` to reuse a rulebook across layers.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5, grid_size=0.5,
+                 pc_range: Sequence[float] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), bias: bool = False):
+        super().__init__()
+        k = _kernel_size(kernel_size)
+        _grid(grid_size, pc_range)
+        self.in_channels, self.out_channels, self.kernel_size = int(in_channels), int(out_channels), k
+        self.grid_size, self.pc_range = grid_size, tuple(float(v) for v in pc_range)
+        self.weight = torch.nn.Parameter(torch.empty(out_channels, k, k, k, in_channels))
+        self.bias = torch.nn.Parameter(torch.zeros(out_channels)) if bias else None
+        fan_in = in_channels * k ** 3
+        torch.nn.init.uniform_(self.weight, -fan_in ** -0.5, fan_in ** -0.5)
+
+    def neighbours(self, means: torch.Tensor) -> GaussianNeighbours:
+        return gaussian_neighbours(means, self.grid_size, self.pc_range, self.kernel_size)
+
+    def forward(self, features: torch.Tensor, means: torch.Tensor,
+                neighbours: Optional[GaussianNeighbours] = None) -> torch.Tensor:
+        nb = self.neighbours(means) if neighbours is None else neighbours
+        k3 = self.kernel_size ** 3
+        w = self.weight.reshape(self.out_channels, k3, self.in_channels).permute(1, 2, 0)  # [k3, C_in, C_out]
+        return submanifold_conv3d(features, nb, w, self.bias)
+
+    def extra_repr(self) -> str:
+        return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+                f"grid_size={self.grid_size}, pc_range={self.pc_range}, bias={self.bias is not None}")
