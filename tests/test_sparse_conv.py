@@ -1,0 +1,200 @@
+"""Gaussian submanifold convolution: both product paths against the dense conv3d reference."""
+
+import pytest
+import torch
+
+from helpers import assert_close
+from stgs_kernels import SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
+from stgs_kernels.sparse_conv import reference as ref
+
+PC = [-4.0, -4.0, -2.0, 4.0, 4.0, 2.0]
+ALGOS = ["per_offset", "implicit"]
+
+
+def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.1, duplicates=0):
+    """Means over the grid and ``spread - 1`` beyond it (dropped), some Gaussians sharing voxels."""
+    gen = torch.Generator().manual_seed(seed) if seed is not None else None
+    lo, hi = torch.tensor(PC[:3]), torch.tensor(PC[3:])
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * spread
+    m = (torch.rand(B, K, 3, generator=gen) * 2 - 1) * half + mid
+    if duplicates:
+        m[:, :duplicates] = m[:, duplicates:2 * duplicates] + 0.01  # same voxel, slightly moved
+    f = torch.randn(B, K, C_in, generator=gen)
+    w = torch.randn(k ** 3, C_in, C_out, generator=gen) / (k ** 1.5)
+    bias = torch.randn(C_out, generator=gen)
+    mv = dict(device=device, dtype=dtype)
+    return m.to(**mv), f.to(**mv).requires_grad_(), w.to(**mv).requires_grad_(), bias.to(**mv).requires_grad_()
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+@pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3)])
+def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k):
+    m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30))
+    nb = gaussian_neighbours(m, 0.5, PC, k)
+    out = submanifold_conv3d(f, nb, w, bias, algorithm=algorithm)
+    ins = [t.detach().double().cpu().requires_grad_() for t in (f, w, bias)]
+    exp = ref.submanifold_conv3d(ins[0], m.double().cpu(), ins[1], 0.5, PC, ins[2])
+    assert out.shape == (B, K, C_out) and out.dtype == torch.float32
+    assert_close(out, exp, rtol=1e-4, atol=1e-4, what="forward")
+    go = torch.randn(out.shape, dtype=torch.float64)
+    grads = torch.autograd.grad(out, [f, w, bias], go.to(out))
+    exp_grads = torch.autograd.grad(exp, ins, go)
+    for name, a, e in zip(["features", "weight", "bias"], grads, exp_grads):
+        assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
+
+
+def test_inputs_exercise_duplicates_empty_and_borders():
+    m, *_ = make(2, 300, 1, 1, 3, "cpu", seed=0, duplicates=30)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    slot = nb.slot
+    assert (slot < 0).any(), "no dropped Gaussian"
+    kept = slot[slot >= 0]
+    assert kept.unique().numel() < kept.numel(), "no shared voxel"
+    centre = 13  # offset (1, 1, 1) of a 3-cube
+    alone = (nb.nbr >= 0).sum(1) == 1
+    assert (alone & (nb.nbr[:, centre] >= 0)).any(), "no Gaussian without neighbours"
+    coords, inside, shape = ref.voxel_coords(m, 0.5, PC)
+    on_border = ((coords == 0) | (coords == torch.tensor(shape) - 1)).any(-1) & inside
+    assert on_border.any(), "no Gaussian on a grid border"
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+def test_gradcheck_float64(device, algorithm):
+    m, f, w, bias = make(1, 12, 2, 3, 3, device, dtype=torch.float64, seed=1, spread=0.3, duplicates=2)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    assert nb.num_pairs > 12  # some Gaussians see others
+    assert torch.autograd.gradcheck(lambda a, b, c: submanifold_conv3d(a, nb, b, c, algorithm=algorithm),
+                                    (f, w, bias), eps=1e-6, atol=1e-6)
+
+
+def test_realistic_size_paths_agree(device):
+    # 25,600 Gaussians over the nuScenes grid, 32 -> 32 channels, kernel 5: the two product paths agree
+    K = 25_600
+    gen = torch.Generator().manual_seed(2)
+    pc = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
+    m = (torch.rand(1, K, 3, generator=gen) * torch.tensor([100.0, 100.0, 8.0]) - torch.tensor([50.0, 50.0, 5.0]))
+    f = torch.randn(1, K, 32, generator=gen).to(device).requires_grad_()
+    w = (torch.randn(125, 32, 32, generator=gen) * 0.02).to(device).requires_grad_()
+    nb = gaussian_neighbours(m.to(device), 0.5, pc, 5)
+    go = torch.randn(1, K, 32, generator=gen).to(device)
+    results = []
+    for algorithm in ALGOS:
+        out = submanifold_conv3d(f, nb, w, algorithm=algorithm)
+        results.append((out, *torch.autograd.grad(out, [f, w], go)))
+    for a, b in zip(*results):
+        assert_close(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_module_weight_layout_matches_spconv_convention(device):
+    # weight [C_out, kx, ky, kz, C_in]: kernel axes follow the index axes; checked against conv3d
+    m, f, _, _ = make(1, 200, 4, 6, 3, device, seed=3, duplicates=10)
+    layer = SubmanifoldConv3d(4, 6, kernel_size=3, grid_size=0.5, pc_range=PC, bias=True).to(device)
+    with torch.no_grad():
+        layer.weight.normal_()
+        layer.bias.normal_()
+    assert tuple(layer.weight.shape) == (6, 3, 3, 3, 4)
+    out = layer(f, m)
+    w = layer.weight.detach().reshape(6, 27, 4).permute(1, 2, 0)
+    exp = ref.submanifold_conv3d(f.detach(), m, w, 0.5, PC, layer.bias.detach())
+    assert_close(out, exp, rtol=1e-4, atol=1e-4)
+    nb = layer.neighbours(m)
+    assert_close(layer(f, m, neighbours=nb), out, rtol=0, atol=0)
+    out.sum().backward()
+    assert layer.weight.grad is not None and torch.isfinite(layer.weight.grad).all()
+
+
+def test_batches_never_mix_and_dropped_output_zero(device):
+    m, f, w, bias = make(2, 100, 3, 3, 3, device, seed=4)
+    m[1] = m[0]  # same positions in both batch items
+    m[0, 0] = float("nan")
+    m[0, 1] = 100.0
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    out = submanifold_conv3d(f, nb, w, bias)
+    one = submanifold_conv3d(f[1:], gaussian_neighbours(m[1:], 0.5, PC, 3), w, bias)
+    assert_close(out[1:], one, rtol=1e-6, atol=1e-6)
+    assert torch.count_nonzero(out[0, :2]) == 0
+    gf = torch.autograd.grad(out.sum(), f)[0]
+    assert torch.count_nonzero(gf[0, :2]) == 0
+
+
+def test_empty_and_no_neighbours(device):
+    m, f, w, _ = make(1, 0, 3, 2, 3, device)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    assert tuple(submanifold_conv3d(f, nb, w).shape) == (1, 0, 2)
+    far = torch.tensor([[[-3.9, -3.9, -1.9], [3.9, 3.9, 1.9]]], device=device)
+    f2 = torch.randn(1, 2, 3, device=device)
+    out = submanifold_conv3d(f2, gaussian_neighbours(far, 0.5, PC, 3), w)
+    centre = w.detach()[13]
+    assert_close(out[0], f2[0] @ centre, rtol=1e-5, atol=1e-5)
+
+
+def test_poisoned_allocations_do_not_leak(device):
+    m, f, w, bias = make(1, 150, 4, 4, 3, device, seed=5, duplicates=10)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    expected = ref.submanifold_conv3d(f.detach(), m, w.detach(), 0.5, PC, bias.detach())
+    original = torch.Tensor.new_empty
+
+    def poisoned(self, *size, **kw):
+        return original(self, *size, **kw).fill_(float("nan"))
+
+    torch.Tensor.new_empty = poisoned
+    try:
+        outs = [submanifold_conv3d(f, nb, w, bias, algorithm=a) for a in ALGOS]
+    finally:
+        torch.Tensor.new_empty = original
+    for out in outs:
+        assert_close(out, expected, rtol=1e-4, atol=1e-4)
+
+
+def test_cpu_and_cuda_agree():
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    m, f, w, bias = make(2, 2000, 16, 16, 5, "cpu", seed=6, duplicates=100)
+    nb = gaussian_neighbours(m, 0.5, PC, 5)
+    out = submanifold_conv3d(f, nb, w, bias)
+    go = torch.randn(out.shape, generator=torch.Generator().manual_seed(0))
+    g = torch.autograd.grad(out, [f, w, bias], go)
+    cu = [t.detach().cuda().requires_grad_() for t in (f, w, bias)]
+    out_cu = submanifold_conv3d(cu[0], gaussian_neighbours(m.cuda(), 0.5, PC, 5), cu[1], cu[2])
+    g_cu = torch.autograd.grad(out_cu, cu, go.cuda())
+    assert_close(out_cu, out, rtol=1e-4, atol=1e-4)
+    for a, e in zip(g_cu, g):
+        assert_close(a, e, rtol=1e-4, atol=1e-3)
+
+
+def test_torch_compile(device):
+    m, f, w, bias = make(1, 60, 3, 3, 3, device, seed=7)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    fn = torch.compile(lambda a, b: submanifold_conv3d(a, nb, b), backend="aot_eager", fullgraph=True)
+    assert_close(fn(f.detach(), w.detach()), submanifold_conv3d(f.detach(), nb, w.detach()), rtol=1e-6, atol=1e-6)
+
+
+def test_bad_input(device):
+    m, f, w, bias = make(1, 10, 3, 2, 3, device, seed=8)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    with pytest.raises(ValueError, match="means"):
+        gaussian_neighbours(m[0], 0.5, PC, 3)
+    with pytest.raises(TypeError, match="means"):
+        gaussian_neighbours(m.long(), 0.5, PC, 3)
+    with pytest.raises(ValueError, match="kernel_size"):
+        gaussian_neighbours(m, 0.5, PC, 4)
+    with pytest.raises(ValueError, match="grid_size"):
+        gaussian_neighbours(m, 0.0, PC, 3)
+    with pytest.raises(ValueError, match="pc_range"):
+        gaussian_neighbours(m, 0.5, [0, 0, 0, -1, 1, 1], 3)
+    with pytest.raises(ValueError, match="features"):
+        submanifold_conv3d(f[:, :5], nb, w)
+    with pytest.raises(ValueError, match="weight"):
+        submanifold_conv3d(f, nb, w[:5])
+    with pytest.raises(ValueError, match="bias"):
+        submanifold_conv3d(f, nb, w, bias[:1])
+    with pytest.raises(TypeError, match="neighbours"):
+        submanifold_conv3d(f, None, w)
+    with pytest.raises(ValueError, match="algorithm"):
+        submanifold_conv3d(f, nb, w, algorithm="fast")
+    with pytest.raises(ValueError, match="kernel_size"):
+        SubmanifoldConv3d(3, 3, kernel_size=2)
+    if torch.cuda.is_available():
+        other = "cpu" if device.type == "cuda" else "cuda"
+        with pytest.raises(ValueError, match="weight"):
+            submanifold_conv3d(f, nb, w.to(other))
