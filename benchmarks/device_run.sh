@@ -14,6 +14,8 @@ grep -h "^==" "$out"/profile_a*.txt
 python3 -m pytest -q -p no:cacheprovider tests 2>&1 | tee "$out/pytest.log" | tail -15
 python3 benchmarks/splat.py --device cuda --reference-workloads ab --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
 python3 benchmarks/sampling.py --device cuda --json "$out/sampling_cuda.json" 2>&1 | tee "$out/bench_sampling.log"
+python3 benchmarks/sparse_conv.py --device cuda --algorithms implicit,per_offset --json "$out/sparse_conv_cuda.json" \
+  2>&1 | tee "$out/bench_sparse_conv.log"
 # optional chunk-size sweep of the Warp op alone (the run above uses the op's own choice)
 for c in "$@"; do
   python3 benchmarks/splat.py --device cuda --chunk-size "$c" --reference-workloads "" \

@@ -1,0 +1,98 @@
+"""Benchmark the Gaussian submanifold convolution against the dense conv3d reference, in one run.
+
+    python benchmarks/sparse_conv.py                 # CPU, or CUDA when present
+    python benchmarks/sparse_conv.py --device cuda --json benchmarks/results/sparse_conv_cuda.json
+
+Workload (GaussianFormer's nuScenes self-encoding): B = 1, K = 25,600 Gaussians uniform over the
+200 x 200 x 16 grid of 0.5 m, 128 -> 128 channels, kernel 5. The rulebook (gaussian_neighbours) is built
+once and timed apart; "fwd+bwd" is the convolution plus gradients of features and weight.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from splat import peak_extra_mb, timed  # noqa: E402
+
+from stgs_kernels import gaussian_neighbours, submanifold_conv3d  # noqa: E402
+from stgs_kernels.sparse_conv import reference  # noqa: E402
+
+PC = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--gaussians", type=int, default=25_600)
+    p.add_argument("--channels", type=int, default=128)
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 30 on CUDA, 5 on CPU)")
+    p.add_argument("--reference-repeats", type=int, default=3)
+    p.add_argument("--algorithms", default=None, help="comma list of implicit,per_offset (default: the device's)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    repeats = args.repeats or (30 if device.type == "cuda" else 5)
+    gen = torch.Generator().manual_seed(0)
+    K, C = args.gaussians, args.channels
+    m = (torch.rand(1, K, 3, generator=gen) * torch.tensor([100.0, 100.0, 8.0]) - torch.tensor([50.0, 50.0, 5.0]))
+    m = m.to(device)
+    f = torch.randn(1, K, C, generator=gen).to(device).requires_grad_()
+    w = (torch.randn(125, C, C, generator=gen) / (125 * C) ** 0.5).to(device).requires_grad_()
+    go = torch.randn(1, K, C, generator=gen).to(device)
+    build_ms, _ = timed(lambda: gaussian_neighbours(m, 0.5, PC, 5), device, repeats, warmup=2)
+    nb = gaussian_neighbours(m, 0.5, PC, 5)
+    if device.type == "cuda":
+        name = torch.cuda.get_device_name(device)
+    else:
+        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "gaussians": K,
+               "channels": C, "pairs": nb.num_pairs, "rulebook_ms": build_ms, "rows": []}
+    algos = args.algorithms.split(",") if args.algorithms else [None]
+
+    def bench(fn, reps, warmup):
+        def fwd():
+            with torch.no_grad():
+                fn()
+
+        def fwd_bwd():
+            torch.autograd.grad(fn(), [f, w], go)
+
+        f_ms, f_all = timed(fwd, device, reps, warmup)
+        fb_ms, fb_all = timed(fwd_bwd, device, reps, warmup)
+        return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
+                "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
+                "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+
+    for a in algos:
+        row = bench(lambda: submanifold_conv3d(f, nb, w, algorithm=a), repeats, 2)
+        results["rows"].append({"impl": f"warp ({a or 'default'})", **row})
+    results["rows"].append({"impl": "dense reference",
+                            **bench(lambda: reference.submanifold_conv3d(f, m, w, 0.5, PC), args.reference_repeats, 1)})
+
+    def fmt(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    print(f"\nsubmanifold conv on {name}: K = {K}, {C} -> {C}, kernel 5, {nb.num_pairs} pairs; rulebook "
+          f"{build_ms:.2f} ms; median of {repeats} (reference: {args.reference_repeats})")
+    print(f"{'impl':<22}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
+    for r in results["rows"]:
+        print(f"{r['impl']:<22}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
+              f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(results, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
