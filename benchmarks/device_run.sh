@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One call on the GPU machine: the whole test suite (CPU and CUDA), the splatting benchmark and a profile.
+# One call on the GPU machine: the whole test suite (CPU and CUDA), every kernel benchmark, then a profile
+# of the splatting op. Most important first, so that a call cut short still brings back the test log.
 # Usage there (after the Warp wheel is unpacked, see ../shared/tools/warp-for-device):
 #   . /root/devwarp/env && bash benchmarks/device_run.sh [chunk sizes to sweep...]
 set -uo pipefail
@@ -8,15 +9,14 @@ mkdir -p "$out"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 lscpu | grep -m1 "Model name" | tee -a "$out/gpu.txt"
-python3 benchmarks/profile_splat.py --workload a > "$out/profile_a.txt" 2>&1
-python3 benchmarks/profile_splat.py --workload a --mode probabilistic > "$out/profile_a_prob.txt" 2>&1
-grep -h "^==" "$out"/profile_a*.txt
-python3 -m pytest -q -p no:cacheprovider tests 2>&1 | tee "$out/pytest.log" | tail -15
-python3 benchmarks/splat.py --device cuda --reference-workloads ab --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
+python3 -m pytest -q -p no:cacheprovider tests 2>&1 | tee "$out/pytest.log" | tail -25
+python3 benchmarks/splat.py --device cuda --reference-workloads a --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
 python3 benchmarks/sampling.py --device cuda --json "$out/sampling_cuda.json" 2>&1 | tee "$out/bench_sampling.log"
 python3 benchmarks/sparse_conv.py --device cuda --algorithms implicit,per_offset --json "$out/sparse_conv_cuda.json" \
   2>&1 | tee "$out/bench_sparse_conv.log"
-# optional chunk-size sweep of the Warp op alone (the run above uses the op's own choice)
+python3 benchmarks/profile_splat.py --workload a > "$out/profile_a.txt" 2>&1
+grep -h "^==" "$out"/profile_a*.txt
+# optional chunk-size sweep of the Warp splatting op alone (the run above uses the op's own choice)
 for c in "$@"; do
   python3 benchmarks/splat.py --device cuda --chunk-size "$c" --reference-workloads "" \
     --json "$out/splat_cuda_chunk$c.json" 2>&1 | tail -4 | tee -a "$out/bench_chunks.log"
