@@ -123,7 +123,7 @@ def test_inverse_covariance_and_support_rows_all_written(device):
     n = 257
     inv = _inverse_covariance(s.detach().reshape(n, 3), r.detach().reshape(n, 4), 1e-4)
     assert_close(inv, ref.inverse_covariance(s.detach().double().cpu(), r.detach().double().cpu()).reshape(n, 6),
-                 rtol=1e-5, atol=1e-5, what="inverse covariance")
+                 rtol=1e-5, atol=1e-4, what="inverse covariance")  # entries reach 1 / 0.1^2 = 100 (float32)
     radius = s.detach().amax(-1).reshape(n)
     valid = torch.ones(n, dtype=torch.int32, device=device)
     box, chunk_end = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
