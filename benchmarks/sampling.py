@@ -12,9 +12,7 @@ Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
@@ -25,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from cameras import surround_lidar2img  # noqa: E402
-from splat import peak_extra_mb, timed  # noqa: E402
+from common import device_name, measure, print_table, write_json  # noqa: E402
 
 from stgs_kernels import project_points, sample_multiview  # noqa: E402
 from stgs_kernels.sampling import reference  # noqa: E402
@@ -62,11 +60,7 @@ def bench_impl(fn, ins, device, repeats, warmup):
             grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
         torch.autograd.grad(out, [pts, w, *levels], grad)
 
-    f_ms, f_all = timed(fwd, device, repeats, warmup)
-    fb_ms, fb_all = timed(fwd_bwd, device, repeats, warmup)
-    return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
-            "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
-            "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+    return measure(fwd, fwd_bwd, device, repeats, warmup)
 
 
 def main():
@@ -84,10 +78,7 @@ def main():
     ins = make_inputs(args.queries, args.points, device)
     _, visible = project_points(ins[1].detach(), ins[2], IMAGE)
     seen = visible.sum(-1).float()
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    name = device_name(device)
     results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "queries": args.queries, "points": args.points,
                "cameras_per_point": {k: float((seen == k).float().mean()) for k in range(4)}}
@@ -95,22 +86,11 @@ def main():
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
-    def fmt(x):
-        return "-" if x is None else f"{x:.2f}"
-
     print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
-    print(f"{'impl':<10}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
-    for impl in ("warp", "reference"):
-        if impl in results:
-            r = results[impl]
-            print(f"{impl:<10}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
-                  f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+    print_table([(impl, results[impl]) for impl in ("warp", "reference") if impl in results])
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":

@@ -11,9 +11,7 @@ once and timed apart; "fwd+bwd" is the convolution plus gradients of features an
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import sys
 import time
 
@@ -22,7 +20,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from splat import peak_extra_mb, timed  # noqa: E402
+from common import device_name, measure, print_table, timed, write_json  # noqa: E402
 
 from stgs_kernels import gaussian_neighbours, submanifold_conv3d  # noqa: E402
 from stgs_kernels.sparse_conv import reference  # noqa: E402
@@ -51,10 +49,7 @@ def main():
     go = torch.randn(1, K, C, generator=gen).to(device)
     build_ms, _ = timed(lambda: gaussian_neighbours(m, 0.5, PC, 5), device, repeats, warmup=2)
     nb = gaussian_neighbours(m, 0.5, PC, 5)
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    name = device_name(device)
     results = {"device": name, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "gaussians": K,
                "channels": C, "pairs": nb.num_pairs, "rulebook_ms": build_ms, "rows": []}
     algos = args.algorithms.split(",") if args.algorithms else [None]
@@ -67,11 +62,7 @@ def main():
         def fwd_bwd():
             torch.autograd.grad(fn(), [f, w], go)
 
-        f_ms, f_all = timed(fwd, device, reps, warmup)
-        fb_ms, fb_all = timed(fwd_bwd, device, reps, warmup)
-        return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
-                "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
-                "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+        return measure(fwd, fwd_bwd, device, reps, warmup)
 
     for a in algos:
         row = bench(lambda: submanifold_conv3d(f, nb, w, algorithm=a), repeats, 2)
@@ -79,19 +70,10 @@ def main():
     results["rows"].append({"impl": "dense reference",
                             **bench(lambda: reference.submanifold_conv3d(f, m, w, 0.5, PC), args.reference_repeats, 1)})
 
-    def fmt(x):
-        return "-" if x is None else f"{x:.2f}"
-
     print(f"\nsubmanifold conv on {name}: K = {K}, {C} -> {C}, kernel 5, {nb.num_pairs} pairs; rulebook "
           f"{build_ms:.2f} ms; median of {repeats} (reference: {args.reference_repeats})")
-    print(f"{'impl':<22}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
-    for r in results["rows"]:
-        print(f"{r['impl']:<22}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
-              f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+    print_table([(r["impl"], r) for r in results["rows"]])
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":

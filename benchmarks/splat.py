@@ -14,16 +14,16 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import os
-import platform
-import statistics
 import sys
 import time
 
 import torch
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import device_name, measure, print_table, write_json  # noqa: E402
 
 from stgs_kernels import GridSpec, splat_gaussians  # noqa: E402
 from stgs_kernels.splat import reference  # noqa: E402
@@ -48,41 +48,6 @@ def make_inputs(K, scale, device, C=18, seed=0):
     return [t.to(device).requires_grad_() for t in (m, s, r, a, f)]
 
 
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def timed(fn, device, repeats, warmup):
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        if device.type == "cuda":
-            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
-            start.record()
-            fn()
-            end.record()
-            torch.cuda.synchronize(device)
-            times.append(start.elapsed_time(end))
-        else:
-            t0 = time.perf_counter()
-            fn()
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times), times
-
-
-def peak_extra_mb(fn, device):
-    if device.type != "cuda":
-        return None
-    sync(device)
-    torch.cuda.reset_peak_memory_stats(device)
-    base = torch.cuda.memory_allocated(device)
-    fn()
-    sync(device)
-    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
-
-
 def bench_impl(splat, ins, grid, sigma, device, repeats, warmup):
     grad = None
 
@@ -97,16 +62,7 @@ def bench_impl(splat, ins, grid, sigma, device, repeats, warmup):
             grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
         torch.autograd.grad(out, ins, grad)
 
-    f_ms, f_all = timed(fwd, device, repeats, warmup)
-    fb_ms, fb_all = timed(fwd_bwd, device, repeats, warmup)
-    return {
-        "forward_ms": f_ms,
-        "forward_backward_ms": fb_ms,
-        "forward_all_ms": f_all,
-        "forward_backward_all_ms": fb_all,
-        "forward_peak_extra_mb": peak_extra_mb(fwd, device),
-        "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device),
-    }
+    return measure(fwd, fwd_bwd, device, repeats, warmup)
 
 
 def main():
@@ -127,10 +83,7 @@ def main():
     if ref_workloads is None:
         ref_workloads = "abc" if device.type == "cuda" else "a"
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
-    if device.type == "cuda":
-        name = torch.cuda.get_device_name(device)
-    else:
-        name = f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    name = device_name(device)
     results = {"device": name, "chunk_size": args.chunk_size, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
     for key in args.workloads:
         w = WORKLOADS[key]
@@ -144,21 +97,10 @@ def main():
         results["rows"].append(row)
         print(f"workload {key} done", file=sys.stderr, flush=True)
 
-    def fmt(x, unit=""):
-        return "-" if x is None else f"{x:.2f}{unit}"
-
     print(f"\nsplatting on {name}, median of {repeats} (reference: {args.reference_repeats})")
-    print(f"{'wl':<3}{'impl':<10}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
-    for row in results["rows"]:
-        for impl in ("warp", "reference"):
-            if impl in row:
-                r = row[impl]
-                print(f"{row['workload']:<3}{impl:<10}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
-                      f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(results, fh, indent=1)
+    print_table([(f"{row['workload']}  {impl}", row[impl]) for row in results["rows"] for impl in ("warp", "reference")
+                 if impl in row], label="workload  impl", width=20)
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":

@@ -139,6 +139,15 @@ def tap_value(feats: wp.array3d(dtype=Any), image: int, i: int, c: int):
     return feats[image, i, c]
 
 
+@wp.func
+def query_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int):
+    """Thread -> (query row, first and one-past-last channel of its block, batch)."""
+    blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
+    row = tid / blocks
+    c0 = (tid - row * blocks) * channels_per_thread
+    return row, c0, wp.min(c0 + channels_per_thread, n_chan), row / queries_per_batch
+
+
 @wp.kernel(enable_backward=False)
 def sample_forward_kernel(
     feats: wp.array3d(dtype=Any),
@@ -165,14 +174,9 @@ def sample_forward_kernel(
     channel, so neighbouring threads read neighbouring channels of a tap; on the serial CPU a block is
     every channel, so the projection and the taps are computed once per sample. Each thread owns its
     outputs (no atomics; a one-channel thread sums in a register)."""
-    tid = wp.tid()
     n_chan = out.shape[1]
     n_pix = feats.shape[1]
-    blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
-    row = tid / blocks
-    c0 = (tid - row * blocks) * channels_per_thread
-    c1 = wp.min(c0 + channels_per_thread, n_chan)
-    b = row / queries_per_batch
+    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
     single = c1 - c0 == 1
@@ -229,14 +233,9 @@ def sample_backward_features_kernel(
 ):
     """dL/dfeats: the forward's walk, scattering ``weight * tap weight * dL/dout`` with atomics (threads as in
     the forward, so neighbouring threads add to neighbouring channels)."""
-    tid = wp.tid()
     n_chan = grad_out.shape[1]
     n_pix = grad_feats.shape[1]
-    blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
-    row = tid / blocks
-    c0 = (tid - row * blocks) * channels_per_thread
-    c1 = wp.min(c0 + channels_per_thread, n_chan)
-    b = row / queries_per_batch
+    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
     for p in range(points_per_query):

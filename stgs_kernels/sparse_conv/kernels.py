@@ -117,6 +117,12 @@ def rulebook_kernel(
     nbr[i, o] = result
 
 
+@wp.func
+def row_channel(tid: int, n_chan: int):
+    r = tid / n_chan
+    return r, tid - r * n_chan
+
+
 @wp.kernel(enable_backward=False)
 def scatter_rows_kernel(
     src: wp.array2d(dtype=Any),
@@ -124,10 +130,7 @@ def scatter_rows_kernel(
     dst: wp.array2d(dtype=Any),
 ):
     """dst[index[r], c] += src[r, c] for every row r with index[r] >= 0 (one thread per (row, channel))."""
-    tid = wp.tid()
-    n_chan = src.shape[1]
-    r = tid / n_chan
-    c = tid - r * n_chan
+    r, c = row_channel(wp.tid(), src.shape[1])
     j = index[r]
     if j >= 0:
         wp.atomic_add(dst, j, c, src[r, c])
@@ -140,10 +143,7 @@ def gather_rows_kernel(
     dst: wp.array2d(dtype=Any),
 ):
     """dst[r, c] = src[index[r], c], or 0 where index[r] < 0 (one thread per (row, channel))."""
-    tid = wp.tid()
-    n_chan = dst.shape[1]
-    r = tid / n_chan
-    c = tid - r * n_chan
+    r, c = row_channel(wp.tid(), dst.shape[1])
     j = index[r]
     if j >= 0:
         dst[r, c] = src[j, c]
@@ -164,10 +164,7 @@ def implicit_conv_kernel(
     where o' = o, or the opposite offset k^3 - 1 - o when ``flip`` (the transposed convolution of the
     backward pass). Rows with rows[r] < 0 get 0. One thread per (row, output channel): neighbouring threads
     read neighbouring columns of the weight and the same table row."""
-    tid = wp.tid()
-    c_out = out.shape[1]
-    r = tid / c_out
-    co = tid - r * c_out
+    r, co = row_channel(wp.tid(), out.shape[1])
     k3 = nbr.shape[1]
     c_in = table.shape[1]
     acc = type(weight[0, 0, 0])(0.0)

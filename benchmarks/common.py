@@ -1,0 +1,82 @@
+"""Timing, memory and reporting shared by the benchmark scripts."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import time
+
+import torch
+
+
+def sync(device):
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timed(fn, device, repeats, warmup):
+    """Median and all run times (ms) of ``fn``: CUDA events on the GPU, wall time on the CPU."""
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        if device.type == "cuda":
+            start, end = torch.cuda.Event(enable_timing=True), torch.cuda.Event(enable_timing=True)
+            start.record()
+            fn()
+            end.record()
+            torch.cuda.synchronize(device)
+            times.append(start.elapsed_time(end))
+        else:
+            t0 = time.perf_counter()
+            fn()
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times), times
+
+
+def peak_extra_mb(fn, device):
+    """Peak CUDA memory allocated by one call of ``fn`` above what was allocated before (None on CPU)."""
+    if device.type != "cuda":
+        return None
+    sync(device)
+    torch.cuda.reset_peak_memory_stats(device)
+    base = torch.cuda.memory_allocated(device)
+    fn()
+    sync(device)
+    return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+
+
+def measure(fwd, fwd_bwd, device, repeats, warmup) -> dict:
+    """Forward and forward+backward medians (ms), every run, and peak extra memory (MB, CUDA)."""
+    f_ms, f_all = timed(fwd, device, repeats, warmup)
+    fb_ms, fb_all = timed(fwd_bwd, device, repeats, warmup)
+    return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
+            "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
+            "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+
+
+def device_name(device) -> str:
+    if device.type == "cuda":
+        return torch.cuda.get_device_name(device)
+    return f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+
+
+def print_table(rows, label="impl", width=22) -> None:
+    """rows: (label, result of :func:`measure`) pairs."""
+
+    def fmt(x):
+        return "-" if x is None else f"{x:.2f}"
+
+    print(f"{label:<{width}}{'fwd ms':>10}{'fwd+bwd ms':>12}{'fwd MB':>10}{'fwd+bwd MB':>12}")
+    for name, r in rows:
+        print(f"{name:<{width}}{fmt(r['forward_ms']):>10}{fmt(r['forward_backward_ms']):>12}"
+              f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
+
+
+def write_json(path, results) -> None:
+    if path:
+        os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+        with open(path, "w") as fh:
+            json.dump(results, fh, indent=1)
