@@ -2,17 +2,21 @@
 # One call on the GPU machine: the whole test suite (CPU and CUDA), every kernel benchmark, then a profile
 # of the splatting op. Most important first, so that a call cut short still brings back the test log.
 # Usage there (after the Warp wheel is unpacked, see ../shared/tools/warp-for-device):
-#   . /root/devwarp/env && bash benchmarks/device_run.sh [chunk sizes to sweep...]
+#   . /root/devwarp/env && bash benchmarks/device_run.sh [quick] [chunk sizes to sweep...]
+# "quick" (for a short device budget): only the CUDA tests, 10 timed runs, one reference run.
 set -uo pipefail
+quick=0
+if [ "${1:-}" = quick ]; then quick=1; shift; fi
+tests=(tests); reps=(); [ $quick = 1 ] && tests=(tests -k "cuda") && reps=(--repeats 10 --reference-repeats 1)
 out=${OUT:-/tmp/out}
 mkdir -p "$out"
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out/gpu.txt"
 lscpu | grep -m1 "Model name" | tee -a "$out/gpu.txt"
-python3 -m pytest -q -p no:cacheprovider tests 2>&1 | tee "$out/pytest.log" | tail -25
-python3 benchmarks/splat.py --device cuda --reference-workloads a --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
-python3 benchmarks/sampling.py --device cuda --json "$out/sampling_cuda.json" 2>&1 | tee "$out/bench_sampling.log"
-python3 benchmarks/sparse_conv.py --device cuda --algorithms implicit,per_offset --json "$out/sparse_conv_cuda.json" \
+python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 | tee "$out/pytest.log" | tail -25
+python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a --json "$out/splat_cuda.json" 2>&1 | tee "$out/bench.log"
+python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$out/sampling_cuda.json" 2>&1 | tee "$out/bench_sampling.log"
+python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset --json "$out/sparse_conv_cuda.json" \
   2>&1 | tee "$out/bench_sparse_conv.log"
 python3 benchmarks/profile_splat.py --workload a > "$out/profile_a.txt" 2>&1
 grep -h "^==" "$out"/profile_a*.txt
