@@ -8,10 +8,12 @@ from .grid import GridSpec
 from .sampling import project_points, sample_multiview
 from .sparse_conv import GaussianNeighbours, SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
 from .splat import splat_gaussians, splat_gaussians_cov
+from .splat.reference import quaternion_to_matrix
 
 __version__ = "0.1.0"
 
 __all__ = [
     "GridSpec", "splat_gaussians", "splat_gaussians_cov", "project_points", "sample_multiview",
-    "GaussianNeighbours", "gaussian_neighbours", "submanifold_conv3d", "SubmanifoldConv3d", "__version__",
+    "GaussianNeighbours", "gaussian_neighbours", "submanifold_conv3d", "SubmanifoldConv3d",
+    "quaternion_to_matrix", "__version__",
 ]
