@@ -1,5 +1,7 @@
 """The ST-GS model, one module per part (being built; see the issues)."""
 
+from .gatf import GTFF, align_points, check_rigid, current_to_history
 from .gisa import GSFA, GaussianGuidedOffsets, ReferencePoints, ViewGuidedOffsets
 
-__all__ = ["GaussianGuidedOffsets", "ViewGuidedOffsets", "GSFA", "ReferencePoints"]
+__all__ = ["GaussianGuidedOffsets", "ViewGuidedOffsets", "GSFA", "ReferencePoints", "GTFF", "align_points",
+           "check_rigid", "current_to_history"]
