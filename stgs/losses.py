@@ -1,0 +1,79 @@
+"""Occupancy losses: class-weighted cross-entropy and the Lovasz-softmax loss (Berman et al., CVPR 2018),
+as GaussianFormer combines them (CE x10 + Lovasz x1, voxels labelled 0 left out, empty voxels left out of
+the Lovasz term), applied to every block's output by the model.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+import torch.nn.functional as F
+
+from .classes import EMPTY, IGNORE, NUM_CLASSES
+
+# GaussianFormer's nuScenes class weights (configs, `manual_class_weight`), classes 0..17 in CLASS_NAMES order
+GAUSSIANFORMER_CLASS_WEIGHTS = (
+    1.01552756, 1.06897009, 1.30013094, 1.07253735, 0.94637502, 1.10087012, 1.26960524, 1.06258364, 1.189019,
+    1.06217292, 1.00595144, 0.85706115, 1.03923299, 0.90867526, 0.8936431, 0.85486129, 0.8527829, 0.5,
+)
+
+
+def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+    """Gradient of the Lovasz extension of the Jaccard loss at errors sorted in decreasing order:
+    entry i is ``J_i - J_{i-1}``, where J_i is the Jaccard loss of predicting exactly the first i sorted
+    elements as the class (Berman et al., eq. 8)."""
+    total = gt_sorted.sum()
+    intersection = total - gt_sorted.cumsum(0)
+    union = total + (1.0 - gt_sorted).cumsum(0)
+    jaccard = 1.0 - intersection / union
+    if gt_sorted.numel() > 1:
+        jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    return jaccard
+
+
+def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "present") -> torch.Tensor:
+    """Mean over classes of the Lovasz extension of ``1 - IoU_c`` at the errors ``|1[label = c] - p_c|``.
+
+    probs ``[N, C]`` (softmax outputs), labels ``[N]``. ``classes="present"`` averages over the classes that
+    occur in ``labels`` (Berman et al.'s default), ``"all"`` over every class. Returns 0 for N = 0.
+    """
+    if probs.numel() == 0:
+        return probs.sum() * 0.0
+    C = probs.shape[1]
+    losses = []
+    for c in range(C):
+        fg = (labels == c).to(probs.dtype)
+        if classes == "present" and fg.sum() == 0:
+            continue
+        errors = (fg - probs[:, c]).abs()
+        errors_sorted, perm = torch.sort(errors, descending=True)
+        losses.append(torch.dot(errors_sorted, lovasz_grad(fg[perm])))
+    if not losses:
+        return probs.sum() * 0.0
+    return torch.stack(losses).mean()
+
+
+def occupancy_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: Optional[Sequence[float]] = None,
+                   ce_weight: float = 10.0, lovasz_weight: float = 1.0, ignore_label: int = IGNORE,
+                   lovasz_ignore: int = EMPTY) -> dict:
+    """logits ``[B, C, X, Y, Z]``, labels ``[B, X, Y, Z]`` -> ``{"ce", "lovasz", "total"}``.
+
+    Voxels labelled ``ignore_label`` (0) count nowhere; the Lovasz term also leaves out voxels labelled
+    ``lovasz_ignore`` (17, empty), as GaussianFormer. ``class_weights`` default to GaussianFormer's.
+    """
+    C = logits.shape[1]
+    if labels.shape != logits.shape[:1] + logits.shape[2:]:
+        raise ValueError(f"labels {tuple(labels.shape)} do not match logits {tuple(logits.shape)} without C")
+    if class_weights is None:
+        class_weights = GAUSSIANFORMER_CLASS_WEIGHTS if C == NUM_CLASSES else [1.0] * C
+    w = torch.as_tensor(class_weights, dtype=logits.dtype, device=logits.device)
+    if w.numel() != C:
+        raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
+    flat = logits.movedim(1, -1).reshape(-1, C)
+    lab = labels.reshape(-1).long()
+    keep = lab != ignore_label
+    ce = F.cross_entropy(flat[keep], lab[keep], weight=w) if keep.any() else flat.sum() * 0.0
+    lk = keep & (lab != lovasz_ignore)
+    lovasz = lovasz_softmax(flat[lk].softmax(-1), lab[lk])
+    return {"ce": ce, "lovasz": lovasz, "total": ce_weight * ce + lovasz_weight * lovasz}
