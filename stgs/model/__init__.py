@@ -1,7 +1,8 @@
 """The ST-GS model, one module per part (being built; see the issues)."""
 
+from .attention import GaussianCrossAttention, masked_group_softmax
 from .gatf import GTFF, align_points, check_rigid, current_to_history
 from .gisa import GSFA, GaussianGuidedOffsets, ReferencePoints, ViewGuidedOffsets
 
 __all__ = ["GaussianGuidedOffsets", "ViewGuidedOffsets", "GSFA", "ReferencePoints", "GTFF", "align_points",
-           "check_rigid", "current_to_history"]
+           "check_rigid", "current_to_history", "GaussianCrossAttention", "masked_group_softmax"]

@@ -1,0 +1,70 @@
+"""Deformable cross-attention of GISA (eq. 4): Gaussian embeddings read multi-camera multi-scale image
+features at their reference points through the fused sampling kernel.
+
+Weights come from the embedding plus a camera embedding of each lidar2img (as GaussianFormer's
+``use_camera_embed``), softmaxed per channel group over (points x cameras x levels) with the samples no
+camera sees masked out; a query whose samples are all invisible reads nothing (zero weights).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+from torch import nn
+
+from stgs_kernels import project_points, sample_multiview
+
+
+def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+    """logits ``[B, K, M, N, L, G]``, visible ``[B, K, M, N]`` -> weights of the same shape, summing to 1 over
+    (M, N, L) per (query, group) among visible samples, 0 elsewhere (all 0 when nothing is visible)."""
+    B, K, M, N, L, G = logits.shape
+    mask = visible[..., None, None].expand_as(logits)
+    x = logits.masked_fill(~mask, float("-inf")).permute(0, 1, 5, 2, 3, 4).reshape(B, K, G, M * N * L)
+    any_visible = mask.permute(0, 1, 5, 2, 3, 4).reshape(B, K, G, -1).any(-1, keepdim=True)
+    x = torch.where(any_visible, x, torch.zeros_like(x))  # avoid softmax of all -inf (NaN)
+    w = torch.softmax(x, dim=-1) * any_visible
+    return w.reshape(B, K, G, M, N, L).permute(0, 1, 3, 4, 5, 2)
+
+
+class GaussianCrossAttention(nn.Module):
+    """``Q_hat = Q + proj(sample_multiview(features, P, softmax weights))`` (deformable cross-attention).
+
+    forward(queries ``[B, K, D]``, points ``[B, K, M, 3]``, features (list of ``[B, N, D, H_l, W_l]``),
+    lidar2img ``[B, N, 4, 4]``, image_size ``(H, W)``) -> ``[B, K, D]``.
+    """
+
+    def __init__(self, embed_dims: int = 128, num_groups: int = 4, num_levels: int = 4, num_points: int = 9,
+                 use_camera_embed: bool = True, dropout: float = 0.0):
+        super().__init__()
+        if embed_dims % num_groups:
+            raise ValueError(f"embed_dims {embed_dims} must be divisible by num_groups {num_groups}")
+        self.D, self.G, self.L, self.M = embed_dims, num_groups, num_levels, num_points
+        self.camera_encoder = nn.Sequential(nn.Linear(12, embed_dims), nn.ReLU(inplace=True),
+                                            nn.Linear(embed_dims, embed_dims), nn.LayerNorm(embed_dims)) \
+            if use_camera_embed else None
+        self.weights_fc = nn.Linear(embed_dims, num_points * num_levels * num_groups)
+        nn.init.zeros_(self.weights_fc.weight)
+        nn.init.zeros_(self.weights_fc.bias)
+        self.output_proj = nn.Linear(embed_dims, embed_dims)
+        self.drop = nn.Dropout(dropout)
+
+    def forward(self, queries: torch.Tensor, points: torch.Tensor, features: Sequence[torch.Tensor],
+                lidar2img: torch.Tensor, image_size, check_cameras: bool = True) -> torch.Tensor:
+        B, K, D = queries.shape
+        N = lidar2img.shape[1]
+        if len(features) != self.L:
+            raise ValueError(f"expected {self.L} feature levels, got {len(features)}")
+        if points.shape[2] != self.M:
+            raise ValueError(f"expected {self.M} reference points per Gaussian, got {points.shape[2]}")
+        if self.camera_encoder is not None:
+            cam = self.camera_encoder(lidar2img[:, :, :3].reshape(B, N, 12).to(queries.dtype))  # [B, N, D]
+            feat = queries[:, :, None] + cam[:, None]  # [B, K, N, D]
+        else:
+            feat = queries[:, :, None].expand(B, K, N, D)
+        logits = self.weights_fc(feat).reshape(B, K, N, self.M, self.L, self.G).permute(0, 1, 3, 2, 4, 5)
+        _, visible = project_points(points, lidar2img, image_size, check_cameras=check_cameras)
+        weights = masked_group_softmax(logits, visible)
+        sampled = sample_multiview(list(features), points, lidar2img, image_size, weights, check_cameras=False)
+        return queries + self.drop(self.output_proj(sampled))
