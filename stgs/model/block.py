@@ -1,0 +1,95 @@
+"""One ST-GS encoder block (GISA cross-attention, FFN, optional self-encoding, refinement) and the splatting
+head that turns Gaussians into occupancy logits.
+
+Default operation order (GaussianFormer's): cross-attention -> FFN -> self-encoding -> refinement, each
+followed by a LayerNorm (residual inside attention and self-encoding); ``order`` makes it a config value.
+"""
+
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import torch
+from torch import nn
+
+from stgs_kernels import GridSpec, SubmanifoldConv3d, splat_gaussians
+
+from .attention import GaussianCrossAttention
+from .gaussians import Refinement, decode
+from .gisa import ReferencePoints
+
+DEFAULT_ORDER = ("cross_attention", "ffn", "self_encoding", "refine")
+
+
+class FFN(nn.Module):
+    def __init__(self, embed_dims: int, hidden: int, dropout: float = 0.0):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(embed_dims, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                 nn.Linear(hidden, embed_dims), nn.Dropout(dropout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.net(x)
+
+
+class STGSBlock(nn.Module):
+    """forward(embeddings ``[B, K, D]``, raw Gaussians ``[B, K, 11 + S]``, features (L levels of
+    ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size) -> (embeddings, raw, reference points)."""
+
+    def __init__(self, embed_dims: int = 128, num_semantic: int = 17, num_groups: int = 4, num_levels: int = 4,
+                 num_points: int = 9, pc_range: Sequence[float] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
+                 scale_range: Sequence[float] = (0.08, 0.64), self_encoding: bool = True, grid_size: float = 0.5,
+                 kernel_size: int = 5, ffn_hidden: Optional[int] = None, use_gga: bool = True,
+                 use_vga: bool = True, order: Sequence[str] = DEFAULT_ORDER):
+        super().__init__()
+        unknown = set(order) - set(DEFAULT_ORDER)
+        if unknown:
+            raise ValueError(f"unknown block operations {sorted(unknown)}; choose from {DEFAULT_ORDER}")
+        self.pc_range, self.scale_range = tuple(pc_range), tuple(scale_range)
+        self.order = tuple(op for op in order if op != "self_encoding" or self_encoding)
+        self.points = ReferencePoints(embed_dims, num_points, use_gga=use_gga, use_vga=use_vga)
+        self.cross_attention = GaussianCrossAttention(embed_dims, num_groups, num_levels, num_points)
+        self.ffn = FFN(embed_dims, ffn_hidden or 2 * embed_dims)
+        self.self_encoding = SubmanifoldConv3d(embed_dims, embed_dims, kernel_size, grid_size, pc_range) \
+            if self_encoding else None
+        self.refine = Refinement(embed_dims, num_semantic, pc_range)
+        self.norms = nn.ModuleDict({op: nn.LayerNorm(embed_dims) for op in ("cross_attention", "ffn", "self_encoding")})
+
+    def forward(self, embeddings, raw, features, lidar2img, image_size, check_cameras: bool = True):
+        points = None
+        for op in self.order:
+            g = decode(raw, self.pc_range, self.scale_range)
+            if op == "cross_attention":
+                points, _ = self.points(embeddings, g.means, g.scales, g.rotations)
+                embeddings = self.norms[op](self.cross_attention(embeddings, points, features, lidar2img, image_size,
+                                                                 check_cameras=check_cameras))
+            elif op == "ffn":
+                embeddings = self.norms[op](self.ffn(embeddings))
+            elif op == "self_encoding":
+                embeddings = self.norms[op](embeddings + self.self_encoding(embeddings, g.means.detach()))
+            else:
+                raw = self.refine(embeddings, raw, g.means)
+        return embeddings, raw, points
+
+
+class SplatHead(nn.Module):
+    """Gaussians -> occupancy logits ``[B, S + 1, X, Y, Z]``: the S semantic channels splatted (additive mode,
+    paper eq. 1, or GaussianFormer-2's probabilistic mode) and the empty class as one learnable logit per
+    voxel (the limit of GaussianFormer's scene-sized "empty" Gaussian)."""
+
+    def __init__(self, grid: GridSpec, pc_range: Sequence[float], scale_range: Sequence[float], mode: str = "additive",
+                 sigma: float = 3.0, empty_logit: float = 0.0):
+        super().__init__()
+        self.grid, self.pc_range, self.scale_range, self.mode, self.sigma = grid, tuple(pc_range), tuple(scale_range), mode, sigma
+        self.empty = nn.Parameter(torch.tensor(float(empty_logit)))
+
+    def forward(self, raw: torch.Tensor) -> torch.Tensor:
+        g = decode(raw, self.pc_range, self.scale_range)
+        if self.mode == "additive":
+            sem = splat_gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics, self.grid,
+                                  sigma=self.sigma)
+        else:
+            occ, sem = splat_gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics.softmax(-1),
+                                       self.grid, mode="probabilistic", sigma=self.sigma)
+            sem = torch.log(sem.clamp_min(1e-6)) + torch.log(occ.clamp_min(1e-6))[:, None]
+        empty = self.empty.expand(sem.shape[0], 1, *sem.shape[2:])
+        return torch.cat([sem, empty], dim=1)

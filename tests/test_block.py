@@ -1,0 +1,45 @@
+"""An ST-GS block and the splatting head on a tiny setting: shapes and gradient flow."""
+
+import pytest
+import torch
+
+from cameras import surround_lidar2img
+from stgs.model.block import SplatHead, STGSBlock
+from stgs.model.gaussians import GaussianQueries
+from stgs_kernels import GridSpec
+
+PC = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)
+
+
+@pytest.mark.parametrize("self_encoding", [True, False])
+def test_block_and_head_shapes_and_gradients(self_encoding):
+    torch.manual_seed(0)
+    B, K, D, N, img = 1, 60, 16, 6, (32, 48)
+    cams = surround_lidar2img(B, N, img).float()
+    feats = [torch.randn(B, N, D, h, w, requires_grad=True) for h, w in [(8, 12), (4, 6)]]
+    queries = GaussianQueries(K, D, num_semantic=5)
+    block = STGSBlock(D, num_semantic=5, num_groups=4, num_levels=2, num_points=9, pc_range=PC,
+                      self_encoding=self_encoding, kernel_size=3)
+    with torch.no_grad():
+        block.cross_attention.weights_fc.weight.normal_(0, 0.1)
+    raw, emb = queries(B)
+    emb = emb + torch.randn_like(emb)
+    emb2, raw2, points = block(emb, raw, feats, cams, img)
+    assert emb2.shape == (B, K, D) and raw2.shape == raw.shape and points.shape == (B, K, 9, 3)
+    grid = GridSpec.from_pc_range(PC, 0.5)
+    logits = SplatHead(grid, PC, (0.08, 0.64))(raw2)
+    assert logits.shape == (B, 6, 32, 32, 8)
+    logits.square().mean().backward()
+    assert queries.raw.grad is not None and queries.raw.grad.abs().sum() > 0
+    assert feats[0].grad is not None and feats[0].grad.abs().sum() > 0
+    if self_encoding:
+        assert block.self_encoding.weight.grad is not None
+
+
+def test_probabilistic_head_and_bad_order():
+    grid = GridSpec.from_pc_range(PC, 1.0)
+    raw, _ = GaussianQueries(30, 8, num_semantic=4)(2)
+    logits = SplatHead(grid, PC, (0.08, 0.64), mode="probabilistic")(raw)
+    assert logits.shape == (2, 5, 16, 16, 4) and torch.isfinite(logits).all()
+    with pytest.raises(ValueError, match="operations"):
+        STGSBlock(8, order=("cross_attention", "dance"))
