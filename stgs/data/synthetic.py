@@ -96,11 +96,13 @@ class SyntheticWorld:
         world[:, :, 0] = ground
         # buildings: boxes inside the blocks, clear of the sidewalks
         margin = half + self.sidewalk_width + 2.0
-        n_blocks = int(self.extent / self.block) + 1
-        for bx in range(n_blocks):
-            for by in range(n_blocks):
-                cx = -self.extent / 2 + bx * self.block + self.block / 2
-                cy = -self.extent / 2 + by * self.block + self.block / 2
+        first = int(math.floor(-self.extent / 2 / self.block))
+        blocks = range(first, -first)
+        for bx in blocks:
+            for by in blocks:
+                # road centre lines run at multiples of ``block``; block centres half-way between
+                cx = (bx + 0.5) * self.block
+                cy = (by + 0.5) * self.block
                 for _ in range(int(torch.randint(1, 4, (), generator=gen))):
                     free = self.block / 2 - margin
                     w = float(torch.rand((), generator=gen)) * free * 0.8 + 4.0
