@@ -5,9 +5,11 @@ from .block import SplatHead, STGSBlock
 from .gatf import GTFF, align_points, check_rigid, current_to_history
 from .gaussians import Gaussians, GaussianQueries, Refinement, decode
 from .gisa import GSFA, GaussianGuidedOffsets, ReferencePoints, ViewGuidedOffsets
+from .stgs import STGS
+from .encoder import TinyImageEncoder
 
 __all__ = [
     "GaussianCrossAttention", "masked_group_softmax", "STGSBlock", "SplatHead", "GTFF", "align_points",
     "check_rigid", "current_to_history", "Gaussians", "GaussianQueries", "Refinement", "decode",
-    "GaussianGuidedOffsets", "ViewGuidedOffsets", "GSFA", "ReferencePoints",
+    "GaussianGuidedOffsets", "ViewGuidedOffsets", "GSFA", "ReferencePoints", "STGS", "TinyImageEncoder",
 ]

@@ -15,6 +15,7 @@ from torch import nn
 from stgs_kernels import GridSpec, SubmanifoldConv3d, splat_gaussians
 
 from .attention import GaussianCrossAttention
+from .gatf import align_points
 from .gaussians import Refinement, decode
 from .gisa import ReferencePoints
 
@@ -33,7 +34,8 @@ class FFN(nn.Module):
 
 class STGSBlock(nn.Module):
     """forward(embeddings ``[B, K, D]``, raw Gaussians ``[B, K, 11 + S]``, features (L levels of
-    ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size) -> (embeddings, raw, reference points)."""
+    ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size, history=None, gtff=None)
+    -> (embeddings, raw, reference points). See :meth:`attend` for the temporal fusion."""
 
     def __init__(self, embed_dims: int = 128, num_semantic: int = 17, num_groups: int = 4, num_levels: int = 4,
                  num_points: int = 9, pc_range: Sequence[float] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0),
@@ -54,14 +56,27 @@ class STGSBlock(nn.Module):
         self.refine = Refinement(embed_dims, num_semantic, pc_range)
         self.norms = nn.ModuleDict({op: nn.LayerNorm(embed_dims) for op in ("cross_attention", "ffn", "self_encoding")})
 
-    def forward(self, embeddings, raw, features, lidar2img, image_size, check_cameras: bool = True):
+    def attend(self, embeddings, points, features, lidar2img, image_size, history=None, gtff=None,
+               check_cameras: bool = True):
+        """The cross-attention step; with ``history`` (one ``(features, lidar2img, current_to_frame)`` per history
+        frame, oldest first) and a ``gtff`` module, the same attention reads every history frame at the
+        reference points moved into it (eq. 14) and GTFF fuses the frames (GATF)."""
+        current = self.cross_attention(embeddings, points, features, lidar2img, image_size, check_cameras=check_cameras)
+        if gtff is None or not history:
+            return self.norms["cross_attention"](current)
+        frames = [self.cross_attention(embeddings, align_points(points, transform), f, l2i, image_size,
+                                       check_cameras=check_cameras) for f, l2i, transform in history]
+        return gtff(torch.stack(frames + [current], dim=1))
+
+    def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
+                check_cameras: bool = True):
         points = None
         for op in self.order:
             g = decode(raw, self.pc_range, self.scale_range)
             if op == "cross_attention":
                 points, _ = self.points(embeddings, g.means, g.scales, g.rotations)
-                embeddings = self.norms[op](self.cross_attention(embeddings, points, features, lidar2img, image_size,
-                                                                 check_cameras=check_cameras))
+                embeddings = self.attend(embeddings, points, features, lidar2img, image_size, history, gtff,
+                                         check_cameras)
             elif op == "ffn":
                 embeddings = self.norms[op](self.ffn(embeddings))
             elif op == "self_encoding":

@@ -1,0 +1,112 @@
+"""STGSConfig: every model, data and training setting in one dataclass, with the paper's defaults.
+
+Presets: ``"nuscenes"`` (the paper: 25,600 Gaussians, D = 128, 4 blocks, tau = 3, 200 x 200 x 16 grid),
+``"synthetic"`` (trains in minutes on the synthetic world) and ``"tiny"`` (for tests). Saved and loaded as
+JSON (``to_json`` / ``from_json``), or as YAML when PyYAML is installed (``to_yaml`` / ``from_yaml``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+
+FUSIONS = ("none", "loose", "tight", "coupled")
+
+
+@dataclass
+class STGSConfig:
+    # scene
+    pc_range: tuple = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+    voxel_size: float = 0.5
+    num_classes: int = 18
+    # cameras and images
+    num_cams: int = 6
+    image_size: tuple = (864, 1600)
+    encoder: str = "tiny"  # "tiny" (built in); ResNet backbones come with the image-encoder work
+    # Gaussians and blocks
+    num_gaussians: int = 25_600
+    embed_dims: int = 128
+    num_blocks: int = 4
+    num_levels: int = 4
+    num_groups: int = 4
+    num_points: int = 9
+    scale_range: tuple = (0.08, 0.64)
+    kernel_size: int = 5
+    self_encoding: bool = True  # every block but the first, as GaussianFormer
+    use_gga: bool = True
+    use_vga: bool = True
+    block_order: tuple = ("cross_attention", "ffn", "self_encoding", "refine")
+    splat_mode: str = "additive"
+    sigma: float = 3.0
+    # temporal fusion
+    num_frames: int = 3  # tau; 1 is the single-frame model
+    fusion: str = "tight"
+    gtff: str = "paper"
+    # losses
+    ce_weight: float = 10.0
+    lovasz_weight: float = 1.0
+    # training
+    lr: float = 2e-4
+    weight_decay: float = 0.01
+    warmup_steps: int = 500
+    grad_clip: float = 35.0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.fusion not in FUSIONS:
+            raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
+        if self.num_frames < 1:
+            raise ValueError(f"num_frames must be >= 1, got {self.num_frames}")
+        if self.embed_dims % self.num_groups:
+            raise ValueError(f"embed_dims {self.embed_dims} must be divisible by num_groups {self.num_groups}")
+        self.pc_range = tuple(float(v) for v in self.pc_range)
+        self.image_size = tuple(int(v) for v in self.image_size)
+        self.scale_range = tuple(float(v) for v in self.scale_range)
+        self.block_order = tuple(self.block_order)
+
+    @staticmethod
+    def preset(name: str) -> "STGSConfig":
+        if name == "nuscenes":
+            return STGSConfig()
+        if name == "synthetic":
+            return STGSConfig(image_size=(112, 200), num_gaussians=6400, embed_dims=64, num_blocks=2, num_levels=3,
+                              num_frames=2, warmup_steps=50, lr=1e-3)
+        if name == "tiny":
+            return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
+                              num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,
+                              kernel_size=3, warmup_steps=5, lr=1e-3)
+        raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic or tiny")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "STGSConfig":
+        known = {f.name for f in dataclasses.fields(STGSConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}")
+        return STGSConfig(**d)
+
+    def to_json(self, path: str) -> None:
+        with open(path, "w") as fh:
+            json.dump(self.to_dict(), fh, indent=1)
+
+    @staticmethod
+    def from_json(path: str) -> "STGSConfig":
+        with open(path) as fh:
+            return STGSConfig.from_dict(json.load(fh))
+
+    def to_yaml(self, path: str) -> None:
+        import yaml  # optional dependency
+
+        with open(path, "w") as fh:
+            yaml.safe_dump(json.loads(json.dumps(self.to_dict())), fh, sort_keys=False)
+
+    @staticmethod
+    def from_yaml(path: str) -> "STGSConfig":
+        import yaml
+
+        with open(path) as fh:
+            return STGSConfig.from_dict(yaml.safe_load(fh))

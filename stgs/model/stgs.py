@@ -1,0 +1,107 @@
+"""The ST-GS model: image encoder, Gaussian queries, encoder blocks with GISA and GATF, splatting head.
+
+``STGS(config).forward(batch)`` takes the batch format of DESIGN.md (``images [B, T, N, 3, H, W]``,
+``lidar2img [B, T, N, 4, 4]``, ``lidar2global [B, T, 4, 4]``, frames oldest first, the current frame last)
+and returns ``{"logits": [B, C, X, Y, Z], "logits_per_block": [...], "gaussians": {...}}``;
+``loss(outputs, batch)`` sums the occupancy loss of every block's logits.
+
+Temporal fusion (``config.fusion``): ``"tight"`` fuses the history frames inside every block's
+cross-attention (GATF), ``"loose"`` once after the last block (one more attention, GTFF and refinement),
+``"coupled"`` both, ``"none"`` ignores the history frames. With T = 1 no fusion happens.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from stgs_kernels import GridSpec
+
+from ..config import STGSConfig
+from ..losses import occupancy_loss
+from .block import SplatHead, STGSBlock
+from .encoder import TinyImageEncoder
+from .gatf import GTFF, current_to_history
+from .gaussians import GaussianQueries, decode
+
+
+class STGS(nn.Module):
+    def __init__(self, config: STGSConfig):
+        super().__init__()
+        c = self.config = config
+        if c.encoder != "tiny":
+            raise ValueError(f"encoder {c.encoder!r} is not available yet (only 'tiny')")
+        self.grid = GridSpec.from_pc_range(list(c.pc_range), c.voxel_size)
+        S = c.num_classes - 1
+        self.encoder = TinyImageEncoder(c.embed_dims, c.num_levels)
+        self.queries = GaussianQueries(c.num_gaussians, c.embed_dims, S)
+        self.blocks = nn.ModuleList([
+            STGSBlock(c.embed_dims, S, c.num_groups, c.num_levels, c.num_points, c.pc_range, c.scale_range,
+                      self_encoding=c.self_encoding and i > 0, grid_size=c.voxel_size, kernel_size=c.kernel_size,
+                      use_gga=c.use_gga, use_vga=c.use_vga, order=c.block_order)
+            for i in range(c.num_blocks)])
+        temporal = c.num_frames > 1
+        tight = temporal and c.fusion in ("tight", "coupled")
+        self.gtff = nn.ModuleList([GTFF(c.embed_dims, c.num_frames, c.gtff) for _ in range(c.num_blocks)]) \
+            if tight else None
+        self.loose_gtff = GTFF(c.embed_dims, c.num_frames, c.gtff) \
+            if temporal and c.fusion in ("loose", "coupled") else None
+        self.head = SplatHead(self.grid, c.pc_range, c.scale_range, c.splat_mode, c.sigma)
+
+    def _check(self, batch: dict) -> None:
+        c = self.config
+        images = batch["images"]
+        if images.dim() != 6:
+            raise ValueError(f"images must be [B, T, N, 3, H, W], got {tuple(images.shape)}")
+        B, T, N = images.shape[:3]
+        if N != c.num_cams:
+            raise ValueError(f"the config expects {c.num_cams} cameras, the batch has {N}")
+        if tuple(images.shape[-2:]) != tuple(c.image_size):
+            raise ValueError(f"images are {tuple(images.shape[-2:])} but the config expects {tuple(c.image_size)}")
+        if T != c.num_frames:
+            raise ValueError(f"the config fuses {c.num_frames} frames, the batch has {T}")
+        if tuple(batch["lidar2img"].shape[:3]) != (B, T, N):
+            raise ValueError(f"lidar2img must be [B, T, N, 4, 4] = [{B}, {T}, {N}, 4, 4]")
+
+    def encode(self, images: torch.Tensor) -> list:
+        """``[B, T, N, 3, H, W]`` -> L levels of ``[B, T, N, D, h, w]``."""
+        B, T, N = images.shape[:3]
+        levels = self.encoder(images.flatten(0, 2))
+        return [f.reshape(B, T, N, *f.shape[1:]) for f in levels]
+
+    def forward(self, batch: dict, features: list = None) -> dict:
+        self._check(batch)
+        images, l2i = batch["images"], batch["lidar2img"]
+        B, T = images.shape[:2]
+        feats = features if features is not None else self.encode(images)
+        current = [f[:, -1] for f in feats]
+        history = None
+        if T > 1 and (self.gtff is not None or self.loose_gtff is not None):
+            transforms = current_to_history(batch["lidar2global"].double()).to(images.dtype)
+            history = [([f[:, t] for f in feats], l2i[:, t], transforms[:, t]) for t in range(T - 1)]
+        raw, emb = self.queries(B)
+        per_block, points = [], None
+        for i, block in enumerate(self.blocks):
+            gtff = self.gtff[i] if self.gtff is not None else None
+            emb, raw, points = block(emb, raw, current, l2i[:, -1], self.config.image_size,
+                                     history=history if gtff is not None else None, gtff=gtff)
+            per_block.append(self.head(raw))
+        if self.loose_gtff is not None:
+            last = self.blocks[-1]
+            emb = last.attend(emb, points, current, l2i[:, -1], self.config.image_size, history, self.loose_gtff)
+            g = decode(raw, self.config.pc_range, self.config.scale_range)
+            raw = last.refine(emb, raw, g.means)
+            per_block.append(self.head(raw))
+        g = decode(raw, self.config.pc_range, self.config.scale_range)
+        return {"logits": per_block[-1], "logits_per_block": per_block,
+                "gaussians": {"means": g.means, "scales": g.scales, "rotations": g.rotations,
+                              "opacities": g.opacities, "semantics": g.semantics}}
+
+    def loss(self, outputs: dict, batch: dict) -> dict:
+        labels = batch["labels"]
+        total, parts = 0.0, {}
+        for i, logits in enumerate(outputs["logits_per_block"]):
+            l_ = occupancy_loss(logits, labels, ce_weight=self.config.ce_weight, lovasz_weight=self.config.lovasz_weight)
+            parts[f"block{i}"] = l_["total"].detach()
+            total = total + l_["total"]
+        return {"total": total, **parts}

@@ -1,0 +1,70 @@
+"""The whole model at the tiny preset: shapes, fusion modes, a training step, config round trip."""
+
+import pytest
+import torch
+
+from stgs.config import STGSConfig
+from stgs.data import SyntheticWorld
+from stgs.model import STGS
+from stgs_kernels import GridSpec
+
+
+def tiny_batch(config, seed=0):
+    grid = GridSpec.from_pc_range(list(config.pc_range), config.voxel_size)
+    world = SyntheticWorld(seed=seed, grid=grid, extent=128.0, block=32.0, image_size=config.image_size,
+                           num_cams=config.num_cams)
+    clip = world.clip(index=3, num_frames=config.num_frames)
+    return {k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in clip.items()}
+
+
+@pytest.mark.parametrize("fusion", ["none", "tight", "loose", "coupled"])
+def test_forward_shapes_for_every_fusion(fusion):
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    cfg.fusion = fusion
+    model = STGS(cfg)
+    batch = tiny_batch(cfg)
+    out = model(batch)
+    grid = model.grid
+    assert out["logits"].shape == (1, 18, *grid.shape)
+    n_out = cfg.num_blocks + (1 if fusion in ("loose", "coupled") else 0)
+    assert len(out["logits_per_block"]) == n_out
+    loss = model.loss(out, batch)
+    loss["total"].backward()
+    assert model.queries.raw.grad is not None and model.encoder.stem[0].weight.grad.abs().sum() > 0
+    if fusion in ("tight", "coupled"):
+        assert model.gtff[0].weight_mlp[0].weight.grad is not None
+
+
+def test_training_steps_lower_the_loss():
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg)
+    batch = tiny_batch(cfg, seed=1)
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(6):
+        opt.zero_grad()
+        loss = model.loss(model(batch), batch)["total"]
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0]
+
+
+def test_config_round_trip_and_bad_batches(tmp_path):
+    cfg = STGSConfig.preset("tiny")
+    cfg.to_json(tmp_path / "c.json")
+    assert STGSConfig.from_json(tmp_path / "c.json") == cfg
+    with pytest.raises(ValueError, match="unknown"):
+        STGSConfig.from_dict({"nope": 1})
+    with pytest.raises(ValueError, match="fusion"):
+        STGSConfig(fusion="sometimes")
+    model = STGS(cfg)
+    batch = tiny_batch(cfg)
+    bad = dict(batch, images=batch["images"][:, :, :3])
+    with pytest.raises(ValueError, match="cameras"):
+        model(bad)
+    bad = dict(batch, images=batch["images"][..., :16, :])
+    with pytest.raises(ValueError, match="images"):
+        model(bad)
