@@ -1,0 +1,90 @@
+"""Streaming inference and checkpoints.
+
+``StreamingSTGS(model).step(frame)`` runs the model on a stream of single frames (the batch format with
+T = 1): it caches the last ``tau - 1`` frames' image features, cameras and poses, so a frame's image encoder
+runs once, and resets when the scene token changes. At the start of a scene, before ``tau - 1`` frames
+have been seen, the oldest available frame stands in for the missing ones.
+
+``save_checkpoint`` writes config, weights, optional optimizer state and extra state atomically;
+``load_checkpoint`` rebuilds the model and restores them exactly.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import tempfile
+from typing import Optional
+
+import torch
+
+from . import __version__
+from .config import STGSConfig
+from .model import STGS
+
+
+class StreamingSTGS:
+    def __init__(self, model: STGS):
+        self.model = model
+        self.reset()
+
+    def reset(self) -> None:
+        self._scene = None
+        self._cache: list = []  # (features per level [B, 1, N, D, h, w], lidar2img [B, 1, N, 4, 4], pose [B, 1, 4, 4])
+
+    @torch.no_grad()
+    def step(self, frame: dict) -> torch.Tensor:
+        """frame: ``images [B, 1, N, 3, H, W]``, ``lidar2img [B, 1, N, 4, 4]``, ``lidar2global [B, 1, 4, 4]``,
+        ``scene`` (list of B strings, one scene for the whole batch) -> logits ``[B, C, X, Y, Z]``."""
+        if frame["images"].shape[1] != 1:
+            raise ValueError(f"step() takes one frame (T = 1), got T = {frame['images'].shape[1]}")
+        scene = tuple(frame.get("scene", [None]))
+        if scene != self._scene:
+            self.reset()
+            self._scene = scene
+        feats = self.model.encode(frame["images"])
+        self._cache.append((feats, frame["lidar2img"], frame["lidar2global"]))
+        tau = self.model.config.num_frames
+        self._cache = self._cache[-tau:]
+        window = [self._cache[0]] * (tau - len(self._cache)) + self._cache
+        levels = [torch.cat([w[0][i] for w in window], dim=1) for i in range(len(feats))]
+        batch = {"images": frame["images"].expand(-1, tau, -1, -1, -1, -1),
+                 "lidar2img": torch.cat([w[1] for w in window], dim=1),
+                 "lidar2global": torch.cat([w[2] for w in window], dim=1)}
+        return self.model(batch, features=levels)["logits"]
+
+
+def save_checkpoint(path: str, model: STGS, optimizer: Optional[torch.optim.Optimizer] = None, **state) -> None:
+    """Write ``{version, config, model, optimizer, state}`` to ``path`` atomically (temporary file + rename)."""
+    payload = {"version": __version__, "config": model.config.to_dict(), "model": model.state_dict(),
+               "optimizer": optimizer.state_dict() if optimizer is not None else None, "state": state}
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def load_checkpoint(path: str, config: Optional[STGSConfig] = None, optimizer: Optional[torch.optim.Optimizer] = None,
+                    map_location="cpu"):
+    """-> ``(model, state)``. With ``config``, a checkpoint of a different config raises ``ValueError``."""
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=False)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+    if not isinstance(payload, dict) or "config" not in payload or "model" not in payload:
+        raise ValueError(f"{path} is not an ST-GS checkpoint")
+    saved = STGSConfig.from_dict(payload["config"])
+    if config is not None and config != saved:
+        diff = sorted(k for k, v in config.to_dict().items() if payload["config"].get(k) != v)
+        raise ValueError(f"checkpoint {path} was saved with another config (differs in {diff})")
+    model = STGS(saved)
+    model.load_state_dict(payload["model"])
+    if optimizer is not None and payload.get("optimizer") is not None:
+        optimizer.load_state_dict(payload["optimizer"])
+    return model, dict(payload.get("state") or {})

@@ -1,0 +1,63 @@
+"""Streaming inference equals batch inference; checkpoints round-trip exactly."""
+
+import pytest
+import torch
+
+from stgs.config import STGSConfig
+from stgs.data import SyntheticWorld
+from stgs.model import STGS
+from stgs.streaming import StreamingSTGS, load_checkpoint, save_checkpoint
+from stgs_kernels import GridSpec
+
+
+def world_for(cfg, seed=0):
+    grid = GridSpec.from_pc_range(list(cfg.pc_range), cfg.voxel_size)
+    return SyntheticWorld(seed=seed, grid=grid, extent=128.0, block=32.0, image_size=cfg.image_size,
+                          num_cams=cfg.num_cams)
+
+
+def as_batch(clip):
+    return {k: (v[None] if isinstance(v, torch.Tensor) else [v]) for k, v in clip.items()}
+
+
+def test_streaming_equals_batch_and_encodes_each_frame_once():
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg).eval()
+    world = world_for(cfg)
+    calls = []
+    model.encoder.register_forward_hook(lambda m, i, o: calls.append(i[0].shape[0]))
+    stream = StreamingSTGS(model)
+    for t in range(3):
+        logits = stream.step(as_batch(world.clip(t, 1, scene="a")))
+    assert calls == [cfg.num_cams] * 3  # one encoder run per frame
+    with torch.no_grad():
+        expected = model(as_batch(world.clip(2, cfg.num_frames, scene="a")))["logits"]
+    torch.testing.assert_close(logits, expected, rtol=1e-4, atol=1e-4)
+    # a new scene starts over: its first frame stands in for its own history
+    first = stream.step(as_batch(world.clip(0, 1, scene="b")))
+    with torch.no_grad():
+        single = as_batch(world.clip(0, 1, scene="b"))
+        twice = {k: (torch.cat([v, v], 1) if isinstance(v, torch.Tensor) and k != "labels" else v)
+                 for k, v in single.items()}
+        torch.testing.assert_close(first, model(twice)["logits"], rtol=1e-4, atol=1e-4)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    path = str(tmp_path / "ck" / "model.pt")
+    save_checkpoint(path, model, opt, step=7)
+    loaded, state = load_checkpoint(path, optimizer=torch.optim.AdamW(model.parameters(), lr=1e-3))
+    assert state == {"step": 7}
+    for (k, a), (_, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert torch.equal(a, b), k
+    other = STGSConfig.preset("tiny")
+    other.num_blocks = 3
+    with pytest.raises(ValueError, match="another config"):
+        load_checkpoint(path, config=other)
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="junk.pt"):
+        load_checkpoint(str(tmp_path / "junk.pt"))
