@@ -70,8 +70,9 @@ class STGSConfig:
         if name == "nuscenes":
             return STGSConfig()
         if name == "synthetic":
-            return STGSConfig(image_size=(112, 200), num_gaussians=6400, embed_dims=64, num_blocks=2, num_levels=3,
-                              num_frames=2, warmup_steps=50, lr=1e-3)
+            return STGSConfig(pc_range=(-25.0, -25.0, -5.0, 25.0, 25.0, 3.0), image_size=(64, 112), num_gaussians=2400,
+                              embed_dims=32, num_blocks=2, num_levels=3, num_frames=2, kernel_size=3, warmup_steps=20,
+                              lr=2e-3)
         if name == "tiny":
             return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
                               num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,

@@ -52,3 +52,49 @@ def birds_eye(labels: torch.Tensor, empty_class: int = EMPTY, palette=DEFAULT_PA
     img = pal[cls] * (0.5 + 0.5 * (top.float() + 1) / Z)[..., None]
     img = torch.where((top >= 0)[..., None], img, torch.ones_like(img))
     return img.permute(1, 0, 2).flip(0)
+
+
+def line_plot(values: Sequence[float], height: int = 160, width: int = 480) -> torch.Tensor:
+    """A ``[height, width, 3]`` picture of a curve (e.g. the training loss), log-free, with a light grid."""
+    img = torch.ones(height, width, 3)
+    img[:: max(1, height // 4)] = 0.9
+    img[:, :: max(1, width // 8)] = 0.9
+    if len(values) == 0:
+        return img
+    v = torch.tensor([float(x) for x in values])
+    lo, hi = float(v.min()), float(v.max())
+    span = hi - lo if hi > lo else 1.0
+    xs = torch.linspace(0, width - 1, len(v)) if len(v) > 1 else torch.tensor([0.0])
+    ys = (height - 1) - (v - lo) / span * (height - 1)
+    # draw segments densely
+    for i in range(max(1, len(v) - 1)):
+        j = min(i + 1, len(v) - 1)
+        for s in torch.linspace(0, 1, 32):
+            x = int((xs[i] + (xs[j] - xs[i]) * s).round())
+            y = int((ys[i] + (ys[j] - ys[i]) * s).round())
+            img[max(0, y - 1):y + 2, max(0, x - 1):x + 2] = torch.tensor([0.1, 0.3, 0.8])
+    return img
+
+
+def chase_camera(image_size=(240, 360), position=(-32.0, 0.0, 26.0), target=(12.0, 0.0, -2.0), fov_deg=60.0):
+    """``lidar2img [4, 4]`` of a virtual camera behind and above the ego looking at ``target``."""
+    H, W = image_size
+    p = torch.tensor(position, dtype=torch.float64)
+    fwd = torch.nn.functional.normalize(torch.tensor(target, dtype=torch.float64) - p, dim=0)
+    right = torch.nn.functional.normalize(torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)), dim=0)
+    down = torch.linalg.cross(fwd, right)
+    E = torch.eye(4, dtype=torch.float64)
+    E[:3, :3] = torch.stack([right, down, fwd])
+    E[:3, 3] = -E[:3, :3] @ p
+    f = 0.5 * W / torch.tan(torch.tensor(fov_deg / 2 * 3.141592653589793 / 180, dtype=torch.float64))
+    K = torch.tensor([[f, 0, W / 2, 0], [0, f, H / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
+    return (K @ E).float()
+
+
+def occupancy_render(labels: torch.Tensor, grid, image_size=(240, 360)) -> torch.Tensor:
+    """``[X, Y, Z]`` labels -> ``[H, W, 3]`` ray-cast 3D view from :func:`chase_camera`."""
+    from stgs_kernels.render import render_voxels
+
+    cam = chase_camera(image_size)[None, None]
+    out = render_voxels(labels[None].cpu(), grid, cam, image_size, fog=400.0)
+    return out["image"][0, 0].permute(1, 2, 0)

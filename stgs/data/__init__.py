@@ -1,5 +1,5 @@
 """Data: the synthetic driving world (nuScenes + SurroundOcc reading is to come; see the issues)."""
 
-from .synthetic import SyntheticWorld
+from .synthetic import SyntheticDataset, SyntheticWorld, collate
 
-__all__ = ["SyntheticWorld"]
+__all__ = ["SyntheticWorld", "SyntheticDataset", "collate"]

@@ -232,3 +232,57 @@ class SyntheticWorld:
                 "lidar2img": torch.stack([f["lidar2img"] for f in frames]),
                 "lidar2global": torch.stack([f["lidar2global"] for f in frames]),
                 "scene": scene or f"synthetic-{self.seed}", "labels": frames[-1]["labels"]}
+
+
+class SyntheticDataset(torch.utils.data.Dataset):
+    """Map-style dataset of synthetic clips in the batch format (without B), for a config.
+
+    Scenes are worlds with seeds ``seed_base + i`` (train: 0.., val: 10,000..); each scene is a drive of
+    ``frames_per_scene`` frames, and item (scene, f) is the clip of ``config.num_frames`` frames ending at
+    frame f >= num_frames - 1. Frames are rendered once, on first use, and kept (``cache=True``).
+    """
+
+    def __init__(self, config, split: str = "train", num_scenes: int = 2, frames_per_scene: int = 8,
+                 cache: bool = True, world_kwargs: Optional[dict] = None):
+        if split not in ("train", "val"):
+            raise ValueError(f"split must be 'train' or 'val', got {split!r}")
+        self.config = config
+        grid = GridSpec.from_pc_range(list(config.pc_range), config.voxel_size)
+        base = 0 if split == "train" else 10_000
+        kw = dict(world_kwargs or {})
+        self.worlds = [SyntheticWorld(seed=base + i, grid=grid, image_size=tuple(config.image_size),
+                                      num_cams=config.num_cams, **kw) for i in range(num_scenes)]
+        self.frames_per_scene = frames_per_scene
+        T = config.num_frames
+        if frames_per_scene < T:
+            raise ValueError(f"frames_per_scene ({frames_per_scene}) must be >= num_frames ({T})")
+        self.index = [(s, f) for s in range(num_scenes) for f in range(T - 1, frames_per_scene)]
+        self.cache = {} if cache else None
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    def _frame(self, s: int, f: int) -> dict:
+        if self.cache is None:
+            return self.worlds[s].frame(f)
+        if (s, f) not in self.cache:
+            self.cache[(s, f)] = self.worlds[s].frame(f)
+        return self.cache[(s, f)]
+
+    def __getitem__(self, i: int) -> dict:
+        s, f = self.index[i]
+        T = self.config.num_frames
+        frames = [self._frame(s, t) for t in range(f - T + 1, f + 1)]
+        return {"images": torch.stack([x["images"] for x in frames]),
+                "lidar2img": torch.stack([x["lidar2img"] for x in frames]),
+                "lidar2global": torch.stack([x["lidar2global"] for x in frames]),
+                "scene": f"synthetic-{self.worlds[s].seed}", "frame": f, "labels": frames[-1]["labels"]}
+
+
+def collate(items: list) -> dict:
+    """Stack dataset items into a batch (strings and ints become lists)."""
+    out = {}
+    for k in items[0]:
+        v = [it[k] for it in items]
+        out[k] = torch.stack(v) if isinstance(v[0], torch.Tensor) else v
+    return out

@@ -1,0 +1,121 @@
+"""The ``stgs`` command: ``demo``, ``train``, ``eval`` (also ``python -m stgs ...``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import torch
+
+
+def _device(name: str) -> str:
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+def demo(args) -> int:
+    """Synthetic sequence -> a few minutes of training -> IoU / mIoU / STCV -> pictures."""
+    from .config import STGSConfig
+    from .data import SyntheticDataset
+    from .train import evaluate, train
+    from .viz import birds_eye, camera_mosaic, line_plot, occupancy_render, write_png
+
+    out = args.out
+    os.makedirs(out, exist_ok=True)
+    device = _device(args.device)
+    cfg = STGSConfig.preset("synthetic")
+    torch.manual_seed(0)
+    t0 = time.time()
+    print(f"stgs demo: device {device}; building the synthetic world ({args.scenes} scenes x {args.frames} frames)")
+    train_set = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
+    val_set = SyntheticDataset(cfg, "val", num_scenes=1, frames_per_scene=max(cfg.num_frames + 2, 4))
+    print(f"training for up to {args.minutes:.1f} min ({args.steps} steps at most)")
+    result = train(cfg, train_set, args.steps, os.path.join(out, "checkpoints"), device=device,
+                   max_seconds=args.minutes * 60, resume=False, progress=not args.quiet)
+    model = result["model"]
+    metrics = evaluate(model, val_set, device)
+    preds = metrics.pop("predictions")
+    summary = {k: v for k, v in metrics.items() if k != "per_scene"}
+    summary["steps"] = result["step"]
+    summary["final_loss"] = result["losses"][-1] if result["losses"] else None
+    with open(os.path.join(out, "metrics.json"), "w") as fh:
+        json.dump(summary, fh, indent=1)
+    grid = model.grid
+    item = val_set[len(val_set) - 1]
+    write_png(os.path.join(out, "cameras.png"), camera_mosaic(item["images"][-1]))
+    rows = []
+    for i in range(max(0, len(val_set) - 3), len(val_set)):
+        gt = val_set[i]["labels"]
+        rows.append(torch.cat([occupancy_render(preds[i], grid), occupancy_render(gt, grid)], dim=1))
+    write_png(os.path.join(out, "occupancy_pred_vs_gt.png"), torch.cat(rows, dim=0))
+    write_png(os.path.join(out, "bev_pred_vs_gt.png"), torch.cat([birds_eye(preds[-1]), birds_eye(item["labels"])], 1))
+    write_png(os.path.join(out, "loss.png"), line_plot(result["losses"]))
+    print(f"done in {time.time() - t0:.0f} s: IoU {summary['iou']:.3f}, mIoU {summary['miou']:.3f}, "
+          f"mSTCV {summary['mstcv']:.3f}; wrote {out}/cameras.png, occupancy_pred_vs_gt.png (prediction left, "
+          f"ground truth right, 3 consecutive frames), bev_pred_vs_gt.png, loss.png, metrics.json")
+    return 0
+
+
+def train_cmd(args) -> int:
+    from .config import STGSConfig
+    from .data import SyntheticDataset
+    from .train import train
+
+    cfg = STGSConfig.from_json(args.config) if args.config.endswith(".json") else STGSConfig.preset(args.config)
+    data = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
+    result = train(cfg, data, args.steps, args.out, device=_device(args.device), ckpt_every=args.ckpt_every)
+    print(f"trained {result['step']} steps; last loss {result['losses'][-1]:.4f}; checkpoint {args.out}/last.pt")
+    return 0
+
+
+def eval_cmd(args) -> int:
+    from .data import SyntheticDataset
+    from .streaming import load_checkpoint
+    from .train import evaluate
+
+    model, _ = load_checkpoint(args.checkpoint, map_location=_device(args.device))
+    data = SyntheticDataset(model.config, "val", num_scenes=args.scenes, frames_per_scene=args.frames)
+    m = evaluate(model.to(_device(args.device)), data, _device(args.device))
+    m.pop("predictions")
+    print(json.dumps({k: v for k, v in m.items() if k != "per_class"}, indent=1))
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="stgs", description="ST-GS: Gaussian splatting occupancy on Warp kernels")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="train a small ST-GS on a synthetic world and write pictures")
+    d.add_argument("--out", default="stgs_demo")
+    d.add_argument("--minutes", type=float, default=3.0)
+    d.add_argument("--steps", type=int, default=400)
+    d.add_argument("--scenes", type=int, default=2)
+    d.add_argument("--frames", type=int, default=6)
+    d.add_argument("--device", default="auto")
+    d.add_argument("--quiet", action="store_true")
+    d.set_defaults(fn=demo)
+    t = sub.add_parser("train", help="train on the synthetic world (nuScenes reading is to come)")
+    t.add_argument("config", help="a preset name (nuscenes, synthetic, tiny) or a config .json")
+    t.add_argument("--out", default="stgs_run")
+    t.add_argument("--steps", type=int, default=1000)
+    t.add_argument("--ckpt-every", type=int, default=50)
+    t.add_argument("--scenes", type=int, default=4)
+    t.add_argument("--frames", type=int, default=8)
+    t.add_argument("--device", default="auto")
+    t.set_defaults(fn=train_cmd)
+    e = sub.add_parser("eval", help="evaluate a checkpoint on synthetic validation scenes")
+    e.add_argument("config", help="ignored placeholder for the config (the checkpoint holds it)")
+    e.add_argument("checkpoint")
+    e.add_argument("--scenes", type=int, default=1)
+    e.add_argument("--frames", type=int, default=6)
+    e.add_argument("--device", default="auto")
+    e.set_defaults(fn=eval_cmd)
+    args = p.parse_args(argv)
+    return args.fn(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

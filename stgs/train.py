@@ -1,0 +1,117 @@
+"""Training and evaluation loops (single process; AdamW, linear warm-up then cosine decay, gradient clipping,
+atomic checkpoints every N steps and on interrupt, exact resume)."""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from typing import Optional
+
+import torch
+
+from stgs_kernels import GridSpec
+
+from .config import STGSConfig
+from .data.synthetic import collate
+from .metrics import OccupancyMetrics, TemporalConsistency
+from .model import STGS
+from .streaming import load_checkpoint, save_checkpoint
+
+
+def learning_rate(step: int, total: int, config: STGSConfig) -> float:
+    """The paper's schedule: linear warm-up over ``warmup_steps`` to ``lr``, then cosine decay to 0 at ``total``."""
+    warm = max(1, min(config.warmup_steps, total // 2))
+    if step < warm:
+        return config.lr * (step + 1) / warm
+    progress = (step - warm) / max(1, total - warm)
+    return config.lr * 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+
+def _to(batch: dict, device) -> dict:
+    return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+
+
+def _progress(step: int, total: int, loss: float, start: float, enabled: bool) -> None:
+    if not enabled:
+        return
+    done = step / total
+    bar = "#" * int(30 * done) + "-" * (30 - int(30 * done))
+    rate = (time.time() - start) / max(step, 1)
+    sys.stderr.write(f"\r[{bar}] {step}/{total} loss {loss:.4f} ({rate:.2f} s/step)")
+    sys.stderr.flush()
+    if step == total:
+        sys.stderr.write("\n")
+
+
+def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "cpu", batch_size: int = 1,
+          ckpt_every: int = 50, resume: bool = True, progress: bool = True, seed: int = 0,
+          max_seconds: Optional[float] = None, stop_after: Optional[int] = None) -> dict:
+    """Train ``STGS(config)`` for ``steps`` steps on ``dataset``; returns ``{"model", "losses", "step"}``.
+
+    The data order depends only on ``seed`` and the step, so resuming from ``out_dir/last.pt`` continues
+    exactly. ``max_seconds`` stops early (with a checkpoint) once the wall time is spent; ``stop_after``
+    stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``."""
+    os.makedirs(out_dir, exist_ok=True)
+    ckpt = os.path.join(out_dir, "last.pt")
+    model = STGS(config).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    step, losses = 0, []
+    if resume and os.path.exists(ckpt):
+        loaded, state = load_checkpoint(ckpt, config=config, optimizer=opt, map_location=device)
+        model.load_state_dict(loaded.state_dict())
+        step, losses = state.get("step", 0), list(state.get("losses", []))
+    n = len(dataset)
+    first_step = step
+    start = time.time()
+    model.train()
+    try:
+        while step < steps:
+            epoch, pos = divmod(step * batch_size, n)
+            order = torch.randperm(n, generator=torch.Generator().manual_seed(seed + epoch))
+            idx = [int(order[(pos + j) % n]) for j in range(batch_size)]
+            batch = _to(collate([dataset[i] for i in idx]), device)
+            for group in opt.param_groups:
+                group["lr"] = learning_rate(step, steps, config)
+            loss = model.loss(model(batch), batch)["total"]
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            opt.step()
+            step += 1
+            losses.append(loss.item())
+            _progress(step, steps, losses[-1], start, progress)
+            if step % ckpt_every == 0 or step == steps:
+                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+            if stop_after is not None and step - first_step >= stop_after:
+                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+                break
+            if max_seconds is not None and time.time() - start > max_seconds:
+                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+                if progress:
+                    sys.stderr.write(f"\nstopped after {step} steps: time budget of {max_seconds:.0f} s spent\n")
+                break
+    except KeyboardInterrupt:
+        save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+        sys.stderr.write(f"\ninterrupted: checkpoint of step {step} written to {ckpt}\n")
+        raise
+    return {"model": model, "losses": losses, "step": step}
+
+
+@torch.no_grad()
+def evaluate(model: STGS, dataset, device: str = "cpu") -> dict:
+    """IoU / mIoU over the dataset and STCV over each scene's frames in order."""
+    model.eval()
+    occ = OccupancyMetrics()
+    grid = GridSpec.from_pc_range(list(model.config.pc_range), model.config.voxel_size)
+    tc = TemporalConsistency(grid)
+    predictions = []
+    for i in range(len(dataset)):
+        item = dataset[i]
+        batch = _to(collate([item]), device)
+        pred = model(batch)["logits"].argmax(1).cpu()
+        occ.update(pred, item["labels"][None])
+        tc.update(pred[0], item["lidar2global"][-1], item["scene"])
+        predictions.append(pred[0])
+    return {**occ.compute(), **{k: v for k, v in tc.compute().items()}, "predictions": predictions}
