@@ -17,6 +17,15 @@ def _device(name: str) -> str:
     return name
 
 
+def _finite(x):
+    """NaN (a class never seen nor predicted) -> None, so that the JSON is strict."""
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, float) and x != x:
+        return None
+    return x
+
+
 def demo(args) -> int:
     """Synthetic sequence -> a few minutes of training -> IoU / mIoU / STCV -> pictures."""
     from .config import STGSConfig
@@ -43,7 +52,7 @@ def demo(args) -> int:
     summary["steps"] = result["step"]
     summary["final_loss"] = result["losses"][-1] if result["losses"] else None
     with open(os.path.join(out, "metrics.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
+        json.dump(_finite(summary), fh, indent=1)
     grid = model.grid
     item = val_set[len(val_set) - 1]
     write_png(os.path.join(out, "cameras.png"), camera_mosaic(item["images"][-1]))
@@ -81,7 +90,7 @@ def eval_cmd(args) -> int:
     data = SyntheticDataset(model.config, "val", num_scenes=args.scenes, frames_per_scene=args.frames)
     m = evaluate(model.to(_device(args.device)), data, _device(args.device))
     m.pop("predictions")
-    print(json.dumps({k: v for k, v in m.items() if k != "per_class"}, indent=1))
+    print(json.dumps(_finite({k: v for k, v in m.items() if k != "per_class"}), indent=1))
     return 0
 
 
