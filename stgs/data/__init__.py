@@ -1,5 +1,6 @@
-"""Data: the synthetic driving world (nuScenes + SurroundOcc reading is to come; see the issues)."""
+"""Data: the synthetic driving world and nuScenes + SurroundOcc files, both in the batch format."""
 
+from .nuscenes import NuScenesOccupancy
 from .synthetic import SyntheticDataset, SyntheticWorld, collate
 
-__all__ = ["SyntheticWorld", "SyntheticDataset", "collate"]
+__all__ = ["SyntheticWorld", "SyntheticDataset", "NuScenesOccupancy", "collate"]
