@@ -73,7 +73,7 @@ def load_labels(path: str, shape=(200, 200, 16)) -> torch.Tensor:
     return torch.from_numpy(dense)
 
 
-def _load_image(path: str) -> "Image.Image":  # noqa: F821
+def _load_image(path: str):
     from PIL import Image
 
     try:
