@@ -75,7 +75,12 @@ def train_cmd(args) -> int:
     from .train import train
 
     cfg = STGSConfig.from_json(args.config) if args.config.endswith(".json") else STGSConfig.preset(args.config)
-    data = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
+    if args.info:
+        from .data import NuScenesOccupancy
+
+        data = NuScenesOccupancy(cfg, args.info, args.data_root, occ_root=args.occ_root, train=True)
+    else:
+        data = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
     result = train(cfg, data, args.steps, args.out, device=_device(args.device), ckpt_every=args.ckpt_every)
     print(f"trained {result['step']} steps; last loss {result['losses'][-1]:.4f}; checkpoint {args.out}/last.pt")
     return 0
@@ -106,8 +111,11 @@ def main(argv=None) -> int:
     d.add_argument("--device", default="auto")
     d.add_argument("--quiet", action="store_true")
     d.set_defaults(fn=demo)
-    t = sub.add_parser("train", help="train on the synthetic world (nuScenes reading is to come)")
+    t = sub.add_parser("train", help="train on the synthetic world, or on nuScenes + SurroundOcc with --info")
     t.add_argument("config", help="a preset name (nuscenes, synthetic, tiny) or a config .json")
+    t.add_argument("--info", default=None, help="nuscenes_infos_train_sweeps_occ.pkl (else: synthetic scenes)")
+    t.add_argument("--data-root", default="data/nuscenes", help="where the info file's image paths start")
+    t.add_argument("--occ-root", default=None, help="where the info file's occ_path start (default: data-root)")
     t.add_argument("--out", default="stgs_run")
     t.add_argument("--steps", type=int, default=1000)
     t.add_argument("--ckpt-every", type=int, default=50)
