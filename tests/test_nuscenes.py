@@ -119,3 +119,13 @@ def test_corrupt_or_missing_files_are_named(tmp_path, what, word):
     (tmp_path / "bad.pkl").write_bytes(b"nope")
     with pytest.raises(ValueError, match="bad.pkl"):
         NuScenesOccupancy(config(), str(tmp_path / "bad.pkl"), str(tmp_path))
+
+
+def test_train_command_reads_nuscenes(tmp_path):
+    from stgs.cli import main
+
+    info = write_fixture(str(tmp_path / "data"))
+    out = str(tmp_path / "run")
+    assert main(["train", "tiny", "--info", info, "--data-root", str(tmp_path / "data"), "--steps", "1",
+                 "--out", out, "--device", "cpu"]) == 0
+    assert os.path.exists(os.path.join(out, "last.pt"))
