@@ -81,8 +81,23 @@ def train_cmd(args) -> int:
         data = NuScenesOccupancy(cfg, args.info, args.data_root, occ_root=args.occ_root, train=True)
     else:
         data = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
-    result = train(cfg, data, args.steps, args.out, device=_device(args.device), ckpt_every=args.ckpt_every)
-    print(f"trained {result['step']} steps; last loss {result['losses'][-1]:.4f}; checkpoint {args.out}/last.pt")
+    device = _device(args.device)
+    distributed = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    if distributed:  # launched by torchrun
+        import torch.distributed as dist
+
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        if device == "cuda":
+            torch.cuda.set_device(local)
+            device = f"cuda:{local}"
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    try:
+        result = train(cfg, data, args.steps, args.out, device=device, ckpt_every=args.ckpt_every)
+    finally:
+        if distributed:
+            dist.destroy_process_group()
+    if not distributed or int(os.environ.get("RANK", "0")) == 0:
+        print(f"trained {result['step']} steps; last loss {result['losses'][-1]:.4f}; checkpoint {args.out}/last.pt")
     return 0
 
 

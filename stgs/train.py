@@ -1,5 +1,6 @@
-"""Training and evaluation loops (single process; AdamW, linear warm-up then cosine decay, gradient clipping,
-atomic checkpoints every N steps and on interrupt, exact resume)."""
+"""Training and evaluation loops: AdamW, linear warm-up then cosine decay, gradient clipping, atomic
+checkpoints every N steps and on interrupt, exact resume; DistributedDataParallel when a process group is
+initialised (``torchrun``; gloo on CPU, NCCL on GPUs), with rank 0 writing the checkpoints."""
 
 from __future__ import annotations
 
@@ -53,10 +54,18 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     The data order depends only on ``seed`` and the step, so resuming from ``out_dir/last.pt`` continues
     exactly. ``max_seconds`` stops early (with a checkpoint) once the wall time is spent; ``stop_after``
     stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``."""
+    import torch.distributed as dist
+
+    distributed = dist.is_available() and dist.is_initialized()
+    rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     os.makedirs(out_dir, exist_ok=True)
     ckpt = os.path.join(out_dir, "last.pt")
     model = STGS(config).to(device)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if distributed:
+        # every rank starts from rank 0's weights
+        for p in model.parameters():
+            dist.broadcast(p.data, 0)
     step, losses = 0, []
     if resume and os.path.exists(ckpt):
         loaded, state = load_checkpoint(ckpt, config=config, optimizer=opt, map_location=device)
@@ -65,35 +74,52 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     n = len(dataset)
     first_step = step
     start = time.time()
+    net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    progress = progress and rank == 0
+
+    def checkpoint():
+        if rank == 0:
+            save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+        if distributed:
+            dist.barrier()
+
     model.train()
     try:
         while step < steps:
-            epoch, pos = divmod(step * batch_size, n)
+            # the global batch of this step is batch_size * world items of one seeded order; rank r takes
+            # its slice, so the data seen does not depend on how many processes share it
+            global_batch = batch_size * world
+            epoch, pos = divmod(step * global_batch, n)
             order = torch.randperm(n, generator=torch.Generator().manual_seed(seed + epoch))
-            idx = [int(order[(pos + j) % n]) for j in range(batch_size)]
+            idx = [int(order[(pos + rank * batch_size + j) % n]) for j in range(batch_size)]
             batch = _to(collate([dataset[i] for i in idx]), device)
             for group in opt.param_groups:
                 group["lr"] = learning_rate(step, steps, config)
-            loss = model.loss(model(batch), batch)["total"]
+            loss = model.loss(net(batch), batch)["total"]
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            loss.backward()  # DDP averages the gradients over the ranks
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()
             step += 1
-            losses.append(loss.item())
+            value = loss.detach()
+            if distributed:
+                dist.all_reduce(value)
+                value /= world
+            losses.append(value.item())
             _progress(step, steps, losses[-1], start, progress)
             if step % ckpt_every == 0 or step == steps:
-                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+                checkpoint()
             if stop_after is not None and step - first_step >= stop_after:
-                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+                checkpoint()
                 break
             if max_seconds is not None and time.time() - start > max_seconds:
-                save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+                checkpoint()
                 if progress:
                     sys.stderr.write(f"\nstopped after {step} steps: time budget of {max_seconds:.0f} s spent\n")
                 break
     except KeyboardInterrupt:
-        save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+        if rank == 0:
+            save_checkpoint(ckpt, model, opt, step=step, losses=losses)
         sys.stderr.write(f"\ninterrupted: checkpoint of step {step} written to {ckpt}\n")
         raise
     return {"model": model, "losses": losses, "step": step}

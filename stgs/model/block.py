@@ -54,18 +54,22 @@ class STGSBlock(nn.Module):
         self.self_encoding = SubmanifoldConv3d(embed_dims, embed_dims, kernel_size, grid_size, pc_range) \
             if self_encoding else None
         self.refine = Refinement(embed_dims, num_semantic, pc_range)
-        self.norms = nn.ModuleDict({op: nn.LayerNorm(embed_dims) for op in ("cross_attention", "ffn", "self_encoding")})
+        self.norms = nn.ModuleDict({op: nn.LayerNorm(embed_dims) for op in ("cross_attention", "ffn", "self_encoding")
+                                    if op in self.order})
 
     def attend(self, embeddings, points, features, lidar2img, image_size, history=None, gtff=None,
                check_cameras: bool = True):
         """The cross-attention step; with ``history`` (one ``(features, lidar2img, current_to_frame)`` per history
         frame, oldest first) and a ``gtff`` module, the same attention reads every history frame at the
         reference points moved into it (eq. 14) and GTFF fuses the frames (GATF)."""
-        current = self.cross_attention(embeddings, points, features, lidar2img, image_size, check_cameras=check_cameras)
+        norm = self.norms["cross_attention"]
+        current = norm(self.cross_attention(embeddings, points, features, lidar2img, image_size,
+                                            check_cameras=check_cameras))
         if gtff is None or not history:
-            return self.norms["cross_attention"](current)
-        frames = [self.cross_attention(embeddings, align_points(points, transform), f, l2i, image_size,
-                                       check_cameras=check_cameras) for f, l2i, transform in history]
+            return current
+        # every frame's GISA-updated embedding (eq. 4 with the points moved into that frame), then GTFF
+        frames = [norm(self.cross_attention(embeddings, align_points(points, transform), f, l2i, image_size,
+                                            check_cameras=check_cameras)) for f, l2i, transform in history]
         return gtff(torch.stack(frames + [current], dim=1))
 
     def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
