@@ -48,12 +48,15 @@ def _progress(step: int, total: int, loss: float, start: float, enabled: bool) -
 
 def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "cpu", batch_size: int = 1,
           ckpt_every: int = 50, resume: bool = True, progress: bool = True, seed: int = 0,
-          max_seconds: Optional[float] = None, stop_after: Optional[int] = None) -> dict:
+          max_seconds: Optional[float] = None, stop_after: Optional[int] = None,
+          amp: Optional[bool] = None) -> dict:
     """Train ``STGS(config)`` for ``steps`` steps on ``dataset``; returns ``{"model", "losses", "step"}``.
 
     The data order depends only on ``seed`` and the step, so resuming from ``out_dir/last.pt`` continues
     exactly. ``max_seconds`` stops early (with a checkpoint) once the wall time is spent; ``stop_after``
-    stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``."""
+    stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``.
+    ``amp`` (default: on for CUDA) runs the torch layers under bfloat16 autocast; the Warp kernels always
+    compute in float32."""
     import torch.distributed as dist
 
     distributed = dist.is_available() and dist.is_initialized()
@@ -75,6 +78,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     first_step = step
     start = time.time()
     net = torch.nn.parallel.DistributedDataParallel(model) if distributed else model
+    use_amp = (torch.device(device).type == "cuda") if amp is None else bool(amp)
     progress = progress and rank == 0
 
     def checkpoint():
@@ -95,7 +99,10 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
             batch = _to(collate([dataset[i] for i in idx]), device)
             for group in opt.param_groups:
                 group["lr"] = learning_rate(step, steps, config)
-            loss = model.loss(net(batch), batch)["total"]
+            with torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=use_amp):
+                outputs = net(batch)
+            loss = model.loss({k: ([t.float() for t in v] if k == "logits_per_block" else v)
+                               for k, v in outputs.items()}, batch)["total"]
             opt.zero_grad(set_to_none=True)
             loss.backward()  # DDP averages the gradients over the ranks
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

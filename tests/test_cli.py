@@ -42,3 +42,11 @@ def test_learning_rate_schedule():
     assert abs(learning_rate(9, 100, cfg) - 1.0) < 1e-9
     assert learning_rate(99, 100, cfg) < 0.01
     assert learning_rate(55, 100, cfg) < learning_rate(20, 100, cfg)
+
+
+def test_bfloat16_autocast_step(tmp_path):
+    # the mixed-precision path (on by default on CUDA) runs here on the CPU's autocast
+    cfg = STGSConfig.preset("tiny")
+    torch.manual_seed(0)
+    res = train(cfg, SyntheticDataset(cfg, frames_per_scene=3), 2, str(tmp_path), progress=False, amp=True)
+    assert len(res["losses"]) == 2 and all(torch.isfinite(torch.tensor(res["losses"])))

@@ -68,3 +68,11 @@ def test_config_round_trip_and_bad_batches(tmp_path):
     bad = dict(batch, images=batch["images"][..., :16, :])
     with pytest.raises(ValueError, match="images"):
         model(bad)
+
+
+def test_shipped_configs_are_the_presets():
+    import os
+
+    root = os.path.join(os.path.dirname(__file__), "..", "configs")
+    for name in ("nuscenes", "synthetic"):
+        assert STGSConfig.from_json(os.path.join(root, f"{name}.json")) == STGSConfig.preset(name)
