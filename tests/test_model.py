@@ -68,6 +68,10 @@ def test_config_round_trip_and_bad_batches(tmp_path):
     bad = dict(batch, images=batch["images"][..., :16, :])
     with pytest.raises(ValueError, match="images"):
         model(bad)
+    cams = batch["lidar2img"].clone()
+    cams[0, 0, 2, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        model(dict(batch, lidar2img=cams))
 
 
 def test_shipped_configs_are_the_presets():

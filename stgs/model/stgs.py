@@ -16,6 +16,7 @@ import torch
 from torch import nn
 
 from stgs_kernels import GridSpec
+from stgs_kernels.sampling import check_cameras
 
 from ..config import STGSConfig
 from ..losses import occupancy_loss
@@ -62,6 +63,7 @@ class STGS(nn.Module):
             raise ValueError(f"the config fuses {c.num_frames} frames, the batch has {T}")
         if tuple(batch["lidar2img"].shape[:3]) != (B, T, N):
             raise ValueError(f"lidar2img must be [B, T, N, 4, 4] = [{B}, {T}, {N}, 4, 4]")
+        check_cameras(batch["lidar2img"])  # once here; the attention ops then skip theirs (no GPU sync each)
 
     def encode(self, images: torch.Tensor) -> list:
         """``[B, T, N, 3, H, W]`` -> L levels of ``[B, T, N, D, h, w]``."""
@@ -84,11 +86,12 @@ class STGS(nn.Module):
         for i, block in enumerate(self.blocks):
             gtff = self.gtff[i] if self.gtff is not None else None
             emb, raw, points = block(emb, raw, current, l2i[:, -1], self.config.image_size,
-                                     history=history if gtff is not None else None, gtff=gtff)
+                                     history=history if gtff is not None else None, gtff=gtff, check_cameras=False)
             per_block.append(self.head(raw))
         if self.loose_gtff is not None:
             last = self.blocks[-1]
-            emb = last.attend(emb, points, current, l2i[:, -1], self.config.image_size, history, self.loose_gtff)
+            emb = last.attend(emb, points, current, l2i[:, -1], self.config.image_size, history, self.loose_gtff,
+                              check_cameras=False)
             g = decode(raw, self.config.pc_range, self.config.scale_range)
             raw = last.refine(emb, raw, g.means)
             per_block.append(self.head(raw))

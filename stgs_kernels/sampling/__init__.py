@@ -1,5 +1,5 @@
 """Multi-camera multi-scale deformable sampling with the projection fused in, forward and backward."""
 
-from .op import flatten_levels, project_points, sample_locations, sample_multiview
+from .op import check_cameras, flatten_levels, project_points, sample_locations, sample_multiview
 
-__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels"]
+__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels", "check_cameras"]

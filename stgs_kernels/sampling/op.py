@@ -246,7 +246,7 @@ def _check_image_size(image_size) -> tuple[int, int]:
     return H, W
 
 
-def _check_points_and_cameras(points, lidar2img, check_cameras: bool) -> tuple[int, int, int, int]:
+def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, int, int, int]:
     _check_float("points", points)
     _check_float("lidar2img", lidar2img)
     if points.dim() != 4 or points.shape[-1] != 3:
@@ -260,12 +260,14 @@ def _check_points_and_cameras(points, lidar2img, check_cameras: bool) -> tuple[i
         raise ValueError("lidar2img must hold at least one camera")
     if lidar2img.device != points.device:
         raise ValueError(f"lidar2img is on {lidar2img.device} but points is on {points.device}")
-    if check_cameras and lidar2img.numel() > 0:
-        _check_cameras(lidar2img)
+    if validate and lidar2img.numel() > 0:
+        check_cameras(lidar2img)
     return B, Q, P, lidar2img.shape[1]
 
 
-def _check_cameras(lidar2img: torch.Tensor) -> None:
+def check_cameras(lidar2img: torch.Tensor) -> None:
+    """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (one GPU sync). The ops call
+    this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off."""
     m = lidar2img.detach().double()
     a = m[..., :3, :3]
     det = (a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])
@@ -503,4 +505,5 @@ def sample_locations(
     return out.reshape(B, P, C)
 
 
-__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels", "unflatten_levels", "DEPTH_EPS"]
+__all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels", "unflatten_levels",
+           "check_cameras", "DEPTH_EPS"]
