@@ -1,0 +1,68 @@
+"""Latency and peak memory of the whole ST-GS model per frame: inference and one training step.
+
+    python benchmarks/model.py --preset synthetic            # CPU, or CUDA when present
+    python benchmarks/model.py --preset nuscenes --device cuda --json benchmarks/results/model_cuda.json
+
+Random images of the preset's size (the built-in tiny image encoder: the paper's ResNet-101-DCN is not
+in yet, so backbone time is not comparable with GaussianFormer's tables); the rest of the model (Gaussian
+queries, GISA, self-encoding, GATF over the preset's tau frames, splatting every block) is the real one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from cameras import surround_lidar2img  # noqa: E402
+from common import device_name, measure, print_table, write_json  # noqa: E402
+
+from stgs import STGS, STGSConfig  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--preset", default="synthetic")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 10 on CUDA, 3 on CPU)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    repeats = args.repeats or (10 if device.type == "cuda" else 3)
+    cfg = STGSConfig.preset(args.preset)
+    torch.manual_seed(0)
+    model = STGS(cfg).to(device)
+    T, N, (H, W) = cfg.num_frames, cfg.num_cams, cfg.image_size
+    poses = torch.eye(4).repeat(1, T, 1, 1)
+    poses[0, :, 0, 3] = torch.arange(T, dtype=torch.float32) * 4.0
+    batch = {"images": torch.rand(1, T, N, 3, H, W, device=device),
+             "lidar2img": surround_lidar2img(1, N, (H, W)).float()[:, None].expand(1, T, N, 4, 4).contiguous().to(device),
+             "lidar2global": poses.to(device),
+             "labels": torch.randint(0, cfg.num_classes, (1, *model.grid.shape), device=device)}
+
+    def infer():
+        with torch.no_grad():
+            model(batch)
+
+    def train_step():
+        model.loss(model(batch), batch)["total"].backward()
+
+    r = measure(infer, train_step, device, repeats, warmup=1)
+    results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+               "preset": args.preset, "config": cfg.to_dict(), **r}
+    print(f"\nST-GS ({args.preset}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, {cfg.num_blocks} blocks, "
+          f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "
+          "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), 'fwd+bwd' = one training step")
+    print_table([("model", r)])
+    write_json(args.json, results)
+
+
+if __name__ == "__main__":
+    main()
