@@ -3,9 +3,9 @@
     python benchmarks/model.py --preset synthetic            # CPU, or CUDA when present
     python benchmarks/model.py --preset nuscenes --device cuda --json benchmarks/results/model_cuda.json
 
-Random images of the preset's size (the built-in tiny image encoder: the paper's ResNet-101-DCN is not
-in yet, so backbone time is not comparable with GaussianFormer's tables); the rest of the model (Gaussian
-queries, GISA, self-encoding, GATF over the preset's tau frames, splatting every block) is the real one.
+Random images of the preset's size through the preset's encoder (nuscenes: ResNet-101-DCN + FPN, randomly
+initialised; DCN needs torchvision, ``--encoder resnet101`` runs without it), then the whole model
+(Gaussian queries, GISA, self-encoding, GATF over the preset's tau frames, splatting every block).
 """
 
 from __future__ import annotations
@@ -32,11 +32,14 @@ def main():
     p.add_argument("--preset", default="synthetic")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 10 on CUDA, 3 on CPU)")
+    p.add_argument("--encoder", default=None, help="override the preset's image encoder (e.g. resnet101)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
     repeats = args.repeats or (10 if device.type == "cuda" else 3)
     cfg = STGSConfig.preset(args.preset)
+    if args.encoder:
+        cfg.encoder = args.encoder
     torch.manual_seed(0)
     model = STGS(cfg).to(device)
     T, N, (H, W) = cfg.num_frames, cfg.num_cams, cfg.image_size
@@ -57,7 +60,7 @@ def main():
     r = measure(infer, train_step, device, repeats, warmup=1)
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "preset": args.preset, "config": cfg.to_dict(), **r}
-    print(f"\nST-GS ({args.preset}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, {cfg.num_blocks} blocks, "
+    print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, {cfg.num_blocks} blocks, "
           f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "
           "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), 'fwd+bwd' = one training step")
     print_table([("model", r)])

@@ -23,7 +23,8 @@ class STGSConfig:
     # cameras and images
     num_cams: int = 6
     image_size: tuple = (864, 1600)
-    encoder: str = "tiny"  # "tiny" (built in); ResNet backbones come with the image-encoder work
+    encoder: str = "resnet101-dcn"  # "tiny", "resnet18", "resnet50", "resnet101", "resnet101-dcn" (the paper's)
+    pretrained: str = ""  # a local backbone checkpoint (e.g. FCOS3D's ResNet-101-DCN); never downloaded
     # Gaussians and blocks
     num_gaussians: int = 25_600
     embed_dims: int = 128
@@ -72,11 +73,11 @@ class STGSConfig:
         if name == "synthetic":
             return STGSConfig(pc_range=(-25.0, -25.0, -5.0, 25.0, 25.0, 3.0), image_size=(64, 112), num_gaussians=2400,
                               embed_dims=32, num_blocks=2, num_levels=3, num_frames=2, kernel_size=3, warmup_steps=20,
-                              lr=2e-3)
+                              lr=2e-3, encoder="tiny")
         if name == "tiny":
             return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
                               num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,
-                              kernel_size=3, warmup_steps=5, lr=1e-3)
+                              kernel_size=3, warmup_steps=5, lr=1e-3, encoder="tiny")
         raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic or tiny")
 
     def to_dict(self) -> dict:

@@ -80,3 +80,37 @@ def test_shipped_configs_are_the_presets():
     root = os.path.join(os.path.dirname(__file__), "..", "configs")
     for name in ("nuscenes", "synthetic"):
         assert STGSConfig.from_json(os.path.join(root, f"{name}.json")) == STGSConfig.preset(name)
+
+
+def test_resnet_fpn_encoder_and_checkpoint_report(tmp_path):
+    from stgs.model.encoder import ResNetFPN, load_encoder_checkpoint
+
+    enc = ResNetFPN("resnet18", 16, 3)
+    levels = enc(torch.rand(2, 3, 64, 96))
+    assert [tuple(x.shape) for x in levels] == [(2, 16, 16, 24), (2, 16, 8, 12), (2, 16, 4, 6)]
+    # an mmdet-style checkpoint: img_backbone./img_neck. prefixes, one extra and one missing tensor
+    state = {("img_backbone." + k[len("backbone."):] if k.startswith("backbone.") else "img_neck." + k[len("neck."):]): v
+             for k, v in ResNetFPN("resnet18", 16, 3).state_dict().items()}
+    state.pop("img_backbone.conv1.weight")
+    state["img_backbone.layer9.weight"] = torch.zeros(1)
+    torch.save({"state_dict": state}, tmp_path / "ck.pth")
+    report = load_encoder_checkpoint(enc, str(tmp_path / "ck.pth"))
+    assert report["missing"] == ["backbone.conv1.weight"] and report["unexpected"] == ["backbone.layer9.weight"]
+    assert torch.equal(enc.state_dict()["backbone.layer1.0.conv1.weight"], state["img_backbone.layer1.0.conv1.weight"])
+    cfg = STGSConfig.preset("tiny")
+    cfg.encoder = "resnet18"
+    model = STGS(cfg)
+    out = model(tiny_batch(cfg))
+    assert out["logits"].shape[1] == 18
+    with pytest.raises(ValueError, match="encoder"):
+        cfg.encoder = "vgg16"
+        STGS(cfg)
+
+
+def test_dcn_encoder():
+    pytest.importorskip("torchvision")
+    from stgs.model.encoder import ResNetFPN
+
+    enc = ResNetFPN("resnet50", 16, 4, dcn=True)
+    assert "backbone.layer3.0.conv2.conv_offset.weight" in enc.state_dict()
+    assert len(enc(torch.rand(1, 3, 64, 96))) == 4

@@ -30,3 +30,166 @@ class TinyImageEncoder(nn.Module):
             x = stage(x)
             levels.append(lateral(x))
         return levels
+
+
+# ----------------------------------------------------------------------------------------------------
+# ResNet + FPN (plain torch; parameter names follow torchvision / mmdet so checkpoints load by name)
+
+
+class _Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, inplanes, planes, stride=1, downsample=None, dcn=False):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = ModulatedDeformConv2d(planes, planes, 3, stride, 1) if dcn else \
+            nn.Conv2d(planes, planes, 3, stride, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * 4)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = downsample
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        x = self.relu(self.bn1(self.conv1(x)))
+        x = self.relu(self.bn2(self.conv2(x)))
+        return self.relu(self.bn3(self.conv3(x)) + idt)
+
+
+class _Basic(nn.Module):
+    expansion = 1
+
+    def __init__(self, inplanes, planes, stride=1, downsample=None, dcn=False):
+        super().__init__()
+        if dcn:
+            raise ValueError("DCN is only wired into bottleneck ResNets (50/101)")
+        self.conv1 = nn.Conv2d(inplanes, planes, 3, stride, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, 1, 1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.relu = nn.ReLU(inplace=True)
+        self.downsample = downsample
+
+    def forward(self, x):
+        idt = x if self.downsample is None else self.downsample(x)
+        x = self.relu(self.bn1(self.conv1(x)))
+        return self.relu(self.bn2(self.conv2(x)) + idt)
+
+
+class ModulatedDeformConv2d(nn.Module):
+    """DCNv2 (mmcv's ``ModulatedDeformConv2dPack`` parameter layout: ``weight``, ``bias`` and ``conv_offset``
+    predicting 3 k^2 channels of offsets and masks), computed by ``torchvision.ops.deform_conv2d``."""
+
+    def __init__(self, in_channels, out_channels, kernel_size=3, stride=1, padding=1):
+        super().__init__()
+        self.stride, self.padding = stride, padding
+        self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
+        nn.init.kaiming_uniform_(self.weight, a=1)
+        self.register_parameter("bias", None)
+        self.conv_offset = nn.Conv2d(in_channels, 3 * kernel_size * kernel_size, kernel_size, stride, padding)
+        nn.init.zeros_(self.conv_offset.weight)
+        nn.init.zeros_(self.conv_offset.bias)
+
+    def forward(self, x):
+        try:
+            from torchvision.ops import deform_conv2d
+        except ImportError as e:
+            raise ImportError("the DCN backbone needs torchvision (pip install torchvision)") from e
+        o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
+        offset = torch.cat([o1, o2], dim=1)
+        return deform_conv2d(x, offset, self.weight, self.bias, stride=self.stride, padding=self.padding,
+                             mask=mask.sigmoid())
+
+
+RESNETS = {"resnet18": (_Basic, (2, 2, 2, 2)), "resnet50": (_Bottleneck, (3, 4, 6, 3)),
+           "resnet101": (_Bottleneck, (3, 4, 23, 3))}
+
+
+class ResNetFPN(nn.Module):
+    """ResNet (18 / 50 / 101; DCNv2 in stages 3-4 with ``dcn=True``, as the paper's ResNet-101-DCN) and an
+    FPN giving ``num_levels`` levels of ``embed_dims`` channels at strides 4, 8, 16, 32 (``[M, D, H/s, W/s]``).
+
+    Parameter names: ``backbone.*`` as torchvision's / mmdet's ResNet (``conv1``, ``bn1``, ``layerK.i.convJ``,
+    ``...conv2.conv_offset`` for DCN), ``neck.lateral_convs.i.conv`` / ``neck.fpn_convs.i.conv`` as mmdet's FPN.
+    """
+
+    def __init__(self, depth: str = "resnet50", embed_dims: int = 128, num_levels: int = 4, dcn: bool = False):
+        super().__init__()
+        if depth not in RESNETS:
+            raise ValueError(f"depth must be one of {sorted(RESNETS)}, got {depth!r}")
+        block, layers = RESNETS[depth]
+        self.backbone = nn.Module()
+        b = self.backbone
+        b.conv1 = nn.Conv2d(3, 64, 7, 2, 3, bias=False)
+        b.bn1 = nn.BatchNorm2d(64)
+        b.relu = nn.ReLU(inplace=True)
+        b.maxpool = nn.MaxPool2d(3, 2, 1)
+        inplanes, channels = 64, []
+        for i, (planes, n) in enumerate(zip((64, 128, 256, 512), layers)):
+            stride = 1 if i == 0 else 2
+            down = None
+            if stride != 1 or inplanes != planes * block.expansion:
+                down = nn.Sequential(nn.Conv2d(inplanes, planes * block.expansion, 1, stride, bias=False),
+                                     nn.BatchNorm2d(planes * block.expansion))
+            use_dcn = dcn and i >= 2
+            stage = [block(inplanes, planes, stride, down, use_dcn)]
+            inplanes = planes * block.expansion
+            stage += [block(inplanes, planes, 1, None, use_dcn) for _ in range(1, n)]
+            setattr(b, f"layer{i + 1}", nn.Sequential(*stage))
+            channels.append(inplanes)
+        if not 1 <= num_levels <= 4:
+            raise ValueError(f"num_levels must be 1..4, got {num_levels}")
+        self.num_levels = num_levels
+        self.neck = nn.Module()
+        self.neck.lateral_convs = nn.ModuleList([_ConvWrap(c, embed_dims, 1) for c in channels[:num_levels]])
+        self.neck.fpn_convs = nn.ModuleList([_ConvWrap(embed_dims, embed_dims, 3) for _ in range(num_levels)])
+        self.register_buffer("mean", torch.tensor([0.485, 0.456, 0.406]).reshape(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor([0.229, 0.224, 0.225]).reshape(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> list:
+        b = self.backbone
+        x = b.maxpool(b.relu(b.bn1(b.conv1((images - self.mean) / self.std))))
+        feats = []
+        for i in range(self.num_levels):
+            x = getattr(b, f"layer{i + 1}")(x)
+            feats.append(x)
+        lat = [conv(f) for conv, f in zip(self.neck.lateral_convs, feats)]
+        for i in range(len(lat) - 1, 0, -1):
+            lat[i - 1] = lat[i - 1] + nn.functional.interpolate(lat[i], size=lat[i - 1].shape[-2:], mode="nearest")
+        return [conv(x) for conv, x in zip(self.neck.fpn_convs, lat)]
+
+
+class _ConvWrap(nn.Module):
+    def __init__(self, cin, cout, k):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, 1, k // 2)
+
+    def forward(self, x):
+        return self.conv(x)
+
+
+def load_encoder_checkpoint(encoder: nn.Module, path: str, prefixes=("img_backbone.", "img_neck.")) -> dict:
+    """Load weights by name from a checkpoint file (a state dict, or ``{"state_dict": ...}`` as mmdet's; the
+    FCOS3D ResNet-101-DCN that GaussianFormer starts from uses ``img_backbone.`` / ``img_neck.``), mapping
+    ``img_backbone.`` -> ``backbone.`` and ``img_neck.`` -> ``neck.``. Returns ``{"missing": [...],
+    "unexpected": [...], "loaded": n}`` and never downloads anything."""
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False)
+    except (OSError, RuntimeError) as e:
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+    state = payload.get("state_dict", payload) if isinstance(payload, dict) else None
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} holds no state dict")
+    mapped = {}
+    for k, v in state.items():
+        for src, dst in zip(prefixes, ("backbone.", "neck.")):
+            if k.startswith(src):
+                k = dst + k[len(src):]
+        mapped[k] = v
+    own = encoder.state_dict()
+    usable = {k: v for k, v in mapped.items() if k in own and own[k].shape == v.shape}
+    result = encoder.load_state_dict(usable, strict=False)
+    unexpected = sorted(set(mapped) - set(usable))
+    return {"missing": sorted(result.missing_keys), "unexpected": unexpected, "loaded": len(usable)}

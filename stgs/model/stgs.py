@@ -21,7 +21,19 @@ from stgs_kernels.sampling import check_cameras
 from ..config import STGSConfig
 from ..losses import occupancy_loss
 from .block import SplatHead, STGSBlock
-from .encoder import TinyImageEncoder
+from .encoder import ResNetFPN, TinyImageEncoder, load_encoder_checkpoint
+
+
+def build_encoder(config: STGSConfig):
+    """``config.encoder``: ``tiny``, ``resnet18`` / ``resnet50`` / ``resnet101`` (+ ``-dcn``: DCNv2 in stages
+    3-4, needs torchvision) with an FPN of ``num_levels`` levels of ``embed_dims`` channels."""
+    name = config.encoder
+    if name == "tiny":
+        return TinyImageEncoder(config.embed_dims, config.num_levels)
+    depth, _, dcn = name.partition("-")
+    if depth not in ("resnet18", "resnet50", "resnet101") or dcn not in ("", "dcn"):
+        raise ValueError(f"unknown encoder {name!r}: tiny, resnet18, resnet50, resnet101, resnet101-dcn")
+    return ResNetFPN(depth, config.embed_dims, config.num_levels, dcn=dcn == "dcn")
 from .gatf import GTFF, current_to_history
 from .gaussians import GaussianQueries, decode
 
@@ -30,11 +42,12 @@ class STGS(nn.Module):
     def __init__(self, config: STGSConfig):
         super().__init__()
         c = self.config = config
-        if c.encoder != "tiny":
-            raise ValueError(f"encoder {c.encoder!r} is not available yet (only 'tiny')")
+        self.encoder_report = None
         self.grid = GridSpec.from_pc_range(list(c.pc_range), c.voxel_size)
         S = c.num_classes - 1
-        self.encoder = TinyImageEncoder(c.embed_dims, c.num_levels)
+        self.encoder = build_encoder(c)
+        if c.pretrained:
+            self.encoder_report = load_encoder_checkpoint(self.encoder, c.pretrained)
         self.queries = GaussianQueries(c.num_gaussians, c.embed_dims, S)
         self.blocks = nn.ModuleList([
             STGSBlock(c.embed_dims, S, c.num_groups, c.num_levels, c.num_points, c.pc_range, c.scale_range,
