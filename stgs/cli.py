@@ -114,6 +114,16 @@ def eval_cmd(args) -> int:
     return 0
 
 
+def ablate_cmd(args) -> int:
+    from .ablate import run_ablation
+
+    rows = args.rows.split(",") if args.rows else None
+    run_ablation(args.out, rows, base=args.base, steps=args.steps, train_scenes=args.scenes, frames=args.frames,
+                 device=_device(args.device), progress=not args.quiet)
+    print(f"wrote {args.out}/ablation.md and ablation.json")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="stgs", description="ST-GS: Gaussian splatting occupancy on Warp kernels")
     sub = p.add_subparsers(dest="command", required=True)
@@ -145,6 +155,16 @@ def main(argv=None) -> int:
     e.add_argument("--frames", type=int, default=6)
     e.add_argument("--device", default="auto")
     e.set_defaults(fn=eval_cmd)
+    a = sub.add_parser("ablate", help="rerun the paper's ablation rows on the synthetic world")
+    a.add_argument("--rows", default=None, help="comma list (default: all of stgs.ablate.ROWS)")
+    a.add_argument("--base", default="synthetic")
+    a.add_argument("--steps", type=int, default=200)
+    a.add_argument("--scenes", type=int, default=2)
+    a.add_argument("--frames", type=int, default=6)
+    a.add_argument("--out", default="stgs_ablation")
+    a.add_argument("--device", default="auto")
+    a.add_argument("--quiet", action="store_true")
+    a.set_defaults(fn=ablate_cmd)
     args = p.parse_args(argv)
     return args.fn(args)
 

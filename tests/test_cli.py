@@ -50,3 +50,13 @@ def test_bfloat16_autocast_step(tmp_path):
     torch.manual_seed(0)
     res = train(cfg, SyntheticDataset(cfg, frames_per_scene=3), 2, str(tmp_path), progress=False, amp=True)
     assert len(res["losses"]) == 2 and all(torch.isfinite(torch.tensor(res["losses"])))
+
+
+def test_ablate_command_writes_a_table(tmp_path):
+    out = str(tmp_path / "abl")
+    assert main(["ablate", "--rows", "baseline,gatf_t3", "--base", "tiny", "--steps", "1", "--scenes", "1",
+                 "--frames", "3", "--out", out, "--quiet", "--device", "cpu"]) == 0
+    text = open(os.path.join(out, "ablation.md")).read()
+    assert "| baseline |" in text and "| gatf_t3 |" in text
+    rows = json.load(open(os.path.join(out, "ablation.json")))
+    assert [r["row"] for r in rows] == ["baseline", "gatf_t3"] and rows[1]["overrides"]["num_frames"] == 3
