@@ -40,6 +40,7 @@ class STGSConfig:
     block_order: tuple = ("cross_attention", "ffn", "self_encoding", "refine")
     splat_mode: str = "additive"
     sigma: float = 3.0
+    empty_logit: float = 2.0  # initial logit of the empty class: an untrained model predicts "empty" (most voxels)
     # temporal fusion
     num_frames: int = 3  # tau; 1 is the single-frame model
     fusion: str = "tight"

@@ -60,7 +60,7 @@ class STGS(nn.Module):
             if tight else None
         self.loose_gtff = GTFF(c.embed_dims, c.num_frames, c.gtff) \
             if temporal and c.fusion in ("loose", "coupled") else None
-        self.head = SplatHead(self.grid, c.pc_range, c.scale_range, c.splat_mode, c.sigma)
+        self.head = SplatHead(self.grid, c.pc_range, c.scale_range, c.splat_mode, c.sigma, c.empty_logit)
 
     def _check(self, batch: dict) -> None:
         c = self.config
