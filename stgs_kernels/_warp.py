@@ -33,17 +33,6 @@ def device_of(t: torch.Tensor):
     return wp.device_from_torch(t.device)
 
 
-def warp_array(t: torch.Tensor):
-    """Zero-copy Warp array descriptor of a torch tensor (any non-zero strides), for concrete kernels.
-
-    A descriptor (``return_ctype=True``) costs a fraction of a ``wp.array`` to build; it does not keep ``t``
-    alive, so the caller holds the tensor until the launch is queued."""
-    if t.numel() > 0 and 0 in t.stride():
-        raise AssertionError("internal: broadcast tensor passed to a kernel; call dense() first")
-    ensure_init()
-    return wp.from_torch(t, requires_grad=False, return_ctype=True)
-
-
 def dense(t: torch.Tensor) -> torch.Tensor:
     """``t`` itself, or a compact copy when it has broadcast (zero) strides, as autograd's gradients may."""
     if t.numel() > 0 and 0 in t.stride():
@@ -69,10 +58,26 @@ def grid_stride_threads(t: torch.Tensor) -> int:
     return int(dev.sm_count) * 1024
 
 
-def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, **kwargs) -> None:
-    """Launch ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors."""
+def _descriptor(x, held: list):
+    """A torch tensor -> zero-copy Warp array descriptor (broadcast tensors compacted first); anything else
+    as it is. ``held`` keeps every tensor alive until the launch is queued (descriptors do not)."""
+    if not isinstance(x, torch.Tensor):
+        return x
+    t = dense(x)
+    held.append(t)
+    return wp.from_torch(t, requires_grad=False, return_ctype=True)
+
+
+def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None) -> None:
+    """Launch a concrete ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors.
+
+    ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as array descriptors, and scalars.
+    Outputs must be tensors allocated by the caller (never broadcast views)."""
     dev = device_of(like)
     if dim <= 0:
         return
+    held: list = []
+    args = [_descriptor(x, held) for x in inputs]
+    adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
     stream = wp.stream_from_torch(like.device) if dev.is_cuda else None
-    wp.launch(kernel, dim=dim, inputs=inputs, device=dev, stream=stream, adjoint=adjoint, **kwargs)
+    wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)

@@ -34,9 +34,9 @@ def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_
     hit, face, cell = (torch.empty(images, H * W, dtype=torch.int32, device=labels.device) for _ in range(3))
     if images * H * W > 0:
         _warp.launch(K.raycast_kernel, images * H * W,
-                     [_warp.warp_array(labels), _warp.warp_array(inv_cams), int(num_cams), int(H), int(W),
+                     [labels, inv_cams, int(num_cams), int(H), int(W),
                       *(float(v) for v in origin), float(voxel), *(int(s) for s in shape), int(empty_class),
-                      float(max_depth), *(_warp.warp_array(t) for t in (depth, hit, face, cell))], like=labels)
+                      float(max_depth), depth, hit, face, cell], like=labels)
     return depth, hit, face, cell
 
 

@@ -18,7 +18,6 @@ DEPTH_EPS = 1e-5
 LOCATE_PROJECT = 0
 LOCATE_GIVEN = 1
 
-_wa = _warp.warp_array
 _dense = _warp.dense
 _scalar = _warp.scalar
 
@@ -52,7 +51,6 @@ def _sample_forward(
 ) -> torch.Tensor:
     """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
     weights [R*N, L*G] -> out [B*Q, C] (B*Q = R / points_per_query)."""
-    feats, points, cams, locs, weights = (_dense(t) for t in (feats, points, cams, locs, weights))
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     out = feats.new_empty(rows, C)
@@ -62,9 +60,9 @@ def _sample_forward(
         _warp.launch(
             _warp.concrete_kernel(K.sample_forward_kernel, dt),
             rows * ((C + cpt - 1) // cpt),
-            [_wa(feats), _wa(shapes), _wa(start), int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights),
+            [feats, shapes, start, int(mode), points, cams, locs, weights,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt,
-             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), _wa(out)],
+             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
             like=feats,
         )
     return out
@@ -96,8 +94,7 @@ def _sample_backward(
     depth_eps: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of (feats, points, locs, weights) of ``stgs::sample_forward``."""
-    grad_out, feats, points, cams, locs, weights = (
-        _dense(t) for t in (grad_out, feats, points, cams, locs, weights))
+    grad_out = _dense(grad_out)  # read by both kernels: compact a broadcast gradient once
     grad_feats = torch.zeros_like(feats)
     grad_points = torch.zeros_like(points)
     grad_locs = torch.zeros_like(locs)
@@ -106,23 +103,22 @@ def _sample_backward(
     if rows > 0:
         dt = feats.dtype
         cpt = _channels_per_thread(feats, C)
-        geometry = [int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights), _wa(grad_out)]
+        geometry = [int(mode), points, cams, locs, weights, grad_out]
         scalars = [_scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps)]
-        g_out = _wa(grad_out)
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_features_kernel, dt),
             rows * ((C + cpt - 1) // cpt),
-            [_wa(shapes), _wa(start), int(mode), _wa(points), _wa(cams), _wa(locs), _wa(weights), g_out,
+            [shapes, start, *geometry,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt, *scalars,
-             _wa(grad_feats)],
+             grad_feats],
             like=feats,
         )
         gpt = int(num_groups) if feats.device.type == "cpu" else 1
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_weights_kernel, dt),
             weights.shape[0] * ((num_groups + gpt - 1) // gpt),
-            [_wa(feats), _wa(shapes), _wa(start), *geometry, int(points_per_query), int(num_queries),
-             int(num_cams), int(num_groups), gpt, *scalars, _wa(grad_weights), _wa(grad_points), _wa(grad_locs)],
+            [feats, shapes, start, *geometry, int(points_per_query), int(num_queries),
+             int(num_cams), int(num_groups), gpt, *scalars, grad_weights, grad_points, grad_locs],
             like=feats,
         )
     else:
@@ -162,7 +158,6 @@ _sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
 def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size: Sequence[float],
              depth_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
     """points [R, 3], cams [B*N, 16] -> pixels [R, N, 2], visible [R, N] (uint8)."""
-    points, cams = _dense(points), _dense(cams)
     R = points.shape[0]
     pixels = points.new_empty(R, num_cams, 2)
     visible = torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
@@ -172,8 +167,8 @@ def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size
         _warp.launch(
             _warp.concrete_kernel(K.project_kernel, dt),
             R * num_cams,
-            [_wa(points), _wa(cams), R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
-             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), _wa(pixels), _wa(visible)],
+            [points, cams, R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
+             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), pixels, visible],
             like=points,
         )
     return pixels, visible
@@ -188,7 +183,6 @@ def _(points, cams, num_cams, image_size, depth_eps):
 @torch.library.custom_op("stgs::project_points_backward", mutates_args=())
 def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: torch.Tensor, num_cams: int,
                       depth_eps: float) -> torch.Tensor:
-    grad_pixels, points, cams = _dense(grad_pixels), _dense(points), _dense(cams)
     grad_points = torch.zeros_like(points)
     R = points.shape[0]
     if R > 0:
@@ -197,8 +191,8 @@ def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: tor
         _warp.launch(
             _warp.concrete_kernel(K.project_backward_kernel, dt),
             R,
-            [_wa(points), _wa(cams), _wa(grad_pixels), R // batch, int(num_cams), _scalar(dt, depth_eps),
-             _wa(grad_points)],
+            [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps),
+             grad_points],
             like=points,
         )
     return grad_points

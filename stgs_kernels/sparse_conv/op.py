@@ -23,7 +23,6 @@ IMPLICIT = 0
 PER_OFFSET = 1
 PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
 
-_wa = _warp.warp_array
 _dense = _warp.dense
 
 
@@ -144,11 +143,11 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     if N > 0:
         s = _warp.scalar
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N,
-                     [_wa(m), Kg, *(s(dt, v) for v in origin), *(s(dt, v) for v in size), *shape, _wa(coords),
-                      _wa(keys)], like=m)
+                     [m, Kg, *(s(dt, v) for v in origin), *(s(dt, v) for v in size), *shape, coords,
+                      keys], like=m)
         sorted_keys, order = torch.sort(keys)
         _warp.launch(K.rulebook_kernel, N * k3,
-                     [_wa(coords), _wa(keys), _wa(sorted_keys), Kg, k, *shape, _wa(slot), _wa(nbr)], like=m)
+                     [coords, keys, sorted_keys, Kg, k, *shape, slot, nbr], like=m)
         positions = torch.arange(N, device=dev, dtype=torch.int32)
         order32 = order.to(torch.int32)
         representative = torch.where(slot[order] == positions, order32, torch.full_like(order32, -1))
@@ -186,20 +185,20 @@ def _launch_rows(kernel, rows: int, cols: int, inputs: list, like: torch.Tensor)
 
 def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.Tensor:
     dst = src.new_zeros(num_rows, src.shape[1])
-    _launch_rows(K.scatter_rows_kernel, src.shape[0], src.shape[1], [_wa(src), _wa(index), _wa(dst)], src)
+    _launch_rows(K.scatter_rows_kernel, src.shape[0], src.shape[1], [src, index, dst], src)
     return dst
 
 
 def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     dst = src.new_empty(index.shape[0], src.shape[1])
-    _launch_rows(K.gather_rows_kernel, index.shape[0], src.shape[1], [_wa(src), _wa(index), _wa(dst)], src)
+    _launch_rows(K.gather_rows_kernel, index.shape[0], src.shape[1], [src, index, dst], src)
     return dst
 
 
 def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
     out = table.new_empty(rows.shape[0], weight.shape[2])
     _launch_rows(K.implicit_conv_kernel, rows.shape[0], weight.shape[2],
-                 [_wa(table), _wa(nbr), _wa(rows), _wa(weight), int(flip), _wa(out)], table)
+                 [table, nbr, rows, weight, int(flip), out], table)
     return out
 
 
@@ -221,7 +220,7 @@ def _subm_conv(features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor,
                bounds: Sequence[int], algorithm: int) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
     (see :class:`GaussianNeighbours`) so that autograd hands it to the backward."""
-    features, weight = _dense(features).contiguous(), _dense(weight).contiguous()
+    weight = weight.contiguous()  # torch.mm reads per-offset slices
     N = features.shape[0]
     table = _scatter_rows(features, slot, N)  # voxel sums, one row per slot
     if algorithm == IMPLICIT:
@@ -242,8 +241,8 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
                         pair_in: torch.Tensor, bounds: Sequence[int], chunk_first: torch.Tensor,
                         chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
                         algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
-    grad_out = _dense(grad_out).contiguous()
-    features, weight = _dense(features).contiguous(), _dense(weight).contiguous()
+    grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
+    weight = weight.contiguous()
     N = features.shape[0]
     table = _scatter_rows(features, slot, N)
     x = _gather_rows(table, pair_in)  # [P, C_in]
@@ -255,7 +254,7 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
         n_chunks = chunk_first.shape[0]
         if n_chunks > 0:
             _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype), n_chunks * weight.shape[1] * weight.shape[2],
-                         [_wa(x), _wa(gy), _wa(chunk_first), _wa(chunk_last), _wa(chunk_offset), _wa(grad_weight)],
+                         [x, gy, chunk_first, chunk_last, chunk_offset, grad_weight],
                          like=x)
     else:
         grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N)

@@ -32,7 +32,6 @@ CHUNK_CUDA = 32
 
 _scalar = _warp.scalar
 _dense = _warp.dense
-_wa = _warp.warp_array
 
 
 def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> list:
@@ -45,13 +44,12 @@ def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> lis
 
 @torch.library.custom_op("stgs::inverse_covariance", mutates_args=())
 def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
-    scales, rotations = _dense(scales), _dense(rotations)
     out = scales.new_full((scales.shape[0], 6), float("nan"))
     if scales.shape[0] > 0:
         _warp.launch(
             _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
             scales.shape[0],
-            [_wa(scales), _wa(rotations), _scalar(scales.dtype, min_scale), _wa(out)],
+            [scales, rotations, _scalar(scales.dtype, min_scale), out],
             like=scales,
         )
     return out
@@ -66,7 +64,6 @@ def _(scales, rotations, min_scale):
 def _inverse_covariance_backward(
     grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    grad, scales, rotations = _dense(grad), _dense(scales), _dense(rotations)
     grad_scales = torch.zeros_like(scales)
     grad_rotations = torch.zeros_like(rotations)
     n = scales.shape[0]
@@ -76,10 +73,10 @@ def _inverse_covariance_backward(
         _warp.launch(
             _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
             n,
-            [_wa(scales), _wa(rotations), ms, _wa(out)],
+            [scales, rotations, ms, out],
             like=scales,
             adjoint=True,
-            adj_inputs=[_wa(grad_scales), _wa(grad_rotations), _scalar(scales.dtype, 0.0), _wa(grad)],
+            adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), grad],
         )
     return grad_scales, grad_rotations
 
@@ -122,7 +119,6 @@ def _splat_support(
     shape: Sequence[int],
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    means, inv_cov, cube_radius, valid = (_dense(t) for t in (means, inv_cov, cube_radius, valid))
     n = means.shape[0]
     # filled with -1 so that a row the kernel failed to write is visible, never silently reused
     box = torch.full((n, 6), -1, dtype=torch.int32, device=means.device)
@@ -133,10 +129,10 @@ def _splat_support(
             _warp.concrete_kernel(K.support_kernel, means.dtype),
             n,
             [
-                _wa(means),
-                _wa(inv_cov),
-                _wa(cube_radius),
-                _wa(valid),
+                means,
+                inv_cov,
+                cube_radius,
+                valid,
                 int(support),
                 _scalar(dt, sigma),
                 int(min_cube_voxels),
@@ -145,8 +141,8 @@ def _splat_support(
                 int(shape[1]),
                 int(shape[2]),
                 int(chunk_size),
-                _wa(box),
-                _wa(chunks),
+                box,
+                chunks,
             ],
             like=means,
         )
@@ -185,8 +181,6 @@ def _splat_forward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    means, inv_cov, feats, geo_opacity, box, chunk_end = (
-        _dense(t) for t in (means, inv_cov, feats, geo_opacity, box, chunk_end))
     n, channels = feats.shape
     num_voxels = shape[0] * shape[1] * shape[2]
     lin = feats.new_zeros(batch, num_voxels, channels)
@@ -198,12 +192,12 @@ def _splat_forward(
             _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
             threads,
             [
-                _wa(means),
-                _wa(inv_cov),
-                _wa(feats),
-                _wa(geo_opacity),
-                _wa(box),
-                _wa(chunk_end),
+                means,
+                inv_cov,
+                feats,
+                geo_opacity,
+                box,
+                chunk_end,
                 n // batch,
                 *_grid_args(origin, voxel, feats.dtype),
                 int(shape[1]),
@@ -212,8 +206,8 @@ def _splat_forward(
                 groups,
                 int(with_log),
                 threads,
-                _wa(lin),
-                _wa(log_t),
+                lin,
+                log_t,
             ],
             like=feats,
         )
@@ -243,8 +237,8 @@ def _splat_backward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end = (
-        _dense(t) for t in (grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end))
+    # read by two kernels: compact a broadcast gradient once here rather than in each launch
+    grad_lin, grad_log = _dense(grad_lin), _dense(grad_log)
     n = means.shape[0]
     grad_means = torch.zeros_like(means)
     grad_inv_cov = torch.zeros_like(inv_cov)
@@ -255,19 +249,18 @@ def _splat_backward(
     on_cpu = feats.device.type == "cpu"
     threads = _warp.grid_stride_threads(feats)
     grid = _grid_args(origin, voxel, feats.dtype)
-    g_lin = _wa(grad_lin)
-    common = [_wa(means), _wa(inv_cov)]
+    common = [means, inv_cov]
     _warp.launch(
         _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
         threads,
         [
             *common,
-            _wa(feats),
-            _wa(geo_opacity),
-            _wa(box),
-            _wa(chunk_end),
-            g_lin,
-            _wa(grad_log),
+            feats,
+            geo_opacity,
+            box,
+            chunk_end,
+            grad_lin,
+            grad_log,
             n // batch,
             *grid,
             int(shape[1]),
@@ -276,10 +269,10 @@ def _splat_backward(
             int(with_log),
             int(on_cpu),
             threads,
-            _wa(grad_means),
-            _wa(grad_inv_cov),
-            _wa(grad_feats),
-            _wa(grad_geo),
+            grad_means,
+            grad_inv_cov,
+            grad_feats,
+            grad_geo,
         ],
         like=feats,
     )
@@ -287,8 +280,8 @@ def _splat_backward(
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
-            [*common, _wa(box), _wa(chunk_end), g_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
-             int(chunk_size), threads, _wa(grad_feats)],
+            [*common, box, chunk_end, grad_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
+             int(chunk_size), threads, grad_feats],
             like=feats,
         )
     return grad_means, grad_inv_cov, grad_feats, grad_geo
