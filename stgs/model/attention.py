@@ -8,12 +8,30 @@ camera sees masked out; a query whose samples are all invisible reads nothing (z
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 from torch import nn
 
 from stgs_kernels import project_points, sample_multiview
+from stgs_kernels.sampling import flatten_levels
+
+
+class FlatFeatures(NamedTuple):
+    """One frame's feature pyramid flattened once (``[B, N, sum H_l W_l, D]`` + level shapes), so that every
+    attention call that reads the frame skips the layout copy."""
+
+    flat: torch.Tensor
+    shapes: list
+
+    @property
+    def num_levels(self) -> int:
+        return len(self.shapes)
+
+    @staticmethod
+    def of(levels: Sequence[torch.Tensor]) -> "FlatFeatures":
+        flat, shapes = flatten_levels(list(levels))
+        return FlatFeatures(flat, shapes)
 
 
 def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
@@ -31,7 +49,8 @@ def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.T
 class GaussianCrossAttention(nn.Module):
     """``Q_hat = Q + proj(sample_multiview(features, P, softmax weights))`` (deformable cross-attention).
 
-    forward(queries ``[B, K, D]``, points ``[B, K, M, 3]``, features (list of ``[B, N, D, H_l, W_l]``),
+    forward(queries ``[B, K, D]``, points ``[B, K, M, 3]``, features (list of ``[B, N, D, H_l, W_l]``, or
+    :class:`FlatFeatures`),
     lidar2img ``[B, N, 4, 4]``, image_size ``(H, W)``) -> ``[B, K, D]``.
     """
 
@@ -54,8 +73,10 @@ class GaussianCrossAttention(nn.Module):
                 lidar2img: torch.Tensor, image_size, check_cameras: bool = True) -> torch.Tensor:
         B, K, D = queries.shape
         N = lidar2img.shape[1]
-        if len(features) != self.L:
-            raise ValueError(f"expected {self.L} feature levels, got {len(features)}")
+        flat = isinstance(features, FlatFeatures)
+        if (features.num_levels if flat else len(features)) != self.L:
+            raise ValueError(f"expected {self.L} feature levels, got "
+                             f"{features.num_levels if flat else len(features)}")
         if points.shape[2] != self.M:
             raise ValueError(f"expected {self.M} reference points per Gaussian, got {points.shape[2]}")
         if self.camera_encoder is not None:
@@ -66,5 +87,9 @@ class GaussianCrossAttention(nn.Module):
         logits = self.weights_fc(feat).reshape(B, K, N, self.M, self.L, self.G).permute(0, 1, 3, 2, 4, 5)
         _, visible = project_points(points, lidar2img, image_size, check_cameras=check_cameras)
         weights = masked_group_softmax(logits, visible)
-        sampled = sample_multiview(list(features), points, lidar2img, image_size, weights, check_cameras=False)
+        if flat:
+            sampled = sample_multiview(features.flat, points, lidar2img, image_size, weights,
+                                       spatial_shapes=features.shapes, check_cameras=False)
+        else:
+            sampled = sample_multiview(list(features), points, lidar2img, image_size, weights, check_cameras=False)
         return queries + self.drop(self.output_proj(sampled))

@@ -75,8 +75,8 @@ class STGSBlock(nn.Module):
     def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
                 check_cameras: bool = True):
         points = None
+        g = decode(raw, self.pc_range, self.scale_range)
         for op in self.order:
-            g = decode(raw, self.pc_range, self.scale_range)
             if op == "cross_attention":
                 points, _ = self.points(embeddings, g.means, g.scales, g.rotations)
                 embeddings = self.attend(embeddings, points, features, lidar2img, image_size, history, gtff,
@@ -87,6 +87,7 @@ class STGSBlock(nn.Module):
                 embeddings = self.norms[op](embeddings + self.self_encoding(embeddings, g.means.detach()))
             else:
                 raw = self.refine(embeddings, raw, g.means)
+                g = decode(raw, self.pc_range, self.scale_range)
         return embeddings, raw, points
 
 
