@@ -19,3 +19,10 @@ def device(request):
 
 def pytest_report_header(config):
     return f"stgs test devices: {DEVICES}"
+
+
+# References run in exact float32 on CUDA: cuDNN convolutions (and, on some builds, matmuls) default to TF32,
+# whose 10-bit mantissa puts the reference itself ~1e-3 off (seen on the H200: conv3d reference vs our
+# fp32 sparse conv differed by 5e-3 on values ~5).
+torch.backends.cudnn.allow_tf32 = False
+torch.backends.cuda.matmul.allow_tf32 = False
