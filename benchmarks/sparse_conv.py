@@ -28,6 +28,17 @@ from stgs_kernels.sparse_conv import reference  # noqa: E402
 PC = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 
 
+def make_inputs(K, C, device, seed=0):
+    """Means ``[1, K, 3]`` uniform over the grid, features ``[1, K, C]`` and kernel-5 weight ``[125, C, C]``
+    (both requiring grad), and an output gradient ``[1, K, C]``."""
+    gen = torch.Generator().manual_seed(seed)
+    m = (torch.rand(1, K, 3, generator=gen) * torch.tensor([100.0, 100.0, 8.0]) - torch.tensor([50.0, 50.0, 5.0]))
+    f = torch.randn(1, K, C, generator=gen).to(device).requires_grad_()
+    w = (torch.randn(125, C, C, generator=gen) / (125 * C) ** 0.5).to(device).requires_grad_()
+    go = torch.randn(1, K, C, generator=gen).to(device)
+    return m.to(device), f, w, go
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -40,13 +51,8 @@ def main():
     args = p.parse_args()
     device = torch.device(args.device)
     repeats = args.repeats or (30 if device.type == "cuda" else 5)
-    gen = torch.Generator().manual_seed(0)
     K, C = args.gaussians, args.channels
-    m = (torch.rand(1, K, 3, generator=gen) * torch.tensor([100.0, 100.0, 8.0]) - torch.tensor([50.0, 50.0, 5.0]))
-    m = m.to(device)
-    f = torch.randn(1, K, C, generator=gen).to(device).requires_grad_()
-    w = (torch.randn(125, C, C, generator=gen) / (125 * C) ** 0.5).to(device).requires_grad_()
-    go = torch.randn(1, K, C, generator=gen).to(device)
+    m, f, w, go = make_inputs(K, C, device)
     build_ms, _ = timed(lambda: gaussian_neighbours(m, 0.5, PC, 5), device, repeats, warmup=2)
     nb = gaussian_neighbours(m, 0.5, PC, 5)
     name = device_name(device)

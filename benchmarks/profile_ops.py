@@ -1,0 +1,140 @@
+"""Where the time of one op call goes: GPU kernel time (torch.profiler) against host and wall time.
+
+    python benchmarks/profile_ops.py splat [--workload a] [--mode additive]
+    python benchmarks/profile_ops.py sampling
+    python benchmarks/profile_ops.py sparse_conv
+    ... [--device cuda|cpu] [--calls 50] [--out DIR]   (DIR: chrome traces)
+
+Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py). For the forward
+and the forward+backward it prints, per call:
+  wall    ms with a synchronisation after every call (what a lone call costs);
+  host    ms to issue a call when calls are queued back to back (no synchronisation in between);
+  kernels ms of GPU kernel time (device-side profiler events only: Warp's kernels and torch's);
+then the profiler's table. host ~ wall with kernels << wall means the call is host-bound. On the CPU only
+wall and host are printed (the kernels run on the calling thread).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from common import sync  # noqa: E402
+
+
+def splat_case(args, device):
+    from splat import PC_RANGE, WORKLOADS, make_inputs
+
+    from stgs_kernels import GridSpec, splat_gaussians
+
+    w = WORKLOADS[args.workload]
+    ins = make_inputs(w["K"], w["scale"], device)
+    grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
+
+    def call():
+        out = splat_gaussians(*ins, grid, mode=args.mode, sigma=w["sigma"])
+        return out if isinstance(out, torch.Tensor) else out[1]
+
+    return f"splat, workload {args.workload}, {args.mode}", call, list(ins)
+
+
+def sampling_case(args, device):
+    from sampling import IMAGE, make_inputs
+
+    from stgs_kernels import sample_multiview
+
+    levels, pts, cams, w = make_inputs(25_600, 13, device)
+    return ("sampling, K = 25600 x 13 points, 6 cameras, 4 levels x 128 channels",
+            lambda: sample_multiview(levels, pts, cams, IMAGE, w), [pts, w, *levels])
+
+
+def sparse_conv_case(args, device):
+    from sparse_conv import PC, make_inputs
+
+    from stgs_kernels import gaussian_neighbours, submanifold_conv3d
+
+    K, C = 25_600, 128
+    m, f, w, _ = make_inputs(K, C, device)
+    nb = gaussian_neighbours(m, 0.5, PC, 5)
+    return (f"submanifold conv, K = {K}, {C} -> {C}, kernel 5 (rulebook built once)",
+            lambda: submanifold_conv3d(f, nb, w), [f, w])
+
+
+CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case}
+
+
+def kernel_ms(prof, calls: int) -> float:
+    """GPU time per call summed over device-side events only. (Custom ops' CPU-side events also carry the
+    device time of the kernels they launch; adding those would count every kernel twice.)"""
+    from torch.autograd import DeviceType
+
+    total_us = sum(e.self_device_time_total for e in prof.key_averages() if e.device_type == DeviceType.CUDA)
+    return total_us / calls / 1e3
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("op", choices=sorted(CASES))
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--workload", default="a", help="splat only: a, b or c")
+    p.add_argument("--mode", default="additive", help="splat only")
+    p.add_argument("--calls", type=int, default=50)
+    p.add_argument("--out", default=None)
+    args = p.parse_args()
+    device = torch.device(args.device)
+    title, call, inputs = CASES[args.op](args, device)
+    grad = None
+
+    def fwd():
+        with torch.no_grad():
+            call()
+
+    def fwd_bwd():
+        nonlocal grad
+        out = call()
+        if grad is None:
+            grad = torch.randn_like(out)
+        torch.autograd.grad(out, inputs, grad)
+
+    from torch.profiler import ProfilerActivity, profile
+
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+    n = args.calls
+    for name, fn in (("forward", fwd), ("forward+backward", fwd_bwd)):
+        for _ in range(3):
+            fn()
+        sync(device)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+            sync(device)
+        wall = (time.perf_counter() - t0) / n * 1e3
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        host = (time.perf_counter() - t0) / n * 1e3
+        sync(device)
+        line = f"\n== {name} ({title}) on {device}: wall {wall:.3f} ms, host {host:.3f} ms"
+        with profile(activities=activities) as prof:
+            for _ in range(10):
+                fn()
+            sync(device)
+        if device.type == "cuda":
+            line += f", kernels {kernel_ms(prof, 10):.3f} ms"
+        print(line + " per call")
+        sort = "self_device_time_total" if device.type == "cuda" else "self_cpu_time_total"
+        print(prof.key_averages().table(sort_by=sort, row_limit=25, max_name_column_width=60))
+        if args.out:
+            os.makedirs(args.out, exist_ok=True)
+            prof.export_chrome_trace(os.path.join(args.out, f"trace_{args.op}_{name.replace('+', '_')}.json"))
+
+
+if __name__ == "__main__":
+    main()
