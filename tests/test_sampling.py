@@ -96,6 +96,32 @@ def test_gradients_match_reference(device):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
 
 
+@pytest.mark.parametrize("which", ["features", "geometry", "points"])
+def test_only_the_gradients_asked_for(device, which):
+    # features without gradient (the model's history frames), or points and weights without gradient: the
+    # remaining gradients must equal the reference's, and the op must still run when nothing but one input
+    # needs a gradient
+    levels, pts, cams, w = make_inputs(2, 50, 3, 4, 8, 2, device, seed=21)
+    if which == "features":
+        levels = [t.detach() for t in levels]
+        inputs = [pts, w]
+    elif which == "geometry":
+        pts, w = pts.detach(), w.detach()
+        inputs = list(levels)
+    else:
+        levels, w = [t.detach() for t in levels], w.detach()
+        inputs = [pts]
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    grads = torch.autograd.grad(out, inputs, go.to(out))
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = ref.sample_multiview(l64, p64, c64, IMG, w64)
+    ref_inputs = {"features": [p64, w64], "geometry": l64, "points": [p64]}[which]
+    exp_grads = torch.autograd.grad(exp, ref_inputs, go)
+    for i, (a, e) in enumerate(zip(grads, exp_grads)):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
+
+
 def test_gradients_realistic_size(device):
     # 2,000 queries x 4 points, 6 cameras, 3 levels of 32 channels in 4 groups
     levels, pts, cams, w = make_inputs(1, 2000, 4, 6, 32, 4, device, shapes=[(16, 24), (8, 12), (4, 6)])

@@ -92,19 +92,27 @@ def _sample_backward(
     num_groups: int,
     image_size: Sequence[float],
     depth_eps: float,
+    need_feats: bool,
+    need_geometry: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients of (feats, points, locs, weights) of ``stgs::sample_forward``."""
+    """Gradients of (feats, points, locs, weights) of ``stgs::sample_forward``. Only what is asked for is
+    computed: without ``need_feats`` the feature gradient is an empty tensor (no scatter, no feature-sized
+    buffer: the model's history frames come from the backbone without gradient); without ``need_geometry``
+    the point, location and weight gradients are empty."""
     grad_out = _dense(grad_out)  # read by both kernels: compact a broadcast gradient once
-    grad_feats = torch.zeros_like(feats)
-    grad_points = torch.zeros_like(points)
-    grad_locs = torch.zeros_like(locs)
-    grad_weights = torch.empty_like(weights)  # every element written by the weights kernel
+    grad_feats = torch.zeros_like(feats) if need_feats else feats.new_empty(0)
+    # (separate empty tensors: a custom op's outputs must not alias each other)
+    grad_points = torch.zeros_like(points) if need_geometry else feats.new_empty(0)
+    grad_locs = torch.zeros_like(locs) if need_geometry else feats.new_empty(0)
+    # every element written by the weights kernel
+    grad_weights = torch.empty_like(weights) if need_geometry else feats.new_empty(0)
     rows, C = grad_out.shape
     if rows > 0:
         dt = feats.dtype
         cpt = _channels_per_thread(feats, C)
         geometry = [int(mode), points, cams, locs, weights, grad_out]
         scalars = [_scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps)]
+    if rows > 0 and need_feats:
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_features_kernel, dt),
             rows * ((C + cpt - 1) // cpt),
@@ -113,6 +121,7 @@ def _sample_backward(
              grad_feats],
             like=feats,
         )
+    if rows > 0 and need_geometry:
         gpt = int(num_groups) if feats.device.type == "cpu" else 1
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_weights_kernel, dt),
@@ -121,15 +130,16 @@ def _sample_backward(
              int(num_cams), int(num_groups), gpt, *scalars, grad_weights, grad_points, grad_locs],
             like=feats,
         )
-    else:
+    elif need_geometry:
         grad_weights.zero_()
     return grad_feats, grad_points, grad_locs, grad_weights
 
 
 @_sample_backward.register_fake
 def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query,
-      num_cams, num_groups, image_size, depth_eps):
-    return torch.empty_like(feats), torch.empty_like(points), torch.empty_like(locs), torch.empty_like(weights)
+      num_cams, num_groups, image_size, depth_eps, need_feats, need_geometry):
+    return ((torch.empty_like(feats) if need_feats else feats.new_empty(0)),) + tuple(
+        torch.empty_like(t) if need_geometry else feats.new_empty(0) for t in (points, locs, weights))
 
 
 def _sample_setup(ctx, inputs, output):
@@ -141,8 +151,14 @@ def _sample_setup(ctx, inputs, output):
 
 def _sample_grad(ctx, grad_out):
     feats, shapes, start, points, cams, locs, weights = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    need_feats, need_geometry = bool(need[0]), bool(need[4] or need[6] or need[7])
     gf, gp, gl, gw = _sample_backward(grad_out, feats, shapes, start, ctx.mode, points, cams, locs, weights,
-                                      *ctx.rest)
+                                      *ctx.rest, need_feats, need_geometry)
+    if not need_feats:
+        gf = None
+    if not need_geometry:
+        gp = gl = gw = None
     none = [None] * len(ctx.rest)
     return gf, None, None, None, gp, None, gl, gw, *none
 
