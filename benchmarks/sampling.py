@@ -45,8 +45,13 @@ def make_inputs(K, P, device, N=6, C=128, G=4, seed=0):
             w.to(device).requires_grad_())
 
 
-def bench_impl(fn, ins, device, repeats, warmup):
+def bench_impl(fn, ins, device, repeats, warmup, feature_grad=True):
+    """``feature_grad=False``: the features carry no gradient (a history frame of the model, whose image
+    features come from the backbone without gradient); only points and weights get one."""
     levels, pts, cams, w = ins
+    if not feature_grad:
+        levels = [t.detach() for t in levels]
+    wrt = [pts, w, *levels] if feature_grad else [pts, w]
     grad = None
 
     def fwd():
@@ -58,7 +63,7 @@ def bench_impl(fn, ins, device, repeats, warmup):
         out = fn(levels, pts, cams, IMAGE, w)
         if grad is None:
             grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
-        torch.autograd.grad(out, [pts, w, *levels], grad)
+        torch.autograd.grad(out, wrt, grad)
 
     return measure(fwd, fwd_bwd, device, repeats, warmup)
 
@@ -83,13 +88,16 @@ def main():
                "queries": args.queries, "points": args.points,
                "cameras_per_point": {k: float((seen == k).float().mean()) for k in range(4)}}
     results["warp"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    results["warp, features without grad"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2,
+                                                        feature_grad=False)
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
     print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
-    print_table([(impl, results[impl]) for impl in ("warp", "reference") if impl in results])
+    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "reference")
+                 if impl in results], width=30)
     write_json(args.json, results)
 
 
