@@ -46,6 +46,7 @@ def main():
     p.add_argument("--channels", type=int, default=128)
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 30 on CUDA, 5 on CPU)")
     p.add_argument("--reference-repeats", type=int, default=3)
+    p.add_argument("--no-reference", action="store_true")
     p.add_argument("--algorithms", default=None, help="comma list of implicit,per_offset (default: the device's)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
@@ -73,8 +74,10 @@ def main():
     for a in algos:
         row = bench(lambda: submanifold_conv3d(f, nb, w, algorithm=a), repeats, 2)
         results["rows"].append({"impl": f"warp ({a or 'default'})", **row})
-    results["rows"].append({"impl": "dense reference",
-                            **bench(lambda: reference.submanifold_conv3d(f, m, w, 0.5, PC), args.reference_repeats, 1)})
+    if not args.no_reference:
+        results["rows"].append({"impl": "dense reference",
+                                **bench(lambda: reference.submanifold_conv3d(f, m, w, 0.5, PC), args.reference_repeats,
+                                        1)})
 
     print(f"\nsubmanifold conv on {name}: K = {K}, {C} -> {C}, kernel 5, {nb.num_pairs} pairs; rulebook "
           f"{build_ms:.2f} ms; median of {repeats} (reference: {args.reference_repeats})")

@@ -192,20 +192,61 @@ def weight_grad_kernel(
 ):
     """grad_weight[o, ci, co] += sum over the pairs p of a chunk (all of offset o) of x[p, ci] * gy[p, co].
 
-    One thread per (chunk, ci, co); chunks hold a bounded number of pairs so that the big centre offset is
+    One thread per (chunk, block of 4 input channels, 4 output channels): it keeps a 4 x 4 tile of sums in
+    registers, so each pair costs it 8 loads for 16 products (one load per product untiled). Its output
+    channels are ``t, t + n, t + 2n, t + 3n`` with ``n = ceil(C_out / 4)``, so that neighbouring threads read
+    neighbouring columns of ``gy``. Chunks hold a bounded number of pairs so that the big centre offset is
     split across threads."""
     tid = wp.tid()
     c_in = x.shape[1]
     c_out = gy.shape[1]
-    per_chunk = c_in * c_out
+    ci_blocks = (c_in + 3) / 4
+    n = (c_out + 3) / 4
+    per_chunk = ci_blocks * n
     chunk = tid / per_chunk
     rest = tid - chunk * per_chunk
-    ci = rest / c_out
-    co = rest - ci * c_out
-    acc = type(x[0, 0])(0.0)
+    cb = rest / n
+    t = rest - cb * n
+    # channels past the end read the last channel (in bounds) and are never written
+    ci0 = wp.min(cb * 4, c_in - 1)
+    ci1 = wp.min(cb * 4 + 1, c_in - 1)
+    ci2 = wp.min(cb * 4 + 2, c_in - 1)
+    ci3 = wp.min(cb * 4 + 3, c_in - 1)
+    co0 = wp.min(t, c_out - 1)
+    co1 = wp.min(t + n, c_out - 1)
+    co2 = wp.min(t + 2 * n, c_out - 1)
+    co3 = wp.min(t + 3 * n, c_out - 1)
+    zero = type(x[0, 0])(0.0)
+    a0 = wp.vector(zero, zero, zero, zero)
+    a1 = wp.vector(zero, zero, zero, zero)
+    a2 = wp.vector(zero, zero, zero, zero)
+    a3 = wp.vector(zero, zero, zero, zero)
     for p in range(chunk_first[chunk], chunk_last[chunk]):
-        acc += x[p, ci] * gy[p, co]
-    wp.atomic_add(grad_weight, chunk_offset[chunk], ci, co, acc)
+        g = wp.vector(gy[p, co0], gy[p, co1], gy[p, co2], gy[p, co3])
+        a0 += x[p, ci0] * g
+        a1 += x[p, ci1] * g
+        a2 += x[p, ci2] * g
+        a3 += x[p, ci3] * g
+    o = chunk_offset[chunk]
+    for j in range(4):
+        ci = cb * 4 + j
+        if ci < c_in:
+            row = a0
+            if j == 1:
+                row = a1
+            elif j == 2:
+                row = a2
+            elif j == 3:
+                row = a3
+            for k in range(4):
+                co = t + k * n
+                if co < c_out:
+                    wp.atomic_add(grad_weight, o, ci, co, row[k])
+
+
+def weight_grad_threads(n_chunks: int, c_in: int, c_out: int) -> int:
+    """Threads of :func:`weight_grad_kernel` for ``n_chunks`` chunks (4 x 4 channel tiles)."""
+    return n_chunks * ((c_in + 3) // 4) * ((c_out + 3) // 4)
 
 
 def _register_overloads() -> None:

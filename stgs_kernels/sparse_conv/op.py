@@ -253,7 +253,8 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
         grad_weight = torch.zeros_like(weight)
         n_chunks = chunk_first.shape[0]
         if n_chunks > 0:
-            _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype), n_chunks * weight.shape[1] * weight.shape[2],
+            _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
+                         K.weight_grad_threads(n_chunks, weight.shape[1], weight.shape[2]),
                          [x, gy, chunk_first, chunk_last, chunk_offset, grad_weight],
                          like=x)
     else:
