@@ -162,12 +162,24 @@ def implicit_conv_kernel(
 ):
     """out[r, co] = sum over offsets o with a neighbour j = nbr[rows[r], o'] of table[j, :] @ weight[o, :, co],
     where o' = o, or the opposite offset k^3 - 1 - o when ``flip`` (the transposed convolution of the
-    backward pass). Rows with rows[r] < 0 get 0. One thread per (row, output channel): neighbouring threads
-    read neighbouring columns of the weight and the same table row."""
-    r, co = row_channel(wp.tid(), out.shape[1])
+    backward pass). Rows with rows[r] < 0 get 0.
+
+    One thread per (row, 4 output channels ``t, t + n, t + 2n, t + 3n``, ``n = ceil(C_out / 4)``): each table
+    value read serves 4 products, and neighbouring threads read neighbouring columns of the weight."""
+    tid = wp.tid()
+    c_out = out.shape[1]
+    n = (c_out + 3) / 4
+    r = tid / n
+    t = tid - r * n
     k3 = nbr.shape[1]
     c_in = table.shape[1]
-    acc = type(weight[0, 0, 0])(0.0)
+    # channels past the end read the last channel (in bounds) and are never written
+    co0 = wp.min(t, c_out - 1)
+    co1 = wp.min(t + n, c_out - 1)
+    co2 = wp.min(t + 2 * n, c_out - 1)
+    co3 = wp.min(t + 3 * n, c_out - 1)
+    zero = type(weight[0, 0, 0])(0.0)
+    acc = wp.vector(zero, zero, zero, zero)
     i = rows[r]
     if i >= 0:
         for o in range(k3):
@@ -177,8 +189,17 @@ def implicit_conv_kernel(
             j = nbr[i, oo]
             if j >= 0:
                 for ci in range(c_in):
-                    acc += table[j, ci] * weight[o, ci, co]
-    out[r, co] = acc
+                    acc += table[j, ci] * wp.vector(weight[o, ci, co0], weight[o, ci, co1], weight[o, ci, co2],
+                                                    weight[o, ci, co3])
+    for k in range(4):
+        co = t + k * n
+        if co < c_out:
+            out[r, co] = acc[k]
+
+
+def implicit_conv_threads(rows: int, c_out: int) -> int:
+    """Threads of :func:`implicit_conv_kernel` for ``rows`` rows (4 output channels per thread)."""
+    return rows * ((c_out + 3) // 4)
 
 
 @wp.kernel(enable_backward=False)

@@ -197,8 +197,10 @@ def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
     out = table.new_empty(rows.shape[0], weight.shape[2])
-    _launch_rows(K.implicit_conv_kernel, rows.shape[0], weight.shape[2],
-                 [table, nbr, rows, weight, int(flip), out], table)
+    threads = K.implicit_conv_threads(rows.shape[0], weight.shape[2])
+    if threads > 0:
+        _warp.launch(_warp.concrete_kernel(K.implicit_conv_kernel, table.dtype), threads,
+                     [table, nbr, rows, weight, int(flip), out], like=table)
     return out
 
 
