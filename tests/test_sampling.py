@@ -122,6 +122,25 @@ def test_only_the_gradients_asked_for(device, which):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
 
 
+@pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4)])
+def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
+    # the CUDA layout (4 channels a thread, strided by ceil(C / 4), clamped copies never written) run by the
+    # CPU backend, so that every CI run checks its indexing, including C not a multiple of 4 and C < 4
+    from stgs_kernels.sampling import kernels as K, op
+
+    monkeypatch.setattr(op, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
+    levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
+    grads = torch.autograd.grad(out, [pts, w, *levels], go.to(out))
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = ref.sample_multiview(l64, p64, c64, IMG, w64)
+    assert_close(out, exp, rtol=1e-4, atol=1e-4, what="forward")
+    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go)
+    for i, (a, e) in enumerate(zip(grads, exp_grads)):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"grad {i}")
+
+
 def test_gradients_realistic_size(device):
     # 2,000 queries x 4 points, 6 cameras, 3 levels of 32 channels in 4 groups
     levels, pts, cams, w = make_inputs(1, 2000, 4, 6, 32, 4, device, shapes=[(16, 24), (8, 12), (4, 6)])

@@ -27,6 +27,9 @@ from .._overloads import SCALARS, register
 
 LOCATE_PROJECT = wp.constant(0)
 LOCATE_GIVEN = wp.constant(1)
+# how the forward and feature-gradient kernels map threads to channels (see sample_forward_kernel)
+LAYOUT_BLOCK = wp.constant(0)
+LAYOUT_STRIDED = wp.constant(1)
 
 
 @wp.func
@@ -133,19 +136,43 @@ def bilinear_taps(xn: Any, yn: Any, shapes: wp.array2d(dtype=wp.int32), start: w
 
 
 @wp.func
-def tap_value(feats: wp.array3d(dtype=Any), image: int, i: int, c: int):
+def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i):
+    """Channels ``c`` of pixel ``i`` (zeros where the tap is outside its level, ``i < 0``)."""
+    zero = type(feats[image, 0, 0])(0.0)
     if i < 0:
-        return type(feats[image, 0, c])(0.0)
-    return feats[image, i, c]
+        return wp.vector(zero, zero, zero, zero)
+    return wp.vector(feats[image, i, c[0]], feats[image, i, c[1]], feats[image, i, c[2]], feats[image, i, c[3]])
 
 
 @wp.func
 def query_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int):
-    """Thread -> (query row, first and one-past-last channel of its block, batch)."""
+    """LAYOUT_BLOCK: thread -> (query row, first and one-past-last channel of its block, batch)."""
     blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
     row = tid / blocks
     c0 = (tid - row * blocks) * channels_per_thread
     return row, c0, wp.min(c0 + channels_per_thread, n_chan), row / queries_per_batch
+
+
+@wp.func
+def strided_channels(tid: int, n_chan: int, queries_per_batch: int):
+    """LAYOUT_STRIDED: thread -> (query row, t, stride, batch, its channels ``t + k * stride`` for k < 4 clamped
+    into range), with ``stride = ceil(C / 4)`` threads per row. Channel ``t + k * stride`` is real only if it
+    is below C; the clamped copies are read, never written."""
+    stride = (n_chan + 3) / 4
+    row = tid / stride
+    t = tid - row * stride
+    last = n_chan - 1
+    c = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last), wp.min(t + 3 * stride, last))
+    return row, t, stride, row / queries_per_batch, c
+
+
+@wp.func
+def group_weights(weights: wp.array2d(dtype=Any), sample: int, level: int, num_groups: int, group_size: int,
+                  c: wp.vec4i):
+    """The sample's weights of (level, group of channel c[k]) for the 4 channels of a strided thread."""
+    base = level * num_groups
+    return wp.vector(weights[sample, base + c[0] / group_size], weights[sample, base + c[1] / group_size],
+                     weights[sample, base + c[2] / group_size], weights[sample, base + c[3] / group_size])
 
 
 @wp.kernel(enable_backward=False)
@@ -162,6 +189,7 @@ def sample_forward_kernel(
     points_per_query: int,
     num_cams: int,
     num_groups: int,
+    layout: int,
     channels_per_thread: int,
     inv_w: Any,
     inv_h: Any,
@@ -170,19 +198,38 @@ def sample_forward_kernel(
 ):
     """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
 
-    One thread per (query row, block of ``channels_per_thread`` channels): on the GPU a block is one
-    channel, so neighbouring threads read neighbouring channels of a tap; on the serial CPU a block is
-    every channel, so the projection and the taps are computed once per sample. Each thread owns its
-    outputs (no atomics; a one-channel thread sums in a register)."""
+    ``layout`` LAYOUT_STRIDED (the GPU): one thread per (query row, 4 channels ``t + k * ceil(C / 4)``), summed
+    in registers: the projection and the taps of a sample are computed once per 4 channels, and neighbouring
+    threads read neighbouring channels of a tap. LAYOUT_BLOCK (the serial CPU): one thread per (query row,
+    block of ``channels_per_thread`` channels, every channel there), so the projection and the taps are
+    computed once per sample. Each thread owns its outputs (no atomics)."""
     n_chan = out.shape[1]
     n_pix = feats.shape[1]
-    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
-    single = c1 - c0 == 1
-    acc = type(inv_w)(0.0)  # the single channel's sum, in a register
+    zero = type(inv_w)(0.0)
+    if layout == LAYOUT_STRIDED:
+        row, t, stride, b, cs = strided_channels(wp.tid(), n_chan, queries_per_batch)
+        acc4 = wp.vector(zero, zero, zero, zero)
+        for p in range(points_per_query):
+            r = row * points_per_query + p
+            for n in range(num_cams):
+                sample = r * num_cams + n
+                image = b * num_cams + n
+                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+                if vis:
+                    for level in range(n_levels):
+                        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                        v4 = bw[0] * tap4(feats, image, idx[0], cs) + bw[1] * tap4(feats, image, idx[1], cs)
+                        v4 += bw[2] * tap4(feats, image, idx[2], cs) + bw[3] * tap4(feats, image, idx[3], cs)
+                        acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
+        for k in range(4):
+            if t + k * stride < n_chan:
+                out[row, t + k * stride] = acc4[k]
+        return
+    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     for c in range(c0, c1):
-        out[row, c] = acc
+        out[row, c] = zero
     for p in range(points_per_query):
         r = row * points_per_query + p
         for n in range(num_cams):
@@ -192,23 +239,16 @@ def sample_forward_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    if single:
-                        v = bw[0] * tap_value(feats, image, idx[0], c0) + bw[1] * tap_value(feats, image, idx[1], c0)
-                        v += bw[2] * tap_value(feats, image, idx[2], c0) + bw[3] * tap_value(feats, image, idx[3], c0)
-                        acc += weights[sample, level * num_groups + c0 / group_size] * v
-                    else:
-                        # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
-                        # would leak in, as it would into any sampler that multiplies instead of skipping)
-                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                            wt = weights[sample, level * num_groups + g]
-                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
-                                v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
-                                # a plain read-modify-write: Warp's ``+=`` on an array is atomic
-                                out[row, c] = out[row, c] + wt * v
-    if single:
-        out[row, c0] = acc
+                    # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
+                    # would leak in, as it would into any sampler that multiplies instead of skipping)
+                    j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                    for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                        wt = weights[sample, level * num_groups + g]
+                        for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                            v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
+                            v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
+                            # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+                            out[row, c] = out[row, c] + wt * v
 
 
 @wp.kernel(enable_backward=False)
@@ -225,19 +265,39 @@ def sample_backward_features_kernel(
     points_per_query: int,
     num_cams: int,
     num_groups: int,
+    layout: int,
     channels_per_thread: int,
     inv_w: Any,
     inv_h: Any,
     depth_eps: Any,
     grad_feats: wp.array3d(dtype=Any),
 ):
-    """dL/dfeats: the forward's walk, scattering ``weight * tap weight * dL/dout`` with atomics (threads as in
-    the forward, so neighbouring threads add to neighbouring channels)."""
+    """dL/dfeats: the forward's walk (same ``layout``), scattering ``weight * tap weight * dL/dout`` with
+    atomics, so that neighbouring threads add to neighbouring channels."""
     n_chan = grad_out.shape[1]
     n_pix = grad_feats.shape[1]
-    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
+    if layout == LAYOUT_STRIDED:
+        row, t, stride, b, cs = strided_channels(wp.tid(), n_chan, queries_per_batch)
+        go4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
+        for p in range(points_per_query):
+            r = row * points_per_query + p
+            for n in range(num_cams):
+                sample = r * num_cams + n
+                image = b * num_cams + n
+                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+                if vis:
+                    for level in range(n_levels):
+                        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                        gw4 = wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), go4)
+                        for tap in range(4):
+                            if idx[tap] >= 0:
+                                for k in range(4):
+                                    if t + k * stride < n_chan:
+                                        wp.atomic_add(grad_feats, image, idx[tap], t + k * stride, bw[tap] * gw4[k])
+        return
+    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
     for p in range(points_per_query):
         r = row * points_per_query + p
         for n in range(num_cams):
@@ -247,22 +307,16 @@ def sample_backward_features_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    if c1 - c0 == 1:
-                        gw = weights[sample, level * num_groups + c0 / group_size] * grad_out[row, c0]
-                        for t in range(4):
-                            if idx[t] >= 0:
-                                wp.atomic_add(grad_feats, image, idx[t], c0, bw[t] * gw)
-                    else:
-                        # taps outside the level add an exact 0 to pixel 0
-                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                            wt = weights[sample, level * num_groups + g]
-                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                gw = wt * grad_out[row, c]
-                                wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
-                                wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
-                                wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
-                                wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
+                    # taps outside the level add an exact 0 to pixel 0
+                    j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                    for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                        wt = weights[sample, level * num_groups + g]
+                        for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                            gw = wt * grad_out[row, c]
+                            wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                            wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                            wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                            wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
 
 
 @wp.kernel(enable_backward=False)

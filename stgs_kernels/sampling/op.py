@@ -22,10 +22,15 @@ _dense = _warp.dense
 _scalar = _warp.scalar
 
 
-def _channels_per_thread(t: torch.Tensor, channels: int) -> int:
-    # GPU: one channel per thread (neighbouring threads read neighbouring channels of a tap);
-    # serial CPU: all channels, so that projection and taps are computed once per sample
-    return channels if t.device.type == "cpu" else 1
+def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
+    """(layout, channels per thread, threads per query row) of the forward and feature-gradient kernels.
+
+    GPU: 4 channels a thread, strided by ceil(C / 4), summed in registers (neighbouring threads read
+    neighbouring channels of a tap; each projection serves 4 channels). Serial CPU: all channels in one
+    thread, so that projection and taps are computed once per sample."""
+    if t.device.type == "cpu":
+        return int(K.LAYOUT_BLOCK), channels, 1
+    return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -56,12 +61,12 @@ def _sample_forward(
     out = feats.new_empty(rows, C)
     if rows > 0:
         dt = feats.dtype
-        cpt = _channels_per_thread(feats, C)
+        layout, cpt, per_row = _channel_layout(feats, C)
         _warp.launch(
             _warp.concrete_kernel(K.sample_forward_kernel, dt),
-            rows * ((C + cpt - 1) // cpt),
+            rows * per_row,
             [feats, shapes, start, int(mode), points, cams, locs, weights,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt,
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt,
              _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
             like=feats,
         )
@@ -109,15 +114,15 @@ def _sample_backward(
     rows, C = grad_out.shape
     if rows > 0:
         dt = feats.dtype
-        cpt = _channels_per_thread(feats, C)
+        layout, cpt, per_row = _channel_layout(feats, C)
         geometry = [int(mode), points, cams, locs, weights, grad_out]
         scalars = [_scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps)]
     if rows > 0 and need_feats:
         _warp.launch(
             _warp.concrete_kernel(K.sample_backward_features_kernel, dt),
-            rows * ((C + cpt - 1) // cpt),
+            rows * per_row,
             [shapes, start, *geometry,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt, *scalars,
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt, *scalars,
              grad_feats],
             like=feats,
         )
