@@ -30,8 +30,8 @@ for op in splat sampling sparse_conv; do
 done
 grep -h "^==" "$work"/profile_*.txt
 for amp in "" --amp; do
-  timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
-    | tee -a "$work/bench_model.log" | tail -4
+  timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp --profile "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
+    | tee -a "$work/bench_model.log" | grep -A4 "^ST-GS\|^== profile"
   pack
 done
 # optional chunk-size sweep of the Warp splatting op alone (the run above uses the op's own choice)

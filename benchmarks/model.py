@@ -44,6 +44,8 @@ def main():
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="override a config value, e.g. --set 'scale_range=[0.08, 0.64]' (repeatable)")
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast around the torch layers (CUDA)")
+    p.add_argument("--profile", action="store_true",
+                   help="then profile two training steps and print where the time goes (torch.profiler)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -104,6 +106,36 @@ def main():
                  ("streaming frame", {"forward_ms": s_ms, "forward_backward_ms": None,
                                       "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})])
     write_json(args.json, results)
+    if args.profile:
+        profile_steps(train_step, device)
+
+
+def profile_steps(step, device, steps: int = 2) -> None:
+    """Print the ops and kernels of ``steps`` training steps, sorted by GPU time (CPU time on the CPU), and
+    the total GPU kernel time per step against the wall time."""
+    from torch.autograd import DeviceType
+    from torch.profiler import ProfilerActivity, profile
+
+    from common import sync
+
+    cuda = device.type == "cuda"
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
+    step()
+    sync(device)
+    t0 = time.perf_counter()
+    with profile(activities=activities) as prof:
+        for _ in range(steps):
+            step()
+        sync(device)
+    wall = (time.perf_counter() - t0) / steps * 1e3
+    events = prof.key_averages()
+    line = f"\n== profile of {steps} training steps: wall {wall:.1f} ms per step (profiler on)"
+    if cuda:
+        kernels = sum(e.self_device_time_total for e in events if e.device_type == DeviceType.CUDA) / steps / 1e3
+        line += f", GPU kernels {kernels:.1f} ms per step"
+    print(line)
+    print(events.table(sort_by="self_device_time_total" if cuda else "self_cpu_time_total", row_limit=40,
+                       max_name_column_width=70))
 
 
 if __name__ == "__main__":
