@@ -19,39 +19,42 @@ GAUSSIANFORMER_CLASS_WEIGHTS = (
 )
 
 
-def lovasz_grad(gt_sorted: torch.Tensor) -> torch.Tensor:
+def lovasz_grad(gt_sorted: torch.Tensor, dim: int = 0) -> torch.Tensor:
     """Gradient of the Lovasz extension of the Jaccard loss at errors sorted in decreasing order:
     entry i is ``J_i - J_{i-1}``, where J_i is the Jaccard loss of predicting exactly the first i sorted
-    elements as the class (Berman et al., eq. 8)."""
-    total = gt_sorted.sum()
-    intersection = total - gt_sorted.cumsum(0)
-    union = total + (1.0 - gt_sorted).cumsum(0)
+    elements as the class (Berman et al., eq. 8). ``gt_sorted`` holds 0/1 ground truth along ``dim`` (e.g.
+    ``[N]``, or ``[C, N]`` with ``dim=1``: one row per class, each sorted by its own errors)."""
+    total = gt_sorted.sum(dim, keepdim=True)
+    intersection = total - gt_sorted.cumsum(dim)
+    union = total + (1.0 - gt_sorted).cumsum(dim)
     jaccard = 1.0 - intersection / union
-    if gt_sorted.numel() > 1:
-        jaccard = torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]])
+    n = gt_sorted.shape[dim]
+    if n > 1:
+        jaccard = torch.cat([jaccard.narrow(dim, 0, 1), jaccard.narrow(dim, 1, n - 1) - jaccard.narrow(dim, 0, n - 1)],
+                            dim)
     return jaccard
 
 
 def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "present") -> torch.Tensor:
     """Mean over classes of the Lovasz extension of ``1 - IoU_c`` at the errors ``|1[label = c] - p_c|``.
 
-    probs ``[N, C]`` (softmax outputs), labels ``[N]``. ``classes="present"`` averages over the classes that
-    occur in ``labels`` (Berman et al.'s default), ``"all"`` over every class. Returns 0 for N = 0.
+    probs ``[N, C]`` (softmax outputs), labels ``[N]`` in ``[0, C)``. ``classes="present"`` averages over the
+    classes that occur in ``labels`` (Berman et al.'s default), ``"all"`` over every class. Returns 0 for
+    N = 0. All classes are sorted in one call and nothing waits for the GPU (no per-class test).
     """
+    if classes not in ("present", "all"):
+        raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
     if probs.numel() == 0:
         return probs.sum() * 0.0
     C = probs.shape[1]
-    losses = []
-    for c in range(C):
-        fg = (labels == c).to(probs.dtype)
-        if classes == "present" and fg.sum() == 0:
-            continue
-        errors = (fg - probs[:, c]).abs()
-        errors_sorted, perm = torch.sort(errors, descending=True)
-        losses.append(torch.dot(errors_sorted, lovasz_grad(fg[perm])))
-    if not losses:
-        return probs.sum() * 0.0
-    return torch.stack(losses).mean()
+    # one row per class, contiguous, so that each row is sorted in place of memory
+    fg = F.one_hot(labels.long(), C).to(probs.dtype).t().contiguous()  # [C, N]
+    errors_sorted, perm = torch.sort((fg - probs.t()).abs(), dim=1, descending=True)
+    per_class = (errors_sorted * lovasz_grad(fg.gather(1, perm), dim=1)).sum(1)  # [C]
+    if classes == "all":
+        return per_class.mean()
+    present = (fg.sum(1) > 0).to(probs.dtype)
+    return (per_class * present).sum() / present.sum().clamp_min(1.0)
 
 
 def occupancy_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: Optional[Sequence[float]] = None,
@@ -73,7 +76,9 @@ def occupancy_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: Op
     flat = logits.movedim(1, -1).reshape(-1, C)
     lab = labels.reshape(-1).long()
     keep = lab != ignore_label
-    ce = F.cross_entropy(flat[keep], lab[keep], weight=w) if keep.any() else flat.sum() * 0.0
+    # the weighted mean over the kept voxels, 0 when none is kept (no test that would wait for the GPU)
+    ce_sum = F.cross_entropy(flat, lab, weight=w, ignore_index=ignore_label, reduction="sum")
+    ce = ce_sum / (w[lab.clamp(0, C - 1)] * keep).sum().clamp_min(torch.finfo(w.dtype).tiny)
     lk = keep & (lab != lovasz_ignore)
     lovasz = lovasz_softmax(flat[lk].softmax(-1), lab[lk])
     return {"ce": ce, "lovasz": lovasz, "total": ce_weight * ce + lovasz_weight * lovasz}

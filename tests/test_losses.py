@@ -47,3 +47,60 @@ def test_occupancy_loss_masks_and_weights():
         occupancy_loss(logits, labels[..., :1])
     with pytest.raises(ValueError, match="class_weights"):
         occupancy_loss(logits, labels, class_weights=[1.0] * 3)
+
+
+def lovasz_per_class(probs, labels, classes):
+    """The loss class by class, as Berman et al. write it: a test-local twin of the batched implementation."""
+    losses = []
+    for c in range(probs.shape[1]):
+        fg = (labels == c).to(probs.dtype)
+        if classes == "present" and fg.sum() == 0:
+            continue
+        errors, perm = torch.sort((fg - probs[:, c]).abs(), descending=True)
+        g = fg[perm]
+        inter = g.sum() - g.cumsum(0)
+        union = g.sum() + (1.0 - g).cumsum(0)
+        jac = 1.0 - inter / union
+        jac = torch.cat([jac[:1], jac[1:] - jac[:-1]])
+        losses.append((errors * jac).sum())
+    return torch.stack(losses).mean() if losses else probs.sum() * 0.0
+
+
+@pytest.mark.parametrize("classes", ["present", "all"])
+@pytest.mark.parametrize("N,C,used", [(1, 3, 1), (200, 6, 4), (1000, 18, 18), (37, 5, 2)])
+def test_lovasz_all_classes_at_once_equals_class_by_class(classes, N, C, used):
+    gen = torch.Generator().manual_seed(N + C)
+    logits = torch.randn(N, C, dtype=torch.float64, generator=gen, requires_grad=True)
+    labels = torch.randint(0, used, (N,), generator=gen)
+    got = lovasz_softmax(logits.softmax(-1), labels, classes)
+    exp = lovasz_per_class(logits.softmax(-1), labels, classes)
+    assert got.item() == pytest.approx(exp.item(), rel=1e-12, abs=1e-12)
+    (g_got,) = torch.autograd.grad(got, logits)
+    (g_exp,) = torch.autograd.grad(exp, logits)
+    torch.testing.assert_close(g_got, g_exp, rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="classes"):
+        lovasz_softmax(logits.softmax(-1), labels, "some")
+
+
+def test_occupancy_loss_equals_masked_definition_and_handles_all_ignored():
+    gen = torch.Generator().manual_seed(2)
+    logits = torch.randn(2, 18, 5, 4, 3, generator=gen, dtype=torch.float64, requires_grad=True)
+    labels = torch.randint(0, 18, (2, 5, 4, 3), generator=gen)
+    labels[0, :2] = 0  # ignored
+    labels[1, :, :2] = 17  # empty: in the cross-entropy, not in the Lovasz term
+    out = occupancy_loss(logits, labels)
+    flat = logits.movedim(1, -1).reshape(-1, 18)
+    lab = labels.reshape(-1)
+    keep = lab != 0
+    from stgs.losses import GAUSSIANFORMER_CLASS_WEIGHTS
+    w = torch.tensor(GAUSSIANFORMER_CLASS_WEIGHTS, dtype=torch.float64)
+    ce = torch.nn.functional.cross_entropy(flat[keep], lab[keep], weight=w)
+    lk = keep & (lab != 17)
+    lov = lovasz_per_class(flat[lk].softmax(-1), lab[lk], "present")
+    assert out["ce"].item() == pytest.approx(ce.item(), rel=1e-12)
+    assert out["lovasz"].item() == pytest.approx(lov.item(), rel=1e-12)
+    # nothing labelled: both terms 0 with finite (zero) gradients
+    none = occupancy_loss(logits, torch.zeros_like(labels))
+    assert none["ce"].item() == 0.0 and none["lovasz"].item() == 0.0
+    none["total"].backward()
+    assert torch.isfinite(logits.grad).all() and logits.grad.abs().max() == 0.0
