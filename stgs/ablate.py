@@ -56,8 +56,11 @@ def run_ablation(out_dir: str, rows: Optional[Sequence[str]] = None, base: str =
         res = train(cfg, train_set, steps, os.path.join(out_dir, f"{name}_seed{seed}"), device=device,
                     resume=False, progress=progress, seed=seed)
         m = evaluate(res["model"], val_set, device)
+        # the training scenes too: a gap between the two says how much a row memorised its training set
+        fit = evaluate(res["model"], train_set, device)
         results.append({"row": name, "seed": seed, "overrides": ROWS[name], "steps": res["step"], "iou": m["iou"],
                         "miou": m["miou"], "mstcv": m["mstcv"], "minstcv": m["minstcv"], "maxstcv": m["maxstcv"],
+                        "train_iou": fit["iou"], "train_miou": fit["miou"],
                         "final_loss": res["losses"][-1], "seconds": time.time() - t0})
         r = results[-1]
         print(f"{name} (seed {seed}): IoU {r['iou']:.4f} mIoU {r['miou']:.4f} mSTCV {r['mstcv']:.4f} "
@@ -79,21 +82,22 @@ def table(results: list, base: str, steps: int) -> str:
     def f(x):
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
 
-    keys = ("iou", "miou", "mstcv", "minstcv", "maxstcv")
-    lines = [f"Base preset `{base}`, {steps} steps per row, same scenes; percentages (STCV: lower is better).",
-             "", "| row | seed | overrides | IoU | mIoU | mSTCV | minSTCV | maxSTCV |",
-             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: |"]
+    keys = ("iou", "miou", "mstcv", "minstcv", "maxstcv", "train_iou", "train_miou")
+    lines = [f"Base preset `{base}`, {steps} steps per row, same scenes; percentages (STCV: lower is better; "
+             "IoU, mIoU and STCV on the held-out scenes, train IoU / mIoU on the training scenes).",
+             "", "| row | seed | overrides | IoU | mIoU | mSTCV | minSTCV | maxSTCV | train IoU | train mIoU |",
+             "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     by_row: dict = {}
     for r in results:
         by_row.setdefault(r["row"], []).append(r)
     for row, rs in by_row.items():
         ov = ", ".join(f"{k}={v}" for k, v in rs[0]["overrides"].items())
         for r in rs:
-            lines.append(f"| {row} | {r.get('seed', 0)} | {ov} | " + " | ".join(f(r[k]) for k in keys) + " |")
+            lines.append(f"| {row} | {r.get('seed', 0)} | {ov} | " + " | ".join(f(r.get(k)) for k in keys) + " |")
         if len(rs) > 1:  # mean and half the range over the seeds
             cells = []
             for k in keys:
-                v = [r[k] for r in rs if r[k] is not None and r[k] == r[k]]
+                v = [r[k] for r in rs if r.get(k) is not None and r[k] == r[k]]
                 cells.append("-" if not v else f"{100 * sum(v) / len(v):.2f} +- {50 * (max(v) - min(v)):.2f}")
             lines.append(f"| {row} | mean +- half range | | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -70,6 +70,8 @@ def test_ablate_command_writes_a_table(tmp_path):
     rows = json.load(open(os.path.join(out, "ablation.json")))
     assert [(r["row"], r["seed"]) for r in rows] == [("baseline", 0), ("baseline", 1), ("gatf_t3", 0), ("gatf_t3", 1)]
     assert rows[2]["overrides"]["num_frames"] == 3
+    # the training scenes are evaluated too (a held-out / training gap shows memorising)
+    assert "train IoU" in text and all(0.0 <= r["train_iou"] <= 1.0 and 0.0 <= r["train_miou"] <= 1.0 for r in rows)
 
 
 def test_predict_streams_scenes_and_matches_clip_evaluation(tmp_path):
