@@ -36,7 +36,7 @@ ROWS = {
 
 
 def run_ablation(out_dir: str, rows: Optional[Sequence[str]] = None, base: str = "synthetic", steps: int = 200,
-                 train_scenes: int = 2, val_scenes: int = 1, frames: int = 6, device: str = "cpu",
+                 train_scenes: int = 8, val_scenes: int = 2, frames: int = 6, device: str = "cpu",
                  seeds: Sequence[int] = (0,), progress: bool = True) -> list:
     """Train and evaluate every row once per seed (the seed sets the initial weights and the data order; the
     scenes stay the same); returns one result per (row, seed), written to ``ablation.json`` / ``.md``
@@ -60,7 +60,8 @@ def run_ablation(out_dir: str, rows: Optional[Sequence[str]] = None, base: str =
         fit = evaluate(res["model"], train_set, device)
         results.append({"row": name, "seed": seed, "overrides": ROWS[name], "steps": res["step"], "iou": m["iou"],
                         "miou": m["miou"], "mstcv": m["mstcv"], "minstcv": m["minstcv"], "maxstcv": m["maxstcv"],
-                        "train_iou": fit["iou"], "train_miou": fit["miou"],
+                        "train_iou": fit["iou"], "train_miou": fit["miou"], "train_scenes": train_scenes,
+                        "val_scenes": val_scenes, "frames": frames,
                         "final_loss": res["losses"][-1], "seconds": time.time() - t0})
         r = results[-1]
         print(f"{name} (seed {seed}): IoU {r['iou']:.4f} mIoU {r['miou']:.4f} mSTCV {r['mstcv']:.4f} "
@@ -83,7 +84,10 @@ def table(results: list, base: str, steps: int) -> str:
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
 
     keys = ("iou", "miou", "mstcv", "minstcv", "maxstcv", "train_iou", "train_miou")
-    lines = [f"Base preset `{base}`, {steps} steps per row, same scenes; percentages (STCV: lower is better; "
+    r0 = results[0] if results else {}
+    scenes = (f"{r0['train_scenes']} training / {r0['val_scenes']} held-out scenes of {r0['frames']} frames"
+              if "train_scenes" in r0 else "same scenes")
+    lines = [f"Base preset `{base}`, {steps} steps per row, {scenes}; percentages (STCV: lower is better; "
              "IoU, mIoU and STCV on the held-out scenes, train IoU / mIoU on the training scenes).",
              "", "| row | seed | overrides | IoU | mIoU | mSTCV | minSTCV | maxSTCV | train IoU | train mIoU |",
              "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]

@@ -161,8 +161,9 @@ def ablate_cmd(args) -> int:
     from .ablate import run_ablation
 
     rows = args.rows.split(",") if args.rows else None
-    run_ablation(args.out, rows, base=args.base, steps=args.steps, train_scenes=args.scenes, frames=args.frames,
-                 device=_device(args.device), seeds=[int(x) for x in args.seeds.split(",")], progress=not args.quiet)
+    run_ablation(args.out, rows, base=args.base, steps=args.steps, train_scenes=args.scenes,
+                 val_scenes=args.val_scenes, frames=args.frames, device=_device(args.device),
+                 seeds=[int(x) for x in args.seeds.split(",")], progress=not args.quiet)
     print(f"wrote {args.out}/ablation.md and ablation.json")
     return 0
 
@@ -224,7 +225,9 @@ def main(argv=None) -> int:
     a.add_argument("--rows", default=None, help="comma list (default: all of stgs.ablate.ROWS)")
     a.add_argument("--base", default="synthetic")
     a.add_argument("--steps", type=int, default=200)
-    a.add_argument("--scenes", type=int, default=2)
+    a.add_argument("--scenes", type=int, default=8,
+                   help="training scenes (with 2, a row memorises them: RESULTS.md run 4)")
+    a.add_argument("--val-scenes", type=int, default=2, help="held-out scenes")
     a.add_argument("--frames", type=int, default=6)
     a.add_argument("--seeds", default="0", help="comma list of seeds; every row runs once per seed")
     a.add_argument("--out", default="stgs_ablation")
