@@ -15,7 +15,8 @@ def check_rigid(pose: torch.Tensor, name: str = "lidar2global", tol: float = 1e-
     """Raise ``ValueError`` unless every ``[..., 4, 4]`` matrix is a rigid transform (rotation + translation)."""
     if pose.shape[-2:] != (4, 4):
         raise ValueError(f"{name} must have shape [..., 4, 4], got {tuple(pose.shape)}")
-    p = pose.detach().double()
+    # a few 4x4 matrices: checked on the CPU after one copy (one wait for the GPU instead of three)
+    p = pose.detach().to("cpu", torch.float64)
     if not torch.isfinite(p).all():
         raise ValueError(f"{name} holds non-finite values")
     R = p[..., :3, :3]
