@@ -145,25 +145,25 @@ def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i):
 
 
 @wp.func
-def query_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int):
-    """LAYOUT_BLOCK: thread -> (query row, first and one-past-last channel of its block, batch)."""
+def thread_channels(tid: int, layout: int, n_chan: int, channels_per_thread: int, queries_per_batch: int):
+    """Thread -> (query row, batch, c0, c1, stride, cs), by ``layout``:
+
+    LAYOUT_STRIDED: ``stride = ceil(C / 4)`` threads per row; the thread's channels are ``c0 + k * stride`` for
+    k < 4, real where below C (``c1`` = C); ``cs`` holds them clamped into range (the clamped copies are read,
+    never written). LAYOUT_BLOCK: the contiguous block ``c0 .. c1 - 1`` of ``channels_per_thread`` channels
+    (``stride`` and ``cs`` unused)."""
+    if layout == LAYOUT_STRIDED:
+        stride = (n_chan + 3) / 4
+        row = tid / stride
+        t = tid - row * stride
+        last = n_chan - 1
+        cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
+                      wp.min(t + 3 * stride, last))
+        return row, row / queries_per_batch, t, n_chan, stride, cs
     blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
     row = tid / blocks
     c0 = (tid - row * blocks) * channels_per_thread
-    return row, c0, wp.min(c0 + channels_per_thread, n_chan), row / queries_per_batch
-
-
-@wp.func
-def strided_channels(tid: int, n_chan: int, queries_per_batch: int):
-    """LAYOUT_STRIDED: thread -> (query row, t, stride, batch, its channels ``t + k * stride`` for k < 4 clamped
-    into range), with ``stride = ceil(C / 4)`` threads per row. Channel ``t + k * stride`` is real only if it
-    is below C; the clamped copies are read, never written."""
-    stride = (n_chan + 3) / 4
-    row = tid / stride
-    t = tid - row * stride
-    last = n_chan - 1
-    c = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last), wp.min(t + 3 * stride, last))
-    return row, t, stride, row / queries_per_batch, c
+    return row, row / queries_per_batch, c0, wp.min(c0 + channels_per_thread, n_chan), 1, wp.vec4i(0, 0, 0, 0)
 
 
 @wp.func
@@ -198,38 +198,22 @@ def sample_forward_kernel(
 ):
     """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
 
-    ``layout`` LAYOUT_STRIDED (the GPU): one thread per (query row, 4 channels ``t + k * ceil(C / 4)``), summed
-    in registers: the projection and the taps of a sample are computed once per 4 channels, and neighbouring
-    threads read neighbouring channels of a tap. LAYOUT_BLOCK (the serial CPU): one thread per (query row,
-    block of ``channels_per_thread`` channels, every channel there), so the projection and the taps are
-    computed once per sample. Each thread owns its outputs (no atomics)."""
+    ``layout`` (:func:`thread_channels`) LAYOUT_STRIDED (the GPU): one thread per (query row, 4 channels
+    strided by ceil(C / 4)), summed in registers: the projection and the taps of a sample are computed once
+    per 4 channels, and neighbouring threads read neighbouring channels of a tap. LAYOUT_BLOCK (the serial
+    CPU): one thread per (query row, block of ``channels_per_thread`` channels, every channel there), so the
+    projection and the taps are computed once per sample. Each thread owns its outputs (no atomics)."""
     n_chan = out.shape[1]
     n_pix = feats.shape[1]
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
     zero = type(inv_w)(0.0)
-    if layout == LAYOUT_STRIDED:
-        row, t, stride, b, cs = strided_channels(wp.tid(), n_chan, queries_per_batch)
-        acc4 = wp.vector(zero, zero, zero, zero)
-        for p in range(points_per_query):
-            r = row * points_per_query + p
-            for n in range(num_cams):
-                sample = r * num_cams + n
-                image = b * num_cams + n
-                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-                if vis:
-                    for level in range(n_levels):
-                        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                        v4 = bw[0] * tap4(feats, image, idx[0], cs) + bw[1] * tap4(feats, image, idx[1], cs)
-                        v4 += bw[2] * tap4(feats, image, idx[2], cs) + bw[3] * tap4(feats, image, idx[3], cs)
-                        acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
-        for k in range(4):
-            if t + k * stride < n_chan:
-                out[row, t + k * stride] = acc4[k]
-        return
-    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
-    for c in range(c0, c1):
-        out[row, c] = zero
+    strided = layout == LAYOUT_STRIDED
+    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch)
+    acc4 = wp.vector(zero, zero, zero, zero)  # LAYOUT_STRIDED's sums
+    if not strided:
+        for c in range(c0, c1):
+            out[row, c] = zero
     for p in range(points_per_query):
         r = row * points_per_query + p
         for n in range(num_cams):
@@ -239,16 +223,25 @@ def sample_forward_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
-                    # would leak in, as it would into any sampler that multiplies instead of skipping)
-                    j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-                    for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                        wt = weights[sample, level * num_groups + g]
-                        for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                            v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
-                            v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
-                            # a plain read-modify-write: Warp's ``+=`` on an array is atomic
-                            out[row, c] = out[row, c] + wt * v
+                    if strided:
+                        v4 = bw[0] * tap4(feats, image, idx[0], cs) + bw[1] * tap4(feats, image, idx[1], cs)
+                        v4 += bw[2] * tap4(feats, image, idx[2], cs) + bw[3] * tap4(feats, image, idx[3], cs)
+                        acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
+                    else:
+                        # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
+                        # would leak in, as it would into any sampler that multiplies instead of skipping)
+                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                            wt = weights[sample, level * num_groups + g]
+                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
+                                v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
+                                # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+                                out[row, c] = out[row, c] + wt * v
+    if strided:
+        for k in range(4):
+            if c0 + k * stride < c1:
+                out[row, c0 + k * stride] = acc4[k]
 
 
 @wp.kernel(enable_backward=False)
@@ -278,26 +271,10 @@ def sample_backward_features_kernel(
     n_pix = grad_feats.shape[1]
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
-    if layout == LAYOUT_STRIDED:
-        row, t, stride, b, cs = strided_channels(wp.tid(), n_chan, queries_per_batch)
-        go4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
-        for p in range(points_per_query):
-            r = row * points_per_query + p
-            for n in range(num_cams):
-                sample = r * num_cams + n
-                image = b * num_cams + n
-                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-                if vis:
-                    for level in range(n_levels):
-                        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                        gw4 = wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), go4)
-                        for tap in range(4):
-                            if idx[tap] >= 0:
-                                for k in range(4):
-                                    if t + k * stride < n_chan:
-                                        wp.atomic_add(grad_feats, image, idx[tap], t + k * stride, bw[tap] * gw4[k])
-        return
-    row, c0, c1, b = query_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch)
+    strided = layout == LAYOUT_STRIDED
+    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch)
+    # LAYOUT_STRIDED: the thread's 4 output gradients, read once
+    go4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
     for p in range(points_per_query):
         r = row * points_per_query + p
         for n in range(num_cams):
@@ -307,16 +284,24 @@ def sample_backward_features_kernel(
             if vis:
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    # taps outside the level add an exact 0 to pixel 0
-                    j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-                    for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                        wt = weights[sample, level * num_groups + g]
-                        for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                            gw = wt * grad_out[row, c]
-                            wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
-                            wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
-                            wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
-                            wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
+                    if strided:
+                        gw4 = wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), go4)
+                        for tap in range(4):
+                            if idx[tap] >= 0:
+                                for k in range(4):
+                                    if c0 + k * stride < c1:
+                                        wp.atomic_add(grad_feats, image, idx[tap], c0 + k * stride, bw[tap] * gw4[k])
+                    else:
+                        # taps outside the level add an exact 0 to pixel 0
+                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                            wt = weights[sample, level * num_groups + g]
+                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                gw = wt * grad_out[row, c]
+                                wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                                wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                                wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                                wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
 
 
 @wp.kernel(enable_backward=False)
