@@ -151,6 +151,23 @@ def gather_rows_kernel(
         dst[r, c] = type(src[0, 0])(0.0)
 
 
+@wp.func
+def four_channels(first: int, step: int, count: int):
+    """Channels ``first + k * step`` (k < 4) clamped into ``[0, count)``: a thread's 4 channels of a tile. A
+    channel at or past ``count`` reads the last one (in bounds) and must not be written."""
+    last = count - 1
+    return wp.vec4i(wp.min(first, last), wp.min(first + step, last), wp.min(first + 2 * step, last),
+                    wp.min(first + 3 * step, last))
+
+
+def tile_threads(rows: int, *channels: int) -> int:
+    """Threads of a kernel with 4 channels a thread along each of ``channels``: ``rows * prod(ceil(c / 4))``."""
+    n = rows
+    for c in channels:
+        n *= (c + 3) // 4
+    return n
+
+
 @wp.kernel(enable_backward=False)
 def implicit_conv_kernel(
     table: wp.array2d(dtype=Any),
@@ -173,11 +190,7 @@ def implicit_conv_kernel(
     t = tid - r * n
     k3 = nbr.shape[1]
     c_in = table.shape[1]
-    # channels past the end read the last channel (in bounds) and are never written
-    co0 = wp.min(t, c_out - 1)
-    co1 = wp.min(t + n, c_out - 1)
-    co2 = wp.min(t + 2 * n, c_out - 1)
-    co3 = wp.min(t + 3 * n, c_out - 1)
+    co = four_channels(t, n, c_out)
     zero = type(weight[0, 0, 0])(0.0)
     acc = wp.vector(zero, zero, zero, zero)
     i = rows[r]
@@ -189,17 +202,11 @@ def implicit_conv_kernel(
             j = nbr[i, oo]
             if j >= 0:
                 for ci in range(c_in):
-                    acc += table[j, ci] * wp.vector(weight[o, ci, co0], weight[o, ci, co1], weight[o, ci, co2],
-                                                    weight[o, ci, co3])
+                    acc += table[j, ci] * wp.vector(weight[o, ci, co[0]], weight[o, ci, co[1]], weight[o, ci, co[2]],
+                                                    weight[o, ci, co[3]])
     for k in range(4):
-        co = t + k * n
-        if co < c_out:
-            out[r, co] = acc[k]
-
-
-def implicit_conv_threads(rows: int, c_out: int) -> int:
-    """Threads of :func:`implicit_conv_kernel` for ``rows`` rows (4 output channels per thread)."""
-    return rows * ((c_out + 3) // 4)
+        if t + k * n < c_out:
+            out[r, t + k * n] = acc[k]
 
 
 @wp.kernel(enable_backward=False)
@@ -213,61 +220,32 @@ def weight_grad_kernel(
 ):
     """grad_weight[o, ci, co] += sum over the pairs p of a chunk (all of offset o) of x[p, ci] * gy[p, co].
 
-    One thread per (chunk, block of 4 input channels, 4 output channels): it keeps a 4 x 4 tile of sums in
-    registers, so each pair costs it 8 loads for 16 products (one load per product untiled). Its output
-    channels are ``t, t + n, t + 2n, t + 3n`` with ``n = ceil(C_out / 4)``, so that neighbouring threads read
-    neighbouring columns of ``gy``. Chunks hold a bounded number of pairs so that the big centre offset is
-    split across threads."""
+    One thread per (chunk, 4 input channels, 4 output channels), both strided like the product kernel's
+    (``t + k * ceil(C / 4)``): it keeps the 4 x 4 tile of sums in registers, so each pair costs it 8 loads for
+    16 products (one load per product untiled). Chunks hold a bounded number of pairs so that the big centre
+    offset is split across threads."""
     tid = wp.tid()
     c_in = x.shape[1]
     c_out = gy.shape[1]
-    ci_blocks = (c_in + 3) / 4
-    n = (c_out + 3) / 4
-    per_chunk = ci_blocks * n
+    n_in = (c_in + 3) / 4
+    n_out = (c_out + 3) / 4
+    per_chunk = n_in * n_out
     chunk = tid / per_chunk
     rest = tid - chunk * per_chunk
-    cb = rest / n
-    t = rest - cb * n
-    # channels past the end read the last channel (in bounds) and are never written
-    ci0 = wp.min(cb * 4, c_in - 1)
-    ci1 = wp.min(cb * 4 + 1, c_in - 1)
-    ci2 = wp.min(cb * 4 + 2, c_in - 1)
-    ci3 = wp.min(cb * 4 + 3, c_in - 1)
-    co0 = wp.min(t, c_out - 1)
-    co1 = wp.min(t + n, c_out - 1)
-    co2 = wp.min(t + 2 * n, c_out - 1)
-    co3 = wp.min(t + 3 * n, c_out - 1)
+    ti = rest / n_out
+    to = rest - ti * n_out
+    ci = four_channels(ti, n_in, c_in)
+    co = four_channels(to, n_out, c_out)
     zero = type(x[0, 0])(0.0)
-    a0 = wp.vector(zero, zero, zero, zero)
-    a1 = wp.vector(zero, zero, zero, zero)
-    a2 = wp.vector(zero, zero, zero, zero)
-    a3 = wp.vector(zero, zero, zero, zero)
+    acc = wp.outer(wp.vector(zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
     for p in range(chunk_first[chunk], chunk_last[chunk]):
-        g = wp.vector(gy[p, co0], gy[p, co1], gy[p, co2], gy[p, co3])
-        a0 += x[p, ci0] * g
-        a1 += x[p, ci1] * g
-        a2 += x[p, ci2] * g
-        a3 += x[p, ci3] * g
+        acc += wp.outer(wp.vector(x[p, ci[0]], x[p, ci[1]], x[p, ci[2]], x[p, ci[3]]),
+                        wp.vector(gy[p, co[0]], gy[p, co[1]], gy[p, co[2]], gy[p, co[3]]))
     o = chunk_offset[chunk]
     for j in range(4):
-        ci = cb * 4 + j
-        if ci < c_in:
-            row = a0
-            if j == 1:
-                row = a1
-            elif j == 2:
-                row = a2
-            elif j == 3:
-                row = a3
-            for k in range(4):
-                co = t + k * n
-                if co < c_out:
-                    wp.atomic_add(grad_weight, o, ci, co, row[k])
-
-
-def weight_grad_threads(n_chunks: int, c_in: int, c_out: int) -> int:
-    """Threads of :func:`weight_grad_kernel` for ``n_chunks`` chunks (4 x 4 channel tiles)."""
-    return n_chunks * ((c_in + 3) // 4) * ((c_out + 3) // 4)
+        for k in range(4):
+            if ti + j * n_in < c_in and to + k * n_out < c_out:
+                wp.atomic_add(grad_weight, o, ti + j * n_in, to + k * n_out, acc[j, k])
 
 
 def _register_overloads() -> None:

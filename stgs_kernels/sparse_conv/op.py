@@ -197,7 +197,7 @@ def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
     out = table.new_empty(rows.shape[0], weight.shape[2])
-    threads = K.implicit_conv_threads(rows.shape[0], weight.shape[2])
+    threads = K.tile_threads(rows.shape[0], weight.shape[2])
     if threads > 0:
         _warp.launch(_warp.concrete_kernel(K.implicit_conv_kernel, table.dtype), threads,
                      [table, nbr, rows, weight, int(flip), out], like=table)
@@ -256,7 +256,7 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
         n_chunks = chunk_first.shape[0]
         if n_chunks > 0:
             _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
-                         K.weight_grad_threads(n_chunks, weight.shape[1], weight.shape[2]),
+                         K.tile_threads(n_chunks, weight.shape[1], weight.shape[2]),
                          [x, gy, chunk_first, chunk_last, chunk_offset, grad_weight],
                          like=x)
     else:
