@@ -16,6 +16,15 @@ def sync(device):
         torch.cuda.synchronize(device)
 
 
+def kernel_ms(prof, calls: int) -> float:
+    """GPU kernel time per call of a ``torch.profiler`` run over ``calls`` calls, from device-side events only.
+    (Custom ops' CPU-side events also carry the device time of the kernels they launch; adding those would
+    count every kernel twice.)"""
+    from torch.autograd import DeviceType
+
+    return sum(e.self_device_time_total for e in prof.key_averages() if e.device_type == DeviceType.CUDA) / calls / 1e3
+
+
 def timed(fn, device, repeats, warmup):
     """Median and all run times (ms) of ``fn``: CUDA events on the GPU, wall time on the CPU."""
     for _ in range(warmup):

@@ -27,9 +27,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from cameras import surround_lidar2img  # noqa: E402
-from common import device_name, measure, print_table, write_json  # noqa: E402
-
-from common import timed, peak_extra_mb  # noqa: E402
+from common import device_name, measure, peak_extra_mb, print_table, timed, write_json  # noqa: E402
 
 from stgs import STGS, STGSConfig  # noqa: E402
 from stgs.streaming import StreamingSTGS  # noqa: E402
@@ -113,10 +111,9 @@ def main():
 def profile_steps(step, device, steps: int = 2) -> None:
     """Print the ops and kernels of ``steps`` training steps, sorted by GPU time (CPU time on the CPU), and
     the total GPU kernel time per step against the wall time."""
-    from torch.autograd import DeviceType
     from torch.profiler import ProfilerActivity, profile
 
-    from common import sync
+    from common import kernel_ms, sync
 
     cuda = device.type == "cuda"
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])
@@ -131,8 +128,7 @@ def profile_steps(step, device, steps: int = 2) -> None:
     events = prof.key_averages()
     line = f"\n== profile of {steps} training steps: wall {wall:.1f} ms per step (profiler on)"
     if cuda:
-        kernels = sum(e.self_device_time_total for e in events if e.device_type == DeviceType.CUDA) / steps / 1e3
-        line += f", GPU kernels {kernels:.1f} ms per step"
+        line += f", GPU kernels {kernel_ms(prof, steps):.1f} ms per step"
     print(line)
     print(events.table(sort_by="self_device_time_total" if cuda else "self_cpu_time_total", row_limit=40,
                        max_name_column_width=70))

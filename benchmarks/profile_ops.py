@@ -26,7 +26,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import sync  # noqa: E402
+from common import kernel_ms, sync  # noqa: E402
 
 
 def splat_case(args, device):
@@ -68,15 +68,6 @@ def sparse_conv_case(args, device):
 
 
 CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case}
-
-
-def kernel_ms(prof, calls: int) -> float:
-    """GPU time per call summed over device-side events only. (Custom ops' CPU-side events also carry the
-    device time of the kernels they launch; adding those would count every kernel twice.)"""
-    from torch.autograd import DeviceType
-
-    total_us = sum(e.self_device_time_total for e in prof.key_averages() if e.device_type == DeviceType.CUDA)
-    return total_us / calls / 1e3
 
 
 def main():
