@@ -82,11 +82,14 @@ def _descriptor(x, held: list):
     return wp.from_torch(t, requires_grad=False, return_ctype=True)
 
 
-def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None) -> None:
+def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None,
+           block_dim: int = 0) -> None:
     """Launch a concrete ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors.
 
     ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as array descriptors, and scalars.
-    Outputs must be tensors allocated by the caller (never broadcast views)."""
+    Outputs must be tensors allocated by the caller (never broadcast views). ``block_dim`` > 0 launches the
+    kernel tiled: ``dim`` blocks of ``block_dim`` threads, ``wp.tid()`` = (block, lane); on the CPU a block is
+    one thread unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``)."""
     dev = device_of(like)
     if dim <= 0:
         return
@@ -94,4 +97,8 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     args = [_descriptor(x, held) for x in inputs]
     adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
     stream = wp.stream_from_torch(like.device) if dev.is_cuda else None
-    wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
+    if block_dim > 0:
+        wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
+                        adjoint=adjoint, adj_inputs=adj)
+    else:
+        wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)

@@ -7,7 +7,8 @@ import warp as wp
 
 import stgs_kernels  # noqa: F401  (configures Warp)
 
-KERNEL_MODULES = ["stgs_kernels.splat.kernels", "stgs_kernels.sampling.kernels", "stgs_kernels.sparse_conv.kernels",
+KERNEL_MODULES = ["stgs_kernels.splat.kernels", "stgs_kernels.sampling.kernels", "stgs_kernels.sampling.backward_kernels",
+                  "stgs_kernels.sparse_conv.kernels",
                   "stgs_kernels.render.kernels"]
 
 

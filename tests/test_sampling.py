@@ -122,13 +122,19 @@ def test_only_the_gradients_asked_for(device, which):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
 
 
-@pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4)])
+@pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4), (130, 2), (48, 16)])
 def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
-    # the CUDA layout (4 channels a thread, strided by ceil(C / 4), clamped copies never written) run by the
-    # CPU backend, so that every CI run checks its indexing, including C not a multiple of 4 and C < 4
+    # the CUDA layouts run by the CPU backend, so that every CI run checks their indexing: the forward's
+    # 4 channels a thread, strided by ceil(C / 4) (clamped copies never written), and the backward's block of
+    # 32 lanes per query row (Warp's cooperative CPU blocks), with C not a multiple of 4, C < 4, fewer channels
+    # in a group than lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4
+    import warp as wp
+
     from stgs_kernels.sampling import kernels as K, op
 
     monkeypatch.setattr(op, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
+    monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
+    assert op._backward_lanes(torch.empty(0)) == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
     out = sample_multiview(levels, pts, cams, IMG, w)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))

@@ -14,7 +14,7 @@ Layouts (all contiguous, flattened by the op):
   locs    [R * N, 2]        normalised (u / W, v / H) (LOCATE_GIVEN)
   weights [R * N, L * G]
   out     [B * Q, C]
-Channel c belongs to group c / (C / G).
+Channel c belongs to group c / (C / G). The backward kernel is in ``backward_kernels.py``.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from .._overloads import SCALARS, register
 
 LOCATE_PROJECT = wp.constant(0)
 LOCATE_GIVEN = wp.constant(1)
-# how the forward and feature-gradient kernels map threads to channels (see sample_forward_kernel)
+# how the forward kernel maps threads to channels (see sample_forward_kernel)
 LAYOUT_BLOCK = wp.constant(0)
 LAYOUT_STRIDED = wp.constant(1)
 
@@ -245,169 +245,6 @@ def sample_forward_kernel(
 
 
 @wp.kernel(enable_backward=False)
-def sample_backward_features_kernel(
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
-    queries_per_batch: int,
-    points_per_query: int,
-    num_cams: int,
-    num_groups: int,
-    layout: int,
-    channels_per_thread: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
-    grad_feats: wp.array3d(dtype=Any),
-):
-    """dL/dfeats: the forward's walk (same ``layout``), scattering ``weight * tap weight * dL/dout`` with
-    atomics, so that neighbouring threads add to neighbouring channels."""
-    n_chan = grad_out.shape[1]
-    n_pix = grad_feats.shape[1]
-    n_levels = shapes.shape[0]
-    group_size = n_chan / num_groups
-    strided = layout == LAYOUT_STRIDED
-    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch)
-    # LAYOUT_STRIDED: the thread's 4 output gradients, read once
-    go4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
-    for p in range(points_per_query):
-        r = row * points_per_query + p
-        for n in range(num_cams):
-            sample = r * num_cams + n
-            image = b * num_cams + n
-            xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-            if vis:
-                for level in range(n_levels):
-                    idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    if strided:
-                        gw4 = wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), go4)
-                        for tap in range(4):
-                            if idx[tap] >= 0:
-                                for k in range(4):
-                                    if c0 + k * stride < c1:
-                                        wp.atomic_add(grad_feats, image, idx[tap], c0 + k * stride, bw[tap] * gw4[k])
-                    else:
-                        # taps outside the level add an exact 0 to pixel 0
-                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                            wt = weights[sample, level * num_groups + g]
-                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                gw = wt * grad_out[row, c]
-                                wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
-                                wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
-                                wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
-                                wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
-
-
-@wp.kernel(enable_backward=False)
-def sample_backward_weights_kernel(
-    feats: wp.array3d(dtype=Any),
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
-    points_per_query: int,
-    queries_per_batch: int,
-    num_cams: int,
-    num_groups: int,
-    groups_per_thread: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
-    grad_weights: wp.array2d(dtype=Any),
-    grad_points: wp.array2d(dtype=Any),
-    grad_locs: wp.array2d(dtype=Any),
-):
-    """dL/dweights and dL/d(location), one thread per (sample, block of ``groups_per_thread`` groups), summing
-    over the groups' channels (GPU: one group per thread; serial CPU: all groups, one projection per sample).
-
-    The location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian, to
-    ``grad_points``. Visibility is a step: its boundary gets no gradient. Invisible samples' weights get 0."""
-    tid = wp.tid()
-    blocks = (num_groups + groups_per_thread - 1) / groups_per_thread
-    sample = tid / blocks
-    g0 = (tid - sample * blocks) * groups_per_thread
-    g1 = wp.min(g0 + groups_per_thread, num_groups)
-    r = sample / num_cams
-    n = sample - r * num_cams
-    row = r / points_per_query
-    b = row / queries_per_batch
-    image = b * num_cams + n
-    n_chan = grad_out.shape[1]
-    n_pix = feats.shape[1]
-    n_levels = shapes.shape[0]
-    group_size = n_chan / num_groups
-    zero = type(inv_w)(0.0)
-    one = type(inv_w)(1.0)
-    xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-    if not vis:
-        for level in range(n_levels):
-            for g in range(g0, g1):
-                grad_weights[sample, level * num_groups + g] = zero
-        return
-    gx = zero
-    gy = zero
-    for level in range(n_levels):
-        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-        hh = one - lh
-        hw = one - lw
-        # branch-free taps: outside ones read pixel 0 and are masked to 0
-        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
-        m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
-                      wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))
-        sx = type(inv_w)(shapes[level, 1])
-        sy = type(inv_w)(shapes[level, 0])
-        for g in range(g0, g1):
-            w = weights[sample, level * num_groups + g]
-            # everything below is linear in the four taps' dot products with dL/dout over the group
-            s00 = zero
-            s01 = zero
-            s10 = zero
-            s11 = zero
-            for c in range(g * group_size, (g + 1) * group_size):
-                go = grad_out[row, c]
-                s00 += go * feats[image, j[0], c]
-                s01 += go * feats[image, j[1], c]
-                s10 += go * feats[image, j[2], c]
-                s11 += go * feats[image, j[3], c]
-            s00 *= m[0]
-            s01 *= m[1]
-            s10 *= m[2]
-            s11 *= m[3]
-            grad_weights[sample, level * num_groups + g] = bw[0] * s00 + bw[1] * s01 + bw[2] * s10 + bw[3] * s11
-            d_lw = hh * (s01 - s00) + lh * (s11 - s10)
-            d_lh = hw * (s10 - s00) + lw * (s11 - s01)
-            # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False: pixel = xn * W_l - 0.5)
-            gx += w * d_lw * sx
-            gy += w * d_lh * sy
-    if mode == LOCATE_GIVEN:
-        wp.atomic_add(grad_locs, sample, 0, gx)
-        wp.atomic_add(grad_locs, sample, 1, gy)
-        return
-    # xn = (pu / d) / W: d xn / d X_j = (M[0, j] - u M[2, j]) / (d W), likewise for yn
-    x = points[r, 0]
-    y = points[r, 1]
-    z = points[r, 2]
-    pu, pv, d = project(cams, image, x, y, z)
-    u = pu / d
-    v = pv / d
-    su = gx * inv_w / d
-    sv = gy * inv_h / d
-    for j in range(3):
-        dj = su * (cams[image, j] - u * cams[image, 8 + j]) + sv * (cams[image, 4 + j] - v * cams[image, 8 + j])
-        wp.atomic_add(grad_points, r, j, dj)
-
-
-@wp.kernel(enable_backward=False)
 def project_kernel(
     points: wp.array2d(dtype=Any),
     cams: wp.array2d(dtype=Any),
@@ -482,9 +319,6 @@ def _register_overloads() -> None:
         common = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "inv_w": scalar, "inv_h": scalar,
                   "depth_eps": scalar}
         register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common})
-        register(sample_backward_features_kernel, scalar, {"grad_out": a2, "grad_feats": a3, **common})
-        register(sample_backward_weights_kernel, scalar,
-                 {"feats": a3, "grad_out": a2, "grad_weights": a2, "grad_points": a2, "grad_locs": a2, **common})
         scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
         register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
         register(project_backward_kernel, scalar,

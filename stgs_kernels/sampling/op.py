@@ -12,6 +12,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
+from . import backward_kernels as BK
 from . import kernels as K
 
 DEPTH_EPS = 1e-5
@@ -31,6 +32,21 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
     if t.device.type == "cpu":
         return int(K.LAYOUT_BLOCK), channels, 1
     return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
+
+
+def _backward_lanes(t: torch.Tensor) -> int:
+    """Threads per query row of the backward kernel (one block each): a warp on the GPU, whose lanes read
+    neighbouring channels; on the CPU the launch resolves to one thread for all channels."""
+    return 32
+
+
+def _geometry_grads(points, locs, weights, need: bool, mode: int):
+    """Output buffers of the point, location and weight gradients (empty 2D where not computed; the point
+    gradient only with projected points, the location gradient only with given ones)."""
+    def buf(t, used):
+        # separate tensors: a custom op's outputs must not alias each other
+        return torch.empty_like(t) if need and used else t.new_empty(0, t.shape[1])
+    return buf(points, mode != LOCATE_GIVEN), buf(locs, mode == LOCATE_GIVEN), buf(weights, True)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -104,47 +120,35 @@ def _sample_backward(
     computed: without ``need_feats`` the feature gradient is an empty tensor (no scatter, no feature-sized
     buffer: the model's history frames come from the backbone without gradient); without ``need_geometry``
     the point, location and weight gradients are empty."""
-    grad_out = _dense(grad_out)  # read by both kernels: compact a broadcast gradient once
-    grad_feats = torch.zeros_like(feats) if need_feats else feats.new_empty(0)
-    # (separate empty tensors: a custom op's outputs must not alias each other)
-    grad_points = torch.zeros_like(points) if need_geometry else feats.new_empty(0)
-    grad_locs = torch.zeros_like(locs) if need_geometry else feats.new_empty(0)
-    # every element written by the weights kernel
-    grad_weights = torch.empty_like(weights) if need_geometry else feats.new_empty(0)
+    grad_out = _dense(grad_out)  # compact a broadcast gradient once
+    # gradients not asked for are empty arrays of the kernel's ranks; every element of the geometry
+    # gradients is written by the kernel, the feature gradient is added to
+    grad_feats = torch.zeros_like(feats) if need_feats else feats.new_empty(0, 0, 0)
+    grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
-    if rows > 0:
+    if rows > 0 and (need_feats or need_geometry):
         dt = feats.dtype
-        layout, cpt, per_row = _channel_layout(feats, C)
-        geometry = [int(mode), points, cams, locs, weights, grad_out]
-        scalars = [_scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps)]
-    if rows > 0 and need_feats:
         _warp.launch(
-            _warp.concrete_kernel(K.sample_backward_features_kernel, dt),
-            rows * per_row,
-            [shapes, start, *geometry,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt, *scalars,
-             grad_feats],
+            _warp.concrete_kernel(BK.sample_backward_kernel, dt),
+            rows,
+            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out,
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), int(need_feats),
+             int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
+             _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,
-        )
-    if rows > 0 and need_geometry:
-        gpt = int(num_groups) if feats.device.type == "cpu" else 1
-        _warp.launch(
-            _warp.concrete_kernel(K.sample_backward_weights_kernel, dt),
-            weights.shape[0] * ((num_groups + gpt - 1) // gpt),
-            [feats, shapes, start, *geometry, int(points_per_query), int(num_queries),
-             int(num_cams), int(num_groups), gpt, *scalars, grad_weights, grad_points, grad_locs],
-            like=feats,
+            block_dim=_backward_lanes(feats),
         )
     elif need_geometry:
-        grad_weights.zero_()
+        for t in (grad_points, grad_locs, grad_weights):
+            t.zero_()
     return grad_feats, grad_points, grad_locs, grad_weights
 
 
 @_sample_backward.register_fake
 def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query,
       num_cams, num_groups, image_size, depth_eps, need_feats, need_geometry):
-    return ((torch.empty_like(feats) if need_feats else feats.new_empty(0)),) + tuple(
-        torch.empty_like(t) if need_geometry else feats.new_empty(0) for t in (points, locs, weights))
+    return ((torch.empty_like(feats) if need_feats else feats.new_empty(0, 0, 0)),
+            *_geometry_grads(points, locs, weights, need_geometry, mode))
 
 
 def _sample_setup(ctx, inputs, output):
