@@ -134,7 +134,7 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
 
     monkeypatch.setattr(op, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    assert op._backward_lanes(torch.empty(0)) == 32
+    assert op.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
     out = sample_multiview(levels, pts, cams, IMG, w)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))

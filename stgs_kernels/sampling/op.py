@@ -34,10 +34,9 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
     return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
 
 
-def _backward_lanes(t: torch.Tensor) -> int:
-    """Threads per query row of the backward kernel (one block each): a warp on the GPU, whose lanes read
-    neighbouring channels; on the CPU the launch resolves to one thread for all channels."""
-    return 32
+# threads per query row of the backward kernel (one block each): a warp on the GPU, whose lanes read
+# neighbouring channels; on the CPU the launch resolves to one thread for all channels
+BACKWARD_LANES = 32
 
 
 def _geometry_grads(points, locs, weights, need: bool, mode: int):
@@ -136,7 +135,7 @@ def _sample_backward(
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
              _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,
-            block_dim=_backward_lanes(feats),
+            block_dim=BACKWARD_LANES,
         )
     elif need_geometry:
         for t in (grad_points, grad_locs, grad_weights):
