@@ -5,11 +5,15 @@
 #   . /root/devwarp/env && bash benchmarks/device_run.sh [quick] [chunk sizes to sweep...]
 # "quick" (for a short device budget): only the CUDA tests, 10 timed runs, one reference run.
 # Every stage has a time limit (T_TESTS, T_BENCH, T_MODEL seconds), so one stage cannot eat the whole call.
+# SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, splat, sampling, sparse_conv,
+# model), e.g. those whose code did not change since the last run.
 set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
 tests=(tests); reps=(); mreps=()
 [ $quick = 1 ] && tests=(tests -k "cuda") && reps=(--repeats 10 --reference-repeats 1) && mreps=(--repeats 3)
+skip=" ${SKIP:-} "
+want() { [[ "$skip" != *" $1 "* ]]; }
 out=${OUT:-/tmp/out}
 # the device tool brings back at most 8 files: every stage writes into $work, packed into $out/results.tgz
 # after each stage (so that a call cut short still returns what it finished)
@@ -19,17 +23,21 @@ pack() { tar czf "$out/results.tgz" -C "$work" .; }
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$work/gpu.txt"
 lscpu | grep -m1 "Model name" | tee -a "$work/gpu.txt"
-timeout ${T_TESTS:-420} python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 | tee "$work/pytest.log" | tail -25
-pack
-timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack
-timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" 2>&1 | tee "$work/bench_sampling.log"; pack
-timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset --json "$work/sparse_conv_cuda.json" \
-  2>&1 | tee "$work/bench_sparse_conv.log"; pack
+if want tests; then
+  timeout ${T_TESTS:-420} python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 | tee "$work/pytest.log" | tail -25
+  pack
+fi
+want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a \
+  --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
+want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \
+  2>&1 | tee "$work/bench_sampling.log"; pack; }
+want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset \
+  --json "$work/sparse_conv_cuda.json" 2>&1 | tee "$work/bench_sparse_conv.log"; pack; }
 for op in splat sampling sparse_conv; do
-  timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack
+  want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
 done
 grep -h "^==" "$work"/profile_*.txt
-for amp in "" --amp; do
+want model && for amp in "" --amp; do
   timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp --profile "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
     | tee -a "$work/bench_model.log" | grep -A4 "^ST-GS\|^== profile"
   pack
