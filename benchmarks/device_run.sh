@@ -6,7 +6,7 @@
 # "quick" (for a short device budget): only the CUDA tests, 10 timed runs, one reference run.
 # Every stage has a time limit (T_TESTS, T_BENCH, T_MODEL seconds), so one stage cannot eat the whole call.
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, splat, sampling, sparse_conv,
-# model), e.g. those whose code did not change since the last run.
+# model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
@@ -37,7 +37,8 @@ for op in splat sampling sparse_conv; do
   want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
 done
 grep -h "^==" "$work"/profile_*.txt
-want model && for amp in "" --amp; do
+amps=("" --amp); want amp || amps=("")
+want model && for amp in "${amps[@]}"; do
   timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp --profile "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
     | tee -a "$work/bench_model.log" | grep -A4 "^ST-GS\|^== profile"
   pack
