@@ -2,9 +2,10 @@
 
 Layouts as in ``kernels.py``. One block of ``lanes`` threads (``wp.block_dim()``; 32 on the GPU, 1 on the
 CPU) owns one query row ``row`` = (batch, query) and walks its samples (point p, camera n) and levels, as the
-forward does. Lane ``i`` handles the channels ``g * group_size + i + k * lanes`` of each group g, so the lanes
-of a block read neighbouring channels of a tap (one coalesced line per group on the GPU). For every visible
-sample and level a lane
+forward does. Lane ``i`` handles the contiguous chunk ``i * chunk ... (i + 1) * chunk - 1`` of each group's
+channels (``chunk = ceil(group_size / lanes)``): on the GPU, with 32 channels a group, one channel a lane and
+one coalesced line per group; on the CPU a whole group in a loop the compiler can vectorise. For every
+visible sample and level a lane
 
 - scatters ``weight * tap weight * dL/dout`` of its channels into the feature gradient (atomics: other rows'
   samples hit the same pixels), and
@@ -34,11 +35,12 @@ GROUPS_PER_REDUCTION = 4
 
 
 @wp.func
-def scatter_taps(grad_feats: wp.array3d(dtype=Any), image: int, idx: wp.vec4i, c: int, v: Any):
-    """grad_feats[image, idx[t], c] += v[t] for the taps inside their level."""
-    for t in range(4):
-        if idx[t] >= 0:
-            wp.atomic_add(grad_feats, image, idx[t], c, v[t])
+def inside_taps(idx: wp.vec4i):
+    """``idx`` with every tap outside its level (-1) replaced by one inside it, or by pixel 0 where none is
+    (which only level tables that disagree with the features can cause; every weight is then 0)."""
+    any_inside = wp.max(wp.max(wp.max(idx[0], idx[1]), wp.max(idx[2], idx[3])), 0)
+    return wp.vec4i(wp.where(idx[0] >= 0, idx[0], any_inside), wp.where(idx[1] >= 0, idx[1], any_inside),
+                    wp.where(idx[2] >= 0, idx[2], any_inside), wp.where(idx[3] >= 0, idx[3], any_inside))
 
 
 @wp.func
@@ -83,6 +85,7 @@ def sample_backward_kernel(
     n_pix = feats.shape[1]
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
+    chunk = (group_size + lanes - 1) / lanes
     zero = type(inv_w)(0.0)
     one = type(inv_w)(1.0)
     for p in range(points_per_query):
@@ -107,8 +110,10 @@ def sample_backward_kernel(
                 idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
                 hh = one - lh
                 hw = one - lw
-                # taps outside the level are read at pixel 0 and masked to 0 (branch-free loads)
-                j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                # taps outside the level (weight 0) are redirected to a tap inside it: their reads are masked
+                # and their scatters add an exact 0 there, so the loops below need no branch (which would
+                # stop the CPU compiler vectorising them) and add to no pixel other rows' samples do not
+                j = inside_taps(idx)
                 m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
                               wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))
                 sx = type(inv_w)(shapes[level, 1])
@@ -119,13 +124,19 @@ def sample_backward_kernel(
                         g = g0 + k
                         if g < num_groups:
                             wt = weights[sample, level * num_groups + g]
+                            c_lo = g * group_size + lane * chunk  # this lane's channels of group g
+                            c_hi = wp.min(c_lo + chunk, (g + 1) * group_size)
+                            if need_feats != 0:
+                                for c in range(c_lo, c_hi):
+                                    gw = wt * grad_out[row, c]
+                                    wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                                    wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                                    wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                                    wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
                             s = wp.vector(zero, zero, zero, zero)  # taps . dL/dout over the lane's channels
-                            for c in range(g * group_size + lane, (g + 1) * group_size, lanes):
-                                go = grad_out[row, c]
-                                if need_geometry != 0:
-                                    s += go * tap_channel(feats, image, j, c)
-                                if need_feats != 0:
-                                    scatter_taps(grad_feats, image, idx, c, (wt * go) * bw)
+                            if need_geometry != 0:
+                                for c in range(c_lo, c_hi):
+                                    s += grad_out[row, c] * tap_channel(feats, image, j, c)
                             s = wp.cw_mul(s, m)
                             share[k] = wp.dot(bw, s)
                             # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False)
