@@ -24,7 +24,7 @@ _scalar = _warp.scalar
 
 
 def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
-    """(layout, channels per thread, threads per query row) of the forward and feature-gradient kernels.
+    """(layout, channels per thread, threads per query row) of the forward kernel.
 
     GPU: 4 channels a thread, strided by ceil(C / 4), summed in registers (neighbouring threads read
     neighbouring channels of a tap; each projection serves 4 channels). Serial CPU: all channels in one
