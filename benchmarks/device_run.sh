@@ -12,6 +12,8 @@ quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
 tests=(tests); reps=(); mreps=()
 [ $quick = 1 ] && tests=(tests -k "cuda") && reps=(--repeats 10 --reference-repeats 1) && mreps=(--repeats 3)
+# TESTS="tests/test_sampling.py -k cuda" replaces the pytest arguments
+[ -n "${TESTS:-}" ] && read -r -a tests <<< "$TESTS"
 skip=" ${SKIP:-} "
 want() { [[ "$skip" != *" $1 "* ]]; }
 out=${OUT:-/tmp/out}
