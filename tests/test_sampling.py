@@ -147,6 +147,48 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"grad {i}")
 
 
+def test_query_order_is_a_batch_major_spatial_permutation(device):
+    from stgs_kernels.sampling import op
+
+    _, pts, _, _ = make_inputs(3, 700, 4, 1, 1, 1, device, seed=23)
+    pts = pts.detach().clone()
+    pts[0, 5] = float("nan")  # a query of NaN points still gets a place
+    order = op.query_order(pts)
+    assert order.dtype == torch.int32 and order.device.type == device.type
+    assert torch.equal(order.sort().values.cpu().long(), torch.arange(3 * 700))
+    assert torch.equal(order.cpu().long() // 700, torch.arange(3).repeat_interleave(700))  # batch-major
+    # along the curve, consecutive queries lie much closer together than in the given (random) order
+    c = pts.cpu().mean(2).reshape(-1, 3).nan_to_num()
+    step = lambda idx: (c[idx[1:]] - c[idx[:-1]]).norm(dim=-1).median()  # noqa: E731
+    assert step(order.cpu().long()) < 0.4 * step(torch.arange(3 * 700))
+    assert op.query_order(pts[:, :10]).numel() == 0  # few rows: taken as they come
+
+
+@pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
+def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G):
+    # the kernels take the rows in query_order's order: every row must still be computed once, with its
+    # own batch's cameras and features, forward and every gradient (NaN points included)
+    from stgs_kernels.sampling import op
+
+    monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+    levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, seed=24)
+    with torch.no_grad():
+        pts[0, 3] = float("nan")
+    assert op.query_order(pts).numel() == B * Q
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
+    grads = list(torch.autograd.grad(out, [pts, w, *levels], go.to(out)))
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = ref.sample_multiview(l64, p64, c64, IMG, w64)
+    assert_close(out, exp, rtol=1e-4, atol=1e-5, what="forward")
+    exp_grads = list(torch.autograd.grad(exp, [p64, w64, *l64], go))
+    # NaN points get a zero gradient (the reference's is NaN there)
+    assert torch.equal(grads[0][0, 3].cpu(), torch.zeros(P, 3))
+    grads[0][0, 3] = exp_grads[0][0, 3] = 0
+    for i, (a, e) in enumerate(zip(grads, exp_grads)):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"grad {i}")
+
+
 def test_gradients_realistic_size(device):
     # 2,000 queries x 4 points, 6 cameras, 3 levels of 32 channels in 4 groups
     levels, pts, cams, w = make_inputs(1, 2000, 4, 6, 32, 4, device, shapes=[(16, 24), (8, 12), (4, 6)])
@@ -317,7 +359,8 @@ def test_torch_compile_and_opcheck(device):
     table, start = op._level_table(shapes, flat.device)
     B, Q, P, N = 1, 10, 2, 3
     args = (flat.reshape(B * N, -1, 8), table, start, op.LOCATE_PROJECT, pts.detach().reshape(-1, 3),
-            cams.reshape(N, 16), flat.new_empty(0, 2), w.detach().reshape(B * Q * P * N, -1), Q, P, N, 2,
+            cams.reshape(N, 16), flat.new_empty(0, 2), w.detach().reshape(B * Q * P * N, -1),
+            torch.randperm(B * Q).to(device=flat.device, dtype=torch.int32), Q, P, N, 2,
             [float(IMG[0]), float(IMG[1])], 1e-5)
     torch.library.opcheck(torch.ops.stgs.sample_forward.default, args)
     torch.library.opcheck(torch.ops.stgs.project_points.default,

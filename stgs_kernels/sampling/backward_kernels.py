@@ -28,7 +28,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .kernels import LOCATE_GIVEN, bilinear_taps, locate, project
+from .kernels import LOCATE_GIVEN, bilinear_taps, locate, ordered_row, project
 
 # groups whose weight gradients one tile reduction sums at once
 GROUPS_PER_REDUCTION = 4
@@ -60,6 +60,7 @@ def sample_backward_kernel(
     locs: wp.array2d(dtype=Any),
     weights: wp.array2d(dtype=Any),
     grad_out: wp.array2d(dtype=Any),
+    order: wp.array(dtype=wp.int32),
     queries_per_batch: int,
     points_per_query: int,
     num_cams: int,
@@ -75,10 +76,12 @@ def sample_backward_kernel(
     grad_locs: wp.array2d(dtype=Any),
 ):
     """dL/dfeats (``need_feats``) and dL/d(weights, points or locations) (``need_geometry``) of
-    ``sample_forward_kernel``; launched tiled, one block per query row (see the module docstring).
+    ``sample_forward_kernel``; launched tiled, one block per query row, rows taken in ``order`` as the forward
+    does (see the module docstring).
     Unneeded outputs may be empty arrays. Every element of grad_weights / grad_points / grad_locs is written;
     grad_feats is added to (zero it first)."""
-    row, lane = wp.tid()
+    place, lane = wp.tid()
+    row = ordered_row(place, order)
     lanes = wp.block_dim()
     b = row / queries_per_batch
     n_chan = grad_out.shape[1]

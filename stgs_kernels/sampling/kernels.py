@@ -14,6 +14,7 @@ Layouts (all contiguous, flattened by the op):
   locs    [R * N, 2]        normalised (u / W, v / H) (LOCATE_GIVEN)
   weights [R * N, L * G]
   out     [B * Q, C]
+  order   [B * Q] int32     the order in which threads take the query rows (empty: as they are)
 Channel c belongs to group c / (C / G). The backward kernel is in ``backward_kernels.py``.
 """
 
@@ -145,8 +146,18 @@ def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i):
 
 
 @wp.func
-def thread_channels(tid: int, layout: int, n_chan: int, channels_per_thread: int, queries_per_batch: int):
-    """Thread -> (query row, batch, c0, c1, stride, cs), by ``layout``:
+def ordered_row(i: int, order: wp.array(dtype=wp.int32)):
+    """The query row handled in place ``i``: ``order[i]`` (rows of nearby queries handled by neighbouring
+    threads read neighbouring pixels, which the caches serve), or ``i`` itself where ``order`` is empty."""
+    if order.shape[0] > 0:
+        return int(order[i])
+    return i
+
+
+@wp.func
+def thread_channels(tid: int, layout: int, n_chan: int, channels_per_thread: int, queries_per_batch: int,
+                    order: wp.array(dtype=wp.int32)):
+    """Thread -> (query row (through ``order``), batch, c0, c1, stride, cs), by ``layout``:
 
     LAYOUT_STRIDED: ``stride = ceil(C / 4)`` threads per row; the thread's channels are ``c0 + k * stride`` for
     k < 4, real where below C (``c1`` = C); ``cs`` holds them clamped into range (the clamped copies are read,
@@ -159,10 +170,12 @@ def thread_channels(tid: int, layout: int, n_chan: int, channels_per_thread: int
         last = n_chan - 1
         cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
                       wp.min(t + 3 * stride, last))
+        row = ordered_row(row, order)
         return row, row / queries_per_batch, t, n_chan, stride, cs
     blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
-    row = tid / blocks
-    c0 = (tid - row * blocks) * channels_per_thread
+    i = tid / blocks
+    c0 = (tid - i * blocks) * channels_per_thread
+    row = ordered_row(i, order)
     return row, row / queries_per_batch, c0, wp.min(c0 + channels_per_thread, n_chan), 1, wp.vec4i(0, 0, 0, 0)
 
 
@@ -185,6 +198,7 @@ def sample_forward_kernel(
     cams: wp.array2d(dtype=Any),
     locs: wp.array2d(dtype=Any),
     weights: wp.array2d(dtype=Any),
+    order: wp.array(dtype=wp.int32),
     queries_per_batch: int,
     points_per_query: int,
     num_cams: int,
@@ -202,14 +216,16 @@ def sample_forward_kernel(
     strided by ceil(C / 4)), summed in registers: the projection and the taps of a sample are computed once
     per 4 channels, and neighbouring threads read neighbouring channels of a tap. LAYOUT_BLOCK (the serial
     CPU): one thread per (query row, block of ``channels_per_thread`` channels, every channel there), so the
-    projection and the taps are computed once per sample. Each thread owns its outputs (no atomics)."""
+    projection and the taps are computed once per sample. Each thread owns its outputs (no atomics). Rows are
+    taken in ``order`` (:func:`ordered_row`)."""
     n_chan = out.shape[1]
     n_pix = feats.shape[1]
     n_levels = shapes.shape[0]
     group_size = n_chan / num_groups
     zero = type(inv_w)(0.0)
     strided = layout == LAYOUT_STRIDED
-    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch)
+    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch,
+                                                 order)
     acc4 = wp.vector(zero, zero, zero, zero)  # LAYOUT_STRIDED's sums
     if not strided:
         for c in range(c0, c1):

@@ -62,6 +62,7 @@ def _sample_forward(
     cams: torch.Tensor,
     locs: torch.Tensor,
     weights: torch.Tensor,
+    order: torch.Tensor,
     num_queries: int,
     points_per_query: int,
     num_cams: int,
@@ -70,7 +71,8 @@ def _sample_forward(
     depth_eps: float,
 ) -> torch.Tensor:
     """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
-    weights [R*N, L*G] -> out [B*Q, C] (B*Q = R / points_per_query)."""
+    weights [R*N, L*G], order [B*Q] int32 (a permutation of the rows, or empty) -> out [B*Q, C]
+    (B*Q = R / points_per_query)."""
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     out = feats.new_empty(rows, C)
@@ -80,7 +82,7 @@ def _sample_forward(
         _warp.launch(
             _warp.concrete_kernel(K.sample_forward_kernel, dt),
             rows * per_row,
-            [feats, shapes, start, int(mode), points, cams, locs, weights,
+            [feats, shapes, start, int(mode), points, cams, locs, weights, order,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt,
              _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
             like=feats,
@@ -89,7 +91,7 @@ def _sample_forward(
 
 
 @_sample_forward.register_fake
-def _(feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query, num_cams,
+def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query, num_cams,
       num_groups, image_size, depth_eps):
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     return feats.new_empty(rows, feats.shape[-1])
@@ -106,6 +108,7 @@ def _sample_backward(
     cams: torch.Tensor,
     locs: torch.Tensor,
     weights: torch.Tensor,
+    order: torch.Tensor,
     num_queries: int,
     points_per_query: int,
     num_cams: int,
@@ -130,7 +133,7 @@ def _sample_backward(
         _warp.launch(
             _warp.concrete_kernel(BK.sample_backward_kernel, dt),
             rows,
-            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out,
+            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups), int(need_feats),
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
              _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
@@ -144,31 +147,31 @@ def _sample_backward(
 
 
 @_sample_backward.register_fake
-def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries, points_per_query,
+def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query,
       num_cams, num_groups, image_size, depth_eps, need_feats, need_geometry):
     return ((torch.empty_like(feats) if need_feats else feats.new_empty(0, 0, 0)),
             *_geometry_grads(points, locs, weights, need_geometry, mode))
 
 
 def _sample_setup(ctx, inputs, output):
-    feats, shapes, start, mode, points, cams, locs, weights, *rest = inputs
-    ctx.save_for_backward(feats, shapes, start, points, cams, locs, weights)
+    feats, shapes, start, mode, points, cams, locs, weights, order, *rest = inputs
+    ctx.save_for_backward(feats, shapes, start, points, cams, locs, weights, order)
     ctx.mode = mode
     ctx.rest = rest
 
 
 def _sample_grad(ctx, grad_out):
-    feats, shapes, start, points, cams, locs, weights = ctx.saved_tensors
+    feats, shapes, start, points, cams, locs, weights, order = ctx.saved_tensors
     need = ctx.needs_input_grad
     need_feats, need_geometry = bool(need[0]), bool(need[4] or need[6] or need[7])
-    gf, gp, gl, gw = _sample_backward(grad_out, feats, shapes, start, ctx.mode, points, cams, locs, weights,
+    gf, gp, gl, gw = _sample_backward(grad_out, feats, shapes, start, ctx.mode, points, cams, locs, weights, order,
                                       *ctx.rest, need_feats, need_geometry)
     if not need_feats:
         gf = None
     if not need_geometry:
         gp = gl = gw = None
     none = [None] * len(ctx.rest)
-    return gf, None, None, None, gp, None, gl, gw, *none
+    return gf, None, None, None, gp, None, gl, gw, None, *none
 
 
 _sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
@@ -241,6 +244,41 @@ def _project_grad(ctx, grad_pixels, grad_visible):
 
 
 _project.register_autograd(_project_grad, setup_context=_project_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the order in which the kernels take the query rows
+
+# below this many query rows the kernels take them as they come (sorting would cost more than it saves)
+ORDER_MIN_ROWS = 1024
+
+
+def _spread_bits(x: torch.Tensor) -> torch.Tensor:
+    """The 10 low bits of ``x`` (int64) spread to every third bit (bit k -> bit 3k), for a 3D Z-order key."""
+    x = x & 0x3FF
+    x = (x | (x << 16)) & 0x30000FF
+    x = (x | (x << 8)) & 0x300F00F
+    x = (x | (x << 4)) & 0x30C30C3
+    return (x | (x << 2)) & 0x9249249
+
+
+def query_order(points: torch.Tensor) -> torch.Tensor:
+    """``points [B, Q, P, 3]`` -> int32 ``[B * Q]``: the query rows sorted by batch, then along a 3D Z-order
+    curve of the queries' mean points (1,024 cells a side over the batch's bounding box); empty below
+    :data:`ORDER_MIN_ROWS` rows. The kernels take rows in this order, so that the rows one block and its
+    neighbours walk lie close together and read neighbouring pixels: queries come in random order (the
+    model's Gaussians do), and without it almost every tap misses the caches. It changes which thread
+    computes a row, not the result (up to float summation order in the feature gradient). No sync."""
+    B, Q, P, _ = points.shape
+    if B * Q < ORDER_MIN_ROWS or P == 0:
+        return torch.empty(0, dtype=torch.int32, device=points.device)
+    c = torch.nan_to_num(points.detach().mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
+    lo = c.amin(1, keepdim=True)
+    span = (c.amax(1, keepdim=True) - lo).clamp_min(1e-6)
+    cell = ((c - lo) / span * 1023).long().clamp(0, 1023)
+    key = _spread_bits(cell[..., 0]) | (_spread_bits(cell[..., 1]) << 1) | (_spread_bits(cell[..., 2]) << 2)
+    key = key + (torch.arange(B, device=points.device)[:, None] << 30)
+    return key.flatten().argsort().to(torch.int32)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -484,7 +522,7 @@ def sample_multiview(
     out = _sample_forward(
         flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
-        flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G),
+        flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
         Q, P, N, G, [float(H), float(W)], float(depth_eps),
     )
     return out.reshape(B, Q, C)
@@ -518,7 +556,7 @@ def sample_locations(
         flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
-        P, 1, N, G, [1.0, 1.0], 0.0,
+        torch.empty(0, dtype=torch.int32, device=flat.device), P, 1, N, G, [1.0, 1.0], 0.0,
     )
     return out.reshape(B, P, C)
 
