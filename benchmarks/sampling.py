@@ -6,6 +6,8 @@
 Workload (GaussianFormer's nuScenes config): B = 1, K = 25,600 Gaussians x 13 points, 6 cameras of
 1600 x 864 (W x H), 4 levels of 128 channels (108x200, 54x100, 27x50, 14x25),
 4 groups; the Gaussians fill the 100 m x 100 m x 8 m grid, so each point is seen by one or two cameras.
+Rows: the op ("warp"), the op on a history frame of the model ("features without grad"), the op with its rows
+taken as they come instead of in query_order's spatial order ("rows unordered"), and the torch reference.
 Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 """
 
@@ -90,13 +92,20 @@ def main():
     results["warp"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
     results["warp, features without grad"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2,
                                                         feature_grad=False)
+    # the same op with its rows taken as they come (the queries are in random order, as the model's Gaussians
+    # are): what query_order's spatial order saves
+    from stgs_kernels.sampling import op
+    saved, op.ORDER_MIN_ROWS = op.ORDER_MIN_ROWS, 1 << 62
+    results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    op.ORDER_MIN_ROWS = saved
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
     print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
-    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "reference")
+    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "warp, rows unordered",
+                                                    "reference")
                  if impl in results], width=30)
     write_json(args.json, results)
 
