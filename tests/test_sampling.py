@@ -307,6 +307,32 @@ def test_poisoned_output_is_overwritten(device):
     assert op is not None
 
 
+@pytest.mark.parametrize("ordered", [False, True])
+def test_poisoned_gradient_buffers_are_overwritten(monkeypatch, device, ordered):
+    # the backward kernel writes every element of the point and weight gradients itself (they are allocated
+    # uninitialised): poison them, with invisible samples and NaN points among the inputs
+    from stgs_kernels.sampling import op
+
+    if ordered:
+        monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+    levels, pts, cams, w = make_inputs(2, 30, 3, 4, 8, 2, device, seed=25)
+    with torch.no_grad():
+        pts[1, 2] = float("nan")
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(7)).to(out)
+    original = torch.empty_like
+    monkeypatch.setattr(torch, "empty_like", lambda t, **kw: original(t, **kw).fill_(float("nan")))
+    gp, gw = torch.autograd.grad(out, [pts, w], go)
+    monkeypatch.setattr(torch, "empty_like", original)
+    assert torch.isfinite(gp).all() and torch.isfinite(gw).all()
+    p64, w64 = pts.detach().double().cpu().requires_grad_(), w.detach().double().cpu().requires_grad_()
+    exp = ref.sample_multiview([t.detach().double().cpu() for t in levels], p64, cams.double().cpu(), IMG, w64)
+    egp, egw = torch.autograd.grad(exp, [p64, w64], go.double().cpu())
+    egp[1, 2] = 0  # NaN points: zero gradient here, NaN in the reference
+    assert_close(gp, egp, rtol=1e-3, atol=1e-4, what="points")
+    assert_close(gw, egw, rtol=1e-3, atol=1e-4, what="weights")
+
+
 def test_batches_are_independent(device):
     levels, pts, cams, w = make_inputs(3, 25, 2, 3, 8, 2, device, seed=7)
     out = sample_multiview(levels, pts, cams, IMG, w)
