@@ -28,19 +28,10 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .kernels import LOCATE_GIVEN, bilinear_taps, locate, ordered_row, project
+from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, ordered_row, project
 
 # groups whose weight gradients one tile reduction sums at once
 GROUPS_PER_REDUCTION = 4
-
-
-@wp.func
-def inside_taps(idx: wp.vec4i):
-    """``idx`` with every tap outside its level (-1) replaced by one inside it, or by pixel 0 where none is
-    (which only level tables that disagree with the features can cause; every weight is then 0)."""
-    any_inside = wp.max(wp.max(wp.max(idx[0], idx[1]), wp.max(idx[2], idx[3])), 0)
-    return wp.vec4i(wp.where(idx[0] >= 0, idx[0], any_inside), wp.where(idx[1] >= 0, idx[1], any_inside),
-                    wp.where(idx[2] >= 0, idx[2], any_inside), wp.where(idx[3] >= 0, idx[3], any_inside))
 
 
 @wp.func
@@ -113,9 +104,8 @@ def sample_backward_kernel(
                 idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
                 hh = one - lh
                 hw = one - lw
-                # taps outside the level (weight 0) are redirected to a tap inside it: their reads are masked
-                # and their scatters add an exact 0 there, so the loops below need no branch (which would
-                # stop the CPU compiler vectorising them) and add to no pixel other rows' samples do not
+                # taps outside the level (weight 0) are redirected to one inside it: their reads are masked
+                # by m and their scatters add an exact 0 (no branch in the channel loops, see inside_taps)
                 j = inside_taps(idx)
                 m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
                               wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))

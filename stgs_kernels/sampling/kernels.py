@@ -137,6 +137,18 @@ def bilinear_taps(xn: Any, yn: Any, shapes: wp.array2d(dtype=wp.int32), start: w
 
 
 @wp.func
+def inside_taps(idx: wp.vec4i):
+    """``idx`` with every tap outside its level (-1; its bilinear weight is 0) replaced by one inside it, or by
+    pixel 0 where none is (which only level tables that disagree with the features can cause; every weight is
+    then 0). Loops over the taps can then read and add without a branch: the redirected taps contribute an
+    exact 0 at a pixel the sample touches anyway (a branch in the channel loops stops the CPU compiler
+    vectorising them)."""
+    any_inside = wp.max(wp.max(wp.max(idx[0], idx[1]), wp.max(idx[2], idx[3])), 0)
+    return wp.vec4i(wp.where(idx[0] >= 0, idx[0], any_inside), wp.where(idx[1] >= 0, idx[1], any_inside),
+                    wp.where(idx[2] >= 0, idx[2], any_inside), wp.where(idx[3] >= 0, idx[3], any_inside))
+
+
+@wp.func
 def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i):
     """Channels ``c`` of pixel ``i`` (zeros where the tap is outside its level, ``i < 0``)."""
     zero = type(feats[image, 0, 0])(0.0)
@@ -244,9 +256,8 @@ def sample_forward_kernel(
                         v4 += bw[2] * tap4(feats, image, idx[2], cs) + bw[3] * tap4(feats, image, idx[3], cs)
                         acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
                     else:
-                        # taps outside the level read pixel 0 with weight 0 (branch-free; a non-finite pixel 0
-                        # would leak in, as it would into any sampler that multiplies instead of skipping)
-                        j = wp.vec4i(wp.max(idx[0], 0), wp.max(idx[1], 0), wp.max(idx[2], 0), wp.max(idx[3], 0))
+                        # taps outside the level (weight 0) read a tap inside it (branch-free, see inside_taps)
+                        j = inside_taps(idx)
                         for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
                             wt = weights[sample, level * num_groups + g]
                             for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
