@@ -23,11 +23,14 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-# module -> block size of its launches (Warp's default for plain launches; the ops' for tiled ones)
+from stgs_kernels.sampling.op import BACKWARD_LANES  # noqa: E402
+
+# every kernel module -> the block size of its launches (Warp's default for plain launches; the op's for tiled
+# ones). tests/test_codegen.py compiles the same list.
 MODULES = {
     "stgs_kernels.splat.kernels": 256,
     "stgs_kernels.sampling.kernels": 256,
-    "stgs_kernels.sampling.backward_kernels": 32,
+    "stgs_kernels.sampling.backward_kernels": BACKWARD_LANES,
     "stgs_kernels.sparse_conv.kernels": 256,
     "stgs_kernels.render.kernels": 256,
 }
@@ -78,8 +81,9 @@ def occupancy(registers: int, block_dim: int) -> float:
     return blocks * warps / 64
 
 
-def module_registers(name: str, arch: int = 90, block_dim: int = 256) -> dict:
-    """{kernel symbol: registers} of one kernel module compiled for ``arch`` at ``block_dim``."""
+def compile_module(name: str, module_dir: str, arch: int = 90, block_dim: int = 256) -> list:
+    """Compile kernel module ``name`` ahead of time for sm_``arch`` at ``block_dim`` threads a block (Warp's
+    bundled NVRTC, no GPU needed) into ``module_dir``; returns the files written."""
     import warp as wp
 
     import stgs_kernels  # noqa: F401  (configures Warp)
@@ -90,14 +94,19 @@ def module_registers(name: str, arch: int = 90, block_dim: int = 256) -> dict:
     saved = options["block_dim"]
     options["block_dim"] = block_dim
     try:
-        with tempfile.TemporaryDirectory() as d:
-            wp.compile_aot_module(module, arch=arch, module_dir=d, use_ptx=False)
-            regs = {}
-            for path in glob.glob(os.path.join(d, "*.cubin")):
-                regs.update(cubin_registers(path))
-            return regs
+        return wp.compile_aot_module(module, arch=arch, module_dir=module_dir, use_ptx=False)
     finally:
         options["block_dim"] = saved
+
+
+def module_registers(name: str, arch: int = 90, block_dim: int = 256) -> dict:
+    """{kernel symbol: registers} of one kernel module compiled for ``arch`` at ``block_dim``."""
+    with tempfile.TemporaryDirectory() as d:
+        compile_module(name, d, arch, block_dim)
+        regs = {}
+        for path in glob.glob(os.path.join(d, "*.cubin")):
+            regs.update(cubin_registers(path))
+        return regs
 
 
 def main():
