@@ -96,8 +96,10 @@ def main():
     # are): what query_order's spatial order saves
     from stgs_kernels.sampling import op
     saved, op.ORDER_MIN_ROWS = op.ORDER_MIN_ROWS, 1 << 62
-    results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
-    op.ORDER_MIN_ROWS = saved
+    try:
+        results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    finally:
+        op.ORDER_MIN_ROWS = saved
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
