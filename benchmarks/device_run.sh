@@ -23,6 +23,11 @@ work=$(mktemp -d)
 mkdir -p "$out"
 pack() { tar czf "$out/results.tgz" -C "$work" .; }
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
+# kernels prebuilt without a GPU (benchmarks/cuda_cache.py; carry .cuda_cache.tar.xz): loaded instead of compiled
+if [ -f .cuda_cache.tar.xz ]; then
+  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)")
+  mkdir -p "$cache" && tar xJf .cuda_cache.tar.xz -C "$cache" && echo "prebuilt kernels unpacked into $cache"
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$work/gpu.txt"
 lscpu | grep -m1 "Model name" | tee -a "$work/gpu.txt"
 if want tests; then
@@ -33,11 +38,13 @@ want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cud
   --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
 want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \
   2>&1 | tee "$work/bench_sampling.log"; pack; }
-want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset \
+want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset,gemm \
   --json "$work/sparse_conv_cuda.json" 2>&1 | tee "$work/bench_sparse_conv.log"; pack; }
 for op in splat sampling sparse_conv; do
   want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
 done
+want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py sparse_conv --algorithm gemm \
+  > "$work/profile_sparse_conv_gemm.txt" 2>&1; pack; }
 grep -h "^==" "$work"/profile_*.txt
 amps=("" --amp); want amp || amps=("")
 want model && for amp in "${amps[@]}"; do

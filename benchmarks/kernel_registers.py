@@ -24,6 +24,7 @@ import tempfile
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
 from stgs_kernels.sampling.op import BACKWARD_LANES  # noqa: E402
+from stgs_kernels.sparse_conv.gemm_kernels import GEMM_THREADS  # noqa: E402
 
 # every kernel module -> the block size of its launches (Warp's default for plain launches; the op's for tiled
 # ones). tests/test_codegen.py compiles the same list.
@@ -32,6 +33,7 @@ MODULES = {
     "stgs_kernels.sampling.kernels": 256,
     "stgs_kernels.sampling.backward_kernels": BACKWARD_LANES,
     "stgs_kernels.sparse_conv.kernels": 256,
+    "stgs_kernels.sparse_conv.gemm_kernels": GEMM_THREADS,
     "stgs_kernels.render.kernels": 256,
 }
 EIATTR_REGCOUNT = 0x2F

@@ -63,8 +63,8 @@ def sparse_conv_case(args, device):
     K, C = 25_600, 128
     m, f, w, _ = make_inputs(K, C, device)
     nb = gaussian_neighbours(m, 0.5, PC, 5)
-    return (f"submanifold conv, K = {K}, {C} -> {C}, kernel 5 (rulebook built once)",
-            lambda: submanifold_conv3d(f, nb, w), [f, w])
+    return (f"submanifold conv ({args.algorithm or 'default'} products), K = {K}, {C} -> {C}, kernel 5 (rulebook "
+            "built once)", lambda: submanifold_conv3d(f, nb, w, algorithm=args.algorithm), [f, w])
 
 
 CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case}
@@ -76,6 +76,7 @@ def main():
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--workload", default="a", help="splat only: a, b or c")
     p.add_argument("--mode", default="additive", help="splat only")
+    p.add_argument("--algorithm", default=None, help="sparse_conv only: implicit, per_offset or gemm (default: the device's)")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--out", default=None)
     args = p.parse_args()

@@ -8,7 +8,7 @@ from stgs_kernels import SubmanifoldConv3d, gaussian_neighbours, submanifold_con
 from stgs_kernels.sparse_conv import reference as ref
 
 PC = [-4.0, -4.0, -2.0, 4.0, 4.0, 2.0]
-ALGOS = ["per_offset", "implicit"]
+ALGOS = ["per_offset", "implicit", "gemm"]
 
 
 def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.1, duplicates=0):
@@ -27,7 +27,8 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
 
 
 @pytest.mark.parametrize("algorithm", ALGOS)
-@pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3)])
+@pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
+                                             (1, 300, 40, 70, 3)])
 def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k):
     m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30))
     nb = gaussian_neighbours(m, 0.5, PC, k)
@@ -68,7 +69,7 @@ def test_gradcheck_float64(device, algorithm):
 
 
 def test_realistic_size_paths_agree(device):
-    # 25,600 Gaussians over the nuScenes grid, 32 -> 32 channels, kernel 5: the two product paths agree
+    # 25,600 Gaussians over the nuScenes grid, 32 -> 32 channels, kernel 5: every product path agrees with the first
     K = 25_600
     gen = torch.Generator().manual_seed(2)
     pc = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
@@ -81,8 +82,9 @@ def test_realistic_size_paths_agree(device):
     for algorithm in ALGOS:
         out = submanifold_conv3d(f, nb, w, algorithm=algorithm)
         results.append((out, *torch.autograd.grad(out, [f, w], go)))
-    for a, b in zip(*results):
-        assert_close(a, b, rtol=1e-4, atol=1e-4)
+    for other in results[1:]:
+        for a, b in zip(results[0], other):
+            assert_close(b, a, rtol=1e-4, atol=1e-4)
 
 
 def test_module_weight_layout_matches_spconv_convention(device):

@@ -17,10 +17,13 @@ from typing import Optional, Sequence
 import torch
 
 from .. import _warp
+from . import gemm_kernels as G
 from . import kernels as K
 
 IMPLICIT = 0
 PER_OFFSET = 1
+GEMM = 2
+ALGORITHMS = {"implicit": IMPLICIT, "per_offset": PER_OFFSET, "gemm": GEMM}
 PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
 
 _dense = _warp.dense
@@ -39,9 +42,13 @@ class GaussianNeighbours:
         nbr: ``[N, k3]`` int32, slot of the voxel at each kernel offset from the Gaussian's voxel, or -1.
         representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is (-1 for rows that are
             no voxel's slot).
-        pair_out, pair_in: ``[P]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset.
-        offset_bounds: ``k3 + 1`` ints, pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
-        chunk_first, chunk_last, chunk_offset: int32 chunks of at most 256 pairs of one offset.
+        pair_out, pair_in: ``[P_pad]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset, each
+            offset's group padded with -1 (in both) to a multiple of ``gemm_kernels.PAIR_TILE`` pairs.
+        offset_bounds: ``k3 + 1`` ints, the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
+        pair_count: P, the number of real pairs (``num_pairs``).
+        tile_offset: ``[P_pad / PAIR_TILE]`` int32, the offset of each tile of pairs.
+        chunk_first, chunk_last, chunk_offset: int32 chunks of at most 256 (padded) pairs of one offset,
+            whole tiles.
         rows: ``[N]`` int32 ``0 .. N - 1``.
     """
 
@@ -55,6 +62,8 @@ class GaussianNeighbours:
     pair_out: torch.Tensor
     pair_in: torch.Tensor
     offset_bounds: tuple
+    pair_count: int
+    tile_offset: torch.Tensor
     chunk_first: torch.Tensor
     chunk_last: torch.Tensor
     chunk_offset: torch.Tensor
@@ -66,7 +75,7 @@ class GaussianNeighbours:
 
     @property
     def num_pairs(self) -> int:
-        return self.offset_bounds[-1]
+        return self.pair_count
 
 
 def _triple(name: str, v, cast) -> tuple:
@@ -154,14 +163,22 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     else:
         positions = torch.empty(0, dtype=torch.int32, device=dev)
         representative = positions
-    pairs = torch.nonzero(nbr.t() >= 0)  # (offset, gaussian), grouped by offset: the one synchronisation
+    pairs = torch.nonzero(nbr.t() >= 0)  # (offset, gaussian), grouped by offset
     offset = pairs[:, 0]
-    pair_out = pairs[:, 1].to(torch.int32).contiguous()
-    pair_in = nbr[pairs[:, 1], offset].contiguous()
-    counts = torch.bincount(offset, minlength=k3).cpu().tolist()
-    bounds = [0]
-    for c in counts:
-        bounds.append(bounds[-1] + c)
+    counts = torch.bincount(offset, minlength=k3).cpu().tolist()  # the one synchronisation
+    # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
+    tiles = [-(-c // G.PAIR_TILE) for c in counts]
+    bounds, pair_bounds = [0], [0]
+    for c, t in zip(counts, tiles):
+        bounds.append(bounds[-1] + t * G.PAIR_TILE)
+        pair_bounds.append(pair_bounds[-1] + c)
+    dest = (torch.arange(offset.shape[0], device=dev)
+            + (torch.tensor(bounds[:-1], device=dev) - torch.tensor(pair_bounds[:-1], device=dev))[offset])
+    pair_out = torch.full((bounds[-1],), -1, dtype=torch.int32, device=dev)
+    pair_in = torch.full_like(pair_out, -1)
+    pair_out[dest] = pairs[:, 1].to(torch.int32)
+    pair_in[dest] = nbr[pairs[:, 1], offset]
+    tile_offset = torch.repeat_interleave(torch.arange(k3, dtype=torch.int32), torch.tensor(tiles, dtype=torch.long))
     firsts, lasts, offs = [], [], []
     for o in range(k3):
         for a in range(bounds[o], bounds[o + 1], PAIRS_PER_CHUNK):
@@ -170,8 +187,8 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
             offs.append(o)
     chunks = torch.tensor([firsts, lasts, offs], dtype=torch.int32).reshape(3, -1).to(dev)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
-                              tuple(bounds), chunks[0].contiguous(), chunks[1].contiguous(),
-                              chunks[2].contiguous(), positions)
+                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev), chunks[0].contiguous(),
+                              chunks[1].contiguous(), chunks[2].contiguous(), positions)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -215,11 +232,50 @@ def _per_offset_products(x: torch.Tensor, weight: torch.Tensor, bounds: Sequence
     return y
 
 
+def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor, int, int]:
+    """weight [k3, C_in, C_out] (or its per-offset transpose) zero-padded to whole channel tiles, as the
+    ``[k3 * K_pad, N_pad]`` table of ``gemm_kernels``; returns it, K_pad and the number of output tiles."""
+    w = weight.transpose(1, 2) if transpose else weight
+    k3, c_src, c_dst = w.shape
+    k_pad = -(-c_src // G.CHANNEL_TILE_K) * G.CHANNEL_TILE_K
+    n_tiles = -(-c_dst // G.CHANNEL_TILE_N)
+    padded = w.new_zeros(k3, k_pad, n_tiles * G.CHANNEL_TILE_N)
+    padded[:, :c_src, :c_dst] = w
+    return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
+
+
+def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, tile_offset: torch.Tensor,
+                   weight: torch.Tensor, transpose: bool, num_rows: int) -> torch.Tensor:
+    """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
+    one launch of ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
+    w2, k_pad, n_tiles = _padded_weight(weight, transpose)
+    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
+    _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), tile_offset.shape[0] * n_tiles,
+                 [src, gather, scatter, tile_offset, w2, k_pad, n_tiles, out], like=src, block_dim=G.GEMM_THREADS)
+    return out
+
+
+def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
+                      chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
+                      weight: torch.Tensor) -> torch.Tensor:
+    """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
+    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the chunks; returns ``[k3, C_in, C_out]``."""
+    k3, c_in, c_out = weight.shape
+    k_tiles = -(-c_in // G.CHANNEL_TILE_K)
+    n_tiles = -(-c_out // G.CHANNEL_TILE_N)
+    grad = weight.new_zeros(k3 * k_tiles * G.CHANNEL_TILE_K, n_tiles * G.CHANNEL_TILE_N)
+    _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype),
+                 chunk_first.shape[0] * k_tiles * n_tiles,
+                 [table, grad_out, pair_in, pair_out, chunk_first, chunk_last, chunk_offset, k_tiles, n_tiles, grad],
+                 like=table, block_dim=G.GEMM_THREADS)
+    return grad.reshape(k3, k_tiles * G.CHANNEL_TILE_K, -1)[:, :c_in, :c_out]
+
+
 @torch.library.custom_op("stgs::submanifold_conv", mutates_args=())
 def _subm_conv(features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor, nbr: torch.Tensor,
                rows: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor, pair_in: torch.Tensor,
-               chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
-               bounds: Sequence[int], algorithm: int) -> torch.Tensor:
+               tile_offset: torch.Tensor, chunk_first: torch.Tensor, chunk_last: torch.Tensor,
+               chunk_offset: torch.Tensor, bounds: Sequence[int], algorithm: int) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
     (see :class:`GaussianNeighbours`) so that autograd hands it to the backward."""
     weight = weight.contiguous()  # torch.mm reads per-offset slices
@@ -227,26 +283,33 @@ def _subm_conv(features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor,
     table = _scatter_rows(features, slot, N)  # voxel sums, one row per slot
     if algorithm == IMPLICIT:
         return _implicit(table, nbr, rows, weight, flip=False)
+    if algorithm == GEMM:
+        return _pair_products(table, pair_in, pair_out, tile_offset, weight, transpose=False, num_rows=N)
     y = _per_offset_products(_gather_rows(table, pair_in), weight, bounds, transpose=False)
     return _scatter_rows(y, pair_out, N)
 
 
 @_subm_conv.register_fake
-def _(features, weight, slot, nbr, rows, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset,
-      bounds, algorithm):
+def _(features, weight, slot, nbr, rows, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
+      chunk_offset, bounds, algorithm):
     return features.new_empty(features.shape[0], weight.shape[2])
 
 
 @torch.library.custom_op("stgs::submanifold_conv_backward", mutates_args=())
 def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor,
                         nbr: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor,
-                        pair_in: torch.Tensor, bounds: Sequence[int], chunk_first: torch.Tensor,
-                        chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
+                        pair_in: torch.Tensor, bounds: Sequence[int], tile_offset: torch.Tensor,
+                        chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
                         algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
     grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
     weight = weight.contiguous()
     N = features.shape[0]
     table = _scatter_rows(features, slot, N)
+    if algorithm == GEMM:
+        grad_table = _pair_products(grad_out, pair_out, pair_in, tile_offset, weight, transpose=True, num_rows=N)
+        grad_weight = _pair_weight_grad(table, grad_out, pair_in, pair_out, chunk_first, chunk_last, chunk_offset,
+                                        weight)
+        return _gather_rows(grad_table, slot), grad_weight
     x = _gather_rows(table, pair_in)  # [P, C_in]
     gy = _gather_rows(grad_out, pair_out)  # [P, C_out]
     if algorithm == IMPLICIT:
@@ -270,25 +333,25 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
 
 
 @_subm_conv_backward.register_fake
-def _(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in, bounds, chunk_first, chunk_last,
-      chunk_offset, algorithm):
+def _(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in, bounds, tile_offset, chunk_first,
+      chunk_last, chunk_offset, algorithm):
     return torch.empty_like(features), torch.empty_like(weight)
 
 
 def _subm_setup(ctx, inputs, output):
-    (features, weight, slot, nbr, rows, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset,
-     bounds, algorithm) = inputs
-    ctx.save_for_backward(features, weight, slot, nbr, representative, pair_out, pair_in, chunk_first, chunk_last,
-                          chunk_offset)
+    (features, weight, slot, nbr, rows, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
+     chunk_offset, bounds, algorithm) = inputs
+    ctx.save_for_backward(features, weight, slot, nbr, representative, pair_out, pair_in, tile_offset, chunk_first,
+                          chunk_last, chunk_offset)
     ctx.bounds, ctx.algorithm = bounds, algorithm
 
 
 def _subm_grad(ctx, grad_out):
-    features, weight, slot, nbr, representative, pair_out, pair_in, chunk_first, chunk_last, chunk_offset = \
-        ctx.saved_tensors
+    (features, weight, slot, nbr, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
+     chunk_offset) = ctx.saved_tensors
     gf, gw = _subm_conv_backward(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in,
-                                 ctx.bounds, chunk_first, chunk_last, chunk_offset, ctx.algorithm)
-    return (gf, gw) + (None,) * 11
+                                 ctx.bounds, tile_offset, chunk_first, chunk_last, chunk_offset, ctx.algorithm)
+    return (gf, gw) + (None,) * 12
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -310,7 +373,8 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         neighbours: from :func:`gaussian_neighbours` on the same ``B, K``.
         weight: ``[k^3, C_in, C_out]`` (offset o = (a_x * k + a_y) * k + a_z).
         bias: optional ``[C_out]``.
-        algorithm: ``"implicit"`` (default on CUDA) or ``"per_offset"`` (default on CPU), for testing.
+        algorithm: ``"implicit"`` (default on CUDA), ``"per_offset"`` (default on CPU) or ``"gemm"`` (tiled
+            GEMMs on gathered pair rows, one launch per product), for testing and benchmarks.
 
     Returns ``[B, K, C_out]``, differentiable with respect to features, weight and bias.
     """
@@ -335,15 +399,15 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
             raise ValueError(f"{name} is on {t.device} but the neighbours are on {neighbours.device}")
     if algorithm is None:
         algo = PER_OFFSET if features.device.type == "cpu" else IMPLICIT
-    elif algorithm in ("implicit", "per_offset"):
-        algo = IMPLICIT if algorithm == "implicit" else PER_OFFSET
+    elif algorithm in ALGORITHMS:
+        algo = ALGORITHMS[algorithm]
     else:
-        raise ValueError(f"algorithm must be 'implicit' or 'per_offset', got {algorithm!r}")
+        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)}, got {algorithm!r}")
     dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
     nb = neighbours
     out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), nb.slot, nb.nbr, nb.rows,
-                     nb.representative, nb.pair_out, nb.pair_in, nb.chunk_first, nb.chunk_last, nb.chunk_offset,
-                     list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
+                     nb.representative, nb.pair_out, nb.pair_in, nb.tile_offset, nb.chunk_first, nb.chunk_last,
+                     nb.chunk_offset, list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
     return out

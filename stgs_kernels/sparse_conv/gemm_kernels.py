@@ -1,0 +1,112 @@
+"""Warp tile kernels of the submanifold convolution's products: one GEMM tile per block, on gathered pair rows.
+
+The rulebook (``op.gaussian_neighbours``) groups the pairs (output row, input row) by kernel offset and pads
+each offset's group to a multiple of ``PAIR_TILE`` with -1, so pair tile ``t`` (pairs ``t * PAIR_TILE ...``)
+belongs to one offset, ``tile_offset[t]``. A block of ``GEMM_THREADS`` threads
+
+- gathers its tile's input rows (``wp.tile_load_indexed``: a -1 row, or a column past the array, reads 0),
+- multiplies them with slices of that offset's weight (``wp.tile_matmul``: cuBLASDx on CUDA, a scalar GEMM
+  on the CPU), and
+- adds the product into the output rows (``wp.tile_atomic_add_indexed``: -1 rows and columns past the array
+  are skipped; rows of other offsets' tiles hit the same outputs, hence atomics).
+
+Weights come padded to ``[k^3 * K_pad, N_pad]`` (``K_pad``, ``N_pad`` multiples of ``CHANNEL_TILE_K`` /
+``CHANNEL_TILE_N``, zeros in the padding), so that a weight tile never reaches into the next offset's rows.
+All of the convolution's products are one launch each, whatever the number of offsets: the forward
+(``out += table[in] @ W[o]``), the transposed product of the backward (``grad_table += grad_out[out] @
+W[o]^T``, the same kernel with the roles of the rows swapped) and the weight gradient.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+
+PAIR_TILE = 64  # pair rows of a tile (each offset's pairs are padded to a multiple of it)
+CHANNEL_TILE_K = 32  # input channels of one weight slice
+CHANNEL_TILE_N = 64  # output channels of a tile
+GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
+
+_TP = wp.constant(PAIR_TILE)
+_TK = wp.constant(CHANNEL_TILE_K)
+_TN = wp.constant(CHANNEL_TILE_N)
+
+
+@wp.kernel(enable_backward=False)
+def pair_products_kernel(
+    src: wp.array2d(dtype=Any),
+    gather: wp.array(dtype=wp.int32),
+    scatter: wp.array(dtype=wp.int32),
+    tile_offset: wp.array(dtype=wp.int32),
+    weight: wp.array2d(dtype=Any),
+    k_pad: int,
+    n_tiles: int,
+    dst: wp.array2d(dtype=Any),
+):
+    """dst[scatter[p], :] += src[gather[p], :] @ W[o] for every pair p of every tile, o its tile's offset.
+
+    ``weight`` is ``[k^3 * k_pad, n_tiles * CHANNEL_TILE_N]`` (offset o's ``[C_src, C_dst]`` block at rows
+    ``o * k_pad``, zero-padded). Block b computes pair tile ``b / n_tiles`` times output-channel tile
+    ``b % n_tiles``."""
+    block, _lane = wp.tid()
+    t = block / n_tiles
+    n0 = (block - t * n_tiles) * _TN
+    row0 = tile_offset[t] * k_pad
+    rows_src = wp.tile_load(gather, shape=_TP, offset=t * _TP)
+    rows_dst = wp.tile_load(scatter, shape=_TP, offset=t * _TP)
+    acc = wp.tile_zeros(shape=(_TP, _TN), dtype=dst.dtype, storage="shared")
+    for k in range(k_pad / _TK):
+        x = wp.tile_load_indexed(src, indices=rows_src, shape=(_TP, _TK), offset=(0, k * _TK), axis=0)
+        w = wp.tile_load(weight, shape=(_TK, _TN), offset=(row0 + k * _TK, n0))
+        wp.tile_matmul(x, w, acc)
+    wp.tile_atomic_add_indexed(dst, indices=rows_dst, t=acc, offset=(0, n0), axis=0)
+
+
+@wp.kernel(enable_backward=False)
+def pair_weight_grad_kernel(
+    x: wp.array2d(dtype=Any),
+    gy: wp.array2d(dtype=Any),
+    pair_in: wp.array(dtype=wp.int32),
+    pair_out: wp.array(dtype=wp.int32),
+    chunk_first: wp.array(dtype=wp.int32),
+    chunk_last: wp.array(dtype=wp.int32),
+    chunk_offset: wp.array(dtype=wp.int32),
+    k_tiles: int,
+    n_tiles: int,
+    grad_weight: wp.array2d(dtype=Any),
+):
+    """grad_weight[o] += x[pair_in[p]]^T gy[pair_out[p]] summed over the pairs p of a chunk (all of offset o).
+
+    ``grad_weight`` is ``[k^3 * k_tiles * CHANNEL_TILE_K, n_tiles * CHANNEL_TILE_N]`` (padded like the weight).
+    Chunks are runs of whole pair tiles of one offset (``chunk_first`` / ``chunk_last`` in pairs, multiples of
+    ``PAIR_TILE``). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one (input, output) channel tile,
+    summing its pair tiles in the block before one atomic add."""
+    block, _lane = wp.tid()
+    per_chunk = k_tiles * n_tiles
+    c = block / per_chunk
+    rest = block - c * per_chunk
+    kt = rest / n_tiles
+    k0 = kt * _TK
+    n0 = (rest - kt * n_tiles) * _TN
+    acc = wp.tile_zeros(shape=(_TK, _TN), dtype=grad_weight.dtype, storage="shared")
+    for p0 in range(chunk_first[c], chunk_last[c], _TP):
+        rows_in = wp.tile_load(pair_in, shape=_TP, offset=p0)
+        rows_out = wp.tile_load(pair_out, shape=_TP, offset=p0)
+        xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TK), offset=(0, k0), axis=0)
+        g = wp.tile_load_indexed(gy, indices=rows_out, shape=(_TP, _TN), offset=(0, n0), axis=0)
+        wp.tile_matmul(wp.tile_transpose(xt), g, acc)
+    wp.tile_atomic_add(grad_weight, acc, offset=(chunk_offset[c] * k_tiles * _TK + k0, n0))
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        register(pair_products_kernel, scalar, {"src": a2, "weight": a2, "dst": a2})
+        register(pair_weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a2})
+
+
+_register_overloads()
