@@ -28,7 +28,7 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
 
 @pytest.mark.parametrize("algorithm", ALGOS)
 @pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
-                                             (1, 300, 40, 70, 3)])
+                                             (1, 300, 40, 70, 3), (1, 200, 64, 64, 3)])
 def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k):
     m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30))
     nb = gaussian_neighbours(m, 0.5, PC, k)

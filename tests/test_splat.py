@@ -100,7 +100,10 @@ def test_cov_entry_matches_scale_rotation_entry(device, mode, layout):
         got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support=support,
                                   max_scales=s.detach().amax(-1))
         want = splat_gaussians(m, s, r, a, f, SMALL, mode=mode, support=support)
-        assert_close(got, tuple(w.detach() for w in as_tuple(want)), rtol=1e-4, atol=1e-5, what=support)
+        # two float32 paths that round the inverse covariance differently (torch's here, the op's own there);
+        # probabilistic mode's products of (1 - alpha g) amplify it: 1 element in 9,216 off by 3e-5 abs /
+        # 3e-3 rel on 2 of 500 random draws at the former atol 1e-5 (a real bug is off by O(1))
+        assert_close(got, tuple(w.detach() for w in as_tuple(want)), rtol=1e-3, atol=1e-4, what=support)
     # without max_scales the cube radius comes from the eigenvalues of inv_cov
     got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support="cube")
     want = ref.splat_gaussians_cov(m.double().cpu(), inv.double().cpu(), a.double().cpu(), f.double().cpu(),

@@ -28,11 +28,14 @@ from .._overloads import SCALARS, register
 PAIR_TILE = 64  # pair rows of a tile (each offset's pairs are padded to a multiple of it)
 CHANNEL_TILE_K = 32  # input channels of one weight slice
 CHANNEL_TILE_N = 64  # output channels of a tile
+WEIGHT_GRAD_TILE_K = 64  # input channels of a weight-gradient tile
+WEIGHT_GRAD_PAIRS = 1024  # pairs one weight-gradient block sums before its atomic add
 GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
 
 _TP = wp.constant(PAIR_TILE)
 _TK = wp.constant(CHANNEL_TILE_K)
 _TN = wp.constant(CHANNEL_TILE_N)
+_TKW = wp.constant(WEIGHT_GRAD_TILE_K)
 
 
 @wp.kernel(enable_backward=False)
@@ -80,25 +83,25 @@ def pair_weight_grad_kernel(
 ):
     """grad_weight[o] += x[pair_in[p]]^T gy[pair_out[p]] summed over the pairs p of a chunk (all of offset o).
 
-    ``grad_weight`` is ``[k^3 * k_tiles * CHANNEL_TILE_K, n_tiles * CHANNEL_TILE_N]`` (padded like the weight).
+    ``grad_weight`` is ``[k^3 * k_tiles * WEIGHT_GRAD_TILE_K, n_tiles * CHANNEL_TILE_N]`` (zero-padded).
     Chunks are runs of whole pair tiles of one offset (``chunk_first`` / ``chunk_last`` in pairs, multiples of
-    ``PAIR_TILE``). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one (input, output) channel tile,
-    summing its pair tiles in the block before one atomic add."""
+    ``PAIR_TILE``, at most ``WEIGHT_GRAD_PAIRS``). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one
+    (input, output) channel tile, summing its pair tiles in the block before one atomic add."""
     block, _lane = wp.tid()
     per_chunk = k_tiles * n_tiles
     c = block / per_chunk
     rest = block - c * per_chunk
     kt = rest / n_tiles
-    k0 = kt * _TK
+    k0 = kt * _TKW
     n0 = (rest - kt * n_tiles) * _TN
-    acc = wp.tile_zeros(shape=(_TK, _TN), dtype=grad_weight.dtype, storage="shared")
+    acc = wp.tile_zeros(shape=(_TKW, _TN), dtype=grad_weight.dtype, storage="shared")
     for p0 in range(chunk_first[c], chunk_last[c], _TP):
         rows_in = wp.tile_load(pair_in, shape=_TP, offset=p0)
         rows_out = wp.tile_load(pair_out, shape=_TP, offset=p0)
-        xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TK), offset=(0, k0), axis=0)
+        xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TKW), offset=(0, k0), axis=0)
         g = wp.tile_load_indexed(gy, indices=rows_out, shape=(_TP, _TN), offset=(0, n0), axis=0)
         wp.tile_matmul(wp.tile_transpose(xt), g, acc)
-    wp.tile_atomic_add(grad_weight, acc, offset=(chunk_offset[c] * k_tiles * _TK + k0, n0))
+    wp.tile_atomic_add(grad_weight, acc, offset=(chunk_offset[c] * k_tiles * _TKW + k0, n0))
 
 
 def _register_overloads() -> None:

@@ -12,7 +12,7 @@ Warp's CPU backend runs one thread. Gathers and scatters are Warp kernels on bot
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional, Sequence
+from typing import NamedTuple, Optional, Sequence
 
 import torch
 
@@ -48,7 +48,9 @@ class GaussianNeighbours:
         pair_count: P, the number of real pairs (``num_pairs``).
         tile_offset: ``[P_pad / PAIR_TILE]`` int32, the offset of each tile of pairs.
         chunk_first, chunk_last, chunk_offset: int32 chunks of at most 256 (padded) pairs of one offset,
-            whole tiles.
+            whole tiles (the implicit path's weight gradient).
+        gemm_chunks: ``[3, n]`` int32 (first, end, offset), the same with at most
+            ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's weight gradient).
         rows: ``[N]`` int32 ``0 .. N - 1``.
     """
 
@@ -67,6 +69,7 @@ class GaussianNeighbours:
     chunk_first: torch.Tensor
     chunk_last: torch.Tensor
     chunk_offset: torch.Tensor
+    gemm_chunks: torch.Tensor
     rows: torch.Tensor
 
     @property
@@ -179,16 +182,21 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     pair_out[dest] = pairs[:, 1].to(torch.int32)
     pair_in[dest] = nbr[pairs[:, 1], offset]
     tile_offset = torch.repeat_interleave(torch.arange(k3, dtype=torch.int32), torch.tensor(tiles, dtype=torch.long))
-    firsts, lasts, offs = [], [], []
-    for o in range(k3):
-        for a in range(bounds[o], bounds[o + 1], PAIRS_PER_CHUNK):
-            firsts.append(a)
-            lasts.append(min(a + PAIRS_PER_CHUNK, bounds[o + 1]))
-            offs.append(o)
-    chunks = torch.tensor([firsts, lasts, offs], dtype=torch.int32).reshape(3, -1).to(dev)
+    chunks = _chunks(bounds, PAIRS_PER_CHUNK, dev)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
-                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev), chunks[0].contiguous(),
-                              chunks[1].contiguous(), chunks[2].contiguous(), positions)
+                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev), chunks[0], chunks[1], chunks[2],
+                              _chunks(bounds, G.WEIGHT_GRAD_PAIRS, dev), positions)
+
+
+def _chunks(bounds: Sequence[int], size: int, dev) -> torch.Tensor:
+    """``[3, n]`` int32 (first pair, end pair, offset) of runs of at most ``size`` pairs of one offset."""
+    firsts, lasts, offs = [], [], []
+    for o in range(len(bounds) - 1):
+        for a in range(bounds[o], bounds[o + 1], size):
+            firsts.append(a)
+            lasts.append(min(a + size, bounds[o + 1]))
+            offs.append(o)
+    return torch.tensor([firsts, lasts, offs], dtype=torch.int32).reshape(3, -1).to(dev)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -239,6 +247,8 @@ def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor,
     k3, c_src, c_dst = w.shape
     k_pad = -(-c_src // G.CHANNEL_TILE_K) * G.CHANNEL_TILE_K
     n_tiles = -(-c_dst // G.CHANNEL_TILE_N)
+    if k_pad == c_src and n_tiles * G.CHANNEL_TILE_N == c_dst:  # whole tiles already (e.g. 128 channels)
+        return w.contiguous().reshape(k3 * k_pad, c_dst), k_pad, n_tiles
     padded = w.new_zeros(k3, k_pad, n_tiles * G.CHANNEL_TILE_N)
     padded[:, :c_src, :c_dst] = w
     return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
@@ -256,102 +266,113 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
 
 
 def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
-                      chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
-                      weight: torch.Tensor) -> torch.Tensor:
+                      chunks: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
     """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
-    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the chunks; returns ``[k3, C_in, C_out]``."""
+    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the chunks ``[3, n]``; returns ``[k3, C_in, C_out]``."""
     k3, c_in, c_out = weight.shape
-    k_tiles = -(-c_in // G.CHANNEL_TILE_K)
+    k_tiles = -(-c_in // G.WEIGHT_GRAD_TILE_K)
     n_tiles = -(-c_out // G.CHANNEL_TILE_N)
-    grad = weight.new_zeros(k3 * k_tiles * G.CHANNEL_TILE_K, n_tiles * G.CHANNEL_TILE_N)
-    _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype),
-                 chunk_first.shape[0] * k_tiles * n_tiles,
-                 [table, grad_out, pair_in, pair_out, chunk_first, chunk_last, chunk_offset, k_tiles, n_tiles, grad],
+    grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
+    _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), chunks.shape[1] * k_tiles * n_tiles,
+                 [table, grad_out, pair_in, pair_out, chunks[0], chunks[1], chunks[2], k_tiles, n_tiles, grad],
                  like=table, block_dim=G.GEMM_THREADS)
-    return grad.reshape(k3, k_tiles * G.CHANNEL_TILE_K, -1)[:, :c_in, :c_out]
+    grad = grad.reshape(k3, k_tiles * G.WEIGHT_GRAD_TILE_K, -1)
+    return grad if tuple(grad.shape) == (k3, c_in, c_out) else grad[:, :c_in, :c_out].contiguous()
+
+
+class _Rulebook(NamedTuple):
+    """The rulebook tensors the custom ops take, as one ``Tensor[]`` argument (fields of
+    :class:`GaussianNeighbours`, same names)."""
+
+    slot: torch.Tensor
+    nbr: torch.Tensor
+    rows: torch.Tensor
+    representative: torch.Tensor
+    pair_out: torch.Tensor
+    pair_in: torch.Tensor
+    tile_offset: torch.Tensor
+    chunk_first: torch.Tensor
+    chunk_last: torch.Tensor
+    chunk_offset: torch.Tensor
+    gemm_chunks: torch.Tensor
+
+
+def _rulebook(nb: GaussianNeighbours) -> list:
+    return [getattr(nb, f) for f in _Rulebook._fields]
 
 
 @torch.library.custom_op("stgs::submanifold_conv", mutates_args=())
-def _subm_conv(features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor, nbr: torch.Tensor,
-               rows: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor, pair_in: torch.Tensor,
-               tile_offset: torch.Tensor, chunk_first: torch.Tensor, chunk_last: torch.Tensor,
-               chunk_offset: torch.Tensor, bounds: Sequence[int], algorithm: int) -> torch.Tensor:
+def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torch.Tensor], bounds: Sequence[int],
+               algorithm: int) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
-    (see :class:`GaussianNeighbours`) so that autograd hands it to the backward."""
+    (``_Rulebook`` order) so that autograd hands it to the backward."""
+    r = _Rulebook(*rulebook)
     weight = weight.contiguous()  # torch.mm reads per-offset slices
     N = features.shape[0]
-    table = _scatter_rows(features, slot, N)  # voxel sums, one row per slot
+    table = _scatter_rows(features, r.slot, N)  # voxel sums, one row per slot
     if algorithm == IMPLICIT:
-        return _implicit(table, nbr, rows, weight, flip=False)
+        return _implicit(table, r.nbr, r.rows, weight, flip=False)
     if algorithm == GEMM:
-        return _pair_products(table, pair_in, pair_out, tile_offset, weight, transpose=False, num_rows=N)
-    y = _per_offset_products(_gather_rows(table, pair_in), weight, bounds, transpose=False)
-    return _scatter_rows(y, pair_out, N)
+        return _pair_products(table, r.pair_in, r.pair_out, r.tile_offset, weight, transpose=False, num_rows=N)
+    y = _per_offset_products(_gather_rows(table, r.pair_in), weight, bounds, transpose=False)
+    return _scatter_rows(y, r.pair_out, N)
 
 
 @_subm_conv.register_fake
-def _(features, weight, slot, nbr, rows, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
-      chunk_offset, bounds, algorithm):
+def _(features, weight, rulebook, bounds, algorithm):
     return features.new_empty(features.shape[0], weight.shape[2])
 
 
 @torch.library.custom_op("stgs::submanifold_conv_backward", mutates_args=())
-def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor, slot: torch.Tensor,
-                        nbr: torch.Tensor, representative: torch.Tensor, pair_out: torch.Tensor,
-                        pair_in: torch.Tensor, bounds: Sequence[int], tile_offset: torch.Tensor,
-                        chunk_first: torch.Tensor, chunk_last: torch.Tensor, chunk_offset: torch.Tensor,
+def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor,
+                        rulebook: list[torch.Tensor], bounds: Sequence[int],
                         algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
+    r = _Rulebook(*rulebook)
     grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
     weight = weight.contiguous()
     N = features.shape[0]
-    table = _scatter_rows(features, slot, N)
+    table = _scatter_rows(features, r.slot, N)
     if algorithm == GEMM:
-        grad_table = _pair_products(grad_out, pair_out, pair_in, tile_offset, weight, transpose=True, num_rows=N)
-        grad_weight = _pair_weight_grad(table, grad_out, pair_in, pair_out, chunk_first, chunk_last, chunk_offset,
-                                        weight)
-        return _gather_rows(grad_table, slot), grad_weight
-    x = _gather_rows(table, pair_in)  # [P, C_in]
-    gy = _gather_rows(grad_out, pair_out)  # [P, C_out]
+        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r.tile_offset, weight, transpose=True,
+                                    num_rows=N)
+        grad_weight = _pair_weight_grad(table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, weight)
+        return _gather_rows(grad_table, r.slot), grad_weight
+    x = _gather_rows(table, r.pair_in)  # [P, C_in]
+    gy = _gather_rows(grad_out, r.pair_out)  # [P, C_out]
     if algorithm == IMPLICIT:
-        grad_table = _implicit(_scatter_rows(grad_out, slot, N), nbr, representative,
+        grad_table = _implicit(_scatter_rows(grad_out, r.slot, N), r.nbr, r.representative,
                                weight.transpose(1, 2).contiguous(), flip=True)
         grad_weight = torch.zeros_like(weight)
-        n_chunks = chunk_first.shape[0]
+        n_chunks = r.chunk_first.shape[0]
         if n_chunks > 0:
             _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
                          K.tile_threads(n_chunks, weight.shape[1], weight.shape[2]),
-                         [x, gy, chunk_first, chunk_last, chunk_offset, grad_weight],
-                         like=x)
+                         [x, gy, r.chunk_first, r.chunk_last, r.chunk_offset, grad_weight], like=x)
     else:
-        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N)
+        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), r.pair_in, N)
         grad_weight = torch.zeros_like(weight)
         for o in range(weight.shape[0]):
             a, b = bounds[o], bounds[o + 1]
             if b > a:
                 torch.mm(x[a:b].t(), gy[a:b], out=grad_weight[o])
-    return _gather_rows(grad_table, slot), grad_weight
+    return _gather_rows(grad_table, r.slot), grad_weight
 
 
 @_subm_conv_backward.register_fake
-def _(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in, bounds, tile_offset, chunk_first,
-      chunk_last, chunk_offset, algorithm):
+def _(grad_out, features, weight, rulebook, bounds, algorithm):
     return torch.empty_like(features), torch.empty_like(weight)
 
 
 def _subm_setup(ctx, inputs, output):
-    (features, weight, slot, nbr, rows, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
-     chunk_offset, bounds, algorithm) = inputs
-    ctx.save_for_backward(features, weight, slot, nbr, representative, pair_out, pair_in, tile_offset, chunk_first,
-                          chunk_last, chunk_offset)
+    features, weight, rulebook, bounds, algorithm = inputs
+    ctx.save_for_backward(features, weight, *rulebook)
     ctx.bounds, ctx.algorithm = bounds, algorithm
 
 
 def _subm_grad(ctx, grad_out):
-    (features, weight, slot, nbr, representative, pair_out, pair_in, tile_offset, chunk_first, chunk_last,
-     chunk_offset) = ctx.saved_tensors
-    gf, gw = _subm_conv_backward(grad_out, features, weight, slot, nbr, representative, pair_out, pair_in,
-                                 ctx.bounds, tile_offset, chunk_first, chunk_last, chunk_offset, ctx.algorithm)
-    return (gf, gw) + (None,) * 12
+    features, weight, *rulebook = ctx.saved_tensors
+    gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.algorithm)
+    return gf, gw, [None] * len(rulebook), None, None
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -405,9 +426,8 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)}, got {algorithm!r}")
     dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
     nb = neighbours
-    out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), nb.slot, nb.nbr, nb.rows,
-                     nb.representative, nb.pair_out, nb.pair_in, nb.tile_offset, nb.chunk_first, nb.chunk_last,
-                     nb.chunk_offset, list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
+    out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), _rulebook(nb), list(nb.offset_bounds),
+                     algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
     return out
