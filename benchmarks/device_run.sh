@@ -25,7 +25,8 @@ pack() { tar czf "$out/results.tgz" -C "$work" .; }
 export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 # kernels prebuilt without a GPU (benchmarks/cuda_cache.py; carry .cuda_cache.tar.xz): loaded instead of compiled
 if [ -f .cuda_cache.tar.xz ]; then
-  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)")
+  # (the last line: Warp may print its banner however quiet it is told to be)
+  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" | tail -1)
   mkdir -p "$cache" && tar xJf .cuda_cache.tar.xz -C "$cache" && echo "prebuilt kernels unpacked into $cache"
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$work/gpu.txt"
