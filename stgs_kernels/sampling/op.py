@@ -272,13 +272,22 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     B, Q, P, _ = points.shape
     if B * Q < ORDER_MIN_ROWS or P == 0:
         return torch.empty(0, dtype=torch.int32, device=points.device)
+    dev = points.device
     c = torch.nan_to_num(points.detach().mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
     lo = c.amin(1, keepdim=True)
     span = (c.amax(1, keepdim=True) - lo).clamp_min(1e-6)
     cell = ((c - lo) / span * 1023).long().clamp(0, 1023)
-    key = _spread_bits(cell[..., 0]) | (_spread_bits(cell[..., 1]) << 1) | (_spread_bits(cell[..., 2]) << 2)
-    key = key + (torch.arange(B, device=points.device)[:, None] << 30)
+    # each axis's bits spread through a 1,024-entry table, shifted by axis and summed (the bits never overlap):
+    # a handful of launches, not the ~60 tiny ones of spreading bit by bit (host time on the GPU)
+    spread = _SPREAD_TABLES.get(dev)
+    if spread is None:
+        spread = _SPREAD_TABLES[dev] = _spread_bits(torch.arange(1024)).to(dev)
+    key = (spread[cell] << torch.tensor([0, 1, 2], device=dev)).sum(-1)
+    key = key + (torch.arange(B, device=dev)[:, None] << 30)
     return key.flatten().argsort().to(torch.int32)
+
+
+_SPREAD_TABLES: dict = {}  # device -> _spread_bits(0 .. 1023)
 
 
 # ----------------------------------------------------------------------------------------------------
