@@ -32,6 +32,7 @@ MODULES = {
     "stgs_kernels.splat.kernels": 256,
     "stgs_kernels.sampling.kernels": 256,
     "stgs_kernels.sampling.backward_kernels": BACKWARD_LANES,
+    "stgs_kernels.sampling.feature_grad_kernels": 256,
     "stgs_kernels.sparse_conv.kernels": 256,
     "stgs_kernels.sparse_conv.gemm_kernels": GEMM_THREADS,
     "stgs_kernels.render.kernels": 256,

@@ -100,6 +100,12 @@ def main():
         results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
     finally:
         op.ORDER_MIN_ROWS = saved
+    # the feature gradient gathered per pixel from sorted tap entries instead of scattered with atomics
+    saved, op.FEATURE_GRADIENT = op.FEATURE_GRADIENT, "gather"
+    try:
+        results["warp, feature grad gathered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    finally:
+        op.FEATURE_GRADIENT = saved
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
@@ -107,7 +113,7 @@ def main():
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
     print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "warp, rows unordered",
-                                                    "reference")
+                                                    "warp, feature grad gathered", "reference")
                  if impl in results], width=30)
     write_json(args.json, results)
 

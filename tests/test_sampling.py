@@ -435,3 +435,57 @@ def test_bad_input_raises_clear_errors(device):
             sample_multiview(levels, pts, cams, IMG, w.to(other))
         with pytest.raises(ValueError, match="lidar2img"):
             sample_multiview(levels, pts, cams.to(other), IMG, w)
+
+
+@pytest.mark.parametrize("B,Q,P,N,C,G,shapes,ordered", [
+    (1, 1, 1, 1, 1, 1, [(5, 7)], False),
+    (2, 60, 3, 4, 8, 2, SHAPES, False),
+    (2, 60, 3, 4, 8, 2, SHAPES, True),
+    (3, 17, 4, 2, 16, 16, [(6, 9), (1, 1)], False),
+    (1, 40, 2, 3, 130, 2, SHAPES, True),
+])
+def test_gathered_feature_gradient(monkeypatch, device, B, Q, P, N, C, G, shapes, ordered):
+    # FEATURE_GRADIENT = "gather": the feature gradient summed per pixel from sorted tap entries, not scattered;
+    # every element written (the buffer is poisoned), NaN points and invisible samples among the inputs, rows
+    # in given and in spatial order; the other gradients unchanged
+    from stgs_kernels.sampling import op
+
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    if ordered:
+        monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+    levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, shapes=shapes, seed=31)
+    with torch.no_grad():
+        pts[0, 0, 0] = float("nan")
+    out = sample_multiview(levels, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(8))
+    original = torch.empty_like
+    monkeypatch.setattr(torch, "empty_like", lambda t, **kw: original(t, **kw).fill_(float("nan")))
+    grads = list(torch.autograd.grad(out, [pts, w, *levels], go.to(out)))
+    monkeypatch.setattr(torch, "empty_like", original)
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = ref.sample_multiview(l64, p64, c64, IMG, w64)
+    exp_grads = list(torch.autograd.grad(exp, [p64, w64, *l64], go))
+    grads[0][0, 0, 0] = exp_grads[0][0, 0, 0] = 0  # NaN point: zero gradient here, NaN in the reference
+    names = ["points", "weights"] + [f"features[{i}]" for i in range(len(levels))]
+    for name, a, e in zip(names, grads, exp_grads):
+        assert torch.isfinite(a).all(), name
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
+
+
+def test_gathered_feature_gradient_gradcheck(monkeypatch, device):
+    from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
+    from stgs_kernels.sampling import op
+
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    levels, pts, cams, w = make_inputs(1, 3, 2, 3, 4, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
+                                       extent=6.0, seed=1)
+    assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights),
+                                    (pts, w, *levels), eps=1e-6, atol=1e-6)
+    # given (normalised) locations, as Sparse4D's op takes them (weights over 2 levels, 2 groups)
+    flat, shapes, start = DAF.feature_maps_format([t.detach() for t in levels])
+    flat = flat.to(device).requires_grad_()
+    gen = torch.Generator().manual_seed(3)
+    loc = (torch.rand(1, 5, 3, 2, generator=gen, dtype=torch.float64) * 0.9 + 0.05).to(device).requires_grad_()
+    wl = torch.rand(1, 5, 3, 2, 2, generator=gen, dtype=torch.float64).to(device).requires_grad_()
+    assert torch.autograd.gradcheck(lambda f, l_, w_: DAF.apply(f, shapes, start, l_, w_), (flat, loc, wl),
+                                    eps=1e-6, atol=1e-5)

@@ -13,6 +13,7 @@ import torch
 
 from .. import _warp
 from . import backward_kernels as BK
+from . import feature_grad_kernels as FK
 from . import kernels as K
 
 DEPTH_EPS = 1e-5
@@ -37,6 +38,45 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
 # threads per query row of the backward kernel (one block each): a warp on the GPU, whose lanes read
 # neighbouring channels; on the CPU the launch resolves to one thread for all channels
 BACKWARD_LANES = 32
+
+# how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
+# in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
+# plain store per pixel and channel: feature_grad_kernels.py). Same sums, up to float summation order.
+FEATURE_GRADIENT = "scatter"
+
+
+def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
+                           points_per_query: int, num_cams: int, num_groups: int, image_size, depth_eps: float):
+    """dL/dfeats ``[B * N, S, C]`` with one integer atomic per tap instead of one float atomic per tap and
+    channel (see ``feature_grad_kernels``): taps counted per pixel, sorted into per-pixel runs, summed per
+    pixel. No sync; the run buffers are sized for every tap of every sample (8 bytes each with float32: the
+    number of visible ones is only known on the device)."""
+    n_img, n_pix, C = feats.shape
+    n_samples = weights.shape[0]
+    n_levels = shapes.shape[0]
+    n_taps = 4 * n_samples * n_levels
+    if n_img * n_pix >= 2 ** 31 - 1 or n_taps >= 2 ** 31:
+        raise ValueError("the gathered feature gradient needs fewer than 2^31 pixels and taps")
+    dt = feats.dtype
+    dev = feats.device
+    geometry = [shapes, start, int(mode), points, cams, locs, int(num_queries), int(points_per_query),
+                int(num_cams), int(n_pix), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
+                _scalar(dt, depth_eps)]
+    counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
+    _warp.launch(_warp.concrete_kernel(FK.tap_counts_kernel, dt), n_samples * n_levels, [*geometry, counts],
+                 like=feats)
+    runs = torch.zeros(n_img * n_pix + 1, dtype=torch.int32, device=dev)
+    torch.cumsum(counts, 0, out=runs[1:])
+    cursor = runs[:-1].clone()
+    entry_id = torch.empty(n_taps, dtype=torch.int32, device=dev)
+    entry_weight = feats.new_empty(n_taps)
+    _warp.launch(_warp.concrete_kernel(FK.tap_entries_kernel, dt), n_samples * n_levels,
+                 [*geometry, cursor, entry_id, entry_weight], like=feats)
+    grad_feats = torch.empty_like(feats)
+    _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), n_img * n_pix * C,
+                 [runs, entry_id, entry_weight, weights, grad_out, int(points_per_query * num_cams), int(n_levels),
+                  int(num_groups), grad_feats], like=feats)
+    return grad_feats
 
 
 def _geometry_grads(points, locs, weights, need: bool, mode: int):
@@ -125,7 +165,13 @@ def _sample_backward(
     grad_out = _dense(grad_out)  # compact a broadcast gradient once
     # gradients not asked for are empty arrays of the kernel's ranks; every element of the geometry
     # gradients is written by the kernel, the feature gradient is added to
-    grad_feats = torch.zeros_like(feats) if need_feats else feats.new_empty(0, 0, 0)
+    gather = need_feats and FEATURE_GRADIENT == "gather" and feats.numel() > 0
+    if gather:
+        grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
+                                            num_queries, points_per_query, num_cams, num_groups, image_size,
+                                            depth_eps)
+        need_feats = False  # the backward kernel does the geometry only
+    grad_feats = grad_feats if gather else (torch.zeros_like(feats) if need_feats else feats.new_empty(0, 0, 0))
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
     if rows > 0 and (need_feats or need_geometry):
