@@ -92,6 +92,10 @@ def main():
     results["warp"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
     results["warp, features without grad"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2,
                                                         feature_grad=False)
+    # the op as the model calls it: cameras checked once per batch by the caller, so no sync per call (the
+    # default check reads a flag back from the GPU, which keeps the host from queueing ahead)
+    results["warp, cameras not checked"] = bench_impl(
+        lambda *a: sample_multiview(*a, check_cameras=False), ins, device, repeats, warmup=2)
     # the same op with its rows taken as they come (the queries are in random order, as the model's Gaussians
     # are): what query_order's spatial order saves
     from stgs_kernels.sampling import op
@@ -112,8 +116,9 @@ def main():
     print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
-    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "warp, rows unordered",
-                                                    "warp, feature grad gathered", "reference")
+    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "warp, cameras not checked",
+                                                    "warp, rows unordered", "warp, feature grad gathered",
+                                                    "reference")
                  if impl in results], width=30)
     write_json(args.json, results)
 
