@@ -145,6 +145,10 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
     exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go)
     for i, (a, e) in enumerate(zip(grads, exp_grads)):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"grad {i}")
+    # the geometry-only kernel (features without gradient) in the same layout
+    out2 = sample_multiview([t.detach() for t in levels], pts, cams, IMG, w)
+    for what, a, e in zip(("points", "weights"), torch.autograd.grad(out2, [pts, w], go.to(out)), exp_grads):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"geometry-only {what}")
 
 
 def test_query_order_is_a_batch_major_spatial_permutation(device):

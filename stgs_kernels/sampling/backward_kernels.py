@@ -40,137 +40,148 @@ def tap_channel(feats: wp.array3d(dtype=Any), image: int, j: wp.vec4i, c: int):
     return wp.vector(feats[image, j[0], c], feats[image, j[1], c], feats[image, j[2], c], feats[image, j[3], c])
 
 
-@wp.kernel(enable_backward=False)
-def sample_backward_kernel(
-    feats: wp.array3d(dtype=Any),
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
-    order: wp.array(dtype=wp.int32),
-    queries_per_batch: int,
-    points_per_query: int,
-    num_cams: int,
-    num_groups: int,
-    need_feats: int,
-    need_geometry: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
-    grad_feats: wp.array3d(dtype=Any),
-    grad_weights: wp.array2d(dtype=Any),
-    grad_points: wp.array2d(dtype=Any),
-    grad_locs: wp.array2d(dtype=Any),
-):
-    """dL/dfeats (``need_feats``) and dL/d(weights, points or locations) (``need_geometry``) of
-    ``sample_forward_kernel``; launched tiled, one block per query row, rows taken in ``order`` as the forward
-    does (see the module docstring).
-    Unneeded outputs may be empty arrays. Every element of grad_weights / grad_points / grad_locs is written;
-    grad_feats is added to (zero it first)."""
-    place, lane = wp.tid()
-    row = ordered_row(place, order)
-    lanes = wp.block_dim()
-    b = row / queries_per_batch
-    n_chan = grad_out.shape[1]
-    n_pix = feats.shape[1]
-    n_levels = shapes.shape[0]
-    group_size = n_chan / num_groups
-    chunk = (group_size + lanes - 1) / lanes
-    zero = type(inv_w)(0.0)
-    one = type(inv_w)(1.0)
-    for p in range(points_per_query):
-        r = row * points_per_query + p
-        gp = wp.vector(zero, zero, zero)  # the point's gradient, summed over cameras
-        for n in range(num_cams):
-            sample = r * num_cams + n
-            image = b * num_cams + n
-            # vis is the same in every lane: the tile reductions below are reached by the whole block
-            xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-            if not vis:
-                if need_geometry != 0:
-                    for i in range(lane, n_levels * num_groups, lanes):
-                        grad_weights[sample, i] = zero
-                    if mode == LOCATE_GIVEN and lane == 0:
-                        grad_locs[sample, 0] = zero
-                        grad_locs[sample, 1] = zero
-                continue
-            gx = zero  # this lane's share of dL/d(xn, yn)
-            gy = zero
-            for level in range(n_levels):
-                idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                hh = one - lh
-                hw = one - lw
-                # taps outside the level (weight 0) are redirected to one inside it: their reads are masked
-                # by m and their scatters add an exact 0 (no branch in the channel loops, see inside_taps)
-                j = inside_taps(idx)
-                m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
-                              wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))
-                sx = type(inv_w)(shapes[level, 1])
-                sy = type(inv_w)(shapes[level, 0])
-                for g0 in range(0, num_groups, GROUPS_PER_REDUCTION):
-                    share = wp.vector(zero, zero, zero, zero)  # this lane's share of 4 groups' weight gradients
-                    for k in range(GROUPS_PER_REDUCTION):
-                        g = g0 + k
-                        if g < num_groups:
-                            wt = weights[sample, level * num_groups + g]
-                            c_lo = g * group_size + lane * chunk  # this lane's channels of group g
-                            c_hi = wp.min(c_lo + chunk, (g + 1) * group_size)
-                            if need_feats != 0:
-                                for c in range(c_lo, c_hi):
-                                    gw = wt * grad_out[row, c]
-                                    wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
-                                    wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
-                                    wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
-                                    wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
-                            s = wp.vector(zero, zero, zero, zero)  # taps . dL/dout over the lane's channels
-                            if need_geometry != 0:
-                                for c in range(c_lo, c_hi):
-                                    s += grad_out[row, c] * tap_channel(feats, image, j, c)
-                            s = wp.cw_mul(s, m)
-                            share[k] = wp.dot(bw, s)
-                            # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False)
-                            gx += wt * (hh * (s[1] - s[0]) + lh * (s[3] - s[2])) * sx
-                            gy += wt * (hw * (s[2] - s[0]) + lw * (s[3] - s[1])) * sy
+def _backward_kernel(scatter_features: bool, name: str):
+    """The backward kernel with the feature-gradient scatter compiled in or left out (``scatter_features``, a
+    compile-time switch: the geometry-only kernel holds fewer registers, and serves frames whose features
+    need no gradient and the gathered feature gradient of ``feature_grad_kernels``)."""
+
+    def sample_backward(
+        feats: wp.array3d(dtype=Any),
+        shapes: wp.array2d(dtype=wp.int32),
+        start: wp.array(dtype=wp.int32),
+        mode: int,
+        points: wp.array2d(dtype=Any),
+        cams: wp.array2d(dtype=Any),
+        locs: wp.array2d(dtype=Any),
+        weights: wp.array2d(dtype=Any),
+        grad_out: wp.array2d(dtype=Any),
+        order: wp.array(dtype=wp.int32),
+        queries_per_batch: int,
+        points_per_query: int,
+        num_cams: int,
+        num_groups: int,
+        need_geometry: int,
+        inv_w: Any,
+        inv_h: Any,
+        depth_eps: Any,
+        grad_feats: wp.array3d(dtype=Any),
+        grad_weights: wp.array2d(dtype=Any),
+        grad_points: wp.array2d(dtype=Any),
+        grad_locs: wp.array2d(dtype=Any),
+    ):
+        """dL/dfeats (kernel ``sample_backward_kernel`` only) and dL/d(weights, points or locations)
+        (``need_geometry``) of
+        ``sample_forward_kernel``; launched tiled, one block per query row, rows taken in ``order`` as the forward
+        does (see the module docstring).
+        Unneeded outputs may be empty arrays. Every element of grad_weights / grad_points / grad_locs is written;
+        grad_feats is added to (zero it first)."""
+        place, lane = wp.tid()
+        row = ordered_row(place, order)
+        lanes = wp.block_dim()
+        b = row / queries_per_batch
+        n_chan = grad_out.shape[1]
+        n_pix = feats.shape[1]
+        n_levels = shapes.shape[0]
+        group_size = n_chan / num_groups
+        chunk = (group_size + lanes - 1) / lanes
+        zero = type(inv_w)(0.0)
+        one = type(inv_w)(1.0)
+        for p in range(points_per_query):
+            r = row * points_per_query + p
+            gp = wp.vector(zero, zero, zero)  # the point's gradient, summed over cameras
+            for n in range(num_cams):
+                sample = r * num_cams + n
+                image = b * num_cams + n
+                # vis is the same in every lane: the tile reductions below are reached by the whole block
+                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+                if not vis:
                     if need_geometry != 0:
-                        total = wp.tile_extract(wp.tile_sum(wp.tile(share, preserve_type=True)), 0)
+                        for i in range(lane, n_levels * num_groups, lanes):
+                            grad_weights[sample, i] = zero
+                        if mode == LOCATE_GIVEN and lane == 0:
+                            grad_locs[sample, 0] = zero
+                            grad_locs[sample, 1] = zero
+                    continue
+                gx = zero  # this lane's share of dL/d(xn, yn)
+                gy = zero
+                for level in range(n_levels):
+                    idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                    hh = one - lh
+                    hw = one - lw
+                    # taps outside the level (weight 0) are redirected to one inside it: their reads are masked
+                    # by m and their scatters add an exact 0 (no branch in the channel loops, see inside_taps)
+                    j = inside_taps(idx)
+                    m = wp.vector(wp.where(idx[0] >= 0, one, zero), wp.where(idx[1] >= 0, one, zero),
+                                  wp.where(idx[2] >= 0, one, zero), wp.where(idx[3] >= 0, one, zero))
+                    sx = type(inv_w)(shapes[level, 1])
+                    sy = type(inv_w)(shapes[level, 0])
+                    for g0 in range(0, num_groups, GROUPS_PER_REDUCTION):
+                        share = wp.vector(zero, zero, zero, zero)  # this lane's share of 4 groups' weight gradients
+                        for k in range(GROUPS_PER_REDUCTION):
+                            g = g0 + k
+                            if g < num_groups:
+                                wt = weights[sample, level * num_groups + g]
+                                c_lo = g * group_size + lane * chunk  # this lane's channels of group g
+                                c_hi = wp.min(c_lo + chunk, (g + 1) * group_size)
+                                if wp.static(scatter_features):
+                                    for c in range(c_lo, c_hi):
+                                        gw = wt * grad_out[row, c]
+                                        wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                                        wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                                        wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                                        wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
+                                s = wp.vector(zero, zero, zero, zero)  # taps . dL/dout over the lane's channels
+                                if need_geometry != 0:
+                                    for c in range(c_lo, c_hi):
+                                        s += grad_out[row, c] * tap_channel(feats, image, j, c)
+                                s = wp.cw_mul(s, m)
+                                share[k] = wp.dot(bw, s)
+                                # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False)
+                                gx += wt * (hh * (s[1] - s[0]) + lh * (s[3] - s[2])) * sx
+                                gy += wt * (hw * (s[2] - s[0]) + lw * (s[3] - s[1])) * sy
+                        if need_geometry != 0:
+                            total = wp.tile_extract(wp.tile_sum(wp.tile(share, preserve_type=True)), 0)
+                            if lane == 0:
+                                for k in range(GROUPS_PER_REDUCTION):
+                                    if g0 + k < num_groups:
+                                        grad_weights[sample, level * num_groups + g0 + k] = total[k]
+                if need_geometry != 0:
+                    gxy = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gx, gy), preserve_type=True)), 0)
+                    if mode == LOCATE_GIVEN:
                         if lane == 0:
-                            for k in range(GROUPS_PER_REDUCTION):
-                                if g0 + k < num_groups:
-                                    grad_weights[sample, level * num_groups + g0 + k] = total[k]
-            if need_geometry != 0:
-                gxy = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gx, gy), preserve_type=True)), 0)
-                if mode == LOCATE_GIVEN:
-                    if lane == 0:
-                        grad_locs[sample, 0] = gxy[0]
-                        grad_locs[sample, 1] = gxy[1]
-                else:
-                    # xn = (pu / d) / W: d xn / d X_i = (M[0, i] - u M[2, i]) / (d W), likewise for yn
-                    pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
-                    u = pu / d
-                    v = pv / d
-                    su = gxy[0] * inv_w / d
-                    sv = gxy[1] * inv_h / d
-                    for i in range(3):
-                        gp[i] += su * (cams[image, i] - u * cams[image, 8 + i]) + sv * (
-                            cams[image, 4 + i] - v * cams[image, 8 + i])
-        if need_geometry != 0 and mode != LOCATE_GIVEN and lane == 0:
-            for i in range(3):
-                grad_points[r, i] = gp[i]
+                            grad_locs[sample, 0] = gxy[0]
+                            grad_locs[sample, 1] = gxy[1]
+                    else:
+                        # xn = (pu / d) / W: d xn / d X_i = (M[0, i] - u M[2, i]) / (d W), likewise for yn
+                        pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
+                        u = pu / d
+                        v = pv / d
+                        su = gxy[0] * inv_w / d
+                        sv = gxy[1] * inv_h / d
+                        for i in range(3):
+                            gp[i] += su * (cams[image, i] - u * cams[image, 8 + i]) + sv * (
+                                cams[image, 4 + i] - v * cams[image, 8 + i])
+            if need_geometry != 0 and mode != LOCATE_GIVEN and lane == 0:
+                for i in range(3):
+                    grad_points[r, i] = gp[i]
+
+    return wp.kernel(sample_backward, enable_backward=False, name=name)
+
+
+sample_backward_kernel = _backward_kernel(True, "sample_backward_kernel")
+sample_geometry_backward_kernel = _backward_kernel(False, "sample_geometry_backward_kernel")
 
 
 def _register_overloads() -> None:
-    """Instantiate the generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    """Instantiate the generic kernels for float32 and float64 (see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
-        register(sample_backward_kernel, scalar,
-                 {"feats": a3, "points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2,
-                  "inv_w": scalar, "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2,
-                  "grad_points": a2, "grad_locs": a2})
+        for kernel in (sample_backward_kernel, sample_geometry_backward_kernel):
+            register(kernel, scalar,
+                     {"feats": a3, "points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2,
+                      "inv_w": scalar, "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2,
+                      "grad_points": a2, "grad_locs": a2})
 
 
 _register_overloads()

@@ -176,11 +176,12 @@ def _sample_backward(
     rows, C = grad_out.shape
     if rows > 0 and (need_feats or need_geometry):
         dt = feats.dtype
+        kernel = BK.sample_backward_kernel if need_feats else BK.sample_geometry_backward_kernel
         _warp.launch(
-            _warp.concrete_kernel(BK.sample_backward_kernel, dt),
+            _warp.concrete_kernel(kernel, dt),
             rows,
             [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), int(need_feats),
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups),
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
              _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,
