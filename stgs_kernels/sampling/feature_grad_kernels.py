@@ -4,11 +4,11 @@ The scatter (``backward_kernels.py``) adds one float atomic per (sample, level, 
 nuScenes size, which bounds it by the GPU's atomic throughput. Here the same sums are formed with one integer
 atomic per tap instead (channels times fewer), a counting sort of the taps by pixel, in four steps:
 
-1. ``tap_counts_kernel``, one thread per (sample, level): counts the taps that land on each pixel
+1. ``tap_runs_kernel`` (count pass), one thread per (sample, level): counts the taps that land on each pixel
    (``image * S + pixel``; invisible samples and taps outside their level count nowhere);
 2. the op turns the counts into each pixel's run of slots (``torch.cumsum``, no sync);
-3. ``tap_entries_kernel``, the same threads again: each tap takes the next slot of its pixel's run and writes
-   its (sample, level) and bilinear weight there;
+3. ``tap_runs_kernel`` (fill pass), the same threads again: each tap takes the next slot of its pixel's run
+   and writes its (sample, level) and bilinear weight there;
 4. ``feature_grad_gather_kernel``, a thread per (pixel, channel): the pixel's gradient is the sum over its
    run of ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``, written once with a
    plain store (every element of the output is written; nothing needs zeroing).
@@ -67,7 +67,7 @@ def sample_taps(
 
 
 @wp.kernel(enable_backward=False)
-def tap_counts_kernel(
+def tap_runs_kernel(
     shapes: wp.array2d(dtype=wp.int32),
     start: wp.array(dtype=wp.int32),
     mode: int,
@@ -81,46 +81,24 @@ def tap_counts_kernel(
     inv_w: Any,
     inv_h: Any,
     depth_eps: Any,
-    counts: wp.array(dtype=wp.int32),
-):
-    """counts[image * S + pixel] += the number of taps of (sample, level) ``wp.tid()`` on that pixel."""
-    tid = wp.tid()
-    keys, _bw = sample_taps(tid, shapes, start, mode, points, cams, locs, queries_per_batch, points_per_query,
-                            num_cams, n_pix, inv_w, inv_h, depth_eps)
-    for t in range(4):
-        if keys[t] >= 0:
-            wp.atomic_add(counts, keys[t], 1)
-
-
-@wp.kernel(enable_backward=False)
-def tap_entries_kernel(
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    queries_per_batch: int,
-    points_per_query: int,
-    num_cams: int,
-    n_pix: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
+    fill: int,
     cursor: wp.array(dtype=wp.int32),
     entry_id: wp.array(dtype=wp.int32),
     entry_weight: wp.array(dtype=Any),
 ):
-    """Each tap of (sample, level) ``tid`` on a pixel takes the next slot of that pixel's run (``cursor``
-    starts at the runs' first slots) and writes ``tid`` and its bilinear weight there."""
+    """Both passes of the counting sort, over (sample, level) ``tid`` = ``wp.tid()``. ``fill == 0``: ``cursor``
+    counts the taps on each pixel (``image * S + pixel``; the entries are unused). ``fill == 1``: each tap takes
+    the next slot of its pixel's run (``cursor`` starts at the runs' first slots) and writes ``tid`` and its
+    bilinear weight there."""
     tid = wp.tid()
     keys, bw = sample_taps(tid, shapes, start, mode, points, cams, locs, queries_per_batch, points_per_query,
                            num_cams, n_pix, inv_w, inv_h, depth_eps)
     for t in range(4):
         if keys[t] >= 0:
             slot = wp.atomic_add(cursor, keys[t], 1)
-            entry_id[slot] = tid
-            entry_weight[slot] = bw[t]
+            if fill != 0:
+                entry_id[slot] = tid
+                entry_weight[slot] = bw[t]
 
 
 @wp.kernel(enable_backward=False)
@@ -163,8 +141,7 @@ def _register_overloads() -> None:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         geometry = {"points": a2, "cams": a2, "locs": a2, "inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
-        register(tap_counts_kernel, scalar, geometry)
-        register(tap_entries_kernel, scalar, {**geometry, "entry_weight": a1})
+        register(tap_runs_kernel, scalar, {**geometry, "entry_weight": a1})
         register(feature_grad_gather_kernel, scalar, {"entry_weight": a1, "weights": a2, "grad_out": a2,
                                                       "grad_feats": wp.array3d(dtype=scalar)})
 

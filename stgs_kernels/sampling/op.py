@@ -62,16 +62,16 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     geometry = [shapes, start, int(mode), points, cams, locs, int(num_queries), int(points_per_query),
                 int(num_cams), int(n_pix), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
                 _scalar(dt, depth_eps)]
+    kernel = _warp.concrete_kernel(FK.tap_runs_kernel, dt)
     counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
-    _warp.launch(_warp.concrete_kernel(FK.tap_counts_kernel, dt), n_samples * n_levels, [*geometry, counts],
-                 like=feats)
+    none = torch.empty(0, dtype=torch.int32, device=dev)
+    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, feats.new_empty(0)], like=feats)
     runs = torch.zeros(n_img * n_pix + 1, dtype=torch.int32, device=dev)
     torch.cumsum(counts, 0, out=runs[1:])
     cursor = runs[:-1].clone()
     entry_id = torch.empty(n_taps, dtype=torch.int32, device=dev)
     entry_weight = feats.new_empty(n_taps)
-    _warp.launch(_warp.concrete_kernel(FK.tap_entries_kernel, dt), n_samples * n_levels,
-                 [*geometry, cursor, entry_id, entry_weight], like=feats)
+    _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_weight], like=feats)
     grad_feats = torch.empty_like(feats)
     _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), n_img * n_pix * C,
                  [runs, entry_id, entry_weight, weights, grad_out, int(points_per_query * num_cams), int(n_levels),
