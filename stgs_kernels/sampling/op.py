@@ -1,8 +1,10 @@
-"""Torch ops of multi-camera multi-scale deformable sampling (Warp kernels in ``kernels.py``).
+"""Torch ops of multi-camera multi-scale deformable sampling (Warp kernels in ``kernels.py``, the backward in
+``backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``).
 
 Public: :func:`project_points` and :func:`sample_multiview`. The custom ops ``stgs::sample_forward`` /
 ``stgs::sample_backward`` take either 3D points with cameras (projection fused into the kernels) or given
-normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``).
+normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``). ``FEATURE_GRADIENT``
+chooses how the backward forms the feature gradient (scattered, the default, or gathered per pixel).
 """
 
 from __future__ import annotations
