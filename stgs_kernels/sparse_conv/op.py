@@ -3,10 +3,11 @@
 Public: :func:`gaussian_neighbours` (the reusable rulebook), :func:`submanifold_conv3d` and the module
 :class:`SubmanifoldConv3d`.
 
-Two ways to form the products, same results: on CUDA an *implicit* Warp kernel multiplies each Gaussian's
+Three ways to form the products, same results: on CUDA an *implicit* Warp kernel multiplies each Gaussian's
 neighbour rows by the weight without materialising pairs (one launch instead of one matmul per offset);
 on the CPU the pairs are gathered per offset and multiplied with torch's (multi-threaded) matmul, since
-Warp's CPU backend runs one thread. Gathers and scatters are Warp kernels on both.
+Warp's CPU backend runs one thread; ``"gemm"`` runs tile GEMMs on gathered 64-pair tiles of one offset
+(``gemm_kernels.py``, cuBLASDx on CUDA: one launch per product). Gathers and scatters are Warp kernels.
 """
 
 from __future__ import annotations
