@@ -101,6 +101,23 @@ def test_module_weight_layout_matches_spconv_convention(device):
     assert_close(out, exp, rtol=1e-4, atol=1e-4)
     nb = layer.neighbours(m)
     assert_close(layer(f, m, neighbours=nb), out, rtol=0, atol=0)
+    from stgs_kernels.sparse_conv import op
+
+    seen = []
+    real = op.submanifold_conv3d
+    for algorithm in ALGOS:  # the module hands its algorithm to the op
+        other = SubmanifoldConv3d(4, 6, kernel_size=3, grid_size=0.5, pc_range=PC, bias=True,
+                                  algorithm=algorithm).to(device)
+        other.load_state_dict(layer.state_dict())
+        assert other.algorithm == algorithm and algorithm in repr(other)
+        op.submanifold_conv3d = lambda *a, **kw: seen.append(kw["algorithm"]) or real(*a, **kw)
+        try:
+            assert_close(other(f, m, neighbours=nb), exp, rtol=1e-4, atol=1e-4, what=algorithm)
+        finally:
+            op.submanifold_conv3d = real
+    assert seen == ALGOS
+    with pytest.raises(ValueError, match="algorithm"):
+        SubmanifoldConv3d(4, 6, algorithm="fast")
     out.sum().backward()
     assert layer.weight.grad is not None and torch.isfinite(layer.weight.grad).all()
 

@@ -443,14 +443,19 @@ class SubmanifoldConv3d(torch.nn.Module):
     ``weight`` has spconv 2.x's ``SubMConv3d`` layout ``[C_out, k, k, k, C_in]`` (kernel axes in the order
     of the index axes x, y, z), so GaussianFormer's self-encoding weights load unchanged. ``forward(features
     [B, K, C_in], means [B, K, 3])`` voxelises the means (``grid_size``, ``pc_range``) and returns
-    ``[B, K, C_out]``; pass ``neighbours=`` to reuse a rulebook across layers.
+    ``[B, K, C_out]``; pass ``neighbours=`` to reuse a rulebook across layers. ``algorithm``: as
+    :func:`submanifold_conv3d`'s (None: the device's default).
     """
 
     def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 5, grid_size=0.5,
-                 pc_range: Sequence[float] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), bias: bool = False):
+                 pc_range: Sequence[float] = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0), bias: bool = False,
+                 algorithm: Optional[str] = None):
         super().__init__()
         k = _kernel_size(kernel_size)
         _grid(grid_size, pc_range)
+        if algorithm is not None and algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or None, got {algorithm!r}")
+        self.algorithm = algorithm
         self.in_channels, self.out_channels, self.kernel_size = int(in_channels), int(out_channels), k
         self.grid_size, self.pc_range = grid_size, tuple(float(v) for v in pc_range)
         self.weight = torch.nn.Parameter(torch.empty(out_channels, k, k, k, in_channels))
@@ -466,8 +471,9 @@ class SubmanifoldConv3d(torch.nn.Module):
         nb = self.neighbours(means) if neighbours is None else neighbours
         k3 = self.kernel_size ** 3
         w = self.weight.reshape(self.out_channels, k3, self.in_channels).permute(1, 2, 0)  # [k3, C_in, C_out]
-        return submanifold_conv3d(features, nb, w, self.bias)
+        return submanifold_conv3d(features, nb, w, self.bias, algorithm=self.algorithm)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
-                f"grid_size={self.grid_size}, pc_range={self.pc_range}, bias={self.bias is not None}")
+                f"grid_size={self.grid_size}, pc_range={self.pc_range}, bias={self.bias is not None}"
+                + (f", algorithm={self.algorithm!r}" if self.algorithm else ""))
