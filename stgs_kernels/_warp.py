@@ -6,6 +6,7 @@ Kernel modules never import torch; op modules never touch Warp except through th
 from __future__ import annotations
 
 import os
+from typing import Optional
 
 import torch
 import warp as wp
@@ -59,9 +60,16 @@ def scalar(dtype: torch.dtype, value: float):
     return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
 
 
-def concrete_kernel(kernel, dtype: torch.dtype):
-    """The float32 or float64 instance (matching ``dtype``) of a generic kernel."""
-    return concrete(kernel, wp.float64 if dtype == torch.float64 else wp.float32)
+_HALF = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
+
+
+def concrete_kernel(kernel, dtype: torch.dtype, storage: Optional[torch.dtype] = None):
+    """The float32 or float64 instance (matching ``dtype``) of a generic kernel; with ``storage`` float16 or
+    bfloat16 (and ``dtype`` float32), the instance that reads those inputs in half precision."""
+    scalar = wp.float64 if dtype == torch.float64 else wp.float32
+    if storage in _HALF and scalar == wp.float32:
+        return concrete(kernel, (scalar, _HALF[storage]))
+    return concrete(kernel, scalar)
 
 
 def grid_stride_threads(t: torch.Tensor) -> int:

@@ -34,9 +34,10 @@ def test_register_counts_read_from_the_cubin():
     from kernel_registers import module_registers, occupancy
 
     regs = module_registers("stgs_kernels.sampling.backward_kernels", block_dim=32)
-    assert len(regs) == 4, regs  # float32 and float64 instances of the full and the geometry-only kernel
+    # the full and the geometry-only kernel, each for float32, float64 and float32 with float16 / bfloat16 features
+    assert len(regs) == 8, regs
     names = ("sample_backward_kernel", "sample_geometry_backward_kernel")
     assert all(k.startswith(names) and 16 <= v <= 255 for k, v in regs.items()), regs
     for name in names:
-        assert sum(k.startswith(name + "_") for k in regs) == 2, regs
+        assert sum(k.startswith(name + "_") for k in regs) == 4, regs
     assert occupancy(168, 32) == 0.1875 and occupancy(106, 256) == 0.25 and occupancy(32, 256) == 1.0

@@ -493,3 +493,35 @@ def test_gathered_feature_gradient_gradcheck(monkeypatch, device):
     wl = torch.rand(1, 5, 3, 2, 2, generator=gen, dtype=torch.float64).to(device).requires_grad_()
     assert torch.autograd.gradcheck(lambda f, l_, w_: DAF.apply(f, shapes, start, l_, w_), (flat, loc, wl),
                                     eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("storage", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("gather", [False, True])
+def test_half_precision_features_read_in_place(monkeypatch, device, storage, gather):
+    # float16 / bfloat16 features are read as stored (no float32 copy) and summed in float32: the result is the
+    # reference's on the same (rounded) values, to float32 accuracy; their gradient comes back in their dtype
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import op
+
+    if gather:
+        monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    levels, pts, cams, w = make_inputs(2, 40, 3, 4, 8, 2, device, seed=33)
+    half = [t.detach().to(storage).requires_grad_() for t in levels]
+    used = []
+    real = _warp.concrete_kernel
+    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, dt, storage=None: used.append(storage) or real(k, dt, storage))
+    out = sample_multiview(half, pts, cams, IMG, w)
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    grads = torch.autograd.grad(out, [pts, w, *half], go.to(out))
+    monkeypatch.setattr(_warp, "concrete_kernel", real)
+    assert storage in used  # the half-precision instances ran
+    assert out.dtype == torch.float32 and all(g.dtype == storage for g in grads[2:])
+    l64 = [t.detach().double().cpu().requires_grad_() for t in half]
+    p64, w64 = pts.detach().double().cpu().requires_grad_(), w.detach().double().cpu().requires_grad_()
+    exp = ref.sample_multiview(l64, p64, cams.double().cpu(), IMG, w64)
+    assert_close(out, exp, rtol=1e-4, atol=1e-5, what="forward")
+    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go)
+    for name, a, e in zip(["points", "weights"], grads, exp_grads):
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
+    for i, (a, e) in enumerate(zip(grads[2:], exp_grads[2:])):  # rounded once to the storage type
+        assert_close(a.double(), e, rtol=1e-2, atol=1e-2, what=f"features[{i}]")

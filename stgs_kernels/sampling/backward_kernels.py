@@ -27,17 +27,18 @@ from typing import Any
 
 import warp as wp
 
-from .._overloads import SCALARS, register
-from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, ordered_row, project
+from .._overloads import HALF_STORAGE, SCALARS, register
+from .kernels import LOCATE_GIVEN, bilinear_taps, feat, inside_taps, locate, ordered_row, project
 
 # groups whose weight gradients one tile reduction sums at once
 GROUPS_PER_REDUCTION = 4
 
 
 @wp.func
-def tap_channel(feats: wp.array3d(dtype=Any), image: int, j: wp.vec4i, c: int):
-    """Channel c of the four (clamped) taps ``j``."""
-    return wp.vector(feats[image, j[0], c], feats[image, j[1], c], feats[image, j[2], c], feats[image, j[3], c])
+def tap_channel(feats: wp.array3d(dtype=Any), image: int, j: wp.vec4i, c: int, zero: Any):
+    """Channel c of the four (clamped) taps ``j``, in the compute type of ``zero``."""
+    return wp.vector(feat(feats, image, j[0], c, zero), feat(feats, image, j[1], c, zero),
+                     feat(feats, image, j[2], c, zero), feat(feats, image, j[3], c, zero))
 
 
 def _backward_kernel(scatter_features: bool, name: str):
@@ -133,7 +134,7 @@ def _backward_kernel(scatter_features: bool, name: str):
                                 s = wp.vector(zero, zero, zero, zero)  # taps . dL/dout over the lane's channels
                                 if need_geometry != 0:
                                     for c in range(c_lo, c_hi):
-                                        s += grad_out[row, c] * tap_channel(feats, image, j, c)
+                                        s += grad_out[row, c] * tap_channel(feats, image, j, c, zero)
                                 s = wp.cw_mul(s, m)
                                 share[k] = wp.dot(bw, s)
                                 # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False)
@@ -177,11 +178,14 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
+        types = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2, "inv_w": scalar,
+                 "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2, "grad_points": a2,
+                 "grad_locs": a2}
         for kernel in (sample_backward_kernel, sample_geometry_backward_kernel):
-            register(kernel, scalar,
-                     {"feats": a3, "points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2,
-                      "inv_w": scalar, "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2,
-                      "grad_points": a2, "grad_locs": a2})
+            register(kernel, scalar, {"feats": a3, **types})
+            if scalar == wp.float32:  # features stored in half precision, their gradient summed in float32
+                for storage in HALF_STORAGE:
+                    register(kernel, (scalar, storage), {"feats": wp.array3d(dtype=storage), **types})
 
 
 _register_overloads()

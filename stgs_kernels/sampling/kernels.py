@@ -24,7 +24,7 @@ from typing import Any
 
 import warp as wp
 
-from .._overloads import SCALARS, register
+from .._overloads import HALF_STORAGE, SCALARS, register
 
 LOCATE_PROJECT = wp.constant(0)
 LOCATE_GIVEN = wp.constant(1)
@@ -149,12 +149,19 @@ def inside_taps(idx: wp.vec4i):
 
 
 @wp.func
-def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i):
-    """Channels ``c`` of pixel ``i`` (zeros where the tap is outside its level, ``i < 0``)."""
-    zero = type(feats[image, 0, 0])(0.0)
+def feat(feats: wp.array3d(dtype=Any), image: int, i: int, c: int, zero: Any):
+    """Channel c of pixel i in the compute type of ``zero`` (features may be stored in float16 / bfloat16)."""
+    return type(zero)(feats[image, i, c])
+
+
+@wp.func
+def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i, zero: Any):
+    """Channels ``c`` of pixel ``i`` in the compute type of ``zero`` (zeros where the tap is outside its level,
+    ``i < 0``)."""
     if i < 0:
         return wp.vector(zero, zero, zero, zero)
-    return wp.vector(feats[image, i, c[0]], feats[image, i, c[1]], feats[image, i, c[2]], feats[image, i, c[3]])
+    return wp.vector(feat(feats, image, i, c[0], zero), feat(feats, image, i, c[1], zero),
+                     feat(feats, image, i, c[2], zero), feat(feats, image, i, c[3], zero))
 
 
 @wp.func
@@ -252,8 +259,8 @@ def sample_forward_kernel(
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
                     if strided:
-                        v4 = bw[0] * tap4(feats, image, idx[0], cs) + bw[1] * tap4(feats, image, idx[1], cs)
-                        v4 += bw[2] * tap4(feats, image, idx[2], cs) + bw[3] * tap4(feats, image, idx[3], cs)
+                        v4 = bw[0] * tap4(feats, image, idx[0], cs, zero) + bw[1] * tap4(feats, image, idx[1], cs, zero)
+                        v4 += bw[2] * tap4(feats, image, idx[2], cs, zero) + bw[3] * tap4(feats, image, idx[3], cs, zero)
                         acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
                     else:
                         # taps outside the level (weight 0) read a tap inside it (branch-free, see inside_taps)
@@ -261,8 +268,8 @@ def sample_forward_kernel(
                         for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
                             wt = weights[sample, level * num_groups + g]
                             for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                v = bw[0] * feats[image, j[0], c] + bw[1] * feats[image, j[1], c]
-                                v += bw[2] * feats[image, j[2], c] + bw[3] * feats[image, j[3], c]
+                                v = bw[0] * feat(feats, image, j[0], c, zero) + bw[1] * feat(feats, image, j[1], c, zero)
+                                v += bw[2] * feat(feats, image, j[2], c, zero) + bw[3] * feat(feats, image, j[3], c, zero)
                                 # a plain read-modify-write: Warp's ``+=`` on an array is atomic
                                 out[row, c] = out[row, c] + wt * v
     if strided:
@@ -346,6 +353,10 @@ def _register_overloads() -> None:
         common = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "inv_w": scalar, "inv_h": scalar,
                   "depth_eps": scalar}
         register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common})
+        if scalar == wp.float32:  # features stored in half precision, summed in float32
+            for storage in HALF_STORAGE:
+                register(sample_forward_kernel, (scalar, storage),
+                         {"feats": wp.array3d(dtype=storage), "out": a2, **common})
         scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
         register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
         register(project_backward_kernel, scalar,

@@ -59,7 +59,7 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     n_taps = 4 * n_samples * n_levels
     if n_img * n_pix >= 2 ** 31 - 1 or n_taps >= 2 ** 31:
         raise ValueError("the gathered feature gradient needs fewer than 2^31 pixels and taps")
-    dt = feats.dtype
+    dt = weights.dtype  # the gradient is summed in the compute type (feats may be stored in half precision)
     dev = feats.device
     geometry = [shapes, start, int(mode), points, cams, locs, int(num_queries), int(points_per_query),
                 int(num_cams), int(n_pix), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
@@ -67,14 +67,14 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     kernel = _warp.concrete_kernel(FK.tap_runs_kernel, dt)
     counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
     none = torch.empty(0, dtype=torch.int32, device=dev)
-    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, feats.new_empty(0)], like=feats)
+    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, weights.new_empty(0)], like=feats)
     runs = torch.zeros(n_img * n_pix + 1, dtype=torch.int32, device=dev)
     torch.cumsum(counts, 0, out=runs[1:])
     cursor = runs[:-1].clone()
     entry_id = torch.empty(n_taps, dtype=torch.int32, device=dev)
-    entry_weight = feats.new_empty(n_taps)
+    entry_weight = weights.new_empty(n_taps)
     _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_weight], like=feats)
-    grad_feats = torch.empty_like(feats)
+    grad_feats = torch.empty_like(feats, dtype=dt)
     _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), n_img * n_pix * C,
                  [runs, entry_id, entry_weight, weights, grad_out, int(points_per_query * num_cams), int(n_levels),
                   int(num_groups), grad_feats], like=feats)
@@ -117,12 +117,12 @@ def _sample_forward(
     (B*Q = R / points_per_query)."""
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
-    out = feats.new_empty(rows, C)
+    dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
+    out = feats.new_empty(rows, C, dtype=dt)
     if rows > 0:
-        dt = feats.dtype
         layout, cpt, per_row = _channel_layout(feats, C)
         _warp.launch(
-            _warp.concrete_kernel(K.sample_forward_kernel, dt),
+            _warp.concrete_kernel(K.sample_forward_kernel, dt, feats.dtype),
             rows * per_row,
             [feats, shapes, start, int(mode), points, cams, locs, weights, order,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt,
@@ -136,7 +136,7 @@ def _sample_forward(
 def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query, num_cams,
       num_groups, image_size, depth_eps):
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
-    return feats.new_empty(rows, feats.shape[-1])
+    return feats.new_empty(rows, feats.shape[-1], dtype=weights.dtype)
 
 
 @torch.library.custom_op("stgs::sample_backward", mutates_args=())
@@ -167,20 +167,25 @@ def _sample_backward(
     grad_out = _dense(grad_out)  # compact a broadcast gradient once
     # gradients not asked for are empty arrays of the kernel's ranks; every element of the geometry
     # gradients is written by the kernel, the feature gradient is added to
+    dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
+    # summed in dt and rounded to feats' dtype at the end
+    want_feats = need_feats
     gather = need_feats and FEATURE_GRADIENT == "gather" and feats.numel() > 0
     if gather:
         grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
                                             depth_eps)
         need_feats = False  # the backward kernel does the geometry only
-    grad_feats = grad_feats if gather else (torch.zeros_like(feats) if need_feats else feats.new_empty(0, 0, 0))
+    elif need_feats:
+        grad_feats = torch.zeros_like(feats, dtype=dt)
+    else:
+        grad_feats = feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
     if rows > 0 and (need_feats or need_geometry):
-        dt = feats.dtype
         kernel = BK.sample_backward_kernel if need_feats else BK.sample_geometry_backward_kernel
         _warp.launch(
-            _warp.concrete_kernel(kernel, dt),
+            _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows,
             [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
              int(num_queries), int(points_per_query), int(num_cams), int(num_groups),
@@ -192,6 +197,10 @@ def _sample_backward(
     elif need_geometry:
         for t in (grad_points, grad_locs, grad_weights):
             t.zero_()
+    if want_feats and grad_feats.dtype != feats.dtype:
+        grad_feats = grad_feats.to(feats.dtype)
+    elif not want_feats:
+        grad_feats = feats.new_empty(0, 0, 0)
     return grad_feats, grad_points, grad_locs, grad_weights
 
 
@@ -496,6 +505,12 @@ def _dtype(*tensors: torch.Tensor) -> torch.dtype:
     return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
+def _feature_storage(flat: torch.Tensor, dt: torch.dtype) -> torch.dtype:
+    """The dtype the kernels read the features in: float16 / bfloat16 features stay so (half the bytes, no
+    copy per call; summed in float32) unless the op computes in float64; anything else is read in ``dt``."""
+    return flat.dtype if flat.dtype in (torch.float16, torch.bfloat16) and dt == torch.float32 else dt
+
+
 # ----------------------------------------------------------------------------------------------------
 # public functions
 
@@ -564,7 +579,9 @@ def sample_multiview(
 
     Returns:
         ``[B, Q, C]`` (float32; float64 if any input is). Differentiable with respect to features,
-        points (through the projection) and weights; not with respect to lidar2img.
+        points (through the projection) and weights; not with respect to lidar2img. float16 / bfloat16
+        features (autocast's FPN output) are read as stored, without a float32 copy, and summed in float32;
+        their gradient is summed in float32 and returned in their dtype.
     """
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
@@ -578,7 +595,7 @@ def sample_multiview(
     dt = _dtype(flat, points, lidar2img, weights)
     S = flat.shape[2]
     out = _sample_forward(
-        flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
+        flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
         flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
         Q, P, N, G, [float(H), float(W)], float(depth_eps),
@@ -611,7 +628,7 @@ def sample_locations(
     G = _check_weights(weights[:, :, None], B, P, 1, N, L, C, flat.device)
     dt = _dtype(flat, locations, weights)
     out = _sample_forward(
-        flat.to(dt).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
+        flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
         torch.empty(0, dtype=torch.int32, device=flat.device), P, 1, N, G, [1.0, 1.0], 0.0,
