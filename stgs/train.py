@@ -81,7 +81,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     exactly. ``max_seconds`` stops early (with a checkpoint) once the wall time is spent; ``stop_after``
     stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``.
     ``amp`` (default: on for CUDA) runs the torch layers under bfloat16 autocast; the Warp kernels always
-    compute in float32."""
+    compute in float32 (the sampling reads bfloat16 image features as they are stored)."""
     import torch.distributed as dist
 
     distributed = dist.is_available() and dist.is_initialized()

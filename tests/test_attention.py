@@ -43,3 +43,25 @@ def test_attention_shapes_gradients_and_invisible_weights():
     far[..., 2] = 1.5  # at the camera centres: depth 0 everywhere
     out_far = attn(q.detach(), far, [f.detach() for f in feats], cams, img)
     torch.testing.assert_close(out_far, q.detach() + attn.output_proj.bias.detach())
+
+
+def test_attention_under_bfloat16_autocast_reads_bfloat16_features():
+    # an autocast FPN hands over bfloat16 features: the module runs, they get bfloat16 gradients, and the result
+    # stays near the float32 run (the sampling itself sums in float32; autocast's linear layers do not)
+    torch.manual_seed(2)
+    B, K, M, N, D, img = 1, 30, 9, 6, 16, (64, 96)
+    cams = surround_lidar2img(B, N, img).float()
+    feats = [torch.randn(B, N, D, h, w) for h, w in [(8, 12), (4, 6)]]
+    attn = GaussianCrossAttention(D, num_groups=4, num_levels=2, num_points=M)
+    with torch.no_grad():
+        attn.weights_fc.weight.normal_(0, 0.1)
+    q = torch.randn(B, K, D)
+    pts = (torch.rand(B, K, M, 3) - 0.5) * torch.tensor([40.0, 40.0, 4.0])
+    expected = attn(q, pts, feats, cams, img)
+    half = [f.bfloat16().requires_grad_() for f in feats]
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = attn(q, pts, half, cams, img)
+    out.float().square().sum().backward()
+    for f in half:
+        assert f.grad is not None and f.grad.dtype == torch.bfloat16 and torch.isfinite(f.grad).all()
+    torch.testing.assert_close(out.float(), expected, rtol=5e-2, atol=5e-2)
