@@ -181,11 +181,18 @@ def test_cpu_and_cuda_agree():
         assert_close(a, e, rtol=1e-4, atol=1e-3)
 
 
-def test_torch_compile(device):
+def test_torch_compile_and_opcheck(device):
     m, f, w, bias = make(1, 60, 3, 3, 3, device, seed=7)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
     fn = torch.compile(lambda a, b: submanifold_conv3d(a, nb, b), backend="aot_eager", fullgraph=True)
     assert_close(fn(f.detach(), w.detach()), submanifold_conv3d(f.detach(), nb, w.detach()), rtol=1e-6, atol=1e-6)
+    # the custom op (rulebook as one Tensor[] argument): schema, fake tensor and autograd registration
+    from stgs_kernels.sparse_conv import op
+
+    for algorithm in op.ALGORITHMS.values():
+        args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), op._rulebook(nb),
+                list(nb.offset_bounds), algorithm)
+        torch.library.opcheck(op._subm_conv, args)
 
 
 def test_bad_input(device):
