@@ -74,9 +74,7 @@ def pair_weight_grad_kernel(
     gy: wp.array2d(dtype=Any),
     pair_in: wp.array(dtype=wp.int32),
     pair_out: wp.array(dtype=wp.int32),
-    chunk_first: wp.array(dtype=wp.int32),
-    chunk_last: wp.array(dtype=wp.int32),
-    chunk_offset: wp.array(dtype=wp.int32),
+    chunks: wp.array2d(dtype=wp.int32),
     k_tiles: int,
     n_tiles: int,
     grad_weight: wp.array2d(dtype=Any),
@@ -84,8 +82,8 @@ def pair_weight_grad_kernel(
     """grad_weight[o] += x[pair_in[p]]^T gy[pair_out[p]] summed over the pairs p of a chunk (all of offset o).
 
     ``grad_weight`` is ``[k^3 * k_tiles * WEIGHT_GRAD_TILE_K, n_tiles * CHANNEL_TILE_N]`` (zero-padded).
-    Chunks are runs of whole pair tiles of one offset (``chunk_first`` / ``chunk_last`` in pairs, multiples of
-    ``PAIR_TILE``, at most ``WEIGHT_GRAD_PAIRS``). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one
+    ``chunks`` ``[3, n]`` (first pair, end pair, offset) are runs of whole pair tiles of one offset (multiples
+    of ``PAIR_TILE``, at most ``WEIGHT_GRAD_PAIRS`` pairs). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one
     (input, output) channel tile, summing its pair tiles in the block before one atomic add."""
     block, _lane = wp.tid()
     per_chunk = k_tiles * n_tiles
@@ -95,13 +93,13 @@ def pair_weight_grad_kernel(
     k0 = kt * _TKW
     n0 = (rest - kt * n_tiles) * _TN
     acc = wp.tile_zeros(shape=(_TKW, _TN), dtype=grad_weight.dtype, storage="shared")
-    for p0 in range(chunk_first[c], chunk_last[c], _TP):
+    for p0 in range(chunks[0, c], chunks[1, c], _TP):
         rows_in = wp.tile_load(pair_in, shape=_TP, offset=p0)
         rows_out = wp.tile_load(pair_out, shape=_TP, offset=p0)
         xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TKW), offset=(0, k0), axis=0)
         g = wp.tile_load_indexed(gy, indices=rows_out, shape=(_TP, _TN), offset=(0, n0), axis=0)
         wp.tile_matmul(wp.tile_transpose(xt), g, acc)
-    wp.tile_atomic_add(grad_weight, acc, offset=(chunk_offset[c] * k_tiles * _TKW + k0, n0))
+    wp.tile_atomic_add(grad_weight, acc, offset=(chunks[2, c] * k_tiles * _TKW + k0, n0))
 
 
 def _register_overloads() -> None:

@@ -213,12 +213,11 @@ def implicit_conv_kernel(
 def weight_grad_kernel(
     x: wp.array2d(dtype=Any),
     gy: wp.array2d(dtype=Any),
-    chunk_first: wp.array(dtype=wp.int32),
-    chunk_last: wp.array(dtype=wp.int32),
-    chunk_offset: wp.array(dtype=wp.int32),
+    chunks: wp.array2d(dtype=wp.int32),
     grad_weight: wp.array3d(dtype=Any),
 ):
     """grad_weight[o, ci, co] += sum over the pairs p of a chunk (all of offset o) of x[p, ci] * gy[p, co].
+    ``chunks`` ``[3, n]``: (first pair, end pair, offset o) of each chunk.
 
     One thread per (chunk, 4 input channels, 4 output channels), both strided like the product kernel's
     (``t + k * ceil(C / 4)``): it keeps the 4 x 4 tile of sums in registers, so each pair costs it 8 loads for
@@ -238,10 +237,10 @@ def weight_grad_kernel(
     co = four_channels(to, n_out, c_out)
     zero = type(x[0, 0])(0.0)
     acc = wp.outer(wp.vector(zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
-    for p in range(chunk_first[chunk], chunk_last[chunk]):
+    for p in range(chunks[0, chunk], chunks[1, chunk]):
         acc += wp.outer(wp.vector(x[p, ci[0]], x[p, ci[1]], x[p, ci[2]], x[p, ci[3]]),
                         wp.vector(gy[p, co[0]], gy[p, co[1]], gy[p, co[2]], gy[p, co[3]]))
-    o = chunk_offset[chunk]
+    o = chunks[2, chunk]
     for j in range(4):
         for k in range(4):
             if ti + j * n_in < c_in and to + k * n_out < c_out:

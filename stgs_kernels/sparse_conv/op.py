@@ -48,10 +48,9 @@ class GaussianNeighbours:
         offset_bounds: ``k3 + 1`` ints, the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
         pair_count: P, the number of real pairs (``num_pairs``).
         tile_offset: ``[P_pad / PAIR_TILE]`` int32, the offset of each tile of pairs.
-        chunk_first, chunk_last, chunk_offset: int32 chunks of at most 256 (padded) pairs of one offset,
-            whole tiles (the implicit path's weight gradient).
-        gemm_chunks: ``[3, n]`` int32 (first, end, offset), the same with at most
-            ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's weight gradient).
+        chunks: ``[3, n]`` int32 (first pair, end pair, offset) of runs of at most 256 (padded) pairs of one
+            offset, whole tiles (the implicit path's weight gradient).
+        gemm_chunks: the same with at most ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's).
         rows: ``[N]`` int32 ``0 .. N - 1``.
     """
 
@@ -67,9 +66,7 @@ class GaussianNeighbours:
     offset_bounds: tuple
     pair_count: int
     tile_offset: torch.Tensor
-    chunk_first: torch.Tensor
-    chunk_last: torch.Tensor
-    chunk_offset: torch.Tensor
+    chunks: torch.Tensor
     gemm_chunks: torch.Tensor
     rows: torch.Tensor
 
@@ -176,17 +173,18 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     for c, t in zip(counts, tiles):
         bounds.append(bounds[-1] + t * G.PAIR_TILE)
         pair_bounds.append(pair_bounds[-1] + c)
-    dest = (torch.arange(offset.shape[0], device=dev)
-            + (torch.tensor(bounds[:-1], device=dev) - torch.tensor(pair_bounds[:-1], device=dev))[offset])
+    # pair p of offset o moves by the padding of the offsets before o
+    shift = torch.tensor([b - a for a, b in zip(pair_bounds[:-1], bounds[:-1])], device=dev)
+    dest = torch.arange(offset.shape[0], device=dev) + shift[offset]
     pair_out = torch.full((bounds[-1],), -1, dtype=torch.int32, device=dev)
     pair_in = torch.full_like(pair_out, -1)
     pair_out[dest] = pairs[:, 1].to(torch.int32)
     pair_in[dest] = nbr[pairs[:, 1], offset]
     tile_offset = torch.repeat_interleave(torch.arange(k3, dtype=torch.int32), torch.tensor(tiles, dtype=torch.long))
-    chunks = _chunks(bounds, PAIRS_PER_CHUNK, dev)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
-                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev), chunks[0], chunks[1], chunks[2],
-                              _chunks(bounds, G.WEIGHT_GRAD_PAIRS, dev), positions)
+                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev),
+                              _chunks(bounds, PAIRS_PER_CHUNK, dev), _chunks(bounds, G.WEIGHT_GRAD_PAIRS, dev),
+                              positions)
 
 
 def _chunks(bounds: Sequence[int], size: int, dev) -> torch.Tensor:
@@ -275,7 +273,7 @@ def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, pair_in: torc
     n_tiles = -(-c_out // G.CHANNEL_TILE_N)
     grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
     _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), chunks.shape[1] * k_tiles * n_tiles,
-                 [table, grad_out, pair_in, pair_out, chunks[0], chunks[1], chunks[2], k_tiles, n_tiles, grad],
+                 [table, grad_out, pair_in, pair_out, chunks, k_tiles, n_tiles, grad],
                  like=table, block_dim=G.GEMM_THREADS)
     grad = grad.reshape(k3, k_tiles * G.WEIGHT_GRAD_TILE_K, -1)
     return grad if tuple(grad.shape) == (k3, c_in, c_out) else grad[:, :c_in, :c_out].contiguous()
@@ -292,9 +290,7 @@ class _Rulebook(NamedTuple):
     pair_out: torch.Tensor
     pair_in: torch.Tensor
     tile_offset: torch.Tensor
-    chunk_first: torch.Tensor
-    chunk_last: torch.Tensor
-    chunk_offset: torch.Tensor
+    chunks: torch.Tensor
     gemm_chunks: torch.Tensor
 
 
@@ -344,11 +340,9 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
         grad_table = _implicit(_scatter_rows(grad_out, r.slot, N), r.nbr, r.representative,
                                weight.transpose(1, 2).contiguous(), flip=True)
         grad_weight = torch.zeros_like(weight)
-        n_chunks = r.chunk_first.shape[0]
-        if n_chunks > 0:
-            _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
-                         K.tile_threads(n_chunks, weight.shape[1], weight.shape[2]),
-                         [x, gy, r.chunk_first, r.chunk_last, r.chunk_offset, grad_weight], like=x)
+        _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
+                     K.tile_threads(r.chunks.shape[1], weight.shape[1], weight.shape[2]),
+                     [x, gy, r.chunks, grad_weight], like=x)
     else:
         grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), r.pair_in, N)
         grad_weight = torch.zeros_like(weight)
