@@ -16,10 +16,17 @@ HALF_STORAGE = (wp.float16, wp.bfloat16)
 _table: dict = {}
 
 
-def register(kernel, scalar, arg_types: dict) -> None:
+def register(kernel, scalar, arg_types: dict, half_storage: str = "") -> None:
     """Instantiate ``kernel`` with the given argument types (those left out must be concrete already), under
-    ``scalar`` (``wp.float32`` / ``wp.float64``, or ``(wp.float32, storage)`` for half-precision storage)."""
+    ``scalar`` (``wp.float32`` or ``wp.float64``). ``half_storage`` names an array argument that may also be
+    stored in float16 / bfloat16: with float32, those instances are registered too, under
+    ``(wp.float32, storage)``."""
     _table[(kernel.key, scalar)] = wp.overload(kernel, arg_types)
+    if half_storage and scalar == wp.float32:
+        ndim = arg_types[half_storage].ndim
+        for storage in HALF_STORAGE:
+            _table[(kernel.key, (scalar, storage))] = wp.overload(
+                kernel, {**arg_types, half_storage: wp.array(dtype=storage, ndim=ndim)})
 
 
 def concrete(kernel, scalar):

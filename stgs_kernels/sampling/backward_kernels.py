@@ -27,18 +27,11 @@ from typing import Any
 
 import warp as wp
 
-from .._overloads import HALF_STORAGE, SCALARS, register
-from .kernels import LOCATE_GIVEN, bilinear_taps, feat, inside_taps, locate, ordered_row, project
+from .._overloads import SCALARS, register
+from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, ordered_row, project, tap_channel
 
 # groups whose weight gradients one tile reduction sums at once
 GROUPS_PER_REDUCTION = 4
-
-
-@wp.func
-def tap_channel(feats: wp.array3d(dtype=Any), image: int, j: wp.vec4i, c: int, zero: Any):
-    """Channel c of the four (clamped) taps ``j``, in the compute type of ``zero``."""
-    return wp.vector(feat(feats, image, j[0], c, zero), feat(feats, image, j[1], c, zero),
-                     feat(feats, image, j[2], c, zero), feat(feats, image, j[3], c, zero))
 
 
 def _backward_kernel(scatter_features: bool, name: str):
@@ -182,10 +175,8 @@ def _register_overloads() -> None:
                  "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2, "grad_points": a2,
                  "grad_locs": a2}
         for kernel in (sample_backward_kernel, sample_geometry_backward_kernel):
-            register(kernel, scalar, {"feats": a3, **types})
-            if scalar == wp.float32:  # features stored in half precision, their gradient summed in float32
-                for storage in HALF_STORAGE:
-                    register(kernel, (scalar, storage), {"feats": wp.array3d(dtype=storage), **types})
+            # features may be stored in half precision (their gradient is summed in float32)
+            register(kernel, scalar, {"feats": a3, **types}, half_storage="feats")
 
 
 _register_overloads()

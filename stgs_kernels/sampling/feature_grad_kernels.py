@@ -29,43 +29,6 @@ from .._overloads import SCALARS, register
 from .kernels import bilinear_taps, locate
 
 
-@wp.func
-def sample_taps(
-    tid: int,
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    queries_per_batch: int,
-    points_per_query: int,
-    num_cams: int,
-    n_pix: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
-):
-    """Keys ``image * n_pix + pixel`` (-1: invisible sample or tap outside its level) and bilinear weights of
-    the 4 taps of (sample, level) ``tid = sample * L + level``."""
-    n_levels = shapes.shape[0]
-    sample = tid / n_levels
-    level = tid - sample * n_levels
-    r = sample / num_cams
-    n = sample - r * num_cams
-    image = ((r / points_per_query) / queries_per_batch) * num_cams + n
-    zero = type(inv_w)(0.0)
-    keys = wp.vec4i(-1, -1, -1, -1)
-    bw = wp.vector(zero, zero, zero, zero)
-    xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-    if vis:
-        idx, bw, _lh, _lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-        for t in range(4):
-            if idx[t] >= 0:
-                keys[t] = image * n_pix + idx[t]
-    return keys, bw
-
-
 @wp.kernel(enable_backward=False)
 def tap_runs_kernel(
     shapes: wp.array2d(dtype=wp.int32),
@@ -87,18 +50,25 @@ def tap_runs_kernel(
     entry_weight: wp.array(dtype=Any),
 ):
     """Both passes of the counting sort, over (sample, level) ``tid`` = ``wp.tid()``. ``fill == 0``: ``cursor``
-    counts the taps on each pixel (``image * S + pixel``; the entries are unused). ``fill == 1``: each tap takes
-    the next slot of its pixel's run (``cursor`` starts at the runs' first slots) and writes ``tid`` and its
-    bilinear weight there."""
+    counts the taps on each pixel (``image * S + pixel``; invisible samples and taps outside their level count
+    nowhere; the entries are unused). ``fill == 1``: each tap takes the next slot of its pixel's run
+    (``cursor`` starts at the runs' first slots) and writes ``tid`` and its bilinear weight there."""
     tid = wp.tid()
-    keys, bw = sample_taps(tid, shapes, start, mode, points, cams, locs, queries_per_batch, points_per_query,
-                           num_cams, n_pix, inv_w, inv_h, depth_eps)
-    for t in range(4):
-        if keys[t] >= 0:
-            slot = wp.atomic_add(cursor, keys[t], 1)
-            if fill != 0:
-                entry_id[slot] = tid
-                entry_weight[slot] = bw[t]
+    n_levels = shapes.shape[0]
+    sample = tid / n_levels
+    level = tid - sample * n_levels
+    r = sample / num_cams
+    n = sample - r * num_cams
+    image = ((r / points_per_query) / queries_per_batch) * num_cams + n
+    xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+    if vis:
+        idx, bw, _lh, _lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+        for t in range(4):
+            if idx[t] >= 0:  # inside the level
+                slot = wp.atomic_add(cursor, image * n_pix + idx[t], 1)
+                if fill != 0:
+                    entry_id[slot] = tid
+                    entry_weight[slot] = bw[t]
 
 
 @wp.kernel(enable_backward=False)

@@ -24,7 +24,7 @@ from typing import Any
 
 import warp as wp
 
-from .._overloads import HALF_STORAGE, SCALARS, register
+from .._overloads import SCALARS, register
 
 LOCATE_PROJECT = wp.constant(0)
 LOCATE_GIVEN = wp.constant(1)
@@ -165,6 +165,13 @@ def tap4(feats: wp.array3d(dtype=Any), image: int, i: int, c: wp.vec4i, zero: An
 
 
 @wp.func
+def tap_channel(feats: wp.array3d(dtype=Any), image: int, j: wp.vec4i, c: int, zero: Any):
+    """Channel c of the four (clamped, see :func:`inside_taps`) taps ``j``, in the compute type of ``zero``."""
+    return wp.vector(feat(feats, image, j[0], c, zero), feat(feats, image, j[1], c, zero),
+                     feat(feats, image, j[2], c, zero), feat(feats, image, j[3], c, zero))
+
+
+@wp.func
 def ordered_row(i: int, order: wp.array(dtype=wp.int32)):
     """The query row handled in place ``i``: ``order[i]`` (rows of nearby queries handled by neighbouring
     threads read neighbouring pixels, which the caches serve), or ``i`` itself where ``order`` is empty."""
@@ -259,8 +266,10 @@ def sample_forward_kernel(
                 for level in range(n_levels):
                     idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
                     if strided:
-                        v4 = bw[0] * tap4(feats, image, idx[0], cs, zero) + bw[1] * tap4(feats, image, idx[1], cs, zero)
-                        v4 += bw[2] * tap4(feats, image, idx[2], cs, zero) + bw[3] * tap4(feats, image, idx[3], cs, zero)
+                        v4 = bw[0] * tap4(feats, image, idx[0], cs, zero)
+                        v4 += bw[1] * tap4(feats, image, idx[1], cs, zero)
+                        v4 += bw[2] * tap4(feats, image, idx[2], cs, zero)
+                        v4 += bw[3] * tap4(feats, image, idx[3], cs, zero)
                         acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
                     else:
                         # taps outside the level (weight 0) read a tap inside it (branch-free, see inside_taps)
@@ -268,8 +277,7 @@ def sample_forward_kernel(
                         for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
                             wt = weights[sample, level * num_groups + g]
                             for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                v = bw[0] * feat(feats, image, j[0], c, zero) + bw[1] * feat(feats, image, j[1], c, zero)
-                                v += bw[2] * feat(feats, image, j[2], c, zero) + bw[3] * feat(feats, image, j[3], c, zero)
+                                v = wp.dot(bw, tap_channel(feats, image, j, c, zero))
                                 # a plain read-modify-write: Warp's ``+=`` on an array is atomic
                                 out[row, c] = out[row, c] + wt * v
     if strided:
@@ -352,11 +360,8 @@ def _register_overloads() -> None:
         a3 = wp.array3d(dtype=scalar)
         common = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "inv_w": scalar, "inv_h": scalar,
                   "depth_eps": scalar}
-        register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common})
-        if scalar == wp.float32:  # features stored in half precision, summed in float32
-            for storage in HALF_STORAGE:
-                register(sample_forward_kernel, (scalar, storage),
-                         {"feats": wp.array3d(dtype=storage), "out": a2, **common})
+        # features may be stored in half precision (summed in float32)
+        register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common}, half_storage="feats")
         scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
         register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
         register(project_backward_kernel, scalar,

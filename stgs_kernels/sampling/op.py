@@ -169,21 +169,18 @@ def _sample_backward(
     # gradients is written by the kernel, the feature gradient is added to
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
     # summed in dt and rounded to feats' dtype at the end
-    want_feats = need_feats
-    gather = need_feats and FEATURE_GRADIENT == "gather" and feats.numel() > 0
-    if gather:
+    scatter = need_feats and not (FEATURE_GRADIENT == "gather" and feats.numel() > 0)
+    if need_feats and not scatter:
         grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
                                             depth_eps)
-        need_feats = False  # the backward kernel does the geometry only
-    elif need_feats:
-        grad_feats = torch.zeros_like(feats, dtype=dt)
     else:
-        grad_feats = feats.new_empty(0, 0, 0, dtype=dt)
+        grad_feats = torch.zeros_like(feats, dtype=dt) if scatter else feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
-    if rows > 0 and (need_feats or need_geometry):
-        kernel = BK.sample_backward_kernel if need_feats else BK.sample_geometry_backward_kernel
+    if rows > 0 and (scatter or need_geometry):
+        # without the scatter, the kernel with the feature gradient compiled out does the geometry
+        kernel = BK.sample_backward_kernel if scatter else BK.sample_geometry_backward_kernel
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows,
@@ -197,11 +194,7 @@ def _sample_backward(
     elif need_geometry:
         for t in (grad_points, grad_locs, grad_weights):
             t.zero_()
-    if want_feats and grad_feats.dtype != feats.dtype:
-        grad_feats = grad_feats.to(feats.dtype)
-    elif not want_feats:
-        grad_feats = feats.new_empty(0, 0, 0)
-    return grad_feats, grad_points, grad_locs, grad_weights
+    return grad_feats.to(feats.dtype), grad_points, grad_locs, grad_weights
 
 
 @_sample_backward.register_fake
@@ -335,17 +328,17 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     lo = c.amin(1, keepdim=True)
     span = (c.amax(1, keepdim=True) - lo).clamp_min(1e-6)
     cell = ((c - lo) / span * 1023).long().clamp(0, 1023)
-    # each axis's bits spread through a 1,024-entry table, shifted by axis and summed (the bits never overlap):
-    # a handful of launches, not the ~60 tiny ones of spreading bit by bit (host time on the GPU)
+    # each axis's bits spread through a cached table [1024, 3] (column a: spread and shifted by a), summed (the
+    # bits never overlap): one gather and one sum, not the ~60 tiny launches of spreading bit by bit
     spread = _SPREAD_TABLES.get(dev)
     if spread is None:
-        spread = _SPREAD_TABLES[dev] = _spread_bits(torch.arange(1024)).to(dev)
-    key = (spread[cell] << torch.tensor([0, 1, 2], device=dev)).sum(-1)
+        spread = _SPREAD_TABLES[dev] = (_spread_bits(torch.arange(1024))[:, None] << torch.arange(3)).to(dev)
+    key = spread.gather(0, cell.reshape(B * Q, 3)).sum(-1).reshape(B, Q)
     key = key + (torch.arange(B, device=dev)[:, None] << 30)
     return key.flatten().argsort().to(torch.int32)
 
 
-_SPREAD_TABLES: dict = {}  # device -> _spread_bits(0 .. 1023)
+_SPREAD_TABLES: dict = {}  # device -> _spread_bits(0 .. 1023) << (0, 1, 2)
 
 
 # ----------------------------------------------------------------------------------------------------
