@@ -6,8 +6,10 @@
 Workload (GaussianFormer's nuScenes config): B = 1, K = 25,600 Gaussians x 13 points, 6 cameras of
 1600 x 864 (W x H), 4 levels of 128 channels (108x200, 54x100, 27x50, 14x25),
 4 groups; the Gaussians fill the 100 m x 100 m x 8 m grid, so each point is seen by one or two cameras.
-Rows: the op ("warp"), the op on a history frame of the model ("features without grad"), the op with its rows
-taken as they come instead of in query_order's spatial order ("rows unordered"), and the torch reference.
+Rows: the op ("warp"), the op on a history frame of the model ("features without grad"), the op as the model
+calls it, cameras checked once by the caller ("cameras not checked"), the op with its rows taken as they come
+instead of in query_order's spatial order ("rows unordered"), the op with the feature gradient gathered per
+pixel ("feature grad gathered", FEATURE_GRADIENT = "gather"), and the torch reference.
 Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 """
 
@@ -17,6 +19,7 @@ import argparse
 import os
 import sys
 import time
+from unittest import mock
 
 import torch
 
@@ -99,17 +102,11 @@ def main():
     # the same op with its rows taken as they come (the queries are in random order, as the model's Gaussians
     # are): what query_order's spatial order saves
     from stgs_kernels.sampling import op
-    saved, op.ORDER_MIN_ROWS = op.ORDER_MIN_ROWS, 1 << 62
-    try:
+    with mock.patch.object(op, "ORDER_MIN_ROWS", 1 << 62):
         results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
-    finally:
-        op.ORDER_MIN_ROWS = saved
-    # the feature gradient gathered per pixel from sorted tap entries instead of scattered with atomics
-    saved, op.FEATURE_GRADIENT = op.FEATURE_GRADIENT, "gather"
-    try:
+    # the feature gradient gathered per pixel from counting-sorted taps instead of scattered with float atomics
+    with mock.patch.object(op, "FEATURE_GRADIENT", "gather"):
         results["warp, feature grad gathered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
-    finally:
-        op.FEATURE_GRADIENT = saved
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
