@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 
 import torch
@@ -64,6 +65,18 @@ def measure(fwd, fwd_bwd, device, repeats, warmup) -> dict:
     return {"forward_ms": f_ms, "forward_backward_ms": fb_ms, "forward_all_ms": f_all,
             "forward_backward_all_ms": fb_all, "forward_peak_extra_mb": peak_extra_mb(fwd, device),
             "forward_backward_peak_extra_mb": peak_extra_mb(fwd_bwd, device)}
+
+
+def measure_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
+    """:func:`measure` of CUDA-graph replays of ``fwd`` and ``fwd_bwd`` (each captured once, see
+    ``tests/helpers.capture_cuda_graph``): the op's GPU time without the host's launch overhead, what a model
+    captured whole (``torch.cuda.graphs``) sees. Memory is not reported: a graph holds its pool throughout."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+    from helpers import capture_cuda_graph
+
+    row = measure(capture_cuda_graph(fwd)[0], capture_cuda_graph(fwd_bwd)[0], device, repeats, warmup)
+    row["forward_peak_extra_mb"] = row["forward_backward_peak_extra_mb"] = None
+    return row
 
 
 def device_name(device) -> str:

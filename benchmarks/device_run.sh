@@ -11,7 +11,8 @@ set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
 tests=(tests); reps=(); mreps=()
-[ $quick = 1 ] && tests=(tests -k "cuda") && reps=(--repeats 10 --reference-repeats 1) && mreps=(--repeats 3)
+# (test_codegen's names say cuda too, but it only compiles for sm_90 without a GPU, as every CI run does: left out)
+[ $quick = 1 ] && tests=(tests -k "cuda and not codegen") && reps=(--repeats 10 --reference-repeats 1) && mreps=(--repeats 3)
 # TESTS="tests/test_sampling.py -k cuda" replaces the pytest arguments
 [ -n "${TESTS:-}" ] && read -r -a tests <<< "$TESTS"
 skip=" ${SKIP:-} "
@@ -39,13 +40,11 @@ want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cud
   --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
 want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \
   2>&1 | tee "$work/bench_sampling.log"; pack; }
-want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms implicit,per_offset,gemm \
+want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py --device cuda "${reps[@]}" --algorithms gemm,implicit,per_offset \
   --json "$work/sparse_conv_cuda.json" 2>&1 | tee "$work/bench_sparse_conv.log"; pack; }
 for op in splat sampling sparse_conv; do
   want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
 done
-want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py sparse_conv --algorithm gemm \
-  > "$work/profile_sparse_conv_gemm.txt" 2>&1; pack; }
 grep -h "^==" "$work"/profile_*.txt
 amps=("" --amp); want amp || amps=("")
 want model && for amp in "${amps[@]}"; do

@@ -8,8 +8,9 @@ Workload (GaussianFormer's nuScenes config): B = 1, K = 25,600 Gaussians x 13 po
 4 groups; the Gaussians fill the 100 m x 100 m x 8 m grid, so each point is seen by one or two cameras.
 Rows: the op ("warp"), the op on a history frame of the model ("features without grad"), the op as the model
 calls it, cameras checked once by the caller ("cameras not checked"), the op with its rows taken as they come
-instead of in query_order's spatial order ("rows unordered"), the op with the feature gradient gathered per
-pixel ("feature grad gathered", FEATURE_GRADIENT = "gather"), and the torch reference.
+instead of in query_order's spatial order ("rows unordered"), the op with the feature gradient formed the way
+the device does not default to ("feature grad scattered" on CUDA, "gathered" on the CPU: FEATURE_GRADIENT), on
+CUDA the op replayed as a CUDA graph ("CUDA graph": GPU time without launch overhead), and the torch reference.
 Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 """
 
@@ -28,7 +29,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from cameras import surround_lidar2img  # noqa: E402
-from common import device_name, measure, print_table, write_json  # noqa: E402
+from common import device_name, measure, measure_graphed, print_table, write_json  # noqa: E402
 
 from stgs_kernels import project_points, sample_multiview  # noqa: E402
 from stgs_kernels.sampling import reference  # noqa: E402
@@ -50,9 +51,10 @@ def make_inputs(K, P, device, N=6, C=128, G=4, seed=0):
             w.to(device).requires_grad_())
 
 
-def bench_impl(fn, ins, device, repeats, warmup, feature_grad=True):
+def bench_impl(fn, ins, device, repeats, warmup, feature_grad=True, graph=False):
     """``feature_grad=False``: the features carry no gradient (a history frame of the model, whose image
-    features come from the backbone without gradient); only points and weights get one."""
+    features come from the backbone without gradient); only points and weights get one. ``graph``: time
+    replays of CUDA graphs of the calls (``measure_graphed``)."""
     levels, pts, cams, w = ins
     if not feature_grad:
         levels = [t.detach() for t in levels]
@@ -68,8 +70,11 @@ def bench_impl(fn, ins, device, repeats, warmup, feature_grad=True):
         out = fn(levels, pts, cams, IMAGE, w)
         if grad is None:
             grad = torch.randn(out.shape, generator=torch.Generator().manual_seed(1)).to(device)
-        torch.autograd.grad(out, wrt, grad)
+        return torch.autograd.grad(out, wrt, grad)
 
+    if graph:
+        fwd_bwd()  # the output gradient is made outside the capture
+        return measure_graphed(fwd, fwd_bwd, device, repeats, warmup)
     return measure(fwd, fwd_bwd, device, repeats, warmup)
 
 
@@ -104,19 +109,21 @@ def main():
     from stgs_kernels.sampling import op
     with mock.patch.object(op, "ORDER_MIN_ROWS", 1 << 62):
         results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
-    # the feature gradient gathered per pixel from counting-sorted taps instead of scattered with float atomics
-    with mock.patch.object(op, "FEATURE_GRADIENT", "gather"):
-        results["warp, feature grad gathered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    # the feature gradient formed the other way than the device's default: scattered with float atomics
+    # (default on the CPU) or gathered per pixel from counting-sorted taps (default on CUDA)
+    other = "scatter" if device.type == "cuda" else "gather"
+    with mock.patch.object(op, "FEATURE_GRADIENT", other):
+        results[f"warp, feature grad {other}ed"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    if device.type == "cuda":  # the op as a model captured whole as a CUDA graph sees it: no launch overhead
+        results["warp, CUDA graph"] = bench_impl(lambda *a: sample_multiview(*a, check_cameras=False), ins, device,
+                                                 repeats, warmup=2, graph=True)
     if not args.no_reference:
         results["reference"] = bench_impl(reference.sample_multiview, ins, device, args.reference_repeats, warmup=1)
 
     print(f"\nsampling on {name}: K = {args.queries} x {args.points} points, median of {repeats} "
           f"(reference: {args.reference_repeats}); share of points seen by 0/1/2/3 cameras: "
           + " / ".join(f"{v:.2f}" for v in results["cameras_per_point"].values()))
-    print_table([(impl, results[impl]) for impl in ("warp", "warp, features without grad", "warp, cameras not checked",
-                                                    "warp, rows unordered", "warp, feature grad gathered",
-                                                    "reference")
-                 if impl in results], width=30)
+    print_table([(impl, r) for impl, r in results.items() if isinstance(r, dict) and "forward_ms" in r], width=30)
     write_json(args.json, results)
 
 

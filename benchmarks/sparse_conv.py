@@ -5,7 +5,8 @@
 
 Workload (GaussianFormer's nuScenes self-encoding): B = 1, K = 25,600 Gaussians uniform over the
 200 x 200 x 16 grid of 0.5 m, 128 -> 128 channels, kernel 5. The rulebook (gaussian_neighbours) is built
-once and timed apart; "fwd+bwd" is the convolution plus gradients of features and weight.
+once and timed apart; "fwd+bwd" is the convolution plus gradients of features and weight. On CUDA each path
+is also timed as a replayed CUDA graph ("CUDA graph" rows): its GPU time without the host's launch overhead.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ import torch
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import device_name, measure, print_table, timed, write_json  # noqa: E402
+from common import device_name, measure, measure_graphed, print_table, timed, write_json  # noqa: E402
 
 from stgs_kernels import gaussian_neighbours, submanifold_conv3d  # noqa: E402
 from stgs_kernels.sparse_conv import reference  # noqa: E402
@@ -47,7 +48,7 @@ def main():
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 30 on CUDA, 5 on CPU)")
     p.add_argument("--reference-repeats", type=int, default=3)
     p.add_argument("--no-reference", action="store_true")
-    p.add_argument("--algorithms", default=None, help="comma list of implicit,per_offset (default: the device's)")
+    p.add_argument("--algorithms", default=None, help="comma list of gemm,implicit,per_offset (default: the device's)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -61,7 +62,7 @@ def main():
                "channels": C, "pairs": nb.num_pairs, "rulebook_ms": build_ms, "rows": []}
     algos = args.algorithms.split(",") if args.algorithms else [None]
 
-    def bench(fn, reps, warmup):
+    def bench(fn, reps, warmup, graph=False):
         def fwd():
             with torch.no_grad():
                 fn()
@@ -69,11 +70,12 @@ def main():
         def fwd_bwd():
             torch.autograd.grad(fn(), [f, w], go)
 
-        return measure(fwd, fwd_bwd, device, reps, warmup)
+        return (measure_graphed if graph else measure)(fwd, fwd_bwd, device, reps, warmup)
 
     for a in algos:
-        row = bench(lambda: submanifold_conv3d(f, nb, w, algorithm=a), repeats, 2)
-        results["rows"].append({"impl": f"warp ({a or 'default'})", **row})
+        for graph in [False, True] if device.type == "cuda" else [False]:
+            row = bench(lambda: submanifold_conv3d(f, nb, w, algorithm=a), repeats, 2, graph)
+            results["rows"].append({"impl": f"warp ({a or 'default'}){', CUDA graph' if graph else ''}", **row})
     if not args.no_reference:
         results["rows"].append({"impl": "dense reference",
                                 **bench(lambda: reference.submanifold_conv3d(f, m, w, 0.5, PC), args.reference_repeats,
@@ -81,7 +83,7 @@ def main():
 
     print(f"\nsubmanifold conv on {name}: K = {K}, {C} -> {C}, kernel 5, {nb.num_pairs} pairs; rulebook "
           f"{build_ms:.2f} ms; median of {repeats} (reference: {args.reference_repeats})")
-    print_table([(r["impl"], r) for r in results["rows"]])
+    print_table([(r["impl"], r) for r in results["rows"]], width=30)
     write_json(args.json, results)
 
 

@@ -40,3 +40,20 @@ def weighted_sum(outputs, seed=0):
         w = torch.randn(o.shape, generator=gen, dtype=torch.float64).to(device=o.device, dtype=o.dtype)
         total = total + (o * w).sum()
     return total
+
+
+def capture_cuda_graph(fn, warmup=3):
+    """``fn()`` (CUDA work only, no host syncs) captured as one CUDA graph after ``warmup`` eager calls on a side
+    stream (kernels loaded, allocator settled), torch's recipe. Returns ``(replay, outputs)``: ``replay()``
+    reruns every captured kernel on the tensors the capture saw (refill inputs in place), and ``outputs`` is
+    what the captured call returned, overwritten by each replay."""
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(warmup):
+            fn()
+    torch.cuda.current_stream().wait_stream(s)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        outputs = fn()
+    return graph.replay, outputs

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from cameras import random_levels, random_points, surround_lidar2img
-from helpers import assert_close
+from helpers import assert_close, capture_cuda_graph
 from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.sampling import flatten_levels, reference as ref
 from stgs_kernels.sampling.op import unflatten_levels
@@ -374,6 +374,47 @@ def test_cpu_and_cuda_agree():
         assert_close(a, e, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("mode", ["scatter", "gather"])
+def test_cuda_graph_replay_matches_eager(monkeypatch, mode):
+    # with check_cameras=False the op launches no host sync: forward and backward (rows in query_order, both
+    # feature-gradient modes) captured once as a CUDA graph replay on refilled inputs to the eager results;
+    # the camera check itself refuses to run inside a capture, with a message that says what to do
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    from stgs_kernels.sampling import op
+
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
+    levels, pts, cams, w = make_inputs(1, 1500, 4, 6, 32, 4, "cuda", seed=36)
+    inputs = [pts, w, *levels]
+    go = torch.randn(1, 1500, 32, device="cuda")
+
+    def step():
+        out = sample_multiview(levels, pts, cams, IMG, w, check_cameras=False)
+        return (out, *torch.autograd.grad(out, inputs, go))
+
+    replay, static = capture_cuda_graph(step)
+    for seed in (37, 38):
+        fresh = make_inputs(1, 1500, 4, 6, 32, 4, "cuda", seed=seed)
+        with torch.no_grad():
+            for t, new in zip(inputs, [fresh[1], fresh[3], *fresh[0]]):
+                t.copy_(new)
+        for t in static:
+            t.fill_(float("nan"))
+        replay()
+        expected = step()
+        names = ["out", "points", "weights"] + [f"features[{i}]" for i in range(len(levels))]
+        for name, a, e in zip(names, static, expected):
+            assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
+    with pytest.raises(Exception) as info:
+        with torch.cuda.graph(torch.cuda.CUDAGraph()):
+            sample_multiview(levels, pts, cams, IMG, w)
+    chain, e = [], info.value
+    while e is not None:
+        chain.append(str(e))
+        e = e.__context__
+    assert any("check_cameras=False" in m for m in chain), chain
+
+
 def test_torch_compile_and_opcheck(device):
     levels, pts, cams, w = make_inputs(1, 10, 2, 3, 8, 2, device, seed=10)
     levels = [t.detach() for t in levels]
@@ -448,13 +489,15 @@ def test_bad_input_raises_clear_errors(device):
     (3, 17, 4, 2, 16, 16, [(6, 9), (1, 1)], False),
     (1, 40, 2, 3, 130, 2, SHAPES, True),
 ])
-def test_gathered_feature_gradient(monkeypatch, device, B, Q, P, N, C, G, shapes, ordered):
-    # FEATURE_GRADIENT = "gather": the feature gradient summed per pixel from sorted tap entries, not scattered;
-    # every element written (the buffer is poisoned), NaN points and invisible samples among the inputs, rows
-    # in given and in spatial order; the other gradients unchanged
+@pytest.mark.parametrize("mode", ["scatter", "gather"])
+def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, shapes, ordered):
+    # both ways of forming the feature gradient on every device ("auto" takes one per device): scattered with
+    # float atomics, or summed per pixel from sorted tap entries; every element written (the buffer is
+    # poisoned), NaN points and invisible samples among the inputs, rows in given and in spatial order; the
+    # other gradients unchanged
     from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
     if ordered:
         monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, shapes=shapes, seed=31)
@@ -476,11 +519,12 @@ def test_gathered_feature_gradient(monkeypatch, device, B, Q, P, N, C, G, shapes
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
 
 
-def test_gathered_feature_gradient_gradcheck(monkeypatch, device):
+@pytest.mark.parametrize("mode", ["scatter", "gather"])
+def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
     from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
     levels, pts, cams, w = make_inputs(1, 3, 2, 3, 4, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
                                        extent=6.0, seed=1)
     assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights),
@@ -495,6 +539,27 @@ def test_gathered_feature_gradient_gradcheck(monkeypatch, device):
                                     eps=1e-6, atol=1e-5)
 
 
+def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypatch, device):
+    # "auto" (the default) gathers on CUDA and scatters on the CPU: seen from the kernels that run
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import backward_kernels as BK
+    from stgs_kernels.sampling import feature_grad_kernels as FK
+    from stgs_kernels.sampling import op
+
+    assert op.FEATURE_GRADIENT == "auto"
+    levels, pts, cams, w = make_inputs(1, 20, 2, 3, 8, 2, device, seed=35)
+    used = []
+    real = _warp.concrete_kernel
+    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
+    torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
+    gathered = FK.feature_grad_gather_kernel in used
+    assert gathered == (device.type == "cuda")
+    assert (BK.sample_backward_kernel in used) == (not gathered)
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", "fastest")
+    with pytest.raises(ValueError, match="FEATURE_GRADIENT"):
+        torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
+
+
 @pytest.mark.parametrize("storage", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("gather", [False, True])
 def test_half_precision_features_read_in_place(monkeypatch, device, storage, gather):
@@ -503,8 +568,7 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
     from stgs_kernels import _warp
     from stgs_kernels.sampling import op
 
-    if gather:
-        monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather")
+    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather" if gather else "scatter")
     levels, pts, cams, w = make_inputs(2, 40, 3, 4, 8, 2, device, seed=33)
     half = [t.detach().to(storage).requires_grad_() for t in levels]
     used = []

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from helpers import assert_close
+from helpers import assert_close, capture_cuda_graph
 from stgs_kernels import SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
 from stgs_kernels.sparse_conv import reference as ref
 
@@ -179,6 +179,33 @@ def test_cpu_and_cuda_agree():
     assert_close(out_cu, out, rtol=1e-4, atol=1e-4)
     for a, e in zip(g_cu, g):
         assert_close(a, e, rtol=1e-4, atol=1e-3)
+
+
+@pytest.mark.parametrize("algorithm", ALGOS)
+def test_cuda_graph_replay_matches_eager(algorithm):
+    # forward and backward launch no host sync: captured once as a CUDA graph, replays on refilled inputs
+    # give the eager results of those inputs
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    m, f, w, bias = make(1, 3000, 24, 40, 5, "cuda", seed=7, duplicates=50)
+    nb = gaussian_neighbours(m, 0.5, PC, 5)
+    go = torch.randn(1, 3000, 40, device="cuda")
+
+    def step():
+        out = submanifold_conv3d(f, nb, w, bias, algorithm=algorithm)
+        return (out, *torch.autograd.grad(out, [f, w, bias], go))
+
+    replay, static = capture_cuda_graph(step)
+    for seed in (8, 9):
+        _, f2, w2, b2 = make(1, 3000, 24, 40, 5, "cuda", seed=seed)
+        with torch.no_grad():
+            f.copy_(f2), w.copy_(w2), bias.copy_(b2)
+        for t in static:
+            t.fill_(float("nan"))
+        replay()
+        expected = step()
+        for name, a, e in zip(["out", "features", "weight", "bias"], static, expected):
+            assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
 
 
 def test_torch_compile_and_opcheck(device):

@@ -4,7 +4,7 @@
 Public: :func:`project_points` and :func:`sample_multiview`. The custom ops ``stgs::sample_forward`` /
 ``stgs::sample_backward`` take either 3D points with cameras (projection fused into the kernels) or given
 normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``). ``FEATURE_GRADIENT``
-chooses how the backward forms the feature gradient (scattered, the default, or gathered per pixel).
+chooses how the backward forms the feature gradient (gathered per pixel on CUDA, scattered on the CPU).
 """
 
 from __future__ import annotations
@@ -44,7 +44,18 @@ BACKWARD_LANES = 32
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
 # in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
 # plain store per pixel and channel: feature_grad_kernels.py). Same sums, up to float summation order.
-FEATURE_GRADIENT = "scatter"
+# "auto": gather on CUDA (H100, nuScenes workload: fwd+bwd 12.88 against 18.76 ms, for 120 MB more of tap
+# buffers), scatter on the serial CPU, where atomics cost nothing and the sort is extra work.
+FEATURE_GRADIENT = "auto"
+
+
+def _gathers_feature_grad(feats: torch.Tensor) -> bool:
+    mode = FEATURE_GRADIENT
+    if mode not in ("auto", "scatter", "gather"):
+        raise ValueError(f"FEATURE_GRADIENT must be 'auto', 'scatter' or 'gather', got {mode!r}")
+    if mode == "auto":
+        mode = "scatter" if feats.device.type == "cpu" else "gather"
+    return mode == "gather" and feats.numel() > 0
 
 
 def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
@@ -169,7 +180,7 @@ def _sample_backward(
     # gradients is written by the kernel, the feature gradient is added to
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
     # summed in dt and rounded to feats' dtype at the end
-    scatter = need_feats and not (FEATURE_GRADIENT == "gather" and feats.numel() > 0)
+    scatter = need_feats and not _gathers_feature_grad(feats)
     if need_feats and not scatter:
         grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
@@ -384,6 +395,9 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
 def check_cameras(lidar2img: torch.Tensor) -> None:
     """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (one GPU sync). The ops call
     this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off."""
+    if lidar2img.is_cuda and torch.cuda.is_current_stream_capturing():
+        raise RuntimeError("check_cameras reads a flag back from the GPU, which a CUDA graph capture forbids: "
+                           "call check_cameras(lidar2img) before capturing and pass check_cameras=False")
     m = lidar2img.detach().double()
     a = m[..., :3, :3]
     det = (a[..., 0, 0] * (a[..., 1, 1] * a[..., 2, 2] - a[..., 1, 2] * a[..., 2, 1])

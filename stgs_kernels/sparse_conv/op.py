@@ -3,11 +3,13 @@
 Public: :func:`gaussian_neighbours` (the reusable rulebook), :func:`submanifold_conv3d` and the module
 :class:`SubmanifoldConv3d`.
 
-Three ways to form the products, same results: on CUDA an *implicit* Warp kernel multiplies each Gaussian's
-neighbour rows by the weight without materialising pairs (one launch instead of one matmul per offset);
-on the CPU the pairs are gathered per offset and multiplied with torch's (multi-threaded) matmul, since
-Warp's CPU backend runs one thread; ``"gemm"`` runs tile GEMMs on gathered 64-pair tiles of one offset
-(``gemm_kernels.py``, cuBLASDx on CUDA: one launch per product). Gathers and scatters are Warp kernels.
+Three ways to form the products, same results: on CUDA (the default there) ``"gemm"`` runs tile GEMMs on
+gathered 64-pair tiles of one offset (``gemm_kernels.py``, cuBLASDx: one launch per product; its module
+compiles once per machine, about a minute, then loads from Warp's kernel cache); on the CPU (the default
+there) ``"per_offset"`` gathers the pairs per offset and multiplies them with torch's (multi-threaded)
+matmul, since Warp's CPU backend runs one thread; ``"implicit"``, a Warp kernel that multiplies each
+Gaussian's neighbour rows by the weight without materialising pairs (``kernels.py``), was the CUDA default
+before the GEMMs (1.2x slower on an H100, 3.4x the memory). Gathers and scatters are Warp kernels.
 """
 
 from __future__ import annotations
@@ -389,8 +391,9 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         neighbours: from :func:`gaussian_neighbours` on the same ``B, K``.
         weight: ``[k^3, C_in, C_out]`` (offset o = (a_x * k + a_y) * k + a_z).
         bias: optional ``[C_out]``.
-        algorithm: ``"implicit"`` (default on CUDA), ``"per_offset"`` (default on CPU) or ``"gemm"`` (tiled
-            GEMMs on gathered pair rows, one launch per product), for testing and benchmarks.
+        algorithm: ``"gemm"`` (default on CUDA: tile GEMMs on gathered pair rows, one launch per product),
+            ``"per_offset"`` (default on CPU: torch matmuls per kernel offset) or ``"implicit"`` (one Warp
+            kernel over Gaussians and offsets), for testing and benchmarks.
 
     Returns ``[B, K, C_out]``, differentiable with respect to features, weight and bias.
     """
@@ -414,7 +417,7 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         if t is not None and t.device != neighbours.device:
             raise ValueError(f"{name} is on {t.device} but the neighbours are on {neighbours.device}")
     if algorithm is None:
-        algo = PER_OFFSET if features.device.type == "cpu" else IMPLICIT
+        algo = PER_OFFSET if features.device.type == "cpu" else GEMM
     elif algorithm in ALGORITHMS:
         algo = ALGORITHMS[algorithm]
     else:
