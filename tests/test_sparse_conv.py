@@ -100,7 +100,8 @@ def test_module_weight_layout_matches_spconv_convention(device):
     exp = ref.submanifold_conv3d(f.detach(), m, w, 0.5, PC, layer.bias.detach())
     assert_close(out, exp, rtol=1e-4, atol=1e-4)
     nb = layer.neighbours(m)
-    assert_close(layer(f, m, neighbours=nb), out, rtol=0, atol=0)
+    # the same sums (the CUDA default adds tiles with atomics: equal up to float summation order)
+    assert_close(layer(f, m, neighbours=nb), out, rtol=1e-6, atol=1e-6)
     from stgs_kernels.sparse_conv import op
 
     seen = []
