@@ -10,9 +10,8 @@ atomic per tap instead (channels times fewer), a counting sort of the taps by pi
 3. ``tap_runs_kernel`` (fill pass), the same threads again: each tap takes the next slot of its pixel's run
    and writes its (sample, level) and bilinear weight there;
 4. ``feature_grad_gather_kernel``, a thread per (pixel, channel): the pixel's gradient is the sum over its
-   run of ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]`` (``run_term``, four
-   slots a step), written once with a plain store (every element of the output is written; nothing needs
-   zeroing).
+   run of ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``, written once with a
+   plain store (every element of the output is written; nothing needs zeroing).
 
 The order of a pixel's slots depends on the atomics, so the float sums' order varies from run to run, as
 the scatter's does.
@@ -72,27 +71,6 @@ def tap_runs_kernel(
                     entry_weight[slot] = bw[t]
 
 
-@wp.func
-def run_term(
-    k: int,
-    entry_id: wp.array(dtype=Any),
-    entry_weight: wp.array(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
-    samples_per_row: int,
-    n_levels: int,
-    num_groups: int,
-    g: int,
-    c: int,
-):
-    """Slot ``k``'s share of its pixel's gradient at channel ``c`` (group ``g``): attention weight x bilinear
-    weight x dL/dout of the slot's row."""
-    sl = entry_id[k]
-    s = sl / n_levels
-    level = sl - s * n_levels
-    return weights[s, level * num_groups + g] * entry_weight[k] * grad_out[s / samples_per_row, c]
-
-
 @wp.kernel(enable_backward=False)
 def feature_grad_gather_kernel(
     runs: wp.array(dtype=wp.int32),
@@ -109,8 +87,7 @@ def feature_grad_gather_kernel(
     i = image * S + pixel) of weights[s, level * G + g] * entry_weight[k] * grad_out[row, c], where
     entry_id[k] = s * L + level, row = s / samples_per_row and g is the group of c. One thread per (pixel,
     channel): the threads of a pixel read the same entries (broadcast) and neighbouring channels of each
-    gradient row (coalesced). Four slots a step: their loads are independent, so they are in flight
-    together instead of one slot's chain of dependent loads at a time (the loop is latency-bound)."""
+    gradient row (coalesced)."""
     tid = wp.tid()
     n_chan = grad_feats.shape[2]
     place = tid / n_chan
@@ -120,18 +97,11 @@ def feature_grad_gather_kernel(
     pixel = place - image * n_pix
     g = c / (n_chan / num_groups)
     acc = type(grad_out[0, 0])(0.0)
-    k = runs[place]
-    end = runs[place + 1]
-    while k + 4 <= end:
-        t0 = run_term(k, entry_id, entry_weight, weights, grad_out, samples_per_row, n_levels, num_groups, g, c)
-        t1 = run_term(k + 1, entry_id, entry_weight, weights, grad_out, samples_per_row, n_levels, num_groups, g, c)
-        t2 = run_term(k + 2, entry_id, entry_weight, weights, grad_out, samples_per_row, n_levels, num_groups, g, c)
-        t3 = run_term(k + 3, entry_id, entry_weight, weights, grad_out, samples_per_row, n_levels, num_groups, g, c)
-        acc += (t0 + t1) + (t2 + t3)
-        k += 4
-    while k < end:
-        acc += run_term(k, entry_id, entry_weight, weights, grad_out, samples_per_row, n_levels, num_groups, g, c)
-        k += 1
+    for k in range(runs[place], runs[place + 1]):
+        sl = entry_id[k]
+        s = sl / n_levels
+        level = sl - s * n_levels
+        acc += weights[s, level * num_groups + g] * entry_weight[k] * grad_out[s / samples_per_row, c]
     grad_feats[image, pixel, c] = acc
 
 
