@@ -61,6 +61,7 @@ def scalar(dtype: torch.dtype, value: float):
 
 
 _HALF = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
+HALF_DTYPES = tuple(_HALF)  # torch dtypes that kernels registered with ``half_storage`` read as stored
 
 
 def concrete_kernel(kernel, dtype: torch.dtype, storage: Optional[torch.dtype] = None):

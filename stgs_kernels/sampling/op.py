@@ -515,7 +515,7 @@ def _dtype(*tensors: torch.Tensor) -> torch.dtype:
 def _feature_storage(flat: torch.Tensor, dt: torch.dtype) -> torch.dtype:
     """The dtype the kernels read the features in: float16 / bfloat16 features stay so (half the bytes, no
     copy per call; summed in float32) unless the op computes in float64; anything else is read in ``dt``."""
-    return flat.dtype if flat.dtype in (torch.float16, torch.bfloat16) and dt == torch.float32 else dt
+    return flat.dtype if flat.dtype in _warp.HALF_DTYPES and dt == torch.float32 else dt
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -376,6 +376,12 @@ def _subm_grad(ctx, grad_out):
 # public
 
 
+def _check_algorithm(algorithm: Optional[str]) -> None:
+    if algorithm is not None and algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or None (the device's default), "
+                         f"got {algorithm!r}")
+
+
 def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.Tensor,
                        bias: Optional[torch.Tensor] = None, *, algorithm: Optional[str] = None) -> torch.Tensor:
     """Submanifold sparse 3D convolution over Gaussians.
@@ -416,12 +422,11 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
     for name, t in (("features", features), ("weight", weight), ("bias", bias)):
         if t is not None and t.device != neighbours.device:
             raise ValueError(f"{name} is on {t.device} but the neighbours are on {neighbours.device}")
+    _check_algorithm(algorithm)
     if algorithm is None:
         algo = PER_OFFSET if features.device.type == "cpu" else GEMM
-    elif algorithm in ALGORITHMS:
-        algo = ALGORITHMS[algorithm]
     else:
-        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)}, got {algorithm!r}")
+        algo = ALGORITHMS[algorithm]
     dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
     nb = neighbours
     out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), _rulebook(nb), list(nb.offset_bounds),
@@ -450,8 +455,7 @@ class SubmanifoldConv3d(torch.nn.Module):
         super().__init__()
         k = _kernel_size(kernel_size)
         _grid(grid_size, pc_range)
-        if algorithm is not None and algorithm not in ALGORITHMS:
-            raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or None, got {algorithm!r}")
+        _check_algorithm(algorithm)
         self.algorithm = algorithm
         self.in_channels, self.out_channels, self.kernel_size = int(in_channels), int(out_channels), k
         self.grid_size, self.pc_range = grid_size, tuple(float(v) for v in pc_range)
