@@ -6,6 +6,7 @@ Kernel modules never import torch; op modules never touch Warp except through th
 from __future__ import annotations
 
 import os
+import threading
 from typing import Optional
 
 import torch
@@ -91,6 +92,24 @@ def _descriptor(x, held: list):
     return wp.from_torch(t, requires_grad=False, return_ctype=True)
 
 
+_module_locks: dict = {}
+_module_locks_guard = threading.Lock()
+
+
+def _cpu_lock(module) -> threading.Lock:
+    """The lock that serialises CPU launches of one Warp module's kernels.
+
+    On x86-64, Warp's CPU code keeps the tile arena of the running kernel in a static variable of the
+    module's compiled code (LLVM's JIT has no thread-local storage), so two threads running kernels of one
+    module at once would allocate tiles in each other's stack frames. Launches of different modules, and
+    all CUDA launches, stay concurrent."""
+    with _module_locks_guard:
+        lock = _module_locks.get(id(module))
+        if lock is None:
+            lock = _module_locks[id(module)] = threading.Lock()
+        return lock
+
+
 def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None,
            block_dim: int = 0) -> None:
     """Launch a concrete ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors.
@@ -105,9 +124,52 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     held: list = []
     args = [_descriptor(x, held) for x in inputs]
     adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
-    stream = wp.stream_from_torch(like.device) if dev.is_cuda else None
+    if dev.is_cuda:
+        _launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
+    else:
+        with _cpu_lock(kernel.module):
+            _launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
+
+
+def _launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
     if block_dim > 0:
         wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
                         adjoint=adjoint, adj_inputs=adj)
     else:
         wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
+
+
+# the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on
+# the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too)
+KERNEL_MODULES = {
+    "cpu": ("splat.kernels", "sampling.kernels", "sampling.backward_kernels", "sparse_conv.kernels",
+            "render.kernels"),
+    "cuda": ("splat.kernels", "sampling.kernels", "sampling.backward_kernels", "sampling.feature_grad_kernels",
+             "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
+}
+
+
+def compile_kernels(device="cpu", progress=None) -> float:
+    """Compile (or load from Warp's kernel cache) every kernel module the ops use on ``device`` by default,
+    so that no first call pays for it (a module launched tiled is built for the block size it declares as
+    ``LAUNCH_BLOCK_DIM``); returns the seconds it took. Warp compiles a module once per
+    machine, Warp version and module source, into its kernel cache (``wp.config.kernel_cache_dir``), and
+    later processes load it from there. ``progress(name)`` is called before each module."""
+    import importlib
+    import time
+
+    ensure_init()
+    dev = wp.get_device(str(device))
+    start = time.time()
+    for name in KERNEL_MODULES["cuda" if dev.is_cuda else "cpu"]:
+        if progress is not None:
+            progress(name)
+        module = importlib.import_module(f"{__package__}.{name}")
+        wp.load_module(module, device=dev, block_dim=getattr(module, "LAUNCH_BLOCK_DIM", None))
+    return time.time() - start
+
+
+def kernel_cache_dir() -> str:
+    """Where Warp keeps its compiled kernels for this process."""
+    ensure_init()
+    return str(wp.config.kernel_cache_dir)

@@ -31,6 +31,9 @@ from .._overloads import SCALARS, register
 from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, ordered_row, project, tap_channel
 
 # groups whose weight gradients one tile reduction sums at once
+# threads of a block, one block per query row: a warp on the GPU, whose lanes read neighbouring channels;
+# on the CPU the launch resolves to one thread for all channels
+LAUNCH_BLOCK_DIM = 32
 GROUPS_PER_REDUCTION = 4
 
 

@@ -14,6 +14,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
+from .._checks import check_depth_eps, empty_sum
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
@@ -37,9 +38,7 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
     return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
 
 
-# threads per query row of the backward kernel (one block each): a warp on the GPU, whose lanes read
-# neighbouring channels; on the CPU the launch resolves to one thread for all channels
-BACKWARD_LANES = 32
+BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
 # in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
@@ -384,7 +383,7 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
     if lidar2img.shape[0] != B:
         raise ValueError(f"lidar2img has batch size {lidar2img.shape[0]} but points has {B}")
     if lidar2img.shape[1] < 1:
-        raise ValueError("lidar2img must hold at least one camera")
+        raise ValueError("lidar2img must hold at least one camera (N >= 1)")
     if lidar2img.device != points.device:
         raise ValueError(f"lidar2img is on {lidar2img.device} but points is on {points.device}")
     if validate and lidar2img.numel() > 0:
@@ -429,8 +428,7 @@ def _level_table(shapes: Sequence[Sequence[int]], device: torch.device):
 
 def flatten_levels(levels: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
     """One ``[B, N, C, H_l, W_l]`` per level -> ``([B, N, sum H_l W_l, C], [(H_l, W_l), ...])``."""
-    B, N, C = levels[0].shape[:3]
-    flat = torch.cat([f.reshape(B, N, C, -1) for f in levels], dim=-1).transpose(-1, -2)
+    flat = torch.cat([f.flatten(3) for f in levels], dim=-1).transpose(-1, -2)
     return flat, [tuple(f.shape[-2:]) for f in levels]
 
 
@@ -456,6 +454,9 @@ def _features_layout(features, spatial_shapes, level_start_index):
                                  f"{tuple(features[0].shape[:3])} (B, N, C must agree)")
             if f.device != features[0].device:
                 raise ValueError(f"features[{i}] is on {f.device} but features[0] is on {features[0].device}")
+            if f.shape[3] < 1 or f.shape[4] < 1:
+                raise ValueError(f"features[{i}] has an empty level (H, W) = {tuple(f.shape[3:])}: every level "
+                                 "needs H >= 1 and W >= 1")
         if spatial_shapes is not None or level_start_index is not None:
             raise ValueError("spatial_shapes / level_start_index are for the flattened [B, N, S, C] layout only")
         flat, shapes = flatten_levels(features)
@@ -543,6 +544,7 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
     """
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
     H, W = _check_image_size(image_size)
+    depth_eps = check_depth_eps(depth_eps)
     dt = _dtype(points, lidar2img)
     pts = points.to(dt).reshape(B * Q * P, 3)
     cams = lidar2img.detach().to(dt).reshape(B * N, 16)
@@ -593,6 +595,7 @@ def sample_multiview(
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
     H, W = _check_image_size(image_size)
+    depth_eps = check_depth_eps(depth_eps)
     if tuple(flat.shape[:2]) != (B, N):
         raise ValueError(f"features have (B, N) = {tuple(flat.shape[:2])} but points/lidar2img give {(B, N)}")
     if flat.device != points.device:
@@ -600,6 +603,8 @@ def sample_multiview(
     C = flat.shape[-1]
     G = _check_weights(weights, B, Q, P, N, L, C, flat.device)
     dt = _dtype(flat, points, lidar2img, weights)
+    if B * Q * P * C == 0:  # no query, no point or no channel: a sum over nothing
+        return empty_sum((B, Q, C), dt, flat, points, weights)
     S = flat.shape[2]
     out = _sample_forward(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
@@ -634,6 +639,8 @@ def sample_locations(
         raise ValueError(f"weights must have shape [bs, num_pts, N, L, G], got {tuple(weights.shape)}")
     G = _check_weights(weights[:, :, None], B, P, 1, N, L, C, flat.device)
     dt = _dtype(flat, locations, weights)
+    if B * P * N * C == 0:  # no point, camera or channel: a sum over nothing
+        return empty_sum((B, P, C), dt, flat, locations, weights)
     out = _sample_forward(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),

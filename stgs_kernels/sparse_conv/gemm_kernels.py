@@ -31,6 +31,7 @@ CHANNEL_TILE_N = 64  # output channels of a tile
 WEIGHT_GRAD_TILE_K = 64  # input channels of a weight-gradient tile
 WEIGHT_GRAD_PAIRS = 1024  # pairs one weight-gradient block sums before its atomic add
 GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
+LAUNCH_BLOCK_DIM = GEMM_THREADS
 
 _TP = wp.constant(PAIR_TILE)
 _TK = wp.constant(CHANNEL_TILE_K)

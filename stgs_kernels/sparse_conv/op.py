@@ -20,6 +20,7 @@ from typing import NamedTuple, Optional, Sequence
 import torch
 
 from .. import _warp
+from .._checks import empty_sum
 from . import gemm_kernels as G
 from . import kernels as K
 
@@ -429,8 +430,11 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         algo = ALGORITHMS[algorithm]
     dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
     nb = neighbours
-    out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), _rulebook(nb), list(nb.offset_bounds),
-                     algo).reshape(B, Kg, C_out)
+    if B * Kg * C_in * C_out == 0:  # no Gaussian or no channel: every product is a sum over nothing
+        out = empty_sum((B, Kg, C_out), dt, features, weight)
+    else:
+        out = _subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), _rulebook(nb),
+                         list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
     return out

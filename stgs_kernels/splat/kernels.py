@@ -23,6 +23,9 @@ from .._overloads import SCALARS, register
 # 1 - o*g is clamped to at least this before its log, so a fully opaque Gaussian at its own centre
 # leaves a finite log-transmittance (and gradient); the reference applies the same clamp.
 LOG_CLAMP = 1.0e-6
+# scales above this (metres) are clamped to it: 1 / s^2 stays a normal float32 number, and a Gaussian of
+# this size is already flat (g ~ 1) over any grid a float32 centre can address finely
+MAX_SCALE = 1.0e6
 # quaternions shorter than this are treated as the identity rotation
 QUAT_EPS = 1.0e-12
 
@@ -37,13 +40,15 @@ def inverse_covariance_kernel(
     min_scale: Any,
     inv_cov: wp.array2d(dtype=Any),
 ):
-    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped below."""
+    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped to
+    [min_scale, MAX_SCALE]."""
     i = wp.tid()
     one = type(min_scale)(1.0)
     two = type(min_scale)(2.0)
-    sx = wp.max(scales[i, 0], min_scale)
-    sy = wp.max(scales[i, 1], min_scale)
-    sz = wp.max(scales[i, 2], min_scale)
+    top = type(min_scale)(MAX_SCALE)
+    sx = wp.min(wp.max(scales[i, 0], min_scale), top)
+    sy = wp.min(wp.max(scales[i, 1], min_scale), top)
+    sz = wp.min(wp.max(scales[i, 2], min_scale), top)
     qw = rotations[i, 0]
     qx = rotations[i, 1]
     qy = rotations[i, 2]
@@ -127,17 +132,23 @@ def support_kernel(
     mx = means[i, 0]
     my = means[i, 1]
     mz = means[i, 2]
-    a00 = inv_cov[i, 0]
-    a01 = inv_cov[i, 1]
-    a02 = inv_cov[i, 2]
-    a11 = inv_cov[i, 3]
-    a12 = inv_cov[i, 4]
-    a22 = inv_cov[i, 5]
+    # the matrix divided by its largest diagonal entry t: the positive-definiteness test and the box are
+    # scale-free, so very large Gaussians (entries ~1e-16, determinant below float32's range) and very
+    # thin ones keep their box instead of failing the test through an underflowed or overflowed determinant
+    t = wp.max(wp.max(inv_cov[i, 0], inv_cov[i, 3]), inv_cov[i, 5])
+    finite = wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(mz) and wp.isfinite(t) and t > zero
+    t = wp.where(finite, t, type(sigma)(1.0))
+    a00 = inv_cov[i, 0] / t
+    a01 = inv_cov[i, 1] / t
+    a02 = inv_cov[i, 2] / t
+    a11 = inv_cov[i, 3] / t
+    a12 = inv_cov[i, 4] / t
+    a22 = inv_cov[i, 5] / t
     c00 = a11 * a22 - a12 * a12
     c11 = a00 * a22 - a02 * a02
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
-    finite = wp.isfinite(mx) and wp.isfinite(my) and wp.isfinite(mz) and wp.isfinite(det)
+    finite = finite and wp.isfinite(det)
     finite = finite and wp.isfinite(a00) and wp.isfinite(a01) and wp.isfinite(a02)
     finite = finite and wp.isfinite(a11) and wp.isfinite(a12) and wp.isfinite(a22)
     ok = valid[i] != 0 and finite and a00 > zero and c22 > zero and det > zero
@@ -153,9 +164,10 @@ def support_kernel(
             ry = axis_range_cube(my, rad, oy, voxel, ny)
             rz = axis_range_cube(mz, rad, oz, voxel, nz)
         else:
-            rx = axis_range_ellipsoid(mx, sigma * wp.sqrt(c00 / det), ox, voxel, nx)
-            ry = axis_range_ellipsoid(my, sigma * wp.sqrt(c11 / det), oy, voxel, ny)
-            rz = axis_range_ellipsoid(mz, sigma * wp.sqrt(c22 / det), oz, voxel, nz)
+            # Sigma_jj = c_jj / (det t) of the unscaled matrix
+            rx = axis_range_ellipsoid(mx, sigma * wp.sqrt(c00 / det / t), ox, voxel, nx)
+            ry = axis_range_ellipsoid(my, sigma * wp.sqrt(c11 / det / t), oy, voxel, ny)
+            rz = axis_range_ellipsoid(mz, sigma * wp.sqrt(c22 / det / t), oz, voxel, nz)
     sx = wp.max(rx[1] - rx[0] + 1, 0)
     sy = wp.max(ry[1] - ry[0] + 1, 0)
     sz = wp.max(rz[1] - rz[0] + 1, 0)

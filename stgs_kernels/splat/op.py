@@ -404,7 +404,9 @@ def _det6(a: torch.Tensor) -> torch.Tensor:
 
 
 def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, extras, chunk_size, min_cube_radius):
+                opacity_in_geometry, extras, chunk_size, min_cube_radius, sqrt_det=None):
+    """``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the
+    scales); otherwise it is computed from ``inv_cov``."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -427,7 +429,11 @@ def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, m
         lin, _ = _splat_forward(m, a, F, op.detach().new_ones(N), *args, False)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
-    norm = (2.0 * math.pi) ** -1.5 * torch.sqrt(_det6(a).clamp_min(torch.finfo(dt).tiny))
+    if sqrt_det is None:
+        # in float64: the determinant of a thin Gaussian's inverse covariance cancels (float32 would put
+        # errors of cond(Sigma) * 6e-8 into the normaliser, and so into every mixture it takes part in)
+        sqrt_det = torch.sqrt(_det6(a.double()).clamp_min(torch.finfo(dt).tiny)).to(dt)
+    norm = (2.0 * math.pi) ** -1.5 * sqrt_det.reshape(N)
     p = op * norm
     F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
     geo = op if opacity_in_geometry else op.detach().new_ones(N)
@@ -525,9 +531,11 @@ def splat_gaussians(
     N = B * K_
     inv_cov = _inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
-    cube_radius = scales.detach().clamp_min(min_scale).amax(-1) if support == "cube" else None
+    clamped = scales.clamp(min_scale, K.MAX_SCALE)  # as the inverse covariance kernel clamps them
+    cube_radius = clamped.detach().amax(-1) if support == "cube" else None
+    sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-                       opacity_in_geometry, extras, chunk_size, min_cube_radius)
+                       opacity_in_geometry, extras, chunk_size, min_cube_radius, sqrt_det)
 
 
 def splat_gaussians_cov(
@@ -574,7 +582,7 @@ def splat_gaussians_cov(
     _check_min_cube_radius(min_cube_radius)
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
-    valid = _finite_rows(means, inv6, opacities, features)
+    valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
     inv6 = _where_valid(inv6, valid, 0.0)  # dropped by the support kernel (not positive definite)
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
@@ -584,7 +592,7 @@ def splat_gaussians_cov(
             full = torch.stack([a[..., [0, 1, 2]], a[..., [1, 3, 4]], a[..., [2, 4, 5]]], dim=-2)
             lam_min = torch.linalg.eigvalsh(full)[..., 0]
             max_scales = lam_min.clamp_min(torch.finfo(dt).tiny).rsqrt()
-        cube_radius = max_scales.detach().to(dt)
+        cube_radius = _where_valid(max_scales.detach().to(dt), valid, 0.0)
     else:
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,

@@ -11,6 +11,7 @@ import math
 import torch
 
 from ..grid import GridSpec
+from .kernels import MAX_SCALE
 
 LOG_CLAMP = 1.0e-6
 PROB_EPS = 1.0e-9
@@ -35,7 +36,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
 def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float = 1e-4) -> torch.Tensor:
     """``Sigma^-1 = R diag(s)^-2 R^T`` as 6 entries ``(xx, xy, xz, yy, yz, zz)``."""
     R = quaternion_to_matrix(rotations)
-    s = scales.clamp_min(min_scale)
+    s = scales.clamp(min_scale, MAX_SCALE)
     A = R @ torch.diag_embed(s.pow(-2)) @ R.transpose(-1, -2)
     return torch.stack([A[..., 0, 0], A[..., 0, 1], A[..., 0, 2], A[..., 1, 1], A[..., 1, 2], A[..., 2, 2]], -1)
 
@@ -175,7 +176,7 @@ def splat_gaussians(means, scales, rotations, opacities, features, grid, mode="a
     rotations = torch.where(valid[..., None], rotations, eye_q)
     means = torch.where(valid[..., None], means, torch.zeros_like(means))
     inv6 = inverse_covariance(scales, rotations, min_scale)
-    cube_radius = scales.detach().clamp_min(min_scale).amax(-1)
+    cube_radius = scales.detach().clamp(min_scale, MAX_SCALE).amax(-1)
     return _finalise(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,
                      opacity_in_geometry, extras, min_cube_radius)
 
@@ -190,12 +191,13 @@ def splat_gaussians_cov(means, inv_cov, opacities, features, grid, mode="additiv
     else:
         inv6 = inv_cov
     opacities = opacities.reshape(means.shape[:2])
-    valid = _rows_finite(means, inv6, opacities, features)
+    valid = _rows_finite(means, inv6, opacities, features, *([max_scales] if max_scales is not None else []))
     eye6 = torch.tensor([1.0, 0, 0, 1.0, 0, 1.0], dtype=inv6.dtype, device=inv6.device)
     inv6 = torch.where(valid[..., None], inv6, eye6)
     means = torch.where(valid[..., None], means, torch.zeros_like(means))
     if max_scales is None:
         lam = torch.linalg.eigvalsh(full_matrix(inv6.detach()))[..., 0]
         max_scales = lam.clamp_min(torch.finfo(inv6.dtype).tiny).rsqrt()
+    max_scales = torch.where(valid, max_scales, torch.zeros_like(max_scales))
     return _finalise(means, inv6, opacities, features, valid, max_scales, grid, mode, support, sigma,
                      opacity_in_geometry, extras, min_cube_radius)
