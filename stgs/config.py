@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 
 FUSIONS = ("none", "loose", "tight", "coupled")
@@ -20,6 +21,86 @@ LEGACY = dict(empty="logit", backbone_style="pytorch", fpn_start_level=0, backbo
 # class as one learnable logit
 _SMALL = dict(backbone_style="pytorch", backbone_frozen_stages=0, backbone_norm_eval=False, backbone_lr_mult=1.0,
               empty="logit")
+
+
+BLOCK_OPS = ("cross_attention", "ffn", "self_encoding", "refine")
+
+
+def _number(kind, lo=None, hi=None, lo_open=False):
+    """A check of one int or float field: its type (bool is no number here) and its range."""
+    def check(name, v):
+        ok = isinstance(v, (int, float)) and not isinstance(v, bool) if kind is float else \
+            isinstance(v, int) and not isinstance(v, bool)
+        if not ok or (kind is float and not math.isfinite(v)):
+            raise ValueError(f"config: {name} must be {'a finite number' if kind is float else 'an integer'}, "
+                             f"got {v!r}")
+        if lo is not None and (v <= lo if lo_open else v < lo) or hi is not None and v > hi:
+            rng = (f"> {lo}" if lo_open else f">= {lo}") if hi is None else f"in [{lo}, {hi}]"
+            raise ValueError(f"config: {name} must be {rng}, got {v!r}")
+        return kind(v)
+    return check
+
+
+def _choice(*allowed):
+    def check(name, v):
+        if not isinstance(v, str) or (allowed and v not in allowed):
+            want = f"one of {allowed}" if allowed else "a string"
+            raise ValueError(f"config: {name} must be {want}, got {v!r}")
+        return v
+    return check
+
+
+def _flag(name, v):
+    if not isinstance(v, bool):
+        raise ValueError(f"config: {name} must be true or false, got {v!r}")
+    return v
+
+
+def _numbers(n, kind, positive=False):
+    def check(name, v):
+        if not isinstance(v, (list, tuple)) or len(v) != n:
+            raise ValueError(f"config: {name} must be a list of {n} numbers, got {v!r}")
+        item = _number(kind, 0, lo_open=True) if positive else _number(kind)
+        return tuple(item(f"{name}[{i}]", x) for i, x in enumerate(v))
+    return check
+
+
+def _block_order(name, v):
+    if not isinstance(v, (list, tuple)) or not v or any(op not in BLOCK_OPS for op in v):
+        raise ValueError(f"config: {name} must be a non-empty list of {BLOCK_OPS}, got {v!r}")
+    return tuple(v)
+
+
+def _mapping(name, v):
+    if not isinstance(v, dict):
+        raise ValueError(f"config: {name} must be a mapping, got {v!r}")
+    return v
+
+
+# how each field is checked (type, range, allowed values) when a config is made or loaded
+_FIELDS = dict(
+    pc_range=_numbers(6, float), voxel_size=_number(float, 0, lo_open=True), num_classes=_number(int, 2),
+    num_cams=_number(int, 1), image_size=_numbers(2, int, positive=True), encoder=_choice(), pretrained=_choice(),
+    backbone_style=_choice("caffe", "pytorch"), fpn_start_level=_number(int, 0, 1),
+    backbone_frozen_stages=_number(int, 0, 4), backbone_norm_eval=_flag,
+    backbone_lr_mult=_number(float, 0), num_gaussians=_number(int, 1), embed_dims=_number(int, 1),
+    num_blocks=_number(int, 1), num_levels=_number(int, 1), num_groups=_number(int, 1),
+    num_points=_number(int, 1), scale_range=_numbers(2, float, positive=True), kernel_size=_number(int, 1),
+    self_encoding=_flag, use_gga=_flag, use_vga=_flag, block_order=_block_order,
+    splat_mode=_choice("additive", "probabilistic"), sigma=_number(float, 0, lo_open=True),
+    empty_logit=_number(float), empty=_choice("gaussian", "logit"), empty_mean=_numbers(3, float),
+    empty_scale=_numbers(3, float, positive=True), num_frames=_number(int, 1), fusion=_choice(*FUSIONS),
+    gtff=_choice("paper", "history"), history_backbone_grad=_flag, ce_weight=_number(float, 0),
+    lovasz_weight=_number(float, 0), lr=_number(float, 0, lo_open=True), weight_decay=_number(float, 0),
+    warmup_steps=_number(int, 0), grad_clip=_number(float, 0, lo_open=True), extra=_mapping,
+)
+
+
+def _checked(name, value):
+    value = _FIELDS[name](name, value)
+    if name == "kernel_size" and value % 2 == 0:
+        raise ValueError(f"config: kernel_size must be odd, got {value}")
+    return value
 
 
 @dataclass
@@ -73,18 +154,25 @@ class STGSConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if self.fusion not in FUSIONS:
-            raise ValueError(f"fusion must be one of {FUSIONS}, got {self.fusion!r}")
-        if self.num_frames < 1:
-            raise ValueError(f"num_frames must be >= 1, got {self.num_frames}")
+        for f in dataclasses.fields(self):
+            setattr(self, f.name, _checked(f.name, getattr(self, f.name)))
         if self.embed_dims % self.num_groups:
-            raise ValueError(f"embed_dims {self.embed_dims} must be divisible by num_groups {self.num_groups}")
-        self.pc_range = tuple(float(v) for v in self.pc_range)
-        self.image_size = tuple(int(v) for v in self.image_size)
-        self.scale_range = tuple(float(v) for v in self.scale_range)
-        self.empty_mean = tuple(float(v) for v in self.empty_mean)
-        self.empty_scale = tuple(float(v) for v in self.empty_scale)
-        self.block_order = tuple(self.block_order)
+            raise ValueError(f"config: embed_dims {self.embed_dims} must be divisible by num_groups {self.num_groups}")
+        lo, hi = self.scale_range
+        if not 0 < lo < hi:
+            raise ValueError(f"config: scale_range must be (min, max) with 0 < min < max, got {self.scale_range}")
+        if not all(self.pc_range[i] < self.pc_range[i + 3] for i in range(3)):
+            raise ValueError(f"config: pc_range must be [x0, y0, z0, x1, y1, z1] with x0 < x1 etc., got {self.pc_range}")
+        extent = [(self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size for i in range(3)]
+        if any(abs(n - round(n)) > 1e-6 for n in extent):
+            raise ValueError(f"config: every extent of pc_range {self.pc_range} must be a whole number of voxels of "
+                             f"voxel_size {self.voxel_size}")
+        depth, _, dcn = self.encoder.partition("-")
+        if self.encoder != "tiny" and (depth not in ("resnet18", "resnet50", "resnet101") or dcn not in ("", "dcn")):
+            raise ValueError(f"config: encoder must be tiny, resnet18, resnet50, resnet101 or one of them + '-dcn', "
+                             f"got {self.encoder!r}")
+        if self.empty == "gaussian" and self.splat_mode != "additive":
+            raise ValueError("config: empty='gaussian' needs splat_mode='additive'")
 
     @staticmethod
     def preset(name: str) -> "STGSConfig":
@@ -113,7 +201,7 @@ class STGSConfig:
         known = {f.name for f in dataclasses.fields(STGSConfig)}
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"unknown config keys {sorted(unknown)}")
+            raise ValueError(f"config: unknown keys {sorted(unknown)}")
         if legacy:
             d = {**{k: v for k, v in LEGACY.items() if k not in d}, **d}
         return STGSConfig(**d)

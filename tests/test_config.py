@@ -1,0 +1,72 @@
+"""The typed config: every field checked on load, with an error naming the field; old checkpoints load."""
+
+import json
+
+import pytest
+import torch
+
+from stgs.config import STGSConfig
+from stgs.streaming import load_checkpoint, save_checkpoint
+
+
+@pytest.mark.parametrize("field,value,words", [
+    ("use_gga", "no", "use_gga must be true or false"),
+    ("num_gaussians", "many", "num_gaussians must be an integer"),
+    ("num_gaussians", 0, "num_gaussians must be >= 1"),
+    ("num_gaussians", 2.5, "num_gaussians must be an integer"),
+    ("lr", "fast", "lr must be a finite number"),
+    ("lr", 0, "lr must be > 0"),
+    ("embed_dims", -16, "embed_dims must be >= 1"),
+    ("embed_dims", 18, "divisible by num_groups"),
+    ("fusion", "sometimes", "fusion must be one of"),
+    ("gtff", "both", "gtff must be one of"),
+    ("splat_mode", 3, "splat_mode must be one of"),
+    ("encoder", "vgg", "encoder must be"),
+    ("pc_range", [1, 2], "pc_range must be a list of 6 numbers"),
+    ("pc_range", [0, 0, 0, -1, 1, 1], "x0 < x1"),
+    ("voxel_size", 0.3, "whole number of voxels"),
+    ("image_size", [64.5, 32], r"image_size\[0\] must be an integer"),
+    ("scale_range", [0.5, 0.1], "0 < min < max"),
+    ("kernel_size", 4, "kernel_size must be odd"),
+    ("sigma", float("nan"), "sigma must be a finite number"),
+    ("block_order", ["ffn", "dance"], "block_order must be"),
+    ("num_frames", 0, "num_frames must be >= 1"),
+    ("extra", [], "extra must be a mapping"),
+])
+def test_bad_field_is_named(field, value, words):
+    d = {**STGSConfig.preset("tiny").to_dict(), field: value}
+    with pytest.raises(ValueError, match=f"config: .*{words}"):
+        STGSConfig.from_dict(d)
+
+
+def test_unknown_key_rejected():
+    with pytest.raises(ValueError, match=r"unknown keys \['colour'\]"):
+        STGSConfig.from_dict({**STGSConfig.preset("tiny").to_dict(), "colour": "blue"})
+
+
+@pytest.mark.parametrize("preset", ["nuscenes", "synthetic", "tiny"])
+def test_presets_round_trip_through_json(preset, tmp_path):
+    cfg = STGSConfig.preset(preset)
+    cfg.to_json(str(tmp_path / "c.json"))
+    assert STGSConfig.from_json(str(tmp_path / "c.json")) == cfg
+    # JSON turns tuples into lists and whole floats may come back as ints: both are accepted
+    d = json.loads(json.dumps(cfg.to_dict()))
+    d["voxel_size"] = int(d["voxel_size"]) if d["voxel_size"] == int(d["voxel_size"]) else d["voxel_size"]
+    assert STGSConfig.from_dict(d) == cfg
+
+
+def test_old_checkpoint_without_newer_keys_loads(tmp_path):
+    from stgs.config import LEGACY
+    from stgs.model import STGS
+
+    cfg = STGSConfig.from_dict({**STGSConfig.preset("tiny").to_dict(), **LEGACY})
+    torch.manual_seed(0)
+    model = STGS(cfg)
+    path = str(tmp_path / "old.pt")
+    save_checkpoint(path, model, step=3)
+    payload = torch.load(path, weights_only=False)
+    payload["config"] = {k: (list(v) if isinstance(v, tuple) else v) for k, v in payload["config"].items()
+                         if k not in LEGACY}
+    torch.save(payload, path)
+    loaded, state = load_checkpoint(path)
+    assert loaded.config == cfg and state["step"] == 3
