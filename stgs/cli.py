@@ -11,23 +11,96 @@ import time
 import torch
 
 
+class UsageError(ValueError):
+    """A bad argument found after parsing (exit status 2, as the parser's own errors)."""
+
+
 def _device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise UsageError(f"--device {name}: no CUDA GPU is available here (use --device cpu or auto)")
+        index = name.partition(":")[2]
+        if index and int(index) >= torch.cuda.device_count():
+            raise UsageError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return name
 
 
-def _finite(x):
-    """NaN (a class never seen nor predicted) -> None, so that the JSON is strict."""
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, float) and x != x:
-        return None
-    return x
+def _device_name(text: str) -> str:
+    """argparse type of --device: auto, cpu, cuda or cuda:<index>."""
+    kind, _, index = text.partition(":")
+    if text in ("auto", "cpu", "cuda") or (kind == "cuda" and index.isdigit()):
+        return text
+    raise argparse.ArgumentTypeError(f"must be auto, cpu, cuda or cuda:<index>, got {text!r}")
+
+
+def _integer(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+def _positive_number(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number, got {text!r}")
+    return value
+
+
+def _seeds(text: str) -> list:
+    try:
+        seeds = [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a comma list of integers, got {text!r}") from None
+    if any(sd < 0 for sd in seeds):
+        raise argparse.ArgumentTypeError(f"seeds must be >= 0, got {text!r}")
+    return seeds
+
+
+# the default demo's length: about 5 minutes of training on a 2-core CPU, the same run on any machine
+DEMO_STEPS = 150
+UNDEFINED = "undefined (no frame pair of a scene had an occupied voxel predicted)"
+
+
+def _in_words(metrics: dict) -> dict:
+    """Metrics for printing and JSON: a NaN (a class neither labelled nor predicted, an STCV with nothing
+    predicted) becomes a sentence instead of ``nan`` / ``null``."""
+    def word(key, v):
+        if isinstance(v, dict):
+            return {k: word(k, x) for k, x in v.items()}
+        if isinstance(v, float) and v != v:
+            return UNDEFINED if "stcv" in key else "undefined (neither labelled nor predicted)"
+        return v
+    return {k: word(k, v) for k, v in metrics.items()}
+
+
+def _number_or_words(v) -> str:
+    return f"{v:.3f}" if isinstance(v, float) else v
+
+
+def compile_first(device: str) -> None:
+    """Build the Warp kernels before the work that uses them, saying so (once per machine, then cached)."""
+    from stgs_kernels import compile_kernels
+    from stgs_kernels._warp import kernel_cache_dir
+
+    print(f"preparing the Warp kernels for {device} (compiled once per machine into {kernel_cache_dir()}, "
+          "loaded from there afterwards) ...", end=" ", flush=True)
+    print(f"{compile_kernels(device):.0f} s", flush=True)
 
 
 def demo(args) -> int:
-    """Synthetic sequence -> a few minutes of training -> IoU / mIoU / STCV -> pictures."""
+    """Synthetic sequence -> ``--steps`` steps of training -> IoU / mIoU / STCV -> pictures."""
     from .config import STGSConfig
     from .data import SyntheticDataset
     from .train import evaluate, train
@@ -37,22 +110,26 @@ def demo(args) -> int:
     os.makedirs(out, exist_ok=True)
     device = _device(args.device)
     cfg = STGSConfig.preset("synthetic")
-    torch.manual_seed(0)
     t0 = time.time()
-    print(f"stgs demo: device {device}; building the synthetic world ({args.scenes} scenes x {args.frames} frames)")
+    print(f"stgs demo: device {device}, seed {args.seed}; building the synthetic world ({args.scenes} scenes x "
+          f"{args.frames} frames)")
     train_set = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
     val_set = SyntheticDataset(cfg, "val", num_scenes=1, frames_per_scene=max(cfg.num_frames + 2, 4))
-    print(f"training for up to {args.minutes:.1f} min ({args.steps} steps at most)")
+    compile_first(device)
+    t_train = time.time()
+    print(f"training {args.steps} steps" + (f" (at most {args.max_minutes:g} min)" if args.max_minutes else ""))
     result = train(cfg, train_set, args.steps, os.path.join(out, "checkpoints"), device=device,
-                   max_seconds=args.minutes * 60, resume=False, progress=not args.quiet)
+                   max_seconds=args.max_minutes * 60 if args.max_minutes else None, resume=False,
+                   progress=not args.quiet, seed=args.seed)
+    train_seconds = time.time() - t_train
     model = result["model"]
-    metrics = evaluate(model, val_set, device)
+    metrics = evaluate(model, val_set, device, progress=not args.quiet)
     preds = metrics.pop("predictions")
-    summary = {k: v for k, v in metrics.items() if k != "per_scene"}
-    summary["steps"] = result["step"]
-    summary["final_loss"] = result["losses"][-1] if result["losses"] else None
+    summary = _in_words({k: v for k, v in metrics.items() if k != "per_scene"})
+    summary.update(steps=result["step"], seed=args.seed, train_seconds=round(train_seconds, 1),
+                   final_loss=result["losses"][-1])
     with open(os.path.join(out, "metrics.json"), "w") as fh:
-        json.dump(_finite(summary), fh, indent=1)
+        json.dump(summary, fh, indent=1)
     grid = model.grid
     item = val_set[len(val_set) - 1]
     write_png(os.path.join(out, "cameras.png"), camera_mosaic(item["images"][-1]))
@@ -63,9 +140,15 @@ def demo(args) -> int:
     write_png(os.path.join(out, "occupancy_pred_vs_gt.png"), torch.cat(rows, dim=0))
     write_png(os.path.join(out, "bev_pred_vs_gt.png"), torch.cat([birds_eye(preds[-1]), birds_eye(item["labels"])], 1))
     write_png(os.path.join(out, "loss.png"), line_plot(result["losses"]))
-    print(f"done in {time.time() - t0:.0f} s: IoU {summary['iou']:.3f}, mIoU {summary['miou']:.3f}, "
-          f"mSTCV {summary['mstcv']:.3f}; wrote {out}/cameras.png, occupancy_pred_vs_gt.png (prediction left, "
-          f"ground truth right, 3 consecutive frames), bev_pred_vs_gt.png, loss.png, metrics.json")
+    occupied = sum(int((p != cfg.num_classes - 1).sum()) for p in preds)
+    print(f"done in {time.time() - t0:.0f} s ({train_seconds:.0f} s of training, {result['step']} steps): "
+          f"IoU {_number_or_words(summary['iou'])}, mIoU {_number_or_words(summary['miou'])}, "
+          f"mSTCV {_number_or_words(summary['mstcv'])}")
+    print(f"wrote {out}/cameras.png, occupancy_pred_vs_gt.png (prediction left, ground truth right, 3 consecutive "
+          "frames), bev_pred_vs_gt.png, loss.png, metrics.json")
+    if occupied == 0:
+        print(f"the model has not learned yet: after {result['step']} steps it predicts every voxel empty; "
+              f"train it longer, e.g. stgs demo --steps {2 * max(result['step'], DEMO_STEPS)}")
     return 0
 
 
@@ -92,7 +175,8 @@ def train_cmd(args) -> int:
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
     try:
         result = train(cfg, data, args.steps, args.out, device=device, ckpt_every=args.ckpt_every,
-                       batch_size=args.batch_size, progress=not args.quiet, stop_after=args.stop_after)
+                       batch_size=args.batch_size, progress=not args.quiet, stop_after=args.stop_after,
+                       seed=args.seed)
     finally:
         if distributed:
             dist.destroy_process_group()
@@ -131,7 +215,7 @@ def eval_cmd(args) -> int:
     model, _ = load_checkpoint(args.checkpoint, config=config, map_location=device)
     m = evaluate(model.to(device), _dataset(model.config, args), device, progress=not args.quiet)
     m.pop("predictions")
-    text = json.dumps(_finite({k: v for k, v in m.items() if k != "per_scene"}), indent=1)
+    text = json.dumps(_in_words({k: v for k, v in m.items() if k != "per_scene"}), indent=1)
     print(text)
     if args.json:
         with open(args.json, "w") as fh:
@@ -151,9 +235,11 @@ def predict_cmd(args) -> int:
     print(f"wrote {res['frames']} predictions under {args.out}/<scene>/<frame>.npz")
     if res["metrics"] is not None:
         m = res["metrics"]
-        print(f"IoU {m['iou']:.3f}, mIoU {m['miou']:.3f}, mSTCV {m['mstcv']:.3f} (streaming, one frame at a time)")
+        w = _in_words({k: v for k, v in m.items() if k != "per_scene"})
+        print(f"IoU {_number_or_words(w['iou'])}, mIoU {_number_or_words(w['miou'])}, "
+              f"mSTCV {_number_or_words(w['mstcv'])} (streaming, one frame at a time)")
         with open(os.path.join(args.out, "metrics.json"), "w") as fh:
-            json.dump(_finite({k: v for k, v in m.items() if k != "per_scene"}), fh, indent=1)
+            json.dump(w, fh, indent=1)
     return 0
 
 
@@ -163,22 +249,40 @@ def ablate_cmd(args) -> int:
     rows = args.rows.split(",") if args.rows else None
     run_ablation(args.out, rows, base=args.base, steps=args.steps, train_scenes=args.scenes,
                  val_scenes=args.val_scenes, frames=args.frames, device=_device(args.device),
-                 seeds=[int(x) for x in args.seeds.split(",")], progress=not args.quiet)
+                 seeds=args.seeds, progress=not args.quiet)
     print(f"wrote {args.out}/ablation.md and ablation.json")
     return 0
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="stgs", description="ST-GS: Gaussian splatting occupancy on Warp kernels")
-    sub = p.add_subparsers(dest="command", required=True)
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a bad argument is one line on stderr (and exit status 2), not the usage block."""
+
+    def error(self, message):
+        self.exit(2, f"stgs: error: {message} (see {self.prog} --help)\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="stgs", description="ST-GS: Gaussian splatting occupancy on Warp kernels")
+    p.add_argument("--debug", action="store_true", help="show the full traceback of an error")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    positive, natural = _integer(1), _integer(0)
+
+    def common(q, seed: bool = False):
+        q.add_argument("--device", default="auto", type=_device_name, help="auto (default), cpu, cuda or cuda:<i>")
+        q.add_argument("--quiet", action="store_true", help="no progress bars")
+        q.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+        if seed:
+            q.add_argument("--seed", type=natural, default=0,
+                           help="initial weights and data order (default 0): the same command gives the same run")
+
     d = sub.add_parser("demo", help="train a small ST-GS on a synthetic world and write pictures")
     d.add_argument("--out", default="stgs_demo")
-    d.add_argument("--minutes", type=float, default=3.0)
-    d.add_argument("--steps", type=int, default=400)
-    d.add_argument("--scenes", type=int, default=2)
-    d.add_argument("--frames", type=int, default=6)
-    d.add_argument("--device", default="auto")
-    d.add_argument("--quiet", action="store_true")
+    d.add_argument("--steps", type=positive, default=DEMO_STEPS, help=f"training steps (default {DEMO_STEPS})")
+    d.add_argument("--max-minutes", type=_positive_number, default=None,
+                   help="stop training early (with a warning) once this much time is spent; off by default")
+    d.add_argument("--scenes", type=positive, default=2)
+    d.add_argument("--frames", type=_integer(2), default=6)
+    common(d, seed=True)
     d.set_defaults(fn=demo)
     t = sub.add_parser("train", help="train on the synthetic world, or on nuScenes + SurroundOcc with --info")
     t.add_argument("config", help="a preset name (nuscenes, synthetic, tiny) or a config .json")
@@ -186,24 +290,23 @@ def main(argv=None) -> int:
     t.add_argument("--data-root", default="data/nuscenes", help="where the info file's image paths start")
     t.add_argument("--occ-root", default=None, help="where the info file's occ_path start (default: data-root)")
     t.add_argument("--out", default="stgs_run")
-    t.add_argument("--steps", type=int, default=1000)
-    t.add_argument("--ckpt-every", type=int, default=50)
-    t.add_argument("--batch-size", type=int, default=1, help="clips per process and step (global = this x processes)")
-    t.add_argument("--stop-after", type=int, default=None,
+    t.add_argument("--steps", type=positive, default=1000)
+    t.add_argument("--ckpt-every", type=positive, default=50)
+    t.add_argument("--batch-size", type=positive, default=1, help="clips per process and step (global = this x processes)")
+    t.add_argument("--stop-after", type=positive, default=None,
                    help="stop (with a checkpoint) after this many steps of this run, keeping the --steps schedule")
-    t.add_argument("--quiet", action="store_true")
-    t.add_argument("--scenes", type=int, default=4)
-    t.add_argument("--frames", type=int, default=8)
-    t.add_argument("--device", default="auto")
+    t.add_argument("--scenes", type=positive, default=4)
+    t.add_argument("--frames", type=_integer(2), default=8)
+    common(t, seed=True)
     t.set_defaults(fn=train_cmd)
+
     def data_args(q):
         q.add_argument("--info", default=None, help="nuscenes_infos_val_sweeps_occ.pkl (else: synthetic val scenes)")
         q.add_argument("--data-root", default="data/nuscenes", help="where the info file's image paths start")
         q.add_argument("--occ-root", default=None, help="where the info file's occ_path start (default: data-root)")
-        q.add_argument("--scenes", type=int, default=1, help="synthetic validation scenes")
-        q.add_argument("--frames", type=int, default=6, help="frames per synthetic scene")
-        q.add_argument("--device", default="auto")
-        q.add_argument("--quiet", action="store_true")
+        q.add_argument("--scenes", type=positive, default=1, help="synthetic validation scenes")
+        q.add_argument("--frames", type=_integer(2), default=6, help="frames per synthetic scene")
+        common(q)
 
     e = sub.add_parser("eval", help="IoU / mIoU / STCV of a checkpoint on validation data")
     e.add_argument("config", help="the config the checkpoint must have been trained with (preset or .json; "
@@ -217,25 +320,50 @@ def main(argv=None) -> int:
     r.add_argument("--out", default="stgs_predictions")
     r.add_argument("--save-logits", action="store_true", help="also store float16 logits [18, X, Y, Z]")
     r.add_argument("--pictures", action="store_true", help="also write a ray-cast picture of every prediction")
-    r.add_argument("--limit", type=int, default=None, help="stop after this many frames")
+    r.add_argument("--limit", type=positive, default=None, help="stop after this many frames")
     r.add_argument("--no-labels", action="store_true", help="nuScenes without SurroundOcc labels (no metrics)")
     data_args(r)
     r.set_defaults(fn=predict_cmd)
     a = sub.add_parser("ablate", help="rerun the paper's ablation rows on the synthetic world")
     a.add_argument("--rows", default=None, help="comma list (default: all of stgs.ablate.ROWS)")
     a.add_argument("--base", default="synthetic")
-    a.add_argument("--steps", type=int, default=200)
-    a.add_argument("--scenes", type=int, default=8,
-                   help="training scenes (with 2, a row memorises them: RESULTS.md run 4)")
-    a.add_argument("--val-scenes", type=int, default=2, help="held-out scenes")
-    a.add_argument("--frames", type=int, default=6)
-    a.add_argument("--seeds", default="0", help="comma list of seeds; every row runs once per seed")
+    a.add_argument("--steps", type=positive, default=200)
+    a.add_argument("--scenes", type=positive, default=8, help="training scenes")
+    a.add_argument("--val-scenes", type=positive, default=2, help="held-out scenes")
+    a.add_argument("--frames", type=_integer(2), default=6)
+    a.add_argument("--seeds", type=_seeds, default=[0], help="comma list of seeds; every row runs once per seed")
     a.add_argument("--out", default="stgs_ablation")
-    a.add_argument("--device", default="auto")
-    a.add_argument("--quiet", action="store_true")
+    common(a)
     a.set_defaults(fn=ablate_cmd)
-    args = p.parse_args(argv)
-    return args.fn(args)
+    return p
+
+
+# what a user's mistake raises: one line on stderr and exit status 2; anything else is a failed run (1)
+_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+
+
+def main(argv=None) -> int:
+    """Run the command line; returns the exit status (0 done, 1 failed run, 2 bad input, 130 interrupted).
+
+    Errors end as one line ``stgs: error: ...`` on stderr; ``--debug`` shows the traceback instead."""
+    p = _parser()
+    args = p.parse_args(argv)  # bad arguments: argparse's usage line, its error and status 2
+    debug = getattr(args, "debug", False)
+    try:
+        return args.fn(args)
+    except KeyboardInterrupt:
+        print("stgs: interrupted", file=sys.stderr)
+        return 130
+    except _USER_ERRORS as e:
+        if debug:
+            raise
+        print(f"stgs: error: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # a failed run: say what and where the traceback is
+        if debug:
+            raise
+        print(f"stgs: error: {type(e).__name__}: {e} (run again with --debug for the traceback)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import sys
-import time
 from typing import Optional
 
 import numpy as np
@@ -23,6 +21,7 @@ from stgs_kernels import GridSpec
 from .metrics import OccupancyMetrics, TemporalConsistency
 from .model import STGS
 from .streaming import StreamingSTGS
+from .train import progress_bar
 from .viz import occupancy_render, write_png
 
 
@@ -46,8 +45,10 @@ def predict(model: STGS, frames, out_dir: str, device: str = "cpu", save_logits:
     stream = StreamingSTGS(model)
     grid = GridSpec.from_pc_range(list(model.config.pc_range), model.config.voxel_size)
     occ, tc, files, labelled = OccupancyMetrics(), TemporalConsistency(grid), [], False
+    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
+        raise ValueError(f"limit must be an integer >= 0 or None, got {limit!r}")
     n = len(frames) if limit is None else min(limit, len(frames))
-    start = time.time()
+    bar = progress_bar(n, "predicting", progress, unit="frame")
     for i in range(n):
         item = frames[i]
         if item["images"].shape[0] != 1:
@@ -72,11 +73,7 @@ def predict(model: STGS, frames, out_dir: str, device: str = "cpu", save_logits:
             labelled = True
             occ.update(pred.long()[None], item["labels"][None])
             tc.update(pred.long(), item["lidar2global"][-1], item["scene"])
-        if progress:
-            rate = (time.time() - start) / (i + 1)
-            sys.stderr.write(f"\rpredicted {i + 1}/{n} frames ({rate:.2f} s/frame)")
-            sys.stderr.flush()
-    if progress and n:
-        sys.stderr.write("\n")
+        bar.update(1)
+    bar.close()
     metrics = {**occ.compute(), **tc.compute()} if labelled else None
     return {"frames": n, "files": files, "metrics": metrics}

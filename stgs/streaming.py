@@ -60,7 +60,7 @@ def save_checkpoint(path: str, model: STGS, optimizer: Optional[torch.optim.Opti
                "optimizer": optimizer.state_dict() if optimizer is not None else None, "state": state}
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, suffix=".tmp")
+    fd, tmp = tempfile.mkstemp(dir=folder, prefix=_temporary_prefix(path), suffix=".tmp")
     os.close(fd)
     try:
         torch.save(payload, tmp)
@@ -68,6 +68,25 @@ def save_checkpoint(path: str, model: STGS, optimizer: Optional[torch.optim.Opti
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _temporary_prefix(path: str) -> str:
+    return "." + os.path.basename(path) + "."
+
+
+def remove_stale_temporaries(path: str) -> list:
+    """Remove the temporary files that saves of ``path`` left behind when killed mid-write (a save that ran
+    to its end leaves none); returns their names."""
+    folder = os.path.dirname(os.path.abspath(path))
+    prefix = _temporary_prefix(path)
+    stale = [n for n in (os.listdir(folder) if os.path.isdir(folder) else [])
+             if n.startswith(prefix) and n.endswith(".tmp")]
+    for name in stale:
+        try:
+            os.remove(os.path.join(folder, name))
+        except FileNotFoundError:
+            pass
+    return stale
 
 
 def load_checkpoint(path: str, config: Optional[STGSConfig] = None, optimizer: Optional[torch.optim.Optimizer] = None,

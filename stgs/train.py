@@ -19,7 +19,7 @@ from .config import STGSConfig
 from .data.synthetic import collate
 from .metrics import OccupancyMetrics, TemporalConsistency
 from .model import STGS
-from .streaming import load_checkpoint, save_checkpoint
+from .streaming import load_checkpoint, remove_stale_temporaries, save_checkpoint
 
 
 def learning_rate(step: int, total: int, config: STGSConfig) -> float:
@@ -45,11 +45,18 @@ def parameter_groups(model: STGS, config: STGSConfig) -> list:
 
 def _open_log(path: str, step: int):
     """The per-step log, continued at ``step``: a fresh run (step 0) starts it empty; a resumed run keeps
-    the lines up to its checkpoint's step and drops those written after it (before an interrupt)."""
+    the lines up to its checkpoint's step and drops those written after it (before an interrupt), and a
+    line torn by a kill in the middle of its write."""
     kept = []
     if step > 0 and os.path.exists(path):
         with open(path) as fh:
-            kept = [line for line in fh if line.strip() and json.loads(line)["step"] <= step]
+            for line in fh:
+                try:
+                    record = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(record, dict) and isinstance(record.get("step"), int) and record["step"] <= step:
+                    kept.append(line if line.endswith("\n") else line + "\n")
     fh = open(path, "w")
     fh.writelines(kept)
     return fh
@@ -59,16 +66,12 @@ def _to(batch: dict, device) -> dict:
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
-def _progress(step: int, total: int, loss: float, start: float, enabled: bool) -> None:
-    if not enabled:
-        return
-    done = step / total
-    bar = "#" * int(30 * done) + "-" * (30 - int(30 * done))
-    rate = (time.time() - start) / max(step, 1)
-    sys.stderr.write(f"\r[{bar}] {step}/{total} loss {loss:.4f} ({rate:.2f} s/step)")
-    sys.stderr.flush()
-    if step == total:
-        sys.stderr.write("\n")
+def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0, unit: str = "step"):
+    """A tqdm bar on stderr (steps, rate, time left), shown only when ``enabled`` and stderr is a terminal."""
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, leave=True,
+                disable=not enabled or not sys.stderr.isatty())
 
 
 def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "cpu", batch_size: int = 1,
@@ -88,6 +91,9 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     os.makedirs(out_dir, exist_ok=True)
     ckpt = os.path.join(out_dir, "last.pt")
+    if rank == 0:
+        remove_stale_temporaries(ckpt)
+    torch.manual_seed(seed)  # the initial weights depend on the seed alone (a resume loads them instead)
     model = STGS(config).to(device)
     opt = torch.optim.AdamW(parameter_groups(model, config), lr=config.lr, weight_decay=config.weight_decay)
     if model.encoder_report is not None and rank == 0:
@@ -118,6 +124,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
             dist.barrier()
 
     model.train()
+    bar = progress_bar(steps, "training", progress, initial=step)
     try:
         while step < steps:
             # the global batch of this step is batch_size * world items of one seeded order; rank r takes
@@ -147,7 +154,8 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
                 log.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr,
                                       "seconds": round(time.time() - start, 3)}) + "\n")
                 log.flush()
-            _progress(step, steps, losses[-1], start, progress)
+            bar.update(1)
+            bar.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)
             if step % ckpt_every == 0 or step == steps:
                 checkpoint()
             if stop_after is not None and step - first_step >= stop_after:
@@ -155,15 +163,19 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
                 break
             if max_seconds is not None and time.time() - start > max_seconds:
                 checkpoint()
-                if progress:
-                    sys.stderr.write(f"\nstopped after {step} steps: time budget of {max_seconds:.0f} s spent\n")
+                bar.close()
+                if rank == 0:
+                    print(f"warning: stopped after {step} of {steps} steps: the time limit of {max_seconds:.0f} s "
+                          f"was reached (rerun the same command to resume)", file=sys.stderr)
                 break
     except KeyboardInterrupt:
         if rank == 0:
             save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+        bar.close()
         sys.stderr.write(f"\ninterrupted: checkpoint of step {step} written to {ckpt}\n")
         raise
     finally:
+        bar.close()
         if log is not None:
             log.close()
     return {"model": model, "losses": losses, "step": step}
@@ -177,16 +189,13 @@ def evaluate(model: STGS, dataset, device: str = "cpu", progress: bool = False) 
     grid = GridSpec.from_pc_range(list(model.config.pc_range), model.config.voxel_size)
     tc = TemporalConsistency(grid)
     predictions = []
-    for i in range(len(dataset)):
-        item = dataset[i]
-        batch = _to(collate([item]), device)
-        pred = model(batch)["logits"].argmax(1).cpu()
-        occ.update(pred, item["labels"][None])
-        tc.update(pred[0], item["lidar2global"][-1], item["scene"])
-        predictions.append(pred[0])
-        if progress:
-            sys.stderr.write(f"\revaluated {i + 1}/{len(dataset)} clips")
-            sys.stderr.flush()
-    if progress and len(dataset):
-        sys.stderr.write("\n")
+    with progress_bar(len(dataset), "evaluating", progress, unit="clip") as bar:
+        for i in range(len(dataset)):
+            item = dataset[i]
+            batch = _to(collate([item]), device)
+            pred = model(batch)["logits"].argmax(1).cpu()
+            occ.update(pred, item["labels"][None])
+            tc.update(pred[0], item["lidar2global"][-1], item["scene"])
+            predictions.append(pred[0])
+            bar.update(1)
     return {**occ.compute(), **{k: v for k, v in tc.compute().items()}, "predictions": predictions}

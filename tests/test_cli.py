@@ -103,5 +103,130 @@ def test_predict_streams_scenes_and_matches_clip_evaluation(tmp_path):
     assert main(["eval", "tiny", ckpt, "--scenes", "1", "--frames", "3", "--quiet", "--device", "cpu",
                  "--json", str(tmp_path / "m.json")]) == 0
     assert 0 <= json.load(open(tmp_path / "m.json"))["iou"] <= 1
+    assert main(["eval", "synthetic", ckpt, "--quiet", "--device", "cpu"]) == 2  # "saved with another config"
     with pytest.raises(ValueError, match="another config"):
-        main(["eval", "synthetic", ckpt, "--quiet", "--device", "cpu"])
+        main(["eval", "synthetic", ckpt, "--quiet", "--device", "cpu", "--debug"])
+
+
+# ----------------------------------------------------------------------------------------------------
+# what the command line answers to mistakes, interrupts and repeated runs
+
+
+import pytest  # noqa: E402
+
+
+def _one_line_error(capsys, argv, status=2):
+    with pytest.raises(SystemExit) as e:
+        raise SystemExit(main(argv))
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == status, err
+    assert len(err) == 1 and err[0].startswith("stgs: error: "), err
+    return err[0]
+
+
+@pytest.mark.parametrize("argv,words", [
+    (["train", "tiny", "--steps", "0"], "--steps: must be >= 1"),
+    (["train", "tiny", "--ckpt-every", "0"], "--ckpt-every: must be >= 1"),
+    (["train", "tiny", "--batch-size", "0"], "--batch-size: must be >= 1"),
+    (["train", "tiny", "--scenes", "0"], "--scenes: must be >= 1"),
+    (["train", "tiny", "--frames", "1"], "--frames: must be >= 2"),
+    (["train", "tiny", "--seed", "-1"], "--seed: must be >= 0"),
+    (["train", "tiny", "--device", "gpu"], "--device: must be auto, cpu, cuda"),
+    (["predict", "x.pt", "--limit", "-1"], "--limit: must be >= 1"),
+    (["demo", "--steps", "ten"], "--steps: must be an integer"),
+    (["demo", "--max-minutes", "0"], "--max-minutes: must be a positive"),
+    (["ablate", "--seeds", "0,x"], "--seeds: must be a comma list"),
+    (["launch"], "invalid choice"),
+])
+def test_bad_arguments_are_one_line_and_status_2(capsys, argv, words):
+    assert words in _one_line_error(capsys, argv)
+
+
+def test_expected_failures_are_one_line(capsys, tmp_path, monkeypatch):
+    assert "No such file" in _one_line_error(capsys, ["train", str(tmp_path / "missing.json"), "--quiet"])
+    assert "unknown preset" in _one_line_error(capsys, ["train", "huge", "--quiet"])
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**STGSConfig.preset("tiny").to_dict(), "use_gga": "no"}))
+    assert "use_gga must be true or false" in _one_line_error(capsys, ["train", str(bad), "--quiet"])
+    corrupt = tmp_path / "c.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    assert "cannot read checkpoint" in _one_line_error(capsys, ["eval", "tiny", str(corrupt), "--quiet"])
+    assert "cannot read checkpoint" in _one_line_error(capsys, ["predict", str(corrupt), "--quiet"])
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert "no CUDA GPU" in _one_line_error(capsys, ["train", "tiny", "--device", "cuda", "--quiet"])
+
+
+def test_debug_shows_the_traceback(tmp_path):
+    with pytest.raises(FileNotFoundError):
+        main(["--debug", "train", str(tmp_path / "missing.json"), "--quiet"])
+    with pytest.raises(FileNotFoundError):
+        main(["train", str(tmp_path / "missing.json"), "--quiet", "--debug"])
+
+
+def test_ctrl_c_saves_and_exits_130_quietly(capsys, tmp_path, monkeypatch):
+    from stgs.model import STGS
+
+    calls = {"n": 0}
+    loss = STGS.loss
+
+    def interrupted(self, outputs, batch):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return loss(self, outputs, batch)
+
+    monkeypatch.setattr(STGS, "loss", interrupted)
+    out = str(tmp_path / "run")
+    assert main(["train", "tiny", "--steps", "5", "--scenes", "1", "--frames", "3", "--out", out, "--quiet",
+                 "--device", "cpu"]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "interrupted: checkpoint of step 2" in err
+    state = torch.load(os.path.join(out, "last.pt"), weights_only=False)["state"]
+    assert state["step"] == 2
+
+
+def test_same_command_same_run(tmp_path):
+    def run(name, seed):
+        out = str(tmp_path / name)
+        assert main(["train", "tiny", "--steps", "3", "--scenes", "1", "--frames", "3", "--out", out, "--quiet",
+                     "--device", "cpu", "--seed", str(seed)]) == 0
+        log = [json.loads(line) for line in open(os.path.join(out, "train_log.jsonl"))]
+        ckpt = torch.load(os.path.join(out, "last.pt"), weights_only=False)
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in log], ckpt
+
+    log_a, ckpt_a = run("a", 0)
+    log_b, ckpt_b = run("b", 0)
+    log_c, ckpt_c = run("c", 1)
+    assert log_a == log_b and ckpt_a["state"] == ckpt_b["state"]
+    for k, v in ckpt_a["model"].items():
+        assert torch.equal(v, ckpt_b["model"][k]), k
+    assert log_c != log_a  # another seed, another initialisation
+    assert any(not torch.equal(v, ckpt_c["model"][k]) for k, v in ckpt_a["model"].items())
+
+
+def test_killed_saves_leave_nothing_behind_and_a_torn_log_line_is_dropped(tmp_path):
+    cfg = STGSConfig.preset("tiny")
+    data = SyntheticDataset(cfg, frames_per_scene=3)
+    out = tmp_path / "run"
+    first = train(cfg, data, 3, str(out), progress=False, stop_after=2)
+    # what a kill during a save, and one in the middle of a log line, leave behind
+    for i in range(3):
+        (out / f".last.pt.kill{i}.tmp").write_bytes(b"")
+    with open(out / "train_log.jsonl", "a") as fh:
+        fh.write('{"step": 3, "lo')
+    resumed = train(cfg, data, 3, str(out), progress=False)
+    assert resumed["step"] == 3 and resumed["losses"][:2] == first["losses"]
+    assert sorted(os.listdir(out)) == ["last.pt", "train_log.jsonl"]
+    assert [json.loads(line)["step"] for line in open(out / "train_log.jsonl")] == [1, 2, 3]
+
+
+def test_demo_says_when_the_model_has_not_learned(tmp_path, capsys):
+    out = str(tmp_path / "demo")
+    assert main(["demo", "--out", out, "--steps", "1", "--scenes", "1", "--frames", "3", "--quiet",
+                 "--device", "cpu"]) == 0
+    text = capsys.readouterr().out
+    m = json.load(open(os.path.join(out, "metrics.json")))
+    assert "nan" not in text.lower() and "None" not in text and "null" not in open(os.path.join(out, "metrics.json")).read()
+    if m["iou"] == 0:  # one step: every voxel still empty
+        assert "has not learned yet" in text and "--steps" in text
+        assert m["mstcv"].startswith("undefined")
