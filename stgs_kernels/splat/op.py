@@ -508,7 +508,8 @@ def splat_gaussians(
     Args:
         means: ``[B, K, 3]`` centres m in metres (grid frame).
         scales: ``[B, K, 3]`` standard deviations s along the Gaussian's axes, metres. Values below
-            ``min_scale`` (default 1e-4 m, negative ones included) are clamped to it, with zero gradient there.
+            ``min_scale`` (default 1e-4 m, negative ones included) are clamped to it, values above 1e6 m
+            (``kernels.MAX_SCALE``) to that, with zero gradient there.
         rotations: ``[B, K, 4]`` quaternions ``(w, x, y, z)``, normalised inside (gradients flow through the
             normalisation); a quaternion of norm below 1e-12 counts as the identity.
     """ + _COMMON_DOC
@@ -562,7 +563,8 @@ def splat_gaussians_cov(
             its unique entries in the order ``(xx, xy, xz, yy, yz, zz)``. Gradients come back in the same
             layout.
         max_scales: ``[B, K]`` largest standard deviation of each Gaussian, used by ``support="cube"``; when
-            omitted it is computed from the smallest eigenvalue of ``inv_cov``.
+            omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian whose entry is not
+            finite is dropped.
     """ + _COMMON_DOC
     if not isinstance(inv_cov, torch.Tensor):
         raise TypeError(f"inv_cov must be a torch.Tensor, got {type(inv_cov).__name__}")
