@@ -9,7 +9,7 @@ Workload (GaussianFormer's nuScenes config): B = 1, K = 25,600 Gaussians x 13 po
 Rows: the op ("warp"), the op on a history frame of the model ("features without grad"), the op as the model
 calls it, cameras checked once by the caller ("cameras not checked"), the op with its rows taken as they come
 instead of in query_order's spatial order ("rows unordered"), the op with the feature gradient formed the way
-the device does not default to ("feature grad scattered" on CUDA, "gathered" on the CPU: FEATURE_GRADIENT), on
+the device does not default to ("feature grad scattered" on CUDA, "gathered" on the CPU: feature_grad=), on
 CUDA the op replayed as a CUDA graph ("CUDA graph": GPU time without launch overhead), and the torch reference.
 Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 """
@@ -112,8 +112,8 @@ def main():
     # the feature gradient formed the other way than the device's default: scattered with float atomics
     # (default on the CPU) or gathered per pixel from counting-sorted taps (default on CUDA)
     other = "scatter" if device.type == "cuda" else "gather"
-    with mock.patch.object(op, "FEATURE_GRADIENT", other):
-        results[f"warp, feature grad {other}ed"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
+    results[f"warp, feature grad {other}ed"] = bench_impl(
+        lambda *a: sample_multiview(*a, feature_grad=other), ins, device, repeats, warmup=2)
     if device.type == "cuda":  # the op as a model captured whole as a CUDA graph sees it: no launch overhead
         results["warp, CUDA graph"] = bench_impl(lambda *a: sample_multiview(*a, check_cameras=False), ins, device,
                                                  repeats, warmup=2, graph=True)

@@ -1,5 +1,7 @@
 """Multi-camera deformable sampling: fast ops against the grid_sample reference, gradients, edge cases."""
 
+import inspect
+
 import pytest
 import torch
 
@@ -381,15 +383,13 @@ def test_cuda_graph_replay_matches_eager(monkeypatch, mode):
     # the camera check itself refuses to run inside a capture, with a message that says what to do
     if not torch.cuda.is_available():
         pytest.skip("needs CUDA")
-    from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
     levels, pts, cams, w = make_inputs(1, 1500, 4, 6, 32, 4, "cuda", seed=36)
     inputs = [pts, w, *levels]
     go = torch.randn(1, 1500, 32, device="cuda")
 
     def step():
-        out = sample_multiview(levels, pts, cams, IMG, w, check_cameras=False)
+        out = sample_multiview(levels, pts, cams, IMG, w, check_cameras=False, feature_grad=mode)
         return (out, *torch.autograd.grad(out, inputs, go))
 
     replay, static = capture_cuda_graph(step)
@@ -433,7 +433,8 @@ def test_torch_compile_and_opcheck(device):
             cams.reshape(N, 16), flat.new_empty(0, 2), w.detach().reshape(B * Q * P * N, -1),
             torch.randperm(B * Q).to(device=flat.device, dtype=torch.int32), Q, P, N, 2,
             [float(IMG[0]), float(IMG[1])], 1e-5)
-    torch.library.opcheck(torch.ops.stgs.sample_forward.default, args)
+    for feature_grad in ("scatter", "gather"):
+        torch.library.opcheck(torch.ops.stgs.sample_forward.default, (*args, feature_grad))
     torch.library.opcheck(torch.ops.stgs.project_points.default,
                           (pts.detach().reshape(-1, 3), cams.reshape(N, 16), N, [32.0, 48.0], 1e-5))
 
@@ -497,13 +498,12 @@ def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, sha
     # other gradients unchanged
     from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
     if ordered:
         monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, shapes=shapes, seed=31)
     with torch.no_grad():
         pts[0, 0, 0] = float("nan")
-    out = sample_multiview(levels, pts, cams, IMG, w)
+    out = sample_multiview(levels, pts, cams, IMG, w, feature_grad=mode)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(8))
     original = torch.empty_like
     monkeypatch.setattr(torch, "empty_like", lambda t, **kw: original(t, **kw).fill_(float("nan")))
@@ -524,10 +524,9 @@ def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
     from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", mode)
     levels, pts, cams, w = make_inputs(1, 3, 2, 3, 4, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
                                        extent=6.0, seed=1)
-    assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights),
+    assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights, feature_grad=mode),
                                     (pts, w, *levels), eps=1e-6, atol=1e-6)
     # given (normalised) locations, as Sparse4D's op takes them (weights over 2 levels, 2 groups)
     flat, shapes, start = DAF.feature_maps_format([t.detach() for t in levels])
@@ -535,7 +534,7 @@ def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
     gen = torch.Generator().manual_seed(3)
     loc = (torch.rand(1, 5, 3, 2, generator=gen, dtype=torch.float64) * 0.9 + 0.05).to(device).requires_grad_()
     wl = torch.rand(1, 5, 3, 2, 2, generator=gen, dtype=torch.float64).to(device).requires_grad_()
-    assert torch.autograd.gradcheck(lambda f, l_, w_: DAF.apply(f, shapes, start, l_, w_), (flat, loc, wl),
+    assert torch.autograd.gradcheck(lambda f, l_, w_: op.sample_locations(f, shapes, start, l_, w_, feature_grad=mode), (flat, loc, wl),
                                     eps=1e-6, atol=1e-5)
 
 
@@ -544,9 +543,8 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
     from stgs_kernels import _warp
     from stgs_kernels.sampling import backward_kernels as BK
     from stgs_kernels.sampling import feature_grad_kernels as FK
-    from stgs_kernels.sampling import op
 
-    assert op.FEATURE_GRADIENT == "auto"
+    assert inspect.signature(sample_multiview).parameters["feature_grad"].default == "auto"
     levels, pts, cams, w = make_inputs(1, 20, 2, 3, 8, 2, device, seed=35)
     used = []
     real = _warp.concrete_kernel
@@ -555,9 +553,8 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
     gathered = FK.feature_grad_gather_kernel in used
     assert gathered == (device.type == "cuda")
     assert (BK.sample_backward_kernel in used) == (not gathered)
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", "fastest")
-    with pytest.raises(ValueError, match="FEATURE_GRADIENT"):
-        torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
+    with pytest.raises(ValueError, match="feature_grad must be one of"):
+        torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w, feature_grad="fastest").sum(), levels)
 
 
 @pytest.mark.parametrize("storage", [torch.float16, torch.bfloat16])
@@ -566,15 +563,14 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
     # float16 / bfloat16 features are read as stored (no float32 copy) and summed in float32: the result is the
     # reference's on the same (rounded) values, to float32 accuracy; their gradient comes back in their dtype
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import op
 
-    monkeypatch.setattr(op, "FEATURE_GRADIENT", "gather" if gather else "scatter")
+    mode = "gather" if gather else "scatter"
     levels, pts, cams, w = make_inputs(2, 40, 3, 4, 8, 2, device, seed=33)
     half = [t.detach().to(storage).requires_grad_() for t in levels]
     used = []
     real = _warp.concrete_kernel
     monkeypatch.setattr(_warp, "concrete_kernel", lambda k, dt, storage=None: used.append(storage) or real(k, dt, storage))
-    out = sample_multiview(half, pts, cams, IMG, w)
+    out = sample_multiview(half, pts, cams, IMG, w, feature_grad=mode)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
     grads = torch.autograd.grad(out, [pts, w, *half], go.to(out))
     monkeypatch.setattr(_warp, "concrete_kernel", real)

@@ -3,8 +3,8 @@
 
 Public: :func:`project_points` and :func:`sample_multiview`. The custom ops ``stgs::sample_forward`` /
 ``stgs::sample_backward`` take either 3D points with cameras (projection fused into the kernels) or given
-normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``). ``FEATURE_GRADIENT``
-chooses how the backward forms the feature gradient (gathered per pixel on CUDA, scattered on the CPU).
+normalised locations (Sparse4D's interface, used by ``stgs_kernels.compat.sparse4d``). Their ``feature_grad``
+argument chooses how the backward forms the feature gradient (gathered per pixel on CUDA, scattered on the CPU).
 """
 
 from __future__ import annotations
@@ -43,15 +43,19 @@ BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
 # in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
 # plain store per pixel and channel: feature_grad_kernels.py). Same sums, up to float summation order.
-# "auto": gather on CUDA (H100, nuScenes workload: fwd+bwd 12.88 against 18.76 ms, for 120 MB more of tap
-# buffers), scatter on the serial CPU, where atomics cost nothing and the sort is extra work.
-FEATURE_GRADIENT = "auto"
+# "auto": gather on CUDA, where float atomics on the same pixels serialise; scatter on the serial CPU, where
+# atomics cost nothing and the sort is extra work.
+FEATURE_GRADS = ("auto", "scatter", "gather")
 
 
-def _gathers_feature_grad(feats: torch.Tensor) -> bool:
-    mode = FEATURE_GRADIENT
-    if mode not in ("auto", "scatter", "gather"):
-        raise ValueError(f"FEATURE_GRADIENT must be 'auto', 'scatter' or 'gather', got {mode!r}")
+def _check_feature_grad(feature_grad) -> str:
+    if feature_grad not in FEATURE_GRADS:
+        raise ValueError(f"feature_grad must be one of {FEATURE_GRADS}, got {feature_grad!r}")
+    return feature_grad
+
+
+def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
+    mode = feature_grad
     if mode == "auto":
         mode = "scatter" if feats.device.type == "cpu" else "gather"
     return mode == "gather" and feats.numel() > 0
@@ -121,6 +125,7 @@ def _sample_forward(
     num_groups: int,
     image_size: Sequence[float],
     depth_eps: float,
+    feature_grad: str,
 ) -> torch.Tensor:
     """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
     weights [R*N, L*G], order [B*Q] int32 (a permutation of the rows, or empty) -> out [B*Q, C]
@@ -144,7 +149,7 @@ def _sample_forward(
 
 @_sample_forward.register_fake
 def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query, num_cams,
-      num_groups, image_size, depth_eps):
+      num_groups, image_size, depth_eps, feature_grad):
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     return feats.new_empty(rows, feats.shape[-1], dtype=weights.dtype)
 
@@ -167,6 +172,7 @@ def _sample_backward(
     num_groups: int,
     image_size: Sequence[float],
     depth_eps: float,
+    feature_grad: str,
     need_feats: bool,
     need_geometry: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -179,7 +185,7 @@ def _sample_backward(
     # gradients is written by the kernel, the feature gradient is added to
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
     # summed in dt and rounded to feats' dtype at the end
-    scatter = need_feats and not _gathers_feature_grad(feats)
+    scatter = need_feats and not _gathers_feature_grad(feats, feature_grad)
     if need_feats and not scatter:
         grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
@@ -209,7 +215,7 @@ def _sample_backward(
 
 @_sample_backward.register_fake
 def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query,
-      num_cams, num_groups, image_size, depth_eps, need_feats, need_geometry):
+      num_cams, num_groups, image_size, depth_eps, feature_grad, need_feats, need_geometry):
     return ((torch.empty_like(feats) if need_feats else feats.new_empty(0, 0, 0)),
             *_geometry_grads(points, locs, weights, need_geometry, mode))
 
@@ -231,8 +237,8 @@ def _sample_grad(ctx, grad_out):
         gf = None
     if not need_geometry:
         gp = gl = gw = None
-    none = [None] * len(ctx.rest)
-    return gf, None, None, None, gp, None, gl, gw, None, *none
+    # shapes, start, mode: None; cams: None; order and the non-tensor arguments after it: None
+    return gf, None, None, None, gp, None, gl, gw, *([None] * (1 + len(ctx.rest)))
 
 
 _sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
@@ -563,6 +569,7 @@ def sample_multiview(
     level_start_index: Optional[torch.Tensor] = None,
     depth_eps: float = DEPTH_EPS,
     check_cameras: bool = True,
+    feature_grad: str = "auto",
 ) -> torch.Tensor:
     """Lift multi-camera multi-scale image features onto 3D query points (projection fused in).
 
@@ -581,6 +588,9 @@ def sample_multiview(
             Given as a CUDA tensor they are used without reading them back (no sync); every tap is still
             bounded by the features' pixel count.
         depth_eps, check_cameras: as in :func:`project_points`.
+        feature_grad: how the backward forms the features' gradient: ``"scatter"`` (float atomics per tap and
+            channel), ``"gather"`` (taps sorted by pixel, then one sum per pixel and channel) or ``"auto"``
+            (gather on CUDA, scatter on the CPU). The same sums up to float summation order.
 
     Sampling is bilinear with align_corners=False (pixel centres at +0.5) and zeros outside a level, as
     ``grid_sample``. Visibility is :func:`project_points`'s. Points behind every camera, outside every
@@ -596,6 +606,7 @@ def sample_multiview(
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
     H, W = _check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
+    _check_feature_grad(feature_grad)
     if tuple(flat.shape[:2]) != (B, N):
         raise ValueError(f"features have (B, N) = {tuple(flat.shape[:2])} but points/lidar2img give {(B, N)}")
     if flat.device != points.device:
@@ -610,7 +621,7 @@ def sample_multiview(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
         flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
-        Q, P, N, G, [float(H), float(W)], float(depth_eps),
+        Q, P, N, G, [float(H), float(W)], float(depth_eps), feature_grad,
     )
     return out.reshape(B, Q, C)
 
@@ -621,11 +632,14 @@ def sample_locations(
     level_start_index,
     locations: torch.Tensor,
     weights: torch.Tensor,
+    *,
+    feature_grad: str = "auto",
 ) -> torch.Tensor:
     """Sparse4D's deformable aggregation: ``features [B, N, S, C]``, ``locations [B, P, N, 2]`` normalised
     ``(u / W, v / H)``, ``weights [B, P, N, L, G]`` -> ``[B, P, C]``; a (point, camera) counts only where
     ``0 < u < 1`` and ``0 < v < 1`` (non-finite locations never count). Differentiable with respect to
-    features, locations and weights."""
+    features, locations and weights; ``feature_grad`` as in :func:`sample_multiview`."""
+    _check_feature_grad(feature_grad)
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     _check_float("sampling_location", locations)
     B, N, S, C = flat.shape
@@ -645,7 +659,7 @@ def sample_locations(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
-        torch.empty(0, dtype=torch.int32, device=flat.device), P, 1, N, G, [1.0, 1.0], 0.0,
+        torch.empty(0, dtype=torch.int32, device=flat.device), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
     )
     return out.reshape(B, P, C)
 
