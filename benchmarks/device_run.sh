@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One call on the GPU machine: the whole test suite (CPU and CUDA), every kernel benchmark, then a profile
 # of each op, then the nuScenes-size model. Most important first, so that a call cut short still brings back the test log.
-# Usage there (after the Warp wheel is unpacked, see ../shared/tools/warp-for-device):
+# Usage there (after a warp-lang wheel is installed or unpacked on that machine, its path in /root/devwarp/env):
 #   . /root/devwarp/env && bash benchmarks/device_run.sh [quick] [chunk sizes to sweep...]
 # "quick" (for a short device budget): only the CUDA tests, 10 timed runs, one reference run.
 # Every stage has a time limit (T_TESTS, T_BENCH, T_MODEL seconds), so one stage cannot eat the whole call.
@@ -27,7 +27,7 @@ export PYTHONUNBUFFERED=1 PYTHONPATH=$PWD${PYTHONPATH:+:$PYTHONPATH}
 # kernels prebuilt without a GPU (benchmarks/cuda_cache.py; carry .cuda_cache.tar.xz): loaded instead of compiled
 if [ -f .cuda_cache.tar.xz ]; then
   # (the last line: Warp may print its banner however quiet it is told to be)
-  cache=$(python3 -c "import warp as wp; wp.config.quiet = True; wp.init(); print(wp.config.kernel_cache_dir)" | tail -1)
+  cache=$(python3 -c "import warp as wp; wp.config.log_level = wp.LOG_WARNING; wp.init(); print(wp.config.kernel_cache_dir)" | tail -1)
   mkdir -p "$cache" && tar xJf .cuda_cache.tar.xz -C "$cache" && echo "prebuilt kernels unpacked into $cache"
 fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$work/gpu.txt"

@@ -110,12 +110,12 @@ def demo(args) -> int:
     os.makedirs(out, exist_ok=True)
     device = _device(args.device)
     cfg = STGSConfig.preset("synthetic")
+    print(f"stgs demo: device {device}, seed {args.seed}")
+    compile_first(device)
     t0 = time.time()
-    print(f"stgs demo: device {device}, seed {args.seed}; building the synthetic world ({args.scenes} scenes x "
-          f"{args.frames} frames)")
+    print(f"building the synthetic world ({args.scenes} scenes x {args.frames} frames)")
     train_set = SyntheticDataset(cfg, "train", num_scenes=args.scenes, frames_per_scene=args.frames)
     val_set = SyntheticDataset(cfg, "val", num_scenes=1, frames_per_scene=max(cfg.num_frames + 2, 4))
-    compile_first(device)
     t_train = time.time()
     print(f"training {args.steps} steps" + (f" (at most {args.max_minutes:g} min)" if args.max_minutes else ""))
     result = train(cfg, train_set, args.steps, os.path.join(out, "checkpoints"), device=device,
@@ -347,8 +347,12 @@ def main(argv=None) -> int:
 
     Errors end as one line ``stgs: error: ...`` on stderr; ``--debug`` shows the traceback instead."""
     p = _parser()
-    args = p.parse_args(argv)  # bad arguments: argparse's usage line, its error and status 2
+    args = p.parse_args(argv)  # bad arguments: one line and status 2
     debug = getattr(args, "debug", False)
+    import warp as wp
+
+    if not debug:  # the command speaks for itself; Warp's initialisation banner only with --debug
+        wp.config.log_level = wp.LOG_WARNING
     try:
         return args.fn(args)
     except KeyboardInterrupt:

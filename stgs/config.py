@@ -179,8 +179,7 @@ class STGSConfig:
         if name == "nuscenes":
             return STGSConfig()
         if name == "synthetic":
-            # Gaussians up to 1.28 m (2x the paper's 0.64 m): 2,400 of them must cover a 100 x 100 ground layer;
-            # in a 3-minute CPU demo this took IoU / mIoU from 0.28 / 0.08 to about 0.40 / 0.19 (road 0 -> 0.44)
+            # Gaussians up to 1.28 m (2x the paper's 0.64 m): 2,400 of them must cover a 100 x 100 ground layer
             return STGSConfig(pc_range=(-25.0, -25.0, -5.0, 25.0, 25.0, 3.0), image_size=(64, 112), num_gaussians=2400,
                               scale_range=(0.08, 1.28),
                               embed_dims=32, num_blocks=2, num_levels=3, num_frames=2, kernel_size=3, warmup_steps=20,

@@ -15,11 +15,6 @@ import warp as wp
 from ._overloads import concrete
 
 _ready = False
-# quiet by default; set before any kernel module touches Warp
-if os.environ.get("STGS_WARP_VERBOSE", "0") != "1":
-    wp.config.quiet = True
-    if hasattr(wp, "LOG_WARNING"):
-        wp.config.log_level = wp.LOG_WARNING
 
 
 def process_cache_dir(env=os.environ, configured=None):
@@ -34,8 +29,8 @@ def process_cache_dir(env=os.environ, configured=None):
 
 
 def ensure_init() -> None:
-    """Initialise Warp once, quietly unless ``STGS_WARP_VERBOSE=1``, with a kernel cache of its own per
-    ``torchrun`` process (:func:`process_cache_dir`)."""
+    """Initialise Warp once, with a kernel cache of its own per ``torchrun`` process
+    (:func:`process_cache_dir`). Warp's own settings (its log level among them) are left as the user has them."""
     global _ready
     if not _ready:
         # no effect if the user's code initialised Warp first (then its cache setting stands)

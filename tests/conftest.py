@@ -22,7 +22,6 @@ def pytest_report_header(config):
 
 
 # References run in exact float32 on CUDA: cuDNN convolutions (and, on some builds, matmuls) default to TF32,
-# whose 10-bit mantissa puts the reference itself ~1e-3 off (seen on the H200: conv3d reference vs our
-# fp32 sparse conv differed by 5e-3 on values ~5).
+# whose 10-bit mantissa puts the reference itself ~1e-3 off, more than the float32 tolerances of the tests.
 torch.backends.cudnn.allow_tf32 = False
 torch.backends.cuda.matmul.allow_tf32 = False

@@ -30,7 +30,7 @@ def test_tiled_block_sizes_match_the_ops():
 def test_register_counts_read_from_the_cubin():
     # benchmarks/kernel_registers.py reads registers per kernel from the AOT cubin (no GPU): every kernel of
     # the tiled sampling backward must be found, with a count a CUDA thread can have, and the occupancy
-    # formula must reproduce Nsight Compute's figures of the H100 run (BENCHMARKS.md)
+    # formula must reproduce Nsight Compute's theoretical occupancy for these register counts
     from kernel_registers import module_registers, occupancy
 
     regs = module_registers("stgs_kernels.sampling.backward_kernels", block_dim=32)

@@ -1,7 +1,7 @@
 """A procedural driving world: labelled voxel geometry, moving road users, an ego car and six surround cameras
 rendered by the Warp ray caster. Needs no download; seeded and deterministic.
 
-Frames follow the batch format of DESIGN.md (without B): ``images [T, N, 3, H, W]``, ``lidar2img
+Frames follow the model's batch format (without B): ``images [T, N, 3, H, W]``, ``lidar2img
 [T, N, 4, 4]``, ``lidar2global [T, 4, 4]``, ``scene`` and ``labels [X, Y, Z]`` of the last frame.
 
 The world (global frame, metres, ground at z = 0): a grid of roads (driveable surface) with sidewalks,

@@ -1,4 +1,4 @@
-"""The ST-GS model, one module per part (being built; see the issues)."""
+"""The ST-GS model, one module per part."""
 
 from .attention import GaussianCrossAttention, masked_group_softmax
 from .block import SplatHead, STGSBlock

@@ -4,7 +4,7 @@ the gated spatial feature aggregation (GSFA) into ``P = m + lambda dP^G + (1 - l
 Shapes: embeddings Q ``[B, K, D]``, means / scales ``[B, K, 3]``, rotations ``[B, K, 4]`` (w, x, y, z);
 offsets and points ``[B, K, M, 3]`` in the LiDAR frame (metres).
 
-Choices the paper leaves open (DESIGN.md): one offset predictor Phi (a linear layer, zero-initialised) gives
+Choices the paper leaves open: one offset predictor Phi (a linear layer, zero-initialised) gives
 the learned offsets of both branches and the context offset ``dP^ctx = Phi(Q)`` (the paper writes the same
 Phi in eqs. 6, 8 and 11); the GSFA gate is ``sigmoid(Linear([F_G, F_V, F_ctx]))`` with F_* per-point linear
 projections of the three offsets to a latent of ``gate_dim`` channels.

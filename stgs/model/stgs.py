@@ -1,6 +1,6 @@
 """The ST-GS model: image encoder, Gaussian queries, encoder blocks with GISA and GATF, splatting head.
 
-``STGS(config).forward(batch)`` takes the batch format of DESIGN.md (``images [B, T, N, 3, H, W]``,
+``STGS(config).forward(batch)`` takes the batch format of ``stgs.data`` (``images [B, T, N, 3, H, W]``,
 ``lidar2img [B, T, N, 4, 4]``, ``lidar2global [B, T, 4, 4]``, frames oldest first, the current frame last)
 and returns ``{"logits": [B, C, X, Y, Z], "logits_per_block": [...], "gaussians": {...}}``;
 ``loss(outputs, batch)`` sums the occupancy loss of every block's logits.

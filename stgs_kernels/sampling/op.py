@@ -237,8 +237,13 @@ def _sample_grad(ctx, grad_out):
         gf = None
     if not need_geometry:
         gp = gl = gw = None
-    # shapes, start, mode: None; cams: None; order and the non-tensor arguments after it: None
-    return gf, None, None, None, gp, None, gl, gw, *([None] * (1 + len(ctx.rest)))
+    no_grad_rest = [None] * len(ctx.rest)  # num_queries ... feature_grad
+    return (gf, None,  # shapes
+            None,  # start
+            None,  # mode
+            gp, None,  # cams
+            gl, gw, None,  # order
+            *no_grad_rest)
 
 
 _sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
@@ -306,8 +311,13 @@ def _project_setup(ctx, inputs, output):
 def _project_grad(ctx, grad_pixels, grad_visible):
     points, cams = ctx.saved_tensors
     if grad_pixels is None:
-        return None, None, None, None, None
-    return _project_backward(grad_pixels, points, cams, *ctx.args), None, None, None, None
+        grad_points = None
+    else:
+        grad_points = _project_backward(grad_pixels, points, cams, *ctx.args)
+    return (grad_points, None,  # cams
+            None,  # num_cams
+            None,  # image_size
+            None)  # depth_eps
 
 
 _project.register_autograd(_project_grad, setup_context=_project_setup)

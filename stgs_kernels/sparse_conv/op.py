@@ -8,8 +8,8 @@ gathered 64-pair tiles of one offset (``gemm_kernels.py``, cuBLASDx: one launch 
 compiles once per machine, about a minute, then loads from Warp's kernel cache); on the CPU (the default
 there) ``"per_offset"`` gathers the pairs per offset and multiplies them with torch's (multi-threaded)
 matmul, since Warp's CPU backend runs one thread; ``"implicit"``, a Warp kernel that multiplies each
-Gaussian's neighbour rows by the weight without materialising pairs (``kernels.py``), was the CUDA default
-before the GEMMs (1.2x slower on an H100, 3.4x the memory). Gathers and scatters are Warp kernels.
+Gaussian's neighbour rows by the weight without materialising pairs (``kernels.py``), is slower than the
+GEMMs on a GPU and holds more memory (BENCHMARKS.md has the figures). Gathers and scatters are Warp kernels.
 """
 
 from __future__ import annotations
@@ -370,7 +370,9 @@ def _subm_setup(ctx, inputs, output):
 def _subm_grad(ctx, grad_out):
     features, weight, *rulebook = ctx.saved_tensors
     gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.algorithm)
-    return gf, gw, [None] * len(rulebook), None, None
+    return (gf, gw, [None] * len(rulebook),  # rulebook
+            None,  # bounds
+            None)  # algorithm
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -95,7 +95,7 @@ def _inverse_covariance_setup(ctx, inputs, output):
 def _inverse_covariance_grad(ctx, grad):
     scales, rotations = ctx.saved_tensors
     gs, gr = _inverse_covariance_backward(grad, scales, rotations, ctx.min_scale)
-    return gs, gr, None
+    return gs, gr, None  # min_scale
 
 
 _inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_inverse_covariance_setup)
@@ -311,7 +311,14 @@ def _splat_forward_grad(ctx, grad_lin, grad_log):
         grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
         chunk_size, with_log,
     )
-    return gm, ga, gf, go, None, None, None, None, None, None, None, None
+    return (gm, ga, gf, go, None,  # box
+            None,  # chunk_end
+            None,  # batch
+            None,  # origin
+            None,  # voxel
+            None,  # shape
+            None,  # chunk_size
+            None)  # with_log
 
 
 _splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)
