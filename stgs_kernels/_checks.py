@@ -1,4 +1,4 @@
-"""Checks and results shared by the op families' public functions (torch only, no Warp)."""
+"""Checks, results and caches shared by the op families' public functions (torch only, no Warp)."""
 
 from __future__ import annotations
 
@@ -26,3 +26,17 @@ def check_depth_eps(depth_eps) -> float:
             or depth_eps < 0:
         raise ValueError(f"depth_eps must be a finite number >= 0, got {depth_eps!r}")
     return float(depth_eps)
+
+
+CACHE_ENTRIES = 64
+
+
+def bounded_cache(table: dict, key, make):
+    """``table[key]``, made by ``make()`` on first use; a table that reaches ``CACHE_ENTRIES`` entries is
+    emptied first, so that a process cycling through many shapes or devices cannot grow it without end."""
+    value = table.get(key)
+    if value is None:
+        if len(table) >= CACHE_ENTRIES:
+            table.clear()
+        value = table[key] = make()
+    return value

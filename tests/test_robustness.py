@@ -241,3 +241,13 @@ def test_probabilistic_mixture_float32_against_float64_on_wide_scales():
     err = (sem32.double() - sem64).abs()
     assert err.max() / sem64.abs().max() < 1e-3
     assert err.median() < 1e-7
+
+
+def test_level_table_cache_stays_bounded():
+    from stgs_kernels import _checks
+    from stgs_kernels.sampling import op
+
+    for h in range(1, 3 * _checks.CACHE_ENTRIES):
+        table, start = op._level_table([(h, 2), (1, 1)], torch.device("cpu"))
+        assert table.tolist() == [[h, 2], [1, 1]] and start.tolist() == [0, 2 * h]
+        assert len(op._LEVEL_TABLES) <= _checks.CACHE_ENTRIES

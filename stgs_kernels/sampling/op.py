@@ -14,7 +14,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
-from .._checks import check_depth_eps, empty_sum
+from .._checks import bounded_cache, check_depth_eps, empty_sum
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
@@ -356,15 +356,19 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     cell = ((c - lo) / span * 1023).long().clamp(0, 1023)
     # each axis's bits spread through a cached table [1024, 3] (column a: spread and shifted by a), summed (the
     # bits never overlap): one gather and one sum, not the ~60 tiny launches of spreading bit by bit
-    spread = _SPREAD_TABLES.get(dev)
-    if spread is None:
-        spread = _SPREAD_TABLES[dev] = (_spread_bits(torch.arange(1024))[:, None] << torch.arange(3)).to(dev)
+    spread = _spread_table(dev)
     key = spread.gather(0, cell.reshape(B * Q, 3)).sum(-1).reshape(B, Q)
     key = key + (torch.arange(B, device=dev)[:, None] << 30)
     return key.flatten().argsort().to(torch.int32)
 
 
-_SPREAD_TABLES: dict = {}  # device -> _spread_bits(0 .. 1023) << (0, 1, 2)
+_SPREAD_TABLES: dict = {}
+
+
+def _spread_table(device: torch.device) -> torch.Tensor:
+    """``[1024, 3]`` int64 on ``device``: ``_spread_bits(0 .. 1023) << (0, 1, 2)``, one copy per device."""
+    return bounded_cache(_SPREAD_TABLES, str(device),
+                         lambda: (_spread_bits(torch.arange(1024))[:, None] << torch.arange(3)).to(device))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -429,17 +433,19 @@ def check_cameras(lidar2img: torch.Tensor) -> None:
         raise ValueError("lidar2img is singular (its 3x3 block has zero determinant) for some camera")
 
 
-_TABLES: dict = {}
+_LEVEL_TABLES: dict = {}
 
 
 def _level_table(shapes: Sequence[Sequence[int]], device: torch.device):
-    """Device tables (shapes [L, 2], starts [L], int32) of a level list; cached, so no copy per call."""
+    """Device tables (shapes [L, 2], starts [L], int32) of a level list; cached (see ``bounded_cache``), so
+    no host-to-device copy per call."""
     key = (tuple((int(h), int(w)) for h, w in shapes), str(device))
-    if key not in _TABLES:
+
+    def make():
         table = torch.tensor(key[0], dtype=torch.int32).reshape(-1, 2)
         sizes = table[:, 0] * table[:, 1]
-        _TABLES[key] = (table.to(device), (sizes.cumsum(0) - sizes).to(device=device, dtype=torch.int32))
-    return _TABLES[key]
+        return table.to(device), (sizes.cumsum(0) - sizes).to(device=device, dtype=torch.int32)
+    return bounded_cache(_LEVEL_TABLES, key, make)
 
 
 def flatten_levels(levels: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
