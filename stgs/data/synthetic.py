@@ -225,9 +225,11 @@ class SyntheticWorld:
         return {"images": out["image"][0].cpu(), "lidar2img": cams.float(), "lidar2global": pose.float(),
                 "labels": labels, "time": time}
 
-    def clip(self, index: int, num_frames: int = 1, scene: Optional[str] = None) -> dict:
-        """``num_frames`` consecutive frames ending at ``index``, in the batch format (without B)."""
-        frames = [self.frame(i) for i in range(index - num_frames + 1, index + 1)]
+    def clip(self, index: int, num_frames: int = 1, scene: Optional[str] = None,
+             device: Optional[torch.device] = None) -> dict:
+        """``num_frames`` consecutive frames ending at ``index``, in the batch format (without B), rendered on
+        ``device`` (default CPU) and returned on the CPU."""
+        frames = [self.frame(i, device) for i in range(index - num_frames + 1, index + 1)]
         return {"images": torch.stack([f["images"] for f in frames]),
                 "lidar2img": torch.stack([f["lidar2img"] for f in frames]),
                 "lidar2global": torch.stack([f["lidar2global"] for f in frames]),
