@@ -7,6 +7,20 @@ import math
 import torch
 
 
+def check_float(name: str, t) -> None:
+    """``t`` must be a floating-point torch tensor: ``TypeError`` naming ``name`` otherwise."""
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
+    if not t.is_floating_point():
+        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
+
+
+def compute_dtype(*tensors) -> torch.dtype:
+    """The precision the kernels compute in: float64 if any input is float64, else float32 (half-precision
+    inputs are computed in float32). ``None`` entries are skipped."""
+    return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
+
+
 def empty_sum(shape, dtype: torch.dtype, *inputs: torch.Tensor) -> torch.Tensor:
     """Zeros of ``shape``: the value of a sum over no terms, with a gradient of zeros to every input.
 

@@ -14,7 +14,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
-from .._checks import bounded_cache, check_depth_eps, empty_sum
+from .._checks import bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
@@ -375,13 +375,6 @@ def _spread_table(device: torch.device) -> torch.Tensor:
 # input checks and layout
 
 
-def _check_float(name: str, t) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
-
-
 def _check_image_size(image_size) -> tuple[int, int]:
     try:
         H, W = (int(v) for v in image_size)
@@ -393,8 +386,8 @@ def _check_image_size(image_size) -> tuple[int, int]:
 
 
 def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, int, int, int]:
-    _check_float("points", points)
-    _check_float("lidar2img", lidar2img)
+    check_float("points", points)
+    check_float("lidar2img", lidar2img)
     if points.dim() != 4 or points.shape[-1] != 3:
         raise ValueError(f"points must have shape [B, Q, P, 3], got {tuple(points.shape)}")
     if lidar2img.dim() != 4 or tuple(lidar2img.shape[-2:]) != (4, 4):
@@ -468,7 +461,7 @@ def _features_layout(features, spatial_shapes, level_start_index):
         if len(features) == 0:
             raise ValueError("features must hold at least one level")
         for i, f in enumerate(features):
-            _check_float(f"features[{i}]", f)
+            check_float(f"features[{i}]", f)
             if f.dim() != 5:
                 raise ValueError(f"features[{i}] must have shape [B, N, C, H, W], got {tuple(f.shape)}")
             if tuple(f.shape[:3]) != tuple(features[0].shape[:3]):
@@ -484,7 +477,7 @@ def _features_layout(features, spatial_shapes, level_start_index):
         flat, shapes = flatten_levels(features)
         table, start = _level_table(shapes, flat.device)
         return flat, table, start, len(shapes)
-    _check_float("features", features)
+    check_float("features", features)
     if features.dim() != 4:
         raise ValueError("features must be a list of [B, N, C, H_l, W_l] tensors or one [B, N, sum(H_l W_l), C] "
                          f"tensor, got shape {tuple(features.shape)}")
@@ -519,7 +512,7 @@ def _features_layout(features, spatial_shapes, level_start_index):
 
 
 def _check_weights(weights, B, Q, P, N, L, C, device) -> int:
-    _check_float("weights", weights)
+    check_float("weights", weights)
     if weights.dim() != 6 or tuple(weights.shape[:5]) != (B, Q, P, N, L):
         raise ValueError(f"weights must have shape [B, Q, P, N, L, G] = [{B}, {Q}, {P}, {N}, {L}, G], "
                          f"got {tuple(weights.shape)}")
@@ -529,10 +522,6 @@ def _check_weights(weights, B, Q, P, N, L, C, device) -> int:
     if weights.device != device:
         raise ValueError(f"weights is on {weights.device} but the features are on {device}")
     return G
-
-
-def _dtype(*tensors: torch.Tensor) -> torch.dtype:
-    return torch.float64 if any(t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
 def _feature_storage(flat: torch.Tensor, dt: torch.dtype) -> torch.dtype:
@@ -567,7 +556,7 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
     H, W = _check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
-    dt = _dtype(points, lidar2img)
+    dt = compute_dtype(points, lidar2img)
     pts = points.to(dt).reshape(B * Q * P, 3)
     cams = lidar2img.detach().to(dt).reshape(B * N, 16)
     pixels, visible = _project(pts, cams, N, [float(H), float(W)], float(depth_eps))
@@ -629,7 +618,7 @@ def sample_multiview(
         raise ValueError(f"features are on {flat.device} but points is on {points.device}")
     C = flat.shape[-1]
     G = _check_weights(weights, B, Q, P, N, L, C, flat.device)
-    dt = _dtype(flat, points, lidar2img, weights)
+    dt = compute_dtype(flat, points, lidar2img, weights)
     if B * Q * P * C == 0:  # no query, no point or no channel: a sum over nothing
         return empty_sum((B, Q, C), dt, flat, points, weights)
     S = flat.shape[2]
@@ -657,7 +646,7 @@ def sample_locations(
     features, locations and weights; ``feature_grad`` as in :func:`sample_multiview`."""
     _check_feature_grad(feature_grad)
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
-    _check_float("sampling_location", locations)
+    check_float("sampling_location", locations)
     B, N, S, C = flat.shape
     if locations.dim() != 4 or locations.shape[0] != B or locations.shape[2] != N or locations.shape[3] != 2:
         raise ValueError(f"sampling_location must have shape [bs, num_pts, {N}, 2] (bs = {B}), "
@@ -668,7 +657,7 @@ def sample_locations(
     if weights.dim() != 5:
         raise ValueError(f"weights must have shape [bs, num_pts, N, L, G], got {tuple(weights.shape)}")
     G = _check_weights(weights[:, :, None], B, P, 1, N, L, C, flat.device)
-    dt = _dtype(flat, locations, weights)
+    dt = compute_dtype(flat, locations, weights)
     if B * P * N * C == 0:  # no point, camera or channel: a sum over nothing
         return empty_sum((B, P, C), dt, flat, locations, weights)
     out = _sample_forward(

@@ -20,7 +20,7 @@ from typing import NamedTuple, Optional, Sequence
 import torch
 
 from .. import _warp
-from .._checks import empty_sum
+from .._checks import check_float, compute_dtype, empty_sum
 from . import gemm_kernels as G
 from . import kernels as K
 
@@ -136,9 +136,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     The build synchronises with the GPU once (to size the pair list); reuse the result for every
     convolution over the same means.
     """
-    if not isinstance(means, torch.Tensor) or not means.is_floating_point():
-        raise TypeError(f"means must be a floating-point torch.Tensor, got {type(means).__name__}"
-                        + (f" of dtype {means.dtype}" if isinstance(means, torch.Tensor) else ""))
+    check_float("means", means)
     if means.dim() != 3 or means.shape[-1] != 3:
         raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
     k = _kernel_size(kernel_size)
@@ -147,7 +145,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     N = B * Kg
     k3 = k ** 3
     dev = means.device
-    dt = torch.float64 if means.dtype == torch.float64 else torch.float32
+    dt = compute_dtype(means)
     m = means.detach().to(dt).reshape(N, 3).contiguous()
     coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
     keys = torch.empty(N, dtype=torch.int64, device=dev)
@@ -408,9 +406,8 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
     """
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
-    for name, t in (("features", features), ("weight", weight)):
-        if not isinstance(t, torch.Tensor) or not t.is_floating_point():
-            raise TypeError(f"{name} must be a floating-point torch.Tensor")
+    check_float("features", features)
+    check_float("weight", weight)
     B, Kg = neighbours.batch, neighbours.num_gaussians
     if features.dim() != 3 or tuple(features.shape[:2]) != (B, Kg):
         raise ValueError(f"features must have shape [B, K, C_in] = [{B}, {Kg}, C_in] (the neighbours' sizes), "
@@ -430,7 +427,7 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         algo = PER_OFFSET if features.device.type == "cpu" else GEMM
     else:
         algo = ALGORITHMS[algorithm]
-    dt = torch.float64 if torch.float64 in (features.dtype, weight.dtype) else torch.float32
+    dt = compute_dtype(features, weight)
     nb = neighbours
     if B * Kg * C_in * C_out == 0:  # no Gaussian or no channel: every product is a sum over nothing
         out = empty_sum((B, Kg, C_out), dt, features, weight)

@@ -18,6 +18,7 @@ from typing import Optional, Sequence
 import torch
 
 from .. import _warp
+from .._checks import check_float, compute_dtype
 from ..grid import GridSpec
 from . import kernels as K
 
@@ -329,10 +330,7 @@ _splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forwa
 
 
 def _check_tensor(name: str, t, rank: int, last: Optional[int] = None) -> None:
-    if not isinstance(t, torch.Tensor):
-        raise TypeError(f"{name} must be a torch.Tensor, got {type(t).__name__}")
-    if not t.is_floating_point():
-        raise TypeError(f"{name} must be a floating-point tensor, got dtype {t.dtype}")
+    check_float(name, t)
     if t.dim() != rank or (last is not None and t.shape[-1] != last):
         want = "[" + ", ".join(["B", "K", "C"][: rank - (last is not None)] + ([str(last)] if last else [])) + "]"
         raise ValueError(f"{name} must have shape {want}, got {tuple(t.shape)}")
@@ -366,8 +364,7 @@ def _check_common(
         raise ValueError(f"support must be one of {SUPPORTS}, got {support!r}")
     if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
-    dtypes = [means.dtype, opacities.dtype, features.dtype] + [t.dtype for t in others.values()]
-    dtype = torch.float64 if torch.float64 in dtypes else torch.float32
+    dtype = compute_dtype(means, opacities, features, *others.values())
     return B, K_, C, dtype
 
 
