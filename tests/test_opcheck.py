@@ -1,0 +1,120 @@
+"""``torch.library.opcheck`` for every custom op of the ``stgs`` namespace, on the arguments the public functions
+really pass it: each public call below runs with its ops spied on, and every recorded call is checked (schema,
+fake tensor, autograd registration, dispatch). A test also asserts that no registered op is left out."""
+
+import pytest
+import torch
+
+from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
+                          splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels.compat.sparse4d import deformable_aggregation
+from stgs_kernels.render import op as render_op
+from stgs_kernels.sampling import op as sampling_op
+from stgs_kernels.sparse_conv import op as conv_op
+from stgs_kernels.splat import op as splat_op
+
+from cameras import surround_lidar2img
+
+# module -> the names under which it holds its custom ops
+OPS = {
+    splat_op: ["_inverse_covariance", "_inverse_covariance_backward", "_splat_support", "_splat_forward",
+               "_splat_backward"],
+    sampling_op: ["_sample_forward", "_sample_backward", "_project", "_project_backward"],
+    conv_op: ["_subm_conv", "_subm_conv_backward"],
+    render_op: ["_raycast"],
+}
+
+
+def _splat_calls(device):
+    grid = GridSpec.from_pc_range([-3, -3, -2, 3, 3, 2], 1.0)
+    gen = torch.Generator().manual_seed(0)
+    m = (torch.rand(1, 12, 3, generator=gen) * 6 - 3).to(device).requires_grad_()
+    s = (torch.rand(1, 12, 3, generator=gen) * 0.5 + 0.3).to(device).requires_grad_()
+    r = torch.randn(1, 12, 4, generator=gen).to(device).requires_grad_()
+    o = torch.rand(1, 12, generator=gen).to(device).requires_grad_()
+    f = torch.randn(1, 12, 3, generator=gen).to(device).requires_grad_()
+    splat_gaussians(m, s, r, o, f, grid).sum().backward()
+    occ, sem = splat_gaussians(m, s, r, o, f, grid, mode="probabilistic", support="cube")
+    (occ.sum() + sem.sum()).backward()
+    inv = torch.eye(3, device=device).expand(1, 12, 3, 3).contiguous().requires_grad_()
+    splat_gaussians_cov(m, inv, o, f, grid).sum().backward()
+
+
+def _sampling_calls(device):
+    gen = torch.Generator().manual_seed(1)
+    levels = [torch.randn(1, 2, 4, h, w, generator=gen).to(device).requires_grad_() for h, w in [(6, 8), (3, 4)]]
+    points = (torch.randn(1, 10, 2, 3, generator=gen) * 4).to(device).requires_grad_()
+    weights = torch.rand(1, 10, 2, 2, 2, 2, generator=gen).to(device).requires_grad_()
+    cams = surround_lidar2img(1, 2, (24, 32), dtype=torch.float32).to(device)
+    for feature_grad in ("scatter", "gather"):
+        sample_multiview(levels, points, cams, (24, 32), weights, feature_grad=feature_grad).square().sum().backward()
+    pixels, _ = project_points(points, cams, (24, 32))
+    pixels.square().sum().backward()
+    flat = torch.randn(1, 2, 30, 4, generator=gen).to(device).requires_grad_()
+    locs = torch.rand(1, 5, 2, 2, generator=gen).to(device).requires_grad_()
+    w = torch.rand(1, 5, 2, 2, 2, generator=gen).to(device).requires_grad_()
+    deformable_aggregation(flat, torch.tensor([[4, 6], [2, 3]]), torch.tensor([0, 24]), locs, w).sum().backward()
+
+
+def _conv_calls(device):
+    means = (torch.rand(1, 40, 3, generator=torch.Generator().manual_seed(2)) * 6 - 3).to(device)
+    nb = gaussian_neighbours(means, 1.0, [-4, -4, -4, 4, 4, 4], 3)
+    x = torch.randn(1, 40, 4, device=device, requires_grad=True)
+    w = torch.randn(27, 4, 5, device=device, requires_grad=True)
+    algorithms = ["per_offset", "implicit"] + (["gemm"] if device.type == "cuda" else [])
+    for algorithm in algorithms:
+        submanifold_conv3d(x, nb, w, algorithm=algorithm).square().sum().backward()
+
+
+def _render_calls(device):
+    grid = GridSpec.from_pc_range([-4, -4, -2, 4, 4, 2], 1.0)
+    labels = torch.full((1, *grid.shape), 17, dtype=torch.long, device=device)
+    labels[0, :, :, 0] = 11
+    render_op.render_voxels(labels, grid, surround_lidar2img(1, 2, (12, 16), dtype=torch.float32).to(device),
+                            (12, 16))
+
+
+def _record(monkeypatch, device) -> dict:
+    calls = {}
+    for module, names in OPS.items():
+        for name in names:
+            real = getattr(module, name)
+
+            def spy(*args, _real=real, _name=name, **kwargs):
+                calls.setdefault(_name, []).append(args)
+                return _real(*args, **kwargs)
+            monkeypatch.setattr(module, name, spy)
+    for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls):
+        run(device)
+    return calls
+
+
+def _op_name(module, name: str) -> str:
+    return getattr(module, name)._name.split("::")[-1]
+
+
+def test_every_registered_op_is_listed():
+    registered = {n for n in dir(torch.ops.stgs) if not n.startswith("_") and n not in ("name",)}
+    listed = {_op_name(module, name) for module, names in OPS.items() for name in names}
+    assert listed == registered, (registered - listed, listed - registered)
+
+
+@pytest.mark.parametrize("name", [name for names in OPS.values() for name in names])
+def test_opcheck(monkeypatch, device, name):
+    calls = _record(monkeypatch, device)
+    monkeypatch.undo()
+    assert calls.get(name), f"no public call reached {name}"
+    module = next(m for m, names in OPS.items() if name in names)
+    op = getattr(torch.ops.stgs, _op_name(module, name)).default
+    seen = set()
+    for args in calls[name]:
+        key = tuple(a if not isinstance(a, torch.Tensor) else (tuple(a.shape), a.dtype) for a in args
+                    if not isinstance(a, list))
+        if key in seen:
+            continue
+        seen.add(key)
+        # detached copies: opcheck marks what it needs as requiring grad itself
+        clean = [a.detach().clone() if isinstance(a, torch.Tensor) else
+                 [t.detach().clone() for t in a] if isinstance(a, list) and a and isinstance(a[0], torch.Tensor) else a
+                 for a in args]
+        torch.library.opcheck(op, tuple(clean))
