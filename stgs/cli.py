@@ -109,7 +109,7 @@ def demo(args) -> int:
     out = args.out
     os.makedirs(out, exist_ok=True)
     device = _device(args.device)
-    cfg = STGSConfig.preset("synthetic")
+    cfg = STGSConfig.preset("demo")
     print(f"stgs demo: device {device}, seed {args.seed}")
     compile_first(device)
     t0 = time.time()
@@ -285,7 +285,7 @@ def _parser() -> argparse.ArgumentParser:
     common(d, seed=True)
     d.set_defaults(fn=demo)
     t = sub.add_parser("train", help="train on the synthetic world, or on nuScenes + SurroundOcc with --info")
-    t.add_argument("config", help="a preset name (nuscenes, synthetic, tiny) or a config .json")
+    t.add_argument("config", help="a preset name (nuscenes, synthetic, demo, tiny) or a config .json")
     t.add_argument("--info", default=None, help="nuscenes_infos_train_sweeps_occ.pkl (else: synthetic scenes)")
     t.add_argument("--data-root", default="data/nuscenes", help="where the info file's image paths start")
     t.add_argument("--occ-root", default=None, help="where the info file's occ_path start (default: data-root)")

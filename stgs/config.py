@@ -1,7 +1,8 @@
 """STGSConfig: every model, data and training setting in one dataclass, with the paper's defaults.
 
 Presets: ``"nuscenes"`` (the paper: 25,600 Gaussians, D = 128, 4 blocks, tau = 3, 200 x 200 x 16 grid),
-``"synthetic"`` (trains in minutes on the synthetic world) and ``"tiny"`` (for tests). Saved and loaded as
+``"synthetic"`` (the synthetic world's model, the ablations' base), ``"demo"`` (``synthetic`` set up to learn
+within the minutes of ``stgs demo``) and ``"tiny"`` (for tests). Saved and loaded as
 JSON (``to_json`` / ``from_json``), or as YAML when PyYAML is installed (``to_yaml`` / ``from_yaml``).
 """
 
@@ -184,11 +185,17 @@ class STGSConfig:
                               scale_range=(0.08, 1.28),
                               embed_dims=32, num_blocks=2, num_levels=3, num_frames=2, kernel_size=3, warmup_steps=20,
                               lr=2e-3, encoder="tiny", **_SMALL)
+        if name == "demo":
+            # the synthetic preset tuned to learn within the few minutes of `stgs demo` on a CPU: Gaussians cut
+            # at 2 sigma (less splatting work per step), a higher learning rate with a short warm-up, and the
+            # Lovasz term weighted up (it optimises the IoU directly)
+            return dataclasses.replace(STGSConfig.preset("synthetic"), sigma=2.0, lr=8e-3, warmup_steps=10,
+                                       lovasz_weight=5.0)
         if name == "tiny":
             return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
                               num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,
                               kernel_size=3, warmup_steps=5, lr=1e-3, encoder="tiny", **_SMALL)
-        raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic or tiny")
+        raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic, demo or tiny")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

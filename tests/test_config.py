@@ -44,7 +44,7 @@ def test_unknown_key_rejected():
         STGSConfig.from_dict({**STGSConfig.preset("tiny").to_dict(), "colour": "blue"})
 
 
-@pytest.mark.parametrize("preset", ["nuscenes", "synthetic", "tiny"])
+@pytest.mark.parametrize("preset", ["nuscenes", "synthetic", "demo", "tiny"])
 def test_presets_round_trip_through_json(preset, tmp_path):
     cfg = STGSConfig.preset(preset)
     cfg.to_json(str(tmp_path / "c.json"))
