@@ -21,6 +21,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
+from ..constants import PROB_EPS
 from ..grid import GridSpec
 from ..splat.op import inverse_covariance_6, splat_gaussians_cov
 
@@ -134,7 +135,7 @@ class ProbLocalAggregator(_Aggregator):
             sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True)
         C = semantics.shape[-1]
         logits = self._gather(sem, idx)
-        empty = (self._gather(prob, idx) <= 1e-9)[..., None]
+        empty = (self._gather(prob, idx) <= PROB_EPS)[..., None]
         fallback = torch.full_like(logits, 1.0 / max(C - 1, 1))
         fallback[..., -1] = 0.0
         logits = torch.where(empty, fallback, logits)

@@ -24,10 +24,11 @@ from typing import Any
 
 import warp as wp
 
+from .. import constants
 from .._overloads import SCALARS, register
 
-LOCATE_PROJECT = wp.constant(0)
-LOCATE_GIVEN = wp.constant(1)
+LOCATE_PROJECT = wp.constant(constants.LOCATE_PROJECT)
+LOCATE_GIVEN = wp.constant(constants.LOCATE_GIVEN)
 # how the forward kernel maps threads to channels (see sample_forward_kernel)
 LAYOUT_BLOCK = wp.constant(0)
 LAYOUT_STRIDED = wp.constant(1)

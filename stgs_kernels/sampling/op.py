@@ -14,14 +14,12 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
+from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from .._checks import bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
 
-DEPTH_EPS = 1e-5
-LOCATE_PROJECT = 0
-LOCATE_GIVEN = 1
 
 _dense = _warp.dense
 _scalar = _warp.scalar

@@ -10,7 +10,8 @@ from typing import Sequence
 import torch
 import torch.nn.functional as F
 
-DEPTH_EPS = 1e-5
+from ..constants import DEPTH_EPS
+
 
 
 def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Sequence[int],

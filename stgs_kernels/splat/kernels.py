@@ -19,15 +19,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-
-# 1 - o*g is clamped to at least this before its log, so a fully opaque Gaussian at its own centre
-# leaves a finite log-transmittance (and gradient); the reference applies the same clamp.
-LOG_CLAMP = 1.0e-6
-# scales above this (metres) are clamped to it: 1 / s^2 stays a normal float32 number, and a Gaussian of
-# this size is already flat (g ~ 1) over any grid a float32 centre can address finely
-MAX_SCALE = 1.0e6
-# quaternions shorter than this are treated as the identity rotation
-QUAT_EPS = 1.0e-12
+from ..constants import LOG_CLAMP, MAX_SCALE, QUAT_EPS
 
 SUPPORT_ELLIPSOID = 0
 SUPPORT_CUBE = 1

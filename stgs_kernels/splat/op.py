@@ -19,14 +19,12 @@ import torch
 
 from .. import _warp
 from .._checks import check_float, compute_dtype
+from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import kernels as K
 
 MODES = ("additive", "probabilistic")
 SUPPORTS = ("ellipsoid", "cube")
-MIN_SCALE = 1.0e-4
-# voxels with a summed probability density at or below this get uniform semantics (as GaussianFormer-2)
-PROB_EPS = 1.0e-9
 CHUNK_CPU = 256
 CHUNK_CUDA = 32
 
@@ -513,7 +511,7 @@ def splat_gaussians(
         means: ``[B, K, 3]`` centres m in metres (grid frame).
         scales: ``[B, K, 3]`` standard deviations s along the Gaussian's axes, metres. Values below
             ``min_scale`` (default 1e-4 m, negative ones included) are clamped to it, values above 1e6 m
-            (``kernels.MAX_SCALE``) to that, with zero gradient there.
+            (``constants.MAX_SCALE``) to that, with zero gradient there.
         rotations: ``[B, K, 4]`` quaternions ``(w, x, y, z)``, normalised inside (gradients flow through the
             normalisation); a quaternion of norm below 1e-12 counts as the identity.
     """ + _COMMON_DOC
@@ -536,7 +534,7 @@ def splat_gaussians(
     N = B * K_
     inv_cov = _inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
-    clamped = scales.clamp(min_scale, K.MAX_SCALE)  # as the inverse covariance kernel clamps them
+    clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
     cube_radius = clamped.detach().amax(-1) if support == "cube" else None
     sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,

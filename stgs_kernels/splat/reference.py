@@ -11,10 +11,8 @@ import math
 import torch
 
 from ..grid import GridSpec
-from .kernels import MAX_SCALE
+from ..constants import LOG_CLAMP, MAX_SCALE, PROB_EPS
 
-LOG_CLAMP = 1.0e-6
-PROB_EPS = 1.0e-9
 PAIRS_PER_GROUP = 1 << 20
 
 
