@@ -80,9 +80,11 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
           amp: Optional[bool] = None) -> dict:
     """Train ``STGS(config)`` for ``steps`` steps on ``dataset``; returns ``{"model", "losses", "step"}``.
 
-    The data order depends only on ``seed`` and the step, so resuming from ``out_dir/last.pt`` continues
-    exactly. ``max_seconds`` stops early (with a checkpoint) once the wall time is spent; ``stop_after``
-    stops (with a checkpoint) after that many steps of this call, keeping the schedule of ``steps``.
+    ``seed`` seeds torch's global generator before the model is built (its initial weights) and fixes the
+    data order, which depends only on it and the step, so the same call gives the same run and resuming from
+    ``out_dir/last.pt`` continues exactly. ``max_seconds`` stops early (with a checkpoint and a warning) once
+    the wall time is spent; ``stop_after`` stops (with a checkpoint) after that many steps of this call,
+    keeping the schedule of ``steps``.
     ``amp`` (default: on for CUDA) runs the torch layers under bfloat16 autocast; the Warp kernels always
     compute in float32 (the sampling reads bfloat16 image features as they are stored)."""
     import torch.distributed as dist
@@ -166,7 +168,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
                 bar.close()
                 if rank == 0:
                     print(f"warning: stopped after {step} of {steps} steps: the time limit of {max_seconds:.0f} s "
-                          f"was reached (rerun the same command to resume)", file=sys.stderr)
+                          f"was reached (the checkpoint {ckpt} holds step {step})", file=sys.stderr)
                 break
     except KeyboardInterrupt:
         if rank == 0:
