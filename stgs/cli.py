@@ -351,7 +351,7 @@ def main(argv=None) -> int:
     debug = getattr(args, "debug", False)
     import warp as wp
 
-    if not debug:  # the command speaks for itself; Warp's initialisation banner only with --debug
+    if not debug and hasattr(wp, "LOG_WARNING"):  # Warp's banner only with --debug (older Warp: always)
         wp.config.log_level = wp.LOG_WARNING
     try:
         return args.fn(args)
