@@ -22,19 +22,13 @@ import tempfile
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from stgs_kernels.sampling.op import BACKWARD_LANES  # noqa: E402
-from stgs_kernels.sparse_conv.gemm_kernels import GEMM_THREADS  # noqa: E402
+from stgs_kernels._warp import KERNEL_MODULES  # noqa: E402
 
-# every kernel module -> the block size of its launches (Warp's default for plain launches; the op's for tiled
-# ones). tests/test_codegen.py compiles the same list.
+# every kernel module -> the block size of its launches: Warp's default (256) for plain launches, the
+# ``LAUNCH_BLOCK_DIM`` a module declares for tiled ones. tests/test_codegen.py compiles the same list.
 MODULES = {
-    "stgs_kernels.splat.kernels": 256,
-    "stgs_kernels.sampling.kernels": 256,
-    "stgs_kernels.sampling.backward_kernels": BACKWARD_LANES,
-    "stgs_kernels.sampling.feature_grad_kernels": 256,
-    "stgs_kernels.sparse_conv.kernels": 256,
-    "stgs_kernels.sparse_conv.gemm_kernels": GEMM_THREADS,
-    "stgs_kernels.render.kernels": 256,
+    f"stgs_kernels.{name}": getattr(importlib.import_module(f"stgs_kernels.{name}"), "LAUNCH_BLOCK_DIM", 256)
+    for name in KERNEL_MODULES["cuda"]
 }
 EIATTR_REGCOUNT = 0x2F
 

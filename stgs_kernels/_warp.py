@@ -88,7 +88,6 @@ def _descriptor(x, held: list):
 
 
 _module_locks: dict = {}
-_module_locks_guard = threading.Lock()
 
 
 def _cpu_lock(module) -> threading.Lock:
@@ -98,11 +97,10 @@ def _cpu_lock(module) -> threading.Lock:
     module's compiled code (LLVM's JIT has no thread-local storage), so two threads running kernels of one
     module at once would allocate tiles in each other's stack frames. Launches of different modules, and
     all CUDA launches, stay concurrent."""
-    with _module_locks_guard:
-        lock = _module_locks.get(id(module))
-        if lock is None:
-            lock = _module_locks[id(module)] = threading.Lock()
-        return lock
+    lock = _module_locks.get(id(module))
+    if lock is None:  # dict.setdefault is atomic: two first callers get the same lock
+        lock = _module_locks.setdefault(id(module), threading.Lock())
+    return lock
 
 
 def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None,

@@ -23,8 +23,16 @@ def test_cuda_codegen(name, tmp_path):
 
 def test_tiled_block_sizes_match_the_ops():
     from stgs_kernels.sampling import op
+    from stgs_kernels.sparse_conv import gemm_kernels
 
     assert MODULES["stgs_kernels.sampling.backward_kernels"] == op.BACKWARD_LANES == 32
+    assert MODULES["stgs_kernels.sparse_conv.gemm_kernels"] == gemm_kernels.GEMM_THREADS == 128
+    # every kernel module of the package is listed (and so compiled here and by compile_kernels on CUDA)
+    import glob
+    root = os.path.join(os.path.dirname(__file__), "..", "stgs_kernels")
+    found = {os.path.relpath(p, os.path.join(root, "..")).replace(os.sep, ".")[:-3]
+             for p in glob.glob(os.path.join(root, "*", "*kernels.py"))}
+    assert found == set(MODULES)
 
 
 def test_register_counts_read_from_the_cubin():

@@ -68,12 +68,14 @@ class _Aggregator(nn.Module):
         if means3D.dim() != 3 or means3D.shape[-1] != 3:
             raise ValueError(f"means3D must have shape [K, 3] or [B, K, 3], got {tuple(means3D.shape)}")
         B, K = means3D.shape[:2]
-        for name, t, tail in (("semantics", semantics, None), ("scales", scales, (3,)), ("cov3D", cov3D, (3, 3))):
-            if t.dim() != 3 + (tail is not None and len(tail) == 2) or tuple(t.shape[:2]) != (B, K) \
-                    or (tail is not None and tuple(t.shape[2:]) != tail):
-                want = f"[B, K, {', '.join(map(str, tail))}]" if tail else "[B, K, C]"
-                raise ValueError(f"{name} must have shape {want} with (B, K) = {(B, K)} of means3D, "
-                                 f"got {tuple(t.shape)}")
+        # the trailing dimensions each argument must have (None: any channel count)
+        for name, t, tail in (("semantics", semantics, (None,)), ("scales", scales, (3,)), ("cov3D", cov3D, (3, 3))):
+            shape = tuple(t.shape)
+            if len(shape) != 2 + len(tail) or shape[:2] != (B, K) or any(w not in (None, s)
+                                                                         for w, s in zip(tail, shape[2:])):
+                want = ", ".join("C" if w is None else str(w) for w in tail)
+                raise ValueError(f"{name} must have shape [B, K, {want}] with (B, K) = {(B, K)} of means3D, "
+                                 f"got {shape}")
         if pts.shape[0] != means3D.shape[0]:
             raise ValueError(f"pts has batch size {pts.shape[0]} but means3D has {means3D.shape[0]}")
         inv6 = inverse_covariance_6(cov3D)

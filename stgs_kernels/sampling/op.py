@@ -53,10 +53,9 @@ def _check_feature_grad(feature_grad) -> str:
 
 
 def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
-    mode = feature_grad
-    if mode == "auto":
-        mode = "scatter" if feats.device.type == "cpu" else "gather"
-    return mode == "gather" and feats.numel() > 0
+    if feature_grad == "auto":
+        feature_grad = "scatter" if feats.device.type == "cpu" else "gather"
+    return feature_grad == "gather" and feats.numel() > 0
 
 
 def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
