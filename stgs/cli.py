@@ -11,19 +11,15 @@ import time
 import torch
 
 
-class UsageError(ValueError):
-    """A bad argument found after parsing (exit status 2, as the parser's own errors)."""
-
-
 def _device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise UsageError(f"--device {name}: no CUDA GPU is available here (use --device cpu or auto)")
+            raise ValueError(f"--device {name}: no CUDA GPU is available here (use --device cpu or auto)")
         index = name.partition(":")[2]
         if index and int(index) >= torch.cuda.device_count():
-            raise UsageError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
+            raise ValueError(f"--device {name}: this machine has {torch.cuda.device_count()} CUDA device(s)")
     return name
 
 

@@ -48,32 +48,31 @@ def predict(model: STGS, frames, out_dir: str, device: str = "cpu", save_logits:
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int) or limit < 0):
         raise ValueError(f"limit must be an integer >= 0 or None, got {limit!r}")
     n = len(frames) if limit is None else min(limit, len(frames))
-    bar = progress_bar(n, "predicting", progress, unit="frame")
-    for i in range(n):
-        item = frames[i]
-        if item["images"].shape[0] != 1:
-            raise ValueError("predict() reads single frames: build the dataset with single_frame_config(config)")
-        frame = {"images": item["images"][None].to(device), "lidar2img": item["lidar2img"][None].to(device),
-                 "lidar2global": item["lidar2global"][None].to(device), "scene": [item["scene"]]}
-        logits = stream.step(frame)[0]
-        pred = logits.argmax(0).to(torch.uint8).cpu()
-        folder = os.path.join(out_dir, _safe(item["scene"]))
-        os.makedirs(folder, exist_ok=True)
-        path = os.path.join(folder, f"{int(item.get('frame', i)):04d}.npz")
-        arrays = {"labels": pred.numpy()}
-        if save_logits:
-            arrays["logits"] = logits.to(torch.float16).cpu().numpy()
-        tmp = path + ".tmp.npz"
-        np.savez_compressed(tmp, **arrays)
-        os.replace(tmp, path)  # a reader never sees half a file
-        files.append(path)
-        if pictures:
-            write_png(path[:-4] + ".png", occupancy_render(pred.long(), grid))
-        if "labels" in item:
-            labelled = True
-            occ.update(pred.long()[None], item["labels"][None])
-            tc.update(pred.long(), item["lidar2global"][-1], item["scene"])
-        bar.update(1)
-    bar.close()
+    with progress_bar(n, "predicting", progress, unit="frame") as bar:
+        for i in range(n):
+            item = frames[i]
+            if item["images"].shape[0] != 1:
+                raise ValueError("predict() reads single frames: build the dataset with single_frame_config(config)")
+            frame = {"images": item["images"][None].to(device), "lidar2img": item["lidar2img"][None].to(device),
+                     "lidar2global": item["lidar2global"][None].to(device), "scene": [item["scene"]]}
+            logits = stream.step(frame)[0]
+            pred = logits.argmax(0).to(torch.uint8).cpu()
+            folder = os.path.join(out_dir, _safe(item["scene"]))
+            os.makedirs(folder, exist_ok=True)
+            path = os.path.join(folder, f"{int(item.get('frame', i)):04d}.npz")
+            arrays = {"labels": pred.numpy()}
+            if save_logits:
+                arrays["logits"] = logits.to(torch.float16).cpu().numpy()
+            tmp = path + ".tmp.npz"
+            np.savez_compressed(tmp, **arrays)
+            os.replace(tmp, path)  # a reader never sees half a file
+            files.append(path)
+            if pictures:
+                write_png(path[:-4] + ".png", occupancy_render(pred.long(), grid))
+            if "labels" in item:
+                labelled = True
+                occ.update(pred.long()[None], item["labels"][None])
+                tc.update(pred.long(), item["lidar2global"][-1], item["scene"])
+            bar.update(1)
     metrics = {**occ.compute(), **tc.compute()} if labelled else None
     return {"frames": n, "files": files, "metrics": metrics}
