@@ -92,3 +92,26 @@ def test_compat_rejects_points_off_the_grid(device):
         agg(pts + 0.1, m, a, f, s, inv)
     with pytest.raises(ValueError, match="batch"):
         agg(pts.expand(2, -1, -1), m, a, f, s, inv)
+
+
+@pytest.mark.parametrize("prob", [False, True])
+def test_compat_reads_the_upper_triangle_of_cov3D_as_gaussianformer(device, prob):
+    """GaussianFormer reads cov3D's entries [0, 4, 8, 1, 5, 2]: a non-symmetric cov3D acts as its upper
+    triangle mirrored, and each off-diagonal gradient lands whole in the upper triangle (zeros below)."""
+    pts, m, a, f, s, inv = _inputs(device, 1, 30, 5)
+    noise = torch.randn(inv.shape, generator=torch.Generator().manual_seed(3)).to(device).tril(-1) * 5.0
+    lopsided = (inv + noise).requires_grad_()  # the lower triangle is garbage
+    agg = (ProbLocalAggregator if prob else LocalAggregator)(3.0, H, W, D, PC_MIN, VOX).to(device)
+    out = agg(pts, m, a, f, s, lopsided)
+    out = out[0] if prob else out
+    upper = lopsided.detach().clone().requires_grad_()
+    mirrored = upper.triu() + upper.triu(1).transpose(-1, -2)
+    want = agg(pts, m, a, f, s, mirrored)
+    want = want[0] if prob else want
+    torch.testing.assert_close(out, want, rtol=1e-6, atol=1e-6)
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(4)).to(device)
+    (grad,) = torch.autograd.grad(out, lopsided, g)
+    (grad_want,) = torch.autograd.grad(want, upper, g)
+    assert grad.tril(-1).abs().max() == 0
+    assert grad.triu(1).abs().max() > 0
+    torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)

@@ -10,7 +10,9 @@ any channel count, Gaussians partly outside the grid. Swap the import::
 Behaviour carried over from GaussianFormer (facts of its public code, reimplemented here): ``cov3D`` is
 the *inverse* covariance ``[.., 3, 3]`` (the head inverts before calling); a Gaussian touches the cube of
 ``radii = ceil(max(scales) * scale_multiplier / grid_size)`` voxels around its mean's voxel; scales carry
-no gradient (they only size the support). ``pts`` must be the voxel centres of the grid (``pc_min``,
+no gradient (they only size the support); only the upper triangle of ``cov3D`` is read (GaussianFormer flattens
+it to entries ``[0, 4, 8, 1, 5, 2]``), so each off-diagonal term's whole gradient lands in the upper triangle
+and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be the voxel centres of the grid (``pc_min``,
 ``grid_size``, ``H x W x D``), as in GaussianFormer's head; any order and subset of them is accepted.
 """
 
@@ -23,7 +25,13 @@ import torch.nn as nn
 
 from ..constants import PROB_EPS
 from ..grid import GridSpec
-from ..splat.op import inverse_covariance_6, splat_gaussians_cov
+from ..splat.op import splat_gaussians_cov
+
+
+def _upper_triangle(m: torch.Tensor) -> torch.Tensor:
+    """``[..., 3, 3]`` -> its upper triangle ``[..., 6]`` in the splatting ops' order (xx, xy, xz, yy, yz, zz)
+    (one stack of views: no index tensor to copy to the device)."""
+    return torch.stack([m[..., 0, 0], m[..., 0, 1], m[..., 0, 2], m[..., 1, 1], m[..., 1, 2], m[..., 2, 2]], -1)
 
 
 def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
@@ -78,7 +86,7 @@ class _Aggregator(nn.Module):
                                  f"got {shape}")
         if pts.shape[0] != means3D.shape[0]:
             raise ValueError(f"pts has batch size {pts.shape[0]} but means3D has {means3D.shape[0]}")
-        inv6 = inverse_covariance_6(cov3D)
+        inv6 = _upper_triangle(cov3D)
         return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
 
     def _gather(self, grid_values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,433 @@
+"""Our ops beside the CUDA extensions users build today, in one process, on the same inputs.
+
+    python benchmarks/peers.py --gaussianformer ~/GaussianFormer --json peers.json      # CUDA
+    python benchmarks/peers.py --device cpu --small                                    # smoke run, ours only
+
+Peers (imported from the user's own builds, never shipped with this project):
+  * GaussianFormer's ``LocalAggregator`` (``model/head/localagg``), GaussianFormer-2's probabilistic one
+    (``model/head/localagg_prob``) and Sparse4D's ``DeformableAggregationFunction`` as GaussianFormer ships it
+    (``model/encoder/gaussian_encoder/ops``), each built in the checkout given by ``--gaussianformer`` with its
+    own ``setup.py``: ``TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace`` in each folder;
+  * spconv 2.x ``SubMConv3d`` (``spconv-cu126``, needs ``cumm-cu126``) and spconv-triton's, where installed.
+A peer that cannot be imported is skipped and the reason printed; our rows are timed all the same.
+
+Rows (B = 1, nuScenes sizes: 200 x 200 x 16 voxels of 0.5 m, 18 channels; ``--small`` shrinks them):
+  splat_a    additive, K = 25,600, scales U[0.08, 0.64] m, cube support, 3 sigma, every voxel queried
+  splat_b    the same with K = 144,000, scales U[0.08, 0.32] m
+  prob_a     probabilistic (GaussianFormer-2), K = 25,600, U[0.08, 0.64] m, 3 sigma
+  prob_c     probabilistic, K = 25,600, U[0.01, 1.8] m, 4 sigma
+  daf        deformable aggregation, 25,600 x 13 points, 6 cameras, 4 levels x 128 channels, locations given
+  daf_proj   the same from 3D points: GaussianFormer's torch projection + the CUDA op vs ``sample_multiview``
+  subm       submanifold conv 128 -> 128, kernel 5, 25,600 Gaussians in distinct voxels, rulebook built per call
+Each impl: forward (no grad) and forward+backward medians (CUDA events), peak memory above the inputs, and
+its agreement with the peer: ``max |ours - peer| / max |peer|`` for the output(s) and every input gradient,
+from one call of each on the same inputs and output gradients.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import math
+import os
+import sys
+import time
+
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from cameras import surround_lidar2img  # noqa: E402
+from common import device_name, measure, write_json  # noqa: E402
+
+from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview  # noqa: E402
+from stgs_kernels import splat_gaussians_cov, submanifold_conv3d  # noqa: E402
+from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator  # noqa: E402
+from stgs_kernels.compat.sparse4d import DeformableAggregationFunction  # noqa: E402
+from stgs_kernels.splat.reference import quaternion_to_matrix  # noqa: E402
+
+PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+VOXEL = 0.5
+IMAGE = (864, 1600)
+LEVELS = [(108, 200), (54, 100), (27, 50), (14, 25)]
+
+# name: (description, workload); sizes are the nuScenes ones, --small divides K and shrinks the grid
+ROWS = {
+    "splat_a": ("additive splat, K = 25,600, scales U[0.08, 0.64], cube, 3 sigma",
+                dict(K=25_600, scale=(0.08, 0.64), sigma=3.0, mode="additive")),
+    "splat_b": ("additive splat, K = 144,000, scales U[0.08, 0.32]",
+                dict(K=144_000, scale=(0.08, 0.32), sigma=3.0, mode="additive")),
+    "prob_a": ("probabilistic splat, K = 25,600, U[0.08, 0.64]",
+               dict(K=25_600, scale=(0.08, 0.64), sigma=3.0, mode="probabilistic")),
+    "prob_c": ("probabilistic splat, K = 25,600, U[0.01, 1.8], 4 sigma",
+               dict(K=25_600, scale=(0.01, 1.8), sigma=4.0, mode="probabilistic")),
+    "daf": ("deformable aggregation, 25,600 x 13 points, 6 cams, 4 levels x 128 ch, locations given",
+            dict(Q=25_600, P=13, C=128)),
+    "daf_proj": ("the same with the projection", dict(Q=25_600, P=13, C=128)),
+    "subm": ("submanifold conv 128 -> 128, k 5, 25,600 Gaussians in distinct voxels, rulebook included",
+             dict(K=25_600, C=128)),
+}
+
+
+# ------------------------------------------------------------------------------------------------ peers
+
+
+def _import_from(folder: str, package: str, alias: str):
+    """Import ``package`` from ``folder`` under the name ``alias`` (GaussianFormer's op packages have generic
+    names such as ``ops``; an alias keeps them apart from anything else on ``sys.path``)."""
+    init = os.path.join(folder, package, "__init__.py")
+    if not os.path.exists(init):
+        raise ImportError(f"{init} not found")
+    spec = importlib.util.spec_from_file_location(alias, init, submodule_search_locations=[os.path.join(folder, package)])
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[alias] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[alias]
+        raise
+    return module
+
+
+def load_peers(gaussianformer) -> tuple[dict, dict]:
+    """``(peers, skipped)``: importable peer modules by name, and the reason for each one that is not."""
+    peers, skipped = {}, {}
+    wanted = {"localagg": ("model/head/localagg", "local_aggregate"),
+              "localagg_prob": ("model/head/localagg_prob", "local_aggregate_prob"),
+              "daf": ("model/encoder/gaussian_encoder", "ops")}
+    for name, (sub, package) in wanted.items():
+        if not gaussianformer:
+            skipped[name] = "no --gaussianformer checkout given"
+            continue
+        try:
+            peers[name] = _import_from(os.path.join(gaussianformer, sub), package, f"gaussianformer_{name}")
+        except Exception as e:  # a missing build shows up as any of several errors
+            skipped[name] = f"{type(e).__name__}: {e}"
+    for name, module in (("spconv", "spconv.pytorch"), ("spconv_triton", "spconv_triton.pytorch")):
+        try:
+            peers[name] = importlib.import_module(module)
+        except Exception as e:
+            skipped[name] = f"{type(e).__name__}: {e}"
+    return peers, skipped
+
+
+# ------------------------------------------------------------------------------------------------ timing
+
+
+def _tuple(x):
+    return tuple(x) if isinstance(x, (tuple, list)) else (x,)
+
+
+def output_grads(fn, seed=1):
+    """Random output gradients for the float outputs of ``fn()`` (fixed by ``seed``, shared by every impl)."""
+    gen = torch.Generator().manual_seed(seed)
+    return [torch.randn(o.shape, generator=gen, dtype=torch.float32).to(o.device) for o in _tuple(fn())]
+
+
+def run_with_grads(fn, wrt, grads):
+    """Outputs of ``fn()`` and the gradients of ``sum(out * grad)`` with respect to ``wrt``."""
+    outs = _tuple(fn())
+    pairs = [(o, g) for o, g in zip(outs, grads) if o.requires_grad]
+    got = torch.autograd.grad([o for o, _ in pairs], wrt, [g.to(o.dtype) for o, g in pairs], allow_unused=True)
+    return outs, got
+
+
+def time_impl(fn, wrt, grads, device, repeats, warmup=2) -> dict:
+    def fwd():
+        with torch.no_grad():
+            return fn()
+
+    return measure(fwd, lambda: run_with_grads(fn, wrt, grads), device, repeats, warmup)
+
+
+def relative_error(ours: torch.Tensor, peer: torch.Tensor) -> float:
+    """``max |ours - peer| / max |peer|`` (non-finite entries count as infinitely far)."""
+    if ours is None or peer is None:
+        return math.nan if ours is not peer else 0.0
+    ours, peer = ours.detach().double(), peer.detach().double().reshape(ours.shape)
+    scale = peer.abs().max().item() if peer.numel() else 0.0
+    diff = (ours - peer).abs()
+    diff = torch.where(torch.isfinite(diff), diff, torch.full_like(diff, math.inf))
+    worst = diff.max().item() if diff.numel() else 0.0
+    return worst / scale if scale > 0 else worst
+
+
+def agreement(ours_fn, peer_fn, wrt, names, grads, out_names) -> dict:
+    """Relative error of each output and each input gradient of ``ours_fn`` against ``peer_fn``."""
+    ours_out, ours_grad = run_with_grads(ours_fn, wrt, grads)
+    peer_out, peer_grad = run_with_grads(peer_fn, wrt, grads)
+    res = {f"out:{n}": relative_error(a, b) for n, a, b in zip(out_names, ours_out, peer_out)}
+    res.update({f"grad:{n}": relative_error(a, b) for n, a, b in zip(names, ours_grad, peer_grad)})
+    return res
+
+
+# ------------------------------------------------------------------------------------------------ workloads
+
+
+def grid_for(small: bool) -> GridSpec:
+    if small:
+        return GridSpec(origin=(-8.0, -8.0, -2.0), voxel_size=VOXEL, shape=(32, 32, 8))
+    return GridSpec.from_pc_range(list(PC_RANGE), VOXEL)
+
+
+def splat_inputs(K, scale, grid: GridSpec, device, C=18, seed=0):
+    """GaussianFormer's head inputs: every voxel centre as ``pts [1, N, 3]``, means inside the grid, scales
+    U[scale], random rotations, ``cov3D`` the inverse covariance ``[1, K, 3, 3]``, opacities ``[1, K]``."""
+    gen = torch.Generator().manual_seed(seed)
+    lo = torch.tensor(grid.origin)
+    ext = torch.tensor(grid.shape, dtype=torch.float32) * grid.voxel_size
+    means = lo + torch.rand(1, K, 3, generator=gen) * ext * 0.999
+    scales = torch.rand(1, K, 3, generator=gen) * (scale[1] - scale[0]) + scale[0]
+    R = quaternion_to_matrix(torch.nn.functional.normalize(torch.randn(1, K, 4, generator=gen), dim=-1))
+    inv_cov = R @ torch.diag_embed(scales ** -2) @ R.transpose(-1, -2)
+    opac = torch.rand(1, K, generator=gen)
+    sem = torch.randn(1, K, C, generator=gen)
+    X, Y, Z = grid.shape
+    idx = torch.stack(torch.meshgrid(torch.arange(X), torch.arange(Y), torch.arange(Z), indexing="ij"), -1)
+    pts = (lo + (idx.reshape(1, -1, 3).float() + 0.5) * grid.voxel_size)
+    leaves = [t.to(device).requires_grad_() for t in (means, opac, sem, inv_cov)]
+    return pts.to(device), leaves, scales.to(device)
+
+
+def splat_row(w, grid, device, peers, repeats, small):
+    K = max(w["K"] // 100, 50) if small else w["K"]
+    pts, (means, opac, sem, inv_cov), scales = splat_inputs(K, w["scale"], grid, device)
+    wrt, names = [means, opac, sem, inv_cov], ["means3D", "opacities", "semantics", "cov3D"]
+    X, Y, Z = grid.shape
+    args = (w["sigma"], X, Y, Z, list(grid.origin), grid.voxel_size)
+    prob = w["mode"] == "probabilistic"
+    ours = (ProbLocalAggregator if prob else LocalAggregator)(*args).to(device)
+    impls = {"compat": lambda: ours(pts, means, opac, sem, scales, inv_cov)}
+    max_scales = scales.amax(-1)
+    impls["native"] = lambda: splat_gaussians_cov(means, inv_cov, opac, sem, grid, mode=w["mode"], support="cube",
+                                                  sigma=w["sigma"], max_scales=max_scales, extras=prob)
+    out_names = ["logits", "bin_logits", "density"] if prob else ["logits"]
+    peer_name = "localagg_prob" if prob else "localagg"
+    peer = None
+    if peer_name in peers:
+        module = peers[peer_name]
+        peer_module = module.LocalAggregator(*args).to(device)
+        peer = lambda: peer_module(pts, means, opac, sem, scales, inv_cov)  # noqa: E731
+    row = {"K": K, "impls": {}}
+    for name, fn in [("peer", peer)] + list(impls.items()):
+        if fn is None:
+            continue
+        row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats)
+    if peer is not None:
+        grads = output_grads(peer)
+        row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)
+        if prob:
+            row["fallback"] = prob_fallback_disagreement(ours, peer, pts, means, opac, sem, scales, inv_cov, C=sem.shape[-1])
+    return row
+
+
+def prob_fallback_disagreement(ours, peer, pts, means, opac, sem, scales, inv_cov, C) -> dict:
+    """Where the peer returns its uniform fallback (first C - 1 channels 1/(C - 1), last 0) but ours does not,
+    and how far apart the two are elsewhere: GaussianFormer-2's probability sum falls to its 1e-9 threshold in
+    voxels that hold large Gaussians, where ours still finds the mixture."""
+    with torch.no_grad():
+        a, b = ours(pts, means, opac, sem, scales, inv_cov)[0], peer(pts, means, opac, sem, scales, inv_cov)[0]
+        fallback = torch.full((C,), 1.0 / (C - 1), device=a.device)
+        fallback[-1] = 0
+        peer_fb = (b == fallback).all(-1)
+        ours_fb = (a == fallback).all(-1)
+        held = ~ours_fb
+        both = held & ~peer_fb
+        rest = relative_error(a[both], b[both]) if bool(both.any()) else 0.0
+        return {"voxels": int(a.shape[0]), "ours_fallback": int(ours_fb.sum()), "peer_fallback": int(peer_fb.sum()),
+                "peer_fallback_where_ours_has_gaussians": float((peer_fb & held).sum() / held.sum().clamp_min(1)),
+                "relative_error_elsewhere": rest}
+
+
+def sampling_inputs(Q, P, C, device, small, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    shapes = [(max(h // 4, 2), max(w // 4, 2)) for h, w in LEVELS] if small else LEVELS
+    image = (IMAGE[0] // 4, IMAGE[1] // 4) if small else IMAGE
+    N, G = 6, 4
+    lo = torch.tensor([-50.0, -50.0, -5.0])
+    hi = torch.tensor([50.0, 50.0, 3.0])
+    pts = (torch.rand(1, Q, 1, 3, generator=gen) * (hi - lo) + lo) + 0.5 * torch.randn(1, Q, P, 3, generator=gen)
+    cams = surround_lidar2img(1, N, image, fov_deg=70.0).float()
+    S = sum(h * w for h, w in shapes)
+    feat = torch.randn(1, N, S, C, generator=gen)
+    weights = torch.rand(1, Q, P, N, len(shapes), G, generator=gen)
+    table = torch.tensor(shapes, dtype=torch.int32)
+    sizes = table[:, 0] * table[:, 1]
+    start = (sizes.cumsum(0) - sizes).int()
+    return (feat.to(device).requires_grad_(), table.to(device), start.to(device), pts.to(device).requires_grad_(),
+            cams.to(device), weights.to(device).requires_grad_(), image)
+
+
+def torch_projection(points, lidar2img, image):
+    """GaussianFormer's way of projecting (its ``project_points``, written here from its behaviour): homogeneous
+    points times ``lidar2img``, divided by the depth clamped at 1e-5, normalised by the image size; visible
+    where the depth exceeds 1e-5 and ``0 < u, v < 1``. ``[1, Q, P, 3]`` -> ``[1, Q * P, N, 2]``, ``[1, Q * P, N]``."""
+    B, Q, P, _ = points.shape
+    homo = torch.cat([points, torch.ones_like(points[..., :1])], -1).reshape(B, Q * P, 1, 4, 1)
+    p = (lidar2img[:, None] @ homo).squeeze(-1)  # [B, QP, N, 4]
+    depth = p[..., 2]
+    uv = p[..., :2] / p[..., 2:3].clamp(min=1e-5)
+    uv = uv / torch.tensor([image[1], image[0]], dtype=uv.dtype, device=uv.device)
+    mask = (depth > 1e-5) & (uv[..., 0] > 0) & (uv[..., 0] < 1) & (uv[..., 1] > 0) & (uv[..., 1] < 1)
+    return uv, mask
+
+
+def sampling_rows(w, device, peers, repeats, small, with_projection):
+    Q = max(w["Q"] // 100, 64) if small else w["Q"]
+    feat, table, start, pts, cams, weights, image = sampling_inputs(Q, w["P"], w["C"], device, small)
+    P, N, L, G = weights.shape[2:]
+    with torch.no_grad():
+        uv, mask = torch_projection(pts, cams, image)
+    locs = uv.detach()
+    daf_weights = weights.reshape(1, Q * P, N, L, G)
+    have_peer = "daf" in peers
+    if with_projection:
+        wrt, names = [feat, pts, weights], ["features", "points", "weights"]
+        out_names = ["features"]
+        ours = {"sample_multiview": lambda: sample_multiview(feat, pts, cams, image, weights, spatial_shapes=table,
+                                                             level_start_index=start, check_cameras=False)}
+
+        def peer():
+            uv_, mask_ = torch_projection(pts, cams, image)
+            wm = (weights * mask_.reshape(1, Q, P, N)[..., None, None]).reshape(1, Q * P, N, L, G)
+            out = peers["daf"].DeformableAggregationFunction.apply(feat, table, start, uv_, wm)
+            return out.reshape(1, Q, P, -1).sum(2)
+    else:
+        locs.requires_grad_()
+        wrt, names = [feat, locs, daf_weights], ["mc_ms_feat", "sampling_location", "weights"]
+        out_names = ["features"]
+        ours = {"compat.sparse4d": lambda: DeformableAggregationFunction.apply(feat, table, start, locs, daf_weights)}
+
+        def peer():
+            return peers["daf"].DeformableAggregationFunction.apply(feat, table, start, locs, daf_weights)
+    row = {"Q": Q, "P": P, "visible_share": float(mask.float().sum(-1).clamp(max=1).mean()), "impls": {}}
+    impls = ([("peer", peer)] if have_peer else []) + list(ours.items())
+    grads = output_grads(impls[0][1])
+    for name, fn in impls:
+        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats)
+    if have_peer:
+        row["agreement"] = agreement(impls[1][1], peer, wrt, names, grads, out_names)
+    return row
+
+
+def distinct_voxel_means(K, grid: GridSpec, seed=0):
+    """``[1, K, 3]``: K Gaussians in K distinct voxels (near their centres), and their ``[K, 3]`` voxel index."""
+    gen = torch.Generator().manual_seed(seed)
+    X, Y, Z = grid.shape
+    flat = torch.randperm(X * Y * Z, generator=gen)[:K]
+    idx = torch.stack([flat // (Y * Z), (flat // Z) % Y, flat % Z], -1)
+    jitter = (torch.rand(K, 3, generator=gen) - 0.5) * 0.5 * grid.voxel_size
+    means = torch.tensor(grid.origin) + (idx.float() + 0.5) * grid.voxel_size + jitter
+    return means[None], idx
+
+
+def subm_row(w, grid, device, peers, repeats, small):
+    K = max(w["K"] // 100, 64) if small else w["K"]
+    C = 32 if small else w["C"]
+    gen = torch.Generator().manual_seed(0)
+    means, idx = distinct_voxel_means(K, grid)
+    means = means.to(device)
+    feats = torch.randn(1, K, C, generator=gen).to(device).requires_grad_()
+    pc_range = list(grid.origin) + [o + s * grid.voxel_size for o, s in zip(grid.origin, grid.shape)]
+    conv = SubmanifoldConv3d(C, C, 5, grid_size=grid.voxel_size, pc_range=pc_range).to(device)
+    wrt, names = [feats, conv.weight], ["features", "weight"]
+    impls = {"SubmanifoldConv3d": lambda: conv(feats, means)}
+    nb = gaussian_neighbours(means, grid.voxel_size, pc_range, 5)
+    k3 = 125
+    impls["rulebook reused"] = lambda: submanifold_conv3d(
+        feats, nb, conv.weight.reshape(C, k3, C).permute(1, 2, 0))
+    indices = torch.cat([torch.zeros(K, 1, dtype=torch.int64), idx], 1).int().to(device)
+    row = {"K": K, "C": C, "impls": {}}
+    grads = output_grads(impls["SubmanifoldConv3d"])
+    peer_fns = {}
+    for name in ("spconv", "spconv_triton"):
+        if name in peers:
+            sp = peers[name]
+            layer = sp.SubMConv3d(C, C, 5, bias=False).to(device)
+            with torch.no_grad():
+                layer.weight.copy_(conv.weight.reshape(layer.weight.shape))
+            # the peer's weight is its own leaf; its gradient is compared with ours
+            peer_fns[name] = (layer, lambda sp=sp, layer=layer: layer(
+                sp.SparseConvTensor(feats[0], indices, list(grid.shape), 1)).features[None])
+    for name, (layer, fn) in peer_fns.items():
+        row["impls"][name] = time_impl(fn, [feats, layer.weight], grads, device, repeats)
+    for name, fn in impls.items():
+        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats)
+    for name, (layer, fn) in peer_fns.items():
+        ours_out, ours_grad = run_with_grads(impls["SubmanifoldConv3d"], wrt, grads)
+        peer_out, peer_grad = run_with_grads(fn, [feats, layer.weight], grads)
+        row.setdefault("agreement", {})[name] = {
+            "out:features": relative_error(ours_out[0], peer_out[0]),
+            "grad:features": relative_error(ours_grad[0], peer_grad[0]),
+            "grad:weight": relative_error(ours_grad[1], peer_grad[1].reshape(ours_grad[1].shape))}
+    return row
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+def print_report(results) -> None:
+    print(f"\npeers on {results['device']} (torch {results['torch']}), medians of {results['repeats']}")
+    for name, row in results["rows"].items():
+        print(f"\n{name}: {ROWS[name][0]}")
+        peer = next((r for n, r in row["impls"].items() if n in ("peer", "spconv")), None)
+        for impl, r in row["impls"].items():
+            ratio = ""
+            if peer is not None and r is not peer:
+                ratio = f"   peer / ours: {peer['forward_ms'] / r['forward_ms']:.2f}x fwd, " \
+                        f"{peer['forward_backward_ms'] / r['forward_backward_ms']:.2f}x fwd+bwd"
+            mb = r["forward_backward_peak_extra_mb"]
+            print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
+                  + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
+        if "agreement" in row:
+            print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
+                                                                 for k, v in row["agreement"].items()})
+        if "fallback" in row:
+            print("  fallback voxels:", row["fallback"])
+    for name, why in results["skipped"].items():
+        print(f"skipped peer {name}: {why}")
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--gaussianformer", default=None, help="a GaussianFormer checkout whose three ops are built")
+    p.add_argument("--rows", default=",".join(ROWS), help=f"comma list of {', '.join(ROWS)}")
+    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
+    p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
+    p.add_argument("--json", default=None)
+    args = p.parse_args(argv)
+    device = torch.device(args.device)
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = sorted(set(rows) - set(ROWS))
+    if unknown:
+        p.error(f"unknown rows {unknown}: choose from {', '.join(ROWS)}")
+    repeats = args.repeats or (20 if device.type == "cuda" else 2)
+    peers, skipped = load_peers(args.gaussianformer)
+    if device.type != "cuda":
+        skipped.update({n: "the peers' ops run on CUDA only" for n in list(peers)})
+        peers = {}
+    grid = grid_for(args.small)
+    results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
+               "repeats": repeats, "small": args.small, "skipped": skipped, "rows": {}}
+    for name in rows:
+        w = ROWS[name][1]
+        if name.startswith(("splat", "prob")):
+            row = splat_row(w, grid, device, peers, repeats, args.small)
+        elif name.startswith("daf"):
+            row = sampling_rows(w, device, peers, repeats, args.small, with_projection=name == "daf_proj")
+        else:
+            row = subm_row(w, grid, device, peers, repeats, args.small)
+        results["rows"][name] = row
+        if device.type == "cuda":
+            torch.cuda.empty_cache()
+    print_report(results)
+    write_json(args.json, results)
+    return results
+
+
+if __name__ == "__main__":
+    main()
