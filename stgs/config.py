@@ -72,6 +72,15 @@ def _block_order(name, v):
     return tuple(v)
 
 
+def _class_weights(name, v):
+    if isinstance(v, str):
+        return _choice("gaussianformer", "balanced")(name, v)
+    if not isinstance(v, (list, tuple)) or not v:
+        raise ValueError(f"config: {name} must be 'gaussianformer', 'balanced' or a list of positive numbers, "
+                         f"got {v!r}")
+    return tuple(_number(float, 0, lo_open=True)(f"{name}[{i}]", x) for i, x in enumerate(v))
+
+
 def _mapping(name, v):
     if not isinstance(v, dict):
         raise ValueError(f"config: {name} must be a mapping, got {v!r}")
@@ -92,7 +101,8 @@ _FIELDS = dict(
     empty_logit=_number(float), empty=_choice("gaussian", "logit"), empty_mean=_numbers(3, float),
     empty_scale=_numbers(3, float, positive=True), num_frames=_number(int, 1), fusion=_choice(*FUSIONS),
     gtff=_choice("paper", "history"), history_backbone_grad=_flag, ce_weight=_number(float, 0),
-    lovasz_weight=_number(float, 0), lr=_number(float, 0, lo_open=True), weight_decay=_number(float, 0),
+    lovasz_weight=_number(float, 0), class_weights=_class_weights, lr=_number(float, 0, lo_open=True),
+    weight_decay=_number(float, 0),
     warmup_steps=_number(int, 0), grad_clip=_number(float, 0, lo_open=True), extra=_mapping,
 )
 
@@ -147,6 +157,9 @@ class STGSConfig:
     # losses
     ce_weight: float = 10.0
     lovasz_weight: float = 1.0
+    # cross-entropy class weights: GaussianFormer's for nuScenes, "balanced" (1 / ln(1.02 + f_c) of the training
+    # labels' class frequencies f_c, ENet's rule; resolved to a list by stgs.train.train) or num_classes numbers
+    class_weights: object = "gaussianformer"
     # training
     lr: float = 2e-4
     weight_decay: float = 0.01
@@ -172,6 +185,9 @@ class STGSConfig:
         if self.encoder != "tiny" and (depth not in ("resnet18", "resnet50", "resnet101") or dcn not in ("", "dcn")):
             raise ValueError(f"config: encoder must be tiny, resnet18, resnet50, resnet101 or one of them + '-dcn', "
                              f"got {self.encoder!r}")
+        if isinstance(self.class_weights, tuple) and len(self.class_weights) != self.num_classes:
+            raise ValueError(f"config: class_weights must have num_classes = {self.num_classes} entries, got "
+                             f"{len(self.class_weights)}")
         if self.empty == "gaussian" and self.splat_mode != "additive":
             raise ValueError("config: empty='gaussian' needs splat_mode='additive'")
 
@@ -187,10 +203,11 @@ class STGSConfig:
                               lr=2e-3, encoder="tiny", **_SMALL)
         if name == "demo":
             # the synthetic preset tuned to learn within the few minutes of `stgs demo` on a CPU: Gaussians cut
-            # at 2 sigma (less splatting work per step), a higher learning rate with a short warm-up, and the
-            # Lovasz term weighted up (it optimises the IoU directly)
+            # at 2 sigma (less splatting work per step), a higher learning rate with a short warm-up, the
+            # Lovasz term weighted up (it optimises the IoU directly) and class weights balanced on the training
+            # labels (the synthetic world's classes are far from nuScenes' frequencies)
             return dataclasses.replace(STGSConfig.preset("synthetic"), sigma=2.0, lr=8e-3, warmup_steps=10,
-                                       lovasz_weight=5.0)
+                                       lovasz_weight=5.0, class_weights="balanced")
         if name == "tiny":
             return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
                               num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,

@@ -19,6 +19,17 @@ GAUSSIANFORMER_CLASS_WEIGHTS = (
 )
 
 
+def balanced_class_weights(counts) -> tuple:
+    """Class weights ``1 / ln(1.02 + f_c)`` from per-class voxel counts (ENet's rule, Paszke et al. 2016):
+    between 1.4 for a class that fills every voxel and 50.5 for one that never occurs, so rare classes count
+    for more without one absent class dominating. ``counts``: ``[C]``, any non-negative numbers."""
+    c = torch.as_tensor(counts, dtype=torch.float64)
+    if c.dim() != 1 or c.numel() == 0 or not bool(torch.isfinite(c).all()) or bool((c < 0).any()):
+        raise ValueError(f"counts must be a non-empty list of finite non-negative numbers, got {counts!r}")
+    f = c / c.sum().clamp_min(1.0)
+    return tuple((1.0 / torch.log(1.02 + f)).tolist())
+
+
 def lovasz_grad(gt_sorted: torch.Tensor, dim: int = 0) -> torch.Tensor:
     """Gradient of the Lovasz extension of the Jaccard loss at errors sorted in decreasing order:
     entry i is ``J_i - J_{i-1}``, where J_i is the Jaccard loss of predicting exactly the first i sorted

@@ -4,6 +4,7 @@ initialised (``torchrun``; gloo on CPU, NCCL on GPUs), with rank 0 writing the c
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -15,8 +16,10 @@ import torch
 
 from stgs_kernels import GridSpec
 
+from .classes import IGNORE
 from .config import STGSConfig
 from .data.synthetic import collate
+from .losses import balanced_class_weights
 from .metrics import OccupancyMetrics, TemporalConsistency
 from .model import STGS
 from .streaming import load_checkpoint, remove_stale_temporaries, save_checkpoint
@@ -74,6 +77,29 @@ def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0, 
                 disable=not enabled or not sys.stderr.isatty())
 
 
+def label_counts(dataset, num_classes: int, progress: bool = False) -> torch.Tensor:
+    """``[num_classes]`` voxel counts of each class over the ``labels`` of every item of ``dataset`` (labels
+    outside ``[0, num_classes)`` are not counted)."""
+    counts = torch.zeros(num_classes, dtype=torch.float64)
+    with progress_bar(len(dataset), "counting labels", progress, unit="item") as bar:
+        for i in range(len(dataset)):
+            lab = torch.as_tensor(dataset[i]["labels"]).reshape(-1).long()
+            counts += torch.bincount(lab[(lab >= 0) & (lab < num_classes)], minlength=num_classes).double()
+            bar.update(1)
+    return counts
+
+
+def resolve_class_weights(config: STGSConfig, dataset, progress: bool = False) -> STGSConfig:
+    """``config`` with ``class_weights="balanced"`` replaced by the weights of ``dataset``'s labels
+    (:func:`stgs.losses.balanced_class_weights`; voxels labelled 0, which count nowhere, left out); any
+    other config as it is."""
+    if config.class_weights != "balanced":
+        return config
+    counts = label_counts(dataset, config.num_classes, progress)
+    counts[IGNORE] = 0
+    return dataclasses.replace(config, class_weights=balanced_class_weights(counts))
+
+
 def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "cpu", batch_size: int = 1,
           ckpt_every: int = 50, resume: bool = True, progress: bool = True, seed: int = 0,
           max_seconds: Optional[float] = None, stop_after: Optional[int] = None,
@@ -95,6 +121,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     ckpt = os.path.join(out_dir, "last.pt")
     if rank == 0:
         remove_stale_temporaries(ckpt)
+    config = resolve_class_weights(config, dataset, progress and rank == 0)
     torch.manual_seed(seed)  # the initial weights depend on the seed alone (a resume loads them instead)
     model = STGS(config).to(device)
     opt = torch.optim.AdamW(parameter_groups(model, config), lr=config.lr, weight_decay=config.weight_decay)

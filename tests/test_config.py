@@ -32,6 +32,10 @@ from stgs.streaming import load_checkpoint, save_checkpoint
     ("block_order", ["ffn", "dance"], "block_order must be"),
     ("num_frames", 0, "num_frames must be >= 1"),
     ("extra", [], "extra must be a mapping"),
+    ("class_weights", "rare", "class_weights must be one of"),
+    ("class_weights", [1.0] * 3, "class_weights must have num_classes = 18 entries"),
+    ("class_weights", [1.0] * 17 + [0.0], r"class_weights\[17\] must be > 0"),
+    ("class_weights", {}, "class_weights must be 'gaussianformer', 'balanced' or a list"),
 ])
 def test_bad_field_is_named(field, value, words):
     d = {**STGSConfig.preset("tiny").to_dict(), field: value}

@@ -104,3 +104,38 @@ def test_occupancy_loss_equals_masked_definition_and_handles_all_ignored():
     assert none["ce"].item() == 0.0 and none["lovasz"].item() == 0.0
     none["total"].backward()
     assert torch.isfinite(logits.grad).all() and logits.grad.abs().max() == 0.0
+
+
+def test_balanced_class_weights_follow_enet_rule():
+    from stgs.losses import balanced_class_weights
+
+    w = balanced_class_weights([0, 10, 30, 60])
+    f = torch.tensor([0.0, 0.1, 0.3, 0.6], dtype=torch.float64)
+    torch.testing.assert_close(torch.tensor(w, dtype=torch.float64), 1.0 / torch.log(1.02 + f))
+    assert w[0] > w[1] > w[2] > w[3]  # the rarer, the heavier
+    for bad in ([], [1.0, -1.0], [float("nan")], [[1.0]]):
+        with pytest.raises(ValueError, match="counts"):
+            balanced_class_weights(bad)
+
+
+def test_balanced_weights_resolved_from_the_training_labels():
+    from stgs.config import STGSConfig
+    from stgs.losses import balanced_class_weights
+    from stgs.model import STGS
+    from stgs.train import resolve_class_weights
+
+    cfg = STGSConfig.preset("tiny")
+    X, Y, Z = 32, 32, 8
+    labels = torch.full((X, Y, Z), 17, dtype=torch.uint8)
+    labels[:4] = 11
+    labels[4:5, :2] = 0  # ignored: counts nowhere
+    data = [{"labels": labels}, {"labels": labels}]
+    resolved = resolve_class_weights(STGSConfig(**{**cfg.to_dict(), "class_weights": "balanced"}), data)
+    counts = torch.zeros(18, dtype=torch.float64)
+    counts[11] = 2 * 4 * Y * Z
+    counts[17] = 2 * (X * Y * Z - 4 * Y * Z - 2 * Z)
+    assert resolved.class_weights == balanced_class_weights(counts)
+    assert resolve_class_weights(cfg, data) is cfg  # only "balanced" is resolved
+    model = STGS(STGSConfig(**{**cfg.to_dict(), "class_weights": "balanced"}))
+    with pytest.raises(ValueError, match="balanced"):
+        model.loss({"logits_per_block": [torch.zeros(1, 18, X, Y, Z)]}, {"labels": labels[None]})

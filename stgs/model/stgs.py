@@ -135,9 +135,15 @@ class STGS(nn.Module):
     def loss(self, outputs: dict, batch: dict) -> dict:
         """Per-block occupancy losses and their sum, always in float32 (also after a bfloat16 autocast forward)."""
         labels = batch["labels"]
+        weights = self.config.class_weights
+        if weights == "balanced":
+            raise ValueError("config: class_weights='balanced' is computed from the training labels by "
+                             "stgs.train.train (or stgs.train.resolve_class_weights) before the model is built")
+        weights = None if weights == "gaussianformer" else weights
         total, parts = 0.0, {}
         for i, logits in enumerate(outputs["logits_per_block"]):
-            l_ = occupancy_loss(logits.float(), labels, ce_weight=self.config.ce_weight, lovasz_weight=self.config.lovasz_weight)
+            l_ = occupancy_loss(logits.float(), labels, class_weights=weights, ce_weight=self.config.ce_weight,
+                                lovasz_weight=self.config.lovasz_weight)
             parts[f"block{i}"] = l_["total"].detach()
             total = total + l_["total"]
         return {"total": total, **parts}

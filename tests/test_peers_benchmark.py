@@ -1,0 +1,114 @@
+"""benchmarks/peers.py: its helpers, its peer loading and a smoke run (the peers themselves need CUDA builds)."""
+
+import math
+import os
+import sys
+import textwrap
+
+import pytest
+import torch
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+
+import peers  # noqa: E402
+
+from stgs_kernels import project_points  # noqa: E402
+
+
+def test_relative_error_sees_differences_and_non_finite_values():
+    a = torch.tensor([1.0, 2.0, 4.0])
+    assert peers.relative_error(a, a.clone()) == 0.0
+    assert peers.relative_error(a + torch.tensor([0.0, 0.0, 0.4]), a) == pytest.approx(0.1)
+    assert peers.relative_error(torch.tensor([1.0, float("nan"), 4.0]), a) == math.inf
+    assert math.isnan(peers.relative_error(None, a))
+
+
+def test_torch_projection_matches_project_points():
+    """The peer's projection (GaussianFormer's way, in torch) sees what our fused projection sees."""
+    from cameras import surround_lidar2img
+
+    gen = torch.Generator().manual_seed(0)
+    pts = (torch.rand(1, 40, 3, 3, generator=gen) - 0.5) * torch.tensor([60.0, 60.0, 6.0])
+    cams = surround_lidar2img(1, 6, (90, 160)).float()
+    uv, mask = peers.torch_projection(pts, cams, (90, 160))
+    pix, vis = project_points(pts, cams, (90, 160))
+    assert torch.equal(mask.reshape(vis.shape), vis)
+    assert vis.any() and not vis.all()
+    want = pix / torch.tensor([160.0, 90.0])
+    torch.testing.assert_close(uv.reshape(want.shape)[vis], want[vis], rtol=1e-5, atol=1e-6)
+
+
+def test_distinct_voxel_means_fill_distinct_voxels():
+    grid = peers.grid_for(small=True)
+    means, idx = peers.distinct_voxel_means(500, grid)
+    assert means.shape == (1, 500, 3) and idx.shape == (500, 3)
+    assert len({tuple(v) for v in idx.tolist()}) == 500
+    got = ((means[0] - torch.tensor(grid.origin)) / grid.voxel_size).floor().long()
+    assert torch.equal(got, idx)
+
+
+FAKE_LOCALAGG = textwrap.dedent('''
+    """A pure-torch stand-in for GaussianFormer's built LocalAggregator, with its documented behaviour."""
+    import torch
+
+
+    class LocalAggregator(torch.nn.Module):
+        def __init__(self, scale_multiplier, H, W, D, pc_min, grid_size, inv_softmax=False):
+            super().__init__()
+            self.mult, self.grid_size = scale_multiplier, grid_size
+            self.register_buffer("pc_min", torch.tensor(pc_min, dtype=torch.float))
+
+        def forward(self, pts, means3D, opacities, semantics, scales, cov3D):
+            pts, m, a, f, s, inv = (t[0] for t in (pts, means3D, opacities, semantics, scales, cov3D))
+            p_int = ((pts - self.pc_min) / self.grid_size).floor()
+            m_int = ((m.detach() - self.pc_min) / self.grid_size).floor()
+            radii = torch.ceil(s.detach().amax(-1) * self.mult / self.grid_size)
+            inside = ((p_int[:, None] - m_int[None]).abs() <= radii[None, :, None]).all(-1)
+            u = inv.triu()
+            sym = u + u.triu(1).transpose(-1, -2)  # GaussianFormer reads the upper triangle
+            d = pts[:, None] - m[None]
+            g = torch.exp(-0.5 * torch.einsum("nki,kij,nkj->nk", d, sym, d)) * inside
+            return (g * a[None]) @ f
+''')
+
+
+def test_a_peer_is_loaded_from_a_checkout_timed_and_compared(tmp_path):
+    package = tmp_path / "model" / "head" / "localagg" / "local_aggregate"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text(FAKE_LOCALAGG)
+    found, skipped = peers.load_peers(str(tmp_path))
+    assert "localagg" in found
+    assert "localagg_prob" in skipped and "daf" in skipped  # not in this checkout: named with the reason
+    grid = peers.grid_for(small=True)
+    w = dict(peers.ROWS["splat_a"][1], K=3_000)
+    row = peers.splat_row(w, grid, torch.device("cpu"), found, repeats=1, small=True)
+    assert set(row["impls"]) == {"peer", "compat", "native"}
+    assert all(r["forward_ms"] > 0 and r["forward_backward_ms"] > 0 for r in row["impls"].values())
+    agreement = row["agreement"]
+    assert set(agreement) == {"out:logits", "grad:means3D", "grad:opacities", "grad:semantics", "grad:cov3D"}
+    assert all(v < 1e-4 for v in agreement.values()), agreement
+
+
+def test_a_disagreeing_peer_is_reported(tmp_path):
+    package = tmp_path / "model" / "head" / "localagg" / "local_aggregate"
+    package.mkdir(parents=True)
+    # the same peer, but reading the symmetric part of cov3D: its cov3D gradient splits each off-diagonal term
+    (package / "__init__.py").write_text(FAKE_LOCALAGG.replace("u = inv.triu()", "u = (0.5 * (inv + inv.mT)).triu()"))
+    found, _ = peers.load_peers(str(tmp_path))
+    grid = peers.grid_for(small=True)
+    row = peers.splat_row(dict(peers.ROWS["splat_a"][1], K=3_000), grid, torch.device("cpu"), found, 1, True)
+    assert row["agreement"]["out:logits"] < 1e-4  # symmetric inputs: the same values
+    assert row["agreement"]["grad:cov3D"] > 0.1  # but the gradient's split differs
+
+
+def test_smoke_run_times_our_rows_without_peers(tmp_path):
+    out = tmp_path / "peers.json"
+    res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a,prob_a,daf,daf_proj,subm",
+                      "--json", str(out)])
+    assert out.exists()
+    assert set(res["rows"]) == {"splat_a", "prob_a", "daf", "daf_proj", "subm"}
+    assert set(res["rows"]["daf_proj"]["impls"]) == {"sample_multiview"}
+    assert set(res["rows"]["subm"]["impls"]) == {"SubmanifoldConv3d", "rulebook reused"}
+    assert "spconv" in res["skipped"] and "localagg" in res["skipped"]
+    with pytest.raises(SystemExit):
+        peers.main(["--device", "cpu", "--rows", "splat_z"])
