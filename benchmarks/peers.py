@@ -135,12 +135,47 @@ def run_with_grads(fn, wrt, grads):
     return outs, got
 
 
-def time_impl(fn, wrt, grads, device, repeats, warmup=2) -> dict:
+PROFILE = {"dir": None}  # set by --host-profile: where each impl's host profile is written
+
+
+def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
     def fwd():
         with torch.no_grad():
             return fn()
 
-    return measure(fwd, lambda: run_with_grads(fn, wrt, grads), device, repeats, warmup)
+    def fwd_bwd():
+        return run_with_grads(fn, wrt, grads)
+
+    row = measure(fwd, fwd_bwd, device, repeats, warmup)
+    if PROFILE["dir"] and label:
+        for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+            profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.txt"))
+    return row
+
+
+def profile_host(fn, device, path, calls=30) -> None:
+    """cProfile of ``calls`` calls queued back to back (one synchronisation at the end): where the host's
+    time goes, by function, sorted by own time."""
+    import cProfile
+    import io
+    import pstats
+
+    prof = cProfile.Profile()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    prof.enable()
+    for _ in range(calls):
+        fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    prof.disable()
+    wall = (time.perf_counter() - t0) / calls * 1e3
+    out = io.StringIO()
+    pstats.Stats(prof, stream=out).sort_stats("tottime").print_stats(40)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as fh:
+        fh.write(f"{calls} calls, {wall:.3f} ms per call under the profiler\n{out.getvalue()}")
 
 
 def relative_error(ours: torch.Tensor, peer: torch.Tensor) -> float:
@@ -215,7 +250,8 @@ def splat_row(w, grid, device, peers, repeats, small):
     for name, fn in [("peer", peer)] + list(impls.items()):
         if fn is None:
             continue
-        row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats)
+        row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats,
+                                       label=None if name == "peer" else f"{w['mode']}_{K}_{name}")
     if peer is not None:
         grads = output_grads(peer)
         row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)
@@ -307,7 +343,8 @@ def sampling_rows(w, device, peers, repeats, small, with_projection):
     impls = ([("peer", peer)] if have_peer else []) + list(ours.items())
     grads = output_grads(impls[0][1])
     for name, fn in impls:
-        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats)
+        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats,
+                                       label=None if name == "peer" else name.replace(".", "_"))
     if have_peer:
         row["agreement"] = agreement(impls[1][1], peer, wrt, names, grads, out_names)
     return row
@@ -355,7 +392,7 @@ def subm_row(w, grid, device, peers, repeats, small):
     for name, (layer, fn) in peer_fns.items():
         row["impls"][name] = time_impl(fn, [feats, layer.weight], grads, device, repeats)
     for name, fn in impls.items():
-        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats)
+        row["impls"][name] = time_impl(fn, wrt, grads, device, repeats, label="subm_" + name.replace(" ", "_"))
     for name, (layer, fn) in peer_fns.items():
         ours_out, ours_grad = run_with_grads(impls["SubmanifoldConv3d"], wrt, grads)
         peer_out, peer_grad = run_with_grads(fn, [feats, layer.weight], grads)
@@ -399,7 +436,9 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--json", default=None)
+    p.add_argument("--host-profile", default=None, help="a folder for a cProfile of each of our impls' calls")
     args = p.parse_args(argv)
+    PROFILE["dir"] = args.host_profile
     device = torch.device(args.device)
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
