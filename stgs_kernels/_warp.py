@@ -84,7 +84,32 @@ def _descriptor(x, held: list):
         return x
     t = dense(x)
     held.append(t)
-    return wp.from_torch(t, requires_grad=False, return_ctype=True)
+    make = _array_descriptor_type()
+    if make is None:
+        return wp.from_torch(t, requires_grad=False, return_ctype=True)
+    size = t.element_size()
+    return make(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
+
+
+_DESCRIPTOR = []
+
+
+def _array_descriptor_type():
+    """The ctypes class of Warp's array descriptors, to build one directly from a tensor's pointer, shape and
+    byte strides: what ``wp.from_torch(t, return_ctype=True)`` builds, without its dtype lookups. The class is
+    not public, so it is taken from one ``from_torch`` descriptor and checked against it field by field;
+    ``None`` (use ``from_torch``) if a Warp version builds it differently."""
+    if not _DESCRIPTOR:
+        probe = torch.zeros(2, 3, dtype=torch.float32)[:, 1:]
+        want = wp.from_torch(probe, requires_grad=False, return_ctype=True)
+        cls = type(want)
+        try:
+            got = cls(probe.data_ptr(), 0, 2, probe.shape, [s * 4 for s in probe.stride()])
+            same = bytes(memoryview(got)) == bytes(memoryview(want))
+        except Exception:  # another constructor: keep Warp's own path
+            same = False
+        _DESCRIPTOR.append(cls if same else None)
+    return _DESCRIPTOR[0]
 
 
 _module_locks: dict = {}
@@ -124,12 +149,61 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
             _launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
 
 
+# Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
+# and per thread (a recorded launch holds its arguments, so two threads must never share one). The first
+# launch of a kernel goes through ``wp.launch``, which checks every argument against the kernel's signature;
+# later ones only swap the arguments in (``set_param_at_index_from_ctype``), which costs a fraction of
+# ``wp.launch``'s per-argument packing, and check the array ranks.
+_recorded = threading.local()
+
+
+def _plain(x):
+    """A launch argument as ``set_param_at_index_from_ctype`` takes it: array descriptors as they are, Warp
+    scalars as Python numbers."""
+    return x.value if isinstance(x, (wp.float32, wp.float64, wp.float16)) else x
+
+
+def _ranks(kernel) -> list:
+    """Each argument's array rank (None for a scalar), to check the descriptors of a replayed launch."""
+    return [getattr(a.type, "ndim", None) if wp.types.is_array(a.type) else None for a in kernel.adj.args]
+
+
+def _set_args(cmd, ranks, args, adjoint_half: bool, kernel) -> None:
+    if len(args) != len(ranks):
+        raise TypeError(f"kernel {kernel.key} takes {len(ranks)} arguments, got {len(args)}")
+    for i, (x, rank) in enumerate(zip(args, ranks)):
+        if rank is not None and getattr(x, "ndim", rank) != rank:
+            raise TypeError(f"kernel {kernel.key}: argument {kernel.adj.args[i].label} must be an array of rank "
+                            f"{rank}, got rank {x.ndim}")
+        cmd.set_param_at_index_from_ctype(i, _plain(x), adjoint=adjoint_half)
+
+
 def _launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
-    if block_dim > 0:
-        wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
-                        adjoint=adjoint, adj_inputs=adj)
+    table = getattr(_recorded, "table", None)
+    if table is None:
+        table = _recorded.table = {}
+    key = (id(kernel), dev.alias, adjoint, block_dim)
+    entry = table.get(key)
+    if entry is None:
+        if block_dim > 0:
+            cmd = wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
+                                  adjoint=adjoint, adj_inputs=adj, record_cmd=True)
+        else:
+            cmd = wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint,
+                            adj_inputs=adj, record_cmd=True)
+        table[key] = entry = [cmd, dim, _ranks(kernel), kernel]  # the kernel kept alive with its id
     else:
-        wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
+        cmd, last, ranks, _ = entry
+        if dim != last:
+            # a tiled launch's last dimension is the block size Warp resolved for the device (1 on the CPU
+            # unless CPU blocks are enabled), which the recorded launch holds
+            dims = [dim, cmd.block_dim] if block_dim > 0 else [dim]
+            cmd.set_dim(dims)
+            entry[1] = dim
+        _set_args(cmd, ranks, args, False, kernel)
+        if adjoint:
+            _set_args(cmd, ranks, adj, True, kernel)
+    entry[0].launch(stream)
 
 
 # the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on
