@@ -182,7 +182,8 @@ def _launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
     table = getattr(_recorded, "table", None)
     if table is None:
         table = _recorded.table = {}
-    key = (id(kernel), dev.alias, adjoint, block_dim)
+    # on the CPU the block size a tiled launch gets depends on wp.config.enable_cpu_blocks at launch time
+    key = (id(kernel), dev.alias, adjoint, block_dim, bool(wp.config.enable_cpu_blocks) and dev.is_cpu)
     entry = table.get(key)
     if entry is None:
         if block_dim > 0:
