@@ -22,10 +22,10 @@ def test_cuda_codegen(name, tmp_path):
 
 
 def test_tiled_block_sizes_match_the_ops():
-    from stgs_kernels.sampling import op
+    from stgs_kernels.sampling import custom_ops
     from stgs_kernels.sparse_conv import gemm_kernels
 
-    assert MODULES["stgs_kernels.sampling.backward_kernels"] == op.BACKWARD_LANES == 32
+    assert MODULES["stgs_kernels.sampling.backward_kernels"] == custom_ops.BACKWARD_LANES == 32
     assert MODULES["stgs_kernels.sparse_conv.gemm_kernels"] == gemm_kernels.GEMM_THREADS == 128
     # every kernel module of the package is listed (and so compiled here and by compile_kernels on CUDA)
     import glob

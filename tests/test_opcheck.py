@@ -8,20 +8,21 @@ import torch
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
                           splat_gaussians_cov, submanifold_conv3d)
 from stgs_kernels.compat.sparse4d import deformable_aggregation
+from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
-from stgs_kernels.sampling import op as sampling_op
-from stgs_kernels.sparse_conv import op as conv_op
-from stgs_kernels.splat import op as splat_op
+from stgs_kernels.sampling import custom_ops as sampling_ops
+from stgs_kernels.sparse_conv import custom_ops as conv_ops
+from stgs_kernels.splat import custom_ops as splat_ops
 
 from cameras import surround_lidar2img
 
 # module -> the names under which it holds its custom ops
 OPS = {
-    splat_op: ["_inverse_covariance", "_inverse_covariance_backward", "_splat_support", "_splat_forward",
+    splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_splat_support", "_splat_forward",
                "_splat_backward"],
-    sampling_op: ["_sample_forward", "_sample_backward", "_project", "_project_backward"],
-    conv_op: ["_subm_conv", "_subm_conv_backward"],
-    render_op: ["_raycast"],
+    sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward"],
+    conv_ops: ["_subm_conv", "_subm_conv_backward"],
+    render_ops: ["_raycast"],
 }
 
 

@@ -132,11 +132,11 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
     # in a group than lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4
     import warp as wp
 
-    from stgs_kernels.sampling import kernels as K, op
+    from stgs_kernels.sampling import custom_ops, kernels as K
 
-    monkeypatch.setattr(op, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
+    monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    assert op.BACKWARD_LANES == 32
+    assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
     out = sample_multiview(levels, pts, cams, IMG, w)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(5))
@@ -439,48 +439,79 @@ def test_torch_compile_and_opcheck(device):
                           (pts.detach().reshape(-1, 3), cams.reshape(N, 16), N, [32.0, 48.0], 1e-5))
 
 
-def test_bad_input_raises_clear_errors(device):
-    levels, pts, cams, w = make_inputs(1, 4, 2, 3, 8, 2, device, seed=11)
-    levels = [t.detach() for t in levels]
-    pts, w = pts.detach(), w.detach()
-    cases = [
-        ((levels, pts[0], cams, IMG, w), {}, ValueError, "points"),
-        ((levels, pts, cams[0], IMG, w), {}, ValueError, "lidar2img"),
-        ((levels, pts, cams[:, :2], IMG, w), {}, ValueError, "features"),
-        ((levels, pts, cams, IMG, w[..., :1, :]), {}, ValueError, "weights"),
-        ((levels, pts, cams, IMG, w[..., :2, :]), {}, ValueError, "weights"),
-        ((levels, pts, cams, IMG, torch.rand(1, 4, 2, 3, 3, 3, device=device)), {}, ValueError, "groups"),
-        ((levels, pts.long(), cams, IMG, w), {}, TypeError, "points"),
-        ((levels, pts, cams.int(), IMG, w), {}, TypeError, "lidar2img"),
-        (([t.int() for t in levels], pts, cams, IMG, w), {}, TypeError, "features"),
-        (([], pts, cams, IMG, w), {}, ValueError, "features"),
-        (([levels[0], levels[1][:, :2]], pts, cams, IMG, w[..., :2, :]), {}, ValueError, "features"),
-        ((levels, pts, cams, (0, 48), w), {}, ValueError, "image_size"),
-        ((levels, pts, cams, 32, w), {}, ValueError, "image_size"),
-        ((flatten_levels(levels)[0], pts, cams, IMG, w), {}, ValueError, "spatial_shapes"),
-        ((flatten_levels(levels)[0], pts, cams, IMG, w), {"spatial_shapes": [[8, 12], [4, 6], [3, 4]]},
-         ValueError, "spatial_shapes"),
-        ((flatten_levels(levels)[0], pts, cams, IMG, w),
-         {"spatial_shapes": torch.tensor(SHAPES), "level_start_index": torch.tensor([0, 90, 120])},
-         ValueError, "level_start_index"),
-    ]
+def _nan_camera(cams):
     bad = cams.clone()
     bad[0, 1, 0, 0] = float("nan")
-    cases.append(((levels, pts, bad, IMG, w), {}, ValueError, "non-finite"))
+    return bad
+
+
+def _singular_camera(cams):
     singular = cams.clone()
     singular[0, 2, 1, :3] = singular[0, 2, 0, :3]
-    cases.append(((levels, pts, singular, IMG, w), {}, ValueError, "singular"))
-    for args, kw, err, word in cases:
-        with pytest.raises(err, match=word):
-            sample_multiview(*args, **kw)
+    return singular
+
+
+# one bad argument per case (the rest valid): the error type and the word its message must name
+BAD_SAMPLING_INPUTS = {
+    "points rank": (lambda lv, p, c, w: ((lv, p[0], c, IMG, w), {}), ValueError, "points"),
+    "lidar2img rank": (lambda lv, p, c, w: ((lv, p, c[0], IMG, w), {}), ValueError, "lidar2img"),
+    "camera count": (lambda lv, p, c, w: ((lv, p, c[:, :2], IMG, w), {}), ValueError, "features"),
+    "weights levels": (lambda lv, p, c, w: ((lv, p, c, IMG, w[..., :1, :]), {}), ValueError, "weights"),
+    "weights levels 2": (lambda lv, p, c, w: ((lv, p, c, IMG, w[..., :2, :]), {}), ValueError, "weights"),
+    "groups": (lambda lv, p, c, w: ((lv, p, c, IMG, torch.rand(1, 4, 2, 3, 3, 3, device=p.device)), {}),
+               ValueError, "groups"),
+    "integer points": (lambda lv, p, c, w: ((lv, p.long(), c, IMG, w), {}), TypeError, "points"),
+    "integer lidar2img": (lambda lv, p, c, w: ((lv, p, c.int(), IMG, w), {}), TypeError, "lidar2img"),
+    "integer features": (lambda lv, p, c, w: (([t.int() for t in lv], p, c, IMG, w), {}), TypeError, "features"),
+    "no level": (lambda lv, p, c, w: (([], p, c, IMG, w), {}), ValueError, "features"),
+    "level cameras": (lambda lv, p, c, w: (([lv[0], lv[1][:, :2]], p, c, IMG, w[..., :2, :]), {}), ValueError,
+                      "features"),
+    "image_size zero": (lambda lv, p, c, w: ((lv, p, c, (0, 48), w), {}), ValueError, "image_size"),
+    "image_size int": (lambda lv, p, c, w: ((lv, p, c, 32, w), {}), ValueError, "image_size"),
+    "flat without shapes": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w), {}), ValueError,
+                            "spatial_shapes"),
+    "flat wrong shapes": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w),
+                                               {"spatial_shapes": [[8, 12], [4, 6], [3, 4]]}), ValueError,
+                          "spatial_shapes"),
+    "level_start_index": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w),
+                                               {"spatial_shapes": torch.tensor(SHAPES),
+                                                "level_start_index": torch.tensor([0, 90, 120])}),
+                          ValueError, "level_start_index"),
+    "non-finite camera": (lambda lv, p, c, w: ((lv, p, _nan_camera(c), IMG, w), {}), ValueError, "non-finite"),
+    "singular camera": (lambda lv, p, c, w: ((lv, p, _singular_camera(c), IMG, w), {}), ValueError, "singular"),
+}
+
+
+def _sampling_inputs(device):
+    levels, pts, cams, w = make_inputs(1, 4, 2, 3, 8, 2, device, seed=11)
+    return [t.detach() for t in levels], pts.detach(), cams, w.detach()
+
+
+@pytest.mark.parametrize("case", list(BAD_SAMPLING_INPUTS))
+def test_bad_input_raises_clear_errors(device, case):
+    make, err, word = BAD_SAMPLING_INPUTS[case]
+    args, kw = make(*_sampling_inputs(device))
+    with pytest.raises(err, match=word):
+        sample_multiview(*args, **kw)
+
+
+def test_project_points_names_a_singular_camera(device):
+    levels, pts, cams, w = _sampling_inputs(device)
     with pytest.raises(ValueError, match="singular"):
-        project_points(pts, singular, IMG)
-    if torch.cuda.is_available():
-        other = "cpu" if device.type == "cuda" else "cuda"
-        with pytest.raises(ValueError, match="weights"):
-            sample_multiview(levels, pts, cams, IMG, w.to(other))
-        with pytest.raises(ValueError, match="lidar2img"):
-            sample_multiview(levels, pts, cams.to(other), IMG, w)
+        project_points(pts, _singular_camera(cams), IMG)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device")
+@pytest.mark.parametrize("moved", ["weights", "lidar2img"])
+def test_inputs_on_two_devices_are_named(device, moved):
+    levels, pts, cams, w = _sampling_inputs(device)
+    other = "cpu" if device.type == "cuda" else "cuda"
+    if moved == "weights":
+        w = w.to(other)
+    else:
+        cams = cams.to(other)
+    with pytest.raises(ValueError, match=moved):
+        sample_multiview(levels, pts, cams, IMG, w)
 
 
 @pytest.mark.parametrize("B,Q,P,N,C,G,shapes,ordered", [

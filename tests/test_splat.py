@@ -7,7 +7,7 @@ import torch
 
 from stgs_kernels import GridSpec, splat_gaussians, splat_gaussians_cov
 from stgs_kernels.splat import reference as ref
-from stgs_kernels.splat.op import _inverse_covariance, _splat_support
+from stgs_kernels.splat.custom_ops import _inverse_covariance, _splat_support
 
 from helpers import as_tuple, assert_close, random_gaussians, weighted_sum
 
@@ -268,37 +268,49 @@ def test_torch_compile_and_opcheck(device):
     torch.library.opcheck(torch.ops.stgs.inverse_covariance.default, (s, r, 1e-4))
 
 
-def test_bad_input_raises_clear_errors(device):
+# one bad argument per case (the rest valid): the error type and the word its message must name
+BAD_SPLAT_INPUTS = {
+    "means rank": (lambda m, s, r, a, f: ((m[0], s, r, a, f, SMALL), {}), ValueError, "means"),
+    "scales width": (lambda m, s, r, a, f: ((m, s[..., :2], r, a, f, SMALL), {}), ValueError, "scales"),
+    "rotations width": (lambda m, s, r, a, f: ((m, s, r[..., :3], a, f, SMALL), {}), ValueError, "rotations"),
+    "opacities batch": (lambda m, s, r, a, f: ((m, s, r, a[:1], f, SMALL), {}), ValueError, "opacities"),
+    "features count": (lambda m, s, r, a, f: ((m, s, r, a, f[:, :4], SMALL), {}), ValueError, "features"),
+    "no channel": (lambda m, s, r, a, f: ((m, s, r, a, f[..., :0], SMALL), {}), ValueError, "features"),
+    "integer means": (lambda m, s, r, a, f: ((m.long(), s, r, a, f, SMALL), {}), TypeError, "means"),
+    "integer features": (lambda m, s, r, a, f: ((m, s, r, a, f.int(), SMALL), {}), TypeError, "features"),
+    "list means": (lambda m, s, r, a, f: ((m.tolist(), s, r, a, f, SMALL), {}), TypeError, "means"),
+    "grid tuple": (lambda m, s, r, a, f: ((m, s, r, a, f, (200, 200, 16)), {}), TypeError, "grid"),
+    "mode": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"mode": "max"}), ValueError, "mode"),
+    "support": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"support": "sphere"}), ValueError, "support"),
+    "sigma zero": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"sigma": 0.0}), ValueError, "sigma"),
+    "sigma nan": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"sigma": float("nan")}), ValueError, "sigma"),
+    "min_scale": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"min_scale": 0.0}), ValueError, "min_scale"),
+    "min_cube_radius": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"min_cube_radius": -1}), ValueError,
+                        "min_cube_radius"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_SPLAT_INPUTS))
+def test_bad_input_raises_clear_errors(device, case):
+    make, err, word = BAD_SPLAT_INPUTS[case]
+    args, kw = make(*[t.detach() for t in random_gaussians(2, 5, 3, SMALL, device)])
+    with pytest.raises(err, match=word):
+        splat_gaussians(*args, **kw)
+
+
+@pytest.mark.parametrize("shape", [(2, 5, 3, 4), (2, 5, 5)])
+def test_bad_inverse_covariance_shape_is_named(device, shape):
     m, s, r, a, f = [t.detach() for t in random_gaussians(2, 5, 3, SMALL, device)]
-    cases = [
-        ((m[0], s, r, a, f, SMALL), {}, ValueError, "means"),
-        ((m, s[..., :2], r, a, f, SMALL), {}, ValueError, "scales"),
-        ((m, s, r[..., :3], a, f, SMALL), {}, ValueError, "rotations"),
-        ((m, s, r, a[:1], f, SMALL), {}, ValueError, "opacities"),
-        ((m, s, r, a, f[:, :4], SMALL), {}, ValueError, "features"),
-        ((m, s, r, a, f[..., :0], SMALL), {}, ValueError, "features"),
-        ((m.long(), s, r, a, f, SMALL), {}, TypeError, "means"),
-        ((m, s, r, a, f.int(), SMALL), {}, TypeError, "features"),
-        ((m.tolist(), s, r, a, f, SMALL), {}, TypeError, "means"),
-        ((m, s, r, a, f, (200, 200, 16)), {}, TypeError, "grid"),
-        ((m, s, r, a, f, SMALL), {"mode": "max"}, ValueError, "mode"),
-        ((m, s, r, a, f, SMALL), {"support": "sphere"}, ValueError, "support"),
-        ((m, s, r, a, f, SMALL), {"sigma": 0.0}, ValueError, "sigma"),
-        ((m, s, r, a, f, SMALL), {"sigma": float("nan")}, ValueError, "sigma"),
-        ((m, s, r, a, f, SMALL), {"min_scale": 0.0}, ValueError, "min_scale"),
-        ((m, s, r, a, f, SMALL), {"min_cube_radius": -1}, ValueError, "min_cube_radius"),
-    ]
-    for args, kw, err, word in cases:
-        with pytest.raises(err, match=word):
-            splat_gaussians(*args, **kw)
     with pytest.raises(ValueError, match="inv_cov"):
-        splat_gaussians_cov(m, torch.zeros(2, 5, 3, 4, device=device), a, f, SMALL)
-    with pytest.raises(ValueError, match="inv_cov"):
-        splat_gaussians_cov(m, torch.zeros(2, 5, 5, device=device), a, f, SMALL)
-    if torch.cuda.is_available():
-        other = "cpu" if device.type == "cuda" else "cuda"
-        with pytest.raises(ValueError, match="features"):
-            splat_gaussians(m, s, r, a, f.to(other), SMALL)
+        splat_gaussians_cov(m, torch.zeros(shape, device=device), a, f, SMALL)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device")
+def test_inputs_on_two_devices_are_named(device):
+    m, s, r, a, f = [t.detach() for t in random_gaussians(2, 5, 3, SMALL, device)]
+    other = "cpu" if device.type == "cuda" else "cuda"
+    with pytest.raises(ValueError, match="features"):
+        splat_gaussians(m, s, r, a, f.to(other), SMALL)
 
 
 @pytest.mark.parametrize("kwargs,word", [

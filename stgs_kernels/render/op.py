@@ -1,6 +1,7 @@
 """Render labelled voxel grids from cameras (the synthetic world's cameras and the occupancy pictures).
 
-Public: :func:`render_voxels`. Forward only (rendering is data generation and visualisation).
+Public: :func:`render_voxels`, around the registered op of ``custom_ops.py``. Forward only (rendering is data
+generation and visualisation).
 """
 
 from __future__ import annotations
@@ -9,9 +10,8 @@ from typing import Optional, Sequence
 
 import torch
 
-from .. import _warp
 from ..grid import GridSpec
-from . import kernels as K
+from . import custom_ops as ops
 
 # a colour per class of the 18-class convention (others .. vegetation, empty), RGB in [0, 1]
 DEFAULT_PALETTE = (
@@ -21,31 +21,6 @@ DEFAULT_PALETTE = (
     (0.0, 0.69, 0.0), (1.0, 1.0, 1.0),
 )
 SKY = (0.62, 0.74, 0.86)
-
-
-@torch.library.custom_op("stgs::raycast_voxels", mutates_args=())
-def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_size: Sequence[int],
-             origin: Sequence[float], voxel: float, shape: Sequence[int], empty_class: int,
-             max_depth: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """labels [B, V] int32, inv_cams [B*N, 16] float32 -> depth, hit, face, cell, each [B*N, H*W]."""
-    H, W = image_size
-    images = inv_cams.shape[0]
-    depth = torch.empty(images, H * W, dtype=torch.float32, device=labels.device)
-    hit, face, cell = (torch.empty(images, H * W, dtype=torch.int32, device=labels.device) for _ in range(3))
-    if images * H * W > 0:
-        _warp.launch(K.raycast_kernel, images * H * W,
-                     [labels, inv_cams, int(num_cams), int(H), int(W),
-                      *(float(v) for v in origin), float(voxel), *(int(s) for s in shape), int(empty_class),
-                      float(max_depth), depth, hit, face, cell], like=labels)
-    return depth, hit, face, cell
-
-
-@_raycast.register_fake
-def _(labels, inv_cams, num_cams, image_size, origin, voxel, shape, empty_class, max_depth):
-    H, W = image_size
-    n = inv_cams.shape[0]
-    f = labels.new_empty(n, H * W, dtype=torch.float32)
-    return f, labels.new_empty(n, H * W), labels.new_empty(n, H * W), labels.new_empty(n, H * W)
 
 
 def _texture(cell: torch.Tensor) -> torch.Tensor:
@@ -87,7 +62,7 @@ def render_voxels(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
     B, N = lidar2img.shape[:2]
     inv = torch.linalg.inv(lidar2img.detach().double()).float().reshape(B * N, 16).contiguous()
     lab = labels.to(torch.int32).reshape(B, -1).contiguous()
-    depth, hit, face, cell = _raycast(lab, inv.to(labels.device), N, [H, W], list(grid.origin), grid.voxel_size,
+    depth, hit, face, cell = ops._raycast(lab, inv.to(labels.device), N, [H, W], list(grid.origin), grid.voxel_size,
                                       list(grid.shape), int(empty_class), float(max_depth))
     pal = torch.tensor(palette or DEFAULT_PALETTE, dtype=torch.float32, device=labels.device)
     sky = torch.tensor(SKY, dtype=torch.float32, device=labels.device)

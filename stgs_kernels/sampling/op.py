@@ -1,5 +1,5 @@
-"""Torch ops of multi-camera multi-scale deformable sampling (Warp kernels in ``kernels.py``, the backward in
-``backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``).
+"""Multi-camera multi-scale deformable sampling: the public functions, their input checks and the query order,
+around the registered ops of ``custom_ops.py``.
 
 Public: :func:`project_points` and :func:`sample_multiview`. The custom ops ``stgs::sample_forward`` /
 ``stgs::sample_backward`` take either 3D points with cameras (projection fused into the kernels) or given
@@ -16,27 +16,8 @@ import torch
 from .. import _warp
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from .._checks import bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
-from . import backward_kernels as BK
-from . import feature_grad_kernels as FK
-from . import kernels as K
+from . import custom_ops as ops
 
-
-_dense = _warp.dense
-_scalar = _warp.scalar
-
-
-def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
-    """(layout, channels per thread, threads per query row) of the forward kernel.
-
-    GPU: 4 channels a thread, strided by ceil(C / 4), summed in registers (neighbouring threads read
-    neighbouring channels of a tap; each projection serves 4 channels). Serial CPU: all channels in one
-    thread, so that projection and taps are computed once per sample."""
-    if t.device.type == "cpu":
-        return int(K.LAYOUT_BLOCK), channels, 1
-    return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
-
-
-BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
 # in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
@@ -50,274 +31,6 @@ def _check_feature_grad(feature_grad) -> str:
     if feature_grad not in FEATURE_GRADS:
         raise ValueError(f"feature_grad must be one of {FEATURE_GRADS}, got {feature_grad!r}")
     return feature_grad
-
-
-def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
-    if feature_grad == "auto":
-        feature_grad = "scatter" if feats.device.type == "cpu" else "gather"
-    return feature_grad == "gather" and feats.numel() > 0
-
-
-def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
-                           points_per_query: int, num_cams: int, num_groups: int, image_size, depth_eps: float):
-    """dL/dfeats ``[B * N, S, C]`` with one integer atomic per tap instead of one float atomic per tap and
-    channel (see ``feature_grad_kernels``): taps counted per pixel, sorted into per-pixel runs, summed per
-    pixel. No sync; the run buffers are sized for every tap of every sample (8 bytes each with float32: the
-    number of visible ones is only known on the device)."""
-    n_img, n_pix, C = feats.shape
-    n_samples = weights.shape[0]
-    n_levels = shapes.shape[0]
-    n_taps = 4 * n_samples * n_levels
-    if n_img * n_pix >= 2 ** 31 - 1 or n_taps >= 2 ** 31:
-        raise ValueError("the gathered feature gradient needs fewer than 2^31 pixels and taps")
-    dt = weights.dtype  # the gradient is summed in the compute type (feats may be stored in half precision)
-    dev = feats.device
-    geometry = [shapes, start, int(mode), points, cams, locs, int(num_queries), int(points_per_query),
-                int(num_cams), int(n_pix), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
-                _scalar(dt, depth_eps)]
-    kernel = _warp.concrete_kernel(FK.tap_runs_kernel, dt)
-    counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
-    none = torch.empty(0, dtype=torch.int32, device=dev)
-    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, weights.new_empty(0)], like=feats)
-    runs = torch.zeros(n_img * n_pix + 1, dtype=torch.int32, device=dev)
-    torch.cumsum(counts, 0, out=runs[1:])
-    cursor = runs[:-1].clone()
-    entry_id = torch.empty(n_taps, dtype=torch.int32, device=dev)
-    entry_weight = weights.new_empty(n_taps)
-    _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_weight], like=feats)
-    grad_feats = torch.empty_like(feats, dtype=dt)
-    _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), n_img * n_pix * C,
-                 [runs, entry_id, entry_weight, weights, grad_out, int(points_per_query * num_cams), int(n_levels),
-                  int(num_groups), grad_feats], like=feats)
-    return grad_feats
-
-
-def _geometry_grads(points, locs, weights, need: bool, mode: int):
-    """Output buffers of the point, location and weight gradients (empty 2D where not computed; the point
-    gradient only with projected points, the location gradient only with given ones)."""
-    def buf(t, used):
-        # separate tensors: a custom op's outputs must not alias each other
-        return torch.empty_like(t) if need and used else t.new_empty(0, t.shape[1])
-    return buf(points, mode != LOCATE_GIVEN), buf(locs, mode == LOCATE_GIVEN), buf(weights, True)
-
-
-# ----------------------------------------------------------------------------------------------------
-# sampling
-
-
-@torch.library.custom_op("stgs::sample_forward", mutates_args=())
-def _sample_forward(
-    feats: torch.Tensor,
-    shapes: torch.Tensor,
-    start: torch.Tensor,
-    mode: int,
-    points: torch.Tensor,
-    cams: torch.Tensor,
-    locs: torch.Tensor,
-    weights: torch.Tensor,
-    order: torch.Tensor,
-    num_queries: int,
-    points_per_query: int,
-    num_cams: int,
-    num_groups: int,
-    image_size: Sequence[float],
-    depth_eps: float,
-    feature_grad: str,
-) -> torch.Tensor:
-    """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
-    weights [R*N, L*G], order [B*Q] int32 (a permutation of the rows, or empty) -> out [B*Q, C]
-    (B*Q = R / points_per_query)."""
-    C = feats.shape[-1]
-    rows = weights.shape[0] // max(1, num_cams * points_per_query)
-    dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
-    out = feats.new_empty(rows, C, dtype=dt)
-    if rows > 0:
-        layout, cpt, per_row = _channel_layout(feats, C)
-        _warp.launch(
-            _warp.concrete_kernel(K.sample_forward_kernel, dt, feats.dtype),
-            rows * per_row,
-            [feats, shapes, start, int(mode), points, cams, locs, weights, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt,
-             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
-            like=feats,
-        )
-    return out
-
-
-@_sample_forward.register_fake
-def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query, num_cams,
-      num_groups, image_size, depth_eps, feature_grad):
-    rows = weights.shape[0] // max(1, num_cams * points_per_query)
-    return feats.new_empty(rows, feats.shape[-1], dtype=weights.dtype)
-
-
-@torch.library.custom_op("stgs::sample_backward", mutates_args=())
-def _sample_backward(
-    grad_out: torch.Tensor,
-    feats: torch.Tensor,
-    shapes: torch.Tensor,
-    start: torch.Tensor,
-    mode: int,
-    points: torch.Tensor,
-    cams: torch.Tensor,
-    locs: torch.Tensor,
-    weights: torch.Tensor,
-    order: torch.Tensor,
-    num_queries: int,
-    points_per_query: int,
-    num_cams: int,
-    num_groups: int,
-    image_size: Sequence[float],
-    depth_eps: float,
-    feature_grad: str,
-    need_feats: bool,
-    need_geometry: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients of (feats, points, locs, weights) of ``stgs::sample_forward``. Only what is asked for is
-    computed: without ``need_feats`` the feature gradient is an empty tensor (no scatter, no feature-sized
-    buffer: the model's history frames come from the backbone without gradient); without ``need_geometry``
-    the point, location and weight gradients are empty."""
-    grad_out = _dense(grad_out)  # compact a broadcast gradient once
-    # gradients not asked for are empty arrays of the kernel's ranks; every element of the geometry
-    # gradients is written by the kernel, the feature gradient is added to
-    dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
-    # summed in dt and rounded to feats' dtype at the end
-    scatter = need_feats and not _gathers_feature_grad(feats, feature_grad)
-    if need_feats and not scatter:
-        grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
-                                            num_queries, points_per_query, num_cams, num_groups, image_size,
-                                            depth_eps)
-    else:
-        grad_feats = torch.zeros_like(feats, dtype=dt) if scatter else feats.new_empty(0, 0, 0, dtype=dt)
-    grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
-    rows, C = grad_out.shape
-    if rows > 0 and (scatter or need_geometry):
-        # without the scatter, the kernel with the feature gradient compiled out does the geometry
-        kernel = BK.sample_backward_kernel if scatter else BK.sample_geometry_backward_kernel
-        _warp.launch(
-            _warp.concrete_kernel(kernel, dt, feats.dtype),
-            rows,
-            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups),
-             int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
-             _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
-            like=feats,
-            block_dim=BACKWARD_LANES,
-        )
-    elif need_geometry:
-        for t in (grad_points, grad_locs, grad_weights):
-            t.zero_()
-    return grad_feats.to(feats.dtype), grad_points, grad_locs, grad_weights
-
-
-@_sample_backward.register_fake
-def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query,
-      num_cams, num_groups, image_size, depth_eps, feature_grad, need_feats, need_geometry):
-    return ((torch.empty_like(feats) if need_feats else feats.new_empty(0, 0, 0)),
-            *_geometry_grads(points, locs, weights, need_geometry, mode))
-
-
-def _sample_setup(ctx, inputs, output):
-    feats, shapes, start, mode, points, cams, locs, weights, order, *rest = inputs
-    ctx.save_for_backward(feats, shapes, start, points, cams, locs, weights, order)
-    ctx.mode = mode
-    ctx.rest = rest
-
-
-def _sample_grad(ctx, grad_out):
-    feats, shapes, start, points, cams, locs, weights, order = ctx.saved_tensors
-    need = ctx.needs_input_grad
-    need_feats, need_geometry = bool(need[0]), bool(need[4] or need[6] or need[7])
-    gf, gp, gl, gw = _sample_backward(grad_out, feats, shapes, start, ctx.mode, points, cams, locs, weights, order,
-                                      *ctx.rest, need_feats, need_geometry)
-    if not need_feats:
-        gf = None
-    if not need_geometry:
-        gp = gl = gw = None
-    no_grad_rest = [None] * len(ctx.rest)  # num_queries ... feature_grad
-    return (gf, None,  # shapes
-            None,  # start
-            None,  # mode
-            gp, None,  # cams
-            gl, gw, None,  # order
-            *no_grad_rest)
-
-
-_sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
-
-
-# ----------------------------------------------------------------------------------------------------
-# projection
-
-
-@torch.library.custom_op("stgs::project_points", mutates_args=())
-def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size: Sequence[float],
-             depth_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """points [R, 3], cams [B*N, 16] -> pixels [R, N, 2], visible [R, N] (uint8)."""
-    R = points.shape[0]
-    pixels = points.new_empty(R, num_cams, 2)
-    visible = torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
-    if R > 0:
-        dt = points.dtype
-        batch = cams.shape[0] // num_cams
-        _warp.launch(
-            _warp.concrete_kernel(K.project_kernel, dt),
-            R * num_cams,
-            [points, cams, R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
-             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), pixels, visible],
-            like=points,
-        )
-    return pixels, visible
-
-
-@_project.register_fake
-def _(points, cams, num_cams, image_size, depth_eps):
-    R = points.shape[0]
-    return points.new_empty(R, num_cams, 2), torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
-
-
-@torch.library.custom_op("stgs::project_points_backward", mutates_args=())
-def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: torch.Tensor, num_cams: int,
-                      depth_eps: float) -> torch.Tensor:
-    grad_points = torch.zeros_like(points)
-    R = points.shape[0]
-    if R > 0:
-        dt = points.dtype
-        batch = cams.shape[0] // num_cams
-        _warp.launch(
-            _warp.concrete_kernel(K.project_backward_kernel, dt),
-            R,
-            [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps),
-             grad_points],
-            like=points,
-        )
-    return grad_points
-
-
-@_project_backward.register_fake
-def _(grad_pixels, points, cams, num_cams, depth_eps):
-    return torch.empty_like(points)
-
-
-def _project_setup(ctx, inputs, output):
-    points, cams, num_cams, image_size, depth_eps = inputs
-    ctx.save_for_backward(points, cams)
-    ctx.args = (num_cams, depth_eps)
-
-
-def _project_grad(ctx, grad_pixels, grad_visible):
-    points, cams = ctx.saved_tensors
-    if grad_pixels is None:
-        grad_points = None
-    else:
-        grad_points = _project_backward(grad_pixels, points, cams, *ctx.args)
-    return (grad_points, None,  # cams
-            None,  # num_cams
-            None,  # image_size
-            None)  # depth_eps
-
-
-_project.register_autograd(_project_grad, setup_context=_project_setup)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -556,7 +269,7 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
     dt = compute_dtype(points, lidar2img)
     pts = points.to(dt).reshape(B * Q * P, 3)
     cams = lidar2img.detach().to(dt).reshape(B * N, 16)
-    pixels, visible = _project(pts, cams, N, [float(H), float(W)], float(depth_eps))
+    pixels, visible = ops._project(pts, cams, N, [float(H), float(W)], float(depth_eps))
     return pixels.reshape(B, Q, P, N, 2), visible.reshape(B, Q, P, N).bool()
 
 
@@ -619,7 +332,7 @@ def sample_multiview(
     if B * Q * P * C == 0:  # no query, no point or no channel: a sum over nothing
         return empty_sum((B, Q, C), dt, flat, points, weights)
     S = flat.shape[2]
-    out = _sample_forward(
+    out = ops._sample_forward(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
         flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
@@ -657,7 +370,7 @@ def sample_locations(
     dt = compute_dtype(flat, locations, weights)
     if B * P * N * C == 0:  # no point, camera or channel: a sum over nothing
         return empty_sum((B, P, C), dt, flat, locations, weights)
-    out = _sample_forward(
+    out = ops._sample_forward(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),

@@ -1,4 +1,5 @@
-"""Gaussian-to-voxel splatting as torch custom ops (autograd, ``torch.compile``, current CUDA stream).
+"""Gaussian-to-voxel splatting: the public functions, their input checks and the torch glue around the
+registered ops of ``custom_ops.py`` (autograd, ``torch.compile``, current CUDA stream).
 
 Two public entries:
 
@@ -13,314 +14,19 @@ gradients, gather passes (see ``kernels.py``).
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence
+from typing import Optional
 
 import torch
 
-from .. import _warp
 from .._checks import check_float, compute_dtype
 from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
-from . import kernels as K
+from . import custom_ops as ops
 
 MODES = ("additive", "probabilistic")
 SUPPORTS = ("ellipsoid", "cube")
 CHUNK_CPU = 256
 CHUNK_CUDA = 32
-
-
-_scalar = _warp.scalar
-_dense = _warp.dense
-
-
-def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> list:
-    return [_scalar(dtype, origin[0]), _scalar(dtype, origin[1]), _scalar(dtype, origin[2]), _scalar(dtype, voxel)]
-
-
-# ----------------------------------------------------------------------------------------------------
-# inverse covariance from (scale, rotation)
-
-
-@torch.library.custom_op("stgs::inverse_covariance", mutates_args=())
-def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
-    out = scales.new_full((scales.shape[0], 6), float("nan"))
-    if scales.shape[0] > 0:
-        _warp.launch(
-            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
-            scales.shape[0],
-            [scales, rotations, _scalar(scales.dtype, min_scale), out],
-            like=scales,
-        )
-    return out
-
-
-@_inverse_covariance.register_fake
-def _(scales, rotations, min_scale):
-    return scales.new_empty(scales.shape[0], 6)
-
-
-@torch.library.custom_op("stgs::inverse_covariance_backward", mutates_args=())
-def _inverse_covariance_backward(
-    grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
-) -> tuple[torch.Tensor, torch.Tensor]:
-    grad_scales = torch.zeros_like(scales)
-    grad_rotations = torch.zeros_like(rotations)
-    n = scales.shape[0]
-    if n > 0:
-        out = scales.new_empty(n, 6)
-        ms = _scalar(scales.dtype, min_scale)
-        _warp.launch(
-            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
-            n,
-            [scales, rotations, ms, out],
-            like=scales,
-            adjoint=True,
-            adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), grad],
-        )
-    return grad_scales, grad_rotations
-
-
-@_inverse_covariance_backward.register_fake
-def _(grad, scales, rotations, min_scale):
-    return torch.empty_like(scales), torch.empty_like(rotations)
-
-
-def _inverse_covariance_setup(ctx, inputs, output):
-    scales, rotations, min_scale = inputs
-    ctx.save_for_backward(scales, rotations)
-    ctx.min_scale = min_scale
-
-
-def _inverse_covariance_grad(ctx, grad):
-    scales, rotations = ctx.saved_tensors
-    gs, gr = _inverse_covariance_backward(grad, scales, rotations, ctx.min_scale)
-    return gs, gr, None  # min_scale
-
-
-_inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_inverse_covariance_setup)
-
-
-# ----------------------------------------------------------------------------------------------------
-# support boxes
-
-
-@torch.library.custom_op("stgs::splat_support", mutates_args=())
-def _splat_support(
-    means: torch.Tensor,
-    inv_cov: torch.Tensor,
-    cube_radius: torch.Tensor,
-    valid: torch.Tensor,
-    support: int,
-    sigma: float,
-    min_cube_voxels: int,
-    origin: Sequence[float],
-    voxel: float,
-    shape: Sequence[int],
-    chunk_size: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    n = means.shape[0]
-    # filled with -1 so that a row the kernel failed to write is visible, never silently reused
-    box = torch.full((n, 6), -1, dtype=torch.int32, device=means.device)
-    chunks = torch.full((n,), -1, dtype=torch.int64, device=means.device)
-    if n > 0:
-        dt = means.dtype
-        _warp.launch(
-            _warp.concrete_kernel(K.support_kernel, means.dtype),
-            n,
-            [
-                means,
-                inv_cov,
-                cube_radius,
-                valid,
-                int(support),
-                _scalar(dt, sigma),
-                int(min_cube_voxels),
-                *_grid_args(origin, voxel, dt),
-                int(shape[0]),
-                int(shape[1]),
-                int(shape[2]),
-                int(chunk_size),
-                box,
-                chunks,
-            ],
-            like=means,
-        )
-    return box, torch.cumsum(chunks, 0)
-
-
-@_splat_support.register_fake
-def _(means, inv_cov, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape, chunk_size):
-    n = means.shape[0]
-    return (
-        means.new_empty(n, 6, dtype=torch.int32),
-        means.new_empty(n, dtype=torch.int64),
-    )
-
-
-# ----------------------------------------------------------------------------------------------------
-# scatter and its gradient
-
-
-def _channel_groups(t: torch.Tensor, channels: int) -> int:
-    return 1 if t.device.type == "cpu" else max(1, min(channels, 32))
-
-
-@torch.library.custom_op("stgs::splat_forward", mutates_args=())
-def _splat_forward(
-    means: torch.Tensor,
-    inv_cov: torch.Tensor,
-    feats: torch.Tensor,
-    geo_opacity: torch.Tensor,
-    box: torch.Tensor,
-    chunk_end: torch.Tensor,
-    batch: int,
-    origin: Sequence[float],
-    voxel: float,
-    shape: Sequence[int],
-    chunk_size: int,
-    with_log: bool,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    n, channels = feats.shape
-    num_voxels = shape[0] * shape[1] * shape[2]
-    lin = feats.new_zeros(batch, num_voxels, channels)
-    log_t = feats.new_zeros(batch, num_voxels)
-    if n > 0:
-        groups = _channel_groups(feats, channels)
-        threads = _warp.grid_stride_threads(feats)
-        _warp.launch(
-            _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
-            threads,
-            [
-                means,
-                inv_cov,
-                feats,
-                geo_opacity,
-                box,
-                chunk_end,
-                n // batch,
-                *_grid_args(origin, voxel, feats.dtype),
-                int(shape[1]),
-                int(shape[2]),
-                int(chunk_size),
-                groups,
-                int(with_log),
-                threads,
-                lin,
-                log_t,
-            ],
-            like=feats,
-        )
-    return lin, log_t
-
-
-@_splat_forward.register_fake
-def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log):
-    num_voxels = shape[0] * shape[1] * shape[2]
-    return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
-
-
-@torch.library.custom_op("stgs::splat_backward", mutates_args=())
-def _splat_backward(
-    grad_lin: torch.Tensor,
-    grad_log: torch.Tensor,
-    means: torch.Tensor,
-    inv_cov: torch.Tensor,
-    feats: torch.Tensor,
-    geo_opacity: torch.Tensor,
-    box: torch.Tensor,
-    chunk_end: torch.Tensor,
-    batch: int,
-    origin: Sequence[float],
-    voxel: float,
-    shape: Sequence[int],
-    chunk_size: int,
-    with_log: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    # read by two kernels: compact a broadcast gradient once here rather than in each launch
-    grad_lin, grad_log = _dense(grad_lin), _dense(grad_log)
-    n = means.shape[0]
-    grad_means = torch.zeros_like(means)
-    grad_inv_cov = torch.zeros_like(inv_cov)
-    grad_feats = torch.zeros_like(feats)
-    grad_geo = torch.zeros_like(geo_opacity)
-    if n == 0:
-        return grad_means, grad_inv_cov, grad_feats, grad_geo
-    on_cpu = feats.device.type == "cpu"
-    threads = _warp.grid_stride_threads(feats)
-    grid = _grid_args(origin, voxel, feats.dtype)
-    common = [means, inv_cov]
-    _warp.launch(
-        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
-        threads,
-        [
-            *common,
-            feats,
-            geo_opacity,
-            box,
-            chunk_end,
-            grad_lin,
-            grad_log,
-            n // batch,
-            *grid,
-            int(shape[1]),
-            int(shape[2]),
-            int(chunk_size),
-            int(with_log),
-            int(on_cpu),
-            threads,
-            grad_means,
-            grad_inv_cov,
-            grad_feats,
-            grad_geo,
-        ],
-        like=feats,
-    )
-    if not on_cpu:
-        _warp.launch(
-            _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
-            threads,
-            [*common, box, chunk_end, grad_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
-             int(chunk_size), threads, grad_feats],
-            like=feats,
-        )
-    return grad_means, grad_inv_cov, grad_feats, grad_geo
-
-
-@_splat_backward.register_fake
-def _(grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
-      chunk_size, with_log):
-    return torch.empty_like(means), torch.empty_like(inv_cov), torch.empty_like(feats), torch.empty_like(geo_opacity)
-
-
-def _splat_forward_setup(ctx, inputs, output):
-    means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs
-    ctx.save_for_backward(means, inv_cov, feats, geo_opacity, box, chunk_end)
-    ctx.args = (batch, origin, voxel, shape, chunk_size, with_log)
-
-
-def _splat_forward_grad(ctx, grad_lin, grad_log):
-    means, inv_cov, feats, geo_opacity, box, chunk_end = ctx.saved_tensors
-    batch, origin, voxel, shape, chunk_size, with_log = ctx.args
-    num_voxels = shape[0] * shape[1] * shape[2]
-    if grad_lin is None:
-        grad_lin = feats.new_zeros(batch, num_voxels, feats.shape[1])
-    if grad_log is None or not with_log:
-        grad_log = feats.new_zeros(batch, num_voxels)
-    gm, ga, gf, go = _splat_backward(
-        grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
-        chunk_size, with_log,
-    )
-    return (gm, ga, gf, go, None,  # box
-            None,  # chunk_end
-            None,  # batch
-            None,  # origin
-            None,  # voxel
-            None,  # shape
-            None,  # chunk_size
-            None)  # with_log
-
-
-_splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -405,10 +111,13 @@ def _det6(a: torch.Tensor) -> torch.Tensor:
     return a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
 
 
-def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,
+def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
                 opacity_in_geometry, extras, chunk_size, min_cube_radius, sqrt_det=None):
-    """``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the
-    scales); otherwise it is computed from ``inv_cov``."""
+    """The support and scatter passes shared by both public functions, on checked inputs of the compute dtype:
+    ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
+    (False: the Gaussian is dropped), ``cube_radius [B, K]`` (cube support) or None; the other settings as the
+    public functions take them. ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller
+    knows it exactly (from the scales); otherwise it is computed from ``inv_cov``."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -419,7 +128,7 @@ def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, m
     cs = _chunk_size(features, chunk_size)
     # the support kernel reads the cube radius only for cube support
     radius = m.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
-    box, chunk_end = _splat_support(
+    box, chunk_end = ops._splat_support(
         m.detach(), a.detach(), radius,
         valid.reshape(N).to(torch.int32).contiguous(), SUPPORTS.index(support), float(sigma),
         int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), cs,
@@ -428,7 +137,7 @@ def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, m
     args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
     if mode == "additive":
         F = (op[:, None] * f).contiguous()
-        lin, _ = _splat_forward(m, a, F, op.detach().new_ones(N), *args, False)
+        lin, _ = ops._splat_forward(m, a, F, op.detach().new_ones(N), *args, False)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
     if sqrt_det is None:
@@ -439,7 +148,7 @@ def _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, m
     p = op * norm
     F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
     geo = op if opacity_in_geometry else op.detach().new_ones(N)
-    lin, log_t = _splat_forward(m, a, F, geo.contiguous(), *args, True)
+    lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True)
     occupancy = (1.0 - torch.exp(log_t)).reshape(B, X, Y, Z)
     num, den, density = lin[..., :C], lin[..., C], lin[..., C + 1]
     semantics = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None],
@@ -532,13 +241,14 @@ def splat_gaussians(
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
     N = B * K_
-    inv_cov = _inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
+    inv_cov = ops._inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
     clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
     cube_radius = clamped.detach().amax(-1) if support == "cube" else None
     sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
-    return _splat_core(means, inv_cov, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-                       opacity_in_geometry, extras, chunk_size, min_cube_radius, sqrt_det)
+    return _splat_core(means, inv_cov, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
+                       support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, sqrt_det=sqrt_det)
 
 
 def splat_gaussians_cov(
@@ -599,5 +309,6 @@ def splat_gaussians_cov(
         cube_radius = _where_valid(max_scales.detach().to(dt), valid, 0.0)
     else:
         cube_radius = None
-    return _splat_core(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-                       opacity_in_geometry, extras, chunk_size, min_cube_radius)
+    return _splat_core(means, inv6, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
+                       support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius)

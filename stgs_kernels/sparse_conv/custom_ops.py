@@ -1,0 +1,190 @@
+"""The registered torch custom ops of the submanifold convolution (``stgs::submanifold_conv`` and its backward)
+with their fake tensors and autograd, and the row gathers, scatters and products they are made of (Warp
+kernels in ``kernels.py``, the tile GEMMs in ``gemm_kernels.py``, torch matmuls per offset). The rulebook
+arrives as built by ``op.gaussian_neighbours``.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple, Sequence
+
+import torch
+
+from .. import _warp
+from . import gemm_kernels as G
+from . import kernels as K
+
+IMPLICIT = 0
+PER_OFFSET = 1
+GEMM = 2
+
+_dense = _warp.dense
+
+
+def _launch_rows(kernel, rows: int, cols: int, inputs: list, like: torch.Tensor) -> None:
+    if rows * cols > 0:
+        _warp.launch(_warp.concrete_kernel(kernel, like.dtype), rows * cols, inputs, like=like)
+
+
+def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.Tensor:
+    dst = src.new_zeros(num_rows, src.shape[1])
+    _launch_rows(K.scatter_rows_kernel, src.shape[0], src.shape[1], [src, index, dst], src)
+    return dst
+
+
+def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    dst = src.new_empty(index.shape[0], src.shape[1])
+    _launch_rows(K.gather_rows_kernel, index.shape[0], src.shape[1], [src, index, dst], src)
+    return dst
+
+
+def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
+    out = table.new_empty(rows.shape[0], weight.shape[2])
+    threads = K.tile_threads(rows.shape[0], weight.shape[2])
+    if threads > 0:
+        _warp.launch(_warp.concrete_kernel(K.implicit_conv_kernel, table.dtype), threads,
+                     [table, nbr, rows, weight, int(flip), out], like=table)
+    return out
+
+
+def _per_offset_products(x: torch.Tensor, weight: torch.Tensor, bounds: Sequence[int], transpose: bool) -> torch.Tensor:
+    """Row block o of ``x`` (pairs of offset o) times weight[o] (or its transpose)."""
+    y = x.new_zeros(x.shape[0], weight.shape[1] if transpose else weight.shape[2])
+    for o in range(weight.shape[0]):
+        a, b = bounds[o], bounds[o + 1]
+        if b > a:
+            w = weight[o].t() if transpose else weight[o]
+            torch.mm(x[a:b], w, out=y[a:b])
+    return y
+
+
+def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor, int, int]:
+    """weight [k3, C_in, C_out] (or its per-offset transpose) zero-padded to whole channel tiles, as the
+    ``[k3 * K_pad, N_pad]`` table of ``gemm_kernels``; returns it, K_pad and the number of output tiles."""
+    w = weight.transpose(1, 2) if transpose else weight
+    k3, c_src, c_dst = w.shape
+    k_pad = -(-c_src // G.CHANNEL_TILE_K) * G.CHANNEL_TILE_K
+    n_tiles = -(-c_dst // G.CHANNEL_TILE_N)
+    if k_pad == c_src and n_tiles * G.CHANNEL_TILE_N == c_dst:  # whole tiles already (e.g. 128 channels)
+        return w.contiguous().reshape(k3 * k_pad, c_dst), k_pad, n_tiles
+    padded = w.new_zeros(k3, k_pad, n_tiles * G.CHANNEL_TILE_N)
+    padded[:, :c_src, :c_dst] = w
+    return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
+
+
+def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, tile_offset: torch.Tensor,
+                   weight: torch.Tensor, transpose: bool, num_rows: int) -> torch.Tensor:
+    """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
+    one launch of ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
+    w2, k_pad, n_tiles = _padded_weight(weight, transpose)
+    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
+    _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), tile_offset.shape[0] * n_tiles,
+                 [src, gather, scatter, tile_offset, w2, k_pad, n_tiles, out], like=src, block_dim=G.GEMM_THREADS)
+    return out
+
+
+def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
+                      chunks: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
+    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the chunks ``[3, n]``; returns ``[k3, C_in, C_out]``."""
+    k3, c_in, c_out = weight.shape
+    k_tiles = -(-c_in // G.WEIGHT_GRAD_TILE_K)
+    n_tiles = -(-c_out // G.CHANNEL_TILE_N)
+    grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
+    _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), chunks.shape[1] * k_tiles * n_tiles,
+                 [table, grad_out, pair_in, pair_out, chunks, k_tiles, n_tiles, grad],
+                 like=table, block_dim=G.GEMM_THREADS)
+    grad = grad.reshape(k3, k_tiles * G.WEIGHT_GRAD_TILE_K, -1)
+    return grad if tuple(grad.shape) == (k3, c_in, c_out) else grad[:, :c_in, :c_out].contiguous()
+
+
+class Rulebook(NamedTuple):
+    """The rulebook tensors the custom ops take, as one ``Tensor[]`` argument (fields of
+    :class:`GaussianNeighbours`, same names)."""
+
+    slot: torch.Tensor
+    nbr: torch.Tensor
+    rows: torch.Tensor
+    representative: torch.Tensor
+    pair_out: torch.Tensor
+    pair_in: torch.Tensor
+    tile_offset: torch.Tensor
+    chunks: torch.Tensor
+    gemm_chunks: torch.Tensor
+
+
+@torch.library.custom_op("stgs::submanifold_conv", mutates_args=())
+def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torch.Tensor], bounds: Sequence[int],
+               algorithm: int) -> torch.Tensor:
+    """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
+    (``Rulebook`` order) so that autograd hands it to the backward."""
+    r = Rulebook(*rulebook)
+    weight = weight.contiguous()  # torch.mm reads per-offset slices
+    N = features.shape[0]
+    table = _scatter_rows(features, r.slot, N)  # voxel sums, one row per slot
+    if algorithm == IMPLICIT:
+        return _implicit(table, r.nbr, r.rows, weight, flip=False)
+    if algorithm == GEMM:
+        return _pair_products(table, r.pair_in, r.pair_out, r.tile_offset, weight, transpose=False, num_rows=N)
+    y = _per_offset_products(_gather_rows(table, r.pair_in), weight, bounds, transpose=False)
+    return _scatter_rows(y, r.pair_out, N)
+
+
+@_subm_conv.register_fake
+def _(features, weight, rulebook, bounds, algorithm):
+    return features.new_empty(features.shape[0], weight.shape[2])
+
+
+@torch.library.custom_op("stgs::submanifold_conv_backward", mutates_args=())
+def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor,
+                        rulebook: list[torch.Tensor], bounds: Sequence[int],
+                        algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
+    r = Rulebook(*rulebook)
+    grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
+    weight = weight.contiguous()
+    N = features.shape[0]
+    table = _scatter_rows(features, r.slot, N)
+    if algorithm == GEMM:
+        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r.tile_offset, weight, transpose=True,
+                                    num_rows=N)
+        grad_weight = _pair_weight_grad(table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, weight)
+        return _gather_rows(grad_table, r.slot), grad_weight
+    x = _gather_rows(table, r.pair_in)  # [P, C_in]
+    gy = _gather_rows(grad_out, r.pair_out)  # [P, C_out]
+    if algorithm == IMPLICIT:
+        grad_table = _implicit(_scatter_rows(grad_out, r.slot, N), r.nbr, r.representative,
+                               weight.transpose(1, 2).contiguous(), flip=True)
+        grad_weight = torch.zeros_like(weight)
+        _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
+                     K.tile_threads(r.chunks.shape[1], weight.shape[1], weight.shape[2]),
+                     [x, gy, r.chunks, grad_weight], like=x)
+    else:
+        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), r.pair_in, N)
+        grad_weight = torch.zeros_like(weight)
+        for o in range(weight.shape[0]):
+            a, b = bounds[o], bounds[o + 1]
+            if b > a:
+                torch.mm(x[a:b].t(), gy[a:b], out=grad_weight[o])
+    return _gather_rows(grad_table, r.slot), grad_weight
+
+
+@_subm_conv_backward.register_fake
+def _(grad_out, features, weight, rulebook, bounds, algorithm):
+    return torch.empty_like(features), torch.empty_like(weight)
+
+
+def _subm_setup(ctx, inputs, output):
+    features, weight, rulebook, bounds, algorithm = inputs
+    ctx.save_for_backward(features, weight, *rulebook)
+    ctx.bounds, ctx.algorithm = bounds, algorithm
+
+
+def _subm_grad(ctx, grad_out):
+    features, weight, *rulebook = ctx.saved_tensors
+    gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.algorithm)
+    return (gf, gw, [None] * len(rulebook),  # rulebook
+            None,  # bounds
+            None)  # algorithm
+
+
+_subm_conv.register_autograd(_subm_grad, setup_context=_subm_setup)

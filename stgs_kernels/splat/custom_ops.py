@@ -1,0 +1,308 @@
+"""The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::splat_support``,
+``stgs::splat_forward`` and their backward ops) with their fake tensors and autograd: each only sizes its
+outputs and launches the Warp kernels of ``kernels.py``. Inputs arrive checked, flattened and in the compute
+dtype from the public functions (``op.py``).
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .. import _warp
+from . import kernels as K
+
+
+_scalar = _warp.scalar
+_dense = _warp.dense
+
+
+def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> list:
+    return [_scalar(dtype, origin[0]), _scalar(dtype, origin[1]), _scalar(dtype, origin[2]), _scalar(dtype, voxel)]
+
+
+# ----------------------------------------------------------------------------------------------------
+# inverse covariance from (scale, rotation)
+
+
+@torch.library.custom_op("stgs::inverse_covariance", mutates_args=())
+def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
+    out = scales.new_full((scales.shape[0], 6), float("nan"))
+    if scales.shape[0] > 0:
+        _warp.launch(
+            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
+            scales.shape[0],
+            [scales, rotations, _scalar(scales.dtype, min_scale), out],
+            like=scales,
+        )
+    return out
+
+
+@_inverse_covariance.register_fake
+def _(scales, rotations, min_scale):
+    return scales.new_empty(scales.shape[0], 6)
+
+
+@torch.library.custom_op("stgs::inverse_covariance_backward", mutates_args=())
+def _inverse_covariance_backward(
+    grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    grad_scales = torch.zeros_like(scales)
+    grad_rotations = torch.zeros_like(rotations)
+    n = scales.shape[0]
+    if n > 0:
+        out = scales.new_empty(n, 6)
+        ms = _scalar(scales.dtype, min_scale)
+        _warp.launch(
+            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
+            n,
+            [scales, rotations, ms, out],
+            like=scales,
+            adjoint=True,
+            adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), grad],
+        )
+    return grad_scales, grad_rotations
+
+
+@_inverse_covariance_backward.register_fake
+def _(grad, scales, rotations, min_scale):
+    return torch.empty_like(scales), torch.empty_like(rotations)
+
+
+def _inverse_covariance_setup(ctx, inputs, output):
+    scales, rotations, min_scale = inputs
+    ctx.save_for_backward(scales, rotations)
+    ctx.min_scale = min_scale
+
+
+def _inverse_covariance_grad(ctx, grad):
+    scales, rotations = ctx.saved_tensors
+    gs, gr = _inverse_covariance_backward(grad, scales, rotations, ctx.min_scale)
+    return gs, gr, None  # min_scale
+
+
+_inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_inverse_covariance_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# support boxes
+
+
+@torch.library.custom_op("stgs::splat_support", mutates_args=())
+def _splat_support(
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    cube_radius: torch.Tensor,
+    valid: torch.Tensor,
+    support: int,
+    sigma: float,
+    min_cube_voxels: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    chunk_size: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    n = means.shape[0]
+    # filled with -1 so that a row the kernel failed to write is visible, never silently reused
+    box = torch.full((n, 6), -1, dtype=torch.int32, device=means.device)
+    chunks = torch.full((n,), -1, dtype=torch.int64, device=means.device)
+    if n > 0:
+        dt = means.dtype
+        _warp.launch(
+            _warp.concrete_kernel(K.support_kernel, means.dtype),
+            n,
+            [
+                means,
+                inv_cov,
+                cube_radius,
+                valid,
+                int(support),
+                _scalar(dt, sigma),
+                int(min_cube_voxels),
+                *_grid_args(origin, voxel, dt),
+                int(shape[0]),
+                int(shape[1]),
+                int(shape[2]),
+                int(chunk_size),
+                box,
+                chunks,
+            ],
+            like=means,
+        )
+    return box, torch.cumsum(chunks, 0)
+
+
+@_splat_support.register_fake
+def _(means, inv_cov, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape, chunk_size):
+    n = means.shape[0]
+    return (
+        means.new_empty(n, 6, dtype=torch.int32),
+        means.new_empty(n, dtype=torch.int64),
+    )
+
+
+# ----------------------------------------------------------------------------------------------------
+# scatter and its gradient
+
+
+def _channel_groups(t: torch.Tensor, channels: int) -> int:
+    return 1 if t.device.type == "cpu" else max(1, min(channels, 32))
+
+
+@torch.library.custom_op("stgs::splat_forward", mutates_args=())
+def _splat_forward(
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    feats: torch.Tensor,
+    geo_opacity: torch.Tensor,
+    box: torch.Tensor,
+    chunk_end: torch.Tensor,
+    batch: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    chunk_size: int,
+    with_log: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    n, channels = feats.shape
+    num_voxels = shape[0] * shape[1] * shape[2]
+    lin = feats.new_zeros(batch, num_voxels, channels)
+    log_t = feats.new_zeros(batch, num_voxels)
+    if n > 0:
+        groups = _channel_groups(feats, channels)
+        threads = _warp.grid_stride_threads(feats)
+        _warp.launch(
+            _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
+            threads,
+            [
+                means,
+                inv_cov,
+                feats,
+                geo_opacity,
+                box,
+                chunk_end,
+                n // batch,
+                *_grid_args(origin, voxel, feats.dtype),
+                int(shape[1]),
+                int(shape[2]),
+                int(chunk_size),
+                groups,
+                int(with_log),
+                threads,
+                lin,
+                log_t,
+            ],
+            like=feats,
+        )
+    return lin, log_t
+
+
+@_splat_forward.register_fake
+def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log):
+    num_voxels = shape[0] * shape[1] * shape[2]
+    return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
+
+
+@torch.library.custom_op("stgs::splat_backward", mutates_args=())
+def _splat_backward(
+    grad_lin: torch.Tensor,
+    grad_log: torch.Tensor,
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    feats: torch.Tensor,
+    geo_opacity: torch.Tensor,
+    box: torch.Tensor,
+    chunk_end: torch.Tensor,
+    batch: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    chunk_size: int,
+    with_log: bool,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    # read by two kernels: compact a broadcast gradient once here rather than in each launch
+    grad_lin, grad_log = _dense(grad_lin), _dense(grad_log)
+    n = means.shape[0]
+    grad_means = torch.zeros_like(means)
+    grad_inv_cov = torch.zeros_like(inv_cov)
+    grad_feats = torch.zeros_like(feats)
+    grad_geo = torch.zeros_like(geo_opacity)
+    if n == 0:
+        return grad_means, grad_inv_cov, grad_feats, grad_geo
+    on_cpu = feats.device.type == "cpu"
+    threads = _warp.grid_stride_threads(feats)
+    grid = _grid_args(origin, voxel, feats.dtype)
+    common = [means, inv_cov]
+    _warp.launch(
+        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
+        threads,
+        [
+            *common,
+            feats,
+            geo_opacity,
+            box,
+            chunk_end,
+            grad_lin,
+            grad_log,
+            n // batch,
+            *grid,
+            int(shape[1]),
+            int(shape[2]),
+            int(chunk_size),
+            int(with_log),
+            int(on_cpu),
+            threads,
+            grad_means,
+            grad_inv_cov,
+            grad_feats,
+            grad_geo,
+        ],
+        like=feats,
+    )
+    if not on_cpu:
+        _warp.launch(
+            _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
+            threads,
+            [*common, box, chunk_end, grad_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
+             int(chunk_size), threads, grad_feats],
+            like=feats,
+        )
+    return grad_means, grad_inv_cov, grad_feats, grad_geo
+
+
+@_splat_backward.register_fake
+def _(grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
+      chunk_size, with_log):
+    return torch.empty_like(means), torch.empty_like(inv_cov), torch.empty_like(feats), torch.empty_like(geo_opacity)
+
+
+def _splat_forward_setup(ctx, inputs, output):
+    means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs
+    ctx.save_for_backward(means, inv_cov, feats, geo_opacity, box, chunk_end)
+    ctx.args = (batch, origin, voxel, shape, chunk_size, with_log)
+
+
+def _splat_forward_grad(ctx, grad_lin, grad_log):
+    means, inv_cov, feats, geo_opacity, box, chunk_end = ctx.saved_tensors
+    batch, origin, voxel, shape, chunk_size, with_log = ctx.args
+    num_voxels = shape[0] * shape[1] * shape[2]
+    if grad_lin is None:
+        grad_lin = feats.new_zeros(batch, num_voxels, feats.shape[1])
+    if grad_log is None or not with_log:
+        grad_log = feats.new_zeros(batch, num_voxels)
+    gm, ga, gf, go = _splat_backward(
+        grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
+        chunk_size, with_log,
+    )
+    return (gm, ga, gf, go, None,  # box
+            None,  # chunk_end
+            None,  # batch
+            None,  # origin
+            None,  # voxel
+            None,  # shape
+            None,  # chunk_size
+            None)  # with_log
+
+
+_splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)
