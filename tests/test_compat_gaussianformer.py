@@ -115,3 +115,25 @@ def test_compat_reads_the_upper_triangle_of_cov3D_as_gaussianformer(device, prob
     assert grad.tril(-1).abs().max() == 0
     assert grad.triu(1).abs().max() > 0
     torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)
+
+
+def test_query_points_checked_again_once_changed(device):
+    """The voxel index of the query points is kept while the same unchanged tensor comes back (the model's
+    grid centres); a tensor changed in place, or another one, is checked again."""
+    pts, m, a, f, s, inv = _inputs(device, 1, 20, 4)
+    agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
+    first = agg(pts, m, a, f, s, inv)
+    torch.testing.assert_close(agg(pts, m, a, f, s, inv), first, rtol=0, atol=0)
+    moved = pts.clone()
+    moved[0, 0, 0] += 100.0  # off the grid
+    with pytest.raises(ValueError, match="outside the grid"):
+        agg(moved, m, a, f, s, inv)
+    pts[0, :3] += 0.1 * VOX  # in place: no longer voxel centres
+    with pytest.raises(ValueError, match="voxel centres"):
+        agg(pts, m, a, f, s, inv)
+    pts[0, :3] -= 0.1 * VOX
+    shuffled = pts[:, torch.randperm(pts.shape[1], device=device)]
+    want = agg(pts, m, a, f, s, inv)
+    got = agg(shuffled, m, a, f, s, inv)
+    order = torch.cdist(shuffled[0], pts[0]).argmin(1)
+    torch.testing.assert_close(got, want[order], rtol=0, atol=0)

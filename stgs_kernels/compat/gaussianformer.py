@@ -49,18 +49,31 @@ class _Aggregator(nn.Module):
         self.register_buffer("pc_min", torch.tensor(pc_min, dtype=torch.float).unsqueeze(0))
         self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
                              shape=(self.H, self.W, self.D))
+        self._last_index = None  # (key of the last pts, its voxel index): see _voxel_index
 
     def _voxel_index(self, pts: torch.Tensor) -> torch.Tensor:
+        """``[B, N]`` linear voxel index (x-major, z fastest) of each query point, checked to be a voxel centre
+        of the grid. The points are the same tensor call after call in a model (the grid's centres), so the
+        index of the last one is kept and reused while the tensor is unchanged (same storage, shape and
+        version): the checks, which read a flag back from the GPU, then run once."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
+        key = (pts.data_ptr(), tuple(pts.shape), tuple(pts.stride()), pts.dtype, pts.device, pts._version)
+        if self._last_index is not None and self._last_index[0] == key:
+            return self._last_index[1]
         idx = ((pts - self.pc_min.to(pts)) / self.grid_size).floor().long()
         bounds = torch.tensor([self.H, self.W, self.D], device=pts.device)
-        if bool(((idx < 0) | (idx >= bounds)).any()):
-            raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
         centres = self.pc_min.to(pts) + (idx.to(pts.dtype) + 0.5) * self.grid_size
-        if bool(((pts - centres).abs() > 1e-3 * self.grid_size).any()):
+        outside = ((idx < 0) | (idx >= bounds)).any()
+        off_centre = ((pts - centres).abs() > 1e-3 * self.grid_size).any()
+        outside, off_centre = torch.stack([outside, off_centre]).tolist()  # one read-back for both checks
+        if outside:
+            raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
+        if off_centre:
             raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
-        return idx
+        linear = (idx[..., 0] * self.W + idx[..., 1]) * self.D + idx[..., 2]
+        self._last_index = (key, linear)
+        return linear
 
     def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
         pts = _batched(pts, 3)
@@ -90,11 +103,13 @@ class _Aggregator(nn.Module):
         return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
 
     def _gather(self, grid_values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-        """``[B, C, X, Y, Z]`` (or ``[B, X, Y, Z]``) at ``idx [B, N, 3]`` -> ``[B, N, C]`` (or ``[B, N]``)."""
-        b = torch.arange(idx.shape[0], device=idx.device)[:, None]
+        """``[B, C, X, Y, Z]`` (channels-last memory, as the splatting ops return it) or ``[B, X, Y, Z]`` at the
+        linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``), one gather."""
+        B = idx.shape[0]
         if grid_values.dim() == 5:
-            return grid_values.permute(0, 2, 3, 4, 1)[b, idx[..., 0], idx[..., 1], idx[..., 2]]
-        return grid_values[b, idx[..., 0], idx[..., 1], idx[..., 2]]
+            rows = grid_values.permute(0, 2, 3, 4, 1).reshape(B, -1, grid_values.shape[1])  # a view: no copy
+            return rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
+        return grid_values.reshape(B, -1).gather(1, idx)
 
 
 class LocalAggregator(_Aggregator):
