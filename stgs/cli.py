@@ -65,7 +65,7 @@ def _seeds(text: str) -> list:
 
 
 # the default demo's length: about 5 minutes of training on a 2-core CPU, the same run on any machine
-DEMO_STEPS = 150
+DEMO_STEPS = 180
 UNDEFINED = "undefined (no frame pair of a scene had an occupied voxel predicted)"
 
 
