@@ -370,7 +370,7 @@ def subm_row(w, grid, device, peers, repeats, small):
     feats = torch.randn(1, K, C, generator=gen).to(device).requires_grad_()
     pc_range = list(grid.origin) + [o + s * grid.voxel_size for o, s in zip(grid.origin, grid.shape)]
     conv = SubmanifoldConv3d(C, C, 5, grid_size=grid.voxel_size, pc_range=pc_range).to(device)
-    wrt, names = [feats, conv.weight], ["features", "weight"]
+    wrt = [feats, conv.weight]
     impls = {"SubmanifoldConv3d": lambda: conv(feats, means)}
     nb = gaussian_neighbours(means, grid.voxel_size, pc_range, 5)
     k3 = 125
@@ -406,26 +406,22 @@ def subm_row(w, grid, device, peers, repeats, small):
 # ------------------------------------------------------------------------------------------------ report
 
 
-def print_report(results) -> None:
-    print(f"\npeers on {results['device']} (torch {results['torch']}), medians of {results['repeats']}")
-    for name, row in results["rows"].items():
-        print(f"\n{name}: {ROWS[name][0]}")
-        peer = next((r for n, r in row["impls"].items() if n in ("peer", "spconv")), None)
-        for impl, r in row["impls"].items():
-            ratio = ""
-            if peer is not None and r is not peer:
-                ratio = f"   peer / ours: {peer['forward_ms'] / r['forward_ms']:.2f}x fwd, " \
-                        f"{peer['forward_backward_ms'] / r['forward_backward_ms']:.2f}x fwd+bwd"
-            mb = r["forward_backward_peak_extra_mb"]
-            print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
-                  + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
-        if "agreement" in row:
-            print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
-                                                                 for k, v in row["agreement"].items()})
-        if "fallback" in row:
-            print("  fallback voxels:", row["fallback"])
-    for name, why in results["skipped"].items():
-        print(f"skipped peer {name}: {why}")
+def print_row(name, row) -> None:
+    print(f"\n{name}: {ROWS[name][0]}")
+    peer = next((r for n, r in row["impls"].items() if n in ("peer", "spconv", "spconv_triton")), None)
+    for impl, r in row["impls"].items():
+        ratio = ""
+        if peer is not None and r is not peer:
+            ratio = f"   peer / ours: {peer['forward_ms'] / r['forward_ms']:.2f}x fwd, " \
+                    f"{peer['forward_backward_ms'] / r['forward_backward_ms']:.2f}x fwd+bwd"
+        mb = r["forward_backward_peak_extra_mb"]
+        print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
+              + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
+    if "agreement" in row:
+        print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
+                                                             for k, v in row["agreement"].items()})
+    if "fallback" in row:
+        print("  fallback voxels:", row["fallback"])
 
 
 def main(argv=None):
@@ -452,6 +448,10 @@ def main(argv=None):
     grid = grid_for(args.small)
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "repeats": repeats, "small": args.small, "skipped": skipped, "rows": {}}
+    print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
+          "peak MB above the inputs (fwd+bwd)")
+    for name, why in skipped.items():
+        print(f"skipped peer {name}: {why}")
     for name in rows:
         w = ROWS[name][1]
         if name.startswith(("splat", "prob")):
@@ -461,9 +461,10 @@ def main(argv=None):
         else:
             row = subm_row(w, grid, device, peers, repeats, args.small)
         results["rows"][name] = row
+        print_row(name, row)  # as it comes, for a run cut short
+        sys.stdout.flush()
         if device.type == "cuda":
             torch.cuda.empty_cache()
-    print_report(results)
     write_json(args.json, results)
     return results
 
