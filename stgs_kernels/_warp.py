@@ -143,13 +143,23 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     args = [_descriptor(x, held) for x in inputs]
     adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
     if dev.is_cuda:
-        _launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
+        _direct_launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
     else:
         with _cpu_lock(kernel.module):
-            _launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
+            _recorded_launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
 
 
-# Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
+def _direct_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
+    """One ``wp.launch`` (or ``wp.launch_tiled``), every argument packed and checked: how CUDA launches go (the
+    recorded launches below serve the CPU, where the test suite runs them)."""
+    if block_dim > 0:
+        wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
+                        adjoint=adjoint, adj_inputs=adj)
+    else:
+        wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
+
+
+# Recorded CPU launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
 # and per thread (a recorded launch holds its arguments, so two threads must never share one). The first
 # launch of a kernel goes through ``wp.launch``, which checks every argument against the kernel's signature;
 # later ones only swap the arguments in (``set_param_at_index_from_ctype``), which costs a fraction of
@@ -178,7 +188,7 @@ def _set_args(cmd, ranks, args, adjoint_half: bool, kernel) -> None:
         cmd.set_param_at_index_from_ctype(i, _plain(x), adjoint=adjoint_half)
 
 
-def _launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
+def _recorded_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
     table = getattr(_recorded, "table", None)
     if table is None:
         table = _recorded.table = {}
