@@ -7,7 +7,8 @@ Peers (imported from the user's own builds, never shipped with this project):
   * GaussianFormer's ``LocalAggregator`` (``model/head/localagg``), GaussianFormer-2's probabilistic one
     (``model/head/localagg_prob``) and Sparse4D's ``DeformableAggregationFunction`` as GaussianFormer ships it
     (``model/encoder/gaussian_encoder/ops``), each built in the checkout given by ``--gaussianformer`` with its
-    own ``setup.py``: ``TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace`` in each folder;
+    own ``setup.py``: ``TORCH_CUDA_ARCH_LIST=9.0 python3 setup.py build_ext --inplace`` in each folder
+    (``benchmarks/build_peers.sh <checkout>`` does the three);
   * spconv 2.x ``SubMConv3d`` (``spconv-cu126``, needs ``cumm-cu126``) and spconv-triton's, where installed.
 A peer that cannot be imported is skipped and the reason printed; our rows are timed all the same.
 

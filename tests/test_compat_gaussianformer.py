@@ -137,3 +137,23 @@ def test_query_points_checked_again_once_changed(device):
     got = agg(shuffled, m, a, f, s, inv)
     order = torch.cdist(shuffled[0], pts[0]).argmin(1)
     torch.testing.assert_close(got, want[order], rtol=0, atol=0)
+
+
+def test_a_new_points_tensor_in_freed_memory_is_checked():
+    """A new tensor in the memory of a freed one (same address, shape, strides and version 0, other values) is
+    checked and indexed as itself: here two tensors over one numpy buffer, the second made after the first is
+    gone and the buffer rewritten."""
+    import numpy as np
+
+    pts, m, a, f, s, inv = _inputs(torch.device("cpu"), 1, 20, 4)
+    agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX)
+    buf = pts.numpy().copy()
+    first = torch.from_numpy(buf)
+    agg(first, m, a, f, s, inv)
+    address = first.data_ptr()
+    del first
+    buf[0, 0, 0] += 0.1 * VOX  # no torch write: no version counter sees it
+    off = torch.from_numpy(buf)
+    assert off.data_ptr() == address and off._version == 0
+    with pytest.raises(ValueError, match="voxel centres"):
+        agg(off, m, a, f, s, inv)
