@@ -74,3 +74,13 @@ def test_old_checkpoint_without_newer_keys_loads(tmp_path):
     torch.save(payload, path)
     loaded, state = load_checkpoint(path)
     assert loaded.config == cfg and state["step"] == 3
+
+
+@pytest.mark.parametrize("preset", ["nuscenes", "synthetic"])
+def test_config_files_are_their_presets(preset):
+    import os
+
+    path = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "configs", f"{preset}.json")
+    with open(path) as fh:
+        saved = json.load(fh)
+    assert saved == json.loads(json.dumps(STGSConfig.preset(preset).to_dict()))
