@@ -1,0 +1,193 @@
+"""Every public op through the shared tester (``op_tester.py``): forward and gradients against the float64
+reference on fresh random inputs, float64 gradcheck, CPU against CUDA, and one test per bad input. The family
+test modules (test_splat.py, test_sampling.py, test_sparse_conv.py, test_compat_*.py) hold each op's edge
+cases on top of this."""
+
+import pytest
+import torch
+
+from cameras import random_levels, random_points, surround_lidar2img
+from helpers import assert_close, random_gaussians
+from op_tester import OpCase, float_outputs, gradients, leaves, moved, with_leaves
+from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
+                          splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels.compat.sparse4d import deformable_aggregation
+from stgs_kernels.sampling import reference as sampling_ref
+from stgs_kernels.sparse_conv import reference as conv_ref
+from stgs_kernels.splat import reference as splat_ref
+
+GRID = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
+TINY = GridSpec(origin=(-1.0, -1.0, -1.0), voxel_size=0.5, shape=(4, 4, 3))  # gradcheck's small size
+IMG = (32, 48)
+SHAPES = [(8, 12), (4, 6)]
+PC = [-4.0, -4.0, -2.0, 4.0, 4.0, 2.0]
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+# ------------------------------------------------------------------------------------------------ splatting
+
+
+def _grid(small):
+    return TINY if small else GRID
+
+
+def _gaussians(device, dtype, seed, small):
+    K, C = (4, 2) if small else (60, 5)
+    return random_gaussians(2, K, C, _grid(small), device, dtype=dtype, seed=seed, scale=(0.2, 0.6))
+
+
+def _splat_case(mode, support):
+    def make(device, dtype, seed, small):
+        return [*_gaussians(device, dtype, seed, small), _grid(small)], {"mode": mode, "support": support}
+    return OpCase(f"splat_gaussians[{mode}, {support}]", make, splat_gaussians, splat_ref.splat_gaussians,
+                  bad={"scales width": (lambda a, k: ([a[0], a[1][..., :2], *a[2:]], k), ValueError, "scales"),
+                       "sigma": (lambda a, k: (a, {**k, "sigma": -1.0}), ValueError, "sigma"),
+                       "integer features": (lambda a, k: ([*a[:4], a[4].detach().int(), a[5]], k), TypeError,
+                                            "features")})
+
+
+def _make_cov(device, dtype, seed, small):
+    m, s, r, a, f = [t.detach() for t in _gaussians(device, dtype, seed, small)]
+    inv = splat_ref.inverse_covariance(s.double(), r.double()).to(dtype)
+    return [m.requires_grad_(), inv.requires_grad_(), a.requires_grad_(), f.requires_grad_(), _grid(small)], {}
+
+
+SPLAT_COV = OpCase("splat_gaussians_cov", _make_cov, splat_gaussians_cov, splat_ref.splat_gaussians_cov,
+                   bad={"inv_cov width": (lambda a, k: ([a[0], a[1][..., :5], *a[2:]], k), ValueError, "inv_cov"),
+                        "grid": (lambda a, k: ([*a[:4], (16, 12, 8)], k), TypeError, "grid")})
+
+
+# ------------------------------------------------------------------------------------------------ sampling
+
+
+def _views(device, dtype, seed, small):
+    Q, P, N, C, G = (3, 2, 2, 4, 2) if small else (40, 3, 3, 8, 2)
+    gen = _gen(seed)
+    cams = surround_lidar2img(1, N, IMG, jitter=0.3, generator=gen)
+    pts = random_points(1, Q, P, extent=15.0, generator=gen)
+    levels = random_levels(1, N, C, SHAPES, generator=gen)
+    w = torch.rand(1, Q, P, N, len(SHAPES), G, generator=gen, dtype=torch.float64)
+    mv = dict(device=device, dtype=dtype)
+    return ([t.to(**mv).requires_grad_() for t in levels], pts.to(**mv).requires_grad_(), cams.to(**mv),
+            w.to(**mv).requires_grad_())
+
+
+def _make_multiview(device, dtype, seed, small):
+    levels, pts, cams, w = _views(device, dtype, seed, small)
+    return [levels, pts, cams, IMG, w], {}
+
+
+SAMPLE_MULTIVIEW = OpCase(
+    "sample_multiview", _make_multiview, sample_multiview, sampling_ref.sample_multiview,
+    bad={"points rank": (lambda a, k: ([a[0], a[1][0], *a[2:]], k), ValueError, "points"),
+         "image_size": (lambda a, k: ([*a[:3], (0, 48), a[4]], k), ValueError, "image_size"),
+         "feature_grad": (lambda a, k: (a, {"feature_grad": "sum"}), ValueError, "feature_grad")})
+
+
+def _make_projection(device, dtype, seed, small):
+    _, pts, cams, _ = _views(device, dtype, seed, small)
+    return [pts, cams, IMG], {}
+
+
+PROJECT_POINTS = OpCase(
+    "project_points", _make_projection, project_points, sampling_ref.project_points,
+    bad={"lidar2img rank": (lambda a, k: ([a[0], a[1][0], a[2]], k), ValueError, "lidar2img"),
+         "depth_eps": (lambda a, k: (a, {"depth_eps": -1.0}), ValueError, "depth_eps")})
+
+
+def _make_locations(device, dtype, seed, small):
+    P, N, C, G = (4, 2, 4, 2) if small else (50, 3, 8, 2)
+    gen = _gen(seed)
+    S = sum(h * w for h, w in SHAPES)
+    feat = torch.randn(1, N, S, C, generator=gen, dtype=torch.float64)
+    locs = torch.rand(1, P, N, 2, generator=gen, dtype=torch.float64) * 1.2 - 0.1  # some outside (0, 1)
+    w = torch.rand(1, P, N, len(SHAPES), G, generator=gen, dtype=torch.float64)
+    shapes = torch.tensor(SHAPES)
+    sizes = shapes[:, 0] * shapes[:, 1]
+    mv = dict(device=device, dtype=dtype)
+    return [feat.to(**mv).requires_grad_(), shapes, sizes.cumsum(0) - sizes, locs.to(**mv).requires_grad_(),
+            w.to(**mv).requires_grad_()], {}
+
+
+SAMPLE_LOCATIONS = OpCase(
+    "deformable_aggregation", _make_locations, deformable_aggregation, sampling_ref.deformable_aggregation,
+    bad={"v3 layout": (lambda a, k: ([a[0].flatten(1, 2), *a[1:]], k), ValueError, "layout"),
+         "locations width": (lambda a, k: ([*a[:3], a[3][..., :1], a[4]], k), ValueError, "sampling_location")})
+
+
+# ------------------------------------------------------------------------------------------------ convolution
+
+
+def _make_conv(device, dtype, seed, small):
+    K, C_in, C_out = (8, 2, 3) if small else (120, 5, 4)
+    gen = _gen(seed)
+    lo, hi = torch.tensor(PC[:3]), torch.tensor(PC[3:])
+    m = torch.rand(1, K, 3, generator=gen, dtype=torch.float64) * (hi - lo) + lo
+    f = torch.randn(1, K, C_in, generator=gen, dtype=torch.float64)
+    w = torch.randn(27, C_in, C_out, generator=gen, dtype=torch.float64) / 27 ** 0.5
+    mv = dict(device=device, dtype=dtype)
+    return [f.to(**mv).requires_grad_(), m.to(**mv), w.to(**mv).requires_grad_()], {}
+
+
+def _conv(features, means, weight):
+    return submanifold_conv3d(features, gaussian_neighbours(means, 0.5, PC, 3), weight)
+
+
+SUBM_CONV = OpCase(
+    "submanifold_conv3d", _make_conv, _conv, lambda f, m, w: conv_ref.submanifold_conv3d(f, m, w, 0.5, PC),
+    bad={"weight shape": (lambda a, k: ([a[0], a[1], a[2][:8]], k), ValueError, "weight"),
+         "integer features": (lambda a, k: ([a[0].detach().long(), a[1], a[2]], k), TypeError, "features")})
+
+
+CASES = [_splat_case("additive", "ellipsoid"), _splat_case("probabilistic", "cube"), SPLAT_COV, SAMPLE_MULTIVIEW,
+         PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV]
+BAD = [(case, name) for case in CASES for name in case.bad]
+
+
+# ------------------------------------------------------------------------------------------------ the tests
+
+
+def _reference_of(case, args, kwargs):
+    ref_args = moved(args, device="cpu", dtype=torch.float64)
+    return gradients(case.reference, ref_args, kwargs)
+
+
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_forward_and_gradients_match_reference(case, device):
+    args, kwargs = case.make(device, torch.float32, 0, small=False)
+    outs, grads = gradients(case.op, args, kwargs)
+    want_outs, want_grads = _reference_of(case, args, kwargs)
+    assert_close(outs, want_outs, case.rtol, case.atol, what=f"{case.name} forward")
+    assert_close(tuple(grads), tuple(want_grads), case.grad_rtol, case.grad_atol, what=f"{case.name} gradients")
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.gradcheck], ids=repr)
+def test_gradcheck_float64(case, device):
+    args, kwargs = case.make(device, torch.float64, 1, small=True)
+
+    def fn(*values):
+        return float_outputs(case.op(*with_leaves(args, values), **kwargs))
+
+    # fast_mode: the Jacobian checked along random directions, not column by column
+    assert torch.autograd.gradcheck(fn, tuple(leaves(args)), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_cpu_and_cuda_agree(case):
+    args, kwargs = case.make("cpu", torch.float32, 2, small=False)
+    outs, grads = gradients(case.op, args, kwargs)
+    gpu_outs, gpu_grads = gradients(case.op, moved(args, device="cuda"), kwargs)
+    assert_close(gpu_outs, outs, 1e-5, 1e-5, what=f"{case.name} forward")
+    assert_close(tuple(gpu_grads), tuple(grads), 1e-4, 1e-5, what=f"{case.name} gradients")
+
+
+@pytest.mark.parametrize("case,bad", BAD, ids=[f"{c.name}-{b}" for c, b in BAD])
+def test_bad_input_is_named(case, bad, device):
+    edit, error, word = case.bad[bad]
+    args, kwargs = edit(*case.make(device, torch.float32, 3, small=True))
+    with pytest.raises(error, match=word):
+        case.op(*args, **kwargs)
