@@ -5,6 +5,7 @@ Kernel modules never import torch; op modules never touch Warp except through th
 
 from __future__ import annotations
 
+import functools
 import os
 import threading
 from typing import Optional
@@ -91,25 +92,20 @@ def _descriptor(x, held: list):
     return make(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
 
 
-_DESCRIPTOR = []
-
-
+@functools.cache
 def _array_descriptor_type():
     """The ctypes class of Warp's array descriptors, to build one directly from a tensor's pointer, shape and
     byte strides: what ``wp.from_torch(t, return_ctype=True)`` builds, without its dtype lookups. The class is
-    not public, so it is taken from one ``from_torch`` descriptor and checked against it field by field;
+    not public, so it is taken from one ``from_torch`` descriptor and checked against it byte for byte;
     ``None`` (use ``from_torch``) if a Warp version builds it differently."""
-    if not _DESCRIPTOR:
-        probe = torch.zeros(2, 3, dtype=torch.float32)[:, 1:]
-        want = wp.from_torch(probe, requires_grad=False, return_ctype=True)
-        cls = type(want)
-        try:
-            got = cls(probe.data_ptr(), 0, 2, probe.shape, [s * 4 for s in probe.stride()])
-            same = bytes(memoryview(got)) == bytes(memoryview(want))
-        except Exception:  # another constructor: keep Warp's own path
-            same = False
-        _DESCRIPTOR.append(cls if same else None)
-    return _DESCRIPTOR[0]
+    probe = torch.zeros(2, 3, dtype=torch.float32)[:, 1:]
+    want = wp.from_torch(probe, requires_grad=False, return_ctype=True)
+    cls = type(want)
+    try:
+        got = cls(probe.data_ptr(), 0, 2, probe.shape, [s * 4 for s in probe.stride()])
+    except Exception:  # another constructor: keep Warp's own path
+        return None
+    return cls if bytes(memoryview(got)) == bytes(memoryview(want)) else None
 
 
 _module_locks: dict = {}
