@@ -434,8 +434,14 @@ def main(argv=None):
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--json", default=None)
     p.add_argument("--host-profile", default=None, help="a folder for a cProfile of each of our impls' calls")
+    p.add_argument("--direct-launches", action="store_true",
+                   help="launch every kernel through wp.launch, not a recorded launch (to compare the two)")
     args = p.parse_args(argv)
     PROFILE["dir"] = args.host_profile
+    if args.direct_launches:
+        from stgs_kernels import _warp
+
+        _warp._recorded_launch = _warp._direct_launch  # same signature; only this process's launches change
     device = torch.device(args.device)
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
@@ -448,7 +454,8 @@ def main(argv=None):
         peers = {}
     grid = grid_for(args.small)
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-               "repeats": repeats, "small": args.small, "skipped": skipped, "rows": {}}
+               "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
+               "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
           "peak MB above the inputs (fwd+bwd)")
     for name, why in skipped.items():

@@ -139,15 +139,15 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     args = [_descriptor(x, held) for x in inputs]
     adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
     if dev.is_cuda:
-        _direct_launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
+        _recorded_launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
     else:
         with _cpu_lock(kernel.module):
             _recorded_launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
 
 
 def _direct_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
-    """One ``wp.launch`` (or ``wp.launch_tiled``), every argument packed and checked: how CUDA launches go (the
-    recorded launches below serve the CPU, where the test suite runs them)."""
+    """One ``wp.launch`` (or ``wp.launch_tiled``), every argument packed and checked; the recorded launches below
+    replace it (``benchmarks/peers.py --direct-launches`` swaps it back in to compare the two)."""
     if block_dim > 0:
         wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
                         adjoint=adjoint, adj_inputs=adj)
@@ -155,11 +155,12 @@ def _direct_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> N
         wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
 
 
-# Recorded CPU launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
+# Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
 # and per thread (a recorded launch holds its arguments, so two threads must never share one). The first
 # launch of a kernel goes through ``wp.launch``, which checks every argument against the kernel's signature;
 # later ones only swap the arguments in (``set_param_at_index_from_ctype``), which costs a fraction of
-# ``wp.launch``'s per-argument packing, and check the array ranks.
+# ``wp.launch``'s per-argument packing, and check the array ranks. A CUDA launch copies its parameters when it
+# is queued, so the next call may overwrite the recorded ones at once; the stream is passed per launch.
 _recorded = threading.local()
 
 

@@ -1,4 +1,4 @@
-"""The launch helper: a recorded CPU launch replayed with new arguments and sizes gives what a fresh
+"""The launch helper: a recorded launch (CPU and CUDA) replayed with new arguments and sizes gives what a fresh
 ``wp.launch`` gives, and a replay with arguments of the wrong rank or count is refused."""
 
 import pytest
@@ -9,29 +9,50 @@ from stgs_kernels import _warp
 from stgs_kernels.splat import kernels as K
 
 
-def _inverse_covariance(n, seed):
+def _inverse_covariance(n, seed, device="cpu"):
     gen = torch.Generator().manual_seed(seed)
     s = torch.rand(n, 3, generator=gen) + 0.1
     r = torch.randn(n, 4, generator=gen)
     out = torch.full((n, 6), float("nan"))
-    return s, r, out
+    return s.to(device), r.to(device), out.to(device)
 
 
-def test_replayed_launches_match_fresh_ones():
+def test_replayed_launches_match_fresh_ones(device):
     kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
-    dev = _warp.device_of(torch.zeros(1))
-    for n, seed in [(7, 0), (7, 1), (33, 2), (1, 3), (33, 4)]:  # the same and new sizes, new tensors each time
-        s, r, out = _inverse_covariance(n, seed)
+    dev = _warp.device_of(torch.zeros(1, device=device))
+    # the same and new sizes (one past a CUDA block of 256), new tensors each time
+    for n, seed in [(7, 0), (7, 1), (33, 2), (1, 3), (300, 4), (33, 5)]:
+        s, r, out = _inverse_covariance(n, seed, device)
         _warp.launch(kernel, n, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)
-        want = torch.full((n, 6), float("nan"))
-        wp.launch(kernel, dim=n, inputs=[wp.from_torch(s), wp.from_torch(r), 1e-4, wp.from_torch(want)], device=dev)
+        want = torch.full((n, 6), float("nan"), device=device)
+        wp.launch(kernel, dim=n, inputs=[wp.from_torch(s), wp.from_torch(r), 1e-4, wp.from_torch(want)], device=dev,
+                  stream=wp.stream_from_torch(s.device) if dev.is_cuda else None)
         assert torch.isfinite(out).all()
         assert torch.equal(out, want)
 
 
-def test_a_replay_with_wrong_arguments_is_refused():
+def test_replays_run_on_torchs_current_stream(device):
+    """A replay queued on a side stream runs after the torch work queued before it on that stream."""
+    if device.type != "cuda":
+        pytest.skip("streams are CUDA's")
     kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
-    s, r, out = _inverse_covariance(5, 0)
+    side = torch.cuda.Stream()
+    for seed in range(3):
+        s, r, out = _inverse_covariance(1 << 16, seed, device)
+        want = torch.full_like(out, float("nan"))
+        _warp.launch(kernel, s.shape[0], [s, r, _warp.scalar(torch.float32, 1e-4), want], like=s)
+        side.wait_stream(torch.cuda.current_stream())
+        with torch.cuda.stream(side):
+            torch.cuda._sleep(10_000_000)  # a long wait on the side stream: a launch elsewhere would overtake it
+            s2 = s * 1.0
+            _warp.launch(kernel, s.shape[0], [s2, r, _warp.scalar(torch.float32, 1e-4), out], like=s2)
+        torch.cuda.current_stream().wait_stream(side)
+        assert torch.equal(out, want)
+
+
+def test_a_replay_with_wrong_arguments_is_refused(device):
+    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    s, r, out = _inverse_covariance(5, 0, device)
     _warp.launch(kernel, 5, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)  # recorded
     with pytest.raises(TypeError, match="rank"):
         _warp.launch(kernel, 5, [s.reshape(-1), r, _warp.scalar(torch.float32, 1e-4), out], like=s)
