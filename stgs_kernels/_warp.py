@@ -5,6 +5,7 @@ Kernel modules never import torch; op modules never touch Warp except through th
 
 from __future__ import annotations
 
+import ctypes
 import functools
 import os
 import threading
@@ -40,9 +41,32 @@ def ensure_init() -> None:
         _ready = True
 
 
+_devices: dict = {}
+
+
 def device_of(t: torch.Tensor):
-    ensure_init()
-    return wp.device_from_torch(t.device)
+    """The Warp device of a tensor (looked up once per torch device)."""
+    dev = _devices.get(t.device)
+    if dev is None:
+        ensure_init()
+        dev = _devices[t.device] = wp.device_from_torch(t.device)
+    return dev
+
+
+_streams: dict = {}
+
+
+def torch_stream(t: torch.Tensor):
+    """The Warp handle of torch's current CUDA stream on ``t``'s device (made once per stream; the handle keeps
+    the torch stream alive, and the table is emptied when it reaches 64 entries)."""
+    stream = torch.cuda.current_stream(t.device)
+    key = (stream.device_index, stream.cuda_stream)
+    handle = _streams.get(key)
+    if handle is None:
+        if len(_streams) >= 64:
+            _streams.clear()
+        handle = _streams[key] = wp.stream_from_torch(stream)
+    return handle
 
 
 def dense(t: torch.Tensor) -> torch.Tensor:
@@ -128,26 +152,27 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
            block_dim: int = 0) -> None:
     """Launch a concrete ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors.
 
-    ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as array descriptors, and scalars.
-    Outputs must be tensors allocated by the caller (never broadcast views). ``block_dim`` > 0 launches the
-    kernel tiled: ``dim`` blocks of ``block_dim`` threads, ``wp.tid()`` = (block, lane); on the CPU a block is
-    one thread unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``)."""
+    ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as arrays, and scalars. Outputs must be
+    tensors allocated by the caller (never broadcast views). ``block_dim`` > 0 launches the kernel tiled:
+    ``dim`` blocks of ``block_dim`` threads, ``wp.tid()`` = (block, lane); on the CPU a block is one thread
+    unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``). A tensor of the
+    wrong rank or dtype for its argument, or a wrong number of arguments, raises ``TypeError``."""
     dev = device_of(like)
     if dim <= 0:
         return
-    held: list = []
-    args = [_descriptor(x, held) for x in inputs]
-    adj = [_descriptor(x, held) for x in adj_inputs] if adj_inputs is not None else []
     if dev.is_cuda:
-        _recorded_launch(kernel, dim, args, dev, wp.stream_from_torch(like.device), adjoint, adj, block_dim)
+        _launch(kernel, dim, inputs, adj_inputs, dev, torch_stream(like), adjoint, block_dim)
     else:
         with _cpu_lock(kernel.module):
-            _recorded_launch(kernel, dim, args, dev, None, adjoint, adj, block_dim)
+            _launch(kernel, dim, inputs, adj_inputs, dev, None, adjoint, block_dim)
 
 
-def _direct_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
-    """One ``wp.launch`` (or ``wp.launch_tiled``), every argument packed and checked; the recorded launches below
-    replace it (``benchmarks/peers.py --direct-launches`` swaps it back in to compare the two)."""
+def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:
+    """One ``wp.launch`` (or ``wp.launch_tiled``) with every argument packed anew: what :func:`_recorded_launch`
+    replaces (``benchmarks/peers.py --direct-launches`` swaps it back in to compare the two)."""
+    held: list = []
+    args = _arguments(kernel, inputs, held)
+    adj = _arguments(kernel, adj_inputs, held) if adj_inputs is not None else []
     if block_dim > 0:
         wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
                         adjoint=adjoint, adj_inputs=adj)
@@ -155,63 +180,153 @@ def _direct_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> N
         wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
 
 
+def _arguments(kernel, values: list, held: list) -> list:
+    """Launch arguments: each tensor checked against its argument's rank and dtype and passed as an array
+    descriptor (``held`` keeps the tensors alive until the launch is queued; descriptors do not), anything
+    else as it is."""
+    if len(values) != len(kernel.adj.args):
+        raise TypeError(f"kernel {kernel.key} takes {len(kernel.adj.args)} arguments, got {len(values)}")
+    out = []
+    for x, arg in zip(values, kernel.adj.args):
+        if isinstance(x, torch.Tensor):
+            _check_array(kernel, arg, x)
+            x = _descriptor(x, held)
+        out.append(x)
+    return out
+
+
+def _check_array(kernel, arg, t: torch.Tensor) -> None:
+    if not wp.types.is_array(arg.type):
+        raise TypeError(f"kernel {kernel.key}: argument {arg.label} is not an array, got a tensor")
+    if t.dim() != arg.type.ndim:
+        raise TypeError(f"kernel {kernel.key}: argument {arg.label} must be an array of rank {arg.type.ndim}, "
+                        f"got rank {t.dim()}")
+    if wp.dtype_from_torch(t.dtype) != arg.type.dtype:
+        raise TypeError(f"kernel {kernel.key}: argument {arg.label} must hold {arg.type.dtype.__name__}, got "
+                        f"{t.dtype}")
+
+
 # Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
 # and per thread (a recorded launch holds its arguments, so two threads must never share one). The first
-# launch of a kernel goes through ``wp.launch``, which checks every argument against the kernel's signature;
-# later ones only swap the arguments in (``set_param_at_index_from_ctype``), which costs a fraction of
-# ``wp.launch``'s per-argument packing, and check the array ranks. A CUDA launch copies its parameters when it
-# is queued, so the next call may overwrite the recorded ones at once; the stream is passed per launch.
+# launch of a kernel packs every argument through ``wp.launch``; later ones write the new tensors' pointers
+# into the recorded array descriptors in place (and shapes and strides only where they changed), and scalars
+# only where their value changed, which costs a fraction of packing them anew. A CUDA launch copies its
+# parameters when it is queued, so the next call may overwrite them at once; the stream is passed per launch.
 _recorded = threading.local()
+
+_WARP_SCALARS = (wp.float16, wp.float32, wp.float64)
 
 
 def _plain(x):
-    """A launch argument as ``set_param_at_index_from_ctype`` takes it: array descriptors as they are, Warp
-    scalars as Python numbers."""
-    return x.value if isinstance(x, (wp.float32, wp.float64, wp.float16)) else x
+    """A scalar launch argument as its parameter holds it: Warp scalars as Python numbers."""
+    return x.value if isinstance(x, _WARP_SCALARS) else x
 
 
-def _ranks(kernel) -> list:
-    """Each argument's array rank (None for a scalar), to check the descriptors of a replayed launch."""
-    return [getattr(a.type, "ndim", None) if wp.types.is_array(a.type) else None for a in kernel.adj.args]
+class _Recorded:
+    """A recorded launch and, per argument, what its parameter holds now: ``[param, rank, dtype, shape,
+    stride]`` for an array (``param`` the descriptor the launch reads), ``[param, None, value]`` for a scalar,
+    ``None`` for any other value (set through Warp each time)."""
+
+    __slots__ = ("cmd", "dim", "tiled", "kernel", "fwd", "adj")
+
+    def __init__(self, kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim):
+        held: list = []
+        args = _arguments(kernel, inputs, held)
+        adj = _arguments(kernel, adj_inputs, held) if adjoint else []
+        if block_dim > 0:
+            cmd = wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev,
+                                  adjoint=adjoint, adj_inputs=adj, record_cmd=True)
+        else:
+            cmd = wp.launch(kernel, dim=dim, inputs=args, device=dev, adjoint=adjoint, adj_inputs=adj,
+                            record_cmd=True)
+        self.cmd, self.dim, self.tiled, self.kernel = cmd, dim, block_dim > 0, kernel
+        n = len(kernel.adj.args)
+        self.fwd = self._slots(1, inputs)
+        self.adj = self._slots(1 + n, adj_inputs) if adjoint else None
+
+    def _slots(self, base: int, values: list) -> list:
+        cmd = self.cmd
+        slots = []
+        for i, x in enumerate(values):
+            param = cmd.params[base + i]
+            # the launch must read this very object (CUDA: through its address), or it cannot be written in place
+            in_place = not cmd.params_addr or cmd.params_addr[base + i].value == ctypes.addressof(param)
+            descriptor = _array_descriptor_type()
+            if isinstance(x, torch.Tensor) and in_place and descriptor is not None and type(param) is descriptor:
+                t = dense(x)
+                slots.append([param, t.dim(), t.dtype, t.shape, t.stride()])
+            elif isinstance(x, (int, float, *_WARP_SCALARS)) and in_place and not isinstance(param, ctypes.Structure):
+                slots.append([param, None, _plain(x)])
+            else:
+                slots.append(None)
+        return slots
+
+    def replay(self, dim, inputs, adj_inputs, held: list) -> None:
+        if dim != self.dim:
+            # a tiled launch's last dimension is the block size Warp resolved for the device (1 on the CPU
+            # unless CPU blocks are enabled), which the recorded launch holds
+            self.cmd.set_dim([dim, self.cmd.block_dim] if self.tiled else [dim])
+            self.dim = dim
+        self._fill(self.fwd, inputs, held, False)
+        if self.adj is not None:
+            self._fill(self.adj, adj_inputs, held, True)
+
+    def _fill(self, slots, values, held, adjoint) -> None:
+        kernel = self.kernel
+        if values is None or len(values) != len(slots):
+            got = "none" if values is None else len(values)
+            raise TypeError(f"kernel {kernel.key} takes {len(slots)} arguments, got {got}")
+        for i, x in enumerate(values):
+            slot = slots[i]
+            if slot is None:  # through Warp, packed anew
+                if isinstance(x, torch.Tensor):
+                    _check_array(kernel, kernel.adj.args[i], x)
+                    self.cmd.set_param_at_index_from_ctype(i, _descriptor(x, held), adjoint=adjoint)
+                else:
+                    self.cmd.set_param_at_index(i, x, adjoint=adjoint)
+                continue
+            param = slot[0]
+            if slot[1] is None:  # a scalar
+                v = _plain(x)
+                if v != slot[2]:
+                    param.__init__(v)
+                    slot[2] = v
+                continue
+            if not isinstance(x, torch.Tensor):
+                raise TypeError(f"kernel {kernel.key}: argument {kernel.adj.args[i].label} takes a tensor, got "
+                                f"{type(x).__name__}")
+            stride = x.stride()
+            if 0 in stride and x.numel() > 0:
+                x = x.contiguous()
+                held.append(x)
+                stride = x.stride()
+            shape = x.shape
+            if shape != slot[3] or stride != slot[4] or x.dtype is not slot[2]:
+                _check_array(kernel, kernel.adj.args[i], x)
+                size = x.element_size()
+                for d in range(x.dim()):
+                    param.shape[d] = shape[d]
+                    param.strides[d] = stride[d] * size
+                slot[2], slot[3], slot[4] = x.dtype, shape, stride
+            param.data = x.data_ptr()
 
 
-def _set_args(cmd, ranks, args, adjoint_half: bool, kernel) -> None:
-    if len(args) != len(ranks):
-        raise TypeError(f"kernel {kernel.key} takes {len(ranks)} arguments, got {len(args)}")
-    for i, (x, rank) in enumerate(zip(args, ranks)):
-        if rank is not None and getattr(x, "ndim", rank) != rank:
-            raise TypeError(f"kernel {kernel.key}: argument {kernel.adj.args[i].label} must be an array of rank "
-                            f"{rank}, got rank {x.ndim}")
-        cmd.set_param_at_index_from_ctype(i, _plain(x), adjoint=adjoint_half)
-
-
-def _recorded_launch(kernel, dim, args, dev, stream, adjoint, adj, block_dim) -> None:
+def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:
     table = getattr(_recorded, "table", None)
     if table is None:
         table = _recorded.table = {}
     # on the CPU the block size a tiled launch gets depends on wp.config.enable_cpu_blocks at launch time
-    key = (id(kernel), dev.alias, adjoint, block_dim, bool(wp.config.enable_cpu_blocks) and dev.is_cpu)
+    key = (kernel, dev.alias, adjoint, block_dim, dev.is_cpu and bool(wp.config.enable_cpu_blocks))
     entry = table.get(key)
     if entry is None:
-        if block_dim > 0:
-            cmd = wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
-                                  adjoint=adjoint, adj_inputs=adj, record_cmd=True)
-        else:
-            cmd = wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint,
-                            adj_inputs=adj, record_cmd=True)
-        table[key] = entry = [cmd, dim, _ranks(kernel), kernel]  # the kernel kept alive with its id
+        entry = table[key] = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim)
     else:
-        cmd, last, ranks, _ = entry
-        if dim != last:
-            # a tiled launch's last dimension is the block size Warp resolved for the device (1 on the CPU
-            # unless CPU blocks are enabled), which the recorded launch holds
-            dims = [dim, cmd.block_dim] if block_dim > 0 else [dim]
-            cmd.set_dim(dims)
-            entry[1] = dim
-        _set_args(cmd, ranks, args, False, kernel)
-        if adjoint:
-            _set_args(cmd, ranks, adj, True, kernel)
-    entry[0].launch(stream)
+        held: list = []  # compact copies of broadcast tensors, alive until the launch is queued
+        entry.replay(dim, inputs, adj_inputs, held)
+    entry.cmd.launch(stream)
+
+
+_launch = _recorded_launch
 
 
 # the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on

@@ -58,3 +58,38 @@ def test_a_replay_with_wrong_arguments_is_refused(device):
         _warp.launch(kernel, 5, [s.reshape(-1), r, _warp.scalar(torch.float32, 1e-4), out], like=s)
     with pytest.raises(TypeError, match="arguments"):
         _warp.launch(kernel, 5, [s, r, out], like=s)
+
+
+def test_a_replay_with_a_wrong_dtype_is_refused(device):
+    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    s, r, out = _inverse_covariance(5, 0, device)
+    with pytest.raises(TypeError, match="float32"):  # the first (recording) launch checks too
+        _warp.launch(kernel, 5, [s.double(), r, _warp.scalar(torch.float32, 1e-4), out], like=s)
+    _warp.launch(kernel, 5, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)
+    with pytest.raises(TypeError, match="float32"):
+        _warp.launch(kernel, 5, [s, r.double(), _warp.scalar(torch.float32, 1e-4), out], like=s)
+
+
+def test_replays_take_broadcast_strided_tensors_and_new_scalars(device):
+    """Views with other strides, broadcast (zero-stride) inputs and a changed scalar all reach the kernel."""
+    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    s, r, out = _inverse_covariance(6, 0, device)
+    _warp.launch(kernel, 6, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)
+    cases = [
+        (s[0:1].expand(6, 3), r, 1e-4),  # broadcast rows
+        (s, torch.randn(6, 8, device=device)[:, ::2], 1e-4),  # a strided view
+        (s * 0.0, r, 0.05),  # scales below a new min_scale: all clamped to it
+        (s, r, 1e-4),
+    ]
+    for scales, rots, min_scale in cases:
+        got = torch.full((6, 6), float("nan"), device=device)
+        _warp.launch(kernel, 6, [scales, rots, _warp.scalar(torch.float32, min_scale), got], like=s)
+        want = torch.full((6, 6), float("nan"), device=device)
+        _warp.launch(kernel, 6, [scales.contiguous(), rots.contiguous(), min_scale, want], like=s)  # a Python float for the scalar
+        ref = torch.full((6, 6), float("nan"), device=device)
+        dev = _warp.device_of(s)
+        wp.launch(kernel, dim=6, inputs=[wp.from_torch(scales.contiguous()), wp.from_torch(rots.contiguous()),
+                                         min_scale, wp.from_torch(ref)], device=dev,
+                  stream=wp.stream_from_torch(s.device) if dev.is_cuda else None)
+        assert torch.isfinite(got).all()
+        assert torch.equal(got, ref) and torch.equal(want, ref)
