@@ -11,6 +11,7 @@ from helpers import assert_close, random_gaussians
 from op_tester import OpCase, float_outputs, gradients, leaves, moved, with_leaves
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
                           splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels import _dispatch
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.sampling import reference as sampling_ref
 from stgs_kernels.sparse_conv import reference as conv_ref
@@ -191,3 +192,14 @@ def test_bad_input_is_named(case, bad, device):
     args, kwargs = edit(*case.make(device, torch.float32, 3, small=True))
     with pytest.raises(error, match=word):
         case.op(*args, **kwargs)
+
+
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
+    """Eager calls skip torch's dispatcher (``_dispatch``); through the registered ops they give the same."""
+    args, kwargs = case.make(device, torch.float32, 4, small=False)
+    outs, grads = gradients(case.op, args, kwargs)
+    monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
+    via_outs, via_grads = gradients(case.op, args, kwargs)
+    assert_close(via_outs, outs, 1e-6, 1e-6, what=f"{case.name} forward")
+    assert_close(tuple(via_grads), tuple(grads), 1e-6, 1e-6, what=f"{case.name} gradients")

@@ -220,7 +220,7 @@ def test_torch_compile_and_opcheck(device):
     for algorithm in op.ALGORITHMS.values():
         args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), op._rulebook(nb),
                 list(nb.offset_bounds), algorithm)
-        torch.library.opcheck(op.ops._subm_conv, args)
+        torch.library.opcheck(op.ops._subm_conv.op, args)
 
 
 def test_bad_input(device):

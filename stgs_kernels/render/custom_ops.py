@@ -9,10 +9,11 @@ from typing import Sequence
 import torch
 
 from .. import _warp
+from .._dispatch import registered_op
 from . import kernels as K
 
 
-@torch.library.custom_op("stgs::raycast_voxels", mutates_args=())
+@registered_op("stgs::raycast_voxels")
 def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_size: Sequence[int],
              origin: Sequence[float], voxel: float, shape: Sequence[int], empty_class: int,
              max_depth: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -12,6 +12,7 @@ from typing import Sequence
 import torch
 
 from .. import _warp
+from .._dispatch import registered_op
 from ..constants import LOCATE_GIVEN
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
@@ -88,7 +89,7 @@ def _geometry_grads(points, locs, weights, need: bool, mode: int):
 # sampling
 
 
-@torch.library.custom_op("stgs::sample_forward", mutates_args=())
+@registered_op("stgs::sample_forward")
 def _sample_forward(
     feats: torch.Tensor,
     shapes: torch.Tensor,
@@ -134,7 +135,7 @@ def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_querie
     return feats.new_empty(rows, feats.shape[-1], dtype=weights.dtype)
 
 
-@torch.library.custom_op("stgs::sample_backward", mutates_args=())
+@registered_op("stgs::sample_backward")
 def _sample_backward(
     grad_out: torch.Tensor,
     feats: torch.Tensor,
@@ -233,7 +234,7 @@ _sample_forward.register_autograd(_sample_grad, setup_context=_sample_setup)
 # projection
 
 
-@torch.library.custom_op("stgs::project_points", mutates_args=())
+@registered_op("stgs::project_points")
 def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size: Sequence[float],
              depth_eps: float) -> tuple[torch.Tensor, torch.Tensor]:
     """points [R, 3], cams [B*N, 16] -> pixels [R, N, 2], visible [R, N] (uint8)."""
@@ -259,7 +260,7 @@ def _(points, cams, num_cams, image_size, depth_eps):
     return points.new_empty(R, num_cams, 2), torch.empty(R, num_cams, dtype=torch.uint8, device=points.device)
 
 
-@torch.library.custom_op("stgs::project_points_backward", mutates_args=())
+@registered_op("stgs::project_points_backward")
 def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: torch.Tensor, num_cams: int,
                       depth_eps: float) -> torch.Tensor:
     grad_points = torch.zeros_like(points)

@@ -11,6 +11,7 @@ from typing import NamedTuple, Sequence
 import torch
 
 from .. import _warp
+from .._dispatch import registered_op
 from . import gemm_kernels as G
 from . import kernels as K
 
@@ -113,7 +114,7 @@ class Rulebook(NamedTuple):
     gemm_chunks: torch.Tensor
 
 
-@torch.library.custom_op("stgs::submanifold_conv", mutates_args=())
+@registered_op("stgs::submanifold_conv")
 def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torch.Tensor], bounds: Sequence[int],
                algorithm: int) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
@@ -135,7 +136,7 @@ def _(features, weight, rulebook, bounds, algorithm):
     return features.new_empty(features.shape[0], weight.shape[2])
 
 
-@torch.library.custom_op("stgs::submanifold_conv_backward", mutates_args=())
+@registered_op("stgs::submanifold_conv_backward")
 def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor,
                         rulebook: list[torch.Tensor], bounds: Sequence[int],
                         algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:

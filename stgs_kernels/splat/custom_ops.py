@@ -11,6 +11,7 @@ from typing import Sequence
 import torch
 
 from .. import _warp
+from .._dispatch import registered_op
 from . import kernels as K
 
 
@@ -26,7 +27,7 @@ def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> lis
 # inverse covariance from (scale, rotation)
 
 
-@torch.library.custom_op("stgs::inverse_covariance", mutates_args=())
+@registered_op("stgs::inverse_covariance")
 def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
     out = scales.new_full((scales.shape[0], 6), float("nan"))
     if scales.shape[0] > 0:
@@ -44,7 +45,7 @@ def _(scales, rotations, min_scale):
     return scales.new_empty(scales.shape[0], 6)
 
 
-@torch.library.custom_op("stgs::inverse_covariance_backward", mutates_args=())
+@registered_op("stgs::inverse_covariance_backward")
 def _inverse_covariance_backward(
     grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -89,7 +90,7 @@ _inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_i
 # support boxes
 
 
-@torch.library.custom_op("stgs::splat_support", mutates_args=())
+@registered_op("stgs::splat_support")
 def _splat_support(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -150,7 +151,7 @@ def _channel_groups(t: torch.Tensor, channels: int) -> int:
     return 1 if t.device.type == "cpu" else max(1, min(channels, 32))
 
 
-@torch.library.custom_op("stgs::splat_forward", mutates_args=())
+@registered_op("stgs::splat_forward")
 def _splat_forward(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -204,7 +205,7 @@ def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, 
     return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
 
 
-@torch.library.custom_op("stgs::splat_backward", mutates_args=())
+@registered_op("stgs::splat_backward")
 def _splat_backward(
     grad_lin: torch.Tensor,
     grad_log: torch.Tensor,

@@ -1,0 +1,87 @@
+"""Eager calls of the registered ops skip torch's dispatcher; anything the dispatcher must see goes through it."""
+
+import pytest
+import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+
+from stgs_kernels import GridSpec, splat_gaussians
+from stgs_kernels.render import custom_ops as render_ops
+from stgs_kernels.splat import custom_ops as splat_ops
+
+
+class _Seen(TorchDispatchMode):
+    def __init__(self):
+        super().__init__()
+        self.ops = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.ops.append(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def _inputs(device, grad=False):
+    gen = torch.Generator().manual_seed(0)
+    s = (torch.rand(5, 3, generator=gen) + 0.1).to(device)
+    r = torch.randn(5, 4, generator=gen).to(device)
+    return s.requires_grad_(grad), r.requires_grad_(grad)
+
+
+def _counting(monkeypatch, registered):
+    calls = []
+    real = registered.op
+
+    def through(*args):
+        calls.append(args)
+        return real(*args)
+    monkeypatch.setattr(registered, "op", through)
+    return calls
+
+
+def test_eager_calls_skip_the_dispatcher(device, monkeypatch):
+    op = splat_ops._inverse_covariance
+    calls = _counting(monkeypatch, op)
+    s, r = _inputs(device)
+    want = op(s, r, 1e-4)
+    s, r = _inputs(device, grad=True)
+    got = op(s, r, 1e-4)
+    got.square().sum().backward()  # the backward op is eager too
+    assert calls == []
+    assert got.grad_fn is not None and s.grad is not None and torch.isfinite(s.grad).all()
+    assert torch.equal(got.detach(), want)
+
+
+def test_modes_and_subclasses_go_through_the_registered_op(device, monkeypatch):
+    op = splat_ops._inverse_covariance
+    calls = _counting(monkeypatch, op)
+    s, r = _inputs(device)
+    with _Seen() as seen:
+        op(s, r, 1e-4)
+    assert calls and any("stgs.inverse_covariance" in name for name in seen.ops)
+    from torch._subclasses.fake_tensor import FakeTensorMode
+
+    with FakeTensorMode() as mode:
+        fake = op(mode.from_tensor(s), mode.from_tensor(r), 1e-4)
+    assert tuple(fake.shape) == (5, 6) and len(calls) == 2
+    compiled = torch.compile(lambda a, b: op(a, b, 1e-4), backend="aot_eager", fullgraph=True)
+    assert torch.equal(compiled(s, r), op(s, r, 1e-4))
+
+
+def test_a_public_call_reaches_the_dispatcher_under_a_mode(device):
+    grid = GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], 1.0)
+    gen = torch.Generator().manual_seed(1)
+    m, s, r, o, f = (torch.rand(1, 6, n, generator=gen).to(device) for n in (3, 3, 4, 1, 2))
+    with _Seen() as seen:
+        splat_gaussians(m, s + 0.2, r, o, f, grid)
+    assert {"stgs.inverse_covariance.default", "stgs.splat_support.default",
+            "stgs.splat_forward.default"} <= set(seen.ops)
+
+
+def test_an_op_without_a_backward_keeps_the_custom_ops_behaviour(device, monkeypatch):
+    """An input that needs a gradient goes to the custom op (which records it), not silently detached."""
+    op = render_ops._raycast
+    calls = _counting(monkeypatch, op)
+    monkeypatch.setattr(op, "_fn", lambda *args: pytest.fail("the eager path took a call that needs gradients"))
+    x = torch.zeros(3, device=device, requires_grad=True)
+    with pytest.raises(Exception):
+        op(x)  # wrong arguments: only where the call goes matters
+    assert len(calls) == 1
