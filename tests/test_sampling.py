@@ -616,3 +616,28 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
     for i, (a, e) in enumerate(zip(grads[2:], exp_grads[2:])):  # rounded once to the storage type
         assert_close(a.double(), e, rtol=1e-2, atol=1e-2, what=f"features[{i}]")
+
+
+def test_cameras_are_checked_once_per_unchanged_tensor(device, monkeypatch):
+    from stgs_kernels._checks import TensorMemo
+    from stgs_kernels.sampling import op as sampling_op
+
+    memo = TensorMemo()
+    checked = []
+    real_put = memo.put
+    monkeypatch.setattr(memo, "put", lambda t, v: (checked.append(t), real_put(t, v)))
+    monkeypatch.setattr(sampling_op, "_CHECKED_CAMERAS", memo)
+    levels, pts, cams, w = make_inputs(1, 10, 2, 3, 8, 2, device, seed=50)
+    for _ in range(3):
+        sample_multiview(levels, pts, cams, IMG, w)
+    assert len(checked) == 1  # checked (one read-back) in the first call only
+    same_values = cams.clone()
+    sample_multiview(levels, pts, same_values, IMG, w)
+    assert len(checked) == 2  # another tensor is checked
+    cams[0, 1, 0, 0] = float("nan")  # written in place: checked again, and refused
+    with pytest.raises(ValueError, match="non-finite"):
+        sample_multiview(levels, pts, cams, IMG, w)
+    with pytest.raises(ValueError, match="singular"):  # a view written through counts too
+        view = same_values[0]
+        view[1, 1, :3] = view[1, 0, :3]
+        project_points(pts, same_values, IMG)

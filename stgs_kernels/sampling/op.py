@@ -15,7 +15,7 @@ import torch
 
 from .. import _warp
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
-from .._checks import bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
+from .._checks import TensorMemo, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
 
 
@@ -114,9 +114,16 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
     return B, Q, P, lidar2img.shape[1]
 
 
+_CHECKED_CAMERAS = TensorMemo()
+
+
 def check_cameras(lidar2img: torch.Tensor) -> None:
     """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (one GPU sync). The ops call
-    this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off."""
+    this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off. A
+    tensor that passed is remembered (:class:`~stgs_kernels._checks.TensorMemo`): while it lives unwritten by
+    torch, later calls with it check nothing and read nothing back."""
+    if _CHECKED_CAMERAS.get(lidar2img) is not None:
+        return
     if lidar2img.is_cuda and torch.cuda.is_current_stream_capturing():
         raise RuntimeError("check_cameras reads a flag back from the GPU, which a CUDA graph capture forbids: "
                            "call check_cameras(lidar2img) before capturing and pass check_cameras=False")
@@ -134,6 +141,7 @@ def check_cameras(lidar2img: torch.Tensor) -> None:
         raise ValueError("lidar2img holds non-finite values")
     if bad[1]:
         raise ValueError("lidar2img is singular (its 3x3 block has zero determinant) for some camera")
+    _CHECKED_CAMERAS.put(lidar2img, True)
 
 
 _LEVEL_TABLES: dict = {}
