@@ -1,6 +1,6 @@
 """Where the time of one op call goes: GPU kernel time (torch.profiler) against host and wall time.
 
-    python benchmarks/profile_ops.py splat [--workload a] [--mode additive]
+    python benchmarks/profile_ops.py splat [--workload a] [--mode additive] [--support ellipsoid]
     python benchmarks/profile_ops.py sampling
     python benchmarks/profile_ops.py sparse_conv
     ... [--device cuda|cpu] [--calls 50] [--out DIR]   (DIR: chrome traces)
@@ -39,10 +39,10 @@ def splat_case(args, device):
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
 
     def call():
-        out = splat_gaussians(*ins, grid, mode=args.mode, sigma=w["sigma"])
+        out = splat_gaussians(*ins, grid, mode=args.mode, support=args.support, sigma=w["sigma"])
         return out if isinstance(out, torch.Tensor) else out[1]
 
-    return f"splat, workload {args.workload}, {args.mode}", call, list(ins)
+    return f"splat, workload {args.workload}, {args.mode}, {args.support} support", call, list(ins)
 
 
 def sampling_case(args, device):
@@ -76,6 +76,7 @@ def main():
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--workload", default="a", help="splat only: a, b or c")
     p.add_argument("--mode", default="additive", help="splat only")
+    p.add_argument("--support", default="ellipsoid", help="splat only: ellipsoid or cube")
     p.add_argument("--algorithm", default=None, help="sparse_conv only: implicit, per_offset or gemm (default: the device's)")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--out", default=None)
