@@ -6,15 +6,9 @@ import json
 import os
 import platform
 import statistics
-import sys
 import time
 
 import torch
-
-# tests/helpers.py holds the CUDA-graph capture that the tests and the "CUDA graph" rows share
-_TESTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests")
-if _TESTS not in sys.path:
-    sys.path.insert(0, _TESTS)
 
 
 def sync(device):
@@ -76,7 +70,7 @@ def measure_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
     """:func:`measure` of CUDA-graph replays of ``fwd`` and ``fwd_bwd`` (each captured once, see
     ``tests/helpers.capture_cuda_graph``): the op's GPU time without the host's launch overhead, what a model
     captured whole (``torch.cuda.graphs``) sees. Memory is not reported: a graph holds its pool throughout."""
-    from helpers import capture_cuda_graph
+    from stgs_kernels.testing import capture_cuda_graph
 
     row = measure(capture_cuda_graph(fwd)[0], capture_cuda_graph(fwd_bwd)[0], device, repeats, warmup)
     row["forward_peak_extra_mb"] = row["forward_backward_peak_extra_mb"] = None

@@ -17,14 +17,12 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import sys
 import tarfile
 import tempfile
 import time
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from kernel_registers import MODULES, compile_module  # noqa: E402
+from kernel_registers import MODULES, compile_module
 
 
 def prebuild(out: str, arch: int = 90) -> list:

@@ -17,12 +17,10 @@ import glob
 import importlib
 import os
 import struct
-import sys
 import tempfile
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
-from stgs_kernels._warp import KERNEL_MODULES  # noqa: E402
+from stgs_kernels._warp import KERNEL_MODULES
 
 # every kernel module -> the block size of its launches: Warp's default (256) for plain launches, the
 # ``LAUNCH_BLOCK_DIM`` a module declares for tiled ones. tests/test_codegen.py compiles the same list.

@@ -16,21 +16,16 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from cameras import surround_lidar2img  # noqa: E402
-from common import device_name, measure, peak_extra_mb, print_table, timed, write_json  # noqa: E402
+from stgs_kernels.testing import surround_lidar2img
+from common import device_name, measure, peak_extra_mb, print_table, timed, write_json
 
-from stgs import STGS, STGSConfig  # noqa: E402
-from stgs.streaming import StreamingSTGS  # noqa: E402
+from stgs import STGS, STGSConfig
+from stgs.streaming import StreamingSTGS
 
 
 def main():

@@ -37,18 +37,15 @@ import time
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from cameras import surround_lidar2img  # noqa: E402
-from common import device_name, measure, write_json  # noqa: E402
+from stgs_kernels.testing import surround_lidar2img
+from common import device_name, measure, write_json
 
-from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview  # noqa: E402
-from stgs_kernels import splat_gaussians_cov, submanifold_conv3d  # noqa: E402
-from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator  # noqa: E402
-from stgs_kernels.compat.sparse4d import DeformableAggregationFunction  # noqa: E402
-from stgs_kernels.splat.reference import quaternion_to_matrix  # noqa: E402
+from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview
+from stgs_kernels import splat_gaussians_cov, submanifold_conv3d
+from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
+from stgs_kernels.compat.sparse4d import DeformableAggregationFunction
+from stgs_kernels.splat.reference import quaternion_to_matrix
 
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 VOXEL = 0.5

@@ -18,15 +18,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import kernel_ms, sync  # noqa: E402
+from common import kernel_ms, sync
 
 
 def splat_case(args, device):

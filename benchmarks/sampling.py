@@ -17,22 +17,17 @@ Prints median times (ms) and, on CUDA, peak extra memory (MB), and writes JSON.
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 from unittest import mock
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests"))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from cameras import surround_lidar2img  # noqa: E402
-from common import device_name, measure, measure_graphed, print_table, write_json  # noqa: E402
+from stgs_kernels.testing import surround_lidar2img
+from common import device_name, measure, measure_graphed, print_table, write_json
 
-from stgs_kernels import project_points, sample_multiview  # noqa: E402
-from stgs_kernels.sampling import reference  # noqa: E402
+from stgs_kernels import project_points, sample_multiview
+from stgs_kernels.sampling import reference
 
 IMAGE = (864, 1600)
 SHAPES = [(108, 200), (54, 100), (27, 50), (14, 25)]

@@ -12,19 +12,15 @@ is also timed as a replayed CUDA graph ("CUDA graph" rows): its GPU time without
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import device_name, measure, measure_graphed, print_table, timed, write_json  # noqa: E402
+from common import device_name, measure, measure_graphed, print_table, timed, write_json
 
-from stgs_kernels import gaussian_neighbours, submanifold_conv3d  # noqa: E402
-from stgs_kernels.sparse_conv import reference  # noqa: E402
+from stgs_kernels import gaussian_neighbours, submanifold_conv3d
+from stgs_kernels.sparse_conv import reference
 
 PC = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 

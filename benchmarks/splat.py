@@ -14,19 +14,16 @@ from __future__ import annotations
 
 import argparse
 import functools
-import os
 import sys
 import time
 
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from common import device_name, measure, print_table, write_json  # noqa: E402
+from common import device_name, measure, print_table, write_json
 
-from stgs_kernels import GridSpec, splat_gaussians  # noqa: E402
-from stgs_kernels.splat import reference  # noqa: E402
+from stgs_kernels import GridSpec, splat_gaussians
+from stgs_kernels.splat import reference
 
 PC_RANGE = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 WORKLOADS = {

@@ -1,5 +1,9 @@
 """Random Gaussians and comparison helpers shared by the kernel tests."""
 
+import importlib
+import os
+import sys
+
 import torch
 
 from stgs_kernels import GridSpec
@@ -42,18 +46,14 @@ def weighted_sum(outputs, seed=0):
     return total
 
 
-def capture_cuda_graph(fn, warmup=3):
-    """``fn()`` (CUDA work only, no host syncs) captured as one CUDA graph after ``warmup`` eager calls on a side
-    stream (kernels loaded, allocator settled), torch's recipe. Returns ``(replay, outputs)``: ``replay()``
-    reruns every captured kernel on the tensors the capture saw (refill inputs in place), and ``outputs`` is
-    what the captured call returned, overwritten by each replay."""
-    s = torch.cuda.Stream()
-    s.wait_stream(torch.cuda.current_stream())
-    with torch.cuda.stream(s):
-        for _ in range(warmup):
-            fn()
-    torch.cuda.current_stream().wait_stream(s)
-    graph = torch.cuda.CUDAGraph()
-    with torch.cuda.graph(graph):
-        outputs = fn()
-    return graph.replay, outputs
+BENCHMARKS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks")
+
+
+def load_benchmark(name: str):
+    """The benchmark script ``benchmarks/<name>.py`` imported as a module, for the tests of the scripts
+    themselves. A script imports its siblings (``common``) from its own folder, which Python puts first on
+    ``sys.path`` when the script is run; the folder is put there the same way here, once."""
+    folder = os.path.normpath(BENCHMARKS)
+    if folder not in sys.path:
+        sys.path.insert(0, folder)
+    return importlib.import_module(name)

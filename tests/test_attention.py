@@ -2,7 +2,7 @@
 
 import torch
 
-from cameras import surround_lidar2img
+from stgs_kernels.testing import surround_lidar2img
 from stgs.model.attention import GaussianCrossAttention, masked_group_softmax
 
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cameras import surround_lidar2img
+from stgs_kernels.testing import surround_lidar2img
 from stgs.model.block import SplatHead, STGSBlock
 from stgs.model.gaussians import GaussianQueries
 from stgs_kernels import GridSpec, splat_gaussians

@@ -1,12 +1,13 @@
 """Every kernel module must generate and compile CUDA code (sm_90) even on a machine without a GPU."""
 
 import os
-import sys
 
 import pytest
 
-sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
-from kernel_registers import MODULES, compile_module  # noqa: E402
+from helpers import load_benchmark
+
+_registers = load_benchmark("kernel_registers")
+MODULES, compile_module = _registers.MODULES, _registers.compile_module
 
 KERNEL_MODULES = list(MODULES)
 

@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cameras import random_levels
+from stgs_kernels.testing import random_levels
 from helpers import assert_close
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
 from stgs_kernels.compat.sparse4d import deformable_aggregation

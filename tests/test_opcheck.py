@@ -14,7 +14,7 @@ from stgs_kernels.sampling import custom_ops as sampling_ops
 from stgs_kernels.sparse_conv import custom_ops as conv_ops
 from stgs_kernels.splat import custom_ops as splat_ops
 
-from cameras import surround_lidar2img
+from stgs_kernels.testing import surround_lidar2img
 
 # module -> the names under which it holds its custom ops
 OPS = {

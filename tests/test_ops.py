@@ -6,7 +6,7 @@ cases on top of this."""
 import pytest
 import torch
 
-from cameras import random_levels, random_points, surround_lidar2img
+from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
 from helpers import assert_close, random_gaussians
 from op_tester import OpCase, float_outputs, gradients, leaves, moved, with_leaves
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,

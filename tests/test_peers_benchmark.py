@@ -1,18 +1,15 @@
 """benchmarks/peers.py: its helpers, its peer loading and a smoke run (the peers themselves need CUDA builds)."""
 
 import math
-import os
-import sys
 import textwrap
 
 import pytest
 import torch
 
-sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "benchmarks"))
+from helpers import load_benchmark
+from stgs_kernels import project_points
 
-import peers  # noqa: E402
-
-from stgs_kernels import project_points  # noqa: E402
+peers = load_benchmark("peers")
 
 
 def test_relative_error_sees_differences_and_non_finite_values():
@@ -25,7 +22,7 @@ def test_relative_error_sees_differences_and_non_finite_values():
 
 def test_torch_projection_matches_project_points():
     """The peer's projection (GaussianFormer's way, in torch) sees what our fused projection sees."""
-    from cameras import surround_lidar2img
+    from stgs_kernels.testing import surround_lidar2img
 
     gen = torch.Generator().manual_seed(0)
     pts = (torch.rand(1, 40, 3, 3, generator=gen) - 0.5) * torch.tensor([60.0, 60.0, 6.0])

@@ -2,7 +2,7 @@
 
 import torch
 
-from cameras import surround_lidar2img
+from stgs_kernels.testing import surround_lidar2img
 from stgs_kernels import GridSpec
 from stgs_kernels.render import render_voxels
 from stgs_kernels.render import reference as ref

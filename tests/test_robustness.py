@@ -11,7 +11,7 @@ from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_
 from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 
-from cameras import surround_lidar2img
+from stgs_kernels.testing import surround_lidar2img
 
 IMAGE = (48, 64)
 LEVELS = [(12, 16), (6, 8)]

@@ -5,8 +5,9 @@ import inspect
 import pytest
 import torch
 
-from cameras import random_levels, random_points, surround_lidar2img
-from helpers import assert_close, capture_cuda_graph
+from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
+from helpers import assert_close
+from stgs_kernels.testing import capture_cuda_graph
 from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.sampling import flatten_levels, reference as ref
 from stgs_kernels.sampling.op import unflatten_levels

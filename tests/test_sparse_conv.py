@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from helpers import assert_close, capture_cuda_graph
+from helpers import assert_close
+from stgs_kernels.testing import capture_cuda_graph
 from stgs_kernels import SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
 from stgs_kernels.sparse_conv import reference as ref
 

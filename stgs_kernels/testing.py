@@ -1,8 +1,13 @@
-"""Synthetic surround cameras and sampling inputs shared by the sampling tests and benchmark."""
+"""Synthetic inputs and a CUDA-graph helper for tests and benchmarks of these ops (users' own tests may use them
+too): surround camera rigs, random 3D points and feature levels, and the capture of a function as a CUDA graph."""
+
+from __future__ import annotations
 
 import math
 
 import torch
+
+__all__ = ["surround_lidar2img", "random_points", "random_levels", "capture_cuda_graph"]
 
 
 def surround_lidar2img(B, N, image_size, fov_deg=70.0, height=1.5, jitter=0.0, generator=None, dtype=torch.float64):
@@ -28,10 +33,29 @@ def surround_lidar2img(B, N, image_size, fov_deg=70.0, height=1.5, jitter=0.0, g
 
 
 def random_points(B, Q, P, extent=20.0, generator=None, dtype=torch.float64):
+    """``[B, Q, P, 3]`` points uniform in ``[-extent, extent]^2 x [-2, 4]`` metres."""
     lo = torch.tensor([-extent, -extent, -2.0], dtype=dtype)
     hi = torch.tensor([extent, extent, 4.0], dtype=dtype)
     return torch.rand(B, Q, P, 3, generator=generator, dtype=dtype) * (hi - lo) + lo
 
 
 def random_levels(B, N, C, shapes, generator=None, dtype=torch.float64):
+    """One ``[B, N, C, h, w]`` standard-normal feature map per ``(h, w)`` of ``shapes``."""
     return [torch.randn(B, N, C, h, w, generator=generator, dtype=dtype) for h, w in shapes]
+
+
+def capture_cuda_graph(fn, warmup=3):
+    """``fn()`` (CUDA work only, no host syncs) captured as one CUDA graph after ``warmup`` eager calls on a side
+    stream (kernels loaded, allocator settled), torch's recipe. Returns ``(replay, outputs)``: ``replay()``
+    reruns every captured kernel on the tensors the capture saw (refill inputs in place), and ``outputs`` is
+    what the captured call returned, overwritten by each replay."""
+    s = torch.cuda.Stream()
+    s.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(s):
+        for _ in range(warmup):
+            fn()
+    torch.cuda.current_stream().wait_stream(s)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        outputs = fn()
+    return graph.replay, outputs
