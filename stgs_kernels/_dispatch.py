@@ -4,9 +4,9 @@
 ``torch.compile``, ``torch.export``, ``opcheck`` and dispatch modes see) and returns a callable that, in plain eager
 code, calls the function itself, or for gradients an ``autograd.Function`` built from the same setup and
 backward: the dispatcher's Python layers (the op's autograd kernel, its redispatch and its backend wrapper) cost
-several times a small kernel launch per call. Every other call (compiling, under a dispatch mode or a functorch
-transform, tensor subclasses such as fake tensors, a tensor list whose tensors need gradients) goes through the
-registered op, unchanged.
+several times a small kernel launch per call. Every other call (compiling, tracing, under a dispatch mode, a
+torch function mode or a functorch transform, tensor subclasses such as fake tensors, fx proxies, a tensor list
+whose tensors need gradients) goes through the registered op, unchanged.
 """
 
 from __future__ import annotations
@@ -18,9 +18,9 @@ _PLAIN = (torch.Tensor, torch.nn.Parameter)
 
 def _eager(args) -> bool:
     """True when a call with ``args`` may skip the dispatcher: plain tensors, no mode or transform active."""
-    if (torch.compiler.is_compiling() or torch._C._len_torch_dispatch_stack() > 0
-            or torch._C._are_functorch_transforms_active()):
-        return False
+    if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack() > 0
+            or torch._C._are_functorch_transforms_active() or torch._C._has_torch_function(args)):
+        return False  # the last: a torch function mode, or an argument with __torch_function__ (fx proxies)
     for a in args:
         if isinstance(a, torch.Tensor):
             if type(a) not in _PLAIN:

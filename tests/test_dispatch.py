@@ -85,3 +85,16 @@ def test_an_op_without_a_backward_keeps_the_custom_ops_behaviour(device, monkeyp
     with pytest.raises(Exception):
         op(x)  # wrong arguments: only where the call goes matters
     assert len(calls) == 1
+
+
+def test_tracing_and_function_modes_go_through_the_registered_op(monkeypatch):
+    op = splat_ops._inverse_covariance
+    calls = _counting(monkeypatch, op)
+    s, r = _inputs("cpu")
+    with torch.device("cpu"):  # a torch function mode
+        op(s, r, 1e-4)
+    assert len(calls) == 1
+    traced = torch.jit.trace(lambda a, b: op(a, b, 1e-4), (s, r), check_trace=False)
+    assert "stgs::inverse_covariance" in str(traced.graph) and len(calls) == 2
+    gm = torch.fx.symbolic_trace(lambda a, b: op(a, b, 1e-4))
+    assert any("inverse_covariance" in str(n.target) for n in gm.graph.nodes)
