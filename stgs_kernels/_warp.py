@@ -250,7 +250,8 @@ class _Recorded:
         for i, x in enumerate(values):
             param = cmd.params[base + i]
             # the launch must read this very object (CUDA: through its address), or it cannot be written in place
-            in_place = not cmd.params_addr or cmd.params_addr[base + i].value == ctypes.addressof(param)
+            # (``params_addr`` is a ctypes array of void pointers: indexing it gives a Python int)
+            in_place = not cmd.params_addr or cmd.params_addr[base + i] == ctypes.addressof(param)
             descriptor = _array_descriptor_type()
             if isinstance(x, torch.Tensor) and in_place and descriptor is not None and type(param) is descriptor:
                 t = dense(x)

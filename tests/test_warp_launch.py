@@ -1,6 +1,8 @@
 """The launch helper: a recorded launch (CPU and CUDA) replayed with new arguments and sizes gives what a fresh
 ``wp.launch`` gives, and a replay with arguments of the wrong rank or count is refused."""
 
+import ctypes
+
 import pytest
 import torch
 import warp as wp
@@ -93,3 +95,21 @@ def test_replays_take_broadcast_strided_tensors_and_new_scalars(device):
                   stream=wp.stream_from_torch(s.device) if dev.is_cuda else None)
         assert torch.isfinite(got).all()
         assert torch.equal(got, ref) and torch.equal(want, ref)
+
+
+def test_cuda_parameter_addresses_let_descriptors_be_written_in_place():
+    """On CUDA a launch reads its parameters through a table of their addresses: a replay may write a recorded
+    descriptor in place only where the table points at that very object (checked here on a CPU launch given the
+    table a CUDA launch builds)."""
+    from warp._src.context import _build_cuda_kernel_params
+
+    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    s, r, out = _inverse_covariance(4, 0)
+    inputs = [s, r, _warp.scalar(torch.float32, 1e-4), out]
+    entry = _warp._Recorded(kernel, 4, inputs, None, _warp.device_of(s), False, 0)
+    entry.cmd.params_addr = _build_cuda_kernel_params(entry.cmd.params)
+    slots = entry._slots(1, inputs)
+    assert all(slot is not None for slot in slots)  # every argument written in place
+    assert slots[0][0] is entry.cmd.params[1] and slots[2][1] is None  # an array's descriptor; a scalar
+    entry.cmd.params_addr[1] = ctypes.c_void_p(0)  # the table points elsewhere: packed through Warp instead
+    assert entry._slots(1, inputs)[0] is None
