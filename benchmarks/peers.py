@@ -432,16 +432,19 @@ def main(argv=None):
     p.add_argument("--json", default=None)
     p.add_argument("--host-profile", default=None, help="a folder for a cProfile of each of our impls' calls")
     p.add_argument("--direct-launches", action="store_true",
-                   help="launch every kernel through wp.launch, not a recorded launch (to compare the two)")
+                   help="launch every kernel through one wp.launch per call (to compare with recorded launches)")
+    p.add_argument("--recorded-launches", action="store_true",
+                   help="launch every kernel by replaying its recorded launch, on CUDA too")
     p.add_argument("--through-dispatcher", action="store_true",
                    help="call every registered op through torch's dispatcher, also in eager calls (to compare)")
     args = p.parse_args(argv)
     PROFILE["dir"] = args.host_profile
     # both switches change this process only
-    if args.direct_launches:
+    if args.direct_launches or args.recorded_launches:
         from stgs_kernels import _warp
 
-        _warp._launch = _warp._direct_launch
+        _warp._cpu_launch = _warp._cuda_launch = (_warp._direct_launch if args.direct_launches
+                                                  else _warp._recorded_launch)
     if args.through_dispatcher:
         from stgs_kernels import _dispatch
 
@@ -459,6 +462,7 @@ def main(argv=None):
     grid = grid_for(args.small)
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
+               "recorded_launches": args.recorded_launches,
                "through_dispatcher": args.through_dispatcher,
                "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "

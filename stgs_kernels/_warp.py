@@ -161,15 +161,15 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     if dim <= 0:
         return
     if dev.is_cuda:
-        _launch(kernel, dim, inputs, adj_inputs, dev, torch_stream(like), adjoint, block_dim)
+        _cuda_launch(kernel, dim, inputs, adj_inputs, dev, torch_stream(like), adjoint, block_dim)
     else:
         with _cpu_lock(kernel.module):
-            _launch(kernel, dim, inputs, adj_inputs, dev, None, adjoint, block_dim)
+            _cpu_launch(kernel, dim, inputs, adj_inputs, dev, None, adjoint, block_dim)
 
 
 def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:
-    """One ``wp.launch`` (or ``wp.launch_tiled``) with every argument packed anew: what :func:`_recorded_launch`
-    replaces (``benchmarks/peers.py --direct-launches`` swaps it back in to compare the two)."""
+    """One ``wp.launch`` (or ``wp.launch_tiled``) with every argument packed anew (``benchmarks/peers.py
+    --direct-launches`` / ``--recorded-launches`` pick one way for both devices, to compare them)."""
     held: list = []
     args = _arguments(kernel, inputs, held)
     adj = _arguments(kernel, adj_inputs, held) if adj_inputs is not None else []
@@ -327,7 +327,10 @@ def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, bloc
     entry.cmd.launch(stream)
 
 
-_launch = _recorded_launch
+# How each device launches: recorded launches on the CPU; on CUDA one ``wp.launch`` per call until the recorded
+# launches have passed the CUDA tests (tests/test_warp_launch.py and test_ops.py run them there already)
+_cpu_launch = _recorded_launch
+_cuda_launch = _direct_launch
 
 
 # the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on

@@ -203,3 +203,20 @@ def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
     via_outs, via_grads = gradients(case.op, args, kwargs)
     assert_close(via_outs, outs, 1e-6, 1e-6, what=f"{case.name} forward")
     assert_close(tuple(via_grads), tuple(grads), 1e-6, 1e-6, what=f"{case.name} gradients")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_cuda_recorded_and_direct_launches_agree(case, monkeypatch):
+    """Every op on CUDA through replayed recorded launches against one ``wp.launch`` per call (twice each:
+    the first call records, the second replays)."""
+    from stgs_kernels import _warp
+
+    args, kwargs = case.make("cuda", torch.float32, 5, small=False)
+    monkeypatch.setattr(_warp, "_cuda_launch", _warp._direct_launch)
+    want_outs, want_grads = gradients(case.op, args, kwargs)
+    monkeypatch.setattr(_warp, "_cuda_launch", _warp._recorded_launch)
+    for _ in range(2):
+        outs, grads = gradients(case.op, args, kwargs)
+        assert_close(outs, want_outs, 1e-5, 1e-6, what=f"{case.name} forward")
+        assert_close(tuple(grads), tuple(want_grads), 1e-5, 1e-6, what=f"{case.name} gradients")

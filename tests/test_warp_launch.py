@@ -11,6 +11,13 @@ from stgs_kernels import _warp
 from stgs_kernels.splat import kernels as K
 
 
+@pytest.fixture(autouse=True)
+def recorded_everywhere(monkeypatch):
+    """These tests are of the recorded launches: used on CUDA here too, whatever the library's default there."""
+    monkeypatch.setattr(_warp, "_cuda_launch", _warp._recorded_launch)
+    monkeypatch.setattr(_warp, "_cpu_launch", _warp._recorded_launch)
+
+
 def _inverse_covariance(n, seed, device="cpu"):
     gen = torch.Generator().manual_seed(seed)
     s = torch.rand(n, 3, generator=gen) + 0.1
