@@ -215,9 +215,11 @@ def _features_layout(features, spatial_shapes, level_start_index):
         table, start = _level_table(shapes, features.device)
         if level_start_index is not None:
             given = torch.as_tensor(level_start_index)
-            if given.device.type == "cpu" and given.tolist() != start.cpu().tolist():
+            # expected starts from the host's shapes: reading ``start`` back from the device would synchronise
+            expected = [sum(h * w for h, w in shapes[:i]) for i in range(L)]
+            if given.device.type == "cpu" and given.tolist() != expected:
                 raise ValueError(f"level_start_index {given.tolist()} does not match spatial_shapes "
-                                 f"(expected {start.cpu().tolist()})")
+                                 f"(expected {expected})")
         return features, table, start, L
     # device tables are used as given (reading them would synchronise); the kernels bound every tap by S
     table = shapes_t.to(device=features.device, dtype=torch.int32).contiguous()
