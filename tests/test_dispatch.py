@@ -87,6 +87,7 @@ def test_an_op_without_a_backward_keeps_the_custom_ops_behaviour(device, monkeyp
     assert len(calls) == 1
 
 
+@pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")  # still used, so still served
 def test_tracing_and_function_modes_go_through_the_registered_op(monkeypatch):
     op = splat_ops._inverse_covariance
     calls = _counting(monkeypatch, op)
