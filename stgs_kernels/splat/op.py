@@ -243,9 +243,11 @@ def splat_gaussians(
     N = B * K_
     inv_cov = ops._inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
-    clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
-    cube_radius = clamped.detach().amax(-1) if support == "cube" else None
-    sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
+    cube_radius = sqrt_det = None
+    if support == "cube" or mode == "probabilistic":
+        clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
+        cube_radius = clamped.detach().amax(-1) if support == "cube" else None
+        sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
                        support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
                        chunk_size=chunk_size, min_cube_radius=min_cube_radius, sqrt_det=sqrt_det)
