@@ -225,12 +225,12 @@ def _plain(x):
 class _Recorded:
     """A recorded launch and, per argument, what its parameter holds now: ``[param, rank, dtype, shape,
     stride]`` for an array (``param`` the descriptor the launch reads), ``[param, None, value]`` for a scalar,
-    ``None`` for any other value (set through Warp each time)."""
+    ``None`` for any other value (packed through Warp each time). ``held`` (the caller's) keeps the compact
+    copies of broadcast inputs alive until the launch is queued."""
 
     __slots__ = ("cmd", "dim", "tiled", "kernel", "fwd", "adj")
 
-    def __init__(self, kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim):
-        held: list = []
+    def __init__(self, kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held: list):
         args = _arguments(kernel, inputs, held)
         adj = _arguments(kernel, adj_inputs, held) if adjoint else []
         if block_dim > 0:
@@ -319,10 +319,10 @@ def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, bloc
     # on the CPU the block size a tiled launch gets depends on wp.config.enable_cpu_blocks at launch time
     key = (kernel, dev.alias, adjoint, block_dim, dev.is_cpu and bool(wp.config.enable_cpu_blocks))
     entry = table.get(key)
+    held: list = []  # compact copies of broadcast tensors, alive until the launch is queued
     if entry is None:
-        entry = table[key] = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim)
+        entry = table[key] = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held)
     else:
-        held: list = []  # compact copies of broadcast tensors, alive until the launch is queued
         entry.replay(dim, inputs, adj_inputs, held)
     entry.cmd.launch(stream)
 

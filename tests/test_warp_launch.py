@@ -113,10 +113,25 @@ def test_cuda_parameter_addresses_let_descriptors_be_written_in_place():
     kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
     s, r, out = _inverse_covariance(4, 0)
     inputs = [s, r, _warp.scalar(torch.float32, 1e-4), out]
-    entry = _warp._Recorded(kernel, 4, inputs, None, _warp.device_of(s), False, 0)
+    entry = _warp._Recorded(kernel, 4, inputs, None, _warp.device_of(s), False, 0, [])
     entry.cmd.params_addr = _build_cuda_kernel_params(entry.cmd.params)
     slots = entry._slots(1, inputs)
     assert all(slot is not None for slot in slots)  # every argument written in place
     assert slots[0][0] is entry.cmd.params[1] and slots[2][1] is None  # an array's descriptor; a scalar
     entry.cmd.params_addr[1] = ctypes.c_void_p(0)  # the table points elsewhere: packed through Warp instead
     assert entry._slots(1, inputs)[0] is None
+
+
+def test_a_first_launch_with_broadcast_inputs(device, monkeypatch):
+    """The launch that records takes broadcast (zero-stride) inputs too: their compact copies live until it is
+    queued."""
+    monkeypatch.setattr(_warp._recorded, "table", {}, raising=False)  # nothing recorded yet in this thread
+    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    n = 1 << 15
+    s = (torch.rand(1, 3) + 0.1).to(device).expand(n, 3)
+    r = torch.randn(1, 4).to(device).expand(n, 4)
+    out = torch.full((n, 6), float("nan"), device=device)
+    _warp.launch(kernel, n, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=out)
+    want = torch.full((1, 6), float("nan"), device=device)
+    _warp.launch(kernel, 1, [s[:1].contiguous(), r[:1].contiguous(), 1e-4, want], like=out)
+    assert torch.isfinite(want).all() and torch.equal(out, want.expand(n, 6))
