@@ -33,10 +33,11 @@ def _eager(args) -> bool:
 
 
 class RegisteredOp:
-    """A custom op (``.op``, a ``torch.library.CustomOpDef``) callable like it, eager calls taken directly."""
+    """A custom op (``.op``, a ``torch.library.CustomOpDef``) callable like it, eager calls taken directly. Only
+    for ops that write none of their inputs (a direct call would not bump a written input's version counter)."""
 
-    def __init__(self, name: str, fn, mutates_args=()):
-        self.op = torch.library.custom_op(name, fn, mutates_args=mutates_args)
+    def __init__(self, name: str, fn):
+        self.op = torch.library.custom_op(name, fn, mutates_args=())
         self._name = self.op._name
         self._fn = fn
         self._function = None
@@ -66,9 +67,9 @@ class RegisteredOp:
             "forward": staticmethod(forward), "setup_context": staticmethod(setup),
             "backward": staticmethod(grads)})
 
-    def __call__(self, *args):
-        if not _eager(args):
-            return self.op(*args)
+    def __call__(self, *args, **kwargs):
+        if kwargs or not _eager(args):
+            return self.op(*args, **kwargs)
         if torch.autograd._profiler_enabled():
             with torch.autograd.profiler.record_function(self._name):
                 return self._call(args)
@@ -81,8 +82,9 @@ class RegisteredOp:
         return self._fn(*args)
 
 
-def registered_op(name: str, mutates_args=()):
-    """Decorator: ``fn`` as the registered op ``name`` (see the module's docstring)."""
+def registered_op(name: str):
+    """Decorator: ``fn``, which writes none of its inputs, as the registered op ``name`` (see the module's
+    docstring)."""
     def wrap(fn):
-        return RegisteredOp(name, fn, mutates_args)
+        return RegisteredOp(name, fn)
     return wrap
