@@ -173,11 +173,17 @@ def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_
     held: list = []
     args = _arguments(kernel, inputs, held)
     adj = _arguments(kernel, adj_inputs, held) if adj_inputs is not None else []
+    _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record=False)
+
+
+def _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record: bool):
+    """``wp.launch`` (``wp.launch_tiled`` for ``block_dim`` > 0) of packed arguments; with ``record`` the
+    launch is returned, not run."""
     if block_dim > 0:
-        wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
-                        adjoint=adjoint, adj_inputs=adj)
-    else:
-        wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj)
+        return wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
+                               adjoint=adjoint, adj_inputs=adj, record_cmd=record)
+    return wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj,
+                     record_cmd=record)
 
 
 def _arguments(kernel, values: list, held: list) -> list:
@@ -233,12 +239,7 @@ class _Recorded:
     def __init__(self, kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held: list):
         args = _arguments(kernel, inputs, held)
         adj = _arguments(kernel, adj_inputs, held) if adjoint else []
-        if block_dim > 0:
-            cmd = wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev,
-                                  adjoint=adjoint, adj_inputs=adj, record_cmd=True)
-        else:
-            cmd = wp.launch(kernel, dim=dim, inputs=args, device=dev, adjoint=adjoint, adj_inputs=adj,
-                            record_cmd=True)
+        cmd = _wp_launch(kernel, dim, args, adj, dev, None, adjoint, block_dim, record=True)
         self.cmd, self.dim, self.tiled, self.kernel = cmd, dim, block_dim > 0, kernel
         n = len(kernel.adj.args)
         self.fwd = self._slots(1, inputs)
