@@ -18,12 +18,12 @@ and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be the v
 
 from __future__ import annotations
 
-import weakref
 from typing import Sequence
 
 import torch
 import torch.nn as nn
 
+from .._checks import TensorMemo
 from ..constants import PROB_EPS
 from ..grid import GridSpec
 from ..splat.op import splat_gaussians_cov
@@ -39,6 +39,10 @@ def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
     return t.unsqueeze(0) if t.dim() == rank - 1 else t
 
 
+# the voxel index of each query-point tensor seen, with the grid it was worked out for (see _voxel_index)
+_VOXEL_INDEX = TensorMemo()
+
+
 class _Aggregator(nn.Module):
     def __init__(self, scale_multiplier: float, H: int, W: int, D: int, pc_min: Sequence[float], grid_size: float,
                  radii_min: int):
@@ -50,20 +54,19 @@ class _Aggregator(nn.Module):
         self.register_buffer("pc_min", torch.tensor(pc_min, dtype=torch.float).unsqueeze(0))
         self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
                              shape=(self.H, self.W, self.D))
-        self._last_index = None  # (weak reference to the last pts, its version, its voxel index): _voxel_index
 
     def _voxel_index(self, pts: torch.Tensor) -> torch.Tensor:
         """``[B, N]`` linear voxel index (x-major, z fastest) of each query point, checked to be a voxel centre
         of the grid. The points are the same tensor call after call in a model (the grid's centres), so the
-        index of the last one is kept and reused while that tensor lives unchanged: the checks, which read a
-        flag back from the GPU, then run once."""
+        index is kept per tensor (:class:`~stgs_kernels._checks.TensorMemo`, with the grid it was worked out
+        for) and reused while that tensor lives unchanged: the checks, which read a flag back from the GPU, then
+        run once."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
-        last = self._last_index
-        # the same tensor object (not only the same address: a new tensor may reuse a freed one's memory), not
-        # written since (its version counter, shared with its views, counts in-place writes)
-        if last is not None and last[0]() is pts and last[1] == pts._version:
-            return last[2]
+        grid = (self.grid.origin, self.grid.voxel_size, self.grid.shape)  # host numbers: no read-back
+        known = _VOXEL_INDEX.get(pts)
+        if known is not None and known[0] == grid:
+            return known[1]
         idx = ((pts - self.pc_min.to(pts)) / self.grid_size).floor().long()
         bounds = torch.tensor([self.H, self.W, self.D], device=pts.device)
         centres = self.pc_min.to(pts) + (idx.to(pts.dtype) + 0.5) * self.grid_size
@@ -75,7 +78,7 @@ class _Aggregator(nn.Module):
         if off_centre:
             raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
         linear = (idx[..., 0] * self.W + idx[..., 1]) * self.D + idx[..., 2]
-        self._last_index = (weakref.ref(pts), pts._version, linear)
+        _VOXEL_INDEX.put(pts, (grid, linear))
         return linear
 
     def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
