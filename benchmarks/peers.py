@@ -28,6 +28,7 @@ from one call of each on the same inputs and output gradients.
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import importlib.util
 import math
@@ -235,8 +236,10 @@ def splat_row(w, grid, device, peers, repeats, small):
     ours = (ProbLocalAggregator if prob else LocalAggregator)(*args).to(device)
     impls = {"compat": lambda: ours(pts, means, opac, sem, scales, inv_cov)}
     max_scales = scales.amax(-1)
-    impls["native"] = lambda: splat_gaussians_cov(means, inv_cov, opac, sem, grid, mode=w["mode"], support="cube",
-                                                  sigma=w["sigma"], max_scales=max_scales, extras=prob)
+    for algorithm in ("scatter", "gather"):
+        impls["native" if algorithm == "scatter" else "native.gather"] = functools.partial(
+            splat_gaussians_cov, means, inv_cov, opac, sem, grid, mode=w["mode"], support="cube", sigma=w["sigma"],
+            max_scales=max_scales, extras=prob, algorithm=algorithm)
     out_names = ["logits", "bin_logits", "density"] if prob else ["logits"]
     peer_name = "localagg_prob" if prob else "localagg"
     peer = None
@@ -249,7 +252,7 @@ def splat_row(w, grid, device, peers, repeats, small):
         if fn is None:
             continue
         row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats,
-                                       label=None if name == "peer" else f"{w['mode']}_{K}_{name}")
+                                       label=None if name == "peer" else f"{w['mode']}_{K}_{name.replace('.', '_')}")
     if peer is not None:
         grads = output_grads(peer)
         row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)

@@ -72,6 +72,7 @@ def main():
                    help="workloads to also time the torch reference on (default: all on CUDA, 'a' on CPU)")
     p.add_argument("--chunk-size", type=int, default=None,
                    help="voxels per work item of the Warp op (default: the op's own choice per device)")
+    p.add_argument("--algorithm", default="auto", help="the forward's algorithm (auto, scatter, gather)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -81,12 +82,12 @@ def main():
         ref_workloads = "abc" if device.type == "cuda" else "a"
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
     name = device_name(device)
-    results = {"device": name, "chunk_size": args.chunk_size, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
+    results = {"device": name, "chunk_size": args.chunk_size, "algorithm": args.algorithm, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
     for key in args.workloads:
         w = WORKLOADS[key]
         ins = make_inputs(w["K"], w["scale"], device)
         row = {"workload": key, **{k: v for k, v in w.items()}}
-        fast = functools.partial(splat_gaussians, chunk_size=args.chunk_size)
+        fast = functools.partial(splat_gaussians, chunk_size=args.chunk_size, algorithm=args.algorithm)
         row["warp"] = bench_impl(fast, ins, grid, w["sigma"], device, repeats, warmup=2)
         if key in ref_workloads:
             row["reference"] = bench_impl(reference.splat_gaussians, ins, grid, w["sigma"], device,

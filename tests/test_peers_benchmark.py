@@ -79,7 +79,7 @@ def test_a_peer_is_loaded_from_a_checkout_timed_and_compared(tmp_path):
     grid = peers.grid_for(small=True)
     w = dict(peers.ROWS["splat_a"][1], K=3_000)
     row = peers.splat_row(w, grid, torch.device("cpu"), found, repeats=1, small=True)
-    assert set(row["impls"]) == {"peer", "compat", "native"}
+    assert set(row["impls"]) == {"peer", "compat", "native", "native.gather"}
     assert all(r["forward_ms"] > 0 and r["forward_backward_ms"] > 0 for r in row["impls"].values())
     agreement = row["agreement"]
     assert set(agreement) == {"out:logits", "grad:means3D", "grad:opacities", "grad:semantics", "grad:cov3D"}

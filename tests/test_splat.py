@@ -287,6 +287,7 @@ BAD_SPLAT_INPUTS = {
     "min_scale": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"min_scale": 0.0}), ValueError, "min_scale"),
     "min_cube_radius": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"min_cube_radius": -1}), ValueError,
                         "min_cube_radius"),
+    "algorithm": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"algorithm": "atomic"}), ValueError, "algorithm"),
 }
 
 
@@ -364,3 +365,140 @@ def test_gradcheck_opacity_in_geometry(device):
         return splat_gaussians(*args, grid, mode="probabilistic", opacity_in_geometry=True, extras=True)
 
     assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the gathering forward (algorithm="gather")
+
+# 5 x 4 x 4 tiles of 4 voxels, the last ones partial: more than the 27 tiles a binned Gaussian may meet
+TILED = GridSpec(origin=(1.3, -2.1, 0.4), voxel_size=0.37, shape=(17, 14, 13))
+
+
+@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("support", SUPPORTS)
+@pytest.mark.parametrize("B,K,C,grid,scale", [(1, 1, 1, SMALL, (0.1, 0.7)), (2, 37, 5, SMALL, (0.1, 0.7)),
+                                              (3, 120, 18, ODD, (0.05, 1.2)), (2, 60, 9, TILED, (0.05, 1.0))])
+def test_gather_matches_reference(device, mode, support, B, K, C, grid, scale):
+    # the last case mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top);
+    # ODD's and TILED's axes are no multiple of the tile (partial tiles)
+    ins = random_gaussians(B, K, C, grid, device, scale=scale, seed=K)
+    out = splat_gaussians(*ins, grid, mode=mode, support=support, algorithm="gather")
+    expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
+    atol = 1e-4 if (mode, support) == ("probabilistic", "cube") else 1e-5
+    assert_close(out, expected, rtol=1e-4, atol=atol, what=f"gather {mode}/{support}")
+
+
+def _tiles_of_boxes(box: torch.Tensor, tile: int, per_batch: int, tiles_axis) -> list:
+    """Pure torch: the sorted tile ids each box ``[N, 6]`` meets (empty for an empty box)."""
+    ntx, nty, ntz = tiles_axis
+    out = []
+    for n, (x0, y0, z0, sx, sy, sz) in enumerate(box.tolist()):
+        if min(sx, sy, sz) <= 0:
+            out.append([])
+            continue
+        base = (n // per_batch) * ntx * nty * ntz
+        out.append(sorted(base + (tx * nty + ty) * ntz + tz
+                          for tx in range(x0 // tile, (x0 + sx - 1) // tile + 1)
+                          for ty in range(y0 // tile, (y0 + sy - 1) // tile + 1)
+                          for tz in range(z0 // tile, (z0 + sz - 1) // tile + 1)))
+    return out
+
+
+def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypatch):
+    from stgs_kernels.splat import custom_ops as ops
+
+    grid = TILED
+    B, K = 2, 80
+    m, s, r, a, f = [t.detach() for t in random_gaussians(B, K, 3, grid, device, scale=(0.05, 1.0), seed=11)]
+    seen = {}
+    real = ops._gather
+
+    def spy(*args):
+        lin, log_t, scatter_end = real(*args)
+        seen["args"], seen["scatter_end"] = args, scatter_end
+        return lin, log_t, scatter_end
+
+    monkeypatch.setattr(ops, "_gather", spy)
+    splat_gaussians(m, s, r, a, f, grid, algorithm="gather")
+    means, inv_cov, feats, geo, box, chunk_end, batch, origin, voxel, shape, with_log, tile, max_tiles = seen["args"]
+    tiles_axis = [-(-n // tile) for n in shape]
+    want = _tiles_of_boxes(box.cpu(), tile, K, tiles_axis)
+    binned = [len(t) <= max_tiles for t in want]
+    assert any(binned) and not all(binned), "the case must bin some Gaussians and scatter others"
+    # rebuild the lists the kernels filled, and each Gaussian's chunks left to the scatter
+    n_tiles = B * tiles_axis[0] * tiles_axis[1] * tiles_axis[2]
+    count = torch.zeros(n_tiles, dtype=torch.int32, device=box.device)
+    large = torch.empty(B * K, dtype=torch.int64, device=box.device)
+    from stgs_kernels import _warp
+    from stgs_kernels.splat import gather_kernels as G
+
+    binning = [int(K), int(tile), tiles_axis[1], tiles_axis[2], n_tiles // B, int(max_tiles)]
+    _warp.launch(G.tile_count_kernel, B * K, [box, chunk_end, *binning, count, large], like=box)
+    end = torch.cumsum(count, 0, dtype=torch.int32)
+    lists = torch.full((B * K * max_tiles,), -7, dtype=torch.int32, device=box.device)
+    cursor = torch.zeros_like(count)
+    _warp.launch(G.tile_fill_kernel, B * K, [box, *binning, count, end, cursor, lists], like=box)
+    count, end, lists, large = count.cpu(), end.cpu(), lists.cpu(), large.cpu()
+    got = [[] for _ in range(B * K)]
+    for t in range(n_tiles):
+        for k in range(int(end[t] - count[t]), int(end[t])):
+            got[int(lists[k])].append(t)
+    assert (lists[int(end[-1]):] == -7).all(), "written past the lists' total"
+    chunks = torch.diff(chunk_end.cpu(), prepend=chunk_end.new_zeros(1).cpu())
+    for n in range(B * K):
+        if binned[n]:
+            assert sorted(got[n]) == want[n], f"Gaussian {n}"
+            assert large[n] == 0
+        else:
+            assert got[n] == [] and large[n] == chunks[n] > 0, f"Gaussian {n}"
+    assert torch.equal(seen["scatter_end"].cpu(), torch.cumsum(large, 0))
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gather_writes_every_output_element(device, monkeypatch, mode):
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    # one Gaussian in a corner: most tiles have empty lists, and their voxels must still be stored (zeros)
+    ins = random_gaussians(2, 3, 6, ODD, device, scale=(0.1, 0.4), seed=2)
+    out = splat_gaussians(*ins, ODD, mode=mode, algorithm="gather")
+    expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], ODD, mode=mode)
+    assert_close(out, expected, rtol=1e-4, atol=1e-5, what="poisoned gather")
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_gather_and_scatter_agree_with_gradients(device, mode):
+    grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)
+    ins = random_gaussians(1, 3000, 18, grid, device, scale=(0.08, 0.9), seed=4)
+    outs, grads = [], []
+    for algorithm in ("scatter", "gather"):
+        out = splat_gaussians(*ins, grid, mode=mode, support="cube", algorithm=algorithm)
+        outs.append(as_tuple(out))
+        grads.append(torch.autograd.grad(weighted_sum(out), ins))
+    assert_close(outs[1], tuple(o.detach() for o in outs[0]), rtol=1e-4, atol=1e-5, what="gather vs scatter")
+    for name, g, e in zip(["means", "scales", "rotations", "opacities", "features"], grads[1], grads[0]):
+        rel = (g - e).norm() / e.norm()
+        assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
+
+
+def test_gather_gradcheck_float64(device):
+    grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 5))
+    ins = random_gaussians(2, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+
+    def fn(*args):
+        return splat_gaussians(*args, grid, mode="probabilistic", support="cube", algorithm="gather")
+
+    assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_gather_falls_back_to_scatter_past_int32():
+    from stgs_kernels.splat.op import GATHER_MAX_TILES, GATHER_TILE, _forward_tiles
+
+    feats = torch.zeros(1, 1, 18)
+    small = GridSpec((0.0, 0.0, 0.0), 0.5, (200, 200, 16))
+    assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
+    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)
+    assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
+    huge = GridSpec((0.0, 0.0, 0.0), 0.5, (2048, 2048, 128))  # 5 x 2^29 thread-voxels x 5 channel blocks
+    assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
+    assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)

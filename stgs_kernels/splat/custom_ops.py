@@ -12,6 +12,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
+from . import gather_kernels as G
 from . import kernels as K
 
 
@@ -165,42 +166,91 @@ def _splat_forward(
     shape: Sequence[int],
     chunk_size: int,
     with_log: bool,
+    tile: int,
+    max_tiles: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lin [batch, X*Y*Z, C]`` and ``log_t [batch, X*Y*Z]``. ``tile`` 0: every Gaussian scattered with atomics
+    (``kernels.splat_forward_kernel``); ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis,
+    Gaussians meeting more than ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
     n, channels = feats.shape
     num_voxels = shape[0] * shape[1] * shape[2]
-    lin = feats.new_zeros(batch, num_voxels, channels)
-    log_t = feats.new_zeros(batch, num_voxels)
-    if n > 0:
-        groups = _channel_groups(feats, channels)
-        threads = _warp.grid_stride_threads(feats)
-        _warp.launch(
-            _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
+    if n == 0:
+        return feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels)
+    scatter_end = chunk_end
+    if tile > 0:
+        lin, log_t, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel,
+                                          shape, with_log, tile, max_tiles)
+    else:
+        lin = feats.new_zeros(batch, num_voxels, channels)
+        log_t = feats.new_zeros(batch, num_voxels)
+    groups = _channel_groups(feats, channels)
+    threads = _warp.grid_stride_threads(feats)
+    _warp.launch(
+        _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
+        threads,
+        [
+            means,
+            inv_cov,
+            feats,
+            geo_opacity,
+            box,
+            scatter_end,
+            n // batch,
+            *_grid_args(origin, voxel, feats.dtype),
+            int(shape[1]),
+            int(shape[2]),
+            int(chunk_size),
+            groups,
+            int(with_log),
             threads,
-            [
-                means,
-                inv_cov,
-                feats,
-                geo_opacity,
-                box,
-                chunk_end,
-                n // batch,
-                *_grid_args(origin, voxel, feats.dtype),
-                int(shape[1]),
-                int(shape[2]),
-                int(chunk_size),
-                groups,
-                int(with_log),
-                threads,
-                lin,
-                log_t,
-            ],
-            like=feats,
-        )
+            lin,
+            log_t,
+        ],
+        like=feats,
+    )
     return lin, log_t
 
 
+def _empty(like: torch.Tensor, *shape: int) -> torch.Tensor:
+    """An uninitialised output the gathering kernel writes whole (the tests fill it with NaN to check that)."""
+    return like.new_empty(*shape)
+
+
+def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, with_log, tile,
+            max_tiles):
+    """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin``, ``log_t`` (every element
+    stored) and the chunk prefix sum of the Gaussians left to the scatter."""
+    n, channels = feats.shape
+    nx, ny, nz = (int(s) for s in shape)
+    ntx, nty, ntz = (-(-s // tile) for s in (nx, ny, nz))
+    tiles_per_batch = ntx * nty * ntz
+    n_tiles = batch * tiles_per_batch
+    per_batch = n // batch
+    counters = torch.zeros(2, n_tiles, dtype=torch.int32, device=feats.device)
+    tile_count, cursor = counters[0], counters[1]
+    large_chunks = torch.empty(n, dtype=torch.int64, device=feats.device)
+    binning = [box, int(per_batch), int(tile), int(nty), int(ntz), int(tiles_per_batch), int(max_tiles)]
+    _warp.launch(G.tile_count_kernel, n, [box, chunk_end, *binning[1:], tile_count, large_chunks], like=feats)
+    tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
+    lists = torch.empty(n * max_tiles, dtype=torch.int32, device=feats.device)
+    _warp.launch(G.tile_fill_kernel, n, [*binning, tile_count, tile_end, cursor, lists], like=feats)
+    num_voxels = nx * ny * nz
+    lin = _empty(feats, batch, num_voxels, channels)
+    log_t = _empty(feats, batch, num_voxels)
+    _warp.launch(
+        _warp.concrete_kernel(G.splat_gather_kernel, means.dtype),
+        n_tiles * tile ** 3 * ((channels + 3) // 4),
+        [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end,
+         *_grid_args(origin, voxel, feats.dtype), nx, ny, nz, int(tile), int(nty), int(ntz), int(tiles_per_batch),
+         int(with_log), lin, log_t],
+        like=feats,
+    )
+    return lin, log_t, torch.cumsum(large_chunks, 0)
+
+
 @_splat_forward.register_fake
-def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log):
+def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log, tile,
+      max_tiles):
     num_voxels = shape[0] * shape[1] * shape[2]
     return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
 
@@ -279,7 +329,7 @@ def _(grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, ba
 
 
 def _splat_forward_setup(ctx, inputs, output):
-    means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs
+    means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs[:12]
     ctx.save_for_backward(means, inv_cov, feats, geo_opacity, box, chunk_end)
     ctx.args = (batch, origin, voxel, shape, chunk_size, with_log)
 
@@ -303,7 +353,9 @@ def _splat_forward_grad(ctx, grad_lin, grad_log):
             None,  # voxel
             None,  # shape
             None,  # chunk_size
-            None)  # with_log
+            None,  # with_log
+            None,  # tile
+            None)  # max_tiles
 
 
 _splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)

@@ -27,6 +27,11 @@ MODES = ("additive", "probabilistic")
 SUPPORTS = ("ellipsoid", "cube")
 CHUNK_CPU = 256
 CHUNK_CUDA = 32
+ALGORITHMS = ("auto", "scatter", "gather")
+# the gathering forward's tiles (voxels per axis) and the most tiles a Gaussian it bins may meet: 27 holds
+# every box of up to 9 voxels per axis (a box of s voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis)
+GATHER_TILE = 4
+GATHER_MAX_TILES = 27
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -100,6 +105,26 @@ def _chunk_size(t: torch.Tensor, chunk_size: Optional[int]) -> int:
     return int(chunk_size)
 
 
+def _check_algorithm(algorithm) -> None:
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+
+
+def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, grid: GridSpec, batch: int):
+    """``(tile, max_tiles)`` of the forward op: ``(0, 0)`` scatters every Gaussian. ``"auto"`` scatters (the
+    gather is chosen by name until a GPU has measured it against the scatter). The gather also falls back to
+    the scatter where its thread or list indices would leave int32."""
+    if algorithm != "gather":
+        return 0, 0
+    tiles = batch
+    for s in grid.shape:
+        tiles *= -(-s // GATHER_TILE)
+    blocks = (features.shape[-1] + 3) // 4
+    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * GATHER_MAX_TILES >= 2 ** 31:
+        return 0, 0
+    return GATHER_TILE, GATHER_MAX_TILES
+
+
 def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
     """``[..., 3, 3]`` -> the 6 unique entries ``(xx, xy, xz, yy, yz, zz)`` of its symmetric part."""
     a = 0.5 * (inv_cov_3x3 + inv_cov_3x3.transpose(-1, -2))
@@ -112,7 +137,7 @@ def _det6(a: torch.Tensor) -> torch.Tensor:
 
 
 def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, extras, chunk_size, min_cube_radius, sqrt_det=None):
+                opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, sqrt_det=None):
     """The support and scatter passes shared by both public functions, on checked inputs of the compute dtype:
     ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
     (False: the Gaussian is dropped), ``cube_radius [B, K]`` (cube support) or None; the other settings as the
@@ -135,9 +160,10 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     )
     X, Y, Z = grid.shape
     args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
+    tiles = _forward_tiles(algorithm, features, N, grid, B)
     if mode == "additive":
         F = (op[:, None] * f).contiguous()
-        lin, _ = ops._splat_forward(m, a, F, op.detach().new_ones(N), *args, False)
+        lin, _ = ops._splat_forward(m, a, F, op.detach().new_ones(N), *args, False, *tiles)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
     if sqrt_det is None:
@@ -148,7 +174,7 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     p = op * norm
     F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
     geo = op if opacity_in_geometry else op.detach().new_ones(N)
-    lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True)
+    lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True, *tiles)
     occupancy = (1.0 - torch.exp(log_t)).reshape(B, X, Y, Z)
     num, den, density = lin[..., :C], lin[..., C], lin[..., C + 1]
     semantics = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None],
@@ -180,7 +206,12 @@ _COMMON_DOC = """
         opacity_in_geometry: see ``mode``; probabilistic only.
         extras: probabilistic only: also return ``density = sum_i g_i`` and ``probability = sum_i p_i``, both
             ``[B, X, Y, Z]`` (GaussianFormer-2's ``density`` and normaliser).
-        chunk_size: voxels per work item (tuning only).
+        chunk_size: voxels per work item of the scattering passes (tuning only).
+        algorithm: how the forward pass sums: ``"scatter"``: each Gaussian adds into the voxels of its box with
+            atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
+            registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more than 27
+            tiles is scattered on top). The same sums up to float summation order; the backward pass is the
+            same for both. ``"auto"`` (default): ``"scatter"``.
 
     Outputs are float32 (float64 if any input is float64; half inputs are computed in float32) and the
     ``[B, C, X, Y, Z]`` tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call
@@ -210,6 +241,7 @@ def splat_gaussians(
     min_scale: float = MIN_SCALE,
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
+    algorithm: str = "auto",
 ):
     """Render 3D Gaussians into a dense voxel grid.
 
@@ -229,6 +261,7 @@ def splat_gaussians(
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma,
                                  {"scales": scales, "rotations": rotations})
     _check_min_cube_radius(min_cube_radius)
+    _check_algorithm(algorithm)
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
@@ -250,7 +283,8 @@ def splat_gaussians(
         sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
                        support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, sqrt_det=sqrt_det)
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+                       sqrt_det=sqrt_det)
 
 
 def splat_gaussians_cov(
@@ -268,6 +302,7 @@ def splat_gaussians_cov(
     extras: bool = False,
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
+    algorithm: str = "auto",
 ):
     """:func:`splat_gaussians` for pipelines that already have the inverse covariance.
 
@@ -296,6 +331,7 @@ def splat_gaussians_cov(
         others["max_scales"] = max_scales
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma, others)
     _check_min_cube_radius(min_cube_radius)
+    _check_algorithm(algorithm)
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
@@ -313,4 +349,4 @@ def splat_gaussians_cov(
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
                        support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius)
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm)

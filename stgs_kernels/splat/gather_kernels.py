@@ -1,0 +1,199 @@
+"""Warp kernels of the gathering forward splat: Gaussians binned into voxel tiles, each voxel summing its tile's.
+
+The grid is cut into cubic *tiles* of ``tile`` voxels per axis (the last ones along an axis may be partial),
+numbered per batch entry x-major, z fastest: ``t = b * tiles_per_batch + (tx * nty + ty) * ntz + tz``. A
+Gaussian whose support box (from ``kernels.support_kernel``) meets at most ``max_tiles`` tiles is *binned*: its
+index is listed under every tile its box meets. The lists of all tiles are stored back to back in ``lists``,
+tile t's at ``[tile_end[t] - tile_count[t], tile_end[t])`` (``tile_end`` the inclusive prefix sum of the counts).
+Every voxel then sums the Gaussians of its tile's list whose box holds it, in registers, and stores the sums
+(each output element written once, no atomics). A Gaussian meeting more tiles is left to the scattering kernel
+(``kernels.splat_forward_kernel``), which adds it on top with atomics; ``large_chunks`` holds its chunk count
+(0 for every binned or empty Gaussian) for that kernel's prefix sum.
+
+The sums are the scattering kernel's (same terms, same ``g``), up to float summation order (a list's order is
+the order in which threads claimed its places).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from ..constants import LOG_CLAMP
+from .kernels import centre_minus, mahalanobis
+
+
+@wp.func
+def tile_range(first: int, size: int, tile: int):
+    """First and last tile index along an axis met by the box ``first .. first + size - 1`` (size >= 1)."""
+    return wp.vec2i(first / tile, (first + size - 1) / tile)
+
+
+@wp.func
+def tiles_met(box: wp.array2d(dtype=wp.int32), n: int, tile: int):
+    """Tile ranges ``(lo, hi)`` per axis met by Gaussian n's box and their count (0 for an empty box)."""
+    rx = wp.vec2i(0, -1)
+    ry = wp.vec2i(0, -1)
+    rz = wp.vec2i(0, -1)
+    count = int(0)
+    if box[n, 3] > 0 and box[n, 4] > 0 and box[n, 5] > 0:
+        rx = tile_range(box[n, 0], box[n, 3], tile)
+        ry = tile_range(box[n, 1], box[n, 4], tile)
+        rz = tile_range(box[n, 2], box[n, 5], tile)
+        count = (rx[1] - rx[0] + 1) * (ry[1] - ry[0] + 1) * (rz[1] - rz[0] + 1)
+    return rx, ry, rz, count
+
+
+@wp.kernel(enable_backward=False)
+def tile_count_kernel(
+    box: wp.array2d(dtype=wp.int32),
+    chunk_end: wp.array(dtype=wp.int64),
+    gaussians_per_batch: int,
+    tile: int,
+    nty: int,
+    ntz: int,
+    tiles_per_batch: int,
+    max_tiles: int,
+    tile_count: wp.array(dtype=wp.int32),
+    large_chunks: wp.array(dtype=wp.int64),
+):
+    """Per Gaussian: count it in every tile its box meets (binned), or mark its chunks for the scatter."""
+    n = wp.tid()
+    rx, ry, rz, count = tiles_met(box, n, tile)
+    chunks = chunk_end[n]
+    if n > 0:
+        chunks = chunks - chunk_end[n - 1]
+    large_chunks[n] = wp.int64(0)
+    if count > max_tiles:
+        large_chunks[n] = chunks
+    elif count > 0:
+        base = (n / gaussians_per_batch) * tiles_per_batch
+        for tx in range(rx[0], rx[1] + 1):
+            for ty in range(ry[0], ry[1] + 1):
+                for tz in range(rz[0], rz[1] + 1):
+                    wp.atomic_add(tile_count, base + (tx * nty + ty) * ntz + tz, 1)
+
+
+@wp.kernel(enable_backward=False)
+def tile_fill_kernel(
+    box: wp.array2d(dtype=wp.int32),
+    gaussians_per_batch: int,
+    tile: int,
+    nty: int,
+    ntz: int,
+    tiles_per_batch: int,
+    max_tiles: int,
+    tile_count: wp.array(dtype=wp.int32),
+    tile_end: wp.array(dtype=wp.int32),
+    cursor: wp.array(dtype=wp.int32),
+    lists: wp.array(dtype=wp.int32),
+):
+    """Per binned Gaussian: list it in every tile its box meets, at the next free place of that tile's list."""
+    n = wp.tid()
+    rx, ry, rz, count = tiles_met(box, n, tile)
+    if count > 0 and count <= max_tiles:
+        base = (n / gaussians_per_batch) * tiles_per_batch
+        for tx in range(rx[0], rx[1] + 1):
+            for ty in range(ry[0], ry[1] + 1):
+                for tz in range(rz[0], rz[1] + 1):
+                    t = base + (tx * nty + ty) * ntz + tz
+                    place = wp.atomic_add(cursor, t, 1)
+                    lists[tile_end[t] - tile_count[t] + place] = n
+
+
+@wp.func
+def feats4(feats: wp.array2d(dtype=Any), n: int, c0: int, last: int):
+    """Channels ``c0 .. c0 + 3`` of Gaussian n (each index clamped to ``last``: the copies are never stored)."""
+    return wp.vector(feats[n, wp.min(c0, last)], feats[n, wp.min(c0 + 1, last)], feats[n, wp.min(c0 + 2, last)],
+                     feats[n, wp.min(c0 + 3, last)])
+
+
+@wp.kernel(enable_backward=False)
+def splat_gather_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    feats: wp.array2d(dtype=Any),
+    geo_opacity: wp.array(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    lists: wp.array(dtype=wp.int32),
+    tile_count: wp.array(dtype=wp.int32),
+    tile_end: wp.array(dtype=wp.int32),
+    ox: Any,
+    oy: Any,
+    oz: Any,
+    voxel: Any,
+    nx: int,
+    ny: int,
+    nz: int,
+    tile: int,
+    nty: int,
+    ntz: int,
+    tiles_per_batch: int,
+    with_log: int,
+    lin: wp.array3d(dtype=Any),
+    log_t: wp.array2d(dtype=Any),
+):
+    """lin[b, v, c] = sum over the listed Gaussians n of v's tile whose box holds v of g_n(v) F[n, c] (and
+    log_t[b, v] the sum of log(max(1 - o_n g_n(v), LOG_CLAMP)) when ``with_log``), stored, not added.
+
+    One thread per (tile, voxel of the tile, block of 4 channels), the channel block fastest, so that the
+    threads of a warp walk one tile's list together (its Gaussians' parameters are read once per warp) and
+    store neighbouring channels."""
+    tid = wp.tid()
+    n_chan = feats.shape[1]
+    blocks = (n_chan + 3) / 4
+    per_tile = tile * tile * tile
+    cell = tid / blocks
+    c0 = (tid - cell * blocks) * 4
+    t = cell / per_tile
+    local = cell - t * per_tile
+    b = t / tiles_per_batch
+    tt = t - b * tiles_per_batch
+    tx = tt / (nty * ntz)
+    ty = (tt / ntz) % nty
+    tz = tt % ntz
+    ix = tx * tile + local / (tile * tile)
+    iy = ty * tile + (local / tile) % tile
+    iz = tz * tile + local % tile
+    if ix >= nx or iy >= ny or iz >= nz:
+        return
+    zero = type(voxel)(0.0)
+    half = type(voxel)(0.5)
+    one = type(voxel)(1.0)
+    log_here = with_log != 0 and c0 == 0
+    last = n_chan - 1
+    acc = wp.vector(zero, zero, zero, zero)
+    acc_log = zero
+    at = wp.vec3i(ix, iy, iz)
+    for k in range(tile_end[t] - tile_count[t], tile_end[t]):
+        n = lists[k]
+        inside = ix >= box[n, 0] and ix < box[n, 0] + box[n, 3]
+        inside = inside and iy >= box[n, 1] and iy < box[n, 1] + box[n, 4]
+        inside = inside and iz >= box[n, 2] and iz < box[n, 2] + box[n, 5]
+        if inside:
+            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, means[n, 0], means[n, 1], means[n, 2])
+            g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
+            acc += g * feats4(feats, n, c0, last)
+            if log_here:
+                acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(voxel)(LOG_CLAMP)))
+    v = (ix * ny + iy) * nz + iz
+    for j in range(4):
+        if c0 + j < n_chan:
+            lin[b, v, c0 + j] = acc[j]
+    if c0 == 0:
+        log_t[b, v] = acc_log
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a1 = wp.array(dtype=scalar)
+        a2 = wp.array2d(dtype=scalar)
+        register(splat_gather_kernel, scalar,
+                 {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "ox": scalar, "oy": scalar,
+                  "oz": scalar, "voxel": scalar, "lin": wp.array3d(dtype=scalar), "log_t": a2})
+
+
+_register_overloads()
