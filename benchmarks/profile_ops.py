@@ -36,10 +36,12 @@ def splat_case(args, device):
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
 
     def call():
-        out = splat_gaussians(*ins, grid, mode=args.mode, support=args.support, sigma=w["sigma"])
+        out = splat_gaussians(*ins, grid, mode=args.mode, support=args.support, sigma=w["sigma"],
+                              algorithm=args.algorithm or "auto")
         return out if isinstance(out, torch.Tensor) else out[1]
 
-    return f"splat, workload {args.workload}, {args.mode}, {args.support} support", call, list(ins)
+    return (f"splat, workload {args.workload}, {args.mode}, {args.support} support, {args.algorithm or 'auto'} "
+            "forward", call, list(ins))
 
 
 def sampling_case(args, device):
@@ -74,7 +76,8 @@ def main():
     p.add_argument("--workload", default="a", help="splat only: a, b or c")
     p.add_argument("--mode", default="additive", help="splat only")
     p.add_argument("--support", default="ellipsoid", help="splat only: ellipsoid or cube")
-    p.add_argument("--algorithm", default=None, help="sparse_conv only: implicit, per_offset or gemm (default: the device's)")
+    p.add_argument("--algorithm", default=None, help="splat: auto, scatter or gather; sparse_conv: implicit, per_offset or gemm "
+                   "(default: the device's)")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--out", default=None)
     args = p.parse_args()
