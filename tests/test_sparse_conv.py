@@ -138,6 +138,35 @@ def test_batches_never_mix_and_dropped_output_zero(device):
     assert torch.count_nonzero(gf[0, :2]) == 0
 
 
+@pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])
+def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates):
+    # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops)
+    from stgs_kernels.sparse_conv import gemm_kernels as G
+    from stgs_kernels.sparse_conv.op import PAIRS_PER_CHUNK
+
+    m = make(B, K, 1, 1, k, device, seed=K, duplicates=duplicates)[0]
+    nb = gaussian_neighbours(m, 0.5, PC, k)
+    k3 = k ** 3
+    nbr = nb.nbr.cpu()
+    pairs = torch.nonzero(nbr.t() >= 0)  # (offset, gaussian), offset-major, Gaussian order within one
+    counts = torch.bincount(pairs[:, 0], minlength=k3).tolist()
+    tiles = [-(-c // G.PAIR_TILE) for c in counts]
+    bounds, pair_out, pair_in = [0], [], []
+    for o in range(k3):
+        rows = pairs[pairs[:, 0] == o, 1]
+        pad = tiles[o] * G.PAIR_TILE - rows.numel()
+        pair_out += rows.tolist() + [-1] * pad
+        pair_in += nbr[rows, o].tolist() + [-1] * pad
+        bounds.append(bounds[-1] + tiles[o] * G.PAIR_TILE)
+    assert nb.offset_bounds == tuple(bounds) and nb.pair_count == pairs.shape[0]
+    assert nb.pair_out.cpu().tolist() == pair_out and nb.pair_in.cpu().tolist() == pair_in
+    assert nb.tile_offset.cpu().tolist() == [o for o in range(k3) for _ in range(tiles[o])]
+    for table, size in ((nb.chunks, PAIRS_PER_CHUNK), (nb.gemm_chunks, G.WEIGHT_GRAD_PAIRS)):
+        runs = [(a, min(a + size, bounds[o + 1]), o) for o in range(k3) for a in range(bounds[o], bounds[o + 1], size)]
+        assert table.shape == (3, len(runs)) and table.dtype == torch.int32 and table.device == nb.device
+        assert [tuple(r) for r in table.t().cpu().tolist()] == runs
+
+
 def test_empty_and_no_neighbours(device):
     m, f, w, _ = make(1, 0, 3, 2, 3, device)
     nb = gaussian_neighbours(m, 0.5, PC, 3)

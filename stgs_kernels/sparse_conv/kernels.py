@@ -117,6 +117,28 @@ def rulebook_kernel(
     nbr[i, o] = result
 
 
+@wp.kernel(enable_backward=False)
+def pair_list_kernel(
+    nbr: wp.array2d(dtype=wp.int32),
+    rank: wp.array2d(dtype=wp.int32),
+    starts: wp.array(dtype=wp.int32),
+    pair_out: wp.array(dtype=wp.int32),
+    pair_in: wp.array(dtype=wp.int32),
+):
+    """The pair list grouped by offset, in Gaussian order within an offset: per (Gaussian i, offset o) with a
+    neighbour, pair ``starts[o] + rank[i, o] - 1`` is (i, its neighbour's slot); ``rank`` is the inclusive count of
+    the Gaussians up to i that have a neighbour at o."""
+    tid = wp.tid()
+    k3 = nbr.shape[1]
+    i = tid / k3
+    o = tid - i * k3
+    j = nbr[i, o]
+    if j >= 0:
+        p = starts[o] + rank[i, o] - 1
+        pair_out[p] = i
+        pair_in[p] = j
+
+
 @wp.func
 def row_channel(tid: int, n_chan: int):
     r = tid / n_chan

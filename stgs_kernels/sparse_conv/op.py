@@ -163,38 +163,46 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     else:
         positions = torch.empty(0, dtype=torch.int32, device=dev)
         representative = positions
-    pairs = torch.nonzero(nbr.t() >= 0)  # (offset, gaussian), grouped by offset
-    offset = pairs[:, 0]
-    counts = torch.bincount(offset, minlength=k3).cpu().tolist()  # the one synchronisation
+    # rank[i, o]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order)
+    rank = (nbr >= 0).to(torch.int32).cumsum(0, dtype=torch.int32)
+    counts = rank[-1].tolist() if N > 0 else [0] * k3  # the one synchronisation
     # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
     tiles = [-(-c // G.PAIR_TILE) for c in counts]
-    bounds, pair_bounds = [0], [0]
-    for c, t in zip(counts, tiles):
+    bounds = [0]
+    for t in tiles:
         bounds.append(bounds[-1] + t * G.PAIR_TILE)
-        pair_bounds.append(pair_bounds[-1] + c)
-    # pair p of offset o moves by the padding of the offsets before o
-    shift = torch.tensor([b - a for a, b in zip(pair_bounds[:-1], bounds[:-1])], device=dev)
-    dest = torch.arange(offset.shape[0], device=dev) + shift[offset]
-    pair_out = torch.full((bounds[-1],), -1, dtype=torch.int32, device=dev)
-    pair_in = torch.full_like(pair_out, -1)
-    pair_out[dest] = pairs[:, 1].to(torch.int32)
-    pair_in[dest] = nbr[pairs[:, 1], offset]
-    tile_offset = torch.repeat_interleave(torch.arange(k3, dtype=torch.int32), torch.tensor(tiles, dtype=torch.long))
+    # the small tables, made on the host and copied to the device in one transfer
+    starts, tile_offset, chunks, gemm_chunks = _offset_tables(bounds, tiles, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
+                                                              dev)
+    pairs = torch.full((2, bounds[-1]), -1, dtype=torch.int32, device=dev)
+    pair_out, pair_in = pairs[0], pairs[1]
+    if N > 0:
+        _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
-                              tuple(bounds), pair_bounds[-1], tile_offset.to(dev),
-                              _chunks(bounds, PAIRS_PER_CHUNK, dev), _chunks(bounds, G.WEIGHT_GRAD_PAIRS, dev),
-                              positions)
+                              tuple(bounds), sum(counts), tile_offset, chunks, gemm_chunks, positions)
 
 
-def _chunks(bounds: Sequence[int], size: int, dev) -> torch.Tensor:
-    """``[3, n]`` int32 (first pair, end pair, offset) of runs of at most ``size`` pairs of one offset."""
-    firsts, lasts, offs = [], [], []
-    for o in range(len(bounds) - 1):
-        for a in range(bounds[o], bounds[o + 1], size):
-            firsts.append(a)
-            lasts.append(min(a + size, bounds[o + 1]))
-            offs.append(o)
-    return torch.tensor([firsts, lasts, offs], dtype=torch.int32).reshape(3, -1).to(dev)
+def _runs(bounds: torch.Tensor, size: int) -> torch.Tensor:
+    """``[3, n]`` (first pair, end pair, offset) of the runs of at most ``size`` pairs of one offset, each offset's
+    pairs ``bounds[o]:bounds[o + 1]`` cut from its start (``bounds`` int64 on the host)."""
+    lengths = bounds[1:] - bounds[:-1]
+    runs = (lengths + size - 1) // size
+    offset = torch.repeat_interleave(torch.arange(runs.shape[0]), runs)
+    first_run = torch.cumsum(runs, 0) - runs
+    first = bounds[:-1][offset] + (torch.arange(offset.shape[0]) - first_run[offset]) * size
+    return torch.stack([first, torch.minimum(first + size, bounds[1:][offset]), offset])
+
+
+def _offset_tables(bounds, tiles, sizes, dev) -> list:
+    """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
+    for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); built on the host and
+    copied in one transfer."""
+    b = torch.tensor(bounds, dtype=torch.int64)
+    parts = [b[:-1], torch.repeat_interleave(torch.arange(len(tiles)), torch.tensor(tiles, dtype=torch.int64))]
+    parts += [_runs(b, size).flatten() for size in sizes]
+    table = torch.cat(parts).to(torch.int32).to(dev)
+    out = list(table.split([p.numel() for p in parts]))
+    return out[:2] + [t.reshape(3, -1) for t in out[2:]]
 
 
 def _rulebook(nb: GaussianNeighbours) -> list:
