@@ -81,6 +81,32 @@ def scalar(dtype: torch.dtype, value: float):
     return wp.float64(value) if dtype == torch.float64 else wp.float32(value)
 
 
+_grids: dict = {}
+_grid_types: set = set()  # the Python types of grid_arg's structs (recorded launches know them by these)
+
+
+def grid_arg(origin, voxel, shape, dtype: torch.dtype):
+    """The kernels' grid struct (``grid_kernels.Grid32`` / ``Grid64``, matching ``dtype``) of a grid with minimum
+    corner ``origin``, voxel edge ``voxel`` (one number, or one per axis) and ``shape`` voxels per axis. Made once
+    per grid and precision (the table is emptied when it reaches 64 entries), so that a recorded launch sees the
+    same object again and need not pack it anew; kernels only read it."""
+    voxel = tuple(float(v) for v in voxel) if isinstance(voxel, (tuple, list)) else (float(voxel),) * 3
+    key = (tuple(float(v) for v in origin), voxel, tuple(int(s) for s in shape), dtype == torch.float64)
+    grid = _grids.get(key)
+    if grid is None:
+        from .grid_kernels import Grid32, Grid64
+
+        wide = key[3]
+        vec = wp.vec3d if wide else wp.vec3f
+        grid = (Grid64 if wide else Grid32)()
+        grid.origin, grid.voxel, grid.shape = vec(*key[0]), vec(*key[1]), wp.vec3i(*key[2])
+        _grid_types.add(type(grid))
+        if len(_grids) >= 64:
+            _grids.clear()
+        _grids[key] = grid
+    return grid
+
+
 _HALF = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
 HALF_DTYPES = tuple(_HALF)  # torch dtypes that kernels registered with ``half_storage`` read as stored
 
@@ -228,10 +254,14 @@ def _plain(x):
     return x.value if isinstance(x, _WARP_SCALARS) else x
 
 
+_GRID = "grid"
+
+
 class _Recorded:
     """A recorded launch and, per argument, what its parameter holds now: ``[param, rank, dtype, shape,
     stride]`` for an array (``param`` the descriptor the launch reads), ``[param, None, value]`` for a scalar,
-    ``None`` for any other value (packed through Warp each time). ``held`` (the caller's) keeps the compact
+    ``[None, _GRID, grid]`` for a grid struct of :func:`grid_arg`, ``None`` for any other value (packed through
+    Warp each time). ``held`` (the caller's) keeps the compact
     copies of broadcast inputs alive until the launch is queued."""
 
     __slots__ = ("cmd", "dim", "tiled", "kernel", "fwd", "adj")
@@ -259,6 +289,8 @@ class _Recorded:
                 slots.append([param, t.dim(), t.dtype, t.shape, t.stride()])
             elif isinstance(x, (int, float, *_WARP_SCALARS)) and in_place and not isinstance(param, ctypes.Structure):
                 slots.append([param, None, _plain(x)])
+            elif type(x) in _grid_types:
+                slots.append([None, _GRID, x])
             else:
                 slots.append(None)
         return slots
@@ -288,6 +320,11 @@ class _Recorded:
                     self.cmd.set_param_at_index(i, x, adjoint=adjoint)
                 continue
             param = slot[0]
+            if slot[1] is _GRID:  # packed anew only when it is another grid (grid_arg's are never changed)
+                if x is not slot[2]:
+                    self.cmd.set_param_at_index(i, x, adjoint=adjoint)
+                    slot[2] = x
+                continue
             if slot[1] is None:  # a scalar
                 v = _plain(x)
                 if v != slot[2]:

@@ -135,3 +135,27 @@ def test_a_first_launch_with_broadcast_inputs(device, monkeypatch):
     want = torch.full((1, 6), float("nan"), device=device)
     _warp.launch(kernel, 1, [s[:1].contiguous(), r[:1].contiguous(), 1e-4, want], like=out)
     assert torch.isfinite(want).all() and torch.equal(out, want.expand(n, 6))
+
+
+def test_a_replay_takes_a_new_grid_and_keeps_the_same_one(device):
+    """Grid structs (``_warp.grid_arg``) are packed anew only when the replay gets another grid object."""
+    kernel = _warp.concrete_kernel(K.support_kernel, torch.float32)
+    means = torch.tensor([[2.3, 2.3, 2.3]], device=device)
+    inv_cov = torch.tensor([[4.0, 0.0, 0.0, 4.0, 0.0, 4.0]], device=device)
+    radius, valid = means.new_empty(0), torch.ones(1, dtype=torch.int32, device=device)
+
+    def boxes(origin):
+        box = torch.full((1, 6), -9, dtype=torch.int32, device=device)
+        chunks = torch.empty(1, dtype=torch.int64, device=device)
+        grid = _warp.grid_arg(origin, 0.5, (8, 8, 8), torch.float32)
+        _warp.launch(kernel, 1, [means, inv_cov, radius, valid, 0, _warp.scalar(torch.float32, 3.0), 1, grid, 4,
+                                 box, chunks], like=means)
+        return box[0, :3].tolist(), grid
+
+    first, grid = boxes((0.0, 0.0, 0.0))
+    assert boxes((0.0, 0.0, 0.0)) == (first, grid)  # the same grid object: the same box
+    moved, other = boxes((-1.0, -1.0, -1.0))
+    assert other is not grid and moved == [f + 2 for f in first]  # 1 m = 2 voxels further from the origin
+    assert boxes((0.0, 0.0, 0.0))[0] == first
+    assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float32) is grid
+    assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float64) is not grid

@@ -25,7 +25,7 @@ def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_
     if images * H * W > 0:
         _warp.launch(K.raycast_kernel, images * H * W,
                      [labels, inv_cams, int(num_cams), int(H), int(W),
-                      *(float(v) for v in origin), float(voxel), *(int(s) for s in shape), int(empty_class),
+                      _warp.grid_arg(origin, voxel, shape, torch.float32), int(empty_class),
                       float(max_depth), depth, hit, face, cell], like=labels)
     return depth, hit, face, cell
 

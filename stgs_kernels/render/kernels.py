@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from ..grid_kernels import Grid32, cell_index, in_grid
+
 
 @wp.func
 def slab(o: float, d: float, lo: float, hi: float, t0: float, t1: float):
@@ -31,13 +33,7 @@ def raycast_kernel(
     num_cams: int,
     height: int,
     width: int,
-    ox: float,
-    oy: float,
-    oz: float,
-    voxel: float,
-    nx: int,
-    ny: int,
-    nz: int,
+    grid: Grid32,
     empty_class: int,
     max_depth: float,
     depth: wp.array2d(dtype=wp.float32),
@@ -46,6 +42,13 @@ def raycast_kernel(
     cell: wp.array2d(dtype=wp.int32),
 ):
     tid = wp.tid()
+    ox = grid.origin[0]
+    oy = grid.origin[1]
+    oz = grid.origin[2]
+    voxel = grid.voxel[0]  # cubic
+    nx = grid.shape[0]
+    ny = grid.shape[1]
+    nz = grid.shape[2]
     per_image = height * width
     image = tid / per_image
     pix = tid - image * per_image
@@ -121,7 +124,7 @@ def raycast_kernel(
         nzt = oz + voxel * float(iz + wp.max(sz, 0))
         tmz = (nzt - cz) / dz
     for _step in range(nx + ny + nz + 3):
-        lin = (ix * ny + iy) * nz + iz
+        lin = cell_index(grid, ix, iy, iz)
         c = labels[b, lin]
         if c != empty_class:
             depth[image, pix] = t
@@ -145,5 +148,5 @@ def raycast_kernel(
             tmz += tdz
             iz += sz
             entered = 2
-        if ix < 0 or iy < 0 or iz < 0 or ix >= nx or iy >= ny or iz >= nz or t > t1:
+        if not in_grid(grid, ix, iy, iz) or t > t1:
             return

@@ -14,39 +14,37 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
+from ..grid_kernels import GRIDS, in_grid
 
 DROPPED = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 
 
 @wp.func
-def voxel_key(b: int, x: int, y: int, z: int, nx: int, ny: int, nz: int):
-    return ((wp.int64(b) * wp.int64(nx) + wp.int64(x)) * wp.int64(ny) + wp.int64(y)) * wp.int64(nz) + wp.int64(z)
+def voxel_key(grid: Any, b: int, x: int, y: int, z: int):
+    """Sort key of cell (x, y, z) of batch entry b: batch-major, then the grid's linear order."""
+    n = grid.shape
+    return ((wp.int64(b) * wp.int64(n[0]) + wp.int64(x)) * wp.int64(n[1]) + wp.int64(y)) * wp.int64(n[2]) + wp.int64(z)
 
 
 @wp.kernel(enable_backward=False)
 def voxel_keys_kernel(
     means: wp.array2d(dtype=Any),
     gaussians_per_batch: int,
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    vx: Any,
-    vy: Any,
-    vz: Any,
-    nx: int,
-    ny: int,
-    nz: int,
+    grid: Any,
     coords: wp.array2d(dtype=wp.int32),
     keys: wp.array(dtype=wp.int64),
 ):
     """Voxel coordinates and sort key of every Gaussian; ``DROPPED`` (sorts last) outside the grid or NaN."""
     i = wp.tid()
-    fx = wp.floor((means[i, 0] - ox) / vx)
-    fy = wp.floor((means[i, 1] - oy) / vy)
-    fz = wp.floor((means[i, 2] - oz) / vz)
-    zero = type(ox)(0.0)
+    o = grid.origin
+    v = grid.voxel
+    n = grid.shape
+    fx = wp.floor((means[i, 0] - o[0]) / v[0])
+    fy = wp.floor((means[i, 1] - o[1]) / v[1])
+    fz = wp.floor((means[i, 2] - o[2]) / v[2])
+    zero = type(o[0])(0.0)
     inside = fx >= zero and fy >= zero and fz >= zero  # False for NaN
-    inside = inside and fx < type(ox)(nx) and fy < type(ox)(ny) and fz < type(ox)(nz)
+    inside = inside and fx < type(o[0])(n[0]) and fy < type(o[0])(n[1]) and fz < type(o[0])(n[2])
     if inside:
         x = int(fx)
         y = int(fy)
@@ -54,7 +52,7 @@ def voxel_keys_kernel(
         coords[i, 0] = x
         coords[i, 1] = y
         coords[i, 2] = z
-        keys[i] = voxel_key(i / gaussians_per_batch, x, y, z, nx, ny, nz)
+        keys[i] = voxel_key(grid, i / gaussians_per_batch, x, y, z)
     else:
         coords[i, 0] = -1
         coords[i, 1] = -1
@@ -86,9 +84,7 @@ def rulebook_kernel(
     sorted_keys: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
     kernel_size: int,
-    nx: int,
-    ny: int,
-    nz: int,
+    grid: Any,
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
 ):
@@ -112,8 +108,8 @@ def rulebook_kernel(
         x = coords[i, 0] + ax - r
         y = coords[i, 1] + ay - r
         z = coords[i, 2] + az - r
-        if x >= 0 and y >= 0 and z >= 0 and x < nx and y < ny and z < nz:
-            result = first_position(sorted_keys, voxel_key(i / gaussians_per_batch, x, y, z, nx, ny, nz))
+        if in_grid(grid, x, y, z):
+            result = first_position(sorted_keys, voxel_key(grid, i / gaussians_per_batch, x, y, z))
     nbr[i, o] = result
 
 
@@ -274,8 +270,8 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
-        register(voxel_keys_kernel, scalar, {"means": a2, "ox": scalar, "oy": scalar, "oz": scalar,
-                                             "vx": scalar, "vy": scalar, "vz": scalar})
+        register(voxel_keys_kernel, scalar, {"means": a2, "grid": GRIDS[scalar]})
+        register(rulebook_kernel, scalar, {"grid": GRIDS[scalar]})
         register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(implicit_conv_kernel, scalar, {"table": a2, "weight": a3, "out": a2})

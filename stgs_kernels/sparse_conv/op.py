@@ -150,13 +150,11 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     slot = torch.empty(N, dtype=torch.int32, device=dev)
     nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
     if N > 0:
-        s = _warp.scalar
-        _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N,
-                     [m, Kg, *(s(dt, v) for v in origin), *(s(dt, v) for v in size), *shape, coords,
-                      keys], like=m)
+        grid = _warp.grid_arg(origin, size, shape, dt)
+        _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
-        _warp.launch(K.rulebook_kernel, N * k3,
-                     [coords, keys, sorted_keys, Kg, k, *shape, slot, nbr], like=m)
+        _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k3,
+                     [coords, keys, sorted_keys, Kg, k, grid, slot, nbr], like=m)
         positions = torch.arange(N, device=dev, dtype=torch.int32)
         order32 = order.to(torch.int32)
         representative = torch.where(slot[order] == positions, order32, torch.full_like(order32, -1))

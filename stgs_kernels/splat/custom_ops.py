@@ -20,8 +20,7 @@ _scalar = _warp.scalar
 _dense = _warp.dense
 
 
-def _grid_args(origin: Sequence[float], voxel: float, dtype: torch.dtype) -> list:
-    return [_scalar(dtype, origin[0]), _scalar(dtype, origin[1]), _scalar(dtype, origin[2]), _scalar(dtype, voxel)]
+_grid_arg = _warp.grid_arg
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -122,10 +121,7 @@ def _splat_support(
                 int(support),
                 _scalar(dt, sigma),
                 int(min_cube_voxels),
-                *_grid_args(origin, voxel, dt),
-                int(shape[0]),
-                int(shape[1]),
-                int(shape[2]),
+                _grid_arg(origin, voxel, shape, dt),
                 int(chunk_size),
                 box,
                 chunks,
@@ -196,9 +192,7 @@ def _splat_forward(
             box,
             scatter_end,
             n // batch,
-            *_grid_args(origin, voxel, feats.dtype),
-            int(shape[1]),
-            int(shape[2]),
+            _grid_arg(origin, voxel, shape, feats.dtype),
             int(chunk_size),
             groups,
             int(with_log),
@@ -241,7 +235,7 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, v
         _warp.concrete_kernel(G.splat_gather_kernel, means.dtype),
         n_tiles * tile ** 3 * ((channels + 3) // 4),
         [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end,
-         *_grid_args(origin, voxel, feats.dtype), nx, ny, nz, int(tile), int(nty), int(ntz), int(tiles_per_batch),
+         _grid_arg(origin, voxel, shape, feats.dtype), int(tile), int(nty), int(ntz), int(tiles_per_batch),
          int(with_log), lin, log_t],
         like=feats,
     )
@@ -283,7 +277,7 @@ def _splat_backward(
         return grad_means, grad_inv_cov, grad_feats, grad_geo
     on_cpu = feats.device.type == "cpu"
     threads = _warp.grid_stride_threads(feats)
-    grid = _grid_args(origin, voxel, feats.dtype)
+    grid = _grid_arg(origin, voxel, shape, feats.dtype)
     common = [means, inv_cov]
     _warp.launch(
         _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
@@ -297,9 +291,7 @@ def _splat_backward(
             grad_lin,
             grad_log,
             n // batch,
-            *grid,
-            int(shape[1]),
-            int(shape[2]),
+            grid,
             int(chunk_size),
             int(with_log),
             int(on_cpu),
@@ -315,7 +307,7 @@ def _splat_backward(
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
-            [*common, box, chunk_end, grad_lin, n // batch, *grid, int(shape[1]), int(shape[2]),
+            [*common, box, chunk_end, grad_lin, n // batch, grid,
              int(chunk_size), threads, grad_feats],
             like=feats,
         )

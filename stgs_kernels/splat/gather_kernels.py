@@ -22,6 +22,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP
+from ..grid_kernels import GRIDS, cell_index, in_grid
 from .kernels import centre_minus, mahalanobis
 
 
@@ -120,13 +121,7 @@ def splat_gather_kernel(
     lists: wp.array(dtype=wp.int32),
     tile_count: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    voxel: Any,
-    nx: int,
-    ny: int,
-    nz: int,
+    grid: Any,
     tile: int,
     nty: int,
     ntz: int,
@@ -157,11 +152,11 @@ def splat_gather_kernel(
     ix = tx * tile + local / (tile * tile)
     iy = ty * tile + (local / tile) % tile
     iz = tz * tile + local % tile
-    if ix >= nx or iy >= ny or iz >= nz:
+    if not in_grid(grid, ix, iy, iz):
         return
-    zero = type(voxel)(0.0)
-    half = type(voxel)(0.5)
-    one = type(voxel)(1.0)
+    zero = type(grid.voxel[0])(0.0)
+    half = type(grid.voxel[0])(0.5)
+    one = type(grid.voxel[0])(1.0)
     log_here = with_log != 0 and c0 == 0
     last = n_chan - 1
     acc = wp.vector(zero, zero, zero, zero)
@@ -173,12 +168,12 @@ def splat_gather_kernel(
         inside = inside and iy >= box[n, 1] and iy < box[n, 1] + box[n, 4]
         inside = inside and iz >= box[n, 2] and iz < box[n, 2] + box[n, 5]
         if inside:
-            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, means[n, 0], means[n, 1], means[n, 2])
+            dx, dy, dz = centre_minus(grid, at, means[n, 0], means[n, 1], means[n, 2])
             g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
             acc += g * feats4(feats, n, c0, last)
             if log_here:
-                acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(voxel)(LOG_CLAMP)))
-    v = (ix * ny + iy) * nz + iz
+                acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(one)(LOG_CLAMP)))
+    v = cell_index(grid, ix, iy, iz)
     for j in range(4):
         if c0 + j < n_chan:
             lin[b, v, c0 + j] = acc[j]
@@ -192,8 +187,8 @@ def _register_overloads() -> None:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         register(splat_gather_kernel, scalar,
-                 {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "ox": scalar, "oy": scalar,
-                  "oz": scalar, "voxel": scalar, "lin": wp.array3d(dtype=scalar), "log_t": a2})
+                 {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grid": GRIDS[scalar],
+                  "lin": wp.array3d(dtype=scalar), "log_t": a2})
 
 
 _register_overloads()

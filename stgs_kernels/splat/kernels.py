@@ -20,6 +20,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP, MAX_SCALE, QUAT_EPS
+from ..grid_kernels import GRIDS, cell_centre, cell_index
 
 SUPPORT_ELLIPSOID = 0
 SUPPORT_CUBE = 1
@@ -103,13 +104,7 @@ def support_kernel(
     support: int,
     sigma: Any,
     min_cube_voxels: int,
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    voxel: Any,
-    nx: int,
-    ny: int,
-    nz: int,
+    grid: Any,
     chunk_size: int,
     box: wp.array2d(dtype=wp.int32),
     chunks: wp.array(dtype=wp.int64),
@@ -148,18 +143,20 @@ def support_kernel(
     ry = wp.vec2i(0, -1)
     rz = wp.vec2i(0, -1)
     if ok:
+        o = grid.origin
+        v = grid.voxel
+        n = grid.shape
         if support == SUPPORT_CUBE:
             rad = cube_radius[i] * sigma
-            rmin = type(sigma)(min_cube_voxels) * voxel
-            rad = wp.max(rad, rmin)
-            rx = axis_range_cube(mx, rad, ox, voxel, nx)
-            ry = axis_range_cube(my, rad, oy, voxel, ny)
-            rz = axis_range_cube(mz, rad, oz, voxel, nz)
+            cells = type(sigma)(min_cube_voxels)
+            rx = axis_range_cube(mx, wp.max(rad, cells * v[0]), o[0], v[0], n[0])
+            ry = axis_range_cube(my, wp.max(rad, cells * v[1]), o[1], v[1], n[1])
+            rz = axis_range_cube(mz, wp.max(rad, cells * v[2]), o[2], v[2], n[2])
         else:
             # Sigma_jj = c_jj / (det t) of the unscaled matrix
-            rx = axis_range_ellipsoid(mx, sigma * wp.sqrt(c00 / det / t), ox, voxel, nx)
-            ry = axis_range_ellipsoid(my, sigma * wp.sqrt(c11 / det / t), oy, voxel, ny)
-            rz = axis_range_ellipsoid(mz, sigma * wp.sqrt(c22 / det / t), oz, voxel, nz)
+            rx = axis_range_ellipsoid(mx, sigma * wp.sqrt(c00 / det / t), o[0], v[0], n[0])
+            ry = axis_range_ellipsoid(my, sigma * wp.sqrt(c11 / det / t), o[1], v[1], n[1])
+            rz = axis_range_ellipsoid(mz, sigma * wp.sqrt(c22 / det / t), o[2], v[2], n[2])
     sx = wp.max(rx[1] - rx[0] + 1, 0)
     sy = wp.max(ry[1] - ry[0] + 1, 0)
     sz = wp.max(rz[1] - rz[0] + 1, 0)
@@ -224,14 +221,9 @@ def grid_cell(box: wp.array2d(dtype=wp.int32), n: int, cell: wp.vec3i):
 
 
 @wp.func
-def centre_minus(g: wp.vec3i, ox: Any, oy: Any, oz: Any, voxel: Any, mx: Any, my: Any, mz: Any):
+def centre_minus(grid: Any, g: wp.vec3i, mx: Any, my: Any, mz: Any):
     """Voxel centre of grid cell ``g`` minus the mean."""
-    half = type(voxel)(0.5)
-    return (
-        ox + (type(voxel)(g[0]) + half) * voxel - mx,
-        oy + (type(voxel)(g[1]) + half) * voxel - my,
-        oz + (type(voxel)(g[2]) + half) * voxel - mz,
-    )
+    return cell_centre(grid, 0, g[0]) - mx, cell_centre(grid, 1, g[1]) - my, cell_centre(grid, 2, g[2]) - mz
 
 
 @wp.func
@@ -254,12 +246,7 @@ def splat_forward_kernel(
     box: wp.array2d(dtype=wp.int32),
     chunk_end: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    voxel: Any,
-    ny: int,
-    nz: int,
+    grid: Any,
     chunk_size: int,
     channel_groups: int,
     with_log: int,
@@ -275,8 +262,8 @@ def splat_forward_kernel(
     tid = wp.tid()
     n_gauss = means.shape[0]
     n_chan = feats.shape[1]
-    half = type(voxel)(0.5)
-    one = type(voxel)(1.0)
+    half = type(grid.voxel[0])(0.5)
+    one = type(grid.voxel[0])(1.0)
     total = chunk_end[n_gauss - 1] * wp.int64(channel_groups)
     item = wp.int64(tid)
     while item < total:
@@ -292,15 +279,15 @@ def splat_forward_kernel(
         o = geo_opacity[n]
         for _k in range(first, last):
             at = grid_cell(box, n, cell)
-            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
-            v = (at[0] * ny + at[1]) * nz + at[2]
+            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+            v = cell_index(grid, at[0], at[1], at[2])
             g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
             c = group
             while c < n_chan:
                 wp.atomic_add(lin, b, v, c, g * feats[n, c])
                 c += channel_groups
             if with_log != 0 and group == 0:
-                t = wp.max(one - o * g, type(voxel)(LOG_CLAMP))
+                t = wp.max(one - o * g, type(grid.voxel[0])(LOG_CLAMP))
                 wp.atomic_add(log_t, b, v, wp.log(t))
             cell = next_cell(cell, sy, sz)
         item += wp.int64(num_threads)
@@ -317,12 +304,7 @@ def splat_backward_geometry_kernel(
     grad_lin: wp.array3d(dtype=Any),
     grad_log: wp.array2d(dtype=Any),
     gaussians_per_batch: int,
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    voxel: Any,
-    ny: int,
-    nz: int,
+    grid: Any,
     chunk_size: int,
     with_log: int,
     fuse_feature_grad: int,
@@ -341,10 +323,10 @@ def splat_backward_geometry_kernel(
     tid = wp.tid()
     n_gauss = means.shape[0]
     n_chan = feats.shape[1]
-    zero = type(voxel)(0.0)
-    half = type(voxel)(0.5)
-    one = type(voxel)(1.0)
-    two = type(voxel)(2.0)
+    zero = type(grid.voxel[0])(0.0)
+    half = type(grid.voxel[0])(0.5)
+    one = type(grid.voxel[0])(1.0)
+    two = type(grid.voxel[0])(2.0)
     total = chunk_end[n_gauss - 1]
     chunk = wp.int64(tid)
     while chunk < total:
@@ -374,8 +356,8 @@ def splat_backward_geometry_kernel(
         go = zero
         for _k in range(first, last):
             at = grid_cell(box, n, cell)
-            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
-            v = (at[0] * ny + at[1]) * nz + at[2]
+            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+            v = cell_index(grid, at[0], at[1], at[2])
             adx = a00 * dx + a01 * dy + a02 * dz
             ady = a01 * dx + a11 * dy + a12 * dz
             adz = a02 * dx + a12 * dy + a22 * dz
@@ -388,7 +370,7 @@ def splat_backward_geometry_kernel(
                     wp.atomic_add(grad_feats, n, c, g * gc)
             if with_log != 0:
                 t = one - o * g
-                if t > type(voxel)(LOG_CLAMP):
+                if t > type(grid.voxel[0])(LOG_CLAMP):
                     gl = grad_log[b, v] / t
                     dg -= gl * o
                     go -= gl * g
@@ -426,12 +408,7 @@ def splat_backward_feature_kernel(
     chunk_end: wp.array(dtype=wp.int64),
     grad_lin: wp.array3d(dtype=Any),
     gaussians_per_batch: int,
-    ox: Any,
-    oy: Any,
-    oz: Any,
-    voxel: Any,
-    ny: int,
-    nz: int,
+    grid: Any,
     chunk_size: int,
     num_threads: int,
     grad_feats: wp.array2d(dtype=Any),
@@ -440,7 +417,7 @@ def splat_backward_feature_kernel(
     tid = wp.tid()
     n_gauss = means.shape[0]
     n_chan = grad_feats.shape[1]
-    half = type(voxel)(0.5)
+    half = type(grid.voxel[0])(0.5)
     total = chunk_end[n_gauss - 1] * wp.int64(n_chan)
     item = wp.int64(tid)
     while item < total:
@@ -453,11 +430,11 @@ def splat_backward_feature_kernel(
         mx = means[n, 0]
         my = means[n, 1]
         mz = means[n, 2]
-        acc = type(voxel)(0.0)
+        acc = type(grid.voxel[0])(0.0)
         for _k in range(first, last):
             at = grid_cell(box, n, cell)
-            dx, dy, dz = centre_minus(at, ox, oy, oz, voxel, mx, my, mz)
-            v = (at[0] * ny + at[1]) * nz + at[2]
+            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+            v = cell_index(grid, at[0], at[1], at[2])
             g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
             acc += g * grad_lin[b, v, c]
             cell = next_cell(cell, sy, sz)
@@ -476,7 +453,7 @@ def _register_overloads() -> None:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
         overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
-        coords = {"ox": scalar, "oy": scalar, "oz": scalar, "voxel": scalar}
+        coords = {"grid": GRIDS[scalar]}
         overload(
             support_kernel,
             {"means": a2, "inv_cov": a2, "cube_radius": a1, "sigma": scalar, **coords},
