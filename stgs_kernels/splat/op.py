@@ -119,7 +119,7 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
     tiles = batch
     for s in grid.shape:
         tiles *= -(-s // GATHER_TILE)
-    blocks = (features.shape[-1] + 3) // 4
+    blocks = (features.shape[-1] + 2 + 3) // 4  # channel blocks (the probabilistic mode adds two channels)
     if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * GATHER_MAX_TILES >= 2 ** 31:
         return 0, 0
     return GATHER_TILE, GATHER_MAX_TILES
