@@ -135,7 +135,7 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
 
     from stgs_kernels.sampling import custom_ops, kernels as K
 
-    monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (int(K.LAYOUT_STRIDED), 4, (c + 3) // 4))
+    monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)

@@ -23,15 +23,16 @@ _dense = _warp.dense
 _scalar = _warp.scalar
 
 
-def _channel_layout(t: torch.Tensor, channels: int) -> tuple[int, int, int]:
-    """(layout, channels per thread, threads per query row) of the forward kernel.
+def _channel_layout(t: torch.Tensor, channels: int) -> tuple:
+    """(forward kernel, channels per thread, threads per query row).
 
-    GPU: 4 channels a thread, strided by ceil(C / 4), summed in registers (neighbouring threads read
-    neighbouring channels of a tap; each projection serves 4 channels). Serial CPU: all channels in one
-    thread, so that projection and taps are computed once per sample."""
+    GPU: ``sample_forward_kernel``, 4 channels a thread, strided by ceil(C / 4), summed in registers
+    (neighbouring threads read neighbouring channels of a tap; each projection serves 4 channels). Serial CPU:
+    ``sample_forward_block_kernel``, all channels in one thread, so that projection and taps are computed once
+    per sample."""
     if t.device.type == "cpu":
-        return int(K.LAYOUT_BLOCK), channels, 1
-    return int(K.LAYOUT_STRIDED), 4, (channels + 3) // 4
+        return K.sample_forward_block_kernel, channels, 1
+    return K.sample_forward_kernel, 4, (channels + 3) // 4
 
 
 BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
@@ -116,12 +117,12 @@ def _sample_forward(
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
     out = feats.new_empty(rows, C, dtype=dt)
     if rows > 0:
-        layout, cpt, per_row = _channel_layout(feats, C)
+        kernel, cpt, per_row = _channel_layout(feats, C)
         _warp.launch(
-            _warp.concrete_kernel(K.sample_forward_kernel, dt, feats.dtype),
+            _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows * per_row,
             [feats, shapes, start, int(mode), points, cams, locs, weights, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), layout, cpt,
+             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt,
              _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
             like=feats,
         )

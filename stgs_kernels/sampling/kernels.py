@@ -29,9 +29,6 @@ from .._overloads import SCALARS, register
 
 LOCATE_PROJECT = wp.constant(constants.LOCATE_PROJECT)
 LOCATE_GIVEN = wp.constant(constants.LOCATE_GIVEN)
-# how the forward kernel maps threads to channels (see sample_forward_kernel)
-LAYOUT_BLOCK = wp.constant(0)
-LAYOUT_STRIDED = wp.constant(1)
 
 
 @wp.func
@@ -182,28 +179,30 @@ def ordered_row(i: int, order: wp.array(dtype=wp.int32)):
 
 
 @wp.func
-def thread_channels(tid: int, layout: int, n_chan: int, channels_per_thread: int, queries_per_batch: int,
-                    order: wp.array(dtype=wp.int32)):
-    """Thread -> (query row (through ``order``), batch, c0, c1, stride, cs), by ``layout``:
+def strided_channels(tid: int, n_chan: int, queries_per_batch: int, order: wp.array(dtype=wp.int32)):
+    """The GPU's layout, thread -> (query row (through ``order``), batch, c0, stride, cs): ``stride = ceil(C / 4)``
+    threads per row; the thread's channels are ``c0 + k * stride`` for k < 4, real where below C; ``cs`` holds
+    them clamped into range (the clamped copies are read, never written)."""
+    stride = (n_chan + 3) / 4
+    row = tid / stride
+    t = tid - row * stride
+    last = n_chan - 1
+    cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
+                  wp.min(t + 3 * stride, last))
+    row = ordered_row(row, order)
+    return row, row / queries_per_batch, t, stride, cs
 
-    LAYOUT_STRIDED: ``stride = ceil(C / 4)`` threads per row; the thread's channels are ``c0 + k * stride`` for
-    k < 4, real where below C (``c1`` = C); ``cs`` holds them clamped into range (the clamped copies are read,
-    never written). LAYOUT_BLOCK: the contiguous block ``c0 .. c1 - 1`` of ``channels_per_thread`` channels
-    (``stride`` and ``cs`` unused)."""
-    if layout == LAYOUT_STRIDED:
-        stride = (n_chan + 3) / 4
-        row = tid / stride
-        t = tid - row * stride
-        last = n_chan - 1
-        cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
-                      wp.min(t + 3 * stride, last))
-        row = ordered_row(row, order)
-        return row, row / queries_per_batch, t, n_chan, stride, cs
+
+@wp.func
+def block_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int,
+                   order: wp.array(dtype=wp.int32)):
+    """The serial CPU's layout, thread -> (query row (through ``order``), batch, c0, c1): the contiguous block
+    ``c0 .. c1 - 1`` of ``channels_per_thread`` channels."""
     blocks = (n_chan + channels_per_thread - 1) / channels_per_thread
     i = tid / blocks
     c0 = (tid - i * blocks) * channels_per_thread
     row = ordered_row(i, order)
-    return row, row / queries_per_batch, c0, wp.min(c0 + channels_per_thread, n_chan), 1, wp.vec4i(0, 0, 0, 0)
+    return row, row / queries_per_batch, c0, wp.min(c0 + channels_per_thread, n_chan)
 
 
 @wp.func
@@ -215,76 +214,85 @@ def group_weights(weights: wp.array2d(dtype=Any), sample: int, level: int, num_g
                      weights[sample, base + c[2] / group_size], weights[sample, base + c[3] / group_size])
 
 
-@wp.kernel(enable_backward=False)
-def sample_forward_kernel(
-    feats: wp.array3d(dtype=Any),
-    shapes: wp.array2d(dtype=wp.int32),
-    start: wp.array(dtype=wp.int32),
-    mode: int,
-    points: wp.array2d(dtype=Any),
-    cams: wp.array2d(dtype=Any),
-    locs: wp.array2d(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    order: wp.array(dtype=wp.int32),
-    queries_per_batch: int,
-    points_per_query: int,
-    num_cams: int,
-    num_groups: int,
-    layout: int,
-    channels_per_thread: int,
-    inv_w: Any,
-    inv_h: Any,
-    depth_eps: Any,
-    out: wp.array2d(dtype=Any),
-):
-    """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
+def _sample_forward_kernel(strided_layout: bool, name: str):
+    """The forward kernel of one channel layout, a compile-time switch: ``sample_forward_kernel`` (strided, the
+    GPU's) and ``sample_forward_block_kernel`` (blocks, the serial CPU's) each hold only their own layout's
+    registers."""
 
-    ``layout`` (:func:`thread_channels`) LAYOUT_STRIDED (the GPU): one thread per (query row, 4 channels
-    strided by ceil(C / 4)), summed in registers: the projection and the taps of a sample are computed once
-    per 4 channels, and neighbouring threads read neighbouring channels of a tap. LAYOUT_BLOCK (the serial
-    CPU): one thread per (query row, block of ``channels_per_thread`` channels, every channel there), so the
-    projection and the taps are computed once per sample. Each thread owns its outputs (no atomics). Rows are
-    taken in ``order`` (:func:`ordered_row`)."""
-    n_chan = out.shape[1]
-    n_pix = feats.shape[1]
-    n_levels = shapes.shape[0]
-    group_size = n_chan / num_groups
-    zero = type(inv_w)(0.0)
-    strided = layout == LAYOUT_STRIDED
-    row, b, c0, c1, stride, cs = thread_channels(wp.tid(), layout, n_chan, channels_per_thread, queries_per_batch,
-                                                 order)
-    acc4 = wp.vector(zero, zero, zero, zero)  # LAYOUT_STRIDED's sums
-    if not strided:
-        for c in range(c0, c1):
-            out[row, c] = zero
-    for p in range(points_per_query):
-        r = row * points_per_query + p
-        for n in range(num_cams):
-            sample = r * num_cams + n
-            image = b * num_cams + n
-            xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
-            if vis:
-                for level in range(n_levels):
-                    idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                    if strided:
-                        v4 = bw[0] * tap4(feats, image, idx[0], cs, zero)
-                        v4 += bw[1] * tap4(feats, image, idx[1], cs, zero)
-                        v4 += bw[2] * tap4(feats, image, idx[2], cs, zero)
-                        v4 += bw[3] * tap4(feats, image, idx[3], cs, zero)
-                        acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
-                    else:
-                        # taps outside the level (weight 0) read a tap inside it (branch-free, see inside_taps)
-                        j = inside_taps(idx)
-                        for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
-                            wt = weights[sample, level * num_groups + g]
-                            for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
-                                v = wp.dot(bw, tap_channel(feats, image, j, c, zero))
-                                # a plain read-modify-write: Warp's ``+=`` on an array is atomic
-                                out[row, c] = out[row, c] + wt * v
-    if strided:
-        for k in range(4):
-            if c0 + k * stride < c1:
-                out[row, c0 + k * stride] = acc4[k]
+    def sample_forward(
+        feats: wp.array3d(dtype=Any),
+        shapes: wp.array2d(dtype=wp.int32),
+        start: wp.array(dtype=wp.int32),
+        mode: int,
+        points: wp.array2d(dtype=Any),
+        cams: wp.array2d(dtype=Any),
+        locs: wp.array2d(dtype=Any),
+        weights: wp.array2d(dtype=Any),
+        order: wp.array(dtype=wp.int32),
+        queries_per_batch: int,
+        points_per_query: int,
+        num_cams: int,
+        num_groups: int,
+        channels_per_thread: int,
+        inv_w: Any,
+        inv_h: Any,
+        depth_eps: Any,
+        out: wp.array2d(dtype=Any),
+    ):
+        """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
+
+        Strided (:func:`strided_channels`, the GPU): one thread per (query row, 4 channels strided by ceil(C / 4)),
+        summed in registers: the projection and the taps of a sample are computed once per 4 channels, and
+        neighbouring threads read neighbouring channels of a tap (``channels_per_thread`` unused). Blocks
+        (:func:`block_channels`, the serial CPU): one thread per (query row, block of ``channels_per_thread``
+        channels), so the projection and the taps are computed once per sample. Each thread owns its outputs (no atomics). Rows are
+        taken in ``order`` (:func:`ordered_row`)."""
+        n_chan = out.shape[1]
+        n_pix = feats.shape[1]
+        n_levels = shapes.shape[0]
+        group_size = n_chan / num_groups
+        zero = type(inv_w)(0.0)
+        if wp.static(strided_layout):
+            row, b, c0, stride, cs = strided_channels(wp.tid(), n_chan, queries_per_batch, order)
+            acc4 = wp.vector(zero, zero, zero, zero)
+        else:
+            row, b, c0, c1 = block_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch, order)
+            for c in range(c0, c1):
+                out[row, c] = zero
+        for p in range(points_per_query):
+            r = row * points_per_query + p
+            for n in range(num_cams):
+                sample = r * num_cams + n
+                image = b * num_cams + n
+                xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
+                if vis:
+                    for level in range(n_levels):
+                        idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
+                        if wp.static(strided_layout):
+                            v4 = bw[0] * tap4(feats, image, idx[0], cs, zero)
+                            v4 += bw[1] * tap4(feats, image, idx[1], cs, zero)
+                            v4 += bw[2] * tap4(feats, image, idx[2], cs, zero)
+                            v4 += bw[3] * tap4(feats, image, idx[3], cs, zero)
+                            acc4 += wp.cw_mul(group_weights(weights, sample, level, num_groups, group_size, cs), v4)
+                        else:
+                            # taps outside the level (weight 0) read a tap inside it (branch-free, see inside_taps)
+                            j = inside_taps(idx)
+                            for g in range(c0 / group_size, (c1 - 1) / group_size + 1):
+                                wt = weights[sample, level * num_groups + g]
+                                for c in range(wp.max(c0, g * group_size), wp.min(c1, (g + 1) * group_size)):
+                                    v = wp.dot(bw, tap_channel(feats, image, j, c, zero))
+                                    # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+                                    out[row, c] = out[row, c] + wt * v
+        if wp.static(strided_layout):
+            for k in range(4):
+                if c0 + k * stride < n_chan:
+                    out[row, c0 + k * stride] = acc4[k]
+
+    return wp.kernel(sample_forward, enable_backward=False, name=name)
+
+
+sample_forward_kernel = _sample_forward_kernel(True, "sample_forward_kernel")
+sample_forward_block_kernel = _sample_forward_kernel(False, "sample_forward_block_kernel")
 
 
 @wp.kernel(enable_backward=False)
@@ -362,7 +370,8 @@ def _register_overloads() -> None:
         common = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "inv_w": scalar, "inv_h": scalar,
                   "depth_eps": scalar}
         # features may be stored in half precision (summed in float32)
-        register(sample_forward_kernel, scalar, {"feats": a3, "out": a2, **common}, half_storage="feats")
+        for kernel in (sample_forward_kernel, sample_forward_block_kernel):
+            register(kernel, scalar, {"feats": a3, "out": a2, **common}, half_storage="feats")
         scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
         register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
         register(project_backward_kernel, scalar,
