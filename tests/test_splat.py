@@ -502,3 +502,27 @@ def test_gather_falls_back_to_scatter_past_int32():
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (2048, 2048, 128))  # 5 x 2^29 thread-voxels x 5 channel blocks
     assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
     assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
+
+
+@pytest.mark.parametrize("algorithm", ["scatter", "gather"])
+def test_gpu_paths_on_the_cpu(monkeypatch, algorithm):
+    # the CUDA paths run by the CPU backend, so that every CI run checks their indexing: the scatter's thread
+    # per (chunk, channel) (C = 5 channels, and 40 > 32 so that a thread takes two), the backward's separate
+    # feature-gradient kernel, and grid-stride loops over more than one thread
+    from stgs_kernels import _warp
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_channel_groups", lambda t, c: max(1, min(c, 32)))
+    monkeypatch.setattr(ops, "_fuses_feature_grad", lambda t: False)
+    monkeypatch.setattr(_warp, "grid_stride_threads", lambda t: 37)
+    for C, mode in ((5, "additive"), (40, "probabilistic")):
+        ins = random_gaussians(2, 30, C, SMALL, "cpu", scale=(0.1, 0.9), seed=C)
+        out = splat_gaussians(*ins, SMALL, mode=mode, support="cube", sigma=5.0, chunk_size=7, algorithm=algorithm)
+        grads = torch.autograd.grad(weighted_sum(out), ins)
+        ins64 = [t.detach().double().requires_grad_() for t in ins]
+        exp = ref.splat_gaussians(*ins64, SMALL, mode=mode, support="cube", sigma=5.0)
+        assert_close(out, tuple(e.detach() for e in as_tuple(exp)), rtol=1e-4, atol=1e-4, what=f"{mode} C={C}")
+        for name, g, e in zip(["means", "scales", "rotations", "opacities", "features"], grads,
+                              torch.autograd.grad(weighted_sum(exp), ins64)):
+            scale = e.abs().max().item() + 1e-12
+            assert_close(g / scale, e / scale, rtol=1e-3, atol=2e-4, what=f"grad {name}")

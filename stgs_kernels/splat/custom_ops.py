@@ -145,7 +145,15 @@ def _(means, inv_cov, cube_radius, valid, support, sigma, min_cube_voxels, origi
 
 
 def _channel_groups(t: torch.Tensor, channels: int) -> int:
+    """Threads per chunk of the scatter: one per channel on the GPU (up to 32: neighbouring threads write
+    neighbouring channels), one for all channels on the serial CPU."""
     return 1 if t.device.type == "cpu" else max(1, min(channels, 32))
+
+
+def _fuses_feature_grad(t: torch.Tensor) -> bool:
+    """Whether the geometry backward kernel also sums the feature gradient (the serial CPU) or leaves it to
+    ``splat_backward_feature_kernel``'s thread per (chunk, channel) (the GPU)."""
+    return t.device.type == "cpu"
 
 
 @registered_op("stgs::splat_forward")
@@ -275,7 +283,7 @@ def _splat_backward(
     grad_geo = torch.zeros_like(geo_opacity)
     if n == 0:
         return grad_means, grad_inv_cov, grad_feats, grad_geo
-    on_cpu = feats.device.type == "cpu"
+    fused = _fuses_feature_grad(feats)
     threads = _warp.grid_stride_threads(feats)
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
     common = [means, inv_cov]
@@ -294,7 +302,7 @@ def _splat_backward(
             grid,
             int(chunk_size),
             int(with_log),
-            int(on_cpu),
+            int(fused),
             threads,
             grad_means,
             grad_inv_cov,
@@ -303,7 +311,7 @@ def _splat_backward(
         ],
         like=feats,
     )
-    if not on_cpu:
+    if not fused:
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
