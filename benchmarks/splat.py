@@ -82,7 +82,8 @@ def main():
         ref_workloads = "abc" if device.type == "cuda" else "a"
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
     name = device_name(device)
-    results = {"device": name, "chunk_size": args.chunk_size, "algorithm": args.algorithm, "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"), "rows": []}
+    results = {"device": name, "chunk_size": args.chunk_size, "algorithm": args.algorithm, "torch": torch.__version__,
+               "date": time.strftime("%Y-%m-%d"), "rows": []}
     for key in args.workloads:
         w = WORKLOADS[key]
         ins = make_inputs(w["K"], w["scale"], device)

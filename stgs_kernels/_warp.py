@@ -376,8 +376,8 @@ _cuda_launch = _direct_launch
 KERNEL_MODULES = {
     "cpu": ("splat.kernels", "sampling.kernels", "sampling.backward_kernels", "sparse_conv.kernels",
             "render.kernels"),
-    "cuda": ("splat.kernels", "splat.gather_kernels", "sampling.kernels", "sampling.backward_kernels", "sampling.feature_grad_kernels",
-             "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
+    "cuda": ("splat.kernels", "splat.gather_kernels", "sampling.kernels", "sampling.backward_kernels",
+             "sampling.feature_grad_kernels", "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
 }
 
 

@@ -245,8 +245,8 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
         summed in registers: the projection and the taps of a sample are computed once per 4 channels, and
         neighbouring threads read neighbouring channels of a tap (``channels_per_thread`` unused). Blocks
         (:func:`block_channels`, the serial CPU): one thread per (query row, block of ``channels_per_thread``
-        channels), so the projection and the taps are computed once per sample. Each thread owns its outputs (no atomics). Rows are
-        taken in ``order`` (:func:`ordered_row`)."""
+        channels), so the projection and the taps are computed once per sample. Each thread owns its outputs (no
+        atomics). Rows are taken in ``order`` (:func:`ordered_row`)."""
         n_chan = out.shape[1]
         n_pix = feats.shape[1]
         n_levels = shapes.shape[0]
