@@ -180,27 +180,24 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
                               tuple(bounds), sum(counts), tile_offset, chunks, gemm_chunks, positions)
 
 
-def _runs(bounds: torch.Tensor, size: int) -> torch.Tensor:
-    """``[3, n]`` (first pair, end pair, offset) of the runs of at most ``size`` pairs of one offset, each offset's
-    pairs ``bounds[o]:bounds[o + 1]`` cut from its start (``bounds`` int64 on the host)."""
-    lengths = bounds[1:] - bounds[:-1]
-    runs = (lengths + size - 1) // size
-    offset = torch.repeat_interleave(torch.arange(runs.shape[0]), runs)
-    first_run = torch.cumsum(runs, 0) - runs
-    first = bounds[:-1][offset] + (torch.arange(offset.shape[0]) - first_run[offset]) * size
-    return torch.stack([first, torch.minimum(first + size, bounds[1:][offset]), offset])
+def _runs(bounds, size: int) -> list:
+    """``[firsts, ends, offsets]`` of the runs of at most ``size`` pairs of one offset, each offset's pairs
+    ``bounds[o]:bounds[o + 1]`` cut from its start."""
+    runs = [(a, min(a + size, end), o) for o, (first, end) in enumerate(zip(bounds[:-1], bounds[1:]))
+            for a in range(first, end, size)]
+    return [list(column) for column in zip(*runs)] if runs else [[], [], []]
 
 
 def _offset_tables(bounds, tiles, sizes, dev) -> list:
     """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
     for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); built on the host and
     copied in one transfer."""
-    b = torch.tensor(bounds, dtype=torch.int64)
-    parts = [b[:-1], torch.repeat_interleave(torch.arange(len(tiles)), torch.tensor(tiles, dtype=torch.int64))]
-    parts += [_runs(b, size).flatten() for size in sizes]
-    table = torch.cat(parts).to(torch.int32).to(dev)
-    out = list(table.split([p.numel() for p in parts]))
-    return out[:2] + [t.reshape(3, -1) for t in out[2:]]
+    parts = [bounds[:-1], [o for o, t in enumerate(tiles) for _ in range(t)]]
+    for size in sizes:
+        parts += _runs(bounds, size)
+    table = torch.tensor([v for part in parts for v in part], dtype=torch.int32).to(dev)
+    out = list(table.split([len(part) for part in parts]))
+    return out[:2] + [torch.stack(out[i:i + 3]) for i in range(2, len(out), 3)]
 
 
 def _rulebook(nb: GaussianNeighbours) -> list:
