@@ -432,12 +432,13 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
     from stgs_kernels import _warp
     from stgs_kernels.splat import gather_kernels as G
 
-    binning = [int(K), int(tile), tiles_axis[1], tiles_axis[2], n_tiles // B, int(max_tiles)]
-    _warp.launch(G.tile_count_kernel, B * K, [box, chunk_end, *binning, count, large], like=box)
-    end = torch.cumsum(count, 0, dtype=torch.int32)
+    binning = [box, chunk_end, int(K), int(tile), tiles_axis[1], tiles_axis[2], n_tiles // B, int(max_tiles)]
     lists = torch.full((B * K * max_tiles,), -7, dtype=torch.int32, device=box.device)
     cursor = torch.zeros_like(count)
-    _warp.launch(G.tile_fill_kernel, B * K, [box, *binning, count, end, cursor, lists], like=box)
+    _warp.launch(G.tile_bins_kernel, B * K, [*binning, 0, count, count, cursor, large, lists], like=box)
+    assert (lists == -7).all() and (cursor == 0).all(), "the count pass wrote what only the fill pass may"
+    end = torch.cumsum(count, 0, dtype=torch.int32)
+    _warp.launch(G.tile_bins_kernel, B * K, [*binning, 1, count, end, cursor, large, lists], like=box)
     count, end, lists, large = count.cpu(), end.cpu(), lists.cpu(), large.cpu()
     got = [[] for _ in range(B * K)]
     for t in range(n_tiles):

@@ -231,11 +231,11 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, v
     counters = torch.zeros(2, n_tiles, dtype=torch.int32, device=feats.device)
     tile_count, cursor = counters[0], counters[1]
     large_chunks = torch.empty(n, dtype=torch.int64, device=feats.device)
-    binning = [box, int(per_batch), int(tile), int(nty), int(ntz), int(tiles_per_batch), int(max_tiles)]
-    _warp.launch(G.tile_count_kernel, n, [box, chunk_end, *binning[1:], tile_count, large_chunks], like=feats)
-    tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
+    binning = [box, chunk_end, int(per_batch), int(tile), int(nty), int(ntz), int(tiles_per_batch), int(max_tiles)]
     lists = torch.empty(n * max_tiles, dtype=torch.int32, device=feats.device)
-    _warp.launch(G.tile_fill_kernel, n, [*binning, tile_count, tile_end, cursor, lists], like=feats)
+    _warp.launch(G.tile_bins_kernel, n, [*binning, 0, tile_count, tile_count, cursor, large_chunks, lists], like=feats)
+    tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
+    _warp.launch(G.tile_bins_kernel, n, [*binning, 1, tile_count, tile_end, cursor, large_chunks, lists], like=feats)
     num_voxels = nx * ny * nz
     lin = _empty(feats, batch, num_voxels, channels)
     log_t = _empty(feats, batch, num_voxels)

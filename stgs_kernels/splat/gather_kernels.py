@@ -3,7 +3,8 @@
 The grid is cut into cubic *tiles* of ``tile`` voxels per axis (the last ones along an axis may be partial),
 numbered per batch entry x-major, z fastest: ``t = b * tiles_per_batch + (tx * nty + ty) * ntz + tz``. A
 Gaussian whose support box (from ``kernels.support_kernel``) meets at most ``max_tiles`` tiles is *binned*: its
-index is listed under every tile its box meets. The lists of all tiles are stored back to back in ``lists``,
+index is listed under every tile its box meets (``tile_bins_kernel``, a count pass and a fill pass around a
+``cumsum``). The lists of all tiles are stored back to back in ``lists``,
 tile t's at ``[tile_end[t] - tile_count[t], tile_end[t])`` (``tile_end`` the inclusive prefix sum of the counts).
 Every voxel then sums the Gaussians of its tile's list whose box holds it, in registers, and stores the sums
 (each output element written once, no atomics). A Gaussian meeting more tiles is left to the scattering kernel
@@ -48,7 +49,7 @@ def tiles_met(box: wp.array2d(dtype=wp.int32), n: int, tile: int):
 
 
 @wp.kernel(enable_backward=False)
-def tile_count_kernel(
+def tile_bins_kernel(
     box: wp.array2d(dtype=wp.int32),
     chunk_end: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
@@ -57,51 +58,35 @@ def tile_count_kernel(
     ntz: int,
     tiles_per_batch: int,
     max_tiles: int,
-    tile_count: wp.array(dtype=wp.int32),
-    large_chunks: wp.array(dtype=wp.int64),
-):
-    """Per Gaussian: count it in every tile its box meets (binned), or mark its chunks for the scatter."""
-    n = wp.tid()
-    rx, ry, rz, count = tiles_met(box, n, tile)
-    chunks = chunk_end[n]
-    if n > 0:
-        chunks = chunks - chunk_end[n - 1]
-    large_chunks[n] = wp.int64(0)
-    if count > max_tiles:
-        large_chunks[n] = chunks
-    elif count > 0:
-        base = (n / gaussians_per_batch) * tiles_per_batch
-        for tx in range(rx[0], rx[1] + 1):
-            for ty in range(ry[0], ry[1] + 1):
-                for tz in range(rz[0], rz[1] + 1):
-                    wp.atomic_add(tile_count, base + (tx * nty + ty) * ntz + tz, 1)
-
-
-@wp.kernel(enable_backward=False)
-def tile_fill_kernel(
-    box: wp.array2d(dtype=wp.int32),
-    gaussians_per_batch: int,
-    tile: int,
-    nty: int,
-    ntz: int,
-    tiles_per_batch: int,
-    max_tiles: int,
+    fill: int,
     tile_count: wp.array(dtype=wp.int32),
     tile_end: wp.array(dtype=wp.int32),
     cursor: wp.array(dtype=wp.int32),
+    large_chunks: wp.array(dtype=wp.int64),
     lists: wp.array(dtype=wp.int32),
 ):
-    """Per binned Gaussian: list it in every tile its box meets, at the next free place of that tile's list."""
+    """Both passes of the binning, one thread per Gaussian. ``fill == 0``: count a binned Gaussian in every tile
+    its box meets (``tile_count``), and write every Gaussian's ``large_chunks``. ``fill == 1`` (``tile_end`` the
+    inclusive prefix sum of the counts): list a binned Gaussian in every tile its box meets, at the next free
+    place of that tile's list (``cursor`` counts them from 0). Arrays a pass does not use may be empty."""
     n = wp.tid()
     rx, ry, rz, count = tiles_met(box, n, tile)
+    if fill == 0:
+        chunks = chunk_end[n]
+        if n > 0:
+            chunks = chunks - chunk_end[n - 1]
+        large_chunks[n] = wp.where(count > max_tiles, chunks, wp.int64(0))
     if count > 0 and count <= max_tiles:
         base = (n / gaussians_per_batch) * tiles_per_batch
         for tx in range(rx[0], rx[1] + 1):
             for ty in range(ry[0], ry[1] + 1):
                 for tz in range(rz[0], rz[1] + 1):
                     t = base + (tx * nty + ty) * ntz + tz
-                    place = wp.atomic_add(cursor, t, 1)
-                    lists[tile_end[t] - tile_count[t] + place] = n
+                    if fill == 0:
+                        wp.atomic_add(tile_count, t, 1)
+                    else:
+                        place = wp.atomic_add(cursor, t, 1)
+                        lists[tile_end[t] - tile_count[t] + place] = n
 
 
 @wp.func
