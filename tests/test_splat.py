@@ -420,7 +420,7 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
 
     monkeypatch.setattr(ops, "_gather", spy)
     splat_gaussians(m, s, r, a, f, grid, algorithm="gather")
-    means, inv_cov, feats, geo, box, chunk_end, batch, origin, voxel, shape, with_log, tile, max_tiles = seen["args"]
+    means, inv_cov, feats, geo, box, chunk_end, batch, grid_arg, shape, with_log, tile, max_tiles = seen["args"]
     tiles_axis = [-(-n // tile) for n in shape]
     want = _tiles_of_boxes(box.cpu(), tile, K, tiles_axis)
     binned = [len(t) <= max_tiles for t in want]
@@ -432,13 +432,14 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
     from stgs_kernels import _warp
     from stgs_kernels.splat import gather_kernels as G
 
-    binning = [box, chunk_end, int(K), int(tile), tiles_axis[1], tiles_axis[2], n_tiles // B, int(max_tiles)]
+    binning = [box, chunk_end, int(K), grid_arg, int(tile), int(max_tiles)]
+    bins = _warp.concrete_kernel(G.tile_bins_kernel, means.dtype)
     lists = torch.full((B * K * max_tiles,), -7, dtype=torch.int32, device=box.device)
     cursor = torch.zeros_like(count)
-    _warp.launch(G.tile_bins_kernel, B * K, [*binning, 0, count, count, cursor, large, lists], like=box)
+    _warp.launch(bins, B * K, [*binning, 0, count, count, cursor, large, lists], like=box)
     assert (lists == -7).all() and (cursor == 0).all(), "the count pass wrote what only the fill pass may"
     end = torch.cumsum(count, 0, dtype=torch.int32)
-    _warp.launch(G.tile_bins_kernel, B * K, [*binning, 1, count, end, cursor, large, lists], like=box)
+    _warp.launch(bins, B * K, [*binning, 1, count, end, cursor, large, lists], like=box)
     count, end, lists, large = count.cpu(), end.cpu(), lists.cpu(), large.cpu()
     got = [[] for _ in range(B * K)]
     for t in range(n_tiles):

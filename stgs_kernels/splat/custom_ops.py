@@ -180,10 +180,11 @@ def _splat_forward(
     num_voxels = shape[0] * shape[1] * shape[2]
     if n == 0:
         return feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels)
+    grid = _grid_arg(origin, voxel, shape, feats.dtype)
     scatter_end = chunk_end
     if tile > 0:
-        lin, log_t, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel,
-                                          shape, with_log, tile, max_tiles)
+        lin, log_t, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape,
+                                          with_log, tile, max_tiles)
     else:
         lin = feats.new_zeros(batch, num_voxels, channels)
         log_t = feats.new_zeros(batch, num_voxels)
@@ -200,7 +201,7 @@ def _splat_forward(
             box,
             scatter_end,
             n // batch,
-            _grid_arg(origin, voxel, shape, feats.dtype),
+            grid,
             int(chunk_size),
             groups,
             int(with_log),
@@ -218,33 +219,34 @@ def _empty(like: torch.Tensor, *shape: int) -> torch.Tensor:
     return like.new_empty(*shape)
 
 
-def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, with_log, tile,
-            max_tiles):
+def num_tiles(shape: Sequence[int], tile: int, batch: int) -> int:
+    """Tiles of ``tile`` voxels per axis covering ``batch`` grids of ``shape`` (``gather_kernels.tiles_per_axis``)."""
+    return batch * (-(-int(shape[0]) // tile)) * (-(-int(shape[1]) // tile)) * (-(-int(shape[2]) // tile))
+
+
+def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape, with_log, tile, max_tiles):
     """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin``, ``log_t`` (every element
     stored) and the chunk prefix sum of the Gaussians left to the scatter."""
     n, channels = feats.shape
-    nx, ny, nz = (int(s) for s in shape)
-    ntx, nty, ntz = (-(-s // tile) for s in (nx, ny, nz))
-    tiles_per_batch = ntx * nty * ntz
-    n_tiles = batch * tiles_per_batch
-    per_batch = n // batch
-    counters = torch.zeros(2, n_tiles, dtype=torch.int32, device=feats.device)
+    n_tiles = num_tiles(shape, tile, batch)
+    dev = feats.device
+    counters = torch.zeros(2, n_tiles, dtype=torch.int32, device=dev)
     tile_count, cursor = counters[0], counters[1]
-    large_chunks = torch.empty(n, dtype=torch.int64, device=feats.device)
-    binning = [box, chunk_end, int(per_batch), int(tile), int(nty), int(ntz), int(tiles_per_batch), int(max_tiles)]
-    lists = torch.empty(n * max_tiles, dtype=torch.int32, device=feats.device)
-    _warp.launch(G.tile_bins_kernel, n, [*binning, 0, tile_count, tile_count, cursor, large_chunks, lists], like=feats)
+    large_chunks = torch.empty(n, dtype=torch.int64, device=dev)
+    lists = torch.empty(n * max_tiles, dtype=torch.int32, device=dev)
+    bins = _warp.concrete_kernel(G.tile_bins_kernel, means.dtype)
+    binning = [box, chunk_end, n // batch, grid, int(tile), int(max_tiles)]
+    _warp.launch(bins, n, [*binning, 0, tile_count, tile_count, cursor, large_chunks, lists], like=feats)
     tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
-    _warp.launch(G.tile_bins_kernel, n, [*binning, 1, tile_count, tile_end, cursor, large_chunks, lists], like=feats)
-    num_voxels = nx * ny * nz
+    _warp.launch(bins, n, [*binning, 1, tile_count, tile_end, cursor, large_chunks, lists], like=feats)
+    num_voxels = shape[0] * shape[1] * shape[2]
     lin = _empty(feats, batch, num_voxels, channels)
     log_t = _empty(feats, batch, num_voxels)
     _warp.launch(
         _warp.concrete_kernel(G.splat_gather_kernel, means.dtype),
         n_tiles * tile ** 3 * ((channels + 3) // 4),
-        [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end,
-         _grid_arg(origin, voxel, shape, feats.dtype), int(tile), int(nty), int(ntz), int(tiles_per_batch),
-         int(with_log), lin, log_t],
+        [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), lin,
+         log_t],
         like=feats,
     )
     return lin, log_t, torch.cumsum(large_chunks, 0)

@@ -1,7 +1,8 @@
 """Warp kernels of the gathering forward splat: Gaussians binned into voxel tiles, each voxel summing its tile's.
 
 The grid is cut into cubic *tiles* of ``tile`` voxels per axis (the last ones along an axis may be partial),
-numbered per batch entry x-major, z fastest: ``t = b * tiles_per_batch + (tx * nty + ty) * ntz + tz``. A
+numbered per batch entry x-major, z fastest: ``t = b * tiles_per_batch + (tx * nty + ty) * ntz + tz``
+(:func:`tile_index`). A
 Gaussian whose support box (from ``kernels.support_kernel``) meets at most ``max_tiles`` tiles is *binned*: its
 index is listed under every tile its box meets (``tile_bins_kernel``, a count pass and a fill pass around a
 ``cumsum``). The lists of all tiles are stored back to back in ``lists``,
@@ -25,6 +26,19 @@ from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP
 from ..grid_kernels import GRIDS, cell_index, in_grid
 from .kernels import centre_minus, mahalanobis
+
+
+@wp.func
+def tiles_per_axis(grid: Any, tile: int):
+    """How many tiles of ``tile`` voxels cover each axis of the grid."""
+    return wp.vec3i((grid.shape[0] + tile - 1) / tile, (grid.shape[1] + tile - 1) / tile,
+                    (grid.shape[2] + tile - 1) / tile)
+
+
+@wp.func
+def tile_index(nt: wp.vec3i, b: int, tx: int, ty: int, tz: int):
+    """Number of tile (tx, ty, tz) of batch entry b, with ``nt`` tiles per axis."""
+    return ((b * nt[0] + tx) * nt[1] + ty) * nt[2] + tz
 
 
 @wp.func
@@ -53,10 +67,8 @@ def tile_bins_kernel(
     box: wp.array2d(dtype=wp.int32),
     chunk_end: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
+    grid: Any,
     tile: int,
-    nty: int,
-    ntz: int,
-    tiles_per_batch: int,
     max_tiles: int,
     fill: int,
     tile_count: wp.array(dtype=wp.int32),
@@ -77,11 +89,12 @@ def tile_bins_kernel(
             chunks = chunks - chunk_end[n - 1]
         large_chunks[n] = wp.where(count > max_tiles, chunks, wp.int64(0))
     if count > 0 and count <= max_tiles:
-        base = (n / gaussians_per_batch) * tiles_per_batch
+        nt = tiles_per_axis(grid, tile)
+        b = n / gaussians_per_batch
         for tx in range(rx[0], rx[1] + 1):
             for ty in range(ry[0], ry[1] + 1):
                 for tz in range(rz[0], rz[1] + 1):
-                    t = base + (tx * nty + ty) * ntz + tz
+                    t = tile_index(nt, b, tx, ty, tz)
                     if fill == 0:
                         wp.atomic_add(tile_count, t, 1)
                     else:
@@ -108,9 +121,6 @@ def splat_gather_kernel(
     tile_end: wp.array(dtype=wp.int32),
     grid: Any,
     tile: int,
-    nty: int,
-    ntz: int,
-    tiles_per_batch: int,
     with_log: int,
     lin: wp.array3d(dtype=Any),
     log_t: wp.array2d(dtype=Any),
@@ -129,11 +139,11 @@ def splat_gather_kernel(
     c0 = (tid - cell * blocks) * 4
     t = cell / per_tile
     local = cell - t * per_tile
-    b = t / tiles_per_batch
-    tt = t - b * tiles_per_batch
-    tx = tt / (nty * ntz)
-    ty = (tt / ntz) % nty
-    tz = tt % ntz
+    nt = tiles_per_axis(grid, tile)
+    tz = t % nt[2]
+    ty = (t / nt[2]) % nt[1]
+    tx = (t / (nt[2] * nt[1])) % nt[0]
+    b = t / (nt[2] * nt[1] * nt[0])
     ix = tx * tile + local / (tile * tile)
     iy = ty * tile + (local / tile) % tile
     iz = tz * tile + local % tile
@@ -171,6 +181,7 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
+        register(tile_bins_kernel, scalar, {"grid": GRIDS[scalar]})
         register(splat_gather_kernel, scalar,
                  {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grid": GRIDS[scalar],
                   "lin": wp.array3d(dtype=scalar), "log_t": a2})
