@@ -157,3 +157,26 @@ def test_a_new_points_tensor_in_freed_memory_is_checked():
     assert off.data_ptr() == address and off._version == 0
     with pytest.raises(ValueError, match="voxel centres"):
         agg(off, m, a, f, s, inv)
+
+
+@pytest.mark.parametrize("prob", [False, True])
+def test_all_centres_in_order_give_the_grid_itself(device, prob):
+    """Points that are every voxel centre in the grid's order (GaussianFormer's head) skip the gather: the same
+    values and gradients as the same points queried in another order, for B = 2."""
+    pts, m, a, f, s, inv = _inputs(device, 2, 30, 5)
+    centres = GRID.centers(device=device).reshape(1, -1, 3).expand(2, -1, -1).contiguous()
+    order = torch.randperm(centres.shape[1], device=device)
+    agg = (ProbLocalAggregator if prob else LocalAggregator)(3.0, H, W, D, PC_MIN, VOX).to(device)
+    f = f.clone().requires_grad_()
+    got = agg(centres, m, a, f, s, inv)
+    want = agg(centres[:, order], m, a, f, s, inv)
+    got, want = (got, want) if prob else ((got,), (want,))
+    g = [torch.randn(w.shape, generator=torch.Generator().manual_seed(i)).to(device) for i, w in enumerate(want)]
+    for x, w in zip(got, want):
+        assert x.shape == w.shape
+        torch.testing.assert_close(x[:, order], w, rtol=0, atol=0)
+    (grad,) = torch.autograd.grad(got, f, [gi[:, order.argsort()] for gi in g])
+    (grad_want,) = torch.autograd.grad(want, f, g)
+    torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)
+    # the shortcut is taken for the ordered points only
+    assert agg._voxel_index(centres) is None and agg._voxel_index(centres[:, order]) is not None

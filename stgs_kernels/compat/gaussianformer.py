@@ -18,7 +18,7 @@ and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be the v
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Optional, Sequence
 
 import torch
 import torch.nn as nn
@@ -55,12 +55,13 @@ class _Aggregator(nn.Module):
         self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
                              shape=(self.H, self.W, self.D))
 
-    def _voxel_index(self, pts: torch.Tensor) -> torch.Tensor:
+    def _voxel_index(self, pts: torch.Tensor) -> Optional[torch.Tensor]:
         """``[B, N]`` linear voxel index (x-major, z fastest) of each query point, checked to be a voxel centre
-        of the grid. The points are the same tensor call after call in a model (the grid's centres), so the
-        index is kept per tensor (:class:`~stgs_kernels._checks.TensorMemo`, with the grid it was worked out
-        for) and reused while that tensor lives unchanged: the checks, which read a flag back from the GPU, then
-        run once."""
+        of the grid; None where every batch's points are all the grid's centres in that order (GaussianFormer's
+        head queries them so), whose outputs are then the dense grid itself, with no gather. The points are
+        the same tensor call after call in a model, so the index is kept per tensor
+        (:class:`~stgs_kernels._checks.TensorMemo`, with the grid it was worked out for) and reused while that
+        tensor lives unchanged: the checks, which read flags back from the GPU, then run once."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
         grid = (self.grid.origin, self.grid.voxel_size, self.grid.shape)  # host numbers: no read-back
@@ -72,14 +73,20 @@ class _Aggregator(nn.Module):
         centres = self.pc_min.to(pts) + (idx.to(pts.dtype) + 0.5) * self.grid_size
         outside = ((idx < 0) | (idx >= bounds)).any()
         off_centre = ((pts - centres).abs() > 1e-3 * self.grid_size).any()
-        outside, off_centre = torch.stack([outside, off_centre]).tolist()  # one read-back for both checks
+        linear = (idx[..., 0] * self.W + idx[..., 1]) * self.D + idx[..., 2]
+        if linear.shape[1] == self.H * self.W * self.D:
+            in_order = (linear == torch.arange(linear.shape[1], device=linear.device)).all()
+        else:
+            in_order = torch.zeros_like(outside)
+        # one read-back for all three flags
+        outside, off_centre, in_order = torch.stack([outside, off_centre, in_order]).tolist()
         if outside:
             raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
         if off_centre:
             raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
-        linear = (idx[..., 0] * self.W + idx[..., 1]) * self.D + idx[..., 2]
-        _VOXEL_INDEX.put(pts, (grid, linear))
-        return linear
+        index = None if in_order else linear
+        _VOXEL_INDEX.put(pts, (grid, index))
+        return index
 
     def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
         pts = _batched(pts, 3)
@@ -108,14 +115,16 @@ class _Aggregator(nn.Module):
         inv6 = _upper_triangle(cov3D)
         return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
 
-    def _gather(self, grid_values: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    def _gather(self, grid_values: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
         """``[B, C, X, Y, Z]`` (channels-last memory, as the splatting ops return it) or ``[B, X, Y, Z]`` at the
-        linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``), one gather."""
-        B = idx.shape[0]
+        linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``), one gather; ``idx`` None (every
+        centre in order): the grid's own memory as ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``), a view."""
+        B = grid_values.shape[0]
         if grid_values.dim() == 5:
             rows = grid_values.permute(0, 2, 3, 4, 1).reshape(B, -1, grid_values.shape[1])  # a view: no copy
-            return rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
-        return grid_values.reshape(B, -1).gather(1, idx)
+            return rows if idx is None else rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
+        flat = grid_values.reshape(B, -1)
+        return flat if idx is None else flat.gather(1, idx)
 
 
 class LocalAggregator(_Aggregator):
