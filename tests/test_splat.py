@@ -120,6 +120,23 @@ def test_gradcheck_cov_entry(device):
                                         eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
+def test_cov_3x3_uses_the_symmetric_part(device):
+    """A [B, K, 3, 3] inverse covariance counts as its symmetric part: the same values as that part's 6 entries,
+    and float64 gradients (gradcheck) that split each off-diagonal term between its two entries."""
+    grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
+    m, s, r, a, f = random_gaussians(1, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+    full = ref.full_matrix(ref.inverse_covariance(s, r)).detach()
+    skew = torch.randn(full.shape, dtype=full.dtype, generator=torch.Generator().manual_seed(5)).to(device) * 0.3
+    lopsided = (full + skew - skew.transpose(-1, -2)).requires_grad_()  # symmetric part: full
+    got = splat_gaussians_cov(m, lopsided, a, f, grid)
+    want = splat_gaussians_cov(m, ref.inverse_covariance(s, r).detach(), a, f, grid)
+    assert_close(got, want, rtol=1e-12, atol=1e-12, what="3x3 against its 6 entries")
+    (grad,) = torch.autograd.grad(got, lopsided, torch.randn_like(got))
+    assert_close(grad, grad.transpose(-1, -2), rtol=0, atol=0, what="split off-diagonal gradient")
+    assert torch.autograd.gradcheck(lambda x: splat_gaussians_cov(m, x, a, f, grid), (lopsided,),
+                                    eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
 def test_inverse_covariance_and_support_rows_all_written(device):
     """Kernel outputs start as NaN / -1 inside the op; every row must come back equal to the reference."""
     m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)

@@ -23,22 +23,15 @@ from typing import Optional, Sequence
 import torch
 import torch.nn as nn
 
-from .._checks import TensorMemo, bounded_cache
+from .._checks import TensorMemo
 from ..constants import PROB_EPS
 from ..grid import GridSpec
-from ..splat.op import splat_gaussians_cov
-
-
-# entries (xx, xy, xz, yy, yz, zz) of a flattened 3 x 3 matrix's upper triangle, per device (made once)
-_UPPER = {}
+from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_gaussians_cov
 
 
 def _upper_triangle(m: torch.Tensor) -> torch.Tensor:
-    """``[..., 3, 3]`` -> its upper triangle ``[..., 6]`` in the splatting ops' order (xx, xy, xz, yy, yz, zz):
-    one ``index_select`` with a cached device index (its gradient is one index-add, where a stack of six
-    entries would take six zero-filled copies and their sum)."""
-    idx = bounded_cache(_UPPER, m.device, lambda: torch.tensor([0, 1, 2, 4, 5, 8], device=m.device))
-    return m.flatten(-2).index_select(-1, idx)
+    """``[..., 3, 3]`` -> its upper triangle ``[..., 6]`` in the splatting ops' order (xx, xy, xz, yy, yz, zz)."""
+    return matrix_entries(m, UPPER_ENTRIES)
 
 
 def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:

@@ -18,7 +18,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import check_float, compute_dtype
+from .._checks import bounded_cache, check_float, compute_dtype
 from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
@@ -123,10 +123,24 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
     return GATHER_TILE, GATHER_MAX_TILES
 
 
+# positions of (xx, xy, xz, yy, yz, zz) in a flattened 3 x 3 matrix: its upper triangle, and the same entries
+# mirrored into the lower one
+UPPER_ENTRIES = (0, 1, 2, 4, 5, 8)
+LOWER_ENTRIES = (0, 3, 6, 4, 7, 8)
+_ENTRY_INDEX: dict = {}
+
+
+def matrix_entries(m: torch.Tensor, entries: tuple) -> torch.Tensor:
+    """``[..., 3, 3]`` -> ``[..., len(entries)]``, the flattened matrix's ``entries``: one ``index_select`` with
+    an index made once per device (its gradient is one index-add, where a stack of single entries takes a
+    zero-filled copy per entry and their sum)."""
+    idx = bounded_cache(_ENTRY_INDEX, (m.device, entries), lambda: torch.tensor(entries, device=m.device))
+    return m.flatten(-2).index_select(-1, idx)
+
+
 def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
     """``[..., 3, 3]`` -> the 6 unique entries ``(xx, xy, xz, yy, yz, zz)`` of its symmetric part."""
-    a = 0.5 * (inv_cov_3x3 + inv_cov_3x3.transpose(-1, -2))
-    return torch.stack([a[..., 0, 0], a[..., 0, 1], a[..., 0, 2], a[..., 1, 1], a[..., 1, 2], a[..., 2, 2]], -1)
+    return 0.5 * (matrix_entries(inv_cov_3x3, UPPER_ENTRIES) + matrix_entries(inv_cov_3x3, LOWER_ENTRIES))
 
 
 def _det6(a: torch.Tensor) -> torch.Tensor:
