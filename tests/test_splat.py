@@ -230,6 +230,34 @@ def test_bad_values_are_dropped_or_clamped(device):
     assert torch.isfinite(out).all() and torch.equal(out, alone)
 
 
+@pytest.mark.parametrize("support", SUPPORTS)
+def test_cov_entry_drops_bad_values(device, support):
+    """The cov entry drops a Gaussian with any non-finite mean, inverse covariance entry, opacity, feature or
+    max scale: finite outputs equal to the good Gaussians' alone, and zero (finite) gradients for the dropped."""
+    m, s, r, a, f = [t.detach() for t in random_gaussians(1, 8, 3, SMALL, device)]
+    inv = ref.inverse_covariance(s, r).detach()
+    ms = s.amax(-1)
+    m[0, 0, 1] = float("nan")
+    inv[0, 1, 3] = float("inf")
+    a[0, 2] = float("nan")
+    f[0, 3, 2] = float("-inf")
+    ms[0, 4] = float("nan")
+    ins = [t.requires_grad_() for t in (m, inv, a, f)]
+    keep = [5, 6, 7]
+    for mode in MODES:
+        out = splat_gaussians_cov(*ins, SMALL, mode=mode, support=support, max_scales=ms)
+        alone = splat_gaussians_cov(*[t.detach()[:, keep] for t in ins], SMALL, mode=mode, support=support,
+                                    max_scales=ms[:, keep])
+        for o, w in zip(as_tuple(out), as_tuple(alone)):
+            assert torch.isfinite(o).all()
+            assert_close(o, w, rtol=1e-6, atol=1e-6, what=mode)
+        grads = torch.autograd.grad(weighted_sum(out), ins)
+        for g in grads:
+            assert torch.isfinite(g).all()
+            assert (g[0, :5] == 0).all(), "dropped Gaussians must get zero gradient"
+            assert g[0, 5:].abs().sum() > 0
+
+
 def test_huge_gaussians_and_many_gaussians_fit(device):
     grid = GridSpec.from_pc_range([-50, -50, -5, 50, 50, 3], 0.5)
     # three 10 m Gaussians each cover the whole grid (640,000 voxels per box)

@@ -347,7 +347,10 @@ def splat_gaussians_cov(
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
-    inv6 = _where_valid(inv6, valid, 0.0)  # dropped by the support kernel (not positive definite)
+    # means and the cube radius need no filling: the support kernel gives a Gaussian flagged invalid an empty
+    # box, so no kernel reads them and their gradients are the kernels' zeros; inv6, the opacity and features
+    # feed torch products (the probabilistic normaliser's determinant, F = a c) whose gradients would be NaN
+    inv6 = _where_valid(inv6, valid, 0.0)
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
     if support == "cube":
@@ -356,7 +359,7 @@ def splat_gaussians_cov(
             full = torch.stack([a[..., [0, 1, 2]], a[..., [1, 3, 4]], a[..., [2, 4, 5]]], dim=-2)
             lam_min = torch.linalg.eigvalsh(full)[..., 0]
             max_scales = lam_min.clamp_min(torch.finfo(dt).tiny).rsqrt()
-        cube_radius = _where_valid(max_scales.detach().to(dt), valid, 0.0)
+        cube_radius = max_scales.detach()
     else:
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
