@@ -51,11 +51,12 @@ class RegisteredOp:
         self.op.register_autograd(backward, setup_context=setup_context)
         fn = self._fn
 
-        def forward(*args):
-            return fn(*args)
-
-        def setup(ctx, inputs, output):
-            setup_context(ctx, inputs, output)
+        # forward takes ctx and runs the op's setup itself: a Function with a separate setup_context has its
+        # arguments bound to forward's signature (inspect.signature) on every apply
+        def forward(ctx, *args):
+            output = fn(*args)
+            setup_context(ctx, args, output)
+            return output
 
         def grads(ctx, *grad_outputs):
             out = backward(ctx, *grad_outputs)
@@ -64,8 +65,7 @@ class RegisteredOp:
 
         # one class per op, as the custom op's own autograd makes one
         self._function = type(self._name.replace("::", "_"), (torch.autograd.Function,), {
-            "forward": staticmethod(forward), "setup_context": staticmethod(setup),
-            "backward": staticmethod(grads)})
+            "forward": staticmethod(forward), "backward": staticmethod(grads)})
 
     def __call__(self, *args, **kwargs):
         if kwargs or not _eager(args):
