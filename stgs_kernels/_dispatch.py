@@ -23,8 +23,8 @@ def _eager(args) -> bool:
         return False  # the last: a torch function mode, or an argument with __torch_function__ (fx proxies)
     for a in args:
         if isinstance(a, torch.Tensor):
-            if type(a) not in _PLAIN:
-                return False
+            if type(a) not in _PLAIN or a.is_meta:
+                return False  # a subclass, or a meta tensor (the op's fake implementation sizes the outputs)
         elif isinstance(a, (list, tuple)):
             for t in a:
                 if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or t.requires_grad):

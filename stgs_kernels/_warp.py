@@ -48,6 +48,11 @@ def device_of(t: torch.Tensor):
     """The Warp device of a tensor (looked up once per torch device)."""
     dev = _devices.get(t.device)
     if dev is None:
+        if t.device.type not in ("cpu", "cuda"):
+            # meta tensors reach a kernel only where an output's size depends on the values (the rulebook)
+            raise ValueError(f"the kernels run on CPU and CUDA tensors, got a tensor on {t.device}"
+                             + (" (this op's output size depends on its inputs' values, which meta tensors lack)"
+                                if t.device.type == "meta" else "; move the inputs to the CPU or a CUDA device"))
         ensure_init()
         dev = _devices[t.device] = wp.device_from_torch(t.device)
     return dev

@@ -99,3 +99,40 @@ def test_tracing_and_function_modes_go_through_the_registered_op(monkeypatch):
     assert "stgs::inverse_covariance" in str(traced.graph) and len(calls) == 2
     gm = torch.fx.symbolic_trace(lambda a, b: op(a, b, 1e-4))
     assert any("inverse_covariance" in str(n.target) for n in gm.graph.nodes)
+
+
+def test_meta_tensors_give_shapes_through_the_fake_implementations():
+    """Meta tensors (shape inference, model init on ``device="meta"``) go through the registered ops' fake
+    implementations: outputs of the CPU call's shapes on meta; an op whose output size depends on the values
+    (the rulebook) says so instead of failing inside Warp."""
+    from stgs_kernels import SubmanifoldConv3d, project_points, sample_multiview, splat_gaussians_cov
+
+    grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(4, 3, 5))
+    gen = torch.Generator().manual_seed(0)
+    cpu = {"m": torch.rand(2, 5, 3, generator=gen) * 3, "s": torch.rand(2, 5, 3, generator=gen) + 0.2,
+           "r": torch.randn(2, 5, 4, generator=gen), "a": torch.rand(2, 5, generator=gen),
+           "f": torch.rand(2, 5, 7, generator=gen), "inv": torch.eye(3).expand(2, 5, 3, 3).contiguous()}
+    meta = {k: v.to("meta") for k, v in cpu.items()}
+    calls = []
+    for mode in ("additive", "probabilistic"):
+        for support in ("ellipsoid", "cube"):
+            calls.append(lambda t, mode=mode, support=support: splat_gaussians(
+                t["m"], t["s"], t["r"], t["a"], t["f"], grid, mode=mode, support=support))
+            calls.append(lambda t, mode=mode, support=support: splat_gaussians_cov(
+                t["m"], t["inv"], t["a"], t["f"], grid, mode=mode, support=support))
+    B, N, Q, P, L, G, C = 1, 2, 3, 2, 2, 2, 4
+    cam = {"feats": [torch.rand(B, N, C, 8, 8, generator=gen), torch.rand(B, N, C, 4, 4, generator=gen)],
+           "pts": torch.rand(B, Q, P, 3, generator=gen) + torch.tensor([0.0, 0.0, 1.0]),
+           "cams": torch.eye(4).expand(B, N, 4, 4).contiguous(), "w": torch.rand(B, Q, P, N, L, G, generator=gen)}
+    cam_meta = {k: [x.to("meta") for x in v] if isinstance(v, list) else v.to("meta") for k, v in cam.items()}
+    calls.append(lambda t: sample_multiview(t["feats"], t["pts"], t["cams"], (8, 8), t["w"]))
+    calls.append(lambda t: project_points(t["pts"], t["cams"], (8, 8)))
+    for i, call in enumerate(calls):
+        inputs, inputs_meta = (cpu, meta) if i < 8 else (cam, cam_meta)
+        want = call(inputs)
+        got = call(inputs_meta)
+        want, got = (want, got) if isinstance(want, tuple) else ((want,), (got,))
+        assert [g.device.type for g in got] == ["meta"] * len(want), i
+        assert [g.shape for g in got] == [w.shape for w in want], i
+    with pytest.raises(ValueError, match="meta"):
+        SubmanifoldConv3d(4, 5, 3)(torch.empty(1, 7, 4, device="meta"), torch.empty(1, 7, 3, device="meta"))

@@ -122,8 +122,8 @@ def check_cameras(lidar2img: torch.Tensor) -> None:
     this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off. A
     tensor that passed is remembered (:class:`~stgs_kernels._checks.TensorMemo`): while it lives unwritten by
     torch, later calls with it check nothing and read nothing back."""
-    if _CHECKED_CAMERAS.get(lidar2img) is not None:
-        return
+    if lidar2img.is_meta or _CHECKED_CAMERAS.get(lidar2img) is not None:
+        return  # a meta tensor has no values to check (shape inference)
     if lidar2img.is_cuda and torch.cuda.is_current_stream_capturing():
         raise RuntimeError("check_cameras reads a flag back from the GPU, which a CUDA graph capture forbids: "
                            "call check_cameras(lidar2img) before capturing and pass check_cameras=False")
