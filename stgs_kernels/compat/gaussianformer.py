@@ -13,7 +13,9 @@ the *inverse* covariance ``[.., 3, 3]`` (the head inverts before calling); a Gau
 no gradient (they only size the support); only the upper triangle of ``cov3D`` is read (GaussianFormer flattens
 it to entries ``[0, 4, 8, 1, 5, 2]``), so each off-diagonal term's whole gradient lands in the upper triangle
 and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be the voxel centres of the grid (``pc_min``,
-``grid_size``, ``H x W x D``), as in GaussianFormer's head; any order and subset of them is accepted.
+``grid_size``, ``H x W x D``), as in GaussianFormer's head; any order and subset of them is accepted, and all of
+them in the grid's order (x-major, z fastest, as the head builds them) cost no gather: the outputs are the splatted
+grid's own memory.
 """
 
 from __future__ import annotations
