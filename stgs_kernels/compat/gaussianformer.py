@@ -177,8 +177,9 @@ class ProbLocalAggregator(_Aggregator):
         C = semantics.shape[-1]
         logits = self._gather(sem, idx)
         empty = (self._gather(prob, idx) <= PROB_EPS)[..., None]
-        fallback = torch.full_like(logits, 1.0 / max(C - 1, 1))
-        fallback[..., -1] = 0.0
+        # GaussianFormer-2's fallback row, broadcast over the points (no grid-sized fill)
+        fallback = torch.full((C,), 1.0 / max(C - 1, 1), dtype=logits.dtype, device=logits.device)
+        fallback[-1] = 0.0
         logits = torch.where(empty, fallback, logits)
         out = (logits, self._gather(occ, idx), self._gather(density, idx))
         return tuple(o[0] for o in out) if single else out

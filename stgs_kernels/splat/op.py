@@ -189,8 +189,8 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True, *tiles)
     occupancy = (1.0 - torch.exp(log_t)).reshape(B, X, Y, Z)
     num, den, density = lin[..., :C], lin[..., C], lin[..., C + 1]
-    semantics = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None],
-                            torch.full_like(num, 1.0 / C))
+    # the uniform fallback as a Python number: no grid-sized fill, no host copy
+    semantics = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None], 1.0 / C)
     semantics = semantics.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     if extras:
         return occupancy, semantics, density.reshape(B, X, Y, Z), den.reshape(B, X, Y, Z)
