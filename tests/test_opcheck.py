@@ -18,8 +18,8 @@ from stgs_kernels.testing import surround_lidar2img
 
 # module -> the names under which it holds its custom ops
 OPS = {
-    splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_splat_support", "_splat_forward",
-               "_splat_backward"],
+    splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_sqrt_det", "_sqrt_det_backward",
+                "_splat_support", "_splat_forward", "_splat_backward"],
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
@@ -39,6 +39,8 @@ def _splat_calls(device):
     (occ.sum() + sem.sum()).backward()
     inv = torch.eye(3, device=device).expand(1, 12, 3, 3).contiguous().requires_grad_()
     splat_gaussians_cov(m, inv, o, f, grid).sum().backward()
+    occ, sem = splat_gaussians_cov(m, inv, o, f, grid, mode="probabilistic")
+    (occ.sum() + sem.sum()).backward()
 
 
 def _sampling_calls(device):

@@ -137,6 +137,40 @@ def test_cov_3x3_uses_the_symmetric_part(device):
                                     eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_sqrt_det_against_float64_torch(device, dtype):
+    """``stgs::sqrt_det`` (the probabilistic normaliser of the cov entry) against torch's float64 determinant:
+    random, thin (cond 1e6) and singular / indefinite matrices (clamped to the dtype's tiny), every row written
+    (the op starts from NaN); its gradient against float64 autograd, and float64 gradcheck."""
+    from stgs_kernels.splat.custom_ops import _sqrt_det
+
+    gen = torch.Generator().manual_seed(11)
+    s = torch.cat([torch.rand(300, 3, generator=gen) * 2 + 0.05, torch.tensor([[1e-3, 1.0, 1e3], [0.2, 0.2, 0.2]])])
+    r = torch.randn(s.shape[0], 4, generator=gen)
+    inv6 = ref.inverse_covariance(s.double(), r.double())
+    bad = torch.tensor([[0.0] * 6, [1.0, 2.0, 0.0, 1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0, 0.0, -1.0]], dtype=torch.float64)
+    inv6 = torch.cat([inv6, bad]).to(dtype)
+
+    def torch_sqrt_det(a):
+        a00, a01, a02, a11, a12, a22 = a.double().unbind(-1)
+        det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+        return det.clamp_min(torch.finfo(dtype).tiny).sqrt()
+
+    x = inv6.to(device).requires_grad_()
+    got = _sqrt_det(x)
+    want = torch_sqrt_det(inv6.requires_grad_())
+    assert got.dtype == dtype and torch.isfinite(got).all()
+    assert_close(got, want.detach().to(dtype), rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=0, what="values")
+    g = torch.rand(got.shape, generator=gen, dtype=torch.float64)
+    (grad,) = torch.autograd.grad(got, x, g.to(device, dtype))
+    (grad_want,) = torch.autograd.grad(want, inv6, g)
+    assert_close(grad, grad_want.to(dtype), rtol=1e-5 if dtype == torch.float32 else 1e-10, atol=1e-30,
+                 what="gradient")
+    if dtype == torch.float64:
+        small = inv6[:4].detach().to(device).requires_grad_()
+        assert torch.autograd.gradcheck(_sqrt_det, (small,), eps=1e-7, atol=1e-8, rtol=1e-5)
+
+
 def test_inverse_covariance_and_support_rows_all_written(device):
     """Kernel outputs start as NaN / -1 inside the op; every row must come back equal to the reference."""
     m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)

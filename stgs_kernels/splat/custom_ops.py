@@ -1,6 +1,6 @@
-"""The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::splat_support``,
-``stgs::splat_forward`` and their backward ops) with their fake tensors and autograd: each only sizes its
-outputs and launches the Warp kernels of ``kernels.py``. Inputs arrive checked, flattened and in the compute
+"""The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
+``stgs::splat_support``, ``stgs::splat_forward`` and their backward ops) with their fake tensors and autograd:
+each only sizes its outputs and launches the Warp kernels of ``kernels.py``. Inputs arrive checked, flattened and in the compute
 dtype from the public functions (``op.py``).
 """
 
@@ -84,6 +84,55 @@ def _inverse_covariance_grad(ctx, grad):
 
 
 _inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_inverse_covariance_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# |A|^1/2 of an inverse covariance (the probabilistic mode's normaliser)
+
+
+@registered_op("stgs::sqrt_det")
+def _sqrt_det(inv_cov: torch.Tensor) -> torch.Tensor:
+    """``[N, 6]`` entries -> ``[N]`` ``sqrt(max(det A, tiny))``, tiny the dtype's smallest normal number."""
+    n = inv_cov.shape[0]
+    out = inv_cov.new_full((n,), float("nan"))
+    if n > 0:
+        dt = inv_cov.dtype
+        _warp.launch(_warp.concrete_kernel(K.sqrt_det_kernel, dt), n,
+                     [inv_cov, _scalar(dt, torch.finfo(dt).tiny), out], like=inv_cov)
+    return out
+
+
+@_sqrt_det.register_fake
+def _(inv_cov):
+    return inv_cov.new_empty(inv_cov.shape[0])
+
+
+@registered_op("stgs::sqrt_det_backward")
+def _sqrt_det_backward(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tensor:
+    n = inv_cov.shape[0]
+    out = torch.full_like(inv_cov, float("nan"))
+    if n > 0:
+        dt = inv_cov.dtype
+        _warp.launch(_warp.concrete_kernel(K.sqrt_det_backward_kernel, dt), n,
+                     [inv_cov, _scalar(dt, torch.finfo(dt).tiny), _dense(grad), out], like=inv_cov)
+    return out
+
+
+@_sqrt_det_backward.register_fake
+def _(grad, inv_cov):
+    return torch.empty_like(inv_cov)
+
+
+def _sqrt_det_setup(ctx, inputs, output):
+    ctx.save_for_backward(inputs[0])
+
+
+def _sqrt_det_grad(ctx, grad):
+    (inv_cov,) = ctx.saved_tensors
+    return _sqrt_det_backward(grad, inv_cov)
+
+
+_sqrt_det.register_autograd(_sqrt_det_grad, setup_context=_sqrt_det_setup)
 
 
 # ----------------------------------------------------------------------------------------------------

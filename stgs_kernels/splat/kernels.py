@@ -75,6 +75,50 @@ def inverse_covariance_kernel(
 
 
 @wp.func
+def entries_f64(inv_cov: wp.array2d(dtype=Any), i: int):
+    """The 6 entries ``(xx, xy, xz, yy, yz, zz)`` of row ``i`` in float64."""
+    return (wp.float64(inv_cov[i, 0]), wp.float64(inv_cov[i, 1]), wp.float64(inv_cov[i, 2]),
+            wp.float64(inv_cov[i, 3]), wp.float64(inv_cov[i, 4]), wp.float64(inv_cov[i, 5]))
+
+
+@wp.func
+def det6(a00: wp.float64, a01: wp.float64, a02: wp.float64, a11: wp.float64, a12: wp.float64, a22: wp.float64):
+    return a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+
+
+@wp.kernel(enable_backward=False)
+def sqrt_det_kernel(inv_cov: wp.array2d(dtype=Any), tiny: Any, out: wp.array(dtype=Any)):
+    """``sqrt(max(det A, tiny))`` of each inverse covariance A (its 6 entries), computed in float64 whatever the
+    storage: the determinant of a thin Gaussian's inverse covariance cancels, and float32 would put errors of
+    cond(Sigma) * 6e-8 into it."""
+    i = wp.tid()
+    a00, a01, a02, a11, a12, a22 = entries_f64(inv_cov, i)
+    d = det6(a00, a01, a02, a11, a12, a22)
+    out[i] = type(tiny)(wp.sqrt(wp.max(d, wp.float64(tiny))))
+
+
+@wp.kernel(enable_backward=False)
+def sqrt_det_backward_kernel(inv_cov: wp.array2d(dtype=Any), tiny: Any, grad: wp.array(dtype=Any),
+                             grad_inv_cov: wp.array2d(dtype=Any)):
+    """Gradient of :func:`sqrt_det_kernel` with respect to the 6 entries (each off-diagonal entry stands for
+    both of its matrix entries): ``d/da sqrt(det) = det'(a) / (2 sqrt(det))``, zero where the determinant is
+    clamped."""
+    i = wp.tid()
+    a00, a01, a02, a11, a12, a22 = entries_f64(inv_cov, i)
+    d = det6(a00, a01, a02, a11, a12, a22)
+    two = wp.float64(2.0)
+    g = wp.float64(0.0)
+    if d >= wp.float64(tiny):
+        g = wp.float64(grad[i]) / (two * wp.sqrt(d))
+    grad_inv_cov[i, 0] = type(tiny)(g * (a11 * a22 - a12 * a12))
+    grad_inv_cov[i, 1] = type(tiny)(g * two * (a12 * a02 - a01 * a22))
+    grad_inv_cov[i, 2] = type(tiny)(g * two * (a01 * a12 - a11 * a02))
+    grad_inv_cov[i, 3] = type(tiny)(g * (a00 * a22 - a02 * a02))
+    grad_inv_cov[i, 4] = type(tiny)(g * two * (a01 * a02 - a00 * a12))
+    grad_inv_cov[i, 5] = type(tiny)(g * (a00 * a11 - a01 * a01))
+
+
+@wp.func
 def axis_range_ellipsoid(m: Any, half: Any, origin: Any, voxel: Any, n: int):
     """First and last voxel index whose centre lies within ``half`` of ``m`` (clamped to the grid)."""
     h = type(m)(0.5)
@@ -453,6 +497,8 @@ def _register_overloads() -> None:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
         overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
+        overload(sqrt_det_kernel, {"inv_cov": a2, "tiny": scalar, "out": a1})
+        overload(sqrt_det_backward_kernel, {"inv_cov": a2, "tiny": scalar, "grad": a1, "grad_inv_cov": a2})
         coords = {"grid": GRIDS[scalar]}
         overload(
             support_kernel,

@@ -143,11 +143,6 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
     return 0.5 * (matrix_entries(inv_cov_3x3, UPPER_ENTRIES) + matrix_entries(inv_cov_3x3, LOWER_ENTRIES))
 
 
-def _det6(a: torch.Tensor) -> torch.Tensor:
-    a00, a01, a02, a11, a12, a22 = a.unbind(-1)
-    return a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
-
-
 def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
                 opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, sqrt_det=None):
     """The support and scatter passes shared by both public functions, on checked inputs of the compute dtype:
@@ -179,9 +174,7 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
     if sqrt_det is None:
-        # in float64: the determinant of a thin Gaussian's inverse covariance cancels (float32 would put
-        # errors of cond(Sigma) * 6e-8 into the normaliser, and so into every mixture it takes part in)
-        sqrt_det = torch.sqrt(_det6(a.double()).clamp_min(torch.finfo(dt).tiny)).to(dt)
+        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see kernels.sqrt_det_kernel)
     norm = (2.0 * math.pi) ** -1.5 * sqrt_det.reshape(N)
     p = op * norm
     F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
