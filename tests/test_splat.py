@@ -547,6 +547,26 @@ def test_gather_writes_every_output_element(device, monkeypatch, mode):
     assert_close(out, expected, rtol=1e-4, atol=1e-5, what="poisoned gather")
 
 
+def test_probabilistic_finish_writes_every_element(device, monkeypatch):
+    """The probabilistic outputs and their gradients come from one kernel each way that stores every element:
+    with the op's buffers poisoned (NaN), values and gradients still match the float64 reference, on a grid
+    mostly empty (the uniform fallback) and with a few Gaussians overlapping."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    ins = random_gaussians(2, 4, 5, ODD, device, scale=(0.2, 0.6), seed=3)
+    out = splat_gaussians(*ins, ODD, mode="probabilistic", extras=True)
+    ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]
+    want = ref.splat_gaussians(*ref_ins, ODD, mode="probabilistic", extras=True)
+    assert_close(out, tuple(w.detach() for w in want), rtol=1e-4, atol=1e-5, what="poisoned finish")
+    grads = torch.autograd.grad(weighted_sum(out), ins)
+    grads_want = torch.autograd.grad(weighted_sum(want), ref_ins)
+    for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], grads, grads_want):
+        assert torch.isfinite(g).all(), name
+        rel = (g.double().cpu() - w).norm() / w.norm()  # float32 against float64: round-off only
+        assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_gather_and_scatter_agree_with_gradients(device, mode):
     grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)

@@ -1,5 +1,5 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
-``stgs::splat_support``, ``stgs::splat_forward`` and their backward ops) with their fake tensors and autograd:
+``stgs::splat_support``, ``stgs::splat_forward``, ``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd:
 each only sizes its outputs and launches the Warp kernels of ``kernels.py``. Inputs arrive checked, flattened and in the compute
 dtype from the public functions (``op.py``).
 """
@@ -306,6 +306,66 @@ def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, 
       max_tiles):
     num_voxels = shape[0] * shape[1] * shape[2]
     return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the probabilistic mode's outputs from its sums
+
+
+@registered_op("stgs::probabilistic_finish")
+def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """``lin [V, C + 2]`` (per voxel ``sum p c``, ``sum p``, ``sum g``), ``log_t [V]`` -> ``occupancy [V]``,
+    ``semantics [V, C]`` (``kernels.probabilistic_finish_kernel``), every element stored."""
+    v, channels = lin.shape[0], lin.shape[1] - 2
+    occupancy = _empty(lin, v)
+    semantics = _empty(lin, v, channels)
+    if v > 0:
+        dt = lin.dtype
+        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v,
+                     [lin, log_t, _scalar(dt, eps), occupancy, semantics], like=lin)
+    return occupancy, semantics
+
+
+@_probabilistic_finish.register_fake
+def _(lin, log_t, eps):
+    return lin.new_empty(lin.shape[0]), lin.new_empty(lin.shape[0], lin.shape[1] - 2)
+
+
+@registered_op("stgs::probabilistic_finish_backward")
+def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics: torch.Tensor, lin: torch.Tensor,
+                                   log_t: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+    grad_lin = _empty(lin, *lin.shape)
+    grad_log_t = _empty(log_t, log_t.shape[0])
+    if lin.shape[0] > 0:
+        dt = lin.dtype
+        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_backward_kernel, dt), lin.shape[0],
+                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _dense(grad_semantics), grad_lin,
+                      grad_log_t], like=lin)
+    return grad_lin, grad_log_t
+
+
+@_probabilistic_finish_backward.register_fake
+def _(grad_occupancy, grad_semantics, lin, log_t, eps):
+    return torch.empty_like(lin), torch.empty_like(log_t)
+
+
+def _probabilistic_finish_setup(ctx, inputs, output):
+    lin, log_t, eps = inputs
+    ctx.save_for_backward(lin, log_t)
+    ctx.eps = eps
+
+
+def _probabilistic_finish_grad(ctx, grad_occupancy, grad_semantics):
+    lin, log_t = ctx.saved_tensors
+    if grad_occupancy is None:
+        grad_occupancy = log_t.new_zeros(log_t.shape)
+    if grad_semantics is None:
+        grad_semantics = lin.new_zeros(lin.shape[0], lin.shape[1] - 2)
+    grad_lin, grad_log_t = _probabilistic_finish_backward(grad_occupancy, grad_semantics, lin, log_t, ctx.eps)
+    return grad_lin, grad_log_t, None  # eps
+
+
+_probabilistic_finish.register_autograd(_probabilistic_finish_grad, setup_context=_probabilistic_finish_setup)
 
 
 @registered_op("stgs::splat_backward")

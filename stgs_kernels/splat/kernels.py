@@ -486,6 +486,65 @@ def splat_backward_feature_kernel(
         item += wp.int64(num_threads)
 
 
+@wp.kernel(enable_backward=False)
+def probabilistic_finish_kernel(
+    lin: wp.array2d(dtype=Any),
+    log_t: wp.array(dtype=Any),
+    eps: Any,
+    occupancy: wp.array(dtype=Any),
+    semantics: wp.array2d(dtype=Any),
+):
+    """The probabilistic mode's outputs of one voxel from its sums (``lin`` rows ``(sum p c, sum p, sum g)``):
+    ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``1 / C``."""
+    v = wp.tid()
+    n_chan = semantics.shape[1]
+    one = type(eps)(1.0)
+    occupancy[v] = one - wp.exp(log_t[v])
+    den = lin[v, n_chan]
+    if den > eps:
+        inv = one / den
+        for c in range(n_chan):
+            semantics[v, c] = lin[v, c] * inv
+    else:
+        uniform = one / type(eps)(n_chan)
+        for c in range(n_chan):
+            semantics[v, c] = uniform
+
+
+@wp.kernel(enable_backward=False)
+def probabilistic_finish_backward_kernel(
+    lin: wp.array2d(dtype=Any),
+    log_t: wp.array(dtype=Any),
+    eps: Any,
+    grad_occupancy: wp.array(dtype=Any),
+    grad_semantics: wp.array2d(dtype=Any),
+    grad_lin: wp.array2d(dtype=Any),
+    grad_log_t: wp.array(dtype=Any),
+):
+    """Gradient of :func:`probabilistic_finish_kernel`: ``d log_t = -exp(log_t) d occupancy``; where
+    ``sum p > eps``, ``d (sum p c) = d semantics / sum p`` and ``d sum p = -sum_c d semantics_c (sum p c) /
+    (sum p)^2``; zero elsewhere and for the ``sum g`` channel."""
+    v = wp.tid()
+    n_chan = grad_semantics.shape[1]
+    zero = type(eps)(0.0)
+    one = type(eps)(1.0)
+    grad_log_t[v] = -wp.exp(log_t[v]) * grad_occupancy[v]
+    den = lin[v, n_chan]
+    gden = zero
+    if den > eps:
+        inv = one / den
+        for c in range(n_chan):
+            g = grad_semantics[v, c] * inv
+            grad_lin[v, c] = g
+            gden -= g * lin[v, c]
+        gden *= inv
+    else:
+        for c in range(n_chan):
+            grad_lin[v, c] = zero
+    grad_lin[v, n_chan] = gden
+    grad_lin[v, n_chan + 1] = zero
+
+
 def _register_overloads() -> None:
     """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
 
@@ -498,6 +557,11 @@ def _register_overloads() -> None:
         a3 = wp.array3d(dtype=scalar)
         overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         overload(sqrt_det_kernel, {"inv_cov": a2, "tiny": scalar, "out": a1})
+        overload(probabilistic_finish_kernel,
+                 {"lin": a2, "log_t": a1, "eps": scalar, "occupancy": a1, "semantics": a2})
+        overload(probabilistic_finish_backward_kernel,
+                 {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2, "grad_lin": a2,
+                  "grad_log_t": a1})
         overload(sqrt_det_backward_kernel, {"inv_cov": a2, "tiny": scalar, "grad": a1, "grad_inv_cov": a2})
         coords = {"grid": GRIDS[scalar]}
         overload(

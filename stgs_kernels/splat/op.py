@@ -180,13 +180,12 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
     geo = op if opacity_in_geometry else op.detach().new_ones(N)
     lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True, *tiles)
-    occupancy = (1.0 - torch.exp(log_t)).reshape(B, X, Y, Z)
-    num, den, density = lin[..., :C], lin[..., C], lin[..., C + 1]
-    # the uniform fallback as a Python number: no grid-sized fill, no host copy
-    semantics = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None], 1.0 / C)
+    # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
+    occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS)
+    occupancy = occupancy.reshape(B, X, Y, Z)
     semantics = semantics.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     if extras:
-        return occupancy, semantics, density.reshape(B, X, Y, Z), den.reshape(B, X, Y, Z)
+        return occupancy, semantics, lin[..., C + 1].reshape(B, X, Y, Z), lin[..., C].reshape(B, X, Y, Z)
     return occupancy, semantics
 
 
