@@ -257,7 +257,8 @@ def splat_row(w, grid, device, peers, repeats, small):
         grads = output_grads(peer)
         row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)
         if prob:
-            row["fallback"] = prob_fallback_disagreement(ours, peer, pts, means, opac, sem, scales, inv_cov, C=sem.shape[-1])
+            row["fallback"] = prob_fallback_disagreement(ours, peer_module, pts, means, opac, sem, scales, inv_cov,
+                                                         C=sem.shape[-1])
     return row
 
 
