@@ -57,3 +57,22 @@ def load_benchmark(name: str):
     if folder not in sys.path:
         sys.path.insert(0, folder)
     return importlib.import_module(name)
+
+
+def assert_runs_agree(actual, expected, device, rtol, atol, what="", rel_norm=1e-5):
+    """Two runs of the same float32 computation: elementwise within ``rtol`` / ``atol`` on the CPU, where the
+    kernels are deterministic; on CUDA each tensor within ``rel_norm`` of the other's norm instead, because float
+    atomics add in a different order from run to run, and a few elements whose gradient is a sum of many
+    cancelling terms (the probabilistic mode's cube support) come out further apart than a tight elementwise
+    tolerance allows. A wrong result is off by far more than either bound."""
+    if torch.device(device).type != "cuda":
+        assert_close(actual, expected, rtol, atol, what)
+        return
+    actual, expected = as_tuple(actual), as_tuple(expected)
+    assert len(actual) == len(expected)
+    for i, (a, e) in enumerate(zip(actual, expected)):
+        assert a.shape == e.shape, f"{what}[{i}]: shape {tuple(a.shape)} vs {tuple(e.shape)}"
+        assert torch.isfinite(a).all(), f"{what}[{i}]: non-finite values"
+        a, e = a.detach().double().cpu(), e.detach().double().cpu()
+        gap = (a - e).norm().item()
+        assert gap <= rel_norm * e.norm().item() + atol, f"{what}[{i}]: |a - b| = {gap:.3e}, |b| = {e.norm():.3e}"

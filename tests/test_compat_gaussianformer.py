@@ -123,7 +123,9 @@ def test_query_points_checked_again_once_changed(device):
     pts, m, a, f, s, inv = _inputs(device, 1, 20, 4)
     agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
     first = agg(pts, m, a, f, s, inv)
-    torch.testing.assert_close(agg(pts, m, a, f, s, inv), first, rtol=0, atol=0)
+    # on CUDA float atomics add in another order each call: equal up to rounding (a wrong index is off by O(1))
+    tol = dict(rtol=0, atol=0) if device.type == "cpu" else dict(rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(agg(pts, m, a, f, s, inv), first, **tol)
     moved = pts.clone()
     moved[0, 0, 0] += 100.0  # off the grid
     with pytest.raises(ValueError, match="outside the grid"):
@@ -136,7 +138,7 @@ def test_query_points_checked_again_once_changed(device):
     want = agg(pts, m, a, f, s, inv)
     got = agg(shuffled, m, a, f, s, inv)
     order = torch.cdist(shuffled[0], pts[0]).argmin(1)
-    torch.testing.assert_close(got, want[order], rtol=0, atol=0)
+    torch.testing.assert_close(got, want[order], **tol)
 
 
 def test_a_new_points_tensor_in_freed_memory_is_checked():
@@ -172,9 +174,11 @@ def test_all_centres_in_order_give_the_grid_itself(device, prob):
     want = agg(centres[:, order], m, a, f, s, inv)
     got, want = (got, want) if prob else ((got,), (want,))
     g = [torch.randn(w.shape, generator=torch.Generator().manual_seed(i)).to(device) for i, w in enumerate(want)]
+    # on CUDA float atomics add in another order each call: equal up to rounding (a wrong index is off by O(1))
+    tol = dict(rtol=0, atol=0) if device.type == "cpu" else dict(rtol=1e-5, atol=1e-6)
     for x, w in zip(got, want):
         assert x.shape == w.shape
-        torch.testing.assert_close(x[:, order], w, rtol=0, atol=0)
+        torch.testing.assert_close(x[:, order], w, **tol)
     (grad,) = torch.autograd.grad(got, f, [gi[:, order.argsort()] for gi in g])
     (grad_want,) = torch.autograd.grad(want, f, g)
     torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)

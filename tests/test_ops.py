@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
-from helpers import assert_close, random_gaussians
+from helpers import assert_close, assert_runs_agree, random_gaussians
 from op_tester import OpCase, float_outputs, gradients, leaves, moved, with_leaves
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
                           splat_gaussians_cov, submanifold_conv3d)
@@ -183,7 +183,7 @@ def test_cpu_and_cuda_agree(case):
     outs, grads = gradients(case.op, args, kwargs)
     gpu_outs, gpu_grads = gradients(case.op, moved(args, device="cuda"), kwargs)
     assert_close(gpu_outs, outs, 1e-5, 1e-5, what=f"{case.name} forward")
-    assert_close(tuple(gpu_grads), tuple(grads), 1e-4, 1e-5, what=f"{case.name} gradients")
+    assert_runs_agree(tuple(gpu_grads), tuple(grads), "cuda", 1e-4, 1e-5, what=f"{case.name} gradients")
 
 
 @pytest.mark.parametrize("case,bad", BAD, ids=[f"{c.name}-{b}" for c, b in BAD])
@@ -202,7 +202,7 @@ def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
     monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
     via_outs, via_grads = gradients(case.op, args, kwargs)
     assert_close(via_outs, outs, 1e-6, 1e-6, what=f"{case.name} forward")
-    assert_close(tuple(via_grads), tuple(grads), 1e-6, 1e-6, what=f"{case.name} gradients")
+    assert_runs_agree(tuple(via_grads), tuple(grads), device, 1e-6, 1e-6, what=f"{case.name} gradients")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
@@ -219,4 +219,4 @@ def test_cuda_recorded_and_direct_launches_agree(case, monkeypatch):
     for _ in range(2):
         outs, grads = gradients(case.op, args, kwargs)
         assert_close(outs, want_outs, 1e-5, 1e-6, what=f"{case.name} forward")
-        assert_close(tuple(grads), tuple(want_grads), 1e-5, 1e-6, what=f"{case.name} gradients")
+        assert_runs_agree(tuple(grads), tuple(want_grads), "cuda", 1e-5, 1e-6, what=f"{case.name} gradients")
