@@ -81,6 +81,17 @@ def dense(t: torch.Tensor) -> torch.Tensor:
     return t
 
 
+def dense_rows(t: torch.Tensor) -> torch.Tensor:
+    """:func:`dense`, and on CUDA also a compact copy when the last dimension is not contiguous. For gradients of
+    the ``[B, C, X, Y, Z]`` outputs, which are channels-last views: a gradient laid out ``[B, C, X, Y, Z]``-
+    contiguous (what a loss or ``torch.randn`` of the shape gives) makes every read of a voxel's channels a
+    strided, uncoalesced gather on the GPU, and one copy costs less. The serial CPU walks neighbouring voxels
+    of each channel plane in turn, which its caches serve, so it reads such a gradient in place."""
+    if t.is_cuda and t.numel() > 0 and t.stride(-1) != 1:
+        return t.contiguous()
+    return dense(t)
+
+
 def scalar(dtype: torch.dtype, value: float):
     """A Warp scalar of the kernel precision matching ``dtype``."""
     return wp.float64(value) if dtype == torch.float64 else wp.float32(value)

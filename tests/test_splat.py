@@ -148,7 +148,8 @@ def test_sqrt_det_against_float64_torch(device, dtype):
     s = torch.cat([torch.rand(300, 3, generator=gen) * 2 + 0.05, torch.tensor([[1e-3, 1.0, 1e3], [0.2, 0.2, 0.2]])])
     r = torch.randn(s.shape[0], 4, generator=gen)
     inv6 = ref.inverse_covariance(s.double(), r.double())
-    bad = torch.tensor([[0.0] * 6, [1.0, 2.0, 0.0, 1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0, 0.0, -1.0]], dtype=torch.float64)
+    bad = torch.tensor([[0.0] * 6, [1.0, 2.0, 0.0, 1.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0, 0.0, -1.0]],
+                       dtype=torch.float64)  # zero, indefinite, negative determinant
     inv6 = torch.cat([inv6, bad]).to(dtype)
 
     def torch_sqrt_det(a):

@@ -159,3 +159,20 @@ def test_a_replay_takes_a_new_grid_and_keeps_the_same_one(device):
     assert boxes((0.0, 0.0, 0.0))[0] == first
     assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float32) is grid
     assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float64) is not grid
+
+
+def test_gradients_of_channels_last_outputs_are_compacted_on_cuda_only(device):
+    """``dense_rows``: a gradient laid out ``[B, C, X, Y, Z]``-contiguous, seen as the kernels' ``[B, V, C]``, is
+    copied to contiguous rows on CUDA (coalesced channel reads) and read in place on the CPU; broadcast
+    gradients are compacted on both; the values never change."""
+    g = torch.randn(2, 5, 3, 4, 6, device=device)  # [B, C, X, Y, Z], contiguous
+    rows = g.permute(0, 2, 3, 4, 1).reshape(2, -1, 5)  # the kernels' [B, V, C] view: channel stride V
+    assert rows.stride(-1) != 1
+    out = _warp.dense_rows(rows)
+    assert torch.equal(out, rows)
+    if device.type == "cuda":
+        assert out.is_contiguous()
+    else:
+        assert out.data_ptr() == rows.data_ptr()
+    wide = torch.ones(1, 1, 5, device=device).expand(2, 72, 5)
+    assert _warp.dense_rows(wide).is_contiguous() and torch.equal(_warp.dense_rows(wide), wide)

@@ -1,7 +1,8 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
-``stgs::splat_support``, ``stgs::splat_forward``, ``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd:
-each only sizes its outputs and launches the Warp kernels of ``kernels.py``. Inputs arrive checked, flattened and in the compute
-dtype from the public functions (``op.py``).
+``stgs::splat_support``, ``stgs::splat_forward``, ``stgs::probabilistic_finish`` and their backward ops) with
+their fake tensors and autograd: each only sizes its outputs and launches the Warp kernels of ``kernels.py``
+(and ``gather_kernels.py``). Inputs arrive checked, flattened and in the compute dtype from the public functions
+(``op.py``).
 """
 
 from __future__ import annotations
@@ -339,8 +340,8 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     if lin.shape[0] > 0:
         dt = lin.dtype
         _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_backward_kernel, dt), lin.shape[0],
-                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _dense(grad_semantics), grad_lin,
-                      grad_log_t], like=lin)
+                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
+                      grad_lin, grad_log_t], like=lin)
     return grad_lin, grad_log_t
 
 
@@ -385,8 +386,8 @@ def _splat_backward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    # read by two kernels: compact a broadcast gradient once here rather than in each launch
-    grad_lin, grad_log = _dense(grad_lin), _dense(grad_log)
+    # read by two kernels: compact a broadcast or channel-strided gradient once here rather than in each launch
+    grad_lin, grad_log = _warp.dense_rows(grad_lin), _dense(grad_log)
     n = means.shape[0]
     grad_means = torch.zeros_like(means)
     grad_inv_cov = torch.zeros_like(inv_cov)
