@@ -112,8 +112,8 @@ def _check_algorithm(algorithm) -> None:
 
 def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, grid: GridSpec, batch: int):
     """``(tile, max_tiles)`` of the forward op: ``(0, 0)`` scatters every Gaussian. ``"auto"`` scatters (the
-    gather is chosen by name until a GPU has measured it against the scatter). The gather also falls back to
-    the scatter where its thread or list indices would leave int32."""
+    gather is chosen by name until its tests have passed on CUDA; on the serial CPU the scatter is the faster).
+    The gather also falls back to the scatter where its thread or list indices would leave int32."""
     if algorithm != "gather":
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
