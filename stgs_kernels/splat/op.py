@@ -340,8 +340,8 @@ def splat_gaussians_cov(
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
     # means and the cube radius need no filling: the support kernel gives a Gaussian flagged invalid an empty
-    # box, so no kernel reads them and their gradients are the kernels' zeros; inv6, the opacity and features
-    # feed torch products (the probabilistic normaliser's determinant, F = a c) whose gradients would be NaN
+    # box, so no kernel reads them and their gradients are the kernels' zeros; inv6 feeds the probabilistic
+    # normaliser (its determinant's gradient is NaN at a NaN row), the opacity and features the product F = a c
     inv6 = _where_valid(inv6, valid, 0.0)
     opacities = _where_valid(opacities, valid, 0.0)
     features = _where_valid(features, valid, 0.0)
