@@ -64,8 +64,7 @@ def assert_runs_agree(actual, expected, device, rtol, atol, what="", rel_norm=1e
     kernels are deterministic; on CUDA each tensor within ``rel_norm`` of the other's norm instead, because float
     atomics add in a different order from run to run, and a few elements whose gradient is a sum of many
     cancelling terms (the probabilistic mode's cube support) come out further apart than a tight elementwise
-    tolerance allows (on the H200: up to 5e-5 absolute on a few of 360 elements of about 0.1, some 3e-5 of the
-    norm). A wrong result is off by far more than either bound."""
+    tolerance allows. A wrong result is off by far more than either bound."""
     if torch.device(device).type != "cuda":
         assert_close(actual, expected, rtol, atol, what)
         return
