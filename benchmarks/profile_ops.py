@@ -2,7 +2,8 @@
 
     python benchmarks/profile_ops.py splat [--workload a] [--mode additive] [--support ellipsoid]
     python benchmarks/profile_ops.py sampling
-    python benchmarks/profile_ops.py sparse_conv
+    python benchmarks/profile_ops.py sparse_conv      # the convolution, rulebook built once
+    python benchmarks/profile_ops.py rulebook         # the rulebook build itself
     ... [--device cuda|cpu] [--calls 50] [--out DIR]   (DIR: chrome traces)
 
 Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py). For the forward
@@ -66,7 +67,16 @@ def sparse_conv_case(args, device):
             "built once)", lambda: submanifold_conv3d(f, nb, w, algorithm=args.algorithm), [f, w])
 
 
-CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case}
+def rulebook_case(args, device):
+    from sparse_conv import PC, make_inputs
+
+    from stgs_kernels import gaussian_neighbours
+
+    m = make_inputs(25_600, 8, device)[0]
+    return "rulebook build (gaussian_neighbours), K = 25600, kernel 5", lambda: gaussian_neighbours(m, 0.5, PC, 5), []
+
+
+CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case, "rulebook": rulebook_case}
 
 
 def main():
@@ -100,7 +110,8 @@ def main():
 
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
     n = args.calls
-    for name, fn in (("forward", fwd), ("forward+backward", fwd_bwd)):
+    # an op without differentiable inputs (the rulebook) has only the forward
+    for name, fn in (("forward", fwd), ("forward+backward", fwd_bwd))[:2 if inputs else 1]:
         for _ in range(3):
             fn()
         sync(device)
