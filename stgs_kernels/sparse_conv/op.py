@@ -161,8 +161,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     else:
         positions = torch.empty(0, dtype=torch.int32, device=dev)
         representative = positions
-    # rank[i, o]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order)
-    rank = (nbr >= 0).to(torch.int32).cumsum(0, dtype=torch.int32)
+    rank = _ranks(nbr >= 0, flat_scan=dev.type == "cuda")
     counts = rank[-1].tolist() if N > 0 else [0] * k3  # the one synchronisation
     # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
     tiles = [-(-c // G.PAIR_TILE) for c in counts]
@@ -178,6 +177,21 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
                               tuple(bounds), sum(counts), tile_offset, chunks, gemm_chunks, positions)
+
+
+def _ranks(present: torch.Tensor, flat_scan: bool) -> torch.Tensor:
+    """``[N, k3]`` int32: ``rank[i, o]``, how many Gaussians up to i have a neighbour at offset o (pairs are listed
+    in Gaussian order), from ``present [N, k3]`` (bool). ``flat_scan`` (CUDA): one device-wide scan of the
+    offset-major flattening, less each offset's total before it, returned as a transposed view; torch scans a
+    ``[N, k3]`` tensor along dim 0 with one thread per column walking all N rows in turn. Otherwise (the CPU,
+    whose scan along dim 0 is vectorised over the columns) the plain scan."""
+    N, k3 = present.shape
+    if not flat_scan or N == 0:
+        return present.to(torch.int32).cumsum(0, dtype=torch.int32)
+    wide = torch.int64 if N * k3 >= 2 ** 31 else torch.int32  # the running total of all pairs
+    flat = present.t().reshape(-1).to(wide).cumsum(0, dtype=wide).reshape(k3, N)
+    before = torch.cat([flat.new_zeros(1), flat[:-1, -1]])
+    return (flat - before[:, None]).to(torch.int32).t()
 
 
 def _runs(bounds, size: int) -> list:
