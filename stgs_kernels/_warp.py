@@ -14,6 +14,7 @@ from typing import Optional
 import torch
 import warp as wp
 
+from ._checks import bounded_cache
 from ._overloads import concrete
 
 _ready = False
@@ -104,12 +105,12 @@ _grid_types: set = set()  # the Python types of grid_arg's structs (recorded lau
 def grid_arg(origin, voxel, shape, dtype: torch.dtype):
     """The kernels' grid struct (``grid_kernels.Grid32`` / ``Grid64``, matching ``dtype``) of a grid with minimum
     corner ``origin``, voxel edge ``voxel`` (one number, or one per axis) and ``shape`` voxels per axis. Made once
-    per grid and precision (the table is emptied when it reaches 64 entries), so that a recorded launch sees the
+    per grid and precision (a :func:`~stgs_kernels._checks.bounded_cache`), so that a recorded launch sees the
     same object again and need not pack it anew; kernels only read it."""
     voxel = tuple(float(v) for v in voxel) if isinstance(voxel, (tuple, list)) else (float(voxel),) * 3
     key = (tuple(float(v) for v in origin), voxel, tuple(int(s) for s in shape), dtype == torch.float64)
-    grid = _grids.get(key)
-    if grid is None:
+
+    def make():
         from .grid_kernels import Grid32, Grid64
 
         wide = key[3]
@@ -117,10 +118,9 @@ def grid_arg(origin, voxel, shape, dtype: torch.dtype):
         grid = (Grid64 if wide else Grid32)()
         grid.origin, grid.voxel, grid.shape = vec(*key[0]), vec(*key[1]), wp.vec3i(*key[2])
         _grid_types.add(type(grid))
-        if len(_grids) >= 64:
-            _grids.clear()
-        _grids[key] = grid
-    return grid
+        return grid
+
+    return bounded_cache(_grids, key, make)
 
 
 _HALF = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
