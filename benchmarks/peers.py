@@ -134,7 +134,7 @@ def run_with_grads(fn, wrt, grads):
     return outs, got
 
 
-PROFILE = {"dir": None}  # set by --host-profile: where each impl's host profile is written
+PROFILE = {"dir": None}  # set by --host-profile: where each impl's host and kernel profiles are written
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -149,7 +149,33 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
     if PROFILE["dir"] and label:
         for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
             profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.txt"))
+            if device.type == "cuda":
+                profile_kernels(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.kernels.txt"))
     return row
+
+
+def profile_kernels(fn, device, path, calls=10) -> None:
+    """torch.profiler table of ``calls`` calls queued back to back, sorted by GPU time, headed by the GPU kernel
+    time per call (device-side events only) beside the host time to issue a call: kernels << host means the
+    call is host-bound."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from common import kernel_ms
+
+    torch.cuda.synchronize(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    host = (time.perf_counter() - t0) / calls * 1e3
+    torch.cuda.synchronize(device)
+    with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+        for _ in range(calls):
+            fn()
+        torch.cuda.synchronize(device)
+    table = prof.key_averages().table(sort_by="self_device_time_total", row_limit=30, max_name_column_width=70)
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as fh:
+        fh.write(f"host {host:.3f} ms to issue a call, kernels {kernel_ms(prof, calls):.3f} ms per call\n{table}")
 
 
 def profile_host(fn, device, path, calls=30) -> None:
@@ -252,7 +278,7 @@ def splat_row(w, grid, device, peers, repeats, small):
         if fn is None:
             continue
         row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats,
-                                       label=None if name == "peer" else f"{w['mode']}_{K}_{name.replace('.', '_')}")
+                                       label=f"{w['mode']}_{K}_{name.replace('.', '_')}")
     if peer is not None:
         grads = output_grads(peer)
         row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)
@@ -346,7 +372,7 @@ def sampling_rows(w, device, peers, repeats, small, with_projection):
     grads = output_grads(impls[0][1])
     for name, fn in impls:
         row["impls"][name] = time_impl(fn, wrt, grads, device, repeats,
-                                       label=None if name == "peer" else name.replace(".", "_"))
+                                       label=("daf_proj_" if with_projection else "daf_") + name.replace(".", "_"))
     if have_peer:
         row["agreement"] = agreement(impls[1][1], peer, wrt, names, grads, out_names)
     return row
@@ -434,7 +460,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--json", default=None)
-    p.add_argument("--host-profile", default=None, help="a folder for a cProfile of each of our impls' calls")
+    p.add_argument("--host-profile", default=None,
+                   help="a folder for a cProfile of each impl's calls and, on CUDA, its kernel table")
     p.add_argument("--direct-launches", action="store_true",
                    help="launch every kernel through one wp.launch per call (to compare with recorded launches)")
     p.add_argument("--recorded-launches", action="store_true",
