@@ -457,10 +457,12 @@ TILED = GridSpec(origin=(1.3, -2.1, 0.4), voxel_size=0.37, shape=(17, 14, 13))
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
 @pytest.mark.parametrize("B,K,C,grid,scale", [(1, 1, 1, SMALL, (0.1, 0.7)), (2, 37, 5, SMALL, (0.1, 0.7)),
-                                              (3, 120, 18, ODD, (0.05, 1.2)), (2, 60, 9, TILED, (0.05, 1.0))])
+                                              (3, 120, 18, ODD, (0.05, 1.2)), (2, 60, 9, TILED, (0.05, 1.0)),
+                                              (1, 30, 47, ODD, (0.1, 0.7))])
 def test_gather_matches_reference(device, mode, support, B, K, C, grid, scale):
-    # the last case mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top);
-    # ODD's and TILED's axes are no multiple of the tile (partial tiles)
+    # TILED mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top); ODD's and
+    # TILED's axes are no multiple of the tile (partial tiles); C covers one block of 4 channels, one of 24 and
+    # several (47, the last one partial)
     ins = random_gaussians(B, K, C, grid, device, scale=scale, seed=K)
     out = splat_gaussians(*ins, grid, mode=mode, support=support, algorithm="gather")
     expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
@@ -601,7 +603,7 @@ def test_gather_falls_back_to_scatter_past_int32():
     assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)
     assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
-    huge = GridSpec((0.0, 0.0, 0.0), 0.5, (2048, 2048, 128))  # 5 x 2^29 thread-voxels x 5 channel blocks
+    huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
     assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
     assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
 

@@ -274,6 +274,11 @@ def num_tiles(shape: Sequence[int], tile: int, batch: int) -> int:
     return batch * (-(-int(shape[0]) // tile)) * (-(-int(shape[1]) // tile)) * (-(-int(shape[2]) // tile))
 
 
+def gather_blocks(channels: int) -> int:
+    """Channel blocks the gathering kernel runs per voxel (``gather_kernels.gather_block`` channels each)."""
+    return -(-int(channels) // G.gather_block(channels))
+
+
 def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape, with_log, tile, max_tiles):
     """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin``, ``log_t`` (every element
     stored) and the chunk prefix sum of the Gaussians left to the scatter."""
@@ -292,9 +297,10 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
     num_voxels = shape[0] * shape[1] * shape[2]
     lin = _empty(feats, batch, num_voxels, channels)
     log_t = _empty(feats, batch, num_voxels)
+    block = G.gather_block(channels)
     _warp.launch(
-        _warp.concrete_kernel(G.splat_gather_kernel, means.dtype),
-        n_tiles * tile ** 3 * ((channels + 3) // 4),
+        _warp.concrete_kernel(G.gather_kernel_of(block), means.dtype),
+        n_tiles * tile ** 3 * gather_blocks(channels),
         [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), lin,
          log_t],
         like=feats,

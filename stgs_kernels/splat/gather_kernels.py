@@ -102,78 +102,95 @@ def tile_bins_kernel(
                         lists[tile_end[t] - tile_count[t] + place] = n
 
 
-@wp.func
-def feats4(feats: wp.array2d(dtype=Any), n: int, c0: int, last: int):
-    """Channels ``c0 .. c0 + 3`` of Gaussian n (each index clamped to ``last``: the copies are never stored)."""
-    return wp.vector(feats[n, wp.min(c0, last)], feats[n, wp.min(c0 + 1, last)], feats[n, wp.min(c0 + 2, last)],
-                     feats[n, wp.min(c0 + 3, last)])
+def _splat_gather_kernel(block: int, name: str):
+    """The summing kernel for blocks of ``block`` channels (a compile-time width): ``splat_gather_kernel`` (4) and
+    ``splat_gather_wide_kernel`` (24, for the usual 18-20 channels: each voxel evaluates its Gaussians once for
+    all channels instead of once per block of 4)."""
+
+    def splat_gather(
+        means: wp.array2d(dtype=Any),
+        inv_cov: wp.array2d(dtype=Any),
+        feats: wp.array2d(dtype=Any),
+        geo_opacity: wp.array(dtype=Any),
+        box: wp.array2d(dtype=wp.int32),
+        lists: wp.array(dtype=wp.int32),
+        tile_count: wp.array(dtype=wp.int32),
+        tile_end: wp.array(dtype=wp.int32),
+        grid: Any,
+        tile: int,
+        with_log: int,
+        lin: wp.array3d(dtype=Any),
+        log_t: wp.array2d(dtype=Any),
+    ):
+        """lin[b, v, c] = sum over the listed Gaussians n of v's tile whose box holds v of g_n(v) F[n, c] (and
+        log_t[b, v] the sum of log(max(1 - o_n g_n(v), LOG_CLAMP)) when ``with_log``), stored, not added.
+
+        One thread per (tile, voxel of the tile, block of ``block`` channels), the channel block fastest, so that
+        the threads of a warp walk one tile's list together (its Gaussians' parameters are read once per warp).
+        Channel indices past C are clamped for the reads (the copies are never stored)."""
+        tid = wp.tid()
+        n_chan = feats.shape[1]
+        blocks = (n_chan + wp.static(block) - 1) / wp.static(block)
+        per_tile = tile * tile * tile
+        cell = tid / blocks
+        c0 = (tid - cell * blocks) * wp.static(block)
+        t = cell / per_tile
+        local = cell - t * per_tile
+        nt = tiles_per_axis(grid, tile)
+        tz = t % nt[2]
+        ty = (t / nt[2]) % nt[1]
+        tx = (t / (nt[2] * nt[1])) % nt[0]
+        b = t / (nt[2] * nt[1] * nt[0])
+        ix = tx * tile + local / (tile * tile)
+        iy = ty * tile + (local / tile) % tile
+        iz = tz * tile + local % tile
+        if not in_grid(grid, ix, iy, iz):
+            return
+        zero = type(grid.voxel[0])(0.0)
+        half = type(grid.voxel[0])(0.5)
+        one = type(grid.voxel[0])(1.0)
+        log_here = with_log != 0 and c0 == 0
+        last = n_chan - 1
+        acc = wp.vector(dtype=type(zero), length=wp.static(block))
+        acc_log = zero
+        at = wp.vec3i(ix, iy, iz)
+        for k in range(tile_end[t] - tile_count[t], tile_end[t]):
+            n = lists[k]
+            inside = ix >= box[n, 0] and ix < box[n, 0] + box[n, 3]
+            inside = inside and iy >= box[n, 1] and iy < box[n, 1] + box[n, 4]
+            inside = inside and iz >= box[n, 2] and iz < box[n, 2] + box[n, 5]
+            if inside:
+                dx, dy, dz = centre_minus(grid, at, means[n, 0], means[n, 1], means[n, 2])
+                g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
+                for j in range(wp.static(block)):
+                    acc[j] = acc[j] + g * feats[n, wp.min(c0 + j, last)]
+                if log_here:
+                    acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(one)(LOG_CLAMP)))
+        v = cell_index(grid, ix, iy, iz)
+        for j in range(wp.static(block)):
+            if c0 + j < n_chan:
+                lin[b, v, c0 + j] = acc[j]
+        if c0 == 0:
+            log_t[b, v] = acc_log
+
+    return wp.kernel(splat_gather, enable_backward=False, name=name)
 
 
-@wp.kernel(enable_backward=False)
-def splat_gather_kernel(
-    means: wp.array2d(dtype=Any),
-    inv_cov: wp.array2d(dtype=Any),
-    feats: wp.array2d(dtype=Any),
-    geo_opacity: wp.array(dtype=Any),
-    box: wp.array2d(dtype=wp.int32),
-    lists: wp.array(dtype=wp.int32),
-    tile_count: wp.array(dtype=wp.int32),
-    tile_end: wp.array(dtype=wp.int32),
-    grid: Any,
-    tile: int,
-    with_log: int,
-    lin: wp.array3d(dtype=Any),
-    log_t: wp.array2d(dtype=Any),
-):
-    """lin[b, v, c] = sum over the listed Gaussians n of v's tile whose box holds v of g_n(v) F[n, c] (and
-    log_t[b, v] the sum of log(max(1 - o_n g_n(v), LOG_CLAMP)) when ``with_log``), stored, not added.
+GATHER_BLOCK = 4
+GATHER_WIDE_BLOCK = 24
+splat_gather_kernel = _splat_gather_kernel(GATHER_BLOCK, "splat_gather_kernel")
+splat_gather_wide_kernel = _splat_gather_kernel(GATHER_WIDE_BLOCK, "splat_gather_wide_kernel")
 
-    One thread per (tile, voxel of the tile, block of 4 channels), the channel block fastest, so that the
-    threads of a warp walk one tile's list together (its Gaussians' parameters are read once per warp) and
-    store neighbouring channels."""
-    tid = wp.tid()
-    n_chan = feats.shape[1]
-    blocks = (n_chan + 3) / 4
-    per_tile = tile * tile * tile
-    cell = tid / blocks
-    c0 = (tid - cell * blocks) * 4
-    t = cell / per_tile
-    local = cell - t * per_tile
-    nt = tiles_per_axis(grid, tile)
-    tz = t % nt[2]
-    ty = (t / nt[2]) % nt[1]
-    tx = (t / (nt[2] * nt[1])) % nt[0]
-    b = t / (nt[2] * nt[1] * nt[0])
-    ix = tx * tile + local / (tile * tile)
-    iy = ty * tile + (local / tile) % tile
-    iz = tz * tile + local % tile
-    if not in_grid(grid, ix, iy, iz):
-        return
-    zero = type(grid.voxel[0])(0.0)
-    half = type(grid.voxel[0])(0.5)
-    one = type(grid.voxel[0])(1.0)
-    log_here = with_log != 0 and c0 == 0
-    last = n_chan - 1
-    acc = wp.vector(zero, zero, zero, zero)
-    acc_log = zero
-    at = wp.vec3i(ix, iy, iz)
-    for k in range(tile_end[t] - tile_count[t], tile_end[t]):
-        n = lists[k]
-        inside = ix >= box[n, 0] and ix < box[n, 0] + box[n, 3]
-        inside = inside and iy >= box[n, 1] and iy < box[n, 1] + box[n, 4]
-        inside = inside and iz >= box[n, 2] and iz < box[n, 2] + box[n, 5]
-        if inside:
-            dx, dy, dz = centre_minus(grid, at, means[n, 0], means[n, 1], means[n, 2])
-            g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
-            acc += g * feats4(feats, n, c0, last)
-            if log_here:
-                acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(one)(LOG_CLAMP)))
-    v = cell_index(grid, ix, iy, iz)
-    for j in range(4):
-        if c0 + j < n_chan:
-            lin[b, v, c0 + j] = acc[j]
-    if c0 == 0:
-        log_t[b, v] = acc_log
+
+def gather_block(channels: int) -> int:
+    """Channels a summing thread holds: 4 up to 4 channels, else 24 (one block for GaussianFormer's 18 channels
+    and the probabilistic mode's 20)."""
+    return GATHER_BLOCK if channels <= GATHER_BLOCK else GATHER_WIDE_BLOCK
+
+
+def gather_kernel_of(block: int):
+    """The summing kernel of a block width (:func:`gather_block`)."""
+    return splat_gather_kernel if block == GATHER_BLOCK else splat_gather_wide_kernel
 
 
 def _register_overloads() -> None:
@@ -182,9 +199,10 @@ def _register_overloads() -> None:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         register(tile_bins_kernel, scalar, {"grid": GRIDS[scalar]})
-        register(splat_gather_kernel, scalar,
-                 {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grid": GRIDS[scalar],
-                  "lin": wp.array3d(dtype=scalar), "log_t": a2})
+        for kernel in (splat_gather_kernel, splat_gather_wide_kernel):
+            register(kernel, scalar,
+                     {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grid": GRIDS[scalar],
+                      "lin": wp.array3d(dtype=scalar), "log_t": a2})
 
 
 _register_overloads()

@@ -117,7 +117,7 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
     if algorithm != "gather":
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
-    blocks = (features.shape[-1] + 2 + 3) // 4  # channel blocks (the probabilistic mode adds two channels)
+    blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
     if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * GATHER_MAX_TILES >= 2 ** 31:
         return 0, 0
     return GATHER_TILE, GATHER_MAX_TILES
