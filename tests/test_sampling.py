@@ -125,17 +125,21 @@ def test_only_the_gradients_asked_for(device, which):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
 
 
+@pytest.mark.parametrize("sliced", [True, False])
 @pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4), (130, 2), (48, 16)])
-def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G):
+def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced):
     # the CUDA layouts run by the CPU backend, so that every CI run checks their indexing: the forward's
     # 4 channels a thread, strided by ceil(C / 4) (clamped copies never written), and the backward's block of
     # 32 lanes per query row (Warp's cooperative CPU blocks), with C not a multiple of 4, C < 4, fewer channels
-    # in a group than lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4
+    # in a group than lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4; each
+    # with a row's points spread over threads and blocks as on the GPU (one per point, the forward adding its
+    # sums) and walked by one
     import warp as wp
 
     from stgs_kernels.sampling import custom_ops, kernels as K
 
     monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
+    monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p: p if sliced else 1)
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
@@ -171,12 +175,24 @@ def test_query_order_is_a_batch_major_spatial_permutation(device):
     assert op.query_order(pts[:, :10]).numel() == 0  # few rows: taken as they come
 
 
+@pytest.mark.parametrize("gpu_layout", [False, True])
 @pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
-def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G):
+def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout):
     # the kernels take the rows in query_order's order: every row must still be computed once, with its
-    # own batch's cameras and features, forward and every gradient (NaN points included)
+    # own batch's cameras and features, forward and every gradient (NaN points included); on the CPU also in
+    # the GPU's layout (a thread and a block per point of a row, see test_gpu_channel_layout_on_the_cpu)
     from stgs_kernels.sampling import op
 
+    if gpu_layout:
+        if device.type != "cpu":
+            pytest.skip("the GPU's layout is the default there")
+        import warp as wp
+
+        from stgs_kernels.sampling import custom_ops, kernels as K
+
+        monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
+        monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p: p)
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, seed=24)
     with torch.no_grad():

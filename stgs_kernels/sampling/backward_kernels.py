@@ -1,8 +1,8 @@
 """The Warp kernel of the sampling backward: every gradient in one walk over the samples, a block per query row.
 
 Layouts as in ``kernels.py``. One block of ``lanes`` threads (``wp.block_dim()``; 32 on the GPU, 1 on the
-CPU) owns one query row ``row`` = (batch, query) and walks its samples (point p, camera n) and levels, as the
-forward does. Lane ``i`` handles the contiguous chunk ``i * chunk ... (i + 1) * chunk - 1`` of each group's
+CPU) owns one query row ``row`` = (batch, query), or one slice of its points (``kernels.point_slice``; on the GPU
+a block per point), and walks those samples (point p, camera n) and levels, as the forward does. Lane ``i`` handles the contiguous chunk ``i * chunk ... (i + 1) * chunk - 1`` of each group's
 channels (``chunk = ceil(group_size / lanes)``): on the GPU, with 32 channels a group, one channel a lane and
 one coalesced line per group; on the CPU a whole group in a loop the compiler can vectorise. For every
 visible sample and level a lane
@@ -13,8 +13,8 @@ visible sample and level a lane
   is linear in the four taps' dot products with dL/dout over a group),
 
 and the block adds the lanes' shares with a tile reduction (a warp shuffle on the GPU, nothing on the CPU);
-lane 0 writes the sums. The block owns its row's samples and points, so no gradient but the feature one
-needs an atomic.
+lane 0 writes the sums. The block owns its samples and points, so no gradient but the feature one needs an
+atomic.
 
 A sample's location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian,
 into its point's gradient, summed over the cameras. Visibility is a step: its boundary gets no gradient;
@@ -28,7 +28,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, ordered_row, project, tap_channel
+from .kernels import LOCATE_GIVEN, bilinear_taps, inside_taps, locate, point_slice, project, tap_channel
 
 # groups whose weight gradients one tile reduction sums at once
 # threads of a block, one block per query row: a warp on the GPU, whose lanes read neighbouring channels;
@@ -55,6 +55,7 @@ def _backward_kernel(scatter_features: bool, name: str):
         order: wp.array(dtype=wp.int32),
         queries_per_batch: int,
         points_per_query: int,
+        point_slices: int,
         num_cams: int,
         num_groups: int,
         need_geometry: int,
@@ -68,12 +69,13 @@ def _backward_kernel(scatter_features: bool, name: str):
     ):
         """dL/dfeats (kernel ``sample_backward_kernel`` only) and dL/d(weights, points or locations)
         (``need_geometry``) of
-        ``sample_forward_kernel``; launched tiled, one block per query row, rows taken in ``order`` as the forward
-        does (see the module docstring).
+        ``sample_forward_kernel``; launched tiled, one block per (query row, slice of its points) as the forward
+        (``kernels.point_slice``; every gradient but the features' belongs to one point, so slices need no
+        atomics), rows taken in ``order`` (see the module docstring).
         Unneeded outputs may be empty arrays. Every element of grad_weights / grad_points / grad_locs is written;
         grad_feats is added to (zero it first)."""
         place, lane = wp.tid()
-        row = ordered_row(place, order)
+        row, first = point_slice(place, point_slices, order)
         lanes = wp.block_dim()
         b = row / queries_per_batch
         n_chan = grad_out.shape[1]
@@ -83,7 +85,7 @@ def _backward_kernel(scatter_features: bool, name: str):
         chunk = (group_size + lanes - 1) / lanes
         zero = type(inv_w)(0.0)
         one = type(inv_w)(1.0)
-        for p in range(points_per_query):
+        for p in range(first, points_per_query, point_slices):
             r = row * points_per_query + p
             gp = wp.vector(zero, zero, zero)  # the point's gradient, summed over cameras
             for n in range(num_cams):

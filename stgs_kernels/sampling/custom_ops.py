@@ -37,6 +37,14 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple:
 
 BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
+
+def _point_slices(t: torch.Tensor, points_per_query: int) -> int:
+    """Threads (forward) and blocks (backward) per query row: one per point on the GPU, where a row's walk over
+    all its points and cameras is long and the rows alone are too few to keep the GPU busy (the forward then adds
+    the points' sums atomically); one on the serial CPU (its forward layout stores, never adds)."""
+    return 1 if t.device.type == "cpu" else max(1, int(points_per_query))
+
+
 def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
     if feature_grad == "auto":
         feature_grad = "scatter" if feats.device.type == "cpu" else "gather"
@@ -115,14 +123,16 @@ def _sample_forward(
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
-    out = feats.new_empty(rows, C, dtype=dt)
+    kernel, cpt, per_row = _channel_layout(feats, C)
+    slices = _point_slices(feats, points_per_query) if kernel is K.sample_forward_kernel else 1
+    # with several slices per row the kernel adds into out; otherwise it stores every element
+    out = feats.new_zeros(rows, C, dtype=dt) if slices > 1 else feats.new_empty(rows, C, dtype=dt)
     if rows > 0:
-        kernel, cpt, per_row = _channel_layout(feats, C)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
-            rows * per_row,
+            rows * slices * per_row,
             [feats, shapes, start, int(mode), points, cams, locs, weights, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups), cpt,
+             int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups), cpt,
              _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
             like=feats,
         )
@@ -179,11 +189,12 @@ def _sample_backward(
     if rows > 0 and (scatter or need_geometry):
         # without the scatter, the kernel with the feature gradient compiled out does the geometry
         kernel = BK.sample_backward_kernel if scatter else BK.sample_geometry_backward_kernel
+        slices = _point_slices(feats, points_per_query)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
-            rows,
+            rows * slices,
             [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
-             int(num_queries), int(points_per_query), int(num_cams), int(num_groups),
+             int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups),
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
              _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,

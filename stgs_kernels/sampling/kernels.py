@@ -179,18 +179,28 @@ def ordered_row(i: int, order: wp.array(dtype=wp.int32)):
 
 
 @wp.func
-def strided_channels(tid: int, n_chan: int, queries_per_batch: int, order: wp.array(dtype=wp.int32)):
-    """The GPU's layout, thread -> (query row (through ``order``), batch, c0, stride, cs): ``stride = ceil(C / 4)``
-    threads per row; the thread's channels are ``c0 + k * stride`` for k < 4, real where below C; ``cs`` holds
-    them clamped into range (the clamped copies are read, never written)."""
+def point_slice(place: int, point_slices: int, order: wp.array(dtype=wp.int32)):
+    """(query row (through ``order``), slice) of a place when each row's points are cut into ``point_slices``
+    slices, slice s holding the points ``s, s + point_slices, ...``: ``point_slices`` neighbouring places per row."""
+    slot = place / point_slices
+    return ordered_row(slot, order), place - slot * point_slices
+
+
+@wp.func
+def strided_channels(tid: int, n_chan: int, point_slices: int, queries_per_batch: int,
+                     order: wp.array(dtype=wp.int32)):
+    """The GPU's layout, thread -> (query row (through ``order``), point slice (:func:`point_slice`), batch, c0,
+    stride, cs): ``stride = ceil(C / 4)`` threads per (row, slice); the thread's channels are ``c0 + k * stride``
+    for k < 4, real where below C; ``cs`` holds them clamped into range (the clamped copies are read, never
+    written)."""
     stride = (n_chan + 3) / 4
-    row = tid / stride
-    t = tid - row * stride
+    place = tid / stride
+    t = tid - place * stride
     last = n_chan - 1
     cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
                   wp.min(t + 3 * stride, last))
-    row = ordered_row(row, order)
-    return row, row / queries_per_batch, t, stride, cs
+    row, piece = point_slice(place, point_slices, order)
+    return row, piece, row / queries_per_batch, t, stride, cs
 
 
 @wp.func
@@ -231,6 +241,7 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
         order: wp.array(dtype=wp.int32),
         queries_per_batch: int,
         points_per_query: int,
+        point_slices: int,
         num_cams: int,
         num_groups: int,
         channels_per_thread: int,
@@ -241,25 +252,29 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
     ):
         """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
 
-        Strided (:func:`strided_channels`, the GPU): one thread per (query row, 4 channels strided by ceil(C / 4)),
-        summed in registers: the projection and the taps of a sample are computed once per 4 channels, and
-        neighbouring threads read neighbouring channels of a tap (``channels_per_thread`` unused). Blocks
-        (:func:`block_channels`, the serial CPU): one thread per (query row, block of ``channels_per_thread``
-        channels), so the projection and the taps are computed once per sample. Each thread owns its outputs (no
-        atomics). Rows are taken in ``order`` (:func:`ordered_row`)."""
+        Strided (:func:`strided_channels`, the GPU): one thread per (query row, slice of its points, 4 channels
+        strided by ceil(C / 4)), summed in registers: the projection and the taps of a sample are computed once per
+        4 channels, and neighbouring threads read neighbouring channels of a tap (``channels_per_thread`` unused).
+        With one slice a thread stores its sums; with more (a row's points spread over ``point_slices`` threads,
+        so that many more, shorter walks share the GPU) it adds them to ``out`` atomically (zero it first).
+        Blocks (:func:`block_channels`, the serial CPU; ``point_slices`` must be 1): one thread per (query row,
+        block of ``channels_per_thread`` channels), so the projection and the taps are computed once per sample;
+        each thread owns its outputs. Rows are taken in ``order`` (:func:`ordered_row`)."""
         n_chan = out.shape[1]
         n_pix = feats.shape[1]
         n_levels = shapes.shape[0]
         group_size = n_chan / num_groups
         zero = type(inv_w)(0.0)
+        first = int(0)
         if wp.static(strided_layout):
-            row, b, c0, stride, cs = strided_channels(wp.tid(), n_chan, queries_per_batch, order)
+            row, first, b, c0, stride, cs = strided_channels(wp.tid(), n_chan, point_slices, queries_per_batch,
+                                                             order)
             acc4 = wp.vector(zero, zero, zero, zero)
         else:
             row, b, c0, c1 = block_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch, order)
             for c in range(c0, c1):
                 out[row, c] = zero
-        for p in range(points_per_query):
+        for p in range(first, points_per_query, point_slices):
             r = row * points_per_query + p
             for n in range(num_cams):
                 sample = r * num_cams + n
@@ -286,7 +301,10 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
         if wp.static(strided_layout):
             for k in range(4):
                 if c0 + k * stride < n_chan:
-                    out[row, c0 + k * stride] = acc4[k]
+                    if point_slices == 1:
+                        out[row, c0 + k * stride] = acc4[k]
+                    else:
+                        wp.atomic_add(out, row, c0 + k * stride, acc4[k])
 
     return wp.kernel(sample_forward, enable_backward=False, name=name)
 
