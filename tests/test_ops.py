@@ -201,7 +201,7 @@ def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
     outs, grads = gradients(case.op, args, kwargs)
     monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
     via_outs, via_grads = gradients(case.op, args, kwargs)
-    assert_close(via_outs, outs, 1e-6, 1e-6, what=f"{case.name} forward")
+    assert_runs_agree(tuple(via_outs), tuple(outs), device, 1e-6, 1e-6, what=f"{case.name} forward")
     assert_runs_agree(tuple(via_grads), tuple(grads), device, 1e-6, 1e-6, what=f"{case.name} gradients")
 
 
@@ -218,5 +218,5 @@ def test_cuda_recorded_and_direct_launches_agree(case, monkeypatch):
     monkeypatch.setattr(_warp, "_cuda_launch", _warp._recorded_launch)
     for _ in range(2):
         outs, grads = gradients(case.op, args, kwargs)
-        assert_close(outs, want_outs, 1e-5, 1e-6, what=f"{case.name} forward")
+        assert_runs_agree(tuple(outs), tuple(want_outs), "cuda", 1e-5, 1e-6, what=f"{case.name} forward")
         assert_runs_agree(tuple(grads), tuple(want_grads), "cuda", 1e-5, 1e-6, what=f"{case.name} gradients")
