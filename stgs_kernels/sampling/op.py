@@ -72,6 +72,27 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     return key.flatten().argsort().to(torch.int32)
 
 
+def location_order(locations: torch.Tensor) -> torch.Tensor:
+    """``locations [B, P, N, 2]`` (normalised, as :func:`sample_locations` takes them) -> int32 ``[B * P]``: the
+    rows sorted by batch, then by the first camera that sees them (rows no camera sees last), then along a 2D
+    Z-order curve of their location in it (1,024 cells a side); empty below :data:`ORDER_MIN_ROWS` rows.
+    :func:`query_order`'s counterpart for given locations, for the same reason: rows that read neighbouring
+    pixels are then walked by neighbouring threads. No sync."""
+    B, P, N, _ = locations.shape
+    if B * P < ORDER_MIN_ROWS or N == 0:
+        return torch.empty(0, dtype=torch.int32, device=locations.device)
+    dev = locations.device
+    loc = torch.nan_to_num(locations.detach(), nan=-1.0, posinf=-1.0, neginf=-1.0)
+    seen = ((loc > 0) & (loc < 1)).all(-1)  # [B, P, N]
+    first = seen.to(torch.uint8).argmax(-1)  # the first camera seeing the row (0 where none does)
+    cam = torch.where(seen.any(-1), first, N)
+    uv = loc.gather(2, first[..., None, None].expand(B, P, 1, 2)).reshape(B * P, 2)
+    cell = (uv * 1023).clamp(0, 1023).long()
+    key = _spread_table(dev)[:, :2].gather(0, cell).sum(-1).reshape(B, P)
+    key = key + ((torch.arange(B, device=dev)[:, None] * (N + 1) + cam) << 30)
+    return key.flatten().argsort().to(torch.int32)
+
+
 _SPREAD_TABLES: dict = {}
 
 
@@ -384,7 +405,7 @@ def sample_locations(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
-        torch.empty(0, dtype=torch.int32, device=flat.device), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
+        location_order(locations), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
     )
     return out.reshape(B, P, C)
 
