@@ -25,7 +25,7 @@ from typing import Optional, Sequence
 import torch
 import torch.nn as nn
 
-from .._checks import TensorMemo
+from .._checks import TensorMemo, bounded_cache
 from ..constants import PROB_EPS
 from ..grid import GridSpec
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_gaussians_cov
@@ -34,6 +34,19 @@ from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_gaussians_cov
 def _upper_triangle(m: torch.Tensor) -> torch.Tensor:
     """``[..., 3, 3]`` -> its upper triangle ``[..., 6]`` in the splatting ops' order (xx, xy, xz, yy, yz, zz)."""
     return matrix_entries(m, UPPER_ENTRIES)
+
+
+_FALLBACK_ROWS: dict = {}
+
+
+def _fallback_row(C: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """GaussianFormer-2's semantics where no Gaussian counts: ``1 / (C - 1)`` for the first C - 1 classes, 0 for
+    the last (empty); made once per (C, dtype, device)."""
+    def make():
+        row = torch.full((C,), 1.0 / max(C - 1, 1), dtype=dtype, device=device)
+        row[-1] = 0.0
+        return row
+    return bounded_cache(_FALLBACK_ROWS, (C, dtype, str(device)), make)
 
 
 def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
@@ -178,8 +191,6 @@ class ProbLocalAggregator(_Aggregator):
         logits = self._gather(sem, idx)
         empty = (self._gather(prob, idx) <= PROB_EPS)[..., None]
         # GaussianFormer-2's fallback row, broadcast over the points (no grid-sized fill)
-        fallback = torch.full((C,), 1.0 / max(C - 1, 1), dtype=logits.dtype, device=logits.device)
-        fallback[-1] = 0.0
-        logits = torch.where(empty, fallback, logits)
+        logits = torch.where(empty, _fallback_row(C, logits.dtype, logits.device), logits)
         out = (logits, self._gather(occ, idx), self._gather(density, idx))
         return tuple(o[0] for o in out) if single else out
