@@ -139,7 +139,7 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced):
     from stgs_kernels.sampling import custom_ops, kernels as K
 
     monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
-    monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p: p if sliced else 1)
+    monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p if sliced else 1)
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
@@ -156,6 +156,16 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced):
     out2 = sample_multiview([t.detach() for t in levels], pts, cams, IMG, w)
     for what, a, e in zip(("points", "weights"), torch.autograd.grad(out2, [pts, w], go.to(out)), exp_grads):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"geometry-only {what}")
+
+
+def test_point_slices_stay_within_int32():
+    from stgs_kernels.sampling.custom_ops import _point_slices
+
+    gpu = torch.empty(0, device="meta")  # any device but the CPU takes the GPU's layout
+    assert _point_slices(torch.empty(0), 13, 25_600, 32) == 1  # the CPU walks a row's points in one thread
+    assert _point_slices(gpu, 13, 25_600, 32) == 13
+    assert _point_slices(gpu, 13, 2 ** 31 // (13 * 32), 32) == 13
+    assert _point_slices(gpu, 13, 2 ** 31 // (13 * 32) + 1, 32) == 1
 
 
 def test_query_order_is_a_batch_major_spatial_permutation(device):
@@ -191,7 +201,7 @@ def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_
         from stgs_kernels.sampling import custom_ops, kernels as K
 
         monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
-        monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p: p)
+        monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p)
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, seed=24)

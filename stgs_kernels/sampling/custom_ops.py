@@ -38,11 +38,14 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple:
 BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
 
-def _point_slices(t: torch.Tensor, points_per_query: int) -> int:
+def _point_slices(t: torch.Tensor, points_per_query: int, rows: int, threads_per_slice: int) -> int:
     """Threads (forward) and blocks (backward) per query row: one per point on the GPU, where a row's walk over
     all its points and cameras is long and the rows alone are too few to keep the GPU busy (the forward then adds
-    the points' sums atomically); one on the serial CPU (its forward layout stores, never adds)."""
-    return 1 if t.device.type == "cpu" else max(1, int(points_per_query))
+    the points' sums atomically); one on the serial CPU (its forward layout stores, never adds), and wherever the
+    thread count would leave int32."""
+    if t.device.type == "cpu" or rows * points_per_query * threads_per_slice >= 2 ** 31:
+        return 1
+    return max(1, int(points_per_query))
 
 
 def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
@@ -124,7 +127,7 @@ def _sample_forward(
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
     kernel, cpt, per_row = _channel_layout(feats, C)
-    slices = _point_slices(feats, points_per_query) if kernel is K.sample_forward_kernel else 1
+    slices = _point_slices(feats, points_per_query, rows, per_row) if kernel is K.sample_forward_kernel else 1
     # with several slices per row the kernel adds into out; otherwise it stores every element
     out = feats.new_zeros(rows, C, dtype=dt) if slices > 1 else feats.new_empty(rows, C, dtype=dt)
     if rows > 0:
@@ -189,7 +192,7 @@ def _sample_backward(
     if rows > 0 and (scatter or need_geometry):
         # without the scatter, the kernel with the feature gradient compiled out does the geometry
         kernel = BK.sample_backward_kernel if scatter else BK.sample_geometry_backward_kernel
-        slices = _point_slices(feats, points_per_query)
+        slices = _point_slices(feats, points_per_query, rows, BACKWARD_LANES)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows * slices,
