@@ -1,8 +1,10 @@
-"""The Warp kernel of the sampling backward: every gradient in one walk over the samples, a block per query row.
+"""The Warp kernel of the sampling backward: every gradient in one walk over the samples, a block per query row
+(or per point of it).
 
 Layouts as in ``kernels.py``. One block of ``lanes`` threads (``wp.block_dim()``; 32 on the GPU, 1 on the
-CPU) owns one query row ``row`` = (batch, query), or one slice of its points (``kernels.point_slice``; on the GPU
-a block per point), and walks those samples (point p, camera n) and levels, as the forward does. Lane ``i`` handles the contiguous chunk ``i * chunk ... (i + 1) * chunk - 1`` of each group's
+CPU) owns one query row ``row`` = (batch, query), or one slice of its points (``kernels.point_slice``; on the
+GPU a block per point), and walks those samples (point p, camera n) and levels, as the forward does. Lane ``i``
+handles the contiguous chunk ``i * chunk ... (i + 1) * chunk - 1`` of each group's
 channels (``chunk = ceil(group_size / lanes)``): on the GPU, with 32 channels a group, one channel a lane and
 one coalesced line per group; on the CPU a whole group in a loop the compiler can vectorise. For every
 visible sample and level a lane
