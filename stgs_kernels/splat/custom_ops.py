@@ -297,9 +297,8 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
     num_voxels = shape[0] * shape[1] * shape[2]
     lin = _empty(feats, batch, num_voxels, channels)
     log_t = _empty(feats, batch, num_voxels)
-    block = G.gather_block(channels)
     _warp.launch(
-        _warp.concrete_kernel(G.gather_kernel_of(block), means.dtype),
+        _warp.concrete_kernel(G.SUMMING_KERNELS[G.gather_block(channels)], means.dtype),
         n_tiles * tile ** 3 * gather_blocks(channels),
         [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), lin,
          log_t],

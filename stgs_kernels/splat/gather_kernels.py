@@ -182,15 +182,14 @@ splat_gather_kernel = _splat_gather_kernel(GATHER_BLOCK, "splat_gather_kernel")
 splat_gather_wide_kernel = _splat_gather_kernel(GATHER_WIDE_BLOCK, "splat_gather_wide_kernel")
 
 
+# the summing kernel of each block width
+SUMMING_KERNELS = {GATHER_BLOCK: splat_gather_kernel, GATHER_WIDE_BLOCK: splat_gather_wide_kernel}
+
+
 def gather_block(channels: int) -> int:
     """Channels a summing thread holds: 4 up to 4 channels, else 24 (one block for GaussianFormer's 18 channels
     and the probabilistic mode's 20)."""
     return GATHER_BLOCK if channels <= GATHER_BLOCK else GATHER_WIDE_BLOCK
-
-
-def gather_kernel_of(block: int):
-    """The summing kernel of a block width (:func:`gather_block`)."""
-    return splat_gather_kernel if block == GATHER_BLOCK else splat_gather_wide_kernel
 
 
 def _register_overloads() -> None:
