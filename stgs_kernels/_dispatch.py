@@ -27,8 +27,8 @@ def _eager(args) -> bool:
                 return False  # a subclass, or a meta tensor (the op's fake implementation sizes the outputs)
         elif isinstance(a, (list, tuple)):
             for t in a:
-                if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or t.requires_grad):
-                    return False  # the Function below does not track tensors inside lists
+                if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or t.requires_grad or t.is_meta):
+                    return False  # the Function below does not track tensors inside lists; meta: as above
     return True
 
 

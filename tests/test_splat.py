@@ -172,6 +172,87 @@ def test_sqrt_det_against_float64_torch(device, dtype):
         assert torch.autograd.gradcheck(_sqrt_det, (small,), eps=1e-7, atol=1e-8, rtol=1e-5)
 
 
+def _torch_weights(opacities, features, norm, valid, probabilistic, opacity_in_geometry):
+    """What ``stgs::gaussian_weights`` computes, in torch: dropped rows 0 (``geo`` 1 unless the opacity is in it)."""
+    a = torch.where(valid, opacities, 0.0)
+    f = torch.where(valid[:, None], features, 0.0)
+    geo = a if opacity_in_geometry else 0 * a + 1  # (differentiable, with zero gradient)
+    if not probabilistic:
+        return a[:, None] * f, geo
+    p = a * torch.where(valid, norm, 0.0) * (2 * math.pi) ** -1.5
+    return torch.cat([p[:, None] * f, p[:, None], valid[:, None].to(p.dtype)], 1), geo
+
+
+def test_finite_rows_against_torch(device):
+    """``stgs::finite_rows``: True where every value of a row of every tensor (1 to 5, any widths, 0 included)
+    is finite; NaN, +-inf in each tensor and column; the output starts uninitialised."""
+    from stgs_kernels.splat.custom_ops import _finite_rows
+
+    gen = torch.Generator().manual_seed(12)
+    n = 300
+    tensors = [torch.randn(n, w, generator=gen) for w in (3, 1, 18, 0, 7)]
+    for t in tensors[:3] + tensors[4:]:
+        rows = torch.randint(0, n, (40,), generator=gen)
+        cols = torch.randint(0, t.shape[1], (40,), generator=gen)
+        t[rows, cols] = torch.tensor([float("nan"), float("inf"), float("-inf"), 1e38])[torch.arange(40) % 4]
+    for count in range(1, 6):
+        got = _finite_rows([t.to(device) for t in tensors[:count]])
+        want = torch.stack([torch.isfinite(t).all(1) for t in tensors[:count]]).all(0)
+        assert got.dtype == torch.bool and torch.equal(got.cpu(), want), count
+    assert 0 < int(want.sum()) < n
+    with pytest.raises(ValueError, match="1 to 5"):
+        _finite_rows([tensors[0].to(device)] * 6)
+
+
+@pytest.mark.parametrize("probabilistic,opacity_in_geometry", [(False, False), (True, False), (True, True)])
+def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry):
+    """``stgs::gaussian_weights`` (the rows F and geometry opacities the splatting kernels read) and its backward
+    against torch, with dropped rows holding NaN and inf (their outputs and gradients exactly 0, never NaN), every
+    output and gradient buffer poisoned; float64 gradcheck."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    gen = torch.Generator().manual_seed(13)
+    for n, C, dtype in [(1, 1, torch.float32), (37, 18, torch.float32), (260, 5, torch.float64)]:
+        a = torch.rand(n, generator=gen, dtype=dtype)
+        f = torch.randn(n, C, generator=gen, dtype=dtype)
+        norm = torch.rand(n, generator=gen, dtype=dtype) * 10 if probabilistic else torch.empty(0, dtype=dtype)
+        valid = torch.rand(n, generator=gen) > 0.2
+        valid[0] = True
+        bad = ~valid
+        a[bad] = float("nan")
+        f[bad.nonzero()[::2, 0]] = float("inf")
+        if probabilistic:
+            norm[bad.nonzero()[1::2, 0]] = float("nan")
+        ins = [t.to(device).requires_grad_() for t in (a, f, norm)]
+        w, geo = ops._gaussian_weights(ins[0], ins[1], ins[2], valid.to(device), probabilistic, opacity_in_geometry)
+        ref_ins = [t.clone().requires_grad_() for t in (a, f, norm)]
+        w_want, geo_want = _torch_weights(*ref_ins, valid, probabilistic, opacity_in_geometry)
+        tol = 1e-6 if dtype == torch.float32 else 1e-12
+        assert_close(w, w_want.detach(), rtol=tol, atol=tol, what="weights")
+        assert_close(geo, geo_want.detach(), rtol=tol, atol=tol, what="geo")
+        gw = torch.randn(w.shape, generator=gen, dtype=dtype)
+        gg = torch.randn(geo.shape, generator=gen, dtype=dtype)
+        grads = torch.autograd.grad([w, geo], ins, [gw.to(device), gg.to(device)], allow_unused=True)
+        grads_want = torch.autograd.grad([w_want, geo_want], ref_ins, [gw, gg], allow_unused=True)
+        for name, g, want, t in zip(["opacities", "features", "norm"], grads, grads_want, ins):
+            if want is None:  # additive: norm is not read
+                assert g is None or (g == 0).all(), name
+                continue
+            want = torch.nan_to_num(want, nan=0.0)  # torch's where passes NaN only to the branch not taken
+            assert torch.isfinite(g).all(), name
+            assert_close(g, want, rtol=tol, atol=tol, what=f"grad {name}")
+            assert (g[bad.to(device)] == 0).all(), f"grad {name} of dropped rows"
+    small = [t.to(device).requires_grad_() for t in (torch.rand(6, dtype=torch.float64),
+                                                      torch.randn(6, 3, dtype=torch.float64),
+                                                      torch.rand(6, dtype=torch.float64) if probabilistic else
+                                                      torch.empty(0, dtype=torch.float64))]
+    keep = torch.tensor([True, True, False, True, True, True], device=device)
+    assert torch.autograd.gradcheck(
+        lambda a, f, nm: ops._gaussian_weights(a, f, nm, keep, probabilistic, opacity_in_geometry), small,
+        eps=1e-6, atol=1e-8, rtol=1e-6)
+
+
 def test_inverse_covariance_and_support_rows_all_written(device):
     """Kernel outputs start as NaN / -1 inside the op; every row must come back equal to the reference."""
     m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)
@@ -180,7 +261,7 @@ def test_inverse_covariance_and_support_rows_all_written(device):
     assert_close(inv, ref.inverse_covariance(s.detach().double().cpu(), r.detach().double().cpu()).reshape(n, 6),
                  rtol=1e-5, atol=1e-4, what="inverse covariance")  # entries reach 1 / 0.1^2 = 100 (float32)
     radius = s.detach().amax(-1).reshape(n)
-    valid = torch.ones(n, dtype=torch.int32, device=device)
+    valid = torch.ones(n, dtype=torch.bool, device=device)
     box, chunk_end = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
                                     ODD.voxel_size, list(ODD.shape), 7)
     lo, size = ref.support_boxes(m.detach().reshape(n, 3).cpu(), inv.cpu(), radius.cpu(), ODD, "cube", 3.0)

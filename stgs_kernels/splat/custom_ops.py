@@ -1,7 +1,7 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
-``stgs::splat_support``, ``stgs::splat_forward``, ``stgs::probabilistic_finish`` and their backward ops) with
-their fake tensors and autograd: each only sizes its outputs and launches the Warp kernels of ``kernels.py``
-(and ``gather_kernels.py``). Inputs arrive checked, flattened and in the compute dtype from the public functions
+``stgs::finite_rows``, ``stgs::gaussian_weights``, ``stgs::splat_support``, ``stgs::splat_forward``,
+``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd: each only sizes its
+outputs and launches the Warp kernels of ``kernels.py`` (and ``weight_kernels.py``, ``gather_kernels.py``). Inputs arrive checked, flattened and in the compute dtype from the public functions
 (``op.py``).
 """
 
@@ -15,6 +15,7 @@ from .. import _warp
 from .._dispatch import registered_op
 from . import gather_kernels as G
 from . import kernels as K
+from . import weight_kernels as W
 
 
 _scalar = _warp.scalar
@@ -134,6 +135,95 @@ def _sqrt_det_grad(ctx, grad):
 
 
 _sqrt_det.register_autograd(_sqrt_det_grad, setup_context=_sqrt_det_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# which Gaussians count, and the weights they splat (weight_kernels.py)
+
+MAX_FINITE_ROWS = 5  # tensors finite_rows checks in one launch
+
+
+@registered_op("stgs::finite_rows")
+def _finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
+    """``[N]`` bool: True where row n of every tensor of ``rows`` (1 to 5 tensors ``[N, w]`` of one float dtype)
+    is finite. Not differentiable."""
+    if not 1 <= len(rows) <= MAX_FINITE_ROWS:
+        raise ValueError(f"finite_rows takes 1 to {MAX_FINITE_ROWS} tensors, got {len(rows)}")
+    n = rows[0].shape[0]
+    valid = torch.empty(n, dtype=torch.bool, device=rows[0].device)
+    if n > 0:
+        slots = list(rows) + [rows[0].new_empty(n, 0)] * (MAX_FINITE_ROWS - len(rows))
+        _warp.launch(_warp.concrete_kernel(W.finite_rows_kernel, rows[0].dtype), n, [*slots, valid], like=rows[0])
+    return valid
+
+
+@_finite_rows.register_fake
+def _(rows):
+    return rows[0].new_empty(rows[0].shape[0], dtype=torch.bool)
+
+
+@registered_op("stgs::gaussian_weights")
+def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor,
+                      probabilistic: bool, opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """``weights [N, C]`` (``[N, C + 2]`` probabilistic) and ``geo [N]`` of ``weight_kernels.gaussian_weights_kernel``
+    from ``opacities [N]``, ``features [N, C]``, ``norm [N]`` (probabilistic; else empty) and ``valid [N]`` bool,
+    every element stored."""
+    n, channels = features.shape
+    weights = _empty(features, n, channels + (2 if probabilistic else 0))
+    geo = _empty(features, n)
+    if n > 0:
+        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_kernel, features.dtype), n,
+                     [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), weights, geo],
+                     like=features)
+    return weights, geo
+
+
+@_gaussian_weights.register_fake
+def _(opacities, features, norm, valid, probabilistic, opacity_in_geometry):
+    n, channels = features.shape
+    return features.new_empty(n, channels + (2 if probabilistic else 0)), features.new_empty(n)
+
+
+@registered_op("stgs::gaussian_weights_backward")
+def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tensor, opacities: torch.Tensor,
+                               features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor, probabilistic: bool,
+                               opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    n = features.shape[0]
+    grad_opacities = _empty(opacities, n)
+    grad_features = _empty(features, *features.shape)
+    grad_norm = _empty(norm, norm.shape[0]) if probabilistic else torch.zeros_like(norm)
+    if n > 0:
+        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype), n,
+                     [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry),
+                      _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
+                     like=features)
+    return grad_opacities, grad_features, grad_norm
+
+
+@_gaussian_weights_backward.register_fake
+def _(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic, opacity_in_geometry):
+    return torch.empty_like(opacities), torch.empty_like(features), torch.empty_like(norm)
+
+
+def _gaussian_weights_setup(ctx, inputs, output):
+    opacities, features, norm, valid, probabilistic, opacity_in_geometry = inputs
+    ctx.save_for_backward(opacities, features, norm, valid)
+    ctx.flags = (probabilistic, opacity_in_geometry)
+
+
+def _gaussian_weights_grad(ctx, grad_weights, grad_geo):
+    opacities, features, norm, valid = ctx.saved_tensors
+    probabilistic, opacity_in_geometry = ctx.flags
+    if grad_weights is None:
+        grad_weights = features.new_zeros(features.shape[0], features.shape[1] + (2 if probabilistic else 0))
+    if grad_geo is None:
+        grad_geo = opacities.new_zeros(opacities.shape)
+    go, gf, gn = _gaussian_weights_backward(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic,
+                                            opacity_in_geometry)
+    return go, gf, gn, None, None, None  # valid, probabilistic, opacity_in_geometry
+
+
+_gaussian_weights.register_autograd(_gaussian_weights_grad, setup_context=_gaussian_weights_setup)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -144,7 +144,7 @@ def support_kernel(
     means: wp.array2d(dtype=Any),
     inv_cov: wp.array2d(dtype=Any),
     cube_radius: wp.array(dtype=Any),
-    valid: wp.array(dtype=wp.int32),
+    valid: wp.array(dtype=wp.bool),
     support: int,
     sigma: Any,
     min_cube_voxels: int,
@@ -182,7 +182,7 @@ def support_kernel(
     finite = finite and wp.isfinite(det)
     finite = finite and wp.isfinite(a00) and wp.isfinite(a01) and wp.isfinite(a02)
     finite = finite and wp.isfinite(a11) and wp.isfinite(a12) and wp.isfinite(a22)
-    ok = valid[i] != 0 and finite and a00 > zero and c22 > zero and det > zero
+    ok = valid[i] and finite and a00 > zero and c22 > zero and det > zero
     rx = wp.vec2i(0, -1)
     ry = wp.vec2i(0, -1)
     rz = wp.vec2i(0, -1)

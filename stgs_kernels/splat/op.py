@@ -83,9 +83,10 @@ def _check_min_cube_radius(r) -> None:
 
 
 def _finite_rows(*tensors: torch.Tensor) -> torch.Tensor:
-    """``[B, K]``: True where every value of Gaussian (b, k) in every tensor ``[B, K, ...]`` is finite."""
-    rows = [t.flatten(2) if t.dim() > 2 else t[..., None] for t in tensors]
-    return torch.isfinite(torch.cat(rows, dim=-1)).all(-1)
+    """``[B, K]`` bool: True where every value of Gaussian (b, k) in every tensor ``[B, K, ...]`` (up to five, of one
+    dtype) is finite; one kernel (``stgs::finite_rows``)."""
+    B, K_ = tensors[0].shape[:2]
+    return ops._finite_rows([t.detach().reshape(B * K_, math.prod(t.shape[2:])) for t in tensors]).reshape(B, K_)
 
 
 def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Tensor:
@@ -145,11 +146,12 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
 
 def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
                 opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, sqrt_det=None):
-    """The support and scatter passes shared by both public functions, on checked inputs of the compute dtype:
-    ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
-    (False: the Gaussian is dropped), ``cube_radius [B, K]`` (cube support) or None; the other settings as the
-    public functions take them. ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller
-    knows it exactly (from the scales); otherwise it is computed from ``inv_cov``."""
+    """The weights, support and scatter passes shared by both public functions, on checked inputs of the compute
+    dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
+    bool (False: the Gaussian is dropped; its opacity and features may hold anything, the weights kernel reads
+    them as 0), ``cube_radius [B, K]`` (cube support) or None; the other settings as the public functions take
+    them. ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the
+    scales); otherwise it is computed from ``inv_cov``."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -160,26 +162,23 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     cs = _chunk_size(features, chunk_size)
     # the support kernel reads the cube radius only for cube support
     radius = m.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
+    v = valid.reshape(N)
     box, chunk_end = ops._splat_support(
-        m.detach(), a.detach(), radius,
-        valid.reshape(N).to(torch.int32).contiguous(), SUPPORTS.index(support), float(sigma),
+        m.detach(), a.detach(), radius, v, SUPPORTS.index(support), float(sigma),
         int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), cs,
     )
     X, Y, Z = grid.shape
     args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
     tiles = _forward_tiles(algorithm, features, N, grid, B)
     if mode == "additive":
-        F = (op[:, None] * f).contiguous()
-        lin, _ = ops._splat_forward(m, a, F, op.detach().new_ones(N), *args, False, *tiles)
+        F, geo = ops._gaussian_weights(op, f, op.new_empty(0), v, False, False)  # F = a c
+        lin, _ = ops._splat_forward(m, a, F, geo, *args, False, *tiles)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
     if sqrt_det is None:
         sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see kernels.sqrt_det_kernel)
-    norm = (2.0 * math.pi) ** -1.5 * sqrt_det.reshape(N)
-    p = op * norm
-    F = torch.cat([p[:, None] * f, p[:, None], torch.ones_like(p)[:, None]], dim=1).contiguous()
-    geo = op if opacity_in_geometry else op.detach().new_ones(N)
-    lin, log_t = ops._splat_forward(m, a, F, geo.contiguous(), *args, True, *tiles)
+    F, geo = ops._gaussian_weights(op, f, sqrt_det.reshape(N), v, True, bool(opacity_in_geometry))
+    lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles)
     # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
     occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS)
     occupancy = occupancy.reshape(B, X, Y, Z)
@@ -271,12 +270,11 @@ def splat_gaussians(
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, scales, rotations, opacities, features)
-    # means need no filling: dropped rows are never read by the kernels, and their gradient is the
-    # kernels' zero; scales, rotations, opacities and features feed products whose gradients would be NaN
+    # means need no filling: dropped rows are never read by the kernels, and their gradient is the kernels'
+    # zero; nor opacities and features, which the weights kernel reads as 0 there; scales and rotations feed
+    # the inverse covariance and the normaliser, whose gradients would be NaN (0 * NaN) at a non-finite row
     scales = _where_valid(scales, valid, 1.0)
     rotations = _where_valid(rotations, valid, 0.0)  # the zero quaternion counts as the identity
-    opacities = _where_valid(opacities, valid, 0.0)
-    features = _where_valid(features, valid, 0.0)
     N = B * K_
     inv_cov = ops._inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
                                   float(min_scale))
@@ -339,12 +337,12 @@ def splat_gaussians_cov(
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
-    # means and the cube radius need no filling: the support kernel gives a Gaussian flagged invalid an empty
-    # box, so no kernel reads them and their gradients are the kernels' zeros; inv6 feeds the probabilistic
-    # normaliser (its determinant's gradient is NaN at a NaN row), the opacity and features the product F = a c
-    inv6 = _where_valid(inv6, valid, 0.0)
-    opacities = _where_valid(opacities, valid, 0.0)
-    features = _where_valid(features, valid, 0.0)
+    # means, the cube radius and inv6 need no filling for the splatting kernels: the support kernel gives a
+    # Gaussian flagged invalid an empty box, so none reads them and their gradients are the kernels' zeros; nor
+    # opacities and features, which the weights kernel reads as 0 there. inv6 is filled where it feeds more: the
+    # probabilistic normaliser (its determinant's gradient would be NaN at a NaN row) and the eigenvalues
+    if mode == "probabilistic" or (support == "cube" and max_scales is None):
+        inv6 = _where_valid(inv6, valid, 0.0)
     if support == "cube":
         if max_scales is None:
             a = inv6.detach()

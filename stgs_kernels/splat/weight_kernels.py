@@ -1,0 +1,132 @@
+"""Warp kernels for the per-Gaussian inputs of the splatting passes: which Gaussians count, and the weights each
+one adds into the voxels it touches.
+
+* :func:`finite_rows_kernel`: ``valid[n]``, True where every value of row n of up to five ``[N, w]`` arrays is
+  finite (a Gaussian with any non-finite parameter is dropped).
+* :func:`gaussian_weights_kernel`: the rows ``F`` the splatting kernels multiply by ``g``, and the geometry
+  opacity of the log-transmittance, from opacities ``a [N]``, features ``c [N, C]`` and, in the probabilistic
+  mode, ``norm [N] = |Sigma|^-1/2``:
+  additive ``F = a c``; probabilistic ``F = (p c, p, 1)`` with ``p = a (2 pi)^-3/2 norm``; ``geo = a`` where the
+  opacity enters the geometry term, else 1. Rows of dropped Gaussians are 0 (``geo`` 1), whatever their inputs.
+* :func:`gaussian_weights_backward_kernel`: its gradient, exactly 0 for dropped Gaussians (never ``0 * NaN``).
+
+One thread per Gaussian; generic in the float type.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from ..constants import GAUSS_NORM_3D
+
+
+@wp.func
+def row_finite(a: wp.array2d(dtype=Any), n: int):
+    bad = int(0)
+    for j in range(a.shape[1]):
+        if not wp.isfinite(a[n, j]):
+            bad = 1
+    return bad == 0
+
+
+@wp.kernel(enable_backward=False)
+def finite_rows_kernel(
+    a: wp.array2d(dtype=Any),
+    b: wp.array2d(dtype=Any),
+    c: wp.array2d(dtype=Any),
+    d: wp.array2d(dtype=Any),
+    e: wp.array2d(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
+):
+    """``valid[n]``: every value of row n of ``a`` .. ``e`` (each ``[N, w]``, ``w`` >= 0) is finite."""
+    n = wp.tid()
+    valid[n] = row_finite(a, n) and row_finite(b, n) and row_finite(c, n) and row_finite(d, n) and row_finite(e, n)
+
+
+@wp.kernel(enable_backward=False)
+def gaussian_weights_kernel(
+    opacities: wp.array(dtype=Any),
+    features: wp.array2d(dtype=Any),
+    norm: wp.array(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
+    probabilistic: int,
+    opacity_in_geometry: int,
+    weights: wp.array2d(dtype=Any),
+    geo: wp.array(dtype=Any),
+):
+    """``weights [N, C]`` (additive) or ``[N, C + 2]`` (probabilistic) and ``geo [N]``; ``norm`` is read only by the
+    probabilistic mode (it may be empty otherwise)."""
+    n = wp.tid()
+    n_chan = features.shape[1]
+    zero = opacities.dtype(0.0)
+    one = opacities.dtype(1.0)
+    ok = valid[n]
+    a = wp.where(ok, opacities[n], zero)
+    w = a
+    if probabilistic != 0:
+        w = wp.where(ok, a * opacities.dtype(GAUSS_NORM_3D) * norm[n], zero)
+        weights[n, n_chan] = w
+        weights[n, n_chan + 1] = wp.where(ok, one, zero)
+    for c in range(n_chan):
+        weights[n, c] = wp.where(ok, w * features[n, c], zero)
+    geo[n] = wp.where(opacity_in_geometry != 0, a, one)
+
+
+@wp.kernel(enable_backward=False)
+def gaussian_weights_backward_kernel(
+    opacities: wp.array(dtype=Any),
+    features: wp.array2d(dtype=Any),
+    norm: wp.array(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
+    probabilistic: int,
+    opacity_in_geometry: int,
+    grad_weights: wp.array2d(dtype=Any),
+    grad_geo: wp.array(dtype=Any),
+    grad_opacities: wp.array(dtype=Any),
+    grad_features: wp.array2d(dtype=Any),
+    grad_norm: wp.array(dtype=Any),
+):
+    """Gradients of :func:`gaussian_weights_kernel` with respect to opacities, features and (probabilistic) norm,
+    all written (0 for dropped Gaussians); ``grad_norm`` is written only by the probabilistic mode."""
+    n = wp.tid()
+    n_chan = features.shape[1]
+    zero = opacities.dtype(0.0)
+    ok = valid[n]
+    a = wp.where(ok, opacities[n], zero)
+    w = a
+    scale = opacities.dtype(1.0)  # d w / d a
+    if probabilistic != 0:
+        scale = wp.where(ok, opacities.dtype(GAUSS_NORM_3D) * norm[n], zero)
+        w = a * scale
+    # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
+    gw = zero
+    for c in range(n_chan):
+        g = grad_weights[n, c]
+        gw += wp.where(ok, g * features[n, c], zero)
+        grad_features[n, c] = wp.where(ok, w * g, zero)
+    if probabilistic != 0:
+        gw += wp.where(ok, grad_weights[n, n_chan], zero)
+        grad_norm[n] = wp.where(ok, gw * a * opacities.dtype(GAUSS_NORM_3D), zero)
+    ga = gw * scale
+    if opacity_in_geometry != 0:
+        ga += wp.where(ok, grad_geo[n], zero)
+    grad_opacities[n] = wp.where(ok, ga, zero)
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a1 = wp.array(dtype=scalar)
+        a2 = wp.array2d(dtype=scalar)
+        register(finite_rows_kernel, scalar, {"a": a2, "b": a2, "c": a2, "d": a2, "e": a2})
+        register(gaussian_weights_kernel, scalar,
+                 {"opacities": a1, "features": a2, "norm": a1, "weights": a2, "geo": a1})
+        register(gaussian_weights_backward_kernel, scalar,
+                 {"opacities": a1, "features": a2, "norm": a1, "grad_weights": a2, "grad_geo": a1,
+                  "grad_opacities": a1, "grad_features": a2, "grad_norm": a1})
+
+
+_register_overloads()
