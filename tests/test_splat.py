@@ -651,6 +651,39 @@ def test_probabilistic_finish_writes_every_element(device, monkeypatch):
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
+def test_fallback_semantics(device, monkeypatch):
+    """``fallback_semantics`` fills the voxels no Gaussian counts in (most of a grid with a few Gaussians), through
+    both entries and both algorithms, values and gradients against the reference (the op's buffers poisoned); bad
+    values of it are refused."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    ins = random_gaussians(2, 5, 4, ODD, device, scale=(0.2, 0.6), seed=5)
+    row = torch.tensor([0.25, 0.5, -1.0, 3.0], device=device)
+    ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]
+    want = ref.splat_gaussians(*ref_ins, ODD, mode="probabilistic", support="cube", fallback_semantics=row.cpu())
+    assert (want[1].detach() == 3.0).any(), "the grid must hold fallback voxels"
+    grads_want = torch.autograd.grad(weighted_sum(want), ref_ins)
+    for algorithm in ("scatter", "gather"):
+        out = splat_gaussians(*ins, ODD, mode="probabilistic", support="cube", fallback_semantics=row,
+                              algorithm=algorithm)
+        assert_close(out, tuple(w.detach() for w in want), rtol=1e-4, atol=1e-5, what=algorithm)
+        grads = torch.autograd.grad(weighted_sum(out), ins)
+        for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], grads, grads_want):
+            rel = (g.double().cpu() - w).norm() / w.norm()
+            assert rel < 1e-4, f"{algorithm} grad {name}: relative error {rel:.2e}"
+    m, s, r, a, f = [t.detach() for t in ins]
+    inv = ref.inverse_covariance(s, r)
+    got = splat_gaussians_cov(m, inv, a, f, ODD, mode="probabilistic", fallback_semantics=row.double())
+    want = ref.splat_gaussians_cov(*[t.double().cpu() for t in (m, inv, a, f)], ODD, mode="probabilistic",
+                                   fallback_semantics=row.cpu())
+    assert_close(got, want, rtol=1e-4, atol=1e-5, what="cov entry")
+    for bad, kw, word in [(row[:3], {}, "shape"), (row[None], {}, "shape"), (row, {"mode": "additive"}, "probabilistic"),
+                          (row.long(), {}, "fallback_semantics")]:
+        with pytest.raises((ValueError, TypeError), match=word):
+            splat_gaussians(*ins, ODD, **{"mode": "probabilistic", **kw}, fallback_semantics=bad)
+
+
 @pytest.mark.parametrize("mode", MODES)
 def test_gather_and_scatter_agree_with_gradients(device, mode):
     grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)

@@ -26,7 +26,6 @@ import torch
 import torch.nn as nn
 
 from .._checks import TensorMemo, bounded_cache
-from ..constants import PROB_EPS
 from ..grid import GridSpec
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_gaussians_cov
 
@@ -184,13 +183,13 @@ class ProbLocalAggregator(_Aggregator):
         single = pts.dim() == 2 or pts.shape[0] == 1
         pts, means3D, opas, semantics, max_scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
         idx = self._voxel_index(pts)
-        occ, sem, density, prob = splat_gaussians_cov(
-            means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
-            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True)
         C = semantics.shape[-1]
-        logits = self._gather(sem, idx)
-        empty = (self._gather(prob, idx) <= PROB_EPS)[..., None]
-        # GaussianFormer-2's fallback row, broadcast over the points (no grid-sized fill)
-        logits = torch.where(empty, _fallback_row(C, logits.dtype, logits.device), logits)
-        out = (logits, self._gather(occ, idx), self._gather(density, idx))
+        # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
+        fallback = _fallback_row(C, means3D.dtype if means3D.dtype == torch.float64 else torch.float32,
+                                 means3D.device)
+        occ, sem, density, _ = splat_gaussians_cov(
+            means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
+            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True,
+            fallback_semantics=fallback)
+        out = (self._gather(sem, idx), self._gather(occ, idx), self._gather(density, idx))
         return tuple(o[0] for o in out) if single else out

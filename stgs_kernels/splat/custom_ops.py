@@ -409,21 +409,23 @@ def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, 
 
 
 @registered_op("stgs::probabilistic_finish")
-def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
+                          fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``lin [V, C + 2]`` (per voxel ``sum p c``, ``sum p``, ``sum g``), ``log_t [V]`` -> ``occupancy [V]``,
-    ``semantics [V, C]`` (``kernels.probabilistic_finish_kernel``), every element stored."""
+    ``semantics [V, C]`` (``kernels.probabilistic_finish_kernel``; ``fallback [C]`` where ``sum p <= eps``, or
+    empty for ``1 / C``), every element stored. No gradient flows to ``fallback``."""
     v, channels = lin.shape[0], lin.shape[1] - 2
     occupancy = _empty(lin, v)
     semantics = _empty(lin, v, channels)
     if v > 0:
         dt = lin.dtype
         _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v,
-                     [lin, log_t, _scalar(dt, eps), occupancy, semantics], like=lin)
+                     [lin, log_t, _scalar(dt, eps), fallback, occupancy, semantics], like=lin)
     return occupancy, semantics
 
 
 @_probabilistic_finish.register_fake
-def _(lin, log_t, eps):
+def _(lin, log_t, eps, fallback):
     return lin.new_empty(lin.shape[0]), lin.new_empty(lin.shape[0], lin.shape[1] - 2)
 
 
@@ -446,7 +448,7 @@ def _(grad_occupancy, grad_semantics, lin, log_t, eps):
 
 
 def _probabilistic_finish_setup(ctx, inputs, output):
-    lin, log_t, eps = inputs
+    lin, log_t, eps, fallback = inputs
     ctx.save_for_backward(lin, log_t)
     ctx.eps = eps
 
@@ -458,7 +460,7 @@ def _probabilistic_finish_grad(ctx, grad_occupancy, grad_semantics):
     if grad_semantics is None:
         grad_semantics = lin.new_zeros(lin.shape[0], lin.shape[1] - 2)
     grad_lin, grad_log_t = _probabilistic_finish_backward(grad_occupancy, grad_semantics, lin, log_t, ctx.eps)
-    return grad_lin, grad_log_t, None  # eps
+    return grad_lin, grad_log_t, None, None  # eps, fallback
 
 
 _probabilistic_finish.register_autograd(_probabilistic_finish_grad, setup_context=_probabilistic_finish_setup)

@@ -491,11 +491,13 @@ def probabilistic_finish_kernel(
     lin: wp.array2d(dtype=Any),
     log_t: wp.array(dtype=Any),
     eps: Any,
+    fallback: wp.array(dtype=Any),
     occupancy: wp.array(dtype=Any),
     semantics: wp.array2d(dtype=Any),
 ):
     """The probabilistic mode's outputs of one voxel from its sums (``lin`` rows ``(sum p c, sum p, sum g)``):
-    ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``1 / C``."""
+    ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``fallback``
+    (``[C]``), or ``1 / C`` where ``fallback`` is empty."""
     v = wp.tid()
     n_chan = semantics.shape[1]
     one = type(eps)(1.0)
@@ -505,6 +507,9 @@ def probabilistic_finish_kernel(
         inv = one / den
         for c in range(n_chan):
             semantics[v, c] = lin[v, c] * inv
+    elif fallback.shape[0] > 0:
+        for c in range(n_chan):
+            semantics[v, c] = fallback[c]
     else:
         uniform = one / type(eps)(n_chan)
         for c in range(n_chan):
@@ -558,7 +563,7 @@ def _register_overloads() -> None:
         overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         overload(sqrt_det_kernel, {"inv_cov": a2, "tiny": scalar, "out": a1})
         overload(probabilistic_finish_kernel,
-                 {"lin": a2, "log_t": a1, "eps": scalar, "occupancy": a1, "semantics": a2})
+                 {"lin": a2, "log_t": a1, "eps": scalar, "fallback": a1, "occupancy": a1, "semantics": a2})
         overload(probabilistic_finish_backward_kernel,
                  {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2, "grad_lin": a2,
                   "grad_log_t": a1})

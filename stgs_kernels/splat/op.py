@@ -77,6 +77,21 @@ def _check_common(
     return B, K_, C, dtype
 
 
+def _check_fallback(fallback, mode: str, C: int, device: torch.device, dtype: torch.dtype) -> Optional[torch.Tensor]:
+    """``fallback_semantics`` checked (``[C]``, on ``device``; its values are taken as given, unread on the host so
+    that a call never waits for the GPU) and in ``dtype``, or None."""
+    if fallback is None:
+        return None
+    if mode != "probabilistic":
+        raise ValueError("fallback_semantics is for mode='probabilistic' only")
+    check_float("fallback_semantics", fallback)
+    if tuple(fallback.shape) != (C,):
+        raise ValueError(f"fallback_semantics must have shape [C] = [{C}], got {tuple(fallback.shape)}")
+    if fallback.device != device:
+        raise ValueError(f"fallback_semantics is on {fallback.device} but means is on {device}")
+    return fallback.detach().to(dtype).contiguous()
+
+
 def _check_min_cube_radius(r) -> None:
     if isinstance(r, bool) or not isinstance(r, int) or r < 0:
         raise ValueError(f"min_cube_radius must be an integer >= 0, got {r!r}")
@@ -145,13 +160,14 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
 
 
 def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, sqrt_det=None):
+                opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
     """The weights, support and scatter passes shared by both public functions, on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
     bool (False: the Gaussian is dropped; its opacity and features may hold anything, the weights kernel reads
     them as 0), ``cube_radius [B, K]`` (cube support) or None; the other settings as the public functions take
     them. ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the
-    scales); otherwise it is computed from ``inv_cov``."""
+    scales); otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics`` (``[C]``,
+    the compute dtype) or None."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -180,7 +196,8 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     F, geo = ops._gaussian_weights(op, f, sqrt_det.reshape(N), v, True, bool(opacity_in_geometry))
     lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles)
     # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
-    occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS)
+    fallback = lin.new_empty(0) if fallback is None else fallback
+    occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS, fallback)
     occupancy = occupancy.reshape(B, X, Y, Z)
     semantics = semantics.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     if extras:
@@ -198,7 +215,7 @@ _COMMON_DOC = """
             semantics [B, C, X, Y, Z])`` with ``occupancy = 1 - prod_i (1 - o_i g_i)`` and ``semantics =
             sum_i p_i c_i / sum_i p_i``, ``p_i = a_i g_i (2 pi)^-3/2 |Sigma_i|^-1/2``. ``o_i = 1`` by default
             (as GaussianFormer-2's code, which leaves a_i out of the geometry term); ``o_i = a_i`` with
-            ``opacity_in_geometry=True``. Voxels with ``sum_i p_i <= 1e-9`` get uniform semantics ``1/C``.
+            ``opacity_in_geometry=True``. Voxels with ``sum_i p_i <= 1e-9`` get ``fallback_semantics``.
             Each factor ``1 - o_i g_i`` is clamped to at least 1e-6 so the log-space product stays finite.
         support: ``"ellipsoid"``: a Gaussian touches the voxels whose centres lie in the axis-aligned box of
             its ``sigma``-sigma ellipsoid (half-extent ``sigma * sqrt(Sigma_jj)`` along axis j).
@@ -207,6 +224,9 @@ _COMMON_DOC = """
             (``min_cube_radius`` defaults to 1, GaussianFormer-2's ``radii_min``).
         sigma: support size in standard deviations (GaussianFormer's ``scale_multiplier``), default 3.
         opacity_in_geometry: see ``mode``; probabilistic only.
+        fallback_semantics: probabilistic only: ``[C]`` semantics of the voxels where ``sum_i p_i <= 1e-9`` (no
+            gradient flows to it); default uniform ``1/C``. GaussianFormer-2 uses ``1/(C-1)`` for every class but
+            the last (empty) and 0 for that one (``compat.gaussianformer.ProbLocalAggregator`` passes it).
         extras: probabilistic only: also return ``density = sum_i g_i`` and ``probability = sum_i p_i``, both
             ``[B, X, Y, Z]`` (GaussianFormer-2's ``density`` and normaliser).
         chunk_size: voxels per work item of the scattering passes (tuning only).
@@ -241,6 +261,7 @@ def splat_gaussians(
     *,
     opacity_in_geometry: bool = False,
     extras: bool = False,
+    fallback_semantics: Optional[torch.Tensor] = None,
     min_scale: float = MIN_SCALE,
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
@@ -265,6 +286,7 @@ def splat_gaussians(
                                  {"scales": scales, "rotations": rotations})
     _check_min_cube_radius(min_cube_radius)
     _check_algorithm(algorithm)
+    fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
@@ -286,7 +308,7 @@ def splat_gaussians(
     return _splat_core(means, inv_cov, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
                        support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
                        chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
-                       sqrt_det=sqrt_det)
+                       fallback=fallback, sqrt_det=sqrt_det)
 
 
 def splat_gaussians_cov(
@@ -302,6 +324,7 @@ def splat_gaussians_cov(
     max_scales: Optional[torch.Tensor] = None,
     opacity_in_geometry: bool = False,
     extras: bool = False,
+    fallback_semantics: Optional[torch.Tensor] = None,
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
     algorithm: str = "auto",
@@ -334,6 +357,7 @@ def splat_gaussians_cov(
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma, others)
     _check_min_cube_radius(min_cube_radius)
     _check_algorithm(algorithm)
+    fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
     valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
@@ -354,4 +378,5 @@ def splat_gaussians_cov(
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
                        support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm)
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+                       fallback=fallback)

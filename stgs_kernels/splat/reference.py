@@ -130,7 +130,7 @@ def splat_core(means, inv_cov6, feats, geo_opacity, valid, cube_radius, grid: Gr
 
 
 def _finalise(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-              opacity_in_geometry, extras, min_cube_radius):
+              opacity_in_geometry, extras, min_cube_radius, fallback_semantics):
     B, K, C = features.shape
     X, Y, Z = grid.shape
     zero = torch.zeros((), dtype=features.dtype, device=features.device)
@@ -147,8 +147,8 @@ def _finalise(means, inv6, opacities, features, valid, cube_radius, grid, mode, 
     lin, log_t = splat_core(means, inv6, F, geo, valid, cube_radius, grid, support, sigma, True, min_cube_radius)
     occupancy = (1 - torch.exp(log_t)).reshape(B, X, Y, Z)
     num, den, density = lin[..., :C], lin[..., C], lin[..., C + 1]
-    sem = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None],
-                      torch.full_like(num, 1.0 / C))
+    fallback = torch.full_like(num, 1.0 / C) if fallback_semantics is None else fallback_semantics.to(num).detach()
+    sem = torch.where((den > PROB_EPS)[..., None], num / den.clamp_min(PROB_EPS)[..., None], fallback)
     sem = sem.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     if extras:
         return occupancy, sem, density.reshape(B, X, Y, Z), den.reshape(B, X, Y, Z)
@@ -164,7 +164,7 @@ def _rows_finite(*ts):
 
 
 def splat_gaussians(means, scales, rotations, opacities, features, grid, mode="additive", support="ellipsoid",
-                    sigma=3.0, *, opacity_in_geometry=False, extras=False, min_scale=1e-4,
+                    sigma=3.0, *, opacity_in_geometry=False, extras=False, fallback_semantics=None, min_scale=1e-4,
                     min_cube_radius=1):
     """Reference twin of :func:`stgs_kernels.splat_gaussians`."""
     opacities = opacities.reshape(means.shape[:2])
@@ -176,12 +176,12 @@ def splat_gaussians(means, scales, rotations, opacities, features, grid, mode="a
     inv6 = inverse_covariance(scales, rotations, min_scale)
     cube_radius = scales.detach().clamp(min_scale, MAX_SCALE).amax(-1)
     return _finalise(means, inv6, opacities, features, valid, cube_radius, grid, mode, support, sigma,
-                     opacity_in_geometry, extras, min_cube_radius)
+                     opacity_in_geometry, extras, min_cube_radius, fallback_semantics)
 
 
 def splat_gaussians_cov(means, inv_cov, opacities, features, grid, mode="additive", support="ellipsoid",
                         sigma=3.0, *, max_scales=None, opacity_in_geometry=False, extras=False,
-                        min_cube_radius=1):
+                        fallback_semantics=None, min_cube_radius=1):
     """Reference twin of :func:`stgs_kernels.splat_gaussians_cov`."""
     if inv_cov.dim() == 4:
         A = 0.5 * (inv_cov + inv_cov.transpose(-1, -2))
@@ -198,4 +198,4 @@ def splat_gaussians_cov(means, inv_cov, opacities, features, grid, mode="additiv
         max_scales = lam.clamp_min(torch.finfo(inv6.dtype).tiny).rsqrt()
     max_scales = torch.where(valid, max_scales, torch.zeros_like(max_scales))
     return _finalise(means, inv6, opacities, features, valid, max_scales, grid, mode, support, sigma,
-                     opacity_in_geometry, extras, min_cube_radius)
+                     opacity_in_geometry, extras, min_cube_radius, fallback_semantics)
