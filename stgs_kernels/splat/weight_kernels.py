@@ -46,6 +46,19 @@ def finite_rows_kernel(
     valid[n] = row_finite(a, n) and row_finite(b, n) and row_finite(c, n) and row_finite(d, n) and row_finite(e, n)
 
 
+@wp.func
+def opacity_and_density(opacities: wp.array(dtype=Any), norm: wp.array(dtype=Any), ok: bool, probabilistic: int,
+                        n: int):
+    """``(a, s)`` of Gaussian n: its opacity (0 if dropped) and the factor ``w = a s`` of its weight: 1 (additive) or
+    ``(2 pi)^-3/2 norm`` (probabilistic; 0 if dropped)."""
+    zero = opacities.dtype(0.0)
+    a = wp.where(ok, opacities[n], zero)
+    s = opacities.dtype(1.0)
+    if probabilistic != 0:
+        s = wp.where(ok, opacities.dtype(GAUSS_NORM_3D) * norm[n], zero)
+    return a, s
+
+
 @wp.kernel(enable_backward=False)
 def gaussian_weights_kernel(
     opacities: wp.array(dtype=Any),
@@ -64,10 +77,9 @@ def gaussian_weights_kernel(
     zero = opacities.dtype(0.0)
     one = opacities.dtype(1.0)
     ok = valid[n]
-    a = wp.where(ok, opacities[n], zero)
-    w = a
+    a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)
+    w = a * s
     if probabilistic != 0:
-        w = wp.where(ok, a * opacities.dtype(GAUSS_NORM_3D) * norm[n], zero)
         weights[n, n_chan] = w
         weights[n, n_chan + 1] = wp.where(ok, one, zero)
     for c in range(n_chan):
@@ -95,12 +107,8 @@ def gaussian_weights_backward_kernel(
     n_chan = features.shape[1]
     zero = opacities.dtype(0.0)
     ok = valid[n]
-    a = wp.where(ok, opacities[n], zero)
-    w = a
-    scale = opacities.dtype(1.0)  # d w / d a
-    if probabilistic != 0:
-        scale = wp.where(ok, opacities.dtype(GAUSS_NORM_3D) * norm[n], zero)
-        w = a * scale
+    a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)  # w = a s, so d w / d a = s
+    w = a * s
     # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
     gw = zero
     for c in range(n_chan):
@@ -110,7 +118,7 @@ def gaussian_weights_backward_kernel(
     if probabilistic != 0:
         gw += wp.where(ok, grad_weights[n, n_chan], zero)
         grad_norm[n] = wp.where(ok, gw * a * opacities.dtype(GAUSS_NORM_3D), zero)
-    ga = gw * scale
+    ga = gw * s
     if opacity_in_geometry != 0:
         ga += wp.where(ok, grad_geo[n], zero)
     grad_opacities[n] = wp.where(ok, ga, zero)
