@@ -206,26 +206,51 @@ def test_finite_rows_against_torch(device):
 
 @pytest.mark.parametrize("probabilistic,opacity_in_geometry", [(False, False), (True, False), (True, True)])
 def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry):
-    """``stgs::gaussian_weights`` (the rows F and geometry opacities the splatting kernels read) and its backward
-    against torch, with dropped rows holding NaN and inf (their outputs and gradients exactly 0, never NaN), every
-    output and gradient buffer poisoned; float64 gradcheck."""
+    """``stgs::gaussian_weights`` (which Gaussians count, the rows F and geometry opacities the splatting kernels
+    read) and its backward against torch: Gaussians dropped by the caller's flags, by a NaN or inf in the opacity,
+    features or normaliser, or in one of the extra tensors it checks (its output and gradients exactly 0, never
+    NaN); with and without flags and extra tensors; every output and gradient buffer poisoned; float64 gradcheck."""
     from stgs_kernels.splat import custom_ops as ops
 
     monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
     gen = torch.Generator().manual_seed(13)
-    for n, C, dtype in [(1, 1, torch.float32), (37, 18, torch.float32), (260, 5, torch.float64)]:
+    for n, C, dtype, n_more, with_flags in [(1, 1, torch.float32, 0, False), (37, 18, torch.float32, 3, True),
+                                            (260, 5, torch.float64, 2, False), (90, 3, torch.float32, 1, True)]:
         a = torch.rand(n, generator=gen, dtype=dtype)
         f = torch.randn(n, C, generator=gen, dtype=dtype)
         norm = torch.rand(n, generator=gen, dtype=dtype) * 10 if probabilistic else torch.empty(0, dtype=dtype)
-        valid = torch.rand(n, generator=gen) > 0.2
-        valid[0] = True
-        bad = ~valid
-        a[bad] = float("nan")
-        f[bad.nonzero()[::2, 0]] = float("inf")
+        more = [torch.randn(n, w, generator=gen, dtype=dtype) for w in (3, 6, 1)[:n_more]]
+        flags = torch.rand(n, generator=gen) > 0.1
+        flags[0] = True
+        kinds = torch.randint(0, 4 + n_more, (n,), generator=gen)  # what breaks a row, where it breaks
+        broken = torch.rand(n, generator=gen) < 0.3
+        broken[0] = False
+        for i in broken.nonzero()[:, 0].tolist():
+            k = int(kinds[i])
+            bad_value = float("nan") if i % 2 else float("inf")
+            if k == 0:
+                a[i] = bad_value
+            elif k == 1 or (k == 2 and not probabilistic):
+                f[i, i % C] = -bad_value
+            elif k == 2:
+                norm[i] = bad_value
+            elif k == 3:
+                flags[i] = False
+            else:
+                more[k - 4][i, 0] = bad_value
+        if not with_flags:
+            flags = torch.ones(n, dtype=torch.bool)
+        valid = flags & torch.isfinite(a) & torch.isfinite(f).all(1)
+        for t in more:
+            valid &= torch.isfinite(t).all(1)
         if probabilistic:
-            norm[bad.nonzero()[1::2, 0]] = float("nan")
+            valid &= torch.isfinite(norm)
+        assert int(valid.sum()) > 0 and (n == 1 or int((~valid).sum()) > 0)
         ins = [t.to(device).requires_grad_() for t in (a, f, norm)]
-        w, geo = ops._gaussian_weights(ins[0], ins[1], ins[2], valid.to(device), probabilistic, opacity_in_geometry)
+        given = flags.to(device) if with_flags else torch.empty(0, dtype=torch.bool, device=device)
+        w, geo, got_valid = ops._gaussian_weights(ins[0], ins[1], ins[2], given, [t.to(device) for t in more],
+                                                  probabilistic, opacity_in_geometry)
+        assert torch.equal(got_valid.cpu(), valid)
         ref_ins = [t.clone().requires_grad_() for t in (a, f, norm)]
         w_want, geo_want = _torch_weights(*ref_ins, valid, probabilistic, opacity_in_geometry)
         tol = 1e-6 if dtype == torch.float32 else 1e-12
@@ -242,15 +267,17 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
             want = torch.nan_to_num(want, nan=0.0)  # torch's where passes NaN only to the branch not taken
             assert torch.isfinite(g).all(), name
             assert_close(g, want, rtol=tol, atol=tol, what=f"grad {name}")
-            assert (g[bad.to(device)] == 0).all(), f"grad {name} of dropped rows"
+            assert (g[~valid.to(device)] == 0).all(), f"grad {name} of dropped rows"
     small = [t.to(device).requires_grad_() for t in (torch.rand(6, dtype=torch.float64),
                                                       torch.randn(6, 3, dtype=torch.float64),
                                                       torch.rand(6, dtype=torch.float64) if probabilistic else
                                                       torch.empty(0, dtype=torch.float64))]
     keep = torch.tensor([True, True, False, True, True, True], device=device)
     assert torch.autograd.gradcheck(
-        lambda a, f, nm: ops._gaussian_weights(a, f, nm, keep, probabilistic, opacity_in_geometry), small,
+        lambda a, f, nm: ops._gaussian_weights(a, f, nm, keep, [], probabilistic, opacity_in_geometry)[:2], small,
         eps=1e-6, atol=1e-8, rtol=1e-6)
+    with pytest.raises(ValueError, match="at most 3"):
+        ops._gaussian_weights(*[t.detach() for t in small], keep, [small[1].detach()] * 4, probabilistic, False)
 
 
 def test_inverse_covariance_and_support_rows_all_written(device):

@@ -162,26 +162,36 @@ def _(rows):
     return rows[0].new_empty(rows[0].shape[0], dtype=torch.bool)
 
 
+MAX_MORE_ROWS = 3  # tensors gaussian_weights also checks for finiteness
+
+
 @registered_op("stgs::gaussian_weights")
-def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor,
-                      probabilistic: bool, opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """``weights [N, C]`` (``[N, C + 2]`` probabilistic) and ``geo [N]`` of ``weight_kernels.gaussian_weights_kernel``
-    from ``opacities [N]``, ``features [N, C]``, ``norm [N]`` (probabilistic; else empty) and ``valid [N]`` bool,
-    every element stored."""
+def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: torch.Tensor, flags: torch.Tensor,
+                      more: list[torch.Tensor], probabilistic: bool,
+                      opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``weights [N, C]`` (``[N, C + 2]`` probabilistic), ``geo [N]`` and ``valid [N]`` bool of
+    ``weight_kernels.gaussian_weights_kernel`` from ``opacities [N]``, ``features [N, C]``, ``norm [N]``
+    (probabilistic; else empty), ``flags [N]`` bool (or empty: none) and up to 3 tensors ``more`` (``[N, w]``, read for
+    their finiteness only), every element stored. Differentiable with respect to opacities, features and norm."""
+    if len(more) > MAX_MORE_ROWS:
+        raise ValueError(f"gaussian_weights checks at most {MAX_MORE_ROWS} more tensors, got {len(more)}")
     n, channels = features.shape
     weights = _empty(features, n, channels + (2 if probabilistic else 0))
     geo = _empty(features, n)
+    valid = torch.empty(n, dtype=torch.bool, device=features.device)
     if n > 0:
+        slots = list(more) + [features.new_empty(n, 0)] * (MAX_MORE_ROWS - len(more))
         _warp.launch(_warp.concrete_kernel(W.gaussian_weights_kernel, features.dtype), n,
-                     [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), weights, geo],
-                     like=features)
-    return weights, geo
+                     [opacities, features, norm, flags, *slots, int(probabilistic), int(opacity_in_geometry),
+                      weights, geo, valid], like=features)
+    return weights, geo, valid
 
 
 @_gaussian_weights.register_fake
-def _(opacities, features, norm, valid, probabilistic, opacity_in_geometry):
+def _(opacities, features, norm, flags, more, probabilistic, opacity_in_geometry):
     n, channels = features.shape
-    return features.new_empty(n, channels + (2 if probabilistic else 0)), features.new_empty(n)
+    return (features.new_empty(n, channels + (2 if probabilistic else 0)), features.new_empty(n),
+            features.new_empty(n, dtype=torch.bool))
 
 
 @registered_op("stgs::gaussian_weights_backward")
@@ -206,21 +216,22 @@ def _(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic, o
 
 
 def _gaussian_weights_setup(ctx, inputs, output):
-    opacities, features, norm, valid, probabilistic, opacity_in_geometry = inputs
-    ctx.save_for_backward(opacities, features, norm, valid)
-    ctx.flags = (probabilistic, opacity_in_geometry)
+    opacities, features, norm, flags, more, probabilistic, opacity_in_geometry = inputs
+    ctx.save_for_backward(opacities, features, norm, output[2])
+    ctx.modes = (probabilistic, opacity_in_geometry)
+    ctx.num_more = len(more)
 
 
-def _gaussian_weights_grad(ctx, grad_weights, grad_geo):
+def _gaussian_weights_grad(ctx, grad_weights, grad_geo, grad_valid):
     opacities, features, norm, valid = ctx.saved_tensors
-    probabilistic, opacity_in_geometry = ctx.flags
+    probabilistic, opacity_in_geometry = ctx.modes
     if grad_weights is None:
         grad_weights = features.new_zeros(features.shape[0], features.shape[1] + (2 if probabilistic else 0))
     if grad_geo is None:
         grad_geo = opacities.new_zeros(opacities.shape)
     go, gf, gn = _gaussian_weights_backward(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic,
                                             opacity_in_geometry)
-    return go, gf, gn, None, None, None  # valid, probabilistic, opacity_in_geometry
+    return go, gf, gn, None, [None] * ctx.num_more, None, None  # flags, more, probabilistic, opacity_in_geometry
 
 
 _gaussian_weights.register_autograd(_gaussian_weights_grad, setup_context=_gaussian_weights_setup)

@@ -101,21 +101,23 @@ def sqrt_det_kernel(inv_cov: wp.array2d(dtype=Any), tiny: Any, out: wp.array(dty
 def sqrt_det_backward_kernel(inv_cov: wp.array2d(dtype=Any), tiny: Any, grad: wp.array(dtype=Any),
                              grad_inv_cov: wp.array2d(dtype=Any)):
     """Gradient of :func:`sqrt_det_kernel` with respect to the 6 entries (each off-diagonal entry stands for
-    both of its matrix entries): ``d/da sqrt(det) = det'(a) / (2 sqrt(det))``, zero where the determinant is
-    clamped."""
+    both of its matrix entries): ``d/da sqrt(det) = det'(a) / (2 sqrt(det))``; exactly zero where the determinant
+    is clamped or not finite (a dropped Gaussian's entries may be NaN: never ``0 * NaN``)."""
     i = wp.tid()
     a00, a01, a02, a11, a12, a22 = entries_f64(inv_cov, i)
     d = det6(a00, a01, a02, a11, a12, a22)
     two = wp.float64(2.0)
-    g = wp.float64(0.0)
-    if d >= wp.float64(tiny):
+    zero = wp.float64(0.0)
+    g = zero
+    live = d >= wp.float64(tiny) and wp.isfinite(d)
+    if live:
         g = wp.float64(grad[i]) / (two * wp.sqrt(d))
-    grad_inv_cov[i, 0] = type(tiny)(g * (a11 * a22 - a12 * a12))
-    grad_inv_cov[i, 1] = type(tiny)(g * two * (a12 * a02 - a01 * a22))
-    grad_inv_cov[i, 2] = type(tiny)(g * two * (a01 * a12 - a11 * a02))
-    grad_inv_cov[i, 3] = type(tiny)(g * (a00 * a22 - a02 * a02))
-    grad_inv_cov[i, 4] = type(tiny)(g * two * (a01 * a02 - a00 * a12))
-    grad_inv_cov[i, 5] = type(tiny)(g * (a00 * a11 - a01 * a01))
+    grad_inv_cov[i, 0] = type(tiny)(wp.where(live, g * (a11 * a22 - a12 * a12), zero))
+    grad_inv_cov[i, 1] = type(tiny)(wp.where(live, g * two * (a12 * a02 - a01 * a22), zero))
+    grad_inv_cov[i, 2] = type(tiny)(wp.where(live, g * two * (a01 * a12 - a11 * a02), zero))
+    grad_inv_cov[i, 3] = type(tiny)(wp.where(live, g * (a00 * a22 - a02 * a02), zero))
+    grad_inv_cov[i, 4] = type(tiny)(wp.where(live, g * two * (a01 * a02 - a00 * a12), zero))
+    grad_inv_cov[i, 5] = type(tiny)(wp.where(live, g * (a00 * a11 - a01 * a01), zero))
 
 
 @wp.func

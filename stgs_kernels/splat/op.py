@@ -159,15 +159,16 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
     return 0.5 * (matrix_entries(inv_cov_3x3, UPPER_ENTRIES) + matrix_entries(inv_cov_3x3, LOWER_ENTRIES))
 
 
-def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid, mode, support, sigma,
+def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_radius, grid, mode, support, sigma,
                 opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
     """The weights, support and scatter passes shared by both public functions, on checked inputs of the compute
-    dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``valid [B, K]``
-    bool (False: the Gaussian is dropped; its opacity and features may hold anything, the weights kernel reads
-    them as 0), ``cube_radius [B, K]`` (cube support) or None; the other settings as the public functions take
-    them. ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the
-    scales); otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics`` (``[C]``,
-    the compute dtype) or None."""
+    dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
+    [B, K]`` (cube support) or None; the other settings as the public functions take them. A Gaussian is dropped
+    where ``flags [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors
+    ``checked`` (up to 3, ``[B, K, ...]``) is not finite (the weights kernel decides; a dropped Gaussian's inputs
+    may hold anything). ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly
+    (from the scales); otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics``
+    (``[C]``, the compute dtype) or None."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -178,7 +179,14 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     cs = _chunk_size(features, chunk_size)
     # the support kernel reads the cube radius only for cube support
     radius = m.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
-    v = valid.reshape(N)
+    flags = m.new_empty(0, dtype=torch.bool) if flags is None else flags.reshape(N)
+    more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
+    # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
+    prob = mode == "probabilistic"
+    if prob and sqrt_det is None:
+        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see kernels.sqrt_det_kernel)
+    norm = sqrt_det.reshape(N) if prob else op.new_empty(0)
+    F, geo, v = ops._gaussian_weights(op, f, norm, flags, more, prob, bool(prob and opacity_in_geometry))
     box, chunk_end = ops._splat_support(
         m.detach(), a.detach(), radius, v, SUPPORTS.index(support), float(sigma),
         int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), cs,
@@ -186,14 +194,10 @@ def _splat_core(means, inv_cov, opacities, features, valid, *, cube_radius, grid
     X, Y, Z = grid.shape
     args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
     tiles = _forward_tiles(algorithm, features, N, grid, B)
-    if mode == "additive":
-        F, geo = ops._gaussian_weights(op, f, op.new_empty(0), v, False, False)  # F = a c
+    if not prob:
         lin, _ = ops._splat_forward(m, a, F, geo, *args, False, *tiles)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
-    # probabilistic: lin channels = (sum p c, sum p, sum g) with p = a g (2 pi)^-3/2 |A|^1/2
-    if sqrt_det is None:
-        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see kernels.sqrt_det_kernel)
-    F, geo = ops._gaussian_weights(op, f, sqrt_det.reshape(N), v, True, bool(opacity_in_geometry))
+    # lin channels = (sum p c, sum p, sum g)
     lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles)
     # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
     fallback = lin.new_empty(0) if fallback is None else fallback
@@ -291,7 +295,7 @@ def splat_gaussians(
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
     opacities = opacities.reshape(B, K_).to(dt)
-    valid = _finite_rows(means, scales, rotations, opacities, features)
+    valid = _finite_rows(means, scales, rotations)  # (the weights kernel checks opacities and features)
     # means need no filling: dropped rows are never read by the kernels, and their gradient is the kernels'
     # zero; nor opacities and features, which the weights kernel reads as 0 there; scales and rotations feed
     # the inverse covariance and the normaliser, whose gradients would be NaN (0 * NaN) at a non-finite row
@@ -305,9 +309,9 @@ def splat_gaussians(
         clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
         cube_radius = clamped.detach().amax(-1) if support == "cube" else None
         sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
-    return _splat_core(means, inv_cov, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
-                       support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+    return _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
+                       mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
+                       extras=extras, chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
                        fallback=fallback, sqrt_det=sqrt_det)
 
 
@@ -360,13 +364,15 @@ def splat_gaussians_cov(
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
     opacities = opacities.reshape(B, K_).to(dt)
-    valid = _finite_rows(means, inv6, opacities, features, *([max_scales.to(dt)] if max_scales is not None else []))
-    # means, the cube radius and inv6 need no filling for the splatting kernels: the support kernel gives a
-    # Gaussian flagged invalid an empty box, so none reads them and their gradients are the kernels' zeros; nor
-    # opacities and features, which the weights kernel reads as 0 there. inv6 is filled where it feeds more: the
-    # probabilistic normaliser (its determinant's gradient would be NaN at a NaN row) and the eigenvalues
-    if mode == "probabilistic" or (support == "cube" and max_scales is None):
-        inv6 = _where_valid(inv6, valid, 0.0)
+    checked = [means, inv6] + ([max_scales.to(dt)] if max_scales is not None else [])
+    # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
+    # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
+    # reads its other values, and their gradients are the kernels' zeros (the normaliser's too: a zero incoming
+    # gradient gives a zero one); only the eigenvalues below need finite matrices
+    flags = None
+    if support == "cube" and max_scales is None:
+        flags = _finite_rows(means, inv6, opacities, features)
+        inv6 = _where_valid(inv6, flags, 0.0)
     if support == "cube":
         if max_scales is None:
             a = inv6.detach()
@@ -376,7 +382,7 @@ def splat_gaussians_cov(
         cube_radius = max_scales.detach()
     else:
         cube_radius = None
-    return _splat_core(means, inv6, opacities, features, valid, cube_radius=cube_radius, grid=grid, mode=mode,
-                       support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry, extras=extras,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+    return _splat_core(means, inv6, opacities, features, flags, checked, cube_radius=cube_radius, grid=grid,
+                       mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
+                       extras=extras, chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
                        fallback=fallback)

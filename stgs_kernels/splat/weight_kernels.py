@@ -3,11 +3,12 @@ one adds into the voxels it touches.
 
 * :func:`finite_rows_kernel`: ``valid[n]``, True where every value of row n of up to five ``[N, w]`` arrays is
   finite (a Gaussian with any non-finite parameter is dropped).
-* :func:`gaussian_weights_kernel`: the rows ``F`` the splatting kernels multiply by ``g``, and the geometry
-  opacity of the log-transmittance, from opacities ``a [N]``, features ``c [N, C]`` and, in the probabilistic
-  mode, ``norm [N] = |Sigma|^-1/2``:
+* :func:`gaussian_weights_kernel`: which Gaussians count (``valid``: flagged so by the caller, if it passes flags,
+  and every value of its opacity, features, normaliser and up to three more arrays finite), the rows ``F`` the
+  splatting kernels multiply by ``g``, and the geometry opacity of the log-transmittance, from opacities
+  ``a [N]``, features ``c [N, C]`` and, in the probabilistic mode, ``norm [N] = |Sigma|^-1/2``:
   additive ``F = a c``; probabilistic ``F = (p c, p, 1)`` with ``p = a (2 pi)^-3/2 norm``; ``geo = a`` where the
-  opacity enters the geometry term, else 1. Rows of dropped Gaussians are 0 (``geo`` 1), whatever their inputs.
+  opacity enters the geometry term, else 1. Rows of dropped Gaussians are 0, whatever their inputs.
 * :func:`gaussian_weights_backward_kernel`: its gradient, exactly 0 for dropped Gaussians (never ``0 * NaN``).
 
 One thread per Gaussian; generic in the float type.
@@ -64,19 +65,35 @@ def gaussian_weights_kernel(
     opacities: wp.array(dtype=Any),
     features: wp.array2d(dtype=Any),
     norm: wp.array(dtype=Any),
-    valid: wp.array(dtype=wp.bool),
+    flags: wp.array(dtype=wp.bool),
+    more_a: wp.array2d(dtype=Any),
+    more_b: wp.array2d(dtype=Any),
+    more_c: wp.array2d(dtype=Any),
     probabilistic: int,
     opacity_in_geometry: int,
     weights: wp.array2d(dtype=Any),
     geo: wp.array(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
 ):
-    """``weights [N, C]`` (additive) or ``[N, C + 2]`` (probabilistic) and ``geo [N]``; ``norm`` is read only by the
-    probabilistic mode (it may be empty otherwise)."""
+    """``weights [N, C]`` (additive) or ``[N, C + 2]`` (probabilistic), ``geo [N]`` and ``valid [N]``; ``norm`` is read
+    only by the probabilistic mode (it may be empty otherwise), ``flags [N]`` (False: dropped) only if not empty,
+    ``more_*`` (``[N, w]``, ``w`` >= 0) only for their finiteness."""
     n = wp.tid()
     n_chan = features.shape[1]
     zero = opacities.dtype(0.0)
     one = opacities.dtype(1.0)
-    ok = valid[n]
+    bad = int(0)
+    if flags.shape[0] > 0:
+        if not flags[n]:
+            bad = 1
+    if not wp.isfinite(opacities[n]):
+        bad = 1
+    if probabilistic != 0:
+        if not wp.isfinite(norm[n]):
+            bad = 1
+    ok = bad == 0 and row_finite(features, n) and row_finite(more_a, n) and row_finite(more_b, n)
+    ok = ok and row_finite(more_c, n)
+    valid[n] = ok
     a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)
     w = a * s
     if probabilistic != 0:
@@ -131,7 +148,8 @@ def _register_overloads() -> None:
         a2 = wp.array2d(dtype=scalar)
         register(finite_rows_kernel, scalar, {"a": a2, "b": a2, "c": a2, "d": a2, "e": a2})
         register(gaussian_weights_kernel, scalar,
-                 {"opacities": a1, "features": a2, "norm": a1, "weights": a2, "geo": a1})
+                 {"opacities": a1, "features": a2, "norm": a1, "more_a": a2, "more_b": a2, "more_c": a2,
+                  "weights": a2, "geo": a1})
         register(gaussian_weights_backward_kernel, scalar,
                  {"opacities": a1, "features": a2, "norm": a1, "grad_weights": a2, "grad_geo": a1,
                   "grad_opacities": a1, "grad_features": a2, "grad_norm": a1})
