@@ -138,12 +138,13 @@ def test_cov_3x3_uses_the_symmetric_part(device):
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_sqrt_det_against_float64_torch(device, dtype):
+def test_sqrt_det_against_float64_torch(device, dtype, monkeypatch):
     """``stgs::sqrt_det`` (the probabilistic normaliser of the cov entry) against torch's float64 determinant:
     random, thin (cond 1e6) and singular / indefinite matrices (clamped to the dtype's tiny), every row written
-    (the op starts from NaN); its gradient against float64 autograd, and float64 gradcheck."""
+    (the op's buffers poisoned); its gradient against float64 autograd, and float64 gradcheck."""
     from stgs_kernels.splat.custom_ops import _sqrt_det
 
+    _poison(monkeypatch)
     gen = torch.Generator().manual_seed(11)
     s = torch.cat([torch.rand(300, 3, generator=gen) * 2 + 0.05, torch.tensor([[1e-3, 1.0, 1e3], [0.2, 0.2, 0.2]])])
     r = torch.randn(s.shape[0], 4, generator=gen)
@@ -280,8 +281,18 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         ops._gaussian_weights(*[t.detach() for t in small], keep, [small[1].detach()] * 4, probabilistic, False)
 
 
-def test_inverse_covariance_and_support_rows_all_written(device):
-    """Kernel outputs start as NaN / -1 inside the op; every row must come back equal to the reference."""
+def _poison(monkeypatch):
+    """Every uninitialised output of the splatting ops filled with NaN (floats) or -7 (indices)."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    monkeypatch.setattr(ops, "_empty_index", lambda like, dtype, *shape: torch.full(shape, -7, dtype=dtype,
+                                                                                    device=like.device))
+
+
+def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):
+    """Kernel outputs start poisoned (NaN, -7) inside the op; every row must come back equal to the reference."""
+    _poison(monkeypatch)
     m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)
     n = 257
     inv = _inverse_covariance(s.detach().reshape(n, 3), r.detach().reshape(n, 4), 1e-4)

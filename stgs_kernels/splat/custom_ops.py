@@ -31,7 +31,7 @@ _grid_arg = _warp.grid_arg
 
 @registered_op("stgs::inverse_covariance")
 def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
-    out = scales.new_full((scales.shape[0], 6), float("nan"))
+    out = _empty(scales, scales.shape[0], 6)
     if scales.shape[0] > 0:
         _warp.launch(
             _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
@@ -96,7 +96,7 @@ _inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_i
 def _sqrt_det(inv_cov: torch.Tensor) -> torch.Tensor:
     """``[N, 6]`` entries -> ``[N]`` ``sqrt(max(det A, tiny))``, tiny the dtype's smallest normal number."""
     n = inv_cov.shape[0]
-    out = inv_cov.new_full((n,), float("nan"))
+    out = _empty(inv_cov, n)
     if n > 0:
         dt = inv_cov.dtype
         _warp.launch(_warp.concrete_kernel(K.sqrt_det_kernel, dt), n,
@@ -112,7 +112,7 @@ def _(inv_cov):
 @registered_op("stgs::sqrt_det_backward")
 def _sqrt_det_backward(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tensor:
     n = inv_cov.shape[0]
-    out = torch.full_like(inv_cov, float("nan"))
+    out = _empty(inv_cov, *inv_cov.shape)
     if n > 0:
         dt = inv_cov.dtype
         _warp.launch(_warp.concrete_kernel(K.sqrt_det_backward_kernel, dt), n,
@@ -256,9 +256,8 @@ def _splat_support(
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     n = means.shape[0]
-    # filled with -1 so that a row the kernel failed to write is visible, never silently reused
-    box = torch.full((n, 6), -1, dtype=torch.int32, device=means.device)
-    chunks = torch.full((n,), -1, dtype=torch.int64, device=means.device)
+    box = _empty_index(means, torch.int32, n, 6)
+    chunks = _empty_index(means, torch.int64, n)
     if n > 0:
         dt = means.dtype
         _warp.launch(
@@ -366,8 +365,13 @@ def _splat_forward(
 
 
 def _empty(like: torch.Tensor, *shape: int) -> torch.Tensor:
-    """An uninitialised output the gathering kernel writes whole (the tests fill it with NaN to check that)."""
+    """An uninitialised float output its kernel writes whole (the tests fill it with NaN to check that)."""
     return like.new_empty(*shape)
+
+
+def _empty_index(like: torch.Tensor, dtype: torch.dtype, *shape: int) -> torch.Tensor:
+    """An uninitialised integer output its kernel writes whole (the tests fill it with -7 to check that)."""
+    return torch.empty(*shape, dtype=dtype, device=like.device)
 
 
 def num_tiles(shape: Sequence[int], tile: int, batch: int) -> int:
