@@ -17,6 +17,15 @@ MODES = ["additive", "probabilistic"]
 SUPPORTS = ["ellipsoid", "cube"]
 
 
+def _poison(monkeypatch):
+    """Every uninitialised output of the splatting ops filled with NaN (floats), -7 (indices) or True (flags)."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    monkeypatch.setattr(ops, "_empty_index", lambda like, dtype, *shape: torch.full(shape, -7, dtype=dtype,
+                                                                                    device=like.device))
+
+
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
 @pytest.mark.parametrize("B,K,C,grid", [(1, 1, 1, SMALL), (2, 37, 5, SMALL), (3, 120, 18, ODD)])
@@ -184,11 +193,12 @@ def _torch_weights(opacities, features, norm, valid, probabilistic, opacity_in_g
     return torch.cat([p[:, None] * f, p[:, None], valid[:, None].to(p.dtype)], 1), geo
 
 
-def test_finite_rows_against_torch(device):
+def test_finite_rows_against_torch(device, monkeypatch):
     """``stgs::finite_rows``: True where every value of a row of every tensor (1 to 5, any widths, 0 included)
     is finite; NaN, +-inf in each tensor and column; the output starts uninitialised."""
     from stgs_kernels.splat.custom_ops import _finite_rows
 
+    _poison(monkeypatch)
     gen = torch.Generator().manual_seed(12)
     n = 300
     tensors = [torch.randn(n, w, generator=gen) for w in (3, 1, 18, 0, 7)]
@@ -213,7 +223,7 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
     NaN); with and without flags and extra tensors; every output and gradient buffer poisoned; float64 gradcheck."""
     from stgs_kernels.splat import custom_ops as ops
 
-    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    _poison(monkeypatch)
     gen = torch.Generator().manual_seed(13)
     for n, C, dtype, n_more, with_flags in [(1, 1, torch.float32, 0, False), (37, 18, torch.float32, 3, True),
                                             (260, 5, torch.float64, 2, False), (90, 3, torch.float32, 1, True)]:
@@ -279,15 +289,6 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         eps=1e-6, atol=1e-8, rtol=1e-6)
     with pytest.raises(ValueError, match="at most 3"):
         ops._gaussian_weights(*[t.detach() for t in small], keep, [small[1].detach()] * 4, probabilistic, False)
-
-
-def _poison(monkeypatch):
-    """Every uninitialised output of the splatting ops filled with NaN (floats) or -7 (indices)."""
-    from stgs_kernels.splat import custom_ops as ops
-
-    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
-    monkeypatch.setattr(ops, "_empty_index", lambda like, dtype, *shape: torch.full(shape, -7, dtype=dtype,
-                                                                                    device=like.device))
 
 
 def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):
@@ -716,8 +717,8 @@ def test_fallback_semantics(device, monkeypatch):
     want = ref.splat_gaussians_cov(*[t.double().cpu() for t in (m, inv, a, f)], ODD, mode="probabilistic",
                                    fallback_semantics=row.cpu())
     assert_close(got, want, rtol=1e-4, atol=1e-5, what="cov entry")
-    for bad, kw, word in [(row[:3], {}, "shape"), (row[None], {}, "shape"), (row, {"mode": "additive"}, "probabilistic"),
-                          (row.long(), {}, "fallback_semantics")]:
+    for bad, kw, word in [(row[:3], {}, "shape"), (row[None], {}, "shape"),
+                          (row, {"mode": "additive"}, "probabilistic"), (row.long(), {}, "fallback_semantics")]:
         with pytest.raises((ValueError, TypeError), match=word):
             splat_gaussians(*ins, ODD, **{"mode": "probabilistic", **kw}, fallback_semantics=bad)
 

@@ -1,8 +1,8 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
 ``stgs::finite_rows``, ``stgs::gaussian_weights``, ``stgs::splat_support``, ``stgs::splat_forward``,
 ``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd: each only sizes its
-outputs and launches the Warp kernels of ``kernels.py`` (and ``weight_kernels.py``, ``gather_kernels.py``). Inputs arrive checked, flattened and in the compute dtype from the public functions
-(``op.py``).
+outputs and launches the Warp kernels of ``kernels.py`` (and ``weight_kernels.py``, ``gather_kernels.py``).
+Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
 
 from __future__ import annotations
@@ -150,7 +150,7 @@ def _finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
     if not 1 <= len(rows) <= MAX_FINITE_ROWS:
         raise ValueError(f"finite_rows takes 1 to {MAX_FINITE_ROWS} tensors, got {len(rows)}")
     n = rows[0].shape[0]
-    valid = torch.empty(n, dtype=torch.bool, device=rows[0].device)
+    valid = _empty_index(rows[0], torch.bool, n)
     if n > 0:
         slots = list(rows) + [rows[0].new_empty(n, 0)] * (MAX_FINITE_ROWS - len(rows))
         _warp.launch(_warp.concrete_kernel(W.finite_rows_kernel, rows[0].dtype), n, [*slots, valid], like=rows[0])
@@ -178,7 +178,7 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     n, channels = features.shape
     weights = _empty(features, n, channels + (2 if probabilistic else 0))
     geo = _empty(features, n)
-    valid = torch.empty(n, dtype=torch.bool, device=features.device)
+    valid = _empty_index(features, torch.bool, n)
     if n > 0:
         slots = list(more) + [features.new_empty(n, 0)] * (MAX_MORE_ROWS - len(more))
         _warp.launch(_warp.concrete_kernel(W.gaussian_weights_kernel, features.dtype), n,

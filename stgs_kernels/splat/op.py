@@ -367,8 +367,8 @@ def splat_gaussians_cov(
     checked = [means, inv6] + ([max_scales.to(dt)] if max_scales is not None else [])
     # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
     # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
-    # reads its other values, and their gradients are the kernels' zeros (the normaliser's too: a zero incoming
-    # gradient gives a zero one); only the eigenvalues below need finite matrices
+    # reads its other values, and their gradients are the kernels' zeros (the normaliser's backward writes zeros
+    # where the determinant is not finite); only the eigenvalues below need finite matrices
     flags = None
     if support == "cube" and max_scales is None:
         flags = _finite_rows(means, inv6, opacities, features)
