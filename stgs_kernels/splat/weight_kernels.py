@@ -8,7 +8,7 @@ one adds into the voxels it touches.
   splatting kernels multiply by ``g``, and the geometry opacity of the log-transmittance, from opacities
   ``a [N]``, features ``c [N, C]`` and, in the probabilistic mode, ``norm [N] = |Sigma|^-1/2``:
   additive ``F = a c``; probabilistic ``F = (p c, p, 1)`` with ``p = a (2 pi)^-3/2 norm``; ``geo = a`` where the
-  opacity enters the geometry term, else 1. Rows of dropped Gaussians are 0, whatever their inputs.
+  opacity enters the geometry term, else 1. The rows F of dropped Gaussians are 0, whatever their inputs.
 * :func:`gaussian_weights_backward_kernel`: its gradient, exactly 0 for dropped Gaussians (never ``0 * NaN``).
 
 One thread per Gaussian; generic in the float type.
@@ -24,6 +24,7 @@ from .._overloads import SCALARS, register
 from ..constants import GAUSS_NORM_3D
 
 
+# whether every value of row n of ``a`` is finite (True for an array of no columns)
 @wp.func
 def row_finite(a: wp.array2d(dtype=Any), n: int):
     bad = int(0)
