@@ -271,7 +271,7 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         gg = torch.randn(geo.shape, generator=gen, dtype=dtype)
         grads = torch.autograd.grad([w, geo], ins, [gw.to(device), gg.to(device)], allow_unused=True)
         grads_want = torch.autograd.grad([w_want, geo_want], ref_ins, [gw, gg], allow_unused=True)
-        for name, g, want, t in zip(["opacities", "features", "norm"], grads, grads_want, ins):
+        for name, g, want in zip(["opacities", "features", "norm"], grads, grads_want):
             if want is None:  # additive: norm is not read
                 assert g is None or (g == 0).all(), name
                 continue
