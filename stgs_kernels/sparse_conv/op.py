@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 
 from .. import _warp
@@ -194,24 +195,28 @@ def _ranks(present: torch.Tensor, flat_scan: bool) -> torch.Tensor:
     return (flat - before[:, None]).to(torch.int32).t()
 
 
-def _runs(bounds, size: int) -> list:
-    """``[firsts, ends, offsets]`` of the runs of at most ``size`` pairs of one offset, each offset's pairs
-    ``bounds[o]:bounds[o + 1]`` cut from its start."""
-    runs = [(a, min(a + size, end), o) for o, (first, end) in enumerate(zip(bounds[:-1], bounds[1:]))
-            for a in range(first, end, size)]
-    return [list(column) for column in zip(*runs)] if runs else [[], [], []]
+def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
+    """``[3, n]`` int64 (first pair, end pair, offset) of the runs of at most ``size`` pairs of one offset, each
+    offset's pairs ``first[o]:end[o]`` cut from its start (host arrays ``[k3]``; vectorised, since a Python loop
+    over thousands of runs would cost the host milliseconds a build)."""
+    per_offset = (end - first + size - 1) // size
+    offset = np.repeat(np.arange(per_offset.size), per_offset)
+    before = np.cumsum(per_offset) - per_offset  # runs of the offsets before each
+    a = first[offset] + (np.arange(offset.size) - before[offset]) * size
+    return np.stack([a, np.minimum(a + size, end[offset]), offset])
 
 
 def _offset_tables(bounds, tiles, sizes, dev) -> list:
     """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
     for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); built on the host and
     copied in one transfer."""
-    parts = [bounds[:-1], [o for o, t in enumerate(tiles) for _ in range(t)]]
-    for size in sizes:
-        parts += _runs(bounds, size)
-    table = torch.tensor([v for part in parts for v in part], dtype=torch.int32).to(dev)
-    out = list(table.split([len(part) for part in parts]))
-    return out[:2] + [torch.stack(out[i:i + 3]) for i in range(2, len(out), 3)]
+    b = np.asarray(bounds, dtype=np.int64)
+    first, end = b[:-1], b[1:]
+    tile_offset = np.repeat(np.arange(first.size), np.asarray(tiles, dtype=np.int64))
+    parts = [first, tile_offset] + [_runs(first, end, size) for size in sizes]
+    table = torch.from_numpy(np.concatenate([part.reshape(-1) for part in parts]).astype(np.int32)).to(dev)
+    out = list(table.split([part.size for part in parts]))
+    return out[:2] + [piece.reshape(3, -1) for piece in out[2:]]
 
 
 def _rulebook(nb: GaussianNeighbours) -> list:
