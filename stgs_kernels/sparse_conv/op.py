@@ -163,21 +163,20 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         positions = torch.empty(0, dtype=torch.int32, device=dev)
         representative = positions
     rank = _ranks(nbr >= 0, flat_scan=dev.type == "cuda")
-    counts = rank[-1].tolist() if N > 0 else [0] * k3  # the one synchronisation
+    # the one synchronisation
+    counts = rank[-1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
     # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
-    tiles = [-(-c // G.PAIR_TILE) for c in counts]
-    bounds = [0]
-    for t in tiles:
-        bounds.append(bounds[-1] + t * G.PAIR_TILE)
+    tiles = -(-counts // G.PAIR_TILE)
+    bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
     # the small tables, made on the host and copied to the device in one transfer
     starts, tile_offset, chunks, gemm_chunks = _offset_tables(bounds, tiles, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
                                                               dev)
-    pairs = torch.full((2, bounds[-1]), -1, dtype=torch.int32, device=dev)
+    pairs = torch.full((2, int(bounds[-1])), -1, dtype=torch.int32, device=dev)
     pair_out, pair_in = pairs[0], pairs[1]
     if N > 0:
         _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
-                              tuple(bounds), sum(counts), tile_offset, chunks, gemm_chunks, positions)
+                              tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, positions)
 
 
 def _ranks(present: torch.Tensor, flat_scan: bool) -> torch.Tensor:
@@ -206,13 +205,12 @@ def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
     return np.stack([a, np.minimum(a + size, end[offset]), offset])
 
 
-def _offset_tables(bounds, tiles, sizes, dev) -> list:
+def _offset_tables(bounds: np.ndarray, tiles: np.ndarray, sizes, dev) -> list:
     """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
-    for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); built on the host and
-    copied in one transfer."""
-    b = np.asarray(bounds, dtype=np.int64)
-    first, end = b[:-1], b[1:]
-    tile_offset = np.repeat(np.arange(first.size), np.asarray(tiles, dtype=np.int64))
+    for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); from the host arrays
+    ``bounds [k3 + 1]`` and ``tiles [k3]`` (int64), copied in one transfer."""
+    first, end = bounds[:-1], bounds[1:]
+    tile_offset = np.repeat(np.arange(first.size), tiles)
     parts = [first, tile_offset] + [_runs(first, end, size) for size in sizes]
     table = torch.from_numpy(np.concatenate([part.reshape(-1) for part in parts]).astype(np.int32)).to(dev)
     out = list(table.split([part.size for part in parts]))
