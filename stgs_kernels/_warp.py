@@ -391,10 +391,10 @@ _cuda_launch = _direct_launch
 # the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too)
 KERNEL_MODULES = {
     "cpu": ("splat.kernels", "splat.weight_kernels", "sampling.kernels", "sampling.backward_kernels",
-            "sparse_conv.kernels", "render.kernels"),
+            "sampling.order_kernels", "sparse_conv.kernels", "render.kernels"),
     "cuda": ("splat.kernels", "splat.weight_kernels", "splat.gather_kernels", "sampling.kernels",
-             "sampling.backward_kernels", "sampling.feature_grad_kernels", "sparse_conv.kernels",
-             "sparse_conv.gemm_kernels", "render.kernels"),
+             "sampling.backward_kernels", "sampling.feature_grad_kernels", "sampling.order_kernels",
+             "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
 }
 
 

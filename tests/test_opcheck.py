@@ -11,6 +11,7 @@ from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
 from stgs_kernels.sampling import custom_ops as sampling_ops
+from stgs_kernels.sampling import op as sampling_op
 from stgs_kernels.sparse_conv import custom_ops as conv_ops
 from stgs_kernels.splat import custom_ops as splat_ops
 
@@ -21,7 +22,8 @@ OPS = {
     splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_sqrt_det", "_sqrt_det_backward",
                 "_finite_rows", "_gaussian_weights", "_gaussian_weights_backward", "_splat_support", "_splat_forward",
                 "_splat_backward", "_probabilistic_finish", "_probabilistic_finish_backward"],
-    sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward"],
+    sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys",
+                   "_location_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
 }
@@ -88,6 +90,7 @@ def _record(monkeypatch, device) -> dict:
                 calls.setdefault(_name, []).append(args)
                 return _real(*args, **kwargs)
             monkeypatch.setattr(module, name, spy)
+    monkeypatch.setattr(sampling_op, "ORDER_MIN_ROWS", 1)  # the small calls below order their rows too
     for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls):
         run(device)
     return calls

@@ -185,6 +185,42 @@ def test_query_order_is_a_batch_major_spatial_permutation(device):
     assert op.query_order(pts[:, :10]).numel() == 0  # few rows: taken as they come
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("B,Q", [(1, 1), (2, 700), (3, 33)])
+def test_query_keys_match_the_reference(device, B, Q, dtype):
+    # stgs::query_keys against the torch spelling: fresh points, a NaN and a far-out query, boxes of any size
+    from stgs_kernels.sampling import custom_ops
+    from stgs_kernels.sampling import reference as sref
+
+    gen = torch.Generator().manual_seed(B * 1000 + Q)
+    c = (torch.randn(B, Q, 3, generator=gen, dtype=torch.float64) * torch.tensor([30.0, 30.0, 2.0])).to(dtype)
+    c[0, 0] = torch.tensor([1e30, -1e30, 0.0], dtype=dtype)  # far out: cells clamped
+    lo = c.amin(1)
+    span = (c.amax(1) - lo).clamp_min(1e-6)
+    got = custom_ops._query_keys(c.reshape(B * Q, 3).to(device), lo.to(device), span.to(device))
+    assert got.dtype == torch.int64 and got.device.type == device.type
+    assert torch.equal(got.cpu(), sref.query_keys(c, lo, span))
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("B,P,N", [(1, 1, 1), (2, 500, 6), (3, 40, 2)])
+def test_location_keys_match_the_reference(device, B, P, N, dtype):
+    # stgs::location_keys against the torch spelling: locations inside, outside, on the border, NaN and inf
+    from stgs_kernels.sampling import custom_ops
+    from stgs_kernels.sampling import reference as sref
+
+    gen = torch.Generator().manual_seed(B * 1000 + P + N)
+    loc = (torch.rand(B, P, N, 2, generator=gen, dtype=torch.float64) * 1.6 - 0.3).to(dtype)
+    loc.view(-1)[:: 7] = float("nan")
+    loc.view(-1)[3:: 11] = float("inf")
+    loc.view(-1)[5:: 13] = -float("inf")
+    loc.view(-1)[2:: 17] = 0.0  # on the border: not inside
+    loc.view(-1)[4:: 19] = 5.0  # far out
+    got = custom_ops._location_keys(loc.reshape(B * P, N, 2).to(device), B)
+    assert got.dtype == torch.int64 and got.device.type == device.type
+    assert torch.equal(got.cpu(), sref.location_keys(loc))
+
+
 @pytest.mark.parametrize("gpu_layout", [False, True])
 @pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
 def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout):

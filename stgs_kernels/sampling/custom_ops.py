@@ -1,7 +1,8 @@
 """The registered torch custom ops of the deformable sampling (``stgs::sample_forward``,
-``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``) with their fake tensors
-and autograd: each sizes its outputs and launches the Warp kernels (forward and projection in ``kernels.py``,
-the backward in ``backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``).
+``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the row orders' sort
+keys ``stgs::query_keys``, ``stgs::location_keys``) with their fake tensors and autograd: each sizes its outputs
+and launches the Warp kernels (forward and projection in ``kernels.py``, the backward in ``backward_kernels.py``,
+the gathered feature gradient in ``feature_grad_kernels.py``, the keys in ``order_kernels.py``).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
 
@@ -17,6 +18,7 @@ from ..constants import LOCATE_GIVEN
 from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
+from . import order_kernels as OK
 
 
 _dense = _warp.dense
@@ -317,3 +319,41 @@ def _project_grad(ctx, grad_pixels, grad_visible):
 
 
 _project.register_autograd(_project_grad, setup_context=_project_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the sort keys of the row orders (order_kernels.py)
+
+
+@registered_op("stgs::query_keys")
+def _query_keys(centres: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> torch.Tensor:
+    """``[R]`` int64 sort keys of query rows from their mean points ``centres [R, 3]`` (finite) and the box
+    ``lo, span [B, 3]`` (span > 0) of each batch entry's R / B rows (``order_kernels.query_keys_kernel``)."""
+    R = centres.shape[0]
+    keys = torch.empty(R, dtype=torch.int64, device=centres.device)
+    if R > 0:
+        _warp.launch(_warp.concrete_kernel(OK.query_keys_kernel, centres.dtype), R,
+                     [centres, lo, span, R // lo.shape[0], keys], like=centres)
+    return keys
+
+
+@_query_keys.register_fake
+def _(centres, lo, span):
+    return torch.empty(centres.shape[0], dtype=torch.int64, device=centres.device)
+
+
+@registered_op("stgs::location_keys")
+def _location_keys(locations: torch.Tensor, batch: int) -> torch.Tensor:
+    """``[R]`` int64 sort keys of rows from their normalised locations ``[R, N, 2]`` in each camera, R / ``batch``
+    rows per batch entry (``order_kernels.location_keys_kernel``)."""
+    R = locations.shape[0]
+    keys = torch.empty(R, dtype=torch.int64, device=locations.device)
+    if R > 0:
+        _warp.launch(_warp.concrete_kernel(OK.location_keys_kernel, locations.dtype), R,
+                     [locations, R // batch, keys], like=locations)
+    return keys
+
+
+@_location_keys.register_fake
+def _(locations, batch):
+    return torch.empty(locations.shape[0], dtype=torch.int64, device=locations.device)

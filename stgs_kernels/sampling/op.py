@@ -40,66 +40,35 @@ def _check_feature_grad(feature_grad) -> str:
 ORDER_MIN_ROWS = 1024
 
 
-def _spread_bits(x: torch.Tensor) -> torch.Tensor:
-    """The 10 low bits of ``x`` (int64) spread to every third bit (bit k -> bit 3k), for a 3D Z-order key."""
-    x = x & 0x3FF
-    x = (x | (x << 16)) & 0x30000FF
-    x = (x | (x << 8)) & 0x300F00F
-    x = (x | (x << 4)) & 0x30C30C3
-    return (x | (x << 2)) & 0x9249249
-
-
 def query_order(points: torch.Tensor) -> torch.Tensor:
     """``points [B, Q, P, 3]`` -> int32 ``[B * Q]``: the query rows sorted by batch, then along a 3D Z-order
     curve of the queries' mean points (1,024 cells a side over the batch's bounding box); empty below
     :data:`ORDER_MIN_ROWS` rows. The kernels take rows in this order, so that the rows one block and its
     neighbours walk lie close together and read neighbouring pixels: queries come in random order (the
     model's Gaussians do), and without it almost every tap misses the caches. It changes which thread
-    computes a row, not the result (up to float summation order in the feature gradient). No sync."""
+    computes a row, not the result (up to float summation order in the feature gradient). No sync: the keys
+    are one kernel (``stgs::query_keys``), then one sort."""
     B, Q, P, _ = points.shape
     if B * Q < ORDER_MIN_ROWS or P == 0:
         return torch.empty(0, dtype=torch.int32, device=points.device)
-    dev = points.device
-    c = torch.nan_to_num(points.detach().mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
-    lo = c.amin(1, keepdim=True)
-    span = (c.amax(1, keepdim=True) - lo).clamp_min(1e-6)
-    cell = ((c - lo) / span * 1023).long().clamp(0, 1023)
-    # each axis's bits spread through a cached table [1024, 3] (column a: spread and shifted by a), summed (the
-    # bits never overlap): one gather and one sum, not the ~60 tiny launches of spreading bit by bit
-    spread = _spread_table(dev)
-    key = spread.gather(0, cell.reshape(B * Q, 3)).sum(-1).reshape(B, Q)
-    key = key + (torch.arange(B, device=dev)[:, None] << 30)
-    return key.flatten().argsort().to(torch.int32)
+    dt = compute_dtype(points)
+    c = torch.nan_to_num(points.detach().to(dt).mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
+    lo = c.amin(1)
+    span = (c.amax(1) - lo).clamp_min(1e-6)
+    return ops._query_keys(c.reshape(B * Q, 3), lo, span).argsort().to(torch.int32)
 
 
 def location_order(locations: torch.Tensor) -> torch.Tensor:
     """``locations [B, P, N, 2]`` (normalised, as :func:`sample_locations` takes them) -> int32 ``[B * P]``: the
-    rows sorted by batch, then by the first camera that sees them (rows no camera sees last), then along a 2D
+    rows sorted by batch, then by the first camera that sees them (rows no camera sees last), then along a
     Z-order curve of their location in it (1,024 cells a side); empty below :data:`ORDER_MIN_ROWS` rows.
     :func:`query_order`'s counterpart for given locations, for the same reason: rows that read neighbouring
-    pixels are then walked by neighbouring threads. No sync."""
+    pixels are then walked by neighbouring threads. No sync: one kernel (``stgs::location_keys``), one sort."""
     B, P, N, _ = locations.shape
     if B * P < ORDER_MIN_ROWS or N == 0:
         return torch.empty(0, dtype=torch.int32, device=locations.device)
-    dev = locations.device
-    loc = torch.nan_to_num(locations.detach(), nan=-1.0, posinf=-1.0, neginf=-1.0)
-    seen = ((loc > 0) & (loc < 1)).all(-1)  # [B, P, N]
-    first = seen.to(torch.uint8).argmax(-1)  # the first camera seeing the row (0 where none does)
-    cam = torch.where(seen.any(-1), first, N)
-    uv = loc.gather(2, first[..., None, None].expand(B, P, 1, 2)).reshape(B * P, 2)
-    cell = (uv * 1023).clamp(0, 1023).long()
-    key = _spread_table(dev)[:, :2].gather(0, cell).sum(-1).reshape(B, P)
-    key = key + ((torch.arange(B, device=dev)[:, None] * (N + 1) + cam) << 30)
-    return key.flatten().argsort().to(torch.int32)
-
-
-_SPREAD_TABLES: dict = {}
-
-
-def _spread_table(device: torch.device) -> torch.Tensor:
-    """``[1024, 3]`` int64 on ``device``: ``_spread_bits(0 .. 1023) << (0, 1, 2)``, one copy per device."""
-    return bounded_cache(_SPREAD_TABLES, str(device),
-                         lambda: (_spread_bits(torch.arange(1024))[:, None] << torch.arange(3)).to(device))
+    loc = locations.detach().to(compute_dtype(locations)).reshape(B * P, N, 2)
+    return ops._location_keys(loc, B).argsort().to(torch.int32)
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -1,0 +1,92 @@
+"""Warp kernels of the row orders of the sampling ops: the sort key of every query row, one thread per row.
+
+A key is ``(batch [, camera]) << 30`` plus a Z-order curve index of where the row lies, on a grid of 1,024 cells
+a side: the 10 bits of the cell along axis a go to every third bit, starting at bit a (3 axes for query rows,
+2 for given locations). Sorting the keys (``op.query_order``, ``op.location_order``) puts rows that read neighbouring
+pixels next to each other; one kernel writes every key where the torch ops spelling it out take about twenty
+launches. Layouts:
+  centres [R, 3]      a query row's mean point, finite;  lo, span [B, 3]  its batch's box (span > 0)
+  locs    [R, N, 2]   normalised (u / W, v / H) of the row's point in each camera
+  keys    [R] int64
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from .kernels import inside_unit
+
+CURVE_CELLS = 1024
+BATCH_SHIFT = 30  # above the 3 x 10 bits of a 3D curve index
+
+
+@wp.func
+def spread_bits(x: wp.int64):
+    """The 10 low bits of ``x`` spread to every third bit: bit k -> bit 3k."""
+    x = x & wp.int64(0x3FF)
+    x = (x | (x << wp.int64(16))) & wp.int64(0x30000FF)
+    x = (x | (x << wp.int64(8))) & wp.int64(0x300F00F)
+    x = (x | (x << wp.int64(4))) & wp.int64(0x30C30C3)
+    return (x | (x << wp.int64(2))) & wp.int64(0x9249249)
+
+
+@wp.func
+def curve_cell(t: Any):
+    """The curve cell ``trunc(t * 1023)`` of a coordinate ``t`` in [0, 1], clamped to 0 .. 1023 (not finite: 0)."""
+    v = t * type(t)(float(CURVE_CELLS - 1))
+    if not (wp.isfinite(v) and v > type(t)(0.0)):
+        return wp.int64(0)
+    return wp.int64(int(wp.min(v, type(t)(float(CURVE_CELLS - 1)))))
+
+
+@wp.kernel(enable_backward=False)
+def query_keys_kernel(
+    centres: wp.array2d(dtype=Any),
+    lo: wp.array2d(dtype=Any),
+    span: wp.array2d(dtype=Any),
+    rows_per_batch: int,
+    keys: wp.array(dtype=wp.int64),
+):
+    """keys[r] = batch << 30 + the 3D curve index of ``(centres[r] - lo[b]) / span[b]``."""
+    r = wp.tid()
+    b = r / rows_per_batch
+    key = wp.int64(b) << wp.int64(BATCH_SHIFT)
+    for a in range(3):
+        cell = curve_cell((centres[r, a] - lo[b, a]) / span[b, a])
+        key = key + (spread_bits(cell) << wp.int64(a))
+    keys[r] = key
+
+
+@wp.kernel(enable_backward=False)
+def location_keys_kernel(
+    locs: wp.array3d(dtype=Any),
+    rows_per_batch: int,
+    keys: wp.array(dtype=wp.int64),
+):
+    """keys[r] = (batch * (N + 1) + the first camera that sees the row (N: none)) << 30 + the 2D curve index
+    of its location in that camera (in camera 0 where none sees it; non-finite coordinates count as cell 0)."""
+    r = wp.tid()
+    n_cams = locs.shape[1]
+    cam = n_cams
+    for n in range(n_cams):
+        if cam == n_cams and inside_unit(locs[r, n, 0], locs[r, n, 1]):
+            cam = n
+    first = wp.where(cam < n_cams, cam, 0)
+    b = r / rows_per_batch
+    key = (wp.int64(b) * wp.int64(n_cams + 1) + wp.int64(cam)) << wp.int64(BATCH_SHIFT)
+    key = key + spread_bits(curve_cell(locs[r, first, 0]))
+    keys[r] = key + (spread_bits(curve_cell(locs[r, first, 1])) << wp.int64(1))
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        register(query_keys_kernel, scalar, {"centres": a2, "lo": a2, "span": a2})
+        register(location_keys_kernel, scalar, {"locs": wp.array3d(dtype=scalar)})
+
+
+_register_overloads()
