@@ -53,8 +53,8 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
         return torch.empty(0, dtype=torch.int32, device=points.device)
     dt = compute_dtype(points)
     c = torch.nan_to_num(points.detach().to(dt).mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
-    lo = c.amin(1)
-    span = (c.amax(1) - lo).clamp_min(1e-6)
+    lo, hi = torch.aminmax(c, dim=1)
+    span = (hi - lo).clamp_min(1e-6)
     return ops._query_keys(c.reshape(B * Q, 3), lo, span).argsort().to(torch.int32)
 
 
