@@ -3,8 +3,7 @@
 A key is ``(batch [, camera]) << 30`` plus a Z-order curve index of where the row lies, on a grid of 1,024 cells
 a side: the 10 bits of the cell along axis a go to every third bit, starting at bit a (3 axes for query rows,
 2 for given locations). Sorting the keys (``op.query_order``, ``op.location_order``) puts rows that read neighbouring
-pixels next to each other; one kernel writes every key where the torch ops spelling it out take about twenty
-launches. Layouts:
+pixels next to each other; each thread writes a row's whole key, so the keys cost one launch. Layouts:
   centres [R, 3]      a query row's mean point, finite;  lo, span [B, 3]  its batch's box (span > 0)
   locs    [R, N, 2]   normalised (u / W, v / H) of the row's point in each camera
   keys    [R] int64
@@ -66,8 +65,9 @@ def location_keys_kernel(
     rows_per_batch: int,
     keys: wp.array(dtype=wp.int64),
 ):
-    """keys[r] = (batch * (N + 1) + the first camera that sees the row (N: none)) << 30 + the 2D curve index
-    of its location in that camera (in camera 0 where none sees it; non-finite coordinates count as cell 0)."""
+    """keys[r] = (batch * (N + 1) + the first camera that sees the row (N: none)) << 30 + the curve index (bits
+    3k and 3k + 1) of its location in that camera (in camera 0 where none sees it; non-finite coordinates count
+    as cell 0)."""
     r = wp.tid()
     n_cams = locs.shape[1]
     cam = n_cams
