@@ -381,10 +381,10 @@ def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, bloc
     entry.cmd.launch(stream)
 
 
-# How each device launches: recorded launches on the CPU; on CUDA one ``wp.launch`` per call until the recorded
-# launches have passed the CUDA tests (tests/test_warp_launch.py and test_ops.py run them there already)
+# How each device launches: recorded launches on both (``_direct_launch`` is kept for the tests and benchmarks
+# that compare the two ways)
 _cpu_launch = _recorded_launch
-_cuda_launch = _direct_launch
+_cuda_launch = _recorded_launch
 
 
 # the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on

@@ -171,12 +171,19 @@ def test_sqrt_det_against_float64_torch(device, dtype, monkeypatch):
     got = _sqrt_det(x)
     want = torch_sqrt_det(inv6.requires_grad_())
     assert got.dtype == dtype and torch.isfinite(got).all()
-    assert_close(got, want.detach().to(dtype), rtol=1e-6 if dtype == torch.float32 else 1e-12, atol=0, what="values")
+    # the thin matrix (row 300, condition number 1e12) loses about 1e12 ulps of cancellation in any spelling of
+    # the determinant, so two correct float64 evaluations (FMA on CUDA, none here) differ there by ~1e-4
+    rtol = torch.full((inv6.shape[0],), 1e-6 if dtype == torch.float32 else 1e-12, dtype=torch.float64)
+    rtol[300] = 1e-3
+    err = (got.detach().cpu().double() - want.detach()).abs() / want.detach().abs()
+    assert torch.all(err <= rtol), f"values: worst row {int((err / rtol).argmax())}, relative error {err.max():.3g}"
     g = torch.rand(got.shape, generator=gen, dtype=torch.float64)
     (grad,) = torch.autograd.grad(got, x, g.to(device, dtype))
     (grad_want,) = torch.autograd.grad(want, inv6, g)
-    assert_close(grad, grad_want.to(dtype), rtol=1e-5 if dtype == torch.float32 else 1e-10, atol=1e-30,
-                 what="gradient")
+    thin = torch.arange(inv6.shape[0]) == 300
+    assert_close(grad[~thin.to(device)], grad_want[~thin].to(dtype), rtol=1e-5 if dtype == torch.float32 else 1e-10,
+                 atol=1e-30, what="gradient")
+    assert_close(grad[thin.to(device)], grad_want[thin].to(dtype), rtol=1e-3, atol=0, what="gradient, thin row")
     if dtype == torch.float64:
         small = inv6[:4].detach().to(device).requires_grad_()
         assert torch.autograd.gradcheck(_sqrt_det, (small,), eps=1e-7, atol=1e-8, rtol=1e-5)
@@ -754,7 +761,8 @@ def test_gather_falls_back_to_scatter_past_int32():
     feats = torch.zeros(1, 1, 18)
     small = GridSpec((0.0, 0.0, 0.0), 0.5, (200, 200, 16))
     assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
-    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)
+    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # the CPU scatters
+    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
     assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
