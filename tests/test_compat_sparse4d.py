@@ -23,14 +23,8 @@ def make(bs, P, N, C, G, device, dtype=torch.float32, seed=None):
     return flat.to(**move).requires_grad_(), shapes, start, loc.to(**move).requires_grad_(), w.to(**move).requires_grad_()
 
 
-@pytest.mark.parametrize("ordered", [False, True])
 @pytest.mark.parametrize("bs,P,N,C,G", [(1, 1, 1, 1, 1), (1, 300, 6, 16, 4), (2, 50, 3, 18, 3)])
-def test_matches_reference(device, bs, P, N, C, G, ordered, monkeypatch):
-    # ordered: the rows taken in location_order's order (the default from 1,024 rows on)
-    from stgs_kernels.sampling import op
-
-    if ordered:
-        monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+def test_matches_reference(device, bs, P, N, C, G):
     flat, shapes, start, loc, w = make(bs, P, N, C, G, device)
     out = DAF.apply(flat, shapes, start, loc, w)
     ins64 = [t.detach().double().cpu().requires_grad_() for t in (flat, loc, w)]
@@ -42,29 +36,6 @@ def test_matches_reference(device, bs, P, N, C, G, ordered, monkeypatch):
     exp_grads = torch.autograd.grad(exp, ins64, go)
     for name, a, e in zip(["mc_ms_feat", "sampling_location", "weights"], grads, exp_grads):
         assert_close(a, e, rtol=1e-3, atol=1e-3, what=name)
-
-
-def test_location_order_is_a_batch_major_camera_major_permutation(device):
-    from stgs_kernels.sampling import op
-
-    bs, P, N = 3, 700, 4
-    loc = make(bs, P, N, 1, 1, device, seed=3)[3].detach().clone()
-    loc[0, 5] = float("nan")  # seen by no camera: still gets a place, after the batch's seen rows
-    order = op.location_order(loc).cpu().long()
-    assert order.dtype == torch.int64 and order.numel() == bs * P
-    assert torch.equal(order.sort().values, torch.arange(bs * P))
-    assert torch.equal(order // P, torch.arange(bs).repeat_interleave(P))  # batch-major
-    seen = ((loc > 0) & (loc < 1)).all(-1).cpu()
-    cam = torch.where(seen.any(-1), seen.to(torch.uint8).argmax(-1), N).reshape(-1)
-    assert torch.all(cam[order].reshape(bs, P).diff(dim=1) >= 0)  # then by first seeing camera
-    # the rows no camera sees (row 5 among them) come after the batch's seen rows
-    assert cam[5] == N and (order[:P] == 5).nonzero().item() >= int(seen[0].any(-1).sum())
-    # within a camera, consecutive rows lie much closer together than in the given (random) order
-    uv = loc.cpu().gather(2, seen.to(torch.uint8).argmax(-1)[..., None, None].expand(bs, P, 1, 2)).reshape(-1, 2)
-    one_cam = order[cam[order] == 0]
-    step = lambda idx: (uv[idx[1:]] - uv[idx[:-1]]).norm(dim=-1).median()  # noqa: E731
-    assert step(one_cam) < 0.4 * step(one_cam.sort().values)
-    assert op.location_order(loc[:, :10]).numel() == 0  # few rows: taken as they come
 
 
 def test_outside_locations_do_not_count(device):

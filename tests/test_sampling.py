@@ -202,25 +202,6 @@ def test_query_keys_match_the_reference(device, B, Q, dtype):
     assert torch.equal(got.cpu(), sref.query_keys(c, lo, span))
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("B,P,N", [(1, 1, 1), (2, 500, 6), (3, 40, 2)])
-def test_location_keys_match_the_reference(device, B, P, N, dtype):
-    # stgs::location_keys against the torch spelling: locations inside, outside, on the border, NaN and inf
-    from stgs_kernels.sampling import custom_ops
-    from stgs_kernels.sampling import reference as sref
-
-    gen = torch.Generator().manual_seed(B * 1000 + P + N)
-    loc = (torch.rand(B, P, N, 2, generator=gen, dtype=torch.float64) * 1.6 - 0.3).to(dtype)
-    loc.view(-1)[:: 7] = float("nan")
-    loc.view(-1)[3:: 11] = float("inf")
-    loc.view(-1)[5:: 13] = -float("inf")
-    loc.view(-1)[2:: 17] = 0.0  # on the border: not inside
-    loc.view(-1)[4:: 19] = 5.0  # far out
-    got = custom_ops._location_keys(loc.reshape(B * P, N, 2).to(device), B)
-    assert got.dtype == torch.int64 and got.device.type == device.type
-    assert torch.equal(got.cpu(), sref.location_keys(loc))
-
-
 @pytest.mark.parametrize("gpu_layout", [False, True])
 @pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
 def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout):

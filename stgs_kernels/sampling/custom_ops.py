@@ -1,6 +1,6 @@
 """The registered torch custom ops of the deformable sampling (``stgs::sample_forward``,
-``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the row orders' sort
-keys ``stgs::query_keys``, ``stgs::location_keys``) with their fake tensors and autograd: each sizes its outputs
+``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the query rows' sort
+keys ``stgs::query_keys``) with their fake tensors and autograd: each sizes its outputs
 and launches the Warp kernels (forward and projection in ``kernels.py``, the backward in ``backward_kernels.py``,
 the gathered feature gradient in ``feature_grad_kernels.py``, the keys in ``order_kernels.py``).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
@@ -340,20 +340,3 @@ def _query_keys(centres: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> 
 @_query_keys.register_fake
 def _(centres, lo, span):
     return torch.empty(centres.shape[0], dtype=torch.int64, device=centres.device)
-
-
-@registered_op("stgs::location_keys")
-def _location_keys(locations: torch.Tensor, batch: int) -> torch.Tensor:
-    """``[R]`` int64 sort keys of rows from their normalised locations ``[R, N, 2]`` in each camera, R / ``batch``
-    rows per batch entry (``order_kernels.location_keys_kernel``)."""
-    R = locations.shape[0]
-    keys = torch.empty(R, dtype=torch.int64, device=locations.device)
-    if R > 0:
-        _warp.launch(_warp.concrete_kernel(OK.location_keys_kernel, locations.dtype), R,
-                     [locations, R // batch, keys], like=locations)
-    return keys
-
-
-@_location_keys.register_fake
-def _(locations, batch):
-    return torch.empty(locations.shape[0], dtype=torch.int64, device=locations.device)

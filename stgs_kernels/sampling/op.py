@@ -58,19 +58,6 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     return ops._query_keys(c.reshape(B * Q, 3), lo, span).argsort().to(torch.int32)
 
 
-def location_order(locations: torch.Tensor) -> torch.Tensor:
-    """``locations [B, P, N, 2]`` (normalised, as :func:`sample_locations` takes them) -> int32 ``[B * P]``: the
-    rows sorted by batch, then by the first camera that sees them (rows no camera sees last), then along a
-    Z-order curve of their location in it (1,024 cells a side); empty below :data:`ORDER_MIN_ROWS` rows.
-    :func:`query_order`'s counterpart for given locations, for the same reason: rows that read neighbouring
-    pixels are then walked by neighbouring threads. No sync: one kernel (``stgs::location_keys``), one sort."""
-    B, P, N, _ = locations.shape
-    if B * P < ORDER_MIN_ROWS or N == 0:
-        return torch.empty(0, dtype=torch.int32, device=locations.device)
-    loc = locations.detach().to(compute_dtype(locations)).reshape(B * P, N, 2)
-    return ops._location_keys(loc, B).argsort().to(torch.int32)
-
-
 # ----------------------------------------------------------------------------------------------------
 # input checks and layout
 
@@ -374,7 +361,7 @@ def sample_locations(
         flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
-        location_order(locations), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
+        flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
     )
     return out.reshape(B, P, C)
 

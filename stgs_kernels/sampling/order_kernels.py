@@ -1,11 +1,10 @@
-"""Warp kernels of the row orders of the sampling ops: the sort key of every query row, one thread per row.
+"""Warp kernel of the query order of the sampling ops: the sort key of every query row, one thread per row.
 
-A key is ``(batch [, camera]) << 30`` plus a Z-order curve index of where the row lies, on a grid of 1,024 cells
-a side: the 10 bits of the cell along axis a go to every third bit, starting at bit a (3 axes for query rows,
-2 for given locations). Sorting the keys (``op.query_order``, ``op.location_order``) puts rows that read neighbouring
-pixels next to each other; each thread writes a row's whole key, so the keys cost one launch. Layouts:
+A key is ``batch << 30`` plus a Z-order curve index of where the row lies, on a grid of 1,024 cells a side: the
+10 bits of the cell along axis a go to every third bit, starting at bit a. Sorting the keys (``op.query_order``)
+puts rows that read neighbouring pixels next to each other; each thread writes a row's whole key, so the keys
+cost one launch. Layouts:
   centres [R, 3]      a query row's mean point, finite;  lo, span [B, 3]  its batch's box (span > 0)
-  locs    [R, N, 2]   normalised (u / W, v / H) of the row's point in each camera
   keys    [R] int64
 """
 
@@ -16,7 +15,6 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .kernels import inside_unit
 
 CURVE_CELLS = 1024
 BATCH_SHIFT = 30  # above the 3 x 10 bits of a 3D curve index
@@ -59,34 +57,11 @@ def query_keys_kernel(
     keys[r] = key
 
 
-@wp.kernel(enable_backward=False)
-def location_keys_kernel(
-    locs: wp.array3d(dtype=Any),
-    rows_per_batch: int,
-    keys: wp.array(dtype=wp.int64),
-):
-    """keys[r] = (batch * (N + 1) + the first camera that sees the row (N: none)) << 30 + the curve index (bits
-    3k and 3k + 1) of its location in that camera (in camera 0 where none sees it; non-finite coordinates count
-    as cell 0)."""
-    r = wp.tid()
-    n_cams = locs.shape[1]
-    cam = n_cams
-    for n in range(n_cams):
-        if cam == n_cams and inside_unit(locs[r, n, 0], locs[r, n, 1]):
-            cam = n
-    first = wp.where(cam < n_cams, cam, 0)
-    b = r / rows_per_batch
-    key = (wp.int64(b) * wp.int64(n_cams + 1) + wp.int64(cam)) << wp.int64(BATCH_SHIFT)
-    key = key + spread_bits(curve_cell(locs[r, first, 0]))
-    keys[r] = key + (spread_bits(curve_cell(locs[r, first, 1])) << wp.int64(1))
-
-
 def _register_overloads() -> None:
     """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         register(query_keys_kernel, scalar, {"centres": a2, "lo": a2, "span": a2})
-        register(location_keys_kernel, scalar, {"locs": wp.array3d(dtype=scalar)})
 
 
 _register_overloads()

@@ -107,18 +107,3 @@ def query_keys(centres: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> t
     cell = ((centres - lo[:, None]) / span[:, None] * 1023).long().clamp(0, 1023)
     key = sum(_spread_bits(cell[..., a]) << a for a in range(3))
     return (key + (torch.arange(B, device=centres.device)[:, None] << 30)).reshape(-1)
-
-
-def location_keys(locations: torch.Tensor) -> torch.Tensor:
-    """``stgs::location_keys``: ``locations [B, P, N, 2]`` -> int64 ``[B * P]``, (batch * (N + 1) + the first camera
-    seeing the row, N where none does) << 30 plus the Z-order index (bits at 3k and 3k + 1) of its location's
-    cell ``trunc(clamp(t * 1023, 0, 1023))`` in that camera (camera 0 where none; non-finite values as -1)."""
-    B, P, N, _ = locations.shape
-    loc = torch.nan_to_num(locations, nan=-1.0, posinf=-1.0, neginf=-1.0)
-    seen = ((loc > 0) & (loc < 1)).all(-1)  # [B, P, N]
-    first = seen.to(torch.uint8).argmax(-1)  # the first camera seeing the row (0 where none does)
-    cam = torch.where(seen.any(-1), first, N)
-    uv = loc.gather(2, first[..., None, None].expand(B, P, 1, 2))[:, :, 0]  # [B, P, 2]
-    cell = (uv * 1023).clamp(0, 1023).long()
-    key = _spread_bits(cell[..., 0]) + (_spread_bits(cell[..., 1]) << 1)
-    return (key + ((torch.arange(B, device=locations.device)[:, None] * (N + 1) + cam) << 30)).reshape(-1)
