@@ -22,7 +22,8 @@ def kernel_ms(prof, calls: int) -> float:
     count every kernel twice.)"""
     from torch.autograd import DeviceType
 
-    return sum(e.self_device_time_total for e in prof.key_averages() if e.device_type == DeviceType.CUDA) / calls / 1e3
+    return sum(e.self_device_time_total for e in prof.key_averages()
+               if e.device_type == DeviceType.CUDA and not getattr(e, "is_user_annotation", False)) / calls / 1e3
 
 
 def timed(fn, device, repeats, warmup):
