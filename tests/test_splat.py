@@ -87,9 +87,14 @@ def test_gradients_realistic_size(device, mode):
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
+@pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
-def test_gradcheck_float64(device, mode, support):
+def test_gradcheck_float64(device, mode, support, wide, monkeypatch):
+    # wide: the backward in one pass (splat_backward_wide_kernel) instead of the device's default
+    from stgs_kernels.splat import custom_ops as ops
+
+    monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
     grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
     ins = random_gaussians(2, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
 
@@ -769,18 +774,21 @@ def test_gather_falls_back_to_scatter_past_int32():
     assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
 
 
+@pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("algorithm", ["scatter", "gather"])
-def test_gpu_paths_on_the_cpu(monkeypatch, algorithm):
+def test_gpu_paths_on_the_cpu(monkeypatch, algorithm, wide):
     # the CUDA paths run by the CPU backend, so that every CI run checks their indexing: the scatter's thread
     # per (chunk, channel) (C = 5 channels, and 40 > 32 so that a thread takes two), the backward's separate
-    # feature-gradient kernel, and grid-stride loops over more than one thread
+    # feature-gradient kernel or (wide) its one-pass kernel (20 channels in the probabilistic mode with C = 18;
+    # 42 > 24 falls back to two passes), and grid-stride loops over more than one thread
     from stgs_kernels import _warp
     from stgs_kernels.splat import custom_ops as ops
 
     monkeypatch.setattr(ops, "_channel_groups", lambda t, c: max(1, min(c, 32)))
     monkeypatch.setattr(ops, "_fuses_feature_grad", lambda t: False)
+    monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
     monkeypatch.setattr(_warp, "grid_stride_threads", lambda t: 37)
-    for C, mode in ((5, "additive"), (40, "probabilistic")):
+    for C, mode in ((5, "additive"), (18, "probabilistic"), (40, "probabilistic")):
         ins = random_gaussians(2, 30, C, SMALL, "cpu", scale=(0.1, 0.9), seed=C)
         out = splat_gaussians(*ins, SMALL, mode=mode, support="cube", sigma=5.0, chunk_size=7, algorithm=algorithm)
         grads = torch.autograd.grad(weighted_sum(out), ins)

@@ -301,9 +301,16 @@ def _channel_groups(t: torch.Tensor, channels: int) -> int:
 
 
 def _fuses_feature_grad(t: torch.Tensor) -> bool:
-    """Whether the geometry backward kernel also sums the feature gradient (the serial CPU) or leaves it to
-    ``splat_backward_feature_kernel``'s thread per (chunk, channel) (the GPU)."""
+    """Whether the geometry backward kernel also adds the feature gradient per voxel (the serial CPU) or leaves it
+    to ``splat_backward_feature_kernel``'s thread per (chunk, channel) or to the wide kernel (the GPU)."""
     return t.device.type == "cpu"
+
+
+def _wide_backward(feats: torch.Tensor) -> bool:
+    """Whether the backward runs as one pass, ``splat_backward_wide_kernel`` summing the feature gradient of up to
+    24 channels in registers beside the geometry's (instead of a second pass over every box with a thread per
+    chunk and channel). Off until it has been timed against the two passes on a GPU; the tests switch it on."""
+    return False
 
 
 @registered_op("stgs::splat_forward")
@@ -507,12 +514,14 @@ def _splat_backward(
     grad_geo = torch.zeros_like(geo_opacity)
     if n == 0:
         return grad_means, grad_inv_cov, grad_feats, grad_geo
-    fused = _fuses_feature_grad(feats)
+    wide = feats.shape[1] <= K.BACKWARD_WIDE_BLOCK and _wide_backward(feats)
+    fused = not wide and _fuses_feature_grad(feats)
     threads = _warp.grid_stride_threads(feats)
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
     common = [means, inv_cov]
+    geometry = K.splat_backward_wide_kernel if wide else K.splat_backward_geometry_kernel
     _warp.launch(
-        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype),
+        _warp.concrete_kernel(geometry, means.dtype),
         threads,
         [
             *common,
@@ -535,7 +544,7 @@ def _splat_backward(
         ],
         like=feats,
     )
-    if not fused:
+    if not fused and not wide:
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,

@@ -339,111 +339,136 @@ def splat_forward_kernel(
         item += wp.int64(num_threads)
 
 
-@wp.kernel(enable_backward=False)
-def splat_backward_geometry_kernel(
-    means: wp.array2d(dtype=Any),
-    inv_cov: wp.array2d(dtype=Any),
-    feats: wp.array2d(dtype=Any),
-    geo_opacity: wp.array(dtype=Any),
-    box: wp.array2d(dtype=wp.int32),
-    chunk_end: wp.array(dtype=wp.int64),
-    grad_lin: wp.array3d(dtype=Any),
-    grad_log: wp.array2d(dtype=Any),
-    gaussians_per_batch: int,
-    grid: Any,
-    chunk_size: int,
-    with_log: int,
-    fuse_feature_grad: int,
-    num_threads: int,
-    grad_means: wp.array2d(dtype=Any),
-    grad_inv_cov: wp.array2d(dtype=Any),
-    grad_feats: wp.array2d(dtype=Any),
-    grad_geo_opacity: wp.array(dtype=Any),
-):
-    """Gradients of mean, inverse covariance and geometry opacity, one chunk per work item.
+def _splat_backward_geometry_kernel(feature_block: int, name: str):
+    """The geometry backward kernel; ``feature_block`` > 0 (a compile-time width, at least the channel count)
+    also sums the feature gradient in that many registers per chunk and adds it once per chunk and channel:
+    ``splat_backward_geometry_kernel`` (0) and ``splat_backward_wide_kernel`` (24, GaussianFormer's 18
+    channels)."""
 
-    Sums are kept in registers over the chunk and added once per chunk. With ``fuse_feature_grad`` the
-    feature gradient is accumulated here too (the CPU path); otherwise ``splat_backward_feature_kernel``
-    computes it with one thread per (chunk, channel).
-    """
-    tid = wp.tid()
-    n_gauss = means.shape[0]
-    n_chan = feats.shape[1]
-    zero = type(grid.voxel[0])(0.0)
-    half = type(grid.voxel[0])(0.5)
-    one = type(grid.voxel[0])(1.0)
-    two = type(grid.voxel[0])(2.0)
-    total = chunk_end[n_gauss - 1]
-    chunk = wp.int64(tid)
-    while chunk < total:
-        n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
-        b = n / gaussians_per_batch
-        sy = box[n, 4]
-        sz = box[n, 5]
-        mx = means[n, 0]
-        my = means[n, 1]
-        mz = means[n, 2]
-        a00 = inv_cov[n, 0]
-        a01 = inv_cov[n, 1]
-        a02 = inv_cov[n, 2]
-        a11 = inv_cov[n, 3]
-        a12 = inv_cov[n, 4]
-        a22 = inv_cov[n, 5]
-        o = geo_opacity[n]
-        gmx = zero
-        gmy = zero
-        gmz = zero
-        g00 = zero
-        g01 = zero
-        g02 = zero
-        g11 = zero
-        g12 = zero
-        g22 = zero
-        go = zero
-        for _k in range(first, last):
-            at = grid_cell(box, n, cell)
-            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
-            v = cell_index(grid, at[0], at[1], at[2])
-            adx = a00 * dx + a01 * dy + a02 * dz
-            ady = a01 * dx + a11 * dy + a12 * dz
-            adz = a02 * dx + a12 * dy + a22 * dz
-            g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
-            dg = zero
-            for c in range(n_chan):
-                gc = grad_lin[b, v, c]
-                dg += gc * feats[n, c]
-                if fuse_feature_grad != 0:
-                    wp.atomic_add(grad_feats, n, c, g * gc)
+    def splat_backward_geometry(
+        means: wp.array2d(dtype=Any),
+        inv_cov: wp.array2d(dtype=Any),
+        feats: wp.array2d(dtype=Any),
+        geo_opacity: wp.array(dtype=Any),
+        box: wp.array2d(dtype=wp.int32),
+        chunk_end: wp.array(dtype=wp.int64),
+        grad_lin: wp.array3d(dtype=Any),
+        grad_log: wp.array2d(dtype=Any),
+        gaussians_per_batch: int,
+        grid: Any,
+        chunk_size: int,
+        with_log: int,
+        fuse_feature_grad: int,
+        num_threads: int,
+        grad_means: wp.array2d(dtype=Any),
+        grad_inv_cov: wp.array2d(dtype=Any),
+        grad_feats: wp.array2d(dtype=Any),
+        grad_geo_opacity: wp.array(dtype=Any),
+    ):
+        """Gradients of mean, inverse covariance and geometry opacity, one chunk per work item.
+
+        Sums are kept in registers over the chunk and added once per chunk. The feature gradient: in registers
+        here too where ``feature_block`` > 0; else added per voxel here with ``fuse_feature_grad`` (the serial
+        CPU, whose adds are plain); else left to ``splat_backward_feature_kernel``'s thread per (chunk, channel).
+        """
+        tid = wp.tid()
+        n_gauss = means.shape[0]
+        n_chan = feats.shape[1]
+        zero = type(grid.voxel[0])(0.0)
+        half = type(grid.voxel[0])(0.5)
+        one = type(grid.voxel[0])(1.0)
+        two = type(grid.voxel[0])(2.0)
+        total = chunk_end[n_gauss - 1]
+        chunk = wp.int64(tid)
+        while chunk < total:
+            n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
+            b = n / gaussians_per_batch
+            sy = box[n, 4]
+            sz = box[n, 5]
+            mx = means[n, 0]
+            my = means[n, 1]
+            mz = means[n, 2]
+            a00 = inv_cov[n, 0]
+            a01 = inv_cov[n, 1]
+            a02 = inv_cov[n, 2]
+            a11 = inv_cov[n, 3]
+            a12 = inv_cov[n, 4]
+            a22 = inv_cov[n, 5]
+            o = geo_opacity[n]
+            gmx = zero
+            gmy = zero
+            gmz = zero
+            g00 = zero
+            g01 = zero
+            g02 = zero
+            g11 = zero
+            g12 = zero
+            g22 = zero
+            go = zero
+            acc = wp.vector(dtype=type(zero), length=wp.static(max(feature_block, 1)))
+            for _k in range(first, last):
+                at = grid_cell(box, n, cell)
+                dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+                v = cell_index(grid, at[0], at[1], at[2])
+                adx = a00 * dx + a01 * dy + a02 * dz
+                ady = a01 * dx + a11 * dy + a12 * dz
+                adz = a02 * dx + a12 * dy + a22 * dz
+                g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
+                dg = zero
+                if wp.static(feature_block > 0):
+                    for j in range(wp.static(max(feature_block, 1))):
+                        if j < n_chan:
+                            gc = grad_lin[b, v, j]
+                            dg += gc * feats[n, j]
+                            acc[j] = acc[j] + g * gc
+                else:
+                    for c in range(n_chan):
+                        gc = grad_lin[b, v, c]
+                        dg += gc * feats[n, c]
+                        if fuse_feature_grad != 0:
+                            wp.atomic_add(grad_feats, n, c, g * gc)
+                if with_log != 0:
+                    t = one - o * g
+                    if t > type(grid.voxel[0])(LOG_CLAMP):
+                        gl = grad_log[b, v] / t
+                        dg -= gl * o
+                        go -= gl * g
+                # dL/dq = -g/2 dL/dg; q = d^T A d with d = x - m
+                dq = -half * g * dg
+                gmx -= two * dq * adx
+                gmy -= two * dq * ady
+                gmz -= two * dq * adz
+                g00 += dq * dx * dx
+                g01 += two * dq * dx * dy
+                g02 += two * dq * dx * dz
+                g11 += dq * dy * dy
+                g12 += two * dq * dy * dz
+                g22 += dq * dz * dz
+                cell = next_cell(cell, sy, sz)
+            wp.atomic_add(grad_means, n, 0, gmx)
+            wp.atomic_add(grad_means, n, 1, gmy)
+            wp.atomic_add(grad_means, n, 2, gmz)
+            wp.atomic_add(grad_inv_cov, n, 0, g00)
+            wp.atomic_add(grad_inv_cov, n, 1, g01)
+            wp.atomic_add(grad_inv_cov, n, 2, g02)
+            wp.atomic_add(grad_inv_cov, n, 3, g11)
+            wp.atomic_add(grad_inv_cov, n, 4, g12)
+            wp.atomic_add(grad_inv_cov, n, 5, g22)
             if with_log != 0:
-                t = one - o * g
-                if t > type(grid.voxel[0])(LOG_CLAMP):
-                    gl = grad_log[b, v] / t
-                    dg -= gl * o
-                    go -= gl * g
-            # dL/dq = -g/2 dL/dg; q = d^T A d with d = x - m
-            dq = -half * g * dg
-            gmx -= two * dq * adx
-            gmy -= two * dq * ady
-            gmz -= two * dq * adz
-            g00 += dq * dx * dx
-            g01 += two * dq * dx * dy
-            g02 += two * dq * dx * dz
-            g11 += dq * dy * dy
-            g12 += two * dq * dy * dz
-            g22 += dq * dz * dz
-            cell = next_cell(cell, sy, sz)
-        wp.atomic_add(grad_means, n, 0, gmx)
-        wp.atomic_add(grad_means, n, 1, gmy)
-        wp.atomic_add(grad_means, n, 2, gmz)
-        wp.atomic_add(grad_inv_cov, n, 0, g00)
-        wp.atomic_add(grad_inv_cov, n, 1, g01)
-        wp.atomic_add(grad_inv_cov, n, 2, g02)
-        wp.atomic_add(grad_inv_cov, n, 3, g11)
-        wp.atomic_add(grad_inv_cov, n, 4, g12)
-        wp.atomic_add(grad_inv_cov, n, 5, g22)
-        if with_log != 0:
-            wp.atomic_add(grad_geo_opacity, n, go)
-        chunk += wp.int64(num_threads)
+                wp.atomic_add(grad_geo_opacity, n, go)
+            if wp.static(feature_block > 0):
+                for j in range(wp.static(max(feature_block, 1))):
+                    if j < n_chan:
+                        wp.atomic_add(grad_feats, n, j, acc[j])
+            chunk += wp.int64(num_threads)
+
+    return wp.kernel(splat_backward_geometry, enable_backward=False, name=name)
+
+
+BACKWARD_WIDE_BLOCK = 24
+splat_backward_geometry_kernel = _splat_backward_geometry_kernel(0, "splat_backward_geometry_kernel")
+splat_backward_wide_kernel = _splat_backward_geometry_kernel(BACKWARD_WIDE_BLOCK, "splat_backward_wide_kernel")
+
 
 
 @wp.kernel(enable_backward=False)
@@ -579,22 +604,23 @@ def _register_overloads() -> None:
             splat_forward_kernel,
             {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "lin": a3, "log_t": a2, **coords},
         )
-        overload(
-            splat_backward_geometry_kernel,
-            {
-                "means": a2,
-                "inv_cov": a2,
-                "feats": a2,
-                "geo_opacity": a1,
-                "grad_lin": a3,
-                "grad_log": a2,
-                "grad_means": a2,
-                "grad_inv_cov": a2,
-                "grad_feats": a2,
-                "grad_geo_opacity": a1,
-                **coords,
-            },
-        )
+        for kernel in (splat_backward_geometry_kernel, splat_backward_wide_kernel):
+            overload(
+                kernel,
+                {
+                    "means": a2,
+                    "inv_cov": a2,
+                    "feats": a2,
+                    "geo_opacity": a1,
+                    "grad_lin": a3,
+                    "grad_log": a2,
+                    "grad_means": a2,
+                    "grad_inv_cov": a2,
+                    "grad_feats": a2,
+                    "grad_geo_opacity": a1,
+                    **coords,
+                },
+            )
         overload(
             splat_backward_feature_kernel,
             {"means": a2, "inv_cov": a2, "grad_lin": a3, "grad_feats": a2, **coords},
