@@ -188,7 +188,7 @@ def test_query_order_is_a_batch_major_spatial_permutation(device):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("B,Q", [(1, 1), (2, 700), (3, 33)])
 def test_query_keys_match_the_reference(device, B, Q, dtype):
-    # stgs::query_keys against the torch spelling: fresh points, a NaN and a far-out query, boxes of any size
+    # stgs::query_keys against the torch spelling: fresh points, a far-out query (cells clamped), boxes of any size
     from stgs_kernels.sampling import custom_ops
     from stgs_kernels.sampling import reference as sref
 
