@@ -594,6 +594,27 @@ def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, sha
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
 
 
+@pytest.mark.parametrize("chunk", [1, 3, 64, 100_000])
+@pytest.mark.parametrize("C,shapes", [(130, [(1, 1), (3, 2)]), (6, [(6, 9), (1, 1)])])
+def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes):
+    # the gathered feature gradient walks the sorted taps in chunks: pixels whose run spans chunks (a 1x1 level
+    # holds every visible sample's taps) are added into, the others stored; one slot per chunk, a chunk
+    # boundary inside nearly every run, and one chunk for all taps must all give the reference's sums, in
+    # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels)
+    from stgs_kernels.sampling import feature_grad_kernels as FK
+
+    monkeypatch.setattr(FK, "GATHER_CHUNK", chunk)
+    levels, pts, cams, w = make_inputs(2, 30, 3, 3, C, 2, device, shapes=shapes, seed=40)
+    out = sample_multiview(levels, pts, cams, IMG, w, feature_grad="gather")
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
+    grads = torch.autograd.grad(out, levels, go.to(out))
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = torch.autograd.grad(ref.sample_multiview(l64, p64, c64, IMG, w64), l64, go)
+    assert exp[0].abs().sum() > 0
+    for i, (a, e) in enumerate(zip(grads, exp)):
+        assert_close(a, e, rtol=1e-4, atol=1e-4, what=f"features[{i}]")
+
+
 @pytest.mark.parametrize("mode", ["scatter", "gather"])
 def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF

@@ -59,9 +59,9 @@ def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
 def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
                            points_per_query: int, num_cams: int, num_groups: int, image_size, depth_eps: float):
     """dL/dfeats ``[B * N, S, C]`` with one integer atomic per tap instead of one float atomic per tap and
-    channel (see ``feature_grad_kernels``): taps counted per pixel, sorted into per-pixel runs, summed per
-    pixel. No sync; the run buffers are sized for every tap of every sample (8 bytes each with float32: the
-    number of visible ones is only known on the device)."""
+    channel (see ``feature_grad_kernels``): taps counted per pixel, sorted into per-pixel runs, summed in
+    chunks of the sorted taps. No sync; the run buffers are sized for every tap of every sample (12 bytes each
+    with float32: the number of visible ones is only known on the device)."""
     n_img, n_pix, C = feats.shape
     n_samples = weights.shape[0]
     n_levels = shapes.shape[0]
@@ -76,17 +76,21 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     kernel = _warp.concrete_kernel(FK.tap_runs_kernel, dt)
     counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
     none = torch.empty(0, dtype=torch.int32, device=dev)
-    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, weights.new_empty(0)], like=feats)
+    _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, none, weights.new_empty(0)], like=feats)
     runs = torch.zeros(n_img * n_pix + 1, dtype=torch.int32, device=dev)
     torch.cumsum(counts, 0, out=runs[1:])
     cursor = runs[:-1].clone()
     entry_id = torch.empty(n_taps, dtype=torch.int32, device=dev)
+    entry_pixel = torch.empty(n_taps, dtype=torch.int32, device=dev)
     entry_weight = weights.new_empty(n_taps)
-    _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_weight], like=feats)
-    grad_feats = torch.empty_like(feats, dtype=dt)
-    _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), n_img * n_pix * C,
-                 [runs, entry_id, entry_weight, weights, grad_out, int(points_per_query * num_cams), int(n_levels),
-                  int(num_groups), grad_feats], like=feats)
+    _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_pixel, entry_weight],
+                 like=feats)
+    # zeroed: pixels no tap touches keep 0, runs spanning chunks are added into
+    grad_feats = torch.zeros_like(feats, dtype=dt)
+    chunk = FK.GATHER_CHUNK
+    _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), -(-n_taps // chunk) * ((C + 3) // 4),
+                 [runs, entry_id, entry_pixel, entry_weight, weights, grad_out, int(points_per_query * num_cams),
+                  int(n_levels), int(num_groups), chunk, grad_feats], like=feats)
     return grad_feats
 
 

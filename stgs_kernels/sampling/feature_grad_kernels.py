@@ -8,10 +8,14 @@ atomic per tap instead (channels times fewer), a counting sort of the taps by pi
    (``image * S + pixel``; invisible samples and taps outside their level count nowhere);
 2. the op turns the counts into each pixel's run of slots (``torch.cumsum``, no sync);
 3. ``tap_runs_kernel`` (fill pass), the same threads again: each tap takes the next slot of its pixel's run
-   and writes its (sample, level) and bilinear weight there;
-4. ``feature_grad_gather_kernel``, a thread per (pixel, channel): the pixel's gradient is the sum over its
-   run of ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``, written once with a
-   plain store (every element of the output is written; nothing needs zeroing).
+   and writes its (sample, level), its pixel and its bilinear weight there;
+4. ``feature_grad_gather_kernel``: the sorted taps cut into chunks of a fixed number of slots, a warp-wide
+   group of threads per chunk, each thread 4 channels strided by ceil(C / 4). The threads walk their chunk
+   in order, summing ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]`` in registers
+   while the pixel stays the same, and write each pixel's sums once: a plain store where the pixel's whole run
+   lies in the chunk, an atomic add where it spans chunks (the gradient is zeroed first, so pixels no tap
+   touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand taps, one of
+   the finest a few, and a thread per pixel would wait on the longest runs.
 
 The order of a pixel's slots depends on the atomics, so the float sums' order varies from run to run, as
 the scatter's does.
@@ -27,6 +31,9 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from .kernels import bilinear_taps, locate
+
+# slots of the sorted taps per chunk of ``feature_grad_gather_kernel``
+GATHER_CHUNK = 64
 
 
 @wp.kernel(enable_backward=False)
@@ -47,12 +54,13 @@ def tap_runs_kernel(
     fill: int,
     cursor: wp.array(dtype=wp.int32),
     entry_id: wp.array(dtype=wp.int32),
+    entry_pixel: wp.array(dtype=wp.int32),
     entry_weight: wp.array(dtype=Any),
 ):
     """Both passes of the counting sort, over (sample, level) ``tid`` = ``wp.tid()``. ``fill == 0``: ``cursor``
     counts the taps on each pixel (``image * S + pixel``; invisible samples and taps outside their level count
     nowhere; the entries are unused). ``fill == 1``: each tap takes the next slot of its pixel's run
-    (``cursor`` starts at the runs' first slots) and writes ``tid`` and its bilinear weight there."""
+    (``cursor`` starts at the runs' first slots) and writes ``tid``, the pixel and its bilinear weight there."""
     tid = wp.tid()
     n_levels = shapes.shape[0]
     sample = tid / n_levels
@@ -65,44 +73,88 @@ def tap_runs_kernel(
         idx, bw, _lh, _lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
         for t in range(4):
             if idx[t] >= 0:  # inside the level
-                slot = wp.atomic_add(cursor, image * n_pix + idx[t], 1)
+                px = image * n_pix + idx[t]
+                slot = wp.atomic_add(cursor, px, 1)
                 if fill != 0:
                     entry_id[slot] = tid
+                    entry_pixel[slot] = px
                     entry_weight[slot] = bw[t]
+
+
+@wp.func
+def write_pixel(grad_feats: wp.array3d(dtype=Any), runs: wp.array(dtype=wp.int32), place: int, e0: int, e1: int,
+                t: int, stride: int, acc: Any):
+    """Writes a thread's 4 channel sums (channels ``t + k * stride``, real where below C) of pixel ``place``
+    (``image * S + pixel``) summed over the slots ``e0 .. e1 - 1``: stored where the pixel's whole run lies in
+    them, added atomically where other chunks hold part of it."""
+    n_pix = grad_feats.shape[1]
+    n_chan = grad_feats.shape[2]
+    image = place / n_pix
+    pixel = place - image * n_pix
+    whole = runs[place] >= e0 and runs[place + 1] <= e1
+    for k in range(4):
+        c = t + k * stride
+        if c < n_chan:
+            if whole:
+                grad_feats[image, pixel, c] = acc[k]
+            else:
+                wp.atomic_add(grad_feats, image, pixel, c, acc[k])
 
 
 @wp.kernel(enable_backward=False)
 def feature_grad_gather_kernel(
     runs: wp.array(dtype=wp.int32),
     entry_id: wp.array(dtype=wp.int32),
+    entry_pixel: wp.array(dtype=wp.int32),
     entry_weight: wp.array(dtype=Any),
     weights: wp.array2d(dtype=Any),
     grad_out: wp.array2d(dtype=Any),
     samples_per_row: int,
     n_levels: int,
     num_groups: int,
+    chunk: int,
     grad_feats: wp.array3d(dtype=Any),
 ):
-    """grad_feats[image, pixel, c] = sum over the slots k of the pixel's run (``runs[i] ... runs[i + 1] - 1``,
-    i = image * S + pixel) of weights[s, level * G + g] * entry_weight[k] * grad_out[row, c], where
-    entry_id[k] = s * L + level, row = s / samples_per_row and g is the group of c. One thread per (pixel,
-    channel): the threads of a pixel read the same entries (broadcast) and neighbouring channels of each
-    gradient row (coalesced)."""
+    """grad_feats[image, pixel, c] += sum over the slots k of the pixel's run of
+    weights[s, level * G + g] * entry_weight[k] * grad_out[row, c], where entry_id[k] = s * L + level,
+    entry_pixel[k] = image * S + pixel, row = s / samples_per_row and g is the group of c (``grad_feats``
+    zeroed). Thread ``tid`` -> (chunk of slots ``q * chunk ...``, t), ``ceil(C / 4)`` threads per chunk, thread t
+    holding channels ``t + k * stride`` (k < 4): the threads of a chunk read the same slots (broadcast) and
+    neighbouring channels of each gradient row (coalesced). Chunks past the last slot (``runs[-1]``, known only
+    on the device) return at once."""
     tid = wp.tid()
     n_chan = grad_feats.shape[2]
-    place = tid / n_chan
-    c = tid - place * n_chan
-    n_pix = grad_feats.shape[1]
-    image = place / n_pix
-    pixel = place - image * n_pix
-    g = c / (n_chan / num_groups)
-    acc = type(grad_out[0, 0])(0.0)
-    for k in range(runs[place], runs[place + 1]):
-        sl = entry_id[k]
+    stride = (n_chan + 3) / 4
+    q = tid / stride
+    t = tid - q * stride
+    total = runs[runs.shape[0] - 1]
+    e0 = q * chunk
+    if e0 >= total:
+        return
+    e1 = wp.min(e0 + chunk, total)
+    last = n_chan - 1
+    group_size = n_chan / num_groups
+    cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
+                  wp.min(t + 3 * stride, last))
+    gs = wp.vec4i(cs[0] / group_size, cs[1] / group_size, cs[2] / group_size, cs[3] / group_size)
+    zero = type(grad_out[0, 0])(0.0)
+    acc = wp.vector(zero, zero, zero, zero)
+    place = entry_pixel[e0]
+    for e in range(e0, e1):
+        px = entry_pixel[e]
+        if px != place:
+            write_pixel(grad_feats, runs, place, e0, e1, t, stride, acc)
+            acc = wp.vector(zero, zero, zero, zero)
+            place = px
+        sl = entry_id[e]
         s = sl / n_levels
-        level = sl - s * n_levels
-        acc += weights[s, level * num_groups + g] * entry_weight[k] * grad_out[s / samples_per_row, c]
-    grad_feats[image, pixel, c] = acc
+        base = (sl - s * n_levels) * num_groups
+        row = s / samples_per_row
+        w4 = wp.vector(weights[s, base + gs[0]], weights[s, base + gs[1]], weights[s, base + gs[2]],
+                       weights[s, base + gs[3]])
+        g4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
+        acc += entry_weight[e] * wp.cw_mul(w4, g4)
+    write_pixel(grad_feats, runs, place, e0, e1, t, stride, acc)
 
 
 def _register_overloads() -> None:
