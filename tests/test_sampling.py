@@ -594,6 +594,34 @@ def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, sha
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
 
 
+@pytest.mark.parametrize("C,G", [(6, 6), (8, 2), (64, 2), (130, 2)])
+def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G):
+    # the geometry backward with a lane per channel of each group (groups of at most 32 channels on the GPU;
+    # on the CPU's single lane only groups of one channel, forced on here) against the reference, and the
+    # kernel each setting picks: every other case walks the lane's chunk of channels
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import backward_kernels as BK
+    from stgs_kernels.sampling import custom_ops as SO
+
+    if device.type == "cpu":
+        monkeypatch.setattr(SO, "_lane_channels", lambda t, group_size: group_size == 1)
+    lane = C // G == 1 if device.type == "cpu" else C // G <= 32
+    levels, pts, cams, w = make_inputs(2, 25, 3, 3, C, G, device, seed=41)
+    used = []
+    real = _warp.concrete_kernel
+    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
+    out = sample_multiview(levels, pts, cams, IMG, w, feature_grad="gather")
+    go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(10))
+    grads = torch.autograd.grad(out, [pts, w], go.to(out))
+    assert (BK.sample_geometry_lane_backward_kernel in used) == lane
+    assert (BK.sample_geometry_backward_kernel in used) == (not lane)
+    l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
+    exp = torch.autograd.grad(ref.sample_multiview(l64, p64, c64, IMG, w64), [p64, w64], go)
+    for name, a, e in zip(["points", "weights"], grads, exp):
+        assert e.abs().sum() > 0, name
+        assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
+
+
 @pytest.mark.parametrize("chunk", [1, 3, 64, 100_000])
 @pytest.mark.parametrize("C,shapes", [(130, [(1, 1), (3, 2)]), (6, [(6, 9), (1, 1)])])
 def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes):

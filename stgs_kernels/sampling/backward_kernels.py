@@ -39,10 +39,13 @@ LAUNCH_BLOCK_DIM = 32
 GROUPS_PER_REDUCTION = 4
 
 
-def _backward_kernel(scatter_features: bool, name: str):
+def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
     """The backward kernel with the feature-gradient scatter compiled in or left out (``scatter_features``, a
     compile-time switch: the geometry-only kernel holds fewer registers, and serves frames whose features
-    need no gradient and the gathered feature gradient of ``feature_grad_kernels``)."""
+    need no gradient and the gathered feature gradient of ``feature_grad_kernels``). ``lane_channel`` (geometry
+    only, for groups of at most ``lanes`` channels) gives each lane the single channel ``g * group_size + lane``
+    of each group in place of the loop over its chunk: with no loop inside a level, the reads of all groups of
+    a level (taps, weights, dL/dout) can be issued together rather than one group's after the other's."""
 
     def sample_backward(
         feats: wp.array3d(dtype=Any),
@@ -122,19 +125,25 @@ def _backward_kernel(scatter_features: bool, name: str):
                             g = g0 + k
                             if g < num_groups:
                                 wt = weights[sample, level * num_groups + g]
-                                c_lo = g * group_size + lane * chunk  # this lane's channels of group g
-                                c_hi = wp.min(c_lo + chunk, (g + 1) * group_size)
-                                if wp.static(scatter_features):
-                                    for c in range(c_lo, c_hi):
-                                        gw = wt * grad_out[row, c]
-                                        wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
-                                        wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
-                                        wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
-                                        wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
                                 s = wp.vector(zero, zero, zero, zero)  # taps . dL/dout over the lane's channels
-                                if need_geometry != 0:
-                                    for c in range(c_lo, c_hi):
-                                        s += grad_out[row, c] * tap_channel(feats, image, j, c, zero)
+                                if wp.static(lane_channel):
+                                    # lanes past the group's channels read its last one and add 0
+                                    c = g * group_size + wp.min(lane, group_size - 1)
+                                    go = wp.where(lane < group_size, grad_out[row, c], zero)
+                                    s = go * tap_channel(feats, image, j, c, zero)
+                                else:
+                                    c_lo = g * group_size + lane * chunk  # this lane's channels of group g
+                                    c_hi = wp.min(c_lo + chunk, (g + 1) * group_size)
+                                    if wp.static(scatter_features):
+                                        for c in range(c_lo, c_hi):
+                                            gw = wt * grad_out[row, c]
+                                            wp.atomic_add(grad_feats, image, j[0], c, bw[0] * gw)
+                                            wp.atomic_add(grad_feats, image, j[1], c, bw[1] * gw)
+                                            wp.atomic_add(grad_feats, image, j[2], c, bw[2] * gw)
+                                            wp.atomic_add(grad_feats, image, j[3], c, bw[3] * gw)
+                                    if need_geometry != 0:
+                                        for c in range(c_lo, c_hi):
+                                            s += grad_out[row, c] * tap_channel(feats, image, j, c, zero)
                                 s = wp.cw_mul(s, m)
                                 share[k] = wp.dot(bw, s)
                                 # d(lw)/d(xn) = W_l and d(lh)/d(yn) = H_l (align_corners=False)
@@ -169,8 +178,9 @@ def _backward_kernel(scatter_features: bool, name: str):
     return wp.kernel(sample_backward, enable_backward=False, name=name)
 
 
-sample_backward_kernel = _backward_kernel(True, "sample_backward_kernel")
-sample_geometry_backward_kernel = _backward_kernel(False, "sample_geometry_backward_kernel")
+sample_backward_kernel = _backward_kernel(True, False, "sample_backward_kernel")
+sample_geometry_backward_kernel = _backward_kernel(False, False, "sample_geometry_backward_kernel")
+sample_geometry_lane_backward_kernel = _backward_kernel(False, True, "sample_geometry_lane_backward_kernel")
 
 
 def _register_overloads() -> None:
@@ -181,7 +191,7 @@ def _register_overloads() -> None:
         types = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2, "inv_w": scalar,
                  "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2, "grad_points": a2,
                  "grad_locs": a2}
-        for kernel in (sample_backward_kernel, sample_geometry_backward_kernel):
+        for kernel in (sample_backward_kernel, sample_geometry_backward_kernel, sample_geometry_lane_backward_kernel):
             # features may be stored in half precision (their gradient is summed in float32)
             register(kernel, scalar, {"feats": a3, **types}, half_storage="feats")
 

@@ -40,6 +40,22 @@ def _channel_layout(t: torch.Tensor, channels: int) -> tuple:
 BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
 
+def _lane_channels(t: torch.Tensor, group_size: int) -> bool:
+    """Whether the geometry backward gives each lane one channel of every group (groups of at most a block's
+    lanes, on the GPU; the serial CPU's single lane walks every channel)."""
+    return t.device.type == "cuda" and group_size <= BACKWARD_LANES
+
+
+def _backward_kernel(feats: torch.Tensor, scatter: bool, group_size: int):
+    """The backward kernel: with the feature-gradient scatter, or (the feature gradient gathered, or not
+    needed) the geometry alone, a lane per channel of each group where :func:`_lane_channels` says so."""
+    if scatter:
+        return BK.sample_backward_kernel
+    if _lane_channels(feats, group_size):
+        return BK.sample_geometry_lane_backward_kernel
+    return BK.sample_geometry_backward_kernel
+
+
 def _point_slices(t: torch.Tensor, points_per_query: int, rows: int, threads_per_slice: int) -> int:
     """Threads (forward) and blocks (backward) per query row: one per point on the GPU, where a row's walk over
     all its points and cameras is long and the rows alone are too few to keep the GPU busy (the forward then adds
@@ -196,8 +212,7 @@ def _sample_backward(
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
     if rows > 0 and (scatter or need_geometry):
-        # without the scatter, the kernel with the feature gradient compiled out does the geometry
-        kernel = BK.sample_backward_kernel if scatter else BK.sample_geometry_backward_kernel
+        kernel = _backward_kernel(feats, scatter, C // max(1, num_groups))
         slices = _point_slices(feats, points_per_query, rows, BACKWARD_LANES)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
