@@ -20,8 +20,9 @@ from . import custom_ops as ops
 
 
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
-# in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then one
-# plain store per pixel and channel: feature_grad_kernels.py). Same sums, up to float summation order.
+# in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then summed
+# per pixel and channel in chunks of the sorted taps: one write per pixel and chunk, feature_grad_kernels.py).
+# Same sums, up to float summation order.
 # "auto": gather on CUDA, where float atomics on the same pixels serialise; scatter on the serial CPU, where
 # atomics cost nothing and the sort is extra work.
 FEATURE_GRADS = ("auto", "scatter", "gather")
@@ -291,7 +292,7 @@ def sample_multiview(
             bounded by the features' pixel count.
         depth_eps, check_cameras: as in :func:`project_points`.
         feature_grad: how the backward forms the features' gradient: ``"scatter"`` (float atomics per tap and
-            channel), ``"gather"`` (taps sorted by pixel, then one sum per pixel and channel) or ``"auto"``
+            channel), ``"gather"`` (taps sorted by pixel, then summed per pixel and channel) or ``"auto"``
             (gather on CUDA, scatter on the CPU). The same sums up to float summation order.
 
     Sampling is bilinear with align_corners=False (pixel centres at +0.5) and zeros outside a level, as
