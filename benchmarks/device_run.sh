@@ -5,6 +5,9 @@
 #   . /root/devwarp/env && bash benchmarks/device_run.sh [quick] [chunk sizes to sweep...]
 # "quick" (for a short device budget): only the CUDA tests, 10 timed runs, one reference run.
 # Every stage has a time limit (T_TESTS, T_BENCH, T_MODEL seconds), so one stage cannot eat the whole call.
+# VARIANTS="default gather_chunk=128 ..." times benchmarks/variants.py's switches on the peers.py rows in V_ROWS
+# (default daf) right after the tests, and BASE_TREE=DIR (an earlier tree's stgs_kernels unpacked there, carried
+# in an ignored folder) adds its default run beside them, T_VARIANT seconds each (V_ARGS: more peers.py arguments).
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, splat, sampling, sparse_conv,
 # model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
@@ -36,6 +39,12 @@ if want tests; then
   timeout ${T_TESTS:-420} python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 | tee "$work/pytest.log" | tail -25
   pack
 fi
+for v in ${VARIANTS:-}; do
+  timeout ${T_VARIANT:-60} python3 benchmarks/variants.py "$v" --rows "${V_ROWS:-daf}" ${V_ARGS:-} --json "$work/variant_$v.json" \
+    2>&1 | tee -a "$work/variants.log" | grep -v "^Module"; pack
+done
+[ -n "${BASE_TREE:-}" ] && { PYTHONPATH=$BASE_TREE:$PYTHONPATH timeout ${T_VARIANT:-60} python3 benchmarks/variants.py \
+  default --rows "${V_ROWS:-daf}" ${V_ARGS:-} --json "$work/variant_base.json" 2>&1 | tee -a "$work/variants.log" | grep -v "^Module"; pack; }
 want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a \
   --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
 want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \

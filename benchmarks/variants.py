@@ -1,0 +1,81 @@
+"""``benchmarks/peers.py`` rows with one of our internal switches set otherwise: the A/Bs that pick a default.
+
+    python benchmarks/variants.py VARIANT [peers.py arguments]     # e.g. gather_chunk=128 --rows daf --json x.json
+
+One process per variant (each switch is set before the first call, so kernels and recorded launches see it).
+Variants (``default`` sets nothing):
+  gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (``GATHER_CHUNK``)
+  geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
+                    instead of giving each lane one channel of every group
+  point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
+  splat_one_pass    the splat backward in one pass on CUDA (``splat_backward_wide_kernel``), not two
+To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
+(``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
+...``): this script and ``peers.py`` use only the public ops.
+"""
+
+from __future__ import annotations
+
+import sys
+
+
+def _int_arg(name: str, value: str | None) -> int:
+    try:
+        n = int(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"variant {name} takes a positive integer, as in {name}=64") from None
+    if n < 1:
+        raise ValueError(f"variant {name} takes a positive integer, got {n}")
+    return n
+
+
+def apply(variant: str):
+    """Set the switch ``variant`` names; returns a function that restores what it replaced."""
+    name, _, value = variant.partition("=")
+    if name == "default":
+        return lambda: None
+    if name == "gather_chunk":
+        from stgs_kernels.sampling import feature_grad_kernels as FK
+
+        old, FK.GATHER_CHUNK = FK.GATHER_CHUNK, _int_arg(name, value)
+        return lambda: setattr(FK, "GATHER_CHUNK", old)
+    if name == "geometry_loop":
+        from stgs_kernels.sampling import custom_ops as SO
+
+        old = SO._lane_channels
+        SO._lane_channels = lambda t, group_size: False
+        return lambda: setattr(SO, "_lane_channels", old)
+    if name == "point_slices":
+        from stgs_kernels.sampling import custom_ops as SO
+
+        n, old = _int_arg(name, value), SO._point_slices
+        SO._point_slices = lambda t, points, rows, threads: min(n, old(t, points, rows, threads))
+        return lambda: setattr(SO, "_point_slices", old)
+    if name == "splat_one_pass":
+        from stgs_kernels.splat import custom_ops as PO
+
+        old = PO._wide_backward
+        PO._wide_backward = lambda feats: feats.device.type == "cuda"
+        return lambda: setattr(PO, "_wide_backward", old)
+    raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
+                     "splat_one_pass")
+
+
+def main(argv=None):
+    argv = sys.argv[1:] if argv is None else argv
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return None
+    import stgs_kernels
+    import peers
+
+    undo = apply(argv[0])
+    print(f"variant {argv[0]} of stgs_kernels at {stgs_kernels.__file__}", flush=True)
+    try:
+        return peers.main(argv[1:])
+    finally:
+        undo()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,64 @@
+"""benchmarks/variants.py: each variant sets the switch it names and puts it back."""
+
+import pytest
+import torch
+
+from helpers import load_benchmark
+from stgs_kernels.sampling import custom_ops as SO
+from stgs_kernels.sampling import feature_grad_kernels as FK
+from stgs_kernels.splat import custom_ops as PO
+
+variants = load_benchmark("variants")
+
+
+class _Cuda:
+    device = torch.device("cuda")  # a device object needs no GPU
+
+
+def test_gather_chunk_is_set_and_restored():
+    before = FK.GATHER_CHUNK
+    undo = variants.apply("gather_chunk=3")
+    assert FK.GATHER_CHUNK == 3
+    undo()
+    assert FK.GATHER_CHUNK == before
+
+
+def test_geometry_loop_turns_the_lane_kernel_off():
+    assert SO._lane_channels(_Cuda, 8)
+    undo = variants.apply("geometry_loop")
+    assert not SO._lane_channels(_Cuda, 8)
+    assert SO._backward_kernel(_Cuda, False, 8) is SO.BK.sample_geometry_backward_kernel
+    undo()
+    assert SO._backward_kernel(_Cuda, False, 8) is SO.BK.sample_geometry_lane_backward_kernel
+
+
+def test_point_slices_caps_the_threads_per_row():
+    assert SO._point_slices(_Cuda, 13, 100, 32) == 13
+    undo = variants.apply("point_slices=4")
+    assert SO._point_slices(_Cuda, 13, 100, 32) == 4
+    assert SO._point_slices(_Cuda, 2, 100, 32) == 2
+    assert SO._point_slices(torch.empty(0), 13, 100, 32) == 1  # the CPU's single slice stays
+    undo()
+    assert SO._point_slices(_Cuda, 13, 100, 32) == 13
+
+
+def test_splat_one_pass_on_cuda_only():
+    assert not PO._wide_backward(_Cuda)
+    undo = variants.apply("splat_one_pass")
+    assert PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
+    undo()
+    assert not PO._wide_backward(_Cuda)
+
+
+@pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
+def test_bad_variants_are_refused(bad):
+    with pytest.raises(ValueError, match="variant"):
+        variants.apply(bad)
+
+
+def test_a_run_passes_its_arguments_to_peers_and_restores_the_switch(tmp_path):
+    before = FK.GATHER_CHUNK
+    res = variants.main(["gather_chunk=5", "--device", "cpu", "--small", "--repeats", "1", "--rows", "daf",
+                         "--json", str(tmp_path / "v.json")])
+    assert set(res["rows"]) == {"daf"} and (tmp_path / "v.json").exists()
+    assert FK.GATHER_CHUNK == before
