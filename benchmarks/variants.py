@@ -9,6 +9,8 @@ Variants (``default`` sets nothing):
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
   splat_one_pass    the splat backward in one pass on CUDA (``splat_backward_wide_kernel``), not two
+  finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
+                    too, instead of a thread per voxel and channel
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -57,8 +59,14 @@ def apply(variant: str):
         old = PO._wide_backward
         PO._wide_backward = lambda feats: feats.device.type == "cuda"
         return lambda: setattr(PO, "_wide_backward", old)
+    if name == "finish_per_voxel":
+        from stgs_kernels.splat import custom_ops as PO
+
+        old = PO._finish_channels
+        PO._finish_channels = lambda t, channels: channels
+        return lambda: setattr(PO, "_finish_channels", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
-                     "splat_one_pass")
+                     "splat_one_pass, finish_per_voxel")
 
 
 def main(argv=None):

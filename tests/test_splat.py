@@ -682,13 +682,17 @@ def test_gather_writes_every_output_element(device, monkeypatch, mode):
     assert_close(out, expected, rtol=1e-4, atol=1e-5, what="poisoned gather")
 
 
-def test_probabilistic_finish_writes_every_element(device, monkeypatch):
+@pytest.mark.parametrize("per_thread", [None, 1, 2])
+def test_probabilistic_finish_writes_every_element(device, monkeypatch, per_thread):
     """The probabilistic outputs and their gradients come from one kernel each way that stores every element:
     with the op's buffers poisoned (NaN), values and gradients still match the float64 reference, on a grid
-    mostly empty (the uniform fallback) and with a few Gaussians overlapping."""
+    mostly empty (the uniform fallback) and with a few Gaussians overlapping; the finishing kernel with the
+    device's channels per thread and with 1 and 2 of the 5 (the last block partial)."""
     from stgs_kernels.splat import custom_ops as ops
 
     monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    if per_thread is not None:
+        monkeypatch.setattr(ops, "_finish_channels", lambda t, channels: per_thread)
     ins = random_gaussians(2, 4, 5, ODD, device, scale=(0.2, 0.6), seed=3)
     out = splat_gaussians(*ins, ODD, mode="probabilistic", extras=True)
     ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]
@@ -702,13 +706,16 @@ def test_probabilistic_finish_writes_every_element(device, monkeypatch):
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
-def test_fallback_semantics(device, monkeypatch):
+@pytest.mark.parametrize("per_thread", [None, 1, 3])
+def test_fallback_semantics(device, monkeypatch, per_thread):
     """``fallback_semantics`` fills the voxels no Gaussian counts in (most of a grid with a few Gaussians), through
-    both entries and both algorithms, values and gradients against the reference (the op's buffers poisoned); bad
-    values of it are refused."""
+    both entries and both algorithms, values and gradients against the reference (the op's buffers poisoned; the
+    finishing kernel with the device's, 1 and 3 of the 4 channels per thread); bad values of it are refused."""
     from stgs_kernels.splat import custom_ops as ops
 
     monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    if per_thread is not None:
+        monkeypatch.setattr(ops, "_finish_channels", lambda t, channels: per_thread)
     ins = random_gaussians(2, 5, 4, ODD, device, scale=(0.2, 0.6), seed=5)
     row = torch.tensor([0.25, 0.5, -1.0, 3.0], device=device)
     ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]

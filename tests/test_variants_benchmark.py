@@ -50,6 +50,14 @@ def test_splat_one_pass_on_cuda_only():
     assert not PO._wide_backward(_Cuda)
 
 
+def test_finish_per_voxel_gives_a_thread_all_channels():
+    assert PO._finish_channels(_Cuda, 18) == 1 and PO._finish_channels(torch.empty(0), 18) == 18
+    undo = variants.apply("finish_per_voxel")
+    assert PO._finish_channels(_Cuda, 18) == 18
+    undo()
+    assert PO._finish_channels(_Cuda, 18) == 1
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):

@@ -430,6 +430,12 @@ def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, 
 # the probabilistic mode's outputs from its sums
 
 
+def _finish_channels(t: torch.Tensor, channels: int) -> int:
+    """Channels per thread of ``probabilistic_finish_kernel``: one on the GPU (its threads then read and write
+    a voxel's row side by side), all on the serial CPU (a thread per voxel, no index arithmetic per channel)."""
+    return channels if t.device.type == "cpu" else 1
+
+
 @registered_op("stgs::probabilistic_finish")
 def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
                           fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -441,8 +447,9 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
     semantics = _empty(lin, v, channels)
     if v > 0:
         dt = lin.dtype
-        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v,
-                     [lin, log_t, _scalar(dt, eps), fallback, occupancy, semantics], like=lin)
+        per_thread = _finish_channels(lin, channels)
+        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v * -(-channels // per_thread),
+                     [lin, log_t, _scalar(dt, eps), fallback, per_thread, occupancy, semantics], like=lin)
     return occupancy, semantics
 
 

@@ -519,27 +519,36 @@ def probabilistic_finish_kernel(
     log_t: wp.array(dtype=Any),
     eps: Any,
     fallback: wp.array(dtype=Any),
+    per_thread: int,
     occupancy: wp.array(dtype=Any),
     semantics: wp.array2d(dtype=Any),
 ):
-    """The probabilistic mode's outputs of one voxel from its sums (``lin`` rows ``(sum p c, sum p, sum g)``):
+    """The probabilistic mode's outputs from a voxel's sums (``lin`` rows ``(sum p c, sum p, sum g)``):
     ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``fallback``
-    (``[C]``), or ``1 / C`` where ``fallback`` is empty."""
-    v = wp.tid()
+    (``[C]``), or ``1 / C`` where ``fallback`` is empty. Thread ``tid`` -> (voxel, block of ``per_thread``
+    channels), the block fastest: with one channel per thread (the GPU) neighbouring threads read and write
+    neighbouring elements of a voxel's row; with all C (the serial CPU) a thread does its whole voxel. The
+    thread of each voxel's first block writes its occupancy."""
+    tid = wp.tid()
     n_chan = semantics.shape[1]
+    blocks = (n_chan + per_thread - 1) / per_thread
+    v = tid / blocks
+    c0 = (tid - v * blocks) * per_thread
+    c1 = wp.min(c0 + per_thread, n_chan)
     one = type(eps)(1.0)
-    occupancy[v] = one - wp.exp(log_t[v])
+    if c0 == 0:
+        occupancy[v] = one - wp.exp(log_t[v])
     den = lin[v, n_chan]
     if den > eps:
         inv = one / den
-        for c in range(n_chan):
+        for c in range(c0, c1):
             semantics[v, c] = lin[v, c] * inv
     elif fallback.shape[0] > 0:
-        for c in range(n_chan):
+        for c in range(c0, c1):
             semantics[v, c] = fallback[c]
     else:
         uniform = one / type(eps)(n_chan)
-        for c in range(n_chan):
+        for c in range(c0, c1):
             semantics[v, c] = uniform
 
 
@@ -590,7 +599,8 @@ def _register_overloads() -> None:
         overload(inverse_covariance_kernel, {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         overload(sqrt_det_kernel, {"inv_cov": a2, "tiny": scalar, "out": a1})
         overload(probabilistic_finish_kernel,
-                 {"lin": a2, "log_t": a1, "eps": scalar, "fallback": a1, "occupancy": a1, "semantics": a2})
+                 {"lin": a2, "log_t": a1, "eps": scalar, "fallback": a1, "per_thread": int, "occupancy": a1,
+                  "semantics": a2})
         overload(probabilistic_finish_backward_kernel,
                  {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2, "grad_lin": a2,
                   "grad_log_t": a1})
