@@ -2,6 +2,7 @@
 
     python benchmarks/peers.py --gaussianformer ~/GaussianFormer --json peers.json      # CUDA
     python benchmarks/peers.py --device cpu --small                                    # smoke run, ours only
+    python benchmarks/peers.py --from-json peers.json                                  # its Markdown table
 
 Peers (imported from the user's own builds, never shipped with this project):
   * GaussianFormer's ``LocalAggregator`` (``model/head/localagg``), GaussianFormer-2's probabilistic one
@@ -31,6 +32,7 @@ import argparse
 import functools
 import importlib
 import importlib.util
+import json
 import math
 import os
 import sys
@@ -452,6 +454,46 @@ def print_row(name, row) -> None:
         print("  fallback voxels:", row["fallback"])
 
 
+# the drop-in that stands for us in each row's table line, and the peers in the order they are compared with it
+OURS = {"splat_a": "compat", "splat_b": "compat", "prob_a": "compat", "prob_c": "compat", "daf": "compat.sparse4d",
+        "daf_proj": "sample_multiview", "subm": "SubmanifoldConv3d"}
+PEERS = ("peer", "spconv", "spconv_triton")
+
+
+def _ms(r) -> str:
+    mb = r.get("forward_backward_peak_extra_mb")
+    return f"{r['forward_ms']:.2f} / {r['forward_backward_ms']:.2f}" + (f" ({mb:.0f} MB)" if mb is not None else "")
+
+
+def markdown_table(results) -> str:
+    """The run as a Markdown table: one line per (row, peer) with our drop-in beside it, the ratios peer / ours
+    and the 2x target (half the peer's times), then a line per other impl of ours; rows without a peer show
+    ours only."""
+    lines = ["| row | peer | peer fwd / fwd+bwd ms (MB) | ours | ours fwd / fwd+bwd ms (MB) "
+             "| peer / ours, fwd, fwd+bwd | 2x target fwd / fwd+bwd ms | at target |",
+             "| --- | --- | ---: | --- | ---: | ---: | ---: | --- |"]
+    for name, row in results["rows"].items():
+        impls = row["impls"]
+        ours_name = OURS.get(name) if OURS.get(name) in impls else next(n for n in impls if n not in PEERS)
+        ours = impls[ours_name]
+        peer_names = [n for n in PEERS if n in impls]
+        for peer_name in peer_names:
+            peer = impls[peer_name]
+            f, fb = peer["forward_ms"] / ours["forward_ms"], peer["forward_backward_ms"] / ours["forward_backward_ms"]
+            label = {"peer": "GaussianFormer" if name.startswith(("splat", "prob")) else "Sparse4D (GaussianFormer's)"
+                     }.get(peer_name, peer_name)
+            hit = ("yes" if f >= 2 and fb >= 2 else
+                   "fwd only" if f >= 2 else "fwd+bwd only" if fb >= 2 else "no")
+            lines.append(f"| `{name}` | {label} | {_ms(peer)} | `{ours_name}` | {_ms(ours)} | {f:.2f}x, {fb:.2f}x "
+                         f"| {peer['forward_ms'] / 2:.2f} / {peer['forward_backward_ms'] / 2:.2f} | {hit} |")
+        if not peer_names:
+            lines.append(f"| `{name}` | (not loaded) | | `{ours_name}` | {_ms(ours)} | | | |")
+        for other, r in impls.items():
+            if other != ours_name and other not in PEERS:
+                lines.append(f"| `{name}` | | | `{other}` | {_ms(r)} | | | |")
+    return "\n".join(lines)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -460,6 +502,9 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--json", default=None)
+    p.add_argument("--markdown", action="store_true", help="print the run as a Markdown table at the end")
+    p.add_argument("--from-json", default=None, metavar="FILE",
+                   help="print the Markdown table of an earlier run's JSON and exit (nothing is timed)")
     p.add_argument("--host-profile", default=None,
                    help="a folder for a cProfile of each impl's calls and, on CUDA, its kernel table")
     p.add_argument("--direct-launches", action="store_true",
@@ -469,6 +514,11 @@ def main(argv=None):
     p.add_argument("--through-dispatcher", action="store_true",
                    help="call every registered op through torch's dispatcher, also in eager calls (to compare)")
     args = p.parse_args(argv)
+    if args.from_json:
+        with open(args.from_json) as f:
+            results = json.load(f)
+        print(markdown_table(results))
+        return results
     PROFILE["dir"] = args.host_profile
     # both switches change this process only
     if args.direct_launches or args.recorded_launches:
@@ -514,6 +564,8 @@ def main(argv=None):
         if device.type == "cuda":
             torch.cuda.empty_cache()
     write_json(args.json, results)
+    if args.markdown:
+        print("\n" + markdown_table(results))
     return results
 
 

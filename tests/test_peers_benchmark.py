@@ -109,3 +109,32 @@ def test_smoke_run_times_our_rows_without_peers(tmp_path):
     assert "spconv" in res["skipped"] and "localagg" in res["skipped"]
     with pytest.raises(SystemExit):
         peers.main(["--device", "cpu", "--rows", "splat_z"])
+
+
+def _impl(fwd, fwd_bwd, mb=None):
+    return {"forward_ms": fwd, "forward_backward_ms": fwd_bwd, "forward_backward_peak_extra_mb": mb}
+
+
+def test_markdown_table_puts_each_peer_beside_our_drop_in(tmp_path):
+    results = {"rows": {
+        "splat_a": {"impls": {"peer": _impl(2.0, 4.0, 300.0), "compat": _impl(0.8, 2.5, 99.0),
+                              "native": _impl(1.5, 3.0)}},
+        "subm": {"impls": {"spconv": _impl(1.6, 8.8), "spconv_triton": _impl(8.0, 13.0),
+                           "SubmanifoldConv3d": _impl(1.0, 3.0), "rulebook reused": _impl(0.5, 2.0)}},
+        "daf": {"impls": {"compat.sparse4d": _impl(1.1, 8.0)}},
+    }}
+    lines = peers.markdown_table(results).splitlines()
+    assert lines[0].startswith("| row | peer |") and len(lines) == 2 + 2 + 3 + 1
+    splat = lines[2]
+    assert "2.00 / 4.00 (300 MB)" in splat and "`compat`" in splat and "0.80 / 2.50 (99 MB)" in splat
+    assert "2.50x, 1.60x" in splat and "1.00 / 2.00" in splat and splat.endswith("| fwd only |")
+    assert "`native`" in lines[3] and "1.50 / 3.00" in lines[3]
+    spconv, triton = lines[4], lines[5]
+    assert "| spconv |" in spconv and "1.60x, 2.93x" in spconv and spconv.endswith("| fwd+bwd only |")
+    assert "| spconv_triton |" in triton and "8.00x, 4.33x" in triton and triton.endswith("| yes |")
+    assert "`rulebook reused`" in lines[6]
+    assert "(not loaded)" in lines[7] and "`compat.sparse4d`" in lines[7]
+    # the same table from a run's JSON, nothing timed
+    path = tmp_path / "run.json"
+    path.write_text(__import__("json").dumps(results))
+    assert peers.main(["--from-json", str(path)]) == results
