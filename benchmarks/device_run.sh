@@ -8,6 +8,9 @@
 # VARIANTS="default gather_chunk=128 ..." times benchmarks/variants.py's switches on the peers.py rows in V_ROWS
 # (default daf) right after the tests, and BASE_TREE=DIR (an earlier tree's stgs_kernels unpacked there, carried
 # in an ignored folder) adds its default run beside them, T_VARIANT seconds each (V_ARGS: more peers.py arguments).
+# PEERS=DIR (benchmarks/pack_peers.sh's output, carried) builds GaussianFormer's ops from DIR/gf in the background
+# while the tests run, unpacks spconv from DIR/sp, and runs benchmarks/peers.py beside them after the variants
+# (T_PEERS seconds, P_ARGS: more peers.py arguments, e.g. --rows splat_a,daf or --host-profile DIR).
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, splat, sampling, sparse_conv,
 # model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
@@ -33,11 +36,25 @@ if [ -f .cuda_cache.tar.xz ]; then
   cache=$(python3 -c "import warp as wp; wp.config.log_level = wp.LOG_WARNING; wp.init(); print(wp.config.kernel_cache_dir)" | tail -1)
   mkdir -p "$cache" && tar xJf .cuda_cache.tar.xz -C "$cache" && echo "prebuilt kernels unpacked into $cache"
 fi
+build_pid=
+if [ -n "${PEERS:-}" ]; then
+  [ -f "$PEERS/sp/install.sh" ] && . "$PEERS/sp/install.sh" /tmp/peers_site
+  if [ -d "$PEERS/gf" ]; then
+    rm -rf /tmp/gf && cp -r "$PEERS/gf" /tmp/gf
+    bash benchmarks/build_peers.sh /tmp/gf > "$work/build_peers.log" 2>&1 &
+    build_pid=$!
+  fi
+fi
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$work/gpu.txt"
 lscpu | grep -m1 "Model name" | tee -a "$work/gpu.txt"
 if want tests; then
   timeout ${T_TESTS:-420} python3 -m pytest -q -p no:cacheprovider "${tests[@]}" 2>&1 | tee "$work/pytest.log" | tail -25
   pack
+fi
+# the peers' build ends before anything is timed
+gf=()
+if [ -n "$build_pid" ]; then
+  wait "$build_pid" && gf=(--gaussianformer /tmp/gf); cat "$work/build_peers.log"
 fi
 for v in ${VARIANTS:-}; do
   timeout ${T_VARIANT:-60} python3 benchmarks/variants.py "$v" --rows "${V_ROWS:-daf}" ${V_ARGS:-} --json "$work/variant_$v.json" \
@@ -45,6 +62,11 @@ for v in ${VARIANTS:-}; do
 done
 [ -n "${BASE_TREE:-}" ] && { PYTHONPATH=$BASE_TREE:$PYTHONPATH timeout ${T_VARIANT:-60} python3 benchmarks/variants.py \
   default --rows "${V_ROWS:-daf}" ${V_ARGS:-} --json "$work/variant_base.json" 2>&1 | tee -a "$work/variants.log" | grep -v "^Module"; pack; }
+if [ -n "${PEERS:-}" ]; then
+  timeout ${T_PEERS:-300} python3 benchmarks/peers.py "${gf[@]}" --markdown --json "$work/peers.json" ${P_ARGS:-} 2>&1 \
+    | tee "$work/peers.log" | grep -v "^Module"
+  pack
+fi
 want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a \
   --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
 want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \
