@@ -480,8 +480,9 @@ def markdown_table(results) -> str:
         for peer_name in peer_names:
             peer = impls[peer_name]
             f, fb = peer["forward_ms"] / ours["forward_ms"], peer["forward_backward_ms"] / ours["forward_backward_ms"]
-            label = {"peer": "GaussianFormer" if name.startswith(("splat", "prob")) else "Sparse4D (GaussianFormer's)"
-                     }.get(peer_name, peer_name)
+            label = peer_name
+            if peer_name == "peer":
+                label = "GaussianFormer" if name.startswith(("splat", "prob")) else "Sparse4D (GaussianFormer's)"
             hit = ("yes" if f >= 2 and fb >= 2 else
                    "fwd only" if f >= 2 else "fwd+bwd only" if fb >= 2 else "no")
             lines.append(f"| `{name}` | {label} | {_ms(peer)} | `{ours_name}` | {_ms(ours)} | {f:.2f}x, {fb:.2f}x "

@@ -1,5 +1,6 @@
 """benchmarks/peers.py: its helpers, its peer loading and a smoke run (the peers themselves need CUDA builds)."""
 
+import json
 import math
 import textwrap
 
@@ -136,5 +137,5 @@ def test_markdown_table_puts_each_peer_beside_our_drop_in(tmp_path):
     assert "(not loaded)" in lines[7] and "`compat.sparse4d`" in lines[7]
     # the same table from a run's JSON, nothing timed
     path = tmp_path / "run.json"
-    path.write_text(__import__("json").dumps(results))
+    path.write_text(json.dumps(results))
     assert peers.main(["--from-json", str(path)]) == results

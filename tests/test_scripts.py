@@ -31,4 +31,4 @@ def test_pack_peers_refuses_a_folder_that_is_no_checkout(tmp_path):
 def test_build_peers_refuses_a_folder_that_is_no_checkout(tmp_path):
     res = subprocess.run(["bash", str(ROOT / "benchmarks" / "build_peers.sh"), str(tmp_path)], capture_output=True,
                          text=True)
-    assert res.returncode == 2 and "is " in res.stderr and "a GaussianFormer checkout" in res.stderr
+    assert res.returncode == 2 and "a GaussianFormer checkout?" in res.stderr
