@@ -11,14 +11,16 @@ set -euo pipefail
 src=${1:?usage: pack_peers.sh <GaussianFormer checkout or git directory> [OUT]}
 out=${2:-.peers}
 folders=(model/head/localagg model/head/localagg_prob model/encoder/gaussian_encoder/ops)
-rm -rf "$out/gf" && mkdir -p "$out/gf"
+# checked before anything under OUT is replaced
 if [ -f "$src/${folders[0]}/setup.py" ]; then
-  (cd "$src" && tar -cf - "${folders[@]}") | tar -x -C "$out/gf"
+  copy() { (cd "$src" && tar -cf - "${folders[@]}"); }
 elif git --git-dir="$src" rev-parse -q --verify HEAD > /dev/null 2>&1; then
-  git --git-dir="$src" archive HEAD "${folders[@]}" | tar -x -C "$out/gf"
+  copy() { git --git-dir="$src" archive HEAD "${folders[@]}"; }
 else
   echo "$src is neither a GaussianFormer checkout nor a git directory holding one" >&2; exit 2
 fi
+rm -rf "$out/gf" && mkdir -p "$out/gf"
+copy | tar -x -C "$out/gf"
 echo "GaussianFormer's op folders: $(du -sh "$out/gf" | cut -f1)"
 dl=(python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp
     --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64)

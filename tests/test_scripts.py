@@ -22,10 +22,13 @@ def test_script_parses(script):
 
 def test_pack_peers_refuses_a_folder_that_is_no_checkout(tmp_path):
     out = tmp_path / "out"
+    (out / "gf").mkdir(parents=True)
+    (out / "gf" / "keep").write_text("an earlier pack")
     res = subprocess.run(["bash", str(ROOT / "benchmarks" / "pack_peers.sh"), str(tmp_path / "nothing"), str(out)],
                          capture_output=True, text=True, cwd=tmp_path)
     assert res.returncode == 2 and "neither a GaussianFormer checkout nor a git directory" in res.stderr
     assert not (out / "sp").exists()
+    assert (out / "gf" / "keep").exists()  # refused before anything under OUT is replaced
 
 
 def test_build_peers_refuses_a_folder_that_is_no_checkout(tmp_path):
