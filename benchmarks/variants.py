@@ -11,6 +11,8 @@ Variants (``default`` sets nothing):
   splat_one_pass    the splat backward in one pass on CUDA (``splat_backward_wide_kernel``), not two
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
                     too, instead of a thread per voxel and channel
+  strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
+                    4 neighbouring channels as one 4-vector
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -65,8 +67,14 @@ def apply(variant: str):
         old = PO._finish_channels
         PO._finish_channels = lambda t, channels: channels
         return lambda: setattr(PO, "_finish_channels", old)
+    if name == "strided_forward":
+        from stgs_kernels.sampling import custom_ops as SO
+
+        old = SO._vector_channels
+        SO._vector_channels = lambda t, channels, group_size: False
+        return lambda: setattr(SO, "_vector_channels", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
-                     "splat_one_pass, finish_per_voxel")
+                     "splat_one_pass, finish_per_voxel, strided_forward")
 
 
 def main(argv=None):

@@ -144,18 +144,38 @@ def grid_stride_threads(t: torch.Tensor) -> int:
     return int(dev.sm_count) * 1024
 
 
-def _descriptor(x, held: list):
-    """A torch tensor -> zero-copy Warp array descriptor (broadcast tensors compacted first); anything else
-    as it is. ``held`` keeps every tensor alive until the launch is queued (descriptors do not)."""
+def lanes(arg_type) -> int:
+    """Scalars per element of an array argument's type: 1 for arrays of scalars, n for arrays of n-vectors. A
+    tensor passed to an array of n-vectors is read with its last dimension grouped in n's (``[..., C]`` as
+    ``[..., C / n]`` vectors): the kernel loads n neighbouring scalars in one access."""
+    dtype = arg_type.dtype
+    return int(dtype._length_) if wp.types.type_is_vector(dtype) else 1
+
+
+def _layout(t: torch.Tensor, n: int):
+    """(shape, byte strides) of the array of n-vectors (n = 1: scalars) a tensor is read as."""
+    size = t.element_size()
+    if n == 1:
+        return t.shape, [s * size for s in t.stride()]
+    return (*t.shape[:-1], t.shape[-1] // n), [s * size for s in t.stride()[:-1]] + [n * size]
+
+
+def _descriptor(x, held: list, n: int = 1):
+    """A torch tensor -> zero-copy Warp array descriptor (broadcast tensors compacted first) of scalars, or of
+    n-vectors (:func:`lanes`); anything else as it is. ``held`` keeps every tensor alive until the launch is
+    queued (descriptors do not)."""
     if not isinstance(x, torch.Tensor):
         return x
     t = dense(x)
     held.append(t)
     make = _array_descriptor_type()
     if make is None:
+        if n > 1:
+            dtype = wp.types.vector(n, wp.dtype_from_torch(t.dtype))
+            return wp.from_torch(t.unflatten(-1, (-1, n)), dtype=dtype, requires_grad=False, return_ctype=True)
         return wp.from_torch(t, requires_grad=False, return_ctype=True)
-    size = t.element_size()
-    return make(t.data_ptr(), 0, t.dim(), t.shape, [s * size for s in t.stride()])
+    shape, strides = _layout(t, n)
+    return make(t.data_ptr(), 0, t.dim(), shape, strides)
 
 
 @functools.cache
@@ -238,7 +258,7 @@ def _arguments(kernel, values: list, held: list) -> list:
     for x, arg in zip(values, kernel.adj.args):
         if isinstance(x, torch.Tensor):
             _check_array(kernel, arg, x)
-            x = _descriptor(x, held)
+            x = _descriptor(x, held, lanes(arg.type))
         out.append(x)
     return out
 
@@ -249,9 +269,14 @@ def _check_array(kernel, arg, t: torch.Tensor) -> None:
     if t.dim() != arg.type.ndim:
         raise TypeError(f"kernel {kernel.key}: argument {arg.label} must be an array of rank {arg.type.ndim}, "
                         f"got rank {t.dim()}")
-    if wp.dtype_from_torch(t.dtype) != arg.type.dtype:
-        raise TypeError(f"kernel {kernel.key}: argument {arg.label} must hold {arg.type.dtype.__name__}, got "
-                        f"{t.dtype}")
+    n = lanes(arg.type)
+    scalar = arg.type.dtype._wp_scalar_type_ if n > 1 else arg.type.dtype
+    if wp.dtype_from_torch(t.dtype) != scalar:
+        raise TypeError(f"kernel {kernel.key}: argument {arg.label} must hold {scalar.__name__}, got {t.dtype}")
+    if n > 1 and (t.dim() == 0 or t.shape[-1] % n or (t.stride(-1) != 1 and t.shape[-1] > 1)):
+        raise TypeError(f"kernel {kernel.key}: argument {arg.label} reads {n}-vectors from the last dimension, "
+                        f"which must be contiguous and a multiple of {n}; got shape {tuple(t.shape)}, strides "
+                        f"{t.stride()}")
 
 
 # Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
@@ -330,8 +355,10 @@ class _Recorded:
             slot = slots[i]
             if slot is None:  # through Warp, packed anew
                 if isinstance(x, torch.Tensor):
-                    _check_array(kernel, kernel.adj.args[i], x)
-                    self.cmd.set_param_at_index_from_ctype(i, _descriptor(x, held), adjoint=adjoint)
+                    arg = kernel.adj.args[i]
+                    _check_array(kernel, arg, x)
+                    self.cmd.set_param_at_index_from_ctype(i, _descriptor(x, held, lanes(arg.type)),
+                                                           adjoint=adjoint)
                 else:
                     self.cmd.set_param_at_index(i, x, adjoint=adjoint)
                 continue
@@ -357,11 +384,12 @@ class _Recorded:
                 stride = x.stride()
             shape = x.shape
             if shape != slot[3] or stride != slot[4] or x.dtype is not slot[2]:
-                _check_array(kernel, kernel.adj.args[i], x)
-                size = x.element_size()
+                arg = kernel.adj.args[i]
+                _check_array(kernel, arg, x)
+                array_shape, strides = _layout(x, lanes(arg.type))
                 for d in range(x.dim()):
-                    param.shape[d] = shape[d]
-                    param.strides[d] = stride[d] * size
+                    param.shape[d] = array_shape[d]
+                    param.strides[d] = strides[d]
                 slot[2], slot[3], slot[4] = x.dtype, shape, stride
             param.data = x.data_ptr()
 

@@ -125,20 +125,34 @@ def test_only_the_gradients_asked_for(device, which):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
 
 
+def gpu_forward_layout(vector: bool):
+    """A stand-in for ``custom_ops._channel_layout`` giving the GPU's forward layout on the CPU: 4-vectors where
+    ``vector`` and C and the groups allow, else 4 channels strided by ceil(C / 4)."""
+    from stgs_kernels.sampling import kernels as K
+
+    def layout(t, c, group_size):
+        if vector and c % 4 == 0 and group_size % 4 == 0:
+            return K.sample_forward_vector_kernel, 4, c // 4
+        return K.sample_forward_kernel, 4, (c + 3) // 4
+    return layout
+
+
+@pytest.mark.parametrize("vector", [True, False])
 @pytest.mark.parametrize("sliced", [True, False])
-@pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4), (130, 2), (48, 16)])
-def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced):
+@pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4), (130, 2), (48, 16), (64, 2)])
+def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector):
     # the CUDA layouts run by the CPU backend, so that every CI run checks their indexing: the forward's
-    # 4 channels a thread, strided by ceil(C / 4) (clamped copies never written), and the backward's block of
-    # 32 lanes per query row (Warp's cooperative CPU blocks), with C not a multiple of 4, C < 4, fewer channels
-    # in a group than lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4; each
-    # with a row's points spread over threads and blocks as on the GPU (one per point, the forward adding its
-    # sums) and walked by one
+    # 4 channels a thread, strided by ceil(C / 4) (clamped copies never written) or as 4-vectors (where C and
+    # C / G are multiples of 4: (8, 2), (128, 4), (64, 2)), and the backward's block of 32 lanes per query
+    # row (Warp's cooperative CPU blocks), with C not a multiple of 4, C < 4, fewer channels in a group than
+    # lanes (48, 16), more (130, 2), and group counts that do not fill a reduction of 4; each with a row's
+    # points spread over threads and blocks as on the GPU (one per point, the forward adding its sums) and
+    # walked by one
     import warp as wp
 
-    from stgs_kernels.sampling import custom_ops, kernels as K
+    from stgs_kernels.sampling import custom_ops
 
-    monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
+    monkeypatch.setattr(custom_ops, "_channel_layout", gpu_forward_layout(vector))
     monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p if sliced else 1)
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
@@ -202,7 +216,7 @@ def test_query_keys_match_the_reference(device, B, Q, dtype):
     assert torch.equal(got.cpu(), sref.query_keys(c, lo, span))
 
 
-@pytest.mark.parametrize("gpu_layout", [False, True])
+@pytest.mark.parametrize("gpu_layout", [False, "strided", "vector"])
 @pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
 def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout):
     # the kernels take the rows in query_order's order: every row must still be computed once, with its
@@ -215,9 +229,9 @@ def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_
             pytest.skip("the GPU's layout is the default there")
         import warp as wp
 
-        from stgs_kernels.sampling import custom_ops, kernels as K
+        from stgs_kernels.sampling import custom_ops
 
-        monkeypatch.setattr(custom_ops, "_channel_layout", lambda t, c: (K.sample_forward_kernel, 4, (c + 3) // 4))
+        monkeypatch.setattr(custom_ops, "_channel_layout", gpu_forward_layout(gpu_layout == "vector"))
         monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p)
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
@@ -282,6 +296,30 @@ def test_flattened_layout_matches_level_list(device):
                                level_start_index=torch.tensor([0, 96, 120], device=device))
     assert_close(out_flat, out_list, rtol=1e-6, atol=1e-6)
     assert_close(out_dev, out_list, rtol=1e-6, atol=1e-6)
+
+
+def test_flat_features_with_strided_channels(device, monkeypatch):
+    # flatten_levels lays a tap's channels side by side; a flat tensor whose channels are strided (a transposed
+    # [B, N, C, S] view) is copied to that layout for the kernels, with the same output and gradients
+    from stgs_kernels.sampling import custom_ops
+
+    levels, pts, cams, w = make_inputs(2, 30, 2, 3, 8, 4, device, seed=31)
+    flat, shapes = flatten_levels(levels)
+    assert flat.is_contiguous()
+    strided = flat.detach().transpose(-1, -2).contiguous().transpose(-1, -2).requires_grad_()
+    assert strided.stride(-1) != 1 and torch.equal(strided, flat)
+    seen = []
+    real = custom_ops._sample_forward
+    monkeypatch.setattr(custom_ops, "_sample_forward", lambda f, *a: seen.append(f.stride(-1)) or real(f, *a))
+    go = torch.randn(2, 30, 8, generator=torch.Generator().manual_seed(2)).to(device)
+    out = sample_multiview(strided, pts, cams, IMG, w, spatial_shapes=shapes)
+    want = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=shapes)
+    assert seen == [1, 1]
+    assert_close(out, want, rtol=1e-6, atol=1e-6)
+    g_strided, g_pts = torch.autograd.grad(out, [strided, pts], go)
+    g_flat, g_pts_flat = torch.autograd.grad(want, [flat, pts], go)
+    assert_close(g_strided, g_flat, rtol=1e-6, atol=1e-6, what="feature gradient")
+    assert_close(g_pts, g_pts_flat, rtol=1e-6, atol=1e-6, what="point gradient")
 
 
 def test_invisible_nan_behind_and_empty(device):

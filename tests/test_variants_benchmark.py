@@ -58,6 +58,32 @@ def test_finish_per_voxel_gives_a_thread_all_channels():
     assert PO._finish_channels(_Cuda, 18) == 1
 
 
+class _CudaFeatures(_Cuda):
+    """Features on a GPU, as ``_channel_layout`` sees them: their dtype and a contiguous last dimension."""
+    dtype = torch.float32
+
+    @staticmethod
+    def stride(dim):
+        return 1
+
+
+class _CudaHalfFeatures(_CudaFeatures):
+    dtype = torch.float16
+
+
+def test_strided_forward_turns_the_vector_layout_off():
+    K = SO.K
+    assert SO._channel_layout(_CudaFeatures, 128, 16) == (K.sample_forward_vector_kernel, 4, 32)
+    # C or the groups not multiples of 4, or half-precision storage (8-byte vectors): strided
+    for feats, C, group in ((_CudaFeatures, 130, 65), (_CudaFeatures, 128, 2), (_CudaHalfFeatures, 128, 16)):
+        assert SO._channel_layout(feats, C, group)[0] is K.sample_forward_kernel
+    assert SO._channel_layout(torch.empty(0), 128, 16)[0] is K.sample_forward_block_kernel
+    undo = variants.apply("strided_forward")
+    assert SO._channel_layout(_CudaFeatures, 128, 16) == (K.sample_forward_kernel, 4, 32)
+    undo()
+    assert SO._channel_layout(_CudaFeatures, 128, 16)[0] is K.sample_forward_vector_kernel
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):

@@ -176,3 +176,39 @@ def test_gradients_of_channels_last_outputs_are_compacted_on_cuda_only(device):
         assert out.data_ptr() == rows.data_ptr()
     wide = torch.ones(1, 1, 5, device=device).expand(2, 72, 5)
     assert _warp.dense_rows(wide).is_contiguous() and torch.equal(_warp.dense_rows(wide), wide)
+
+
+@wp.kernel
+def _scale_vectors_kernel(x: wp.array2d(dtype=wp.vec4), s: float, out: wp.array2d(dtype=wp.vec4)):
+    tid = wp.tid()
+    i = tid / x.shape[1]
+    j = tid - i * x.shape[1]
+    out[i, j] = s * x[i, j]
+
+
+def _run_vectors(x, out):
+    _warp.launch(_scale_vectors_kernel, out.shape[0] * (out.shape[1] // 4), [x, 2.0, out], like=out)
+
+
+@pytest.mark.parametrize("launch", ["recorded", "direct"])
+def test_tensors_passed_to_arrays_of_vectors(device, monkeypatch, launch):
+    """A tensor passed to an array of 4-vectors is read with its last dimension grouped in 4's (``_warp.lanes``):
+    new sizes and a row-strided view replay correctly, and a last dimension that is not a contiguous multiple
+    of 4 is refused with a TypeError naming the argument (never read as garbage)."""
+    if launch == "direct":
+        monkeypatch.setattr(_warp, "_cuda_launch", _warp._direct_launch)
+        monkeypatch.setattr(_warp, "_cpu_launch", _warp._direct_launch)
+    assert _warp.lanes(_scale_vectors_kernel.adj.args[0].type) == 4
+    assert _warp.lanes(K.inverse_covariance_kernel.adj.args[0].type) == 1
+    gen = torch.Generator().manual_seed(3)
+    wide = torch.randn(9, 12, generator=gen).to(device)
+    # new sizes, a view whose rows are 12 floats apart, and the first size again
+    for x in (torch.randn(3, 8, generator=gen).to(device), torch.randn(5, 16, generator=gen).to(device),
+              wide[:, 4:12], torch.randn(3, 8, generator=gen).to(device)):
+        out = torch.full_like(x, float("nan"), memory_format=torch.contiguous_format)
+        _run_vectors(x, out)
+        assert torch.isfinite(out).all() and torch.equal(out, 2 * x)
+    for bad, why in ((torch.zeros(3, 6, device=device), "multiple of 4"),
+                     (torch.zeros(8, 3, device=device).t(), "contiguous")):
+        with pytest.raises(TypeError, match=f"argument x .*{why}"):
+            _run_vectors(bad, torch.zeros(3, 8, device=device))

@@ -25,15 +25,25 @@ _dense = _warp.dense
 _scalar = _warp.scalar
 
 
-def _channel_layout(t: torch.Tensor, channels: int) -> tuple:
+def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
+    """Whether the GPU's forward reads the features as 4-vectors (``sample_forward_vector_kernel``): float32 /
+    float64 features with contiguous channels, C and the groups' sizes multiples of 4."""
+    return (t.device.type == "cuda" and t.dtype in (torch.float32, torch.float64) and channels % 4 == 0
+            and group_size % 4 == 0 and (t.stride(-1) == 1 or channels == 0))
+
+
+def _channel_layout(t: torch.Tensor, channels: int, group_size: int) -> tuple:
     """(forward kernel, channels per thread, threads per query row).
 
-    GPU: ``sample_forward_kernel``, 4 channels a thread, strided by ceil(C / 4), summed in registers
-    (neighbouring threads read neighbouring channels of a tap; each projection serves 4 channels). Serial CPU:
+    GPU: ``sample_forward_vector_kernel`` where :func:`_vector_channels` allows (a thread per 4 neighbouring
+    channels, one 16-byte load per tap), else ``sample_forward_kernel``, 4 channels a thread, strided by
+    ceil(C / 4); both sum in registers, and each projection serves 4 channels. Serial CPU:
     ``sample_forward_block_kernel``, all channels in one thread, so that projection and taps are computed once
     per sample."""
     if t.device.type == "cpu":
         return K.sample_forward_block_kernel, channels, 1
+    if _vector_channels(t, channels, group_size):
+        return K.sample_forward_vector_kernel, 4, channels // 4
     return K.sample_forward_kernel, 4, (channels + 3) // 4
 
 
@@ -148,8 +158,9 @@ def _sample_forward(
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
-    kernel, cpt, per_row = _channel_layout(feats, C)
-    slices = _point_slices(feats, points_per_query, rows, per_row) if kernel is K.sample_forward_kernel else 1
+    kernel, cpt, per_row = _channel_layout(feats, C, C // max(1, num_groups))
+    gpu_layout = kernel is not K.sample_forward_block_kernel
+    slices = _point_slices(feats, points_per_query, rows, per_row) if gpu_layout else 1
     # with several slices per row the kernel adds into out; otherwise it stores every element
     out = feats.new_zeros(rows, C, dtype=dt) if slices > 1 else feats.new_empty(rows, C, dtype=dt)
     if rows > 0:

@@ -204,6 +204,26 @@ def strided_channels(tid: int, n_chan: int, point_slices: int, queries_per_batch
 
 
 @wp.func
+def vector_channels(tid: int, n_vec: int, point_slices: int, queries_per_batch: int,
+                    order: wp.array(dtype=wp.int32)):
+    """The GPU's layout for features read as 4-vectors, thread -> (query row (through ``order``), point slice
+    (:func:`point_slice`), batch, t): ``n_vec = C / 4`` threads per (row, slice), thread t owning the channels
+    ``4 t .. 4 t + 3`` (one group's: the op uses it where groups hold multiples of 4 channels)."""
+    place = tid / n_vec
+    row, piece = point_slice(place, point_slices, order)
+    return row, piece, row / queries_per_batch, tid - place * n_vec
+
+
+@wp.func
+def tap_vector(feats: wp.array3d(dtype=Any), image: int, i: int, t: int, zero: Any):
+    """The 4-vector t of pixel i (one 16-byte load of float32 features), zeros where the tap is outside its level
+    (``i < 0``)."""
+    if i < 0:
+        return wp.vector(zero, zero, zero, zero)
+    return feats[image, i, t]
+
+
+@wp.func
 def block_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int,
                    order: wp.array(dtype=wp.int32)):
     """The serial CPU's layout, thread -> (query row (through ``order``), batch, c0, c1): the contiguous block
@@ -224,10 +244,16 @@ def group_weights(weights: wp.array2d(dtype=Any), sample: int, level: int, num_g
                      weights[sample, base + c[2] / group_size], weights[sample, base + c[3] / group_size])
 
 
-def _sample_forward_kernel(strided_layout: bool, name: str):
-    """The forward kernel of one channel layout, a compile-time switch: ``sample_forward_kernel`` (strided, the
-    GPU's) and ``sample_forward_block_kernel`` (blocks, the serial CPU's) each hold only their own layout's
-    registers."""
+STRIDED, VECTOR, BLOCK = "strided", "vector", "block"
+
+
+def _sample_forward_kernel(layout: str, name: str):
+    """The forward kernel of one channel layout, a compile-time switch: ``sample_forward_kernel`` (strided,
+    the GPU's for any C), ``sample_forward_vector_kernel`` (4-vectors, the GPU's where C and the groups are
+    multiples of 4) and ``sample_forward_block_kernel`` (blocks, the serial CPU's) each hold only their own
+    layout's registers."""
+    strided_layout = layout == STRIDED
+    vector_layout = layout == VECTOR
 
     def sample_forward(
         feats: wp.array3d(dtype=Any),
@@ -255,18 +281,28 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
         Strided (:func:`strided_channels`, the GPU): one thread per (query row, slice of its points, 4 channels
         strided by ceil(C / 4)), summed in registers: the projection and the taps of a sample are computed once per
         4 channels, and neighbouring threads read neighbouring channels of a tap (``channels_per_thread`` unused).
+        Vectors (:func:`vector_channels`, the GPU where C and C / G are multiples of 4): ``feats`` and ``out`` are
+        arrays of 4-vectors ``[B * N, S, C / 4]`` / ``[B * Q, C / 4]``, one thread per (query row, slice, 4
+        neighbouring channels of one group): a tap is one 16-byte load and a level one weight, a quarter of
+        the strided layout's load instructions (the sums in registers as there).
         With one slice a thread stores its sums; with more (a row's points spread over ``point_slices`` threads,
         so that many more, shorter walks share the GPU) it adds them to ``out`` atomically (zero it first).
         Blocks (:func:`block_channels`, the serial CPU; ``point_slices`` must be 1): one thread per (query row,
         block of ``channels_per_thread`` channels), so the projection and the taps are computed once per sample;
         each thread owns its outputs. Rows are taken in ``order`` (:func:`ordered_row`)."""
         n_chan = out.shape[1]
+        if wp.static(vector_layout):
+            n_chan = 4 * out.shape[1]
         n_pix = feats.shape[1]
         n_levels = shapes.shape[0]
         group_size = n_chan / num_groups
         zero = type(inv_w)(0.0)
         first = int(0)
-        if wp.static(strided_layout):
+        if wp.static(vector_layout):
+            row, first, b, t = vector_channels(wp.tid(), out.shape[1], point_slices, queries_per_batch, order)
+            group = (4 * t) / group_size
+            acc4 = wp.vector(zero, zero, zero, zero)
+        elif wp.static(strided_layout):
             row, first, b, c0, stride, cs = strided_channels(wp.tid(), n_chan, point_slices, queries_per_batch,
                                                              order)
             acc4 = wp.vector(zero, zero, zero, zero)
@@ -283,7 +319,13 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
                 if vis:
                     for level in range(n_levels):
                         idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                        if wp.static(strided_layout):
+                        if wp.static(vector_layout):
+                            v4 = bw[0] * tap_vector(feats, image, idx[0], t, zero)
+                            v4 += bw[1] * tap_vector(feats, image, idx[1], t, zero)
+                            v4 += bw[2] * tap_vector(feats, image, idx[2], t, zero)
+                            v4 += bw[3] * tap_vector(feats, image, idx[3], t, zero)
+                            acc4 += weights[sample, level * num_groups + group] * v4
+                        elif wp.static(strided_layout):
                             v4 = bw[0] * tap4(feats, image, idx[0], cs, zero)
                             v4 += bw[1] * tap4(feats, image, idx[1], cs, zero)
                             v4 += bw[2] * tap4(feats, image, idx[2], cs, zero)
@@ -298,7 +340,12 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
                                     v = wp.dot(bw, tap_channel(feats, image, j, c, zero))
                                     # a plain read-modify-write: Warp's ``+=`` on an array is atomic
                                     out[row, c] = out[row, c] + wt * v
-        if wp.static(strided_layout):
+        if wp.static(vector_layout):
+            if point_slices == 1:
+                out[row, t] = acc4
+            else:
+                wp.atomic_add(out, row, t, acc4)
+        elif wp.static(strided_layout):
             for k in range(4):
                 if c0 + k * stride < n_chan:
                     if point_slices == 1:
@@ -309,8 +356,9 @@ def _sample_forward_kernel(strided_layout: bool, name: str):
     return wp.kernel(sample_forward, enable_backward=False, name=name)
 
 
-sample_forward_kernel = _sample_forward_kernel(True, "sample_forward_kernel")
-sample_forward_block_kernel = _sample_forward_kernel(False, "sample_forward_block_kernel")
+sample_forward_kernel = _sample_forward_kernel(STRIDED, "sample_forward_kernel")
+sample_forward_vector_kernel = _sample_forward_kernel(VECTOR, "sample_forward_vector_kernel")
+sample_forward_block_kernel = _sample_forward_kernel(BLOCK, "sample_forward_block_kernel")
 
 
 @wp.kernel(enable_backward=False)
@@ -390,6 +438,10 @@ def _register_overloads() -> None:
         # features may be stored in half precision (summed in float32)
         for kernel in (sample_forward_kernel, sample_forward_block_kernel):
             register(kernel, scalar, {"feats": a3, "out": a2, **common}, half_storage="feats")
+        # float32 / float64 features only: half-precision 4-vectors (8 bytes) would not load in one access
+        v4 = wp.types.vector(4, scalar)
+        register(sample_forward_vector_kernel, scalar,
+                 {"feats": wp.array3d(dtype=v4), "out": wp.array2d(dtype=v4), **common})
         scalars = {"inv_w": scalar, "inv_h": scalar, "depth_eps": scalar}
         register(project_kernel, scalar, {"points": a2, "cams": a2, "pixels": a3, **scalars})
         register(project_backward_kernel, scalar,

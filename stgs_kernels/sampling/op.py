@@ -138,8 +138,10 @@ def _level_table(shapes: Sequence[Sequence[int]], device: torch.device):
 
 
 def flatten_levels(levels: Sequence[torch.Tensor]) -> tuple[torch.Tensor, list[tuple[int, int]]]:
-    """One ``[B, N, C, H_l, W_l]`` per level -> ``([B, N, sum H_l W_l, C], [(H_l, W_l), ...])``."""
-    flat = torch.cat([f.flatten(3) for f in levels], dim=-1).transpose(-1, -2)
+    """One ``[B, N, C, H_l, W_l]`` per level -> ``([B, N, sum H_l W_l, C], [(H_l, W_l), ...])``, the flat tensor
+    contiguous (one copy, the concatenation's): a tap's channels lie side by side, which is how the kernels read
+    them fastest on both devices."""
+    flat = torch.cat([f.flatten(3).transpose(-1, -2) for f in levels], dim=2)
     return flat, [tuple(f.shape[-2:]) for f in levels]
 
 
@@ -226,6 +228,17 @@ def _feature_storage(flat: torch.Tensor, dt: torch.dtype) -> torch.dtype:
     """The dtype the kernels read the features in: float16 / bfloat16 features stay so (half the bytes, no
     copy per call; summed in float32) unless the op computes in float64; anything else is read in ``dt``."""
     return flat.dtype if flat.dtype in _warp.HALF_DTYPES and dt == torch.float32 else dt
+
+
+def _feature_rows(flat: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
+    """``[B, N, S, C]`` -> the kernels' ``[B * N, S, C]`` in the storage dtype (:func:`_feature_storage`), copied
+    where the channels are not contiguous (a transposed ``[B, N, C, S]`` view, say): the kernels read a tap's
+    channels together, and one copy costs less than reading each of them from another cache line."""
+    B, N, S, C = flat.shape
+    t = flat.to(_feature_storage(flat, dt))
+    if t.stride(-1) != 1 and C > 1:
+        t = t.contiguous()
+    return t.reshape(B * N, S, C)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -321,7 +334,7 @@ def sample_multiview(
         return empty_sum((B, Q, C), dt, flat, points, weights)
     S = flat.shape[2]
     out = ops._sample_forward(
-        flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_PROJECT,
+        _feature_rows(flat, dt), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
         flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
         Q, P, N, G, [float(H), float(W)], float(depth_eps), feature_grad,
@@ -359,7 +372,7 @@ def sample_locations(
     if B * P * N * C == 0:  # no point, camera or channel: a sum over nothing
         return empty_sum((B, P, C), dt, flat, locations, weights)
     out = ops._sample_forward(
-        flat.to(_feature_storage(flat, dt)).reshape(B * N, S, C), table, start, LOCATE_GIVEN,
+        _feature_rows(flat, dt), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
         flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
