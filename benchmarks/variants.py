@@ -13,6 +13,7 @@ Variants (``default`` sets nothing):
                     too, instead of a thread per voxel and channel
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
                     4 neighbouring channels as one 4-vector
+  strided_feature_grad  the same for the sampling's gathered feature gradient (its gradient rows and sums)
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -73,8 +74,14 @@ def apply(variant: str):
         old = SO._vector_channels
         SO._vector_channels = lambda t, channels, group_size: False
         return lambda: setattr(SO, "_vector_channels", old)
+    if name == "strided_feature_grad":
+        from stgs_kernels.sampling import custom_ops as SO
+
+        old = SO._vector_feature_grad
+        SO._vector_feature_grad = lambda grad_out, channels, group_size: False
+        return lambda: setattr(SO, "_vector_feature_grad", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
-                     "splat_one_pass, finish_per_voxel, strided_forward")
+                     "splat_one_pass, finish_per_voxel, strided_forward, strided_feature_grad")
 
 
 def main(argv=None):

@@ -661,15 +661,22 @@ def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G):
 
 
 @pytest.mark.parametrize("chunk", [1, 3, 64, 100_000])
-@pytest.mark.parametrize("C,shapes", [(130, [(1, 1), (3, 2)]), (6, [(6, 9), (1, 1)])])
+@pytest.mark.parametrize("C,shapes", [(130, [(1, 1), (3, 2)]), (6, [(6, 9), (1, 1)]), (136, [(1, 1), (3, 2)]),
+                                      (8, [(6, 9), (1, 1)])])
 def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes):
     # the gathered feature gradient walks the sorted taps in chunks: pixels whose run spans chunks (a 1x1 level
     # holds every visible sample's taps) are added into, the others stored; one slot per chunk, a chunk
     # boundary inside nearly every run, and one chunk for all taps must all give the reference's sums, in
-    # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels)
-    from stgs_kernels.sampling import feature_grad_kernels as FK
+    # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels); with C and C / G multiples
+    # of 4 (136, 8) in the 4-vector kernel, on the CPU too
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import custom_ops as SO, feature_grad_kernels as FK
 
     monkeypatch.setattr(FK, "GATHER_CHUNK", chunk)
+    monkeypatch.setattr(SO, "_vector_feature_grad", lambda g, c, group: c % 4 == 0 and group % 4 == 0)
+    used = []
+    real = _warp.concrete_kernel
+    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
     levels, pts, cams, w = make_inputs(2, 30, 3, 3, C, 2, device, shapes=shapes, seed=40)
     out = sample_multiview(levels, pts, cams, IMG, w, feature_grad="gather")
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
@@ -679,14 +686,22 @@ def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes)
     assert exp[0].abs().sum() > 0
     for i, (a, e) in enumerate(zip(grads, exp)):
         assert_close(a, e, rtol=1e-4, atol=1e-4, what=f"features[{i}]")
+    vector = FK.feature_grad_gather_vector_kernel in used
+    assert vector == (C % 4 == 0) and vector != (FK.feature_grad_gather_kernel in used)
 
 
-@pytest.mark.parametrize("mode", ["scatter", "gather"])
+@pytest.mark.parametrize("mode", ["scatter", "gather", "vectors"])
 def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
+    # float64 gradcheck of each feature gradient; "vectors": the gathered one and the forward in the GPU's
+    # 4-vector kernels (8 channels in 2 groups allow them), on the CPU too
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
-    from stgs_kernels.sampling import op
+    from stgs_kernels.sampling import custom_ops as SO, op
 
-    levels, pts, cams, w = make_inputs(1, 3, 2, 3, 4, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
+    if mode == "vectors":
+        mode = "gather"
+        monkeypatch.setattr(SO, "_vector_feature_grad", lambda g, c, group: True)
+        monkeypatch.setattr(SO, "_channel_layout", gpu_forward_layout(True))
+    levels, pts, cams, w = make_inputs(1, 3, 2, 3, 8, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
                                        extent=6.0, seed=1)
     assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights, feature_grad=mode),
                                     (pts, w, *levels), eps=1e-6, atol=1e-6)

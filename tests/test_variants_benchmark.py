@@ -84,6 +84,15 @@ def test_strided_forward_turns_the_vector_layout_off():
     assert SO._channel_layout(_CudaFeatures, 128, 16)[0] is K.sample_forward_vector_kernel
 
 
+def test_strided_feature_grad_turns_the_vector_gradient_off():
+    assert SO._vector_feature_grad(_CudaFeatures, 128, 16)
+    assert not SO._vector_feature_grad(_CudaFeatures, 128, 2) and not SO._vector_feature_grad(torch.empty(0), 128, 16)
+    undo = variants.apply("strided_feature_grad")
+    assert not SO._vector_feature_grad(_CudaFeatures, 128, 16)
+    undo()
+    assert SO._vector_feature_grad(_CudaFeatures, 128, 16)
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):

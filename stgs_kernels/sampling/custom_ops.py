@@ -32,6 +32,12 @@ def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
             and group_size % 4 == 0 and (t.stride(-1) == 1 or channels == 0))
 
 
+def _vector_feature_grad(grad_out: torch.Tensor, channels: int, group_size: int) -> bool:
+    """Whether the gathered feature gradient reads ``grad_out`` and writes the gradient as 4-vectors
+    (``feature_grad_gather_vector_kernel``): where :func:`_vector_channels` would read ``grad_out`` so."""
+    return _vector_channels(grad_out, channels, group_size)
+
+
 def _channel_layout(t: torch.Tensor, channels: int, group_size: int) -> tuple:
     """(forward kernel, channels per thread, threads per query row).
 
@@ -111,10 +117,15 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     entry_weight = weights.new_empty(n_taps)
     _warp.launch(kernel, n_samples * n_levels, [*geometry, 1, cursor, entry_id, entry_pixel, entry_weight],
                  like=feats)
-    # zeroed: pixels no tap touches keep 0, runs spanning chunks are added into
-    grad_feats = torch.zeros_like(feats, dtype=dt)
+    # zeroed: pixels no tap touches keep 0, runs spanning chunks are added into; contiguous, as the kernels
+    # write a pixel's channels side by side
+    grad_feats = torch.zeros(feats.shape, dtype=dt, device=dev)
     chunk = FK.GATHER_CHUNK
-    _warp.launch(_warp.concrete_kernel(FK.feature_grad_gather_kernel, dt), -(-n_taps // chunk) * ((C + 3) // 4),
+    if _vector_feature_grad(grad_out, C, C // max(1, num_groups)):
+        kernel, per_chunk = FK.feature_grad_gather_vector_kernel, C // 4
+    else:
+        kernel, per_chunk = FK.feature_grad_gather_kernel, (C + 3) // 4
+    _warp.launch(_warp.concrete_kernel(kernel, dt), -(-n_taps // chunk) * per_chunk,
                  [runs, entry_id, entry_pixel, entry_weight, weights, grad_out, int(points_per_query * num_cams),
                   int(n_levels), int(num_groups), chunk, grad_feats], like=feats)
     return grad_feats

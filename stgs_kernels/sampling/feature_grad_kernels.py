@@ -10,9 +10,10 @@ atomic per tap instead (channels times fewer), a counting sort of the taps by pi
 3. ``tap_runs_kernel`` (fill pass), the same threads again: each tap takes the next slot of its pixel's run
    and writes its (sample, level), its pixel and its bilinear weight there;
 4. ``feature_grad_gather_kernel``: the sorted taps cut into chunks of a fixed number of slots, a warp-wide
-   group of threads per chunk, each thread 4 channels strided by ceil(C / 4). The threads walk their chunk
-   in order, summing ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]`` in registers
-   while the pixel stays the same, and write each pixel's sums once: a plain store where the pixel's whole run
+   group of threads per chunk, each thread 4 channels strided by ceil(C / 4) (or, where C and the groups are
+   multiples of 4, ``feature_grad_gather_vector_kernel``: 4 neighbouring channels as one 4-vector). The threads
+   walk their chunk in order, summing ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``
+   in registers while the pixel stays the same, and write each pixel's sums once: a plain store where the pixel's whole run
    lies in the chunk, an atomic add where it spans chunks (the gradient is zeroed first, so pixels no tap
    touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand taps, one of
    the finest a few, and a thread per pixel would wait on the longest runs.
@@ -101,60 +102,103 @@ def write_pixel(grad_feats: wp.array3d(dtype=Any), runs: wp.array(dtype=wp.int32
                 wp.atomic_add(grad_feats, image, pixel, c, acc[k])
 
 
-@wp.kernel(enable_backward=False)
-def feature_grad_gather_kernel(
-    runs: wp.array(dtype=wp.int32),
-    entry_id: wp.array(dtype=wp.int32),
-    entry_pixel: wp.array(dtype=wp.int32),
-    entry_weight: wp.array(dtype=Any),
-    weights: wp.array2d(dtype=Any),
-    grad_out: wp.array2d(dtype=Any),
-    samples_per_row: int,
-    n_levels: int,
-    num_groups: int,
-    chunk: int,
-    grad_feats: wp.array3d(dtype=Any),
-):
-    """grad_feats[image, pixel, c] += sum over the slots k of the pixel's run of
-    weights[s, level * G + g] * entry_weight[k] * grad_out[row, c], where entry_id[k] = s * L + level,
-    entry_pixel[k] = image * S + pixel, row = s / samples_per_row and g is the group of c (``grad_feats``
-    zeroed). Thread ``tid`` -> (chunk of slots ``q * chunk ...``, t), ``ceil(C / 4)`` threads per chunk, thread t
-    holding channels ``t + k * stride`` (k < 4): the threads of a chunk read the same slots (broadcast) and
-    neighbouring channels of each gradient row (coalesced). Chunks past the last slot (``runs[-1]``, known only
-    on the device) return at once."""
-    tid = wp.tid()
-    n_chan = grad_feats.shape[2]
-    stride = (n_chan + 3) / 4
-    q = tid / stride
-    t = tid - q * stride
-    total = runs[runs.shape[0] - 1]
-    e0 = q * chunk
-    if e0 >= total:
-        return
-    e1 = wp.min(e0 + chunk, total)
-    last = n_chan - 1
-    group_size = n_chan / num_groups
-    cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
-                  wp.min(t + 3 * stride, last))
-    gs = wp.vec4i(cs[0] / group_size, cs[1] / group_size, cs[2] / group_size, cs[3] / group_size)
-    zero = type(grad_out[0, 0])(0.0)
-    acc = wp.vector(zero, zero, zero, zero)
-    place = entry_pixel[e0]
-    for e in range(e0, e1):
-        px = entry_pixel[e]
-        if px != place:
+@wp.func
+def write_pixel_vector(grad_feats: wp.array3d(dtype=Any), runs: wp.array(dtype=wp.int32), place: int, e0: int,
+                       e1: int, t: int, acc: Any):
+    """:func:`write_pixel` for a gradient of 4-vectors ``[B * N, S, C / 4]``: the thread's vector t, one 16-byte
+    store where the pixel's whole run lies in the slots ``e0 .. e1 - 1``, atomic adds otherwise."""
+    n_pix = grad_feats.shape[1]
+    image = place / n_pix
+    pixel = place - image * n_pix
+    if runs[place] >= e0 and runs[place + 1] <= e1:
+        grad_feats[image, pixel, t] = acc
+    else:
+        wp.atomic_add(grad_feats, image, pixel, t, acc)
+
+
+def _feature_grad_gather_kernel(vector: bool, name: str):
+    """The gathering kernel of one channel layout (a compile-time switch): ``feature_grad_gather_kernel`` (4
+    channels strided by ceil(C / 4) a thread, any C) and ``feature_grad_gather_vector_kernel`` (``grad_out``
+    and ``grad_feats`` arrays of 4-vectors, a thread per 4 neighbouring channels of one group: one 16-byte load
+    of a gradient row and one weight per slot; where C and the groups are multiples of 4)."""
+
+    def feature_grad_gather(
+        runs: wp.array(dtype=wp.int32),
+        entry_id: wp.array(dtype=wp.int32),
+        entry_pixel: wp.array(dtype=wp.int32),
+        entry_weight: wp.array(dtype=Any),
+        weights: wp.array2d(dtype=Any),
+        grad_out: wp.array2d(dtype=Any),
+        samples_per_row: int,
+        n_levels: int,
+        num_groups: int,
+        chunk: int,
+        grad_feats: wp.array3d(dtype=Any),
+    ):
+        """grad_feats[image, pixel, c] += sum over the slots k of the pixel's run of
+        weights[s, level * G + g] * entry_weight[k] * grad_out[row, c], where entry_id[k] = s * L + level,
+        entry_pixel[k] = image * S + pixel, row = s / samples_per_row and g is the group of c (``grad_feats``
+        zeroed). Thread ``tid`` -> (chunk of slots ``q * chunk ...``, t), ``ceil(C / 4)`` threads per chunk,
+        thread t holding channels ``t + k * stride`` (k < 4; vectors: channels ``4 t .. 4 t + 3``): the threads
+        of a chunk read the same slots (broadcast) and neighbouring channels of each gradient row (coalesced).
+        Chunks past the last slot (``runs[-1]``, known only on the device) return at once."""
+        tid = wp.tid()
+        if wp.static(vector):
+            stride = grad_feats.shape[2]
+            n_chan = 4 * stride
+        else:
+            n_chan = grad_feats.shape[2]
+            stride = (n_chan + 3) / 4
+        q = tid / stride
+        t = tid - q * stride
+        total = runs[runs.shape[0] - 1]
+        e0 = q * chunk
+        if e0 >= total:
+            return
+        e1 = wp.min(e0 + chunk, total)
+        group_size = n_chan / num_groups
+        if wp.static(vector):
+            zero = type(entry_weight[e0])(0.0)
+            group = (4 * t) / group_size
+        else:
+            last = n_chan - 1
+            cs = wp.vec4i(wp.min(t, last), wp.min(t + stride, last), wp.min(t + 2 * stride, last),
+                          wp.min(t + 3 * stride, last))
+            gs = wp.vec4i(cs[0] / group_size, cs[1] / group_size, cs[2] / group_size, cs[3] / group_size)
+            zero = type(grad_out[0, 0])(0.0)
+        acc = wp.vector(zero, zero, zero, zero)
+        place = entry_pixel[e0]
+        for e in range(e0, e1):
+            px = entry_pixel[e]
+            if px != place:
+                if wp.static(vector):
+                    write_pixel_vector(grad_feats, runs, place, e0, e1, t, acc)
+                else:
+                    write_pixel(grad_feats, runs, place, e0, e1, t, stride, acc)
+                acc = wp.vector(zero, zero, zero, zero)
+                place = px
+            sl = entry_id[e]
+            s = sl / n_levels
+            base = (sl - s * n_levels) * num_groups
+            row = s / samples_per_row
+            if wp.static(vector):
+                acc += (entry_weight[e] * weights[s, base + group]) * grad_out[row, t]
+            else:
+                w4 = wp.vector(weights[s, base + gs[0]], weights[s, base + gs[1]], weights[s, base + gs[2]],
+                               weights[s, base + gs[3]])
+                g4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]],
+                               grad_out[row, cs[3]])
+                acc += entry_weight[e] * wp.cw_mul(w4, g4)
+        if wp.static(vector):
+            write_pixel_vector(grad_feats, runs, place, e0, e1, t, acc)
+        else:
             write_pixel(grad_feats, runs, place, e0, e1, t, stride, acc)
-            acc = wp.vector(zero, zero, zero, zero)
-            place = px
-        sl = entry_id[e]
-        s = sl / n_levels
-        base = (sl - s * n_levels) * num_groups
-        row = s / samples_per_row
-        w4 = wp.vector(weights[s, base + gs[0]], weights[s, base + gs[1]], weights[s, base + gs[2]],
-                       weights[s, base + gs[3]])
-        g4 = wp.vector(grad_out[row, cs[0]], grad_out[row, cs[1]], grad_out[row, cs[2]], grad_out[row, cs[3]])
-        acc += entry_weight[e] * wp.cw_mul(w4, g4)
-    write_pixel(grad_feats, runs, place, e0, e1, t, stride, acc)
+
+    return wp.kernel(feature_grad_gather, enable_backward=False, name=name)
+
+
+feature_grad_gather_kernel = _feature_grad_gather_kernel(False, "feature_grad_gather_kernel")
+feature_grad_gather_vector_kernel = _feature_grad_gather_kernel(True, "feature_grad_gather_vector_kernel")
 
 
 def _register_overloads() -> None:
@@ -166,6 +210,10 @@ def _register_overloads() -> None:
         register(tap_runs_kernel, scalar, {**geometry, "entry_weight": a1})
         register(feature_grad_gather_kernel, scalar, {"entry_weight": a1, "weights": a2, "grad_out": a2,
                                                       "grad_feats": wp.array3d(dtype=scalar)})
+        v4 = wp.types.vector(4, scalar)
+        register(feature_grad_gather_vector_kernel, scalar, {"entry_weight": a1, "weights": a2,
+                                                             "grad_out": wp.array2d(dtype=v4),
+                                                             "grad_feats": wp.array3d(dtype=v4)})
 
 
 _register_overloads()
