@@ -13,9 +13,9 @@ atomic per tap instead (channels times fewer), a counting sort of the taps by pi
    group of threads per chunk, each thread 4 channels strided by ceil(C / 4) (or, where C and the groups are
    multiples of 4, ``feature_grad_gather_vector_kernel``: 4 neighbouring channels as one 4-vector). The threads
    walk their chunk in order, summing ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``
-   in registers while the pixel stays the same, and write each pixel's sums once: a plain store where the pixel's whole run
-   lies in the chunk, an atomic add where it spans chunks (the gradient is zeroed first, so pixels no tap
-   touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand taps, one of
+   in registers while the pixel stays the same, and write each pixel's sums once: a plain store where the
+   pixel's whole run lies in the chunk, an atomic add where it spans chunks (the gradient is zeroed first, so
+   pixels no tap touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand taps, one of
    the finest a few, and a thread per pixel would wait on the longest runs.
 
 The order of a pixel's slots depends on the atomics, so the float sums' order varies from run to run, as
