@@ -15,8 +15,8 @@ atomic per tap instead (channels times fewer), a counting sort of the taps by pi
    walk their chunk in order, summing ``weight[sample, level, group] * bilinear weight * dL/dout[row, channel]``
    in registers while the pixel stays the same, and write each pixel's sums once: a plain store where the
    pixel's whole run lies in the chunk, an atomic add where it spans chunks (the gradient is zeroed first, so
-   pixels no tap touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand taps, one of
-   the finest a few, and a thread per pixel would wait on the longest runs.
+   pixels no tap touches read 0). Chunks balance the work: a pixel of the coarsest level may hold a thousand
+   taps, one of the finest a few, and a thread per pixel would wait on the longest runs.
 
 The order of a pixel's slots depends on the atomics, so the float sums' order varies from run to run, as
 the scatter's does.
