@@ -257,13 +257,13 @@ def _arguments(kernel, values: list, held: list) -> list:
     out = []
     for x, arg in zip(values, kernel.adj.args):
         if isinstance(x, torch.Tensor):
-            _check_array(kernel, arg, x)
-            x = _descriptor(x, held, lanes(arg.type))
+            x = _descriptor(x, held, _check_array(kernel, arg, x))
         out.append(x)
     return out
 
 
-def _check_array(kernel, arg, t: torch.Tensor) -> None:
+def _check_array(kernel, arg, t: torch.Tensor) -> int:
+    """Refuses a tensor that does not fit the array argument ``arg``; returns its :func:`lanes`."""
     if not wp.types.is_array(arg.type):
         raise TypeError(f"kernel {kernel.key}: argument {arg.label} is not an array, got a tensor")
     if t.dim() != arg.type.ndim:
@@ -273,10 +273,11 @@ def _check_array(kernel, arg, t: torch.Tensor) -> None:
     scalar = arg.type.dtype._wp_scalar_type_ if n > 1 else arg.type.dtype
     if wp.dtype_from_torch(t.dtype) != scalar:
         raise TypeError(f"kernel {kernel.key}: argument {arg.label} must hold {scalar.__name__}, got {t.dtype}")
-    if n > 1 and (t.dim() == 0 or t.shape[-1] % n or (t.stride(-1) != 1 and t.shape[-1] > 1)):
+    if n > 1 and (t.shape[-1] % n or (t.stride(-1) != 1 and t.shape[-1] > 1)):
         raise TypeError(f"kernel {kernel.key}: argument {arg.label} reads {n}-vectors from the last dimension, "
                         f"which must be contiguous and a multiple of {n}; got shape {tuple(t.shape)}, strides "
                         f"{t.stride()}")
+    return n
 
 
 # Recorded launches (``wp.launch(..., record_cmd=True)``), one per kernel, device, direction and block size,
@@ -355,10 +356,8 @@ class _Recorded:
             slot = slots[i]
             if slot is None:  # through Warp, packed anew
                 if isinstance(x, torch.Tensor):
-                    arg = kernel.adj.args[i]
-                    _check_array(kernel, arg, x)
-                    self.cmd.set_param_at_index_from_ctype(i, _descriptor(x, held, lanes(arg.type)),
-                                                           adjoint=adjoint)
+                    n = _check_array(kernel, kernel.adj.args[i], x)
+                    self.cmd.set_param_at_index_from_ctype(i, _descriptor(x, held, n), adjoint=adjoint)
                 else:
                     self.cmd.set_param_at_index(i, x, adjoint=adjoint)
                 continue
@@ -384,9 +383,7 @@ class _Recorded:
                 stride = x.stride()
             shape = x.shape
             if shape != slot[3] or stride != slot[4] or x.dtype is not slot[2]:
-                arg = kernel.adj.args[i]
-                _check_array(kernel, arg, x)
-                array_shape, strides = _layout(x, lanes(arg.type))
+                array_shape, strides = _layout(x, _check_array(kernel, kernel.adj.args[i], x))
                 for d in range(x.dim()):
                     param.shape[d] = array_shape[d]
                     param.strides[d] = strides[d]

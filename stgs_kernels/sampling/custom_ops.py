@@ -29,7 +29,7 @@ def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
     """Whether the GPU's forward reads the features as 4-vectors (``sample_forward_vector_kernel``): float32 /
     float64 features with contiguous channels, C and the groups' sizes multiples of 4."""
     return (t.device.type == "cuda" and t.dtype in (torch.float32, torch.float64) and channels % 4 == 0
-            and group_size % 4 == 0 and (t.stride(-1) == 1 or channels == 0))
+            and group_size % 4 == 0 and t.stride(-1) == 1)
 
 
 def _vector_feature_grad(grad_out: torch.Tensor, channels: int, group_size: int) -> bool:

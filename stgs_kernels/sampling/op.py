@@ -332,7 +332,6 @@ def sample_multiview(
     dt = compute_dtype(flat, points, lidar2img, weights)
     if B * Q * P * C == 0:  # no query, no point or no channel: a sum over nothing
         return empty_sum((B, Q, C), dt, flat, points, weights)
-    S = flat.shape[2]
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_PROJECT,
         points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
