@@ -138,6 +138,45 @@ def test_batches_never_mix_and_dropped_output_zero(device):
     assert torch.count_nonzero(gf[0, :2]) == 0
 
 
+def brute_force_rulebook(m, k):
+    """``slot [N]`` and ``nbr [N, k^3]`` from a search of every neighbour voxel's key in all sorted keys."""
+    coords, inside, (X, Y, Z) = ref.voxel_coords(m, 0.5, PC)
+    B, K, _ = m.shape
+    b = torch.arange(B)[:, None].expand(B, K)
+    keys = (((b * X + coords[..., 0]) * Y + coords[..., 1]) * Z + coords[..., 2]).reshape(-1)
+    inside = inside.reshape(-1)
+    keys = torch.where(inside, keys, torch.full_like(keys, 2 ** 62))  # dropped: sort last, match nothing
+    sorted_keys = torch.sort(keys).values
+
+    def first(key):
+        pos = torch.searchsorted(sorted_keys, key).clamp(max=keys.numel() - 1)
+        return torch.where(sorted_keys[pos] == key, pos, torch.full_like(pos, -1))
+
+    r = (k - 1) // 2
+    a = torch.arange(k)
+    d = torch.stack(torch.meshgrid(a, a, a, indexing="ij"), -1).reshape(-1, 3) - r  # offset o = (ax k + ay) k + az
+    c = coords.reshape(-1, 1, 3) + d
+    ok = inside[:, None] & (c >= 0).all(-1) & (c < torch.tensor([X, Y, Z])).all(-1)
+    nkeys = ((b.reshape(-1, 1) * X + c[..., 0]) * Y + c[..., 1]) * Z + c[..., 2]
+    nbr = torch.where(ok, first(nkeys), torch.full_like(nkeys, -1))
+    slot = torch.where(inside, first(keys), torch.full_like(keys, -1))
+    return slot, nbr
+
+
+@pytest.mark.parametrize("B,K,k,crowd", [(1, 1, 1, 0), (2, 300, 3, 0), (1, 400, 5, 0), (3, 200, 7, 0),
+                                         (1, 600, 5, 400), (2, 300, 3, 250)])
+def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
+    # ``crowd`` Gaussians of each batch entry packed into 8 voxels: long runs of one key to step over
+    m = make(B, K, 1, 1, k, "cpu", dtype=torch.float64, seed=K + crowd)[0]
+    if crowd:
+        m[:, :crowd] = torch.rand(B, crowd, 3, dtype=torch.float64) * 0.98 + 0.01
+    slot, nbr = brute_force_rulebook(m, k)
+    nb = gaussian_neighbours(m.to(device), 0.5, PC, k)
+    assert (slot < 0).any() or K < 50, "no dropped Gaussian"
+    assert nb.slot.cpu().long().tolist() == slot.tolist()
+    assert torch.equal(nb.nbr.cpu().long(), nbr)
+
+
 @pytest.mark.parametrize("flat_scan", [False, True])
 @pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])
 def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, flat_scan, monkeypatch):

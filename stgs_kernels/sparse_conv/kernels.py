@@ -61,20 +61,28 @@ def voxel_keys_kernel(
 
 
 @wp.func
-def first_position(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64):
-    """Lower bound of ``key`` in ``sorted_keys``; -1 when absent."""
-    lo = int(0)
-    hi = sorted_keys.shape[0]
+def lower_bound(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64, lo: int):
+    """First position at or after ``lo`` whose key is not below ``key`` (``len(sorted_keys)`` if none), for a
+    ``key`` not below ``sorted_keys[lo - 1]``: galloping from ``lo`` (steps 1, 2, 4, ... while the keys stay
+    below), then a binary search inside the last step, so a key a few positions on costs a few reads and
+    one anywhere costs about 2 log2(N)."""
+    n = sorted_keys.shape[0]
+    hi = lo
+    step = int(1)
+    while hi < n:
+        if sorted_keys[hi] >= key:
+            break
+        lo = hi + 1
+        hi = hi + step
+        step = step * 2
+    hi = wp.min(hi, n)
     while lo < hi:
         mid = (lo + hi) / 2
         if sorted_keys[mid] < key:
             lo = mid + 1
         else:
             hi = mid
-    if lo < sorted_keys.shape[0]:
-        if sorted_keys[lo] == key:
-            return lo
-    return -1
+    return lo
 
 
 @wp.kernel(enable_backward=False)
@@ -88,29 +96,35 @@ def rulebook_kernel(
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
 ):
-    """Per (Gaussian, offset): the slot of the neighbouring voxel, or -1; offset 0 also writes the
-    Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1)."""
+    """Per (Gaussian i, kernel plane a_x): the slots of the k * k neighbouring voxels of that plane, or -1, into
+    ``nbr[i, (a_x * k + a_y) * k + a_z]``; the centre plane also writes the Gaussian's own slot (-1 for dropped
+    Gaussians, whose whole row is -1). The plane's voxels come in increasing key order, all within about k grid
+    columns of keys, so one search finds the first and each next one is a short gallop on from the last
+    (instead of a search of all N keys per offset)."""
     tid = wp.tid()
-    k3 = kernel_size * kernel_size * kernel_size
-    i = tid / k3
-    o = tid - i * k3
-    if o == 0:
-        own = -1
-        if keys[i] != DROPPED:
-            own = first_position(sorted_keys, keys[i])
-        slot[i] = own
-    result = -1
-    if keys[i] != DROPPED:
-        r = (kernel_size - 1) / 2
-        ax = o / (kernel_size * kernel_size)
-        ay = (o / kernel_size) % kernel_size
-        az = o % kernel_size
-        x = coords[i, 0] + ax - r
+    i = tid / kernel_size
+    ax = tid - i * kernel_size
+    r = (kernel_size - 1) / 2
+    x = coords[i, 0] + ax - r
+    # a dropped Gaussian (coordinates -1) meets no voxel
+    live = keys[i] != DROPPED and in_grid(grid, x, 0, 0)
+    b = i / gaussians_per_batch
+    pos = int(0)
+    n = sorted_keys.shape[0]
+    for ay in range(kernel_size):
         y = coords[i, 1] + ay - r
-        z = coords[i, 2] + az - r
-        if in_grid(grid, x, y, z):
-            result = first_position(sorted_keys, voxel_key(grid, i / gaussians_per_batch, x, y, z))
-    nbr[i, o] = result
+        for az in range(kernel_size):
+            z = coords[i, 2] + az - r
+            result = -1
+            if live and in_grid(grid, x, y, z):
+                key = voxel_key(grid, b, x, y, z)
+                pos = lower_bound(sorted_keys, key, pos)
+                if pos < n:
+                    if sorted_keys[pos] == key:
+                        result = pos
+            nbr[i, (ax * kernel_size + ay) * kernel_size + az] = result
+            if ax == r and ay == r and az == r:
+                slot[i] = result
 
 
 @wp.kernel(enable_backward=False)

@@ -154,7 +154,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         grid = _warp.grid_arg(origin, size, shape, dt)
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
-        _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k3,
+        _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
                      [coords, keys, sorted_keys, Kg, k, grid, slot, nbr], like=m)
         positions = torch.arange(N, device=dev, dtype=torch.int32)
         order32 = order.to(torch.int32)
