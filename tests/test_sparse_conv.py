@@ -177,17 +177,12 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
     assert torch.equal(nb.nbr.cpu().long(), nbr)
 
 
-@pytest.mark.parametrize("flat_scan", [False, True])
 @pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])
-def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, flat_scan, monkeypatch):
-    # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops);
-    # both ways of ranking the pairs (the CUDA one, a flat scan, forced on every device)
+def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates):
+    # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops)
     from stgs_kernels.sparse_conv import gemm_kernels as G
-    from stgs_kernels.sparse_conv import op as conv_op
     from stgs_kernels.sparse_conv.op import PAIRS_PER_CHUNK
 
-    ranks = conv_op._ranks
-    monkeypatch.setattr(conv_op, "_ranks", lambda present, **_: ranks(present, flat_scan=flat_scan))
     m = make(B, K, 1, 1, k, device, seed=K, duplicates=duplicates)[0]
     nb = gaussian_neighbours(m, 0.5, PC, k)
     k3 = k ** 3

@@ -95,12 +95,14 @@ def rulebook_kernel(
     grid: Any,
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
+    present: wp.array2d(dtype=wp.int32),
 ):
     """Per (Gaussian i, kernel plane a_x): the slots of the k * k neighbouring voxels of that plane, or -1, into
-    ``nbr[i, (a_x * k + a_y) * k + a_z]``; the centre plane also writes the Gaussian's own slot (-1 for dropped
-    Gaussians, whose whole row is -1). The plane's voxels come in increasing key order, all within about k grid
-    columns of keys, so one search finds the first and each next one is a short gallop on from the last
-    (instead of a search of all N keys per offset)."""
+    ``nbr[i, o]`` (o = ``(a_x * k + a_y) * k + a_z``) and whether there is one (1 or 0) into ``present[o, i]``
+    (offset-major, for the pair ranks' scan along each offset's row); the centre plane also writes the
+    Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1). The plane's voxels come in increasing
+    key order, all within about k grid columns of keys, so one search finds the first and each next one is a
+    short gallop on from the last (instead of a search of all N keys per offset)."""
     tid = wp.tid()
     i = tid / kernel_size
     ax = tid - i * kernel_size
@@ -122,7 +124,9 @@ def rulebook_kernel(
                 if pos < n:
                     if sorted_keys[pos] == key:
                         result = pos
-            nbr[i, (ax * kernel_size + ay) * kernel_size + az] = result
+            o = (ax * kernel_size + ay) * kernel_size + az
+            nbr[i, o] = result
+            present[o, i] = wp.where(result >= 0, 1, 0)
             if ax == r and ay == r and az == r:
                 slot[i] = result
 
@@ -136,15 +140,15 @@ def pair_list_kernel(
     pair_in: wp.array(dtype=wp.int32),
 ):
     """The pair list grouped by offset, in Gaussian order within an offset: per (Gaussian i, offset o) with a
-    neighbour, pair ``starts[o] + rank[i, o] - 1`` is (i, its neighbour's slot); ``rank`` is the inclusive count of
-    the Gaussians up to i that have a neighbour at o."""
+    neighbour, pair ``starts[o] + rank[o, i] - 1`` is (i, its neighbour's slot); ``rank`` (offset-major) is the
+    inclusive count of the Gaussians up to i that have a neighbour at o."""
     tid = wp.tid()
     k3 = nbr.shape[1]
     i = tid / k3
     o = tid - i * k3
     j = nbr[i, o]
     if j >= 0:
-        p = starts[o] + rank[i, o] - 1
+        p = starts[o] + rank[o, i] - 1
         pair_out[p] = i
         pair_in[p] = j
 

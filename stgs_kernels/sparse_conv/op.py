@@ -150,21 +150,24 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     keys = torch.empty(N, dtype=torch.int64, device=dev)
     slot = torch.empty(N, dtype=torch.int32, device=dev)
     nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
+    # rank[o, i]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order),
+    # the kernel's 0/1 flags summed along each offset's row in place (a scan of contiguous rows on either device)
+    rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
         _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
-                     [coords, keys, sorted_keys, Kg, k, grid, slot, nbr], like=m)
+                     [coords, keys, sorted_keys, Kg, k, grid, slot, nbr, rank], like=m)
+        rank.cumsum_(1)
         positions = torch.arange(N, device=dev, dtype=torch.int32)
         order32 = order.to(torch.int32)
         representative = torch.where(slot[order] == positions, order32, torch.full_like(order32, -1))
     else:
         positions = torch.empty(0, dtype=torch.int32, device=dev)
         representative = positions
-    rank = _ranks(nbr >= 0, flat_scan=dev.type == "cuda")
     # the one synchronisation
-    counts = rank[-1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
+    counts = rank[:, -1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
     # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
     tiles = -(-counts // G.PAIR_TILE)
     bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
@@ -177,21 +180,6 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
                               tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, positions)
-
-
-def _ranks(present: torch.Tensor, flat_scan: bool) -> torch.Tensor:
-    """``[N, k3]`` int32: ``rank[i, o]``, how many Gaussians up to i have a neighbour at offset o (pairs are listed
-    in Gaussian order), from ``present [N, k3]`` (bool). ``flat_scan`` (CUDA): one device-wide scan of the
-    offset-major flattening, less each offset's total before it, returned as a transposed view; torch scans a
-    ``[N, k3]`` tensor along dim 0 with one thread per column walking all N rows in turn. Otherwise (the CPU,
-    whose scan along dim 0 is vectorised over the columns) the plain scan."""
-    N, k3 = present.shape
-    if not flat_scan or N == 0:
-        return present.to(torch.int32).cumsum(0, dtype=torch.int32)
-    wide = torch.int64 if N * k3 >= 2 ** 31 else torch.int32  # the running total of all pairs
-    flat = present.t().reshape(-1).to(wide).cumsum(0, dtype=wide).reshape(k3, N)
-    before = torch.cat([flat.new_zeros(1), flat[:-1, -1]])
-    return (flat - before[:, None]).to(torch.int32).t()
 
 
 def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
