@@ -108,8 +108,7 @@ def rulebook_kernel(
     ax = tid - i * kernel_size
     r = (kernel_size - 1) / 2
     x = coords[i, 0] + ax - r
-    # a dropped Gaussian (coordinates -1) meets no voxel
-    live = keys[i] != DROPPED and in_grid(grid, x, 0, 0)
+    live = keys[i] != DROPPED  # a dropped Gaussian meets no voxel
     b = i / gaussians_per_batch
     pos = int(0)
     n = sorted_keys.shape[0]
