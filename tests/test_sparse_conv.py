@@ -175,6 +175,12 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
     assert (slot < 0).any() or K < 50, "no dropped Gaussian"
     assert nb.slot.cpu().long().tolist() == slot.tolist()
     assert torch.equal(nb.nbr.cpu().long(), nbr)
+    # each slot row's representative is a Gaussian of that slot; rows that are no Gaussian's slot have -1
+    rep = nb.representative.cpu().long()
+    slots = set(slot[slot >= 0].tolist())
+    assert [p for p in range(B * K) if rep[p] >= 0] == sorted(slots)
+    assert all(slot[rep[p]] == p for p in slots)
+    assert nb.rows.cpu().tolist() == list(range(B * K))
 
 
 @pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])

@@ -90,23 +90,36 @@ def rulebook_kernel(
     coords: wp.array2d(dtype=wp.int32),
     keys: wp.array(dtype=wp.int64),
     sorted_keys: wp.array(dtype=wp.int64),
+    order: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
     kernel_size: int,
     grid: Any,
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
     present: wp.array2d(dtype=wp.int32),
+    representative: wp.array(dtype=wp.int32),
+    rows: wp.array(dtype=wp.int32),
 ):
     """Per (Gaussian i, kernel plane a_x): the slots of the k * k neighbouring voxels of that plane, or -1, into
     ``nbr[i, o]`` (o = ``(a_x * k + a_y) * k + a_z``) and whether there is one (1 or 0) into ``present[o, i]``
     (offset-major, for the pair ranks' scan along each offset's row); the centre plane also writes the
     Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1). The plane's voxels come in increasing
     key order, all within about k grid columns of keys, so one search finds the first and each next one is a
-    short gallop on from the last (instead of a search of all N keys per offset)."""
+    short gallop on from the last (instead of a search of all N keys per offset).
+
+    The first plane's thread of i also fills row i of two tables indexed by sorted position (= slot): ``rows[i] =
+    i`` and ``representative[i]``, the Gaussian ``order[i]`` where i starts a run of one live key (that Gaussian's
+    slot is i, since a slot is the first position of its key), else -1."""
     tid = wp.tid()
     i = tid / kernel_size
     ax = tid - i * kernel_size
     r = (kernel_size - 1) / 2
+    if ax == 0:
+        first = sorted_keys[i] != DROPPED
+        if i > 0:
+            first = first and sorted_keys[i - 1] != sorted_keys[i]
+        representative[i] = wp.where(first, wp.int32(order[i]), -1)
+        rows[i] = i
     x = coords[i, 0] + ax - r
     live = keys[i] != DROPPED  # a dropped Gaussian meets no voxel
     b = i / gaussians_per_batch

@@ -153,19 +153,16 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     # rank[o, i]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order),
     # the kernel's 0/1 flags summed along each offset's row in place (a scan of contiguous rows on either device)
     rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
+    representative = torch.empty(N, dtype=torch.int32, device=dev)
+    positions = torch.empty(N, dtype=torch.int32, device=dev)
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
         _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
-                     [coords, keys, sorted_keys, Kg, k, grid, slot, nbr, rank], like=m)
+                     [coords, keys, sorted_keys, order, Kg, k, grid, slot, nbr, rank, representative, positions],
+                     like=m)
         rank.cumsum_(1)
-        positions = torch.arange(N, device=dev, dtype=torch.int32)
-        order32 = order.to(torch.int32)
-        representative = torch.where(slot[order] == positions, order32, torch.full_like(order32, -1))
-    else:
-        positions = torch.empty(0, dtype=torch.int32, device=dev)
-        representative = positions
     # the one synchronisation
     counts = rank[:, -1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
     # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
@@ -178,7 +175,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     pair_out, pair_in = pairs[0], pairs[1]
     if N > 0:
         _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
-    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative.contiguous(), pair_out, pair_in,
+    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in,
                               tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, positions)
 
 
