@@ -562,6 +562,7 @@ def main(argv=None):
         results["rows"][name] = row
         print_row(name, row)  # as it comes, for a run cut short
         sys.stdout.flush()
+        write_json(args.json, results)  # rewritten after every row, for the same reason
         if device.type == "cuda":
             torch.cuda.empty_cache()
     write_json(args.json, results)
