@@ -154,13 +154,13 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     # the kernel's 0/1 flags summed along each offset's row in place (a scan of contiguous rows on either device)
     rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
     representative = torch.empty(N, dtype=torch.int32, device=dev)
-    positions = torch.empty(N, dtype=torch.int32, device=dev)
+    rows = torch.empty(N, dtype=torch.int32, device=dev)
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
         _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
-                     [coords, keys, sorted_keys, order, Kg, k, grid, slot, nbr, rank, representative, positions],
+                     [coords, keys, sorted_keys, order, Kg, k, grid, slot, nbr, rank, representative, rows],
                      like=m)
         rank.cumsum_(1)
     # the one synchronisation
@@ -176,7 +176,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     if N > 0:
         _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in,
-                              tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, positions)
+                              tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, rows)
 
 
 def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
