@@ -11,8 +11,8 @@
 # PEERS=DIR (benchmarks/pack_peers.sh's output, carried) builds GaussianFormer's ops from DIR/gf in the background
 # while the tests run, unpacks spconv from DIR/sp, and runs benchmarks/peers.py beside them after the variants
 # (T_PEERS seconds, P_ARGS: more peers.py arguments, e.g. --rows splat_a,daf or --host-profile DIR).
-# SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, splat, sampling, sparse_conv,
-# model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
+# SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, floors, splat, sampling,
+# sparse_conv, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
@@ -67,6 +67,9 @@ if [ -n "${PEERS:-}" ]; then
     | tee "$work/peers.log" | grep -v "^Module"
   pack
 fi
+# what the daf row's forward cannot get under: its tap reads alone (benchmarks/floors.py)
+want floors && { timeout ${T_FLOORS:-90} python3 benchmarks/floors.py --device cuda "${reps[@]:0:2}" \
+  --json "$work/floors.json" 2>&1 | tee "$work/floors.log" | grep -v "^Module"; pack; }
 want splat && { timeout ${T_BENCH:-150} python3 benchmarks/splat.py --device cuda "${reps[@]}" --reference-workloads a \
   --json "$work/splat_cuda.json" 2>&1 | tee "$work/bench.log"; pack; }
 want sampling && { timeout ${T_BENCH:-150} python3 benchmarks/sampling.py --device cuda "${reps[@]}" --json "$work/sampling_cuda.json" \
