@@ -4,7 +4,7 @@
 
 The deformable aggregation forward (``peers.py``'s ``daf`` row: 25,600 x 13 points, 6 cameras, 4 levels x 128
 channels, locations given) reads, for every visible (sample, level), the 4 bilinear taps of all C channels and
-adds them, weighted, into its query's row. On the same inputs, in one process, this script times:
+adds them, weighted, into its point's output row. On the same inputs, in one process, this script times:
 
   op       the forward (no grad) of ``compat.sparse4d``'s ``DeformableAggregationFunction``, what ``peers.py``
            times: each sample located, its taps and weights computed, in the kernel;
