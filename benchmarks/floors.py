@@ -23,20 +23,16 @@ of the ``taps`` and ``reads`` kernels are built once, outside the timing; their 
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import time
 
 import torch
 import warp as wp
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from common import device_name, timed, write_json
+from peers import ROWS, sampling_inputs, torch_projection
 
-from common import device_name, timed, write_json  # noqa: E402
-from peers import ROWS, sampling_inputs, torch_projection  # noqa: E402
-
-from stgs_kernels import _warp  # noqa: E402
-from stgs_kernels.compat.sparse4d import DeformableAggregationFunction  # noqa: E402
+from stgs_kernels import _warp
+from stgs_kernels.compat.sparse4d import DeformableAggregationFunction
 
 
 def _taps_kernel(weighted: bool):
