@@ -68,6 +68,33 @@ def moved(args, device=None, dtype=None) -> list:
     return _map_tensors(args, move)
 
 
+LAYOUTS = ("strided", "offset", "padded_rows")
+
+
+def relaid(args, layout: str) -> list:
+    """Fresh leaves holding the same values as the tensors of ``args`` in another memory layout, requiring grad
+    where the original does: ``strided`` (tensors of rank >= 2 stored with their last two dimensions swapped, so
+    their last dimension is strided), ``offset`` (each a view one element into a larger buffer: its data pointer
+    is not 16-byte aligned) or ``padded_rows`` (rows of one element more than the last dimension: that
+    dimension stays contiguous, as the GPU's 4-vector reads want, while its rows start at every alignment)."""
+    def relay(t):
+        grad, t = t.requires_grad, t.detach()
+        if layout == "strided" and t.dim() >= 2:
+            out = t.transpose(-1, -2).contiguous().transpose(-1, -2)
+        elif layout == "offset":
+            buf = t.new_empty(t.numel() + 1)
+            out = buf[1:].view(t.shape)
+            out.copy_(t)
+        elif layout == "padded_rows" and t.dim() >= 1 and t.shape[-1] > 0:
+            buf = t.new_empty(*t.shape[:-1], t.shape[-1] + 1)
+            out = buf[..., 1:]
+            out.copy_(t)
+        else:
+            out = t.clone()
+        return out.requires_grad_(grad)
+    return _map_tensors(args, relay)
+
+
 def float_outputs(out) -> tuple:
     return tuple(o for o in as_tuple(out) if o.is_floating_point())
 

@@ -8,7 +8,7 @@ import torch
 
 from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
 from helpers import assert_close, assert_runs_agree, random_gaussians
-from op_tester import OpCase, float_outputs, gradients, leaves, moved, with_leaves
+from op_tester import LAYOUTS, OpCase, float_outputs, gradients, leaves, moved, relaid, with_leaves
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
                           splat_gaussians_cov, submanifold_conv3d)
 from stgs_kernels import _dispatch
@@ -163,6 +163,24 @@ def test_forward_and_gradients_match_reference(case, device):
     want_outs, want_grads = _reference_of(case, args, kwargs)
     assert_close(outs, want_outs, case.rtol, case.atol, what=f"{case.name} forward")
     assert_close(tuple(grads), tuple(want_grads), case.grad_rtol, case.grad_atol, what=f"{case.name} gradients")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_any_memory_layout_matches_reference(case, layout, device):
+    """Inputs as users may hand them (views with strided last dimensions, pointers not 16-byte aligned, padded
+    rows) give the reference's outputs and gradients, whichever read path (scalar or 4-vector) the op takes."""
+    args, kwargs = case.make(device, torch.float32, 6, small=False)
+    moved_args = relaid(args, layout)
+    for a, b in zip(leaves(args), leaves(moved_args)):
+        assert torch.equal(a, b), "the relaid inputs hold other values"
+    if layout == "strided":
+        assert any(t.stride(-1) != 1 for t in leaves(moved_args)), "no input strided"
+    outs, grads = gradients(case.op, moved_args, kwargs)
+    want_outs, want_grads = _reference_of(case, args, kwargs)
+    assert_close(outs, want_outs, case.rtol, case.atol, what=f"{case.name} forward ({layout})")
+    assert_close(tuple(grads), tuple(want_grads), case.grad_rtol, case.grad_atol,
+                 what=f"{case.name} gradients ({layout})")
 
 
 @pytest.mark.parametrize("case", [c for c in CASES if c.gradcheck], ids=repr)
