@@ -10,6 +10,7 @@ from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggrega
 from stgs_kernels.splat import reference as ref
 
 from helpers import random_gaussians
+from op_tester import LAYOUTS, relaid
 
 H, W, D = 12, 10, 6
 PC_MIN = [-3.0, -2.5, -1.5]
@@ -184,3 +185,29 @@ def test_all_centres_in_order_give_the_grid_itself(device, prob):
     torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)
     # the shortcut is taken for the ordered points only
     assert agg._voxel_index(centres) is None and agg._voxel_index(centres[:, order]) is not None
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+@pytest.mark.parametrize("prob", [False, True])
+def test_adapters_take_inputs_in_any_memory_layout(device, prob, layout):
+    """GaussianFormer slices its Gaussians' fields out of one anchor tensor (views with padded rows and
+    offsets, see ``op_tester.relaid``): in any layout the adapters give the documented rule's outputs, and the
+    gradients of a contiguous call."""
+    pts, m, a, f, s, inv = _inputs(device, 1, 40, 6)
+    leaves = [t.requires_grad_() for t in (m, a, f, inv)]
+    agg = (ProbLocalAggregator if prob else LocalAggregator)(3.0, H, W, D, PC_MIN, VOX).to(device)
+    args = [pts, m, a, f, s, inv]
+    moved = relaid(args, layout)
+    for x, y in zip(args, moved):
+        assert torch.equal(x, y) and y.requires_grad == x.requires_grad
+    got, want = agg(*moved), agg(*args)
+    got, want = (got, want) if prob else ((got,), (want,))
+    rule = _gf_reference(*(t.detach().double().cpu()[0] for t in (pts, m, a, f, s, inv)), 3.0, 1, prob=prob)
+    rule = rule if prob else (rule,)
+    for x, r in zip(got, rule):
+        torch.testing.assert_close(x.double().cpu(), r, rtol=1e-4, atol=1e-5)
+    g = [torch.randn(w.shape, generator=torch.Generator().manual_seed(i)).to(device) for i, w in enumerate(want)]
+    grads = torch.autograd.grad(got, [t for t in moved if t.requires_grad], g)
+    grads_want = torch.autograd.grad(want, leaves, g)
+    for x, w in zip(grads, grads_want):
+        torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-6)
