@@ -27,7 +27,9 @@ _scalar = _warp.scalar
 
 def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
     """Whether the GPU's forward reads the features as 4-vectors (``sample_forward_vector_kernel``): float32 /
-    float64 features with contiguous channels, C and the groups' sizes multiples of 4."""
+    float64 features with contiguous channels, C and the groups' sizes multiples of 4. The rows need not be
+    16-byte aligned (a view sliced out of a wider tensor): Warp 1.20's CUDA array loads check each address and
+    read a misaligned 4-vector as 4 scalars (1.19 reads every 4-vector so), so alignment only decides the speed."""
     return (t.device.type == "cuda" and t.dtype in (torch.float32, torch.float64) and channels % 4 == 0
             and group_size % 4 == 0 and t.stride(-1) == 1)
 
