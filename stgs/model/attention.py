@@ -36,14 +36,18 @@ class FlatFeatures(NamedTuple):
 
 def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
     """logits ``[B, K, M, N, L, G]``, visible ``[B, K, M, N]`` -> weights of the same shape, summing to 1 over
-    (M, N, L) per (query, group) among visible samples, 0 elsewhere (all 0 when nothing is visible)."""
+    (M, N, L) per (query, group) among visible samples, 0 elsewhere (all 0 when nothing is visible).
+
+    The softmax runs over the second-to-last axis of a ``[B, K, M * N * L, G]`` view, so a contiguous
+    ``logits`` is never permuted or copied, and the weights come out contiguous, as ``sample_multiview`` reads
+    them."""
     B, K, M, N, L, G = logits.shape
-    mask = visible[..., None, None].expand_as(logits)
-    x = logits.masked_fill(~mask, float("-inf")).permute(0, 1, 5, 2, 3, 4).reshape(B, K, G, M * N * L)
-    any_visible = mask.permute(0, 1, 5, 2, 3, 4).reshape(B, K, G, -1).any(-1, keepdim=True)
-    x = torch.where(any_visible, x, torch.zeros_like(x))  # avoid softmax of all -inf (NaN)
-    w = torch.softmax(x, dim=-1) * any_visible
-    return w.reshape(B, K, G, M, N, L).permute(0, 1, 3, 4, 5, 2)
+    x = logits.masked_fill(~visible[..., None, None], float("-inf"))
+    w = torch.softmax(x.reshape(B, K, M * N * L, G), dim=2)  # NaN where a query sees nothing (all -inf) ...
+    seen = visible.reshape(B, K, M * N).any(-1)
+    # ... which gets zeros (NaN logits of a query that sees something stay NaN: bad input is not hidden)
+    return torch.where(seen[:, :, None, None], w, torch.zeros((), dtype=w.dtype, device=w.device)).reshape(
+        B, K, M, N, L, G)
 
 
 class GaussianCrossAttention(nn.Module):
@@ -71,7 +75,7 @@ class GaussianCrossAttention(nn.Module):
 
     def forward(self, queries: torch.Tensor, points: torch.Tensor, features: Sequence[torch.Tensor],
                 lidar2img: torch.Tensor, image_size, check_cameras: bool = True) -> torch.Tensor:
-        B, K, D = queries.shape
+        B, K, _ = queries.shape
         N = lidar2img.shape[1]
         flat = isinstance(features, FlatFeatures)
         if (features.num_levels if flat else len(features)) != self.L:
@@ -79,12 +83,18 @@ class GaussianCrossAttention(nn.Module):
                              f"{features.num_levels if flat else len(features)}")
         if points.shape[2] != self.M:
             raise ValueError(f"expected {self.M} reference points per Gaussian, got {points.shape[2]}")
+        M, L, G = self.M, self.L, self.G
+        # the weights of fc(query + camera embedding), the fc being linear: fc(query) per query plus
+        # W @ camera embedding per camera, summed with broadcasting straight into the [B, K, M, N, L, G] layout
+        # (rather than the fc over all B K N (query, camera) rows and a permuted copy of its output)
+        per_query = self.weights_fc(queries).reshape(B, K, M, 1, L, G)
         if self.camera_encoder is not None:
             cam = self.camera_encoder(lidar2img[:, :, :3].reshape(B, N, 12).to(queries.dtype))  # [B, N, D]
-            feat = queries[:, :, None] + cam[:, None]  # [B, K, N, D]
+            per_cam = nn.functional.linear(cam, self.weights_fc.weight).reshape(B, 1, N, M, L, G)
+            per_cam = per_cam.transpose(2, 3).contiguous()  # [B, 1, M, N, L, G], small: the sum comes out contiguous
+            logits = per_query + per_cam
         else:
-            feat = queries[:, :, None].expand(B, K, N, D)
-        logits = self.weights_fc(feat).reshape(B, K, N, self.M, self.L, self.G).permute(0, 1, 3, 2, 4, 5)
+            logits = per_query.expand(B, K, M, N, L, G)
         _, visible = project_points(points, lidar2img, image_size, check_cameras=check_cameras)
         weights = masked_group_softmax(logits, visible)
         if flat:
