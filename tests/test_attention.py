@@ -5,6 +5,7 @@ import torch
 
 from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.testing import surround_lidar2img
+from stgs.config import STGSConfig
 from stgs.model.attention import GaussianCrossAttention, masked_group_softmax
 
 
@@ -139,3 +140,18 @@ def test_attention_under_bfloat16_autocast_reads_bfloat16_features():
     for f in half:
         assert f.grad is not None and f.grad.dtype == torch.bfloat16 and torch.isfinite(f.grad).all()
     torch.testing.assert_close(out.float(), expected, rtol=5e-2, atol=5e-2)
+
+
+def test_attention_benchmark_smoke_run(tmp_path):
+    from helpers import load_benchmark
+
+    bench = load_benchmark("attention")
+    out = tmp_path / "attention.json"
+    results = bench.main(["--preset", "synthetic", "--device", "cpu", "--small", "--repeats", "1", "--json", str(out)])
+    assert out.exists() and results["queries"] == 24
+    row = results["attention"]
+    assert row["forward_ms"] > 0 and row["forward_backward_ms"] > 0
+    # the inputs reach every part of the module: some samples are seen, their weights are not uniform
+    attn, q, pts, feats, cams, image = bench.inputs(STGSConfig.preset("synthetic"), torch.device("cpu"), small=True)
+    _, visible = project_points(pts, cams, image)
+    assert 0 < visible.float().mean() < 1 and attn.weights_fc.weight.abs().sum() > 0
