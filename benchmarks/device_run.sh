@@ -12,7 +12,7 @@
 # while the tests run, unpacks spconv from DIR/sp, and runs benchmarks/peers.py beside them after the variants
 # (T_PEERS seconds, P_ARGS: more peers.py arguments, e.g. --rows splat_a,daf or --host-profile DIR).
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, floors, splat, sampling,
-# sparse_conv, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
+# sparse_conv, attention, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
@@ -80,6 +80,8 @@ for op in splat sampling sparse_conv; do
   want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
 done
 grep -h "^==" "$work"/profile_*.txt
+want attention && { timeout ${T_BENCH:-150} python3 benchmarks/attention.py --device cuda --preset nuscenes \
+  "${reps[@]:0:2}" --json "$work/attention_cuda.json" 2>&1 | tee "$work/bench_attention.log" | grep -v "^Module"; pack; }
 amps=("" --amp); want amp || amps=("")
 want model && for amp in "${amps[@]}"; do
   timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp --profile "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
