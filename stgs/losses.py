@@ -36,14 +36,27 @@ def lovasz_grad(gt_sorted: torch.Tensor, dim: int = 0) -> torch.Tensor:
     elements as the class (Berman et al., eq. 8). ``gt_sorted`` holds 0/1 ground truth along ``dim`` (e.g.
     ``[N]``, or ``[C, N]`` with ``dim=1``: one row per class, each sorted by its own errors)."""
     total = gt_sorted.sum(dim, keepdim=True)
-    intersection = total - gt_sorted.cumsum(dim)
-    union = total + (1.0 - gt_sorted).cumsum(dim)
-    jaccard = 1.0 - intersection / union
+    seen = gt_sorted.cumsum(dim)  # ground truth among the first i
     n = gt_sorted.shape[dim]
+    shape = [1] * gt_sorted.dim()
+    shape[dim] = n
+    first = torch.arange(1, n + 1, dtype=gt_sorted.dtype, device=gt_sorted.device).reshape(shape)
+    # intersection total - seen, union total + (first - seen): the cumulative sum of 1 - gt without its own pass
+    jaccard = 1.0 - (total - seen) / (total + first - seen)
     if n > 1:
         jaccard = torch.cat([jaccard.narrow(dim, 0, 1), jaccard.narrow(dim, 1, n - 1) - jaccard.narrow(dim, 0, n - 1)],
                             dim)
     return jaccard
+
+
+_SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
+
+
+def _order_keys(errors: torch.Tensor) -> torch.Tensor:
+    """Integers that sort as ``errors`` do: the bits of non-negative floats (NaN included, above every number,
+    as torch.sort places it) read as signed integers of their size, which keep their order, and which the CPU
+    sorts in about two thirds of the float sort's time (no NaN-aware comparison)."""
+    return errors.detach().view(_SAME_SIZE_INT[errors.element_size()])
 
 
 def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "present") -> torch.Tensor:
@@ -60,8 +73,9 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "pr
     C = probs.shape[1]
     # one row per class, contiguous, so that each row is sorted in place of memory
     fg = F.one_hot(labels.long(), C).to(probs.dtype).t().contiguous()  # [C, N]
-    errors_sorted, perm = torch.sort((fg - probs.t()).abs(), dim=1, descending=True)
-    per_class = (errors_sorted * lovasz_grad(fg.gather(1, perm), dim=1)).sum(1)  # [C]
+    errors = (fg - probs.t()).abs()
+    perm = torch.sort(_order_keys(errors), dim=1, descending=True).indices
+    per_class = (errors.gather(1, perm) * lovasz_grad(fg.gather(1, perm), dim=1)).sum(1)  # [C]
     if classes == "all":
         return per_class.mean()
     present = (fg.sum(1) > 0).to(probs.dtype)

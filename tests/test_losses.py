@@ -139,3 +139,21 @@ def test_balanced_weights_resolved_from_the_training_labels():
     model = STGS(STGSConfig(**{**cfg.to_dict(), "class_weights": "balanced"}))
     with pytest.raises(ValueError, match="balanced"):
         model.loss({"logits_per_block": [torch.zeros(1, 18, X, Y, Z)]}, {"labels": labels[None]})
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16, torch.float32, torch.float64])
+def test_lovasz_sort_keys_order_as_the_errors(dtype):
+    """The Lovasz term sorts the errors by their bits read as integers: the same order as the floats, for every
+    non-negative value (zero, subnormals, inf and NaN, which torch.sort puts above every number)."""
+    from stgs.losses import _order_keys
+
+    gen = torch.Generator().manual_seed(7)
+    info = torch.finfo(dtype)
+    special = torch.tensor([0.0, info.tiny / 4, info.tiny, 1.0, info.max, float("inf"), float("nan")])
+    errors = torch.cat([torch.rand(500, generator=gen, dtype=torch.float64) ** 4, special]).to(dtype)
+    errors = errors[torch.randperm(errors.numel(), generator=gen)]
+    keys = _order_keys(errors)
+    assert not keys.dtype.is_floating_point and keys.element_size() == errors.element_size()
+    got = errors[torch.sort(keys, descending=True).indices]
+    want = torch.sort(errors, descending=True).values
+    assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got[~got.isnan()], want[~want.isnan()])
