@@ -15,7 +15,7 @@ import time
 
 import torch
 
-from common import device_name, measure, print_table, write_json
+from common import device_name, measure, print_table, repeats_of, run_arguments, write_json
 from stgs.config import STGSConfig
 from stgs.model.attention import GaussianCrossAttention
 from stgs_kernels.testing import surround_lidar2img
@@ -42,13 +42,10 @@ def inputs(cfg: STGSConfig, device, small: bool = False, seed: int = 0):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--preset", default="nuscenes")
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 3 on the CPU)")
-    p.add_argument("--small", action="store_true", help="a hundredth of the Gaussians (a smoke run)")
-    p.add_argument("--json", default=None)
+    run_arguments(p, cpu_repeats=3, small="a hundredth of the Gaussians (a smoke run)")
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    repeats = args.repeats or (20 if device.type == "cuda" else 3)
+    repeats = repeats_of(args, device)
     cfg = STGSConfig.preset(args.preset)
     attn, q, pts, feats, cams, image = inputs(cfg, device, args.small)
     leaves = [q.requires_grad_(), pts.requires_grad_(), *[f.requires_grad_() for f in feats]]

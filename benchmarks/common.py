@@ -11,6 +11,22 @@ import time
 import torch
 
 
+def run_arguments(p, cuda_repeats: int = 20, cpu_repeats: int = 2, small: str = "small sizes (a smoke run)"):
+    """Adds the options every timing script of one workload takes to the parser ``p``: ``--device``,
+    ``--repeats``, ``--small`` and ``--json``."""
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--repeats", type=int, default=None,
+                   help=f"timed runs (default {cuda_repeats} on CUDA, {cpu_repeats} on the CPU)")
+    p.add_argument("--small", action="store_true", help=small)
+    p.add_argument("--json", default=None)
+    p.set_defaults(cuda_repeats=cuda_repeats, cpu_repeats=cpu_repeats)
+
+
+def repeats_of(args, device) -> int:
+    """The timed runs of a parse of :func:`run_arguments`' options on ``device``."""
+    return args.repeats or (args.cuda_repeats if device.type == "cuda" else args.cpu_repeats)
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)

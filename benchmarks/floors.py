@@ -28,7 +28,7 @@ import time
 import torch
 import warp as wp
 
-from common import device_name, timed, write_json
+from common import device_name, repeats_of, run_arguments, timed, write_json
 from peers import ROWS, sampling_inputs, torch_projection
 
 from stgs_kernels import _warp
@@ -130,13 +130,10 @@ def floor_sums(kernel, feat, tap, bw, weight_row, weights, row_start, rows, grou
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
-    p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
-    p.add_argument("--json", default=None)
+    run_arguments(p)
     args = p.parse_args(argv)
     device = torch.device(args.device)
-    repeats = args.repeats or (20 if device.type == "cuda" else 2)
+    repeats = repeats_of(args, device)
     w = ROWS["daf"][1]
     Q = max(w["Q"] // 100, 64) if args.small else w["Q"]
     feat, table, start, pts, cams, weights, image = sampling_inputs(Q, w["P"], w["C"], device, args.small)

@@ -42,7 +42,7 @@ import torch
 
 
 from stgs_kernels.testing import surround_lidar2img
-from common import device_name, measure, write_json
+from common import device_name, measure, repeats_of, run_arguments, write_json
 
 from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview
 from stgs_kernels import splat_gaussians_cov, submanifold_conv3d
@@ -497,12 +497,9 @@ def markdown_table(results) -> str:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    run_arguments(p)
     p.add_argument("--gaussianformer", default=None, help="a GaussianFormer checkout whose three ops are built")
     p.add_argument("--rows", default=",".join(ROWS), help=f"comma list of {', '.join(ROWS)}")
-    p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
-    p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
-    p.add_argument("--json", default=None)
     p.add_argument("--markdown", action="store_true", help="print the run as a Markdown table at the end")
     p.add_argument("--from-json", default=None, metavar="FILE",
                    help="print the Markdown table of an earlier run's JSON and exit (nothing is timed)")
@@ -536,7 +533,7 @@ def main(argv=None):
     unknown = sorted(set(rows) - set(ROWS))
     if unknown:
         p.error(f"unknown rows {unknown}: choose from {', '.join(ROWS)}")
-    repeats = args.repeats or (20 if device.type == "cuda" else 2)
+    repeats = repeats_of(args, device)
     peers, skipped = load_peers(args.gaussianformer)
     if device.type != "cuda":
         skipped.update({n: "the peers' ops run on CUDA only" for n in list(peers)})
