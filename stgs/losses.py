@@ -54,8 +54,8 @@ _SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
 
 def _order_keys(errors: torch.Tensor) -> torch.Tensor:
     """Integers that sort as ``errors`` do: the bits of non-negative floats (NaN included, above every number,
-    as torch.sort places it) read as signed integers of their size, which keep their order, and which the CPU
-    sorts in about two thirds of the float sort's time (no NaN-aware comparison)."""
+    as torch.sort places it) read as signed integers of their size, which keep their order; an integer sort
+    skips the float sort's NaN-aware comparisons."""
     return errors.detach().view(_SAME_SIZE_INT[errors.element_size()])
 
 

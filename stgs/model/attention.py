@@ -46,8 +46,7 @@ def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.T
     w = torch.softmax(x.reshape(B, K, M * N * L, G), dim=2)  # NaN where a query sees nothing (all -inf) ...
     seen = visible.reshape(B, K, M * N).any(-1)
     # ... which gets zeros (NaN logits of a query that sees something stay NaN: bad input is not hidden)
-    return torch.where(seen[:, :, None, None], w, torch.zeros((), dtype=w.dtype, device=w.device)).reshape(
-        B, K, M, N, L, G)
+    return torch.where(seen[:, :, None, None], w, w.new_zeros(())).reshape(B, K, M, N, L, G)
 
 
 class GaussianCrossAttention(nn.Module):
