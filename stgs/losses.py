@@ -59,6 +59,23 @@ def _order_keys(errors: torch.Tensor) -> torch.Tensor:
     return errors.detach().view(_SAME_SIZE_INT[errors.element_size()])
 
 
+def _descending_order(errors: torch.Tensor) -> torch.Tensor:
+    """``errors [C, N]`` (non-negative) -> int64 ``[C, N]``: each row's indices by decreasing error, NaN first
+    (as ``torch.sort(descending=True)`` places it); ties in any order, which the Lovasz sum does not see.
+
+    On the GPU one sort of all rows. On the CPU torch sorts a 2D tensor by comparisons, but a 1D tensor of
+    non-negative integers by radix (fbgemm's, where torch has it), so there each row is sorted on its own,
+    its keys flipped (largest integer minus the key: non-negative, ascending) for the ascending radix sort."""
+    keys = _order_keys(errors)
+    if keys.device.type != "cpu":
+        return torch.sort(keys, dim=1, descending=True).indices
+    flipped = torch.iinfo(keys.dtype).max - keys
+    order = torch.empty(keys.shape, dtype=torch.int64)
+    for row, out in zip(flipped, order):
+        torch.sort(row, stable=True, out=(torch.empty_like(row), out))
+    return order
+
+
 def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "present") -> torch.Tensor:
     """Mean over classes of the Lovasz extension of ``1 - IoU_c`` at the errors ``|1[label = c] - p_c|``.
 
@@ -74,7 +91,7 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "pr
     # one row per class, contiguous, so that each row is sorted in place of memory
     fg = F.one_hot(labels.long(), C).to(probs.dtype).t().contiguous()  # [C, N]
     errors = (fg - probs.t()).abs()
-    perm = torch.sort(_order_keys(errors), dim=1, descending=True).indices
+    perm = _descending_order(errors)
     per_class = (errors.gather(1, perm) * lovasz_grad(fg.gather(1, perm), dim=1)).sum(1)  # [C]
     if classes == "all":
         return per_class.mean()

@@ -157,3 +157,24 @@ def test_lovasz_sort_keys_order_as_the_errors(dtype):
     got = errors[torch.sort(keys, descending=True).indices]
     want = torch.sort(errors, descending=True).values
     assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got[~got.isnan()], want[~want.isnan()])
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32, torch.float64])
+@pytest.mark.parametrize("N", [1, 507, 40_000])
+def test_lovasz_row_order_is_each_rows_descending_sort(dtype, N):
+    """The rows' permutations (sorted one row at a time on the CPU, where a 1D integer sort may take the radix
+    path above 32,768 elements) give each row's errors in torch.sort's descending order, NaN first; ties (many
+    here: the errors are rounded to few values) in any order, but every index once."""
+    from stgs.losses import _descending_order
+
+    gen = torch.Generator().manual_seed(N)
+    errors = (torch.rand(3, N, generator=gen, dtype=torch.float64) * 64).round() / 64
+    errors[0, :: max(1, N // 5)] = float("nan")
+    errors[1, : N // 2] = float("inf")
+    errors = errors.to(dtype)
+    perm = _descending_order(errors)
+    assert perm.dtype == torch.int64 and perm.shape == errors.shape
+    assert torch.equal(perm.sort(1).values, torch.arange(N).expand(3, N))
+    got = errors.gather(1, perm)
+    want = torch.sort(errors, dim=1, descending=True).values
+    assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got.nan_to_num(-1.0), want.nan_to_num(-1.0))
