@@ -14,6 +14,7 @@ from typing import Optional
 import torch
 import warp as wp
 
+from . import _cpu_split
 from ._checks import bounded_cache
 from ._overloads import concrete
 
@@ -211,14 +212,21 @@ def _cpu_lock(module) -> threading.Lock:
 
 
 def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = False, adj_inputs=None,
-           block_dim: int = 0) -> None:
+           block_dim: int = 0, split: Optional[str] = None, summed: tuple = ()) -> None:
     """Launch a concrete ``kernel`` on ``like``'s device, on torch's current stream for CUDA tensors.
 
     ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as arrays, and scalars. Outputs must be
     tensors allocated by the caller (never broadcast views). ``block_dim`` > 0 launches the kernel tiled:
     ``dim`` blocks of ``block_dim`` threads, ``wp.tid()`` = (block, lane); on the CPU a block is one thread
     unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``). A tensor of the
-    wrong rank or dtype for its argument, or a wrong number of arguments, raises ``TypeError``."""
+    wrong rank or dtype for its argument, or a wrong number of arguments, raises ``TypeError``.
+
+    ``split`` names the kernel's offset argument, for a kernel whose thread i is ``wp.tid() + first``
+    (``inputs`` holds 0 there; not for tiled or adjoint launches): on the CPU the ``dim`` threads are then cut
+    into contiguous ranges, one per core (:mod:`._cpu_split`), launched at once, each with its range's first
+    thread there. The outputs named in ``summed`` are those the kernel adds to where another range's threads
+    may add too (Warp's CPU atomics are plain adds): every range but the first adds to a zeroed copy, and the
+    copies are added to the output at the end."""
     dev = device_of(like)
     if dim <= 0:
         return
@@ -226,7 +234,53 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
         _cuda_launch(kernel, dim, inputs, adj_inputs, dev, torch_stream(like), adjoint, block_dim)
     else:
         with _cpu_lock(kernel.module):
-            _cpu_launch(kernel, dim, inputs, adj_inputs, dev, None, adjoint, block_dim)
+            if split is None:
+                _cpu_launch(kernel, dim, inputs, adj_inputs, dev, None, adjoint, block_dim)
+            else:
+                _split_cpu_launch(kernel, dim, inputs, dev, split, summed)
+
+
+@functools.lru_cache(maxsize=None)
+def _argument_index(kernel, name: str) -> int:
+    labels = [a.label for a in kernel.adj.args]
+    if name not in labels:
+        raise TypeError(f"kernel {kernel.key} has no argument {name!r}")
+    return labels.index(name)
+
+
+_split_seen = threading.local()  # per thread: the (kernel, device) pairs it has launched split
+_first_launch_lock = threading.Lock()
+
+
+def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: tuple) -> None:
+    """:func:`launch`'s ``split`` on the CPU; the caller holds the module's lock (:func:`_cpu_lock`) for all
+    ranges: kernels of one module must not run beside a tiled one of it, and a split kernel is never tiled."""
+    parts = _cpu_split.ranges(dim, _cpu_split.parts_for(dim))
+    offset = _argument_index(kernel, split)
+    outputs = [_argument_index(kernel, name) for name in summed]
+    copies = [[torch.zeros_like(inputs[i]) for i in outputs] for _ in parts[1:]]
+
+    def run_range(k: int, first: int, count: int) -> None:
+        args = list(inputs)
+        args[offset] = first
+        if k > 0:
+            for i, copy in zip(outputs, copies[k - 1]):
+                args[i] = copy
+        seen = _split_seen.__dict__.setdefault("kernels", set())
+        if (kernel, dev.alias) in seen:
+            _cpu_launch(kernel, count, args, None, dev, None, False, 0)
+            return
+        # a thread's first launch of a kernel goes through wp.launch, which loads (or compiles) the module on
+        # its first call anywhere: Warp's module loading is not thread-safe (two threads loading one module at
+        # once crash the process), so first launches take turns
+        with _first_launch_lock:
+            _cpu_launch(kernel, count, args, None, dev, None, False, 0)
+        seen.add((kernel, dev.alias))
+
+    _cpu_split.run(parts, run_range)
+    for i, j in enumerate(outputs):
+        for copy in copies:
+            inputs[j].add_(copy[i])
 
 
 def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:

@@ -182,8 +182,9 @@ def _sample_forward(
             rows * slices * per_row,
             [feats, shapes, start, int(mode), points, cams, locs, weights, order,
              int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups), cpt,
-             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), out],
+             _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), 0, out],
             like=feats,
+            split="first",  # every thread owns its outputs: on the CPU, ranges of rows run on every core
         )
     return out
 

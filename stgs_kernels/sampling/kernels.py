@@ -274,6 +274,7 @@ def _sample_forward_kernel(layout: str, name: str):
         inv_w: Any,
         inv_h: Any,
         depth_eps: Any,
+        first: int,
         out: wp.array2d(dtype=Any),
     ):
         """out[row, c] = sum over (p, n visible, l) of weight[p, n, l, g(c)] * bilinear(feats[b, n, l], loc)[c].
@@ -289,7 +290,8 @@ def _sample_forward_kernel(layout: str, name: str):
         so that many more, shorter walks share the GPU) it adds them to ``out`` atomically (zero it first).
         Blocks (:func:`block_channels`, the serial CPU; ``point_slices`` must be 1): one thread per (query row,
         block of ``channels_per_thread`` channels), so the projection and the taps are computed once per sample;
-        each thread owns its outputs. Rows are taken in ``order`` (:func:`ordered_row`)."""
+        each thread owns its outputs, and the CPU runs ranges of threads at once (thread i is ``wp.tid() +
+        first``). Rows are taken in ``order`` (:func:`ordered_row`)."""
         n_chan = out.shape[1]
         if wp.static(vector_layout):
             n_chan = 4 * out.shape[1]
@@ -297,20 +299,21 @@ def _sample_forward_kernel(layout: str, name: str):
         n_levels = shapes.shape[0]
         group_size = n_chan / num_groups
         zero = type(inv_w)(0.0)
-        first = int(0)
+        tid = wp.tid() + first
+        piece = int(0)
         if wp.static(vector_layout):
-            row, first, b, t = vector_channels(wp.tid(), out.shape[1], point_slices, queries_per_batch, order)
+            row, piece, b, t = vector_channels(tid, out.shape[1], point_slices, queries_per_batch, order)
             group = (4 * t) / group_size
             acc4 = wp.vector(zero, zero, zero, zero)
         elif wp.static(strided_layout):
-            row, first, b, c0, stride, cs = strided_channels(wp.tid(), n_chan, point_slices, queries_per_batch,
+            row, piece, b, c0, stride, cs = strided_channels(tid, n_chan, point_slices, queries_per_batch,
                                                              order)
             acc4 = wp.vector(zero, zero, zero, zero)
         else:
-            row, b, c0, c1 = block_channels(wp.tid(), n_chan, channels_per_thread, queries_per_batch, order)
+            row, b, c0, c1 = block_channels(tid, n_chan, channels_per_thread, queries_per_batch, order)
             for c in range(c0, c1):
                 out[row, c] = zero
-        for p in range(first, points_per_query, point_slices):
+        for p in range(piece, points_per_query, point_slices):
             r = row * points_per_query + p
             for n in range(num_cams):
                 sample = r * num_cams + n

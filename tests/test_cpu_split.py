@@ -1,0 +1,149 @@
+"""CPU launches cut into ranges of threads run at once (``_warp.launch(..., split=...)``, ``_cpu_split``): every
+thread runs once with its own index, outputs added to by several ranges are summed, errors reach the caller, and
+the ops that split their launches give on several cores what they give on one."""
+
+import os
+import subprocess
+import sys
+import threading
+
+import pytest
+import torch
+import warp as wp
+
+from stgs_kernels import _cpu_split, _warp
+
+
+@wp.kernel(enable_backward=False)
+def _numbered_kernel(first: int, owned: wp.array(dtype=float), totals: wp.array(dtype=float)):
+    i = wp.tid() + first
+    owned[i] = float(i) * 2.0  # the caller poisons owned with NaN: a thread that never ran leaves one
+    wp.atomic_add(totals, i % 3, 1.0)
+    wp.atomic_add(totals, 3, float(i))
+
+
+@pytest.fixture
+def cores(monkeypatch):
+    """``cores(n)``: split launches use n cores and cut ranges of any length."""
+
+    def use(n):
+        monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: n)
+        monkeypatch.setattr(_cpu_split, "MIN_THREADS_PER_RANGE", 1)
+
+    return use
+
+
+@pytest.mark.parametrize("dim,parts", [(1, 1), (7, 3), (10, 10), (5, 9), (1000, 7)])
+def test_ranges_cover_every_thread_once(dim, parts):
+    got = _cpu_split.ranges(dim, parts)
+    assert len(got) == min(dim, parts)
+    assert [f for f, _ in got] == [sum(c for _, c in got[:k]) for k in range(len(got))]
+    assert sum(c for _, c in got) == dim
+    assert max(c for _, c in got) - min(c for _, c in got) <= 1
+
+
+def test_parts_follow_the_cores_and_the_minimum_range(monkeypatch):
+    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 4)
+    assert _cpu_split.parts_for(3) == 3  # a grid-stride launch: one range per thread
+    assert _cpu_split.parts_for(4) == 4
+    assert _cpu_split.parts_for(5 * _cpu_split.MIN_THREADS_PER_RANGE - 1) == 4
+    assert _cpu_split.parts_for(2 * _cpu_split.MIN_THREADS_PER_RANGE + 1) == 2
+    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 1)
+    assert _cpu_split.parts_for(10_000) == 1
+
+
+@pytest.mark.parametrize("n,dim", [(5, 1), (3, 1000), (4, 4), (7, 100)])
+def test_a_split_launch_runs_every_thread_and_sums_shared_outputs(cores, monkeypatch, n, dim):
+    cores(n)
+    seen = []
+    inner = _warp._cpu_launch
+
+    def recording(kernel, d, inputs, *rest):
+        seen.append((threading.get_ident(), inputs[0], d))
+        inner(kernel, d, inputs, *rest)
+
+    monkeypatch.setattr(_warp, "_cpu_launch", recording)
+    owned = torch.full((dim,), float("nan"))
+    totals = torch.zeros(4)
+    _warp.launch(_numbered_kernel, dim, [0, owned, totals], like=owned, split="first", summed=("totals",))
+    assert torch.equal(owned, torch.arange(dim, dtype=torch.float32) * 2.0)
+    want = torch.tensor([float(((torch.arange(dim) % 3) == r).sum()) for r in range(3)] + [dim * (dim - 1) / 2])
+    assert torch.equal(totals, want)
+    parts = min(n, dim)
+    assert sorted((f, d) for _, f, d in seen) == _cpu_split.ranges(dim, parts)
+    if parts > 1:
+        assert len({t for t, _, _ in seen}) > 1  # the ranges ran in more than one thread
+
+
+def test_a_split_launch_names_its_arguments():
+    owned = torch.zeros(4)
+    with pytest.raises(TypeError, match="no argument 'start'"):
+        _warp.launch(_numbered_kernel, 4, [0, owned, torch.zeros(4)], like=owned, split="start")
+
+
+def test_an_error_in_a_range_reaches_the_caller_after_every_range_ends(cores):
+    cores(4)
+    finished = []
+
+    def run_range(k, first, count):
+        if k == 2:
+            raise RuntimeError("range 2 failed")
+        threading.Event().wait(0.05)
+        finished.append(k)
+
+    with pytest.raises(RuntimeError, match="range 2"):
+        _cpu_split.run(_cpu_split.ranges(40, 4), run_range)
+    assert sorted(finished) == [0, 1, 3]
+
+
+def test_the_pool_is_made_anew_in_a_forked_child(monkeypatch):
+    pool = _cpu_split._executor(2)
+    assert _cpu_split._executor(2) is pool
+    monkeypatch.setattr(_cpu_split.os, "getpid", lambda: -1)
+    assert _cpu_split._executor(2) is not pool
+
+
+def _sampling_case(B, Q, P, N, C, G, seed):
+    from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
+
+    gen = torch.Generator().manual_seed(seed)
+    shapes = [(8, 12), (4, 6), (3, 3)]
+    cams = surround_lidar2img(B, N, (32, 48), jitter=0.3, generator=gen)
+    pts = random_points(B, Q, P, extent=20.0, generator=gen)
+    levels = random_levels(B, N, C, shapes, generator=gen)
+    w = torch.rand(B, Q, P, N, len(shapes), G, generator=gen)
+    return levels, pts, cams, w
+
+
+@pytest.mark.parametrize("B,Q,P,N,C,G", [(1, 37, 3, 6, 8, 2), (2, 1500, 2, 4, 12, 3), (1, 5, 1, 1, 4, 1)])
+def test_sampling_forward_on_several_cores_equals_one_core(cores, B, Q, P, N, C, G):
+    """Rows split between cores (1,500 queries a batch: in query_order's order) give the one-core output bit for
+    bit: every row is summed by one thread in the same order either way."""
+    from stgs_kernels import sample_multiview
+
+    levels, pts, cams, w = _sampling_case(B, Q, P, N, C, G, seed=Q)
+    cores(1)
+    want = sample_multiview(levels, pts, cams, (32, 48), w)
+    for n in (2, 3, 7):
+        cores(n)
+        got = sample_multiview(levels, pts, cams, (32, 48), w)
+        assert torch.equal(got, want), n
+
+
+def test_a_fresh_process_whose_first_launch_is_split(tmp_path):
+    """The first launch of a kernel in a process, split: each range's thread loads the module through Warp, which
+    must not happen in two threads at once (it crashed the process)."""
+    script = tmp_path / "first.py"
+    script.write_text(
+        "import torch\n"
+        "from stgs_kernels import _cpu_split, sample_multiview\n"
+        "from test_cpu_split import _sampling_case\n"
+        "_cpu_split.cpu_threads = lambda: 4\n"
+        "levels, pts, cams, w = _sampling_case(1, 400, 2, 6, 8, 2, seed=0)\n"
+        "out = sample_multiview(levels, pts, cams, (32, 48), w)\n"
+        "_cpu_split.cpu_threads = lambda: 1\n"
+        "assert torch.equal(out, sample_multiview(levels, pts, cams, (32, 48), w))\n"
+        "print('ok')\n")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
+    assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
