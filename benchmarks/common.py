@@ -97,7 +97,8 @@ def measure_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
 def device_name(device) -> str:
     if device.type == "cuda":
         return torch.cuda.get_device_name(device)
-    return f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads; Warp CPU is single-threaded)"
+    return (f"{platform.processor() or platform.machine()} ({torch.get_num_threads()} torch threads, which the "
+            "Warp kernels split across cores use too)")
 
 
 def print_table(rows, label="impl", width=22) -> None:

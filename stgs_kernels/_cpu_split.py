@@ -20,9 +20,11 @@ import torch
 MIN_THREADS_PER_RANGE = 16
 
 
+@torch.compiler.assume_constant_result
 def cpu_threads() -> int:
     """How many cores a split CPU launch may use: torch's intra-op thread count (``torch.set_num_threads``,
-    ``OMP_NUM_THREADS``), so that one setting governs torch's CPU operators and these kernels alike."""
+    ``OMP_NUM_THREADS``), so that one setting governs torch's CPU operators and these kernels alike. Under
+    ``torch.compile`` a choice made from it (the splat's ``algorithm="auto"``) is the count at tracing time."""
     return max(1, int(torch.get_num_threads()))
 
 
@@ -55,13 +57,12 @@ _pool_lock = threading.Lock()
 
 def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
     """The pool of ``workers`` threads (made anew when the count changes, or in a forked child, which inherits
-    the object but not its threads)."""
+    the object but not its threads). A pool replaced is not shut down: another thread may be about to submit to
+    it; its idle threads cost nothing."""
     global _pool, _pool_key
     key = (workers, os.getpid())
     with _pool_lock:
         if _pool_key != key:
-            if _pool is not None and _pool_key[1] == os.getpid():
-                _pool.shutdown(wait=False)
             _pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="stgs-cpu")
             _pool_key = key
         return _pool

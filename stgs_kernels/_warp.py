@@ -137,11 +137,12 @@ def concrete_kernel(kernel, dtype: torch.dtype, storage: Optional[torch.dtype] =
     return concrete(kernel, scalar)
 
 
-def grid_stride_threads(t: torch.Tensor) -> int:
-    """How many threads a grid-stride launch uses: enough to fill a GPU, one on the (serial) CPU."""
+def grid_stride_threads(t: torch.Tensor, split: bool = False) -> int:
+    """How many threads a grid-stride launch uses: enough to fill a GPU; on the CPU one, or with ``split`` (a
+    launch cut into ranges that run at once, :func:`launch`) one per core."""
     dev = device_of(t)
     if dev.is_cpu:
-        return 1
+        return _cpu_split.cpu_threads() if split else 1
     return int(dev.sm_count) * 1024
 
 

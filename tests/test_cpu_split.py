@@ -147,3 +147,55 @@ def test_a_fresh_process_whose_first_launch_is_split(tmp_path):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))
     done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=600)
     assert done.returncode == 0 and done.stdout.strip().endswith("ok"), done.stderr[-2000:]
+
+
+@pytest.mark.parametrize("mode", ["additive", "probabilistic"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_splat_backward_on_several_cores_equals_one_core(cores, mode, dtype):
+    """The splat backward's threads run at once, one per core, and the chunks of one Gaussian (many here: chunks of
+    7 voxels) meet in different threads: each thread adds to its own copy of the gradients, summed at the end. The
+    same gradients as on one core up to the order of the sums."""
+    from helpers import random_gaussians, weighted_sum
+
+    from stgs_kernels import GridSpec, splat_gaussians
+
+    grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
+    ins = random_gaussians(2, 45, 5, grid, "cpu", dtype=dtype, scale=(0.1, 0.9), seed=3)
+
+    def grads():
+        out = splat_gaussians(*ins, grid, mode=mode, sigma=3.0, chunk_size=7)
+        return torch.autograd.grad(weighted_sum(out), ins)
+
+    cores(1)
+    want = grads()
+    # float32: sums in another order, through the scales' gradient's cancellations, differ by ~1e-5 of the largest
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    for n in (2, 5):
+        cores(n)
+        for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], grads(), want):
+            scale = w.abs().max()
+            torch.testing.assert_close(g / scale, w / scale, rtol=tol, atol=tol,
+                                       msg=lambda m: f"{n} cores, grad {name}: {m}")
+
+
+@pytest.mark.parametrize("mode", ["additive", "probabilistic"])
+def test_splat_forward_on_several_cores_equals_one_core(cores, mode):
+    """The gathering forward's voxels split between cores give the one-core sums bit for bit (each voxel sums its
+    tile's list in the same order either way; scales up to 2.5 m put some Gaussians past the binning's 27 tiles,
+    scattered on top); ``"auto"`` gathers on several cores and scatters on one."""
+    from helpers import random_gaussians
+
+    from stgs_kernels import GridSpec, splat_gaussians
+    from stgs_kernels.splat import op
+
+    grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
+    ins = [t.detach() for t in random_gaussians(2, 60, 5, grid, "cpu", scale=(0.1, 2.5), seed=4)]
+    cores(1)
+    assert op._forward_tiles("auto", ins[-1], 60, grid, 2)[0] == 0
+    want = splat_gaussians(*ins, grid, mode=mode, algorithm="gather")
+    for n in (2, 5):
+        cores(n)
+        assert op._forward_tiles("auto", ins[-1], 60, grid, 2)[0] > 0
+        got = splat_gaussians(*ins, grid, mode=mode)
+        for g, w in zip(got if isinstance(got, tuple) else (got,), want if isinstance(want, tuple) else (want,)):
+            assert torch.equal(g, w), n

@@ -767,13 +767,17 @@ def test_gather_gradcheck_float64(device):
     assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
-def test_gather_falls_back_to_scatter_past_int32():
+def test_gather_falls_back_to_scatter_past_int32(monkeypatch):
+    from stgs_kernels import _cpu_split
     from stgs_kernels.splat.op import GATHER_MAX_TILES, GATHER_TILE, _forward_tiles
 
     feats = torch.zeros(1, 1, 18)
     small = GridSpec((0.0, 0.0, 0.0), 0.5, (200, 200, 16))
     assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
-    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # the CPU scatters
+    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 1)
+    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # one CPU thread scatters
+    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 2)
+    assert _forward_tiles("auto", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
@@ -794,7 +798,7 @@ def test_gpu_paths_on_the_cpu(monkeypatch, algorithm, wide):
     monkeypatch.setattr(ops, "_channel_groups", lambda t, c: max(1, min(c, 32)))
     monkeypatch.setattr(ops, "_fuses_feature_grad", lambda t: False)
     monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
-    monkeypatch.setattr(_warp, "grid_stride_threads", lambda t: 37)
+    monkeypatch.setattr(_warp, "grid_stride_threads", lambda t, split=False: 37)
     for C, mode in ((5, "additive"), (18, "probabilistic"), (40, "probabilistic")):
         ins = random_gaussians(2, 30, C, SMALL, "cpu", scale=(0.1, 0.9), seed=C)
         out = splat_gaussians(*ins, SMALL, mode=mode, support="cube", sigma=5.0, chunk_size=7, algorithm=algorithm)

@@ -412,9 +412,10 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
     _warp.launch(
         _warp.concrete_kernel(G.SUMMING_KERNELS[G.gather_block(channels)], means.dtype),
         n_tiles * tile ** 3 * gather_blocks(channels),
-        [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), lin,
-         log_t],
+        [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), 0,
+         lin, log_t],
         like=feats,
+        split="first",  # every output element stored by one thread: on the CPU, ranges of voxels on every core
     )
     return lin, log_t, torch.cumsum(large_chunks, 0)
 
@@ -523,9 +524,11 @@ def _splat_backward(
         return grad_means, grad_inv_cov, grad_feats, grad_geo
     wide = feats.shape[1] <= K.BACKWARD_WIDE_BLOCK and _wide_backward(feats)
     fused = not wide and _fuses_feature_grad(feats)
-    threads = _warp.grid_stride_threads(feats)
+    threads = _warp.grid_stride_threads(feats, split=True)
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
     common = [means, inv_cov]
+    # on the CPU the threads run at once (one per core), and chunks of one Gaussian meet in different threads
+    summed = ("grad_means", "grad_inv_cov", "grad_feats", "grad_geo_opacity")
     geometry = K.splat_backward_wide_kernel if wide else K.splat_backward_geometry_kernel
     _warp.launch(
         _warp.concrete_kernel(geometry, means.dtype),
@@ -544,20 +547,25 @@ def _splat_backward(
             int(with_log),
             int(fused),
             threads,
+            0,
             grad_means,
             grad_inv_cov,
             grad_feats,
             grad_geo,
         ],
         like=feats,
+        split="first",
+        summed=summed,
     )
     if not fused and not wide:
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
             [*common, box, chunk_end, grad_lin, n // batch, grid,
-             int(chunk_size), threads, grad_feats],
+             int(chunk_size), threads, 0, grad_feats],
             like=feats,
+            split="first",
+            summed=summed[2:3],
         )
     return grad_means, grad_inv_cov, grad_feats, grad_geo
 

@@ -119,6 +119,7 @@ def _splat_gather_kernel(block: int, name: str):
         grid: Any,
         tile: int,
         with_log: int,
+        first: int,
         lin: wp.array3d(dtype=Any),
         log_t: wp.array2d(dtype=Any),
     ):
@@ -127,8 +128,9 @@ def _splat_gather_kernel(block: int, name: str):
 
         One thread per (tile, voxel of the tile, block of ``block`` channels), the channel block fastest, so that
         the threads of a warp walk one tile's list together (its Gaussians' parameters are read once per warp).
-        Channel indices past C are clamped for the reads (the copies are never stored)."""
-        tid = wp.tid()
+        Channel indices past C are clamped for the reads (the copies are never stored). Thread i is ``wp.tid() +
+        first`` (the CPU runs ranges of threads at once)."""
+        tid = wp.tid() + first
         n_chan = feats.shape[1]
         blocks = (n_chan + wp.static(block) - 1) / wp.static(block)
         per_tile = tile * tile * tile

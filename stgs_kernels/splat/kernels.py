@@ -360,6 +360,7 @@ def _splat_backward_geometry_kernel(feature_block: int, name: str):
         with_log: int,
         fuse_feature_grad: int,
         num_threads: int,
+        first: int,
         grad_means: wp.array2d(dtype=Any),
         grad_inv_cov: wp.array2d(dtype=Any),
         grad_feats: wp.array2d(dtype=Any),
@@ -370,8 +371,9 @@ def _splat_backward_geometry_kernel(feature_block: int, name: str):
         Sums are kept in registers over the chunk and added once per chunk. The feature gradient: in registers
         here too where ``feature_block`` > 0; else added per voxel here with ``fuse_feature_grad`` (the serial
         CPU, whose adds are plain); else left to ``splat_backward_feature_kernel``'s thread per (chunk, channel).
+        Thread i is ``wp.tid() + first`` of ``num_threads`` (the CPU runs its threads at once, one launch each).
         """
-        tid = wp.tid()
+        tid = wp.tid() + first
         n_gauss = means.shape[0]
         n_chan = feats.shape[1]
         zero = type(grid.voxel[0])(0.0)
@@ -482,10 +484,12 @@ def splat_backward_feature_kernel(
     grid: Any,
     chunk_size: int,
     num_threads: int,
+    first: int,
     grad_feats: wp.array2d(dtype=Any),
 ):
-    """dL/dF[n, c] = sum over the support of g * dL/dlin[v, c]; work item = (chunk, channel)."""
-    tid = wp.tid()
+    """dL/dF[n, c] = sum over the support of g * dL/dlin[v, c]; work item = (chunk, channel); thread i is
+    ``wp.tid() + first`` of ``num_threads``."""
+    tid = wp.tid() + first
     n_gauss = means.shape[0]
     n_chan = grad_feats.shape[1]
     half = type(grid.voxel[0])(0.5)

@@ -18,6 +18,7 @@ from typing import Optional
 
 import torch
 
+from .. import _cpu_split
 from .._checks import bounded_cache, check_float, compute_dtype
 from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
@@ -128,9 +129,12 @@ def _check_algorithm(algorithm) -> None:
 
 def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, grid: GridSpec, batch: int):
     """``(tile, max_tiles)`` of the forward op: ``(0, 0)`` scatters every Gaussian. ``"auto"`` gathers on CUDA
-    (no float atomics; each output stored once) and scatters on the serial CPU, which has no atomics to save. The
-    gather also falls back to the scatter where its thread or list indices would leave int32."""
-    if algorithm == "scatter" or (algorithm == "auto" and features.device.type == "cpu"):
+    (no float atomics; each output stored once) and on a CPU of several cores (:func:`_cpu_split.cpu_threads`),
+    where ranges of voxels sum at once, each element stored by one thread; on one core it scatters, which then
+    has no atomics to save and evaluates each Gaussian's voxels once, without binning. The gather also falls back
+    to the scatter where its thread or list indices would leave int32."""
+    if algorithm == "scatter" or (algorithm == "auto" and features.device.type == "cpu"
+                                  and _cpu_split.cpu_threads() == 1):
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
     blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
@@ -238,7 +242,8 @@ _COMMON_DOC = """
             atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
             registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more than 27
             tiles is scattered on top). The same sums up to float summation order; the backward pass is the
-            same for both. ``"auto"`` (default): ``"gather"`` on CUDA, ``"scatter"`` on the CPU.
+            same for both. ``"auto"`` (default): ``"gather"`` on CUDA and on a CPU with several threads
+            (``torch.get_num_threads()``: the voxels sum on every core at once), ``"scatter"`` on one CPU thread.
 
     Outputs are float32 (float64 if any input is float64; half inputs are computed in float32) and the
     ``[B, C, X, Y, Z]`` tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call
