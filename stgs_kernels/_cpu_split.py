@@ -18,6 +18,9 @@ import torch
 
 # a launch of fewer threads than this per core runs in one range: a range's launch costs tens of microseconds
 MIN_THREADS_PER_RANGE = 16
+# the most memory the zeroed copies of a split launch's summed outputs may take (fewer ranges where they would
+# take more: the sampling backward's feature gradient at nuScenes size is 95 MB a copy)
+COPY_BUDGET_BYTES = 512 << 20
 
 
 @torch.compiler.assume_constant_result
@@ -40,11 +43,14 @@ def ranges(dim: int, parts: int) -> list[tuple[int, int]]:
     return out
 
 
-def parts_for(dim: int) -> int:
+def parts_for(dim: int, copy_bytes: int = 0) -> int:
     """How many ranges a launch of ``dim`` threads is cut into: one per core, none shorter than
     :data:`MIN_THREADS_PER_RANGE` threads (but a launch of at most one thread per core, as a grid-stride kernel's,
-    gets a range per thread)."""
+    gets a range per thread), and no more than :data:`COPY_BUDGET_BYTES` allows where every range but the first
+    takes ``copy_bytes`` of copies."""
     cores = cpu_threads()
+    if copy_bytes > 0:
+        cores = max(1, min(cores, 1 + COPY_BUDGET_BYTES // copy_bytes))
     if dim <= cores:
         return dim
     return max(1, min(cores, dim // MIN_THREADS_PER_RANGE))

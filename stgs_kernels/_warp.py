@@ -228,6 +228,8 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     thread there. The outputs named in ``summed`` are those the kernel adds to where another range's threads
     may add too (Warp's CPU atomics are plain adds): every range but the first adds to a zeroed copy, and the
     copies are added to the output at the end."""
+    if split is not None and (block_dim > 0 or adjoint):
+        raise TypeError(f"kernel {kernel.key}: a split launch is neither tiled nor adjoint")
     dev = device_of(like)
     if dim <= 0:
         return
@@ -256,9 +258,10 @@ _first_launch_lock = threading.Lock()
 def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: tuple) -> None:
     """:func:`launch`'s ``split`` on the CPU; the caller holds the module's lock (:func:`_cpu_lock`) for all
     ranges: kernels of one module must not run beside a tiled one of it, and a split kernel is never tiled."""
-    parts = _cpu_split.ranges(dim, _cpu_split.parts_for(dim))
     offset = _argument_index(kernel, split)
     outputs = [_argument_index(kernel, name) for name in summed]
+    copy_bytes = sum(inputs[i].numel() * inputs[i].element_size() for i in outputs)
+    parts = _cpu_split.ranges(dim, _cpu_split.parts_for(dim, copy_bytes))
     copies = [[torch.zeros_like(inputs[i]) for i in outputs] for _ in parts[1:]]
 
     def run_range(k: int, first: int, count: int) -> None:

@@ -43,10 +43,11 @@ def test_register_counts_read_from_the_cubin():
     from kernel_registers import module_registers, occupancy
 
     regs = module_registers("stgs_kernels.sampling.backward_kernels", block_dim=32)
-    # the full kernel and the two geometry-only ones, each for float32, float64 and float32 with float16 /
-    # bfloat16 features
-    assert len(regs) == 12, regs
-    names = ("sample_backward_kernel", "sample_geometry_backward_kernel", "sample_geometry_lane_backward_kernel")
+    # the full kernel and the two geometry-only ones, and the CPU's untiled twins of the first two, each for
+    # float32, float64 and float32 with float16 / bfloat16 features
+    assert len(regs) == 20, regs
+    names = ("sample_backward_kernel", "sample_geometry_backward_kernel", "sample_geometry_lane_backward_kernel",
+             "sample_backward_serial_kernel", "sample_geometry_backward_serial_kernel")
     assert all(k.startswith(names) and 16 <= v <= 255 for k, v in regs.items()), regs
     for name in names:
         assert sum(k.startswith(name + "_") for k in regs) == 4, regs

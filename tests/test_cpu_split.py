@@ -199,3 +199,44 @@ def test_splat_forward_on_several_cores_equals_one_core(cores, mode):
         got = splat_gaussians(*ins, grid, mode=mode)
         for g, w in zip(got if isinstance(got, tuple) else (got,), want if isinstance(want, tuple) else (want,)):
             assert torch.equal(g, w), n
+
+
+@pytest.mark.parametrize("with_feature_grad", [True, False])
+def test_sampling_backward_on_several_cores_equals_one_core(cores, with_feature_grad):
+    """The CPU's untiled backward split between cores: the rows' own gradients (points, weights) bit for bit, the
+    feature gradient (scattered by rows of every range into the same pixels, each range into its own copy) to
+    rounding; without a feature gradient no copy is made."""
+    from stgs_kernels import sample_multiview
+
+    levels, pts, cams, w = _sampling_case(2, 300, 3, 6, 8, 2, seed=5)
+    levels = [t.requires_grad_(with_feature_grad) for t in levels]
+    pts.requires_grad_()
+    w.requires_grad_()
+    wrt = [pts, w, *levels] if with_feature_grad else [pts, w]
+    go = torch.randn(2, 300, 8, generator=torch.Generator().manual_seed(6))
+
+    def grads():
+        return torch.autograd.grad(sample_multiview(levels, pts, cams, (32, 48), w), wrt, go)
+
+    cores(1)
+    want = grads()
+    for n in (2, 3, 7):
+        cores(n)
+        got = grads()
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), n
+        for g, e in zip(got[2:], want[2:]):
+            torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-6)
+    assert torch.count_nonzero(want[1]) > 0 and (not with_feature_grad or torch.count_nonzero(want[2]) > 0)
+
+
+def test_copies_of_summed_outputs_stay_within_their_budget(monkeypatch):
+    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 8)
+    assert _cpu_split.parts_for(10_000) == 8
+    assert _cpu_split.parts_for(10_000, copy_bytes=_cpu_split.COPY_BUDGET_BYTES // 3) == 4
+    assert _cpu_split.parts_for(10_000, copy_bytes=_cpu_split.COPY_BUDGET_BYTES * 2) == 1
+
+
+def test_a_split_launch_is_not_tiled():
+    owned = torch.zeros(4)
+    with pytest.raises(TypeError, match="neither tiled"):
+        _warp.launch(_numbered_kernel, 4, [0, owned, torch.zeros(4)], like=owned, split="first", block_dim=8)

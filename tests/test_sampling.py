@@ -643,6 +643,7 @@ def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G):
 
     if device.type == "cpu":
         monkeypatch.setattr(SO, "_lane_channels", lambda t, group_size: group_size == 1)
+        monkeypatch.setattr(SO, "_serial_backward", lambda t: False)  # the GPU's tiled kernels
     lane = C // G == 1 if device.type == "cpu" else C // G <= 32
     levels, pts, cams, w = make_inputs(2, 25, 3, 3, C, G, device, seed=41)
     used = []
@@ -729,7 +730,8 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
     torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
     gathered = FK.feature_grad_gather_kernel in used
     assert gathered == (device.type == "cuda")
-    assert (BK.sample_backward_kernel in used) == (not gathered)
+    scatter = BK.sample_backward_serial_kernel if device.type == "cpu" else BK.sample_backward_kernel
+    assert (scatter in used) == (not gathered)
     with pytest.raises(ValueError, match="feature_grad must be one of"):
         torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w, feature_grad="fastest").sum(), levels)
 

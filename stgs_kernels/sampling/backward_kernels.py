@@ -14,8 +14,8 @@ visible sample and level a lane
 - sums its channels' share of the dot products the weight and location gradients need (everything there
   is linear in the four taps' dot products with dL/dout over a group),
 
-and the block adds the lanes' shares with a tile reduction (a warp shuffle on the GPU, nothing on the CPU);
-lane 0 writes the sums. The block owns its samples and points, so no gradient but the feature one needs an
+and the block adds the lanes' shares with a tile reduction (a warp shuffle on the GPU; the CPU's kernels,
+untiled, have a single lane and no reduction); lane 0 writes the sums. The block owns its samples and points, so no gradient but the feature one needs an
 atomic.
 
 A sample's location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian,
@@ -39,13 +39,16 @@ LAUNCH_BLOCK_DIM = 32
 GROUPS_PER_REDUCTION = 4
 
 
-def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
+def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str, serial: bool = False):
     """The backward kernel with the feature-gradient scatter compiled in or left out (``scatter_features``, a
     compile-time switch: the geometry-only kernel holds fewer registers, and serves frames whose features
     need no gradient and the gathered feature gradient of ``feature_grad_kernels``). ``lane_channel`` (geometry
     only, for groups of at most ``lanes`` channels) gives each lane the single channel ``g * group_size + lane``
     of each group in place of the loop over its chunk: with no loop inside a level, the reads of all groups of
-    a level (taps, weights, dL/dout) can be issued together rather than one group's after the other's."""
+    a level (taps, weights, dL/dout) can be issued together rather than one group's after the other's.
+    ``serial`` (the CPU's) is launched untiled, a thread per block of one lane, with no tile reduction (a block of
+    one lane has nothing to add up): tile-free, its ranges of threads may run at once on several cores (the CPU
+    keeps one tile arena per module, which two tiled launches at once would share)."""
 
     def sample_backward(
         feats: wp.array3d(dtype=Any),
@@ -67,6 +70,7 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
         inv_w: Any,
         inv_h: Any,
         depth_eps: Any,
+        first: int,
         grad_feats: wp.array3d(dtype=Any),
         grad_weights: wp.array2d(dtype=Any),
         grad_points: wp.array2d(dtype=Any),
@@ -78,10 +82,17 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
         (``kernels.point_slice``; every gradient but the features' belongs to one point, so slices need no
         atomics), rows taken in ``order`` (see the module docstring).
         Unneeded outputs may be empty arrays. Every element of grad_weights / grad_points / grad_locs is written;
-        grad_feats is added to (zero it first)."""
-        place, lane = wp.tid()
-        row, first = point_slice(place, point_slices, order)
-        lanes = wp.block_dim()
+        grad_feats is added to (zero it first). Block i is ``wp.tid()``'s block + ``first``."""
+        place = int(0)
+        lane = int(0)
+        lanes = int(1)
+        if wp.static(serial):
+            place = wp.tid() + first
+        else:
+            place, lane = wp.tid()
+            place = place + first
+            lanes = wp.block_dim()
+        row, piece = point_slice(place, point_slices, order)
         b = row / queries_per_batch
         n_chan = grad_out.shape[1]
         n_pix = feats.shape[1]
@@ -90,7 +101,7 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
         chunk = (group_size + lanes - 1) / lanes
         zero = type(inv_w)(0.0)
         one = type(inv_w)(1.0)
-        for p in range(first, points_per_query, point_slices):
+        for p in range(piece, points_per_query, point_slices):
             r = row * points_per_query + p
             gp = wp.vector(zero, zero, zero)  # the point's gradient, summed over cameras
             for n in range(num_cams):
@@ -150,13 +161,17 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
                                 gx += wt * (hh * (s[1] - s[0]) + lh * (s[3] - s[2])) * sx
                                 gy += wt * (hw * (s[2] - s[0]) + lw * (s[3] - s[1])) * sy
                         if need_geometry != 0:
-                            total = wp.tile_extract(wp.tile_sum(wp.tile(share, preserve_type=True)), 0)
+                            total = share
+                            if wp.static(not serial):
+                                total = wp.tile_extract(wp.tile_sum(wp.tile(share, preserve_type=True)), 0)
                             if lane == 0:
                                 for k in range(GROUPS_PER_REDUCTION):
                                     if g0 + k < num_groups:
                                         grad_weights[sample, level * num_groups + g0 + k] = total[k]
                 if need_geometry != 0:
-                    gxy = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gx, gy), preserve_type=True)), 0)
+                    gxy = wp.vector(gx, gy)
+                    if wp.static(not serial):
+                        gxy = wp.tile_extract(wp.tile_sum(wp.tile(gxy, preserve_type=True)), 0)
                     if mode == LOCATE_GIVEN:
                         if lane == 0:
                             grad_locs[sample, 0] = gxy[0]
@@ -181,6 +196,10 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str):
 sample_backward_kernel = _backward_kernel(True, False, "sample_backward_kernel")
 sample_geometry_backward_kernel = _backward_kernel(False, False, "sample_geometry_backward_kernel")
 sample_geometry_lane_backward_kernel = _backward_kernel(False, True, "sample_geometry_lane_backward_kernel")
+# the CPU's: untiled, one lane
+sample_backward_serial_kernel = _backward_kernel(True, False, "sample_backward_serial_kernel", serial=True)
+sample_geometry_backward_serial_kernel = _backward_kernel(False, False, "sample_geometry_backward_serial_kernel",
+                                                          serial=True)
 
 
 def _register_overloads() -> None:
@@ -191,7 +210,8 @@ def _register_overloads() -> None:
         types = {"points": a2, "cams": a2, "locs": a2, "weights": a2, "grad_out": a2, "inv_w": scalar,
                  "inv_h": scalar, "depth_eps": scalar, "grad_feats": a3, "grad_weights": a2, "grad_points": a2,
                  "grad_locs": a2}
-        for kernel in (sample_backward_kernel, sample_geometry_backward_kernel, sample_geometry_lane_backward_kernel):
+        for kernel in (sample_backward_kernel, sample_geometry_backward_kernel, sample_geometry_lane_backward_kernel,
+                       sample_backward_serial_kernel, sample_geometry_backward_serial_kernel):
             # features may be stored in half precision (their gradient is summed in float32)
             register(kernel, scalar, {"feats": a3, **types}, half_storage="feats")
 

@@ -64,9 +64,18 @@ def _lane_channels(t: torch.Tensor, group_size: int) -> bool:
     return t.device.type == "cuda" and group_size <= BACKWARD_LANES
 
 
+def _serial_backward(t: torch.Tensor) -> bool:
+    """Whether the backward runs the untiled one-lane kernels (the CPU's, whose launches are split across cores;
+    the tests also run the GPU's tiled ones on the CPU)."""
+    return t.device.type == "cpu"
+
+
 def _backward_kernel(feats: torch.Tensor, scatter: bool, group_size: int):
     """The backward kernel: with the feature-gradient scatter, or (the feature gradient gathered, or not
-    needed) the geometry alone, a lane per channel of each group where :func:`_lane_channels` says so."""
+    needed) the geometry alone, a lane per channel of each group where :func:`_lane_channels` says so; the
+    untiled one-lane kernels where :func:`_serial_backward` says so."""
+    if _serial_backward(feats):
+        return BK.sample_backward_serial_kernel if scatter else BK.sample_geometry_backward_serial_kernel
     if scatter:
         return BK.sample_backward_kernel
     if _lane_channels(feats, group_size):
@@ -239,15 +248,19 @@ def _sample_backward(
     if rows > 0 and (scatter or need_geometry):
         kernel = _backward_kernel(feats, scatter, C // max(1, num_groups))
         slices = _point_slices(feats, points_per_query, rows, BACKWARD_LANES)
+        serial = _serial_backward(feats)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows * slices,
             [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
              int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups),
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
-             _scalar(dt, depth_eps), grad_feats, grad_weights, grad_points, grad_locs],
+             _scalar(dt, depth_eps), 0, grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,
-            block_dim=BACKWARD_LANES,
+            block_dim=0 if serial else BACKWARD_LANES,
+            # the CPU's rows on every core; rows of several ranges scatter into the same pixels
+            split="first" if serial else None,
+            summed=("grad_feats",) if scatter else (),
         )
     elif need_geometry:
         for t in (grad_points, grad_locs, grad_weights):
