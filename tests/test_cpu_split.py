@@ -181,15 +181,15 @@ def test_splat_backward_on_several_cores_equals_one_core(cores, mode, dtype):
 @pytest.mark.parametrize("mode", ["additive", "probabilistic"])
 def test_splat_forward_on_several_cores_equals_one_core(cores, mode):
     """The gathering forward's voxels split between cores give the one-core sums bit for bit (each voxel sums its
-    tile's list in the same order either way; scales up to 2.5 m put some Gaussians past the binning's 27 tiles,
-    scattered on top); ``"auto"`` gathers on several cores and scatters on one."""
+    tile's list in the same order either way; no Gaussian here meets more than the binning's 27 tiles);
+    ``"auto"`` gathers on several cores and scatters on one."""
     from helpers import random_gaussians
 
     from stgs_kernels import GridSpec, splat_gaussians
     from stgs_kernels.splat import op
 
     grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
-    ins = [t.detach() for t in random_gaussians(2, 60, 5, grid, "cpu", scale=(0.1, 2.5), seed=4)]
+    ins = [t.detach() for t in random_gaussians(2, 60, 5, grid, "cpu", scale=(0.1, 0.6), seed=4)]
     cores(1)
     assert op._forward_tiles("auto", ins[-1], 60, grid, 2)[0] == 0
     want = splat_gaussians(*ins, grid, mode=mode, algorithm="gather")
@@ -240,3 +240,39 @@ def test_a_split_launch_is_not_tiled():
     owned = torch.zeros(4)
     with pytest.raises(TypeError, match="neither tiled"):
         _warp.launch(_numbered_kernel, 4, [0, owned, torch.zeros(4)], like=owned, split="first", block_dim=8)
+
+
+@pytest.mark.parametrize("algorithm", ["scatter", "gather"])
+def test_splat_scatter_on_several_cores_equals_one_core(cores, monkeypatch, algorithm):
+    """The scattering forward (every Gaussian, or the gather's Gaussians past 27 tiles: scales up to 2.5 m) on as
+    many cores as it has voxel visits for, each range adding into its own copy of the grid: the one-core sums up
+    to their order."""
+    from helpers import random_gaussians
+
+    from stgs_kernels import GridSpec, splat_gaussians
+    from stgs_kernels.splat import custom_ops as ops
+
+    grid = GridSpec(origin=(-10.0, -10.0, -4.0), voxel_size=0.5, shape=(40, 40, 16))  # 10 x 10 x 4 tiles
+    ins = [t.detach() for t in random_gaussians(2, 80, 5, grid, "cpu", scale=(0.1, 2.5), seed=4)]
+    threads = []
+    real = ops._scatter_threads
+    monkeypatch.setattr(ops, "_scatter_threads", lambda *a: threads.append(real(*a)) or threads[-1])
+    cores(1)
+    want = splat_gaussians(*ins, grid, mode="probabilistic", algorithm=algorithm)
+    assert threads == [1]
+    cores(5)
+    got = splat_gaussians(*ins, grid, mode="probabilistic", algorithm=algorithm)
+    assert threads[-1] > 1
+    for g, w in zip(got, want):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+
+
+def test_scatter_threads_follow_the_voxel_visits(cores):
+    from stgs_kernels.splat import custom_ops as ops
+
+    cores(4)
+    feats = torch.zeros(3, 2)
+    assert ops._scatter_threads(feats, torch.tensor([0, 0, 0]), 8, 100) == 0  # nothing to scatter
+    assert ops._scatter_threads(feats, torch.tensor([1, 2, 3]), 8, 100) == 1  # 24 visits: a copy would cost more
+    assert ops._scatter_threads(feats, torch.tensor([10, 40, 75]), 8, 100) == 3  # 600 visits = 3 x 2 x 100
+    assert ops._scatter_threads(feats, torch.tensor([0, 0, 10_000]), 8, 100) == 4

@@ -346,7 +346,7 @@ def _splat_forward(
         lin = feats.new_zeros(batch, num_voxels, channels)
         log_t = feats.new_zeros(batch, num_voxels)
     groups = _channel_groups(feats, channels)
-    threads = _warp.grid_stride_threads(feats)
+    threads = _scatter_threads(feats, scatter_end, chunk_size, batch * num_voxels)
     _warp.launch(
         _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
         threads,
@@ -363,12 +363,29 @@ def _splat_forward(
             groups,
             int(with_log),
             threads,
+            0,
             lin,
             log_t,
         ],
         like=feats,
+        split="first",
+        summed=("lin", "log_t"),
     )
     return lin, log_t
+
+
+def _scatter_threads(feats: torch.Tensor, scatter_end: torch.Tensor, chunk_size: int, voxels: int) -> int:
+    """Grid-stride threads of the scattering forward: the GPU's count; on the CPU (where the chunk count is read
+    without a sync) one per core that has enough to do, 0 for no chunk. Every CPU thread but the first adds into
+    its own zeroed copy of the whole grid (``voxels`` rows), which costs about as much as visiting twice as many
+    voxels: a core is added per ``2 * voxels`` voxel visits, so the gather's few large Gaussians stay on one
+    core and a scatter of many chunks takes every core."""
+    if feats.device.type != "cpu":
+        return _warp.grid_stride_threads(feats)
+    visits = int(scatter_end[-1]) * int(chunk_size)  # at most: a Gaussian's last chunk may be shorter
+    if visits == 0:
+        return 0
+    return max(1, min(_warp.grid_stride_threads(feats, split=True), visits // (2 * max(1, voxels))))
 
 
 def _empty(like: torch.Tensor, *shape: int) -> torch.Tensor:

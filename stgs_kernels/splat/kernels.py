@@ -297,15 +297,17 @@ def splat_forward_kernel(
     channel_groups: int,
     with_log: int,
     num_threads: int,
+    first: int,
     lin: wp.array3d(dtype=Any),
     log_t: wp.array2d(dtype=Any),
 ):
     """Scatter ``g * F`` (and the log-transmittance) of every chunk into the grid with atomics.
 
     Work item = (chunk, channel group); a group handles channels ``c = group, group + channel_groups, ...``
-    so that neighbouring threads of one chunk write neighbouring channels.
+    so that neighbouring threads of one chunk write neighbouring channels. Thread i is ``wp.tid() + first`` of
+    ``num_threads``.
     """
-    tid = wp.tid()
+    tid = wp.tid() + first
     n_gauss = means.shape[0]
     n_chan = feats.shape[1]
     half = type(grid.voxel[0])(0.5)
