@@ -263,6 +263,8 @@ def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: t
     copy_bytes = sum(inputs[i].numel() * inputs[i].element_size() for i in outputs)
     parts = _cpu_split.ranges(dim, _cpu_split.parts_for(dim, copy_bytes))
     copies = [[torch.zeros_like(inputs[i]) for i in outputs] for _ in parts[1:]]
+    # what makes a launch new to a thread (as the recorded launches key theirs)
+    key = (kernel, dev.alias, bool(wp.config.enable_cpu_blocks))
 
     def run_range(k: int, first: int, count: int) -> None:
         args = list(inputs)
@@ -271,15 +273,15 @@ def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: t
             for i, copy in zip(outputs, copies[k - 1]):
                 args[i] = copy
         seen = _split_seen.__dict__.setdefault("kernels", set())
-        if (kernel, dev.alias) in seen:
+        if key in seen:
             _cpu_launch(kernel, count, args, None, dev, None, False, 0)
             return
         # a thread's first launch of a kernel goes through wp.launch, which loads (or compiles) the module on
-        # its first call anywhere: Warp's module loading is not thread-safe (two threads loading one module at
-        # once crash the process), so first launches take turns
+        # its first call anywhere, and again where the CPU's block setting changed: Warp's module loading is not
+        # thread-safe (two threads loading one module at once crash the process), so first launches take turns
         with _first_launch_lock:
             _cpu_launch(kernel, count, args, None, dev, None, False, 0)
-        seen.add((kernel, dev.alias))
+        seen.add(key)
 
     _cpu_split.run(parts, run_range)
     for i, j in enumerate(outputs):

@@ -131,8 +131,9 @@ def test_sampling_forward_on_several_cores_equals_one_core(cores, B, Q, P, N, C,
 
 
 def test_a_fresh_process_whose_first_launch_is_split(tmp_path):
-    """The first launch of a kernel in a process, split: each range's thread loads the module through Warp, which
-    must not happen in two threads at once (it crashed the process)."""
+    """The first launch of a kernel in a process, split, and the first after ``wp.config.enable_cpu_blocks`` changed:
+    each range's thread loads the module through Warp, which must not happen in two threads at once (it crashed
+    the process)."""
     script = tmp_path / "first.py"
     script.write_text(
         "import torch\n"
@@ -142,6 +143,10 @@ def test_a_fresh_process_whose_first_launch_is_split(tmp_path):
         "levels, pts, cams, w = _sampling_case(1, 400, 2, 6, 8, 2, seed=0)\n"
         "out = sample_multiview(levels, pts, cams, (32, 48), w)\n"
         "_cpu_split.cpu_threads = lambda: 1\n"
+        "assert torch.equal(out, sample_multiview(levels, pts, cams, (32, 48), w))\n"
+        "import warp as wp\n"
+        "wp.config.enable_cpu_blocks = True  # the module loaded anew for the CPU's blocks, split again\n"
+        "_cpu_split.cpu_threads = lambda: 4\n"
         "assert torch.equal(out, sample_multiview(levels, pts, cams, (32, 48), w))\n"
         "print('ok')\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(__file__), os.environ.get("PYTHONPATH", "")]))

@@ -154,6 +154,7 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector):
 
     monkeypatch.setattr(custom_ops, "_channel_layout", gpu_forward_layout(vector))
     monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p if sliced else 1)
+    monkeypatch.setattr(custom_ops, "_serial_backward", lambda t: False)
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)

@@ -193,7 +193,10 @@ def _sample_forward(
              int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups), cpt,
              _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), 0, out],
             like=feats,
-            split="first",  # every thread owns its outputs: on the CPU, ranges of rows run on every core
+            # on the CPU ranges of rows run on every core; a thread owns its outputs unless a row's points are
+            # sliced over threads (the GPU's layouts), whose sums are added
+            split="first",
+            summed=("out",) if slices > 1 else (),
         )
     return out
 
