@@ -281,3 +281,33 @@ def test_scatter_threads_follow_the_voxel_visits(cores):
     assert ops._scatter_threads(feats, torch.tensor([1, 2, 3]), 8, 100) == 1  # 24 visits: a copy would cost more
     assert ops._scatter_threads(feats, torch.tensor([10, 40, 75]), 8, 100) == 3  # 600 visits = 3 x 2 x 100
     assert ops._scatter_threads(feats, torch.tensor([0, 0, 10_000]), 8, 100) == 4
+
+
+@pytest.mark.parametrize("whole_rows", [True, False])
+def test_submanifold_conv_on_several_cores_equals_one_core(cores, monkeypatch, whole_rows):
+    """The convolution's row gathers (owned rows) and scatters (pairs of one voxel in several ranges: a copy per
+    range) split between cores: outputs and gradients as on one core up to summation order, with a thread per row
+    (the CPU's) or per (row, channel) (the GPU's)."""
+    from stgs_kernels import gaussian_neighbours, submanifold_conv3d
+    from stgs_kernels.sparse_conv import custom_ops
+
+    monkeypatch.setattr(custom_ops, "_whole_rows", lambda t: whole_rows)
+    gen = torch.Generator().manual_seed(9)
+    pc = (-5.0, -5.0, -2.0, 5.0, 5.0, 2.0)
+    m = torch.rand(1, 400, 3, generator=gen) * torch.tensor([10.0, 10.0, 4.0]) + torch.tensor(pc[:3])
+    m[0, 200:260] = m[0, 100:160]  # Gaussians sharing voxels
+    f = torch.randn(1, 400, 6, generator=gen, requires_grad=True)
+    w = torch.randn(27, 6, 5, generator=gen, requires_grad=True)
+    go = torch.randn(1, 400, 5, generator=gen)
+    nb = gaussian_neighbours(m, 0.5, pc, 3)
+
+    def run():
+        out = submanifold_conv3d(f, nb, w)
+        return (out, *torch.autograd.grad(out, [f, w], go))
+
+    cores(1)
+    want = run()
+    for n in (2, 5):
+        cores(n)
+        for g, e in zip(run(), want):
+            torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-5)

@@ -27,10 +27,19 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
     return m.to(**mv), f.to(**mv).requires_grad_(), w.to(**mv).requires_grad_(), bias.to(**mv).requires_grad_()
 
 
+@pytest.mark.parametrize("whole_rows", [None, False])
 @pytest.mark.parametrize("algorithm", ALGOS)
 @pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
                                              (1, 300, 40, 70, 3), (1, 200, 64, 64, 3)])
-def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k):
+def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows,
+                                                     monkeypatch):
+    # whole_rows=False: the row gathers and scatters a thread per (row, channel), the GPU's, on the CPU too
+    if whole_rows is not None:
+        if device.type != "cpu":
+            pytest.skip("the CPU runs the GPU's row kernels; the GPU runs them anyway")
+        from stgs_kernels.sparse_conv import custom_ops
+
+        monkeypatch.setattr(custom_ops, "_whole_rows", lambda t: whole_rows)
     m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30))
     nb = gaussian_neighbours(m, 0.5, PC, k)
     out = submanifold_conv3d(f, nb, w, bias, algorithm=algorithm)

@@ -22,20 +22,32 @@ GEMM = 2
 _dense = _warp.dense
 
 
-def _launch_rows(kernel, rows: int, cols: int, inputs: list, like: torch.Tensor) -> None:
+def _whole_rows(t: torch.Tensor) -> bool:
+    """Whether the row gathers and scatters run a thread per row (the CPU) rather than per (row, channel)."""
+    return t.device.type == "cpu"
+
+
+def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch.Tensor, summed: tuple = ()) -> None:
+    """``kernels`` = (a thread per (row, channel), a thread per row: see :func:`_whole_rows`); on the CPU ranges
+    of the threads run on every core (``summed``: the output threads of several ranges add to)."""
     if rows * cols > 0:
-        _warp.launch(_warp.concrete_kernel(kernel, like.dtype), rows * cols, inputs, like=like)
+        whole = _whole_rows(like)
+        _warp.launch(_warp.concrete_kernel(kernels[whole], like.dtype), rows if whole else rows * cols, inputs,
+                     like=like, split="first", summed=summed)
 
 
 def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.Tensor:
     dst = src.new_zeros(num_rows, src.shape[1])
-    _launch_rows(K.scatter_rows_kernel, src.shape[0], src.shape[1], [src, index, dst], src)
+    # rows of several ranges may add to one output row (pairs of one voxel, Gaussians sharing a voxel)
+    _launch_rows((K.scatter_rows_kernel, K.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
+                 [src, index, 0, dst], src, summed=("dst",))
     return dst
 
 
 def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     dst = src.new_empty(index.shape[0], src.shape[1])
-    _launch_rows(K.gather_rows_kernel, index.shape[0], src.shape[1], [src, index, dst], src)
+    _launch_rows((K.gather_rows_kernel, K.gather_whole_rows_kernel), index.shape[0], src.shape[1],
+                 [src, index, 0, dst], src)
     return dst
 
 

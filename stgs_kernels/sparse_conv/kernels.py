@@ -165,6 +165,41 @@ def pair_list_kernel(
         pair_in[p] = j
 
 
+@wp.kernel(enable_backward=False)
+def scatter_whole_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    index: wp.array(dtype=wp.int32),
+    first: int,
+    dst: wp.array2d(dtype=Any),
+):
+    """:func:`scatter_rows_kernel` with a thread per row walking its channels (the CPU's: a thread per element
+    spends more on its index arithmetic than on the add). Thread i is ``wp.tid() + first``."""
+    r = wp.tid() + first
+    j = index[r]
+    if j >= 0:
+        for c in range(src.shape[1]):
+            dst[j, c] = dst[j, c] + src[r, c]  # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+
+
+@wp.kernel(enable_backward=False)
+def gather_whole_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    index: wp.array(dtype=wp.int32),
+    first: int,
+    dst: wp.array2d(dtype=Any),
+):
+    """:func:`gather_rows_kernel` with a thread per row walking its channels (the CPU's). Thread i is
+    ``wp.tid() + first``."""
+    r = wp.tid() + first
+    j = index[r]
+    zero = type(src[0, 0])(0.0)
+    for c in range(dst.shape[1]):
+        if j >= 0:
+            dst[r, c] = src[j, c]
+        else:
+            dst[r, c] = zero
+
+
 @wp.func
 def row_channel(tid: int, n_chan: int):
     r = tid / n_chan
@@ -175,10 +210,12 @@ def row_channel(tid: int, n_chan: int):
 def scatter_rows_kernel(
     src: wp.array2d(dtype=Any),
     index: wp.array(dtype=wp.int32),
+    first: int,
     dst: wp.array2d(dtype=Any),
 ):
-    """dst[index[r], c] += src[r, c] for every row r with index[r] >= 0 (one thread per (row, channel))."""
-    r, c = row_channel(wp.tid(), src.shape[1])
+    """dst[index[r], c] += src[r, c] for every row r with index[r] >= 0 (one thread per (row, channel); thread i
+    is ``wp.tid() + first``)."""
+    r, c = row_channel(wp.tid() + first, src.shape[1])
     j = index[r]
     if j >= 0:
         wp.atomic_add(dst, j, c, src[r, c])
@@ -188,10 +225,12 @@ def scatter_rows_kernel(
 def gather_rows_kernel(
     src: wp.array2d(dtype=Any),
     index: wp.array(dtype=wp.int32),
+    first: int,
     dst: wp.array2d(dtype=Any),
 ):
-    """dst[r, c] = src[index[r], c], or 0 where index[r] < 0 (one thread per (row, channel))."""
-    r, c = row_channel(wp.tid(), dst.shape[1])
+    """dst[r, c] = src[index[r], c], or 0 where index[r] < 0 (one thread per (row, channel); thread i is
+    ``wp.tid() + first``)."""
+    r, c = row_channel(wp.tid() + first, dst.shape[1])
     j = index[r]
     if j >= 0:
         dst[r, c] = src[j, c]
@@ -304,6 +343,8 @@ def _register_overloads() -> None:
         register(rulebook_kernel, scalar, {"grid": GRIDS[scalar]})
         register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(scatter_whole_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(gather_whole_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(implicit_conv_kernel, scalar, {"table": a2, "weight": a3, "out": a2})
         register(weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a3})
 
