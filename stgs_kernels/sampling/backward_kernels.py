@@ -15,8 +15,8 @@ visible sample and level a lane
   is linear in the four taps' dot products with dL/dout over a group),
 
 and the block adds the lanes' shares with a tile reduction (a warp shuffle on the GPU; the CPU's kernels,
-untiled, have a single lane and no reduction); lane 0 writes the sums. The block owns its samples and points, so no gradient but the feature one needs an
-atomic.
+untiled, have a single lane and no reduction); lane 0 writes the sums. The block owns its samples and points,
+so no gradient but the feature one needs an atomic.
 
 A sample's location gradient goes to ``grad_locs`` (given locations) or, through the projection's Jacobian,
 into its point's gradient, summed over the cameras. Visibility is a step: its boundary gets no gradient;
