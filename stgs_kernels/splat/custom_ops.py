@@ -450,7 +450,7 @@ def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, 
 
 def _finish_channels(t: torch.Tensor, channels: int) -> int:
     """Channels per thread of ``probabilistic_finish_kernel``: one on the GPU (its threads then read and write
-    a voxel's row side by side), all on the serial CPU (a thread per voxel, no index arithmetic per channel)."""
+    a voxel's row side by side), all on the CPU (a thread per voxel, no index arithmetic per channel)."""
     return channels if t.device.type == "cpu" else 1
 
 
@@ -467,7 +467,8 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
         dt = lin.dtype
         per_thread = _finish_channels(lin, channels)
         _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v * -(-channels // per_thread),
-                     [lin, log_t, _scalar(dt, eps), fallback, per_thread, occupancy, semantics], like=lin)
+                     [lin, log_t, _scalar(dt, eps), fallback, per_thread, 0, occupancy, semantics], like=lin,
+                     split="first")  # each voxel's elements stored by its threads: on the CPU, on every core
     return occupancy, semantics
 
 
@@ -484,8 +485,8 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     if lin.shape[0] > 0:
         dt = lin.dtype
         _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_backward_kernel, dt), lin.shape[0],
-                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
-                      grad_lin, grad_log_t], like=lin)
+                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics), 0,
+                      grad_lin, grad_log_t], like=lin, split="first")
     return grad_lin, grad_log_t
 
 

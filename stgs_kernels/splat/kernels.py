@@ -526,6 +526,7 @@ def probabilistic_finish_kernel(
     eps: Any,
     fallback: wp.array(dtype=Any),
     per_thread: int,
+    first: int,
     occupancy: wp.array(dtype=Any),
     semantics: wp.array2d(dtype=Any),
 ):
@@ -533,9 +534,9 @@ def probabilistic_finish_kernel(
     ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``fallback``
     (``[C]``), or ``1 / C`` where ``fallback`` is empty. Thread ``tid`` -> (voxel, block of ``per_thread``
     channels), the block fastest: with one channel per thread (the GPU) neighbouring threads read and write
-    neighbouring elements of a voxel's row; with all C (the serial CPU) a thread does its whole voxel. The
-    thread of each voxel's first block writes its occupancy."""
-    tid = wp.tid()
+    neighbouring elements of a voxel's row; with all C (the CPU) a thread does its whole voxel. The
+    thread of each voxel's first block writes its occupancy. Thread i is ``wp.tid() + first``."""
+    tid = wp.tid() + first
     n_chan = semantics.shape[1]
     blocks = (n_chan + per_thread - 1) / per_thread
     v = tid / blocks
@@ -565,13 +566,14 @@ def probabilistic_finish_backward_kernel(
     eps: Any,
     grad_occupancy: wp.array(dtype=Any),
     grad_semantics: wp.array2d(dtype=Any),
+    first: int,
     grad_lin: wp.array2d(dtype=Any),
     grad_log_t: wp.array(dtype=Any),
 ):
     """Gradient of :func:`probabilistic_finish_kernel`: ``d log_t = -exp(log_t) d occupancy``; where
     ``sum p > eps``, ``d (sum p c) = d semantics / sum p`` and ``d sum p = -sum_c d semantics_c (sum p c) /
-    (sum p)^2``; zero elsewhere and for the ``sum g`` channel."""
-    v = wp.tid()
+    (sum p)^2``; zero elsewhere and for the ``sum g`` channel. A thread per voxel, voxel ``wp.tid() + first``."""
+    v = wp.tid() + first
     n_chan = grad_semantics.shape[1]
     zero = type(eps)(0.0)
     one = type(eps)(1.0)
