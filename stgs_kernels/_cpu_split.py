@@ -16,10 +16,12 @@ from typing import Callable
 
 import torch
 
-# a launch of fewer threads than this per core runs in one range: a range's launch costs tens of microseconds
+# a launch of fewer threads than this per core runs in one range: a range's launch (packing, a pool hand-off)
+# costs more than a few threads' work
 MIN_THREADS_PER_RANGE = 16
 # the most memory the zeroed copies of a split launch's summed outputs may take (fewer ranges where they would
-# take more: the sampling backward's feature gradient at nuScenes size is 95 MB a copy)
+# take more: the sampling backward's feature gradient at nuScenes size, 6 x 30,800 pixels x 128 float32 channels,
+# is 95 MB a copy)
 COPY_BUDGET_BYTES = 512 << 20
 
 
