@@ -251,10 +251,6 @@ def _argument_index(kernel, name: str) -> int:
     return labels.index(name)
 
 
-_split_seen = threading.local()  # per thread: the (kernel, device) pairs it has launched split
-_first_launch_lock = threading.Lock()
-
-
 def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: tuple) -> None:
     """:func:`launch`'s ``split`` on the CPU; the caller holds the module's lock (:func:`_cpu_lock`) for all
     ranges: kernels of one module must not run beside a tiled one of it, and a split kernel is never tiled."""
@@ -263,8 +259,6 @@ def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: t
     copy_bytes = sum(inputs[i].numel() * inputs[i].element_size() for i in outputs)
     parts = _cpu_split.ranges(dim, _cpu_split.parts_for(dim, copy_bytes))
     copies = [[torch.zeros_like(inputs[i]) for i in outputs] for _ in parts[1:]]
-    # what makes a launch new to a thread (as the recorded launches key theirs)
-    key = (kernel, dev.alias, bool(wp.config.enable_cpu_blocks))
 
     def run_range(k: int, first: int, count: int) -> None:
         args = list(inputs)
@@ -272,21 +266,21 @@ def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: t
         if k > 0:
             for i, copy in zip(outputs, copies[k - 1]):
                 args[i] = copy
-        seen = _split_seen.__dict__.setdefault("kernels", set())
-        if key in seen:
-            _cpu_launch(kernel, count, args, None, dev, None, False, 0)
-            return
-        # a thread's first launch of a kernel goes through wp.launch, which loads (or compiles) the module on
-        # its first call anywhere, and again where the CPU's block setting changed: Warp's module loading is not
-        # thread-safe (two threads loading one module at once crash the process), so first launches take turns
-        with _first_launch_lock:
-            _cpu_launch(kernel, count, args, None, dev, None, False, 0)
-        seen.add(key)
+        _cpu_launch(kernel, count, args, None, dev, None, False, 0)
 
     _cpu_split.run(parts, run_range)
     for i, j in enumerate(outputs):
         for copy in copies:
             inputs[j].add_(copy[i])
+
+
+# Taken around every CPU launch that goes through wp.launch (the ranges of a split launch run in several threads
+# at once): wp.launch loads (or compiles) the module on its first call anywhere, and again where the CPU's block
+# setting changed, and Warp's module loading is not thread-safe (two threads loading one module at once crash
+# the process). Recorded
+# launches go through wp.launch only when a thread records one; direct launches every time (on the CPU they
+# then take turns, split or not: they are kept for comparisons).
+_wp_launch_lock = threading.Lock()
 
 
 def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:
@@ -295,7 +289,11 @@ def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_
     held: list = []
     args = _arguments(kernel, inputs, held)
     adj = _arguments(kernel, adj_inputs, held) if adj_inputs is not None else []
-    _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record=False)
+    if dev.is_cpu:
+        with _wp_launch_lock:
+            _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record=False)
+    else:
+        _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record=False)
 
 
 def _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record: bool):
@@ -460,7 +458,12 @@ def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, bloc
     entry = table.get(key)
     held: list = []  # compact copies of broadcast tensors, alive until the launch is queued
     if entry is None:
-        entry = table[key] = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held)
+        if dev.is_cpu:
+            with _wp_launch_lock:
+                entry = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held)
+        else:
+            entry = _Recorded(kernel, dim, inputs, adj_inputs, dev, adjoint, block_dim, held)
+        table[key] = entry
     else:
         entry.replay(dim, inputs, adj_inputs, held)
     entry.cmd.launch(stream)

@@ -192,12 +192,12 @@ def gather_whole_rows_kernel(
     ``wp.tid() + first``."""
     r = wp.tid() + first
     j = index[r]
-    zero = type(src[0, 0])(0.0)
-    for c in range(dst.shape[1]):
-        if j >= 0:
+    if j >= 0:
+        for c in range(dst.shape[1]):
             dst[r, c] = src[j, c]
-        else:
-            dst[r, c] = zero
+    else:
+        for c in range(dst.shape[1]):
+            dst[r, c] = type(src[0, 0])(0.0)
 
 
 @wp.func
