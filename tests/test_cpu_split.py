@@ -311,3 +311,29 @@ def test_submanifold_conv_on_several_cores_equals_one_core(cores, monkeypatch, w
         cores(n)
         for g, e in zip(run(), want):
             torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-5)
+
+
+def test_rulebook_on_several_cores_equals_one_core(cores):
+    """The rulebook's per-(Gaussian, plane) and per-(Gaussian, offset) threads split between cores (every element
+    stored by one thread) give the one-core rulebook bit for bit, dropped Gaussians and shared voxels included."""
+    import dataclasses
+
+    from stgs_kernels import gaussian_neighbours
+
+    gen = torch.Generator().manual_seed(11)
+    pc = (-5.0, -5.0, -2.0, 5.0, 5.0, 2.0)
+    m = torch.rand(2, 300, 3, generator=gen) * torch.tensor([11.0, 11.0, 4.4]) + torch.tensor([-5.5, -5.5, -2.2])
+    m[:, 150:190] = m[:, 40:80]  # Gaussians sharing voxels
+    m[1, 7] = float("nan")
+    cores(1)
+    want = gaussian_neighbours(m, 0.5, pc, 5)
+    for n in (2, 3, 7):
+        cores(n)
+        got = gaussian_neighbours(m, 0.5, pc, 5)
+        for field in dataclasses.fields(want):
+            name = field.name
+            g, e = getattr(got, name), getattr(want, name)
+            if isinstance(e, torch.Tensor):
+                assert torch.equal(g, e), f"{n} cores: {name}"
+            else:
+                assert g == e, f"{n} cores: {name}"

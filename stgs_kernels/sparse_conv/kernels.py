@@ -94,6 +94,7 @@ def rulebook_kernel(
     gaussians_per_batch: int,
     kernel_size: int,
     grid: Any,
+    first: int,
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
     present: wp.array2d(dtype=wp.int32),
@@ -109,16 +110,16 @@ def rulebook_kernel(
 
     The first plane's thread of i also fills row i of two tables indexed by sorted position (= slot): ``rows[i] =
     i`` and ``representative[i]``, the Gaussian ``order[i]`` where i starts a run of one live key (that Gaussian's
-    slot is i, since a slot is the first position of its key), else -1."""
-    tid = wp.tid()
+    slot is i, since a slot is the first position of its key), else -1. Thread t is ``wp.tid() + first``."""
+    tid = wp.tid() + first
     i = tid / kernel_size
     ax = tid - i * kernel_size
     r = (kernel_size - 1) / 2
     if ax == 0:
-        first = sorted_keys[i] != DROPPED
+        run_start = sorted_keys[i] != DROPPED
         if i > 0:
-            first = first and sorted_keys[i - 1] != sorted_keys[i]
-        representative[i] = wp.where(first, wp.int32(order[i]), -1)
+            run_start = run_start and sorted_keys[i - 1] != sorted_keys[i]
+        representative[i] = wp.where(run_start, wp.int32(order[i]), -1)
         rows[i] = i
     x = coords[i, 0] + ax - r
     live = keys[i] != DROPPED  # a dropped Gaussian meets no voxel
@@ -148,13 +149,14 @@ def pair_list_kernel(
     nbr: wp.array2d(dtype=wp.int32),
     rank: wp.array2d(dtype=wp.int32),
     starts: wp.array(dtype=wp.int32),
+    first: int,
     pair_out: wp.array(dtype=wp.int32),
     pair_in: wp.array(dtype=wp.int32),
 ):
     """The pair list grouped by offset, in Gaussian order within an offset: per (Gaussian i, offset o) with a
     neighbour, pair ``starts[o] + rank[o, i] - 1`` is (i, its neighbour's slot); ``rank`` (offset-major) is the
-    inclusive count of the Gaussians up to i that have a neighbour at o."""
-    tid = wp.tid()
+    inclusive count of the Gaussians up to i that have a neighbour at o. Thread t is ``wp.tid() + first``."""
+    tid = wp.tid() + first
     k3 = nbr.shape[1]
     i = tid / k3
     o = tid - i * k3

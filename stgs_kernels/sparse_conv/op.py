@@ -160,8 +160,8 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
         _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
-                     [coords, keys, sorted_keys, order, Kg, k, grid, slot, nbr, rank, representative, rows],
-                     like=m)
+                     [coords, keys, sorted_keys, order, Kg, k, grid, 0, slot, nbr, rank, representative, rows],
+                     like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
         rank.cumsum_(1)
     # the one synchronisation
     counts = rank[:, -1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
@@ -174,7 +174,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     pairs = torch.full((2, int(bounds[-1])), -1, dtype=torch.int32, device=dev)
     pair_out, pair_in = pairs[0], pairs[1]
     if N > 0:
-        _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, pair_out, pair_in], like=m)
+        _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, 0, pair_out, pair_in], like=m, split="first")
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in,
                               tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, rows)
 
