@@ -81,15 +81,21 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "pr
 
     probs ``[N, C]`` (softmax outputs), labels ``[N]`` in ``[0, C)``. ``classes="present"`` averages over the
     classes that occur in ``labels`` (Berman et al.'s default), ``"all"`` over every class. Returns 0 for
-    N = 0. All classes are sorted in one call and nothing waits for the GPU (no per-class test).
+    N = 0. All classes are sorted in one call and nothing waits for the GPU (no per-class test); for the same
+    reason labels outside ``[0, C)`` raise ``ValueError`` on the CPU only (on the GPU they belong to no class).
     """
     if classes not in ("present", "all"):
         raise ValueError(f"classes must be 'present' or 'all', got {classes!r}")
     if probs.numel() == 0:
         return probs.sum() * 0.0
     C = probs.shape[1]
-    # one row per class, contiguous, so that each row is sorted in place of memory
-    fg = F.one_hot(labels.long(), C).to(probs.dtype).t().contiguous()  # [C, N]
+    if labels.device.type == "cpu":
+        lo, hi = torch.aminmax(labels)
+        if lo < 0 or hi >= C:
+            raise ValueError(f"labels must lie in [0, {C}), got values from {int(lo)} to {int(hi)}")
+    # one row per class, contiguous, so that each row is sorted in place of memory (compared in that layout
+    # rather than one-hot rows transposed)
+    fg = (labels[None, :] == torch.arange(C, device=labels.device)[:, None]).to(probs.dtype)  # [C, N]
     errors = (fg - probs.t()).abs()
     perm = _descending_order(errors)
     per_class = (errors.gather(1, perm) * lovasz_grad(fg.gather(1, perm), dim=1)).sum(1)  # [C]

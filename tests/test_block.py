@@ -36,11 +36,14 @@ def test_block_and_head_shapes_and_gradients(self_encoding):
         assert block.self_encoding.weight.grad is not None
 
 
-def test_probabilistic_head_and_bad_order():
+def test_probabilistic_head_layout_and_bad_order():
     grid = GridSpec.from_pc_range(PC, 1.0)
     raw, _ = GaussianQueries(30, 8, num_semantic=4)(2)
     logits = SplatHead(grid, PC, (0.08, 0.64), mode="probabilistic")(raw)
     assert logits.shape == (2, 5, 16, 16, 4) and torch.isfinite(logits).all()
+    # both modes' logits are channels-last in memory (the loss reads each voxel's row without a transposing copy)
+    for head_logits in (logits, SplatHead(grid, PC, (0.08, 0.64))(raw)):
+        assert head_logits.movedim(1, -1).is_contiguous()
     with pytest.raises(ValueError, match="operations"):
         STGSBlock(8, order=("cross_attention", "dance"))
 

@@ -80,6 +80,11 @@ def test_lovasz_all_classes_at_once_equals_class_by_class(classes, N, C, used):
     torch.testing.assert_close(g_got, g_exp, rtol=1e-10, atol=1e-12)
     with pytest.raises(ValueError, match="classes"):
         lovasz_softmax(logits.softmax(-1), labels, "some")
+    for bad in (-1, logits.shape[1]):
+        wrong = labels.clone()
+        wrong[-1] = bad
+        with pytest.raises(ValueError, match="labels must lie in"):
+            lovasz_softmax(logits.softmax(-1), wrong, classes)
 
 
 def test_occupancy_loss_equals_masked_definition_and_handles_all_ignored():

@@ -144,4 +144,7 @@ class SplatHead(nn.Module):
             occ, sem = splat_gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics.softmax(-1),
                                        self.grid, mode="probabilistic", sigma=self.sigma)
             sem = torch.log(sem.clamp_min(1e-6)) + torch.log(occ.clamp_min(1e-6))[:, None]
-        return torch.cat([sem, self.empty_channel(sem.shape[0]).to(sem.dtype)], dim=1)
+        # joined along the channels-last axis: the splat's outputs are channels-last views, so the logits stay one
+        # (the loss's per-voxel rows are then contiguous, not a transposing copy on each side of the loss)
+        empty = self.empty_channel(sem.shape[0]).to(sem.dtype)
+        return torch.cat([sem.movedim(1, -1), empty.movedim(1, -1)], dim=-1).movedim(-1, 1)
