@@ -337,3 +337,27 @@ def test_rulebook_on_several_cores_equals_one_core(cores):
                 assert torch.equal(g, e), f"{n} cores: {name}"
             else:
                 assert g == e, f"{n} cores: {name}"
+
+
+def test_projection_on_several_cores_equals_one_core(cores):
+    """``project_points``' (row, camera) threads and its backward's row threads split between cores give the
+    one-core pixels, visibility and point gradient bit for bit (every element stored by one thread)."""
+    from stgs_kernels import project_points
+    from stgs_kernels.testing import surround_lidar2img
+
+    gen = torch.Generator().manual_seed(12)
+    points = (torch.rand(2, 37, 5, 3, generator=gen) * 40 - 20).requires_grad_()
+    cams = surround_lidar2img(2, 6, (48, 64)).float()
+    go = torch.randn(2, 37, 5, 6, 2, generator=gen)
+
+    def run():
+        pixels, visible = project_points(points, cams, (48, 64))
+        return pixels, visible, *torch.autograd.grad(pixels, points, go)
+
+    cores(1)
+    want = run()
+    assert want[1].any() and not want[1].all()
+    for n in (2, 3, 7):
+        cores(n)
+        for g, e in zip(run(), want):
+            assert torch.equal(g, e), f"{n} cores"

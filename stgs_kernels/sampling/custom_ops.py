@@ -325,8 +325,9 @@ def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size
             _warp.concrete_kernel(K.project_kernel, dt),
             R * num_cams,
             [points, cams, R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
-             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), pixels, visible],
+             _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), 0, pixels, visible],
             like=points,
+            split="first",  # each (row, camera) stored by its thread: on the CPU, on every core
         )
     return pixels, visible
 
@@ -348,9 +349,10 @@ def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: tor
         _warp.launch(
             _warp.concrete_kernel(K.project_backward_kernel, dt),
             R,
-            [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps),
+            [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps), 0,
              grad_points],
             like=points,
+            split="first",  # each row's gradient stored by its thread
         )
     return grad_points
 

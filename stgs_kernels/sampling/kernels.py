@@ -373,11 +373,13 @@ def project_kernel(
     inv_w: Any,
     inv_h: Any,
     depth_eps: Any,
+    first: int,
     pixels: wp.array3d(dtype=Any),
     visible: wp.array2d(dtype=wp.uint8),
 ):
-    """pixels = (p_0, p_1) / max(p_2, eps) and the sampling kernels' visibility, per (row, camera)."""
-    tid = wp.tid()
+    """pixels = (p_0, p_1) / max(p_2, eps) and the sampling kernels' visibility, per (row, camera); thread i is
+    ``wp.tid() + first``."""
+    tid = wp.tid() + first
     r = tid / num_cams
     n = tid - r * num_cams
     image = (r / rows_per_batch) * num_cams + n
@@ -399,10 +401,12 @@ def project_backward_kernel(
     rows_per_batch: int,
     num_cams: int,
     depth_eps: Any,
+    first: int,
     grad_points: wp.array2d(dtype=Any),
 ):
-    """dL/dpoints of ``project_kernel``'s pixels, one thread per row (it owns its gradient)."""
-    r = wp.tid()
+    """dL/dpoints of ``project_kernel``'s pixels, one thread per row (it owns its gradient); row i is
+    ``wp.tid() + first``."""
+    r = wp.tid() + first
     x = points[r, 0]
     y = points[r, 1]
     z = points[r, 2]
