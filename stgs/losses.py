@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from typing import Optional, Sequence
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -50,6 +51,9 @@ def lovasz_grad(gt_sorted: torch.Tensor, dim: int = 0) -> torch.Tensor:
 
 
 _SAME_SIZE_INT = {2: torch.int16, 4: torch.int32, 8: torch.int64}
+# the length from which torch's CPU sort of a 1D integer tensor takes its radix path (at::internal::GRAIN_SIZE);
+# below it, it compares
+RADIX_SORT_MIN = 32768
 
 
 def _order_keys(errors: torch.Tensor) -> torch.Tensor:
@@ -64,12 +68,16 @@ def _descending_order(errors: torch.Tensor) -> torch.Tensor:
     (as ``torch.sort(descending=True)`` places it); ties in any order, which the Lovasz sum does not see.
 
     On the GPU one sort of all rows. On the CPU torch sorts a 2D tensor by comparisons, but a 1D tensor of
-    non-negative integers by radix (fbgemm's, where torch has it), so there each row is sorted on its own,
-    its keys flipped (largest integer minus the key: non-negative, ascending) for the ascending radix sort."""
+    non-negative integers of at least :data:`RADIX_SORT_MIN` entries by radix (fbgemm's, where torch has it),
+    so there each row is sorted on its own, its keys flipped (largest integer minus the key: non-negative,
+    ascending) for the ascending radix sort; shorter rows (a scene's few labelled voxels) go to numpy's
+    ``argsort``, which sorts them faster than torch's comparisons."""
     keys = _order_keys(errors)
     if keys.device.type != "cpu":
         return torch.sort(keys, dim=1, descending=True).indices
     flipped = torch.iinfo(keys.dtype).max - keys
+    if keys.shape[1] < RADIX_SORT_MIN:
+        return torch.from_numpy(np.argsort(flipped.numpy(), axis=1).astype(np.int64, copy=False))
     order = torch.empty(keys.shape, dtype=torch.int64)
     for row, out in zip(flipped, order):
         torch.sort(row, stable=True, out=(torch.empty_like(row), out))

@@ -167,9 +167,9 @@ def test_lovasz_sort_keys_order_as_the_errors(dtype):
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float32, torch.float64])
 @pytest.mark.parametrize("N", [1, 507, 40_000])
 def test_lovasz_row_order_is_each_rows_descending_sort(dtype, N):
-    """The rows' permutations (sorted one row at a time on the CPU, where a 1D integer sort may take the radix
-    path above 32,768 elements) give each row's errors in torch.sort's descending order, NaN first; ties (many
-    here: the errors are rounded to few values) in any order, but every index once."""
+    """The rows' permutations (on the CPU by numpy below 32,768 elements a row, by torch's radix path one row at a
+    time from there on) give each row's errors in torch.sort's descending order, NaN first; ties (many here: the
+    errors are rounded to few values) in any order, but every index once."""
     from stgs.losses import _descending_order
 
     gen = torch.Generator().manual_seed(N)
