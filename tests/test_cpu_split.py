@@ -361,3 +361,26 @@ def test_projection_on_several_cores_equals_one_core(cores):
         cores(n)
         for g, e in zip(run(), want):
             assert torch.equal(g, e), f"{n} cores"
+
+
+def test_render_on_several_cores_equals_one_core(cores):
+    """The ray caster's pixel threads split between cores give the one-core pictures bit for bit."""
+    from stgs_kernels import GridSpec
+    from stgs_kernels.render import render_voxels
+    from stgs_kernels.testing import surround_lidar2img
+
+    grid = GridSpec(origin=(-6.0, -6.0, -1.0), voxel_size=0.5, shape=(24, 24, 8))
+    gen = torch.Generator().manual_seed(13)
+    labels = torch.randint(1, 18, grid.shape, generator=gen)
+    labels[torch.rand(grid.shape, generator=gen) < 0.95] = 17
+    labels[10:14, 10:14, :] = 17
+    cams = surround_lidar2img(2, 3, (20, 28), height=1.2).float()
+
+    cores(1)
+    want = render_voxels(labels[None].expand(2, *grid.shape), grid, cams, (20, 28))
+    assert (want["label"] >= 0).any()
+    for n in (2, 3, 7):
+        cores(n)
+        got = render_voxels(labels[None].expand(2, *grid.shape), grid, cams, (20, 28))
+        for key, e in want.items():
+            assert torch.equal(got[key], e), f"{n} cores: {key}"

@@ -26,7 +26,7 @@ def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_
         _warp.launch(K.raycast_kernel, images * H * W,
                      [labels, inv_cams, int(num_cams), int(H), int(W),
                       _warp.grid_arg(origin, voxel, shape, torch.float32), int(empty_class),
-                      float(max_depth), depth, hit, face, cell], like=labels)
+                      float(max_depth), 0, depth, hit, face, cell], like=labels, split="first")
     return depth, hit, face, cell
 
 

@@ -36,12 +36,13 @@ def raycast_kernel(
     grid: Grid32,
     empty_class: int,
     max_depth: float,
+    first: int,
     depth: wp.array2d(dtype=wp.float32),
     hit: wp.array2d(dtype=wp.int32),
     face: wp.array2d(dtype=wp.int32),
     cell: wp.array2d(dtype=wp.int32),
 ):
-    tid = wp.tid()
+    tid = wp.tid() + first  # each pixel's outputs stored by its thread
     ox = grid.origin[0]
     oy = grid.origin[1]
     oz = grid.origin[2]
