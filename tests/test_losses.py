@@ -183,3 +183,26 @@ def test_lovasz_row_order_is_each_rows_descending_sort(dtype, N):
     got = errors.gather(1, perm)
     want = torch.sort(errors, dim=1, descending=True).values
     assert torch.equal(got.isnan(), want.isnan()) and torch.equal(got.nan_to_num(-1.0), want.nan_to_num(-1.0))
+
+
+def test_loss_benchmark_smoke_run_and_label_grids():
+    """benchmarks/loss.py: both label grids of the preset's shape (the scene's few labelled voxels, the random
+    grid's many), and a small run times both rows."""
+    from helpers import load_benchmark
+    from stgs.config import STGSConfig
+
+    bench = load_benchmark("loss")
+    cfg = STGSConfig.preset("tiny")
+    grids = bench.label_grids(cfg)
+    shape = tuple(int((cfg.pc_range[i + 3] - cfg.pc_range[i]) / cfg.voxel_size) for i in range(3))
+    for labels in grids.values():
+        assert labels.shape == (1, *shape) and labels.dtype == torch.int64
+        assert labels.min() >= 0 and labels.max() < 18
+    scene_kept = ((grids["scene"] != 0) & (grids["scene"] != 17)).float().mean()
+    random_kept = ((grids["random"] != 0) & (grids["random"] != 17)).float().mean()
+    assert 0 < scene_kept < 0.5 < random_kept
+    leaf, logits = bench.channels_last_logits(shape, "cpu")
+    assert logits.shape == (1, 18, *shape) and logits.movedim(1, -1).is_contiguous() and leaf.requires_grad
+    out = bench.main(["--preset", "tiny", "--small", "--repeats", "1", "--device", "cpu"])
+    assert [r["labels"] for r in out["rows"]] == ["random", "scene"]
+    assert all(r["forward_ms"] > 0 and r["forward_backward_ms"] > 0 for r in out["rows"])
