@@ -97,6 +97,7 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "pr
     if probs.numel() == 0:
         return probs.sum() * 0.0
     C = probs.shape[1]
+    labels = labels.long()  # class indices: a float label is cut to its integer part
     if labels.device.type == "cpu":
         lo, hi = torch.aminmax(labels)
         if lo < 0 or hi >= C:
