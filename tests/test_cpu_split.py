@@ -251,11 +251,15 @@ def test_a_split_launch_is_not_tiled():
 def test_splat_scatter_on_several_cores_equals_one_core(cores, monkeypatch, algorithm):
     """The scattering forward (every Gaussian, or the gather's Gaussians past 27 tiles: scales up to 2.5 m) on as
     many cores as it has voxel visits for, each range adding into its own copy of the grid: the one-core sums up
-    to their order."""
+    to their order. The gather bins at most the GPU's 27 tiles a Gaussian here (the CPU's 125 would leave too
+    few voxel visits to the scatter for a second core)."""
     from helpers import random_gaussians
 
     from stgs_kernels import GridSpec, splat_gaussians
     from stgs_kernels.splat import custom_ops as ops
+    from stgs_kernels.splat import op
+
+    monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
 
     grid = GridSpec(origin=(-10.0, -10.0, -4.0), voxel_size=0.5, shape=(40, 40, 16))  # 10 x 10 x 4 tiles
     ins = [t.detach() for t in random_gaussians(2, 80, 5, grid, "cpu", scale=(0.1, 2.5), seed=4)]

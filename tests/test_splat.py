@@ -582,23 +582,38 @@ def test_gradcheck_opacity_in_geometry(device):
 # ----------------------------------------------------------------------------------------------------
 # the gathering forward (algorithm="gather")
 
-# 5 x 4 x 4 tiles of 4 voxels, the last ones partial: more than the 27 tiles a binned Gaussian may meet
+# 5 x 4 x 4 tiles of 4 voxels, the last ones partial: more than the 27 tiles a binned Gaussian may meet on the GPU
 TILED = GridSpec(origin=(1.3, -2.1, 0.4), voxel_size=0.37, shape=(17, 14, 13))
+# 11 x 10 x 6 tiles: more than the 125 a binned Gaussian may meet on the CPU
+WIDE_TILED = GridSpec(origin=(-7.0, -6.5, -4.0), voxel_size=0.37, shape=(41, 38, 22))
+
+
+def _bin_as_the_gpu(monkeypatch, grid):
+    """On the CPU, TILED's Gaussians bin at most the GPU's 27 tiles (the CPU's own bound, 125, would bin them
+    all), so that its cases mix binned and scattered Gaussians on either device."""
+    from stgs_kernels.splat import op
+
+    if grid is TILED:
+        monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
 
 
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
 @pytest.mark.parametrize("B,K,C,grid,scale", [(1, 1, 1, SMALL, (0.1, 0.7)), (2, 37, 5, SMALL, (0.1, 0.7)),
                                               (3, 120, 18, ODD, (0.05, 1.2)), (2, 60, 9, TILED, (0.05, 1.0)),
-                                              (1, 30, 47, ODD, (0.1, 0.7))])
-def test_gather_matches_reference(device, mode, support, B, K, C, grid, scale):
-    # TILED mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top); ODD's and
-    # TILED's axes are no multiple of the tile (partial tiles); C covers one block of 4 channels, one of 24 and
-    # several (47, the last one partial)
+                                              (1, 30, 47, ODD, (0.1, 0.7)), (1, 40, 6, WIDE_TILED, (0.05, 2.0))])
+def test_gather_matches_reference(device, monkeypatch, mode, support, B, K, C, grid, scale):
+    # TILED mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top), WIDE_TILED
+    # with ones past 125 (the CPU's bound); ODD's and the tiled grids' axes are no multiple of the tile (partial
+    # tiles); C covers one block of 4 channels, one of 24 and several (47, the last one partial)
+    _bin_as_the_gpu(monkeypatch, grid)
     ins = random_gaussians(B, K, C, grid, device, scale=scale, seed=K)
     out = splat_gaussians(*ins, grid, mode=mode, support=support, algorithm="gather")
     expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
-    atol = 1e-4 if (mode, support) == ("probabilistic", "cube") else 1e-5
+    # the probabilistic semantics of many overlapping Gaussians (cube supports; WIDE_TILED's 2 m scales) are
+    # ratios of float32 sums, off the float64 reference by up to ~3e-5 whether gathered or scattered
+    wide = support == "cube" or grid is WIDE_TILED
+    atol = 1e-4 if mode == "probabilistic" and wide else 1e-5
     assert_close(out, expected, rtol=1e-4, atol=atol, what=f"gather {mode}/{support}")
 
 
@@ -618,12 +633,13 @@ def _tiles_of_boxes(box: torch.Tensor, tile: int, per_batch: int, tiles_axis) ->
     return out
 
 
-def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypatch):
+@pytest.mark.parametrize("grid,scale", [(TILED, (0.05, 1.0)), (WIDE_TILED, (0.05, 2.0))], ids=["tiled", "wide"])
+def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypatch, grid, scale):
     from stgs_kernels.splat import custom_ops as ops
 
-    grid = TILED
+    _bin_as_the_gpu(monkeypatch, grid)
     B, K = 2, 80
-    m, s, r, a, f = [t.detach() for t in random_gaussians(B, K, 3, grid, device, scale=(0.05, 1.0), seed=11)]
+    m, s, r, a, f = [t.detach() for t in random_gaussians(B, K, 3, grid, device, scale=scale, seed=11)]
     seen = {}
     real = ops._gather
 
@@ -769,20 +785,24 @@ def test_gather_gradcheck_float64(device):
 
 def test_gather_falls_back_to_scatter_past_int32(monkeypatch):
     from stgs_kernels import _cpu_split
-    from stgs_kernels.splat.op import GATHER_MAX_TILES, GATHER_TILE, _forward_tiles
+    from stgs_kernels.splat.op import GATHER_MAX_TILES, GATHER_MAX_TILES_CPU, GATHER_TILE, _forward_tiles
 
     feats = torch.zeros(1, 1, 18)
     small = GridSpec((0.0, 0.0, 0.0), 0.5, (200, 200, 16))
-    assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
+    assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
     monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 1)
     assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # one CPU thread scatters
     monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 2)
-    assert _forward_tiles("auto", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
+    assert _forward_tiles("auto", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
+    # other devices (the GPU's; meta here) bin at most 27 tiles a Gaussian
     assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
     assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
-    assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
+    assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == (0, 0)
+    assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == \
+        (GATHER_TILE, GATHER_MAX_TILES)
+    assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
 
 
 @pytest.mark.parametrize("wide", [False, True])

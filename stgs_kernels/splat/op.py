@@ -30,9 +30,12 @@ CHUNK_CPU = 256
 CHUNK_CUDA = 32
 ALGORITHMS = ("auto", "scatter", "gather")
 # the gathering forward's tiles (voxels per axis) and the most tiles a Gaussian it bins may meet: 27 holds
-# every box of up to 9 voxels per axis (a box of s voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis)
+# every box of up to 9 voxels per axis (a box of s voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis);
+# the CPU bins boxes of up to 17 voxels per axis too (125 tiles): the scatter that takes the larger ones adds
+# into a copy of the whole grid per core there, which costs more than summing their tiles
 GATHER_TILE = 4
 GATHER_MAX_TILES = 27
+GATHER_MAX_TILES_CPU = 125
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -138,9 +141,10 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
     blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
-    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * GATHER_MAX_TILES >= 2 ** 31:
+    max_tiles = GATHER_MAX_TILES_CPU if features.device.type == "cpu" else GATHER_MAX_TILES
+    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * max_tiles >= 2 ** 31:
         return 0, 0
-    return GATHER_TILE, GATHER_MAX_TILES
+    return GATHER_TILE, max_tiles
 
 
 # positions of (xx, xy, xz, yy, yz, zz) in a flattened 3 x 3 matrix: its upper triangle, and the same entries
