@@ -245,7 +245,7 @@ _COMMON_DOC = """
         algorithm: how the forward pass sums: ``"scatter"``: each Gaussian adds into the voxels of its box with
             atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
             registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more than 27
-            tiles is scattered on top). The same sums up to float summation order; the backward pass is the
+            tiles, 125 on the CPU, is scattered on top). The same sums up to float summation order; the backward pass is the
             same for both. ``"auto"`` (default): ``"gather"`` on CUDA and on a CPU with several threads
             (``torch.get_num_threads()``: the voxels sum on every core at once), ``"scatter"`` on one CPU thread.
 
