@@ -317,6 +317,18 @@ def test_submanifold_conv_on_several_cores_equals_one_core(cores, monkeypatch, w
             torch.testing.assert_close(g, e, rtol=1e-5, atol=1e-5)
 
 
+def _bit_for_bit_on_cores(cores, run, counts=(2, 3, 7)) -> list:
+    """``run()`` (a list of tensors) on one core, then on each count of ``counts``: every tensor equal bit for bit
+    to the one-core one. Returns the one-core results."""
+    cores(1)
+    want = run()
+    for n in counts:
+        cores(n)
+        for i, (g, e) in enumerate(zip(run(), want)):
+            assert torch.equal(g, e), f"{n} cores: output {i}"
+    return want
+
+
 def test_rulebook_on_several_cores_equals_one_core(cores):
     """The rulebook's per-(Gaussian, plane) and per-(Gaussian, offset) threads split between cores (every element
     stored by one thread) give the one-core rulebook bit for bit, dropped Gaussians and shared voxels included."""
@@ -329,18 +341,14 @@ def test_rulebook_on_several_cores_equals_one_core(cores):
     m = torch.rand(2, 300, 3, generator=gen) * torch.tensor([11.0, 11.0, 4.4]) + torch.tensor([-5.5, -5.5, -2.2])
     m[:, 150:190] = m[:, 40:80]  # Gaussians sharing voxels
     m[1, 7] = float("nan")
-    cores(1)
-    want = gaussian_neighbours(m, 0.5, pc, 5)
-    for n in (2, 3, 7):
-        cores(n)
-        got = gaussian_neighbours(m, 0.5, pc, 5)
-        for field in dataclasses.fields(want):
-            name = field.name
-            g, e = getattr(got, name), getattr(want, name)
-            if isinstance(e, torch.Tensor):
-                assert torch.equal(g, e), f"{n} cores: {name}"
-            else:
-                assert g == e, f"{n} cores: {name}"
+
+    def run():
+        nb = gaussian_neighbours(m, 0.5, pc, 5)
+        # every field, the host ones (shape, bounds, counts) as tensors
+        return [v if isinstance(v, torch.Tensor) else torch.tensor(v)
+                for v in (getattr(nb, f.name) for f in dataclasses.fields(nb))]
+
+    _bit_for_bit_on_cores(cores, run)
 
 
 def test_projection_on_several_cores_equals_one_core(cores):
@@ -358,13 +366,8 @@ def test_projection_on_several_cores_equals_one_core(cores):
         pixels, visible = project_points(points, cams, (48, 64))
         return pixels, visible, *torch.autograd.grad(pixels, points, go)
 
-    cores(1)
-    want = run()
+    want = _bit_for_bit_on_cores(cores, run)
     assert want[1].any() and not want[1].all()
-    for n in (2, 3, 7):
-        cores(n)
-        for g, e in zip(run(), want):
-            assert torch.equal(g, e), f"{n} cores"
 
 
 def test_render_on_several_cores_equals_one_core(cores):
@@ -380,11 +383,12 @@ def test_render_on_several_cores_equals_one_core(cores):
     labels[10:14, 10:14, :] = 17
     cams = surround_lidar2img(2, 3, (20, 28), height=1.2).float()
 
-    cores(1)
-    want = render_voxels(labels[None].expand(2, *grid.shape), grid, cams, (20, 28))
-    assert (want["label"] >= 0).any()
-    for n in (2, 3, 7):
-        cores(n)
-        got = render_voxels(labels[None].expand(2, *grid.shape), grid, cams, (20, 28))
-        for key, e in want.items():
-            assert torch.equal(got[key], e), f"{n} cores: {key}"
+    keys = []
+
+    def run():
+        out = render_voxels(labels[None].expand(2, *grid.shape), grid, cams, (20, 28))
+        keys[:] = list(out)
+        return list(out.values())
+
+    want = _bit_for_bit_on_cores(cores, run)
+    assert (want[keys.index("label")] >= 0).any()
