@@ -295,8 +295,11 @@ def test_flattened_layout_matches_level_list(device):
     out_flat = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=torch.tensor(shapes))
     out_dev = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=torch.tensor(shapes, device=device),
                                level_start_index=torch.tensor([0, 96, 120], device=device))
+    # whole numbers held as floats are pixel counts all the same
+    out_float = sample_multiview(flat, pts, cams, IMG, w, spatial_shapes=torch.tensor(shapes, dtype=torch.float32))
     assert_close(out_flat, out_list, rtol=1e-6, atol=1e-6)
     assert_close(out_dev, out_list, rtol=1e-6, atol=1e-6)
+    assert torch.equal(out_float, out_flat)
 
 
 def test_flat_features_with_strided_channels(device, monkeypatch):
@@ -560,6 +563,12 @@ BAD_SAMPLING_INPUTS = {
                                                {"spatial_shapes": torch.tensor(SHAPES),
                                                 "level_start_index": torch.tensor([0, 90, 120])}),
                           ValueError, "level_start_index"),
+    "fractional shapes": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w),
+                                               {"spatial_shapes": torch.tensor(SHAPES) + 0.5}), ValueError,
+                          "whole numbers"),
+    "non-finite shapes": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w),
+                                               {"spatial_shapes": [[float("nan"), 12], [4, 6]]}), ValueError,
+                          "whole numbers"),
     "non-finite camera": (lambda lv, p, c, w: ((lv, p, _nan_camera(c), IMG, w), {}), ValueError, "non-finite"),
     "singular camera": (lambda lv, p, c, w: ((lv, p, _singular_camera(c), IMG, w), {}), ValueError, "singular"),
 }

@@ -9,6 +9,8 @@ argument chooses how the backward forms the feature gradient (gathered per pixel
 
 from __future__ import annotations
 
+import math
+
 from typing import Optional, Sequence, Union
 
 import torch
@@ -186,7 +188,10 @@ def _features_layout(features, spatial_shapes, level_start_index):
         raise ValueError(f"spatial_shapes must have shape [L, 2], got {tuple(shapes_t.shape)}")
     L = shapes_t.shape[0]
     if shapes_t.device.type == "cpu":
-        shapes = [tuple(int(v) for v in hw) for hw in shapes_t.tolist()]
+        values = shapes_t.tolist()
+        if not all(math.isfinite(v) and float(v).is_integer() for hw in values for v in hw):
+            raise ValueError(f"spatial_shapes must hold whole numbers of pixels, got {values}")
+        shapes = [tuple(int(v) for v in hw) for hw in values]
         if any(h <= 0 or w <= 0 for h, w in shapes):
             raise ValueError(f"spatial_shapes must be positive, got {shapes}")
         total = sum(h * w for h, w in shapes)
