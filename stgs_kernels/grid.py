@@ -7,6 +7,9 @@ from typing import Sequence
 
 import torch
 
+# voxels per axis the kernels address (int32 coordinates, with room for a neighbour offset past either end)
+MAX_AXIS_VOXELS = 2 ** 31 - 1 - 1024
+
 
 @dataclasses.dataclass(frozen=True)
 class GridSpec:
@@ -18,7 +21,7 @@ class GridSpec:
     Args:
         origin: the grid's minimum corner ``(x, y, z)`` in metres (``pc_range[:3]``).
         voxel_size: edge length of a cubic voxel in metres, > 0.
-        shape: number of voxels ``(X, Y, Z)``, each >= 1.
+        shape: number of voxels ``(X, Y, Z)``, each >= 1 and at most :data:`MAX_AXIS_VOXELS`.
     """
 
     origin: tuple[float, float, float]
@@ -35,6 +38,9 @@ class GridSpec:
         shape = tuple(int(s) for s in shape)
         if any(s < 1 for s in shape):
             raise ValueError(f"GridSpec: every entry of shape must be >= 1, got {shape}")
+        if any(s > MAX_AXIS_VOXELS for s in shape):
+            raise ValueError(f"GridSpec: every entry of shape must be at most {MAX_AXIS_VOXELS} (the kernels' "
+                             f"32-bit voxel coordinates), got {shape}")
         voxel = float(self.voxel_size)
         if not voxel > 0.0 or voxel == float("inf"):
             raise ValueError(f"GridSpec: voxel_size must be a positive finite number, got {self.voxel_size!r}")

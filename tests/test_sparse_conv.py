@@ -320,6 +320,11 @@ def test_bad_input(device):
         gaussian_neighbours(m, 0.0, PC, 3)
     with pytest.raises(ValueError, match="pc_range"):
         gaussian_neighbours(m, 0.5, [0, 0, 0, -1, 1, 1], 3)
+    # grids past the rulebook's integer coordinates or keys (they wrapped and dropped every Gaussian)
+    with pytest.raises(ValueError, match="32-bit"):
+        gaussian_neighbours(m, 1e-9, [-4e9, -4e9, -4e9, 4e9, 4e9, 4e9], 3)
+    with pytest.raises(ValueError, match="64-bit"):
+        gaussian_neighbours(m.expand(12, -1, -1), 1e-4, [-5e1, -5e1, -5e1, 5e1, 5e1, 5e1], 3)
     with pytest.raises(ValueError, match="features"):
         submanifold_conv3d(f[:, :5], nb, w)
     with pytest.raises(ValueError, match="weight"):

@@ -534,6 +534,7 @@ def test_inputs_on_two_devices_are_named(device):
     (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 2)), "shape"),
     (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 2.5, 2)), "shape"),
     (dict(origin=(0, float("inf"), 0), voxel_size=0.5, shape=(2, 2, 2)), "origin"),
+    (dict(origin=(0, 0, 0), voxel_size=0.5, shape=(2, 2 ** 31 + 5, 2)), "at most"),
 ])
 def test_gridspec_rejects_bad_grids(kwargs, word):
     with pytest.raises(ValueError, match=word):

@@ -23,6 +23,7 @@ import torch
 
 from .. import _warp
 from .._checks import check_float, compute_dtype, empty_sum
+from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
 from . import gemm_kernels as G
 from . import kernels as K
@@ -107,6 +108,9 @@ def _grid(grid_size, pc_range) -> tuple[tuple, tuple, tuple]:
     shape = tuple(int((rng[i + 3] - rng[i]) / size[i] + 1e-6) for i in range(3))
     if not all(s >= 1 for s in shape):
         raise ValueError(f"pc_range {pc_range!r} holds no voxel of size {grid_size!r}")
+    if max(shape) > MAX_AXIS_VOXELS:
+        raise ValueError(f"pc_range {pc_range!r} and grid_size {grid_size!r} give {shape} voxels per axis: at most "
+                         f"{MAX_AXIS_VOXELS} fit the rulebook's 32-bit voxel coordinates")
     return rng[:3], size, shape
 
 
@@ -141,6 +145,8 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     k = _kernel_size(kernel_size)
     origin, size, shape = _grid(grid_size, pc_range)
     B, Kg, _ = means.shape
+    if B * shape[0] * shape[1] * shape[2] >= 2 ** 63 - 1:
+        raise ValueError(f"{B} batches of a {shape} grid are more cells than the rulebook's 64-bit voxel keys number")
     N = B * Kg
     k3 = k ** 3
     dev = means.device
