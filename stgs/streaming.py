@@ -12,7 +12,6 @@ have been seen, the oldest available frame stands in for the missing ones.
 from __future__ import annotations
 
 import os
-import pickle
 import tempfile
 from typing import Optional
 
@@ -89,13 +88,33 @@ def remove_stale_temporaries(path: str) -> list:
     return stale
 
 
+# the lines of torch's weights-only refusal that explain torch.load rather than the file
+_BOILERPLATE = ("Weights only load failed", "Please file an issue", "Check the documentation")
+
+
+def _load_failure(e: Exception) -> str:
+    """One line saying why ``torch.load(weights_only=True)`` could not read a file."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    if lines and lines[0].startswith(_BOILERPLATE[0]):
+        detail = [ln for ln in lines if not ln.startswith(_BOILERPLATE)]
+        detail = " ".join(detail).replace("WeightsUnpickler error: ", "")
+        if "GLOBAL" in detail:
+            return f"it holds Python objects besides tensors and plain values, not loaded ({detail})"
+        return f"not a checkpoint ({detail or 'unreadable pickle'})"
+    return lines[0] if lines else type(e).__name__
+
+
 def load_checkpoint(path: str, config: Optional[STGSConfig] = None, optimizer: Optional[torch.optim.Optimizer] = None,
                     map_location="cpu"):
-    """-> ``(model, state)``. With ``config``, a checkpoint of a different config raises ``ValueError``."""
+    """-> ``(model, state)``. With ``config``, a checkpoint of a different config raises ``ValueError``.
+
+    The file is read with ``torch.load(weights_only=True)``: a checkpoint holds tensors, numbers, strings and
+    containers of them only, so a file that would run code when unpickled is refused, not run. Any file that
+    cannot be read so (missing, truncated, not a checkpoint) raises ``ValueError`` naming it."""
     try:
-        payload = torch.load(path, map_location=map_location, weights_only=False)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
-        raise ValueError(f"cannot read checkpoint {path}: {e}") from e
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as e:  # whatever the unpickler makes of a foreign file (it raises many kinds)
+        raise ValueError(f"cannot read checkpoint {path}: {_load_failure(e)}") from e
     if not isinstance(payload, dict) or "config" not in payload or "model" not in payload:
         raise ValueError(f"{path} is not an ST-GS checkpoint")
     saved = STGSConfig.from_dict(payload["config"], legacy=True)

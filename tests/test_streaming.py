@@ -1,5 +1,7 @@
 """Streaming inference equals batch inference; checkpoints round-trip exactly."""
 
+import os
+
 import pytest
 import torch
 
@@ -61,6 +63,30 @@ def test_checkpoint_round_trip(tmp_path):
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="junk.pt"):
         load_checkpoint(str(tmp_path / "junk.pt"))
+    # text the unpickler reads as opcodes and fails on with a ValueError of its own
+    (tmp_path / "text.pt").write_bytes(b"garbage\n")
+    with pytest.raises(ValueError, match="cannot read checkpoint .*text.pt"):
+        load_checkpoint(str(tmp_path / "text.pt"))
+
+
+class _RunsCode:
+    """Unpickled in full, this would call ``os.mkdir(path)``."""
+
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        return os.mkdir, (self.path,)
+
+
+def test_checkpoint_that_would_run_code_is_refused(tmp_path):
+    model = STGS(STGSConfig.preset("tiny"))
+    path = str(tmp_path / "evil.pt")
+    marker = tmp_path / "ran"
+    save_checkpoint(path, model, hook=_RunsCode(str(marker)))
+    with pytest.raises(ValueError, match="cannot read checkpoint .*Python objects"):
+        load_checkpoint(path)
+    assert not marker.exists()
 
 
 def test_checkpoint_written_before_new_config_keys_keeps_its_behaviour(tmp_path):

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import pickle
 
 import torch
 from torch import nn
@@ -230,7 +229,8 @@ def load_encoder_checkpoint(encoder: nn.Module, path: str, prefixes=("img_backbo
     """Load weights by name from a checkpoint file: a state dict, or ``{"state_dict": ...}`` as mmdet writes.
     Keys may be ``backbone.`` / ``neck.`` (an mmdet3d FCOS3D checkpoint) or ``img_backbone.`` / ``img_neck.``
     (the ``r101_dcn_fcos3d_pretrain.pth`` that BEVFormer, SurroundOcc and GaussianFormer load); the latter are
-    mapped to the former. Never downloads anything.
+    mapped to the former. Never downloads anything. The file is unpickled in full (``weights_only=False``: mmdet's
+    checkpoints carry metadata objects besides the weights), so load only files from a source you trust.
 
     Returns ``{"loaded": n, "missing": [...], "unexpected": [...], "mismatched": [(key, ckpt_shape,
     own_shape), ...]}``: missing = ours, not in the file (e.g. the FPN when its width differs); unexpected =
@@ -238,7 +238,7 @@ def load_encoder_checkpoint(encoder: nn.Module, path: str, prefixes=("img_backbo
     (e.g. FCOS3D's 256-channel FPN against D = 128), left at their initial values."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=False)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as e:
+    except Exception as e:  # whatever the unpickler makes of a foreign file (it raises many kinds)
         raise ValueError(f"cannot read checkpoint {path}: {e}") from e
     state = payload.get("state_dict", payload) if isinstance(payload, dict) else None
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
