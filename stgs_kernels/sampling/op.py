@@ -10,7 +10,6 @@ argument chooses how the backward forms the feature gradient (gathered per pixel
 from __future__ import annotations
 
 import math
-
 from typing import Optional, Sequence, Union
 
 import torch
