@@ -346,7 +346,7 @@ def test_rulebook_on_several_cores_equals_one_core(cores):
         nb = gaussian_neighbours(m, 0.5, pc, 5)
         # every field, the host ones (shape, bounds, counts) as tensors
         return [v if isinstance(v, torch.Tensor) else torch.tensor(v)
-                for v in (getattr(nb, f.name) for f in dataclasses.fields(nb))]
+                for v in (getattr(nb, f.name) for f in dataclasses.fields(nb) if f.init)]
 
     _bit_for_bit_on_cores(cores, run)
 

@@ -1,5 +1,7 @@
 """Gaussian submanifold convolution: both product paths against the dense conv3d reference."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -341,3 +343,48 @@ def test_bad_input(device):
         other = "cpu" if device.type == "cuda" else "cuda"
         with pytest.raises(ValueError, match="weight"):
             submanifold_conv3d(f, nb, w.to(other))
+
+
+def test_changed_rulebook_is_checked_before_use(device):
+    # the kernels index memory with the rulebook's tables unchecked: one written in place or rebuilt by hand
+    # after gaussian_neighbours() must raise (it used to crash the process), a consistent one must still work
+    m, f, w, _ = make(2, 120, 3, 2, 3, device, seed=9, duplicates=5)
+    f, w = f.detach(), w.detach()
+    expected = submanifold_conv3d(f, gaussian_neighbours(m, 0.5, PC, 3), w)
+
+    def refused(change, match):
+        nb = gaussian_neighbours(m, 0.5, PC, 3)
+        changed = change(nb)
+        nb = changed if isinstance(changed, type(nb)) else nb
+        with pytest.raises(ValueError, match=match):
+            submanifold_conv3d(f, nb, w)
+
+    refused(lambda nb: nb.nbr.fill_(10 ** 6), "reach 1000000")
+    refused(lambda nb: nb.slot.__setitem__(0, -2), "reach -2")
+    refused(lambda nb: nb.pair_in.__setitem__(-1, 240), "reach 240")  # a view of the pair table, N = 240
+    refused(lambda nb: nb.chunks.__setitem__((1, 0), 10 ** 6), "chunks")
+    refused(lambda nb: dataclasses.replace(nb, pair_out=torch.zeros(3, dtype=torch.int32, device=device)), "shape")
+    refused(lambda nb: dataclasses.replace(nb, rows=nb.rows.long()), "int32")
+    refused(lambda nb: dataclasses.replace(nb, offset_bounds=nb.offset_bounds[:-1] + (nb.offset_bounds[-1] + 64,)),
+            "pair_out has shape")
+    refused(lambda nb: dataclasses.replace(nb, offset_bounds=(1,) + nb.offset_bounds[1:]), "offset_bounds")
+    refused(lambda nb: dataclasses.replace(nb, num_gaussians=1000), "shape")
+    refused(lambda nb: dataclasses.replace(nb, tile_offset=nb.tile_offset.flip(0)), "tile_offset")
+    with torch.inference_mode():  # built in inference mode, then written there
+        nb = gaussian_neighbours(m, 0.5, PC, 3)
+        nb.representative.fill_(-7)
+        with pytest.raises(ValueError, match="reach -7"):
+            submanifold_conv3d(f, nb, w)
+    # in-range tables rebuilt by hand are checked and used; the untouched build is not checked again
+    nb = dataclasses.replace(gaussian_neighbours(m, 0.5, PC, 3), nbr=gaussian_neighbours(m, 0.5, PC, 3).nbr.clone())
+    for algorithm in ALGOS:
+        assert_close(submanifold_conv3d(f, nb, w, algorithm=algorithm), expected, rtol=1e-5, atol=1e-5)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    from stgs_kernels.sparse_conv import op
+
+    assert op._sealed(nb)
+    submanifold_conv3d(f, nb, w)
+    nb.nbr.add_(0)
+    assert not op._sealed(nb)
+    submanifold_conv3d(f, nb, w)  # checked, and sealed again
+    assert op._sealed(nb)

@@ -15,7 +15,7 @@ GEMMs on a GPU and holds more memory (BENCHMARKS.md has the figures). Gathers an
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Optional, Sequence
 
 import numpy as np
@@ -55,6 +55,10 @@ class GaussianNeighbours:
             offset, whole tiles (the implicit path's weight gradient).
         gemm_chunks: the same with at most ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's).
         rows: ``[N]`` int32 ``0 .. N - 1``.
+
+    The kernels index memory with these tables unchecked, so a rulebook whose tensors were changed after
+    :func:`gaussian_neighbours` built it (written in place, or fields replaced) is checked before use: a
+    convolution over one that no longer holds in-range, consistent tables raises ``ValueError``.
     """
 
     batch: int
@@ -72,6 +76,8 @@ class GaussianNeighbours:
     chunks: torch.Tensor
     gemm_chunks: torch.Tensor
     rows: torch.Tensor
+    # what the build left (see _sealed): the scalar fields and each tensor with its version counter
+    _seal: tuple = field(default=(), init=False, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
@@ -144,9 +150,19 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
     k = _kernel_size(kernel_size)
     origin, size, shape = _grid(grid_size, pc_range)
-    B, Kg, _ = means.shape
+    B = means.shape[0]
     if B * shape[0] * shape[1] * shape[2] >= 2 ** 63 - 1:
         raise ValueError(f"{B} batches of a {shape} grid are more cells than the rulebook's 64-bit voxel keys number")
+    # normal tensors even under inference mode: their version counters let a convolution see later changes
+    with torch.inference_mode(False):
+        nb = _build(means, k, origin, size, shape)
+    object.__setattr__(nb, "_seal", _seal_of(nb))
+    return nb
+
+
+def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple) -> GaussianNeighbours:
+    """The rulebook of ``means [B, K, 3]`` on the checked grid (see :func:`gaussian_neighbours`)."""
+    B, Kg, _ = means.shape
     N = B * Kg
     k3 = k ** 3
     dev = means.device
@@ -212,6 +228,76 @@ def _rulebook(nb: GaussianNeighbours) -> list:
     return [getattr(nb, f) for f in ops.Rulebook._fields]
 
 
+_SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape", "offset_bounds", "pair_count")
+
+
+def _seal_of(nb: GaussianNeighbours) -> tuple:
+    """The scalars, and each tensor with its version; () where one is an inference tensor (no version counter)."""
+    tensors = [getattr(nb, f) for f in ops.Rulebook._fields]
+    if any(t.is_inference() for t in tensors):
+        return ()
+    return tuple(getattr(nb, f) for f in _SCALARS), tuple((t, t._version) for t in tensors)
+
+
+def _sealed(nb: GaussianNeighbours) -> bool:
+    """Whether ``nb`` is as :func:`gaussian_neighbours` left it: the same scalars and tensor objects, none
+    written since (a tensor's version counter counts its in-place writes, its views' included)."""
+    if not nb._seal:
+        return False
+    scalars, tensors = nb._seal
+    return scalars == tuple(getattr(nb, f) for f in _SCALARS) and all(
+        getattr(nb, f) is t and t._version == v
+        for f, (t, v) in zip(ops.Rulebook._fields, tensors))
+
+
+def _check_rulebook(nb: GaussianNeighbours) -> None:
+    """Raise ``ValueError`` unless the tables of ``nb`` are ones the kernels can index safely: the shapes,
+    dtypes and device the build gives them, every row index in ``[-1, N)``, the offsets' pair ranges whole
+    tiles and the tile and chunk tables those ranges give. Runs only for a rulebook changed since its build
+    (on CUDA it reads the index ranges back: one synchronisation); seals it again when it passes."""
+    if torch.compiler.is_compiling() or _sealed(nb):
+        return
+
+    def bad(why: str):
+        return ValueError(f"the neighbours were changed after gaussian_neighbours() built them and {why}; "
+                          f"build them again")
+
+    sizes = (nb.batch, nb.num_gaussians, nb.kernel_size)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes) or nb.kernel_size % 2 == 0:
+        raise bad(f"batch, num_gaussians and kernel_size {sizes} are no longer sizes")
+    N, k3 = nb.batch * nb.num_gaussians, nb.kernel_size ** 3
+    bounds = nb.offset_bounds
+    if (not isinstance(bounds, tuple) or len(bounds) != k3 + 1 or not all(isinstance(b, int) for b in bounds)
+            or bounds[0] != 0 or any(b % G.PAIR_TILE for b in bounds) or any(a > b for a, b in zip(bounds, bounds[1:]))):
+        raise bad(f"offset_bounds is not {k3 + 1} rising multiples of {G.PAIR_TILE} from 0")
+    P = bounds[-1]
+    if not isinstance(nb.pair_count, int) or not 0 <= nb.pair_count <= P:
+        raise bad(f"pair_count {nb.pair_count!r} is not in [0, {P}]")
+    shapes = {"slot": (N,), "nbr": (N, k3), "representative": (N,), "rows": (N,), "pair_out": (P,), "pair_in": (P,)}
+    b = np.asarray(bounds, dtype=np.int64)
+    expected = dict(zip(("tile_offset", "chunks", "gemm_chunks"),
+                        _offset_tables(b, np.diff(b) // G.PAIR_TILE, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
+                                       "cpu")[1:]))
+    for f in ops.Rulebook._fields:
+        t = getattr(nb, f)
+        if not isinstance(t, torch.Tensor) or t.dtype != torch.int32 or not t.is_contiguous():
+            raise bad(f"{f} is not a contiguous int32 tensor")
+        if t.device != nb.device:
+            raise bad(f"{f} is on {t.device}, slot on {nb.device}")
+        want = tuple(expected[f].shape) if f in expected else shapes[f]
+        if tuple(t.shape) != want:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not {want}")
+    index = torch.cat([getattr(nb, f).reshape(-1) for f in shapes])
+    if index.numel():
+        lo, hi = torch.stack(torch.aminmax(index)).tolist()
+        if lo < -1 or hi >= N:
+            raise bad(f"its row indices reach {lo if lo < -1 else hi}, outside [-1, {N})")
+    for f, e in expected.items():
+        if not torch.equal(getattr(nb, f).cpu(), e):
+            raise bad(f"{f} no longer matches offset_bounds")
+    object.__setattr__(nb, "_seal", _seal_of(nb))
+
+
 # ----------------------------------------------------------------------------------------------------
 # public
 
@@ -245,6 +331,7 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
     """
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
+    _check_rulebook(neighbours)
     check_float("features", features)
     check_float("weight", weight)
     B, Kg = neighbours.batch, neighbours.num_gaussians
