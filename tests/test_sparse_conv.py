@@ -198,7 +198,7 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
 def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates):
     # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops)
     from stgs_kernels.sparse_conv import gemm_kernels as G
-    from stgs_kernels.sparse_conv.op import PAIRS_PER_CHUNK
+    from stgs_kernels.sparse_conv.rulebook import PAIRS_PER_CHUNK
 
     m = make(B, K, 1, 1, k, device, seed=K, duplicates=duplicates)[0]
     nb = gaussian_neighbours(m, 0.5, PC, k)
@@ -301,10 +301,10 @@ def test_torch_compile_and_opcheck(device):
     fn = torch.compile(lambda a, b: submanifold_conv3d(a, nb, b), backend="aot_eager", fullgraph=True)
     assert_close(fn(f.detach(), w.detach()), submanifold_conv3d(f.detach(), nb, w.detach()), rtol=1e-6, atol=1e-6)
     # the custom op (rulebook as one Tensor[] argument): schema, fake tensor and autograd registration
-    from stgs_kernels.sparse_conv import op
+    from stgs_kernels.sparse_conv import op, rulebook
 
     for algorithm in op.ALGORITHMS.values():
-        args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), op._rulebook(nb),
+        args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), rulebook.rulebook_tensors(nb),
                 list(nb.offset_bounds), algorithm)
         torch.library.opcheck(op.ops._subm_conv.op, args)
 
@@ -380,11 +380,11 @@ def test_changed_rulebook_is_checked_before_use(device):
     for algorithm in ALGOS:
         assert_close(submanifold_conv3d(f, nb, w, algorithm=algorithm), expected, rtol=1e-5, atol=1e-5)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
-    from stgs_kernels.sparse_conv import op
+    from stgs_kernels.sparse_conv import rulebook
 
-    assert op._sealed(nb)
+    assert rulebook._sealed(nb)
     submanifold_conv3d(f, nb, w)
     nb.nbr.add_(0)
-    assert not op._sealed(nb)
+    assert not rulebook._sealed(nb)
     submanifold_conv3d(f, nb, w)  # checked, and sealed again
-    assert op._sealed(nb)
+    assert rulebook._sealed(nb)

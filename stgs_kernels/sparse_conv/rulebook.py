@@ -1,0 +1,290 @@
+"""The rulebook of the Gaussian submanifold convolution: :class:`GaussianNeighbours` and its build
+:func:`gaussian_neighbours` (Warp kernels in ``kernels.py``), the checks of its arguments, and the check that a
+rulebook changed after its build still holds tables the convolution's kernels can index safely.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from .. import _warp
+from .._checks import check_float, compute_dtype
+from ..grid import MAX_AXIS_VOXELS
+from . import custom_ops as ops
+from . import gemm_kernels as G
+from . import kernels as K
+
+PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
+
+
+@dataclass(frozen=True)
+class GaussianNeighbours:
+    """Rulebook of one set of Gaussian means (reusable by every convolution over the same means).
+
+    Attributes (N = batch * num_gaussians, k3 = kernel_size ** 3, P = number of (Gaussian, offset) pairs
+    that meet an occupied voxel):
+        batch, num_gaussians, kernel_size: sizes.
+        grid_shape: (X, Y, Z) voxels.
+        slot: ``[N]`` int32, row of the Gaussian's voxel in a voxel table, -1 for dropped Gaussians
+            (mean outside ``pc_range`` or not finite).
+        nbr: ``[N, k3]`` int32, slot of the voxel at each kernel offset from the Gaussian's voxel, or -1.
+        representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is (-1 for rows that are
+            no voxel's slot).
+        pair_out, pair_in: ``[P_pad]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset, each
+            offset's group padded with -1 (in both) to a multiple of ``gemm_kernels.PAIR_TILE`` pairs.
+        offset_bounds: ``k3 + 1`` ints, the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
+        pair_count: P, the number of real pairs (``num_pairs``).
+        tile_offset: ``[P_pad / PAIR_TILE]`` int32, the offset of each tile of pairs.
+        chunks: ``[3, n]`` int32 (first pair, end pair, offset) of runs of at most 256 (padded) pairs of one
+            offset, whole tiles (the implicit path's weight gradient).
+        gemm_chunks: the same with at most ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's).
+        rows: ``[N]`` int32 ``0 .. N - 1``.
+
+    The kernels index memory with these tables unchecked, so a rulebook whose tensors were changed after
+    :func:`gaussian_neighbours` built it (written in place, or fields replaced) is checked before use: a
+    convolution over one that no longer holds in-range, consistent tables raises ``ValueError``.
+    """
+
+    batch: int
+    num_gaussians: int
+    kernel_size: int
+    grid_shape: tuple
+    slot: torch.Tensor
+    nbr: torch.Tensor
+    representative: torch.Tensor
+    pair_out: torch.Tensor
+    pair_in: torch.Tensor
+    offset_bounds: tuple
+    pair_count: int
+    tile_offset: torch.Tensor
+    chunks: torch.Tensor
+    gemm_chunks: torch.Tensor
+    rows: torch.Tensor
+    # what the build left (see _sealed): the scalar fields and each tensor with its version counter
+    _seal: tuple = field(default=(), init=False, repr=False, compare=False)
+
+    @property
+    def device(self) -> torch.device:
+        return self.slot.device
+
+    @property
+    def num_pairs(self) -> int:
+        return self.pair_count
+
+
+def _triple(name: str, v, cast) -> tuple:
+    if isinstance(v, (int, float)):
+        v = (v, v, v)
+    try:
+        t = tuple(cast(x) for x in v)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number or 3 numbers, got {v!r}") from None
+    if len(t) != 3:
+        raise ValueError(f"{name} must be a number or 3 numbers, got {v!r}")
+    return t
+
+
+def check_grid(grid_size, pc_range) -> tuple[tuple, tuple, tuple]:
+    """The grid's origin, voxel size and voxels per axis (3 each) from ``grid_size`` and ``pc_range``, or
+    ``ValueError``."""
+    size = _triple("grid_size", grid_size, float)
+    if not all(s > 0 for s in size):
+        raise ValueError(f"grid_size must be positive, got {grid_size!r}")
+    try:
+        rng = tuple(float(x) for x in pc_range)
+    except (TypeError, ValueError):
+        raise ValueError(f"pc_range must be 6 numbers [x0, y0, z0, x1, y1, z1], got {pc_range!r}") from None
+    if len(rng) != 6 or not all(rng[i + 3] > rng[i] for i in range(3)):
+        raise ValueError(f"pc_range must be [x0, y0, z0, x1, y1, z1] with x1 > x0 etc., got {pc_range!r}")
+    # GaussianFormer's spatial shape: int((max - min) / grid_size) per axis
+    shape = tuple(int((rng[i + 3] - rng[i]) / size[i] + 1e-6) for i in range(3))
+    if not all(s >= 1 for s in shape):
+        raise ValueError(f"pc_range {pc_range!r} holds no voxel of size {grid_size!r}")
+    if max(shape) > MAX_AXIS_VOXELS:
+        raise ValueError(f"pc_range {pc_range!r} and grid_size {grid_size!r} give {shape} voxels per axis: at most "
+                         f"{MAX_AXIS_VOXELS} fit the rulebook's 32-bit voxel coordinates")
+    return rng[:3], size, shape
+
+
+def check_kernel_size(kernel_size) -> int:
+    """The odd cube size from ``k`` or ``(k, k, k)``, or ``ValueError``."""
+    if isinstance(kernel_size, (tuple, list)):
+        if len(set(kernel_size)) != 1 or len(kernel_size) != 3:
+            raise ValueError(f"kernel_size must be one odd integer (a cube), got {kernel_size!r}")
+        kernel_size = kernel_size[0]
+    if isinstance(kernel_size, bool) or not isinstance(kernel_size, int) or kernel_size < 1 or kernel_size % 2 == 0:
+        raise ValueError(f"kernel_size must be an odd integer >= 1, got {kernel_size!r}")
+    return kernel_size
+
+
+def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float], kernel_size: int = 5) -> GaussianNeighbours:
+    """Build the rulebook of a submanifold convolution over Gaussian means.
+
+    Args:
+        means: ``[B, K, 3]`` Gaussian centres (metres, same frame as ``pc_range``).
+        grid_size: voxel size (one number or three).
+        pc_range: ``[x0, y0, z0, x1, y1, z1]``; the grid has ``int((x1 - x0) / grid_size)`` voxels per axis
+            (GaussianFormer's spatial shape), voxel index ``floor((m - x0) / grid_size)``.
+        kernel_size: odd cube size (GaussianFormer: 5).
+
+    Gaussians whose mean is outside the grid or not finite are *dropped*: they occupy no voxel, see none,
+    and their convolution output is 0. Batches never see each other. Memory is O(B K k^3) int32.
+    The build synchronises with the GPU once (to size the pair list); reuse the result for every
+    convolution over the same means.
+    """
+    check_float("means", means)
+    if means.dim() != 3 or means.shape[-1] != 3:
+        raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
+    k = check_kernel_size(kernel_size)
+    origin, size, shape = check_grid(grid_size, pc_range)
+    B = means.shape[0]
+    if B * shape[0] * shape[1] * shape[2] >= 2 ** 63 - 1:
+        raise ValueError(f"{B} batches of a {shape} grid are more cells than the rulebook's 64-bit voxel keys number")
+    # normal tensors even under inference mode: their version counters let a convolution see later changes
+    with torch.inference_mode(False):
+        nb = _build(means, k, origin, size, shape)
+    object.__setattr__(nb, "_seal", _seal_of(nb))
+    return nb
+
+
+def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple) -> GaussianNeighbours:
+    """The rulebook of ``means [B, K, 3]`` on the checked grid (see :func:`gaussian_neighbours`)."""
+    B, Kg, _ = means.shape
+    N = B * Kg
+    k3 = k ** 3
+    dev = means.device
+    dt = compute_dtype(means)
+    m = means.detach().to(dt).reshape(N, 3).contiguous()
+    coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
+    keys = torch.empty(N, dtype=torch.int64, device=dev)
+    slot = torch.empty(N, dtype=torch.int32, device=dev)
+    nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
+    # rank[o, i]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order),
+    # the kernel's 0/1 flags summed along each offset's row in place (a scan of contiguous rows on either device)
+    rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
+    representative = torch.empty(N, dtype=torch.int32, device=dev)
+    rows = torch.empty(N, dtype=torch.int32, device=dev)
+    if N > 0:
+        grid = _warp.grid_arg(origin, size, shape, dt)
+        _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
+        sorted_keys, order = torch.sort(keys)
+        _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
+                     [coords, keys, sorted_keys, order, Kg, k, grid, 0, slot, nbr, rank, representative, rows],
+                     like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
+        rank.cumsum_(1)
+    # the one synchronisation
+    counts = rank[:, -1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
+    # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
+    tiles = -(-counts // G.PAIR_TILE)
+    bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
+    # the small tables, made on the host and copied to the device in one transfer
+    starts, tile_offset, chunks, gemm_chunks = _offset_tables(bounds, tiles, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
+                                                              dev)
+    pairs = torch.full((2, int(bounds[-1])), -1, dtype=torch.int32, device=dev)
+    pair_out, pair_in = pairs[0], pairs[1]
+    if N > 0:
+        _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, 0, pair_out, pair_in], like=m, split="first")
+    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in,
+                              tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, rows)
+
+
+def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
+    """``[3, n]`` int64 (first pair, end pair, offset) of the runs of at most ``size`` pairs of one offset, each
+    offset's pairs ``first[o]:end[o]`` cut from its start (host arrays ``[k3]``; vectorised, since a Python loop
+    over thousands of runs would cost the host milliseconds a build)."""
+    per_offset = (end - first + size - 1) // size
+    offset = np.repeat(np.arange(per_offset.size), per_offset)
+    before = np.cumsum(per_offset) - per_offset  # runs of the offsets before each
+    a = first[offset] + (np.arange(offset.size) - before[offset]) * size
+    return np.stack([a, np.minimum(a + size, end[offset]), offset])
+
+
+def _offset_tables(bounds: np.ndarray, tiles: np.ndarray, sizes, dev) -> list:
+    """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
+    for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); from the host arrays
+    ``bounds [k3 + 1]`` and ``tiles [k3]`` (int64), copied in one transfer."""
+    first, end = bounds[:-1], bounds[1:]
+    tile_offset = np.repeat(np.arange(first.size), tiles)
+    parts = [first, tile_offset] + [_runs(first, end, size) for size in sizes]
+    table = torch.from_numpy(np.concatenate([part.reshape(-1) for part in parts]).astype(np.int32)).to(dev)
+    out = list(table.split([part.size for part in parts]))
+    return out[:2] + [piece.reshape(3, -1) for piece in out[2:]]
+
+
+def rulebook_tensors(nb: GaussianNeighbours) -> list:
+    """The tensors of ``nb`` the custom ops take (``custom_ops.Rulebook`` order)."""
+    return [getattr(nb, f) for f in ops.Rulebook._fields]
+
+
+_SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape", "offset_bounds", "pair_count")
+
+
+def _seal_of(nb: GaussianNeighbours) -> tuple:
+    """The scalars, and each tensor with its version; () where one is an inference tensor (no version counter)."""
+    tensors = [getattr(nb, f) for f in ops.Rulebook._fields]
+    if any(t.is_inference() for t in tensors):
+        return ()
+    return tuple(getattr(nb, f) for f in _SCALARS), tuple((t, t._version) for t in tensors)
+
+
+def _sealed(nb: GaussianNeighbours) -> bool:
+    """Whether ``nb`` is as :func:`gaussian_neighbours` left it: the same scalars and tensor objects, none
+    written since (a tensor's version counter counts its in-place writes, its views' included)."""
+    if not nb._seal:
+        return False
+    scalars, tensors = nb._seal
+    return scalars == tuple(getattr(nb, f) for f in _SCALARS) and all(
+        getattr(nb, f) is t and t._version == v
+        for f, (t, v) in zip(ops.Rulebook._fields, tensors))
+
+
+def check_rulebook(nb: GaussianNeighbours) -> None:
+    """Raise ``ValueError`` unless the tables of ``nb`` are ones the kernels can index safely: the shapes,
+    dtypes and device the build gives them, every row index in ``[-1, N)``, the offsets' pair ranges whole
+    tiles and the tile and chunk tables those ranges give. Runs only for a rulebook changed since its build
+    (on CUDA it reads the index ranges back: one synchronisation); seals it again when it passes."""
+    if torch.compiler.is_compiling() or _sealed(nb):
+        return
+
+    def bad(why: str):
+        return ValueError(f"the neighbours were changed after gaussian_neighbours() built them and {why}; "
+                          f"build them again")
+
+    sizes = (nb.batch, nb.num_gaussians, nb.kernel_size)
+    if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes) or nb.kernel_size % 2 == 0:
+        raise bad(f"batch, num_gaussians and kernel_size {sizes} are no longer sizes")
+    N, k3 = nb.batch * nb.num_gaussians, nb.kernel_size ** 3
+    bounds = nb.offset_bounds
+    if (not isinstance(bounds, tuple) or len(bounds) != k3 + 1 or not all(isinstance(b, int) for b in bounds)
+            or bounds[0] != 0 or any(b % G.PAIR_TILE for b in bounds) or any(a > b for a, b in zip(bounds, bounds[1:]))):
+        raise bad(f"offset_bounds is not {k3 + 1} rising multiples of {G.PAIR_TILE} from 0")
+    P = bounds[-1]
+    if not isinstance(nb.pair_count, int) or not 0 <= nb.pair_count <= P:
+        raise bad(f"pair_count {nb.pair_count!r} is not in [0, {P}]")
+    shapes = {"slot": (N,), "nbr": (N, k3), "representative": (N,), "rows": (N,), "pair_out": (P,), "pair_in": (P,)}
+    b = np.asarray(bounds, dtype=np.int64)
+    expected = dict(zip(("tile_offset", "chunks", "gemm_chunks"),
+                        _offset_tables(b, np.diff(b) // G.PAIR_TILE, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
+                                       "cpu")[1:]))
+    for f in ops.Rulebook._fields:
+        t = getattr(nb, f)
+        if not isinstance(t, torch.Tensor) or t.dtype != torch.int32 or not t.is_contiguous():
+            raise bad(f"{f} is not a contiguous int32 tensor")
+        if t.device != nb.device:
+            raise bad(f"{f} is on {t.device}, slot on {nb.device}")
+        want = tuple(expected[f].shape) if f in expected else shapes[f]
+        if tuple(t.shape) != want:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not {want}")
+    index = torch.cat([getattr(nb, f).reshape(-1) for f in shapes])
+    if index.numel():
+        lo, hi = torch.stack(torch.aminmax(index)).tolist()
+        if lo < -1 or hi >= N:
+            raise bad(f"its row indices reach {lo if lo < -1 else hi}, outside [-1, {N})")
+    for f, e in expected.items():
+        if not torch.equal(getattr(nb, f).cpu(), e):
+            raise bad(f"{f} no longer matches offset_bounds")
+    object.__setattr__(nb, "_seal", _seal_of(nb))
