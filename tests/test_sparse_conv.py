@@ -363,6 +363,7 @@ def test_changed_rulebook_is_checked_before_use(device):
     refused(lambda nb: nb.slot.__setitem__(0, -2), "reach -2")
     refused(lambda nb: nb.pair_in.__setitem__(-1, 240), "reach 240")  # a view of the pair table, N = 240
     refused(lambda nb: nb.chunks.__setitem__((1, 0), 10 ** 6), "chunks")
+    refused(lambda nb: setattr(nb.slot, "data", torch.full_like(nb.slot, 300)), "reach 300")  # no version bump
     refused(lambda nb: dataclasses.replace(nb, pair_out=torch.zeros(3, dtype=torch.int32, device=device)), "shape")
     refused(lambda nb: dataclasses.replace(nb, rows=nb.rows.long()), "int32")
     refused(lambda nb: dataclasses.replace(nb, offset_bounds=nb.offset_bounds[:-1] + (nb.offset_bounds[-1] + 64,)),

@@ -64,7 +64,7 @@ class GaussianNeighbours:
     chunks: torch.Tensor
     gemm_chunks: torch.Tensor
     rows: torch.Tensor
-    # what the build left (see _sealed): the scalar fields and each tensor with its version counter
+    # what the build left (see _sealed): the scalar fields, each tensor with its version counter and address
     _seal: tuple = field(default=(), init=False, repr=False, compare=False)
 
     @property
@@ -224,22 +224,24 @@ _SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape", "offset_bound
 
 
 def _seal_of(nb: GaussianNeighbours) -> tuple:
-    """The scalars, and each tensor with its version; () where one is an inference tensor (no version counter)."""
+    """The scalars, and each tensor with its version, address and shape; () where one is an inference tensor (no
+    version counter)."""
     tensors = [getattr(nb, f) for f in ops.Rulebook._fields]
     if any(t.is_inference() for t in tensors):
         return ()
-    return tuple(getattr(nb, f) for f in _SCALARS), tuple((t, t._version) for t in tensors)
+    return tuple(getattr(nb, f) for f in _SCALARS), tuple((t, t._version, t.data_ptr(), t.shape) for t in tensors)
 
 
 def _sealed(nb: GaussianNeighbours) -> bool:
     """Whether ``nb`` is as :func:`gaussian_neighbours` left it: the same scalars and tensor objects, none
-    written since (a tensor's version counter counts its in-place writes, its views' included)."""
+    written since (a tensor's version counter counts its in-place writes, its views' included) nor given other
+    memory (``t.data = ...``, which the counter misses)."""
     if not nb._seal:
         return False
     scalars, tensors = nb._seal
     return scalars == tuple(getattr(nb, f) for f in _SCALARS) and all(
-        getattr(nb, f) is t and t._version == v
-        for f, (t, v) in zip(ops.Rulebook._fields, tensors))
+        getattr(nb, f) is t and t._version == v and t.data_ptr() == ptr and t.shape == shape
+        for f, (t, v, ptr, shape) in zip(ops.Rulebook._fields, tensors))
 
 
 def check_rulebook(nb: GaussianNeighbours) -> None:
