@@ -8,7 +8,8 @@ import torch
 import warp as wp
 
 from stgs_kernels import _warp
-from stgs_kernels.splat import kernels as K
+from stgs_kernels.splat import covariance_kernels as K
+from stgs_kernels.splat import support_kernels as S
 
 
 @pytest.fixture(autouse=True)
@@ -139,7 +140,7 @@ def test_a_first_launch_with_broadcast_inputs(device, monkeypatch):
 
 def test_a_replay_takes_a_new_grid_and_keeps_the_same_one(device):
     """Grid structs (``_warp.grid_arg``) are packed anew only when the replay gets another grid object."""
-    kernel = _warp.concrete_kernel(K.support_kernel, torch.float32)
+    kernel = _warp.concrete_kernel(S.support_kernel, torch.float32)
     means = torch.tensor([[2.3, 2.3, 2.3]], device=device)
     inv_cov = torch.tensor([[4.0, 0.0, 0.0, 4.0, 0.0, 4.0]], device=device)
     radius, valid = means.new_empty(0), torch.ones(1, dtype=torch.bool, device=device)

@@ -1,7 +1,8 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
 ``stgs::finite_rows``, ``stgs::gaussian_weights``, ``stgs::splat_support``, ``stgs::splat_forward``,
 ``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd: each only sizes its
-outputs and launches the Warp kernels of ``kernels.py`` (and ``weight_kernels.py``, ``gather_kernels.py``).
+outputs and launches the Warp kernels of the ``*_kernels.py`` modules beside it (covariance, weights, support
+boxes, scatter, gather, finish).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
 
@@ -13,8 +14,11 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
+from . import covariance_kernels as C
+from . import finish_kernels as F
 from . import gather_kernels as G
-from . import kernels as K
+from . import scatter_kernels as K
+from . import support_kernels as S
 from . import weight_kernels as W
 
 
@@ -34,7 +38,7 @@ def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale
     out = _empty(scales, scales.shape[0], 6)
     if scales.shape[0] > 0:
         _warp.launch(
-            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
+            _warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype),
             scales.shape[0],
             [scales, rotations, _scalar(scales.dtype, min_scale), out],
             like=scales,
@@ -58,7 +62,7 @@ def _inverse_covariance_backward(
         out = scales.new_empty(n, 6)
         ms = _scalar(scales.dtype, min_scale)
         _warp.launch(
-            _warp.concrete_kernel(K.inverse_covariance_kernel, scales.dtype),
+            _warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype),
             n,
             [scales, rotations, ms, out],
             like=scales,
@@ -99,7 +103,7 @@ def _sqrt_det(inv_cov: torch.Tensor) -> torch.Tensor:
     out = _empty(inv_cov, n)
     if n > 0:
         dt = inv_cov.dtype
-        _warp.launch(_warp.concrete_kernel(K.sqrt_det_kernel, dt), n,
+        _warp.launch(_warp.concrete_kernel(C.sqrt_det_kernel, dt), n,
                      [inv_cov, _scalar(dt, torch.finfo(dt).tiny), out], like=inv_cov)
     return out
 
@@ -115,7 +119,7 @@ def _sqrt_det_backward(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tenso
     out = _empty(inv_cov, *inv_cov.shape)
     if n > 0:
         dt = inv_cov.dtype
-        _warp.launch(_warp.concrete_kernel(K.sqrt_det_backward_kernel, dt), n,
+        _warp.launch(_warp.concrete_kernel(C.sqrt_det_backward_kernel, dt), n,
                      [inv_cov, _scalar(dt, torch.finfo(dt).tiny), _dense(grad), out], like=inv_cov)
     return out
 
@@ -261,7 +265,7 @@ def _splat_support(
     if n > 0:
         dt = means.dtype
         _warp.launch(
-            _warp.concrete_kernel(K.support_kernel, means.dtype),
+            _warp.concrete_kernel(S.support_kernel, means.dtype),
             n,
             [
                 means,
@@ -331,7 +335,7 @@ def _splat_forward(
     max_tiles: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``lin [batch, X*Y*Z, C]`` and ``log_t [batch, X*Y*Z]``. ``tile`` 0: every Gaussian scattered with atomics
-    (``kernels.splat_forward_kernel``); ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis,
+    (``scatter_kernels.splat_forward_kernel``); ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis,
     Gaussians meeting more than ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
     n, channels = feats.shape
     num_voxels = shape[0] * shape[1] * shape[2]
@@ -458,7 +462,7 @@ def _finish_channels(t: torch.Tensor, channels: int) -> int:
 def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
                           fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``lin [V, C + 2]`` (per voxel ``sum p c``, ``sum p``, ``sum g``), ``log_t [V]`` -> ``occupancy [V]``,
-    ``semantics [V, C]`` (``kernels.probabilistic_finish_kernel``; ``fallback [C]`` where ``sum p <= eps``, or
+    ``semantics [V, C]`` (``finish_kernels.probabilistic_finish_kernel``; ``fallback [C]`` where ``sum p <= eps``, or
     empty for ``1 / C``), every element stored. No gradient flows to ``fallback``."""
     v, channels = lin.shape[0], lin.shape[1] - 2
     occupancy = _empty(lin, v)
@@ -466,7 +470,7 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
     if v > 0:
         dt = lin.dtype
         per_thread = _finish_channels(lin, channels)
-        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_kernel, dt), v * -(-channels // per_thread),
+        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_kernel, dt), v * -(-channels // per_thread),
                      [lin, log_t, _scalar(dt, eps), fallback, per_thread, 0, occupancy, semantics], like=lin,
                      split="first")  # each voxel's elements stored by its threads: on the CPU, on every core
     return occupancy, semantics
@@ -484,7 +488,7 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     grad_log_t = _empty(log_t, log_t.shape[0])
     if lin.shape[0] > 0:
         dt = lin.dtype
-        _warp.launch(_warp.concrete_kernel(K.probabilistic_finish_backward_kernel, dt), lin.shape[0],
+        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt), lin.shape[0],
                      [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics), 0,
                       grad_lin, grad_log_t], like=lin, split="first")
     return grad_lin, grad_log_t

@@ -3,13 +3,13 @@
 The grid is cut into cubic *tiles* of ``tile`` voxels per axis (the last ones along an axis may be partial),
 numbered per batch entry x-major, z fastest: ``t = b * tiles_per_batch + (tx * nty + ty) * ntz + tz``
 (:func:`tile_index`). A
-Gaussian whose support box (from ``kernels.support_kernel``) meets at most ``max_tiles`` tiles is *binned*: its
+Gaussian whose support box (from ``support_kernels.support_kernel``) meets at most ``max_tiles`` tiles is *binned*: its
 index is listed under every tile its box meets (``tile_bins_kernel``, a count pass and a fill pass around a
 ``cumsum``). The lists of all tiles are stored back to back in ``lists``,
 tile t's at ``[tile_end[t] - tile_count[t], tile_end[t])`` (``tile_end`` the inclusive prefix sum of the counts).
 Every voxel then sums the Gaussians of its tile's list whose box holds it, in registers, and stores the sums
 (each output element written once, no atomics). A Gaussian meeting more tiles is left to the scattering kernel
-(``kernels.splat_forward_kernel``), which adds it on top with atomics; ``large_chunks`` holds its chunk count
+(``scatter_kernels.splat_forward_kernel``), which adds it on top with atomics; ``large_chunks`` holds its chunk count
 (0 for every binned or empty Gaussian) for that kernel's prefix sum.
 
 The sums are the scattering kernel's (same terms, same ``g``), up to float summation order (a list's order is
@@ -25,7 +25,7 @@ import warp as wp
 from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP
 from ..grid_kernels import GRIDS, cell_index, in_grid
-from .kernels import centre_minus, mahalanobis
+from .scatter_kernels import centre_minus, mahalanobis
 
 
 @wp.func

@@ -192,7 +192,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
     prob = mode == "probabilistic"
     if prob and sqrt_det is None:
-        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see kernels.sqrt_det_kernel)
+        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see covariance_kernels.sqrt_det_kernel)
     norm = sqrt_det.reshape(N) if prob else op.new_empty(0)
     F, geo, v = ops._gaussian_weights(op, f, norm, flags, more, prob, bool(prob and opacity_in_geometry))
     box, chunk_end = ops._splat_support(

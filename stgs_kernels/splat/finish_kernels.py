@@ -1,0 +1,105 @@
+"""Warp kernels that finish the probabilistic splat: each voxel's occupancy ``1 - exp(log_t)`` and semantics
+``(sum p c) / (sum p)`` from its splatted sums (a fallback row where ``sum p`` is at most ``eps``), and their
+gradient back to those sums.
+
+Generic in the float type (float32 in production, float64 for gradient checks).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+
+
+@wp.kernel(enable_backward=False)
+def probabilistic_finish_kernel(
+    lin: wp.array2d(dtype=Any),
+    log_t: wp.array(dtype=Any),
+    eps: Any,
+    fallback: wp.array(dtype=Any),
+    per_thread: int,
+    first: int,
+    occupancy: wp.array(dtype=Any),
+    semantics: wp.array2d(dtype=Any),
+):
+    """The probabilistic mode's outputs from a voxel's sums (``lin`` rows ``(sum p c, sum p, sum g)``):
+    ``occupancy = 1 - exp(log_t)``, ``semantics = (sum p c) / sum p`` where ``sum p > eps``, else ``fallback``
+    (``[C]``), or ``1 / C`` where ``fallback`` is empty. Thread ``tid`` -> (voxel, block of ``per_thread``
+    channels), the block fastest: with one channel per thread (the GPU) neighbouring threads read and write
+    neighbouring elements of a voxel's row; with all C (the CPU) a thread does its whole voxel. The
+    thread of each voxel's first block writes its occupancy. Thread i is ``wp.tid() + first``."""
+    tid = wp.tid() + first
+    n_chan = semantics.shape[1]
+    blocks = (n_chan + per_thread - 1) / per_thread
+    v = tid / blocks
+    c0 = (tid - v * blocks) * per_thread
+    c1 = wp.min(c0 + per_thread, n_chan)
+    one = type(eps)(1.0)
+    if c0 == 0:
+        occupancy[v] = one - wp.exp(log_t[v])
+    den = lin[v, n_chan]
+    if den > eps:
+        inv = one / den
+        for c in range(c0, c1):
+            semantics[v, c] = lin[v, c] * inv
+    elif fallback.shape[0] > 0:
+        for c in range(c0, c1):
+            semantics[v, c] = fallback[c]
+    else:
+        uniform = one / type(eps)(n_chan)
+        for c in range(c0, c1):
+            semantics[v, c] = uniform
+
+
+@wp.kernel(enable_backward=False)
+def probabilistic_finish_backward_kernel(
+    lin: wp.array2d(dtype=Any),
+    log_t: wp.array(dtype=Any),
+    eps: Any,
+    grad_occupancy: wp.array(dtype=Any),
+    grad_semantics: wp.array2d(dtype=Any),
+    first: int,
+    grad_lin: wp.array2d(dtype=Any),
+    grad_log_t: wp.array(dtype=Any),
+):
+    """Gradient of :func:`probabilistic_finish_kernel`: ``d log_t = -exp(log_t) d occupancy``; where
+    ``sum p > eps``, ``d (sum p c) = d semantics / sum p`` and ``d sum p = -sum_c d semantics_c (sum p c) /
+    (sum p)^2``; zero elsewhere and for the ``sum g`` channel. A thread per voxel, voxel ``wp.tid() + first``."""
+    v = wp.tid() + first
+    n_chan = grad_semantics.shape[1]
+    zero = type(eps)(0.0)
+    one = type(eps)(1.0)
+    grad_log_t[v] = -wp.exp(log_t[v]) * grad_occupancy[v]
+    den = lin[v, n_chan]
+    gden = zero
+    if den > eps:
+        inv = one / den
+        for c in range(n_chan):
+            g = grad_semantics[v, c] * inv
+            grad_lin[v, c] = g
+            gden -= g * lin[v, c]
+        gden *= inv
+    else:
+        for c in range(n_chan):
+            grad_lin[v, c] = zero
+    grad_lin[v, n_chan] = gden
+    grad_lin[v, n_chan + 1] = zero
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a1 = wp.array(dtype=scalar)
+        a2 = wp.array2d(dtype=scalar)
+        a3 = wp.array3d(dtype=scalar)
+        register(probabilistic_finish_kernel, scalar,
+                 {"lin": a2, "log_t": a1, "eps": scalar, "fallback": a1, "per_thread": int, "occupancy": a1,
+                  "semantics": a2})
+        register(probabilistic_finish_backward_kernel, scalar,
+                 {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2,
+                  "grad_lin": a2, "grad_log_t": a1})
+
+_register_overloads()
