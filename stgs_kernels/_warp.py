@@ -479,10 +479,10 @@ _cuda_launch = _recorded_launch
 # the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too)
 KERNEL_MODULES = {
     "cpu": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-            "splat.finish_kernels", "sampling.kernels", "sampling.backward_kernels", "sampling.order_kernels",
-            "sparse_conv.kernels", "render.kernels"),
+            "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels",
+            "sampling.order_kernels", "sparse_conv.kernels", "render.kernels"),
     "cuda": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-             "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels",
+             "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
              "sampling.backward_kernels", "sampling.feature_grad_kernels", "sampling.order_kernels",
              "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
 }

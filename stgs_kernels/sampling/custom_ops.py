@@ -1,8 +1,9 @@
 """The registered torch custom ops of the deformable sampling (``stgs::sample_forward``,
 ``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the query rows' sort
-keys ``stgs::query_keys``) with their fake tensors and autograd: each sizes its outputs
-and launches the Warp kernels (forward and projection in ``kernels.py``, the backward in ``backward_kernels.py``,
-the gathered feature gradient in ``feature_grad_kernels.py``, the keys in ``order_kernels.py``).
+keys ``stgs::query_keys``) with their fake tensors and autograd: each sizes its outputs and launches the Warp
+kernels (the forward in ``kernels.py``, the projection in ``projection_kernels.py``, the backward in
+``backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``, the keys in
+``order_kernels.py``).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
 
@@ -19,6 +20,7 @@ from . import backward_kernels as BK
 from . import feature_grad_kernels as FK
 from . import kernels as K
 from . import order_kernels as OK
+from . import projection_kernels as PK
 
 
 _dense = _warp.dense
@@ -322,7 +324,7 @@ def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size
         dt = points.dtype
         batch = cams.shape[0] // num_cams
         _warp.launch(
-            _warp.concrete_kernel(K.project_kernel, dt),
+            _warp.concrete_kernel(PK.project_kernel, dt),
             R * num_cams,
             [points, cams, R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
              _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), 0, pixels, visible],
@@ -347,7 +349,7 @@ def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: tor
         dt = points.dtype
         batch = cams.shape[0] // num_cams
         _warp.launch(
-            _warp.concrete_kernel(K.project_backward_kernel, dt),
+            _warp.concrete_kernel(PK.project_backward_kernel, dt),
             R,
             [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps), 0,
              grad_points],
