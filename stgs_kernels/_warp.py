@@ -476,11 +476,12 @@ _cuda_launch = _recorded_launch
 
 
 # the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on
-# the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too)
+# the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too; the splat's
+# gathering forward runs on a CPU of several threads)
 KERNEL_MODULES = {
     "cpu": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-            "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels",
-            "sampling.order_kernels", "sparse_conv.kernels", "render.kernels"),
+            "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
+            "sampling.backward_kernels", "sampling.order_kernels", "sparse_conv.kernels", "render.kernels"),
     "cuda": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
              "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
              "sampling.backward_kernels", "sampling.feature_grad_kernels", "sampling.order_kernels",

@@ -8,7 +8,7 @@ Two public entries:
 * :func:`splat_gaussians_cov` takes a precomputed inverse covariance.
 
 Both end in the same core: a support pass (box and chunk count per Gaussian), a scatter pass and, for
-gradients, gather passes (see ``kernels.py``).
+gradients, gather passes (see the ``*_kernels.py`` modules beside this one).
 """
 
 from __future__ import annotations
