@@ -25,7 +25,15 @@ MIN_THREADS_PER_RANGE = 16
 COPY_BUDGET_BYTES = 512 << 20
 
 
-@torch.compiler.assume_constant_result
+def _assume_constant_result(fn: Callable) -> Callable:
+    """``torch.compiler.assume_constant_result`` without its import cost: that decorator imports ``torch._dynamo``
+    (about 1.5 s, most of this package's import time) only to set this flag, which ``torch.compile`` reads when
+    it meets the function (``tests/test_cpu_split.py`` checks that it sets nothing else)."""
+    fn._dynamo_marked_constant = True
+    return fn
+
+
+@_assume_constant_result
 def cpu_threads() -> int:
     """How many cores a split CPU launch may use: torch's intra-op thread count (``torch.set_num_threads``,
     ``OMP_NUM_THREADS``), so that one setting governs torch's CPU operators and these kernels alike. Under

@@ -392,3 +392,25 @@ def test_render_on_several_cores_equals_one_core(cores):
 
     want = _bit_for_bit_on_cores(cores, run)
     assert (want[keys.index("label")] >= 0).any()
+
+
+def test_cpu_threads_is_a_constant_to_torch_compile():
+    # the package marks cpu_threads as torch.compiler.assume_constant_result does, without importing torch._dynamo
+    def marked():
+        return 0
+
+    torch.compiler.assume_constant_result(marked)
+    own = {k: v for k, v in vars(_cpu_split.cpu_threads).items() if not k.startswith("__")}
+    assert own == {k: v for k, v in vars(marked).items() if not k.startswith("__")} != {}
+    x = torch.arange(4.0)
+    compiled = torch.compile(lambda t: t * _cpu_split.cpu_threads(), backend="eager", fullgraph=True)
+    torch.testing.assert_close(compiled(x), x * torch.get_num_threads())
+
+
+def test_import_leaves_torch_dynamo_unloaded():
+    # torch._dynamo costs seconds to import; the package needs it only once a user compiles
+    code = ("import sys, stgs_kernels, stgs_kernels.compat.gaussianformer, stgs_kernels.compat.sparse4d; "
+            "print('torch._dynamo' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "False"
