@@ -251,3 +251,32 @@ def test_level_table_cache_stays_bounded():
         table, start = op._level_table([(h, 2), (1, 1)], torch.device("cpu"))
         assert table.tolist() == [[h, 2], [1, 1]] and start.tolist() == [0, 2 * h]
         assert len(op._LEVEL_TABLES) <= _checks.CACHE_ENTRIES
+
+
+def _second_derivative(out, leaves):
+    """The gradient of ``out`` with a graph of its own (``create_graph=True``), then the gradient of that."""
+    grads = torch.autograd.grad(out.square().sum(), leaves, create_graph=True, allow_unused=True)
+    assert all(g is not None for g in grads) and any(g.requires_grad for g in grads)
+    torch.autograd.grad(sum(g.sum() for g in grads), leaves, allow_unused=True)
+
+
+@pytest.mark.parametrize("op", ["splat", "sampling", "conv"])
+def test_second_derivatives_raise_naming_the_op(op):
+    # the ops are differentiable once: a first gradient built with create_graph=True works (other parts of a
+    # model may need their second derivatives), differentiating it again through our ops raises
+    if op == "splat":
+        grid = GridSpec.from_pc_range([-2, -2, -1, 2, 2, 1], 0.5)
+        leaves = [torch.rand(1, 6, 3) * 2 - 1, torch.rand(1, 6, 3) * 0.3 + 0.2, torch.randn(1, 6, 4),
+                  torch.rand(1, 6), torch.randn(1, 6, 3)]
+        leaves = [t.requires_grad_() for t in leaves]
+        out = splat_gaussians(*leaves, grid)
+    elif op == "sampling":
+        feats, points, cams, weights = _sampling_inputs(Q=6, P=2)
+        leaves = feats + [points, weights]
+        out = sample_multiview(feats, points, cams, IMAGE, weights)
+    else:
+        nb = gaussian_neighbours(torch.rand(1, 12, 3) * 3, 0.5, (0, 0, 0, 3, 3, 3), 3)
+        leaves = [torch.randn(1, 12, 4).requires_grad_(), torch.randn(27, 4, 4).requires_grad_()]
+        out = submanifold_conv3d(leaves[0], nb, leaves[1])
+    with pytest.raises(RuntimeError, match=r"stgs\.\w+backward.*no autograd formula"):
+        _second_derivative(out, leaves)
