@@ -27,8 +27,8 @@ COPY_BUDGET_BYTES = 512 << 20
 
 def _assume_constant_result(fn: Callable) -> Callable:
     """``torch.compiler.assume_constant_result`` without its import cost: that decorator imports ``torch._dynamo``
-    (about 1.5 s, most of this package's import time) only to set this flag, which ``torch.compile`` reads when
-    it meets the function (``tests/test_cpu_split.py`` checks that it sets nothing else)."""
+    (slow to import, and needed only once a user compiles) just to set this flag, which ``torch.compile`` reads
+    when it meets the function (``tests/test_cpu_split.py`` checks that it sets nothing else)."""
     fn._dynamo_marked_constant = True
     return fn
 

@@ -475,17 +475,15 @@ _cpu_launch = _recorded_launch
 _cuda_launch = _recorded_launch
 
 
-# the kernel modules each device's default paths launch (the sparse conv's GEMM tiles only run on CUDA; on
-# the CPU the feature gradient of the sampling is scattered, so its gather module is CUDA-only too; the splat's
-# gathering forward runs on a CPU of several threads)
+# the kernel modules each device's default paths launch: the CPU's (the splat's gathering forward among them: it
+# runs on a CPU of several threads), and on CUDA also the sampling's gathered feature gradient (the CPU scatters
+# it) and the sparse conv's GEMM tiles
+_CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
+                "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
+                "sampling.backward_kernels", "sampling.order_kernels", "sparse_conv.kernels", "render.kernels")
 KERNEL_MODULES = {
-    "cpu": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-            "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
-            "sampling.backward_kernels", "sampling.order_kernels", "sparse_conv.kernels", "render.kernels"),
-    "cuda": ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-             "splat.gather_kernels", "splat.finish_kernels", "sampling.kernels", "sampling.projection_kernels",
-             "sampling.backward_kernels", "sampling.feature_grad_kernels", "sampling.order_kernels",
-             "sparse_conv.kernels", "sparse_conv.gemm_kernels", "render.kernels"),
+    "cpu": _CPU_MODULES,
+    "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels"),
 }
 
 

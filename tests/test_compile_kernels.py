@@ -3,7 +3,6 @@ on that device, so that no first call compiles: checked in a fresh process by ru
 backward after it and looking for any module Warp had to load since."""
 
 import json
-import os
 import subprocess
 import sys
 
@@ -12,7 +11,6 @@ import pytest
 SCRIPT = r"""
 import json, sys
 import torch
-import warp as wp
 import stgs_kernels as sk
 from stgs_kernels import _warp
 from stgs_kernels.compat.gaussianformer import LocalAggregator
@@ -45,11 +43,11 @@ scales = (torch.rand(B, K, 3) * 0.5 + 0.1).to(dev)
 rots = torch.randn(B, K, 4).to(dev)
 opac = torch.rand(B, K).to(dev)
 feats = torch.rand(B, K, C).to(dev)
-leaves = [t.requires_grad_() for t in (means, scales, rots, opac, feats)]
-for mode in ("additive", "probabilistic"):
-    out = sk.splat_gaussians(means, scales, rots, opac, feats, grid, mode=mode)
-    out = out if isinstance(out, torch.Tensor) else sum(o.sum() for o in out if isinstance(o, torch.Tensor))
-    out.sum().backward()
+for t in (means, scales, rots, opac, feats):
+    t.requires_grad_()
+sk.splat_gaussians(means, scales, rots, opac, feats, grid).sum().backward()
+occupancy, semantics = sk.splat_gaussians(means, scales, rots, opac, feats, grid, mode="probabilistic")
+(occupancy.sum() + semantics.sum()).backward()
 
 # GaussianFormer's cube support through the adapter, every voxel centre queried
 agg = LocalAggregator(3.0, 16, 16, 6, [-4.0, -4.0, -1.0], 0.5).to(dev)
@@ -92,10 +90,7 @@ print(json.dumps({"unloaded": unloaded, "new": {k: v for k, v in new.items() if 
 
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if __import__("torch").cuda.is_available() else []))
 def test_compile_kernels_loads_what_the_ops_launch(device):
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.join(os.path.dirname(__file__), "..")]
-                                                      + [p for p in [os.environ.get("PYTHONPATH")] if p]))
-    run = subprocess.run([sys.executable, "-c", SCRIPT, device], capture_output=True, text=True, env=env,
-                         timeout=900)
+    run = subprocess.run([sys.executable, "-c", SCRIPT, device], capture_output=True, text=True, timeout=900)
     assert run.returncode == 0, run.stderr[-3000:]
     result = json.loads(run.stdout.strip().splitlines()[-1])
     assert result["unloaded"] == [], f"compile_kernels left these listed modules unloaded: {result['unloaded']}"

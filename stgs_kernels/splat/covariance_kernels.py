@@ -114,7 +114,6 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
-        a3 = wp.array3d(dtype=scalar)
         register(inverse_covariance_kernel, scalar,
                  {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         register(sqrt_det_kernel, scalar, {"inv_cov": a2, "tiny": scalar, "out": a1})

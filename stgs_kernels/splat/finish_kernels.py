@@ -94,7 +94,6 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
-        a3 = wp.array3d(dtype=scalar)
         register(probabilistic_finish_kernel, scalar,
                  {"lin": a2, "log_t": a1, "eps": scalar, "fallback": a1, "per_thread": int, "occupancy": a1,
                   "semantics": a2})

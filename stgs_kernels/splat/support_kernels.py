@@ -118,7 +118,6 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
-        a3 = wp.array3d(dtype=scalar)
         register(support_kernel, scalar,
                  {"means": a2, "inv_cov": a2, "cube_radius": a1, "sigma": scalar, "grid": GRIDS[scalar]})
 
