@@ -8,7 +8,8 @@ Variants (``default`` sets nothing):
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
-  splat_one_pass    the splat backward in one pass on CUDA (``splat_backward_wide_kernel``), not two
+  splat_two_pass    the splat backward in two passes on CUDA (geometry, then the feature gradient), not in one
+                    (``splat_backward_wide_kernel``)
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
                     too, instead of a thread per voxel and channel
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
@@ -56,11 +57,11 @@ def apply(variant: str):
         n, old = _int_arg(name, value), SO._point_slices
         SO._point_slices = lambda t, points, rows, threads: min(n, old(t, points, rows, threads))
         return lambda: setattr(SO, "_point_slices", old)
-    if name == "splat_one_pass":
+    if name == "splat_two_pass":
         from stgs_kernels.splat import custom_ops as PO
 
         old = PO._wide_backward
-        PO._wide_backward = lambda feats: feats.device.type == "cuda"
+        PO._wide_backward = lambda feats: False
         return lambda: setattr(PO, "_wide_backward", old)
     if name == "finish_per_voxel":
         from stgs_kernels.splat import custom_ops as PO
@@ -81,7 +82,7 @@ def apply(variant: str):
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
-                     "splat_one_pass, finish_per_voxel, strided_forward, strided_feature_grad")
+                     "splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
 
 
 def main(argv=None):

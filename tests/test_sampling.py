@@ -738,7 +738,7 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
     real = _warp.concrete_kernel
     monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
     torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
-    gathered = FK.feature_grad_gather_kernel in used
+    gathered = bool({FK.feature_grad_gather_kernel, FK.feature_grad_gather_vector_kernel} & set(used))
     assert gathered == (device.type == "cuda")
     scatter = BK.sample_backward_serial_kernel if device.type == "cpu" else BK.sample_backward_kernel
     assert (scatter in used) == (not gathered)

@@ -42,12 +42,12 @@ def test_point_slices_caps_the_threads_per_row():
     assert SO._point_slices(_Cuda, 13, 100, 32) == 13
 
 
-def test_splat_one_pass_on_cuda_only():
-    assert not PO._wide_backward(_Cuda)
-    undo = variants.apply("splat_one_pass")
+def test_splat_one_pass_on_cuda_only_and_two_pass_variant():
     assert PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
+    undo = variants.apply("splat_two_pass")
+    assert not PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
     undo()
-    assert not PO._wide_backward(_Cuda)
+    assert PO._wide_backward(_Cuda)
 
 
 def test_finish_per_voxel_gives_a_thread_all_channels():

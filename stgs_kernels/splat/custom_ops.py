@@ -313,8 +313,9 @@ def _fuses_feature_grad(t: torch.Tensor) -> bool:
 def _wide_backward(feats: torch.Tensor) -> bool:
     """Whether the backward runs as one pass, ``splat_backward_wide_kernel`` summing the feature gradient of up to
     24 channels in registers beside the geometry's (instead of a second pass over every box with a thread per
-    chunk and channel). Off until it has been timed against the two passes on a GPU; the tests switch it on."""
-    return False
+    chunk and channel). On CUDA, where one pass launches one kernel per box instead of two; the CPU keeps the two
+    passes (its threads are few, and the first pass there sums fewer terms per thread)."""
+    return feats.device.type == "cuda"
 
 
 @registered_op("stgs::splat_forward")
