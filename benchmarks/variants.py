@@ -5,6 +5,8 @@
 One process per variant (each switch is set before the first call, so kernels and recorded launches see it).
 Variants (``default`` sets nothing):
   gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (``GATHER_CHUNK``)
+  gather_max_tiles=N  the splat's gathering forward on CUDA takes Gaussians meeting up to N tiles (``GATHER_MAX_TILES``;
+                    larger ones are scattered on top)
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
@@ -45,6 +47,11 @@ def apply(variant: str):
 
         old, FK.GATHER_CHUNK = FK.GATHER_CHUNK, _int_arg(name, value)
         return lambda: setattr(FK, "GATHER_CHUNK", old)
+    if name == "gather_max_tiles":
+        from stgs_kernels.splat import op as SP
+
+        old, SP.GATHER_MAX_TILES = SP.GATHER_MAX_TILES, _int_arg(name, value)
+        return lambda: setattr(SP, "GATHER_MAX_TILES", old)
     if name == "geometry_loop":
         from stgs_kernels.sampling import custom_ops as SO
 
@@ -81,8 +88,8 @@ def apply(variant: str):
         old = SO._vector_feature_grad
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
-    raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, geometry_loop, point_slices=N, "
-                     "splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
+    raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
+                     "point_slices=N, splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
 
 
 def main(argv=None):

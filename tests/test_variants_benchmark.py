@@ -23,6 +23,22 @@ def test_gather_chunk_is_set_and_restored():
     assert FK.GATHER_CHUNK == before
 
 
+def test_gather_max_tiles_bounds_the_cuda_gather_only():
+    from stgs_kernels.splat import op as SP
+
+    grid = SP.GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8))
+    feats = torch.empty(1, 100, 18)
+    before = SP.GATHER_MAX_TILES
+    undo = variants.apply("gather_max_tiles=500")
+    assert SP.GATHER_MAX_TILES == 500
+    cuda_feats = type("CudaFeats", (_Cuda,), {"shape": (1, 100, 18)})
+    assert SP._forward_tiles("gather", cuda_feats, 100, grid, 1) == (SP.GATHER_TILE, 500)
+    assert SP._forward_tiles("gather", feats, 100, grid, 1)[1] == SP.GATHER_MAX_TILES_CPU  # the CPU's bound stays
+    undo()
+    assert SP.GATHER_MAX_TILES == before
+    assert SP._forward_tiles("gather", cuda_feats, 100, grid, 1) == (SP.GATHER_TILE, before)
+
+
 def test_geometry_loop_turns_the_lane_kernel_off():
     assert SO._lane_channels(_Cuda, 8)
     undo = variants.apply("geometry_loop")
