@@ -5,8 +5,8 @@
 One process per variant (each switch is set before the first call, so kernels and recorded launches see it).
 Variants (``default`` sets nothing):
   gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (``GATHER_CHUNK``)
-  gather_max_tiles=N  the splat's gathering forward on CUDA takes Gaussians meeting up to N tiles (``GATHER_MAX_TILES``;
-                    larger ones are scattered on top)
+  gather_max_tiles=N  the splat's gathering forward on CUDA bins Gaussians meeting up to N tiles, whatever K
+                    (instead of ``splat.op.gather_max_tiles``' bound; larger ones are scattered on top)
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
@@ -50,8 +50,9 @@ def apply(variant: str):
     if name == "gather_max_tiles":
         from stgs_kernels.splat import op as SP
 
-        old, SP.GATHER_MAX_TILES = SP.GATHER_MAX_TILES, _int_arg(name, value)
-        return lambda: setattr(SP, "GATHER_MAX_TILES", old)
+        n, old = _int_arg(name, value), SP.gather_max_tiles
+        SP.gather_max_tiles = lambda device_type, gaussians: old(device_type, gaussians) if device_type == "cpu" else n
+        return lambda: setattr(SP, "gather_max_tiles", old)
     if name == "geometry_loop":
         from stgs_kernels.sampling import custom_ops as SO
 

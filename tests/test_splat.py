@@ -590,10 +590,12 @@ WIDE_TILED = GridSpec(origin=(-7.0, -6.5, -4.0), voxel_size=0.37, shape=(41, 38,
 
 
 def _bin_as_the_gpu(monkeypatch, grid):
-    """On the CPU, TILED's Gaussians bin at most the GPU's 27 tiles (the CPU's own bound, 125, would bin them
-    all), so that its cases mix binned and scattered Gaussians on either device."""
+    """The GPU bins at most 27 tiles a Gaussian here (its bound for many Gaussians: these few would get 1024) and,
+    on the CPU, so do TILED's Gaussians (the CPU's own bound, 125, would bin them all), so that the cases mix
+    binned and scattered Gaussians on either device."""
     from stgs_kernels.splat import op
 
+    monkeypatch.setattr(op, "GATHER_MAX_TILES_CUDA", op.GATHER_MAX_TILES)
     if grid is TILED:
         monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
 
@@ -795,15 +797,34 @@ def test_gather_falls_back_to_scatter_past_int32(monkeypatch):
     assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # one CPU thread scatters
     monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 2)
     assert _forward_tiles("auto", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
-    # other devices (the GPU's; meta here) bin at most 27 tiles a Gaussian
-    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
+    # other devices (the GPU's; meta here): as many tiles as the lists' budget allows, at least 27
+    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, 2 ** 24 // 25_600)
+    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 2) == (GATHER_TILE, 2 ** 24 // 51_200)
     assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
     assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
     assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == (0, 0)
+    # the lists hold every batch's Gaussians: their entries count against int32 together
+    assert _forward_tiles("gather", feats, 2 ** 30 // GATHER_MAX_TILES_CPU + 1, small, 2) == (0, 0)
+    assert _forward_tiles("gather", feats, 2 ** 30 // GATHER_MAX_TILES_CPU - 1, small, 2) == \
+        (GATHER_TILE, GATHER_MAX_TILES_CPU)
     assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == \
         (GATHER_TILE, GATHER_MAX_TILES)
     assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
+
+
+def test_gather_bound_on_the_gpu_follows_the_lists_budget():
+    from stgs_kernels.splat.op import (GATHER_LIST_ENTRIES, GATHER_MAX_TILES, GATHER_MAX_TILES_CPU,
+                                       GATHER_MAX_TILES_CUDA, gather_max_tiles)
+
+    assert gather_max_tiles("cpu", 10) == gather_max_tiles("cpu", 10 ** 7) == GATHER_MAX_TILES_CPU
+    assert gather_max_tiles("cuda", 0) == gather_max_tiles("cuda", 1) == GATHER_MAX_TILES_CUDA
+    for k in (25_600, 144_000, 200_000):
+        m = gather_max_tiles("cuda", k)
+        assert GATHER_MAX_TILES <= m <= GATHER_MAX_TILES_CUDA
+        assert k * m <= max(GATHER_LIST_ENTRIES, k * GATHER_MAX_TILES)  # the lists stay in budget, or at the floor
+        assert m == GATHER_MAX_TILES or k * (m + 1) > GATHER_LIST_ENTRIES  # and use it
+    assert gather_max_tiles("cuda", 10 ** 7) == GATHER_MAX_TILES  # many Gaussians: the floor
 
 
 @pytest.mark.parametrize("wide", [False, True])

@@ -28,15 +28,14 @@ def test_gather_max_tiles_bounds_the_cuda_gather_only():
 
     grid = SP.GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8))
     feats = torch.empty(1, 100, 18)
-    before = SP.GATHER_MAX_TILES
-    undo = variants.apply("gather_max_tiles=500")
-    assert SP.GATHER_MAX_TILES == 500
     cuda_feats = type("CudaFeats", (_Cuda,), {"shape": (1, 100, 18)})
-    assert SP._forward_tiles("gather", cuda_feats, 100, grid, 1) == (SP.GATHER_TILE, 500)
+    before = SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1)
+    assert before == (SP.GATHER_TILE, SP.gather_max_tiles("cuda", 100_000)) and before[1] != 500
+    undo = variants.apply("gather_max_tiles=500")
+    assert SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1) == (SP.GATHER_TILE, 500)
     assert SP._forward_tiles("gather", feats, 100, grid, 1)[1] == SP.GATHER_MAX_TILES_CPU  # the CPU's bound stays
     undo()
-    assert SP.GATHER_MAX_TILES == before
-    assert SP._forward_tiles("gather", cuda_feats, 100, grid, 1) == (SP.GATHER_TILE, before)
+    assert SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1) == before
 
 
 def test_geometry_loop_turns_the_lane_kernel_off():

@@ -29,12 +29,19 @@ SUPPORTS = ("ellipsoid", "cube")
 CHUNK_CPU = 256
 CHUNK_CUDA = 32
 ALGORITHMS = ("auto", "scatter", "gather")
-# the gathering forward's tiles (voxels per axis) and the most tiles a Gaussian it bins may meet: 27 holds
-# every box of up to 9 voxels per axis (a box of s voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis);
-# the CPU bins boxes of up to 17 voxels per axis too (125 tiles): the scatter that takes the larger ones adds
-# into a copy of the whole grid per core there, which costs more than summing their tiles
+# the gathering forward's tiles (voxels per axis) and the most tiles a Gaussian it bins may meet (a box of s
+# voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis); larger Gaussians are scattered on top.
+# CUDA: the tile lists are allocated for K * max_tiles entries (no host sync to learn the true total), so the
+# bound is what GATHER_LIST_ENTRIES (64 MB of int32) allows for K Gaussians, between GATHER_MAX_TILES (27:
+# every box of up to 9 voxels per axis) and GATHER_MAX_TILES_CUDA (1024: e.g. boxes of 61 x 61 x 13 voxels).
+# The scatter of a large Gaussian adds every channel of every voxel of its box with atomics, where the gather
+# sums it in registers once per voxel of its tiles, so binning it is cheaper as long as the lists fit.
+# CPU: boxes of up to 17 voxels per axis (125 tiles); the scatter that takes the larger ones adds into a copy of
+# the whole grid per core there, which costs more than summing their tiles
 GATHER_TILE = 4
 GATHER_MAX_TILES = 27
+GATHER_MAX_TILES_CUDA = 1024
+GATHER_LIST_ENTRIES = 2 ** 24
 GATHER_MAX_TILES_CPU = 125
 
 
@@ -141,10 +148,18 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
     blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
-    max_tiles = GATHER_MAX_TILES_CPU if features.device.type == "cpu" else GATHER_MAX_TILES
-    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or num_gaussians * max_tiles >= 2 ** 31:
+    max_tiles = gather_max_tiles(features.device.type, batch * num_gaussians)
+    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or batch * num_gaussians * max_tiles >= 2 ** 31:
         return 0, 0
     return GATHER_TILE, max_tiles
+
+
+def gather_max_tiles(device_type: str, gaussians: int) -> int:
+    """The most tiles a Gaussian the gathering forward bins may meet, for ``gaussians`` Gaussians (all batches)
+    on a device of type ``device_type`` (see ``GATHER_MAX_TILES`` above)."""
+    if device_type == "cpu":
+        return GATHER_MAX_TILES_CPU
+    return max(GATHER_MAX_TILES, min(GATHER_MAX_TILES_CUDA, GATHER_LIST_ENTRIES // max(1, int(gaussians))))
 
 
 # positions of (xx, xy, xz, yy, yz, zz) in a flattened 3 x 3 matrix: its upper triangle, and the same entries
@@ -244,10 +259,12 @@ _COMMON_DOC = """
         chunk_size: voxels per work item of the scattering passes (tuning only).
         algorithm: how the forward pass sums: ``"scatter"``: each Gaussian adds into the voxels of its box with
             atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
-            registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more than 27
-            tiles, 125 on the CPU, is scattered on top). The same sums up to float summation order; the backward pass is the
-            same for both. ``"auto"`` (default): ``"gather"`` on CUDA and on a CPU with several threads
-            (``torch.get_num_threads()``: the voxels sum on every core at once), ``"scatter"`` on one CPU thread.
+            registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more tiles than
+            the tile lists allow is scattered on top: 125 on the CPU; on CUDA as many as 2^24 list entries
+            allow for the B K Gaussians, between 27 and 1024). The same sums up to float summation order; the
+            backward pass is the same for both. ``"auto"`` (default): ``"gather"`` on CUDA and on a CPU with
+            several threads (``torch.get_num_threads()``: the voxels sum on every core at once), ``"scatter"`` on
+            one CPU thread.
 
     Outputs are float32 (float64 if any input is float64; half inputs are computed in float32) and the
     ``[B, C, X, Y, Z]`` tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call
