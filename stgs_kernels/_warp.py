@@ -61,11 +61,20 @@ def device_of(t: torch.Tensor):
 
 
 _streams: dict = {}
+# torch's current stream on a device as its raw cudaStream_t, without building a torch.cuda.Stream object (which
+# every launch would otherwise do); None where this torch lacks it
+_raw_stream = getattr(torch._C, "_cuda_getCurrentRawStream", None)
 
 
 def torch_stream(t: torch.Tensor):
     """The Warp handle of torch's current CUDA stream on ``t``'s device (made once per stream; the handle keeps
-    the torch stream alive, and the table is emptied when it reaches 64 entries)."""
+    the torch stream alive, and the table is emptied when it reaches 64 entries). Looked up by the raw stream,
+    so that a launch on a known stream builds no torch stream object."""
+    index = t.device.index
+    if _raw_stream is not None and index is not None:
+        handle = _streams.get((index, _raw_stream(index)))
+        if handle is not None:
+            return handle
     stream = torch.cuda.current_stream(t.device)
     key = (stream.device_index, stream.cuda_stream)
     handle = _streams.get(key)

@@ -213,3 +213,32 @@ def test_tensors_passed_to_arrays_of_vectors(device, monkeypatch, launch):
                      (torch.zeros(8, 3, device=device).t(), "contiguous")):
         with pytest.raises(TypeError, match=f"argument x .*{why}"):
             _run_vectors(bad, torch.zeros(3, 8, device=device))
+
+
+def test_torch_stream_finds_a_known_stream_by_its_raw_handle(monkeypatch):
+    """The handle of torch's current stream is found from the raw stream alone once made; a new stream (or a torch
+    without the raw query) goes through torch's stream object. Torch's queries and Warp's wrapping are faked, so
+    this runs without a GPU; the real streams are checked on CUDA above."""
+    current = {"raw": 111}
+    built, made = [], []
+
+    class Stream:
+        def __init__(self, device):
+            self.device_index, self.cuda_stream = device.index, current["raw"]
+            built.append(self.cuda_stream)
+
+    like = type("Like", (), {"device": torch.device("cuda", 0)})()
+    monkeypatch.setattr(_warp, "_streams", {})
+    monkeypatch.setattr(_warp, "_raw_stream", lambda index: current["raw"] + 1000 * index)
+    monkeypatch.setattr(torch.cuda, "current_stream", lambda device=None: Stream(device))
+    monkeypatch.setattr(_warp.wp, "stream_from_torch",
+                        lambda s: made.append(s.cuda_stream) or ("handle", s.cuda_stream))
+    first = _warp.torch_stream(like)
+    assert first == ("handle", 111) and built == [111] and made == [111]
+    assert _warp.torch_stream(like) is first and built == [111]  # known: no torch stream object built
+    current["raw"] = 222
+    assert _warp.torch_stream(like) == ("handle", 222) and built == [111, 222] and made == [111, 222]
+    current["raw"] = 111
+    assert _warp.torch_stream(like) is first and built == [111, 222] and made == [111, 222]
+    monkeypatch.setattr(_warp, "_raw_stream", None)  # a torch without the raw query: the stream object each time
+    assert _warp.torch_stream(like) is first and built == [111, 222, 111] and made == [111, 222]

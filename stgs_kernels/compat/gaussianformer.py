@@ -162,7 +162,8 @@ class LocalAggregator(_Aggregator):
                                     support="cube", sigma=self.scale_multiplier, max_scales=max_scales,
                                     min_cube_radius=self.radii_min)
         out = self._gather(dense, idx)
-        return out[0] if single else out
+        # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
+        return out.squeeze(0) if single else out
 
 
 class ProbLocalAggregator(_Aggregator):
@@ -192,4 +193,4 @@ class ProbLocalAggregator(_Aggregator):
             sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True,
             fallback_semantics=fallback)
         out = (self._gather(sem, idx), self._gather(occ, idx), self._gather(density, idx))
-        return tuple(o[0] for o in out) if single else out
+        return tuple(o.squeeze(0) for o in out) if single else out
