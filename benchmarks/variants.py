@@ -10,6 +10,8 @@ Variants (``default`` sets nothing):
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
+  rows_unordered    the sampling takes its query rows as they come, not in ``query_order``'s spatial order
+                    (``ORDER_MIN_ROWS`` out of reach; ``sample_multiview``, the ``daf_proj`` row)
   splat_two_pass    the splat backward in two passes on CUDA (geometry, then the feature gradient), not in one
                     (``splat_backward_wide_kernel``)
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
@@ -65,6 +67,11 @@ def apply(variant: str):
         n, old = _int_arg(name, value), SO._point_slices
         SO._point_slices = lambda t, points, rows, threads: min(n, old(t, points, rows, threads))
         return lambda: setattr(SO, "_point_slices", old)
+    if name == "rows_unordered":
+        from stgs_kernels.sampling import op as SP
+
+        old, SP.ORDER_MIN_ROWS = SP.ORDER_MIN_ROWS, 1 << 62
+        return lambda: setattr(SP, "ORDER_MIN_ROWS", old)
     if name == "splat_two_pass":
         from stgs_kernels.splat import custom_ops as PO
 
@@ -90,7 +97,7 @@ def apply(variant: str):
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
-                     "point_slices=N, splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
+                     "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
 
 
 def main(argv=None):

@@ -57,6 +57,18 @@ def test_point_slices_caps_the_threads_per_row():
     assert SO._point_slices(_Cuda, 13, 100, 32) == 13
 
 
+def test_rows_unordered_puts_the_query_order_out_of_reach():
+    from stgs_kernels.sampling import op as SP
+
+    before = SP.ORDER_MIN_ROWS
+    points = torch.zeros(1, 2 * before, 1, 3)
+    assert SP.query_order(points).numel() == 2 * before  # enough rows: ordered
+    undo = variants.apply("rows_unordered")
+    assert SP.query_order(points).numel() == 0  # no order: the rows as they come
+    undo()
+    assert SP.ORDER_MIN_ROWS == before and SP.query_order(points).numel() == 2 * before
+
+
 def test_splat_one_pass_on_cuda_only_and_two_pass_variant():
     assert PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
     undo = variants.apply("splat_two_pass")
