@@ -12,8 +12,8 @@ Variants (``default`` sets nothing):
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
   rows_unordered    the sampling takes its query rows as they come, not in ``query_order``'s spatial order
                     (``ORDER_MIN_ROWS`` out of reach; ``sample_multiview``, the ``daf_proj`` row)
-  splat_two_pass    the splat backward in two passes on CUDA (geometry, then the feature gradient), not in one
-                    (``splat_backward_wide_kernel``)
+  splat_two_pass    the splat backward without ``splat_backward_wide_kernel``: on CUDA in two passes (geometry,
+                    then the feature gradient), on the CPU the geometry kernel adding the feature gradient per voxel
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
                     too, instead of a thread per voxel and channel
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
@@ -53,7 +53,7 @@ def apply(variant: str):
         from stgs_kernels.splat import op as SP
 
         n, old = _int_arg(name, value), SP.gather_max_tiles
-        SP.gather_max_tiles = lambda device_type, gaussians: old(device_type, gaussians) if device_type == "cpu" else n
+        SP.gather_max_tiles = lambda device, gaussians: old(device, gaussians) if device == "cpu" else n
         return lambda: setattr(SP, "gather_max_tiles", old)
     if name == "geometry_loop":
         from stgs_kernels.sampling import custom_ops as SO
@@ -97,7 +97,8 @@ def apply(variant: str):
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
-                     "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, strided_feature_grad")
+                     "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, "
+                     "strided_feature_grad")
 
 
 def main(argv=None):

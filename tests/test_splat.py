@@ -91,7 +91,8 @@ def test_gradients_realistic_size(device, mode):
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
 def test_gradcheck_float64(device, mode, support, wide, monkeypatch):
-    # wide: the backward in one pass (splat_backward_wide_kernel) instead of the device's default
+    # wide: the backward in one pass (splat_backward_wide_kernel, the default up to 24 channels); not wide:
+    # the paths of more channels (two passes on CUDA, the feature gradient added per voxel on the CPU)
     from stgs_kernels.splat import custom_ops as ops
 
     monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)

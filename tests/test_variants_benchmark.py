@@ -69,12 +69,12 @@ def test_rows_unordered_puts_the_query_order_out_of_reach():
     assert SP.ORDER_MIN_ROWS == before and SP.query_order(points).numel() == 2 * before
 
 
-def test_splat_one_pass_on_cuda_only_and_two_pass_variant():
-    assert PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
+def test_splat_one_pass_by_default_and_two_pass_variant():
+    assert PO._wide_backward(_Cuda) and PO._wide_backward(torch.empty(0))
     undo = variants.apply("splat_two_pass")
     assert not PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
     undo()
-    assert PO._wide_backward(_Cuda)
+    assert PO._wide_backward(_Cuda) and PO._wide_backward(torch.empty(0))
 
 
 def test_finish_per_voxel_gives_a_thread_all_channels():

@@ -305,17 +305,17 @@ def _channel_groups(t: torch.Tensor, channels: int) -> int:
 
 
 def _fuses_feature_grad(t: torch.Tensor) -> bool:
-    """Whether the geometry backward kernel also adds the feature gradient per voxel (the serial CPU) or leaves it
-    to ``splat_backward_feature_kernel``'s thread per (chunk, channel) or to the wide kernel (the GPU)."""
+    """Whether the geometry backward kernel, where the wide kernel does not run, also adds the feature gradient per
+    voxel (the CPU) or leaves it to ``splat_backward_feature_kernel``'s thread per (chunk, channel) (the GPU)."""
     return t.device.type == "cpu"
 
 
 def _wide_backward(feats: torch.Tensor) -> bool:
     """Whether the backward runs as one pass, ``splat_backward_wide_kernel`` summing the feature gradient of up to
-    24 channels in registers beside the geometry's (instead of a second pass over every box with a thread per
-    chunk and channel). On CUDA, where one pass launches one kernel per box instead of two; the CPU keeps the two
-    passes (its threads are few, and the first pass there sums fewer terms per thread)."""
-    return feats.device.type == "cuda"
+    24 channels in registers beside the geometry's, on either device: one walk over the boxes, where CUDA's
+    default otherwise takes two (a second pass with a thread per chunk and channel) and the CPU's adds the feature
+    gradient per voxel (:func:`_fuses_feature_grad`); more channels take those paths."""
+    return True
 
 
 @registered_op("stgs::splat_forward")
