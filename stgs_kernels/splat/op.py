@@ -148,8 +148,9 @@ def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, g
         return 0, 0
     tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
     blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
-    max_tiles = gather_max_tiles(features.device.type, batch * num_gaussians)
-    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or batch * num_gaussians * max_tiles >= 2 ** 31:
+    gaussians = batch * num_gaussians  # the lists hold every batch's
+    max_tiles = gather_max_tiles(features.device.type, gaussians)
+    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or gaussians * max_tiles >= 2 ** 31:
         return 0, 0
     return GATHER_TILE, max_tiles
 
