@@ -230,10 +230,11 @@ def test_finite_rows_against_torch(device, monkeypatch):
 
 @pytest.mark.parametrize("probabilistic,opacity_in_geometry", [(False, False), (True, False), (True, True)])
 def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry):
-    """``stgs::gaussian_weights`` (which Gaussians count, the rows F and geometry opacities the splatting kernels
-    read) and its backward against torch: Gaussians dropped by the caller's flags, by a NaN or inf in the opacity,
-    features or normaliser, or in one of the extra tensors it checks (its output and gradients exactly 0, never
-    NaN); with and without flags and extra tensors; every output and gradient buffer poisoned; float64 gradcheck."""
+    """``stgs::gaussian_weights`` (which Gaussians count, the rows F, padded with zeros, and geometry opacities the
+    splatting kernels read) and its backward against torch: Gaussians dropped by the caller's flags, by a NaN or
+    inf in the opacity, features or normaliser, or in one of the extra tensors it checks (its output and gradients
+    exactly 0, never NaN); with and without flags and extra tensors; every output and gradient buffer poisoned;
+    float64 gradcheck."""
     from stgs_kernels.splat import custom_ops as ops
 
     _poison(monkeypatch)
@@ -277,6 +278,8 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         assert torch.equal(got_valid.cpu(), valid)
         ref_ins = [t.clone().requires_grad_() for t in (a, f, norm)]
         w_want, geo_want = _torch_weights(*ref_ins, valid, probabilistic, opacity_in_geometry)
+        # the rows come padded with zeros to whole blocks of the summing kernels (every padding element stored)
+        w_want = torch.nn.functional.pad(w_want, (0, ops.weight_width(w_want.shape[1]) - w_want.shape[1]))
         tol = 1e-6 if dtype == torch.float32 else 1e-12
         assert_close(w, w_want.detach(), rtol=tol, atol=tol, what="weights")
         assert_close(geo, geo_want.detach(), rtol=tol, atol=tol, what="geo")
@@ -654,7 +657,7 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
 
     monkeypatch.setattr(ops, "_gather", spy)
     splat_gaussians(m, s, r, a, f, grid, algorithm="gather")
-    means, inv_cov, feats, geo, box, chunk_end, batch, grid_arg, shape, with_log, tile, max_tiles = seen["args"]
+    means, inv_cov, feats, geo, box, chunk_end, batch, grid_arg, shape, with_log, tile, max_tiles, _ = seen["args"]
     tiles_axis = [-(-n // tile) for n in shape]
     want = _tiles_of_boxes(box.cpu(), tile, K, tiles_axis)
     binned = [len(t) <= max_tiles for t in want]

@@ -14,6 +14,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
+from . import backward_kernels as R
 from . import covariance_kernels as C
 from . import finish_kernels as F
 from . import gather_kernels as G
@@ -173,14 +174,15 @@ MAX_MORE_ROWS = 3  # tensors gaussian_weights also checks for finiteness
 def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: torch.Tensor, flags: torch.Tensor,
                       more: list[torch.Tensor], probabilistic: bool,
                       opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """``weights [N, C]`` (``[N, C + 2]`` probabilistic), ``geo [N]`` and ``valid [N]`` bool of
-    ``weight_kernels.gaussian_weights_kernel`` from ``opacities [N]``, ``features [N, C]``, ``norm [N]``
-    (probabilistic; else empty), ``flags [N]`` bool (or empty: none) and up to 3 tensors ``more`` (``[N, w]``, read for
-    their finiteness only), every element stored. Differentiable with respect to opacities, features and norm."""
+    """``weights [N, P]``, ``geo [N]`` and ``valid [N]`` bool of ``weight_kernels.gaussian_weights_kernel`` from
+    ``opacities [N]``, ``features [N, C]``, ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty:
+    none) and up to 3 tensors ``more`` (``[N, w]``, read for their finiteness only), every element stored. The
+    weights' first C channels (C + 2 probabilistic) are followed by zeros up to ``P = weight_width(C or C + 2)``, the
+    whole blocks the gathering kernel reads. Differentiable with respect to opacities, features and norm."""
     if len(more) > MAX_MORE_ROWS:
         raise ValueError(f"gaussian_weights checks at most {MAX_MORE_ROWS} more tensors, got {len(more)}")
     n, channels = features.shape
-    weights = _empty(features, n, channels + (2 if probabilistic else 0))
+    weights = _empty(features, n, weight_width(channels + (2 if probabilistic else 0)))
     geo = _empty(features, n)
     valid = _empty_index(features, torch.bool, n)
     if n > 0:
@@ -194,7 +196,7 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
 @_gaussian_weights.register_fake
 def _(opacities, features, norm, flags, more, probabilistic, opacity_in_geometry):
     n, channels = features.shape
-    return (features.new_empty(n, channels + (2 if probabilistic else 0)), features.new_empty(n),
+    return (features.new_empty(n, weight_width(channels + (2 if probabilistic else 0))), features.new_empty(n),
             features.new_empty(n, dtype=torch.bool))
 
 
@@ -230,7 +232,8 @@ def _gaussian_weights_grad(ctx, grad_weights, grad_geo, grad_valid):
     opacities, features, norm, valid = ctx.saved_tensors
     probabilistic, opacity_in_geometry = ctx.modes
     if grad_weights is None:
-        grad_weights = features.new_zeros(features.shape[0], features.shape[1] + (2 if probabilistic else 0))
+        grad_weights = features.new_zeros(features.shape[0],
+                                          weight_width(features.shape[1] + (2 if probabilistic else 0)))
     if grad_geo is None:
         grad_geo = opacities.new_zeros(opacities.shape)
     go, gf, gn = _gaussian_weights_backward(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic,
@@ -311,8 +314,8 @@ def _fuses_feature_grad(t: torch.Tensor) -> bool:
 
 
 def _wide_backward(feats: torch.Tensor) -> bool:
-    """Whether the backward runs as one pass, ``splat_backward_wide_kernel`` summing the feature gradient of up to
-    24 channels in registers beside the geometry's, on either device: one walk over the boxes, where CUDA's
+    """Whether the backward runs as one pass, ``backward_kernels.py`` summing the feature gradient of up to 24
+    channels in registers beside the geometry's, on either device: one walk over the boxes, where CUDA's
     default otherwise takes two (a second pass with a thread per chunk and channel) and the CPU's adds the feature
     gradient per voxel (:func:`_fuses_feature_grad`); more channels take those paths."""
     return True
@@ -334,11 +337,13 @@ def _splat_forward(
     with_log: bool,
     tile: int,
     max_tiles: int,
+    channels: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``lin [batch, X*Y*Z, C]`` and ``log_t [batch, X*Y*Z]``. ``tile`` 0: every Gaussian scattered with atomics
+    """``lin [batch, X*Y*Z, channels]`` and ``log_t [batch, X*Y*Z]`` from the weights ``feats [N, P]`` (their first
+    ``channels`` channels; :func:`weight_width`). ``tile`` 0: every Gaussian scattered with atomics
     (``scatter_kernels.splat_forward_kernel``); ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis,
     Gaussians meeting more than ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
-    n, channels = feats.shape
+    n = feats.shape[0]
     num_voxels = shape[0] * shape[1] * shape[2]
     if n == 0:
         return feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels)
@@ -346,7 +351,7 @@ def _splat_forward(
     scatter_end = chunk_end
     if tile > 0:
         lin, log_t, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape,
-                                          with_log, tile, max_tiles)
+                                          with_log, tile, max_tiles, channels)
     else:
         lin = feats.new_zeros(batch, num_voxels, channels)
         log_t = feats.new_zeros(batch, num_voxels)
@@ -413,10 +418,16 @@ def gather_blocks(channels: int) -> int:
     return -(-int(channels) // G.gather_block(channels))
 
 
-def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape, with_log, tile, max_tiles):
-    """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin``, ``log_t`` (every element
-    stored) and the chunk prefix sum of the Gaussians left to the scatter."""
-    n, channels = feats.shape
+def weight_width(channels: int) -> int:
+    """Channels of the weights tensor for ``channels`` weight channels: whole blocks of the gathering kernel."""
+    return gather_blocks(channels) * G.gather_block(channels)
+
+
+def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape, with_log, tile, max_tiles,
+            channels):
+    """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin`` (``channels`` channels),
+    ``log_t`` (every element stored) and the chunk prefix sum of the Gaussians left to the scatter."""
+    n = feats.shape[0]
     n_tiles = num_tiles(shape, tile, batch)
     dev = feats.device
     counters = torch.zeros(2, n_tiles, dtype=torch.int32, device=dev)
@@ -444,9 +455,9 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
 
 @_splat_forward.register_fake
 def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log, tile,
-      max_tiles):
+      max_tiles, channels):
     num_voxels = shape[0] * shape[1] * shape[2]
-    return feats.new_empty(batch, num_voxels, feats.shape[1]), feats.new_empty(batch, num_voxels)
+    return feats.new_empty(batch, num_voxels, channels), feats.new_empty(batch, num_voxels)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -536,56 +547,47 @@ def _splat_backward(
     chunk_size: int,
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    # read by two kernels: compact a broadcast or channel-strided gradient once here rather than in each launch
-    grad_lin, grad_log = _warp.dense_rows(grad_lin), _dense(grad_log)
+    """Gradients of means, inverse covariances, weights ``feats [N, P]`` (zero past ``grad_lin``'s C channels) and
+    geometry opacities from ``grad_lin [batch, X*Y*Z, C]`` and ``grad_log [batch, X*Y*Z]``."""
     n = means.shape[0]
+    channels = grad_lin.shape[-1]
     grad_means = torch.zeros_like(means)
     grad_inv_cov = torch.zeros_like(inv_cov)
     grad_feats = torch.zeros_like(feats)
     grad_geo = torch.zeros_like(geo_opacity)
     if n == 0:
         return grad_means, grad_inv_cov, grad_feats, grad_geo
-    wide = feats.shape[1] <= K.BACKWARD_WIDE_BLOCK and _wide_backward(feats)
-    fused = not wide and _fuses_feature_grad(feats)
-    threads = _warp.grid_stride_threads(feats, split=True)
+    grad_log = _dense(grad_log)
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
-    common = [means, inv_cov]
+    threads = _warp.grid_stride_threads(feats, split=True)
     # on the CPU the threads run at once (one per core), and chunks of one Gaussian meet in different threads
     summed = ("grad_means", "grad_inv_cov", "grad_feats", "grad_geo_opacity")
-    geometry = K.splat_backward_wide_kernel if wide else K.splat_backward_geometry_kernel
+    walk = [box, chunk_end]
+    scalars = [n // batch, grid, int(chunk_size), int(with_log)]
+    outputs = [grad_means, grad_inv_cov, grad_feats, grad_geo]
+    width = feats.shape[1]  # the weights' channels, padded to whole blocks
+    if width in R.ROW_KERNELS and _wide_backward(feats):
+        # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are
+        padded = torch.nn.functional.pad(grad_lin, (0, width - channels))
+        _warp.launch(
+            _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
+            [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
+            like=feats, split="first", summed=summed,
+        )
+        return grad_means, grad_inv_cov, grad_feats, grad_geo
+    # read by two kernels: compact a broadcast or channel-strided gradient once here rather than in each launch
+    grad_lin = _warp.dense_rows(grad_lin)
+    fused = _fuses_feature_grad(feats)
     _warp.launch(
-        _warp.concrete_kernel(geometry, means.dtype),
-        threads,
-        [
-            *common,
-            feats,
-            geo_opacity,
-            box,
-            chunk_end,
-            grad_lin,
-            grad_log,
-            n // batch,
-            grid,
-            int(chunk_size),
-            int(with_log),
-            int(fused),
-            threads,
-            0,
-            grad_means,
-            grad_inv_cov,
-            grad_feats,
-            grad_geo,
-        ],
-        like=feats,
-        split="first",
-        summed=summed,
+        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype), threads,
+        [means, inv_cov, feats, geo_opacity, *walk, grad_lin, grad_log, *scalars, int(fused), threads, 0, *outputs],
+        like=feats, split="first", summed=summed,
     )
-    if not fused and not wide:
+    if not fused:
         _warp.launch(
             _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
             threads,
-            [*common, box, chunk_end, grad_lin, n // batch, grid,
-             int(chunk_size), threads, 0, grad_feats],
+            [means, inv_cov, *walk, grad_lin, n // batch, grid, int(chunk_size), threads, 0, grad_feats],
             like=feats,
             split="first",
             summed=summed[2:3],
@@ -603,6 +605,7 @@ def _splat_forward_setup(ctx, inputs, output):
     means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs[:12]
     ctx.save_for_backward(means, inv_cov, feats, geo_opacity, box, chunk_end)
     ctx.args = (batch, origin, voxel, shape, chunk_size, with_log)
+    ctx.channels = inputs[-1]
 
 
 def _splat_forward_grad(ctx, grad_lin, grad_log):
@@ -610,7 +613,7 @@ def _splat_forward_grad(ctx, grad_lin, grad_log):
     batch, origin, voxel, shape, chunk_size, with_log = ctx.args
     num_voxels = shape[0] * shape[1] * shape[2]
     if grad_lin is None:
-        grad_lin = feats.new_zeros(batch, num_voxels, feats.shape[1])
+        grad_lin = feats.new_zeros(batch, num_voxels, ctx.channels)
     if grad_log is None or not with_log:
         grad_log = feats.new_zeros(batch, num_voxels)
     gm, ga, gf, go = _splat_backward(
@@ -626,7 +629,8 @@ def _splat_forward_grad(ctx, grad_lin, grad_log):
             None,  # chunk_size
             None,  # with_log
             None,  # tile
-            None)  # max_tiles
+            None,  # max_tiles
+            None)  # channels
 
 
 _splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)

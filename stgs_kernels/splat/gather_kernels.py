@@ -24,8 +24,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP
-from ..grid_kernels import GRIDS, cell_index, in_grid
-from .scatter_kernels import centre_minus, mahalanobis
+from ..grid_kernels import GRIDS, cell_centre, cell_index, in_grid
 
 
 @wp.func
@@ -112,7 +111,7 @@ def _splat_gather_kernel(block: int, name: str):
         inv_cov: wp.array2d(dtype=Any),
         feats: wp.array2d(dtype=Any),
         geo_opacity: wp.array(dtype=Any),
-        box: wp.array2d(dtype=wp.int32),
+        box: wp.array2d(dtype=Any),
         lists: wp.array(dtype=wp.int32),
         tile_count: wp.array(dtype=wp.int32),
         tile_end: wp.array(dtype=wp.int32),
@@ -124,18 +123,26 @@ def _splat_gather_kernel(block: int, name: str):
         log_t: wp.array2d(dtype=Any),
     ):
         """lin[b, v, c] = sum over the listed Gaussians n of v's tile whose box holds v of g_n(v) F[n, c] (and
-        log_t[b, v] the sum of log(max(1 - o_n g_n(v), LOG_CLAMP)) when ``with_log``), stored, not added.
+        log_t[b, v] the sum of log(max(1 - o_n g_n(v), LOG_CLAMP)) when ``with_log``), stored, not added, for the
+        ``C = lin.shape[2]`` channels.
+
+        Each Gaussian's values are read as vectors: ``means`` as one 3-vector per row, ``inv_cov`` one 6-vector,
+        ``box`` one 6-vector of int32 and ``feats`` (the weights, padded with zeros to whole blocks of ``block``
+        channels) one ``block``-vector per channel block, so each scalar is one load at a fixed offset from its
+        row (a scalar array's index costs a multiply by its run-time stride per channel). (Read as 4-vectors,
+        which Warp loads 16 bytes at a time on CUDA, the weights cost this kernel more registers and
+        instructions than they save: the threads of a warp read the same Gaussian's row, one broadcast.)
 
         One thread per (tile, voxel of the tile, block of ``block`` channels), the channel block fastest, so that
         the threads of a warp walk one tile's list together (its Gaussians' parameters are read once per warp).
-        Channel indices past C are clamped for the reads (the copies are never stored). Thread i is ``wp.tid() +
-        first`` (the CPU runs ranges of threads at once)."""
+        Thread i is ``wp.tid() + first`` (the CPU runs ranges of threads at once)."""
         tid = wp.tid() + first
-        n_chan = feats.shape[1]
+        n_chan = lin.shape[2]
         blocks = (n_chan + wp.static(block) - 1) / wp.static(block)
         per_tile = tile * tile * tile
         cell = tid / blocks
-        c0 = (tid - cell * blocks) * wp.static(block)
+        blk = tid - cell * blocks
+        c0 = blk * wp.static(block)
         t = cell / per_tile
         local = cell - t * per_tile
         nt = tiles_per_axis(grid, tile)
@@ -151,21 +158,35 @@ def _splat_gather_kernel(block: int, name: str):
         zero = type(grid.voxel[0])(0.0)
         half = type(grid.voxel[0])(0.5)
         one = type(grid.voxel[0])(1.0)
+        two = type(grid.voxel[0])(2.0)
         log_here = with_log != 0 and c0 == 0
-        last = n_chan - 1
         acc = wp.vector(dtype=type(zero), length=wp.static(block))
         acc_log = zero
-        at = wp.vec3i(ix, iy, iz)
+        cx = cell_centre(grid, 0, ix)
+        cy = cell_centre(grid, 1, iy)
+        cz = cell_centre(grid, 2, iz)
         for k in range(tile_end[t] - tile_count[t], tile_end[t]):
             n = lists[k]
-            inside = ix >= box[n, 0] and ix < box[n, 0] + box[n, 3]
-            inside = inside and iy >= box[n, 1] and iy < box[n, 1] + box[n, 4]
-            inside = inside and iz >= box[n, 2] and iz < box[n, 2] + box[n, 5]
-            if inside:
-                dx, dy, dz = centre_minus(grid, at, means[n, 0], means[n, 1], means[n, 2])
-                g = wp.exp(-half * mahalanobis(inv_cov, n, dx, dy, dz))
+            bx = box[n, 0]
+            # inside the box along every axis: 0 <= i - first < size, one comparison of the least margin
+            ox = ix - bx[0]
+            oy = iy - bx[1]
+            oz = iz - bx[2]
+            margin = wp.min(wp.min(wp.min(ox, oy), oz), wp.min(wp.min(bx[3] - 1 - ox, bx[4] - 1 - oy), bx[5] - 1 - oz))
+            if margin >= 0:
+                m = means[n, 0]
+                a = inv_cov[n, 0]
+                dx = cx - m[0]
+                dy = cy - m[1]
+                dz = cz - m[2]
+                q = a[0] * dx * dx + a[3] * dy * dy + a[5] * dz * dz + two * (a[1] * dx * dy + a[2] * dx * dz
+                                                                              + a[4] * dy * dz)
+                g = wp.exp(-half * q)
+                f = feats[n, blk]
+                # in place, element by element: a new vector bound inside the branch would be selected against
+                # the old one, element by element, on every list entry
                 for j in range(wp.static(block)):
-                    acc[j] = acc[j] + g * feats[n, wp.min(c0 + j, last)]
+                    acc[j] = acc[j] + g * f[j]
                 if log_here:
                     acc_log += wp.log(wp.max(one - geo_opacity[n] * g, type(one)(LOG_CLAMP)))
         v = cell_index(grid, ix, iy, iz)
@@ -188,6 +209,10 @@ splat_gather_wide_kernel = _splat_gather_kernel(GATHER_WIDE_BLOCK, "splat_gather
 SUMMING_KERNELS = {GATHER_BLOCK: splat_gather_kernel, GATHER_WIDE_BLOCK: splat_gather_wide_kernel}
 
 
+# a support box (first voxel and size per axis) read as one vector
+BOX = wp.types.vector(6, wp.int32)
+
+
 def gather_block(channels: int) -> int:
     """Channels a summing thread holds: 4 up to 4 channels, else 24 (one block for GaussianFormer's 18 channels
     and the probabilistic mode's 20)."""
@@ -200,10 +225,13 @@ def _register_overloads() -> None:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         register(tile_bins_kernel, scalar, {"grid": GRIDS[scalar]})
-        for kernel in (splat_gather_kernel, splat_gather_wide_kernel):
+        rows = {"means": wp.array2d(dtype=wp.types.vector(3, scalar)),
+                "inv_cov": wp.array2d(dtype=wp.types.vector(6, scalar)),
+                "box": wp.array2d(dtype=BOX)}
+        for width, kernel in SUMMING_KERNELS.items():
             register(kernel, scalar,
-                     {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grid": GRIDS[scalar],
-                      "lin": wp.array3d(dtype=scalar), "log_t": a2})
+                     {**rows, "feats": wp.array2d(dtype=wp.types.vector(width, scalar)), "geo_opacity": a1,
+                      "grid": GRIDS[scalar], "lin": wp.array3d(dtype=scalar), "log_t": a2})
 
 
 _register_overloads()

@@ -219,10 +219,10 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
     tiles = _forward_tiles(algorithm, features, N, grid, B)
     if not prob:
-        lin, _ = ops._splat_forward(m, a, F, geo, *args, False, *tiles)
+        lin, _ = ops._splat_forward(m, a, F, geo, *args, False, *tiles, C)
         return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     # lin channels = (sum p c, sum p, sum g)
-    lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles)
+    lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles, C + 2)
     # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
     fallback = lin.new_empty(0) if fallback is None else fallback
     occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS, fallback)

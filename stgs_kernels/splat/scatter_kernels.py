@@ -116,7 +116,7 @@ def splat_forward_kernel(
     """
     tid = wp.tid() + first
     n_gauss = means.shape[0]
-    n_chan = feats.shape[1]
+    n_chan = lin.shape[2]
     half = type(grid.voxel[0])(0.5)
     one = type(grid.voxel[0])(1.0)
     total = chunk_end[n_gauss - 1] * wp.int64(channel_groups)
@@ -148,137 +148,114 @@ def splat_forward_kernel(
         item += wp.int64(num_threads)
 
 
-def _splat_backward_geometry_kernel(feature_block: int, name: str):
-    """The geometry backward kernel; ``feature_block`` > 0 (a compile-time width, at least the channel count)
-    also sums the feature gradient in that many registers per chunk and adds it once per chunk and channel:
-    ``splat_backward_geometry_kernel`` (0) and ``splat_backward_wide_kernel`` (24, GaussianFormer's 18
-    channels)."""
+@wp.func
+def quadratic_form_grads(dq: Any, dx: Any, dy: Any, dz: Any, adx: Any, ady: Any, adz: Any):
+    """The gradients of the mean and of the inverse covariance's entries ``(xx, xy, xz, yy, yz, zz)`` of one
+    voxel from ``dq = dL/dq``, ``q = d^T A d`` with ``d = x - m`` and ``A d = (adx, ady, adz)``."""
+    two = type(dq)(2.0)
+    dm = wp.vector(-two * dq * adx, -two * dq * ady, -two * dq * adz)
+    da = wp.vector(dq * dx * dx, two * dq * dx * dy, two * dq * dx * dz, dq * dy * dy, two * dq * dy * dz,
+                   dq * dz * dz)
+    return dm, da
 
-    def splat_backward_geometry(
-        means: wp.array2d(dtype=Any),
-        inv_cov: wp.array2d(dtype=Any),
-        feats: wp.array2d(dtype=Any),
-        geo_opacity: wp.array(dtype=Any),
-        box: wp.array2d(dtype=wp.int32),
-        chunk_end: wp.array(dtype=wp.int64),
-        grad_lin: wp.array3d(dtype=Any),
-        grad_log: wp.array2d(dtype=Any),
-        gaussians_per_batch: int,
-        grid: Any,
-        chunk_size: int,
-        with_log: int,
-        fuse_feature_grad: int,
-        num_threads: int,
-        first: int,
-        grad_means: wp.array2d(dtype=Any),
-        grad_inv_cov: wp.array2d(dtype=Any),
-        grad_feats: wp.array2d(dtype=Any),
-        grad_geo_opacity: wp.array(dtype=Any),
-    ):
-        """Gradients of mean, inverse covariance and geometry opacity, one chunk per work item.
 
-        Sums are kept in registers over the chunk and added once per chunk. The feature gradient: in registers
-        here too where ``feature_block`` > 0; else added per voxel here with ``fuse_feature_grad`` (the serial
-        CPU, whose adds are plain); else left to ``splat_backward_feature_kernel``'s thread per (chunk, channel).
-        Thread i is ``wp.tid() + first`` of ``num_threads`` (the CPU runs its threads at once, one launch each).
-        """
-        tid = wp.tid() + first
-        n_gauss = means.shape[0]
-        n_chan = feats.shape[1]
-        zero = type(grid.voxel[0])(0.0)
-        half = type(grid.voxel[0])(0.5)
-        one = type(grid.voxel[0])(1.0)
-        two = type(grid.voxel[0])(2.0)
-        total = chunk_end[n_gauss - 1]
-        chunk = wp.int64(tid)
-        while chunk < total:
-            n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
-            b = n / gaussians_per_batch
-            sy = box[n, 4]
-            sz = box[n, 5]
-            mx = means[n, 0]
-            my = means[n, 1]
-            mz = means[n, 2]
-            a00 = inv_cov[n, 0]
-            a01 = inv_cov[n, 1]
-            a02 = inv_cov[n, 2]
-            a11 = inv_cov[n, 3]
-            a12 = inv_cov[n, 4]
-            a22 = inv_cov[n, 5]
-            o = geo_opacity[n]
-            gmx = zero
-            gmy = zero
-            gmz = zero
-            g00 = zero
-            g01 = zero
-            g02 = zero
-            g11 = zero
-            g12 = zero
-            g22 = zero
-            go = zero
-            acc = wp.vector(dtype=type(zero), length=wp.static(max(feature_block, 1)))
-            for _k in range(first, last):
-                at = grid_cell(box, n, cell)
-                dx, dy, dz = centre_minus(grid, at, mx, my, mz)
-                v = cell_index(grid, at[0], at[1], at[2])
-                adx = a00 * dx + a01 * dy + a02 * dz
-                ady = a01 * dx + a11 * dy + a12 * dz
-                adz = a02 * dx + a12 * dy + a22 * dz
-                g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
-                dg = zero
-                if wp.static(feature_block > 0):
-                    for j in range(wp.static(max(feature_block, 1))):
-                        if j < n_chan:
-                            gc = grad_lin[b, v, j]
-                            dg += gc * feats[n, j]
-                            acc[j] = acc[j] + g * gc
-                else:
-                    for c in range(n_chan):
-                        gc = grad_lin[b, v, c]
-                        dg += gc * feats[n, c]
-                        if fuse_feature_grad != 0:
-                            wp.atomic_add(grad_feats, n, c, g * gc)
-                if with_log != 0:
-                    t = one - o * g
-                    if t > type(grid.voxel[0])(LOG_CLAMP):
-                        gl = grad_log[b, v] / t
-                        dg -= gl * o
-                        go -= gl * g
-                # dL/dq = -g/2 dL/dg; q = d^T A d with d = x - m
-                dq = -half * g * dg
-                gmx -= two * dq * adx
-                gmy -= two * dq * ady
-                gmz -= two * dq * adz
-                g00 += dq * dx * dx
-                g01 += two * dq * dx * dy
-                g02 += two * dq * dx * dz
-                g11 += dq * dy * dy
-                g12 += two * dq * dy * dz
-                g22 += dq * dz * dz
-                cell = next_cell(cell, sy, sz)
-            wp.atomic_add(grad_means, n, 0, gmx)
-            wp.atomic_add(grad_means, n, 1, gmy)
-            wp.atomic_add(grad_means, n, 2, gmz)
-            wp.atomic_add(grad_inv_cov, n, 0, g00)
-            wp.atomic_add(grad_inv_cov, n, 1, g01)
-            wp.atomic_add(grad_inv_cov, n, 2, g02)
-            wp.atomic_add(grad_inv_cov, n, 3, g11)
-            wp.atomic_add(grad_inv_cov, n, 4, g12)
-            wp.atomic_add(grad_inv_cov, n, 5, g22)
+@wp.func
+def add_geometry_grads(grad_means: wp.array2d(dtype=Any), grad_inv_cov: wp.array2d(dtype=Any),
+                       grad_geo_opacity: wp.array(dtype=Any), n: int, gm: Any, gi: Any, go: Any, with_log: int):
+    """Add one chunk's sums of the mean's, the inverse covariance's and (``with_log``) the geometry opacity's
+    gradients to Gaussian n's."""
+    for j in range(3):
+        wp.atomic_add(grad_means, n, j, gm[j])
+    for j in range(6):
+        wp.atomic_add(grad_inv_cov, n, j, gi[j])
+    if with_log != 0:
+        wp.atomic_add(grad_geo_opacity, n, go)
+
+
+@wp.kernel(enable_backward=False)
+def splat_backward_geometry_kernel(
+    means: wp.array2d(dtype=Any),
+    inv_cov: wp.array2d(dtype=Any),
+    feats: wp.array2d(dtype=Any),
+    geo_opacity: wp.array(dtype=Any),
+    box: wp.array2d(dtype=wp.int32),
+    chunk_end: wp.array(dtype=wp.int64),
+    grad_lin: wp.array3d(dtype=Any),
+    grad_log: wp.array2d(dtype=Any),
+    gaussians_per_batch: int,
+    grid: Any,
+    chunk_size: int,
+    with_log: int,
+    fuse_feature_grad: int,
+    num_threads: int,
+    first: int,
+    grad_means: wp.array2d(dtype=Any),
+    grad_inv_cov: wp.array2d(dtype=Any),
+    grad_feats: wp.array2d(dtype=Any),
+    grad_geo_opacity: wp.array(dtype=Any),
+):
+    """Gradients of mean, inverse covariance and geometry opacity, one chunk per work item, for the
+    ``C = grad_lin.shape[2]`` channels (``feats [N, >= C]``).
+
+    Sums are kept in registers over the chunk and added once per chunk. The feature gradient: added per voxel
+    here with ``fuse_feature_grad`` (the serial CPU, whose adds are plain); else left to
+    ``splat_backward_feature_kernel``'s thread per (chunk, channel). ``backward_kernels.py`` has the one-pass
+    kernels that sum it in registers too, for up to 24 channels. Thread i is ``wp.tid() + first`` of
+    ``num_threads`` (the CPU runs its threads at once, one launch each).
+    """
+    tid = wp.tid() + first
+    n_gauss = means.shape[0]
+    n_chan = grad_lin.shape[2]
+    zero = type(grid.voxel[0])(0.0)
+    half = type(grid.voxel[0])(0.5)
+    one = type(grid.voxel[0])(1.0)
+    total = chunk_end[n_gauss - 1]
+    chunk = wp.int64(tid)
+    while chunk < total:
+        n, first, last, cell = chunk_span(chunk_end, box, chunk, n_gauss, chunk_size)
+        b = n / gaussians_per_batch
+        sy = box[n, 4]
+        sz = box[n, 5]
+        mx = means[n, 0]
+        my = means[n, 1]
+        mz = means[n, 2]
+        a00 = inv_cov[n, 0]
+        a01 = inv_cov[n, 1]
+        a02 = inv_cov[n, 2]
+        a11 = inv_cov[n, 3]
+        a12 = inv_cov[n, 4]
+        a22 = inv_cov[n, 5]
+        o = geo_opacity[n]
+        go = zero
+        gm = wp.vector(dtype=type(zero), length=3)
+        gi = wp.vector(dtype=type(zero), length=6)
+        for _k in range(first, last):
+            at = grid_cell(box, n, cell)
+            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+            v = cell_index(grid, at[0], at[1], at[2])
+            adx = a00 * dx + a01 * dy + a02 * dz
+            ady = a01 * dx + a11 * dy + a12 * dz
+            adz = a02 * dx + a12 * dy + a22 * dz
+            g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
+            dg = zero
+            for c in range(n_chan):
+                gc = grad_lin[b, v, c]
+                dg += gc * feats[n, c]
+                if fuse_feature_grad != 0:
+                    wp.atomic_add(grad_feats, n, c, g * gc)
             if with_log != 0:
-                wp.atomic_add(grad_geo_opacity, n, go)
-            if wp.static(feature_block > 0):
-                for j in range(wp.static(max(feature_block, 1))):
-                    if j < n_chan:
-                        wp.atomic_add(grad_feats, n, j, acc[j])
-            chunk += wp.int64(num_threads)
+                t = one - o * g
+                if t > type(grid.voxel[0])(LOG_CLAMP):
+                    gl = grad_log[b, v] / t
+                    dg -= gl * o
+                    go -= gl * g
+            dm, da = quadratic_form_grads(-half * g * dg, dx, dy, dz, adx, ady, adz)
+            gm = gm + dm
+            gi = gi + da
+            cell = next_cell(cell, sy, sz)
+        add_geometry_grads(grad_means, grad_inv_cov, grad_geo_opacity, n, gm, gi, go, with_log)
+        chunk += wp.int64(num_threads)
 
-    return wp.kernel(splat_backward_geometry, enable_backward=False, name=name)
-
-
-BACKWARD_WIDE_BLOCK = 24
-splat_backward_geometry_kernel = _splat_backward_geometry_kernel(0, "splat_backward_geometry_kernel")
-splat_backward_wide_kernel = _splat_backward_geometry_kernel(BACKWARD_WIDE_BLOCK, "splat_backward_wide_kernel")
 
 
 
@@ -300,7 +277,7 @@ def splat_backward_feature_kernel(
     ``wp.tid() + first`` of ``num_threads``."""
     tid = wp.tid() + first
     n_gauss = means.shape[0]
-    n_chan = grad_feats.shape[1]
+    n_chan = grad_lin.shape[2]
     half = type(grid.voxel[0])(0.5)
     total = chunk_end[n_gauss - 1] * wp.int64(n_chan)
     item = wp.int64(tid)
@@ -335,10 +312,9 @@ def _register_overloads() -> None:
         coords = {"grid": GRIDS[scalar]}
         register(splat_forward_kernel, scalar,
                  {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "lin": a3, "log_t": a2, **coords})
-        for kernel in (splat_backward_geometry_kernel, splat_backward_wide_kernel):
-            register(kernel, scalar,
-                     {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grad_lin": a3, "grad_log": a2,
-                      "grad_means": a2, "grad_inv_cov": a2, "grad_feats": a2, "grad_geo_opacity": a1, **coords})
+        register(splat_backward_geometry_kernel, scalar,
+                 {"means": a2, "inv_cov": a2, "feats": a2, "geo_opacity": a1, "grad_lin": a3, "grad_log": a2,
+                  "grad_means": a2, "grad_inv_cov": a2, "grad_feats": a2, "grad_geo_opacity": a1, **coords})
         register(splat_backward_feature_kernel, scalar,
                  {"means": a2, "inv_cov": a2, "grad_lin": a3, "grad_feats": a2, **coords})
 

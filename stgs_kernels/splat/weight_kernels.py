@@ -76,9 +76,10 @@ def gaussian_weights_kernel(
     geo: wp.array(dtype=Any),
     valid: wp.array(dtype=wp.bool),
 ):
-    """``weights [N, C]`` (additive) or ``[N, C + 2]`` (probabilistic), ``geo [N]`` and ``valid [N]``; ``norm`` is read
-    only by the probabilistic mode (it may be empty otherwise), ``flags [N]`` (False: dropped) only if not empty,
-    ``more_*`` (``[N, w]``, ``w`` >= 0) only for their finiteness."""
+    """``weights [N, P]``: C channels (additive) or C + 2 (probabilistic), then zeros up to P (the whole vector
+    blocks the summing kernels read), ``geo [N]`` and ``valid [N]``; ``norm`` is read only by the probabilistic mode
+    (it may be empty otherwise), ``flags [N]`` (False: dropped) only if not empty, ``more_*`` (``[N, w]``,
+    ``w`` >= 0) only for their finiteness."""
     n = wp.tid()
     n_chan = features.shape[1]
     zero = opacities.dtype(0.0)
@@ -97,11 +98,15 @@ def gaussian_weights_kernel(
     valid[n] = ok
     a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)
     w = a * s
+    used = n_chan
     if probabilistic != 0:
         weights[n, n_chan] = w
         weights[n, n_chan + 1] = wp.where(ok, one, zero)
+        used = n_chan + 2
     for c in range(n_chan):
         weights[n, c] = wp.where(ok, w * features[n, c], zero)
+    for c in range(used, weights.shape[1]):
+        weights[n, c] = zero
     geo[n] = wp.where(opacity_in_geometry != 0, a, one)
 
 

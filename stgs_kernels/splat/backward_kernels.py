@@ -1,0 +1,140 @@
+"""Warp kernels of the splatting backward in one pass: every gradient of a chunk summed in registers from rows
+read as vectors.
+
+A chunk (``scatter_kernels.py``: up to ``chunk_size`` consecutive voxels of one Gaussian's box) is walked once,
+and for each voxel ``v`` of it, with ``g = g_n(v)`` and the output gradient's row ``G_v`` (``grad_lin[b, v]``):
+``dL/dF[n] += g G_v``, ``dL/dg = G_v . F[n] (- grad_log[b, v] o / (1 - o g))``, and from that the mean's, the
+inverse covariance's and the geometry opacity's gradients; each sum is added once per chunk with atomics.
+
+The rows hold the kernel's width of channels (4 or 24, the weights' blocks of ``gather_kernels.gather_block``):
+the weights are stored padded with zeros to that width (``custom_ops.weight_width``) and the output gradient is
+handed padded the same way, both read as 4-vectors; the Gaussian's mean, inverse covariance and box are read as
+one 3-, 6- and 6-vector. Each scalar is then one load at a fixed offset from its row's address, where a scalar
+array's index costs a multiply by its run-time stride per channel, and on CUDA each float32 4-vector is one
+16-byte load (Warp widens the loads of 16-byte elements of an aligned array): each thread walks voxels of its
+own, so its row reads share no cache sectors with its warp's other threads, and a quarter of the loads is a
+quarter of the L1 traffic. The padded channels are zero in both rows, so they add nothing; their gradients are
+not stored.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from ..constants import LOG_CLAMP
+from ..grid_kernels import GRIDS, cell_index
+from .gather_kernels import BOX, GATHER_BLOCK, GATHER_WIDE_BLOCK
+from .scatter_kernels import (add_geometry_grads, centre_minus, chunk_first_voxel, find_gaussian, next_cell,
+                              quadratic_form_grads)
+
+
+def _splat_backward_rows_kernel(width: int, name: str):
+    """The one-pass backward for rows of ``width`` channels (a compile-time width)."""
+
+    def splat_backward_rows(
+        means: wp.array2d(dtype=Any),
+        inv_cov: wp.array2d(dtype=Any),
+        feats: wp.array2d(dtype=Any),
+        geo_opacity: wp.array(dtype=Any),
+        box: wp.array2d(dtype=Any),
+        chunk_end: wp.array(dtype=wp.int64),
+        grad_lin: wp.array3d(dtype=Any),
+        grad_log: wp.array2d(dtype=Any),
+        gaussians_per_batch: int,
+        grid: Any,
+        chunk_size: int,
+        with_log: int,
+        channels: int,
+        num_threads: int,
+        first: int,
+        grad_means: wp.array2d(dtype=Any),
+        grad_inv_cov: wp.array2d(dtype=Any),
+        grad_feats: wp.array2d(dtype=Any),
+        grad_geo_opacity: wp.array(dtype=Any),
+    ):
+        """Gradients of mean, inverse covariance, weights (their first ``channels`` channels) and geometry
+        opacity, one chunk per work item: ``means [N, 1]`` 3-vectors, ``inv_cov [N, 1]`` 6-vectors, ``box [N, 1]``
+        int32 6-vectors, ``feats [N, width / 4]`` and ``grad_lin [B, V, width / 4]`` 4-vectors (zero past the
+        channels);
+        ``grad_feats [N, >= channels]`` scalars. Thread i is ``wp.tid() + first`` of ``num_threads``."""
+        tid = wp.tid() + first
+        n_gauss = means.shape[0]
+        zero = type(grid.voxel[0])(0.0)
+        half = type(grid.voxel[0])(0.5)
+        one = type(grid.voxel[0])(1.0)
+        total = chunk_end[n_gauss - 1]
+        chunk = wp.int64(tid)
+        while chunk < total:
+            n = find_gaussian(chunk_end, chunk, n_gauss)
+            bx = box[n, 0]
+            sy = bx[4]
+            sz = bx[5]
+            start = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
+            stop = wp.min(start + chunk_size, bx[3] * sy * sz)
+            cell = wp.vec3i(start / (sz * sy), (start / sz) % sy, start % sz)
+            b = n / gaussians_per_batch
+            m = means[n, 0]
+            a = inv_cov[n, 0]
+            o = geo_opacity[n]
+            go = zero
+            gm = wp.vector(dtype=type(zero), length=3)
+            gi = wp.vector(dtype=type(zero), length=6)
+            acc = wp.vector(dtype=type(zero), length=wp.static(width))
+            for _k in range(start, stop):
+                at = wp.vec3i(bx[0] + cell[0], bx[1] + cell[1], bx[2] + cell[2])
+                dx, dy, dz = centre_minus(grid, at, m[0], m[1], m[2])
+                v = cell_index(grid, at[0], at[1], at[2])
+                adx = a[0] * dx + a[1] * dy + a[2] * dz
+                ady = a[1] * dx + a[3] * dy + a[4] * dz
+                adz = a[2] * dx + a[4] * dy + a[5] * dz
+                g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
+                dg = zero
+                for qd in range(wp.static(width // 4)):
+                    row = grad_lin[b, v, qd]
+                    dg += wp.dot(row, feats[n, qd])
+                    for j in range(4):
+                        acc[qd * 4 + j] = acc[qd * 4 + j] + g * row[j]
+                if with_log != 0:
+                    t = one - o * g
+                    if t > type(grid.voxel[0])(LOG_CLAMP):
+                        gl = grad_log[b, v] / t
+                        dg -= gl * o
+                        go -= gl * g
+                dm, da = quadratic_form_grads(-half * g * dg, dx, dy, dz, adx, ady, adz)
+                gm = gm + dm
+                gi = gi + da
+                cell = next_cell(cell, sy, sz)
+            add_geometry_grads(grad_means, grad_inv_cov, grad_geo_opacity, n, gm, gi, go, with_log)
+            for j in range(wp.static(width)):
+                if j < channels:
+                    wp.atomic_add(grad_feats, n, j, acc[j])
+            chunk += wp.int64(num_threads)
+
+    return wp.kernel(splat_backward_rows, enable_backward=False, name=name)
+
+
+splat_backward_rows_kernel = _splat_backward_rows_kernel(GATHER_BLOCK, "splat_backward_rows_kernel")
+splat_backward_wide_kernel = _splat_backward_rows_kernel(GATHER_WIDE_BLOCK, "splat_backward_wide_kernel")
+# the one-pass backward of each row width (the weights' width, ``custom_ops.weight_width``)
+ROW_KERNELS = {GATHER_BLOCK: splat_backward_rows_kernel, GATHER_WIDE_BLOCK: splat_backward_wide_kernel}
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        row = wp.types.vector(4, scalar)
+        for kernel in ROW_KERNELS.values():
+            register(kernel, scalar,
+                     {"means": wp.array2d(dtype=wp.types.vector(3, scalar)),
+                      "inv_cov": wp.array2d(dtype=wp.types.vector(6, scalar)), "box": wp.array2d(dtype=BOX),
+                      "feats": wp.array2d(dtype=row), "geo_opacity": wp.array(dtype=scalar),
+                      "grad_lin": wp.array3d(dtype=row), "grad_log": a2, "grid": GRIDS[scalar],
+                      "grad_means": a2, "grad_inv_cov": a2, "grad_feats": a2,
+                      "grad_geo_opacity": wp.array(dtype=scalar)})
+
+
+_register_overloads()
