@@ -146,8 +146,6 @@ def test_a_new_points_tensor_in_freed_memory_is_checked():
     """A new tensor in the memory of a freed one (same address, shape, strides and version 0, other values) is
     checked and indexed as itself: here two tensors over one numpy buffer, the second made after the first is
     gone and the buffer rewritten."""
-    import numpy as np
-
     pts, m, a, f, s, inv = _inputs(torch.device("cpu"), 1, 20, 4)
     agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX)
     buf = pts.numpy().copy()
@@ -210,4 +208,7 @@ def test_adapters_take_inputs_in_any_memory_layout(device, prob, layout):
     grads = torch.autograd.grad(got, [t for t in moved if t.requires_grad], g)
     grads_want = torch.autograd.grad(want, leaves, g)
     for x, w in zip(grads, grads_want):
-        torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-6)
+        # two float32 calls whose CUDA atomics add in different orders: each gradient is a sum of terms of both
+        # signs, so the error scales with the largest gradient, not with each element (one probabilistic opacity
+        # gradient of 40 differed by 3e-6 absolute, 1.7e-5 relative, on an H100; a layout bug is off by O(1))
+        torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
