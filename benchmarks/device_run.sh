@@ -11,6 +11,9 @@
 # PEERS=DIR (benchmarks/pack_peers.sh's output, carried) builds GaussianFormer's ops from DIR/gf in the background
 # while the tests run, unpacks spconv from DIR/sp, and runs benchmarks/peers.py beside them after the variants
 # (T_PEERS seconds, P_ARGS: more peers.py arguments, e.g. --rows splat_a,daf or --host-profile DIR).
+# NCU="--rows splat_a,prob_a" profiles, right after the peers' build, the kernels of one warm fwd and one fwd+bwd
+# call of our drop-ins and the peers (peers.py --profiler-range compat,peer) with Nsight Compute into ncu.txt
+# (NCU_KERNELS: the kernel-name regex, NCU_SECTIONS: its sections; T_NCU seconds).
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, floors, splat, sampling,
 # sparse_conv, attention, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
@@ -55,6 +58,19 @@ fi
 gf=()
 if [ -n "$build_pid" ]; then
   wait "$build_pid" && gf=(--gaussianformer /tmp/gf); cat "$work/build_peers.log"
+fi
+if [ -n "${NCU:-}" ]; then
+  sections=()
+  for sec in ${NCU_SECTIONS:-SpeedOfLight Occupancy LaunchStats WarpStateStats SchedulerStats MemoryWorkloadAnalysis_Tables SourceCounters}; do
+    sections+=(--section "$sec")
+  done
+  timeout ${T_NCU:-200} ncu --clock-control none --profile-from-start off --nvtx "${sections[@]}" \
+    -k "regex:${NCU_KERNELS:-render|splat_gather|splat_backward|probabilistic_finish|tile_bins|duplicateWithKeys|preprocess}" \
+    -o "$work/ncu" python3 benchmarks/peers.py "${gf[@]}" --repeats 3 --profiler-range compat,peer $NCU \
+    > "$work/ncu_run.log" 2>&1
+  tail -5 "$work/ncu_run.log"
+  ncu -i "$work/ncu.ncu-rep" --page details --print-units base > "$work/ncu.txt" 2>&1 && rm -f "$work/ncu.ncu-rep"
+  grep -c "^  [a-zA-Z_]" "$work/ncu.txt"; pack
 fi
 for v in ${VARIANTS:-}; do
   timeout ${T_VARIANT:-60} python3 benchmarks/variants.py "$v" --rows "${V_ROWS:-daf}" ${V_ARGS:-} --json "$work/variant_$v.json" \

@@ -136,7 +136,9 @@ def run_with_grads(fn, wrt, grads):
     return outs, got
 
 
-PROFILE = {"dir": None}  # set by --host-profile: where each impl's host and kernel profiles are written
+# set by --host-profile: where each impl's host and kernel profiles are written; by --profiler-range: the impls
+# given one more call of each kind inside cudaProfilerStart/Stop
+PROFILE = {"dir": None, "range": ()}
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -148,12 +150,27 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         return run_with_grads(fn, wrt, grads)
 
     row = measure(fwd, fwd_bwd, device, repeats, warmup)
+    if device.type == "cuda" and label and label.endswith(tuple("_" + n for n in PROFILE["range"])):
+        profiler_range(fwd, fwd_bwd, label)
     if PROFILE["dir"] and label:
         for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
             profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.txt"))
             if device.type == "cuda":
                 profile_kernels(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.kernels.txt"))
     return row
+
+
+def profiler_range(fwd, fwd_bwd, label) -> None:
+    """One warm call of each kind between ``cudaProfilerStart`` and ``cudaProfilerStop``, each in an NVTX range
+    named ``label.fwd`` / ``label.fwd_bwd``: what ``ncu --profile-from-start off --nvtx`` profiles of a run."""
+    for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+        torch.cuda.synchronize()
+        torch.cuda.profiler.start()
+        torch.cuda.nvtx.range_push(f"{label}.{kind}")
+        call()
+        torch.cuda.nvtx.range_pop()
+        torch.cuda.synchronize()
+        torch.cuda.profiler.stop()
 
 
 def profile_kernels(fn, device, path, calls=10) -> None:
@@ -505,6 +522,9 @@ def main(argv=None):
                    help="print the Markdown table of an earlier run's JSON and exit (nothing is timed)")
     p.add_argument("--host-profile", default=None,
                    help="a folder for a cProfile of each impl's calls and, on CUDA, its kernel table")
+    p.add_argument("--profiler-range", default="", metavar="IMPLS",
+                   help="comma list of impls (e.g. compat,peer) given, after their timing, one more call of each "
+                        "kind inside cudaProfilerStart/Stop and an NVTX range (for ncu --profile-from-start off)")
     p.add_argument("--direct-launches", action="store_true",
                    help="launch every kernel through one wp.launch per call (to compare with recorded launches)")
     p.add_argument("--recorded-launches", action="store_true",
@@ -518,6 +538,7 @@ def main(argv=None):
         print(markdown_table(results))
         return results
     PROFILE["dir"] = args.host_profile
+    PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
     # both switches change this process only
     if args.direct_launches or args.recorded_launches:
         from stgs_kernels import _warp
