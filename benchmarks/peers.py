@@ -42,7 +42,7 @@ import torch
 
 
 from stgs_kernels.testing import surround_lidar2img
-from common import device_name, measure, repeats_of, run_arguments, write_json
+from common import device_name, measure, measure_graphed, repeats_of, run_arguments, write_json
 
 from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview
 from stgs_kernels import splat_gaussians_cov, submanifold_conv3d
@@ -137,8 +137,8 @@ def run_with_grads(fn, wrt, grads):
 
 
 # set by --host-profile: where each impl's host and kernel profiles are written; by --profiler-range: the impls
-# given one more call of each kind inside cudaProfilerStart/Stop
-PROFILE = {"dir": None, "range": ()}
+# given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays
+PROFILE = {"dir": None, "range": (), "graphs": False}
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -150,6 +150,10 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         return run_with_grads(fn, wrt, grads)
 
     row = measure(fwd, fwd_bwd, device, repeats, warmup)
+    # ours only (the peers' calls are labelled "..._peer", or not at all): a failed capture of a peer's call that
+    # synchronises inside would say nothing about our ops
+    if PROFILE["graphs"] and device.type == "cuda" and label and not label.endswith("_peer"):
+        row["graphed"] = time_graphed(fwd, fwd_bwd, device, repeats, warmup)
     if device.type == "cuda" and label and label.endswith(tuple("_" + n for n in PROFILE["range"])):
         profiler_range(fwd, fwd_bwd, label)
     if PROFILE["dir"] and label:
@@ -158,6 +162,18 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
             if device.type == "cuda":
                 profile_kernels(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.kernels.txt"))
     return row
+
+
+def time_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
+    """Forward and forward+backward medians (ms) of CUDA-graph replays of the calls (``common.measure_graphed``):
+    the GPU time without the host's issuing, what a model captured whole sees; ``{"error": why}`` for a call that
+    cannot be captured (a host synchronisation inside, as in ops that size their outputs from the GPU)."""
+    try:
+        r = measure_graphed(fwd, fwd_bwd, device, repeats, warmup)
+    except Exception as e:  # noqa: BLE001 (any capture failure is reported, not fatal)
+        torch.cuda.synchronize(device)
+        return {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:200]}
+    return {"forward_ms": r["forward_ms"], "forward_backward_ms": r["forward_backward_ms"]}
 
 
 def profiler_range(fwd, fwd_bwd, label) -> None:
@@ -464,6 +480,10 @@ def print_row(name, row) -> None:
         mb = r["forward_backward_peak_extra_mb"]
         print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
               + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
+        g = r.get("graphed")
+        if g is not None:
+            print("    CUDA graph replays    " + (f"not captured ({g['error']})" if "error" in g else
+                                                  f"{g['forward_ms']:.2f} / {g['forward_backward_ms']:.2f} ms"))
     if "agreement" in row:
         print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
                                                              for k, v in row["agreement"].items()})
@@ -522,6 +542,8 @@ def main(argv=None):
                    help="print the Markdown table of an earlier run's JSON and exit (nothing is timed)")
     p.add_argument("--host-profile", default=None,
                    help="a folder for a cProfile of each impl's calls and, on CUDA, its kernel table")
+    p.add_argument("--cuda-graphs", action="store_true",
+                   help="also time each impl's calls as CUDA-graph replays (the kernels without the host's issuing)")
     p.add_argument("--profiler-range", default="", metavar="IMPLS",
                    help="comma list of impls (e.g. compat,peer) given, after their timing, one more call of each "
                         "kind inside cudaProfilerStart/Stop and an NVTX range (for ncu --profile-from-start off)")
@@ -539,6 +561,7 @@ def main(argv=None):
         return results
     PROFILE["dir"] = args.host_profile
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
+    PROFILE["graphs"] = args.cuda_graphs
     # both switches change this process only
     if args.direct_launches or args.recorded_launches:
         from stgs_kernels import _warp
@@ -563,7 +586,7 @@ def main(argv=None):
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
                "recorded_launches": args.recorded_launches,
-               "through_dispatcher": args.through_dispatcher,
+               "through_dispatcher": args.through_dispatcher, "cuda_graphs": args.cuda_graphs,
                "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
           "peak MB above the inputs (fwd+bwd)")
