@@ -24,11 +24,10 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from ..constants import LOG_CLAMP
 from ..grid_kernels import GRIDS, cell_index
 from .gather_kernels import BOX, GATHER_BLOCK, GATHER_WIDE_BLOCK
-from .scatter_kernels import (add_geometry_grads, centre_minus, chunk_first_voxel, find_gaussian, next_cell,
-                              quadratic_form_grads)
+from .scatter_kernels import (add_geometry_grads, chunk_first_voxel, find_gaussian, next_cell, voxel_gaussian,
+                              voxel_geometry_grads)
 
 
 def _splat_backward_rows_kernel(width: int, name: str):
@@ -63,8 +62,6 @@ def _splat_backward_rows_kernel(width: int, name: str):
         tid = wp.tid() + first
         n_gauss = means.shape[0]
         zero = type(grid.voxel[0])(0.0)
-        half = type(grid.voxel[0])(0.5)
-        one = type(grid.voxel[0])(1.0)
         total = chunk_end[n_gauss - 1]
         chunk = wp.int64(tid)
         while chunk < total:
@@ -85,27 +82,19 @@ def _splat_backward_rows_kernel(width: int, name: str):
             acc = wp.vector(dtype=type(zero), length=wp.static(width))
             for _k in range(start, stop):
                 at = wp.vec3i(bx[0] + cell[0], bx[1] + cell[1], bx[2] + cell[2])
-                dx, dy, dz = centre_minus(grid, at, m[0], m[1], m[2])
+                dx, dy, dz, adx, ady, adz, g = voxel_gaussian(grid, at, m[0], m[1], m[2], a[0], a[1], a[2], a[3], a[4],
+                                                              a[5])
                 v = cell_index(grid, at[0], at[1], at[2])
-                adx = a[0] * dx + a[1] * dy + a[2] * dz
-                ady = a[1] * dx + a[3] * dy + a[4] * dz
-                adz = a[2] * dx + a[4] * dy + a[5] * dz
-                g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
                 dg = zero
                 for qd in range(wp.static(width // 4)):
                     row = grad_lin[b, v, qd]
                     dg += wp.dot(row, feats[n, qd])
                     for j in range(4):
                         acc[qd * 4 + j] = acc[qd * 4 + j] + g * row[j]
-                if with_log != 0:
-                    t = one - o * g
-                    if t > type(grid.voxel[0])(LOG_CLAMP):
-                        gl = grad_log[b, v] / t
-                        dg -= gl * o
-                        go -= gl * g
-                dm, da = quadratic_form_grads(-half * g * dg, dx, dy, dz, adx, ady, adz)
+                dm, da, dgo = voxel_geometry_grads(dg, g, o, with_log, grad_log, b, v, dx, dy, dz, adx, ady, adz)
                 gm = gm + dm
                 gi = gi + da
+                go = go + dgo
                 cell = next_cell(cell, sy, sz)
             add_geometry_grads(grad_means, grad_inv_cov, grad_geo_opacity, n, gm, gi, go, with_log)
             for j in range(wp.static(width)):

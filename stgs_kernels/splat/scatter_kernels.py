@@ -160,6 +160,38 @@ def quadratic_form_grads(dq: Any, dx: Any, dy: Any, dz: Any, adx: Any, ady: Any,
 
 
 @wp.func
+def voxel_gaussian(grid: Any, at: wp.vec3i, mx: Any, my: Any, mz: Any, a00: Any, a01: Any, a02: Any, a11: Any,
+                   a12: Any, a22: Any):
+    """At the centre of voxel ``at``: its offset ``d = (dx, dy, dz)`` from the mean, ``A d = (adx, ady, adz)`` (``A``
+    the inverse covariance's entries ``(xx, xy, xz, yy, yz, zz)``) and the Gaussian's value ``g = exp(-d^T A d / 2)``."""
+    dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+    adx = a00 * dx + a01 * dy + a02 * dz
+    ady = a01 * dx + a11 * dy + a12 * dz
+    adz = a02 * dx + a12 * dy + a22 * dz
+    g = wp.exp(type(dx)(-0.5) * (dx * adx + dy * ady + dz * adz))
+    return dx, dy, dz, adx, ady, adz, g
+
+
+@wp.func
+def voxel_geometry_grads(dg: Any, g: Any, o: Any, with_log: int, grad_log: wp.array2d(dtype=Any), b: int, v: int,
+                         dx: Any, dy: Any, dz: Any, adx: Any, ady: Any, adz: Any):
+    """One voxel's gradients of the mean, of the inverse covariance's entries and of the geometry opacity ``o``
+    (returned in that order) from ``dg``, the features' part of ``dL/dg``, and with ``with_log`` the
+    log-transmittance's gradient ``grad_log[b, v]`` (through ``log(1 - o g)``, where that is above the clamp);
+    ``voxel_gaussian``'s values for the rest."""
+    d = dg
+    go = type(g)(0.0)
+    if with_log != 0:
+        t = type(g)(1.0) - o * g
+        if t > type(g)(LOG_CLAMP):
+            gl = grad_log[b, v] / t
+            d = d - gl * o
+            go = -gl * g
+    dm, da = quadratic_form_grads(type(g)(-0.5) * g * d, dx, dy, dz, adx, ady, adz)
+    return dm, da, go
+
+
+@wp.func
 def add_geometry_grads(grad_means: wp.array2d(dtype=Any), grad_inv_cov: wp.array2d(dtype=Any),
                        grad_geo_opacity: wp.array(dtype=Any), n: int, gm: Any, gi: Any, go: Any, with_log: int):
     """Add one chunk's sums of the mean's, the inverse covariance's and (``with_log``) the geometry opacity's
@@ -207,8 +239,6 @@ def splat_backward_geometry_kernel(
     n_gauss = means.shape[0]
     n_chan = grad_lin.shape[2]
     zero = type(grid.voxel[0])(0.0)
-    half = type(grid.voxel[0])(0.5)
-    one = type(grid.voxel[0])(1.0)
     total = chunk_end[n_gauss - 1]
     chunk = wp.int64(tid)
     while chunk < total:
@@ -231,27 +261,18 @@ def splat_backward_geometry_kernel(
         gi = wp.vector(dtype=type(zero), length=6)
         for _k in range(first, last):
             at = grid_cell(box, n, cell)
-            dx, dy, dz = centre_minus(grid, at, mx, my, mz)
+            dx, dy, dz, adx, ady, adz, g = voxel_gaussian(grid, at, mx, my, mz, a00, a01, a02, a11, a12, a22)
             v = cell_index(grid, at[0], at[1], at[2])
-            adx = a00 * dx + a01 * dy + a02 * dz
-            ady = a01 * dx + a11 * dy + a12 * dz
-            adz = a02 * dx + a12 * dy + a22 * dz
-            g = wp.exp(-half * (dx * adx + dy * ady + dz * adz))
             dg = zero
             for c in range(n_chan):
                 gc = grad_lin[b, v, c]
                 dg += gc * feats[n, c]
                 if fuse_feature_grad != 0:
                     wp.atomic_add(grad_feats, n, c, g * gc)
-            if with_log != 0:
-                t = one - o * g
-                if t > type(grid.voxel[0])(LOG_CLAMP):
-                    gl = grad_log[b, v] / t
-                    dg -= gl * o
-                    go -= gl * g
-            dm, da = quadratic_form_grads(-half * g * dg, dx, dy, dz, adx, ady, adz)
+            dm, da, dgo = voxel_geometry_grads(dg, g, o, with_log, grad_log, b, v, dx, dy, dz, adx, ady, adz)
             gm = gm + dm
             gi = gi + da
+            go = go + dgo
             cell = next_cell(cell, sy, sz)
         add_geometry_grads(grad_means, grad_inv_cov, grad_geo_opacity, n, gm, gi, go, with_log)
         chunk += wp.int64(num_threads)
