@@ -137,8 +137,9 @@ def run_with_grads(fn, wrt, grads):
 
 
 # set by --host-profile: where each impl's host and kernel profiles are written; by --profiler-range: the impls
-# given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays
-PROFILE = {"dir": None, "range": (), "graphs": False}
+# given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays, of
+# the calls left in "pending" until every row's eager timing and agreement are done
+PROFILE = {"dir": None, "range": (), "graphs": False, "pending": []}
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -150,10 +151,10 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         return run_with_grads(fn, wrt, grads)
 
     row = measure(fwd, fwd_bwd, device, repeats, warmup)
-    # ours only (the peers' calls are labelled "..._peer", or not at all): a failed capture of a peer's call that
-    # synchronises inside would say nothing about our ops
+    # ours only (the peers' calls are labelled "..._peer", or not at all), timed at the end of the run (see
+    # time_pending_graphs)
     if PROFILE["graphs"] and device.type == "cuda" and label and not label.endswith("_peer"):
-        row["graphed"] = time_graphed(fwd, fwd_bwd, device, repeats, warmup)
+        PROFILE["pending"].append((label, row, fwd, fwd_bwd, device, repeats, warmup))
     if device.type == "cuda" and label and label.endswith(tuple("_" + n for n in PROFILE["range"])):
         profiler_range(fwd, fwd_bwd, label)
     if PROFILE["dir"] and label:
@@ -174,6 +175,20 @@ def time_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
         torch.cuda.synchronize(device)
         return {"error": f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"[:200]}
     return {"forward_ms": r["forward_ms"], "forward_backward_ms": r["forward_backward_ms"]}
+
+
+def time_pending_graphs() -> None:
+    """Time the graph replays of the calls ``time_impl`` left pending (each result gains ``"graphed"``) and print
+    them. They come after every row's eager timing and agreement check because a failed capture can leave later
+    calls of a peer's CUDA extension returning wrong outputs (seen on an H100 with GaussianFormer's and spconv's
+    after our deformable aggregation's forward+backward failed to capture; ours agreed with their eager selves)."""
+    pending, PROFILE["pending"] = PROFILE["pending"], []
+    if pending:
+        print("\nCUDA graph replays of our calls, fwd / fwd+bwd ms (the kernels without the host's issuing):")
+    for label, row, fwd, fwd_bwd, device, repeats, warmup in pending:
+        g = row["graphed"] = time_graphed(fwd, fwd_bwd, device, repeats, warmup)
+        print(f"  {label:<34} " + (f"not captured ({g['error']})" if "error" in g else
+                                   f"{g['forward_ms']:9.2f} / {g['forward_backward_ms']:9.2f} ms"))
 
 
 def profiler_range(fwd, fwd_bwd, label) -> None:
@@ -480,10 +495,6 @@ def print_row(name, row) -> None:
         mb = r["forward_backward_peak_extra_mb"]
         print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
               + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
-        g = r.get("graphed")
-        if g is not None:
-            print("    CUDA graph replays    " + (f"not captured ({g['error']})" if "error" in g else
-                                                  f"{g['forward_ms']:.2f} / {g['forward_backward_ms']:.2f} ms"))
     if "agreement" in row:
         print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
                                                              for k, v in row["agreement"].items()})
@@ -606,6 +617,7 @@ def main(argv=None):
         write_json(args.json, results)  # rewritten after every row, for the same reason
         if device.type == "cuda":
             torch.cuda.empty_cache()
+    time_pending_graphs()
     write_json(args.json, results)
     if args.markdown:
         print("\n" + markdown_table(results))

@@ -12,8 +12,9 @@ Variants (``default`` sets nothing):
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
   rows_unordered    the sampling takes its query rows as they come, not in ``query_order``'s spatial order
                     (``ORDER_MIN_ROWS`` out of reach; ``sample_multiview``, the ``daf_proj`` row)
-  splat_two_pass    the splat backward without ``splat_backward_wide_kernel``: on CUDA in two passes (geometry,
-                    then the feature gradient), on the CPU the geometry kernel adding the feature gradient per voxel
+  splat_two_pass    the splat backward without ``splat/backward_kernels.py``'s one pass: on CUDA in two passes
+                    (geometry, then the feature gradient), on the CPU the geometry kernel adding the feature
+                    gradient per voxel
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
                     too, instead of a thread per voxel and channel
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of

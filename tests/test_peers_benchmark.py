@@ -116,28 +116,37 @@ def _impl(fwd, fwd_bwd, mb=None):
     return {"forward_ms": fwd, "forward_backward_ms": fwd_bwd, "forward_backward_peak_extra_mb": mb}
 
 
-def test_graph_replays_are_printed_and_a_failed_capture_is_reported(monkeypatch, capsys):
-    """--cuda-graphs: each of our impls' replay medians under its eager line, or why its call could not be captured
-    (a host synchronisation inside), never an exception that ends the run."""
+def test_graph_replays_come_last_and_a_failed_capture_is_reported(monkeypatch, capsys):
+    """--cuda-graphs: our impls' replays are timed after every row (a failed capture must not touch the eager
+    figures or the agreement), each result gains "graphed" (the medians, or why the call could not be captured),
+    and a capture that fails does not end the run."""
     def fails(*args):
         raise RuntimeError("operation not permitted when stream is capturing\nCUDA kernel errors ...")
 
-    monkeypatch.setattr(peers, "measure_graphed", fails)
     monkeypatch.setattr(torch.cuda, "synchronize", lambda *args: None)
+    monkeypatch.setattr(peers, "measure_graphed", fails)
     assert peers.time_graphed(None, None, "cuda", 1, 1) == {
         "error": "RuntimeError: operation not permitted when stream is capturing"}
-    monkeypatch.setattr(peers, "measure_graphed", lambda *args: {"forward_ms": 0.5, "forward_backward_ms": 1.25,
-                                                                  "forward_all_ms": [0.5]})
-    assert peers.time_graphed(None, None, "cuda", 1, 1) == {"forward_ms": 0.5, "forward_backward_ms": 1.25}
-    row = {"impls": {"compat": {**_impl(1.0, 2.0), "graphed": {"forward_ms": 0.5, "forward_backward_ms": 1.25}},
-                     "native": {**_impl(3.0, 4.0), "graphed": {"error": "RuntimeError: boom"}},
-                     "native.gather": _impl(1.5, 2.5)}}
-    peers.print_row("splat_a", row)
-    lines = capsys.readouterr().out.splitlines()
-    assert [line.split()[-2:] for line in lines if "CUDA graph replays" in line] == [["1.25", "ms"],
-                                                                                       ["(RuntimeError:", "boom)"]]
-    assert "0.50 / 1.25 ms" in lines[lines.index(next(x for x in lines if x.strip().startswith("compat"))) + 1]
-    assert sum("CUDA graph replays" in line for line in lines) == 2  # none for the impl timed without
+    calls = []
+
+    def replays(fwd, fwd_bwd, *args):
+        calls.append(fwd)
+        if fwd == "bad":
+            fails()
+        return {"forward_ms": 0.5, "forward_backward_ms": 1.25, "forward_all_ms": [0.5]}
+
+    monkeypatch.setattr(peers, "measure_graphed", replays)
+    ok, bad = {"forward_ms": 1.0}, {"forward_ms": 2.0}
+    monkeypatch.setitem(peers.PROFILE, "pending", [("additive_25600_compat", ok, "good", None, "cuda", 1, 1),
+                                                   ("daf_compat_sparse4d", bad, "bad", None, "cuda", 1, 1)])
+    peers.time_pending_graphs()
+    assert calls == ["good", "bad"] and peers.PROFILE["pending"] == []
+    assert ok["graphed"] == {"forward_ms": 0.5, "forward_backward_ms": 1.25}
+    assert bad["graphed"]["error"].startswith("RuntimeError: operation not permitted")
+    out = capsys.readouterr().out
+    assert "additive_25600_compat" in out and "0.50 /      1.25 ms" in out and "not captured (RuntimeError" in out
+    peers.time_pending_graphs()  # nothing pending: prints nothing
+    assert capsys.readouterr().out == ""
 
 
 def test_markdown_table_puts_each_peer_beside_our_drop_in(tmp_path):
