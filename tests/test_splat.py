@@ -87,6 +87,31 @@ def test_gradients_realistic_size(device, mode):
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
+@pytest.mark.parametrize("channels", [4, 18, 24])
+@pytest.mark.parametrize("mode", MODES)
+def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
+    """The one-pass backward reads the output gradient's rows as 4-vectors: a gradient laid out [B, C, X, Y, Z]
+    (strided channels, what torch.randn of the output's shape gives), a broadcast one (``out.sum()``'s) and one in
+    the output's own channels-last layout give the same input gradients, with and without padding to add (4 and 24
+    channels fill whole rows, 18 do not)."""
+    ins = random_gaussians(1, 60, channels, SMALL, device)
+    out = splat_gaussians(*ins, SMALL, mode=mode)
+    outs = as_tuple(out)
+    strided = [torch.randn(o.shape, generator=torch.Generator().manual_seed(i)).to(device) for i, o in enumerate(outs)]
+    own = [g.permute(0, 2, 3, 4, 1).contiguous().permute(0, 4, 1, 2, 3) if g.dim() == 5 else g.clone()
+           for g in strided]
+    assert strided[-1].dim() != 5 or strided[-1].permute(0, 2, 3, 4, 1).stride(-1) != 1
+    want = torch.autograd.grad(outs, ins, own, retain_graph=True)
+    got = torch.autograd.grad(outs, ins, strided, retain_graph=True)
+    for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):
+        assert_close(g, w, rtol=1e-5, atol=1e-6, what=f"strided gradient, {name}")
+    ones = [torch.ones((), device=device).expand(o.shape) for o in outs]
+    want = torch.autograd.grad(outs, ins, [t.contiguous() for t in ones], retain_graph=True)
+    got = torch.autograd.grad(outs, ins, ones)
+    for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):
+        assert_close(g, w, rtol=1e-5, atol=1e-6, what=f"broadcast gradient, {name}")
+
+
 @pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("mode", MODES)
 @pytest.mark.parametrize("support", SUPPORTS)
