@@ -209,6 +209,6 @@ def test_adapters_take_inputs_in_any_memory_layout(device, prob, layout):
     grads_want = torch.autograd.grad(want, leaves, g)
     for x, w in zip(grads, grads_want):
         # two float32 calls whose CUDA atomics add in different orders: each gradient is a sum of terms of both
-        # signs, so the error scales with the largest gradient, not with each element (one probabilistic opacity
-        # gradient of 40 differed by 3e-6 absolute, 1.7e-5 relative, on an H100; a layout bug is off by O(1))
+        # signs, so the rounding error scales with the largest gradient, not with each element (a layout bug is
+        # off by O(1))
         torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())

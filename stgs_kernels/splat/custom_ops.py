@@ -568,11 +568,10 @@ def _splat_backward(
     width = feats.shape[1]  # the weights' channels, padded to whole blocks
     if width in R.ROW_KERNELS and _wide_backward(feats):
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
-        # 4-vectors: contiguous channels (the gradient of a [B, C, X, Y, Z] output laid out that way has strided
-        # channels, a broadcast one none; padding copies either, and with no padding to add the copy is made here)
-        padded = torch.nn.functional.pad(grad_lin, (0, width - channels)) if width > channels else grad_lin
-        if padded.stride(-1) != 1 or 0 in padded.stride():
-            padded = padded.contiguous()
+        # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): padding makes a
+        # contiguous copy, and with no padding to add, contiguous() copies only such a gradient
+        padded = (torch.nn.functional.pad(grad_lin, (0, width - channels)) if width > channels
+                  else grad_lin.contiguous())
         _warp.launch(
             _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
