@@ -20,6 +20,7 @@ Variants (``default`` sets nothing):
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
                     4 neighbouring channels as one 4-vector
   strided_feature_grad  the same for the sampling's gathered feature gradient (its gradient rows and sums)
+  gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``BLOCKS_PER_SM``)
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -97,9 +98,14 @@ def apply(variant: str):
         old = SO._vector_feature_grad
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
+    if name == "gemm_blocks_per_sm":
+        from stgs_kernels.sparse_conv import gemm_kernels as GK
+
+        old, GK.BLOCKS_PER_SM = GK.BLOCKS_PER_SM, _int_arg(name, value)
+        return lambda: setattr(GK, "BLOCKS_PER_SM", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
                      "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, "
-                     "strided_feature_grad")
+                     "strided_feature_grad, gemm_blocks_per_sm=N")
 
 
 def main(argv=None):

@@ -60,6 +60,17 @@ def device_of(t: torch.Tensor):
     return dev
 
 
+_multiprocessors: dict = {}
+
+
+def multiprocessors(t: torch.Tensor) -> int:
+    """The number of streaming multiprocessors of ``t``'s CUDA device (looked up once per device)."""
+    n = _multiprocessors.get(t.device)
+    if n is None:
+        n = _multiprocessors[t.device] = torch.cuda.get_device_properties(t.device).multi_processor_count
+    return n
+
+
 _streams: dict = {}
 # torch's current stream on a device as its raw cudaStream_t, without building a torch.cuda.Stream object (which
 # every launch would otherwise do); None where this torch lacks it
@@ -490,7 +501,7 @@ _cuda_launch = _recorded_launch
 _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
                 "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "sampling.kernels",
                 "sampling.projection_kernels", "sampling.backward_kernels", "sampling.order_kernels",
-                "sparse_conv.kernels", "render.kernels")
+                "sparse_conv.kernels", "sparse_conv.table_kernels", "render.kernels")
 KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
     "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels"),

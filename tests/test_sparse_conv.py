@@ -14,6 +14,18 @@ PC = [-4.0, -4.0, -2.0, 4.0, 4.0, 2.0]
 ALGOS = ["per_offset", "implicit", "gemm"]
 
 
+@pytest.fixture(params=["device", "flipped"])
+def sizing(request, monkeypatch):
+    """The rulebook's pair lists and tables sized as the device sizes them (the CPU exactly, CUDA for the most
+    pairs there could be), or ("flipped") the other way: both layouts on either device."""
+    if request.param == "flipped":
+        from stgs_kernels.sparse_conv import rulebook
+
+        exact = rulebook._exact
+        monkeypatch.setattr(rulebook, "_exact", lambda dev: not exact(dev))
+    return request.param
+
+
 def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.1, duplicates=0):
     """Means over the grid and ``spread - 1`` beyond it (dropped), some Gaussians sharing voxels."""
     gen = torch.Generator().manual_seed(seed) if seed is not None else None
@@ -33,7 +45,7 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
 @pytest.mark.parametrize("algorithm", ALGOS)
 @pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
                                              (1, 300, 40, 70, 3), (1, 200, 64, 64, 3)])
-def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows,
+def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows, sizing,
                                                      monkeypatch):
     # whole_rows=False: the row gathers and scatters a thread per (row, channel), the GPU's, on the CPU too
     if whole_rows is not None:
@@ -72,7 +84,7 @@ def test_inputs_exercise_duplicates_empty_and_borders():
 
 
 @pytest.mark.parametrize("algorithm", ALGOS)
-def test_gradcheck_float64(device, algorithm):
+def test_gradcheck_float64(device, algorithm, sizing):
     m, f, w, bias = make(1, 12, 2, 3, 3, device, dtype=torch.float64, seed=1, spread=0.3, duplicates=2)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
     assert nb.num_pairs > 12  # some Gaussians see others
@@ -80,7 +92,7 @@ def test_gradcheck_float64(device, algorithm):
                                     (f, w, bias), eps=1e-6, atol=1e-6)
 
 
-def test_realistic_size_paths_agree(device):
+def test_realistic_size_paths_agree(device, sizing):
     # 25,600 Gaussians over the nuScenes grid, 32 -> 32 channels, kernel 5: every product path agrees with the first
     K = 25_600
     gen = torch.Generator().manual_seed(2)
@@ -195,10 +207,10 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
 
 
 @pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])
-def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates):
+def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, sizing):
     # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops)
     from stgs_kernels.sparse_conv import gemm_kernels as G
-    from stgs_kernels.sparse_conv.rulebook import PAIRS_PER_CHUNK
+    from stgs_kernels.sparse_conv.rulebook import PAIRS_PER_CHUNK, _exact
 
     m = make(B, K, 1, 1, k, device, seed=K, duplicates=duplicates)[0]
     nb = gaussian_neighbours(m, 0.5, PC, k)
@@ -215,12 +227,26 @@ def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates):
         pair_in += nbr[rows, o].tolist() + [-1] * pad
         bounds.append(bounds[-1] + tiles[o] * G.PAIR_TILE)
     assert nb.offset_bounds == tuple(bounds) and nb.pair_count == pairs.shape[0]
-    assert nb.pair_out.cpu().tolist() == pair_out and nb.pair_in.cpu().tolist() == pair_in
-    assert nb.tile_offset.cpu().tolist() == [o for o in range(k3) for _ in range(tiles[o])]
-    for table, size in ((nb.chunks, PAIRS_PER_CHUNK), (nb.gemm_chunks, G.WEIGHT_GRAD_PAIRS)):
+    assert nb.counts.cpu().tolist() == counts
+    P = bounds[-1]
+    # sized exactly, or for every Gaussian at every offset (N rounded up to whole tiles an offset)
+    per_offset = -(-B * K // G.PAIR_TILE) * G.PAIR_TILE
+    capacity = P if _exact(m.device) else k3 * per_offset
+    assert nb.pair_out.shape == (capacity,) and nb.pair_in.shape == (capacity,)
+    assert nb.pair_out.cpu().tolist() == pair_out + [-1] * (capacity - P)
+    assert nb.pair_in.cpu().tolist() == pair_in + [-1] * (capacity - P)
+    assert nb.tile_offset.shape == (capacity // G.PAIR_TILE,)
+    assert nb.tile_offset[:P // G.PAIR_TILE].cpu().tolist() == [o for o in range(k3) for _ in range(tiles[o])]
+    assert nb.firsts.shape == (3, k3 + 1) and nb.firsts[0].cpu().tolist() == bounds
+    for row, table, size in ((1, nb.chunks, PAIRS_PER_CHUNK), (2, nb.gemm_chunks, G.WEIGHT_GRAD_PAIRS)):
         runs = [(a, min(a + size, bounds[o + 1]), o) for o in range(k3) for a in range(bounds[o], bounds[o + 1], size)]
-        assert table.shape == (3, len(runs)) and table.dtype == torch.int32 and table.device == nb.device
-        assert [tuple(r) for r in table.t().cpu().tolist()] == runs
+        firsts = [0]
+        for o in range(k3):
+            firsts.append(firsts[-1] + sum(r[2] == o for r in runs))
+        assert nb.firsts[row].cpu().tolist() == firsts
+        cap = len(runs) if _exact(m.device) else k3 * -(-per_offset // size)
+        assert table.shape == (3, cap) and table.dtype == torch.int32 and table.device == nb.device
+        assert [tuple(r) for r in table[:, :len(runs)].t().cpu().tolist()] == runs
 
 
 def test_empty_and_no_neighbours(device):
@@ -295,6 +321,32 @@ def test_cuda_graph_replay_matches_eager(algorithm):
             assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
 
 
+def test_cuda_graph_captures_the_rulebook_build():
+    # on CUDA the build reads nothing back (its tables are sized for the most pairs there could be): the build
+    # and the convolution over it capture as one graph, and replays on other means of the same size give the
+    # eager results of those means
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    m, f, w, bias = make(1, 3000, 24, 40, 5, "cuda", seed=7, duplicates=50)
+    go = torch.randn(1, 3000, 40, device="cuda")
+
+    def step():
+        out = submanifold_conv3d(f, gaussian_neighbours(m, 0.5, PC, 5), w, bias)
+        return (out, *torch.autograd.grad(out, [f, w, bias], go))
+
+    replay, static = capture_cuda_graph(step)
+    for seed, duplicates in ((8, 0), (9, 400)):
+        m2, f2, w2, b2 = make(1, 3000, 24, 40, 5, "cuda", seed=seed, duplicates=duplicates)
+        with torch.no_grad():
+            m.copy_(m2), f.copy_(f2), w.copy_(w2), bias.copy_(b2)
+        for t in static:
+            t.fill_(float("nan"))
+        replay()
+        expected = step()
+        for name, a, e in zip(["out", "features", "weight", "bias"], static, expected):
+            assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
+
+
 def test_torch_compile_and_opcheck(device):
     m, f, w, bias = make(1, 60, 3, 3, 3, device, seed=7)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
@@ -345,7 +397,9 @@ def test_bad_input(device):
             submanifold_conv3d(f, nb, w.to(other))
 
 
-def test_changed_rulebook_is_checked_before_use(device):
+def test_changed_rulebook_is_checked_before_use(device, sizing):
+    from stgs_kernels.sparse_conv import rulebook
+
     # the kernels index memory with the rulebook's tables unchecked: one written in place or rebuilt by hand
     # after gaussian_neighbours() must raise (it used to crash the process), a consistent one must still work
     m, f, w, _ = make(2, 120, 3, 2, 3, device, seed=9, duplicates=5)
@@ -366,9 +420,12 @@ def test_changed_rulebook_is_checked_before_use(device):
     refused(lambda nb: setattr(nb.slot, "data", torch.full_like(nb.slot, 300)), "reach 300")  # no version bump
     refused(lambda nb: dataclasses.replace(nb, pair_out=torch.zeros(3, dtype=torch.int32, device=device)), "shape")
     refused(lambda nb: dataclasses.replace(nb, rows=nb.rows.long()), "int32")
-    refused(lambda nb: dataclasses.replace(nb, offset_bounds=nb.offset_bounds[:-1] + (nb.offset_bounds[-1] + 64,)),
-            "pair_out has shape")
-    refused(lambda nb: dataclasses.replace(nb, offset_bounds=(1,) + nb.offset_bounds[1:]), "offset_bounds")
+    refused(lambda nb: nb.counts.__setitem__(-1, 10 ** 6), "pair counts")
+    refused(lambda nb: nb.counts.__setitem__(0, nb.counts[0] + 64), "firsts")  # more tiles than the tables
+    refused(lambda nb: nb.firsts.__setitem__((0, 1), 1), "firsts")
+    refused(lambda nb: nb.firsts.__setitem__((2, -1), 10 ** 6), "firsts")
+    refused(lambda nb: dataclasses.replace(nb, counts=nb.counts[:-1].clone()), "shape")
+    refused(lambda nb: dataclasses.replace(nb, gemm_chunks=nb.gemm_chunks[:, :1].contiguous()), "too small")
     refused(lambda nb: dataclasses.replace(nb, num_gaussians=1000), "shape")
     refused(lambda nb: dataclasses.replace(nb, tile_offset=nb.tile_offset.flip(0)), "tile_offset")
     with torch.inference_mode():  # built in inference mode, then written there
@@ -381,8 +438,6 @@ def test_changed_rulebook_is_checked_before_use(device):
     for algorithm in ALGOS:
         assert_close(submanifold_conv3d(f, nb, w, algorithm=algorithm), expected, rtol=1e-5, atol=1e-5)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
-    from stgs_kernels.sparse_conv import rulebook
-
     assert rulebook._sealed(nb)
     submanifold_conv3d(f, nb, w)
     nb.nbr.add_(0)

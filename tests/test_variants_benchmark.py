@@ -120,6 +120,18 @@ def test_strided_feature_grad_turns_the_vector_gradient_off():
     assert SO._vector_feature_grad(_CudaFeatures, 128, 16)
 
 
+def test_gemm_blocks_per_sm_sets_the_launch_size():
+    from stgs_kernels.sparse_conv import custom_ops as CO
+    from stgs_kernels.sparse_conv import gemm_kernels as GK
+
+    before = GK.BLOCKS_PER_SM
+    undo = variants.apply("gemm_blocks_per_sm=2")
+    assert GK.BLOCKS_PER_SM == 2
+    assert CO._blocks(torch.empty(0), 7) == 7  # the CPU: a block per item, whatever the switch
+    undo()
+    assert GK.BLOCKS_PER_SM == before
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):

@@ -19,6 +19,8 @@ IMPLICIT = 0
 PER_OFFSET = 1
 GEMM = 2
 
+PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
+
 _dense = _warp.dense
 
 
@@ -85,35 +87,50 @@ def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor,
     return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
 
 
-def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, tile_offset: torch.Tensor,
+def _blocks(like: torch.Tensor, items: int) -> int:
+    """Blocks of a GEMM launch over at most ``items`` work items: on CUDA ``BLOCKS_PER_SM`` per multiprocessor
+    (each loops over items), on the CPU one per item (the tables there hold exactly the rulebook's items)."""
+    if like.device.type == "cpu":
+        return items
+    return min(items, G.BLOCKS_PER_SM * _warp.multiprocessors(like))
+
+
+def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, r: "Rulebook",
                    weight: torch.Tensor, transpose: bool, num_rows: int) -> torch.Tensor:
     """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
     one launch of ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
     w2, k_pad, n_tiles = _padded_weight(weight, transpose)
     out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
-    _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), tile_offset.shape[0] * n_tiles,
-                 [src, gather, scatter, tile_offset, w2, k_pad, n_tiles, out], like=src, block_dim=G.GEMM_THREADS)
+    blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles)
+    if blocks > 0:
+        _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), blocks,
+                     [src, gather, scatter, r.tile_offset, r.firsts[0], w2, k_pad, n_tiles, blocks, out], like=src,
+                     block_dim=G.GEMM_THREADS)
     return out
 
 
-def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, pair_in: torch.Tensor, pair_out: torch.Tensor,
-                      chunks: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook",
+                      weight: torch.Tensor) -> torch.Tensor:
     """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
-    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the chunks ``[3, n]``; returns ``[k3, C_in, C_out]``."""
+    launch of ``gemm_kernels.pair_weight_grad_kernel`` over the rulebook's ``gemm_chunks``; returns
+    ``[k3, C_in, C_out]``."""
     k3, c_in, c_out = weight.shape
     k_tiles = -(-c_in // G.WEIGHT_GRAD_TILE_K)
     n_tiles = -(-c_out // G.CHANNEL_TILE_N)
     grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
-    _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), chunks.shape[1] * k_tiles * n_tiles,
-                 [table, grad_out, pair_in, pair_out, chunks, k_tiles, n_tiles, grad],
-                 like=table, block_dim=G.GEMM_THREADS)
+    blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles)
+    if blocks > 0:
+        _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), blocks,
+                     [table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, r.firsts[2], k_tiles, n_tiles, blocks,
+                      grad], like=table, block_dim=G.GEMM_THREADS)
     grad = grad.reshape(k3, k_tiles * G.WEIGHT_GRAD_TILE_K, -1)
     return grad if tuple(grad.shape) == (k3, c_in, c_out) else grad[:, :c_in, :c_out].contiguous()
 
 
 class Rulebook(NamedTuple):
     """The rulebook tensors the custom ops take, as one ``Tensor[]`` argument (fields of
-    :class:`GaussianNeighbours`, same names)."""
+    :class:`GaussianNeighbours`, same names). The pair lists and the tile and run tables may be longer than
+    what they hold (``firsts`` says how much: see ``rulebook.py``)."""
 
     slot: torch.Tensor
     nbr: torch.Tensor
@@ -124,13 +141,26 @@ class Rulebook(NamedTuple):
     tile_offset: torch.Tensor
     chunks: torch.Tensor
     gemm_chunks: torch.Tensor
+    firsts: torch.Tensor
+    counts: torch.Tensor
+
+
+def _listed(r: Rulebook, bounds: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The listed part of the pair lists, ``bounds[-1]`` pairs (the paths that gather pair rows)."""
+    return r.pair_out[:bounds[-1]], r.pair_in[:bounds[-1]]
+
+
+def _chunk_count(bounds: Sequence[int]) -> int:
+    """How many runs of at most ``PAIRS_PER_CHUNK`` pairs the rulebook's ``chunks`` list (from the host bounds)."""
+    return sum(-(-(b - a) // PAIRS_PER_CHUNK) for a, b in zip(bounds, bounds[1:]))
 
 
 @registered_op("stgs::submanifold_conv")
 def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torch.Tensor], bounds: Sequence[int],
                algorithm: int) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
-    (``Rulebook`` order) so that autograd hands it to the backward."""
+    (``Rulebook`` order) so that autograd hands it to the backward; ``bounds``, the rulebook's host
+    ``offset_bounds``, only for the paths that slice the pairs on the host (empty for ``GEMM``)."""
     r = Rulebook(*rulebook)
     weight = weight.contiguous()  # torch.mm reads per-offset slices
     N = features.shape[0]
@@ -138,9 +168,10 @@ def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torc
     if algorithm == IMPLICIT:
         return _implicit(table, r.nbr, r.rows, weight, flip=False)
     if algorithm == GEMM:
-        return _pair_products(table, r.pair_in, r.pair_out, r.tile_offset, weight, transpose=False, num_rows=N)
-    y = _per_offset_products(_gather_rows(table, r.pair_in), weight, bounds, transpose=False)
-    return _scatter_rows(y, r.pair_out, N)
+        return _pair_products(table, r.pair_in, r.pair_out, r, weight, transpose=False, num_rows=N)
+    pair_out, pair_in = _listed(r, bounds)
+    y = _per_offset_products(_gather_rows(table, pair_in), weight, bounds, transpose=False)
+    return _scatter_rows(y, pair_out, N)
 
 
 @_subm_conv.register_fake
@@ -158,21 +189,21 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
     N = features.shape[0]
     table = _scatter_rows(features, r.slot, N)
     if algorithm == GEMM:
-        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r.tile_offset, weight, transpose=True,
-                                    num_rows=N)
-        grad_weight = _pair_weight_grad(table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, weight)
+        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r, weight, transpose=True, num_rows=N)
+        grad_weight = _pair_weight_grad(table, grad_out, r, weight)
         return _gather_rows(grad_table, r.slot), grad_weight
-    x = _gather_rows(table, r.pair_in)  # [P, C_in]
-    gy = _gather_rows(grad_out, r.pair_out)  # [P, C_out]
+    pair_out, pair_in = _listed(r, bounds)
+    x = _gather_rows(table, pair_in)  # [P, C_in]
+    gy = _gather_rows(grad_out, pair_out)  # [P, C_out]
     if algorithm == IMPLICIT:
         grad_table = _implicit(_scatter_rows(grad_out, r.slot, N), r.nbr, r.representative,
                                weight.transpose(1, 2).contiguous(), flip=True)
         grad_weight = torch.zeros_like(weight)
         _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
-                     K.tile_threads(r.chunks.shape[1], weight.shape[1], weight.shape[2]),
+                     K.tile_threads(_chunk_count(bounds), weight.shape[1], weight.shape[2]),
                      [x, gy, r.chunks, grad_weight], like=x)
     else:
-        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), r.pair_in, N)
+        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N)
         grad_weight = torch.zeros_like(weight)
         for o in range(weight.shape[0]):
             a, b = bounds[o], bounds[o + 1]

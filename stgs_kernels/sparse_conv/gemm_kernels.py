@@ -1,8 +1,11 @@
-"""Warp tile kernels of the submanifold convolution's products: one GEMM tile per block, on gathered pair rows.
+"""Warp tile kernels of the submanifold convolution's products: GEMM tiles on gathered pair rows.
 
-The rulebook (``op.gaussian_neighbours``) groups the pairs (output row, input row) by kernel offset and pads
+The rulebook (``rulebook.gaussian_neighbours``) groups the pairs (output row, input row) by kernel offset and pads
 each offset's group to a multiple of ``PAIR_TILE`` with -1, so pair tile ``t`` (pairs ``t * PAIR_TILE ...``)
-belongs to one offset, ``tile_offset[t]``. A block of ``GEMM_THREADS`` threads
+belongs to one offset, ``tile_offset[t]``. How many tiles there are is read on the device (the rulebook's
+tables are sized for the most pairs its Gaussians could have, so that its build never waits for the GPU), so
+a launch starts a fixed number of blocks (``BLOCKS_PER_SM`` per multiprocessor) and each block loops over
+work items. For each, a block of ``GEMM_THREADS`` threads
 
 - gathers its tile's input rows (``wp.tile_load_indexed``: a -1 row, or a column past the array, reads 0),
 - multiplies them with slices of that offset's weight (``wp.tile_matmul``: cuBLASDx on CUDA, a scalar GEMM
@@ -32,6 +35,7 @@ WEIGHT_GRAD_TILE_K = 64  # input channels of a weight-gradient tile
 WEIGHT_GRAD_PAIRS = 1024  # pairs one weight-gradient block sums before its atomic add
 GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
 LAUNCH_BLOCK_DIM = GEMM_THREADS
+BLOCKS_PER_SM = 4  # resident blocks a launch asks for per multiprocessor (each loops over work items)
 
 _TP = wp.constant(PAIR_TILE)
 _TK = wp.constant(CHANNEL_TILE_K)
@@ -45,28 +49,34 @@ def pair_products_kernel(
     gather: wp.array(dtype=wp.int32),
     scatter: wp.array(dtype=wp.int32),
     tile_offset: wp.array(dtype=wp.int32),
+    pair_first: wp.array(dtype=wp.int32),
     weight: wp.array2d(dtype=Any),
     k_pad: int,
     n_tiles: int,
+    blocks: int,
     dst: wp.array2d(dtype=Any),
 ):
     """dst[scatter[p], :] += src[gather[p], :] @ W[o] for every pair p of every tile, o its tile's offset.
 
     ``weight`` is ``[k^3 * k_pad, n_tiles * CHANNEL_TILE_N]`` (offset o's ``[C_src, C_dst]`` block at rows
-    ``o * k_pad``, zero-padded). Block b computes pair tile ``b / n_tiles`` times output-channel tile
-    ``b % n_tiles``."""
+    ``o * k_pad``, zero-padded). The pairs listed are ``pair_first[k^3]`` (read here, on the device), so
+    tiles ``0 .. pair_first[k^3] / PAIR_TILE``; the tables may be longer. Each of the ``blocks`` blocks
+    takes work items ``block, block + blocks, ...``: item v is pair tile ``v / n_tiles`` times output-channel
+    tile ``v % n_tiles``."""
     block, _lane = wp.tid()
-    t = block / n_tiles
-    n0 = (block - t * n_tiles) * _TN
-    row0 = tile_offset[t] * k_pad
-    rows_src = wp.tile_load(gather, shape=_TP, offset=t * _TP)
-    rows_dst = wp.tile_load(scatter, shape=_TP, offset=t * _TP)
-    acc = wp.tile_zeros(shape=(_TP, _TN), dtype=dst.dtype, storage="shared")
-    for k in range(k_pad / _TK):
-        x = wp.tile_load_indexed(src, indices=rows_src, shape=(_TP, _TK), offset=(0, k * _TK), axis=0)
-        w = wp.tile_load(weight, shape=(_TK, _TN), offset=(row0 + k * _TK, n0))
-        wp.tile_matmul(x, w, acc)
-    wp.tile_atomic_add_indexed(dst, indices=rows_dst, t=acc, offset=(0, n0), axis=0)
+    items = pair_first[pair_first.shape[0] - 1] / _TP * n_tiles
+    for v in range(block, items, blocks):
+        t = v / n_tiles
+        n0 = (v - t * n_tiles) * _TN
+        row0 = tile_offset[t] * k_pad
+        rows_src = wp.tile_load(gather, shape=_TP, offset=t * _TP)
+        rows_dst = wp.tile_load(scatter, shape=_TP, offset=t * _TP)
+        acc = wp.tile_zeros(shape=(_TP, _TN), dtype=dst.dtype, storage="shared")
+        for k in range(k_pad / _TK):
+            x = wp.tile_load_indexed(src, indices=rows_src, shape=(_TP, _TK), offset=(0, k * _TK), axis=0)
+            w = wp.tile_load(weight, shape=(_TK, _TN), offset=(row0 + k * _TK, n0))
+            wp.tile_matmul(x, w, acc)
+        wp.tile_atomic_add_indexed(dst, indices=rows_dst, t=acc, offset=(0, n0), axis=0)
 
 
 @wp.kernel(enable_backward=False)
@@ -76,31 +86,37 @@ def pair_weight_grad_kernel(
     pair_in: wp.array(dtype=wp.int32),
     pair_out: wp.array(dtype=wp.int32),
     chunks: wp.array2d(dtype=wp.int32),
+    chunk_first: wp.array(dtype=wp.int32),
     k_tiles: int,
     n_tiles: int,
+    blocks: int,
     grad_weight: wp.array2d(dtype=Any),
 ):
     """grad_weight[o] += x[pair_in[p]]^T gy[pair_out[p]] summed over the pairs p of a chunk (all of offset o).
 
     ``grad_weight`` is ``[k^3 * k_tiles * WEIGHT_GRAD_TILE_K, n_tiles * CHANNEL_TILE_N]`` (zero-padded).
     ``chunks`` ``[3, n]`` (first pair, end pair, offset) are runs of whole pair tiles of one offset (multiples
-    of ``PAIR_TILE``, at most ``WEIGHT_GRAD_PAIRS`` pairs). Block b computes chunk ``b / (k_tiles * n_tiles)`` for one
-    (input, output) channel tile, summing its pair tiles in the block before one atomic add."""
+    of ``PAIR_TILE``, at most ``WEIGHT_GRAD_PAIRS`` pairs); the first ``chunk_first[k^3]`` of them are the
+    rulebook's (read here, on the device). Each of the ``blocks`` blocks takes work items ``block, block +
+    blocks, ...``: item v is chunk ``v / (k_tiles * n_tiles)`` for one (input, output) channel tile, whose
+    pair tiles the block sums before one atomic add."""
     block, _lane = wp.tid()
     per_chunk = k_tiles * n_tiles
-    c = block / per_chunk
-    rest = block - c * per_chunk
-    kt = rest / n_tiles
-    k0 = kt * _TKW
-    n0 = (rest - kt * n_tiles) * _TN
-    acc = wp.tile_zeros(shape=(_TKW, _TN), dtype=grad_weight.dtype, storage="shared")
-    for p0 in range(chunks[0, c], chunks[1, c], _TP):
-        rows_in = wp.tile_load(pair_in, shape=_TP, offset=p0)
-        rows_out = wp.tile_load(pair_out, shape=_TP, offset=p0)
-        xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TKW), offset=(0, k0), axis=0)
-        g = wp.tile_load_indexed(gy, indices=rows_out, shape=(_TP, _TN), offset=(0, n0), axis=0)
-        wp.tile_matmul(wp.tile_transpose(xt), g, acc)
-    wp.tile_atomic_add(grad_weight, acc, offset=(chunks[2, c] * k_tiles * _TKW + k0, n0))
+    items = chunk_first[chunk_first.shape[0] - 1] * per_chunk
+    for v in range(block, items, blocks):
+        c = v / per_chunk
+        rest = v - c * per_chunk
+        kt = rest / n_tiles
+        k0 = kt * _TKW
+        n0 = (rest - kt * n_tiles) * _TN
+        acc = wp.tile_zeros(shape=(_TKW, _TN), dtype=grad_weight.dtype, storage="shared")
+        for p0 in range(chunks[0, c], chunks[1, c], _TP):
+            rows_in = wp.tile_load(pair_in, shape=_TP, offset=p0)
+            rows_out = wp.tile_load(pair_out, shape=_TP, offset=p0)
+            xt = wp.tile_load_indexed(x, indices=rows_in, shape=(_TP, _TKW), offset=(0, k0), axis=0)
+            g = wp.tile_load_indexed(gy, indices=rows_out, shape=(_TP, _TN), offset=(0, n0), axis=0)
+            wp.tile_matmul(wp.tile_transpose(xt), g, acc)
+        wp.tile_atomic_add(grad_weight, acc, offset=(chunks[2, c] * k_tiles * _TKW + k0, n0))
 
 
 def _register_overloads() -> None:

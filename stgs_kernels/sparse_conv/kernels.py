@@ -144,27 +144,54 @@ def rulebook_kernel(
                 slot[i] = result
 
 
+@wp.func
+def store_run(runs: wp.array2d(dtype=wp.int32), c: int, first: int, end: int, o: int):
+    """Run ``c`` of a run table: pairs ``first:end``, all of offset ``o``."""
+    runs[0, c] = first
+    runs[1, c] = end
+    runs[2, c] = o
+
+
 @wp.kernel(enable_backward=False)
 def pair_list_kernel(
     nbr: wp.array2d(dtype=wp.int32),
     rank: wp.array2d(dtype=wp.int32),
-    starts: wp.array(dtype=wp.int32),
+    firsts: wp.array2d(dtype=wp.int32),
+    pair_tile: int,
+    run_a: int,
+    run_b: int,
     first: int,
     pair_out: wp.array(dtype=wp.int32),
     pair_in: wp.array(dtype=wp.int32),
+    tile_offset: wp.array(dtype=wp.int32),
+    runs_a: wp.array2d(dtype=wp.int32),
+    runs_b: wp.array2d(dtype=wp.int32),
 ):
-    """The pair list grouped by offset, in Gaussian order within an offset: per (Gaussian i, offset o) with a
-    neighbour, pair ``starts[o] + rank[o, i] - 1`` is (i, its neighbour's slot); ``rank`` (offset-major) is the
-    inclusive count of the Gaussians up to i that have a neighbour at o. Thread t is ``wp.tid() + first``."""
+    """The pair list grouped by offset, in Gaussian order within an offset, and the tables of its tiles and
+    runs: per (Gaussian i, offset o) with a neighbour, pair ``p = firsts[0, o] + r`` (``r = rank[o, i] - 1``,
+    ``rank`` offset-major, the inclusive count of the Gaussians up to i that have a neighbour at o) is (i, its
+    neighbour's slot). The pair that starts a tile (r a multiple of ``pair_tile``; offsets start on whole
+    tiles) writes the tile's offset; the one that starts a run of at most ``run_a`` (``run_b``) pairs writes
+    that run, number ``firsts[1, o] + r / run_a`` (``firsts[2, ...]``), ending at its size or at the offset's
+    padded end ``firsts[0, o + 1]``. Every run starts at a listed pair, since an offset's padding is less than
+    one tile. Thread t is ``wp.tid() + first``."""
     tid = wp.tid() + first
     k3 = nbr.shape[1]
     i = tid / k3
     o = tid - i * k3
     j = nbr[i, o]
     if j >= 0:
-        p = starts[o] + rank[o, i] - 1
+        r = rank[o, i] - 1
+        p = firsts[0, o] + r
         pair_out[p] = i
         pair_in[p] = j
+        end = firsts[0, o + 1]
+        if r % pair_tile == 0:
+            tile_offset[p / pair_tile] = o
+        if r % run_a == 0:
+            store_run(runs_a, firsts[1, o] + r / run_a, p, wp.min(p + run_a, end), o)
+        if r % run_b == 0:
+            store_run(runs_b, firsts[2, o] + r / run_b, p, wp.min(p + run_b, end), o)
 
 
 @wp.kernel(enable_backward=False)

@@ -83,8 +83,10 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
     if B * Kg * C_in * C_out == 0:  # no Gaussian or no channel: every product is a sum over nothing
         out = empty_sum((B, Kg, C_out), dt, features, weight)
     else:
-        out = ops._subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), rulebook_tensors(nb),
-                         list(nb.offset_bounds), algo).reshape(B, Kg, C_out)
+        # the host bounds only for the paths that slice pairs on the host (on CUDA, reading them synchronises)
+        bounds = [] if algo == ops.GEMM else list(nb.offset_bounds)
+        out = ops._subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), rulebook_tensors(nb), bounds,
+                             algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
     return out

@@ -17,8 +17,8 @@ from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
 from . import gemm_kernels as G
 from . import kernels as K
-
-PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
+from . import table_kernels as T
+from .custom_ops import PAIRS_PER_CHUNK
 
 
 @dataclass(frozen=True)
@@ -34,15 +34,24 @@ class GaussianNeighbours:
         nbr: ``[N, k3]`` int32, slot of the voxel at each kernel offset from the Gaussian's voxel, or -1.
         representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is (-1 for rows that are
             no voxel's slot).
-        pair_out, pair_in: ``[P_pad]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset, each
-            offset's group padded with -1 (in both) to a multiple of ``gemm_kernels.PAIR_TILE`` pairs.
-        offset_bounds: ``k3 + 1`` ints, the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``.
-        pair_count: P, the number of real pairs (``num_pairs``).
-        tile_offset: ``[P_pad / PAIR_TILE]`` int32, the offset of each tile of pairs.
-        chunks: ``[3, n]`` int32 (first pair, end pair, offset) of runs of at most 256 (padded) pairs of one
-            offset, whole tiles (the implicit path's weight gradient).
-        gemm_chunks: the same with at most ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's).
+        pair_out, pair_in: ``[P_cap]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset, each
+            offset's group padded with -1 (in both) to a multiple of ``gemm_kernels.PAIR_TILE`` pairs; the
+            first ``offset_bounds[-1]`` entries are listed, the rest is -1.
+        tile_offset: ``[P_cap / PAIR_TILE]`` int32, the offset of each tile of listed pairs.
+        chunks: ``[3, n_cap]`` int32 (first pair, end pair, offset) of runs of at most 256 (padded) pairs of one
+            offset, whole tiles (the implicit path's weight gradient), the first ``firsts[1, k3]`` of them.
+        gemm_chunks: the same with at most ``gemm_kernels.WEIGHT_GRAD_PAIRS`` pairs (the gemm path's), the
+            first ``firsts[2, k3]``.
         rows: ``[N]`` int32 ``0 .. N - 1``.
+        firsts: ``[3, k3 + 1]`` int32: the first (padded) pair of each offset and the number listed (row 0),
+            the first run of each offset in ``chunks`` and their number (row 1), the same in ``gemm_chunks``
+            (row 2).
+        counts: ``[k3]`` int32, the pairs of each offset (unpadded).
+
+    On CUDA the build never waits for the GPU: the counts stay on the device, and the pair lists and tables
+    are sized for the most pairs the Gaussians could have (P_cap = k3 N rounded up to whole tiles); on the
+    CPU they are sized exactly. The host sizes :attr:`offset_bounds` and :attr:`pair_count` are read from
+    the device when asked for (on CUDA, a synchronisation).
 
     The kernels index memory with these tables unchecked, so a rulebook whose tensors were changed after
     :func:`gaussian_neighbours` built it (written in place, or fields replaced) is checked before use: a
@@ -58,18 +67,29 @@ class GaussianNeighbours:
     representative: torch.Tensor
     pair_out: torch.Tensor
     pair_in: torch.Tensor
-    offset_bounds: tuple
-    pair_count: int
     tile_offset: torch.Tensor
     chunks: torch.Tensor
     gemm_chunks: torch.Tensor
     rows: torch.Tensor
+    firsts: torch.Tensor
+    counts: torch.Tensor
     # what the build left (see _sealed): the scalar fields, each tensor with its version counter and address
     _seal: tuple = field(default=(), init=False, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
         return self.slot.device
+
+    @property
+    def offset_bounds(self) -> tuple:
+        """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]`` (read
+        from the device)."""
+        return tuple(self.firsts[0].tolist())
+
+    @property
+    def pair_count(self) -> int:
+        """P, the number of real pairs (read from the device)."""
+        return int(self.counts.sum())
 
     @property
     def num_pairs(self) -> int:
@@ -132,9 +152,9 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         kernel_size: odd cube size (GaussianFormer: 5).
 
     Gaussians whose mean is outside the grid or not finite are *dropped*: they occupy no voxel, see none,
-    and their convolution output is 0. Batches never see each other. Memory is O(B K k^3) int32.
-    The build synchronises with the GPU once (to size the pair list); reuse the result for every
-    convolution over the same means.
+    and their convolution output is 0. Batches never see each other. Memory is O(B K k^3) int32 (on CUDA
+    three ``[B K, k^3]`` tables: the neighbours and the pair lists, sized for every Gaussian at every offset so
+    that the build never waits for the GPU). Reuse the result for every convolution over the same means.
     """
     check_float("means", means)
     if means.dim() != 3 or means.shape[-1] != 3:
@@ -149,6 +169,12 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         nb = _build(means, k, origin, size, shape)
     object.__setattr__(nb, "_seal", _seal_of(nb))
     return nb
+
+
+def _exact(dev: torch.device) -> bool:
+    """Whether the build sizes the pair lists and tables exactly, reading the pair counts back (the CPU's,
+    where that costs nothing), rather than for the most pairs the Gaussians could have (CUDA's: no wait)."""
+    return dev.type == "cpu"
 
 
 def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple) -> GaussianNeighbours:
@@ -168,6 +194,9 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
     representative = torch.empty(N, dtype=torch.int32, device=dev)
     rows = torch.empty(N, dtype=torch.int32, device=dev)
+    firsts = torch.zeros(3, k3 + 1, dtype=torch.int32, device=dev)
+    counts = torch.zeros(k3, dtype=torch.int32, device=dev)
+    sizes = (G.PAIR_TILE, PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
         _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
@@ -176,26 +205,31 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
                      [coords, keys, sorted_keys, order, Kg, k, grid, 0, slot, nbr, rank, representative, rows],
                      like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
         rank.cumsum_(1)
-    # the one synchronisation
-    counts = rank[:, -1].cpu().numpy().astype(np.int64) if N > 0 else np.zeros(k3, dtype=np.int64)
-    # each offset's pairs padded with -1 to whole tiles of the GEMM kernels (see gemm_kernels.py)
-    tiles = -(-counts // G.PAIR_TILE)
-    bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
-    # the small tables, made on the host and copied to the device in one transfer
-    starts, tile_offset, chunks, gemm_chunks = _offset_tables(bounds, tiles, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
-                                                              dev)
-    pairs = torch.full((2, int(bounds[-1])), -1, dtype=torch.int32, device=dev)
-    pair_out, pair_in = pairs[0], pairs[1]
+        _warp.launch(T.offset_tables_kernel, 1, [rank, *sizes, counts, firsts], like=m, block_dim=T.SCAN_THREADS)
+    if _exact(dev):
+        pairs, runs_a, runs_b = firsts[:, -1].tolist()
+    else:  # every Gaussian at every offset: at most N pairs an offset, less than a tile of padding
+        per_offset = -(-N // G.PAIR_TILE) * G.PAIR_TILE
+        pairs = k3 * per_offset
+        runs_a, runs_b = (k3 * -(-per_offset // s) for s in sizes[1:])
+    lists = torch.full((2, pairs), -1, dtype=torch.int32, device=dev)
+    pair_out, pair_in = lists[0], lists[1]
+    # the tile and run tables in one allocation; entries past what firsts counts are never read
+    tables = torch.empty(pairs // G.PAIR_TILE + 3 * (runs_a + runs_b), dtype=torch.int32, device=dev)
+    tile_offset, chunks, gemm_chunks = tables.split([pairs // G.PAIR_TILE, 3 * runs_a, 3 * runs_b])
+    chunks, gemm_chunks = chunks.view(3, runs_a), gemm_chunks.view(3, runs_b)
     if N > 0:
-        _warp.launch(K.pair_list_kernel, N * k3, [nbr, rank, starts, 0, pair_out, pair_in], like=m, split="first")
-    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in,
-                              tuple(bounds.tolist()), int(counts.sum()), tile_offset, chunks, gemm_chunks, rows)
+        _warp.launch(K.pair_list_kernel, N * k3,
+                     [nbr, rank, firsts, *sizes, 0, pair_out, pair_in, tile_offset, chunks, gemm_chunks],
+                     like=m, split="first")
+    return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in, tile_offset, chunks,
+                              gemm_chunks, rows, firsts, counts)
 
 
 def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
     """``[3, n]`` int64 (first pair, end pair, offset) of the runs of at most ``size`` pairs of one offset, each
     offset's pairs ``first[o]:end[o]`` cut from its start (host arrays ``[k3]``; vectorised, since a Python loop
-    over thousands of runs would cost the host milliseconds a build)."""
+    over thousands of runs costs milliseconds)."""
     per_offset = (end - first + size - 1) // size
     offset = np.repeat(np.arange(per_offset.size), per_offset)
     before = np.cumsum(per_offset) - per_offset  # runs of the offsets before each
@@ -203,16 +237,16 @@ def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
     return np.stack([a, np.minimum(a + size, end[offset]), offset])
 
 
-def _offset_tables(bounds: np.ndarray, tiles: np.ndarray, sizes, dev) -> list:
-    """On ``dev``, int32: the first pair of each offset ``[k3]``, the offset of each pair tile ``[sum(tiles)]`` and,
-    for each size in ``sizes``, the ``[3, n]`` runs of at most that many pairs (:func:`_runs`); from the host arrays
-    ``bounds [k3 + 1]`` and ``tiles [k3]`` (int64), copied in one transfer."""
+def _expected_tables(counts: np.ndarray) -> tuple[np.ndarray, dict]:
+    """What the build makes of the pair counts ``[k3]`` (host, int64): the ``[3, k3 + 1]`` table ``firsts``
+    and the listed part of ``tile_offset``, ``chunks`` and ``gemm_chunks`` (the check of a changed rulebook)."""
+    tiles = -(-counts // G.PAIR_TILE)
+    bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
     first, end = bounds[:-1], bounds[1:]
-    tile_offset = np.repeat(np.arange(first.size), tiles)
-    parts = [first, tile_offset] + [_runs(first, end, size) for size in sizes]
-    table = torch.from_numpy(np.concatenate([part.reshape(-1) for part in parts]).astype(np.int32)).to(dev)
-    out = list(table.split([part.size for part in parts]))
-    return out[:2] + [piece.reshape(3, -1) for piece in out[2:]]
+    runs = {"chunks": _runs(first, end, PAIRS_PER_CHUNK), "gemm_chunks": _runs(first, end, G.WEIGHT_GRAD_PAIRS)}
+    firsts = np.stack([bounds] + [np.concatenate([[0], np.bincount(r[2], minlength=counts.size).cumsum()])
+                                  for r in runs.values()])
+    return firsts, {"tile_offset": np.repeat(np.arange(counts.size), tiles), **runs}
 
 
 def rulebook_tensors(nb: GaussianNeighbours) -> list:
@@ -220,7 +254,7 @@ def rulebook_tensors(nb: GaussianNeighbours) -> list:
     return [getattr(nb, f) for f in ops.Rulebook._fields]
 
 
-_SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape", "offset_bounds", "pair_count")
+_SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape")
 
 
 def _seal_of(nb: GaussianNeighbours) -> tuple:
@@ -245,10 +279,11 @@ def _sealed(nb: GaussianNeighbours) -> bool:
 
 
 def check_rulebook(nb: GaussianNeighbours) -> None:
-    """Raise ``ValueError`` unless the tables of ``nb`` are ones the kernels can index safely: the shapes,
-    dtypes and device the build gives them, every row index in ``[-1, N)``, the offsets' pair ranges whole
-    tiles and the tile and chunk tables those ranges give. Runs only for a rulebook changed since its build
-    (on CUDA it reads the index ranges back: one synchronisation); seals it again when it passes."""
+    """Raise ``ValueError`` unless the tables of ``nb`` are ones the kernels can index safely: the dtypes and
+    device the build gives them, the shapes of the per-Gaussian tables, every row index in ``[-1, N)``, the
+    ``firsts`` and the listed tile and run tables that the pair counts give, and pair lists and tables long
+    enough to hold them. Runs only for a rulebook changed since its build (it reads the tables back: on CUDA,
+    a synchronisation); seals it again when it passes."""
     if torch.compiler.is_compiling() or _sealed(nb):
         return
 
@@ -260,33 +295,37 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
     if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in sizes) or nb.kernel_size % 2 == 0:
         raise bad(f"batch, num_gaussians and kernel_size {sizes} are no longer sizes")
     N, k3 = nb.batch * nb.num_gaussians, nb.kernel_size ** 3
-    bounds = nb.offset_bounds
-    if (not isinstance(bounds, tuple) or len(bounds) != k3 + 1 or not all(isinstance(b, int) for b in bounds)
-            or bounds[0] != 0 or any(b % G.PAIR_TILE for b in bounds) or any(a > b for a, b in zip(bounds, bounds[1:]))):
-        raise bad(f"offset_bounds is not {k3 + 1} rising multiples of {G.PAIR_TILE} from 0")
-    P = bounds[-1]
-    if not isinstance(nb.pair_count, int) or not 0 <= nb.pair_count <= P:
-        raise bad(f"pair_count {nb.pair_count!r} is not in [0, {P}]")
-    shapes = {"slot": (N,), "nbr": (N, k3), "representative": (N,), "rows": (N,), "pair_out": (P,), "pair_in": (P,)}
-    b = np.asarray(bounds, dtype=np.int64)
-    expected = dict(zip(("tile_offset", "chunks", "gemm_chunks"),
-                        _offset_tables(b, np.diff(b) // G.PAIR_TILE, (PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS),
-                                       "cpu")[1:]))
+    shapes = {"slot": (N,), "nbr": (N, k3), "representative": (N,), "rows": (N,), "firsts": (3, k3 + 1),
+              "counts": (k3,)}
     for f in ops.Rulebook._fields:
         t = getattr(nb, f)
         if not isinstance(t, torch.Tensor) or t.dtype != torch.int32 or not t.is_contiguous():
             raise bad(f"{f} is not a contiguous int32 tensor")
         if t.device != nb.device:
             raise bad(f"{f} is on {t.device}, slot on {nb.device}")
-        want = tuple(expected[f].shape) if f in expected else shapes[f]
-        if tuple(t.shape) != want:
-            raise bad(f"{f} has shape {tuple(t.shape)}, not {want}")
-    index = torch.cat([getattr(nb, f).reshape(-1) for f in shapes])
+        if f in shapes and tuple(t.shape) != shapes[f]:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not {shapes[f]}")
+    counts = nb.counts.cpu().numpy().astype(np.int64)
+    if (counts < 0).any() or (counts > N).any():
+        raise bad(f"its pair counts are not in [0, {N}]")
+    firsts, listed = _expected_tables(counts)
+    if not np.array_equal(nb.firsts.cpu().numpy(), firsts):
+        raise bad("firsts no longer matches the pair counts")
+    P = int(firsts[0, -1])
+    for f, t in (("pair_out", nb.pair_out), ("pair_in", nb.pair_in)):
+        if t.dim() != 1 or t.shape[0] < P:
+            raise bad(f"{f} has shape {tuple(t.shape)}, fewer than the {P} pairs listed")
+    for f, want in listed.items():
+        t = getattr(nb, f)
+        n = want.shape[-1]
+        if t.dim() != want.ndim or t.shape[:-1] != want.shape[:-1] or t.shape[-1] < n:
+            raise bad(f"{f} has shape {tuple(t.shape)}, too small for the {n} entries listed")
+        if not np.array_equal(t[..., :n].cpu().numpy(), want):
+            raise bad(f"{f} no longer matches the pair counts")
+    index = torch.cat([getattr(nb, f).reshape(-1) for f in ("slot", "nbr", "representative", "rows", "pair_out",
+                                                            "pair_in")])
     if index.numel():
         lo, hi = torch.stack(torch.aminmax(index)).tolist()
         if lo < -1 or hi >= N:
             raise bad(f"its row indices reach {lo if lo < -1 else hi}, outside [-1, {N})")
-    for f, e in expected.items():
-        if not torch.equal(getattr(nb, f).cpu(), e):
-            raise bad(f"{f} no longer matches offset_bounds")
     object.__setattr__(nb, "_seal", _seal_of(nb))
