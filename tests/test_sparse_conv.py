@@ -41,13 +41,22 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
     return m.to(**mv), f.to(**mv).requires_grad_(), w.to(**mv).requires_grad_(), bias.to(**mv).requires_grad_()
 
 
+@pytest.mark.parametrize("products", [None, "rows", "tiles"])
 @pytest.mark.parametrize("whole_rows", [None, False])
 @pytest.mark.parametrize("algorithm", ALGOS)
 @pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
                                              (1, 300, 40, 70, 3), (1, 200, 64, 64, 3)])
-def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows, sizing,
-                                                     monkeypatch):
-    # whole_rows=False: the row gathers and scatters a thread per (row, channel), the GPU's, on the CPU too
+def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows, products,
+                                                     sizing, monkeypatch):
+    # whole_rows=False: the row gathers and scatters a thread per (row, channel), the GPU's, on the CPU too;
+    # products: the gemm path's products by pair_rows_kernels wherever the rows are whole 4-vectors, or always by
+    # the tile GEMMs (None: the device's choice)
+    if products is not None:
+        if algorithm != "gemm" or whole_rows is not None:
+            pytest.skip("the gemm path's product kernels")
+        from stgs_kernels.sparse_conv import custom_ops
+
+        monkeypatch.setattr(custom_ops, "_row_products", lambda src: products == "rows" and src.shape[1] % 4 == 0)
     if whole_rows is not None:
         if device.type != "cpu":
             pytest.skip("the CPU runs the GPU's row kernels; the GPU runs them anyway")
@@ -206,11 +215,17 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
     assert nb.rows.cpu().tolist() == list(range(B * K))
 
 
+@pytest.mark.parametrize("scan", ["flat", "rows"])
 @pytest.mark.parametrize("B,K,k,duplicates", [(1, 0, 3, 0), (1, 1, 1, 0), (2, 300, 3, 20), (1, 2000, 5, 100)])
-def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, sizing):
-    # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops)
+def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, sizing, scan, monkeypatch):
+    # the pair list and its tables, built here the plain way (nonzero over the neighbour table, Python loops);
+    # the pair ranks summed over the whole table (what fits int32) or along each offset's row (what does not)
     from stgs_kernels.sparse_conv import gemm_kernels as G
+    from stgs_kernels.sparse_conv import rulebook
     from stgs_kernels.sparse_conv.rulebook import PAIRS_PER_CHUNK, _exact
+
+    if scan == "rows":
+        monkeypatch.setattr(rulebook, "FLAT_SCAN_MAX", 0)
 
     m = make(B, K, 1, 1, k, device, seed=K, duplicates=duplicates)[0]
     nb = gaussian_neighbours(m, 0.5, PC, k)

@@ -132,6 +132,17 @@ def test_gemm_blocks_per_sm_sets_the_launch_size():
     assert GK.BLOCKS_PER_SM == before
 
 
+def test_gemm_tiles_turns_the_row_products_off():
+    from stgs_kernels.sparse_conv import custom_ops as CO
+
+    rows = type("CudaRows", (), {"is_cuda": True, "shape": (10, 128)})
+    assert CO._row_products(rows)
+    undo = variants.apply("gemm_tiles")
+    assert not CO._row_products(rows)
+    undo()
+    assert CO._row_products(rows)
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):

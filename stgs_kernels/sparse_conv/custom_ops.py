@@ -14,6 +14,7 @@ from .. import _warp
 from .._dispatch import registered_op
 from . import gemm_kernels as G
 from . import kernels as K
+from . import pair_rows_kernels as R
 
 IMPLICIT = 0
 PER_OFFSET = 1
@@ -95,12 +96,31 @@ def _blocks(like: torch.Tensor, items: int) -> int:
     return min(items, G.BLOCKS_PER_SM * _warp.multiprocessors(like))
 
 
+def _row_products(src: torch.Tensor) -> bool:
+    """Whether the products run ``pair_rows_kernels`` (a thread per 8 pairs and 4 channels: on CUDA, where the
+    source rows are whole 4-vectors) rather than the tile GEMMs of ``gemm_kernels``."""
+    return src.is_cuda and src.shape[1] % 4 == 0
+
+
 def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, r: "Rulebook",
                    weight: torch.Tensor, transpose: bool, num_rows: int) -> torch.Tensor:
     """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
-    one launch of ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
-    w2, k_pad, n_tiles = _padded_weight(weight, transpose)
+    one launch of ``pair_rows_kernels.pair_products_rows_kernel`` or ``gemm_kernels.pair_products_kernel``
+    (:func:`_row_products`); returns ``[num_rows, C_dst]``."""
     out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
+    if _row_products(src):
+        w = weight.transpose(1, 2) if transpose else weight
+        k3, c_src, c_dst = w.shape
+        if c_dst % 4:
+            w = torch.nn.functional.pad(w, (0, -c_dst % 4))
+        w = w.contiguous().reshape(k3 * c_src, -1)
+        threads = min(_warp.grid_stride_threads(src), r.tile_offset.shape[0] * (G.PAIR_TILE // R.PAIRS_PER_THREAD)
+                      * (w.shape[1] // 4))
+        if threads > 0:
+            _warp.launch(_warp.concrete_kernel(R.pair_products_rows_kernel, src.dtype), threads,
+                         [src, gather, scatter, r.tile_offset, r.firsts[0], w, threads, out], like=src)
+        return out
+    w2, k_pad, n_tiles = _padded_weight(weight, transpose)
     blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles)
     if blocks > 0:
         _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), blocks,

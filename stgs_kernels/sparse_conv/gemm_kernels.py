@@ -35,7 +35,7 @@ WEIGHT_GRAD_TILE_K = 64  # input channels of a weight-gradient tile
 WEIGHT_GRAD_PAIRS = 1024  # pairs one weight-gradient block sums before its atomic add
 GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
 LAUNCH_BLOCK_DIM = GEMM_THREADS
-BLOCKS_PER_SM = 4  # resident blocks a launch asks for per multiprocessor (each loops over work items)
+BLOCKS_PER_SM = 8  # blocks a launch starts per multiprocessor (each loops over work items)
 
 _TP = wp.constant(PAIR_TILE)
 _TK = wp.constant(CHANNEL_TILE_K)

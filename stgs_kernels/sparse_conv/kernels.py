@@ -15,6 +15,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..grid_kernels import GRIDS, in_grid
+from .table_kernels import row_start
 
 DROPPED = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
 
@@ -156,6 +157,7 @@ def store_run(runs: wp.array2d(dtype=wp.int32), c: int, first: int, end: int, o:
 def pair_list_kernel(
     nbr: wp.array2d(dtype=wp.int32),
     rank: wp.array2d(dtype=wp.int32),
+    flat: int,
     firsts: wp.array2d(dtype=wp.int32),
     pair_tile: int,
     run_a: int,
@@ -169,8 +171,9 @@ def pair_list_kernel(
 ):
     """The pair list grouped by offset, in Gaussian order within an offset, and the tables of its tiles and
     runs: per (Gaussian i, offset o) with a neighbour, pair ``p = firsts[0, o] + r`` (``r = rank[o, i] - 1``,
-    ``rank`` offset-major, the inclusive count of the Gaussians up to i that have a neighbour at o) is (i, its
-    neighbour's slot). The pair that starts a tile (r a multiple of ``pair_tile``; offsets start on whole
+    ``rank`` offset-major, the inclusive count of the Gaussians up to i that have a neighbour at o; with ``flat``,
+    counted over the whole table, from which ``table_kernels.row_start`` is subtracted) is (i, its neighbour's
+    slot). The pair that starts a tile (r a multiple of ``pair_tile``; offsets start on whole
     tiles) writes the tile's offset; the one that starts a run of at most ``run_a`` (``run_b``) pairs writes
     that run, number ``firsts[1, o] + r / run_a`` (``firsts[2, ...]``), ending at its size or at the offset's
     padded end ``firsts[0, o + 1]``. Every run starts at a listed pair, since an offset's padding is less than
@@ -181,7 +184,7 @@ def pair_list_kernel(
     o = tid - i * k3
     j = nbr[i, o]
     if j >= 0:
-        r = rank[o, i] - 1
+        r = rank[o, i] - 1 - row_start(rank, flat, o)
         p = firsts[0, o] + r
         pair_out[p] = i
         pair_in[p] = j

@@ -20,6 +20,8 @@ from . import kernels as K
 from . import table_kernels as T
 from .custom_ops import PAIRS_PER_CHUNK
 
+FLAT_SCAN_MAX = 2 ** 31 - 1  # the most flags the rank table's sums over all offsets hold (int32)
+
 
 @dataclass(frozen=True)
 class GaussianNeighbours:
@@ -75,6 +77,8 @@ class GaussianNeighbours:
     counts: torch.Tensor
     # what the build left (see _sealed): the scalar fields, each tensor with its version counter and address
     _seal: tuple = field(default=(), init=False, repr=False, compare=False)
+    # offset_bounds once read, with the firsts tensor (its version and address) it was read from
+    _bounds: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
@@ -82,9 +86,20 @@ class GaussianNeighbours:
 
     @property
     def offset_bounds(self) -> tuple:
-        """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]`` (read
-        from the device)."""
-        return tuple(self.firsts[0].tolist())
+        """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``. Read
+        from the device the first time (on CUDA, a synchronisation; the CPU's build reads them), and again only
+        after ``firsts`` changed (so that a CUDA graph or torch.compile may take a call of the paths that need them
+        after one call outside it)."""
+        if torch.compiler.is_compiling() and self._bounds:  # as read before (a traced call cannot read them)
+            return self._bounds[1]
+        t = self.firsts
+        key = (t, t._version, t.data_ptr()) if not t.is_inference() else None
+        if key is None or not self._bounds or self._bounds[0][0] is not t or self._bounds[0][1:] != key[1:]:
+            bounds = tuple(t[0].tolist())
+            if key is None:
+                return bounds
+            self._bounds[:] = [key, bounds]
+        return self._bounds[1]
 
     @property
     def pair_count(self) -> int:
@@ -168,6 +183,8 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     with torch.inference_mode(False):
         nb = _build(means, k, origin, size, shape)
     object.__setattr__(nb, "_seal", _seal_of(nb))
+    if _exact(nb.device):
+        nb.offset_bounds  # read now, where it costs nothing (torch.compile can trace a call that needs it)
     return nb
 
 
@@ -189,9 +206,11 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     keys = torch.empty(N, dtype=torch.int64, device=dev)
     slot = torch.empty(N, dtype=torch.int32, device=dev)
     nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
-    # rank[o, i]: how many Gaussians up to i have a neighbour at offset o (pairs are listed in Gaussian order),
-    # the kernel's 0/1 flags summed along each offset's row in place (a scan of contiguous rows on either device)
+    # rank: the kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over
+    # the whole table where its sums fit int32 (one flat scan: fast on CUDA, where a scan of each offset's row
+    # runs a block a row), else along each offset's row; the kernels after it subtract the row's start
     rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
+    flat = int(k3 * N <= FLAT_SCAN_MAX)
     representative = torch.empty(N, dtype=torch.int32, device=dev)
     rows = torch.empty(N, dtype=torch.int32, device=dev)
     firsts = torch.zeros(3, k3 + 1, dtype=torch.int32, device=dev)
@@ -204,8 +223,12 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
         _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
                      [coords, keys, sorted_keys, order, Kg, k, grid, 0, slot, nbr, rank, representative, rows],
                      like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
-        rank.cumsum_(1)
-        _warp.launch(T.offset_tables_kernel, 1, [rank, *sizes, counts, firsts], like=m, block_dim=T.SCAN_THREADS)
+        if flat:
+            rank.view(-1).cumsum_(0)
+        else:
+            rank.cumsum_(1)
+        _warp.launch(T.offset_tables_kernel, 1, [rank, flat, *sizes, counts, firsts], like=m,
+                     block_dim=T.SCAN_THREADS)
     if _exact(dev):
         pairs, runs_a, runs_b = firsts[:, -1].tolist()
     else:  # every Gaussian at every offset: at most N pairs an offset, less than a tile of padding
@@ -220,7 +243,7 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     chunks, gemm_chunks = chunks.view(3, runs_a), gemm_chunks.view(3, runs_b)
     if N > 0:
         _warp.launch(K.pair_list_kernel, N * k3,
-                     [nbr, rank, firsts, *sizes, 0, pair_out, pair_in, tile_offset, chunks, gemm_chunks],
+                     [nbr, rank, flat, firsts, *sizes, 0, pair_out, pair_in, tile_offset, chunks, gemm_chunks],
                      like=m, split="first")
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in, tile_offset, chunks,
                               gemm_chunks, rows, firsts, counts)

@@ -21,9 +21,20 @@ def runs(count: int, size: int):
     return (count + size - 1) / size
 
 
+@wp.func
+def row_start(rank: wp.array2d(dtype=wp.int32), flat: int, o: int):
+    """What ``rank`` counts before offset o's row: 0 for a scan along each row, the previous row's last entry for
+    a scan of the whole table (``flat``)."""
+    start = int(0)
+    if flat != 0 and o > 0:
+        start = rank[o - 1, rank.shape[1] - 1]
+    return start
+
+
 @wp.kernel(enable_backward=False)
 def offset_tables_kernel(
     rank: wp.array2d(dtype=wp.int32),
+    flat: int,
     pair_tile: int,
     run_a: int,
     run_b: int,
@@ -31,7 +42,8 @@ def offset_tables_kernel(
     firsts: wp.array2d(dtype=wp.int32),
 ):
     """One block: from ``rank [k3, N]`` (inclusive counts of the pairs of offset o up to each Gaussian, so
-    ``rank[o, N - 1]`` is offset o's pair count) writes ``counts[o]`` and the ``[3, k3 + 1]`` table ``firsts``:
+    ``rank[o, N - 1]`` is offset o's pair count; with ``flat``, counts over the whole table, see
+    :func:`row_start`) writes ``counts[o]`` and the ``[3, k3 + 1]`` table ``firsts``:
 
     - row 0: first (padded) pair of each offset, each offset's group padded to a multiple of ``pair_tile``;
     - rows 1, 2: first run of each offset, its padded group cut into runs of at most ``run_a`` (``run_b``) pairs;
@@ -49,7 +61,7 @@ def offset_tables_kernel(
         o = start + lane
         padded = int(0)
         if o < k3:
-            c = rank[o, last]
+            c = rank[o, last] - row_start(rank, flat, o)
             counts[o] = c
             padded = runs(c, pair_tile) * pair_tile
         pairs = wp.tile_scan_inclusive(wp.tile(padded))

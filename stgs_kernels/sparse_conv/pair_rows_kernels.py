@@ -1,0 +1,99 @@
+"""Warp kernel of the submanifold convolution's products with a thread per (8 pairs, 4 output channels): the
+CUDA products for channel counts that are multiples of 4, without shared-memory tiles.
+
+Same work as ``gemm_kernels.pair_products_kernel`` (``dst[scatter[p]] += src[gather[p]] @ W[o(p)]`` over the
+rulebook's pair tiles, each of one offset, ``tile_offset[t]``), split otherwise: a thread holds the 8 x 4 sums
+of 8 neighbouring pairs of one tile and 4 output channels in registers and walks the input channels 4 at a
+time, each step one 4-vector load of each of its 8 source rows and 4 of the weight's (the 32 threads of a warp
+take neighbouring channel groups of the same pairs: the row loads are one broadcast, the weight loads one
+contiguous read) for 128 multiply-adds. The sums are added to the destination rows atomically (other offsets'
+pairs hit the same rows). How many tiles are listed is read on the device; the threads stride over the
+(pairs, channels) work items of the listed tiles.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from .gemm_kernels import PAIR_TILE
+
+PAIRS_PER_THREAD = 8
+
+_TP = wp.constant(PAIR_TILE)
+_GROUPS = wp.constant(PAIR_TILE // PAIRS_PER_THREAD)  # pair groups of a tile
+
+
+@wp.kernel(enable_backward=False)
+def pair_products_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    gather: wp.array(dtype=wp.int32),
+    scatter: wp.array(dtype=wp.int32),
+    tile_offset: wp.array(dtype=wp.int32),
+    pair_first: wp.array(dtype=wp.int32),
+    weight: wp.array2d(dtype=Any),
+    threads: int,
+    dst: wp.array2d(dtype=Any),
+):
+    """dst[scatter[p], :] += src[gather[p], :] @ W[o] for the pairs p of every listed tile, o its offset.
+
+    ``src`` ``[N_src, C_src]`` read as 4-vectors (C_src a multiple of 4); ``weight`` ``[k^3 * C_src, G]``
+    4-vectors (offset o's ``[C_src, C_dst]`` block at rows ``o * C_src``, the columns zero-padded to ``G = ceil(C_dst
+    / 4)`` vectors); ``dst`` ``[N_dst, C_dst]`` scalars. The listed tiles are ``pair_first[k^3] / PAIR_TILE``.
+    Work item u (thread ``wp.tid()``, then every ``threads`` on) is channel group ``u % G`` of pair group
+    ``(u / G) % (PAIR_TILE / 8)`` of tile ``u / (G PAIR_TILE / 8)``. A -1 pair (padding) reads row 0 and is
+    not added."""
+    tid = wp.tid()
+    quads = src.shape[1]
+    groups = weight.shape[1]
+    c_dst = dst.shape[1]
+    per_tile = _GROUPS * groups
+    items = pair_first[pair_first.shape[0] - 1] / _TP * per_tile
+    zero = type(dst[0, 0])(0.0)
+    for u in range(tid, items, threads):
+        t = u / per_tile
+        rest = u - t * per_tile
+        pg = rest / groups
+        g = rest - pg * groups
+        p = t * _TP + pg * PAIRS_PER_THREAD
+        row0 = tile_offset[t] * quads * 4
+        r0 = wp.max(gather[p], 0)
+        r1 = wp.max(gather[p + 1], 0)
+        r2 = wp.max(gather[p + 2], 0)
+        r3 = wp.max(gather[p + 3], 0)
+        r4 = wp.max(gather[p + 4], 0)
+        r5 = wp.max(gather[p + 5], 0)
+        r6 = wp.max(gather[p + 6], 0)
+        r7 = wp.max(gather[p + 7], 0)
+        acc = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
+        for q in range(quads):
+            x0 = src[r0, q]
+            x1 = src[r1, q]
+            x2 = src[r2, q]
+            x3 = src[r3, q]
+            x4 = src[r4, q]
+            x5 = src[r5, q]
+            x6 = src[r6, q]
+            x7 = src[r7, q]
+            k = row0 + 4 * q
+            for m in range(4):
+                acc += wp.outer(wp.vector(x0[m], x1[m], x2[m], x3[m], x4[m], x5[m], x6[m], x7[m]), weight[k + m, g])
+        for j in range(PAIRS_PER_THREAD):
+            i = scatter[p + j]
+            if i >= 0:
+                for m in range(4):
+                    c = g * 4 + m
+                    if c < c_dst:
+                        wp.atomic_add(dst, i, c, acc[j, m])
+
+
+def _register_overloads() -> None:
+    """Instantiate the generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        v4 = wp.array2d(dtype=wp.types.vector(4, scalar))
+        register(pair_products_rows_kernel, scalar, {"src": v4, "weight": v4, "dst": wp.array2d(dtype=scalar)})
+
+
+_register_overloads()
