@@ -21,6 +21,8 @@ Variants (``default`` sets nothing):
                     4 neighbouring channels as one 4-vector
   strided_feature_grad  the same for the sampling's gathered feature gradient (its gradient rows and sums)
   gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``BLOCKS_PER_SM``)
+  gemm_tiles        the sparse conv's products by the tile GEMMs (``gemm_kernels``) on CUDA too, instead of
+                    ``pair_rows_kernels``' thread per 8 pairs and 4 channels
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -103,9 +105,15 @@ def apply(variant: str):
 
         old, GK.BLOCKS_PER_SM = GK.BLOCKS_PER_SM, _int_arg(name, value)
         return lambda: setattr(GK, "BLOCKS_PER_SM", old)
+    if name == "gemm_tiles":
+        from stgs_kernels.sparse_conv import custom_ops as CO
+
+        old = CO._row_products
+        CO._row_products = lambda src: False
+        return lambda: setattr(CO, "_row_products", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
                      "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, "
-                     "strided_feature_grad, gemm_blocks_per_sm=N")
+                     "strided_feature_grad, gemm_blocks_per_sm=N, gemm_tiles")
 
 
 def main(argv=None):
