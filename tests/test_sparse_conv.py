@@ -197,8 +197,14 @@ def brute_force_rulebook(m, k):
 
 @pytest.mark.parametrize("B,K,k,crowd", [(1, 1, 1, 0), (2, 300, 3, 0), (1, 400, 5, 0), (3, 200, 7, 0),
                                          (1, 600, 5, 400), (2, 300, 3, 250)])
-def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd):
-    # ``crowd`` Gaussians of each batch entry packed into 8 voxels: long runs of one key to step over
+@pytest.mark.parametrize("keys", ["int32", "int64"])
+def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd, keys, monkeypatch):
+    # ``crowd`` Gaussians of each batch entry packed into 8 voxels: long runs of one key to step over; the voxel
+    # keys 32-bit (what small grids get) or 64-bit (grids of 2^31 cells or more)
+    import warp as wp
+    from stgs_kernels.sparse_conv import rulebook
+
+    monkeypatch.setattr(rulebook, "_key_type", lambda cells: getattr(wp, keys))
     m = make(B, K, 1, 1, k, "cpu", dtype=torch.float64, seed=K + crowd)[0]
     if crowd:
         m[:, :crowd] = torch.rand(B, crowd, 3, dtype=torch.float64) * 0.98 + 0.01
@@ -362,6 +368,26 @@ def test_cuda_graph_captures_the_rulebook_build():
             assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
 
 
+@pytest.mark.parametrize("algorithm", ALGOS)
+def test_dispatched_calls_agree_with_eager_ones(device, algorithm, monkeypatch):
+    # through torch's dispatcher (the registered op and its autograd) as through the eager fast path, for every
+    # path (the gemm path passes no host bounds: an empty list the backward must answer in kind)
+    from stgs_kernels import _dispatch
+
+    m, f, w, _ = make(1, 200, 8, 12, 3, device, seed=4, duplicates=10)
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    go = torch.randn(1, 200, 12, device=device)
+
+    def run():
+        out = submanifold_conv3d(f, nb, w, algorithm=algorithm)
+        return (out, *torch.autograd.grad(out, [f, w], go))
+
+    eager = run()
+    monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
+    for name, a, e in zip(["out", "features", "weight"], run(), eager):
+        assert_close(a, e, rtol=1e-6, atol=1e-6, what=name)
+
+
 def test_torch_compile_and_opcheck(device):
     m, f, w, bias = make(1, 60, 3, 3, 3, device, seed=7)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
@@ -394,6 +420,9 @@ def test_bad_input(device):
         gaussian_neighbours(m, 1e-9, [-4e9, -4e9, -4e9, 4e9, 4e9, 4e9], 3)
     with pytest.raises(ValueError, match="64-bit"):
         gaussian_neighbours(m.expand(12, -1, -1), 1e-4, [-5e1, -5e1, -5e1, 5e1, 5e1, 5e1], 3)
+    from stgs_kernels.sparse_conv import rulebook
+
+    assert rulebook._key_type(2 ** 31 - 2).__name__ == "int32" and rulebook._key_type(2 ** 31 - 1).__name__ == "int64"
     with pytest.raises(ValueError, match="features"):
         submanifold_conv3d(f[:, :5], nb, w)
     with pytest.raises(ValueError, match="weight"):

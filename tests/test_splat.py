@@ -101,15 +101,18 @@ def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
     own = [g.permute(0, 2, 3, 4, 1).contiguous().permute(0, 4, 1, 2, 3) if g.dim() == 5 else g.clone()
            for g in strided]
     assert strided[-1].dim() != 5 or strided[-1].permute(0, 2, 3, 4, 1).stride(-1) != 1
+    # two float32 calls whose CUDA atomics add in different orders: each gradient is a sum of terms of both signs,
+    # so the error scales with the largest gradient (one rotation gradient of 0.37 differed by 5.4e-6 on an H100;
+    # a layout bug is off by O(1))
     want = torch.autograd.grad(outs, ins, own, retain_graph=True)
     got = torch.autograd.grad(outs, ins, strided, retain_graph=True)
     for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):
-        assert_close(g, w, rtol=1e-5, atol=1e-6, what=f"strided gradient, {name}")
+        assert_close(g, w, rtol=1e-5, atol=3e-5 * w.abs().max().item(), what=f"strided gradient, {name}")
     ones = [torch.ones((), device=device).expand(o.shape) for o in outs]
     want = torch.autograd.grad(outs, ins, [t.contiguous() for t in ones], retain_graph=True)
     got = torch.autograd.grad(outs, ins, ones)
     for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):
-        assert_close(g, w, rtol=1e-5, atol=1e-6, what=f"broadcast gradient, {name}")
+        assert_close(g, w, rtol=1e-5, atol=3e-5 * w.abs().max().item(), what=f"broadcast gradient, {name}")
 
 
 @pytest.mark.parametrize("wide", [False, True])

@@ -247,7 +247,7 @@ def _subm_grad(ctx, grad_out):
     features, weight, *rulebook = ctx.saved_tensors
     gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.algorithm)
     return (gf, gw, [None] * len(rulebook),  # rulebook
-            None,  # bounds
+            None if ctx.bounds else [],  # bounds: torch takes an int list as one input, an empty one as a list
             None)  # algorithm
 
 

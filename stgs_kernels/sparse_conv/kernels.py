@@ -17,7 +17,10 @@ from .._overloads import SCALARS, register
 from ..grid_kernels import GRIDS, in_grid
 from .table_kernels import row_start
 
-DROPPED = wp.constant(wp.int64(0x7FFFFFFFFFFFFFFF))
+# the sort keys of the voxels (see rulebook.py): int32 where the batches' cells fit, else int64; a dropped
+# Gaussian's key is the type's largest value (it sorts last), passed to the kernels as ``dropped``
+KEY_TYPES = (wp.int32, wp.int64)
+DROPPED = {wp.int32: 2 ** 31 - 1, wp.int64: 2 ** 63 - 1}
 
 
 @wp.func
@@ -32,10 +35,12 @@ def voxel_keys_kernel(
     means: wp.array2d(dtype=Any),
     gaussians_per_batch: int,
     grid: Any,
+    dropped: wp.int64,
     coords: wp.array2d(dtype=wp.int32),
-    keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=Any),
 ):
-    """Voxel coordinates and sort key of every Gaussian; ``DROPPED`` (sorts last) outside the grid or NaN."""
+    """Voxel coordinates and sort key of every Gaussian (in the keys' type); ``dropped`` (sorts last) outside the
+    grid or NaN."""
     i = wp.tid()
     o = grid.origin
     v = grid.voxel
@@ -53,16 +58,16 @@ def voxel_keys_kernel(
         coords[i, 0] = x
         coords[i, 1] = y
         coords[i, 2] = z
-        keys[i] = voxel_key(grid, i / gaussians_per_batch, x, y, z)
+        keys[i] = type(keys[0])(voxel_key(grid, i / gaussians_per_batch, x, y, z))
     else:
         coords[i, 0] = -1
         coords[i, 1] = -1
         coords[i, 2] = -1
-        keys[i] = DROPPED
+        keys[i] = type(keys[0])(dropped)
 
 
 @wp.func
-def lower_bound(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64, lo: int):
+def lower_bound(sorted_keys: wp.array(dtype=Any), key: wp.int64, lo: int):
     """First position at or after ``lo`` whose key is not below ``key`` (``len(sorted_keys)`` if none), for a
     ``key`` not below ``sorted_keys[lo - 1]``: galloping from ``lo`` (steps 1, 2, 4, ... while the keys stay
     below), then a binary search inside the last step, so a key a few positions on costs a few reads and
@@ -71,7 +76,7 @@ def lower_bound(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64, lo: int):
     hi = lo
     step = int(1)
     while hi < n:
-        if sorted_keys[hi] >= key:
+        if wp.int64(sorted_keys[hi]) >= key:
             break
         lo = hi + 1
         hi = hi + step
@@ -79,7 +84,7 @@ def lower_bound(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64, lo: int):
     hi = wp.min(hi, n)
     while lo < hi:
         mid = (lo + hi) / 2
-        if sorted_keys[mid] < key:
+        if wp.int64(sorted_keys[mid]) < key:
             lo = mid + 1
         else:
             hi = mid
@@ -89,12 +94,13 @@ def lower_bound(sorted_keys: wp.array(dtype=wp.int64), key: wp.int64, lo: int):
 @wp.kernel(enable_backward=False)
 def rulebook_kernel(
     coords: wp.array2d(dtype=wp.int32),
-    keys: wp.array(dtype=wp.int64),
-    sorted_keys: wp.array(dtype=wp.int64),
+    keys: wp.array(dtype=Any),
+    sorted_keys: wp.array(dtype=Any),
     order: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
     kernel_size: int,
     grid: Any,
+    dropped: wp.int64,
     first: int,
     slot: wp.array(dtype=wp.int32),
     nbr: wp.array2d(dtype=wp.int32),
@@ -117,13 +123,13 @@ def rulebook_kernel(
     ax = tid - i * kernel_size
     r = (kernel_size - 1) / 2
     if ax == 0:
-        run_start = sorted_keys[i] != DROPPED
+        run_start = wp.int64(sorted_keys[i]) != dropped
         if i > 0:
             run_start = run_start and sorted_keys[i - 1] != sorted_keys[i]
         representative[i] = wp.where(run_start, wp.int32(order[i]), -1)
         rows[i] = i
     x = coords[i, 0] + ax - r
-    live = keys[i] != DROPPED  # a dropped Gaussian meets no voxel
+    live = wp.int64(keys[i]) != dropped  # a dropped Gaussian meets no voxel
     b = i / gaussians_per_batch
     pos = int(0)
     n = sorted_keys.shape[0]
@@ -136,7 +142,7 @@ def rulebook_kernel(
                 key = voxel_key(grid, b, x, y, z)
                 pos = lower_bound(sorted_keys, key, pos)
                 if pos < n:
-                    if sorted_keys[pos] == key:
+                    if wp.int64(sorted_keys[pos]) == key:
                         result = pos
             o = (ax * kernel_size + ay) * kernel_size + az
             nbr[i, o] = result
@@ -371,8 +377,10 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
-        register(voxel_keys_kernel, scalar, {"means": a2, "grid": GRIDS[scalar]})
-        register(rulebook_kernel, scalar, {"grid": GRIDS[scalar]})
+        for key in KEY_TYPES:  # registered under (scalar, key type)
+            keys = wp.array(dtype=key)
+            register(voxel_keys_kernel, (scalar, key), {"means": a2, "grid": GRIDS[scalar], "keys": keys})
+            register(rulebook_kernel, (scalar, key), {"grid": GRIDS[scalar], "keys": keys, "sorted_keys": keys})
         register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(scatter_whole_rows_kernel, scalar, {"src": a2, "dst": a2})

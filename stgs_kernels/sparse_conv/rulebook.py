@@ -10,8 +10,10 @@ from typing import Sequence
 
 import numpy as np
 import torch
+import warp as wp
 
 from .. import _warp
+from .._overloads import concrete
 from .._checks import check_float, compute_dtype
 from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
@@ -194,6 +196,12 @@ def _exact(dev: torch.device) -> bool:
     return dev.type == "cpu"
 
 
+def _key_type(cells: int):
+    """The voxel keys' Warp type for ``cells`` cells (all batches): int32 where every cell's key is below the
+    dropped Gaussians' (a sort of half the radix passes of int64's), else int64."""
+    return wp.int32 if cells < K.DROPPED[wp.int32] else wp.int64
+
+
 def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple) -> GaussianNeighbours:
     """The rulebook of ``means [B, K, 3]`` on the checked grid (see :func:`gaussian_neighbours`)."""
     B, Kg, _ = means.shape
@@ -203,7 +211,8 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     dt = compute_dtype(means)
     m = means.detach().to(dt).reshape(N, 3).contiguous()
     coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
-    keys = torch.empty(N, dtype=torch.int64, device=dev)
+    key = _key_type(B * shape[0] * shape[1] * shape[2])
+    keys = torch.empty(N, dtype=torch.int32 if key == wp.int32 else torch.int64, device=dev)
     slot = torch.empty(N, dtype=torch.int32, device=dev)
     nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
     # rank: the kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over
@@ -213,15 +222,19 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     flat = int(k3 * N <= FLAT_SCAN_MAX)
     representative = torch.empty(N, dtype=torch.int32, device=dev)
     rows = torch.empty(N, dtype=torch.int32, device=dev)
-    firsts = torch.zeros(3, k3 + 1, dtype=torch.int32, device=dev)
-    counts = torch.zeros(k3, dtype=torch.int32, device=dev)
+    # the per-offset tables, in one allocation: the scan kernel writes every entry (zeros where it does not run)
+    small = (torch.empty if N > 0 else torch.zeros)(3 * (k3 + 1) + k3, dtype=torch.int32, device=dev)
+    firsts, counts = small[:3 * (k3 + 1)].view(3, k3 + 1), small[3 * (k3 + 1):]
     sizes = (G.PAIR_TILE, PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
-        _warp.launch(_warp.concrete_kernel(K.voxel_keys_kernel, dt), N, [m, Kg, grid, coords, keys], like=m)
+        instance = (wp.float64 if dt == torch.float64 else wp.float32, key)  # see kernels._register_overloads
+        dropped = K.DROPPED[key]
+        _warp.launch(concrete(K.voxel_keys_kernel, instance), N, [m, Kg, grid, dropped, coords, keys], like=m)
         sorted_keys, order = torch.sort(keys)
-        _warp.launch(_warp.concrete_kernel(K.rulebook_kernel, dt), N * k,
-                     [coords, keys, sorted_keys, order, Kg, k, grid, 0, slot, nbr, rank, representative, rows],
+        _warp.launch(concrete(K.rulebook_kernel, instance), N * k,
+                     [coords, keys, sorted_keys, order, Kg, k, grid, dropped, 0, slot, nbr, rank, representative,
+                      rows],
                      like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
         if flat:
             rank.view(-1).cumsum_(0)
