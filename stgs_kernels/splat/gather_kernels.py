@@ -25,6 +25,7 @@ import warp as wp
 from .._overloads import SCALARS, register
 from ..constants import LOG_CLAMP
 from ..grid_kernels import GRIDS, cell_centre, cell_index, in_grid
+from .scatter_kernels import quadratic_form
 
 
 @wp.func
@@ -158,7 +159,6 @@ def _splat_gather_kernel(block: int, name: str):
         zero = type(grid.voxel[0])(0.0)
         half = type(grid.voxel[0])(0.5)
         one = type(grid.voxel[0])(1.0)
-        two = type(grid.voxel[0])(2.0)
         log_here = with_log != 0 and c0 == 0
         acc = wp.vector(dtype=type(zero), length=wp.static(block))
         acc_log = zero
@@ -179,8 +179,7 @@ def _splat_gather_kernel(block: int, name: str):
                 dx = cx - m[0]
                 dy = cy - m[1]
                 dz = cz - m[2]
-                q = a[0] * dx * dx + a[3] * dy * dy + a[5] * dz * dz + two * (a[1] * dx * dy + a[2] * dx * dz
-                                                                              + a[4] * dy * dz)
+                q = quadratic_form(a[0], a[1], a[2], a[3], a[4], a[5], dx, dy, dz)
                 g = wp.exp(-half * q)
                 f = feats[n, blk]
                 # in place, element by element: a new vector bound inside the branch would be selected against

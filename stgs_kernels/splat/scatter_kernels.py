@@ -80,14 +80,18 @@ def centre_minus(grid: Any, g: wp.vec3i, mx: Any, my: Any, mz: Any):
 
 
 @wp.func
-def mahalanobis(inv_cov: wp.array2d(dtype=Any), n: int, dx: Any, dy: Any, dz: Any):
+def quadratic_form(a0: Any, a1: Any, a2: Any, a3: Any, a4: Any, a5: Any, dx: Any, dy: Any, dz: Any):
+    """``d^T S d`` for d = (dx, dy, dz) and the symmetric S whose upper triangle, row by row, is a0 a1 a2 / a3 a4
+    / a5 (the layout of an inverse covariance row)."""
     two = type(dx)(2.0)
-    return (
-        inv_cov[n, 0] * dx * dx
-        + inv_cov[n, 3] * dy * dy
-        + inv_cov[n, 5] * dz * dz
-        + two * (inv_cov[n, 1] * dx * dy + inv_cov[n, 2] * dx * dz + inv_cov[n, 4] * dy * dz)
-    )
+    return a0 * dx * dx + a3 * dy * dy + a5 * dz * dz + two * (a1 * dx * dy + a2 * dx * dz + a4 * dy * dz)
+
+
+@wp.func
+def mahalanobis(inv_cov: wp.array2d(dtype=Any), n: int, dx: Any, dy: Any, dz: Any):
+    """The squared Mahalanobis distance of (dx, dy, dz) under Gaussian n's inverse covariance row."""
+    return quadratic_form(inv_cov[n, 0], inv_cov[n, 1], inv_cov[n, 2], inv_cov[n, 3], inv_cov[n, 4], inv_cov[n, 5],
+                          dx, dy, dz)
 
 
 @wp.kernel(enable_backward=False)
