@@ -329,11 +329,18 @@ def test_cuda_graph_replay_matches_eager(algorithm):
         out = submanifold_conv3d(f, nb, w, bias, algorithm=algorithm)
         return (out, *torch.autograd.grad(out, [f, w, bias], go))
 
+    assert_replays_match_eager(step, (f, w, bias), [make(1, 3000, 24, 40, 5, "cuda", seed=seed)[1:] for seed in (8, 9)])
+
+
+def assert_replays_match_eager(step, inputs, refills):
+    """``step()`` (returning the output and the gradients of features, weight and bias) captured as a CUDA graph:
+    for each of ``refills`` copied into ``inputs`` in place, the replay (its outputs poisoned first) gives the
+    eager ``step()``'s results."""
     replay, static = capture_cuda_graph(step)
-    for seed in (8, 9):
-        _, f2, w2, b2 = make(1, 3000, 24, 40, 5, "cuda", seed=seed)
+    for refill in refills:
         with torch.no_grad():
-            f.copy_(f2), w.copy_(w2), bias.copy_(b2)
+            for t, new in zip(inputs, refill):
+                t.copy_(new)
         for t in static:
             t.fill_(float("nan"))
         replay()
@@ -355,17 +362,8 @@ def test_cuda_graph_captures_the_rulebook_build():
         out = submanifold_conv3d(f, gaussian_neighbours(m, 0.5, PC, 5), w, bias)
         return (out, *torch.autograd.grad(out, [f, w, bias], go))
 
-    replay, static = capture_cuda_graph(step)
-    for seed, duplicates in ((8, 0), (9, 400)):
-        m2, f2, w2, b2 = make(1, 3000, 24, 40, 5, "cuda", seed=seed, duplicates=duplicates)
-        with torch.no_grad():
-            m.copy_(m2), f.copy_(f2), w.copy_(w2), bias.copy_(b2)
-        for t in static:
-            t.fill_(float("nan"))
-        replay()
-        expected = step()
-        for name, a, e in zip(["out", "features", "weight", "bias"], static, expected):
-            assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
+    assert_replays_match_eager(step, (m, f, w, bias), [make(1, 3000, 24, 40, 5, "cuda", seed=seed, duplicates=d)
+                                                       for seed, d in ((8, 0), (9, 400))])
 
 
 @pytest.mark.parametrize("algorithm", ALGOS)
