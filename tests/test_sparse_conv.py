@@ -270,6 +270,19 @@ def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, 
         assert [tuple(r) for r in table[:, :len(runs)].t().cpu().tolist()] == runs
 
 
+def test_offset_bounds_are_read_once_and_again_after_a_change(device):
+    # read from the device once (a CUDA graph or torch.compile may then take the paths that need them), and again
+    # after firsts is written in place or replaced
+    m = make(1, 200, 1, 1, 3, device, seed=3)[0]
+    nb = gaussian_neighbours(m, 0.5, PC, 3)
+    bounds = nb.offset_bounds
+    assert nb.offset_bounds is bounds and bounds == tuple(nb.firsts[0].tolist())
+    nb.firsts[0, -1] += 64
+    assert nb.offset_bounds == bounds[:-1] + (bounds[-1] + 64,)
+    other = dataclasses.replace(nb, firsts=nb.firsts.clone().fill_(0))
+    assert other.offset_bounds == (0,) * len(bounds)
+
+
 def test_empty_and_no_neighbours(device):
     m, f, w, _ = make(1, 0, 3, 2, 3, device)
     nb = gaussian_neighbours(m, 0.5, PC, 3)

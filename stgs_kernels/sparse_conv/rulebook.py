@@ -79,7 +79,7 @@ class GaussianNeighbours:
     counts: torch.Tensor
     # what the build left (see _sealed): the scalar fields, each tensor with its version counter and address
     _seal: tuple = field(default=(), init=False, repr=False, compare=False)
-    # offset_bounds once read, with the firsts tensor (its version and address) it was read from
+    # offset_bounds once read: the firsts tensor it was read from, that tensor's version and address, the bounds
     _bounds: list = field(default_factory=list, init=False, repr=False, compare=False)
 
     @property
@@ -93,15 +93,14 @@ class GaussianNeighbours:
         after ``firsts`` changed (so that a CUDA graph or torch.compile may take a call of the paths that need them
         after one call outside it)."""
         if torch.compiler.is_compiling() and self._bounds:  # as read before (a traced call cannot read them)
-            return self._bounds[1]
+            return self._bounds[2]
         t = self.firsts
-        key = (t, t._version, t.data_ptr()) if not t.is_inference() else None
-        if key is None or not self._bounds or self._bounds[0][0] is not t or self._bounds[0][1:] != key[1:]:
-            bounds = tuple(t[0].tolist())
-            if key is None:
-                return bounds
-            self._bounds[:] = [key, bounds]
-        return self._bounds[1]
+        if t.is_inference():  # no version counter to tell a change by
+            return tuple(t[0].tolist())
+        version = (t._version, t.data_ptr())
+        if not self._bounds or self._bounds[0] is not t or self._bounds[1] != version:
+            self._bounds[:] = [t, version, tuple(t[0].tolist())]
+        return self._bounds[2]
 
     @property
     def pair_count(self) -> int:
@@ -186,7 +185,7 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
         nb = _build(means, k, origin, size, shape)
     object.__setattr__(nb, "_seal", _seal_of(nb))
     if _exact(nb.device):
-        nb.offset_bounds  # read now, where it costs nothing (torch.compile can trace a call that needs it)
+        _ = nb.offset_bounds  # read now, where it costs nothing (torch.compile can then trace a call that needs it)
     return nb
 
 
