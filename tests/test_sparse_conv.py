@@ -92,9 +92,10 @@ def test_inputs_exercise_duplicates_empty_and_borders():
     assert on_border.any(), "no Gaussian on a grid border"
 
 
+@pytest.mark.parametrize("C_in,C_out", [(2, 3), (4, 8)])  # (4, 8): whole 4-vector rows (the CUDA row products)
 @pytest.mark.parametrize("algorithm", ALGOS)
-def test_gradcheck_float64(device, algorithm, sizing):
-    m, f, w, bias = make(1, 12, 2, 3, 3, device, dtype=torch.float64, seed=1, spread=0.3, duplicates=2)
+def test_gradcheck_float64(device, algorithm, sizing, C_in, C_out):
+    m, f, w, bias = make(1, 12, C_in, C_out, 3, device, dtype=torch.float64, seed=1, spread=0.3, duplicates=2)
     nb = gaussian_neighbours(m, 0.5, PC, 3)
     assert nb.num_pairs > 12  # some Gaussians see others
     assert torch.autograd.gradcheck(lambda a, b, c: submanifold_conv3d(a, nb, b, c, algorithm=algorithm),
