@@ -60,17 +60,6 @@ def device_of(t: torch.Tensor):
     return dev
 
 
-_multiprocessors: dict = {}
-
-
-def multiprocessors(t: torch.Tensor) -> int:
-    """The number of streaming multiprocessors of ``t``'s CUDA device (looked up once per device)."""
-    n = _multiprocessors.get(t.device)
-    if n is None:
-        n = _multiprocessors[t.device] = torch.cuda.get_device_properties(t.device).multi_processor_count
-    return n
-
-
 _streams: dict = {}
 # torch's current stream on a device as its raw cudaStream_t, without building a torch.cuda.Stream object (which
 # every launch would otherwise do); None where this torch lacks it

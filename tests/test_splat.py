@@ -102,8 +102,7 @@ def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
            for g in strided]
     assert strided[-1].dim() != 5 or strided[-1].permute(0, 2, 3, 4, 1).stride(-1) != 1
     # two float32 calls whose CUDA atomics add in different orders: each gradient is a sum of terms of both signs,
-    # so the error scales with the largest gradient (one rotation gradient of 0.37 differed by 5.4e-6 on an H100;
-    # a layout bug is off by O(1))
+    # so the error scales with the largest gradient (a layout bug is off by O(1))
     want = torch.autograd.grad(outs, ins, own, retain_graph=True)
     got = torch.autograd.grad(outs, ins, strided, retain_graph=True)
     for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):

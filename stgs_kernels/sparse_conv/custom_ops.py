@@ -93,7 +93,7 @@ def _blocks(like: torch.Tensor, items: int) -> int:
     (each loops over items), on the CPU one per item (the tables there hold exactly the rulebook's items)."""
     if like.device.type == "cpu":
         return items
-    return min(items, G.BLOCKS_PER_SM * _warp.multiprocessors(like))
+    return min(items, G.BLOCKS_PER_SM * int(_warp.device_of(like).sm_count))
 
 
 def _row_products(src: torch.Tensor) -> bool:
