@@ -171,19 +171,60 @@ def test_batches_never_mix_and_dropped_output_zero(device):
     assert torch.count_nonzero(gf[0, :2]) == 0
 
 
+def test_module_inference_weight_copy_follows_the_parameter(device):
+    # without gradients the module hands the op a contiguous copy of its weight, kept while the parameter is
+    # unchanged: every change must show in the next call's output, and with gradients the parameter gets its own
+    m, f, _, _ = make(1, 150, 4, 6, 3, device, seed=5, duplicates=5)
+    layer = SubmanifoldConv3d(4, 6, kernel_size=3, grid_size=0.5, pc_range=PC).to(device)
+    nb = layer.neighbours(m)
+
+    def expected():
+        w = layer.weight.detach().reshape(6, 27, 4).permute(1, 2, 0)
+        return ref.submanifold_conv3d(f.detach(), m, w.to(f.dtype), 0.5, PC)
+
+    with torch.no_grad():
+        first = layer(f, m, neighbours=nb)
+        copy = layer.offset_weight()
+        assert copy.is_contiguous() and layer.offset_weight() is copy  # reused while unchanged
+    assert_close(first, expected(), rtol=1e-4, atol=1e-4)
+    with torch.inference_mode():
+        assert layer.offset_weight() is copy
+    with torch.no_grad():
+        layer.weight.mul_(-2.0)  # in place: the version counter moves
+        assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="written in place")
+        layer.weight.data = torch.randn_like(layer.weight)  # other memory, same version counter
+        assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="new memory")
+    layer.weight = torch.nn.Parameter(torch.randn_like(layer.weight))  # another parameter
+    with torch.inference_mode():
+        out = layer(f, m, neighbours=nb)
+    assert_close(out, expected(), rtol=1e-4, atol=1e-4, what="replaced")
+    # a frozen layer's copy (made under inference mode) serves a call whose features need gradients
+    layer.weight.requires_grad_(False)
+    fg = f.detach().clone().requires_grad_()
+    out = layer(fg, m, neighbours=nb)
+    assert_close(out, expected(), rtol=1e-4, atol=1e-4, what="frozen")
+    assert torch.isfinite(torch.autograd.grad(out.sum(), fg)[0]).all()
+    layer.weight.requires_grad_(True)
+    out = layer(f, m, neighbours=nb)
+    assert layer.offset_weight()._base is not None  # a view: the gradient reaches the parameter
+    g = torch.autograd.grad(out.sum(), layer.weight)[0]
+    assert g.shape == layer.weight.shape and torch.count_nonzero(g) > 0
+
+
 def brute_force_rulebook(m, k):
-    """``slot [N]`` and ``nbr [N, k^3]`` from a search of every neighbour voxel's key in all sorted keys."""
+    """``slot [N]`` and ``nbr [N, k^3]`` from a search of every neighbour voxel's key in all sorted keys: a voxel's
+    slot is the lowest index of its Gaussians."""
     coords, inside, (X, Y, Z) = ref.voxel_coords(m, 0.5, PC)
     B, K, _ = m.shape
     b = torch.arange(B)[:, None].expand(B, K)
     keys = (((b * X + coords[..., 0]) * Y + coords[..., 1]) * Z + coords[..., 2]).reshape(-1)
     inside = inside.reshape(-1)
     keys = torch.where(inside, keys, torch.full_like(keys, 2 ** 62))  # dropped: sort last, match nothing
-    sorted_keys = torch.sort(keys).values
+    sorted_keys, order = torch.sort(keys, stable=True)  # each key's run starts with its lowest Gaussian
 
     def first(key):
         pos = torch.searchsorted(sorted_keys, key).clamp(max=keys.numel() - 1)
-        return torch.where(sorted_keys[pos] == key, pos, torch.full_like(pos, -1))
+        return torch.where(sorted_keys[pos] == key, order[pos], torch.full_like(pos, -1))
 
     r = (k - 1) // 2
     a = torch.arange(k)
@@ -198,14 +239,17 @@ def brute_force_rulebook(m, k):
 
 @pytest.mark.parametrize("B,K,k,crowd", [(1, 1, 1, 0), (2, 300, 3, 0), (1, 400, 5, 0), (3, 200, 7, 0),
                                          (1, 600, 5, 400), (2, 300, 3, 250)])
-@pytest.mark.parametrize("keys", ["int32", "int64"])
+@pytest.mark.parametrize("keys", ["cells", "int32", "int64"])
 def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd, keys, monkeypatch):
-    # ``crowd`` Gaussians of each batch entry packed into 8 voxels: long runs of one key to step over; the voxel
-    # keys 32-bit (what small grids get) or 64-bit (grids of 2^31 cells or more)
+    # ``crowd`` Gaussians of each batch entry packed into 8 voxels: long runs of one key to step over; the slots
+    # looked up in the cell table (what grids of up to CELL_TABLE_MAX cells get) or searched in the sorted voxel
+    # keys, 32-bit (what larger grids get) or 64-bit (grids of 2^31 cells or more)
     import warp as wp
     from stgs_kernels.sparse_conv import rulebook
 
-    monkeypatch.setattr(rulebook, "_key_type", lambda cells: getattr(wp, keys))
+    if keys != "cells":
+        monkeypatch.setattr(rulebook, "CELL_TABLE_MAX", 0)
+        monkeypatch.setattr(rulebook, "_key_type", lambda cells: getattr(wp, keys))
     m = make(B, K, 1, 1, k, "cpu", dtype=torch.float64, seed=K + crowd)[0]
     if crowd:
         m[:, :crowd] = torch.rand(B, crowd, 3, dtype=torch.float64) * 0.98 + 0.01

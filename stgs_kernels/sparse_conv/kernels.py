@@ -1,10 +1,13 @@
 """Warp kernels of the Gaussian submanifold sparse convolution: voxel keys, rulebook, gathers, scatters,
 and the implicit (gather-multiply) products used on the GPU.
 
-Terms: a Gaussian's *voxel* is ``floor((mean - pc_min) / grid_size)``; Gaussians are sorted by voxel key and
-a voxel's *slot* is the sorted position of its first Gaussian, so slots index rows of an ``[N, C]`` table
-(N = B * K; rows that are no voxel's slot stay zero). Offset o of a kernel of size k is
-``(a_x * k + a_y) * k + a_z`` and points to voxel ``v + (a - (k - 1) / 2)``.
+Terms: a Gaussian's *voxel* is ``floor((mean - pc_min) / grid_size)``; a voxel's *slot* is the lowest index of
+the Gaussians in it, so slots index rows of an ``[N, C]`` table (N = B * K; rows that are no voxel's slot stay
+zero). The voxels' slots are found in one of two ways: a table of every cell of the grid (the *cell table*,
+``voxel_cells_kernel`` and ``cell_rulebook_kernel``: grids of up to a bound of cells), or the Gaussians sorted by
+voxel key (``voxel_keys_kernel`` and ``rulebook_kernel``: a stable sort, so each key's run starts with its lowest
+Gaussian). Offset o of a kernel of size k is ``(a_x * k + a_y) * k + a_z`` and points to voxel
+``v + (a - (k - 1) / 2)``.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ from .table_kernels import row_start
 # Gaussian's key is the type's largest value (it sorts last), passed to the kernels as ``dropped``
 KEY_TYPES = (wp.int32, wp.int64)
 DROPPED = {wp.int32: 2 ** 31 - 1, wp.int64: 2 ** 63 - 1}
+# an empty cell of the cell table (no Gaussian's index is this large)
+DROPPED_CELL = wp.constant(wp.int64(DROPPED[wp.int32]))
 
 
 @wp.func
@@ -28,6 +33,31 @@ def voxel_key(grid: Any, b: int, x: int, y: int, z: int):
     """Sort key of cell (x, y, z) of batch entry b: batch-major, then the grid's linear order."""
     n = grid.shape
     return ((wp.int64(b) * wp.int64(n[0]) + wp.int64(x)) * wp.int64(n[1]) + wp.int64(y)) * wp.int64(n[2]) + wp.int64(z)
+
+
+@wp.func
+def voxel_of(means: wp.array2d(dtype=Any), i: int, grid: Any):
+    """The voxel (x, y, z) holding Gaussian i's mean, or (-1, -1, -1) outside the grid or NaN."""
+    o = grid.origin
+    v = grid.voxel
+    n = grid.shape
+    fx = wp.floor((means[i, 0] - o[0]) / v[0])
+    fy = wp.floor((means[i, 1] - o[1]) / v[1])
+    fz = wp.floor((means[i, 2] - o[2]) / v[2])
+    zero = type(o[0])(0.0)
+    inside = fx >= zero and fy >= zero and fz >= zero  # False for NaN
+    inside = inside and fx < type(o[0])(n[0]) and fy < type(o[0])(n[1]) and fz < type(o[0])(n[2])
+    c = wp.vec3i(-1, -1, -1)
+    if inside:
+        c = wp.vec3i(int(fx), int(fy), int(fz))
+    return c
+
+
+@wp.func
+def store_coords(coords: wp.array2d(dtype=wp.int32), i: int, c: wp.vec3i):
+    coords[i, 0] = c[0]
+    coords[i, 1] = c[1]
+    coords[i, 2] = c[2]
 
 
 @wp.kernel(enable_backward=False)
@@ -42,28 +72,30 @@ def voxel_keys_kernel(
     """Voxel coordinates and sort key of every Gaussian (in the keys' type); ``dropped`` (sorts last) outside the
     grid or NaN."""
     i = wp.tid()
-    o = grid.origin
-    v = grid.voxel
-    n = grid.shape
-    fx = wp.floor((means[i, 0] - o[0]) / v[0])
-    fy = wp.floor((means[i, 1] - o[1]) / v[1])
-    fz = wp.floor((means[i, 2] - o[2]) / v[2])
-    zero = type(o[0])(0.0)
-    inside = fx >= zero and fy >= zero and fz >= zero  # False for NaN
-    inside = inside and fx < type(o[0])(n[0]) and fy < type(o[0])(n[1]) and fz < type(o[0])(n[2])
-    if inside:
-        x = int(fx)
-        y = int(fy)
-        z = int(fz)
-        coords[i, 0] = x
-        coords[i, 1] = y
-        coords[i, 2] = z
-        keys[i] = type(keys[0])(voxel_key(grid, i / gaussians_per_batch, x, y, z))
+    c = voxel_of(means, i, grid)
+    store_coords(coords, i, c)
+    if c[0] >= 0:
+        keys[i] = type(keys[0])(voxel_key(grid, i / gaussians_per_batch, c[0], c[1], c[2]))
     else:
-        coords[i, 0] = -1
-        coords[i, 1] = -1
-        coords[i, 2] = -1
         keys[i] = type(keys[0])(dropped)
+
+
+@wp.kernel(enable_backward=False)
+def voxel_cells_kernel(
+    means: wp.array2d(dtype=Any),
+    gaussians_per_batch: int,
+    grid: Any,
+    coords: wp.array2d(dtype=wp.int32),
+    cells: wp.array(dtype=wp.int32),
+):
+    """Voxel coordinates of every Gaussian ((-1, -1, -1) outside the grid or NaN), and into the cell table
+    ``cells`` (``[B X Y Z]``, by voxel key, filled with ``DROPPED[wp.int32]`` before) the lowest index of the
+    Gaussians in each cell (an atomic min: on the CPU this kernel runs in one thread)."""
+    i = wp.tid()
+    c = voxel_of(means, i, grid)
+    store_coords(coords, i, c)
+    if c[0] >= 0:
+        wp.atomic_min(cells, int(voxel_key(grid, i / gaussians_per_batch, c[0], c[1], c[2])), wp.int32(i))
 
 
 @wp.func
@@ -94,7 +126,7 @@ def lower_bound(sorted_keys: wp.array(dtype=Any), key: wp.int64, lo: int):
 @wp.kernel(enable_backward=False)
 def rulebook_kernel(
     coords: wp.array2d(dtype=wp.int32),
-    keys: wp.array(dtype=Any),
+    cells: wp.array(dtype=wp.int32),
     sorted_keys: wp.array(dtype=Any),
     order: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
@@ -111,26 +143,39 @@ def rulebook_kernel(
     """Per (Gaussian i, kernel plane a_x): the slots of the k * k neighbouring voxels of that plane, or -1, into
     ``nbr[i, o]`` (o = ``(a_x * k + a_y) * k + a_z``) and whether there is one (1 or 0) into ``present[o, i]``
     (offset-major, for the pair ranks' scan along each offset's row); the centre plane also writes the
-    Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1). The plane's voxels come in increasing
-    key order, all within about k grid columns of keys, so one search finds the first and each next one is a
-    short gallop on from the last (instead of a search of all N keys per offset).
+    Gaussian's own slot (-1 for dropped Gaussians, whose whole row is -1).
 
-    The first plane's thread of i also fills row i of two tables indexed by sorted position (= slot): ``rows[i] =
-    i`` and ``representative[i]``, the Gaussian ``order[i]`` where i starts a run of one live key (that Gaussian's
-    slot is i, since a slot is the first position of its key), else -1. Thread t is ``wp.tid() + first``."""
+    A voxel's slot is read from the cell table ``cells`` where it is given (``voxel_cells_kernel``; then
+    ``sorted_keys`` and ``order`` are empty), else searched in the stably sorted keys ``sorted_keys`` (``order`` the
+    sort's permutation; the slot is the Gaussian at the start of its key's run): the plane's voxels come in
+    increasing key order, all within about k grid columns of keys, so one search finds the first and each next
+    one is a short gallop on from the last (instead of a search of all N keys per offset).
+
+    The first plane's thread of i also fills row i of ``rows`` (``rows[i] = i``) and one row of
+    ``representative`` (``representative[g] = g`` where Gaussian g is the slot of its voxel, else -1): row i
+    from the cell table, or with the sorted keys row ``order[i]``, the Gaussian at sorted position i (a slot where
+    i starts a run of one live key). Thread t is ``wp.tid() + first``."""
     tid = wp.tid() + first
     i = tid / kernel_size
     ax = tid - i * kernel_size
     r = (kernel_size - 1) / 2
-    if ax == 0:
-        run_start = wp.int64(sorted_keys[i]) != dropped
-        if i > 0:
-            run_start = run_start and sorted_keys[i - 1] != sorted_keys[i]
-        representative[i] = wp.where(run_start, wp.int32(order[i]), -1)
-        rows[i] = i
-    x = coords[i, 0] + ax - r
-    live = wp.int64(keys[i]) != dropped  # a dropped Gaussian meets no voxel
+    live = coords[i, 0] >= 0  # a dropped Gaussian meets no voxel
     b = i / gaussians_per_batch
+    table = cells.shape[0] > 0
+    if ax == 0:
+        rows[i] = i
+        if table:
+            own = -1
+            if live:
+                own = cells[int(voxel_key(grid, b, coords[i, 0], coords[i, 1], coords[i, 2]))]
+            representative[i] = wp.where(own == i, i, -1)
+        else:
+            run_start = wp.int64(sorted_keys[i]) != dropped
+            if i > 0:
+                run_start = run_start and sorted_keys[i - 1] != sorted_keys[i]
+            g = wp.int32(order[i])
+            representative[g] = wp.where(run_start, g, -1)
+    x = coords[i, 0] + ax - r
     pos = int(0)
     n = sorted_keys.shape[0]
     for ay in range(kernel_size):
@@ -140,10 +185,15 @@ def rulebook_kernel(
             result = -1
             if live and in_grid(grid, x, y, z):
                 key = voxel_key(grid, b, x, y, z)
-                pos = lower_bound(sorted_keys, key, pos)
-                if pos < n:
-                    if wp.int64(sorted_keys[pos]) == key:
-                        result = pos
+                if table:
+                    c = cells[int(key)]
+                    if wp.int64(c) != DROPPED_CELL:
+                        result = c
+                else:
+                    pos = lower_bound(sorted_keys, key, pos)
+                    if pos < n:
+                        if wp.int64(sorted_keys[pos]) == key:
+                            result = wp.int32(order[pos])
             o = (ax * kernel_size + ay) * kernel_size + az
             nbr[i, o] = result
             present[o, i] = wp.where(result >= 0, 1, 0)
@@ -380,7 +430,8 @@ def _register_overloads() -> None:
         for key in KEY_TYPES:  # registered under (scalar, key type)
             keys = wp.array(dtype=key)
             register(voxel_keys_kernel, (scalar, key), {"means": a2, "grid": GRIDS[scalar], "keys": keys})
-            register(rulebook_kernel, (scalar, key), {"grid": GRIDS[scalar], "keys": keys, "sorted_keys": keys})
+            register(rulebook_kernel, (scalar, key), {"grid": GRIDS[scalar], "sorted_keys": keys})
+        register(voxel_cells_kernel, scalar, {"means": a2, "grid": GRIDS[scalar]})
         register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(scatter_whole_rows_kernel, scalar, {"src": a2, "dst": a2})

@@ -116,16 +116,32 @@ class SubmanifoldConv3d(torch.nn.Module):
         self.bias = torch.nn.Parameter(torch.zeros(out_channels)) if bias else None
         fan_in = in_channels * k ** 3
         torch.nn.init.uniform_(self.weight, -fan_in ** -0.5, fan_in ** -0.5)
+        self._weight_copy = None  # see offset_weight
 
     def neighbours(self, means: torch.Tensor) -> GaussianNeighbours:
         return gaussian_neighbours(means, self.grid_size, self.pc_range, self.kernel_size)
 
+    def offset_weight(self) -> torch.Tensor:
+        """The weight in the convolution's layout ``[k^3, C_in, C_out]``: a view of the parameter where its
+        gradient is wanted; otherwise (inference, a frozen layer) a contiguous copy, made again only after the
+        parameter changed (replaced, written in place or given other memory), so that calls in a row do not each
+        copy it (the kernels read the weight contiguous). The copy holds as much memory as the weight."""
+        w = self.weight
+        view = w.reshape(self.out_channels, self.kernel_size ** 3, self.in_channels).permute(1, 2, 0)
+        if (torch.is_grad_enabled() and w.requires_grad) or torch.compiler.is_compiling():
+            self._weight_copy = None
+            return view
+        seen = (w, w._version, w.data_ptr(), w.dtype)
+        kept = getattr(self, "_weight_copy", None)  # (a module pickled before it had one)
+        if kept is None or kept[0] is not w or kept[1:4] != seen[1:]:
+            with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable outside inference mode
+                kept = self._weight_copy = (*seen, view.contiguous())
+        return kept[-1]
+
     def forward(self, features: torch.Tensor, means: torch.Tensor,
                 neighbours: Optional[GaussianNeighbours] = None) -> torch.Tensor:
         nb = self.neighbours(means) if neighbours is None else neighbours
-        k3 = self.kernel_size ** 3
-        w = self.weight.reshape(self.out_channels, k3, self.in_channels).permute(1, 2, 0)  # [k3, C_in, C_out]
-        return submanifold_conv3d(features, nb, w, self.bias, algorithm=self.algorithm)
+        return submanifold_conv3d(features, nb, self.offset_weight(), self.bias, algorithm=self.algorithm)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "

@@ -23,6 +23,9 @@ from . import table_kernels as T
 from .custom_ops import PAIRS_PER_CHUNK
 
 FLAT_SCAN_MAX = 2 ** 31 - 1  # the most flags the rank table's sums over all offsets hold (int32)
+# the most cells (all batches) whose slots the build looks up in a table of every cell (4 bytes a cell, filled
+# once per build: 64 MB at most, less than a sort of the Gaussians' keys costs in time); larger grids sort
+CELL_TABLE_MAX = 2 ** 24
 
 
 @dataclass(frozen=True)
@@ -33,11 +36,11 @@ class GaussianNeighbours:
     that meet an occupied voxel):
         batch, num_gaussians, kernel_size: sizes.
         grid_shape: (X, Y, Z) voxels.
-        slot: ``[N]`` int32, row of the Gaussian's voxel in a voxel table, -1 for dropped Gaussians
-            (mean outside ``pc_range`` or not finite).
+        slot: ``[N]`` int32, row of the Gaussian's voxel in a voxel table: the lowest index of the Gaussians in
+            that voxel; -1 for dropped Gaussians (mean outside ``pc_range`` or not finite).
         nbr: ``[N, k3]`` int32, slot of the voxel at each kernel offset from the Gaussian's voxel, or -1.
-        representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is (-1 for rows that are
-            no voxel's slot).
+        representative: ``[N]`` int32, for each slot row the Gaussian whose voxel it is, the slot itself (-1 for
+            rows that are no voxel's slot).
         pair_out, pair_in: ``[P_cap]`` int32, the pairs (Gaussian, neighbour slot), grouped by offset, each
             offset's group padded with -1 (in both) to a multiple of ``gemm_kernels.PAIR_TILE`` pairs; the
             first ``offset_bounds[-1]`` entries are listed, the rest is -1.
@@ -201,6 +204,26 @@ def _key_type(cells: int):
     return wp.int32 if cells < K.DROPPED[wp.int32] else wp.int64
 
 
+def _voxel_slots(m: torch.Tensor, per_batch: int, grid, cells: int, scalar, coords: torch.Tensor):
+    """Where the rulebook kernel finds each voxel's slot, for the means ``m [N, 3]`` in ``cells`` cells (all
+    batches); writes ``coords``. Returns ``(table, sorted_keys, order, key type)``: for grids of up to
+    ``CELL_TABLE_MAX`` cells the cell table (the lowest Gaussian of each cell; no sort), else the voxel keys
+    sorted stably with their permutation (``kernels.py``); the unused ones empty."""
+    N, dev = m.shape[0], m.device
+    if cells <= CELL_TABLE_MAX:
+        table = torch.full((cells,), K.DROPPED[wp.int32], dtype=torch.int32, device=dev)
+        # not split on the CPU: the atomic min of Warp's CPU code is a plain one
+        _warp.launch(concrete(K.voxel_cells_kernel, scalar), N, [m, per_batch, grid, coords, table], like=m)
+        none = torch.empty(0, dtype=torch.int64, device=dev)
+        return table, none.int(), none, wp.int32
+    key = _key_type(cells)
+    keys = torch.empty(N, dtype=torch.int32 if key == wp.int32 else torch.int64, device=dev)
+    _warp.launch(concrete(K.voxel_keys_kernel, (scalar, key)), N, [m, per_batch, grid, K.DROPPED[key], coords, keys],
+                 like=m)
+    sorted_keys, order = torch.sort(keys, stable=True)  # each key's run starts with its lowest Gaussian
+    return torch.empty(0, dtype=torch.int32, device=dev), sorted_keys, order, key
+
+
 def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple) -> GaussianNeighbours:
     """The rulebook of ``means [B, K, 3]`` on the checked grid (see :func:`gaussian_neighbours`)."""
     B, Kg, _ = means.shape
@@ -210,8 +233,7 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     dt = compute_dtype(means)
     m = means.detach().to(dt).reshape(N, 3).contiguous()
     coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
-    key = _key_type(B * shape[0] * shape[1] * shape[2])
-    keys = torch.empty(N, dtype=torch.int32 if key == wp.int32 else torch.int64, device=dev)
+    cells = B * shape[0] * shape[1] * shape[2]
     slot = torch.empty(N, dtype=torch.int32, device=dev)
     nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
     # rank: the kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over
@@ -227,13 +249,11 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     sizes = (G.PAIR_TILE, PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
-        instance = (wp.float64 if dt == torch.float64 else wp.float32, key)  # see kernels._register_overloads
-        dropped = K.DROPPED[key]
-        _warp.launch(concrete(K.voxel_keys_kernel, instance), N, [m, Kg, grid, dropped, coords, keys], like=m)
-        sorted_keys, order = torch.sort(keys)
-        _warp.launch(concrete(K.rulebook_kernel, instance), N * k,
-                     [coords, keys, sorted_keys, order, Kg, k, grid, dropped, 0, slot, nbr, rank, representative,
-                      rows],
+        scalar = wp.float64 if dt == torch.float64 else wp.float32
+        table, sorted_keys, order, key = _voxel_slots(m, Kg, grid, cells, scalar, coords)
+        _warp.launch(concrete(K.rulebook_kernel, (scalar, key)), N * k,
+                     [coords, table, sorted_keys, order, Kg, k, grid, K.DROPPED[key], 0, slot, nbr, rank,
+                      representative, rows],
                      like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
         if flat:
             rank.view(-1).cumsum_(0)
