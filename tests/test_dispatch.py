@@ -72,8 +72,7 @@ def test_a_public_call_reaches_the_dispatcher_under_a_mode(device):
     m, s, r, o, f = (torch.rand(1, 6, n, generator=gen).to(device) for n in (3, 3, 4, 1, 2))
     with _Seen() as seen:
         splat_gaussians(m, s + 0.2, r, o, f, grid)
-    assert {"stgs.inverse_covariance.default", "stgs.splat_support.default",
-            "stgs.splat_forward.default"} <= set(seen.ops)
+    assert {"stgs.inverse_covariance.default", "stgs.splat_grid.default"} <= set(seen.ops)
 
 
 def test_an_op_without_a_backward_keeps_the_custom_ops_behaviour(device, monkeypatch):

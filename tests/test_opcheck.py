@@ -20,8 +20,7 @@ from stgs_kernels.testing import surround_lidar2img
 # module -> the names under which it holds its custom ops
 OPS = {
     splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_sqrt_det", "_sqrt_det_backward",
-                "_finite_rows", "_gaussian_weights", "_gaussian_weights_backward", "_splat_support", "_splat_forward",
-                "_splat_backward", "_probabilistic_finish", "_probabilistic_finish_backward"],
+                "_finite_rows", "_splat_grid", "_splat_grid_backward"],
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],

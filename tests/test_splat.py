@@ -115,7 +115,7 @@ def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
 
 
 @pytest.mark.parametrize("wide", [False, True])
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", MODES + ["probabilistic, opacity in geometry"])
 @pytest.mark.parametrize("support", SUPPORTS)
 def test_gradcheck_float64(device, mode, support, wide, monkeypatch):
     # wide: the backward in one pass (splat_backward_wide_kernel, the default up to 24 channels); not wide:
@@ -125,9 +125,10 @@ def test_gradcheck_float64(device, mode, support, wide, monkeypatch):
     monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
     grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
     ins = random_gaussians(2, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
+    in_geometry = mode.endswith("opacity in geometry")
 
     def fn(*args):
-        return splat_gaussians(*args, grid, mode=mode, support=support)
+        return splat_gaussians(*args, grid, mode=mode.split(",")[0], support=support, opacity_in_geometry=in_geometry)
 
     assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
 
@@ -223,7 +224,7 @@ def test_sqrt_det_against_float64_torch(device, dtype, monkeypatch):
 
 
 def _torch_weights(opacities, features, norm, valid, probabilistic, opacity_in_geometry):
-    """What ``stgs::gaussian_weights`` computes, in torch: dropped rows 0 (``geo`` 1 unless the opacity is in it)."""
+    """What the weights step of ``stgs::splat_grid`` computes, in torch: dropped rows 0 (``geo`` 1 unless the opacity is in it)."""
     a = torch.where(valid, opacities, 0.0)
     f = torch.where(valid[:, None], features, 0.0)
     geo = a if opacity_in_geometry else 0 * a + 1  # (differentiable, with zero gradient)
@@ -257,11 +258,11 @@ def test_finite_rows_against_torch(device, monkeypatch):
 
 @pytest.mark.parametrize("probabilistic,opacity_in_geometry", [(False, False), (True, False), (True, True)])
 def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry):
-    """``stgs::gaussian_weights`` (which Gaussians count, the rows F, padded with zeros, and geometry opacities the
-    splatting kernels read) and its backward against torch: Gaussians dropped by the caller's flags, by a NaN or
-    inf in the opacity, features or normaliser, or in one of the extra tensors it checks (its output and gradients
-    exactly 0, never NaN); with and without flags and extra tensors; every output and gradient buffer poisoned;
-    float64 gradcheck."""
+    """The weights step of ``stgs::splat_grid`` (which Gaussians count, the rows F, padded with zeros, and geometry
+    opacities the splatting kernels read) and its backward against torch: Gaussians dropped by the caller's flags,
+    by a NaN or inf in the opacity, features or normaliser, or in one of the extra tensors it checks (its output and
+    gradients exactly 0, never NaN); with and without flags and extra tensors; every output and gradient buffer
+    poisoned (the float64 gradcheck of the whole splat, ``test_gradcheck_float64``, covers its gradients too)."""
     from stgs_kernels.splat import custom_ops as ops
 
     _poison(monkeypatch)
@@ -298,7 +299,7 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         if probabilistic:
             valid &= torch.isfinite(norm)
         assert int(valid.sum()) > 0 and (n == 1 or int((~valid).sum()) > 0)
-        ins = [t.to(device).requires_grad_() for t in (a, f, norm)]
+        ins = [t.to(device) for t in (a, f, norm)]
         given = flags.to(device) if with_flags else torch.empty(0, dtype=torch.bool, device=device)
         w, geo, got_valid = ops._gaussian_weights(ins[0], ins[1], ins[2], given, [t.to(device) for t in more],
                                                   probabilistic, opacity_in_geometry)
@@ -312,26 +313,22 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         assert_close(geo, geo_want.detach(), rtol=tol, atol=tol, what="geo")
         gw = torch.randn(w.shape, generator=gen, dtype=dtype)
         gg = torch.randn(geo.shape, generator=gen, dtype=dtype)
-        grads = torch.autograd.grad([w, geo], ins, [gw.to(device), gg.to(device)], allow_unused=True)
+        grads = ops._gaussian_weights_backward(gw.to(device), gg.to(device), *ins, got_valid, probabilistic,
+                                               opacity_in_geometry)
         grads_want = torch.autograd.grad([w_want, geo_want], ref_ins, [gw, gg], allow_unused=True)
         for name, g, want in zip(["opacities", "features", "norm"], grads, grads_want):
             if want is None:  # additive: norm is not read
-                assert g is None or (g == 0).all(), name
+                assert (g == 0).all(), name
                 continue
             want = torch.nan_to_num(want, nan=0.0)  # torch's where passes NaN only to the branch not taken
             assert torch.isfinite(g).all(), name
             assert_close(g, want, rtol=tol, atol=tol, what=f"grad {name}")
             assert (g[~valid.to(device)] == 0).all(), f"grad {name} of dropped rows"
-    small = [t.to(device).requires_grad_() for t in (torch.rand(6, dtype=torch.float64),
-                                                      torch.randn(6, 3, dtype=torch.float64),
-                                                      torch.rand(6, dtype=torch.float64) if probabilistic else
-                                                      torch.empty(0, dtype=torch.float64))]
-    keep = torch.tensor([True, True, False, True, True, True], device=device)
-    assert torch.autograd.gradcheck(
-        lambda a, f, nm: ops._gaussian_weights(a, f, nm, keep, [], probabilistic, opacity_in_geometry)[:2], small,
-        eps=1e-6, atol=1e-8, rtol=1e-6)
+    small = [t.to(device) for t in (torch.rand(6, dtype=torch.float64), torch.randn(6, 3, dtype=torch.float64),
+                                     torch.rand(6, dtype=torch.float64))]
     with pytest.raises(ValueError, match="at most 3"):
-        ops._gaussian_weights(*[t.detach() for t in small], keep, [small[1].detach()] * 4, probabilistic, False)
+        ops._gaussian_weights(*small, torch.ones(6, dtype=torch.bool, device=device), [small[1]] * 4,
+                              probabilistic, False)
 
 
 def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):

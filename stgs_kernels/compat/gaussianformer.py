@@ -27,7 +27,7 @@ import torch.nn as nn
 
 from .._checks import TensorMemo, bounded_cache
 from ..grid import GridSpec
-from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_gaussians_cov
+from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
 
 
 def _upper_triangle(m: torch.Tensor) -> torch.Tensor:
@@ -128,16 +128,16 @@ class _Aggregator(nn.Module):
         inv6 = _upper_triangle(cov3D)
         return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
 
-    def _gather(self, grid_values: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
-        """``[B, C, X, Y, Z]`` (channels-last memory, as the splatting ops return it) or ``[B, X, Y, Z]`` at the
-        linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``), one gather; ``idx`` None (every
-        centre in order): the grid's own memory as ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``), a view."""
-        B = grid_values.shape[0]
-        if grid_values.dim() == 5:
-            rows = grid_values.permute(0, 2, 3, 4, 1).reshape(B, -1, grid_values.shape[1])  # a view: no copy
-            return rows if idx is None else rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
-        flat = grid_values.reshape(B, -1)
-        return flat if idx is None else flat.gather(1, idx)
+    @staticmethod
+    def _gather(rows: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+        """The splatted rows ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``, the voxels in the grid's order, as
+        ``splat_cov_rows`` returns them) at the linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``),
+        one gather; ``idx`` None (every centre in order): the rows themselves, no copy."""
+        if idx is None:
+            return rows
+        if rows.dim() == 3:
+            return rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
+        return rows.gather(1, idx)
 
 
 class LocalAggregator(_Aggregator):
@@ -158,10 +158,9 @@ class LocalAggregator(_Aggregator):
         pts, means3D, opacities, semantics, max_scales, inv6 = self._inputs(
             pts, means3D, opacities, semantics, scales, cov3D)
         idx = self._voxel_index(pts)
-        dense = splat_gaussians_cov(means3D, inv6, opacities, semantics, self.grid, mode="additive",
-                                    support="cube", sigma=self.scale_multiplier, max_scales=max_scales,
-                                    min_cube_radius=self.radii_min)
-        out = self._gather(dense, idx)
+        rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
+                              sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min)
+        out = self._gather(rows, idx)
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
 
@@ -188,9 +187,10 @@ class ProbLocalAggregator(_Aggregator):
         # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
         fallback = _fallback_row(C, means3D.dtype if means3D.dtype == torch.float64 else torch.float32,
                                  means3D.device)
-        occ, sem, density, _ = splat_gaussians_cov(
+        occ, sem, sums = splat_cov_rows(
             means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
-            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min, extras=True,
+            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min,
             fallback_semantics=fallback)
+        density = sums[..., C + 1]  # sum g
         out = (self._gather(sem, idx), self._gather(occ, idx), self._gather(density, idx))
         return tuple(o.squeeze(0) for o in out) if single else out

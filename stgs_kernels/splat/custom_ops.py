@@ -1,9 +1,10 @@
 """The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
-``stgs::finite_rows``, ``stgs::gaussian_weights``, ``stgs::splat_support``, ``stgs::splat_forward``,
-``stgs::probabilistic_finish`` and their backward ops) with their fake tensors and autograd: each only sizes its
-outputs and launches the Warp kernels of the ``*_kernels.py`` modules beside it (covariance, weights, support
-boxes, scatter, gather, finish).
-Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
+``stgs::finite_rows``, ``stgs::splat_grid`` and their backward ops) with their fake tensors and autograd: each only
+sizes its outputs and launches the Warp kernels of the ``*_kernels.py`` modules beside it (covariance, weights,
+support boxes, scatter, gather, finish). ``stgs::splat_grid`` is the whole splat, its steps (the functions
+``_gaussian_weights``, ``_splat_support``, ``_splat_forward``, ``_probabilistic_finish`` and their backward
+functions) in one op each way: a call costs one autograd node and one dispatch, however many kernels it launches.
+Inputs arrive checked and in the compute dtype from the public functions (``op.py``).
 """
 
 from __future__ import annotations
@@ -170,7 +171,6 @@ def _(rows):
 MAX_MORE_ROWS = 3  # tensors gaussian_weights also checks for finiteness
 
 
-@registered_op("stgs::gaussian_weights")
 def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: torch.Tensor, flags: torch.Tensor,
                       more: list[torch.Tensor], probabilistic: bool,
                       opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -178,7 +178,7 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     ``opacities [N]``, ``features [N, C]``, ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty:
     none) and up to 3 tensors ``more`` (``[N, w]``, read for their finiteness only), every element stored. The
     weights' first C channels (C + 2 probabilistic) are followed by zeros up to ``P = weight_width(C or C + 2)``, the
-    whole blocks the gathering kernel reads. Differentiable with respect to opacities, features and norm."""
+    whole blocks the gathering kernel reads. Its gradient: :func:`_gaussian_weights_backward`."""
     if len(more) > MAX_MORE_ROWS:
         raise ValueError(f"gaussian_weights checks at most {MAX_MORE_ROWS} more tensors, got {len(more)}")
     n, channels = features.shape
@@ -193,17 +193,11 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     return weights, geo, valid
 
 
-@_gaussian_weights.register_fake
-def _(opacities, features, norm, flags, more, probabilistic, opacity_in_geometry):
-    n, channels = features.shape
-    return (features.new_empty(n, weight_width(channels + (2 if probabilistic else 0))), features.new_empty(n),
-            features.new_empty(n, dtype=torch.bool))
-
-
-@registered_op("stgs::gaussian_weights_backward")
 def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tensor, opacities: torch.Tensor,
                                features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor, probabilistic: bool,
                                opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of opacities, features and norm (zeros where not probabilistic) from those of
+    :func:`_gaussian_weights`' weights and geometry opacities."""
     n = features.shape[0]
     grad_opacities = _empty(opacities, n)
     grad_features = _empty(features, *features.shape)
@@ -216,39 +210,10 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
     return grad_opacities, grad_features, grad_norm
 
 
-@_gaussian_weights_backward.register_fake
-def _(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic, opacity_in_geometry):
-    return torch.empty_like(opacities), torch.empty_like(features), torch.empty_like(norm)
-
-
-def _gaussian_weights_setup(ctx, inputs, output):
-    opacities, features, norm, flags, more, probabilistic, opacity_in_geometry = inputs
-    ctx.save_for_backward(opacities, features, norm, output[2])
-    ctx.modes = (probabilistic, opacity_in_geometry)
-    ctx.num_more = len(more)
-
-
-def _gaussian_weights_grad(ctx, grad_weights, grad_geo, grad_valid):
-    opacities, features, norm, valid = ctx.saved_tensors
-    probabilistic, opacity_in_geometry = ctx.modes
-    if grad_weights is None:
-        grad_weights = features.new_zeros(features.shape[0],
-                                          weight_width(features.shape[1] + (2 if probabilistic else 0)))
-    if grad_geo is None:
-        grad_geo = opacities.new_zeros(opacities.shape)
-    go, gf, gn = _gaussian_weights_backward(grad_weights, grad_geo, opacities, features, norm, valid, probabilistic,
-                                            opacity_in_geometry)
-    return go, gf, gn, None, [None] * ctx.num_more, None, None  # flags, more, probabilistic, opacity_in_geometry
-
-
-_gaussian_weights.register_autograd(_gaussian_weights_grad, setup_context=_gaussian_weights_setup)
-
-
 # ----------------------------------------------------------------------------------------------------
 # support boxes
 
 
-@registered_op("stgs::splat_support")
 def _splat_support(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -288,15 +253,6 @@ def _splat_support(
     return box, torch.cumsum(chunks, 0)
 
 
-@_splat_support.register_fake
-def _(means, inv_cov, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape, chunk_size):
-    n = means.shape[0]
-    return (
-        means.new_empty(n, 6, dtype=torch.int32),
-        means.new_empty(n, dtype=torch.int64),
-    )
-
-
 # ----------------------------------------------------------------------------------------------------
 # scatter and its gradient
 
@@ -321,7 +277,6 @@ def _wide_backward(feats: torch.Tensor) -> bool:
     return True
 
 
-@registered_op("stgs::splat_forward")
 def _splat_forward(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -453,13 +408,6 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
     return lin, log_t, torch.cumsum(large_chunks, 0)
 
 
-@_splat_forward.register_fake
-def _(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log, tile,
-      max_tiles, channels):
-    num_voxels = shape[0] * shape[1] * shape[2]
-    return feats.new_empty(batch, num_voxels, channels), feats.new_empty(batch, num_voxels)
-
-
 # ----------------------------------------------------------------------------------------------------
 # the probabilistic mode's outputs from its sums
 
@@ -470,12 +418,12 @@ def _finish_channels(t: torch.Tensor, channels: int) -> int:
     return channels if t.device.type == "cpu" else 1
 
 
-@registered_op("stgs::probabilistic_finish")
 def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
                           fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``lin [V, C + 2]`` (per voxel ``sum p c``, ``sum p``, ``sum g``), ``log_t [V]`` -> ``occupancy [V]``,
     ``semantics [V, C]`` (``finish_kernels.probabilistic_finish_kernel``; ``fallback [C]`` where ``sum p <= eps``, or
-    empty for ``1 / C``), every element stored. No gradient flows to ``fallback``."""
+    empty for ``1 / C``), every element stored. Its gradient: :func:`_probabilistic_finish_backward` (none flows to
+    ``fallback``)."""
     v, channels = lin.shape[0], lin.shape[1] - 2
     occupancy = _empty(lin, v)
     semantics = _empty(lin, v, channels)
@@ -488,12 +436,6 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
     return occupancy, semantics
 
 
-@_probabilistic_finish.register_fake
-def _(lin, log_t, eps, fallback):
-    return lin.new_empty(lin.shape[0]), lin.new_empty(lin.shape[0], lin.shape[1] - 2)
-
-
-@registered_op("stgs::probabilistic_finish_backward")
 def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics: torch.Tensor, lin: torch.Tensor,
                                    log_t: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
     grad_lin = _empty(lin, *lin.shape)
@@ -506,31 +448,6 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     return grad_lin, grad_log_t
 
 
-@_probabilistic_finish_backward.register_fake
-def _(grad_occupancy, grad_semantics, lin, log_t, eps):
-    return torch.empty_like(lin), torch.empty_like(log_t)
-
-
-def _probabilistic_finish_setup(ctx, inputs, output):
-    lin, log_t, eps, fallback = inputs
-    ctx.save_for_backward(lin, log_t)
-    ctx.eps = eps
-
-
-def _probabilistic_finish_grad(ctx, grad_occupancy, grad_semantics):
-    lin, log_t = ctx.saved_tensors
-    if grad_occupancy is None:
-        grad_occupancy = log_t.new_zeros(log_t.shape)
-    if grad_semantics is None:
-        grad_semantics = lin.new_zeros(lin.shape[0], lin.shape[1] - 2)
-    grad_lin, grad_log_t = _probabilistic_finish_backward(grad_occupancy, grad_semantics, lin, log_t, ctx.eps)
-    return grad_lin, grad_log_t, None, None  # eps, fallback
-
-
-_probabilistic_finish.register_autograd(_probabilistic_finish_grad, setup_context=_probabilistic_finish_setup)
-
-
-@registered_op("stgs::splat_backward")
 def _splat_backward(
     grad_lin: torch.Tensor,
     grad_log: torch.Tensor,
@@ -548,15 +465,18 @@ def _splat_backward(
     with_log: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of means, inverse covariances, weights ``feats [N, P]`` (zero past ``grad_lin``'s C channels) and
-    geometry opacities from ``grad_lin [batch, X*Y*Z, C]`` and ``grad_log [batch, X*Y*Z]``."""
+    geometry opacities from ``grad_lin [batch, X*Y*Z, C]`` and ``grad_log [batch, X*Y*Z]`` (unread, and may be
+    empty, without ``with_log``). The kernels add into them, so they start as zeros, made as two zeroed buffers
+    cut into contiguous parts: ``geometry [9 N]``, the means' gradient (``[N, 3]``, first) and the inverse
+    covariances' (``[N, 6]``), and another for the other two. Returns the four gradients, then ``geometry``."""
     n = means.shape[0]
     channels = grad_lin.shape[-1]
-    grad_means = torch.zeros_like(means)
-    grad_inv_cov = torch.zeros_like(inv_cov)
-    grad_feats = torch.zeros_like(feats)
-    grad_geo = torch.zeros_like(geo_opacity)
+    geometry = means.new_zeros(9 * n)
+    grad_means, grad_inv_cov = geometry[:3 * n].view(n, 3), geometry[3 * n:].view(n, 6)
+    rows = means.new_zeros(n * (feats.shape[1] + 1))
+    grad_feats, grad_geo = rows[:n * feats.shape[1]].view(n, feats.shape[1]), rows[n * feats.shape[1]:]
     if n == 0:
-        return grad_means, grad_inv_cov, grad_feats, grad_geo
+        return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
     grad_log = _dense(grad_log)
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
     threads = _warp.grid_stride_threads(feats, split=True)
@@ -577,7 +497,7 @@ def _splat_backward(
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
             like=feats, split="first", summed=summed,
         )
-        return grad_means, grad_inv_cov, grad_feats, grad_geo
+        return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
     # read by two kernels: compact a broadcast or channel-strided gradient once here rather than in each launch
     grad_lin = _warp.dense_rows(grad_lin)
     fused = _fuses_feature_grad(feats)
@@ -595,45 +515,161 @@ def _splat_backward(
             split="first",
             summed=summed[2:3],
         )
-    return grad_means, grad_inv_cov, grad_feats, grad_geo
+    return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
 
 
-@_splat_backward.register_fake
-def _(grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
-      chunk_size, with_log):
-    return torch.empty_like(means), torch.empty_like(inv_cov), torch.empty_like(feats), torch.empty_like(geo_opacity)
+# ----------------------------------------------------------------------------------------------------
+# the whole splat, one op each way
 
 
-def _splat_forward_setup(ctx, inputs, output):
-    means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape, chunk_size, with_log = inputs[:12]
-    ctx.save_for_backward(means, inv_cov, feats, geo_opacity, box, chunk_end)
-    ctx.args = (batch, origin, voxel, shape, chunk_size, with_log)
-    ctx.channels = inputs[-1]
+SPLAT_OUTPUTS = 9  # outputs of stgs::splat_grid: the three results, then six that its backward reads
+SplatOutputs = tuple[(torch.Tensor,) * SPLAT_OUTPUTS]
 
 
-def _splat_forward_grad(ctx, grad_lin, grad_log):
-    means, inv_cov, feats, geo_opacity, box, chunk_end = ctx.saved_tensors
-    batch, origin, voxel, shape, chunk_size, with_log = ctx.args
-    num_voxels = shape[0] * shape[1] * shape[2]
-    if grad_lin is None:
-        grad_lin = feats.new_zeros(batch, num_voxels, ctx.channels)
-    if grad_log is None or not with_log:
-        grad_log = feats.new_zeros(batch, num_voxels)
-    gm, ga, gf, go = _splat_backward(
-        grad_lin, grad_log, means, inv_cov, feats, geo_opacity, box, chunk_end, batch, origin, voxel, shape,
-        chunk_size, with_log,
-    )
-    return (gm, ga, gf, go, None,  # box
-            None,  # chunk_end
-            None,  # batch
-            None,  # origin
-            None,  # voxel
-            None,  # shape
-            None,  # chunk_size
-            None,  # with_log
-            None,  # tile
-            None,  # max_tiles
-            None)  # channels
+@registered_op("stgs::splat_grid")
+def _splat_grid(
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    norm: torch.Tensor,
+    cube_radius: torch.Tensor,
+    flags: torch.Tensor,
+    more: list[torch.Tensor],
+    fallback: torch.Tensor,
+    probabilistic: bool,
+    opacity_in_geometry: bool,
+    support: int,
+    sigma: float,
+    min_cube_voxels: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    chunk_size: int,
+    tile: int,
+    max_tiles: int,
+    eps: float,
+) -> SplatOutputs:
+    """Splat ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]`` and ``features [B, K, C]`` into the
+    grid (``origin``, ``voxel``, ``shape`` = (X, Y, Z), V = X Y Z voxels): the weights (:func:`_gaussian_weights`,
+    ``norm [B, K]`` the probabilistic normaliser or empty; ``flags [B, K]`` bool or empty; ``more`` up to 3 tensors
+    ``[B K, w]`` checked for finiteness), the support boxes (:func:`_splat_support`; ``cube_radius [B K]`` for cube
+    support, else empty) and the sums (:func:`_splat_forward`, ``tile`` and ``max_tiles`` as there), then in the
+    probabilistic mode the outputs (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
+
+    One op for all of it, so that a call costs one autograd node and one dispatch however many kernels it runs.
+    Returns ``SPLAT_OUTPUTS`` tensors: ``out`` (additive: ``[B, V, C]`` sums; probabilistic: ``semantics [B, V, C]``),
+    ``occupancy [B, V]`` and ``sums [B, V, C + 2]`` (probabilistic; else empty), then what the backward reads:
+    ``log_t [B, V]`` (probabilistic; else empty), the weights, geometry opacities and validity flags, the boxes and
+    the chunk prefix sum.
+    Differentiable with respect to means, inverse covariances, opacities, features and norm."""
+    B, K, C = features.shape
+    n = B * K
+    m = means.reshape(n, 3).contiguous()
+    a = inv_cov.reshape(n, 6).contiguous()
+    weights, geo, valid = _gaussian_weights(opacities.reshape(n), features.reshape(n, C), norm.reshape(-1),
+                                            flags.reshape(-1), more, probabilistic,
+                                            probabilistic and opacity_in_geometry)
+    box, chunk_end = _splat_support(m, a, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape,
+                                    chunk_size)
+    width = C + 2 if probabilistic else C
+    lin, log_t = _splat_forward(m, a, weights, geo, box, chunk_end, B, origin, voxel, shape, chunk_size,
+                                probabilistic, tile, max_tiles, width)
+    if not probabilistic:  # (no log-transmittance: its buffer is not kept)
+        return (lin, lin.new_empty(0), lin.new_empty(0), lin.new_empty(0), weights, geo, valid, box, chunk_end)
+    saved = (log_t, weights, geo, valid, box, chunk_end)
+    occupancy, semantics = _probabilistic_finish(lin.reshape(-1, width), log_t.reshape(-1), eps, fallback)
+    return (semantics.reshape(B, -1, C), occupancy.reshape(B, -1), lin, *saved)
 
 
-_splat_forward.register_autograd(_splat_forward_grad, setup_context=_splat_forward_setup)
+@_splat_grid.register_fake
+def _(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic,
+      opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, chunk_size, tile, max_tiles, eps):
+    B, K, C = features.shape
+    n, v = B * K, shape[0] * shape[1] * shape[2]
+    new = features.new_empty
+    aux = (new(B, v, C + 2), new(B, v)) if probabilistic else (new(0), new(0))
+    log_t = new(B, v) if probabilistic else new(0)
+    return (new(B, v, C), aux[1], aux[0], log_t, new(n, weight_width(C + (2 if probabilistic else 0))),
+            new(n), new(n, dtype=torch.bool), new(n, 6, dtype=torch.int32), new(n, dtype=torch.int64))
+
+
+@registered_op("stgs::splat_grid_backward")
+def _splat_grid_backward(
+    grad_out: torch.Tensor,
+    grad_occupancy: torch.Tensor,
+    grad_sums: torch.Tensor,
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    norm: torch.Tensor,
+    saved: list[torch.Tensor],
+    probabilistic: bool,
+    opacity_in_geometry: bool,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    chunk_size: int,
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_splat_grid`'s differentiable inputs from those of its three results (an empty
+    gradient: none), given its inputs and ``saved``, the sums (probabilistic; else empty) and the six outputs after
+    them: ``geometry [9 B K]``, the means' gradient (the first ``3 B K``, ``[B K, 3]``) and the inverse
+    covariances' (``[B K, 6]``) in one tensor (:func:`_splat_backward`), then the opacities', the features' and
+    the norm's, each shaped as its input."""
+    sums, log_t, weights, geo, valid, box, chunk_end = saved
+    B, K, C = features.shape
+    n, v = B * K, shape[0] * shape[1] * shape[2]
+    m = means.reshape(n, 3).contiguous()
+    a = inv_cov.reshape(n, 6).contiguous()
+    op = opacities.reshape(n)
+    f = features.reshape(n, C)
+    if probabilistic:
+        grad_occupancy = grad_occupancy if grad_occupancy.numel() else log_t.new_zeros(B * v)
+        grad_semantics = grad_out if grad_out.numel() else sums.new_zeros(B * v, C)
+        grad_lin, grad_log = _probabilistic_finish_backward(grad_occupancy.reshape(-1), grad_semantics.reshape(-1, C),
+                                                            sums.reshape(-1, C + 2), log_t.reshape(-1), eps)
+        grad_lin = grad_lin.view(B, v, C + 2)
+        if grad_sums.numel():
+            grad_lin += grad_sums
+        grad_log = grad_log.view(B, v)
+    else:
+        grad_lin = grad_out if grad_out.numel() else features.new_zeros(B, v, C)
+        grad_log = log_t.new_empty(0, 0)  # unread without the log-transmittance
+    *_, gw, gg, geometry = _splat_backward(grad_lin, grad_log, m, a, weights, geo, box, chunk_end, B, origin, voxel,
+                                           shape, chunk_size, probabilistic)
+    go, gf, gn = _gaussian_weights_backward(gw, gg, op, f, norm.reshape(-1), valid, probabilistic,
+                                            probabilistic and opacity_in_geometry)
+    return geometry, go.view(opacities.shape), gf.view(features.shape), gn.view(norm.shape)
+
+
+@_splat_grid_backward.register_fake
+def _(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities, features, norm, saved, probabilistic,
+      opacity_in_geometry, origin, voxel, shape, chunk_size, eps):
+    return (means.new_empty(9 * features.shape[0] * features.shape[1]), torch.empty_like(opacities),
+            torch.empty_like(features), torch.empty_like(norm))
+
+
+def _splat_grid_setup(ctx, inputs, output):
+    (means, inv_cov, opacities, features, norm, _radius, _flags, _more, _fallback, probabilistic, opacity_in_geometry,
+     _support, _sigma, _min_cube, origin, voxel, shape, chunk_size, _tile, _max_tiles, eps) = inputs
+    ctx.save_for_backward(means, inv_cov, opacities, features, norm, *output[2:])
+    ctx.args = (probabilistic, opacity_in_geometry, origin, voxel, shape, chunk_size, eps)
+    ctx.num_more = len(_more)
+    ctx.set_materialize_grads(False)  # the unread outputs' gradients stay None, not zeros
+
+
+def _splat_grid_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
+    means, inv_cov, opacities, features, norm, *saved = ctx.saved_tensors
+    none = means.new_empty(0)
+    geometry, go, gf, gn = _splat_grid_backward(
+        none if grad_out is None else grad_out, none if grad_occupancy is None else grad_occupancy,
+        none if grad_sums is None else grad_sums, means, inv_cov, opacities, features, norm, saved, *ctx.args)
+    n3 = means.numel()
+    gm, ga = geometry[:n3].view(means.shape), geometry[n3:].view(inv_cov.shape)
+    return (gm, ga, go, gf, gn, None, None, [None] * ctx.num_more,  # cube_radius, flags, more
+            *([None] * 13))  # fallback and the 12 settings
+
+
+_splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)

@@ -108,6 +108,11 @@ def _check_min_cube_radius(r) -> None:
         raise ValueError(f"min_cube_radius must be an integer >= 0, got {r!r}")
 
 
+def _per_gaussian(opacities: torch.Tensor, B: int, K: int) -> torch.Tensor:
+    """``[B, K]`` opacities from ``[B, K]`` (itself: no view, which would cost an autograd node) or ``[B, K, 1]``."""
+    return opacities if opacities.dim() == 2 else opacities.reshape(B, K)
+
+
 def _finite_rows(*tensors: torch.Tensor) -> torch.Tensor:
     """``[B, K]`` bool: True where every value of Gaussian (b, k) in every tensor ``[B, K, ...]`` (up to five, of one
     dtype) is finite; one kernel (``stgs::finite_rows``)."""
@@ -184,52 +189,56 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
 
 
 def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, extras, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
-    """The weights, support and scatter passes shared by both public functions, on checked inputs of the compute
+                opacity_in_geometry, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
+    """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
     [B, K]`` (cube support) or None; the other settings as the public functions take them. A Gaussian is dropped
     where ``flags [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors
     ``checked`` (up to 3, ``[B, K, ...]``) is not finite (the weights kernel decides; a dropped Gaussian's inputs
     may hold anything). ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly
     (from the scales); otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics``
-    (``[C]``, the compute dtype) or None."""
+    (``[C]``, the compute dtype) or None.
+
+    Returns the outputs as rows of the grid's voxels in its order (V = X Y Z, x-major, z fastest): additive the
+    sums ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics [B, V, C], sums [B, V, C + 2])``, the sums'
+    channels ``(sum p c, sum p, sum g)`` (:func:`grid_layout` makes the public layout)."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
-    m = means.reshape(N, 3).contiguous()
-    a = inv_cov.reshape(N, 6).contiguous()
-    op = opacities.reshape(N)
-    f = features.reshape(N, C)
     cs = _chunk_size(features, chunk_size)
     # the support kernel reads the cube radius only for cube support
-    radius = m.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
-    flags = m.new_empty(0, dtype=torch.bool) if flags is None else flags.reshape(N)
+    radius = means.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
+    flags = means.new_empty(0, dtype=torch.bool) if flags is None else flags
     more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
     prob = mode == "probabilistic"
     if prob and sqrt_det is None:
-        sqrt_det = ops._sqrt_det(a)  # one kernel each way, in float64 inside (see covariance_kernels.sqrt_det_kernel)
-    norm = sqrt_det.reshape(N) if prob else op.new_empty(0)
-    F, geo, v = ops._gaussian_weights(op, f, norm, flags, more, prob, bool(prob and opacity_in_geometry))
-    box, chunk_end = ops._splat_support(
-        m.detach(), a.detach(), radius, v, SUPPORTS.index(support), float(sigma),
-        int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), cs,
-    )
+        # one kernel each way, in float64 inside (see covariance_kernels.sqrt_det_kernel)
+        sqrt_det = ops._sqrt_det(inv_cov.reshape(N, 6).contiguous())
+    norm = sqrt_det if prob else means.new_empty(0)
+    fallback = means.new_empty(0) if fallback is None else fallback
+    out, occupancy, sums, *_ = ops._splat_grid(
+        means, inv_cov, opacities, features, norm, radius, flags, more, fallback, prob,
+        bool(prob and opacity_in_geometry), SUPPORTS.index(support), float(sigma), int(min_cube_radius),
+        list(grid.origin), grid.voxel_size, list(grid.shape), cs, *_forward_tiles(algorithm, features, N, grid, B),
+        PROB_EPS)
+    return (occupancy, out, sums) if prob else out
+
+
+def grid_layout(rows, grid: GridSpec, extras: bool = False):
+    """:func:`_splat_core`'s rows in the public functions' layout: ``[B, C, X, Y, Z]`` (channels-last views) and
+    ``[B, X, Y, Z]``; probabilistic ``(occupancy, semantics)``, with ``extras`` also ``density = sum g`` and
+    ``probability = sum p``."""
     X, Y, Z = grid.shape
-    args = (box, chunk_end, B, list(grid.origin), grid.voxel_size, list(grid.shape), cs)
-    tiles = _forward_tiles(algorithm, features, N, grid, B)
-    if not prob:
-        lin, _ = ops._splat_forward(m, a, F, geo, *args, False, *tiles, C)
-        return lin.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
-    # lin channels = (sum p c, sum p, sum g)
-    lin, log_t = ops._splat_forward(m, a, F, geo, *args, True, *tiles, C + 2)
-    # occupancy = 1 - exp(log_t), semantics = num / den (1 / C where den <= PROB_EPS): one kernel each way
-    fallback = lin.new_empty(0) if fallback is None else fallback
-    occupancy, semantics = ops._probabilistic_finish(lin.reshape(-1, C + 2), log_t.reshape(-1), PROB_EPS, fallback)
+    if isinstance(rows, torch.Tensor):
+        B, _, C = rows.shape
+        return rows.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
+    occupancy, semantics, sums = rows
+    B, _, C = semantics.shape
     occupancy = occupancy.reshape(B, X, Y, Z)
     semantics = semantics.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
     if extras:
-        return occupancy, semantics, lin[..., C + 1].reshape(B, X, Y, Z), lin[..., C].reshape(B, X, Y, Z)
+        return occupancy, semantics, sums[..., C + 1].reshape(B, X, Y, Z), sums[..., C].reshape(B, X, Y, Z)
     return occupancy, semantics
 
 
@@ -321,7 +330,7 @@ def splat_gaussians(
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
     means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
-    opacities = opacities.reshape(B, K_).to(dt)
+    opacities = _per_gaussian(opacities, B, K_).to(dt)
     valid = _finite_rows(means, scales, rotations)  # (the weights kernel checks opacities and features)
     # means need no filling: dropped rows are never read by the kernels, and their gradient is the kernels'
     # zero; nor opacities and features, which the weights kernel reads as 0 there; scales and rotations feed
@@ -336,10 +345,11 @@ def splat_gaussians(
         clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
         cube_radius = clamped.detach().amax(-1) if support == "cube" else None
         sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
-    return _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
+    rows = _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       extras=extras, chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
                        fallback=fallback, sqrt_det=sqrt_det)
+    return grid_layout(rows, grid, extras)
 
 
 def splat_gaussians_cov(
@@ -371,6 +381,33 @@ def splat_gaussians_cov(
             omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian whose entry is not
             finite is dropped.
     """ + _COMMON_DOC
+    return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
+                                      max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
+                                      fallback_semantics=fallback_semantics, min_cube_radius=min_cube_radius,
+                                      chunk_size=chunk_size, algorithm=algorithm), grid, extras)
+
+
+def splat_cov_rows(
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    grid: GridSpec,
+    mode: str = "additive",
+    support: str = "ellipsoid",
+    sigma: float = 3.0,
+    *,
+    max_scales: Optional[torch.Tensor] = None,
+    opacity_in_geometry: bool = False,
+    fallback_semantics: Optional[torch.Tensor] = None,
+    min_cube_radius: int = 1,
+    chunk_size: Optional[int] = None,
+    algorithm: str = "auto",
+):
+    """:func:`splat_gaussians_cov` (the same arguments but ``extras``) with its outputs as rows of the grid's voxels in
+    its order, x-major, z fastest (V = X Y Z): additive ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics
+    [B, V, C], sums [B, V, C + 2])``, the sums' channels ``(sum p c, sum p, sum g)``: what a caller that reads the
+    voxels in that order (the ``compat`` aggregators) takes without the public layout's views."""
     if not isinstance(inv_cov, torch.Tensor):
         raise TypeError(f"inv_cov must be a torch.Tensor, got {type(inv_cov).__name__}")
     if inv_cov.dim() == 4:
@@ -390,7 +427,7 @@ def splat_gaussians_cov(
     _check_algorithm(algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = (t.to(dt) for t in (means, inv6, features))
-    opacities = opacities.reshape(B, K_).to(dt)
+    opacities = _per_gaussian(opacities, B, K_).to(dt)
     checked = [means, inv6] + ([max_scales.to(dt)] if max_scales is not None else [])
     # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
     # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
@@ -411,5 +448,5 @@ def splat_gaussians_cov(
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, flags, checked, cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       extras=extras, chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
+                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
                        fallback=fallback)
