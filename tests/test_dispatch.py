@@ -50,6 +50,43 @@ def test_eager_calls_skip_the_dispatcher(device, monkeypatch):
     assert torch.equal(got.detach(), want)
 
 
+@pytest.mark.parametrize("mode", ["additive", "probabilistic"])
+def test_whole_eager_calls_and_their_backward_skip_the_dispatcher(device, monkeypatch, mode):
+    # every registered op a public call and its backward use, each counted where it would enter the dispatcher: the
+    # backward ops too, whose saved tensors (outputs with autograd history among them) must not send them there
+    from stgs_kernels import gaussian_neighbours, submanifold_conv3d
+    from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
+    from stgs_kernels.sparse_conv import custom_ops as conv_ops
+
+    calls = []
+    for module in (splat_ops, conv_ops):
+        for name in dir(module):
+            registered = getattr(module, name)
+            if hasattr(registered, "op") and hasattr(registered, "_fn"):
+                calls_of = _counting(monkeypatch, registered)
+                calls.append((name, calls_of))
+    gen = torch.Generator().manual_seed(3)
+    grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=0.5, shape=(4, 4, 4))
+    m = (torch.rand(1, 9, 3, generator=gen) * 2).to(device).requires_grad_()
+    s = (torch.rand(1, 9, 3, generator=gen) * 0.3 + 0.2).to(device).requires_grad_()
+    r = torch.randn(1, 9, 4, generator=gen).to(device).requires_grad_()
+    o = torch.rand(1, 9, generator=gen).to(device).requires_grad_()
+    f = torch.randn(1, 9, 3, generator=gen).to(device).requires_grad_()
+    for support in ("ellipsoid", "cube"):
+        out = splat_gaussians(m, s, r, o, f, grid, mode=mode, support=support)
+        sum(t.square().sum() for t in (out if isinstance(out, tuple) else (out,))).backward()
+    agg = (LocalAggregator if mode == "additive" else ProbLocalAggregator)(3.0, 4, 4, 4, [0.0, 0.0, 0.0], 0.5)
+    pts = grid.centers(device).reshape(1, -1, 3)
+    cov = (torch.eye(3) * 4.0).expand(1, 9, 3, 3).contiguous().to(device).requires_grad_()
+    out = agg(pts, m, o, f, s.detach(), cov)
+    sum(t.square().sum() for t in (out if isinstance(out, tuple) else (out,))).backward()
+    nb = gaussian_neighbours(m.detach(), 0.5, [0.0, 0.0, 0.0, 2.0, 2.0, 2.0], 3)
+    w = torch.randn(27, 3, 2, generator=gen).to(device).requires_grad_()
+    submanifold_conv3d(f, nb, w).square().sum().backward()
+    assert [(name, len(c)) for name, c in calls if c] == []
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in (m, s, r, o, f, cov, w))
+
+
 def test_modes_and_subclasses_go_through_the_registered_op(device, monkeypatch):
     op = splat_ops._inverse_covariance
     calls = _counting(monkeypatch, op)

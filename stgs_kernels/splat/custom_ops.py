@@ -662,6 +662,9 @@ def _splat_grid_setup(ctx, inputs, output):
 
 def _splat_grid_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
     means, inv_cov, opacities, features, norm, *saved = ctx.saved_tensors
+    # the saved outputs come back with their autograd history; a tensor list that needs gradients would send the
+    # call through torch's dispatcher (see _dispatch._eager), and the backward does not differentiate them
+    saved = [t.detach() for t in saved]
     none = means.new_empty(0)
     geometry, go, gf, gn = _splat_grid_backward(
         none if grad_out is None else grad_out, none if grad_occupancy is None else grad_occupancy,
