@@ -224,7 +224,8 @@ def test_sqrt_det_against_float64_torch(device, dtype, monkeypatch):
 
 
 def _torch_weights(opacities, features, norm, valid, probabilistic, opacity_in_geometry):
-    """What the weights step of ``stgs::splat_grid`` computes, in torch: dropped rows 0 (``geo`` 1 unless the opacity is in it)."""
+    """What the weights step of ``stgs::splat_grid`` computes, in torch: dropped rows 0 (``geo`` 1 unless the
+    opacity is in it)."""
     a = torch.where(valid, opacities, 0.0)
     f = torch.where(valid[:, None], features, 0.0)
     geo = a if opacity_in_geometry else 0 * a + 1  # (differentiable, with zero gradient)

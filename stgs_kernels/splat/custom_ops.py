@@ -550,12 +550,13 @@ def _splat_grid(
     max_tiles: int,
     eps: float,
 ) -> SplatOutputs:
-    """Splat ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]`` and ``features [B, K, C]`` into the
-    grid (``origin``, ``voxel``, ``shape`` = (X, Y, Z), V = X Y Z voxels): the weights (:func:`_gaussian_weights`,
-    ``norm [B, K]`` the probabilistic normaliser or empty; ``flags [B, K]`` bool or empty; ``more`` up to 3 tensors
-    ``[B K, w]`` checked for finiteness), the support boxes (:func:`_splat_support`; ``cube_radius [B K]`` for cube
-    support, else empty) and the sums (:func:`_splat_forward`, ``tile`` and ``max_tiles`` as there), then in the
-    probabilistic mode the outputs (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
+    """Splat ``means [B, K, 3]``, ``inv_cov [B, K, 6]`` (or ``[B K, 6]``), ``opacities [B, K]`` and ``features [B, K,
+    C]`` into the grid (``origin``, ``voxel``, ``shape`` = (X, Y, Z), V = X Y Z voxels): the weights
+    (:func:`_gaussian_weights`, ``norm`` the probabilistic normaliser, ``B K`` values of any shape, or empty; ``flags
+    [B, K]`` bool or empty; ``more`` up to 3 tensors ``[B K, w]`` checked for finiteness), the support boxes
+    (:func:`_splat_support`; ``cube_radius [B K]`` for cube support, else empty) and the sums
+    (:func:`_splat_forward`, ``tile`` and ``max_tiles`` as there), then in the probabilistic mode the outputs
+    (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
 
     One op for all of it, so that a call costs one autograd node and one dispatch however many kernels it runs.
     Returns ``SPLAT_OUTPUTS`` tensors: ``out`` (additive: ``[B, V, C]`` sums; probabilistic: ``semantics [B, V, C]``),
