@@ -437,14 +437,18 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
 
 
 def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics: torch.Tensor, lin: torch.Tensor,
-                                   log_t: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
-    grad_lin = _empty(lin, *lin.shape)
+                                   log_t: torch.Tensor, eps: float, grad_sums: torch.Tensor,
+                                   width: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients ``[V, width]`` of the sums ``lin [V, C + 2]`` (``width >= C + 2``: the channels past the sums are
+    zeros, the splat backward's padded rows) and ``[V]`` of ``log_t`` from those of :func:`_probabilistic_finish`'s
+    outputs, plus ``grad_sums [V, C + 2]`` (the sums' own gradient as outputs) where it is not empty."""
+    grad_lin = _empty(lin, lin.shape[0], width)
     grad_log_t = _empty(log_t, log_t.shape[0])
     if lin.shape[0] > 0:
         dt = lin.dtype
         _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt), lin.shape[0],
-                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics), 0,
-                      grad_lin, grad_log_t], like=lin, split="first")
+                     [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
+                      _warp.dense_rows(grad_sums), 0, grad_lin, grad_log_t], like=lin, split="first")
     return grad_lin, grad_log_t
 
 
@@ -463,14 +467,15 @@ def _splat_backward(
     shape: Sequence[int],
     chunk_size: int,
     with_log: bool,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gradients of means, inverse covariances, weights ``feats [N, P]`` (zero past ``grad_lin``'s C channels) and
-    geometry opacities from ``grad_lin [batch, X*Y*Z, C]`` and ``grad_log [batch, X*Y*Z]`` (unread, and may be
-    empty, without ``with_log``). The kernels add into them, so they start as zeros, made as two zeroed buffers
+    channels: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of means, inverse covariances, weights ``feats [N, P]`` (zero past the ``channels`` real ones) and
+    geometry opacities from ``grad_lin [batch, X*Y*Z, C]`` (``C`` = ``channels``, or ``P`` with zeros past them:
+    then no padded copy is made) and ``grad_log [batch, X*Y*Z]`` (unread, and may be empty, without
+    ``with_log``). The kernels add into them, so they start as zeros, made as two zeroed buffers
     cut into contiguous parts: ``geometry [9 N]``, the means' gradient (``[N, 3]``, first) and the inverse
     covariances' (``[N, 6]``), and another for the other two. Returns the four gradients, then ``geometry``."""
     n = means.shape[0]
-    channels = grad_lin.shape[-1]
     geometry = means.new_zeros(9 * n)
     grad_means, grad_inv_cov = geometry[:3 * n].view(n, 3), geometry[3 * n:].view(n, 6)
     rows = means.new_zeros(n * (feats.shape[1] + 1))
@@ -489,8 +494,9 @@ def _splat_backward(
     if width in R.ROW_KERNELS and _wide_backward(feats):
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
         # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): padding makes a
-        # contiguous copy, and with no padding to add, contiguous() copies only such a gradient
-        padded = (torch.nn.functional.pad(grad_lin, (0, width - channels)) if width > channels
+        # contiguous copy, and with no padding to add (rows that wide already, as the probabilistic finish's backward
+        # writes them), contiguous() copies only such a gradient
+        padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1])) if width > grad_lin.shape[-1]
                   else grad_lin.contiguous())
         _warp.launch(
             _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
@@ -629,17 +635,18 @@ def _splat_grid_backward(
     if probabilistic:
         grad_occupancy = grad_occupancy if grad_occupancy.numel() else log_t.new_zeros(B * v)
         grad_semantics = grad_out if grad_out.numel() else sums.new_zeros(B * v, C)
+        # the sums' gradient in the weights' padded width, the sums' own gradient added in the same kernel
+        extra = grad_sums.reshape(-1, C + 2) if grad_sums.numel() else sums.new_empty(0, 0)
         grad_lin, grad_log = _probabilistic_finish_backward(grad_occupancy.reshape(-1), grad_semantics.reshape(-1, C),
-                                                            sums.reshape(-1, C + 2), log_t.reshape(-1), eps)
-        grad_lin = grad_lin.view(B, v, C + 2)
-        if grad_sums.numel():
-            grad_lin += grad_sums
+                                                            sums.reshape(-1, C + 2), log_t.reshape(-1), eps, extra,
+                                                            weights.shape[1])
+        grad_lin = grad_lin.view(B, v, -1)
         grad_log = grad_log.view(B, v)
     else:
         grad_lin = grad_out if grad_out.numel() else features.new_zeros(B, v, C)
         grad_log = log_t.new_empty(0, 0)  # unread without the log-transmittance
     *_, gw, gg, geometry = _splat_backward(grad_lin, grad_log, m, a, weights, geo, box, chunk_end, B, origin, voxel,
-                                           shape, chunk_size, probabilistic)
+                                           shape, chunk_size, probabilistic, C + 2 if probabilistic else C)
     go, gf, gn = _gaussian_weights_backward(gw, gg, op, f, norm.reshape(-1), valid, probabilistic,
                                             probabilistic and opacity_in_geometry)
     return geometry, go.view(opacities.shape), gf.view(features.shape), gn.view(norm.shape)

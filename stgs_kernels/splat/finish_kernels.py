@@ -61,13 +61,17 @@ def probabilistic_finish_backward_kernel(
     eps: Any,
     grad_occupancy: wp.array(dtype=Any),
     grad_semantics: wp.array2d(dtype=Any),
+    grad_sums: wp.array2d(dtype=Any),
     first: int,
     grad_lin: wp.array2d(dtype=Any),
     grad_log_t: wp.array(dtype=Any),
 ):
     """Gradient of :func:`probabilistic_finish_kernel`: ``d log_t = -exp(log_t) d occupancy``; where
     ``sum p > eps``, ``d (sum p c) = d semantics / sum p`` and ``d sum p = -sum_c d semantics_c (sum p c) /
-    (sum p)^2``; zero elsewhere and for the ``sum g`` channel. A thread per voxel, voxel ``wp.tid() + first``."""
+    (sum p)^2``; zero elsewhere and for the ``sum g`` channel. Where ``grad_sums`` (``[V, C + 2]``, the gradient
+    the sums themselves get, as outputs; or empty) is given, it is added. ``grad_lin`` may be wider than the
+    ``C + 2`` sums (the splat backward's padded rows): its channels past them are stored as zeros. A thread per
+    voxel, voxel ``wp.tid() + first``."""
     v = wp.tid() + first
     n_chan = grad_semantics.shape[1]
     zero = type(eps)(0.0)
@@ -87,6 +91,11 @@ def probabilistic_finish_backward_kernel(
             grad_lin[v, c] = zero
     grad_lin[v, n_chan] = gden
     grad_lin[v, n_chan + 1] = zero
+    if grad_sums.shape[0] > 0:
+        for c in range(n_chan + 2):
+            grad_lin[v, c] = grad_lin[v, c] + grad_sums[v, c]
+    for c in range(n_chan + 2, grad_lin.shape[1]):
+        grad_lin[v, c] = zero
 
 
 def _register_overloads() -> None:
@@ -99,6 +108,6 @@ def _register_overloads() -> None:
                   "semantics": a2})
         register(probabilistic_finish_backward_kernel, scalar,
                  {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2,
-                  "grad_lin": a2, "grad_log_t": a1})
+                  "grad_sums": a2, "grad_lin": a2, "grad_log_t": a1})
 
 _register_overloads()
