@@ -24,7 +24,7 @@ from .custom_ops import PAIRS_PER_CHUNK
 
 FLAT_SCAN_MAX = 2 ** 31 - 1  # the most flags the rank table's sums over all offsets hold (int32)
 # the most cells (all batches) whose slots the build looks up in a table of every cell (4 bytes a cell, filled
-# once per build: 64 MB at most, less than a sort of the Gaussians' keys costs in time); larger grids sort
+# once per build, so at most 64 MB held while it runs); larger grids sort the Gaussians' voxel keys instead
 CELL_TABLE_MAX = 2 ** 24
 
 
