@@ -128,11 +128,12 @@ class SubmanifoldConv3d(torch.nn.Module):
         copy it (the kernels read the weight contiguous). The copy holds as much memory as the weight."""
         w = self.weight
         view = w.reshape(self.out_channels, self.kernel_size ** 3, self.in_channels).permute(1, 2, 0)
+        kept = getattr(self, "_weight_copy", None)  # (a module pickled before it had one)
         if (torch.is_grad_enabled() and w.requires_grad) or torch.compiler.is_compiling():
-            self._weight_copy = None
+            if kept is not None:  # training again: the copy is let go (set only then: Module.__setattr__ costs)
+                self._weight_copy = None
             return view
         seen = (w, w._version, w.data_ptr(), w.dtype)
-        kept = getattr(self, "_weight_copy", None)  # (a module pickled before it had one)
         if kept is None or kept[0] is not w or kept[1:4] != seen[1:]:
             with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable outside inference mode
                 kept = self._weight_copy = (*seen, view.contiguous())

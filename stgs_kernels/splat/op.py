@@ -206,8 +206,9 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     N = B * K_
     dt = features.dtype
     cs = _chunk_size(features, chunk_size)
+    none = means.new_empty(0)  # each input the op does not use (never written: one tensor serves them all)
     # the support kernel reads the cube radius only for cube support
-    radius = means.new_empty(0) if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
+    radius = none if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
     flags = means.new_empty(0, dtype=torch.bool) if flags is None else flags
     more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
@@ -215,8 +216,8 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     if prob and sqrt_det is None:
         # one kernel each way, in float64 inside (see covariance_kernels.sqrt_det_kernel)
         sqrt_det = ops._sqrt_det(inv_cov.reshape(N, 6).contiguous())
-    norm = sqrt_det if prob else means.new_empty(0)
-    fallback = means.new_empty(0) if fallback is None else fallback
+    norm = sqrt_det if prob else none
+    fallback = none if fallback is None else fallback
     out, occupancy, sums, *_ = ops._splat_grid(
         means, inv_cov, opacities, features, norm, radius, flags, more, fallback, prob,
         bool(prob and opacity_in_geometry), SUPPORTS.index(support), float(sigma), int(min_cube_radius),
