@@ -257,16 +257,20 @@ def test_finite_rows_against_torch(device, monkeypatch):
         _finite_rows([tensors[0].to(device)] * 6)
 
 
+@pytest.mark.parametrize("per_thread", [None, 1, 2])
 @pytest.mark.parametrize("probabilistic,opacity_in_geometry", [(False, False), (True, False), (True, True)])
-def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry):
+def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opacity_in_geometry, per_thread):
     """The weights step of ``stgs::splat_grid`` (which Gaussians count, the rows F, padded with zeros, and geometry
     opacities the splatting kernels read) and its backward against torch: Gaussians dropped by the caller's flags,
     by a NaN or inf in the opacity, features or normaliser, or in one of the extra tensors it checks (its output and
     gradients exactly 0, never NaN); with and without flags and extra tensors; every output and gradient buffer
-    poisoned (the float64 gradcheck of the whole splat, ``test_gradcheck_float64``, covers its gradients too)."""
+    poisoned (the float64 gradcheck of the whole splat, ``test_gradcheck_float64``, covers its gradients too); the
+    backward with the device's channels per thread and with 1 and 2 (the last block partial where C is odd)."""
     from stgs_kernels.splat import custom_ops as ops
 
     _poison(monkeypatch)
+    if per_thread is not None:
+        monkeypatch.setattr(ops, "_weight_grad_channels", lambda t, channels: per_thread)
     gen = torch.Generator().manual_seed(13)
     for n, C, dtype, n_more, with_flags in [(1, 1, torch.float32, 0, False), (37, 18, torch.float32, 3, True),
                                             (260, 5, torch.float64, 2, False), (90, 3, torch.float32, 1, True)]:

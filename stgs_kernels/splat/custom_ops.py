@@ -193,6 +193,12 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     return weights, geo, valid
 
 
+def _weight_grad_channels(t: torch.Tensor, channels: int) -> int:
+    """Channels per thread of ``gaussian_weights_backward_kernel``: one on the GPU (its threads then read and write
+    a Gaussian's rows side by side), all on the CPU (a thread per Gaussian)."""
+    return channels if t.device.type == "cpu" else 1
+
+
 def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tensor, opacities: torch.Tensor,
                                features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor, probabilistic: bool,
                                opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -203,8 +209,11 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
     grad_features = _empty(features, *features.shape)
     grad_norm = _empty(norm, norm.shape[0]) if probabilistic else torch.zeros_like(norm)
     if n > 0:
-        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype), n,
-                     [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry),
+        channels = features.shape[1]
+        per_thread = max(1, _weight_grad_channels(features, channels))
+        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype),
+                     n * max(1, -(-channels // per_thread)),
+                     [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
                       _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
                      like=features)
     return grad_opacities, grad_features, grad_norm

@@ -11,7 +11,7 @@ one adds into the voxels it touches.
   opacity enters the geometry term, else 1. The rows F of dropped Gaussians are 0, whatever their inputs.
 * :func:`gaussian_weights_backward_kernel`: its gradient, exactly 0 for dropped Gaussians (never ``0 * NaN``).
 
-One thread per Gaussian; generic in the float type.
+One thread per Gaussian (the gradient: per Gaussian and block of channels); generic in the float type.
 """
 
 from __future__ import annotations
@@ -118,6 +118,7 @@ def gaussian_weights_backward_kernel(
     valid: wp.array(dtype=wp.bool),
     probabilistic: int,
     opacity_in_geometry: int,
+    per_thread: int,
     grad_weights: wp.array2d(dtype=Any),
     grad_geo: wp.array(dtype=Any),
     grad_opacities: wp.array(dtype=Any),
@@ -125,26 +126,35 @@ def gaussian_weights_backward_kernel(
     grad_norm: wp.array(dtype=Any),
 ):
     """Gradients of :func:`gaussian_weights_kernel` with respect to opacities, features and (probabilistic) norm,
-    all written (0 for dropped Gaussians); ``grad_norm`` is written only by the probabilistic mode."""
-    n = wp.tid()
+    all written (0 for dropped Gaussians); ``grad_norm`` is written only by the probabilistic mode. Thread ``tid``
+    -> (Gaussian, block of ``per_thread`` channels), the block fastest: with one channel per thread (the GPU)
+    neighbouring threads read and write neighbouring elements of a Gaussian's rows, where a thread per Gaussian
+    would have each store of a warp land in another row; with all C (the CPU) a thread does its whole Gaussian.
+    The thread of each Gaussian's first block also sums ``d loss / d w`` over every channel and writes the
+    opacity's (and norm's) gradient."""
+    tid = wp.tid()
     n_chan = features.shape[1]
+    blocks = wp.max((n_chan + per_thread - 1) / per_thread, 1)
+    n = tid / blocks
+    c0 = (tid - n * blocks) * per_thread
     zero = opacities.dtype(0.0)
     ok = valid[n]
     a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)  # w = a s, so d w / d a = s
     w = a * s
-    # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
-    gw = zero
-    for c in range(n_chan):
-        g = grad_weights[n, c]
-        gw += wp.where(ok, g * features[n, c], zero)
-        grad_features[n, c] = wp.where(ok, w * g, zero)
-    if probabilistic != 0:
-        gw += wp.where(ok, grad_weights[n, n_chan], zero)
-        grad_norm[n] = wp.where(ok, gw * a * opacities.dtype(GAUSS_NORM_3D), zero)
-    ga = gw * s
-    if opacity_in_geometry != 0:
-        ga += wp.where(ok, grad_geo[n], zero)
-    grad_opacities[n] = wp.where(ok, ga, zero)
+    for c in range(c0, wp.min(c0 + per_thread, n_chan)):
+        grad_features[n, c] = wp.where(ok, w * grad_weights[n, c], zero)
+    if c0 == 0:
+        # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
+        gw = zero
+        for c in range(n_chan):
+            gw += wp.where(ok, grad_weights[n, c] * features[n, c], zero)
+        if probabilistic != 0:
+            gw += wp.where(ok, grad_weights[n, n_chan], zero)
+            grad_norm[n] = wp.where(ok, gw * a * opacities.dtype(GAUSS_NORM_3D), zero)
+        ga = gw * s
+        if opacity_in_geometry != 0:
+            ga += wp.where(ok, grad_geo[n], zero)
+        grad_opacities[n] = wp.where(ok, ga, zero)
 
 
 def _register_overloads() -> None:
@@ -157,7 +167,7 @@ def _register_overloads() -> None:
                  {"opacities": a1, "features": a2, "norm": a1, "more_a": a2, "more_b": a2, "more_c": a2,
                   "weights": a2, "geo": a1})
         register(gaussian_weights_backward_kernel, scalar,
-                 {"opacities": a1, "features": a2, "norm": a1, "grad_weights": a2, "grad_geo": a1,
+                 {"opacities": a1, "features": a2, "norm": a1, "per_thread": int, "grad_weights": a2, "grad_geo": a1,
                   "grad_opacities": a1, "grad_features": a2, "grad_norm": a1})
 
 
