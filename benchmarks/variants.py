@@ -15,6 +15,9 @@ Variants (``default`` sets nothing):
   splat_two_pass    the splat backward without ``splat/backward_kernels.py``'s one pass: on CUDA in two passes
                     (geometry, then the feature gradient), on the CPU the geometry kernel adding the feature
                     gradient per voxel
+  splat_chunk=N     voxels per work item of the splat's scattering passes and backward on CUDA (``CHUNK_CUDA``)
+  backward_max_registers=N  the splat's one-pass backward kernels compiled with at most N registers a thread
+                    (``cuda_max_registers``) instead of as many as the compiler takes
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
                     too, instead of a thread per voxel and channel
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
@@ -82,6 +85,19 @@ def apply(variant: str):
         old = PO._wide_backward
         PO._wide_backward = lambda feats: False
         return lambda: setattr(PO, "_wide_backward", old)
+    if name == "splat_chunk":
+        from stgs_kernels.splat import op as SP
+
+        old, SP.CHUNK_CUDA = SP.CHUNK_CUDA, _int_arg(name, value)
+        return lambda: setattr(SP, "CHUNK_CUDA", old)
+    if name == "backward_max_registers":
+        from stgs_kernels.splat import backward_kernels as R
+
+        n, old = _int_arg(name, value), dict(R.ROW_KERNELS)
+        capped = {w: R._splat_backward_rows_kernel(w, f"{k.key}_max{n}", max_registers=n) for w, k in old.items()}
+        R.register_row_kernels(capped.values())
+        R.ROW_KERNELS.update(capped)
+        return lambda: R.ROW_KERNELS.update(old)
     if name == "finish_per_voxel":
         from stgs_kernels.splat import custom_ops as PO
 
@@ -112,8 +128,8 @@ def apply(variant: str):
         CO._row_products = lambda src: False
         return lambda: setattr(CO, "_row_products", old)
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
-                     "point_slices=N, rows_unordered, splat_two_pass, finish_per_voxel, strided_forward, "
-                     "strided_feature_grad, gemm_blocks_per_sm=N, gemm_tiles")
+                     "point_slices=N, rows_unordered, splat_two_pass, splat_chunk=N, backward_max_registers=N, "
+                     "finish_per_voxel, strided_forward, strided_feature_grad, gemm_blocks_per_sm=N, gemm_tiles")
 
 
 def main(argv=None):

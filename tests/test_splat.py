@@ -87,13 +87,19 @@ def test_gradients_realistic_size(device, mode):
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
+@pytest.mark.parametrize("in_kernel", [None, True, False])
 @pytest.mark.parametrize("channels", [4, 18, 24])
 @pytest.mark.parametrize("mode", MODES)
-def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
+def test_backward_takes_output_gradients_in_any_layout(device, mode, channels, in_kernel, monkeypatch):
     """The one-pass backward reads the output gradient's rows as 4-vectors: a gradient laid out [B, C, X, Y, Z]
     (strided channels, what torch.randn of the output's shape gives), a broadcast one (``out.sum()``'s) and one in
     the output's own channels-last layout give the same input gradients, with and without padding to add (4 and 24
-    channels fill whole rows, 18 do not)."""
+    channels fill whole rows, 18 do not); the rows padded and the sums zeroed the device's way, by
+    ``backward_inputs_kernel`` and by torch."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    if in_kernel is not None:
+        monkeypatch.setattr(ops, "_backward_inputs_in_kernel", lambda t: in_kernel)
     ins = random_gaussians(1, 60, channels, SMALL, device)
     out = splat_gaussians(*ins, SMALL, mode=mode)
     outs = as_tuple(out)
@@ -112,6 +118,55 @@ def test_backward_takes_output_gradients_in_any_layout(device, mode, channels):
     got = torch.autograd.grad(outs, ins, ones)
     for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], got, want):
         assert_close(g, w, rtol=1e-5, atol=3e-5 * w.abs().max().item(), what=f"broadcast gradient, {name}")
+
+
+@pytest.mark.parametrize("in_kernel", [True, False])
+@pytest.mark.parametrize("channels", [4, 18, 30])
+@pytest.mark.parametrize("mode", MODES)
+def test_backward_inputs_either_way_against_reference(device, mode, channels, in_kernel, monkeypatch):
+    """The backward's padded gradient rows and zeroed sums from ``backward_inputs_kernel`` and from torch, every
+    buffer of the op poisoned: the input gradients match the float64 reference with rows padded (18 channels),
+    rows wide already (4) and the two-pass paths of more than 24 channels (30)."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    _poison(monkeypatch)
+    monkeypatch.setattr(ops, "_backward_inputs_in_kernel", lambda t: in_kernel)
+    ins = random_gaussians(2, 40, channels, SMALL, device, seed=11)
+    grads = torch.autograd.grad(weighted_sum(splat_gaussians(*ins, SMALL, mode=mode)), ins)
+    ins64 = [t.detach().double().cpu().requires_grad_() for t in ins]
+    expected = torch.autograd.grad(weighted_sum(ref.splat_gaussians(*ins64, SMALL, mode=mode)), ins64)
+    for name, g, e in zip(["means", "scales", "rotations", "opacities", "features"], grads, expected):
+        rel = (g.double().cpu() - e).norm() / e.norm()
+        assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_backward_inputs_kernel_against_torch(device, dtype):
+    """``backward_inputs_kernel`` stores every element: poisoned rows become the gradient padded with zeros (a
+    contiguous gradient, a channel-strided one, a broadcast one, batches of 1 and 3, no padding to add), poisoned
+    sums become zeros (of lengths around and past its thread count), and no rows leave the rows alone."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    gen = torch.Generator().manual_seed(5)
+    for B, V, C, P, layout in [(1, 7, 18, 24, "contiguous"), (3, 50, 5, 8, "strided"), (2, 9, 4, 4, "strided"),
+                               (1, 33, 3, 4, "broadcast"), (3, 1, 1, 4, "contiguous")]:
+        grad = torch.randn(B, V, C, generator=gen, dtype=dtype)
+        if layout == "strided":
+            grad = torch.randn(B, C, V, generator=gen, dtype=dtype).transpose(1, 2)
+        elif layout == "broadcast":
+            grad = torch.randn((), generator=gen, dtype=dtype).expand(B, V, C)
+        grad = grad.to(device)
+        rows = torch.full((B * V, P), float("nan"), dtype=dtype, device=device)
+        threads = ops._warp.grid_stride_threads(grad)
+        sums_a = torch.full((threads + 3,), float("nan"), dtype=dtype, device=device)
+        sums_b = torch.full((5,), float("nan"), dtype=dtype, device=device)
+        ops._backward_inputs(grad, rows, sums_a, sums_b)
+        want = torch.nn.functional.pad(grad.reshape(B * V, C), (0, P - C))
+        assert torch.equal(rows, want), (B, V, C, P, layout)
+        assert (sums_a == 0).all() and (sums_b == 0).all()
+        ops._backward_inputs(grad, None, sums_a[:0], sums_b)
+    empty = torch.empty(0, dtype=dtype, device=device)
+    ops._backward_inputs(torch.empty(1, 0, 3, dtype=dtype, device=device), None, empty, empty)  # nothing to do
 
 
 @pytest.mark.parametrize("wide", [False, True])

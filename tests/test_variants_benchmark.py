@@ -143,7 +143,43 @@ def test_gemm_tiles_turns_the_row_products_off():
     assert CO._row_products(rows)
 
 
-@pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4"])
+def test_splat_chunk_is_set_and_restored():
+    from stgs_kernels.splat import op as SP
+
+    before = SP.CHUNK_CUDA
+    undo = variants.apply("splat_chunk=64")
+    assert SP._chunk_size(_Cuda, None) == 64 and SP._chunk_size(torch.empty(0), None) == SP.CHUNK_CPU
+    undo()
+    assert SP.CHUNK_CUDA == before
+
+
+def test_backward_max_registers_swaps_the_row_kernels_and_restores_them():
+    """The capped kernels are new kernels with the option set, for every row width, and give the same gradients
+    (on the CPU, where the option does not apply) as the ones they replace."""
+    from stgs_kernels import GridSpec, splat_gaussians
+    from stgs_kernels.splat import backward_kernels as R
+
+    from helpers import random_gaussians, weighted_sum
+
+    SMALL = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
+    before = dict(R.ROW_KERNELS)
+    ins = random_gaussians(1, 30, 18, SMALL, "cpu", seed=4)
+    want = torch.autograd.grad(weighted_sum(splat_gaussians(*ins, SMALL)), ins)
+    undo = variants.apply("backward_max_registers=72")
+    try:
+        assert set(R.ROW_KERNELS) == set(before)
+        for width, kernel in R.ROW_KERNELS.items():
+            assert kernel is not before[width] and kernel.options.get("cuda_max_registers") == 72
+        got = torch.autograd.grad(weighted_sum(splat_gaussians(*ins, SMALL)), ins)
+        for g, w in zip(got, want):
+            torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+    finally:
+        undo()
+    assert R.ROW_KERNELS == before
+
+
+@pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4",
+                                 "backward_max_registers=0", "splat_chunk=x"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):
         variants.apply(bad)

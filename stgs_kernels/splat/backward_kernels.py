@@ -15,6 +15,9 @@ array's index costs a multiply by its run-time stride per channel, and on CUDA e
 own, so its row reads share no cache sectors with its warp's other threads, and a quarter of the loads is a
 quarter of the L1 traffic. The padded channels are zero in both rows, so they add nothing; their gradients are
 not stored.
+
+On the GPU the padded rows of the output gradient and the zeroed sums the kernels add into come from one launch
+of ``backward_inputs_kernel``.
 """
 
 from __future__ import annotations
@@ -30,8 +33,9 @@ from .scatter_kernels import (add_geometry_grads, chunk_first_voxel, find_gaussi
                               voxel_geometry_grads)
 
 
-def _splat_backward_rows_kernel(width: int, name: str):
-    """The one-pass backward for rows of ``width`` channels (a compile-time width)."""
+def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None = None):
+    """The one-pass backward for rows of ``width`` channels (a compile-time width); ``max_registers`` caps the
+    registers of a thread on CUDA (``benchmarks/variants.py``' A/B)."""
 
     def splat_backward_rows(
         means: wp.array2d(dtype=Any),
@@ -102,7 +106,47 @@ def _splat_backward_rows_kernel(width: int, name: str):
                     wp.atomic_add(grad_feats, n, j, acc[j])
             chunk += wp.int64(num_threads)
 
-    return wp.kernel(splat_backward_rows, enable_backward=False, name=name)
+    options = {} if max_registers is None else {"cuda_max_registers": max_registers}
+    return wp.kernel(splat_backward_rows, enable_backward=False, name=name, **options)
+
+
+@wp.kernel(enable_backward=False)
+def backward_inputs_kernel(
+    grad_lin: wp.array3d(dtype=Any),
+    rows: wp.array2d(dtype=Any),
+    num_threads: int,
+    zeros_a: wp.array(dtype=Any),
+    zeros_b: wp.array(dtype=Any),
+):
+    """What the backward kernels start from, in one launch: ``rows [B V, P]`` (unless it is empty), the output
+    gradient ``grad_lin [B, V, C]`` (any strides, ``C <= P``) as contiguous rows padded with zeros to ``P``, and
+    ``zeros_a``, ``zeros_b`` (flat) zeroed, the sums the kernels add into. Element i of each output is stored by
+    thread ``i % num_threads``, neighbouring threads storing neighbouring elements (grid stride, 64-bit indices)."""
+    tid = wp.int64(wp.tid())
+    step = wp.int64(num_threads)
+    zero = rows.dtype(0.0)
+    width = wp.int64(rows.shape[1])
+    voxels = wp.int64(grad_lin.shape[1])
+    channels = wp.int64(grad_lin.shape[2])
+    i = tid
+    total = wp.int64(rows.shape[0]) * width
+    while i < total:
+        r = i / width
+        j = i - r * width
+        value = zero
+        if j < channels:
+            b = r / voxels
+            value = grad_lin[int(b), int(r - b * voxels), int(j)]
+        rows[int(r), int(j)] = value
+        i += step
+    i = tid
+    while i < wp.int64(zeros_a.shape[0]):
+        zeros_a[int(i)] = zero
+        i += step
+    i = tid
+    while i < wp.int64(zeros_b.shape[0]):
+        zeros_b[int(i)] = zero
+        i += step
 
 
 splat_backward_rows_kernel = _splat_backward_rows_kernel(GATHER_BLOCK, "splat_backward_rows_kernel")
@@ -111,12 +155,12 @@ splat_backward_wide_kernel = _splat_backward_rows_kernel(GATHER_WIDE_BLOCK, "spl
 ROW_KERNELS = {GATHER_BLOCK: splat_backward_rows_kernel, GATHER_WIDE_BLOCK: splat_backward_wide_kernel}
 
 
-def _register_overloads() -> None:
-    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+def register_row_kernels(kernels) -> None:
+    """Instantiate row kernels of :func:`_splat_backward_rows_kernel` for float32 and float64."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         row = wp.types.vector(4, scalar)
-        for kernel in ROW_KERNELS.values():
+        for kernel in kernels:
             register(kernel, scalar,
                      {"means": wp.array2d(dtype=wp.types.vector(3, scalar)),
                       "inv_cov": wp.array2d(dtype=wp.types.vector(6, scalar)), "box": wp.array2d(dtype=BOX),
@@ -124,6 +168,16 @@ def _register_overloads() -> None:
                       "grad_lin": wp.array3d(dtype=row), "grad_log": a2, "grid": GRIDS[scalar],
                       "grad_means": a2, "grad_inv_cov": a2, "grad_feats": a2,
                       "grad_geo_opacity": wp.array(dtype=scalar)})
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a1 = wp.array(dtype=scalar)
+        register(backward_inputs_kernel, scalar,
+                 {"grad_lin": wp.array3d(dtype=scalar), "rows": wp.array2d(dtype=scalar), "zeros_a": a1,
+                  "zeros_b": a1})
+    register_row_kernels(ROW_KERNELS.values())
 
 
 _register_overloads()

@@ -9,7 +9,8 @@ Inputs arrive checked and in the compute dtype from the public functions (``op.p
 
 from __future__ import annotations
 
-from typing import Sequence
+import functools
+from typing import Optional, Sequence
 
 import torch
 
@@ -485,9 +486,12 @@ def _splat_backward(
     cut into contiguous parts: ``geometry [9 N]``, the means' gradient (``[N, 3]``, first) and the inverse
     covariances' (``[N, 6]``), and another for the other two. Returns the four gradients, then ``geometry``."""
     n = means.shape[0]
-    geometry = means.new_zeros(9 * n)
+    in_kernel = _backward_inputs_in_kernel(feats)
+    # the sums the kernels add into: zeroed by backward_inputs_kernel (so made uninitialised), or here
+    make = functools.partial(_empty, means) if in_kernel else means.new_zeros
+    geometry = make(9 * n)
     grad_means, grad_inv_cov = geometry[:3 * n].view(n, 3), geometry[3 * n:].view(n, 6)
-    rows = means.new_zeros(n * (feats.shape[1] + 1))
+    rows = make(n * (feats.shape[1] + 1))
     grad_feats, grad_geo = rows[:n * feats.shape[1]].view(n, feats.shape[1]), rows[n * feats.shape[1]:]
     if n == 0:
         return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
@@ -502,11 +506,15 @@ def _splat_backward(
     width = feats.shape[1]  # the weights' channels, padded to whole blocks
     if width in R.ROW_KERNELS and _wide_backward(feats):
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
-        # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): padding makes a
-        # contiguous copy, and with no padding to add (rows that wide already, as the probabilistic finish's backward
-        # writes them), contiguous() copies only such a gradient
-        padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1])) if width > grad_lin.shape[-1]
-                  else grad_lin.contiguous())
+        # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): rows that wide
+        # already and contiguous (as the probabilistic finish's backward writes them) are read as they are
+        copy = width > grad_lin.shape[-1] or not grad_lin.is_contiguous()
+        if not in_kernel:
+            padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1]))
+                      if width > grad_lin.shape[-1] else grad_lin.contiguous())
+        else:
+            padded = _empty(grad_lin, *grad_lin.shape[:2], width) if copy else grad_lin
+            _backward_inputs(grad_lin, padded.view(-1, width) if copy else None, geometry, rows)
         _warp.launch(
             _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
@@ -515,6 +523,8 @@ def _splat_backward(
         return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
     # read by two kernels: compact a broadcast or channel-strided gradient once here rather than in each launch
     grad_lin = _warp.dense_rows(grad_lin)
+    if in_kernel:
+        _backward_inputs(grad_lin, None, geometry, rows)
     fused = _fuses_feature_grad(feats)
     _warp.launch(
         _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype), threads,
@@ -531,6 +541,25 @@ def _splat_backward(
             summed=summed[2:3],
         )
     return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
+
+
+def _backward_inputs_in_kernel(t: torch.Tensor) -> bool:
+    """Whether the splat backward's sums are zeroed, and the output gradient's rows padded, by one launch of
+    ``backward_kernels.backward_inputs_kernel`` (the GPU: one launch where torch would issue up to four, while
+    the kernels wait for them), or by torch (the CPU, whose fills and copies run on every core)."""
+    return t.device.type != "cpu"
+
+
+def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros_a: torch.Tensor,
+                     zeros_b: torch.Tensor) -> None:
+    """``backward_kernels.backward_inputs_kernel``: ``grad_lin [B, V, C]`` written into ``rows [B V, P]`` (padded
+    with zeros; None: no rows), and the flat ``zeros_a``, ``zeros_b`` zeroed."""
+    rows = grad_lin.new_empty(0, 1) if rows is None else rows
+    total = max(rows.numel(), zeros_a.numel(), zeros_b.numel())
+    if total > 0:
+        threads = min(total, _warp.grid_stride_threads(grad_lin))
+        _warp.launch(_warp.concrete_kernel(R.backward_inputs_kernel, grad_lin.dtype), threads,
+                     [grad_lin, rows, threads, zeros_a, zeros_b], like=grad_lin)
 
 
 # ----------------------------------------------------------------------------------------------------
