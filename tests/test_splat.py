@@ -401,13 +401,13 @@ def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):
                  rtol=1e-5, atol=1e-4, what="inverse covariance")  # entries reach 1 / 0.1^2 = 100 (float32)
     radius = s.detach().amax(-1).reshape(n)
     valid = torch.ones(n, dtype=torch.bool, device=device)
-    box, chunk_end = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
-                                    ODD.voxel_size, list(ODD.shape), 7)
+    box, got_chunks = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
+                                     ODD.voxel_size, list(ODD.shape), 7)
     lo, size = ref.support_boxes(m.detach().reshape(n, 3).cpu(), inv.cpu(), radius.cpu(), ODD, "cube", 3.0)
     assert torch.equal(box[:, :3].long().cpu() * (size > 0), lo * (size > 0))
     assert torch.equal(box[:, 3:].long().cpu(), size)
     chunks = (size.prod(-1) + 6) // 7
-    assert torch.equal(chunk_end.cpu(), torch.cumsum(chunks, 0))
+    assert torch.equal(got_chunks.cpu(), chunks)
 
 
 def test_empty_and_outside(device):
@@ -735,13 +735,14 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
     real = ops._gather
 
     def spy(*args):
-        lin, log_t, scatter_end = real(*args)
-        seen["args"], seen["scatter_end"] = args, scatter_end
-        return lin, log_t, scatter_end
+        lin, log_t, chunk_end, scatter_end = real(*args)
+        seen["args"], seen["chunk_end"], seen["scatter_end"] = args, chunk_end, scatter_end
+        return lin, log_t, chunk_end, scatter_end
 
     monkeypatch.setattr(ops, "_gather", spy)
     splat_gaussians(m, s, r, a, f, grid, algorithm="gather")
-    means, inv_cov, feats, geo, box, chunk_end, batch, grid_arg, shape, with_log, tile, max_tiles, _ = seen["args"]
+    means, inv_cov, feats, geo, box, chunks, batch, grid_arg, shape, with_log, tile, max_tiles, _ = seen["args"]
+    assert torch.equal(seen["chunk_end"], torch.cumsum(chunks, 0))
     tiles_axis = [-(-n // tile) for n in shape]
     want = _tiles_of_boxes(box.cpu(), tile, K, tiles_axis)
     binned = [len(t) <= max_tiles for t in want]
@@ -753,7 +754,7 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
     from stgs_kernels import _warp
     from stgs_kernels.splat import gather_kernels as G
 
-    binning = [box, chunk_end, int(K), grid_arg, int(tile), int(max_tiles)]
+    binning = [box, chunks, int(K), grid_arg, int(tile), int(max_tiles)]
     bins = _warp.concrete_kernel(G.tile_bins_kernel, means.dtype)
     lists = torch.full((B * K * max_tiles,), -7, dtype=torch.int32, device=box.device)
     cursor = torch.zeros_like(count)
@@ -767,7 +768,7 @@ def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypat
         for k in range(int(end[t] - count[t]), int(end[t])):
             got[int(lists[k])].append(t)
     assert (lists[int(end[-1]):] == -7).all(), "written past the lists' total"
-    chunks = torch.diff(chunk_end.cpu(), prepend=chunk_end.new_zeros(1).cpu())
+    chunks = chunks.cpu()
     for n in range(B * K):
         if binned[n]:
             assert sorted(got[n]) == want[n], f"Gaussian {n}"

@@ -237,6 +237,10 @@ def _splat_support(
     shape: Sequence[int],
     chunk_size: int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``box [N, 6]`` int32 (each Gaussian's box of voxels: first cell, extent) and ``chunks [N]`` int64 (its work
+    items of ``chunk_size`` voxels; 0 for a dropped Gaussian or one outside the grid) from ``support_kernel``; the
+    chunks' prefix sum, which the scattering and backward kernels walk, is taken where the forward needs it
+    (:func:`_splat_forward`)."""
     n = means.shape[0]
     box = _empty_index(means, torch.int32, n, 6)
     chunks = _empty_index(means, torch.int64, n)
@@ -260,7 +264,7 @@ def _splat_support(
             ],
             like=means,
         )
-    return box, torch.cumsum(chunks, 0)
+    return box, chunks
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -293,7 +297,7 @@ def _splat_forward(
     feats: torch.Tensor,
     geo_opacity: torch.Tensor,
     box: torch.Tensor,
-    chunk_end: torch.Tensor,
+    chunks: torch.Tensor,
     batch: int,
     origin: Sequence[float],
     voxel: float,
@@ -303,21 +307,23 @@ def _splat_forward(
     tile: int,
     max_tiles: int,
     channels: int,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``lin [batch, X*Y*Z, channels]`` and ``log_t [batch, X*Y*Z]`` from the weights ``feats [N, P]`` (their first
-    ``channels`` channels; :func:`weight_width`). ``tile`` 0: every Gaussian scattered with atomics
-    (``scatter_kernels.splat_forward_kernel``); ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis,
-    Gaussians meeting more than ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``lin [batch, X*Y*Z, channels]``, ``log_t [batch, X*Y*Z]`` and the prefix sum ``chunk_end [N]`` of the chunk
+    counts ``chunks`` (:func:`_splat_support`) from the weights ``feats [N, P]`` (their first ``channels`` channels;
+    :func:`weight_width`). ``tile`` 0: every Gaussian scattered with atomics (``scatter_kernels.splat_forward_kernel``);
+    ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis, Gaussians meeting more than
+    ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
     n = feats.shape[0]
     num_voxels = shape[0] * shape[1] * shape[2]
     if n == 0:
-        return feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels)
+        return (feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels),
+                torch.cumsum(chunks, 0))
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
-    scatter_end = chunk_end
     if tile > 0:
-        lin, log_t, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape,
-                                          with_log, tile, max_tiles, channels)
+        lin, log_t, chunk_end, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid,
+                                                     shape, with_log, tile, max_tiles, channels)
     else:
+        chunk_end = scatter_end = torch.cumsum(chunks, 0)
         lin = feats.new_zeros(batch, num_voxels, channels)
         log_t = feats.new_zeros(batch, num_voxels)
     groups = _channel_groups(feats, channels)
@@ -346,7 +352,7 @@ def _splat_forward(
         split="first",
         summed=("lin", "log_t"),
     )
-    return lin, log_t
+    return lin, log_t, chunk_end
 
 
 def _scatter_threads(feats: torch.Tensor, scatter_end: torch.Tensor, chunk_size: int, voxels: int) -> int:
@@ -388,10 +394,12 @@ def weight_width(channels: int) -> int:
     return gather_blocks(channels) * G.gather_block(channels)
 
 
-def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, shape, with_log, tile, max_tiles,
+def _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid, shape, with_log, tile, max_tiles,
             channels):
     """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin`` (``channels`` channels),
-    ``log_t`` (every element stored) and the chunk prefix sum of the Gaussians left to the scatter."""
+    ``log_t`` (every element stored), the prefix sum of the chunk counts ``chunks`` and that of the Gaussians left
+    to the scatter. Both prefix sums are taken after the summing kernel is queued: the binning reads the counts
+    themselves, so the kernels that fill most of the forward's GPU time do not wait for them."""
     n = feats.shape[0]
     n_tiles = num_tiles(shape, tile, batch)
     dev = feats.device
@@ -400,7 +408,7 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
     large_chunks = torch.empty(n, dtype=torch.int64, device=dev)
     lists = torch.empty(n * max_tiles, dtype=torch.int32, device=dev)
     bins = _warp.concrete_kernel(G.tile_bins_kernel, means.dtype)
-    binning = [box, chunk_end, n // batch, grid, int(tile), int(max_tiles)]
+    binning = [box, chunks, n // batch, grid, int(tile), int(max_tiles)]
     _warp.launch(bins, n, [*binning, 0, tile_count, tile_count, cursor, large_chunks, lists], like=feats)
     tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
     _warp.launch(bins, n, [*binning, 1, tile_count, tile_end, cursor, large_chunks, lists], like=feats)
@@ -415,7 +423,7 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunk_end, batch, grid, sha
         like=feats,
         split="first",  # every output element stored by one thread: on the CPU, ranges of voxels on every core
     )
-    return lin, log_t, torch.cumsum(large_chunks, 0)
+    return lin, log_t, torch.cumsum(chunks, 0), torch.cumsum(large_chunks, 0)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -615,11 +623,11 @@ def _splat_grid(
     weights, geo, valid = _gaussian_weights(opacities.reshape(n), features.reshape(n, C), norm.reshape(-1),
                                             flags.reshape(-1), more, probabilistic,
                                             probabilistic and opacity_in_geometry)
-    box, chunk_end = _splat_support(m, a, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape,
-                                    chunk_size)
+    box, chunks = _splat_support(m, a, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape,
+                                 chunk_size)
     width = C + 2 if probabilistic else C
-    lin, log_t = _splat_forward(m, a, weights, geo, box, chunk_end, B, origin, voxel, shape, chunk_size,
-                                probabilistic, tile, max_tiles, width)
+    lin, log_t, chunk_end = _splat_forward(m, a, weights, geo, box, chunks, B, origin, voxel, shape, chunk_size,
+                                           probabilistic, tile, max_tiles, width)
     if not probabilistic:  # (no log-transmittance: its buffer is not kept)
         return (lin, lin.new_empty(0), lin.new_empty(0), lin.new_empty(0), weights, geo, valid, box, chunk_end)
     saved = (log_t, weights, geo, valid, box, chunk_end)

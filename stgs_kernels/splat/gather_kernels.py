@@ -65,7 +65,7 @@ def tiles_met(box: wp.array2d(dtype=wp.int32), n: int, tile: int):
 @wp.kernel(enable_backward=False)
 def tile_bins_kernel(
     box: wp.array2d(dtype=wp.int32),
-    chunk_end: wp.array(dtype=wp.int64),
+    chunks: wp.array(dtype=wp.int64),
     gaussians_per_batch: int,
     grid: Any,
     tile: int,
@@ -78,16 +78,14 @@ def tile_bins_kernel(
     lists: wp.array(dtype=wp.int32),
 ):
     """Both passes of the binning, one thread per Gaussian. ``fill == 0``: count a binned Gaussian in every tile
-    its box meets (``tile_count``), and write every Gaussian's ``large_chunks``. ``fill == 1`` (``tile_end`` the
+    its box meets (``tile_count``), and write every Gaussian's ``large_chunks`` (its ``chunks``, the count of its
+    work items, where it is left to the scatter, else 0). ``fill == 1`` (``tile_end`` the
     inclusive prefix sum of the counts): list a binned Gaussian in every tile its box meets, at the next free
     place of that tile's list (``cursor`` counts them from 0). Arrays a pass does not use may be empty."""
     n = wp.tid()
     rx, ry, rz, count = tiles_met(box, n, tile)
     if fill == 0:
-        chunks = chunk_end[n]
-        if n > 0:
-            chunks = chunks - chunk_end[n - 1]
-        large_chunks[n] = wp.where(count > max_tiles, chunks, wp.int64(0))
+        large_chunks[n] = wp.where(count > max_tiles, chunks[n], wp.int64(0))
     if count > 0 and count <= max_tiles:
         nt = tiles_per_axis(grid, tile)
         b = n / gaussians_per_batch
