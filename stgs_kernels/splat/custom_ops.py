@@ -709,16 +709,20 @@ def _splat_grid_setup(ctx, inputs, output):
     (means, inv_cov, opacities, features, norm, _radius, _flags, _more, _fallback, probabilistic, opacity_in_geometry,
      _support, _sigma, _min_cube, origin, voxel, shape, chunk_size, _tile, _max_tiles, eps) = inputs
     ctx.save_for_backward(means, inv_cov, opacities, features, norm, *output[2:])
+    # what only the backward reads: without gradients of their own they come back from the saved tensors with no
+    # autograd history, so the backward op's tensor list takes them as they are (one that needs gradients would
+    # send the call through torch's dispatcher, see _dispatch._eager)
+    ctx.mark_non_differentiable(*output[3:])
     ctx.args = (probabilistic, opacity_in_geometry, origin, voxel, shape, chunk_size, eps)
     ctx.num_more = len(_more)
     ctx.set_materialize_grads(False)  # the unread outputs' gradients stay None, not zeros
 
 
 def _splat_grid_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
-    means, inv_cov, opacities, features, norm, *saved = ctx.saved_tensors
-    # the saved outputs come back with their autograd history; a tensor list that needs gradients would send the
-    # call through torch's dispatcher (see _dispatch._eager), and the backward does not differentiate them
-    saved = [t.detach() for t in saved]
+    means, inv_cov, opacities, features, norm, sums, *saved = ctx.saved_tensors
+    # the sums come back with their autograd history (the others have none, see _splat_grid_setup), which the
+    # backward does not differentiate
+    saved = [sums.detach(), *saved]
     none = means.new_empty(0)
     geometry, go, gf, gn = _splat_grid_backward(
         none if grad_out is None else grad_out, none if grad_occupancy is None else grad_occupancy,
