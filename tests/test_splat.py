@@ -141,10 +141,11 @@ def test_backward_inputs_either_way_against_reference(device, mode, channels, in
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_backward_inputs_kernel_against_torch(device, dtype):
+def test_backward_inputs_kernel_against_torch(device, dtype, monkeypatch):
     """``backward_inputs_kernel`` stores every element: poisoned rows become the gradient padded with zeros (a
     contiguous gradient, a channel-strided one, a broadcast one, batches of 1 and 3, no padding to add), poisoned
-    sums become zeros (of lengths around and past its thread count), and no rows leave the rows alone."""
+    sums become zeros (each of the three outputs the longest once), and no rows leave the rows alone; the same
+    through torch, which takes outputs past the kernel's bound."""
     from stgs_kernels.splat import custom_ops as ops
 
     gen = torch.Generator().manual_seed(5)
@@ -156,15 +157,21 @@ def test_backward_inputs_kernel_against_torch(device, dtype):
         elif layout == "broadcast":
             grad = torch.randn((), generator=gen, dtype=dtype).expand(B, V, C)
         grad = grad.to(device)
-        rows = torch.full((B * V, P), float("nan"), dtype=dtype, device=device)
-        threads = ops._warp.grid_stride_threads(grad)
-        sums_a = torch.full((threads + 3,), float("nan"), dtype=dtype, device=device)
-        sums_b = torch.full((5,), float("nan"), dtype=dtype, device=device)
-        ops._backward_inputs(grad, rows, sums_a, sums_b)
-        want = torch.nn.functional.pad(grad.reshape(B * V, C), (0, P - C))
-        assert torch.equal(rows, want), (B, V, C, P, layout)
-        assert (sums_a == 0).all() and (sums_b == 0).all()
-        ops._backward_inputs(grad, None, sums_a[:0], sums_b)
+        for limit in (ops.MAX_INPUT_ELEMENTS, 3):  # the kernel, and torch past its bound
+            monkeypatch.setattr(ops, "MAX_INPUT_ELEMENTS", limit)
+            rows = torch.full((B, V, P), float("nan"), dtype=dtype, device=device)
+            # the longest output sets the thread count: rows, then each of the sums
+            for n_a, n_b in [(3, 5), (B * V * P, 2), (1, B * V * P + 7)]:
+                sums_a = torch.full((n_a,), float("nan"), dtype=dtype, device=device)
+                sums_b = torch.full((n_b,), float("nan"), dtype=dtype, device=device)
+                ops._backward_inputs(grad, rows, sums_a, sums_b)
+                want = torch.nn.functional.pad(grad, (0, P - C))
+                assert torch.equal(rows, want), (B, V, C, P, layout, limit)
+                assert (sums_a == 0).all() and (sums_b == 0).all(), (n_a, n_b, limit)
+                rows.fill_(float("nan"))
+            sums_b.fill_(float("nan"))
+            ops._backward_inputs(grad, None, sums_a[:0], sums_b)
+            assert (sums_b == 0).all() and rows.isnan().all(), "no rows: only the sums are written"
     empty = torch.empty(0, dtype=dtype, device=device)
     ops._backward_inputs(torch.empty(1, 0, 3, dtype=dtype, device=device), None, empty, empty)  # nothing to do
 

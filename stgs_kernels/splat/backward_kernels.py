@@ -114,39 +114,32 @@ def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None
 def backward_inputs_kernel(
     grad_lin: wp.array3d(dtype=Any),
     rows: wp.array2d(dtype=Any),
-    num_threads: int,
     zeros_a: wp.array(dtype=Any),
     zeros_b: wp.array(dtype=Any),
 ):
-    """What the backward kernels start from, in one launch: ``rows [B V, P]`` (unless it is empty), the output
-    gradient ``grad_lin [B, V, C]`` (any strides, ``C <= P``) as contiguous rows padded with zeros to ``P``, and
-    ``zeros_a``, ``zeros_b`` (flat) zeroed, the sums the kernels add into. Element i of each output is stored by
-    thread ``i % num_threads``, neighbouring threads storing neighbouring elements (grid stride, 64-bit indices)."""
-    tid = wp.int64(wp.tid())
-    step = wp.int64(num_threads)
-    zero = rows.dtype(0.0)
-    width = wp.int64(rows.shape[1])
-    voxels = wp.int64(grad_lin.shape[1])
-    channels = wp.int64(grad_lin.shape[2])
-    i = tid
-    total = wp.int64(rows.shape[0]) * width
-    while i < total:
-        r = i / width
-        j = i - r * width
-        value = zero
-        if j < channels:
-            b = r / voxels
-            value = grad_lin[int(b), int(r - b * voxels), int(j)]
-        rows[int(r), int(j)] = value
-        i += step
-    i = tid
-    while i < wp.int64(zeros_a.shape[0]):
-        zeros_a[int(i)] = zero
-        i += step
-    i = tid
-    while i < wp.int64(zeros_b.shape[0]):
-        zeros_b[int(i)] = zero
-        i += step
+    """What the backward kernels start from, in one launch: ``rows [B V, P / 4]`` 4-vectors (unless it is empty),
+    the output gradient ``grad_lin [B, V, C]`` (any strides, ``C <= P``) as contiguous rows padded with zeros to
+    ``P``, and ``zeros_a``, ``zeros_b`` (flat) zeroed, the sums the kernels add into. Thread i stores 4-vector i of
+    ``rows`` (row-major: neighbouring threads store neighbouring 16 bytes) and element i of each of the others;
+    the launch has as many threads as the largest of them has elements (fewer than 2^31)."""
+    i = wp.tid()
+    quads = rows.shape[1]
+    if i < rows.shape[0] * quads:
+        r = i / quads
+        c = (i - r * quads) * 4
+        voxels = grad_lin.shape[1]
+        b = r / voxels
+        v = r - b * voxels
+        channels = grad_lin.shape[2]
+        value = type(rows[0, 0])()
+        for k in range(4):
+            if c + k < channels:
+                value[k] = grad_lin[b, v, c + k]
+        rows[r, c / 4] = value
+    if i < zeros_a.shape[0]:
+        zeros_a[i] = zeros_a.dtype(0.0)
+    if i < zeros_b.shape[0]:
+        zeros_b[i] = zeros_b.dtype(0.0)
 
 
 splat_backward_rows_kernel = _splat_backward_rows_kernel(GATHER_BLOCK, "splat_backward_rows_kernel")
@@ -175,8 +168,8 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         register(backward_inputs_kernel, scalar,
-                 {"grad_lin": wp.array3d(dtype=scalar), "rows": wp.array2d(dtype=scalar), "zeros_a": a1,
-                  "zeros_b": a1})
+                 {"grad_lin": wp.array3d(dtype=scalar), "rows": wp.array2d(dtype=wp.types.vector(4, scalar)),
+                  "zeros_a": a1, "zeros_b": a1})
     register_row_kernels(ROW_KERNELS.values())
 
 

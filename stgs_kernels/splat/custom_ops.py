@@ -522,7 +522,7 @@ def _splat_backward(
                       if width > grad_lin.shape[-1] else grad_lin.contiguous())
         else:
             padded = _empty(grad_lin, *grad_lin.shape[:2], width) if copy else grad_lin
-            _backward_inputs(grad_lin, padded.view(-1, width) if copy else None, geometry, rows)
+            _backward_inputs(grad_lin, padded if copy else None, geometry, rows)
         _warp.launch(
             _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
@@ -558,16 +558,25 @@ def _backward_inputs_in_kernel(t: torch.Tensor) -> bool:
     return t.device.type != "cpu"
 
 
+# the most elements backward_inputs_kernel stores per output (a thread each, 32-bit indices); more go through torch
+MAX_INPUT_ELEMENTS = 2 ** 31 - 1
+
+
 def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros_a: torch.Tensor,
                      zeros_b: torch.Tensor) -> None:
-    """``backward_kernels.backward_inputs_kernel``: ``grad_lin [B, V, C]`` written into ``rows [B V, P]`` (padded
-    with zeros; None: no rows), and the flat ``zeros_a``, ``zeros_b`` zeroed."""
-    rows = grad_lin.new_empty(0, 1) if rows is None else rows
-    total = max(rows.numel(), zeros_a.numel(), zeros_b.numel())
-    if total > 0:
-        threads = min(total, _warp.grid_stride_threads(grad_lin))
-        _warp.launch(_warp.concrete_kernel(R.backward_inputs_kernel, grad_lin.dtype), threads,
-                     [grad_lin, rows, threads, zeros_a, zeros_b], like=grad_lin)
+    """``grad_lin [B, V, C]`` written into ``rows [B, V, P]`` (contiguous, ``P`` a multiple of 4 and ``>= C``),
+    padded with zeros (None: no rows), and the flat ``zeros_a``, ``zeros_b`` zeroed: by
+    ``backward_kernels.backward_inputs_kernel``, or by torch where an output has more elements than it takes."""
+    rows = grad_lin.new_empty(0, 4) if rows is None else rows.view(-1, rows.shape[-1])
+    total = max(rows.numel() // 4, zeros_a.numel(), zeros_b.numel())
+    if total > MAX_INPUT_ELEMENTS:
+        if rows.numel():
+            rows.view(grad_lin.shape[:2] + (-1,)).zero_()[..., :grad_lin.shape[-1]].copy_(grad_lin)
+        zeros_a.zero_()
+        zeros_b.zero_()
+    elif total > 0:
+        _warp.launch(_warp.concrete_kernel(R.backward_inputs_kernel, grad_lin.dtype), total,
+                     [grad_lin, rows, zeros_a, zeros_b], like=grad_lin)
 
 
 # ----------------------------------------------------------------------------------------------------
