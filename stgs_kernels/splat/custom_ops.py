@@ -464,9 +464,11 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     grad_log_t = _empty(log_t, log_t.shape[0])
     if lin.shape[0] > 0:
         dt = lin.dtype
-        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt), lin.shape[0],
+        per_thread = _finish_channels(lin, width)
+        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt),
+                     lin.shape[0] * -(-width // per_thread),
                      [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
-                      _warp.dense_rows(grad_sums), 0, grad_lin, grad_log_t], like=lin, split="first")
+                      _warp.dense_rows(grad_sums), per_thread, 0, grad_lin, grad_log_t], like=lin, split="first")
     return grad_lin, grad_log_t
 
 

@@ -62,6 +62,7 @@ def probabilistic_finish_backward_kernel(
     grad_occupancy: wp.array(dtype=Any),
     grad_semantics: wp.array2d(dtype=Any),
     grad_sums: wp.array2d(dtype=Any),
+    per_thread: int,
     first: int,
     grad_lin: wp.array2d(dtype=Any),
     grad_log_t: wp.array(dtype=Any),
@@ -70,32 +71,38 @@ def probabilistic_finish_backward_kernel(
     ``sum p > eps``, ``d (sum p c) = d semantics / sum p`` and ``d sum p = -sum_c d semantics_c (sum p c) /
     (sum p)^2``; zero elsewhere and for the ``sum g`` channel. Where ``grad_sums`` (``[V, C + 2]``, the gradient
     the sums themselves get, as outputs; or empty) is given, it is added. ``grad_lin`` may be wider than the
-    ``C + 2`` sums (the splat backward's padded rows): its channels past them are stored as zeros. A thread per
-    voxel, voxel ``wp.tid() + first``."""
-    v = wp.tid() + first
+    ``C + 2`` sums (the splat backward's padded rows): its channels past them are stored as zeros. Thread ``tid``
+    -> (voxel, block of ``per_thread`` of ``grad_lin``'s channels), the block fastest, as in the forward: with one
+    channel per thread (the GPU) neighbouring threads read and write neighbouring elements of a voxel's rows;
+    with all of them (the CPU) a thread does its whole voxel. The thread whose block holds channel C sums over
+    every channel for ``d sum p``; the first block's thread writes ``d log_t``. Thread i is ``wp.tid() +
+    first``."""
+    tid = wp.tid() + first
     n_chan = grad_semantics.shape[1]
+    width = grad_lin.shape[1]
+    blocks = (width + per_thread - 1) / per_thread
+    v = tid / blocks
+    c0 = (tid - v * blocks) * per_thread
+    c1 = wp.min(c0 + per_thread, width)
     zero = type(eps)(0.0)
     one = type(eps)(1.0)
-    grad_log_t[v] = -wp.exp(log_t[v]) * grad_occupancy[v]
+    if c0 == 0:
+        grad_log_t[v] = -wp.exp(log_t[v]) * grad_occupancy[v]
     den = lin[v, n_chan]
-    gden = zero
-    if den > eps:
-        inv = one / den
-        for c in range(n_chan):
+    counts = den > eps
+    inv = wp.where(counts, one / den, zero)
+    added = grad_sums.shape[0] > 0
+    for c in range(c0, c1):
+        g = zero
+        if c < n_chan:
             g = grad_semantics[v, c] * inv
-            grad_lin[v, c] = g
-            gden -= g * lin[v, c]
-        gden *= inv
-    else:
-        for c in range(n_chan):
-            grad_lin[v, c] = zero
-    grad_lin[v, n_chan] = gden
-    grad_lin[v, n_chan + 1] = zero
-    if grad_sums.shape[0] > 0:
-        for c in range(n_chan + 2):
-            grad_lin[v, c] = grad_lin[v, c] + grad_sums[v, c]
-    for c in range(n_chan + 2, grad_lin.shape[1]):
-        grad_lin[v, c] = zero
+        elif c == n_chan and counts:
+            for k in range(n_chan):
+                g -= grad_semantics[v, k] * lin[v, k]
+            g *= inv * inv
+        if added and c < n_chan + 2:
+            g += grad_sums[v, c]
+        grad_lin[v, c] = g
 
 
 def _register_overloads() -> None:
@@ -108,6 +115,6 @@ def _register_overloads() -> None:
                   "semantics": a2})
         register(probabilistic_finish_backward_kernel, scalar,
                  {"lin": a2, "log_t": a1, "eps": scalar, "grad_occupancy": a1, "grad_semantics": a2,
-                  "grad_sums": a2, "grad_lin": a2, "grad_log_t": a1})
+                  "grad_sums": a2, "per_thread": int, "grad_lin": a2, "grad_log_t": a1})
 
 _register_overloads()
