@@ -23,7 +23,9 @@ Rows (B = 1, nuScenes sizes: 200 x 200 x 16 voxels of 0.5 m, 18 channels; ``--sm
   subm       submanifold conv 128 -> 128, kernel 5, 25,600 Gaussians in distinct voxels, rulebook built per call
 Each impl: forward (no grad) and forward+backward medians (CUDA events), peak memory above the inputs, and
 its agreement with the peer: ``max |ours - peer| / max |peer|`` for the output(s) and every input gradient,
-from one call of each on the same inputs and output gradients.
+from one call of each on the same inputs and output gradients. ``--host-profile DIR`` and ``--timeline DIR`` write
+where each impl's time goes: cProfile and kernel tables, and a traced call's host ops, launches and GPU kernels in
+time order with the GPU's idle time in it.
 """
 
 from __future__ import annotations
@@ -136,10 +138,11 @@ def run_with_grads(fn, wrt, grads):
     return outs, got
 
 
-# set by --host-profile: where each impl's host and kernel profiles are written; by --profiler-range: the impls
+# set by --host-profile: where each impl's host and kernel profiles are written; by --timeline: where each impl's
+# call timelines are written; by --profiler-range: the impls
 # given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays, of
 # the calls left in "pending" until every row's eager timing and agreement are done
-PROFILE = {"dir": None, "range": (), "graphs": False, "pending": []}
+PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None}
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -162,6 +165,9 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
             profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.txt"))
             if device.type == "cuda":
                 profile_kernels(call, device, os.path.join(PROFILE["dir"], f"{label}.{kind}.kernels.txt"))
+    if PROFILE["timeline"] and label:
+        for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+            timeline(call, device, os.path.join(PROFILE["timeline"], f"{label}.{kind}.timeline.txt"))
     return row
 
 
@@ -251,6 +257,73 @@ def profile_host(fn, device, path, calls=30) -> None:
     os.makedirs(os.path.dirname(path), exist_ok=True)
     with open(path, "w") as fh:
         fh.write(f"{calls} calls, {wall:.3f} ms per call under the profiler\n{out.getvalue()}")
+
+
+# the trace events a timeline lists: host ops, CUDA runtime and driver calls (the launches), and the GPU's work
+TIMELINE_CATEGORIES = ("cpu_op", "user_annotation", "cuda_runtime", "cuda_driver", "kernel", "gpu_memcpy",
+                       "gpu_memset")
+GPU_CATEGORIES = ("kernel", "gpu_memcpy", "gpu_memset")
+
+
+def timeline_lines(events: list, marker: str = "timeline_call") -> list:
+    """A chrome trace's events (``traceEvents``) of the call annotated ``marker`` in time order, as text lines: the
+    call's length and how long the GPU sat idle between its start and the GPU's last work for it (host-bound
+    calls: the GPU waiting for the host), then one line per event, ``start duration thread category name`` in
+    microseconds from the call's start (the GPU's work listed up to its end, after the host's call returns)."""
+    calls = [e for e in events if e.get("ph") == "X" and e.get("name") == marker and e.get("cat") == "user_annotation"]
+    if not calls:
+        return [f"no event named {marker!r} in the trace"]
+    call = max(calls, key=lambda e: e["ts"])
+    t0, t1 = call["ts"], call["ts"] + call["dur"]
+    gpu = sorted((e for e in events if e.get("ph") == "X" and e.get("cat") in GPU_CATEGORIES and e["ts"] >= t0),
+                 key=lambda e: e["ts"])
+    # the GPU's work for this call: what starts before the host's call ends, and what follows it back to back
+    mine, end = [], t0
+    for e in gpu:
+        if e["ts"] > t1 and e["ts"] > end + 1000:
+            break
+        mine.append(e)
+        end = max(end, e["ts"] + e["dur"])
+    busy, covered = 0.0, t0
+    for e in mine:
+        start, stop = max(e["ts"], covered), e["ts"] + e["dur"]
+        if stop > start:
+            busy += stop - start
+            covered = stop
+    last = max(t1, end)
+    shown = sorted((e for e in events if e.get("ph") == "X" and e.get("cat") in TIMELINE_CATEGORIES
+                    and t0 <= e["ts"] <= last), key=lambda e: e["ts"])
+    lines = [f"call {call['dur']:.1f} us on the host; GPU work ends at {end - t0:.1f} us, busy {busy:.1f} us, "
+             f"idle {end - t0 - busy:.1f} us before it", "   start us      dur us  thread  category        name"]
+    for e in shown:
+        lines.append(f"{e['ts'] - t0:10.1f} {e['dur']:11.1f}  {str(e.get('tid'))[-6:]:>6}  {e['cat']:<15} "
+                     f"{str(e['name'])[:100]}")
+    return lines
+
+
+def timeline(fn, device, path) -> None:
+    """:func:`timeline_lines` of one warm call of ``fn`` traced by torch.profiler (host and, on CUDA, GPU
+    activity), written to ``path``."""
+    import tempfile
+
+    from torch.profiler import ProfilerActivity, profile
+
+    cuda = device.type == "cuda"
+    sync = (lambda: torch.cuda.synchronize(device)) if cuda else (lambda: None)
+    fn()
+    sync()
+    with profile(activities=[ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if cuda else [])) as prof:
+        with torch.profiler.record_function("timeline_call"):
+            fn()
+        sync()
+    with tempfile.TemporaryDirectory() as d:
+        trace = os.path.join(d, "trace.json")
+        prof.export_chrome_trace(trace)
+        with open(trace) as fh:
+            events = json.load(fh)["traceEvents"]
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path, "w") as fh:
+        fh.write("\n".join(timeline_lines(events)) + "\n")
 
 
 def relative_error(ours: torch.Tensor, peer: torch.Tensor) -> float:
@@ -553,6 +626,9 @@ def main(argv=None):
                    help="print the Markdown table of an earlier run's JSON and exit (nothing is timed)")
     p.add_argument("--host-profile", default=None,
                    help="a folder for a cProfile of each impl's calls and, on CUDA, its kernel table")
+    p.add_argument("--timeline", default=None, metavar="DIR",
+                   help="a folder for each impl's timeline of one warm call of each kind: its host ops, launches and "
+                        "GPU kernels in time order, and how long the GPU sat idle in it")
     p.add_argument("--cuda-graphs", action="store_true",
                    help="also time each impl's calls as CUDA-graph replays (the kernels without the host's issuing)")
     p.add_argument("--profiler-range", default="", metavar="IMPLS",
@@ -571,6 +647,7 @@ def main(argv=None):
         print(markdown_table(results))
         return results
     PROFILE["dir"] = args.host_profile
+    PROFILE["timeline"] = args.timeline
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
     PROFILE["graphs"] = args.cuda_graphs
     # both switches change this process only

@@ -172,3 +172,32 @@ def test_markdown_table_puts_each_peer_beside_our_drop_in(tmp_path):
     path = tmp_path / "run.json"
     path.write_text(json.dumps(results))
     assert peers.main(["--from-json", str(path)]) == results
+
+
+def test_timeline_lists_the_call_in_order_and_the_gpu_idle_time():
+    """The marked call's events in time order from its start, the GPU's work up to its end (after the host
+    returns) and no further, and the idle time: the gaps before and between kernels, overlaps counted once."""
+    ev = [{"ph": "X", "cat": "user_annotation", "name": "timeline_call", "ts": 100.0, "dur": 50.0, "tid": 1},
+          {"ph": "X", "cat": "cpu_op", "name": "aten::empty", "ts": 105.0, "dur": 2.0, "tid": 1},
+          {"ph": "X", "cat": "cuda_driver", "name": "cuLaunchKernel", "ts": 110.0, "dur": 5.0, "tid": 1},
+          {"ph": "X", "cat": "kernel", "name": "k1", "ts": 120.0, "dur": 10.0, "tid": 7},
+          {"ph": "X", "cat": "kernel", "name": "k2", "ts": 125.0, "dur": 10.0, "tid": 7},  # overlaps k1
+          {"ph": "X", "cat": "kernel", "name": "k3", "ts": 160.0, "dur": 40.0, "tid": 7},  # after the host returns
+          {"ph": "X", "cat": "kernel", "name": "later", "ts": 5000.0, "dur": 1.0, "tid": 7},  # another call's
+          {"ph": "X", "cat": "cpu_op", "name": "before", "ts": 90.0, "dur": 1.0, "tid": 1},
+          {"ph": "i", "cat": "cpu_op", "name": "instant", "ts": 111.0}]
+    lines = peers.timeline_lines(ev)
+    # GPU work ends at 200 - 100 = 100 us; busy: 120-135 (15) + 160-200 (40) = 55; idle 45
+    assert lines[0].startswith("call 50.0 us") and "ends at 100.0 us, busy 55.0 us, idle 45.0 us" in lines[0]
+    names = [line.split()[-1] for line in lines[2:]]
+    assert names == ["timeline_call", "aten::empty", "cuLaunchKernel", "k1", "k2", "k3"]
+    assert lines[3].split()[:2] == ["5.0", "2.0"]
+    assert peers.timeline_lines(ev[1:]) == ["no event named 'timeline_call' in the trace"]
+
+
+def test_smoke_run_writes_timelines(tmp_path):
+    peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a", "--timeline", str(tmp_path)])
+    written = sorted(p.name for p in tmp_path.iterdir())
+    assert "additive_256_compat.fwd_bwd.timeline.txt" in written and "additive_256_compat.fwd.timeline.txt" in written
+    text = (tmp_path / "additive_256_compat.fwd_bwd.timeline.txt").read_text()
+    assert text.startswith("call ") and "splat_grid" in text
