@@ -518,13 +518,13 @@ def _splat_backward(
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
         # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): rows that wide
         # already and contiguous (as the probabilistic finish's backward writes them) are read as they are
-        copy = width > grad_lin.shape[-1] or not grad_lin.is_contiguous()
-        if not in_kernel:
-            padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1]))
-                      if width > grad_lin.shape[-1] else grad_lin.contiguous())
-        else:
+        if in_kernel:
+            copy = width > grad_lin.shape[-1] or not grad_lin.is_contiguous()
             padded = _empty(grad_lin, *grad_lin.shape[:2], width) if copy else grad_lin
             _backward_inputs(grad_lin, padded if copy else None, geometry, rows)
+        else:
+            padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1]))
+                      if width > grad_lin.shape[-1] else grad_lin.contiguous())
         _warp.launch(
             _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
