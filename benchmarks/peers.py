@@ -277,7 +277,8 @@ def timeline_lines(events: list, marker: str = "timeline_call") -> list:
     t0, t1 = call["ts"], call["ts"] + call["dur"]
     gpu = sorted((e for e in events if e.get("ph") == "X" and e.get("cat") in GPU_CATEGORIES and e["ts"] >= t0),
                  key=lambda e: e["ts"])
-    # the GPU's work for this call: what starts before the host's call ends, and what follows it back to back
+    # the GPU's work for this call: what starts before the host's call ends, then what starts within 1 ms of
+    # the GPU's last work for it (later work is another call's)
     mine, end = [], t0
     for e in gpu:
         if e["ts"] > t1 and e["ts"] > end + 1000:

@@ -210,10 +210,10 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
     grad_features = _empty(features, *features.shape)
     grad_norm = _empty(norm, norm.shape[0]) if probabilistic else torch.zeros_like(norm)
     if n > 0:
-        channels = features.shape[1]
-        per_thread = max(1, _weight_grad_channels(features, channels))
+        channels = features.shape[1]  # at least one (the public functions check)
+        per_thread = _weight_grad_channels(features, channels)
         _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype),
-                     n * max(1, -(-channels // per_thread)),
+                     n * -(-channels // per_thread),
                      [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
                       _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
                      like=features)

@@ -14,6 +14,16 @@ import warp as wp
 from .._overloads import SCALARS, register
 
 
+@wp.func
+def channel_block(tid: int, width: int, per_thread: int):
+    """Thread ``tid`` of a launch over rows of ``width`` channels cut into blocks of ``per_thread``, the block
+    fastest -> ``(row, c0, c1)``: its row and its channels ``c0 .. c1 - 1`` (a row has at least one block)."""
+    blocks = wp.max((width + per_thread - 1) / per_thread, 1)
+    row = tid / blocks
+    c0 = (tid - row * blocks) * per_thread
+    return row, c0, wp.min(c0 + per_thread, width)
+
+
 @wp.kernel(enable_backward=False)
 def probabilistic_finish_kernel(
     lin: wp.array2d(dtype=Any),
@@ -31,12 +41,8 @@ def probabilistic_finish_kernel(
     channels), the block fastest: with one channel per thread (the GPU) neighbouring threads read and write
     neighbouring elements of a voxel's row; with all C (the CPU) a thread does its whole voxel. The
     thread of each voxel's first block writes its occupancy. Thread i is ``wp.tid() + first``."""
-    tid = wp.tid() + first
     n_chan = semantics.shape[1]
-    blocks = (n_chan + per_thread - 1) / per_thread
-    v = tid / blocks
-    c0 = (tid - v * blocks) * per_thread
-    c1 = wp.min(c0 + per_thread, n_chan)
+    v, c0, c1 = channel_block(wp.tid() + first, n_chan, per_thread)
     one = type(eps)(1.0)
     if c0 == 0:
         occupancy[v] = one - wp.exp(log_t[v])
@@ -77,13 +83,8 @@ def probabilistic_finish_backward_kernel(
     with all of them (the CPU) a thread does its whole voxel. The thread whose block holds channel C sums over
     every channel for ``d sum p``; the first block's thread writes ``d log_t``. Thread i is ``wp.tid() +
     first``."""
-    tid = wp.tid() + first
     n_chan = grad_semantics.shape[1]
-    width = grad_lin.shape[1]
-    blocks = (width + per_thread - 1) / per_thread
-    v = tid / blocks
-    c0 = (tid - v * blocks) * per_thread
-    c1 = wp.min(c0 + per_thread, width)
+    v, c0, c1 = channel_block(wp.tid() + first, grad_lin.shape[1], per_thread)
     zero = type(eps)(0.0)
     one = type(eps)(1.0)
     if c0 == 0:

@@ -22,6 +22,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..constants import GAUSS_NORM_3D
+from .finish_kernels import channel_block
 
 
 # whether every value of row n of ``a`` is finite (True for an array of no columns)
@@ -132,16 +133,13 @@ def gaussian_weights_backward_kernel(
     would have each store of a warp land in another row; with all C (the CPU) a thread does its whole Gaussian.
     The thread of each Gaussian's first block also sums ``d loss / d w`` over every channel and writes the
     opacity's (and norm's) gradient."""
-    tid = wp.tid()
     n_chan = features.shape[1]
-    blocks = wp.max((n_chan + per_thread - 1) / per_thread, 1)
-    n = tid / blocks
-    c0 = (tid - n * blocks) * per_thread
+    n, c0, c1 = channel_block(wp.tid(), n_chan, per_thread)
     zero = opacities.dtype(0.0)
     ok = valid[n]
     a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)  # w = a s, so d w / d a = s
     w = a * s
-    for c in range(c0, wp.min(c0 + per_thread, n_chan)):
+    for c in range(c0, c1):
         grad_features[n, c] = wp.where(ok, w * grad_weights[n, c], zero)
     if c0 == 0:
         # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
