@@ -25,7 +25,7 @@ Variants (``default`` sets nothing):
   strided_feature_grad  the same for the sampling's gathered feature gradient (its gradient rows and sums)
   gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``BLOCKS_PER_SM``)
   gemm_tiles        the sparse conv's products by the tile GEMMs (``gemm_kernels``) on CUDA too, instead of
-                    ``pair_rows_kernels``' thread per 8 pairs and 4 channels
+                    ``pair_rows_kernels``' thread per 8 pairs and 8 channels
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.

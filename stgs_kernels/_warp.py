@@ -8,6 +8,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import os
+import sys
 import threading
 from typing import Optional
 
@@ -228,7 +229,8 @@ def launch(kernel, dim: int, inputs: list, like: torch.Tensor, adjoint: bool = F
     ``inputs`` (and ``adj_inputs``) mix torch tensors, passed zero-copy as arrays, and scalars. Outputs must be
     tensors allocated by the caller (never broadcast views). ``block_dim`` > 0 launches the kernel tiled:
     ``dim`` blocks of ``block_dim`` threads, ``wp.tid()`` = (block, lane); on the CPU a block is one thread
-    unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``). A tensor of the
+    unless ``wp.config.enable_cpu_blocks`` is set (the kernel must read ``wp.block_dim()``); an untiled launch
+    runs in blocks of the size its kernel's module declares (:func:`module_block_dim`). A tensor of the
     wrong rank or dtype for its argument, or a wrong number of arguments, raises ``TypeError``.
 
     ``split`` names the kernel's offset argument, for a kernel whose thread i is ``wp.tid() + first``
@@ -305,14 +307,22 @@ def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_
         _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record=False)
 
 
+@functools.lru_cache(maxsize=None)
+def module_block_dim(module) -> Optional[int]:
+    """The block size a Warp module's kernels launch with: the ``LAUNCH_BLOCK_DIM`` its Python module declares,
+    or None (Warp's default, 256). Warp builds a module once per block size, so one size per module is what
+    :func:`compile_kernels` and ``benchmarks/cuda_cache.py`` build ahead of time."""
+    return getattr(sys.modules.get(module.name), "LAUNCH_BLOCK_DIM", None)
+
+
 def _wp_launch(kernel, dim, args, adj, dev, stream, adjoint, block_dim, record: bool):
     """``wp.launch`` (``wp.launch_tiled`` for ``block_dim`` > 0) of packed arguments; with ``record`` the
-    launch is returned, not run."""
+    launch is returned, not run. An untiled launch runs in blocks of its module's size (:func:`module_block_dim`)."""
     if block_dim > 0:
         return wp.launch_tiled(kernel, dim=[dim], block_dim=block_dim, inputs=args, device=dev, stream=stream,
                                adjoint=adjoint, adj_inputs=adj, record_cmd=record)
     return wp.launch(kernel, dim=dim, inputs=args, device=dev, stream=stream, adjoint=adjoint, adj_inputs=adj,
-                     record_cmd=record)
+                     record_cmd=record, block_dim=module_block_dim(kernel.module))
 
 
 def _arguments(kernel, values: list, held: list) -> list:

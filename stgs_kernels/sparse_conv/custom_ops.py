@@ -97,7 +97,7 @@ def _blocks(like: torch.Tensor, items: int) -> int:
 
 
 def _row_products(src: torch.Tensor) -> bool:
-    """Whether the products run ``pair_rows_kernels`` (a thread per 8 pairs and 4 channels: on CUDA, where the
+    """Whether the products run ``pair_rows_kernels`` (a thread per 8 pairs and 8 channels: on CUDA, where the
     source rows are whole 4-vectors) rather than the tile GEMMs of ``gemm_kernels``."""
     return src.is_cuda and src.shape[1] % 4 == 0
 
@@ -111,11 +111,11 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
     if _row_products(src):
         w = weight.transpose(1, 2) if transpose else weight
         k3, c_src, c_dst = w.shape
-        if c_dst % 4:
-            w = torch.nn.functional.pad(w, (0, -c_dst % 4))
+        if c_dst % R.CHANNELS_PER_THREAD:
+            w = torch.nn.functional.pad(w, (0, -c_dst % R.CHANNELS_PER_THREAD))
         w = w.contiguous().reshape(k3 * c_src, -1)
         threads = min(_warp.grid_stride_threads(src), r.tile_offset.shape[0] * (G.PAIR_TILE // R.PAIRS_PER_THREAD)
-                      * (w.shape[1] // 4))
+                      * (w.shape[1] // R.CHANNELS_PER_THREAD))
         if threads > 0:
             _warp.launch(_warp.concrete_kernel(R.pair_products_rows_kernel, src.dtype), threads,
                          [src, gather, scatter, r.tile_offset, r.firsts[0], w, threads, out], like=src)

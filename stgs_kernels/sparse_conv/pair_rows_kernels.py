@@ -1,14 +1,16 @@
-"""Warp kernel of the submanifold convolution's products with a thread per (8 pairs, 4 output channels): the
+"""Warp kernel of the submanifold convolution's products with a thread per (8 pairs, 8 output channels): the
 CUDA products for channel counts that are multiples of 4, without shared-memory tiles.
 
 Same work as ``gemm_kernels.pair_products_kernel`` (``dst[scatter[p]] += src[gather[p]] @ W[o(p)]`` over the
-rulebook's pair tiles, each of one offset, ``tile_offset[t]``), split otherwise: a thread holds the 8 x 4 sums
-of 8 neighbouring pairs of one tile and 4 output channels in registers and walks the input channels 4 at a
-time, each step one 4-vector load of each of its 8 source rows and 4 of the weight's (the 32 threads of a warp
-take neighbouring channel groups of the same pairs: the row loads are one broadcast, the weight loads one
-contiguous read) for 128 multiply-adds. The sums are added to the destination rows atomically (other offsets'
-pairs hit the same rows). How many tiles are listed is read on the device; the threads stride over the
-(pairs, channels) work items of the listed tiles.
+rulebook's pair tiles, each of one offset, ``tile_offset[t]``), split otherwise: a thread holds the 8 x 8 sums
+of 8 neighbouring pairs of one tile and two groups of 4 output channels in registers, and walks the input
+channels 4 at a time, each step one 4-vector load of each of its 8 source rows and 8 of the weight's for 256
+multiply-adds. Its two channel groups are ``g`` and ``g + H`` of the weight's ``2 H`` 4-vector columns, so that
+the neighbouring threads of a warp (neighbouring ``g``, the same pairs) read neighbouring weight vectors and one
+broadcast of each source row. The sums are added to the destination rows atomically (other offsets' pairs hit
+the same rows). How many tiles are listed is read on the device; the threads stride over the (pairs, channels)
+work items of the listed tiles. Launched in blocks of ``LAUNCH_BLOCK_DIM`` threads: at the registers a thread
+holds, a multiprocessor fits more warps in blocks of 128 than of 256.
 """
 
 from __future__ import annotations
@@ -21,6 +23,8 @@ from .._overloads import SCALARS, register
 from .gemm_kernels import PAIR_TILE
 
 PAIRS_PER_THREAD = 8
+CHANNELS_PER_THREAD = 8  # two 4-vectors: the weight's columns come padded to a multiple of 8
+LAUNCH_BLOCK_DIM = 128
 
 _TP = wp.constant(PAIR_TILE)
 _GROUPS = wp.constant(PAIR_TILE // PAIRS_PER_THREAD)  # pair groups of a tile
@@ -39,24 +43,24 @@ def pair_products_rows_kernel(
 ):
     """dst[scatter[p], :] += src[gather[p], :] @ W[o] for the pairs p of every listed tile, o its offset.
 
-    ``src`` ``[N_src, C_src]`` read as 4-vectors (C_src a multiple of 4); ``weight`` ``[k^3 * C_src, G]``
-    4-vectors (offset o's ``[C_src, C_dst]`` block at rows ``o * C_src``, the columns zero-padded to ``G = ceil(C_dst
-    / 4)`` vectors); ``dst`` ``[N_dst, C_dst]`` scalars. The listed tiles are ``pair_first[k^3] / PAIR_TILE``.
-    Work item u (thread ``wp.tid()``, then every ``threads`` on) is channel group ``u % G`` of pair group
-    ``(u / G) % (PAIR_TILE / 8)`` of tile ``u / (G PAIR_TILE / 8)``. A -1 pair (padding) reads row 0 and is
-    not added."""
+    ``src`` ``[N_src, C_src]`` read as 4-vectors (C_src a multiple of 4); ``weight`` ``[k^3 * C_src, 2 H]``
+    4-vectors (offset o's ``[C_src, C_dst]`` block at rows ``o * C_src``, the columns zero-padded to ``8 H >=
+    C_dst``); ``dst`` ``[N_dst, C_dst]`` scalars. The listed tiles are ``pair_first[k^3] / PAIR_TILE``. Work item
+    u (thread ``wp.tid()``, then every ``threads`` on) is channel groups ``u % H`` and ``u % H + H`` of pair group
+    ``(u / H) % (PAIR_TILE / 8)`` of tile ``u / (H PAIR_TILE / 8)``. A -1 pair (padding) reads row 0 and is not
+    added."""
     tid = wp.tid()
     quads = src.shape[1]
-    groups = weight.shape[1]
+    half = weight.shape[1] / 2
     c_dst = dst.shape[1]
-    per_tile = _GROUPS * groups
+    per_tile = _GROUPS * half
     items = pair_first[pair_first.shape[0] - 1] / _TP * per_tile
     zero = type(dst[0, 0])(0.0)
     for u in range(tid, items, threads):
         t = u / per_tile
         rest = u - t * per_tile
-        pg = rest / groups
-        g = rest - pg * groups
+        pg = rest / half
+        g = rest - pg * half
         p = t * _TP + pg * PAIRS_PER_THREAD
         row0 = tile_offset[t] * quads * 4
         r0 = wp.max(gather[p], 0)
@@ -67,7 +71,8 @@ def pair_products_rows_kernel(
         r5 = wp.max(gather[p + 5], 0)
         r6 = wp.max(gather[p + 6], 0)
         r7 = wp.max(gather[p + 7], 0)
-        acc = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
+        acc_a = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
+        acc_b = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
         for q in range(quads):
             x0 = src[r0, q]
             x1 = src[r1, q]
@@ -79,14 +84,19 @@ def pair_products_rows_kernel(
             x7 = src[r7, q]
             k = row0 + 4 * q
             for m in range(4):
-                acc += wp.outer(wp.vector(x0[m], x1[m], x2[m], x3[m], x4[m], x5[m], x6[m], x7[m]), weight[k + m, g])
+                x = wp.vector(x0[m], x1[m], x2[m], x3[m], x4[m], x5[m], x6[m], x7[m])
+                acc_a += wp.outer(x, weight[k + m, g])
+                acc_b += wp.outer(x, weight[k + m, g + half])
         for j in range(PAIRS_PER_THREAD):
             i = scatter[p + j]
             if i >= 0:
                 for m in range(4):
                     c = g * 4 + m
                     if c < c_dst:
-                        wp.atomic_add(dst, i, c, acc[j, m])
+                        wp.atomic_add(dst, i, c, acc_a[j, m])
+                    c = (g + half) * 4 + m
+                    if c < c_dst:
+                        wp.atomic_add(dst, i, c, acc_b[j, m])
 
 
 def _register_overloads() -> None:
