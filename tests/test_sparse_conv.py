@@ -157,6 +157,37 @@ def test_module_weight_layout_matches_spconv_convention(device):
     assert layer.weight.grad is not None and torch.isfinite(layer.weight.grad).all()
 
 
+def test_module_builds_its_rulebook_on_its_current_grid(device):
+    # without neighbours= the layer builds a rulebook only its call sees, on its grid checked once: a grid changed
+    # on the layer afterwards is checked again and used, bad means are refused, inference mode works
+    m, f, _, _ = make(2, 150, 4, 6, 3, device, seed=6, duplicates=5)
+    layer = SubmanifoldConv3d(4, 6, kernel_size=3, grid_size=0.5, pc_range=PC, bias=True).to(device)
+    with torch.no_grad():
+        layer.bias.normal_()
+    w = layer.weight.detach().reshape(6, 27, 4).permute(1, 2, 0)
+    for size, pc in ((0.5, PC), (0.7, [-3.0, -4.0, -2.0, 4.0, 4.0, 2.5]), ([0.5, 0.6, 0.4], PC)):
+        layer.grid_size, layer.pc_range = size, pc
+        exp = ref.submanifold_conv3d(f.detach(), m, w, size, pc, layer.bias.detach())
+        out = layer(f, m)
+        assert_close(out, exp, rtol=1e-4, atol=1e-4, what=f"grid {size}, {pc}")
+        assert_close(out, layer(f, m, neighbours=gaussian_neighbours(m, size, pc, 3)), rtol=1e-6, atol=1e-6)
+        with torch.inference_mode():
+            assert_close(layer(f, m), exp, rtol=1e-4, atol=1e-4, what="inference mode")
+    gf, gw = torch.autograd.grad(layer(f, m).sum(), [f, layer.weight])
+    assert torch.count_nonzero(gf) > 0 and torch.count_nonzero(gw) > 0
+    layer.pc_range = [0.0, 0.0, 0.0, -1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="pc_range"):
+        layer(f, m)
+    layer.pc_range, layer.kernel_size = PC, 4
+    with pytest.raises(ValueError, match="kernel_size"):
+        layer(f, m)
+    layer.kernel_size = 3
+    with pytest.raises(ValueError, match="means"):
+        layer(f, m[..., :2])
+    with pytest.raises(TypeError, match="means"):
+        layer(f, m.long())
+
+
 def test_batches_never_mix_and_dropped_output_zero(device):
     m, f, w, bias = make(2, 100, 3, 3, 3, device, seed=4)
     m[1] = m[0]  # same positions in both batch items

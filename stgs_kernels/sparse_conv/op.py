@@ -21,8 +21,8 @@ import torch
 
 from .._checks import check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
-from .rulebook import GaussianNeighbours, check_grid, check_kernel_size, check_rulebook, gaussian_neighbours, \
-    rulebook_tensors
+from .rulebook import GaussianNeighbours, call_neighbours, check_grid, check_kernel_size, check_rulebook, \
+    gaussian_neighbours, rulebook_tensors
 
 ALGORITHMS = {"implicit": ops.IMPLICIT, "per_offset": ops.PER_OFFSET, "gemm": ops.GEMM}
 
@@ -57,6 +57,12 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
     check_rulebook(neighbours)
+    return _conv(features, neighbours, weight, bias, algorithm)
+
+
+def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.Tensor, bias: Optional[torch.Tensor],
+          algorithm: Optional[str]) -> torch.Tensor:
+    """:func:`submanifold_conv3d` over a rulebook checked (or built in the call) before."""
     check_float("features", features)
     check_float("weight", weight)
     B, Kg = neighbours.batch, neighbours.num_gaussians
@@ -117,9 +123,19 @@ class SubmanifoldConv3d(torch.nn.Module):
         fan_in = in_channels * k ** 3
         torch.nn.init.uniform_(self.weight, -fan_in ** -0.5, fan_in ** -0.5)
         self._weight_copy = None  # see offset_weight
+        self._grid_checked = None  # see _grid
 
     def neighbours(self, means: torch.Tensor) -> GaussianNeighbours:
         return gaussian_neighbours(means, self.grid_size, self.pc_range, self.kernel_size)
+
+    def _grid(self) -> tuple:
+        """``check_grid`` of the layer's grid, worked out again only after ``grid_size`` or ``pc_range`` changed."""
+        size = self.grid_size
+        key = (tuple(size) if isinstance(size, (tuple, list)) else size, tuple(self.pc_range))
+        kept = getattr(self, "_grid_checked", None)  # (a module pickled before it had one)
+        if kept is None or kept[0] != key:
+            kept = self._grid_checked = (key, check_grid(size, self.pc_range))
+        return kept[1]
 
     def offset_weight(self) -> torch.Tensor:
         """The weight in the convolution's layout ``[k^3, C_in, C_out]``: a view of the parameter where its
@@ -141,8 +157,11 @@ class SubmanifoldConv3d(torch.nn.Module):
 
     def forward(self, features: torch.Tensor, means: torch.Tensor,
                 neighbours: Optional[GaussianNeighbours] = None) -> torch.Tensor:
-        nb = self.neighbours(means) if neighbours is None else neighbours
-        return submanifold_conv3d(features, nb, self.offset_weight(), self.bias, algorithm=self.algorithm)
+        if neighbours is not None:
+            return submanifold_conv3d(features, neighbours, self.offset_weight(), self.bias, algorithm=self.algorithm)
+        # a rulebook only this call sees: built on the checked grid, used unchecked (see call_neighbours)
+        nb = call_neighbours(means, check_kernel_size(self.kernel_size), self._grid())
+        return _conv(features, nb, self.offset_weight(), self.bias, self.algorithm)
 
     def extra_repr(self) -> str:
         return (f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "

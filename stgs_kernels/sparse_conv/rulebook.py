@@ -175,21 +175,35 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     three ``[B K, k^3]`` tables: the neighbours and the pair lists, sized for every Gaussian at every offset so
     that the build never waits for the GPU). Reuse the result for every convolution over the same means.
     """
-    check_float("means", means)
-    if means.dim() != 3 or means.shape[-1] != 3:
-        raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
     k = check_kernel_size(kernel_size)
-    origin, size, shape = check_grid(grid_size, pc_range)
-    B = means.shape[0]
-    if B * shape[0] * shape[1] * shape[2] >= 2 ** 63 - 1:
-        raise ValueError(f"{B} batches of a {shape} grid are more cells than the rulebook's 64-bit voxel keys number")
+    grid = check_grid(grid_size, pc_range)
+    check_means(means, grid)
     # normal tensors even under inference mode: their version counters let a convolution see later changes
     with torch.inference_mode(False):
-        nb = _build(means, k, origin, size, shape)
+        nb = _build(means, k, *grid)
     object.__setattr__(nb, "_seal", _seal_of(nb))
     if _exact(nb.device):
         _ = nb.offset_bounds  # read now, where it costs nothing (torch.compile can then trace a call that needs it)
     return nb
+
+
+def check_means(means: torch.Tensor, grid: tuple) -> None:
+    """``ValueError`` (``TypeError``) unless ``means`` is a float ``[B, K, 3]`` tensor whose batches of the checked
+    ``grid`` (:func:`check_grid`) have 64-bit voxel keys."""
+    check_float("means", means)
+    if means.dim() != 3 or means.shape[-1] != 3:
+        raise ValueError(f"means must have shape [B, K, 3], got {tuple(means.shape)}")
+    B, shape = means.shape[0], grid[2]
+    if B * shape[0] * shape[1] * shape[2] >= 2 ** 63 - 1:
+        raise ValueError(f"{B} batches of a {shape} grid are more cells than the rulebook's 64-bit voxel keys number")
+
+
+def call_neighbours(means: torch.Tensor, kernel_size: int, grid: tuple) -> GaussianNeighbours:
+    """The rulebook of ``means`` for one convolution call that builds it and lets it go (``SubmanifoldConv3d``
+    without ``neighbours=``): :func:`gaussian_neighbours` on a kernel size and grid checked before, without the
+    seal that lets a later call see changes (no later call sees it), so it goes to the convolution unchecked."""
+    check_means(means, grid)
+    return _build(means, kernel_size, *grid)
 
 
 def _exact(dev: torch.device) -> bool:
@@ -214,8 +228,8 @@ def _voxel_slots(m: torch.Tensor, per_batch: int, grid, cells: int, scalar, coor
         table = torch.full((cells,), K.DROPPED[wp.int32], dtype=torch.int32, device=dev)
         # not split on the CPU: the atomic min of Warp's CPU code is a plain one
         _warp.launch(concrete(K.voxel_cells_kernel, scalar), N, [m, per_batch, grid, coords, table], like=m)
-        none = torch.empty(0, dtype=torch.int64, device=dev)
-        return table, none.int(), none, wp.int32
+        return table, torch.empty(0, dtype=torch.int32, device=dev), torch.empty(0, dtype=torch.int64, device=dev), \
+            wp.int32
     key = _key_type(cells)
     keys = torch.empty(N, dtype=torch.int32 if key == wp.int32 else torch.int64, device=dev)
     _warp.launch(concrete(K.voxel_keys_kernel, (scalar, key)), N, [m, per_batch, grid, K.DROPPED[key], coords, keys],
@@ -232,20 +246,19 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     dev = means.device
     dt = compute_dtype(means)
     m = means.detach().to(dt).reshape(N, 3).contiguous()
-    coords = torch.empty(N, 3, dtype=torch.int32, device=dev)
     cells = B * shape[0] * shape[1] * shape[2]
-    slot = torch.empty(N, dtype=torch.int32, device=dev)
-    nbr = torch.empty(N, k3, dtype=torch.int32, device=dev)
-    # rank: the kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over
-    # the whole table where its sums fit int32 (one flat scan: fast on CUDA, where a scan of each offset's row
-    # runs a block a row), else along each offset's row; the kernels after it subtract the row's start
-    rank = torch.empty(k3, N, dtype=torch.int32, device=dev)
+    # the build's scratch in one allocation: the Gaussians' voxel coordinates, and the rank table: the rulebook
+    # kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over the whole
+    # table where its sums fit int32 (one flat scan: fast on CUDA, where a scan of each offset's row runs a block
+    # a row), else along each offset's row; the kernels after it subtract the row's start
+    coords, rank = torch.empty(N * (3 + k3), dtype=torch.int32, device=dev).split([3 * N, k3 * N])
+    coords, rank = coords.view(N, 3), rank.view(k3, N)
     flat = int(k3 * N <= FLAT_SCAN_MAX)
-    representative = torch.empty(N, dtype=torch.int32, device=dev)
-    rows = torch.empty(N, dtype=torch.int32, device=dev)
-    # the per-offset tables, in one allocation: the scan kernel writes every entry (zeros where it does not run)
-    small = (torch.empty if N > 0 else torch.zeros)(3 * (k3 + 1) + k3, dtype=torch.int32, device=dev)
-    firsts, counts = small[:3 * (k3 + 1)].view(3, k3 + 1), small[3 * (k3 + 1):]
+    # the rulebook's per-Gaussian and per-offset tables in one allocation: kernels write every entry (the scan
+    # kernel's zeros where it does not run)
+    slot, nbr, representative, rows, firsts, counts = (torch.empty if N > 0 else torch.zeros)(
+        N * (k3 + 3) + 3 * (k3 + 1) + k3, dtype=torch.int32, device=dev).split([N, N * k3, N, N, 3 * (k3 + 1), k3])
+    nbr, firsts = nbr.view(N, k3), firsts.view(3, k3 + 1)
     sizes = (G.PAIR_TILE, PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
