@@ -470,7 +470,9 @@ def sampling_rows(w, device, peers, repeats, small, with_projection):
     with torch.no_grad():
         uv, mask = torch_projection(pts, cams, image)
     locs = uv.detach()
-    daf_weights = weights.reshape(1, Q * P, N, L, G)
+    # a leaf of its own (same values): a gradient taken with respect to a view made outside the timed call sent
+    # compat.sparse4d's forward+backward capture through that view's backward, made on another stream
+    daf_weights = weights.detach().reshape(1, Q * P, N, L, G).requires_grad_()
     have_peer = "daf" in peers
     if with_projection:
         wrt, names = [feat, pts, weights], ["features", "points", "weights"]
