@@ -222,6 +222,12 @@ def test_nan_max_scales_drop_the_gaussian():
     torch.testing.assert_close(out, alone)
     out.sum().backward()
     assert feats.grad[0, 0, 0] == 0 and feats.grad[0, 1, 0] > 0
+    # a NaN among a Gaussian's three scales drops it too; a fourth scale is refused
+    three = splat_gaussians_cov(means, inv, torch.ones(1, 2), feats.detach(), grid, support="cube",
+                                max_scales=torch.tensor([[[0.5, float("nan"), 1.0], [1.0, 0.5, 0.2]]]))
+    torch.testing.assert_close(three, alone)
+    with pytest.raises(ValueError, match=r"max_scales must have shape \[B, K\] or \[B, K, 3\]"):
+        splat_gaussians_cov(means, inv, torch.ones(1, 2), feats, grid, support="cube", max_scales=torch.ones(1, 2, 4))
 
 
 def test_probabilistic_mixture_float32_against_float64_on_wide_scales():

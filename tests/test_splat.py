@@ -209,6 +209,10 @@ def test_cov_entry_matches_scale_rotation_entry(device, mode, layout):
         # probabilistic mode's products of (1 - alpha g) amplify it: 1 element in 9,216 off by 3e-5 abs /
         # 3e-3 rel on 2 of 500 random draws at the former atol 1e-5 (a real bug is off by O(1))
         assert_close(got, tuple(w.detach() for w in as_tuple(want)), rtol=1e-3, atol=1e-4, what=support)
+        # the three scales instead of their largest: the kernel takes the largest, the same boxes and sums
+        three = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support=support, max_scales=s.detach())
+        for x, y in zip(as_tuple(three), as_tuple(got)):
+            assert torch.equal(x, y), support
     # without max_scales the cube radius comes from the eigenvalues of inv_cov
     got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support="cube")
     want = ref.splat_gaussians_cov(m.double().cpu(), inv.double().cpu(), a.double().cpu(), f.double().cpu(),
@@ -408,13 +412,15 @@ def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):
                  rtol=1e-5, atol=1e-4, what="inverse covariance")  # entries reach 1 / 0.1^2 = 100 (float32)
     radius = s.detach().amax(-1).reshape(n)
     valid = torch.ones(n, dtype=torch.bool, device=device)
-    box, got_chunks = _splat_support(m.detach().reshape(n, 3), inv, radius, valid, 1, 3.0, 1, list(ODD.origin),
-                                     ODD.voxel_size, list(ODD.shape), 7)
     lo, size = ref.support_boxes(m.detach().reshape(n, 3).cpu(), inv.cpu(), radius.cpu(), ODD, "cube", 3.0)
-    assert torch.equal(box[:, :3].long().cpu() * (size > 0), lo * (size > 0))
-    assert torch.equal(box[:, 3:].long().cpu(), size)
-    chunks = (size.prod(-1) + 6) // 7
-    assert torch.equal(got_chunks.cpu(), chunks)
+    # the cube radius as one column, or as the three scales whose largest the kernel takes
+    for radii in (radius[:, None], s.detach().reshape(n, 3)):
+        box, got_chunks = _splat_support(m.detach().reshape(n, 3), inv, radii, valid, 1, 3.0, 1, list(ODD.origin),
+                                         ODD.voxel_size, list(ODD.shape), 7)
+        assert torch.equal(box[:, :3].long().cpu() * (size > 0), lo * (size > 0))
+        assert torch.equal(box[:, 3:].long().cpu(), size)
+        chunks = (size.prod(-1) + 6) // 7
+        assert torch.equal(got_chunks.cpu(), chunks)
 
 
 def test_empty_and_outside(device):

@@ -126,7 +126,7 @@ class _Aggregator(nn.Module):
         if pts.shape[0] != means3D.shape[0]:
             raise ValueError(f"pts has batch size {pts.shape[0]} but means3D has {means3D.shape[0]}")
         inv6 = _upper_triangle(cov3D)
-        return pts, means3D, opacities, semantics, scales.detach().amax(-1), inv6
+        return pts, means3D, opacities, semantics, scales.detach(), inv6  # the splat takes the largest scale
 
     @staticmethod
     def _gather(rows: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
@@ -155,11 +155,11 @@ class LocalAggregator(_Aggregator):
 
     def forward(self, pts, means3D, opacities, semantics, scales, cov3D):
         single = pts.dim() == 2 or pts.shape[0] == 1
-        pts, means3D, opacities, semantics, max_scales, inv6 = self._inputs(
+        pts, means3D, opacities, semantics, scales, inv6 = self._inputs(
             pts, means3D, opacities, semantics, scales, cov3D)
         idx = self._voxel_index(pts)
         rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
-                              sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min)
+                              sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min)
         out = self._gather(rows, idx)
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
@@ -181,7 +181,7 @@ class ProbLocalAggregator(_Aggregator):
 
     def forward(self, pts, means3D, opas, semantics, scales, cov3D):
         single = pts.dim() == 2 or pts.shape[0] == 1
-        pts, means3D, opas, semantics, max_scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
+        pts, means3D, opas, semantics, scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
         idx = self._voxel_index(pts)
         C = semantics.shape[-1]
         # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
@@ -189,7 +189,7 @@ class ProbLocalAggregator(_Aggregator):
                                  means3D.device)
         occ, sem, sums = splat_cov_rows(
             means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
-            sigma=self.scale_multiplier, max_scales=max_scales, min_cube_radius=self.radii_min,
+            sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
             fallback_semantics=fallback)
         density = sums[..., C + 1]  # sum g
         out = (self._gather(sem, idx), self._gather(occ, idx), self._gather(density, idx))

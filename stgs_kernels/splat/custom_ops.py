@@ -617,7 +617,7 @@ def _splat_grid(
     C]`` into the grid (``origin``, ``voxel``, ``shape`` = (X, Y, Z), V = X Y Z voxels): the weights
     (:func:`_gaussian_weights`, ``norm`` the probabilistic normaliser, ``B K`` values of any shape, or empty; ``flags
     [B, K]`` bool or empty; ``more`` up to 3 tensors ``[B K, w]`` checked for finiteness), the support boxes
-    (:func:`_splat_support`; ``cube_radius [B K]`` for cube support, else empty) and the sums
+    (:func:`_splat_support`; ``cube_radius [B K, 1]`` or ``[B K, 3]`` for cube support, else empty) and the sums
     (:func:`_splat_forward`, ``tile`` and ``max_tiles`` as there), then in the probabilistic mode the outputs
     (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
 

@@ -192,7 +192,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
                 opacity_in_geometry, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
     """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
-    [B, K]`` (cube support) or None; the other settings as the public functions take them. A Gaussian is dropped
+    [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts: cube support) or None; the other settings as the public functions take them. A Gaussian is dropped
     where ``flags [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors
     ``checked`` (up to 3, ``[B, K, ...]``) is not finite (the weights kernel decides; a dropped Gaussian's inputs
     may hold anything). ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly
@@ -208,7 +208,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     cs = _chunk_size(features, chunk_size)
     none = means.new_empty(0)  # each input the op does not use (never written: one tensor serves them all)
     # the support kernel reads the cube radius only for cube support
-    radius = none if cube_radius is None else cube_radius.reshape(N).detach().to(dt).contiguous()
+    radius = none.view(0, 1) if cube_radius is None else cube_radius.reshape(N, -1).detach().to(dt).contiguous()
     flags = means.new_empty(0, dtype=torch.bool) if flags is None else flags
     more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
@@ -344,7 +344,7 @@ def splat_gaussians(
     cube_radius = sqrt_det = None
     if support == "cube" or mode == "probabilistic":
         clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
-        cube_radius = clamped.detach().amax(-1) if support == "cube" else None
+        cube_radius = clamped.detach() if support == "cube" else None  # the support kernel takes the largest
         sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     rows = _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
@@ -378,9 +378,10 @@ def splat_gaussians_cov(
         inv_cov: ``[B, K, 3, 3]`` inverse covariance (its symmetric part is used), or ``[B, K, 6]`` holding
             its unique entries in the order ``(xx, xy, xz, yy, yz, zz)``. Gradients come back in the same
             layout.
-        max_scales: ``[B, K]`` largest standard deviation of each Gaussian, used by ``support="cube"``; when
-            omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian whose entry is not
-            finite is dropped.
+        max_scales: ``[B, K]`` largest standard deviation of each Gaussian, used by ``support="cube"``, or
+            ``[B, K, 3]`` its three standard deviations (the largest counts: the kernel takes it, no torch op);
+            when omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian with an entry
+            that is not finite is dropped.
     """ + _COMMON_DOC
     return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
                                       max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
@@ -421,7 +422,9 @@ def splat_cov_rows(
         inv6 = inv_cov
     others = {"inv_cov": inv6}
     if max_scales is not None:
-        _check_tensor("max_scales", max_scales, 2)
+        check_float("max_scales", max_scales)
+        if max_scales.dim() != 2 and (max_scales.dim() != 3 or max_scales.shape[-1] != 3):
+            raise ValueError(f"max_scales must have shape [B, K] or [B, K, 3], got {tuple(max_scales.shape)}")
         others["max_scales"] = max_scales
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma, others)
     _check_min_cube_radius(min_cube_radius)

@@ -38,11 +38,20 @@ def axis_range_cube(m: Any, radius: Any, origin: Any, voxel: Any, n: int):
     return wp.vec2i(int(lo), int(hi))
 
 
+@wp.func
+def row_max(a: Any, i: int):
+    """The largest entry of row ``i`` of a 2-D array (one column: the entry itself)."""
+    r = a[i, 0]
+    for j in range(1, a.shape[1]):
+        r = wp.max(r, a[i, j])
+    return r
+
+
 @wp.kernel(enable_backward=False)
 def support_kernel(
     means: wp.array2d(dtype=Any),
     inv_cov: wp.array2d(dtype=Any),
-    cube_radius: wp.array(dtype=Any),
+    cube_radius: wp.array2d(dtype=Any),
     valid: wp.array(dtype=wp.bool),
     support: int,
     sigma: Any,
@@ -52,7 +61,9 @@ def support_kernel(
     box: wp.array2d(dtype=wp.int32),
     chunks: wp.array(dtype=wp.int64),
 ):
-    """Support box (first index and size per axis) and chunk count of each Gaussian.
+    """Support box (first index and size per axis) and chunk count of each Gaussian; for cube support the
+    cube's half-width is ``sigma`` times the largest entry of the Gaussian's row of ``cube_radius`` (one column,
+    or its three scales).
 
     Gaussians flagged invalid, with non-finite mean or inverse covariance, or whose inverse covariance
     is not positive definite get an empty box.
@@ -90,7 +101,7 @@ def support_kernel(
         v = grid.voxel
         n = grid.shape
         if support == SUPPORT_CUBE:
-            rad = cube_radius[i] * sigma
+            rad = row_max(cube_radius, i) * sigma
             cells = type(sigma)(min_cube_voxels)
             rx = axis_range_cube(mx, wp.max(rad, cells * v[0]), o[0], v[0], n[0])
             ry = axis_range_cube(my, wp.max(rad, cells * v[1]), o[1], v[1], n[1])
@@ -119,6 +130,6 @@ def _register_overloads() -> None:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         register(support_kernel, scalar,
-                 {"means": a2, "inv_cov": a2, "cube_radius": a1, "sigma": scalar, "grid": GRIDS[scalar]})
+                 {"means": a2, "inv_cov": a2, "cube_radius": a2, "sigma": scalar, "grid": GRIDS[scalar]})
 
 _register_overloads()
