@@ -127,7 +127,6 @@ def support_kernel(
 def _register_overloads() -> None:
     """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
-        a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
         register(support_kernel, scalar,
                  {"means": a2, "inv_cov": a2, "cube_radius": a2, "sigma": scalar, "grid": GRIDS[scalar]})
