@@ -455,6 +455,40 @@ def test_cuda_graph_captures_the_rulebook_build():
                                                        for seed, d in ((8, 0), (9, 400))])
 
 
+def test_cuda_graph_of_the_layer_builds_its_rulebook_and_reads_its_current_weight():
+    # SubmanifoldConv3d without neighbours=: the call's rulebook build captures with the convolution, for training
+    # steps and for inference calls; an inference replay reads the weight as it is at the replay, even after a
+    # training call let the layer's kept copy of it go and the weight changed in place
+    if not torch.cuda.is_available():
+        pytest.skip("needs CUDA")
+    m, f, _, _ = make(1, 3000, 24, 40, 5, "cuda", seed=7, duplicates=50)
+    layer = SubmanifoldConv3d(24, 40, 5, grid_size=0.5, pc_range=PC, bias=True).cuda()
+    go = torch.randn(1, 3000, 40, device="cuda")
+
+    def step():
+        out = layer(f, m)
+        return (out, *torch.autograd.grad(out, [f, layer.weight, layer.bias], go))
+
+    refills = [(mm, ff, torch.randn_like(layer.weight), torch.randn_like(layer.bias))
+               for mm, ff in (make(1, 3000, 24, 40, 5, "cuda", seed=seed, duplicates=d)[:2]
+                              for seed, d in ((8, 0), (9, 400)))]
+    assert_replays_match_eager(step, (m, f, layer.weight, layer.bias), refills)
+
+    def infer():
+        with torch.no_grad():
+            return layer(f, m)
+
+    infer()  # the layer keeps a contiguous copy of its weight for such calls
+    replay, static = capture_cuda_graph(infer)
+    step()  # a training call: the kept copy is let go
+    with torch.no_grad():
+        layer.weight.mul_(-0.5)
+        m.copy_(make(1, 3000, 24, 40, 5, "cuda", seed=10)[0])
+    static.fill_(float("nan"))
+    replay()
+    assert_close(static, infer(), rtol=1e-4, atol=1e-4, what="inference replay")
+
+
 @pytest.mark.parametrize("algorithm", ALGOS)
 def test_dispatched_calls_agree_with_eager_ones(device, algorithm, monkeypatch):
     # through torch's dispatcher (the registered op and its autograd) as through the eager fast path, for every

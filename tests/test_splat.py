@@ -209,10 +209,10 @@ def test_cov_entry_matches_scale_rotation_entry(device, mode, layout):
         # probabilistic mode's products of (1 - alpha g) amplify it: 1 element in 9,216 off by 3e-5 abs /
         # 3e-3 rel on 2 of 500 random draws at the former atol 1e-5 (a real bug is off by O(1))
         assert_close(got, tuple(w.detach() for w in as_tuple(want)), rtol=1e-3, atol=1e-4, what=support)
-        # the three scales instead of their largest: the kernel takes the largest, the same boxes and sums
+        # the three scales instead of their largest: the kernel takes the largest, the same boxes and sums (up
+        # to the order of the GPU's atomic adds)
         three = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support=support, max_scales=s.detach())
-        for x, y in zip(as_tuple(three), as_tuple(got)):
-            assert torch.equal(x, y), support
+        assert_close(three, tuple(g.detach() for g in as_tuple(got)), rtol=1e-6, atol=1e-6, what=support)
     # without max_scales the cube radius comes from the eigenvalues of inv_cov
     got = splat_gaussians_cov(m, inv, a, f, SMALL, mode=mode, support="cube")
     want = ref.splat_gaussians_cov(m.double().cpu(), inv.double().cpu(), a.double().cpu(), f.double().cpu(),

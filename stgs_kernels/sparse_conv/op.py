@@ -141,9 +141,13 @@ class SubmanifoldConv3d(torch.nn.Module):
         """The weight in the convolution's layout ``[k^3, C_in, C_out]``: a view of the parameter where its
         gradient is wanted; otherwise (inference, a frozen layer) a contiguous copy, made again only after the
         parameter changed (replaced, written in place or given other memory), so that calls in a row do not each
-        copy it (the kernels read the weight contiguous). The copy holds as much memory as the weight."""
+        copy it (the kernels read the weight contiguous). The copy holds as much memory as the weight. A call being
+        captured into a CUDA graph gets a copy made inside the capture instead, so that each replay reads the
+        parameter as it is then (the kept copy may be let go or made anew after the capture)."""
         w = self.weight
         view = w.reshape(self.out_channels, self.kernel_size ** 3, self.in_channels).permute(1, 2, 0)
+        if w.is_cuda and torch.cuda.is_current_stream_capturing():
+            return view.contiguous()
         kept = getattr(self, "_weight_copy", None)  # (a module pickled before it had one)
         if (torch.is_grad_enabled() and w.requires_grad) or torch.compiler.is_compiling():
             if kept is not None:  # training again: the copy is let go (set only then: Module.__setattr__ costs)
