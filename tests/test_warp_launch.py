@@ -143,7 +143,7 @@ def test_a_replay_takes_a_new_grid_and_keeps_the_same_one(device):
     kernel = _warp.concrete_kernel(S.support_kernel, torch.float32)
     means = torch.tensor([[2.3, 2.3, 2.3]], device=device)
     inv_cov = torch.tensor([[4.0, 0.0, 0.0, 4.0, 0.0, 4.0]], device=device)
-    radius, valid = means.new_empty(0), torch.ones(1, dtype=torch.bool, device=device)
+    radius, valid = means.new_empty(0, 1), torch.ones(1, dtype=torch.bool, device=device)
 
     def boxes(origin):
         box = torch.full((1, 6), -9, dtype=torch.int32, device=device)
