@@ -471,7 +471,7 @@ def sampling_rows(w, device, peers, repeats, small, with_projection):
         uv, mask = torch_projection(pts, cams, image)
     locs = uv.detach()
     # a leaf of its own (same values): a gradient taken with respect to a view made outside the timed call sent
-    # compat.sparse4d's forward+backward capture through that view's backward, made on another stream
+    # compat.sparse4d's forward+backward capture through that view's backward, which failed it
     daf_weights = weights.detach().reshape(1, Q * P, N, L, G).requires_grad_()
     have_peer = "daf" in peers
     if with_projection:

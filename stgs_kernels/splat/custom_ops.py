@@ -194,6 +194,12 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     return weights, geo, valid
 
 
+def _channel_block_threads(rows: int, width: int, per_thread: int) -> int:
+    """Threads of a launch over ``rows`` rows of ``width`` channels cut into blocks of ``per_thread`` (at least one
+    block a row), as ``finish_kernels.channel_block`` splits them."""
+    return rows * max(-(-width // per_thread), 1)
+
+
 def _weight_grad_channels(t: torch.Tensor, channels: int) -> int:
     """Channels per thread of ``gaussian_weights_backward_kernel``: one on the GPU (its threads then read and write
     a Gaussian's rows side by side), all on the CPU (a thread per Gaussian)."""
@@ -213,7 +219,7 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
         channels = features.shape[1]  # at least one (the public functions check)
         per_thread = _weight_grad_channels(features, channels)
         _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype),
-                     n * -(-channels // per_thread),
+                     _channel_block_threads(n, channels, per_thread),
                      [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
                       _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
                      like=features)
@@ -448,7 +454,8 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
     if v > 0:
         dt = lin.dtype
         per_thread = _finish_channels(lin, channels)
-        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_kernel, dt), v * -(-channels // per_thread),
+        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_kernel, dt),
+                     _channel_block_threads(v, channels, per_thread),
                      [lin, log_t, _scalar(dt, eps), fallback, per_thread, 0, occupancy, semantics], like=lin,
                      split="first")  # each voxel's elements stored by its threads: on the CPU, on every core
     return occupancy, semantics
@@ -466,7 +473,7 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
         dt = lin.dtype
         per_thread = _finish_channels(lin, width)
         _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt),
-                     lin.shape[0] * -(-width // per_thread),
+                     _channel_block_threads(lin.shape[0], width, per_thread),
                      [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
                       _warp.dense_rows(grad_sums), per_thread, 0, grad_lin, grad_log_t], like=lin, split="first")
     return grad_lin, grad_log_t
