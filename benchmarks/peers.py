@@ -662,7 +662,7 @@ def main(argv=None):
     if args.through_dispatcher:
         from stgs_kernels import _dispatch
 
-        _dispatch._eager = lambda args: False
+        _dispatch._eager = lambda *call_args: False
     device = torch.device(args.device)
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))

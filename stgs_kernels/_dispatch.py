@@ -11,25 +11,58 @@ whose tensors need gradients) goes through the registered op, unchanged.
 
 from __future__ import annotations
 
+import collections.abc
+import inspect
+import typing
+from typing import Optional
+
 import torch
 
 _PLAIN = (torch.Tensor, torch.nn.Parameter)
 
 
-def _eager(args) -> bool:
-    """True when a call with ``args`` may skip the dispatcher: plain tensors, no mode or transform active."""
+def _eager(args, tensors: Optional[tuple] = None, lists: Optional[tuple] = None) -> bool:
+    """True when a call with ``args`` may skip the dispatcher: plain tensors, no mode or transform active.
+    ``tensors`` and ``lists``: the positions of the arguments the op declares as tensors and as tensor lists
+    (:func:`_tensor_positions`), the only ones looked at; None: every argument is."""
     if (torch.compiler.is_compiling() or torch.jit.is_tracing() or torch._C._len_torch_dispatch_stack() > 0
             or torch._C._are_functorch_transforms_active() or torch._C._has_torch_function(args)):
         return False  # the last: a torch function mode, or an argument with __torch_function__ (fx proxies)
-    for a in args:
-        if isinstance(a, torch.Tensor):
-            if type(a) not in _PLAIN or a.is_meta:
-                return False  # a subclass, or a meta tensor (the op's fake implementation sizes the outputs)
-        elif isinstance(a, (list, tuple)):
-            for t in a:
+    if tensors is None:
+        tensors = tuple(i for i, a in enumerate(args) if isinstance(a, torch.Tensor))
+        lists = tuple(i for i, a in enumerate(args) if isinstance(a, (list, tuple)))
+    n = len(args)
+    for i in tensors:
+        a = args[i] if i < n else None
+        if a is not None and (type(a) not in _PLAIN or a.is_meta):
+            return False  # a subclass, or a meta tensor (the op's fake implementation sizes the outputs)
+    for i in lists:
+        if i < n:
+            for t in args[i]:
                 if isinstance(t, torch.Tensor) and (type(t) not in _PLAIN or t.requires_grad or t.is_meta):
                     return False  # the Function below does not track tensors inside lists; meta: as above
     return True
+
+
+_TENSOR_HINTS = (torch.Tensor, Optional[torch.Tensor])
+_LIST_HINTS = (list[torch.Tensor], typing.List[torch.Tensor], typing.Sequence[torch.Tensor])
+_SEQUENCES = (list, tuple, collections.abc.Sequence)
+
+
+def _tensor_positions(fn) -> tuple[Optional[tuple], Optional[tuple], Optional[tuple]]:
+    """The positions of ``fn``'s parameters annotated as a tensor (or None), as a list of tensors, and as any
+    list or sequence, from the annotations the custom op's schema is inferred from (``torch.library``); ``(None,
+    None, None)`` where they cannot be read, and every argument is then looked at."""
+    try:
+        hints = typing.get_type_hints(fn)
+        names = list(inspect.signature(fn).parameters)
+    except Exception:  # noqa: BLE001 (any failure to read them only costs speed)
+        return None, None, None
+    tensors = tuple(i for i, name in enumerate(names) if hints.get(name) in _TENSOR_HINTS)
+    lists = tuple(i for i, name in enumerate(names) if hints.get(name) in _LIST_HINTS)
+    sequences = tuple(i for i, name in enumerate(names)
+                      if (typing.get_origin(hints.get(name)) or hints.get(name)) in _SEQUENCES)
+    return tensors, lists, sequences
 
 
 class RegisteredOp:
@@ -40,6 +73,7 @@ class RegisteredOp:
         self.op = torch.library.custom_op(name, fn, mutates_args=())
         self._name = self.op._name
         self._fn = fn
+        self._tensors, self._lists, self._sequences = _tensor_positions(fn)
         self._function = None
         self.__doc__ = fn.__doc__
         self.__wrapped__ = fn
@@ -58,17 +92,27 @@ class RegisteredOp:
             setup_context(ctx, args, output)
             return output
 
+        sequences = self._sequences
+
         def grads(ctx, *grad_outputs):
             out = backward(ctx, *grad_outputs)
-            # a tensor list's gradients (all None: see _eager) are one None for the Function
-            return tuple(None if isinstance(g, list) else g for g in (out if isinstance(out, tuple) else (out,)))
+            out = out if isinstance(out, tuple) else (out,)
+            # a list input's gradients (a tensor list's all None, see _eager; an int list's an empty list) are one
+            # None for the Function; only list inputs get them
+            if sequences is None:
+                return tuple(None if isinstance(g, list) else g for g in out)
+            out = list(out)
+            for i in sequences:
+                if i < len(out) and isinstance(out[i], list):
+                    out[i] = None
+            return tuple(out)
 
         # one class per op, as the custom op's own autograd makes one
         self._function = type(self._name.replace("::", "_"), (torch.autograd.Function,), {
             "forward": staticmethod(forward), "backward": staticmethod(grads)})
 
     def __call__(self, *args, **kwargs):
-        if kwargs or not _eager(args):
+        if kwargs or not _eager(args, self._tensors, self._lists):
             return self.op(*args, **kwargs)
         if torch.autograd._profiler_enabled():
             with torch.autograd.profiler.record_function(self._name):

@@ -103,6 +103,40 @@ def test_modes_and_subclasses_go_through_the_registered_op(device, monkeypatch):
     assert torch.equal(compiled(s, r), op(s, r, 1e-4))
 
 
+def test_the_eager_check_reads_each_tensor_argument_the_op_declares():
+    """The eager check looks only at the positions the op's annotations declare as tensors and tensor lists (its
+    schema's): a meta tensor or a subclass at any of them, or a tensor needing a gradient or a meta one inside a list,
+    sends the call to the dispatcher, as the check over every argument does."""
+    import inspect
+
+    from stgs_kernels import _dispatch
+
+    op = splat_ops._splat_grid
+    names = list(inspect.signature(op._fn).parameters)
+    assert [names[i] for i in op._tensors] == ["means", "inv_cov", "opacities", "features", "norm", "cube_radius",
+                                               "flags", "fallback"]
+    assert [names[i] for i in op._lists] == ["more"]
+    t = torch.zeros(2, 3)
+    args = [t] * 7 + [[t, t]] + [t] + [True, False, 1, 3.0, 1, [0.0, 0.0, 0.0], 0.5, [4, 4, 4], 32, 4, 27, 1e-9]
+    assert len(args) == len(names)
+
+    class Sub(torch.Tensor):
+        pass
+
+    def check(a):
+        fast = _dispatch._eager(tuple(a), op._tensors, op._lists)
+        assert fast == _dispatch._eager(tuple(a))  # the same verdict as over every argument
+        return fast
+
+    assert check(args)
+    for i in op._tensors:
+        for odd in (t.to("meta"), t.as_subclass(Sub)):
+            assert not check(args[:i] + [odd] + args[i + 1:]), names[i]
+    for odd in (t.clone().requires_grad_(), t.to("meta"), t.as_subclass(Sub)):
+        assert not check(args[:7] + [[t, odd]] + args[8:])
+    assert check(args[:7] + [[]] + args[8:])
+
+
 def test_a_public_call_reaches_the_dispatcher_under_a_mode(device):
     grid = GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], 1.0)
     gen = torch.Generator().manual_seed(1)

@@ -217,7 +217,7 @@ def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
     """Eager calls skip torch's dispatcher (``_dispatch``); through the registered ops they give the same."""
     args, kwargs = case.make(device, torch.float32, 4, small=False)
     outs, grads = gradients(case.op, args, kwargs)
-    monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
+    monkeypatch.setattr(_dispatch, "_eager", lambda *call_args: False)
     via_outs, via_grads = gradients(case.op, args, kwargs)
     assert_runs_agree(tuple(via_outs), tuple(outs), device, 1e-6, 1e-6, what=f"{case.name} forward")
     assert_runs_agree(tuple(via_grads), tuple(grads), device, 1e-6, 1e-6, what=f"{case.name} gradients")

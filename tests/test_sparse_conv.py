@@ -504,7 +504,7 @@ def test_dispatched_calls_agree_with_eager_ones(device, algorithm, monkeypatch):
         return (out, *torch.autograd.grad(out, [f, w], go))
 
     eager = run()
-    monkeypatch.setattr(_dispatch, "_eager", lambda call_args: False)
+    monkeypatch.setattr(_dispatch, "_eager", lambda *call_args: False)
     for name, a, e in zip(["out", "features", "weight"], run(), eager):
         assert_close(a, e, rtol=1e-6, atol=1e-6, what=name)
 
