@@ -110,6 +110,7 @@ def scalar(dtype: torch.dtype, value: float):
 
 
 _grids: dict = {}
+_grids_as_given: dict = {}  # the same structs by the arguments as the op passed them (no conversions per call)
 _grid_types: set = set()  # the Python types of grid_arg's structs (recorded launches know them by these)
 
 
@@ -117,7 +118,18 @@ def grid_arg(origin, voxel, shape, dtype: torch.dtype):
     """The kernels' grid struct (``grid_kernels.Grid32`` / ``Grid64``, matching ``dtype``) of a grid with minimum
     corner ``origin``, voxel edge ``voxel`` (one number, or one per axis) and ``shape`` voxels per axis. Made once
     per grid and precision (a :func:`~stgs_kernels._checks.bounded_cache`), so that a recorded launch sees the
-    same object again and need not pack it anew; kernels only read it."""
+    same object again and need not pack it anew; kernels only read it. Looked up first by the arguments as given
+    (an op passes the same lists call after call), then by their values as floats and ints."""
+    given = (tuple(origin), tuple(voxel) if isinstance(voxel, (tuple, list)) else voxel, tuple(shape),
+             dtype == torch.float64)
+    grid = _grids_as_given.get(given)
+    if grid is None:
+        grid = bounded_cache(_grids_as_given, given, lambda: _grid_struct(origin, voxel, shape, dtype))
+    return grid
+
+
+def _grid_struct(origin, voxel, shape, dtype: torch.dtype):
+    """:func:`grid_arg`'s struct, found by the grid's values as floats and ints (made on first use)."""
     voxel = tuple(float(v) for v in voxel) if isinstance(voxel, (tuple, list)) else (float(voxel),) * 3
     key = (tuple(float(v) for v in origin), voxel, tuple(int(s) for s in shape), dtype == torch.float64)
 

@@ -160,6 +160,11 @@ def test_a_replay_takes_a_new_grid_and_keeps_the_same_one(device):
     assert boxes((0.0, 0.0, 0.0))[0] == first
     assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float32) is grid
     assert _warp.grid_arg((0.0, 0.0, 0.0), 0.5, (8, 8, 8), torch.float64) is not grid
+    # the same grid however its numbers are given (lists as an op passes them, ints, one voxel edge per axis)
+    for origin, voxel, shape in (([0.0, 0.0, 0.0], 0.5, [8, 8, 8]), ((0, 0, 0), 0.5, (8.0, 8.0, 8.0)),
+                                 ([0.0, 0.0, 0.0], [0.5, 0.5, 0.5], (8, 8, 8))):
+        assert _warp.grid_arg(origin, voxel, shape, torch.float32) is grid
+    assert _warp.grid_arg([0.0, 0.0, 0.0], (0.5, 0.5, 0.25), [8, 8, 8], torch.float32) is not grid
 
 
 def test_gradients_of_channels_last_outputs_are_compacted_on_cuda_only(device):
