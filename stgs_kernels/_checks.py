@@ -24,6 +24,12 @@ def compute_dtype(*tensors) -> torch.dtype:
     return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
+def as_dtype(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+    """``t.to(dtype)``: ``t`` itself where it already has that dtype (as ``.to`` returns it then), without the cost
+    of the call, which a public function pays for each of its inputs on every call."""
+    return t if t.dtype == dtype else t.to(dtype)
+
+
 def empty_sum(shape, dtype: torch.dtype, *inputs: torch.Tensor) -> torch.Tensor:
     """Zeros of ``shape``: the value of a sum over no terms, with a gradient of zeros to every input.
 

@@ -16,7 +16,7 @@ import torch
 
 from .. import _warp
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
-from .._checks import TensorMemo, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
+from .._checks import TensorMemo, as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
 
 
@@ -272,8 +272,8 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
     H, W = _check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
     dt = compute_dtype(points, lidar2img)
-    pts = points.to(dt).reshape(B * Q * P, 3)
-    cams = lidar2img.detach().to(dt).reshape(B * N, 16)
+    pts = as_dtype(points, dt).reshape(B * Q * P, 3)
+    cams = as_dtype(lidar2img.detach(), dt).reshape(B * N, 16)
     pixels, visible = ops._project(pts, cams, N, [float(H), float(W)], float(depth_eps))
     return pixels.reshape(B, Q, P, N, 2), visible.reshape(B, Q, P, N).bool()
 
@@ -338,8 +338,8 @@ def sample_multiview(
         return empty_sum((B, Q, C), dt, flat, points, weights)
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_PROJECT,
-        points.to(dt).reshape(B * Q * P, 3), lidar2img.detach().to(dt).reshape(B * N, 16),
-        flat.new_empty(0, 2, dtype=dt), weights.to(dt).reshape(B * Q * P * N, L * G), query_order(points),
+        as_dtype(points, dt).reshape(B * Q * P, 3), as_dtype(lidar2img.detach(), dt).reshape(B * N, 16),
+        flat.new_empty(0, 2, dtype=dt), as_dtype(weights, dt).reshape(B * Q * P * N, L * G), query_order(points),
         Q, P, N, G, [float(H), float(W)], float(depth_eps), feature_grad,
     )
     return out.reshape(B, Q, C)
@@ -377,7 +377,7 @@ def sample_locations(
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
-        locations.to(dt).reshape(B * P * N, 2), weights.to(dt).reshape(B * P * N, L * G),
+        as_dtype(locations, dt).reshape(B * P * N, 2), as_dtype(weights, dt).reshape(B * P * N, L * G),
         flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
     )
     return out.reshape(B, P, C)

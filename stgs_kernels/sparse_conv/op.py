@@ -19,7 +19,7 @@ from typing import Optional, Sequence
 
 import torch
 
-from .._checks import check_float, compute_dtype, empty_sum
+from .._checks import as_dtype, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
 from .rulebook import GaussianNeighbours, call_neighbours, check_grid, check_kernel_size, check_rulebook, \
     gaussian_neighbours, rulebook_tensors
@@ -91,7 +91,7 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
     else:
         # the host bounds only for the paths that slice pairs on the host (on CUDA, reading them synchronises)
         bounds = [] if algo == ops.GEMM else list(nb.offset_bounds)
-        out = ops._subm_conv(features.to(dt).reshape(B * Kg, C_in), weight.to(dt), rulebook_tensors(nb), bounds,
+        out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb), bounds,
                              algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)

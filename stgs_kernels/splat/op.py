@@ -19,7 +19,7 @@ from typing import Optional
 import torch
 
 from .. import _cpu_split
-from .._checks import bounded_cache, check_float, compute_dtype
+from .._checks import as_dtype, bounded_cache, check_float, compute_dtype
 from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
@@ -70,12 +70,13 @@ def _check_common(
         raise ValueError(f"features must have at least one channel, got shape {tuple(features.shape)}")
     if B < 1:
         raise ValueError(f"means must have a batch dimension B >= 1, got shape {tuple(means.shape)}")
+    device = means.device
     tensors = {"opacities": opacities, "features": features, **others}
     for name, t in tensors.items():
-        if tuple(t.shape[:2]) != (B, K_):
+        if t.shape[:2] != (B, K_):
             raise ValueError(f"{name} has leading dimensions {tuple(t.shape[:2])}, expected (B, K) = {(B, K_)} of means")
-        if t.device != means.device:
-            raise ValueError(f"{name} is on {t.device} but means is on {means.device}")
+        if t.device != device:
+            raise ValueError(f"{name} is on {t.device} but means is on {device}")
     if not isinstance(grid, GridSpec):
         raise TypeError(f"grid must be a GridSpec, got {type(grid).__name__}")
     if mode not in MODES:
@@ -208,7 +209,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     cs = _chunk_size(features, chunk_size)
     none = means.new_empty(0)  # each input the op does not use (never written: one tensor serves them all)
     # the support kernel reads the cube radius only for cube support
-    radius = none.view(0, 1) if cube_radius is None else cube_radius.reshape(N, -1).detach().to(dt).contiguous()
+    radius = none.view(0, 1) if cube_radius is None else as_dtype(cube_radius.reshape(N, -1).detach(), dt).contiguous()
     flags = means.new_empty(0, dtype=torch.bool) if flags is None else flags
     more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
@@ -330,8 +331,8 @@ def splat_gaussians(
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
-    means, scales, rotations, features = (t.to(dt) for t in (means, scales, rotations, features))
-    opacities = _per_gaussian(opacities, B, K_).to(dt)
+    means, scales, rotations, features = (as_dtype(t, dt) for t in (means, scales, rotations, features))
+    opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
     valid = _finite_rows(means, scales, rotations)  # (the weights kernel checks opacities and features)
     # means need no filling: dropped rows are never read by the kernels, and their gradient is the kernels'
     # zero; nor opacities and features, which the weights kernel reads as 0 there; scales and rotations feed
@@ -430,9 +431,9 @@ def splat_cov_rows(
     _check_min_cube_radius(min_cube_radius)
     _check_algorithm(algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
-    means, inv6, features = (t.to(dt) for t in (means, inv6, features))
-    opacities = _per_gaussian(opacities, B, K_).to(dt)
-    checked = [means, inv6] + ([max_scales.to(dt)] if max_scales is not None else [])
+    means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
+    opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
+    checked = [means, inv6] + ([as_dtype(max_scales, dt)] if max_scales is not None else [])
     # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
     # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
     # reads its other values, and their gradients are the kernels' zeros (the normaliser's backward writes zeros
