@@ -91,8 +91,8 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
     else:
         # the host bounds only for the paths that slice pairs on the host (on CUDA, reading them synchronises)
         bounds = [] if algo == ops.GEMM else list(nb.offset_bounds)
-        out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb), bounds,
-                             algo).reshape(B, Kg, C_out)
+        out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb),
+                             bounds, algo).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
     return out
