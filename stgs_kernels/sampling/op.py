@@ -54,7 +54,7 @@ def query_order(points: torch.Tensor) -> torch.Tensor:
     if B * Q < ORDER_MIN_ROWS or P == 0:
         return torch.empty(0, dtype=torch.int32, device=points.device)
     dt = compute_dtype(points)
-    c = torch.nan_to_num(points.detach().to(dt).mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
+    c = torch.nan_to_num(as_dtype(points.detach(), dt).mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
     lo, hi = torch.aminmax(c, dim=1)
     span = (hi - lo).clamp_min(1e-6)
     return ops._query_keys(c.reshape(B * Q, 3), lo, span).argsort().to(torch.int32)

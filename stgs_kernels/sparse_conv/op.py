@@ -94,7 +94,7 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
         out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb),
                              bounds, algo).reshape(B, Kg, C_out)
     if bias is not None:
-        out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * bias.to(dt)
+        out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * as_dtype(bias, dt)
     return out
 
 

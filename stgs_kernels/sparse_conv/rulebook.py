@@ -14,7 +14,7 @@ import warp as wp
 
 from .. import _warp
 from .._overloads import concrete
-from .._checks import check_float, compute_dtype
+from .._checks import as_dtype, check_float, compute_dtype
 from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
 from . import gemm_kernels as G
@@ -245,7 +245,7 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     k3 = k ** 3
     dev = means.device
     dt = compute_dtype(means)
-    m = means.detach().to(dt).reshape(N, 3).contiguous()
+    m = as_dtype(means.detach(), dt).reshape(N, 3).contiguous()
     cells = B * shape[0] * shape[1] * shape[2]
     # the build's scratch in one allocation: the Gaussians' voxel coordinates, and the rank table: the rulebook
     # kernel's 0/1 flags (Gaussian i has a neighbour at offset o), offset-major, summed in place over the whole
