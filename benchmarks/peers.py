@@ -26,6 +26,11 @@ its agreement with the peer: ``max |ours - peer| / max |peer|`` for the output(s
 from one call of each on the same inputs and output gradients. ``--host-profile DIR`` and ``--timeline DIR`` write
 where each impl's time goes: cProfile and kernel tables, and a traced call's host ops, launches and GPU kernels in
 time order with the GPU's idle time in it.
+
+On CUDA, autograd runs a backward on its own device thread while the calling thread waits, and a host that has
+been waiting runs its Python code slower for a while after; ``--backward-on-caller`` times every impl with the
+backward on the calling thread instead (``torch.autograd.set_multithreading_enabled(False)``, what a training
+loop can set; ``stgs train`` does).
 """
 
 from __future__ import annotations
@@ -589,13 +594,18 @@ def _ms(r) -> str:
     return f"{r['forward_ms']:.2f} / {r['forward_backward_ms']:.2f}" + (f" ({mb:.0f} MB)" if mb is not None else "")
 
 
+CALLER_NOTE = ("Every backward on the thread that calls it (`torch.autograd.set_multithreading_enabled(False)`, "
+               "`--backward-on-caller`), the peers' too.")
+
+
 def markdown_table(results) -> str:
     """The run as a Markdown table: one line per (row, peer) with our drop-in beside it, the ratios peer / ours
     and the 2x target (half the peer's times), then a line per other impl of ours; rows without a peer show
-    ours only."""
-    lines = ["| row | peer | peer fwd / fwd+bwd ms (MB) | ours | ours fwd / fwd+bwd ms (MB) "
-             "| peer / ours, fwd, fwd+bwd | 2x target fwd / fwd+bwd ms | at target |",
-             "| --- | --- | ---: | --- | ---: | ---: | ---: | --- |"]
+    ours only. A run with ``--backward-on-caller`` says so in a line above the table."""
+    lines = [CALLER_NOTE, ""] if results.get("backward_on_caller") else []
+    lines += ["| row | peer | peer fwd / fwd+bwd ms (MB) | ours | ours fwd / fwd+bwd ms (MB) "
+              "| peer / ours, fwd, fwd+bwd | 2x target fwd / fwd+bwd ms | at target |",
+              "| --- | --- | ---: | --- | ---: | ---: | ---: | --- |"]
     for name, row in results["rows"].items():
         impls = row["impls"]
         ours_name = OURS.get(name) if OURS.get(name) in impls else next(n for n in impls if n not in PEERS)
@@ -643,12 +653,22 @@ def main(argv=None):
                    help="launch every kernel by replaying its recorded launch, on CUDA too")
     p.add_argument("--through-dispatcher", action="store_true",
                    help="call every registered op through torch's dispatcher, also in eager calls (to compare)")
+    p.add_argument("--backward-on-caller", action="store_true",
+                   help="run every impl's backward on the thread that calls it, peers' too "
+                        "(torch.autograd.set_multithreading_enabled(False)), not on autograd's CUDA device thread")
     args = p.parse_args(argv)
     if args.from_json:
         with open(args.from_json) as f:
             results = json.load(f)
         print(markdown_table(results))
         return results
+    # thread-local, and set back when the run ends: an in-process caller keeps its own setting
+    with torch.autograd.set_multithreading_enabled(not args.backward_on_caller):
+        return run(p, args)
+
+
+def run(p, args):
+    """:func:`main`'s timed run of the parsed ``args`` (``p``: the parser, for its errors)."""
     PROFILE["dir"] = args.host_profile
     PROFILE["timeline"] = args.timeline
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
@@ -678,9 +698,9 @@ def main(argv=None):
                "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
                "recorded_launches": args.recorded_launches,
                "through_dispatcher": args.through_dispatcher, "cuda_graphs": args.cuda_graphs,
-               "skipped": skipped, "rows": {}}
+               "backward_on_caller": args.backward_on_caller, "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
-          "peak MB above the inputs (fwd+bwd)")
+          "peak MB above the inputs (fwd+bwd)" + ("; backward on the calling thread" if args.backward_on_caller else ""))
     for name, why in skipped.items():
         print(f"skipped peer {name}: {why}")
     for name in rows:

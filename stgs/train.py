@@ -170,7 +170,12 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
                 outputs = net(batch)
             loss = model.loss(outputs, batch)["total"]
             opt.zero_grad(set_to_none=True)
-            loss.backward()  # DDP averages the gradients over the ranks
+            # on CUDA, autograd runs a backward on its device thread while this one waits; both threads then run
+            # their share of the ops' host code cold (the thread that has been waiting runs slower for a while),
+            # which the op-heavy host code here pays twice a step: one process on one GPU runs it on this thread
+            # (thread-local; a CPU backward runs here anyway). DDP keeps autograd's default.
+            with torch.autograd.set_multithreading_enabled(distributed):
+                loss.backward()  # DDP averages the gradients over the ranks
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()
             step += 1

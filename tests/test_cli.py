@@ -61,6 +61,25 @@ def test_bfloat16_autocast_step(tmp_path):
     assert len(res["losses"]) == 2 and all(torch.isfinite(torch.tensor(res["losses"])))
 
 
+def test_training_runs_the_backward_on_its_own_thread(tmp_path, monkeypatch):
+    """One process on one device: each step's backward runs with autograd's multithreading off (on the calling
+    thread, no hand-over to a CUDA device thread), and the caller's setting is back after the run."""
+    from stgs.model import STGS
+
+    seen = []
+    loss_of = STGS.loss
+
+    def loss(self, outputs, batch):
+        out = loss_of(self, outputs, batch)
+        out["total"].register_hook(lambda g: seen.append(torch._C._is_multithreading_enabled()))
+        return out
+
+    monkeypatch.setattr(STGS, "loss", loss)
+    cfg = STGSConfig.preset("tiny")
+    train(cfg, SyntheticDataset(cfg, frames_per_scene=3), 2, str(tmp_path), progress=False, resume=False)
+    assert seen == [False, False] and torch._C._is_multithreading_enabled()
+
+
 def test_ablate_command_writes_a_table(tmp_path):
     out = str(tmp_path / "abl")
     assert main(["ablate", "--rows", "baseline,gatf_t3", "--base", "tiny", "--steps", "1", "--scenes", "1",

@@ -201,3 +201,26 @@ def test_smoke_run_writes_timelines(tmp_path):
     assert "additive_256_compat.fwd_bwd.timeline.txt" in written and "additive_256_compat.fwd.timeline.txt" in written
     text = (tmp_path / "additive_256_compat.fwd_bwd.timeline.txt").read_text()
     assert text.startswith("call ") and "splat_grid" in text
+
+
+def test_backward_on_caller_holds_for_the_run_and_is_set_back(tmp_path, monkeypatch):
+    """--backward-on-caller: every row is timed with autograd's multithreading off (the backward on the calling
+    thread), the run's JSON and Markdown say so, and the caller's setting comes back when the run ends."""
+    seen = []
+    row = peers.splat_row
+
+    def splat_row(*args):
+        seen.append(torch._C._is_multithreading_enabled())
+        return row(*args)
+
+    monkeypatch.setattr(peers, "splat_row", splat_row)
+    out = tmp_path / "peers.json"
+    res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a", "--backward-on-caller",
+                      "--json", str(out)])
+    assert seen == [False] and torch._C._is_multithreading_enabled()
+    assert res["backward_on_caller"] and json.loads(out.read_text())["backward_on_caller"]
+    lines = peers.markdown_table(res).splitlines()
+    assert lines[0] == peers.CALLER_NOTE and lines[2].startswith("| row | peer |")
+    res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a"])
+    assert seen == [False, True] and not res["backward_on_caller"]
+    assert peers.markdown_table(res).startswith("| row | peer |")
