@@ -112,7 +112,9 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     the wall time is spent; ``stop_after`` stops (with a checkpoint) after that many steps of this call,
     keeping the schedule of ``steps``.
     ``amp`` (default: on for CUDA) runs the torch layers under bfloat16 autocast; the Warp kernels always
-    compute in float32 (the sampling reads bfloat16 image features as they are stored)."""
+    compute in float32 (the sampling reads bfloat16 image features as they are stored). A one-process run computes
+    each backward on the calling thread (``torch.autograd.set_multithreading_enabled(False)``: the same gradients,
+    without autograd's hand-over to its CUDA device thread); a DDP run keeps autograd's default."""
     import torch.distributed as dist
 
     distributed = dist.is_available() and dist.is_initialized()
@@ -170,10 +172,9 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
                 outputs = net(batch)
             loss = model.loss(outputs, batch)["total"]
             opt.zero_grad(set_to_none=True)
-            # on CUDA, autograd runs a backward on its device thread while this one waits; both threads then run
-            # their share of the ops' host code cold (the thread that has been waiting runs slower for a while),
-            # which the op-heavy host code here pays twice a step: one process on one GPU runs it on this thread
-            # (thread-local; a CPU backward runs here anyway). DDP keeps autograd's default.
+            # on CUDA, autograd runs a backward on its device thread while this one waits, so each thread runs its
+            # share of the ops' host code right after waiting, when a host thread runs slower: one process runs
+            # the backward on this thread (thread-local; a CPU backward runs here anyway); DDP keeps the default
             with torch.autograd.set_multithreading_enabled(distributed):
                 loss.backward()  # DDP averages the gradients over the ranks
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

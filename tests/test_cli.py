@@ -71,13 +71,13 @@ def test_training_runs_the_backward_on_its_own_thread(tmp_path, monkeypatch):
 
     def loss(self, outputs, batch):
         out = loss_of(self, outputs, batch)
-        out["total"].register_hook(lambda g: seen.append(torch._C._is_multithreading_enabled()))
+        out["total"].register_hook(lambda g: seen.append(torch.autograd.is_multithreading_enabled()))
         return out
 
     monkeypatch.setattr(STGS, "loss", loss)
     cfg = STGSConfig.preset("tiny")
     train(cfg, SyntheticDataset(cfg, frames_per_scene=3), 2, str(tmp_path), progress=False, resume=False)
-    assert seen == [False, False] and torch._C._is_multithreading_enabled()
+    assert seen == [False, False] and torch.autograd.is_multithreading_enabled()
 
 
 def test_ablate_command_writes_a_table(tmp_path):

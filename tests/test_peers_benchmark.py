@@ -210,14 +210,14 @@ def test_backward_on_caller_holds_for_the_run_and_is_set_back(tmp_path, monkeypa
     row = peers.splat_row
 
     def splat_row(*args):
-        seen.append(torch._C._is_multithreading_enabled())
+        seen.append(torch.autograd.is_multithreading_enabled())
         return row(*args)
 
     monkeypatch.setattr(peers, "splat_row", splat_row)
     out = tmp_path / "peers.json"
     res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a", "--backward-on-caller",
                       "--json", str(out)])
-    assert seen == [False] and torch._C._is_multithreading_enabled()
+    assert seen == [False] and torch.autograd.is_multithreading_enabled()
     assert res["backward_on_caller"] and json.loads(out.read_text())["backward_on_caller"]
     lines = peers.markdown_table(res).splitlines()
     assert lines[0] == peers.CALLER_NOTE and lines[2].startswith("| row | peer |")
