@@ -114,7 +114,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     ``amp`` (default: on for CUDA) runs the torch layers under bfloat16 autocast; the Warp kernels always
     compute in float32 (the sampling reads bfloat16 image features as they are stored). A one-process run computes
     each backward on the calling thread (``torch.autograd.set_multithreading_enabled(False)``: the same gradients,
-    without autograd's hand-over to its CUDA device thread); a DDP run keeps autograd's default."""
+    without autograd's hand-over to its CUDA device thread); a DDP run keeps the caller's setting."""
     import torch.distributed as dist
 
     distributed = dist.is_available() and dist.is_initialized()
@@ -174,8 +174,9 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
             opt.zero_grad(set_to_none=True)
             # on CUDA, autograd runs a backward on its device thread while this one waits, so each thread runs its
             # share of the ops' host code right after waiting, when a host thread runs slower: one process runs
-            # the backward on this thread (thread-local; a CPU backward runs here anyway); DDP keeps the default
-            with torch.autograd.set_multithreading_enabled(distributed):
+            # the backward on this thread (thread-local; a CPU backward runs here anyway); DDP keeps the caller's
+            # setting
+            with torch.autograd.set_multithreading_enabled(distributed and torch.autograd.is_multithreading_enabled()):
                 loss.backward()  # DDP averages the gradients over the ranks
             torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             opt.step()

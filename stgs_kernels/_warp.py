@@ -122,10 +122,7 @@ def grid_arg(origin, voxel, shape, dtype: torch.dtype):
     (an op passes the same lists call after call), then by their values as floats and ints."""
     given = (tuple(origin), tuple(voxel) if isinstance(voxel, (tuple, list)) else voxel, tuple(shape),
              dtype == torch.float64)
-    grid = _grids_as_given.get(given)
-    if grid is None:
-        grid = bounded_cache(_grids_as_given, given, lambda: _grid_struct(origin, voxel, shape, dtype))
-    return grid
+    return bounded_cache(_grids_as_given, given, lambda: _grid_struct(origin, voxel, shape, dtype))
 
 
 def _grid_struct(origin, voxel, shape, dtype: torch.dtype):
