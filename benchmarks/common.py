@@ -27,6 +27,20 @@ def repeats_of(args, device) -> int:
     return args.repeats or (args.cuda_repeats if device.type == "cuda" else args.cpu_repeats)
 
 
+def backward_thread_argument(p, who: str = "every backward") -> None:
+    """Adds ``--backward-on-caller`` to the parser ``p``: the timed calls run ``who`` on the thread that calls it
+    (``torch.autograd.set_multithreading_enabled(False)``) instead of on autograd's CUDA device thread."""
+    p.add_argument("--backward-on-caller", action="store_true",
+                   help=f"run {who} on the thread that calls it (torch.autograd.set_multithreading_enabled(False)), "
+                        "not on autograd's CUDA device thread")
+
+
+def backward_thread(args):
+    """The context a parse of :func:`backward_thread_argument` times under: autograd's multithreading off with
+    ``--backward-on-caller``, else on. Thread-local, and set back on exit, so an in-process caller keeps its own."""
+    return torch.autograd.set_multithreading_enabled(not args.backward_on_caller)
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -3,13 +3,15 @@
     python benchmarks/model.py --preset synthetic            # CPU, or CUDA when present
     python benchmarks/model.py --preset nuscenes --device cuda --json benchmarks/results/model_cuda.json
     python benchmarks/model.py --preset nuscenes --device cuda --amp   # bfloat16 autocast, as training on CUDA
+    python benchmarks/model.py --preset nuscenes --device cuda --backward-on-caller  # as `stgs train` steps
 
 Random images of the preset's size through the preset's encoder (nuscenes: ResNet-101-DCN + FPN, randomly
 initialised; DCN needs torchvision, ``--encoder resnet101`` runs without it), then the whole model
 (Gaussian queries, GISA, self-encoding, GATF over the preset's tau frames, splatting every block).
 Rows: ``clip`` = the model over a tau-frame clip (every frame encoded) and one training step on it;
 ``streaming frame`` = ``StreamingSTGS.step`` on a new frame with the cache full (one frame encoded: what a
-car runs per frame).
+car runs per frame). ``--backward-on-caller`` runs the training step's backward on the calling thread, as ``stgs
+train`` does in one process, instead of on autograd's CUDA device thread (README, "Training loops on CUDA").
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import torch
 
 
 from stgs_kernels.testing import surround_lidar2img
-from common import device_name, measure, peak_extra_mb, print_table, timed, write_json
+from common import (backward_thread, backward_thread_argument, device_name, measure, peak_extra_mb, print_table, timed,
+                    write_json)
 
 from stgs import STGS, STGSConfig
 from stgs.streaming import StreamingSTGS
@@ -39,8 +42,15 @@ def main():
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast around the torch layers (CUDA)")
     p.add_argument("--profile", action="store_true",
                    help="then profile two training steps and print where the time goes (torch.profiler)")
+    backward_thread_argument(p, "the training step's backward")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    with backward_thread(args):
+        run(p, args)
+
+
+def run(p, args):
+    """:func:`main`'s timed run of the parsed ``args`` (``p``: the parser, for its errors)."""
     device = torch.device(args.device)
     repeats = args.repeats or (10 if device.type == "cuda" else 3)
     cfg = STGSConfig.preset(args.preset)
@@ -90,11 +100,13 @@ def main():
     model.train()
     r = measure(infer, train_step, device, repeats, warmup=1)
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-               "preset": args.preset, "amp": args.amp, "config": cfg.to_dict(), **r,
+               "preset": args.preset, "amp": args.amp,
+               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **r,
                "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all, "streaming_frame_peak_extra_mb": s_mb}
     print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, {cfg.num_blocks} blocks, "
           f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "
-          "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), 'fwd+bwd' = one training step")
+          "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), 'fwd+bwd' = one training step"
+          + (", its backward on the calling thread" if args.backward_on_caller else ""))
     print_table([("clip" + (" (bf16)" if args.amp else ""), r),
                  ("streaming frame", {"forward_ms": s_ms, "forward_backward_ms": None,
                                       "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})])

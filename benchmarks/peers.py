@@ -49,7 +49,8 @@ import torch
 
 
 from stgs_kernels.testing import surround_lidar2img
-from common import device_name, measure, measure_graphed, repeats_of, run_arguments, write_json
+from common import (backward_thread, backward_thread_argument, device_name, measure, measure_graphed, repeats_of,
+                    run_arguments, write_json)
 
 from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview
 from stgs_kernels import splat_gaussians_cov, submanifold_conv3d
@@ -653,17 +654,14 @@ def main(argv=None):
                    help="launch every kernel by replaying its recorded launch, on CUDA too")
     p.add_argument("--through-dispatcher", action="store_true",
                    help="call every registered op through torch's dispatcher, also in eager calls (to compare)")
-    p.add_argument("--backward-on-caller", action="store_true",
-                   help="run every impl's backward on the thread that calls it, peers' too "
-                        "(torch.autograd.set_multithreading_enabled(False)), not on autograd's CUDA device thread")
+    backward_thread_argument(p, "every impl's backward, peers' too,")
     args = p.parse_args(argv)
     if args.from_json:
         with open(args.from_json) as f:
             results = json.load(f)
         print(markdown_table(results))
         return results
-    # thread-local, and set back when the run ends: an in-process caller keeps its own setting
-    with torch.autograd.set_multithreading_enabled(not args.backward_on_caller):
+    with backward_thread(args):
         return run(p, args)
 
 

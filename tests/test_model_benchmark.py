@@ -1,0 +1,56 @@
+"""benchmarks/model.py and the shared ``--backward-on-caller`` option of the timing scripts."""
+
+import argparse
+import json
+import sys
+
+import torch
+
+from helpers import load_benchmark
+
+common = load_benchmark("common")
+model_bench = load_benchmark("model")
+
+
+def test_backward_thread_follows_the_option_and_sets_the_callers_setting_back():
+    p = argparse.ArgumentParser()
+    common.backward_thread_argument(p, "the backward")
+    assert "--backward-on-caller" in p.format_help()
+    for flag, inside in (([], True), (["--backward-on-caller"], False)):
+        with common.backward_thread(p.parse_args(flag)):
+            assert torch.autograd.is_multithreading_enabled() is inside
+        assert torch.autograd.is_multithreading_enabled()
+    # a caller that turned it off itself keeps it off after a default run
+    with torch.autograd.set_multithreading_enabled(False):
+        with common.backward_thread(p.parse_args([])):
+            assert torch.autograd.is_multithreading_enabled()
+        assert not torch.autograd.is_multithreading_enabled()
+
+
+def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller(tmp_path, monkeypatch):
+    """--backward-on-caller: the training step (and every other timed call) runs with autograd's multithreading
+    off, the JSON says so, and the process's setting is back on afterwards. The timing itself is stubbed out
+    (each timed function runs once, its setting recorded), so the test runs the synthetic model a few times."""
+    seen = []
+
+    def once(fn, *_args, **_kwargs):
+        seen.append(torch.autograd.is_multithreading_enabled())
+        fn()
+        return 1.0, [1.0]
+
+    def measure(fwd, fwd_bwd, *_args, **_kwargs):
+        once(fwd)
+        once(fwd_bwd)
+        return {"forward_ms": 1.0, "forward_backward_ms": 2.0, "forward_peak_extra_mb": None,
+                "forward_backward_peak_extra_mb": None}
+
+    monkeypatch.setattr(model_bench, "timed", once)
+    monkeypatch.setattr(model_bench, "peak_extra_mb", lambda fn, device: None)
+    monkeypatch.setattr(model_bench, "measure", measure)
+    out = tmp_path / "model.json"
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "synthetic", "--device", "cpu", "--repeats", "1",
+                                      "--backward-on-caller", "--json", str(out)])
+    model_bench.main()
+    assert seen == [False, False, False]  # the streaming frame, the clip's inference, its training step
+    assert json.loads(out.read_text())["backward_on_caller"] is True
+    assert torch.autograd.is_multithreading_enabled()
