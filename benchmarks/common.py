@@ -37,7 +37,8 @@ def backward_thread_argument(p, who: str = "every backward") -> None:
 
 def backward_thread(args):
     """The context a parse of :func:`backward_thread_argument` times under: autograd's multithreading off with
-    ``--backward-on-caller``, else on. Thread-local, and set back on exit, so an in-process caller keeps its own."""
+    ``--backward-on-caller``, else on. Thread-local, and set back on exit, so an in-process caller keeps its own;
+    like torch's own, it takes effect when made, so use it only as ``with backward_thread(args):``."""
     return torch.autograd.set_multithreading_enabled(not args.backward_on_caller)
 
 
