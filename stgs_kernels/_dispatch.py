@@ -92,20 +92,15 @@ class RegisteredOp:
             setup_context(ctx, args, output)
             return output
 
-        sequences = self._sequences
+        # the inputs whose gradient may come as a list (every input where the annotations could not be read)
+        sequences = None if self._sequences is None else frozenset(self._sequences)
 
         def grads(ctx, *grad_outputs):
             out = backward(ctx, *grad_outputs)
-            out = out if isinstance(out, tuple) else (out,)
             # a list input's gradients (a tensor list's all None, see _eager; an int list's an empty list) are one
             # None for the Function; only list inputs get them
-            if sequences is None:
-                return tuple(None if isinstance(g, list) else g for g in out)
-            out = list(out)
-            for i in sequences:
-                if i < len(out) and isinstance(out[i], list):
-                    out[i] = None
-            return tuple(out)
+            return tuple(None if isinstance(g, list) and (sequences is None or i in sequences) else g
+                         for i, g in enumerate(out if isinstance(out, tuple) else (out,)))
 
         # one class per op, as the custom op's own autograd makes one
         self._function = type(self._name.replace("::", "_"), (torch.autograd.Function,), {
