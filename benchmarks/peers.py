@@ -652,8 +652,6 @@ def main(argv=None):
                    help="launch every kernel through one wp.launch per call (to compare with recorded launches)")
     p.add_argument("--recorded-launches", action="store_true",
                    help="launch every kernel by replaying its recorded launch, on CUDA too")
-    p.add_argument("--through-dispatcher", action="store_true",
-                   help="call every registered op through torch's dispatcher, also in eager calls (to compare)")
     backward_thread_argument(p, "every impl's backward, peers' too,")
     args = p.parse_args(argv)
     if args.from_json:
@@ -677,10 +675,6 @@ def run(p, args):
 
         _warp._cpu_launch = _warp._cuda_launch = (_warp._direct_launch if args.direct_launches
                                                   else _warp._recorded_launch)
-    if args.through_dispatcher:
-        from stgs_kernels import _dispatch
-
-        _dispatch._eager = lambda *call_args: False
     device = torch.device(args.device)
     rows = [r for r in args.rows.split(",") if r]
     unknown = sorted(set(rows) - set(ROWS))
@@ -695,7 +689,7 @@ def run(p, args):
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
                "recorded_launches": args.recorded_launches,
-               "through_dispatcher": args.through_dispatcher, "cuda_graphs": args.cuda_graphs,
+               "cuda_graphs": args.cuda_graphs,
                "backward_on_caller": args.backward_on_caller, "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
           "peak MB above the inputs (fwd+bwd)" + ("; backward on the calling thread" if args.backward_on_caller else ""))

@@ -181,6 +181,17 @@ def _layout(t: torch.Tensor, n: int):
     return (*t.shape[:-1], t.shape[-1] // n), [s * size for s in t.stride()[:-1]] + [n * size]
 
 
+def _data_ptr(t: torch.Tensor) -> int:
+    """``t.data_ptr()``, or a ``TypeError`` saying why a tensor without storage cannot reach a kernel."""
+    try:
+        return t.data_ptr()
+    except RuntimeError:
+        raise TypeError("a tensor without storage reached a Warp kernel outside a registered op: a torch.func "
+                        "transform (vmap, jvp, grad) or a tensor subclass around a computation whose output sizes "
+                        "depend on values (such as gaussian_neighbours' rulebook build); call it outside the "
+                        "transform and pass its result in") from None
+
+
 def _descriptor(x, held: list, n: int = 1):
     """A torch tensor -> zero-copy Warp array descriptor (broadcast tensors compacted first) of scalars, or of
     n-vectors (:func:`lanes`); anything else as it is. ``held`` keeps every tensor alive until the launch is
@@ -196,7 +207,7 @@ def _descriptor(x, held: list, n: int = 1):
             return wp.from_torch(t.unflatten(-1, (-1, n)), dtype=dtype, requires_grad=False, return_ctype=True)
         return wp.from_torch(t, requires_grad=False, return_ctype=True)
     shape, strides = _layout(t, n)
-    return make(t.data_ptr(), 0, t.dim(), shape, strides)
+    return make(_data_ptr(t), 0, t.dim(), shape, strides)
 
 
 @functools.cache
@@ -474,7 +485,7 @@ class _Recorded:
                     param.shape[d] = array_shape[d]
                     param.strides[d] = strides[d]
                 slot[2], slot[3], slot[4] = x.dtype, shape, stride
-            param.data = x.data_ptr()
+            param.data = _data_ptr(x)
 
 
 def _recorded_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:

@@ -95,7 +95,7 @@ def _record(monkeypatch, device) -> dict:
 
 
 def _op_name(module, name: str) -> str:
-    return getattr(module, name)._name.split("::")[-1]
+    return getattr(module, name).name.split("::")[-1]
 
 
 def test_every_registered_op_is_listed():

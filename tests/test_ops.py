@@ -11,7 +11,6 @@ from helpers import assert_close, assert_runs_agree, random_gaussians
 from op_tester import LAYOUTS, OpCase, float_outputs, gradients, leaves, moved, relaid, with_leaves
 from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
                           splat_gaussians_cov, submanifold_conv3d)
-from stgs_kernels import _dispatch
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.sampling import reference as sampling_ref
 from stgs_kernels.sparse_conv import reference as conv_ref
@@ -213,14 +212,63 @@ def test_bad_input_is_named(case, bad, device):
 
 
 @pytest.mark.parametrize("case", CASES, ids=repr)
-def test_eager_and_dispatched_calls_agree(case, device, monkeypatch):
-    """Eager calls skip torch's dispatcher (``_dispatch``); through the registered ops they give the same."""
-    args, kwargs = case.make(device, torch.float32, 4, small=False)
+def test_forward_mode_ad_and_vmap_raise_naming_the_op(case, device):
+    """Dual tensors, ``torch.func.jvp`` and ``torch.func.vmap`` raise an error naming the registered op, never
+    zero or missing tangents."""
+    import torch.autograd.forward_ad as fwAD
+
+    args, kwargs = case.make(device, torch.float32, 7, small=True)
+    values = [t.detach() for t in leaves(args)]
+    with fwAD.dual_level(), pytest.raises(NotImplementedError, match="stgs::.*forward-mode"):
+        case.op(*with_leaves(args, [fwAD.make_dual(v, torch.ones_like(v)) for v in values]), **kwargs)
+
+    def fn(*xs):
+        return float_outputs(case.op(*with_leaves(args, xs), **kwargs))
+
+    # a rulebook built inside the transform (the conv case's) is refused as such: build it outside
+    with pytest.raises((NotImplementedError, TypeError), match="stgs::.*forward-mode|outside the transform"):
+        torch.func.jvp(fn, tuple(values), tuple(torch.ones_like(v) for v in values))
+    with pytest.raises((NotImplementedError, TypeError), match="stgs::.*vmap|outside the transform"):
+        torch.func.vmap(fn)(*(torch.stack([v, v]) for v in values))
+
+
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_func_vjp_matches_backward(case, device):
+    """``torch.func.vjp`` (functorch's reverse mode) gives what ``torch.autograd.grad`` gives."""
+    from helpers import weighted_sum
+
+    args, kwargs = case.make(device, torch.float32, 8, small=True)
     outs, grads = gradients(case.op, args, kwargs)
-    monkeypatch.setattr(_dispatch, "_eager", lambda *call_args: False)
-    via_outs, via_grads = gradients(case.op, args, kwargs)
-    assert_runs_agree(tuple(via_outs), tuple(outs), device, 1e-6, 1e-6, what=f"{case.name} forward")
-    assert_runs_agree(tuple(via_grads), tuple(grads), device, 1e-6, 1e-6, what=f"{case.name} gradients")
+    values = [t.detach() for t in leaves(args)]
+
+    def fn(*xs):
+        return weighted_sum(float_outputs(case.op(*with_leaves(args, xs), **kwargs)), 0)
+
+    if case is SUBM_CONV:  # its rulebook is built inside the call, which a transform refuses: built outside, it works
+        with pytest.raises(TypeError, match="outside the transform"):
+            torch.func.vjp(fn, *values)
+        nb = gaussian_neighbours(args[1], 0.5, PC, 3)
+
+        def fn(f, w):
+            return weighted_sum(float_outputs(submanifold_conv3d(f, nb, w)), 0)
+    total, vjp = torch.func.vjp(fn, *values)
+    got = vjp(torch.ones_like(total))
+    assert_close(total, weighted_sum(outs, 0), 1e-6, 1e-6, what=f"{case.name} output")
+    assert_close(tuple(got), tuple(grads), 1e-6, 1e-6, what=f"{case.name} gradients")
+
+
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_inference_mode_and_no_grad_give_the_eager_outputs(case, device):
+    """Under ``torch.inference_mode()`` (inputs made inside it too) and ``torch.no_grad()`` every op gives the
+    outputs of a call with gradients, and called twice, the same again."""
+    args, kwargs = case.make(device, torch.float32, 9, small=False)
+    want = float_outputs(case.op(*args, **kwargs))
+    for context in (torch.no_grad, torch.inference_mode):
+        with context():
+            fresh = moved(args)  # under inference_mode: inference tensors
+            for _ in range(2):
+                got = float_outputs(case.op(*fresh, **kwargs))
+                assert_close(got, tuple(w.detach() for w in want), 0, 0, what=f"{case.name} {context.__name__}")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

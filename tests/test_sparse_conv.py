@@ -489,26 +489,6 @@ def test_cuda_graph_of_the_layer_builds_its_rulebook_and_reads_its_current_weigh
     assert_close(static, infer(), rtol=1e-4, atol=1e-4, what="inference replay")
 
 
-@pytest.mark.parametrize("algorithm", ALGOS)
-def test_dispatched_calls_agree_with_eager_ones(device, algorithm, monkeypatch):
-    # through torch's dispatcher (the registered op and its autograd) as through the eager fast path, for every
-    # path (the gemm path passes no host bounds: an empty list the backward must answer in kind)
-    from stgs_kernels import _dispatch
-
-    m, f, w, _ = make(1, 200, 8, 12, 3, device, seed=4, duplicates=10)
-    nb = gaussian_neighbours(m, 0.5, PC, 3)
-    go = torch.randn(1, 200, 12, device=device)
-
-    def run():
-        out = submanifold_conv3d(f, nb, w, algorithm=algorithm)
-        return (out, *torch.autograd.grad(out, [f, w], go))
-
-    eager = run()
-    monkeypatch.setattr(_dispatch, "_eager", lambda *call_args: False)
-    for name, a, e in zip(["out", "features", "weight"], run(), eager):
-        assert_close(a, e, rtol=1e-6, atol=1e-6, what=name)
-
-
 def test_torch_compile_and_opcheck(device):
     m, f, w, bias = make(1, 60, 3, 3, 3, device, seed=7)
     nb = gaussian_neighbours(m, 0.5, PC, 3)

@@ -728,8 +728,7 @@ def _splat_grid_setup(ctx, inputs, output):
      _support, _sigma, _min_cube, origin, voxel, shape, chunk_size, _tile, _max_tiles, eps) = inputs
     ctx.save_for_backward(means, inv_cov, opacities, features, norm, *output[2:])
     # what only the backward reads: without gradients of their own they come back from the saved tensors with no
-    # autograd history, so the backward op's tensor list takes them as they are (one that needs gradients would
-    # send the call through torch's dispatcher, see _dispatch._eager)
+    # autograd history, so the backward op's tensor list takes them as they are
     ctx.mark_non_differentiable(*output[3:])
     ctx.args = (probabilistic, opacity_in_geometry, origin, voxel, shape, chunk_size, eps)
     ctx.num_more = len(_more)
