@@ -84,13 +84,24 @@ def test_prob_local_aggregator_matches_gaussianformer2_rule(device, radii_min):
         torch.testing.assert_close(got.double().cpu(), w, rtol=1e-4, atol=1e-5)
 
 
-def test_compat_rejects_points_off_the_grid(device):
+def test_compat_points_off_the_grid(device):
+    """On the CPU points outside the grid or off the voxel centres are refused; on CUDA (no read-back) a point
+    outside reads 0 and one off the centres reads the voxel holding it."""
     pts, m, a, f, s, inv = _inputs(device, 1, 5, 3)
     agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
-    with pytest.raises(ValueError, match="outside"):
-        agg(pts + 100.0, m, a, f, s, inv)
-    with pytest.raises(ValueError, match="voxel centres"):
-        agg(pts + 0.1, m, a, f, s, inv)
+    if device.type == "cpu":
+        with pytest.raises(ValueError, match="outside"):
+            agg(pts + 100.0, m, a, f, s, inv)
+        with pytest.raises(ValueError, match="voxel centres"):
+            agg(pts + 0.1, m, a, f, s, inv)
+    else:
+        want = agg(pts, m, a, f, s, inv)
+        moved = pts.clone()
+        moved[0, :2] += 100.0
+        moved[0, 2:] += 0.1 * VOX
+        got = agg(moved, m, a, f, s, inv)
+        assert (got[:2] == 0).all()
+        torch.testing.assert_close(got[2:], want[2:], rtol=1e-5, atol=1e-6)
     with pytest.raises(ValueError, match="batch"):
         agg(pts.expand(2, -1, -1), m, a, f, s, inv)
 
@@ -118,23 +129,29 @@ def test_compat_reads_the_upper_triangle_of_cov3D_as_gaussianformer(device, prob
     torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)
 
 
-def test_query_points_checked_again_once_changed(device):
-    """The voxel index of the query points is kept while the same unchanged tensor comes back (the model's
-    grid centres); a tensor changed in place, or another one, is checked again."""
+def test_query_points_are_read_anew_on_every_call(device):
+    """Nothing about the query points is kept between calls: points written in place, through ``.data`` or
+    inside ``inference_mode`` give the outputs at their new voxels on the next call."""
     pts, m, a, f, s, inv = _inputs(device, 1, 20, 4)
     agg = LocalAggregator(3.0, H, W, D, PC_MIN, VOX).to(device)
     first = agg(pts, m, a, f, s, inv)
     # on CUDA float atomics add in another order each call: equal up to rounding (a wrong index is off by O(1))
     tol = dict(rtol=0, atol=0) if device.type == "cpu" else dict(rtol=1e-5, atol=1e-6)
     torch.testing.assert_close(agg(pts, m, a, f, s, inv), first, **tol)
-    moved = pts.clone()
-    moved[0, 0, 0] += 100.0  # off the grid
-    with pytest.raises(ValueError, match="outside the grid"):
-        agg(moved, m, a, f, s, inv)
-    pts[0, :3] += 0.1 * VOX  # in place: no longer voxel centres
-    with pytest.raises(ValueError, match="voxel centres"):
-        agg(pts, m, a, f, s, inv)
-    pts[0, :3] -= 0.1 * VOX
+    kept = pts.clone()
+    pts.data[0, :10] = kept[0, 10:20]  # the first ten points now query the next ten's voxels
+    torch.testing.assert_close(agg(pts, m, a, f, s, inv)[:10], first[10:20], **tol)
+    pts.data.copy_(kept)
+    with torch.inference_mode():
+        frozen = pts.clone()
+        torch.testing.assert_close(agg(frozen, m, a, f, s, inv), first, **tol)
+        frozen[0, :10] = kept[0, 10:20]
+        torch.testing.assert_close(agg(frozen, m, a, f, s, inv)[:10], first[10:20], **tol)
+    if device.type == "cpu":
+        pts[0, :3] += 0.1 * VOX  # in place: no longer voxel centres
+        with pytest.raises(ValueError, match="voxel centres"):
+            agg(pts, m, a, f, s, inv)
+        pts[0, :3] -= 0.1 * VOX
     shuffled = pts[:, torch.randperm(pts.shape[1], device=device)]
     want = agg(pts, m, a, f, s, inv)
     got = agg(shuffled, m, a, f, s, inv)
@@ -155,15 +172,15 @@ def test_a_new_points_tensor_in_freed_memory_is_checked():
     del first
     buf[0, 0, 0] += 0.1 * VOX  # no torch write: no version counter sees it
     off = torch.from_numpy(buf)
-    assert off.data_ptr() == address and off._version == 0
+    assert off.data_ptr() == address
     with pytest.raises(ValueError, match="voxel centres"):
         agg(off, m, a, f, s, inv)
 
 
 @pytest.mark.parametrize("prob", [False, True])
-def test_all_centres_in_order_give_the_grid_itself(device, prob):
-    """Points that are every voxel centre in the grid's order (GaussianFormer's head) skip the gather: the same
-    values and gradients as the same points queried in another order, for B = 2."""
+def test_all_centres_in_any_order_give_the_grid(device, prob):
+    """Every voxel centre in the grid's order (GaussianFormer's head) gives the same values and gradients as the
+    same points queried in another order, for B = 2."""
     pts, m, a, f, s, inv = _inputs(device, 2, 30, 5)
     centres = GRID.centers(device=device).reshape(1, -1, 3).expand(2, -1, -1).contiguous()
     order = torch.randperm(centres.shape[1], device=device)
@@ -181,8 +198,6 @@ def test_all_centres_in_order_give_the_grid_itself(device, prob):
     (grad,) = torch.autograd.grad(got, f, [gi[:, order.argsort()] for gi in g])
     (grad_want,) = torch.autograd.grad(want, f, g)
     torch.testing.assert_close(grad, grad_want, rtol=1e-5, atol=1e-6)
-    # the shortcut is taken for the ordered points only
-    assert agg._voxel_index(centres) is None and agg._voxel_index(centres[:, order]) is not None
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)

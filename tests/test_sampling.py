@@ -776,26 +776,24 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
         assert_close(a.double(), e, rtol=1e-2, atol=1e-2, what=f"features[{i}]")
 
 
-def test_cameras_are_checked_once_per_unchanged_tensor(device, monkeypatch):
-    from stgs_kernels._checks import TensorMemo
-    from stgs_kernels.sampling import op as sampling_op
-
-    memo = TensorMemo()
-    checked = []
-    real_put = memo.put
-    monkeypatch.setattr(memo, "put", lambda t, v: (checked.append(t), real_put(t, v)))
-    monkeypatch.setattr(sampling_op, "_CHECKED_CAMERAS", memo)
+def test_cameras_are_checked_on_every_call_whatever_wrote_them(device):
+    """Nothing is remembered between calls: cameras written in place, through ``.data`` or through numpy after a
+    call that passed are refused on the next call, and unchecked ones (``check_cameras=False``) only hide points."""
     levels, pts, cams, w = make_inputs(1, 10, 2, 3, 8, 2, device, seed=50)
-    for _ in range(3):
-        sample_multiview(levels, pts, cams, IMG, w)
-    assert len(checked) == 1  # checked (one read-back) in the first call only
-    same_values = cams.clone()
-    sample_multiview(levels, pts, same_values, IMG, w)
-    assert len(checked) == 2  # another tensor is checked
-    cams[0, 1, 0, 0] = float("nan")  # written in place: checked again, and refused
+    want = sample_multiview(levels, pts, cams, IMG, w)
+    kept = cams[0, 1, 0, 0].item()
+    cams.data[0, 1, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
         sample_multiview(levels, pts, cams, IMG, w)
-    with pytest.raises(ValueError, match="singular"):  # a view written through counts too
-        view = same_values[0]
-        view[1, 1, :3] = view[1, 0, :3]
-        project_points(pts, same_values, IMG)
+    out = sample_multiview(levels, pts, cams, IMG, w, check_cameras=False)
+    assert torch.isfinite(out).all()
+    cams.data[0, 1, 0, 0] = kept
+    assert torch.equal(sample_multiview(levels, pts, cams, IMG, w), want)
+    if device.type == "cpu":
+        same = cams.detach().clone()
+        sample_multiview(levels, pts, same, IMG, w)
+        same.numpy()[0, 1, 1, :3] = same.numpy()[0, 1, 0, :3]
+        with pytest.raises(ValueError, match="singular"):
+            project_points(pts, same, IMG)
+    with torch.inference_mode():
+        assert torch.isfinite(project_points(pts, cams.clone(), IMG)[0]).all()

@@ -12,20 +12,21 @@ the *inverse* covariance ``[.., 3, 3]`` (the head inverts before calling); a Gau
 ``radii = ceil(max(scales) * scale_multiplier / grid_size)`` voxels around its mean's voxel; scales carry
 no gradient (they only size the support); only the upper triangle of ``cov3D`` is read (GaussianFormer flattens
 it to entries ``[0, 4, 8, 1, 5, 2]``), so each off-diagonal term's whole gradient lands in the upper triangle
-and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be the voxel centres of the grid (``pc_min``,
-``grid_size``, ``H x W x D``), as in GaussianFormer's head; any order and subset of them is accepted, and all of
-them in the grid's order (x-major, z fastest, as the head builds them) cost no gather: the outputs are the splatted
-grid's own memory.
+and the lower one gets zeros, as from GaussianFormer's op. ``pts`` must be voxel centres of the grid (``pc_min``,
+``grid_size``, ``H x W x D``), as in GaussianFormer's head, in any order and number; the outputs are the splatted
+grid read at their voxels. The points are checked on every call (nothing is kept between calls): on the CPU, points
+outside the grid or off the centres raise ``ValueError``; on CUDA, where that check would wait for the GPU, a point
+outside the grid reads 0 and one off the centres reads the voxel holding it.
 """
 
 from __future__ import annotations
 
-from typing import Optional, Sequence
+from typing import Sequence
 
 import torch
 import torch.nn as nn
 
-from .._checks import TensorMemo, bounded_cache
+from .._checks import bounded_cache
 from ..grid import GridSpec
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
 
@@ -52,8 +53,16 @@ def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
     return t.unsqueeze(0) if t.dim() == rank - 1 else t
 
 
-# the voxel index of each query-point tensor seen, with the grid it was worked out for (see _voxel_index)
-_VOXEL_INDEX = TensorMemo()
+_GRID_TABLES: dict = {}
+
+
+def _grid_tables(H: int, W: int, D: int, dtype: torch.dtype, device: torch.device):
+    """The grid's voxels per axis ``[H, W, D]`` (``dtype``) and the linear index's strides ``[W D, D, 1]`` (int64) on
+    ``device``, made once per grid shape, dtype and device (no host-to-device copy per call)."""
+    def make():
+        return (torch.tensor([H, W, D], dtype=dtype, device=device),
+                torch.tensor([W * D, D, 1], dtype=torch.int64, device=device))
+    return bounded_cache(_GRID_TABLES, (H, W, D, dtype, str(device)), make)
 
 
 class _Aggregator(nn.Module):
@@ -68,38 +77,25 @@ class _Aggregator(nn.Module):
         self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
                              shape=(self.H, self.W, self.D))
 
-    def _voxel_index(self, pts: torch.Tensor) -> Optional[torch.Tensor]:
-        """``[B, N]`` linear voxel index (x-major, z fastest) of each query point, checked to be a voxel centre
-        of the grid; None where every batch's points are all the grid's centres in that order (GaussianFormer's
-        head queries them so), whose outputs are then the dense grid itself, with no gather. The points are
-        the same tensor call after call in a model, so the index is kept per tensor
-        (:class:`~stgs_kernels._checks.TensorMemo`, with the grid it was worked out for) and reused while that
-        tensor lives unchanged: the checks, which read flags back from the GPU, then run once."""
+    def _voxel_index(self, pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``[B, N]`` linear voxel index (x-major, z fastest) of the voxel holding each query point, and ``[B, N]``
+        bool, whether it lies in the grid at all (the index is 0 where not). Worked out on every call, nothing
+        kept: on the CPU, points outside the grid or off the voxel centres raise ``ValueError``; on CUDA, where
+        that check would wait for the GPU, a point outside the grid reads 0 and one off the centres reads the
+        voxel holding it."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
-        grid = (self.grid.origin, self.grid.voxel_size, self.grid.shape)  # host numbers: no read-back
-        known = _VOXEL_INDEX.get(pts)
-        if known is not None and known[0] == grid:
-            return known[1]
-        idx = ((pts - self.pc_min.to(pts)) / self.grid_size).floor().long()
-        bounds = torch.tensor([self.H, self.W, self.D], device=pts.device)
-        centres = self.pc_min.to(pts) + (idx.to(pts.dtype) + 0.5) * self.grid_size
-        outside = ((idx < 0) | (idx >= bounds)).any()
-        off_centre = ((pts - centres).abs() > 1e-3 * self.grid_size).any()
-        linear = (idx[..., 0] * self.W + idx[..., 1]) * self.D + idx[..., 2]
-        if linear.shape[1] == self.H * self.W * self.D:
-            in_order = (linear == torch.arange(linear.shape[1], device=linear.device)).all()
-        else:
-            in_order = torch.zeros_like(outside)
-        # one read-back for all three flags
-        outside, off_centre, in_order = torch.stack([outside, off_centre, in_order]).tolist()
-        if outside:
-            raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
-        if off_centre:
-            raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
-        index = None if in_order else linear
-        _VOXEL_INDEX.put(pts, (grid, index))
-        return index
+        origin = self.pc_min.to(pts)
+        cell = ((pts - origin) / self.grid_size).floor()
+        bounds, strides = _grid_tables(self.H, self.W, self.D, pts.dtype, pts.device)
+        inside = ((cell >= 0) & (cell < bounds)).all(-1)
+        if pts.device.type == "cpu":
+            if not bool(inside.all()):
+                raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
+            if bool(((pts - origin - (cell + 0.5) * self.grid_size).abs() > 1e-3 * self.grid_size).any()):
+                raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
+        linear = (torch.where(inside[..., None], cell, 0.0).long() * strides).sum(-1)
+        return linear, inside
 
     def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
         pts = _batched(pts, 3)
@@ -129,15 +125,14 @@ class _Aggregator(nn.Module):
         return pts, means3D, opacities, semantics, scales.detach(), inv6  # the splat takes the largest scale
 
     @staticmethod
-    def _gather(rows: torch.Tensor, idx: Optional[torch.Tensor]) -> torch.Tensor:
+    def _gather(rows: torch.Tensor, index: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         """The splatted rows ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``, the voxels in the grid's order, as
-        ``splat_cov_rows`` returns them) at the linear voxel indices ``idx [B, N]`` -> ``[B, N, C]`` (or ``[B, N]``),
-        one gather; ``idx`` None (every centre in order): the rows themselves, no copy."""
-        if idx is None:
-            return rows
+        ``splat_cov_rows`` returns them) at the query points' voxels (:meth:`_voxel_index`) -> ``[B, N, C]`` (or
+        ``[B, N]``), 0 at points outside the grid."""
+        linear, inside = index
         if rows.dim() == 3:
-            return rows.gather(1, idx[..., None].expand(-1, -1, rows.shape[-1]))
-        return rows.gather(1, idx)
+            return rows.gather(1, linear[..., None].expand(-1, -1, rows.shape[-1])) * inside[..., None]
+        return rows.gather(1, linear) * inside
 
 
 class LocalAggregator(_Aggregator):

@@ -16,7 +16,7 @@ import torch
 
 from .. import _warp
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
-from .._checks import TensorMemo, as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
+from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
 
 
@@ -93,15 +93,11 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
     return B, Q, P, lidar2img.shape[1]
 
 
-_CHECKED_CAMERAS = TensorMemo()
-
-
 def check_cameras(lidar2img: torch.Tensor) -> None:
-    """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (one GPU sync). The ops call
-    this unless given ``check_cameras=False``; a model can call it once per batch and switch theirs off. A
-    tensor that passed is remembered (:class:`~stgs_kernels._checks.TensorMemo`): while it lives unwritten by
-    torch, later calls with it check nothing and read nothing back."""
-    if lidar2img.is_meta or _CHECKED_CAMERAS.get(lidar2img) is not None:
+    """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (on CUDA, one GPU sync). The ops
+    call this on every call unless given ``check_cameras=False``; a model can call it once per batch and switch
+    theirs off. Unchecked, the kernels stay safe: a point that a non-finite camera projects is not visible in it."""
+    if lidar2img.is_meta:
         return  # a meta tensor has no values to check (shape inference)
     if lidar2img.is_cuda and torch.cuda.is_current_stream_capturing():
         raise RuntimeError("check_cameras reads a flag back from the GPU, which a CUDA graph capture forbids: "
@@ -120,7 +116,6 @@ def check_cameras(lidar2img: torch.Tensor) -> None:
         raise ValueError("lidar2img holds non-finite values")
     if bad[1]:
         raise ValueError("lidar2img is singular (its 3x3 block has zero determinant) for some camera")
-    _CHECKED_CAMERAS.put(lidar2img, True)
 
 
 _LEVEL_TABLES: dict = {}
