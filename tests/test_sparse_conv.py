@@ -202,9 +202,9 @@ def test_batches_never_mix_and_dropped_output_zero(device):
     assert torch.count_nonzero(gf[0, :2]) == 0
 
 
-def test_module_inference_weight_copy_follows_the_parameter(device):
-    # without gradients the module hands the op a contiguous copy of its weight, kept while the parameter is
-    # unchanged: every change must show in the next call's output, and with gradients the parameter gets its own
+def test_module_reads_its_weight_as_it_is_on_every_call(device):
+    # every change of the parameter shows in the next call's output, however it was made (in place, through
+    # .data, through numpy, replaced), with or without gradients, and with gradients the parameter gets its own
     m, f, _, _ = make(1, 150, 4, 6, 3, device, seed=5, duplicates=5)
     layer = SubmanifoldConv3d(4, 6, kernel_size=3, grid_size=0.5, pc_range=PC).to(device)
     nb = layer.neighbours(m)
@@ -215,16 +215,23 @@ def test_module_inference_weight_copy_follows_the_parameter(device):
 
     with torch.no_grad():
         first = layer(f, m, neighbours=nb)
-        copy = layer.offset_weight()
-        assert copy.is_contiguous() and layer.offset_weight() is copy  # reused while unchanged
     assert_close(first, expected(), rtol=1e-4, atol=1e-4)
     with torch.inference_mode():
-        assert layer.offset_weight() is copy
+        assert_close(layer(f, m, neighbours=nb), first, rtol=0, atol=0, what="inference mode")
     with torch.no_grad():
-        layer.weight.mul_(-2.0)  # in place: the version counter moves
+        layer.weight.mul_(-2.0)  # in place
         assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="written in place")
-        layer.weight.data = torch.randn_like(layer.weight)  # other memory, same version counter
+        layer.weight.data = torch.randn_like(layer.weight)  # other memory
         assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="new memory")
+    with torch.inference_mode():
+        layer(f, m, neighbours=nb)
+    layer.weight.data.zero_()  # through .data, after an inference call: the output is zero
+    with torch.inference_mode():
+        assert torch.count_nonzero(layer(f, m, neighbours=nb)) == 0
+    if device.type == "cpu":
+        layer.weight.data.numpy()[...] = 1.0  # through numpy
+        with torch.no_grad():
+            assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="numpy")
     layer.weight = torch.nn.Parameter(torch.randn_like(layer.weight))  # another parameter
     with torch.inference_mode():
         out = layer(f, m, neighbours=nb)

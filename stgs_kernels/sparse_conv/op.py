@@ -122,7 +122,6 @@ class SubmanifoldConv3d(torch.nn.Module):
         self.bias = torch.nn.Parameter(torch.zeros(out_channels)) if bias else None
         fan_in = in_channels * k ** 3
         torch.nn.init.uniform_(self.weight, -fan_in ** -0.5, fan_in ** -0.5)
-        self._weight_copy = None  # see offset_weight
         self._grid_checked = None  # see _grid
 
     def neighbours(self, means: torch.Tensor) -> GaussianNeighbours:
@@ -138,26 +137,9 @@ class SubmanifoldConv3d(torch.nn.Module):
         return kept[1]
 
     def offset_weight(self) -> torch.Tensor:
-        """The weight in the convolution's layout ``[k^3, C_in, C_out]``: a view of the parameter where its
-        gradient is wanted; otherwise (inference, a frozen layer) a contiguous copy, made again only after the
-        parameter changed (replaced, written in place or given other memory), so that calls in a row do not each
-        copy it (the kernels read the weight contiguous). The copy holds as much memory as the weight. A call being
-        captured into a CUDA graph gets a copy made inside the capture instead, so that each replay reads the
-        parameter as it is then (the kept copy may be let go or made anew after the capture)."""
-        w = self.weight
-        view = w.reshape(self.out_channels, self.kernel_size ** 3, self.in_channels).permute(1, 2, 0)
-        if w.is_cuda and torch.cuda.is_current_stream_capturing():
-            return view.contiguous()
-        kept = getattr(self, "_weight_copy", None)  # (a module pickled before it had one)
-        if (torch.is_grad_enabled() and w.requires_grad) or torch.compiler.is_compiling():
-            if kept is not None:  # training again: the copy is let go (set only then: Module.__setattr__ costs)
-                self._weight_copy = None
-            return view
-        seen = (w, w._version, w.data_ptr(), w.dtype)
-        if kept is None or kept[0] is not w or kept[1:4] != seen[1:]:
-            with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable outside inference mode
-                kept = self._weight_copy = (*seen, view.contiguous())
-        return kept[-1]
+        """The weight in the convolution's layout ``[k^3, C_in, C_out]``: a view of the parameter (the op makes it
+        contiguous on each call, so every call reads the parameter as it is then, whatever wrote it)."""
+        return self.weight.reshape(self.out_channels, self.kernel_size ** 3, self.in_channels).permute(1, 2, 0)
 
     def forward(self, features: torch.Tensor, means: torch.Tensor,
                 neighbours: Optional[GaussianNeighbours] = None) -> torch.Tensor:
