@@ -1,11 +1,8 @@
-"""Checks, results and caches shared by the op families' public functions (torch only, no Warp)."""
+"""Checks, results and shape-keyed caches shared by the op families' public functions (torch only, no Warp)."""
 
 from __future__ import annotations
 
 import math
-import threading
-import weakref
-from collections import OrderedDict
 
 import torch
 
@@ -63,37 +60,3 @@ def bounded_cache(table: dict, key, make):
             table.clear()
         value = table[key] = make()
     return value
-
-
-class TensorMemo:
-    """Values worked out from tensors (a check's result, an index), kept while each tensor lives unchanged: the
-    same object (held by a weak reference, not its address: a new tensor may reuse a freed one's memory) not
-    written since (its version counter, shared with its views, counts torch's in-place writes; writes that
-    bypass torch, through ``.data`` or another library, are not seen). Holds at most ``size`` tensors, the
-    least recently used dropped first. Used where a check would read a flag back from the GPU on every call
-    although a model passes the same tensor call after call."""
-
-    def __init__(self, size: int = 8):
-        self._size = size
-        self._entries: OrderedDict = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, t: torch.Tensor):
-        """The value stored for ``t``, or None if there is none or ``t`` changed since."""
-        with self._lock:
-            entry = self._entries.get(id(t))
-            if entry is None:
-                return None
-            ref, version, value = entry
-            if ref() is t and version == t._version:
-                self._entries.move_to_end(id(t))
-                return value
-            del self._entries[id(t)]
-            return None
-
-    def put(self, t: torch.Tensor, value) -> None:
-        with self._lock:
-            self._entries[id(t)] = (weakref.ref(t), t._version, value)
-            self._entries.move_to_end(id(t))
-            while len(self._entries) > self._size:
-                self._entries.popitem(last=False)

@@ -71,6 +71,17 @@ _pool_key = None
 _pool_lock = threading.Lock()
 
 
+def _new_pool_after_fork() -> None:
+    """In a forked child: a fresh lock and no pool (the child inherits neither the pool's threads nor, if another
+    thread held it, a usable lock)."""
+    global _pool, _pool_key, _pool_lock
+    _pool, _pool_key, _pool_lock = None, None, threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_pool_after_fork)
+
+
 def _executor(workers: int) -> concurrent.futures.ThreadPoolExecutor:
     """The pool of ``workers`` threads (made anew when the count changes, or in a forked child, which inherits
     the object but not its threads). A pool replaced is not shut down: another thread may be about to submit to

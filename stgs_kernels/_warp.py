@@ -305,6 +305,16 @@ def _split_cpu_launch(kernel, dim: int, inputs: list, dev, split: str, summed: t
             inputs[j].add_(copy[i])
 
 
+def _new_locks_after_fork() -> None:
+    """In a forked child: fresh locks, since a lock some other thread of the parent held when it forked stays held
+    in the child for good (only the forking thread lives on there)."""
+    global _wp_launch_lock
+    _module_locks.clear()
+    _wp_launch_lock = threading.Lock()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_locks_after_fork)
+
+
 # Taken around every CPU launch that goes through wp.launch (the ranges of a split launch run in several threads
 # at once): wp.launch loads (or compiles) the module on its first call anywhere, and again where the CPU's block
 # setting changed, and Warp's module loading is not thread-safe (two threads loading one module at once crash

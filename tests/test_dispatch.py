@@ -142,3 +142,20 @@ def test_meta_tensors_give_shapes_through_the_fake_implementations():
         assert [g.shape for g in got] == [w.shape for w in want], i
     with pytest.raises(ValueError, match="meta"):
         SubmanifoldConv3d(4, 5, 3)(torch.empty(1, 7, 4, device="meta"), torch.empty(1, 7, 3, device="meta"))
+
+
+def test_every_public_function_documents_each_argument():
+    """``help()`` shows every public function's docstring, and it names each of the function's arguments."""
+    import inspect
+
+    import stgs_kernels
+
+    for name in stgs_kernels.__all__:
+        obj = getattr(stgs_kernels, name)
+        if not callable(obj):
+            continue
+        doc = inspect.getdoc(obj) or ""
+        assert len(doc) > 80, name
+        if inspect.isfunction(obj):
+            missing = [p for p in inspect.signature(obj).parameters if p not in doc]
+            assert not missing, (name, missing)

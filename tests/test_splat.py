@@ -601,6 +601,8 @@ BAD_SPLAT_INPUTS = {
     "min_cube_radius": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"min_cube_radius": -1}), ValueError,
                         "min_cube_radius"),
     "algorithm": (lambda m, s, r, a, f: ((m, s, r, a, f, SMALL), {"algorithm": "atomic"}), ValueError, "algorithm"),
+    **{f"chunk_size {v!r}": (lambda m, s, r, a, f, v=v: ((m, s, r, a, f, SMALL), {"chunk_size": v}), ValueError,
+                             "chunk_size") for v in (0, -3, 2 ** 31, 2 ** 40, 2 ** 20 + 1, 7.5, True, "8")},
 }
 
 

@@ -14,6 +14,7 @@ gradients, gather passes (see the ``*_kernels.py`` modules beside this one).
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Optional
 
 import torch
@@ -130,11 +131,15 @@ def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Ten
     return torch.where(mask, t, fill)
 
 
+MAX_CHUNK = 2 ** 20  # voxels per work item at most: chunk arithmetic stays inside the kernels' 32-bit ints
+
+
 def _chunk_size(t: torch.Tensor, chunk_size: Optional[int]) -> int:
     if chunk_size is None:
         return CHUNK_CPU if t.device.type == "cpu" else CHUNK_CUDA
-    if int(chunk_size) < 1:
-        raise ValueError(f"chunk_size must be >= 1, got {chunk_size}")
+    if isinstance(chunk_size, bool) or not isinstance(chunk_size, numbers.Integral) or not 1 <= chunk_size <= MAX_CHUNK:
+        raise ValueError(f"chunk_size must be an integer in [1, {MAX_CHUNK}] (voxels per work item), "
+                         f"got {chunk_size!r}")
     return int(chunk_size)
 
 
@@ -268,7 +273,8 @@ _COMMON_DOC = """
             the last (empty) and 0 for that one (``compat.gaussianformer.ProbLocalAggregator`` passes it).
         extras: probabilistic only: also return ``density = sum_i g_i`` and ``probability = sum_i p_i``, both
             ``[B, X, Y, Z]`` (GaussianFormer-2's ``density`` and normaliser).
-        chunk_size: voxels per work item of the scattering passes (tuning only).
+        chunk_size: voxels per work item of the scattering passes, an integer in ``[1, 2**20]`` (tuning only;
+            default 256 on the CPU, 32 on CUDA).
         algorithm: how the forward pass sums: ``"scatter"``: each Gaussian adds into the voxels of its box with
             atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
             registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more tiles than
@@ -321,7 +327,7 @@ def splat_gaussians(
             (``constants.MAX_SCALE``) to that, with zero gradient there.
         rotations: ``[B, K, 4]`` quaternions ``(w, x, y, z)``, normalised inside (gradients flow through the
             normalisation); a quaternion of norm below 1e-12 counts as the identity.
-    """ + _COMMON_DOC
+    """
     _check_tensor("scales", scales, 3, 3)
     _check_tensor("rotations", rotations, 3, 4)
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma,
@@ -354,6 +360,9 @@ def splat_gaussians(
     return grid_layout(rows, grid, extras)
 
 
+splat_gaussians.__doc__ += _COMMON_DOC
+
+
 def splat_gaussians_cov(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -383,11 +392,14 @@ def splat_gaussians_cov(
             ``[B, K, 3]`` its three standard deviations (the largest counts: the kernel takes it, no torch op);
             when omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian with an entry
             that is not finite is dropped.
-    """ + _COMMON_DOC
+    """
     return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
                                       max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
                                       fallback_semantics=fallback_semantics, min_cube_radius=min_cube_radius,
                                       chunk_size=chunk_size, algorithm=algorithm), grid, extras)
+
+
+splat_gaussians_cov.__doc__ += _COMMON_DOC
 
 
 def splat_cov_rows(

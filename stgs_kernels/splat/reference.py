@@ -17,7 +17,8 @@ PAIRS_PER_GROUP = 1 << 20
 
 
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """``[..., 4]`` (w, x, y, z), normalised here (identity below norm 1e-12) -> ``[..., 3, 3]``."""
+    """The rotation matrices ``[..., 3, 3]`` of quaternions ``q [..., 4]`` ``(w, x, y, z)``, normalised here (a
+    quaternion of norm below 1e-12 counts as the identity), differentiable."""
     norm = q.norm(dim=-1, keepdim=True)
     ok = norm > 1e-12
     identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
