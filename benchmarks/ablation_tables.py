@@ -49,7 +49,8 @@ def tables(results: list) -> str:
         s.setdefault("tight_t3", s["gatf_t3"])
 
     def block(title, names, labels, paper=True):
-        lines = [f"### {title}", "", "| row | IoU | mIoU | paper IoU | paper mIoU |", "| --- | ---: | ---: | ---: | ---: |"]
+        lines = [f"### {title}", "", "| row | IoU | mIoU | paper IoU | paper mIoU |",
+                 "| --- | ---: | ---: | ---: | ---: |"]
         for n, label in zip(names, labels):
             if n in s:
                 p = [f"{x:.2f}" for x in PAPER[n]] if paper and n in PAPER else ["-", "-"]

@@ -15,10 +15,11 @@ import time
 
 import torch
 
-from common import device_name, measure, print_table, repeats_of, run_arguments, write_json
 from stgs.config import STGSConfig
 from stgs.model.attention import GaussianCrossAttention
 from stgs_kernels.testing import surround_lidar2img
+
+from common import device_name, measure, print_table, repeats_of, run_arguments, write_json
 
 
 def inputs(cfg: STGSConfig, device, small: bool = False, seed: int = 0):

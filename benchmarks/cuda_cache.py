@@ -21,7 +21,6 @@ import tarfile
 import tempfile
 import time
 
-
 from kernel_registers import MODULES, compile_module
 
 

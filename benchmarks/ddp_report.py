@@ -22,7 +22,7 @@ def samples_per_s(log, global_batch):
 
 def main():
     out, gpus = sys.argv[1], int(sys.argv[2])
-    one, many, resumed = read(os.path.join(out, "one")), read(os.path.join(out, "many")), read(os.path.join(out, "resumed"))
+    one, many, resumed = (read(os.path.join(out, name)) for name in ("one", "many", "resumed"))
     diff = max(abs(a["loss"] - b["loss"]) for a, b in zip(one, many))
     rel = max(abs(a["loss"] - b["loss"]) / abs(a["loss"]) for a, b in zip(one, many))
     res = [r for r in resumed]  # the first half from one GPU, the rest from the resumed multi-GPU run
@@ -34,7 +34,8 @@ def main():
     s1, sn = samples_per_s(one, gpus), samples_per_s(many, gpus)
     print(f"samples/s (median step): one GPU {s1:.2f}, {gpus} GPUs {sn:.2f} -> scaling {sn / s1:.2f}x")
     json.dump({"gpus": gpus, "max_abs_loss_diff": diff, "max_rel_loss_diff": rel, "resume_max_abs_diff": rdiff,
-               "samples_per_s_one": s1, "samples_per_s_many": sn}, open(os.path.join(out, "report.json"), "w"), indent=1)
+               "samples_per_s_one": s1, "samples_per_s_many": sn},
+              open(os.path.join(out, "report.json"), "w"), indent=1)
 
 
 if __name__ == "__main__":

@@ -28,11 +28,11 @@ import time
 import torch
 import warp as wp
 
-from common import device_name, repeats_of, run_arguments, timed, write_json
-from peers import ROWS, sampling_inputs, torch_projection
-
 from stgs_kernels import _warp
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction
+
+from common import device_name, repeats_of, run_arguments, timed, write_json
+from peers import ROWS, sampling_inputs, torch_projection
 
 
 def _taps_kernel(weighted: bool):

@@ -19,7 +19,6 @@ import os
 import struct
 import tempfile
 
-
 from stgs_kernels._warp import KERNEL_MODULES
 
 # every kernel module -> the block size of its launches: Warp's default (256) for plain launches, the
@@ -108,7 +107,8 @@ def main():
     p.add_argument("modules", nargs="*", default=list(MODULES))
     p.add_argument("--arch", type=int, default=90)
     args = p.parse_args()
-    print(f"{'registers':>9}  {'block':>5}  {'occupancy':>9}  kernel (sm_{args.arch}; each generic kernel has a float32 "
+    print(f"{'registers':>9}  {'block':>5}  {'occupancy':>9}  "
+          f"kernel (sm_{args.arch}; each generic kernel has a float32 "
           f"and a float64 instance)")
     for name in args.modules:
         block = MODULES.get(name, 256)

@@ -16,10 +16,11 @@ import time
 
 import torch
 
-from common import device_name, measure, print_table, repeats_of, run_arguments, write_json
 from stgs.config import STGSConfig
 from stgs.losses import occupancy_loss
 from stgs_kernels import GridSpec
+
+from common import device_name, measure, print_table, repeats_of, run_arguments, write_json
 
 
 def label_grids(cfg: STGSConfig, seed: int = 0) -> dict:

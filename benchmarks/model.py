@@ -22,13 +22,20 @@ import time
 
 import torch
 
-
-from stgs_kernels.testing import surround_lidar2img
-from common import (backward_thread, backward_thread_argument, device_name, measure, peak_extra_mb, print_table, timed,
-                    write_json)
-
 from stgs import STGS, STGSConfig
 from stgs.streaming import StreamingSTGS
+from stgs_kernels.testing import surround_lidar2img
+
+from common import (
+    backward_thread,
+    backward_thread_argument,
+    device_name,
+    measure,
+    peak_extra_mb,
+    print_table,
+    timed,
+    write_json,
+)
 
 
 def main():
@@ -68,7 +75,8 @@ def run(p, args):
     poses = torch.eye(4).repeat(1, T, 1, 1)
     poses[0, :, 0, 3] = torch.arange(T, dtype=torch.float32) * 4.0
     batch = {"images": torch.rand(1, T, N, 3, H, W, device=device),
-             "lidar2img": surround_lidar2img(1, N, (H, W)).float()[:, None].expand(1, T, N, 4, 4).contiguous().to(device),
+             "lidar2img": surround_lidar2img(1, N, (H, W)).float()[:, None].expand(1, T, N, 4, 4).contiguous()
+             .to(device),
              "lidar2global": poses.to(device),
              "labels": torch.randint(0, cfg.num_classes, (1, *model.grid.shape), device=device)}
 
@@ -103,9 +111,11 @@ def run(p, args):
                "preset": args.preset, "amp": args.amp,
                "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **r,
                "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all, "streaming_frame_peak_extra_mb": s_mb}
-    print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, {cfg.num_blocks} blocks, "
+    print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, "
+          f"{cfg.num_blocks} blocks, "
           f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "
-          "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), 'fwd+bwd' = one training step"
+          "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), "
+          "'fwd+bwd' = one training step"
           + (", its backward on the calling thread" if args.backward_on_caller else ""))
     print_table([("clip" + (" (bf16)" if args.amp else ""), r),
                  ("streaming frame", {"forward_ms": s_ms, "forward_backward_ms": None,

@@ -47,16 +47,29 @@ import time
 
 import torch
 
-
-from stgs_kernels.testing import surround_lidar2img
-from common import (backward_thread, backward_thread_argument, device_name, measure, measure_graphed, repeats_of,
-                    run_arguments, write_json)
-
-from stgs_kernels import GridSpec, SubmanifoldConv3d, gaussian_neighbours, sample_multiview
-from stgs_kernels import splat_gaussians_cov, submanifold_conv3d
+from stgs_kernels import (
+    GridSpec,
+    SubmanifoldConv3d,
+    gaussian_neighbours,
+    sample_multiview,
+    splat_gaussians_cov,
+    submanifold_conv3d,
+)
 from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction
 from stgs_kernels.splat.reference import quaternion_to_matrix
+from stgs_kernels.testing import surround_lidar2img
+
+from common import (
+    backward_thread,
+    backward_thread_argument,
+    device_name,
+    measure,
+    measure_graphed,
+    repeats_of,
+    run_arguments,
+    write_json,
+)
 
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 VOXEL = 0.5
@@ -90,7 +103,8 @@ def _import_from(folder: str, package: str, alias: str):
     init = os.path.join(folder, package, "__init__.py")
     if not os.path.exists(init):
         raise ImportError(f"{init} not found")
-    spec = importlib.util.spec_from_file_location(alias, init, submodule_search_locations=[os.path.join(folder, package)])
+    spec = importlib.util.spec_from_file_location(alias, init,
+                                                  submodule_search_locations=[os.path.join(folder, package)])
     module = importlib.util.module_from_spec(spec)
     sys.modules[alias] = module
     try:
@@ -692,7 +706,8 @@ def run(p, args):
                "cuda_graphs": args.cuda_graphs,
                "backward_on_caller": args.backward_on_caller, "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
-          "peak MB above the inputs (fwd+bwd)" + ("; backward on the calling thread" if args.backward_on_caller else ""))
+          "peak MB above the inputs (fwd+bwd)"
+          + ("; backward on the calling thread" if args.backward_on_caller else ""))
     for name, why in skipped.items():
         print(f"skipped peer {name}: {why}")
     for name in rows:

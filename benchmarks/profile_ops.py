@@ -23,7 +23,6 @@ import time
 
 import torch
 
-
 from common import kernel_ms, sync
 
 
@@ -86,7 +85,8 @@ def main():
     p.add_argument("--workload", default="a", help="splat only: a, b or c")
     p.add_argument("--mode", default="additive", help="splat only")
     p.add_argument("--support", default="ellipsoid", help="splat only: ellipsoid or cube")
-    p.add_argument("--algorithm", default=None, help="splat: auto, scatter or gather; sparse_conv: implicit, per_offset or gemm "
+    p.add_argument("--algorithm", default=None,
+                   help="splat: auto, scatter or gather; sparse_conv: implicit, per_offset or gemm "
                    "(default: the device's)")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--out", default=None)

@@ -22,12 +22,11 @@ from unittest import mock
 
 import torch
 
-
-from stgs_kernels.testing import surround_lidar2img
-from common import device_name, measure, measure_graphed, print_table, write_json
-
 from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.sampling import reference
+from stgs_kernels.testing import surround_lidar2img
+
+from common import device_name, measure, measure_graphed, print_table, write_json
 
 IMAGE = (864, 1600)
 SHAPES = [(108, 200), (54, 100), (27, 50), (14, 25)]

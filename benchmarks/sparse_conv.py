@@ -16,11 +16,10 @@ import time
 
 import torch
 
-
-from common import device_name, measure, measure_graphed, print_table, timed, write_json
-
 from stgs_kernels import gaussian_neighbours, submanifold_conv3d
 from stgs_kernels.sparse_conv import reference
+
+from common import device_name, measure, measure_graphed, print_table, timed, write_json
 
 PC = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 

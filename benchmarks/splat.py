@@ -19,11 +19,10 @@ import time
 
 import torch
 
-
-from common import device_name, measure, print_table, write_json
-
 from stgs_kernels import GridSpec, splat_gaussians
 from stgs_kernels.splat import reference
+
+from common import device_name, measure, print_table, write_json
 
 PC_RANGE = [-50.0, -50.0, -5.0, 50.0, 50.0, 3.0]
 WORKLOADS = {

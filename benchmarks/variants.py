@@ -138,6 +138,7 @@ def main(argv=None):
         print(__doc__)
         return None
     import stgs_kernels
+
     import peers
 
     undo = apply(argv[0])

@@ -8,9 +8,8 @@ Runs on CPU or CUDA.
     python examples/sample_multiview.py [--device cpu|cuda]
 """
 
-import math
-
 import argparse
+import math
 
 import torch
 

@@ -24,7 +24,8 @@ def main(argv=None):
     means = torch.tensor([[[-4.0, 3.0, 0.0], [2.0, -1.0, 0.0], [5.0, 5.0, -1.0]]], device=device)
     scales = torch.tensor([[[1.0, 1.0, 1.0], [3.0, 0.5, 0.5], [1.5, 1.5, 0.2]]], device=device)
     half = torch.tensor(torch.pi / 8)
-    rotations = torch.tensor([[[1.0, 0, 0, 0], [torch.cos(half), 0, 0, torch.sin(half)], [1.0, 0, 0, 0]]], device=device)
+    rotations = torch.tensor([[[1.0, 0, 0, 0], [torch.cos(half), 0, 0, torch.sin(half)], [1.0, 0, 0, 0]]],
+                             device=device)
     opacities = torch.tensor([[0.9, 0.7, 1.0]], device=device)
     features = torch.eye(3, device=device)[None]  # one channel per Gaussian, like one-hot semantics
 
@@ -45,7 +46,8 @@ def main(argv=None):
         rgb = occ[0].amax(dim=-1).permute(2, 1, 0).clamp(0, 1).cpu()  # max over z, as an image (y up)
         axes[0].imshow(rgb.numpy(), origin="lower", extent=[-10, 10, -10, 10])
         axes[0].set_title("additive: max over z, one colour per Gaussian")
-        axes[1].imshow(occupancy[0].amax(dim=-1).T.cpu().numpy(), origin="lower", extent=[-10, 10, -10, 10], vmin=0, vmax=1)
+        axes[1].imshow(occupancy[0].amax(dim=-1).T.cpu().numpy(), origin="lower", extent=[-10, 10, -10, 10],
+                       vmin=0, vmax=1)
         axes[1].set_title("probabilistic occupancy: max over z")
         fig.savefig(args.out, dpi=80, bbox_inches="tight")
         print(f"wrote {args.out}")

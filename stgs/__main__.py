@@ -1,3 +1,5 @@
+"""``python -m stgs``: the command line (``stgs --help``)."""
+
 import sys
 
 from .cli import main

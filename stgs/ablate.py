@@ -80,6 +80,8 @@ def _write(out_dir: str, results: list, base: str, steps: int) -> None:
 
 
 def table(results: list, base: str, steps: int) -> str:
+    """The ablation's Markdown table of ``results`` (one dict per row, metrics as fractions, shown in percent)
+    against the ``base`` row, trained ``steps`` steps."""
     def f(x):
         return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.2f}"
 

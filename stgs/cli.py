@@ -149,6 +149,7 @@ def demo(args) -> int:
 
 
 def train_cmd(args) -> int:
+    """``stgs train``: train on the synthetic world or nuScenes; returns the exit status."""
     from .data import SyntheticDataset
     from .train import train
 
@@ -203,6 +204,7 @@ def _dataset(config, args, single_frame: bool = False):
 
 
 def eval_cmd(args) -> int:
+    """``stgs eval``: the metrics of a checkpoint on a split; returns the exit status."""
     from .streaming import load_checkpoint
     from .train import evaluate
 
@@ -220,6 +222,7 @@ def eval_cmd(args) -> int:
 
 
 def predict_cmd(args) -> int:
+    """``stgs predict``: occupancy of a checkpoint for some frames (and pictures); returns the exit status."""
     from .predict import predict
     from .streaming import load_checkpoint
 
@@ -240,6 +243,7 @@ def predict_cmd(args) -> int:
 
 
 def ablate_cmd(args) -> int:
+    """``stgs ablate``: train and evaluate the ablation rows, then write their table; returns the exit status."""
     from .ablate import run_ablation
 
     rows = args.rows.split(",") if args.rows else None
@@ -288,7 +292,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--out", default="stgs_run")
     t.add_argument("--steps", type=positive, default=1000)
     t.add_argument("--ckpt-every", type=positive, default=50)
-    t.add_argument("--batch-size", type=positive, default=1, help="clips per process and step (global = this x processes)")
+    t.add_argument("--batch-size", type=positive, default=1,
+                   help="clips per process and step (global = this x processes)")
     t.add_argument("--stop-after", type=positive, default=None,
                    help="stop (with a checkpoint) after this many steps of this run, keeping the --steps schedule")
     t.add_argument("--scenes", type=positive, default=4)

@@ -116,6 +116,9 @@ def _checked(name, value):
 
 @dataclass
 class STGSConfig:
+    """Every setting of the model, its data and its training (``STGSConfig.preset(name)``, ``to_yaml`` /
+    ``from_yaml``); each field is checked when set."""
+
     # scene
     pc_range: tuple = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
     voxel_size: float = 0.5
@@ -176,7 +179,8 @@ class STGSConfig:
         if not 0 < lo < hi:
             raise ValueError(f"config: scale_range must be (min, max) with 0 < min < max, got {self.scale_range}")
         if not all(self.pc_range[i] < self.pc_range[i + 3] for i in range(3)):
-            raise ValueError(f"config: pc_range must be [x0, y0, z0, x1, y1, z1] with x0 < x1 etc., got {self.pc_range}")
+            raise ValueError(f"config: pc_range must be [x0, y0, z0, x1, y1, z1] with x0 < x1 etc., "
+                             f"got {self.pc_range}")
         extent = [(self.pc_range[i + 3] - self.pc_range[i]) / self.voxel_size for i in range(3)]
         if any(abs(n - round(n)) > 1e-6 for n in extent):
             raise ValueError(f"config: every extent of pc_range {self.pc_range} must be a whole number of voxels of "

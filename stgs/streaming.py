@@ -23,6 +23,9 @@ from .model import STGS
 
 
 class StreamingSTGS:
+    """Frame-by-frame inference with a model: ``step(frame)`` (a batch with T = 1) returns the current frame's
+    logits, each frame's image features computed once and kept for the next ``tau - 1`` frames."""
+
     def __init__(self, model: STGS):
         self.model = model
         self.reset()

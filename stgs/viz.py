@@ -81,7 +81,8 @@ def chase_camera(image_size=(240, 360), position=(-32.0, 0.0, 26.0), target=(12.
     H, W = image_size
     p = torch.tensor(position, dtype=torch.float64)
     fwd = torch.nn.functional.normalize(torch.tensor(target, dtype=torch.float64) - p, dim=0)
-    right = torch.nn.functional.normalize(torch.linalg.cross(fwd, torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)), dim=0)
+    up = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    right = torch.nn.functional.normalize(torch.linalg.cross(fwd, up), dim=0)
     down = torch.linalg.cross(fwd, right)
     E = torch.eye(4, dtype=torch.float64)
     E[:3, :3] = torch.stack([right, down, fwd])

@@ -50,7 +50,7 @@ class RegisteredOp:
         self._function = self._make_function(backward, setup_context)
 
     def _make_function(self, backward, setup_context):
-        op, name, lists = self.op, self.name, frozenset(self._lists)
+        op, name = self.op, self.name
 
         def forward(*args):
             return op(*args)
@@ -64,10 +64,11 @@ class RegisteredOp:
 
         def grads(ctx, *grad_outputs):
             if backward is None:
-                raise RuntimeError(f"{name} is not differentiable: no input of it may require a gradient")
+                raise RuntimeError(f"{name} is not differentiable (no autograd formula is registered for it): none of "
+                                   f"its inputs may need a gradient, e.g. through a second derivative")
             out = backward(ctx, *grad_outputs)
-            # the Function takes one None for a list input
-            return tuple(None if i in lists else g for i, g in enumerate(out if isinstance(out, tuple) else (out,)))
+            # a list input's gradients (a tensor list's Nones, an int list's empty list) are one None for the Function
+            return tuple(None if isinstance(g, list) else g for g in (out if isinstance(out, tuple) else (out,)))
 
         def jvp(ctx, *tangents):
             raise NotImplementedError(f"{name} has no forward-mode derivative (torch.func.jvp, dual tensors); use "

@@ -15,6 +15,8 @@ import warp as wp
 
 @wp.struct
 class Grid32:
+    """A :class:`~stgs_kernels.GridSpec` as the float32 kernels read it (minimum corner, voxel edges, shape)."""
+
     origin: wp.vec3f
     voxel: wp.vec3f
     shape: wp.vec3i
@@ -22,6 +24,8 @@ class Grid32:
 
 @wp.struct
 class Grid64:
+    """:class:`Grid32` for the float64 kernels."""
+
     origin: wp.vec3d
     voxel: wp.vec3d
     shape: wp.vec3i

@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from stgs_kernels import project_points, sample_multiview
-from stgs_kernels.testing import surround_lidar2img
 from stgs.config import STGSConfig
 from stgs.model.attention import GaussianCrossAttention, masked_group_softmax
+from stgs_kernels import project_points, sample_multiview
+from stgs_kernels.testing import surround_lidar2img
 
 
 def _softmax_per_query(logits, visible):

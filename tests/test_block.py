@@ -3,10 +3,10 @@
 import pytest
 import torch
 
-from stgs_kernels.testing import surround_lidar2img
 from stgs.model.block import SplatHead, STGSBlock
 from stgs.model.gaussians import GaussianQueries
 from stgs_kernels import GridSpec, splat_gaussians
+from stgs_kernels.testing import surround_lidar2img
 
 PC = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)
 

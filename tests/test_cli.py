@@ -245,7 +245,8 @@ def test_demo_says_when_the_model_has_not_learned(tmp_path, capsys):
                  "--device", "cpu"]) == 0
     text = capsys.readouterr().out
     m = json.load(open(os.path.join(out, "metrics.json")))
-    assert "nan" not in text.lower() and "None" not in text and "null" not in open(os.path.join(out, "metrics.json")).read()
+    assert "nan" not in text.lower() and "None" not in text
+    assert "null" not in open(os.path.join(out, "metrics.json")).read()
     if m["iou"] == 0:  # one step: every voxel still empty
         assert "has not learned yet" in text and "--steps" in text
         assert m["mstcv"].startswith("undefined")

@@ -3,11 +3,12 @@
 import pytest
 import torch
 
-from stgs_kernels.testing import random_levels
-from helpers import assert_close
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.sampling import reference as ref
+from stgs_kernels.testing import random_levels
+
+from helpers import assert_close
 
 SHAPES = [(8, 12), (4, 6), (2, 3)]
 
@@ -20,7 +21,8 @@ def make(bs, P, N, C, G, device, dtype=torch.float32, seed=None):
     loc = torch.rand(bs, P, N, 2, generator=gen, dtype=torch.float64) * 1.4 - 0.2
     w = torch.rand(bs, P, N, len(SHAPES), G, generator=gen, dtype=torch.float64)
     move = dict(device=device, dtype=dtype)
-    return flat.to(**move).requires_grad_(), shapes, start, loc.to(**move).requires_grad_(), w.to(**move).requires_grad_()
+    return (flat.to(**move).requires_grad_(), shapes, start, loc.to(**move).requires_grad_(),
+            w.to(**move).requires_grad_())
 
 
 @pytest.mark.parametrize("bs,P,N,C,G", [(1, 1, 1, 1, 1), (1, 300, 6, 16, 4), (2, 50, 3, 18, 3)])

@@ -27,7 +27,8 @@ except ImportError:
 
 
 def loaded():
-    return {name: sorted(str(k) for k in m.execs) for name, m in user_modules.items() if name.startswith("stgs_kernels")}
+    return {name: sorted(str(k) for k in m.execs) for name, m in user_modules.items()
+            if name.startswith("stgs_kernels")}
 
 
 sk.compile_kernels(dev)

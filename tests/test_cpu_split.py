@@ -160,9 +160,9 @@ def test_splat_backward_on_several_cores_equals_one_core(cores, mode, dtype):
     """The splat backward's threads run at once, one per core, and the chunks of one Gaussian (many here: chunks of
     7 voxels) meet in different threads: each thread adds to its own copy of the gradients, summed at the end. The
     same gradients as on one core up to the order of the sums."""
-    from helpers import random_gaussians, weighted_sum
-
     from stgs_kernels import GridSpec, splat_gaussians
+
+    from helpers import random_gaussians, weighted_sum
 
     grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
     ins = random_gaussians(2, 45, 5, grid, "cpu", dtype=dtype, scale=(0.1, 0.9), seed=3)
@@ -188,10 +188,10 @@ def test_splat_forward_on_several_cores_equals_one_core(cores, mode):
     """The gathering forward's voxels split between cores give the one-core sums bit for bit (each voxel sums its
     tile's list in the same order either way; no Gaussian here meets more than the binning's 27 tiles);
     ``"auto"`` gathers on several cores and scatters on one."""
-    from helpers import random_gaussians
-
     from stgs_kernels import GridSpec, splat_gaussians
     from stgs_kernels.splat import op
+
+    from helpers import random_gaussians
 
     grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
     ins = [t.detach() for t in random_gaussians(2, 60, 5, grid, "cpu", scale=(0.1, 0.6), seed=4)]
@@ -253,11 +253,11 @@ def test_splat_scatter_on_several_cores_equals_one_core(cores, monkeypatch, algo
     many cores as it has voxel visits for, each range adding into its own copy of the grid: the one-core sums up
     to their order. The gather bins at most the GPU's 27 tiles a Gaussian here (the CPU's 125 would leave too
     few voxel visits to the scatter for a second core)."""
-    from helpers import random_gaussians
-
     from stgs_kernels import GridSpec, splat_gaussians
     from stgs_kernels.splat import custom_ops as ops
     from stgs_kernels.splat import op
+
+    from helpers import random_gaussians
 
     monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
 

@@ -90,7 +90,7 @@ def test_an_op_without_a_backward_says_so_when_differentiated(device):
     inv = torch.eye(3, device=device)[[0, 0, 0, 1, 1, 2], [0, 1, 2, 1, 2, 2]].expand(4, 6).contiguous()
     inv.requires_grad_()
     out = splat_ops._sqrt_det_backward(torch.ones(4, device=device), inv)
-    with pytest.raises(RuntimeError, match="stgs::sqrt_det_backward is not differentiable"):
+    with pytest.raises(RuntimeError, match=r"stgs::sqrt_det_backward is not differentiable \(no autograd formula"):
         out.sum().backward()
 
 

@@ -3,8 +3,9 @@
 import pytest
 import torch
 
-from helpers import load_benchmark
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction
+
+from helpers import load_benchmark
 
 floors = load_benchmark("floors")
 

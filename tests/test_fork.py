@@ -8,8 +8,7 @@ import threading
 import pytest
 import torch
 
-from stgs_kernels import GridSpec, splat_gaussians
-from stgs_kernels import _cpu_split, _warp
+from stgs_kernels import GridSpec, _cpu_split, _warp, splat_gaussians
 
 GRID = GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], 0.5)
 
@@ -18,7 +17,8 @@ def _splat(grad: bool = False) -> torch.Tensor:
     gen = torch.Generator().manual_seed(0)
     m = torch.rand(1, 40, 3, generator=gen) * 3 - 1.5
     s = torch.rand(1, 40, 3, generator=gen) * 0.3 + 0.2
-    r, o, f = torch.randn(1, 40, 4, generator=gen), torch.rand(1, 40, generator=gen), torch.randn(1, 40, 5, generator=gen)
+    r, o = torch.randn(1, 40, 4, generator=gen), torch.rand(1, 40, generator=gen)
+    f = torch.randn(1, 40, 5, generator=gen)
     f.requires_grad_(grad)
     out = splat_gaussians(m, s, r, o, f, GRID, mode="probabilistic")
     if grad:

@@ -5,8 +5,15 @@ import math
 import pytest
 import torch
 
-from stgs.model.gisa import (GSFA, GaussianGuidedOffsets, ReferencePoints, ViewGuidedOffsets, azimuth_rotation,
-                             gga_pattern, vga_pattern)
+from stgs.model.gisa import (
+    GSFA,
+    GaussianGuidedOffsets,
+    ReferencePoints,
+    ViewGuidedOffsets,
+    azimuth_rotation,
+    gga_pattern,
+    vga_pattern,
+)
 
 
 def test_patterns():
@@ -108,7 +115,8 @@ def test_baseline_is_gaussianformers_fixed_and_learnable_key_points():
     with torch.no_grad():
         ref.baseline.learnable.bias.fill_(50.0)  # sigmoid -> 1: the learnable points reach +0.5 S
     p, _ = ref(q, m, s, r)
-    torch.testing.assert_close(p[:, :, 7:], (m + torch.stack([-0.5 * sy, 0.5 * sx, 0.5 * sz], -1))[:, :, None].expand(B, K, 2, 3))
+    want = (m + torch.stack([-0.5 * sy, 0.5 * sx, 0.5 * sz], -1))[:, :, None].expand(B, K, 2, 3)
+    torch.testing.assert_close(p[:, :, 7:], want)
     p.sum().backward()
     assert ref.baseline.learnable.weight.grad is not None
     with pytest.raises(ValueError, match="M >= 7"):

@@ -188,8 +188,9 @@ def test_lovasz_row_order_is_each_rows_descending_sort(dtype, N):
 def test_loss_benchmark_smoke_run_and_label_grids():
     """benchmarks/loss.py: both label grids of the preset's shape (the scene's few labelled voxels, the random
     grid's many), and a small run times both rows."""
-    from helpers import load_benchmark
     from stgs.config import STGSConfig
+
+    from helpers import load_benchmark
 
     bench = load_benchmark("loss")
     cfg = STGSConfig.preset("tiny")

@@ -92,8 +92,10 @@ def test_resnet_fpn_encoder_and_checkpoint_report(tmp_path):
     levels = enc(torch.rand(2, 3, 64, 96))
     assert [tuple(x.shape) for x in levels] == [(2, 16, 16, 24), (2, 16, 8, 12), (2, 16, 4, 6)]
     # an mmdet-style checkpoint: img_backbone./img_neck. prefixes, one extra and one missing tensor
-    state = {("img_backbone." + k[len("backbone."):] if k.startswith("backbone.") else "img_neck." + k[len("neck."):]): v
-             for k, v in ResNetFPN("resnet18", 16, 3).state_dict().items()}
+    def renamed(k):
+        return "img_backbone." + k[len("backbone."):] if k.startswith("backbone.") else "img_neck." + k[len("neck."):]
+
+    state = {renamed(k): v for k, v in ResNetFPN("resnet18", 16, 3).state_dict().items()}
     state.pop("img_backbone.conv1.weight")
     state["img_backbone.layer9.weight"] = torch.zeros(1)
     torch.save({"state_dict": state}, tmp_path / "ck.pth")

@@ -5,8 +5,15 @@ fake tensor, autograd registration, dispatch). A test also asserts that no regis
 import pytest
 import torch
 
-from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
-                          splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels import (
+    GridSpec,
+    gaussian_neighbours,
+    project_points,
+    sample_multiview,
+    splat_gaussians,
+    splat_gaussians_cov,
+    submanifold_conv3d,
+)
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
@@ -14,7 +21,6 @@ from stgs_kernels.sampling import custom_ops as sampling_ops
 from stgs_kernels.sampling import op as sampling_op
 from stgs_kernels.sparse_conv import custom_ops as conv_ops
 from stgs_kernels.splat import custom_ops as splat_ops
-
 from stgs_kernels.testing import surround_lidar2img
 
 # module -> the names under which it holds its custom ops

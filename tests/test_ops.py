@@ -6,15 +6,23 @@ cases on top of this."""
 import pytest
 import torch
 
-from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
-from helpers import assert_close, assert_runs_agree, random_gaussians
-from op_tester import LAYOUTS, OpCase, float_outputs, gradients, leaves, moved, relaid, with_leaves
-from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
-                          splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels import (
+    GridSpec,
+    gaussian_neighbours,
+    project_points,
+    sample_multiview,
+    splat_gaussians,
+    splat_gaussians_cov,
+    submanifold_conv3d,
+)
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.sampling import reference as sampling_ref
 from stgs_kernels.sparse_conv import reference as conv_ref
 from stgs_kernels.splat import reference as splat_ref
+from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
+
+from helpers import assert_close, assert_runs_agree, random_gaussians
+from op_tester import LAYOUTS, OpCase, float_outputs, gradients, leaves, moved, relaid, with_leaves
 
 GRID = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
 TINY = GridSpec(origin=(-1.0, -1.0, -1.0), voxel_size=0.5, shape=(4, 4, 3))  # gradcheck's small size

@@ -7,8 +7,9 @@ import textwrap
 import pytest
 import torch
 
-from helpers import load_benchmark
 from stgs_kernels import project_points
+
+from helpers import load_benchmark
 
 peers = load_benchmark("peers")
 

@@ -2,10 +2,10 @@
 
 import torch
 
-from stgs_kernels.testing import surround_lidar2img
 from stgs_kernels import GridSpec
-from stgs_kernels.render import render_voxels
 from stgs_kernels.render import reference as ref
+from stgs_kernels.render import render_voxels
+from stgs_kernels.testing import surround_lidar2img
 
 GRID = GridSpec(origin=(-6.0, -6.0, -1.0), voxel_size=0.5, shape=(24, 24, 8))
 

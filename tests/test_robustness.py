@@ -6,11 +6,17 @@ import threading
 import pytest
 import torch
 
-from stgs_kernels import (GridSpec, gaussian_neighbours, project_points, sample_multiview, splat_gaussians,
-                          splat_gaussians_cov, submanifold_conv3d)
+from stgs_kernels import (
+    GridSpec,
+    gaussian_neighbours,
+    project_points,
+    sample_multiview,
+    splat_gaussians,
+    splat_gaussians_cov,
+    submanifold_conv3d,
+)
 from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
 from stgs_kernels.compat.sparse4d import deformable_aggregation
-
 from stgs_kernels.testing import surround_lidar2img
 
 IMAGE = (48, 64)
@@ -284,5 +290,5 @@ def test_second_derivatives_raise_naming_the_op(op):
         nb = gaussian_neighbours(torch.rand(1, 12, 3) * 3, 0.5, (0, 0, 0, 3, 3, 3), 3)
         leaves = [torch.randn(1, 12, 4).requires_grad_(), torch.randn(27, 4, 4).requires_grad_()]
         out = submanifold_conv3d(leaves[0], nb, leaves[1])
-    with pytest.raises(RuntimeError, match=r"stgs\.\w+backward.*no autograd formula"):
+    with pytest.raises(RuntimeError, match=r"stgs::\w+backward is not differentiable \(no autograd formula"):
         _second_derivative(out, leaves)

@@ -5,12 +5,13 @@ import inspect
 import pytest
 import torch
 
-from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
-from helpers import assert_close
-from stgs_kernels.testing import capture_cuda_graph
 from stgs_kernels import project_points, sample_multiview
-from stgs_kernels.sampling import flatten_levels, reference as ref
+from stgs_kernels.sampling import flatten_levels
+from stgs_kernels.sampling import reference as ref
 from stgs_kernels.sampling.op import unflatten_levels
+from stgs_kernels.testing import capture_cuda_graph, random_levels, random_points, surround_lidar2img
+
+from helpers import assert_close
 
 IMG = (32, 48)
 SHAPES = [(8, 12), (4, 6), (3, 3)]
@@ -681,7 +682,8 @@ def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes)
     # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels); with C and C / G multiples
     # of 4 (136, 8) in the 4-vector kernel, on the CPU too
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import custom_ops as SO, feature_grad_kernels as FK
+    from stgs_kernels.sampling import custom_ops as SO
+    from stgs_kernels.sampling import feature_grad_kernels as FK
 
     monkeypatch.setattr(FK, "GATHER_CHUNK", chunk)
     monkeypatch.setattr(SO, "_vector_feature_grad", lambda g, c, group: c % 4 == 0 and group % 4 == 0)
@@ -706,7 +708,8 @@ def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
     # float64 gradcheck of each feature gradient; "vectors": the gathered one and the forward in the GPU's
     # 4-vector kernels (8 channels in 2 groups allow them), on the CPU too
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
-    from stgs_kernels.sampling import custom_ops as SO, op
+    from stgs_kernels.sampling import custom_ops as SO
+    from stgs_kernels.sampling import op
 
     if mode == "vectors":
         mode = "gather"
@@ -714,16 +717,20 @@ def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
         monkeypatch.setattr(SO, "_channel_layout", gpu_forward_layout(True))
     levels, pts, cams, w = make_inputs(1, 3, 2, 3, 8, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
                                        extent=6.0, seed=1)
-    assert torch.autograd.gradcheck(lambda p, weights, l0, l1: sample_multiview([l0, l1], p, cams, IMG, weights, feature_grad=mode),
-                                    (pts, w, *levels), eps=1e-6, atol=1e-6)
+    def fn(p, weights, l0, l1):
+        return sample_multiview([l0, l1], p, cams, IMG, weights, feature_grad=mode)
+
+    assert torch.autograd.gradcheck(fn, (pts, w, *levels), eps=1e-6, atol=1e-6)
     # given (normalised) locations, as Sparse4D's op takes them (weights over 2 levels, 2 groups)
     flat, shapes, start = DAF.feature_maps_format([t.detach() for t in levels])
     flat = flat.to(device).requires_grad_()
     gen = torch.Generator().manual_seed(3)
     loc = (torch.rand(1, 5, 3, 2, generator=gen, dtype=torch.float64) * 0.9 + 0.05).to(device).requires_grad_()
     wl = torch.rand(1, 5, 3, 2, 2, generator=gen, dtype=torch.float64).to(device).requires_grad_()
-    assert torch.autograd.gradcheck(lambda f, l_, w_: op.sample_locations(f, shapes, start, l_, w_, feature_grad=mode), (flat, loc, wl),
-                                    eps=1e-6, atol=1e-5)
+    def fn(f, l_, w_):
+        return op.sample_locations(f, shapes, start, l_, w_, feature_grad=mode)
+
+    assert torch.autograd.gradcheck(fn, (flat, loc, wl), eps=1e-6, atol=1e-5)
 
 
 def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypatch, device):
@@ -758,7 +765,8 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
     half = [t.detach().to(storage).requires_grad_() for t in levels]
     used = []
     real = _warp.concrete_kernel
-    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, dt, storage=None: used.append(storage) or real(k, dt, storage))
+    monkeypatch.setattr(_warp, "concrete_kernel",
+                        lambda k, dt, storage=None: used.append(storage) or real(k, dt, storage))
     out = sample_multiview(half, pts, cams, IMG, w, feature_grad=mode)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
     grads = torch.autograd.grad(out, [pts, w, *half], go.to(out))

@@ -5,10 +5,11 @@ import dataclasses
 import pytest
 import torch
 
-from helpers import assert_close
-from stgs_kernels.testing import capture_cuda_graph
 from stgs_kernels import SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
 from stgs_kernels.sparse_conv import reference as ref
+from stgs_kernels.testing import capture_cuda_graph
+
+from helpers import assert_close
 
 PC = [-4.0, -4.0, -2.0, 4.0, 4.0, 2.0]
 ALGOS = ["per_offset", "implicit", "gemm"]
@@ -283,6 +284,7 @@ def test_neighbour_table_matches_a_search_of_all_keys(device, B, K, k, crowd, ke
     # looked up in the cell table (what grids of up to CELL_TABLE_MAX cells get) or searched in the sorted voxel
     # keys, 32-bit (what larger grids get) or 64-bit (grids of 2^31 cells or more)
     import warp as wp
+
     from stgs_kernels.sparse_conv import rulebook
 
     if keys != "cells":
@@ -353,15 +355,16 @@ def test_rulebook_tables_match_a_plain_torch_build(device, B, K, k, duplicates, 
         assert [tuple(r) for r in table[:, :len(runs)].t().cpu().tolist()] == runs
 
 
-def test_offset_bounds_are_read_once_and_again_after_a_change(device):
-    # read from the device once (a CUDA graph or torch.compile may then take the paths that need them), and again
-    # after firsts is written in place or replaced
+def test_offset_bounds_follow_firsts_however_written(device):
+    # read from firsts on every call: after it is written in place, through .data, or replaced
     m = make(1, 200, 1, 1, 3, device, seed=3)[0]
     nb = gaussian_neighbours(m, 0.5, PC, 3)
     bounds = nb.offset_bounds
-    assert nb.offset_bounds is bounds and bounds == tuple(nb.firsts[0].tolist())
+    assert bounds == tuple(nb.firsts[0].tolist()) and len(bounds) == 28
     nb.firsts[0, -1] += 64
     assert nb.offset_bounds == bounds[:-1] + (bounds[-1] + 64,)
+    nb.firsts.data[0, -1] += 64
+    assert nb.offset_bounds == bounds[:-1] + (bounds[-1] + 128,)
     other = dataclasses.replace(nb, firsts=nb.firsts.clone().fill_(0))
     assert other.offset_bounds == (0,) * len(bounds)
 
@@ -550,49 +553,63 @@ def test_bad_input(device):
 
 
 def test_changed_rulebook_is_checked_before_use(device, sizing):
-    from stgs_kernels.sparse_conv import rulebook
-
-    # the kernels index memory with the rulebook's tables unchecked: one written in place or rebuilt by hand
-    # after gaussian_neighbours() must raise (it used to crash the process), a consistent one must still work
+    # a rulebook changed after gaussian_neighbours() (written in place, through .data or numpy, fields replaced)
+    # never crashes the process: a table of another dtype, device or shape is refused on either device; on the
+    # CPU changed values too; on CUDA (no read-back) the kernels read them bounds-checked, and the process and
+    # later calls go on unharmed. A consistent rebuilt one works.
     m, f, w, _ = make(2, 120, 3, 2, 3, device, seed=9, duplicates=5)
     f, w = f.detach(), w.detach()
     expected = submanifold_conv3d(f, gaussian_neighbours(m, 0.5, PC, 3), w)
+    cpu = device.type == "cpu"
+
+    def changed(change):
+        nb = gaussian_neighbours(m, 0.5, PC, 3)
+        out = change(nb)
+        return out if isinstance(out, type(nb)) else nb
 
     def refused(change, match):
-        nb = gaussian_neighbours(m, 0.5, PC, 3)
-        changed = change(nb)
-        nb = changed if isinstance(changed, type(nb)) else nb
         with pytest.raises(ValueError, match=match):
-            submanifold_conv3d(f, nb, w)
+            submanifold_conv3d(f, changed(change), w)
 
-    refused(lambda nb: nb.nbr.fill_(10 ** 6), "reach 1000000")
-    refused(lambda nb: nb.slot.__setitem__(0, -2), "reach -2")
-    refused(lambda nb: nb.pair_in.__setitem__(-1, 240), "reach 240")  # a view of the pair table, N = 240
-    refused(lambda nb: nb.chunks.__setitem__((1, 0), 10 ** 6), "chunks")
-    refused(lambda nb: setattr(nb.slot, "data", torch.full_like(nb.slot, 300)), "reach 300")  # no version bump
+    def values(change, match):
+        if cpu:
+            refused(change, match)
+            return
+        nb = changed(change)
+        for algorithm in ALGOS:
+            out = submanifold_conv3d(f, nb, w, algorithm=algorithm)
+            torch.cuda.synchronize()
+            assert out.shape == expected.shape
+
+    values(lambda nb: nb.nbr.fill_(10 ** 6), "reach 1000000")
+    values(lambda nb: nb.slot.__setitem__(0, -2), "reach -2")
+    values(lambda nb: nb.pair_in.__setitem__(-1, 240), "reach 240")  # a view of the pair table, N = 240
+    values(lambda nb: nb.chunks.__setitem__((1, 0), 10 ** 6), "chunks")
+    values(lambda nb: setattr(nb.slot, "data", torch.full_like(nb.slot, 300)), "reach 300")
+    values(lambda nb: nb.pair_in.data.fill_(10 ** 7), "reach 10000000")
+    values(lambda nb: nb.tile_offset.data.fill_(10 ** 6), "tile_offset")
+    values(lambda nb: nb.gemm_chunks.data.fill_(-(10 ** 6)), "gemm_chunks")
+    if cpu:
+        refused(lambda nb: nb.nbr.numpy().__setitem__((0, 0), 10 ** 6), "reach 1000000")  # no torch write at all
+    values(lambda nb: nb.counts.__setitem__(-1, 10 ** 6), "pair counts")
+    values(lambda nb: nb.counts.__setitem__(0, nb.counts[0] + 64), "firsts")  # more tiles than the tables
+    values(lambda nb: nb.firsts.__setitem__((0, 1), 1), "firsts")
+    values(lambda nb: nb.firsts.__setitem__((2, -1), 10 ** 6), "firsts")
+    values(lambda nb: nb.firsts.__setitem__((0, -1), 10 ** 7), "firsts")
+    values(lambda nb: dataclasses.replace(nb, gemm_chunks=nb.gemm_chunks[:, :1].contiguous()), "too small")
+    values(lambda nb: dataclasses.replace(nb, tile_offset=nb.tile_offset.flip(0)), "tile_offset")
     refused(lambda nb: dataclasses.replace(nb, pair_out=torch.zeros(3, dtype=torch.int32, device=device)), "shape")
     refused(lambda nb: dataclasses.replace(nb, rows=nb.rows.long()), "int32")
-    refused(lambda nb: nb.counts.__setitem__(-1, 10 ** 6), "pair counts")
-    refused(lambda nb: nb.counts.__setitem__(0, nb.counts[0] + 64), "firsts")  # more tiles than the tables
-    refused(lambda nb: nb.firsts.__setitem__((0, 1), 1), "firsts")
-    refused(lambda nb: nb.firsts.__setitem__((2, -1), 10 ** 6), "firsts")
     refused(lambda nb: dataclasses.replace(nb, counts=nb.counts[:-1].clone()), "shape")
-    refused(lambda nb: dataclasses.replace(nb, gemm_chunks=nb.gemm_chunks[:, :1].contiguous()), "too small")
     refused(lambda nb: dataclasses.replace(nb, num_gaussians=1000), "shape")
-    refused(lambda nb: dataclasses.replace(nb, tile_offset=nb.tile_offset.flip(0)), "tile_offset")
+    refused(lambda nb: dataclasses.replace(nb, tile_offset=nb.tile_offset[:-1].clone()), "tiles")
     with torch.inference_mode():  # built in inference mode, then written there
         nb = gaussian_neighbours(m, 0.5, PC, 3)
         nb.representative.fill_(-7)
-        with pytest.raises(ValueError, match="reach -7"):
-            submanifold_conv3d(f, nb, w)
-    # in-range tables rebuilt by hand are checked and used; the untouched build is not checked again
+        if cpu:
+            with pytest.raises(ValueError, match="reach -7"):
+                submanifold_conv3d(f, nb, w)
+    # in-range tables rebuilt by hand are checked and used, and calls after the changed ones are unharmed
     nb = dataclasses.replace(gaussian_neighbours(m, 0.5, PC, 3), nbr=gaussian_neighbours(m, 0.5, PC, 3).nbr.clone())
     for algorithm in ALGOS:
         assert_close(submanifold_conv3d(f, nb, w, algorithm=algorithm), expected, rtol=1e-5, atol=1e-5)
-    nb = gaussian_neighbours(m, 0.5, PC, 3)
-    assert rulebook._sealed(nb)
-    submanifold_conv3d(f, nb, w)
-    nb.nbr.add_(0)
-    assert not rulebook._sealed(nb)
-    submanifold_conv3d(f, nb, w)  # checked, and sealed again
-    assert rulebook._sealed(nb)

@@ -918,8 +918,13 @@ def test_gather_falls_back_to_scatter_past_int32(monkeypatch):
 
 
 def test_gather_bound_on_the_gpu_follows_the_lists_budget():
-    from stgs_kernels.splat.op import (GATHER_LIST_ENTRIES, GATHER_MAX_TILES, GATHER_MAX_TILES_CPU,
-                                       GATHER_MAX_TILES_CUDA, gather_max_tiles)
+    from stgs_kernels.splat.op import (
+        GATHER_LIST_ENTRIES,
+        GATHER_MAX_TILES,
+        GATHER_MAX_TILES_CPU,
+        GATHER_MAX_TILES_CUDA,
+        gather_max_tiles,
+    )
 
     assert gather_max_tiles("cpu", 10) == gather_max_tiles("cpu", 10 ** 7) == GATHER_MAX_TILES_CPU
     assert gather_max_tiles("cuda", 0) == gather_max_tiles("cuda", 1) == GATHER_MAX_TILES_CUDA

@@ -3,10 +3,11 @@
 import pytest
 import torch
 
-from helpers import load_benchmark
 from stgs_kernels.sampling import custom_ops as SO
 from stgs_kernels.sampling import feature_grad_kernels as FK
 from stgs_kernels.splat import custom_ops as PO
+
+from helpers import load_benchmark
 
 variants = load_benchmark("variants")
 

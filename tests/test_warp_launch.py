@@ -95,7 +95,8 @@ def test_replays_take_broadcast_strided_tensors_and_new_scalars(device):
         got = torch.full((6, 6), float("nan"), device=device)
         _warp.launch(kernel, 6, [scales, rots, _warp.scalar(torch.float32, min_scale), got], like=s)
         want = torch.full((6, 6), float("nan"), device=device)
-        _warp.launch(kernel, 6, [scales.contiguous(), rots.contiguous(), min_scale, want], like=s)  # a Python float for the scalar
+        # a Python float for the scalar
+        _warp.launch(kernel, 6, [scales.contiguous(), rots.contiguous(), min_scale, want], like=s)
         ref = torch.full((6, 6), float("nan"), device=device)
         dev = _warp.device_of(s)
         wp.launch(kernel, dim=6, inputs=[wp.from_torch(scales.contiguous()), wp.from_torch(rots.contiguous()),

@@ -29,6 +29,7 @@ CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_FRONT_LEFT", "CAM_BACK", "CAM_BA
 
 
 def quaternion_matrix(q: Sequence[float]) -> np.ndarray:
+    """The 3 x 3 rotation of the quaternion ``q`` (w, x, y, z), normalised here."""
     w, x, y, z = (float(v) for v in q)
     n = math.sqrt(w * w + x * x + y * y + z * z)
     w, x, y, z = w / n, x / n, y / n, z / n
@@ -38,6 +39,7 @@ def quaternion_matrix(q: Sequence[float]) -> np.ndarray:
 
 
 def rigid(rotation, translation) -> np.ndarray:
+    """The 4 x 4 transform of a quaternion ``rotation`` (w, x, y, z) and a ``translation`` (3)."""
     m = np.eye(4)
     m[:3, :3] = quaternion_matrix(rotation)
     m[:3, 3] = np.asarray(translation, dtype=np.float64)
@@ -45,11 +47,13 @@ def rigid(rotation, translation) -> np.ndarray:
 
 
 def sensor2global(sensor: dict) -> np.ndarray:
+    """The 4 x 4 sensor-to-global transform of an info file's sensor entry (ego pose after calibration)."""
     return rigid(sensor["pose"]["rotation"], sensor["pose"]["translation"]) @ rigid(
         sensor["calib"]["rotation"], sensor["calib"]["translation"])
 
 
 def lidar2img(frame: dict, camera: str) -> np.ndarray:
+    """The 4 x 4 LiDAR-to-image projection (intrinsics @ extrinsics) of ``camera`` in an info file's ``frame``."""
     cam = frame["data"][camera]
     K = np.eye(4)
     K[:3, :3] = np.asarray(cam["calib"]["camera_intrinsic"], dtype=np.float64)
@@ -159,7 +163,8 @@ class NuScenesOccupancy(torch.utils.data.Dataset):
                 A = np.array([[-1, 0, fW, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=np.float64) @ A
             mats.append(A @ lidar2img(frame, cam))
         pose = sensor2global(frame["data"]["LIDAR_TOP"])
-        return torch.stack(images), torch.tensor(np.stack(mats), dtype=torch.float32), torch.tensor(pose, dtype=torch.float32)
+        return (torch.stack(images), torch.tensor(np.stack(mats), dtype=torch.float32),
+                torch.tensor(pose, dtype=torch.float32))
 
     def __getitem__(self, i: int) -> dict:
         scene, index = self.keyframes[i]

@@ -146,8 +146,8 @@ class SyntheticWorld:
         for _ in range(self.num_users):
             cls, size, speed, on_road = ROAD_USERS[int(torch.randint(0, len(ROAD_USERS), (), generator=gen))]
             along_x = bool(torch.rand((), generator=gen) < 0.5)
-            line = self.block * float(torch.randint(-int(self.extent / self.block / 2), int(self.extent / self.block / 2) + 1,
-                                                    (), generator=gen))
+            half = int(self.extent / self.block / 2)
+            line = self.block * float(torch.randint(-half, half + 1, (), generator=gen))
             direction = 1.0 if torch.rand((), generator=gen) < 0.5 else -1.0
             offset = (half / 2 if on_road else half + self.sidewalk_width / 2) * (-direction if along_x else direction)
             start = float(torch.rand((), generator=gen)) * self.extent - self.extent / 2

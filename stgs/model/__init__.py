@@ -2,11 +2,11 @@
 
 from .attention import GaussianCrossAttention, masked_group_softmax
 from .block import SplatHead, STGSBlock
+from .encoder import TinyImageEncoder
 from .gatf import GTFF, align_points, check_rigid, current_to_history
-from .gaussians import Gaussians, GaussianQueries, Refinement, decode
+from .gaussians import GaussianQueries, Gaussians, Refinement, decode
 from .gisa import GSFA, GaussianGuidedOffsets, ReferencePoints, ViewGuidedOffsets
 from .stgs import STGS
-from .encoder import TinyImageEncoder
 
 __all__ = [
     "GaussianCrossAttention", "masked_group_softmax", "STGSBlock", "SplatHead", "GTFF", "align_points",

@@ -23,6 +23,8 @@ DEFAULT_ORDER = ("cross_attention", "ffn", "self_encoding", "refine")
 
 
 class FFN(nn.Module):
+    """The blocks' feed-forward layer: ``x + MLP(x)`` (two linear layers, ReLU and dropout), ``[..., D]``."""
+
     def __init__(self, embed_dims: int, hidden: int, dropout: float = 0.0):
         super().__init__()
         self.net = nn.Sequential(nn.Linear(embed_dims, hidden), nn.ReLU(inplace=True), nn.Dropout(dropout),
@@ -102,8 +104,8 @@ class SplatHead(nn.Module):
       ``empty_mean``, axis-aligned ``empty_scale`` in metres, opacity 1) whose only semantic is the empty class,
       weighted by one learnable scalar (initialised to ``empty_logit``). Its field is computed in closed form,
       ``scalar * exp(-0.5 * sum(((x - mean) / scale)^2))`` at every voxel centre, inside the same support as the
-      splatting kernel (the box of ``sigma`` standard deviations per axis), so it equals splatting that Gaussian without a kernel
-      launch over the whole grid. Additive mode only.
+      splatting kernel (the box of ``sigma`` standard deviations per axis), so it equals splatting that Gaussian
+      without a kernel launch over the whole grid. Additive mode only.
     """
 
     EMPTY_MODES = ("logit", "gaussian")
@@ -118,8 +120,10 @@ class SplatHead(nn.Module):
             raise ValueError("the empty Gaussian (empty='gaussian') is defined for additive splatting; "
                              "probabilistic mode takes empty='logit'")
         if len(empty_mean) != 3 or len(empty_scale) != 3 or min(empty_scale) <= 0:
-            raise ValueError(f"empty_mean and empty_scale must be 3 numbers, scales > 0; got {empty_mean}, {empty_scale}")
-        self.grid, self.pc_range, self.scale_range, self.mode, self.sigma = grid, tuple(pc_range), tuple(scale_range), mode, sigma
+            raise ValueError(f"empty_mean and empty_scale must be 3 numbers, scales > 0; "
+                             f"got {empty_mean}, {empty_scale}")
+        self.grid, self.pc_range, self.scale_range = grid, tuple(pc_range), tuple(scale_range)
+        self.mode, self.sigma = mode, sigma
         self.empty_mode = empty
         self.empty = nn.Parameter(torch.tensor(float(empty_logit)))
         if empty == "gaussian":

@@ -34,6 +34,8 @@ def _logit(p: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
 
 
 def decode(raw: torch.Tensor, pc_range: Sequence[float], scale_range: Sequence[float]) -> Gaussians:
+    """The Gaussians of the raw properties ``raw [B, K, 11 + C]``: means squashed into ``pc_range``, scales into
+    ``scale_range``, rotations normalised, opacities through a sigmoid, the features as they are."""
     lo = raw.new_tensor(pc_range[:3])
     hi = raw.new_tensor(pc_range[3:])
     means = lo + (hi - lo) * torch.sigmoid(raw[..., 0:3])

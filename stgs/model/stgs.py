@@ -25,6 +25,8 @@ from ..losses import occupancy_loss
 from .attention import FlatFeatures
 from .block import SplatHead, STGSBlock
 from .encoder import ResNetFPN, TinyImageEncoder, load_encoder_checkpoint
+from .gatf import GTFF, current_to_history
+from .gaussians import GaussianQueries, decode
 
 
 def build_encoder(config: STGSConfig):
@@ -39,11 +41,12 @@ def build_encoder(config: STGSConfig):
     return ResNetFPN(depth, config.embed_dims, config.num_levels, dcn=dcn == "dcn", style=config.backbone_style,
                      fpn_start_level=config.fpn_start_level, frozen_stages=config.backbone_frozen_stages,
                      norm_eval=config.backbone_norm_eval)
-from .gatf import GTFF, current_to_history
-from .gaussians import GaussianQueries, decode
 
 
 class STGS(nn.Module):
+    """The ST-GS model of a :class:`~stgs.STGSConfig`: ``forward(batch)`` -> ``{"logits": [B, 18, X, Y, Z],
+    "logits_per_block", "gaussians"}``, ``loss(outputs, batch)`` -> ``{"total": scalar, ...}``."""
+
     def __init__(self, config: STGSConfig):
         super().__init__()
         c = self.config = config

@@ -42,6 +42,8 @@ def raycast_kernel(
     face: wp.array2d(dtype=wp.int32),
     cell: wp.array2d(dtype=wp.int32),
 ):
+    """One thread per pixel of every camera: march the ray through the voxel grid to the first voxel whose label
+    is not ``empty_class``, storing its depth, label, entry face and cell (thread i is ``wp.tid() + first``)."""
     tid = wp.tid() + first  # each pixel's outputs stored by its thread
     ox = grid.origin[0]
     oy = grid.origin[1]

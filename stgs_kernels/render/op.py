@@ -41,7 +41,9 @@ def render_voxels(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
         lidar2img: ``[B, N, 4, 4]`` cameras (pixel centres at +0.5, as the sampling ops).
         image_size: ``(H, W)``.
         palette: ``[C, 3]`` RGB per class (default: one colour per class of the 18-class convention).
-        max_depth: rays stop at this camera depth; fog: distance scale of the blend into the sky colour.
+        empty_class: the class that is transparent (default 17, the empty class).
+        max_depth: rays stop at this camera depth.
+        fog: distance scale of the blend into the sky colour.
 
     Returns a dict: ``image [B, N, 3, H, W]`` in [0, 1] (class colour x face shading x per-voxel texture,
     fogged; sky where nothing is hit), ``depth [B, N, H, W]`` (camera depth of the first hit, 0 for none),
@@ -55,7 +57,8 @@ def render_voxels(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
     if tuple(labels.shape[1:]) != tuple(grid.shape):
         raise ValueError(f"labels cover {tuple(labels.shape[1:])} but the grid is {tuple(grid.shape)}")
     if lidar2img.dim() != 4 or tuple(lidar2img.shape[-2:]) != (4, 4) or lidar2img.shape[0] != labels.shape[0]:
-        raise ValueError(f"lidar2img must have shape [B, N, 4, 4] with B = {labels.shape[0]}, got {tuple(lidar2img.shape)}")
+        raise ValueError(f"lidar2img must have shape [B, N, 4, 4] with B = {labels.shape[0]}, "
+                         f"got {tuple(lidar2img.shape)}")
     H, W = (int(v) for v in image_size)
     if H <= 0 or W <= 0:
         raise ValueError(f"image_size must be positive, got {image_size!r}")

@@ -22,7 +22,6 @@ from . import kernels as K
 from . import order_kernels as OK
 from . import projection_kernels as PK
 
-
 _dense = _warp.dense
 _scalar = _warp.scalar
 

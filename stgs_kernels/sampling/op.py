@@ -15,10 +15,9 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
-from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
+from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from . import custom_ops as ops
-
 
 # how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
 # in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then summed
@@ -295,14 +294,16 @@ def sample_multiview(
         features: the FPN output, one ``[B, N, C, H_l, W_l]`` tensor per level (each level spans the whole
             image), or the flattened ``[B, N, sum(H_l W_l), C]`` with ``spatial_shapes``.
         points: ``[B, Q, P, 3]`` P reference points per query, LiDAR frame.
-        lidar2img: ``[B, N, 4, 4]``; image_size: ``(H, W)`` pixels.
+        lidar2img: ``[B, N, 4, 4]``.
+        image_size: ``(H, W)`` pixels.
         weights: ``[B, Q, P, N, L, G]`` per (point, camera, level, channel group); group g owns channels
             ``g * C / G ... (g + 1) * C / G - 1``. Weights of invisible samples are ignored (and get zero
             gradient), so mask your softmax with :func:`project_points`'s ``visible``.
-        spatial_shapes: ``[L, 2]`` (H_l, W_l) of the flattened layout; level_start_index ``[L]`` optional.
-            Given as a CUDA tensor they are used without reading them back (no sync); every tap is still
-            bounded by the features' pixel count.
-        depth_eps, check_cameras: as in :func:`project_points`.
+        spatial_shapes: ``[L, 2]`` (H_l, W_l) of the flattened layout. Given as a CUDA tensor it is used
+            without reading it back (no sync); every tap is still bounded by the features' pixel count.
+        level_start_index: ``[L]``, optional, with ``spatial_shapes``: the first pixel of each level.
+        depth_eps: as in :func:`project_points`.
+        check_cameras: as in :func:`project_points`.
         feature_grad: how the backward forms the features' gradient: ``"scatter"`` (float atomics per tap and
             channel), ``"gather"`` (taps sorted by pixel, then summed per pixel and channel) or ``"auto"``
             (gather on CUDA, scatter on the CPU). The same sums up to float summation order.

@@ -13,7 +13,6 @@ import torch.nn.functional as F
 from ..constants import DEPTH_EPS
 
 
-
 def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Sequence[int],
                    depth_eps: float = DEPTH_EPS):
     """``points [B, Q, P, 3]``, ``lidar2img [B, N, 4, 4]`` -> ``(pixels [B, Q, P, N, 2], visible [B, Q, P, N])``.

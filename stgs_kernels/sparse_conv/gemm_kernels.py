@@ -43,6 +43,15 @@ _TN = wp.constant(CHANNEL_TILE_N)
 _TKW = wp.constant(WEIGHT_GRAD_TILE_K)
 
 
+@wp.func
+def listed_tiles(pair_first: wp.array(dtype=wp.int32), tile_offset: wp.array(dtype=wp.int32),
+                 gather: wp.array(dtype=wp.int32), scatter: wp.array(dtype=wp.int32)):
+    """The pair tiles a product walks: ``pair_first[k^3] / PAIR_TILE``, at most as many as every table it reads
+    holds (a rulebook changed after its build must not send a kernel past their ends)."""
+    n = wp.min(pair_first[pair_first.shape[0] - 1] / _TP, tile_offset.shape[0])
+    return wp.min(n, wp.min(gather.shape[0], scatter.shape[0]) / _TP)
+
+
 @wp.kernel(enable_backward=False)
 def pair_products_kernel(
     src: wp.array2d(dtype=Any),
@@ -64,11 +73,11 @@ def pair_products_kernel(
     takes work items ``block, block + blocks, ...``: item v is pair tile ``v / n_tiles`` times output-channel
     tile ``v % n_tiles``."""
     block, _lane = wp.tid()
-    items = pair_first[pair_first.shape[0] - 1] / _TP * n_tiles
+    items = listed_tiles(pair_first, tile_offset, gather, scatter) * n_tiles
     for v in range(block, items, blocks):
         t = v / n_tiles
         n0 = (v - t * n_tiles) * _TN
-        row0 = tile_offset[t] * k_pad
+        row0 = tile_offset[t] * k_pad  # (a row outside the weight loads zeros: tile loads are bounds-checked)
         rows_src = wp.tile_load(gather, shape=_TP, offset=t * _TP)
         rows_dst = wp.tile_load(scatter, shape=_TP, offset=t * _TP)
         acc = wp.tile_zeros(shape=(_TP, _TN), dtype=dst.dtype, storage="shared")
@@ -102,7 +111,7 @@ def pair_weight_grad_kernel(
     pair tiles the block sums before one atomic add."""
     block, _lane = wp.tid()
     per_chunk = k_tiles * n_tiles
-    items = chunk_first[chunk_first.shape[0] - 1] * per_chunk
+    items = wp.min(chunk_first[chunk_first.shape[0] - 1], chunks.shape[1]) * per_chunk
     for v in range(block, items, blocks):
         c = v / per_chunk
         rest = v - c * per_chunk

@@ -55,6 +55,7 @@ def voxel_of(means: wp.array2d(dtype=Any), i: int, grid: Any):
 
 @wp.func
 def store_coords(coords: wp.array2d(dtype=wp.int32), i: int, c: wp.vec3i):
+    """Row ``i`` of ``coords`` = the voxel ``c``."""
     coords[i, 0] = c[0]
     coords[i, 1] = c[1]
     coords[i, 2] = c[2]
@@ -264,7 +265,7 @@ def scatter_whole_rows_kernel(
     spends more on its index arithmetic than on the add). Thread i is ``wp.tid() + first``."""
     r = wp.tid() + first
     j = index[r]
-    if j >= 0:
+    if j >= 0 and j < dst.shape[0]:
         for c in range(src.shape[1]):
             dst[j, c] = dst[j, c] + src[r, c]  # a plain read-modify-write: Warp's ``+=`` on an array is atomic
 
@@ -280,7 +281,7 @@ def gather_whole_rows_kernel(
     ``wp.tid() + first``."""
     r = wp.tid() + first
     j = index[r]
-    if j >= 0:
+    if j >= 0 and j < src.shape[0]:
         for c in range(dst.shape[1]):
             dst[r, c] = src[j, c]
     else:
@@ -290,6 +291,7 @@ def gather_whole_rows_kernel(
 
 @wp.func
 def row_channel(tid: int, n_chan: int):
+    """(row, channel) of thread ``tid`` of a launch over rows of ``n_chan`` channels."""
     r = tid / n_chan
     return r, tid - r * n_chan
 
@@ -305,7 +307,7 @@ def scatter_rows_kernel(
     is ``wp.tid() + first``)."""
     r, c = row_channel(wp.tid() + first, src.shape[1])
     j = index[r]
-    if j >= 0:
+    if j >= 0 and j < dst.shape[0]:
         wp.atomic_add(dst, j, c, src[r, c])
 
 
@@ -320,7 +322,7 @@ def gather_rows_kernel(
     ``wp.tid() + first``)."""
     r, c = row_channel(wp.tid() + first, dst.shape[1])
     j = index[r]
-    if j >= 0:
+    if j >= 0 and j < src.shape[0]:
         dst[r, c] = src[j, c]
     else:
         dst[r, c] = type(src[0, 0])(0.0)
@@ -369,13 +371,13 @@ def implicit_conv_kernel(
     zero = type(weight[0, 0, 0])(0.0)
     acc = wp.vector(zero, zero, zero, zero)
     i = rows[r]
-    if i >= 0:
+    if i >= 0 and i < nbr.shape[0]:
         for o in range(k3):
             oo = o
             if flip != 0:
                 oo = k3 - 1 - o
             j = nbr[i, oo]
-            if j >= 0:
+            if j >= 0 and j < table.shape[0]:
                 for ci in range(c_in):
                     acc += table[j, ci] * wp.vector(weight[o, ci, co[0]], weight[o, ci, co[1]], weight[o, ci, co[2]],
                                                     weight[o, ci, co[3]])
@@ -410,12 +412,16 @@ def weight_grad_kernel(
     to = rest - ti * n_out
     ci = four_channels(ti, n_in, c_in)
     co = four_channels(to, n_out, c_out)
+    if chunk >= chunks.shape[1]:
+        return
+    o = chunks[2, chunk]
+    if o < 0 or o >= grad_weight.shape[0]:
+        return
     zero = type(x[0, 0])(0.0)
     acc = wp.outer(wp.vector(zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
-    for p in range(chunks[0, chunk], chunks[1, chunk]):
+    for p in range(wp.max(chunks[0, chunk], 0), wp.min(chunks[1, chunk], wp.min(x.shape[0], gy.shape[0]))):
         acc += wp.outer(wp.vector(x[p, ci[0]], x[p, ci[1]], x[p, ci[2]], x[p, ci[3]]),
                         wp.vector(gy[p, co[0]], gy[p, co[1]], gy[p, co[2]], gy[p, co[3]]))
-    o = chunks[2, chunk]
     for j in range(4):
         for k in range(4):
             if ti + j * n_in < c_in and to + k * n_out < c_out:

@@ -21,8 +21,15 @@ import torch
 
 from .._checks import as_dtype, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
-from .rulebook import GaussianNeighbours, call_neighbours, check_grid, check_kernel_size, check_rulebook, \
-    gaussian_neighbours, rulebook_tensors
+from .rulebook import (
+    GaussianNeighbours,
+    call_neighbours,
+    check_grid,
+    check_kernel_size,
+    check_rulebook,
+    gaussian_neighbours,
+    rulebook_tensors,
+)
 
 ALGORITHMS = {"implicit": ops.IMPLICIT, "per_offset": ops.PER_OFFSET, "gemm": ops.GEMM}
 
@@ -72,7 +79,8 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
     k3 = neighbours.kernel_size ** 3
     C_in = features.shape[-1]
     if weight.dim() != 3 or weight.shape[0] != k3 or weight.shape[1] != C_in:
-        raise ValueError(f"weight must have shape [k^3, C_in, C_out] = [{k3}, {C_in}, C_out], got {tuple(weight.shape)}")
+        raise ValueError(f"weight must have shape [k^3, C_in, C_out] = [{k3}, {C_in}, C_out], "
+                         f"got {tuple(weight.shape)}")
     C_out = weight.shape[2]
     if bias is not None and (not isinstance(bias, torch.Tensor) or tuple(bias.shape) != (C_out,)):
         raise ValueError(f"bias must have shape [{C_out}]")

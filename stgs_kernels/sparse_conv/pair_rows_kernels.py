@@ -20,7 +20,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .gemm_kernels import PAIR_TILE
+from .gemm_kernels import PAIR_TILE, listed_tiles
 
 PAIRS_PER_THREAD = 8
 CHANNELS_PER_THREAD = 8  # two 4-vectors: the weight's columns come padded to a multiple of 8
@@ -47,14 +47,16 @@ def pair_products_rows_kernel(
     4-vectors (offset o's ``[C_src, C_dst]`` block at rows ``o * C_src``, the columns zero-padded to ``8 H >=
     C_dst``); ``dst`` ``[N_dst, C_dst]`` scalars. The listed tiles are ``pair_first[k^3] / PAIR_TILE``. Work item
     u (thread ``wp.tid()``, then every ``threads`` on) is channel groups ``u % H`` and ``u % H + H`` of pair group
-    ``(u / H) % (PAIR_TILE / 8)`` of tile ``u / (H PAIR_TILE / 8)``. A -1 pair (padding) reads row 0 and is not
-    added."""
+    ``(u / H) % (PAIR_TILE / 8)`` of tile ``u / (H PAIR_TILE / 8)``. A pair whose rows are not both in range (the
+    padding's -1) is not added; a tile whose offset is out of range is skipped."""
     tid = wp.tid()
     quads = src.shape[1]
     half = weight.shape[1] / 2
     c_dst = dst.shape[1]
     per_tile = _GROUPS * half
-    items = pair_first[pair_first.shape[0] - 1] / _TP * per_tile
+    items = listed_tiles(pair_first, tile_offset, gather, scatter) * per_tile
+    offsets = weight.shape[0] / (quads * 4)
+    last = src.shape[0] - 1
     zero = type(dst[0, 0])(0.0)
     for u in range(tid, items, threads):
         t = u / per_tile
@@ -62,15 +64,20 @@ def pair_products_rows_kernel(
         pg = rest / half
         g = rest - pg * half
         p = t * _TP + pg * PAIRS_PER_THREAD
-        row0 = tile_offset[t] * quads * 4
-        r0 = wp.max(gather[p], 0)
-        r1 = wp.max(gather[p + 1], 0)
-        r2 = wp.max(gather[p + 2], 0)
-        r3 = wp.max(gather[p + 3], 0)
-        r4 = wp.max(gather[p + 4], 0)
-        r5 = wp.max(gather[p + 5], 0)
-        r6 = wp.max(gather[p + 6], 0)
-        r7 = wp.max(gather[p + 7], 0)
+        o = tile_offset[t]
+        if o < 0 or o >= offsets:
+            continue
+        row0 = o * quads * 4
+        # rows clamped into src (a -1 of the padding, or an entry changed after the build, reads a real row;
+        # only pairs whose rows are both in range are added below)
+        r0 = wp.clamp(gather[p], 0, last)
+        r1 = wp.clamp(gather[p + 1], 0, last)
+        r2 = wp.clamp(gather[p + 2], 0, last)
+        r3 = wp.clamp(gather[p + 3], 0, last)
+        r4 = wp.clamp(gather[p + 4], 0, last)
+        r5 = wp.clamp(gather[p + 5], 0, last)
+        r6 = wp.clamp(gather[p + 6], 0, last)
+        r7 = wp.clamp(gather[p + 7], 0, last)
         acc_a = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
         acc_b = wp.outer(wp.vector(zero, zero, zero, zero, zero, zero, zero, zero), wp.vector(zero, zero, zero, zero))
         for q in range(quads):
@@ -89,7 +96,7 @@ def pair_products_rows_kernel(
                 acc_b += wp.outer(x, weight[k + m, g + half])
         for j in range(PAIRS_PER_THREAD):
             i = scatter[p + j]
-            if i >= 0:
+            if i >= 0 and i < dst.shape[0] and gather[p + j] >= 0 and gather[p + j] <= last:
                 for m in range(4):
                     c = g * 4 + m
                     if c < c_dst:

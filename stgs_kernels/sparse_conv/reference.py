@@ -14,7 +14,7 @@ def voxel_coords(means: torch.Tensor, grid_size, pc_range: Sequence[float]):
                            dtype=means.dtype, device=means.device)
     lo = torch.as_tensor(pc_range[:3], dtype=means.dtype, device=means.device)
     hi = torch.as_tensor(pc_range[3:], dtype=means.dtype, device=means.device)
-    shape = [int((float(h) - float(l)) / float(s) + 1e-6) for l, h, s in zip(lo.tolist(), hi.tolist(), size.tolist())]
+    shape = [int((float(h) - float(a)) / float(s) + 1e-6) for a, h, s in zip(lo.tolist(), hi.tolist(), size.tolist())]
     f = torch.floor((means - lo) / size)
     inside = torch.isfinite(f).all(-1) & (f >= 0).all(-1) & (f < torch.tensor(shape, device=f.device)).all(-1)
     return torch.where(inside[..., None], f, torch.zeros_like(f)).long(), inside, shape

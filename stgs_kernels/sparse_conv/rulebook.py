@@ -13,8 +13,8 @@ import torch
 import warp as wp
 
 from .. import _warp
-from .._overloads import concrete
 from .._checks import as_dtype, check_float, compute_dtype
+from .._overloads import concrete
 from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
 from . import gemm_kernels as G
@@ -60,9 +60,11 @@ class GaussianNeighbours:
     CPU they are sized exactly. The host sizes :attr:`offset_bounds` and :attr:`pair_count` are read from
     the device when asked for (on CUDA, a synchronisation).
 
-    The kernels index memory with these tables unchecked, so a rulebook whose tensors were changed after
-    :func:`gaussian_neighbours` built it (written in place, or fields replaced) is checked before use: a
-    convolution over one that no longer holds in-range, consistent tables raises ``ValueError``.
+    A rulebook may be changed after :func:`gaussian_neighbours` built it (tensors written in place, through
+    ``.data`` or numpy, or fields replaced): every convolution checks the tables' dtypes, devices and shapes,
+    and on the CPU also their values (in range and consistent with the pair counts), raising ``ValueError``
+    for a rulebook that no longer holds; on CUDA, where reading the values back would wait for the GPU, the
+    kernels read every table bounds-checked instead, so that an entry out of range contributes nothing.
     """
 
     batch: int
@@ -80,10 +82,8 @@ class GaussianNeighbours:
     rows: torch.Tensor
     firsts: torch.Tensor
     counts: torch.Tensor
-    # what the build left (see _sealed): the scalar fields, each tensor with its version counter and address
-    _seal: tuple = field(default=(), init=False, repr=False, compare=False)
-    # offset_bounds once read: the firsts tensor it was read from, that tensor's version and address, the bounds
-    _bounds: list = field(default_factory=list, init=False, repr=False, compare=False)
+    # offset_bounds as the CPU's build read them, for a call that torch.compile traces (it cannot read them)
+    _bounds: tuple = field(default=(), init=False, repr=False, compare=False)
 
     @property
     def device(self) -> torch.device:
@@ -91,19 +91,12 @@ class GaussianNeighbours:
 
     @property
     def offset_bounds(self) -> tuple:
-        """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``. Read
-        from the device the first time (on CUDA, a synchronisation; the CPU's build reads them), and again only
-        after ``firsts`` changed (so that a CUDA graph or torch.compile may take a call of the paths that need them
-        after one call outside it)."""
-        if torch.compiler.is_compiling() and self._bounds:  # as read before (a traced call cannot read them)
-            return self._bounds[2]
-        t = self.firsts
-        if t.is_inference():  # no version counter to tell a change by
-            return tuple(t[0].tolist())
-        version = (t._version, t.data_ptr())
-        if not self._bounds or self._bounds[0] is not t or self._bounds[1] != version:
-            self._bounds[:] = [t, version, tuple(t[0].tolist())]
-        return self._bounds[2]
+        """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``, read
+        from ``firsts`` on every call (on CUDA, a synchronisation); under ``torch.compile`` the ones the CPU's
+        build read."""
+        if torch.compiler.is_compiling() and self._bounds:
+            return self._bounds
+        return tuple(self.firsts[0].tolist())
 
     @property
     def pair_count(self) -> int:
@@ -160,7 +153,8 @@ def check_kernel_size(kernel_size) -> int:
     return kernel_size
 
 
-def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float], kernel_size: int = 5) -> GaussianNeighbours:
+def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float],
+                        kernel_size: int = 5) -> GaussianNeighbours:
     """Build the rulebook of a submanifold convolution over Gaussian means.
 
     Args:
@@ -178,12 +172,11 @@ def gaussian_neighbours(means: torch.Tensor, grid_size, pc_range: Sequence[float
     k = check_kernel_size(kernel_size)
     grid = check_grid(grid_size, pc_range)
     check_means(means, grid)
-    # normal tensors even under inference mode: their version counters let a convolution see later changes
+    # normal tensors even under inference mode: a convolution that records its backward outside it saves them
     with torch.inference_mode(False):
         nb = _build(means, k, *grid)
-    object.__setattr__(nb, "_seal", _seal_of(nb))
-    if _exact(nb.device):
-        _ = nb.offset_bounds  # read now, where it costs nothing (torch.compile can then trace a call that needs it)
+    if _exact(nb.device):  # read now, where it costs nothing (torch.compile can then trace a call that needs them)
+        object.__setattr__(nb, "_bounds", nb.offset_bounds)
     return nb
 
 
@@ -200,8 +193,8 @@ def check_means(means: torch.Tensor, grid: tuple) -> None:
 
 def call_neighbours(means: torch.Tensor, kernel_size: int, grid: tuple) -> GaussianNeighbours:
     """The rulebook of ``means`` for one convolution call that builds it and lets it go (``SubmanifoldConv3d``
-    without ``neighbours=``): :func:`gaussian_neighbours` on a kernel size and grid checked before, without the
-    seal that lets a later call see changes (no later call sees it), so it goes to the convolution unchecked."""
+    without ``neighbours=``): :func:`gaussian_neighbours` on a kernel size and grid checked before; nothing else
+    sees it, so it goes to the convolution unchecked."""
     check_means(means, grid)
     return _build(means, kernel_size, *grid)
 
@@ -322,37 +315,13 @@ def rulebook_tensors(nb: GaussianNeighbours) -> list:
     return [getattr(nb, f) for f in ops.Rulebook._fields]
 
 
-_SCALARS = ("batch", "num_gaussians", "kernel_size", "grid_shape")
-
-
-def _seal_of(nb: GaussianNeighbours) -> tuple:
-    """The scalars, and each tensor with its version, address and shape; () where one is an inference tensor (no
-    version counter)."""
-    tensors = [getattr(nb, f) for f in ops.Rulebook._fields]
-    if any(t.is_inference() for t in tensors):
-        return ()
-    return tuple(getattr(nb, f) for f in _SCALARS), tuple((t, t._version, t.data_ptr(), t.shape) for t in tensors)
-
-
-def _sealed(nb: GaussianNeighbours) -> bool:
-    """Whether ``nb`` is as :func:`gaussian_neighbours` left it: the same scalars and tensor objects, none
-    written since (a tensor's version counter counts its in-place writes, its views' included) nor given other
-    memory (``t.data = ...``, which the counter misses)."""
-    if not nb._seal:
-        return False
-    scalars, tensors = nb._seal
-    return scalars == tuple(getattr(nb, f) for f in _SCALARS) and all(
-        getattr(nb, f) is t and t._version == v and t.data_ptr() == ptr and t.shape == shape
-        for f, (t, v, ptr, shape) in zip(ops.Rulebook._fields, tensors))
-
-
 def check_rulebook(nb: GaussianNeighbours) -> None:
-    """Raise ``ValueError`` unless the tables of ``nb`` are ones the kernels can index safely: the dtypes and
-    device the build gives them, the shapes of the per-Gaussian tables, every row index in ``[-1, N)``, the
-    ``firsts`` and the listed tile and run tables that the pair counts give, and pair lists and tables long
-    enough to hold them. Runs only for a rulebook changed since its build (it reads the tables back: on CUDA,
-    a synchronisation); seals it again when it passes."""
-    if torch.compiler.is_compiling() or _sealed(nb):
+    """Raise ``ValueError`` unless the tables of ``nb`` are what a build gives: the sizes, and the dtypes, device
+    and shapes of every table (the pair lists as long as their tiles); on the CPU also every row index in
+    ``[-1, N)``, the ``firsts`` and the listed tile and run tables that the pair counts give, and tables long
+    enough to hold them. On CUDA the values are not read (that would wait for the GPU): the kernels read them
+    bounds-checked."""
+    if torch.compiler.is_compiling():
         return
 
     def bad(why: str):
@@ -373,6 +342,17 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
             raise bad(f"{f} is on {t.device}, slot on {nb.device}")
         if f in shapes and tuple(t.shape) != shapes[f]:
             raise bad(f"{f} has shape {tuple(t.shape)}, not {shapes[f]}")
+    tiles = nb.tile_offset.shape[0] if nb.tile_offset.dim() == 1 else -1
+    for f in ("pair_out", "pair_in"):
+        t = getattr(nb, f)
+        if t.dim() != 1 or t.shape[0] != tiles * G.PAIR_TILE:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not the [{tiles * G.PAIR_TILE}] of tile_offset's {tiles} tiles")
+    for f in ("chunks", "gemm_chunks"):
+        t = getattr(nb, f)
+        if t.dim() != 2 or t.shape[0] != 3:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not [3, n]")
+    if nb.device.type != "cpu":
+        return
     counts = nb.counts.cpu().numpy().astype(np.int64)
     if (counts < 0).any() or (counts > N).any():
         raise bad(f"its pair counts are not in [0, {N}]")
@@ -396,4 +376,3 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
         lo, hi = torch.stack(torch.aminmax(index)).tolist()
         if lo < -1 or hi >= N:
             raise bad(f"its row indices reach {lo if lo < -1 else hi}, outside [-1, {N})")
-    object.__setattr__(nb, "_seal", _seal_of(nb))

@@ -29,8 +29,14 @@ import warp as wp
 from .._overloads import SCALARS, register
 from ..grid_kernels import GRIDS, cell_index
 from .gather_kernels import BOX, GATHER_BLOCK, GATHER_WIDE_BLOCK
-from .scatter_kernels import (add_geometry_grads, chunk_first_voxel, find_gaussian, next_cell, voxel_gaussian,
-                              voxel_geometry_grads)
+from .scatter_kernels import (
+    add_geometry_grads,
+    chunk_first_voxel,
+    find_gaussian,
+    next_cell,
+    voxel_gaussian,
+    voxel_geometry_grads,
+)
 
 
 def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None = None):

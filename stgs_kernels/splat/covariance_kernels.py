@@ -72,6 +72,7 @@ def entries_f64(inv_cov: wp.array2d(dtype=Any), i: int):
 
 @wp.func
 def det6(a00: wp.float64, a01: wp.float64, a02: wp.float64, a11: wp.float64, a12: wp.float64, a22: wp.float64):
+    """The determinant of the symmetric 3 x 3 matrix of these upper-triangle entries."""
     return a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
 
 

@@ -24,7 +24,6 @@ from . import scatter_kernels as K
 from . import support_kernels as S
 from . import weight_kernels as W
 
-
 _scalar = _warp.scalar
 _dense = _warp.dense
 

@@ -75,7 +75,8 @@ def _check_common(
     tensors = {"opacities": opacities, "features": features, **others}
     for name, t in tensors.items():
         if t.shape[:2] != (B, K_):
-            raise ValueError(f"{name} has leading dimensions {tuple(t.shape[:2])}, expected (B, K) = {(B, K_)} of means")
+            raise ValueError(f"{name} has leading dimensions {tuple(t.shape[:2])}, "
+                             f"expected (B, K) = {(B, K_)} of means")
         if t.device != device:
             raise ValueError(f"{name} is on {t.device} but means is on {device}")
     if not isinstance(grid, GridSpec):
@@ -296,7 +297,7 @@ _COMMON_DOC = """
 """
 
 
-def splat_gaussians(
+def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appended from _COMMON_DOC)
     means: torch.Tensor,
     scales: torch.Tensor,
     rotations: torch.Tensor,
@@ -363,7 +364,7 @@ def splat_gaussians(
 splat_gaussians.__doc__ += _COMMON_DOC
 
 
-def splat_gaussians_cov(
+def splat_gaussians_cov(  # noqa: D417 (the shared arguments' descriptions are appended from _COMMON_DOC)
     means: torch.Tensor,
     inv_cov: torch.Tensor,
     opacities: torch.Tensor,

@@ -10,8 +10,8 @@ import math
 
 import torch
 
-from ..grid import GridSpec
 from ..constants import LOG_CLAMP, MAX_SCALE, PROB_EPS
+from ..grid import GridSpec
 
 PAIRS_PER_GROUP = 1 << 20
 
@@ -41,6 +41,7 @@ def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale:
 
 
 def full_matrix(a6: torch.Tensor) -> torch.Tensor:
+    """``[..., 6]`` entries ``(xx, xy, xz, yy, yz, zz)`` -> the symmetric ``[..., 3, 3]``."""
     return torch.stack([a6[..., [0, 1, 2]], a6[..., [1, 3, 4]], a6[..., [2, 4, 5]]], dim=-2)
 
 

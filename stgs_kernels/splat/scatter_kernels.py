@@ -39,6 +39,7 @@ def find_gaussian(chunk_end: wp.array(dtype=wp.int64), chunk: wp.int64, n: int):
 
 @wp.func
 def chunk_first_voxel(chunk_end: wp.array(dtype=wp.int64), gaussian: int, chunk: wp.int64, chunk_size: int):
+    """Index, in the Gaussian's box (z fastest), of the first voxel of ``chunk``, a chunk of ``gaussian``."""
     start = wp.int64(0)
     if gaussian > 0:
         start = chunk_end[gaussian - 1]
@@ -70,6 +71,7 @@ def next_cell(cell: wp.vec3i, sy: int, sz: int):
 
 @wp.func
 def grid_cell(box: wp.array2d(dtype=wp.int32), n: int, cell: wp.vec3i):
+    """The grid voxel of ``cell``, a cell of Gaussian ``n``'s box counted from its first cell."""
     return wp.vec3i(box[n, 0] + cell[0], box[n, 1] + cell[1], box[n, 2] + cell[2])
 
 
@@ -167,7 +169,8 @@ def quadratic_form_grads(dq: Any, dx: Any, dy: Any, dz: Any, adx: Any, ady: Any,
 def voxel_gaussian(grid: Any, at: wp.vec3i, mx: Any, my: Any, mz: Any, a00: Any, a01: Any, a02: Any, a11: Any,
                    a12: Any, a22: Any):
     """At the centre of voxel ``at``: its offset ``d = (dx, dy, dz)`` from the mean, ``A d = (adx, ady, adz)`` (``A``
-    the inverse covariance's entries ``(xx, xy, xz, yy, yz, zz)``) and the Gaussian's value ``g = exp(-d^T A d / 2)``."""
+    the inverse covariance's entries ``(xx, xy, xz, yy, yz, zz)``) and the Gaussian's value
+    ``g = exp(-d^T A d / 2)``."""
     dx, dy, dz = centre_minus(grid, at, mx, my, mz)
     adx = a00 * dx + a01 * dy + a02 * dz
     ady = a01 * dx + a11 * dy + a12 * dz

@@ -28,6 +28,7 @@ from .finish_kernels import channel_block
 # whether every value of row n of ``a`` is finite (True for an array of no columns)
 @wp.func
 def row_finite(a: wp.array2d(dtype=Any), n: int):
+    """1 where every value of row ``n`` of ``a`` is finite (an empty row counts as finite), else 0."""
     bad = int(0)
     for j in range(a.shape[1]):
         if not wp.isfinite(a[n, j]):
