@@ -110,3 +110,32 @@ def test_checkpoint_written_before_new_config_keys_keeps_its_behaviour(tmp_path)
     assert STGSConfig.from_dict(payload["config"]).empty == "gaussian"  # today's default without legacy
     batch_free = loaded.head.empty_channel(1)
     assert torch.equal(batch_free, model.head.empty_channel(1))
+
+
+def test_model_streaming_and_layers_work_under_inference_mode():
+    """``torch.inference_mode()``, as inference scripts use it: the model's forward, streaming steps and a
+    ``SubmanifoldConv3d`` built inside it give what they give under ``torch.no_grad()``."""
+    from stgs_kernels import SubmanifoldConv3d
+
+    torch.manual_seed(1)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg).eval()
+    world = world_for(cfg)
+    batch = as_batch(world.clip(2, cfg.num_frames, scene="a"))
+    with torch.no_grad():
+        want = model(batch)["logits"]
+        stream = StreamingSTGS(model)
+        want_steps = [stream.step(as_batch(world.clip(t, 1, scene="a"))) for t in range(2)]
+    with torch.inference_mode():
+        got = model(batch)["logits"]
+        stream = StreamingSTGS(model)
+        got_steps = [stream.step(as_batch(world.clip(t, 1, scene="a"))) for t in range(2)]
+        torch.manual_seed(2)
+        layer = SubmanifoldConv3d(4, 5, kernel_size=3, grid_size=0.5, pc_range=(-2, -2, -2, 2, 2, 2))
+        means, feats = torch.rand(1, 30, 3) * 3.8 - 1.9, torch.randn(1, 30, 4)
+        conv = layer(feats, means)
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    for a, b in zip(got_steps, want_steps):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with torch.no_grad():
+        torch.testing.assert_close(conv, layer(feats.clone(), means.clone()), rtol=0, atol=0)
