@@ -5,8 +5,8 @@
 One process per variant (each switch is set before the first call, so kernels and recorded launches see it).
 Variants (``default`` sets nothing):
   gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (``GATHER_CHUNK``)
-  gather_max_tiles=N  the splat's gathering forward on CUDA bins Gaussians meeting up to N tiles, whatever K
-                    (instead of ``splat.op.gather_max_tiles``' bound; larger ones are scattered on top)
+  gather_max_tiles=N  the splat's gathering forward bins Gaussians meeting up to N tiles, whatever K (its plan's
+                    ``max_tiles`` instead of ``splat.plan.gather_max_tiles``' bound; larger ones are scattered on top)
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
@@ -15,7 +15,7 @@ Variants (``default`` sets nothing):
   splat_two_pass    the splat backward without ``splat/backward_kernels.py``'s one pass: on CUDA in two passes
                     (geometry, then the feature gradient), on the CPU the geometry kernel adding the feature
                     gradient per voxel
-  splat_chunk=N     voxels per work item of the splat's scattering passes and backward on CUDA (``CHUNK_CUDA``)
+  splat_chunk=N     voxels per work item of the splat's scattering passes and backward (its plan's ``chunk_size``)
   backward_max_registers=N  the splat's one-pass backward kernels compiled with at most N registers a thread
                     (``cuda_max_registers``) instead of as many as the compiler takes
   finish_per_voxel  the probabilistic splat's finishing kernel with a thread per voxel (all its channels) on CUDA
@@ -46,6 +46,16 @@ def _int_arg(name: str, value: str | None) -> int:
     return n
 
 
+def _splat_plan(**fields):
+    """Every splat plan made from now on takes ``fields`` (``stgs_kernels.splat.override_plan``, entered here on
+    this thread); returns the function that leaves it."""
+    from stgs_kernels.splat import override_plan
+
+    block = override_plan(**fields)
+    block.__enter__()
+    return lambda: block.__exit__(None, None, None)
+
+
 def apply(variant: str):
     """Set the switch ``variant`` names; returns a function that restores what it replaced."""
     name, _, value = variant.partition("=")
@@ -57,11 +67,7 @@ def apply(variant: str):
         old, FK.GATHER_CHUNK = FK.GATHER_CHUNK, _int_arg(name, value)
         return lambda: setattr(FK, "GATHER_CHUNK", old)
     if name == "gather_max_tiles":
-        from stgs_kernels.splat import op as SP
-
-        n, old = _int_arg(name, value), SP.gather_max_tiles
-        SP.gather_max_tiles = lambda device, gaussians: old(device, gaussians) if device == "cpu" else n
-        return lambda: setattr(SP, "gather_max_tiles", old)
+        return _splat_plan(max_tiles=_int_arg(name, value))
     if name == "geometry_loop":
         from stgs_kernels.sampling import custom_ops as SO
 
@@ -80,16 +86,9 @@ def apply(variant: str):
         old, SP.ORDER_MIN_ROWS = SP.ORDER_MIN_ROWS, 1 << 62
         return lambda: setattr(SP, "ORDER_MIN_ROWS", old)
     if name == "splat_two_pass":
-        from stgs_kernels.splat import custom_ops as PO
-
-        old = PO._wide_backward
-        PO._wide_backward = lambda feats: False
-        return lambda: setattr(PO, "_wide_backward", old)
+        return _splat_plan(wide_backward=False)
     if name == "splat_chunk":
-        from stgs_kernels.splat import op as SP
-
-        old, SP.CHUNK_CUDA = SP.CHUNK_CUDA, _int_arg(name, value)
-        return lambda: setattr(SP, "CHUNK_CUDA", old)
+        return _splat_plan(chunk_size=_int_arg(name, value))
     if name == "backward_max_registers":
         from stgs_kernels.splat import backward_kernels as R
 
@@ -99,11 +98,7 @@ def apply(variant: str):
         R.ROW_KERNELS.update(capped)
         return lambda: R.ROW_KERNELS.update(old)
     if name == "finish_per_voxel":
-        from stgs_kernels.splat import custom_ops as PO
-
-        old = PO._finish_channels
-        PO._finish_channels = lambda t, channels: channels
-        return lambda: setattr(PO, "_finish_channels", old)
+        return _splat_plan(row_channels=0)
     if name == "strided_forward":
         from stgs_kernels.sampling import custom_ops as SO
 

@@ -25,3 +25,15 @@ def pytest_report_header(config):
 # whose 10-bit mantissa puts the reference itself ~1e-3 off, more than the float32 tolerances of the tests.
 torch.backends.cudnn.allow_tf32 = False
 torch.backends.cuda.matmul.allow_tf32 = False
+
+
+@pytest.fixture
+def plan_variant():
+    """``plan_variant(**fields)``: every splat plan made for the rest of the test takes these ``SplatPlan`` fields
+    (``stgs_kernels.splat.override_plan``), as a test of a variant chooses it."""
+    import contextlib
+
+    from stgs_kernels.splat import override_plan
+
+    with contextlib.ExitStack() as stack:
+        yield lambda **fields: stack.enter_context(override_plan(**fields))

@@ -189,18 +189,18 @@ def test_splat_forward_on_several_cores_equals_one_core(cores, mode):
     tile's list in the same order either way; no Gaussian here meets more than the binning's 27 tiles);
     ``"auto"`` gathers on several cores and scatters on one."""
     from stgs_kernels import GridSpec, splat_gaussians
-    from stgs_kernels.splat import op
+    from stgs_kernels.splat import plan_splat
 
     from helpers import random_gaussians
 
     grid = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
     ins = [t.detach() for t in random_gaussians(2, 60, 5, grid, "cpu", scale=(0.1, 0.6), seed=4)]
     cores(1)
-    assert op._forward_tiles("auto", ins[-1], 60, grid, 2)[0] == 0
+    assert plan_splat(2, 60, 5, grid, mode == "probabilistic", "cpu").tile == 0
     want = splat_gaussians(*ins, grid, mode=mode, algorithm="gather")
     for n in (2, 5):
         cores(n)
-        assert op._forward_tiles("auto", ins[-1], 60, grid, 2)[0] > 0
+        assert plan_splat(2, 60, 5, grid, mode == "probabilistic", "cpu").tile > 0
         got = splat_gaussians(*ins, grid, mode=mode)
         for g, w in zip(got if isinstance(got, tuple) else (got,), want if isinstance(want, tuple) else (want,)):
             assert torch.equal(g, w), n
@@ -248,18 +248,19 @@ def test_a_split_launch_is_not_tiled():
 
 
 @pytest.mark.parametrize("algorithm", ["scatter", "gather"])
-def test_splat_scatter_on_several_cores_equals_one_core(cores, monkeypatch, algorithm):
+def test_splat_scatter_on_several_cores_equals_one_core(cores, monkeypatch, algorithm, plan_variant):
     """The scattering forward (every Gaussian, or the gather's Gaussians past 27 tiles: scales up to 2.5 m) on as
     many cores as it has voxel visits for, each range adding into its own copy of the grid: the one-core sums up
     to their order. The gather bins at most the GPU's 27 tiles a Gaussian here (the CPU's 125 would leave too
     few voxel visits to the scatter for a second core)."""
     from stgs_kernels import GridSpec, splat_gaussians
     from stgs_kernels.splat import custom_ops as ops
-    from stgs_kernels.splat import op
+    from stgs_kernels.splat.plan import GATHER_MAX_TILES
 
     from helpers import random_gaussians
 
-    monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
+    if algorithm == "gather":
+        plan_variant(max_tiles=GATHER_MAX_TILES)
 
     grid = GridSpec(origin=(-10.0, -10.0, -4.0), voxel_size=0.5, shape=(40, 40, 16))  # 10 x 10 x 4 tiles
     ins = [t.detach() for t in random_gaussians(2, 80, 5, grid, "cpu", scale=(0.1, 2.5), seed=4)]

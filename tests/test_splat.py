@@ -90,16 +90,14 @@ def test_gradients_realistic_size(device, mode):
 @pytest.mark.parametrize("in_kernel", [None, True, False])
 @pytest.mark.parametrize("channels", [4, 18, 24])
 @pytest.mark.parametrize("mode", MODES)
-def test_backward_takes_output_gradients_in_any_layout(device, mode, channels, in_kernel, monkeypatch):
+def test_backward_takes_output_gradients_in_any_layout(device, mode, channels, in_kernel, plan_variant):
     """The one-pass backward reads the output gradient's rows as 4-vectors: a gradient laid out [B, C, X, Y, Z]
     (strided channels, what torch.randn of the output's shape gives), a broadcast one (``out.sum()``'s) and one in
     the output's own channels-last layout give the same input gradients, with and without padding to add (4 and 24
     channels fill whole rows, 18 do not); the rows padded and the sums zeroed the device's way, by
     ``backward_inputs_kernel`` and by torch."""
-    from stgs_kernels.splat import custom_ops as ops
-
     if in_kernel is not None:
-        monkeypatch.setattr(ops, "_backward_inputs_in_kernel", lambda t: in_kernel)
+        plan_variant(backward_inputs_in_kernel=in_kernel)
     ins = random_gaussians(1, 60, channels, SMALL, device)
     out = splat_gaussians(*ins, SMALL, mode=mode)
     outs = as_tuple(out)
@@ -123,14 +121,12 @@ def test_backward_takes_output_gradients_in_any_layout(device, mode, channels, i
 @pytest.mark.parametrize("in_kernel", [True, False])
 @pytest.mark.parametrize("channels", [4, 18, 30])
 @pytest.mark.parametrize("mode", MODES)
-def test_backward_inputs_either_way_against_reference(device, mode, channels, in_kernel, monkeypatch):
+def test_backward_inputs_either_way_against_reference(device, mode, channels, in_kernel, monkeypatch, plan_variant):
     """The backward's padded gradient rows and zeroed sums from ``backward_inputs_kernel`` and from torch, every
     buffer of the op poisoned: the input gradients match the float64 reference with rows padded (18 channels),
     rows wide already (4) and the two-pass paths of more than 24 channels (30)."""
-    from stgs_kernels.splat import custom_ops as ops
-
     _poison(monkeypatch)
-    monkeypatch.setattr(ops, "_backward_inputs_in_kernel", lambda t: in_kernel)
+    plan_variant(backward_inputs_in_kernel=in_kernel)
     ins = random_gaussians(2, 40, channels, SMALL, device, seed=11)
     grads = torch.autograd.grad(weighted_sum(splat_gaussians(*ins, SMALL, mode=mode)), ins)
     ins64 = [t.detach().double().cpu().requires_grad_() for t in ins]
@@ -179,12 +175,10 @@ def test_backward_inputs_kernel_against_torch(device, dtype, monkeypatch):
 @pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("mode", MODES + ["probabilistic, opacity in geometry"])
 @pytest.mark.parametrize("support", SUPPORTS)
-def test_gradcheck_float64(device, mode, support, wide, monkeypatch):
+def test_gradcheck_float64(device, mode, support, wide, plan_variant):
     # wide: the backward in one pass (splat_backward_wide_kernel, the default up to 24 channels); not wide:
     # the paths of more channels (two passes on CUDA, the feature gradient added per voxel on the CPU)
-    from stgs_kernels.splat import custom_ops as ops
-
-    monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
+    plan_variant(wide_backward=wide)
     grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
     ins = random_gaussians(2, 3, 2, grid, device, dtype=torch.float64, scale=(0.3, 0.8), margin=0.0)
     in_geometry = mode.endswith("opacity in geometry")
@@ -335,8 +329,6 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
     from stgs_kernels.splat import custom_ops as ops
 
     _poison(monkeypatch)
-    if per_thread is not None:
-        monkeypatch.setattr(ops, "_weight_grad_channels", lambda t, channels: per_thread)
     gen = torch.Generator().manual_seed(13)
     for n, C, dtype, n_more, with_flags in [(1, 1, torch.float32, 0, False), (37, 18, torch.float32, 3, True),
                                             (260, 5, torch.float64, 2, False), (90, 3, torch.float32, 1, True)]:
@@ -384,8 +376,9 @@ def test_gaussian_weights_against_torch(device, monkeypatch, probabilistic, opac
         assert_close(geo, geo_want.detach(), rtol=tol, atol=tol, what="geo")
         gw = torch.randn(w.shape, generator=gen, dtype=dtype)
         gg = torch.randn(geo.shape, generator=gen, dtype=dtype)
+        row_channels = per_thread if per_thread is not None else 0 if device.type == "cpu" else 1
         grads = ops._gaussian_weights_backward(gw.to(device), gg.to(device), *ins, got_valid, probabilistic,
-                                               opacity_in_geometry)
+                                               opacity_in_geometry, row_channels)
         grads_want = torch.autograd.grad([w_want, geo_want], ref_ins, [gw, gg], allow_unused=True)
         for name, g, want in zip(["opacities", "features", "norm"], grads, grads_want):
             if want is None:  # additive: norm is not read
@@ -692,15 +685,14 @@ TILED = GridSpec(origin=(1.3, -2.1, 0.4), voxel_size=0.37, shape=(17, 14, 13))
 WIDE_TILED = GridSpec(origin=(-7.0, -6.5, -4.0), voxel_size=0.37, shape=(41, 38, 22))
 
 
-def _bin_as_the_gpu(monkeypatch, grid):
+def _bin_as_the_gpu(plan_variant, grid, device):
     """The GPU bins at most 27 tiles a Gaussian here (its bound for many Gaussians: these few would get 1024) and,
     on the CPU, so do TILED's Gaussians (the CPU's own bound, 125, would bin them all), so that the cases mix
     binned and scattered Gaussians on either device."""
-    from stgs_kernels.splat import op
+    from stgs_kernels.splat.plan import GATHER_MAX_TILES
 
-    monkeypatch.setattr(op, "GATHER_MAX_TILES_CUDA", op.GATHER_MAX_TILES)
-    if grid is TILED:
-        monkeypatch.setattr(op, "GATHER_MAX_TILES_CPU", op.GATHER_MAX_TILES)
+    if device.type != "cpu" or grid is TILED:
+        plan_variant(max_tiles=GATHER_MAX_TILES)
 
 
 @pytest.mark.parametrize("mode", MODES)
@@ -708,11 +700,11 @@ def _bin_as_the_gpu(monkeypatch, grid):
 @pytest.mark.parametrize("B,K,C,grid,scale", [(1, 1, 1, SMALL, (0.1, 0.7)), (2, 37, 5, SMALL, (0.1, 0.7)),
                                               (3, 120, 18, ODD, (0.05, 1.2)), (2, 60, 9, TILED, (0.05, 1.0)),
                                               (1, 30, 47, ODD, (0.1, 0.7)), (1, 40, 6, WIDE_TILED, (0.05, 2.0))])
-def test_gather_matches_reference(device, monkeypatch, mode, support, B, K, C, grid, scale):
+def test_gather_matches_reference(device, monkeypatch, mode, support, B, K, C, grid, scale, plan_variant):
     # TILED mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top), WIDE_TILED
     # with ones past 125 (the CPU's bound); ODD's and the tiled grids' axes are no multiple of the tile (partial
     # tiles); C covers one block of 4 channels, one of 24 and several (47, the last one partial)
-    _bin_as_the_gpu(monkeypatch, grid)
+    _bin_as_the_gpu(plan_variant, grid, device)
     ins = random_gaussians(B, K, C, grid, device, scale=scale, seed=K)
     out = splat_gaussians(*ins, grid, mode=mode, support=support, algorithm="gather")
     expected = ref.splat_gaussians(*[t.double().cpu() for t in ins], grid, mode=mode, support=support)
@@ -740,10 +732,10 @@ def _tiles_of_boxes(box: torch.Tensor, tile: int, per_batch: int, tiles_axis) ->
 
 
 @pytest.mark.parametrize("grid,scale", [(TILED, (0.05, 1.0)), (WIDE_TILED, (0.05, 2.0))], ids=["tiled", "wide"])
-def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypatch, grid, scale):
+def test_gather_bins_every_gaussian_in_the_tiles_its_box_meets(device, monkeypatch, grid, scale, plan_variant):
     from stgs_kernels.splat import custom_ops as ops
 
-    _bin_as_the_gpu(monkeypatch, grid)
+    _bin_as_the_gpu(plan_variant, grid, device)
     B, K = 2, 80
     m, s, r, a, f = [t.detach() for t in random_gaussians(B, K, 3, grid, device, scale=scale, seed=11)]
     seen = {}
@@ -806,7 +798,7 @@ def test_gather_writes_every_output_element(device, monkeypatch, mode):
 
 
 @pytest.mark.parametrize("per_thread", [None, 1, 2])
-def test_probabilistic_finish_writes_every_element(device, monkeypatch, per_thread):
+def test_probabilistic_finish_writes_every_element(device, monkeypatch, per_thread, plan_variant):
     """The probabilistic outputs and their gradients come from one kernel each way that stores every element:
     with the op's buffers poisoned (NaN), values and gradients still match the float64 reference, on a grid
     mostly empty (the uniform fallback) and with a few Gaussians overlapping; the finishing kernel with the
@@ -815,7 +807,7 @@ def test_probabilistic_finish_writes_every_element(device, monkeypatch, per_thre
 
     monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
     if per_thread is not None:
-        monkeypatch.setattr(ops, "_finish_channels", lambda t, channels: per_thread)
+        plan_variant(row_channels=per_thread)
     ins = random_gaussians(2, 4, 5, ODD, device, scale=(0.2, 0.6), seed=3)
     out = splat_gaussians(*ins, ODD, mode="probabilistic", extras=True)
     ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]
@@ -830,7 +822,7 @@ def test_probabilistic_finish_writes_every_element(device, monkeypatch, per_thre
 
 
 @pytest.mark.parametrize("per_thread", [None, 1, 3])
-def test_fallback_semantics(device, monkeypatch, per_thread):
+def test_fallback_semantics(device, monkeypatch, per_thread, plan_variant):
     """``fallback_semantics`` fills the voxels no Gaussian counts in (most of a grid with a few Gaussians), through
     both entries and both algorithms, values and gradients against the reference (the op's buffers poisoned; the
     finishing kernel with the device's, 1 and 3 of the 4 channels per thread); bad values of it are refused."""
@@ -838,7 +830,7 @@ def test_fallback_semantics(device, monkeypatch, per_thread):
 
     monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
     if per_thread is not None:
-        monkeypatch.setattr(ops, "_finish_channels", lambda t, channels: per_thread)
+        plan_variant(row_channels=per_thread)
     ins = random_gaussians(2, 5, 4, ODD, device, scale=(0.2, 0.6), seed=5)
     row = torch.tensor([0.25, 0.5, -1.0, 3.0], device=device)
     ref_ins = [t.detach().double().cpu().requires_grad_() for t in ins]
@@ -890,35 +882,33 @@ def test_gather_gradcheck_float64(device):
     assert torch.autograd.gradcheck(fn, ins, eps=1e-6, atol=1e-6, rtol=1e-4)
 
 
-def test_gather_falls_back_to_scatter_past_int32(monkeypatch):
-    from stgs_kernels import _cpu_split
-    from stgs_kernels.splat.op import GATHER_MAX_TILES, GATHER_MAX_TILES_CPU, GATHER_TILE, _forward_tiles
+def test_gather_falls_back_to_scatter_past_int32():
+    from stgs_kernels.splat.plan import GATHER_MAX_TILES, GATHER_MAX_TILES_CPU, GATHER_TILE, forward_tiles
 
-    feats = torch.zeros(1, 1, 18)
+    def tiles(algorithm, device, gaussians, grid, batch, threads=2):
+        return forward_tiles(algorithm, device, threads, gaussians, grid.shape, batch, 18)
+
     small = GridSpec((0.0, 0.0, 0.0), 0.5, (200, 200, 16))
-    assert _forward_tiles("gather", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
-    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 1)
-    assert _forward_tiles("auto", feats, 25_600, small, 1) == (0, 0)  # one CPU thread scatters
-    monkeypatch.setattr(_cpu_split, "cpu_threads", lambda: 2)
-    assert _forward_tiles("auto", feats, 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
+    assert tiles("gather", "cpu", 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
+    assert tiles("auto", "cpu", 25_600, small, 1, threads=1) == (0, 0)  # one CPU thread scatters
+    assert tiles("auto", "cpu", 25_600, small, 1) == (GATHER_TILE, GATHER_MAX_TILES_CPU)
     # other devices (the GPU's; meta here): as many tiles as the lists' budget allows, at least 27
-    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 1) == (GATHER_TILE, 2 ** 24 // 25_600)
-    assert _forward_tiles("auto", feats.to("meta"), 25_600, small, 2) == (GATHER_TILE, 2 ** 24 // 51_200)
-    assert _forward_tiles("scatter", feats, 25_600, small, 1) == (0, 0)
+    assert tiles("auto", "meta", 25_600, small, 1) == (GATHER_TILE, 2 ** 24 // 25_600)
+    assert tiles("auto", "cuda", 51_200, small, 2) == (GATHER_TILE, 2 ** 24 // 51_200)
+    assert tiles("scatter", "cpu", 25_600, small, 1) == (0, 0)
     huge = GridSpec((0.0, 0.0, 0.0), 0.5, (4096, 4096, 128))  # 2^31 voxels, one thread each
-    assert _forward_tiles("gather", feats, 25_600, huge, 1) == (0, 0)
-    assert _forward_tiles("gather", feats, 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == (0, 0)
+    assert tiles("gather", "cpu", 25_600, huge, 1) == (0, 0)
+    assert tiles("gather", "cpu", 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == (0, 0)
     # the lists hold every batch's Gaussians: their entries count against int32 together
-    assert _forward_tiles("gather", feats, 2 ** 30 // GATHER_MAX_TILES_CPU + 1, small, 2) == (0, 0)
-    assert _forward_tiles("gather", feats, 2 ** 30 // GATHER_MAX_TILES_CPU - 1, small, 2) == \
+    assert tiles("gather", "cpu", 2 * (2 ** 30 // GATHER_MAX_TILES_CPU + 1), small, 2) == (0, 0)
+    assert tiles("gather", "cpu", 2 * (2 ** 30 // GATHER_MAX_TILES_CPU - 1), small, 2) == \
         (GATHER_TILE, GATHER_MAX_TILES_CPU)
-    assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == \
-        (GATHER_TILE, GATHER_MAX_TILES)
-    assert _forward_tiles("gather", feats.to("meta"), 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
+    assert tiles("gather", "cuda", 2 ** 31 // GATHER_MAX_TILES_CPU + 1, small, 1) == (GATHER_TILE, GATHER_MAX_TILES)
+    assert tiles("gather", "cuda", 2 ** 31 // GATHER_MAX_TILES + 1, small, 1) == (0, 0)
 
 
 def test_gather_bound_on_the_gpu_follows_the_lists_budget():
-    from stgs_kernels.splat.op import (
+    from stgs_kernels.splat.plan import (
         GATHER_LIST_ENTRIES,
         GATHER_MAX_TILES,
         GATHER_MAX_TILES_CPU,
@@ -938,17 +928,14 @@ def test_gather_bound_on_the_gpu_follows_the_lists_budget():
 
 @pytest.mark.parametrize("wide", [False, True])
 @pytest.mark.parametrize("algorithm", ["scatter", "gather"])
-def test_gpu_paths_on_the_cpu(monkeypatch, algorithm, wide):
+def test_gpu_paths_on_the_cpu(monkeypatch, algorithm, wide, plan_variant):
     # the CUDA paths run by the CPU backend, so that every CI run checks their indexing: the scatter's thread
     # per (chunk, channel) (C = 5 channels, and 40 > 32 so that a thread takes two), the backward's separate
     # feature-gradient kernel or (wide) its one-pass kernel (20 channels in the probabilistic mode with C = 18;
     # 42 > 24 falls back to two passes), and grid-stride loops over more than one thread
     from stgs_kernels import _warp
-    from stgs_kernels.splat import custom_ops as ops
 
-    monkeypatch.setattr(ops, "_channel_groups", lambda t, c: max(1, min(c, 32)))
-    monkeypatch.setattr(ops, "_fuses_feature_grad", lambda t: False)
-    monkeypatch.setattr(ops, "_wide_backward", lambda t: wide)
+    plan_variant(scatter_groups=32, fused_feature_grad=False, wide_backward=wide)
     monkeypatch.setattr(_warp, "grid_stride_threads", lambda t, split=False: 37)
     for C, mode in ((5, "additive"), (18, "probabilistic"), (40, "probabilistic")):
         ins = random_gaussians(2, 30, C, SMALL, "cpu", scale=(0.1, 0.9), seed=C)

@@ -5,7 +5,6 @@ import torch
 
 from stgs_kernels.sampling import custom_ops as SO
 from stgs_kernels.sampling import feature_grad_kernels as FK
-from stgs_kernels.splat import custom_ops as PO
 
 from helpers import load_benchmark
 
@@ -24,19 +23,28 @@ def test_gather_chunk_is_set_and_restored():
     assert FK.GATHER_CHUNK == before
 
 
-def test_gather_max_tiles_bounds_the_cuda_gather_only():
-    from stgs_kernels.splat import op as SP
+def _splat_plan(device_type="cuda", channels=18):
+    from stgs_kernels import GridSpec
+    from stgs_kernels.splat import plan_splat
 
-    grid = SP.GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8))
-    feats = torch.empty(1, 100, 18)
-    cuda_feats = type("CudaFeats", (_Cuda,), {"shape": (1, 100, 18)})
-    before = SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1)
-    assert before == (SP.GATHER_TILE, SP.gather_max_tiles("cuda", 100_000)) and before[1] != 500
-    undo = variants.apply("gather_max_tiles=500")
-    assert SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1) == (SP.GATHER_TILE, 500)
-    assert SP._forward_tiles("gather", feats, 100, grid, 1)[1] == SP.GATHER_MAX_TILES_CPU  # the CPU's bound stays
+    return plan_splat(1, 100, channels, GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8)), False,
+                      device_type)
+
+
+@pytest.mark.parametrize("variant,field,value", [("gather_max_tiles=500", "max_tiles", 500),
+                                                 ("splat_two_pass", "wide_backward", False),
+                                                 ("splat_chunk=64", "chunk_size", 64),
+                                                 ("finish_per_voxel", "row_channels", 0)])
+def test_splat_variants_set_their_plan_field_and_restore_it(variant, field, value):
+    before = {d: _splat_plan(d) for d in ("cuda", "cpu")}
+    assert getattr(before["cuda"], field) != value
+    undo = variants.apply(variant)
+    for d in ("cuda", "cpu"):
+        got = _splat_plan(d)
+        assert getattr(got, field) == value
+        assert got == __import__("dataclasses").replace(before[d], **{field: value})  # nothing else moves
     undo()
-    assert SP._forward_tiles("gather", cuda_feats, 100_000, grid, 1) == before
+    assert {d: _splat_plan(d) for d in ("cuda", "cpu")} == before
 
 
 def test_geometry_loop_turns_the_lane_kernel_off():
@@ -68,22 +76,6 @@ def test_rows_unordered_puts_the_query_order_out_of_reach():
     assert SP.query_order(points).numel() == 0  # no order: the rows as they come
     undo()
     assert SP.ORDER_MIN_ROWS == before and SP.query_order(points).numel() == 2 * before
-
-
-def test_splat_one_pass_by_default_and_two_pass_variant():
-    assert PO._wide_backward(_Cuda) and PO._wide_backward(torch.empty(0))
-    undo = variants.apply("splat_two_pass")
-    assert not PO._wide_backward(_Cuda) and not PO._wide_backward(torch.empty(0))
-    undo()
-    assert PO._wide_backward(_Cuda) and PO._wide_backward(torch.empty(0))
-
-
-def test_finish_per_voxel_gives_a_thread_all_channels():
-    assert PO._finish_channels(_Cuda, 18) == 1 and PO._finish_channels(torch.empty(0), 18) == 18
-    undo = variants.apply("finish_per_voxel")
-    assert PO._finish_channels(_Cuda, 18) == 18
-    undo()
-    assert PO._finish_channels(_Cuda, 18) == 1
 
 
 class _CudaFeatures(_Cuda):
@@ -142,16 +134,6 @@ def test_gemm_tiles_turns_the_row_products_off():
     assert not CO._row_products(rows)
     undo()
     assert CO._row_products(rows)
-
-
-def test_splat_chunk_is_set_and_restored():
-    from stgs_kernels.splat import op as SP
-
-    before = SP.CHUNK_CUDA
-    undo = variants.apply("splat_chunk=64")
-    assert SP._chunk_size(_Cuda, None) == 64 and SP._chunk_size(torch.empty(0), None) == SP.CHUNK_CPU
-    undo()
-    assert SP.CHUNK_CUDA == before
 
 
 def test_backward_max_registers_swaps_the_row_kernels_and_restores_them():

@@ -353,11 +353,12 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
             raise bad(f"{f} has shape {tuple(t.shape)}, not [3, n]")
     if nb.device.type != "cpu":
         return
-    counts = nb.counts.cpu().numpy().astype(np.int64)
+    # tolist(), not numpy(): it also reads tensors a torch.func transform wraps
+    counts = np.asarray(nb.counts.tolist(), dtype=np.int64)
     if (counts < 0).any() or (counts > N).any():
         raise bad(f"its pair counts are not in [0, {N}]")
     firsts, listed = _expected_tables(counts)
-    if not np.array_equal(nb.firsts.cpu().numpy(), firsts):
+    if not np.array_equal(np.asarray(nb.firsts.tolist()), firsts):
         raise bad("firsts no longer matches the pair counts")
     P = int(firsts[0, -1])
     for f, t in (("pair_out", nb.pair_out), ("pair_in", nb.pair_in)):
@@ -368,7 +369,7 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
         n = want.shape[-1]
         if t.dim() != want.ndim or t.shape[:-1] != want.shape[:-1] or t.shape[-1] < n:
             raise bad(f"{f} has shape {tuple(t.shape)}, too small for the {n} entries listed")
-        if not np.array_equal(t[..., :n].cpu().numpy(), want):
+        if not np.array_equal(np.asarray(t[..., :n].tolist()).reshape(want.shape), want):
             raise bad(f"{f} no longer matches the pair counts")
     index = torch.cat([getattr(nb, f).reshape(-1) for f in ("slot", "nbr", "representative", "rows", "pair_out",
                                                             "pair_in")])

@@ -23,6 +23,7 @@ from . import gather_kernels as G
 from . import scatter_kernels as K
 from . import support_kernels as S
 from . import weight_kernels as W
+from .plan import SplatPlan, gather_blocks, num_tiles, weight_width
 
 _scalar = _warp.scalar
 _dense = _warp.dense
@@ -199,24 +200,20 @@ def _channel_block_threads(rows: int, width: int, per_thread: int) -> int:
     return rows * max(-(-width // per_thread), 1)
 
 
-def _weight_grad_channels(t: torch.Tensor, channels: int) -> int:
-    """Channels per thread of ``gaussian_weights_backward_kernel``: one on the GPU (its threads then read and write
-    a Gaussian's rows side by side), all on the CPU (a thread per Gaussian)."""
-    return channels if t.device.type == "cpu" else 1
-
-
 def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tensor, opacities: torch.Tensor,
                                features: torch.Tensor, norm: torch.Tensor, valid: torch.Tensor, probabilistic: bool,
-                               opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                               opacity_in_geometry: bool,
+                               row_channels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of opacities, features and norm (zeros where not probabilistic) from those of
-    :func:`_gaussian_weights`' weights and geometry opacities."""
+    :func:`_gaussian_weights`' weights and geometry opacities, ``row_channels`` channels a thread (0: a row's
+    all; :class:`~.plan.SplatPlan`)."""
     n = features.shape[0]
     grad_opacities = _empty(opacities, n)
     grad_features = _empty(features, *features.shape)
     grad_norm = _empty(norm, norm.shape[0]) if probabilistic else torch.zeros_like(norm)
     if n > 0:
         channels = features.shape[1]  # at least one (the public functions check)
-        per_thread = _weight_grad_channels(features, channels)
+        per_thread = row_channels or channels
         _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype),
                      _channel_block_threads(n, channels, per_thread),
                      [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
@@ -276,26 +273,6 @@ def _splat_support(
 # scatter and its gradient
 
 
-def _channel_groups(t: torch.Tensor, channels: int) -> int:
-    """Threads per chunk of the scatter: one per channel on the GPU (up to 32: neighbouring threads write
-    neighbouring channels), one for all channels on the serial CPU."""
-    return 1 if t.device.type == "cpu" else max(1, min(channels, 32))
-
-
-def _fuses_feature_grad(t: torch.Tensor) -> bool:
-    """Whether the geometry backward kernel, where the wide kernel does not run, also adds the feature gradient per
-    voxel (the CPU) or leaves it to ``splat_backward_feature_kernel``'s thread per (chunk, channel) (the GPU)."""
-    return t.device.type == "cpu"
-
-
-def _wide_backward(feats: torch.Tensor) -> bool:
-    """Whether the backward runs as one pass, ``backward_kernels.py`` summing the feature gradient of up to 24
-    channels in registers beside the geometry's, on either device: one walk over the boxes, where CUDA's
-    default otherwise takes two (a second pass with a thread per chunk and channel) and the CPU's adds the feature
-    gradient per voxel (:func:`_fuses_feature_grad`); more channels take those paths."""
-    return True
-
-
 def _splat_forward(
     means: torch.Tensor,
     inv_cov: torch.Tensor,
@@ -307,31 +284,30 @@ def _splat_forward(
     origin: Sequence[float],
     voxel: float,
     shape: Sequence[int],
-    chunk_size: int,
+    plan: SplatPlan,
     with_log: bool,
-    tile: int,
-    max_tiles: int,
     channels: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``lin [batch, X*Y*Z, channels]``, ``log_t [batch, X*Y*Z]`` and the prefix sum ``chunk_end [N]`` of the chunk
     counts ``chunks`` (:func:`_splat_support`) from the weights ``feats [N, P]`` (their first ``channels`` channels;
-    :func:`weight_width`). ``tile`` 0: every Gaussian scattered with atomics (``scatter_kernels.splat_forward_kernel``);
-    ``tile`` > 0: gathered per voxel from tiles of ``tile`` voxels per axis, Gaussians meeting more than
-    ``max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
+    :func:`weight_width`). ``plan.tile`` 0: every Gaussian scattered with atomics
+    (``scatter_kernels.splat_forward_kernel``); ``plan.tile`` > 0: gathered per voxel from tiles of ``plan.tile`` voxels
+    per axis, Gaussians meeting more than ``plan.max_tiles`` tiles scattered on top (``gather_kernels.py``)."""
+    chunk_size = plan.chunk_size
     n = feats.shape[0]
     num_voxels = shape[0] * shape[1] * shape[2]
     if n == 0:
         return (feats.new_zeros(batch, num_voxels, channels), feats.new_zeros(batch, num_voxels),
                 torch.cumsum(chunks, 0))
     grid = _grid_arg(origin, voxel, shape, feats.dtype)
-    if tile > 0:
+    if plan.tile > 0:
         lin, log_t, chunk_end, scatter_end = _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid,
-                                                     shape, with_log, tile, max_tiles, channels)
+                                                     shape, with_log, plan.tile, plan.max_tiles, channels)
     else:
         chunk_end = scatter_end = torch.cumsum(chunks, 0)
         lin = feats.new_zeros(batch, num_voxels, channels)
         log_t = feats.new_zeros(batch, num_voxels)
-    groups = _channel_groups(feats, channels)
+    groups = min(plan.scatter_groups, channels)
     threads = _scatter_threads(feats, scatter_end, chunk_size, batch * num_voxels)
     _warp.launch(
         _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
@@ -384,21 +360,6 @@ def _empty_index(like: torch.Tensor, dtype: torch.dtype, *shape: int) -> torch.T
     return torch.empty(*shape, dtype=dtype, device=like.device)
 
 
-def num_tiles(shape: Sequence[int], tile: int, batch: int) -> int:
-    """Tiles of ``tile`` voxels per axis covering ``batch`` grids of ``shape`` (``gather_kernels.tiles_per_axis``)."""
-    return batch * (-(-int(shape[0]) // tile)) * (-(-int(shape[1]) // tile)) * (-(-int(shape[2]) // tile))
-
-
-def gather_blocks(channels: int) -> int:
-    """Channel blocks the gathering kernel runs per voxel (``gather_kernels.gather_block`` channels each)."""
-    return -(-int(channels) // G.gather_block(channels))
-
-
-def weight_width(channels: int) -> int:
-    """Channels of the weights tensor for ``channels`` weight channels: whole blocks of the gathering kernel."""
-    return gather_blocks(channels) * G.gather_block(channels)
-
-
 def _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid, shape, with_log, tile, max_tiles,
             channels):
     """The gathering forward (``gather_kernels.py``): bins, lists, sums; returns ``lin`` (``channels`` channels),
@@ -435,14 +396,8 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid, shape,
 # the probabilistic mode's outputs from its sums
 
 
-def _finish_channels(t: torch.Tensor, channels: int) -> int:
-    """Channels per thread of ``probabilistic_finish_kernel``: one on the GPU (its threads then read and write
-    a voxel's row side by side), all on the CPU (a thread per voxel, no index arithmetic per channel)."""
-    return channels if t.device.type == "cpu" else 1
-
-
-def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
-                          fallback: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float, fallback: torch.Tensor,
+                          plan: SplatPlan) -> tuple[torch.Tensor, torch.Tensor]:
     """``lin [V, C + 2]`` (per voxel ``sum p c``, ``sum p``, ``sum g``), ``log_t [V]`` -> ``occupancy [V]``,
     ``semantics [V, C]`` (``finish_kernels.probabilistic_finish_kernel``; ``fallback [C]`` where ``sum p <= eps``, or
     empty for ``1 / C``), every element stored. Its gradient: :func:`_probabilistic_finish_backward` (none flows to
@@ -452,7 +407,7 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
     semantics = _empty(lin, v, channels)
     if v > 0:
         dt = lin.dtype
-        per_thread = _finish_channels(lin, channels)
+        per_thread = plan.row_channels or channels
         _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_kernel, dt),
                      _channel_block_threads(v, channels, per_thread),
                      [lin, log_t, _scalar(dt, eps), fallback, per_thread, 0, occupancy, semantics], like=lin,
@@ -461,8 +416,8 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float,
 
 
 def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics: torch.Tensor, lin: torch.Tensor,
-                                   log_t: torch.Tensor, eps: float, grad_sums: torch.Tensor,
-                                   width: int) -> tuple[torch.Tensor, torch.Tensor]:
+                                   log_t: torch.Tensor, eps: float, grad_sums: torch.Tensor, width: int,
+                                   plan: SplatPlan) -> tuple[torch.Tensor, torch.Tensor]:
     """Gradients ``[V, width]`` of the sums ``lin [V, C + 2]`` (``width >= C + 2``: the channels past the sums are
     zeros, the splat backward's padded rows) and ``[V]`` of ``log_t`` from those of :func:`_probabilistic_finish`'s
     outputs, plus ``grad_sums [V, C + 2]`` (the sums' own gradient as outputs) where it is not empty."""
@@ -470,7 +425,7 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     grad_log_t = _empty(log_t, log_t.shape[0])
     if lin.shape[0] > 0:
         dt = lin.dtype
-        per_thread = _finish_channels(lin, width)
+        per_thread = plan.row_channels or width
         _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt),
                      _channel_block_threads(lin.shape[0], width, per_thread),
                      [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
@@ -491,7 +446,7 @@ def _splat_backward(
     origin: Sequence[float],
     voxel: float,
     shape: Sequence[int],
-    chunk_size: int,
+    plan: SplatPlan,
     with_log: bool,
     channels: int,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -502,7 +457,8 @@ def _splat_backward(
     cut into contiguous parts: ``geometry [9 N]``, the means' gradient (``[N, 3]``, first) and the inverse
     covariances' (``[N, 6]``), and another for the other two. Returns the four gradients, then ``geometry``."""
     n = means.shape[0]
-    in_kernel = _backward_inputs_in_kernel(feats)
+    chunk_size = plan.chunk_size
+    in_kernel = plan.backward_inputs_in_kernel
     # the sums the kernels add into: zeroed by backward_inputs_kernel (so made uninitialised), or here
     make = functools.partial(_empty, means) if in_kernel else means.new_zeros
     geometry = make(9 * n)
@@ -520,7 +476,7 @@ def _splat_backward(
     scalars = [n // batch, grid, int(chunk_size), int(with_log)]
     outputs = [grad_means, grad_inv_cov, grad_feats, grad_geo]
     width = feats.shape[1]  # the weights' channels, padded to whole blocks
-    if width in R.ROW_KERNELS and _wide_backward(feats):
+    if width in R.ROW_KERNELS and plan.wide_backward:
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
         # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): rows that wide
         # already and contiguous (as the probabilistic finish's backward writes them) are read as they are
@@ -541,7 +497,7 @@ def _splat_backward(
     grad_lin = _warp.dense_rows(grad_lin)
     if in_kernel:
         _backward_inputs(grad_lin, None, geometry, rows)
-    fused = _fuses_feature_grad(feats)
+    fused = plan.fused_feature_grad
     _warp.launch(
         _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype), threads,
         [means, inv_cov, feats, geo_opacity, *walk, grad_lin, grad_log, *scalars, int(fused), threads, 0, *outputs],
@@ -557,13 +513,6 @@ def _splat_backward(
             summed=summed[2:3],
         )
     return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
-
-
-def _backward_inputs_in_kernel(t: torch.Tensor) -> bool:
-    """Whether the splat backward's sums are zeroed, and the output gradient's rows padded, by one launch of
-    ``backward_kernels.backward_inputs_kernel`` (the GPU: one launch where torch would issue up to four, while
-    the kernels wait for them), or by torch (the CPU, whose fills and copies run on every core)."""
-    return t.device.type != "cpu"
 
 
 # the most elements backward_inputs_kernel stores per output (a thread each, 32-bit indices); more go through torch
@@ -614,9 +563,7 @@ def _splat_grid(
     origin: Sequence[float],
     voxel: float,
     shape: Sequence[int],
-    chunk_size: int,
-    tile: int,
-    max_tiles: int,
+    plan: Sequence[int],
     eps: float,
 ) -> SplatOutputs:
     """Splat ``means [B, K, 3]``, ``inv_cov [B, K, 6]`` (or ``[B K, 6]``), ``opacities [B, K]`` and ``features [B, K,
@@ -624,8 +571,8 @@ def _splat_grid(
     (:func:`_gaussian_weights`, ``norm`` the probabilistic normaliser, ``B K`` values of any shape, or empty; ``flags
     [B, K]`` bool or empty; ``more`` up to 3 tensors ``[B K, w]`` checked for finiteness), the support boxes
     (:func:`_splat_support`; ``cube_radius [B K, 1]`` or ``[B K, 3]`` for cube support, else empty) and the sums
-    (:func:`_splat_forward`, ``tile`` and ``max_tiles`` as there), then in the probabilistic mode the outputs
-    (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
+    (:func:`_splat_forward`; ``plan``: the :class:`~.plan.SplatPlan` as its ``args()``), then in the probabilistic
+    mode the outputs (:func:`_probabilistic_finish`, ``fallback [C]`` or empty, ``eps``).
 
     One op for all of it, so that a call costs one autograd node and one dispatch however many kernels it runs.
     Returns ``SPLAT_OUTPUTS`` tensors: ``out`` (additive: ``[B, V, C]`` sums; probabilistic: ``semantics [B, V, C]``),
@@ -640,21 +587,22 @@ def _splat_grid(
     weights, geo, valid = _gaussian_weights(opacities.reshape(n), features.reshape(n, C), norm.reshape(-1),
                                             flags.reshape(-1), more, probabilistic,
                                             probabilistic and opacity_in_geometry)
+    plan = SplatPlan.from_args(plan)
     box, chunks = _splat_support(m, a, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape,
-                                 chunk_size)
+                                 plan.chunk_size)
     width = C + 2 if probabilistic else C
-    lin, log_t, chunk_end = _splat_forward(m, a, weights, geo, box, chunks, B, origin, voxel, shape, chunk_size,
-                                           probabilistic, tile, max_tiles, width)
+    lin, log_t, chunk_end = _splat_forward(m, a, weights, geo, box, chunks, B, origin, voxel, shape, plan,
+                                           probabilistic, width)
     if not probabilistic:  # (no log-transmittance: its buffer is not kept)
         return (lin, lin.new_empty(0), lin.new_empty(0), lin.new_empty(0), weights, geo, valid, box, chunk_end)
     saved = (log_t, weights, geo, valid, box, chunk_end)
-    occupancy, semantics = _probabilistic_finish(lin.reshape(-1, width), log_t.reshape(-1), eps, fallback)
+    occupancy, semantics = _probabilistic_finish(lin.reshape(-1, width), log_t.reshape(-1), eps, fallback, plan)
     return (semantics.reshape(B, -1, C), occupancy.reshape(B, -1), lin, *saved)
 
 
 @_splat_grid.register_fake
 def _(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic,
-      opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, chunk_size, tile, max_tiles, eps):
+      opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps):
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
     new = features.new_empty
@@ -680,7 +628,7 @@ def _splat_grid_backward(
     origin: Sequence[float],
     voxel: float,
     shape: Sequence[int],
-    chunk_size: int,
+    plan: Sequence[int],
     eps: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_splat_grid`'s differentiable inputs from those of its three results (an empty
@@ -689,6 +637,7 @@ def _splat_grid_backward(
     covariances' (``[B K, 6]``) in one tensor (:func:`_splat_backward`), then the opacities', the features' and
     the norm's, each shaped as its input."""
     sums, log_t, weights, geo, valid, box, chunk_end = saved
+    plan = SplatPlan.from_args(plan)
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
     m = means.reshape(n, 3).contiguous()
@@ -702,34 +651,34 @@ def _splat_grid_backward(
         extra = grad_sums.reshape(-1, C + 2) if grad_sums.numel() else sums.new_empty(0, 0)
         grad_lin, grad_log = _probabilistic_finish_backward(grad_occupancy.reshape(-1), grad_semantics.reshape(-1, C),
                                                             sums.reshape(-1, C + 2), log_t.reshape(-1), eps, extra,
-                                                            weights.shape[1])
+                                                            weights.shape[1], plan)
         grad_lin = grad_lin.view(B, v, -1)
         grad_log = grad_log.view(B, v)
     else:
         grad_lin = grad_out if grad_out.numel() else features.new_zeros(B, v, C)
         grad_log = log_t.new_empty(0, 0)  # unread without the log-transmittance
     *_, gw, gg, geometry = _splat_backward(grad_lin, grad_log, m, a, weights, geo, box, chunk_end, B, origin, voxel,
-                                           shape, chunk_size, probabilistic, C + 2 if probabilistic else C)
+                                           shape, plan, probabilistic, C + 2 if probabilistic else C)
     go, gf, gn = _gaussian_weights_backward(gw, gg, op, f, norm.reshape(-1), valid, probabilistic,
-                                            probabilistic and opacity_in_geometry)
+                                            probabilistic and opacity_in_geometry, plan.row_channels)
     return geometry, go.view(opacities.shape), gf.view(features.shape), gn.view(norm.shape)
 
 
 @_splat_grid_backward.register_fake
 def _(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities, features, norm, saved, probabilistic,
-      opacity_in_geometry, origin, voxel, shape, chunk_size, eps):
+      opacity_in_geometry, origin, voxel, shape, plan, eps):
     return (means.new_empty(9 * features.shape[0] * features.shape[1]), torch.empty_like(opacities),
             torch.empty_like(features), torch.empty_like(norm))
 
 
 def _splat_grid_setup(ctx, inputs, output):
     (means, inv_cov, opacities, features, norm, _radius, _flags, _more, _fallback, probabilistic, opacity_in_geometry,
-     _support, _sigma, _min_cube, origin, voxel, shape, chunk_size, _tile, _max_tiles, eps) = inputs
+     _support, _sigma, _min_cube, origin, voxel, shape, plan, eps) = inputs
     ctx.save_for_backward(means, inv_cov, opacities, features, norm, *output[2:])
     # what only the backward reads: without gradients of their own they come back from the saved tensors with no
     # autograd history, so the backward op's tensor list takes them as they are
     ctx.mark_non_differentiable(*output[3:])
-    ctx.args = (probabilistic, opacity_in_geometry, origin, voxel, shape, chunk_size, eps)
+    ctx.args = (probabilistic, opacity_in_geometry, origin, voxel, shape, plan, eps)
     ctx.num_more = len(_more)
     ctx.set_materialize_grads(False)  # the unread outputs' gradients stay None, not zeros
 
@@ -746,7 +695,7 @@ def _splat_grid_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
     n3 = means.numel()
     gm, ga = geometry[:n3].view(means.shape), geometry[n3:].view(inv_cov.shape)
     return (gm, ga, go, gf, gn, None, None, [None] * ctx.num_more,  # cube_radius, flags, more
-            *([None] * 13))  # fallback and the 12 settings
+            *([None] * 11))  # fallback and the 10 settings
 
 
 _splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)

@@ -14,38 +14,18 @@ gradients, gather passes (see the ``*_kernels.py`` modules beside this one).
 from __future__ import annotations
 
 import math
-import numbers
 from typing import Optional
 
 import torch
 
-from .. import _cpu_split
 from .._checks import as_dtype, bounded_cache, check_float, compute_dtype
 from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
+from .plan import SplatPlan, check_algorithm, check_chunk_size, plan_splat
 
 MODES = ("additive", "probabilistic")
 SUPPORTS = ("ellipsoid", "cube")
-CHUNK_CPU = 256
-CHUNK_CUDA = 32
-ALGORITHMS = ("auto", "scatter", "gather")
-# the gathering forward's tiles (voxels per axis) and the most tiles a Gaussian it bins may meet (a box of s
-# voxels meets at most ceil((s - 1) / 4) + 1 tiles per axis); larger Gaussians are scattered on top.
-# CUDA: the tile lists are allocated for K * max_tiles entries (no host sync to learn the true total), so the
-# bound is what GATHER_LIST_ENTRIES (64 MB of int32) allows for K Gaussians, between GATHER_MAX_TILES (27:
-# every box of up to 9 voxels per axis) and GATHER_MAX_TILES_CUDA (1024: e.g. boxes of 61 x 61 x 13 voxels).
-# The scatter of a large Gaussian adds every channel of every voxel of its box with atomics, where the gather
-# sums it in registers once per voxel of its tiles, so binning it is cheaper as long as the lists fit.
-# CPU: boxes of up to 17 voxels per axis (125 tiles); the scatter that takes the larger ones adds into a copy of
-# the whole grid per core there, which costs more than summing their tiles
-GATHER_TILE = 4
-GATHER_MAX_TILES = 27
-GATHER_MAX_TILES_CUDA = 1024
-GATHER_LIST_ENTRIES = 2 ** 24
-GATHER_MAX_TILES_CPU = 125
-
-
 # ----------------------------------------------------------------------------------------------------
 # input checks
 
@@ -132,49 +112,6 @@ def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Ten
     return torch.where(mask, t, fill)
 
 
-MAX_CHUNK = 2 ** 20  # voxels per work item at most: chunk arithmetic stays inside the kernels' 32-bit ints
-
-
-def _chunk_size(t: torch.Tensor, chunk_size: Optional[int]) -> int:
-    if chunk_size is None:
-        return CHUNK_CPU if t.device.type == "cpu" else CHUNK_CUDA
-    if isinstance(chunk_size, bool) or not isinstance(chunk_size, numbers.Integral) or not 1 <= chunk_size <= MAX_CHUNK:
-        raise ValueError(f"chunk_size must be an integer in [1, {MAX_CHUNK}] (voxels per work item), "
-                         f"got {chunk_size!r}")
-    return int(chunk_size)
-
-
-def _check_algorithm(algorithm) -> None:
-    if algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
-
-
-def _forward_tiles(algorithm: str, features: torch.Tensor, num_gaussians: int, grid: GridSpec, batch: int):
-    """``(tile, max_tiles)`` of the forward op: ``(0, 0)`` scatters every Gaussian. ``"auto"`` gathers on CUDA
-    (no float atomics; each output stored once) and on a CPU of several cores (:func:`_cpu_split.cpu_threads`),
-    where ranges of voxels sum at once, each element stored by one thread; on one core it scatters, which then
-    has no atomics to save and evaluates each Gaussian's voxels once, without binning. The gather also falls back
-    to the scatter where its thread or list indices would leave int32."""
-    if algorithm == "scatter" or (algorithm == "auto" and features.device.type == "cpu"
-                                  and _cpu_split.cpu_threads() == 1):
-        return 0, 0
-    tiles = ops.num_tiles(grid.shape, GATHER_TILE, batch)
-    blocks = ops.gather_blocks(features.shape[-1] + 2)  # the probabilistic mode adds two channels
-    gaussians = batch * num_gaussians  # the lists hold every batch's
-    max_tiles = gather_max_tiles(features.device.type, gaussians)
-    if tiles * GATHER_TILE ** 3 * blocks >= 2 ** 31 or gaussians * max_tiles >= 2 ** 31:
-        return 0, 0
-    return GATHER_TILE, max_tiles
-
-
-def gather_max_tiles(device_type: str, gaussians: int) -> int:
-    """The most tiles a Gaussian the gathering forward bins may meet, for ``gaussians`` Gaussians (all batches)
-    on a device of type ``device_type`` (see ``GATHER_MAX_TILES`` above)."""
-    if device_type == "cpu":
-        return GATHER_MAX_TILES_CPU
-    return max(GATHER_MAX_TILES, min(GATHER_MAX_TILES_CUDA, GATHER_LIST_ENTRIES // max(1, int(gaussians))))
-
-
 # positions of (xx, xy, xz, yy, yz, zz) in a flattened 3 x 3 matrix: its upper triangle, and the same entries
 # mirrored into the lower one
 UPPER_ENTRIES = (0, 1, 2, 4, 5, 8)
@@ -195,16 +132,32 @@ def inverse_covariance_6(inv_cov_3x3: torch.Tensor) -> torch.Tensor:
     return 0.5 * (matrix_entries(inv_cov_3x3, UPPER_ENTRIES) + matrix_entries(inv_cov_3x3, LOWER_ENTRIES))
 
 
+def _plan_of(plan: Optional[SplatPlan], B: int, K: int, C: int, grid: GridSpec, mode: str, device: torch.device,
+             chunk_size: Optional[int], algorithm: str) -> SplatPlan:
+    """The call's plan: ``plan`` as given (then ``chunk_size`` and ``algorithm`` must be left at their defaults: the
+    plan holds both), or :func:`~.plan.plan_splat`'s for the call's sizes, device and options."""
+    check_chunk_size(chunk_size)
+    check_algorithm(algorithm)
+    if plan is None:
+        return plan_splat(B, K, C, grid, mode == "probabilistic", device.type, chunk_size, algorithm)
+    if not isinstance(plan, SplatPlan):
+        raise TypeError(f"plan must be a SplatPlan (stgs_kernels.splat.plan_splat), got {type(plan).__name__}")
+    if chunk_size is not None or algorithm != "auto":
+        raise ValueError("a call given a plan takes its chunk_size and algorithm from the plan: leave them out")
+    return plan
+
+
 def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, chunk_size, min_cube_radius, algorithm, fallback, sqrt_det=None):
+                opacity_in_geometry, min_cube_radius, fallback, plan: SplatPlan, sqrt_det=None):
     """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
     [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts: cube support) or None; the other settings
-    as the public functions take them. A Gaussian is dropped where ``flags [B, K]`` (bool, or None) is False or any
-    value of its opacity, features or of the tensors ``checked`` (up to 3, ``[B, K, ...]``) is not finite (the
-    weights kernel decides; a dropped Gaussian's inputs may hold anything). ``sqrt_det`` ``[B, K]``:
-    ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the scales); otherwise it is computed
-    from ``inv_cov``. ``fallback``: the checked ``fallback_semantics`` (``[C]``, the compute dtype) or None.
+    as the public functions take them, ``plan`` the call's (:func:`_plan_of`). A Gaussian is dropped where ``flags
+    [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors ``checked`` (up to 3,
+    ``[B, K, ...]``) is not finite (the weights kernel decides; a dropped Gaussian's inputs may hold anything).
+    ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the scales);
+    otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics`` (``[C]``, the
+    compute dtype) or None.
 
     Returns the outputs as rows of the grid's voxels in its order (V = X Y Z, x-major, z fastest): additive the
     sums ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics [B, V, C], sums [B, V, C + 2])``, the sums'
@@ -212,7 +165,6 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
-    cs = _chunk_size(features, chunk_size)
     none = means.new_empty(0)  # each input the op does not use (never written: one tensor serves them all)
     # the support kernel reads the cube radius only for cube support
     radius = none.view(0, 1) if cube_radius is None else as_dtype(cube_radius.reshape(N, -1).detach(), dt).contiguous()
@@ -228,8 +180,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     out, occupancy, sums, *_ = ops._splat_grid(
         means, inv_cov, opacities, features, norm, radius, flags, more, fallback, prob,
         bool(prob and opacity_in_geometry), SUPPORTS.index(support), float(sigma), int(min_cube_radius),
-        list(grid.origin), grid.voxel_size, list(grid.shape), cs, *_forward_tiles(algorithm, features, N, grid, B),
-        PROB_EPS)
+        list(grid.origin), grid.voxel_size, list(grid.shape), plan.args(), PROB_EPS)
     return (occupancy, out, sums) if prob else out
 
 
@@ -284,6 +235,9 @@ _COMMON_DOC = """
             backward pass is the same for both. ``"auto"`` (default): ``"gather"`` on CUDA and on a CPU with
             several threads (``torch.get_num_threads()``: the voxels sum on every core at once), ``"scatter"`` on
             one CPU thread.
+        plan: a :class:`~stgs_kernels.splat.SplatPlan` to run the call with (then without ``chunk_size`` and
+            ``algorithm``, which it holds); default: :func:`~stgs_kernels.splat.plan_splat`'s for the call's sizes,
+            device and options, decided once per distinct key.
 
     Outputs are float32 (float64 if any input is float64; half inputs are computed in float32) and the
     ``[B, C, X, Y, Z]`` tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call
@@ -315,6 +269,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
     algorithm: str = "auto",
+    plan: Optional[SplatPlan] = None,
 ):
     """Render 3D Gaussians into a dense voxel grid.
 
@@ -334,7 +289,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma,
                                  {"scales": scales, "rotations": rotations})
     _check_min_cube_radius(min_cube_radius)
-    _check_algorithm(algorithm)
+    plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
@@ -356,8 +311,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
         sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
     rows = _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
-                       fallback=fallback, sqrt_det=sqrt_det)
+                       min_cube_radius=min_cube_radius, fallback=fallback, plan=plan, sqrt_det=sqrt_det)
     return grid_layout(rows, grid, extras)
 
 
@@ -381,6 +335,7 @@ def splat_gaussians_cov(  # noqa: D417 (the shared arguments' descriptions are a
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
     algorithm: str = "auto",
+    plan: Optional[SplatPlan] = None,
 ):
     """:func:`splat_gaussians` for pipelines that already have the inverse covariance.
 
@@ -397,7 +352,7 @@ def splat_gaussians_cov(  # noqa: D417 (the shared arguments' descriptions are a
     return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
                                       max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
                                       fallback_semantics=fallback_semantics, min_cube_radius=min_cube_radius,
-                                      chunk_size=chunk_size, algorithm=algorithm), grid, extras)
+                                      chunk_size=chunk_size, algorithm=algorithm, plan=plan), grid, extras)
 
 
 splat_gaussians_cov.__doc__ += _COMMON_DOC
@@ -419,6 +374,7 @@ def splat_cov_rows(
     min_cube_radius: int = 1,
     chunk_size: Optional[int] = None,
     algorithm: str = "auto",
+    plan: Optional[SplatPlan] = None,
 ):
     """:func:`splat_gaussians_cov` (the same arguments but ``extras``) with its outputs as rows of the grid's voxels in
     its order, x-major, z fastest (V = X Y Z): additive ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics
@@ -442,7 +398,7 @@ def splat_cov_rows(
         others["max_scales"] = max_scales
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma, others)
     _check_min_cube_radius(min_cube_radius)
-    _check_algorithm(algorithm)
+    plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
@@ -466,5 +422,4 @@ def splat_cov_rows(
         cube_radius = None
     return _splat_core(means, inv6, opacities, features, flags, checked, cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       chunk_size=chunk_size, min_cube_radius=min_cube_radius, algorithm=algorithm,
-                       fallback=fallback)
+                       min_cube_radius=min_cube_radius, fallback=fallback, plan=plan)

@@ -1,0 +1,102 @@
+"""The splat's plans: decided from sizes, device and options alone, once per key; variants chosen by a plan or by
+``override_plan``, never by patching a function."""
+
+import dataclasses
+import threading
+
+import pytest
+import torch
+
+from stgs_kernels import GridSpec, splat_gaussians
+from stgs_kernels.splat import SplatPlan, override_plan, plan_splat
+from stgs_kernels.splat import custom_ops as ops
+from stgs_kernels.splat import plan as P
+
+from helpers import as_tuple, assert_close, random_gaussians
+
+GRID = GridSpec(origin=(-2.0, -2.0, -1.0), voxel_size=0.5, shape=(8, 8, 4))
+
+
+def test_each_device_gets_its_own_choices():
+    cpu = plan_splat(2, 100, 18, GRID, True, "cpu")
+    cuda = plan_splat(2, 100, 18, GRID, True, "cuda")
+    assert (cpu.chunk_size, cuda.chunk_size) == (P.CHUNK_CPU, P.CHUNK_CUDA)
+    assert (cpu.scatter_groups, cuda.scatter_groups) == (1, 20)  # one per summed channel on CUDA (C + 2)
+    assert (cpu.fused_feature_grad, cuda.fused_feature_grad) == (True, False)
+    assert (cpu.backward_inputs_in_kernel, cuda.backward_inputs_in_kernel) == (False, True)
+    assert (cpu.row_channels, cuda.row_channels) == (0, 1)
+    assert cpu.wide_backward and cuda.wide_backward
+    assert cuda.tile == P.GATHER_TILE and cuda.max_tiles == P.gather_max_tiles("cuda", 200)
+    assert plan_splat(2, 100, 18, GRID, True, "cuda", algorithm="scatter").tile == 0
+    assert plan_splat(2, 100, 18, GRID, True, "cuda", chunk_size=7).chunk_size == 7
+
+
+def test_a_plan_is_made_once_per_key_and_only_from_it():
+    a = plan_splat(1, 30, 4, GRID, False, "cpu")
+    assert plan_splat(1, 30, 4, GRID, False, "cpu") is a
+    assert plan_splat(1, 31, 4, GRID, False, "cuda") is not a
+    # the public call takes it from the sizes: two calls on other values of the same shapes share one plan
+    seen = []
+    real = ops._splat_grid
+    for seed in (1, 2):
+        ins = [t.detach() for t in random_gaussians(1, 30, 4, GRID, "cpu", seed=seed)]
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(ops, "_splat_grid", lambda *args: seen.append(args[-2]) or real(*args))
+            splat_gaussians(*ins, GRID)
+    assert seen[0] == seen[1] == a.args()
+
+
+def test_args_round_trip_and_bad_fields_are_refused():
+    plan = plan_splat(2, 10, 3, GRID, True, "cuda")
+    assert SplatPlan.from_args(plan.args()) == plan
+    assert SplatPlan.from_args(list(plan.args())) == plan
+    for field, value in [("chunk_size", 0), ("chunk_size", 2 ** 21), ("tile", 3), ("scatter_groups", 33),
+                         ("scatter_groups", 0), ("row_channels", -1), ("wide_backward", 1), ("chunk_size", True),
+                         ("max_tiles", 0)]:
+        with pytest.raises(ValueError, match=field):
+            dataclasses.replace(plan, **{field: value})
+
+
+def test_override_plan_nests_restores_and_stays_on_its_thread():
+    base = plan_splat(1, 20, 4, GRID, False, "cuda")
+    with override_plan(wide_backward=False):
+        assert plan_splat(1, 20, 4, GRID, False, "cuda") == dataclasses.replace(base, wide_backward=False)
+        with override_plan(chunk_size=9):
+            assert plan_splat(1, 20, 4, GRID, False, "cuda") == dataclasses.replace(base, wide_backward=False,
+                                                                                  chunk_size=9)
+        other = []
+        thread = threading.Thread(target=lambda: other.append(plan_splat(1, 20, 4, GRID, False, "cuda")))
+        thread.start()
+        thread.join()
+        assert other == [base]
+        assert plan_splat(1, 20, 4, GRID, False, "cuda").chunk_size == base.chunk_size
+    assert plan_splat(1, 20, 4, GRID, False, "cuda") is base
+    with pytest.raises(ValueError, match="unknown SplatPlan fields"):
+        with override_plan(fast=True):
+            pass
+
+
+@pytest.mark.parametrize("mode", ["additive", "probabilistic"])
+def test_a_given_plan_runs_the_call(device, mode, monkeypatch):
+    """``plan=`` runs the call as the plan says (here: scatter instead of the default gather, the two-pass
+    backward), with the default's outputs and gradients up to summation order; a plan of another type, or one
+    beside ``chunk_size`` / ``algorithm``, is refused."""
+    ins = random_gaussians(2, 40, 5, GRID, device, seed=3)
+    default = plan_splat(2, 40, 5, GRID, mode == "probabilistic", device.type, algorithm="gather")
+    variant = dataclasses.replace(default, tile=0, max_tiles=0, wide_backward=False, chunk_size=5)
+    gathered = []
+    real = ops._gather
+    monkeypatch.setattr(ops, "_gather", lambda *a: gathered.append(1) or real(*a))
+    want = as_tuple(splat_gaussians(*ins, GRID, mode=mode, plan=default))
+    assert gathered == [1]
+    got = as_tuple(splat_gaussians(*ins, GRID, mode=mode, plan=variant))
+    assert gathered == [1]  # the variant scatters
+    assert_close(got, tuple(w.detach() for w in want), rtol=1e-5, atol=1e-6, what=mode)
+    g_want = torch.autograd.grad(sum(w.square().sum() for w in want), ins)
+    g_got = torch.autograd.grad(sum(w.square().sum() for w in got), ins)
+    for name, g, w in zip(["means", "scales", "rotations", "opacities", "features"], g_got, g_want):
+        assert_close(g, w, rtol=1e-4, atol=1e-5 * w.abs().max().item(), what=name)
+    with pytest.raises(TypeError, match="SplatPlan"):
+        splat_gaussians(*ins, GRID, mode=mode, plan=default.args())
+    with pytest.raises(ValueError, match="from the plan"):
+        splat_gaussians(*ins, GRID, mode=mode, plan=default, chunk_size=8)
