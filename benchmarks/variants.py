@@ -23,7 +23,7 @@ Variants (``default`` sets nothing):
   strided_forward   the sampling forward reading 4 channels strided by C / 4 a thread on CUDA, instead of
                     4 neighbouring channels as one 4-vector
   strided_feature_grad  the same for the sampling's gathered feature gradient (its gradient rows and sums)
-  gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``BLOCKS_PER_SM``)
+  gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``ConvPlan.blocks_per_sm``)
   gemm_tiles        the sparse conv's products by the tile GEMMs (``gemm_kernels``) on CUDA too, instead of
                     ``pair_rows_kernels``' thread per 8 pairs and 8 channels
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
@@ -46,14 +46,23 @@ def _int_arg(name: str, value: str | None) -> int:
     return n
 
 
-def _splat_plan(**fields):
-    """Every splat plan made from now on takes ``fields`` (``stgs_kernels.splat.override_plan``, entered here on
-    this thread); returns the function that leaves it."""
-    from stgs_kernels.splat import override_plan
-
-    block = override_plan(**fields)
+def _entered(block):
+    """``block`` (a plan override) entered on this thread; returns the function that leaves it."""
     block.__enter__()
     return lambda: block.__exit__(None, None, None)
+
+
+def _splat_plan(**fields):
+    """Every splat plan made from now on takes ``fields`` (``stgs_kernels.splat.override_plan``)."""
+    from stgs_kernels.splat import override_plan
+
+    return _entered(override_plan(**fields))
+
+
+def _conv_override(**fields):
+    from stgs_kernels.sparse_conv import override_conv_plan
+
+    return override_conv_plan(**fields)
 
 
 def apply(variant: str):
@@ -112,16 +121,9 @@ def apply(variant: str):
         SO._vector_feature_grad = lambda grad_out, channels, group_size: False
         return lambda: setattr(SO, "_vector_feature_grad", old)
     if name == "gemm_blocks_per_sm":
-        from stgs_kernels.sparse_conv import gemm_kernels as GK
-
-        old, GK.BLOCKS_PER_SM = GK.BLOCKS_PER_SM, _int_arg(name, value)
-        return lambda: setattr(GK, "BLOCKS_PER_SM", old)
+        return _entered(_conv_override(blocks_per_sm=_int_arg(name, value)))
     if name == "gemm_tiles":
-        from stgs_kernels.sparse_conv import custom_ops as CO
-
-        old = CO._row_products
-        CO._row_products = lambda src: False
-        return lambda: setattr(CO, "_row_products", old)
+        return _entered(_conv_override(row_products=False))
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
                      "point_slices=N, rows_unordered, splat_two_pass, splat_chunk=N, backward_max_registers=N, "
                      "finish_per_voxel, strided_forward, strided_feature_grad, gemm_blocks_per_sm=N, gemm_tiles")

@@ -27,13 +27,26 @@ torch.backends.cudnn.allow_tf32 = False
 torch.backends.cuda.matmul.allow_tf32 = False
 
 
+def _variants(override):
+    import contextlib
+
+    with contextlib.ExitStack() as stack:
+        yield lambda **fields: stack.enter_context(override(**fields))
+
+
 @pytest.fixture
 def plan_variant():
     """``plan_variant(**fields)``: every splat plan made for the rest of the test takes these ``SplatPlan`` fields
     (``stgs_kernels.splat.override_plan``), as a test of a variant chooses it."""
-    import contextlib
-
     from stgs_kernels.splat import override_plan
 
-    with contextlib.ExitStack() as stack:
-        yield lambda **fields: stack.enter_context(override_plan(**fields))
+    yield from _variants(override_plan)
+
+
+@pytest.fixture
+def conv_plan_variant():
+    """``conv_plan_variant(**fields)``: the same for the convolution's ``ConvPlan``
+    (``stgs_kernels.sparse_conv.override_conv_plan``)."""
+    from stgs_kernels.sparse_conv import override_conv_plan
+
+    yield from _variants(override_conv_plan)

@@ -289,14 +289,13 @@ def test_scatter_threads_follow_the_voxel_visits(cores):
 
 
 @pytest.mark.parametrize("whole_rows", [True, False])
-def test_submanifold_conv_on_several_cores_equals_one_core(cores, monkeypatch, whole_rows):
+def test_submanifold_conv_on_several_cores_equals_one_core(cores, conv_plan_variant, whole_rows):
     """The convolution's row gathers (owned rows) and scatters (pairs of one voxel in several ranges: a copy per
     range) split between cores: outputs and gradients as on one core up to summation order, with a thread per row
     (the CPU's) or per (row, channel) (the GPU's)."""
     from stgs_kernels import gaussian_neighbours, submanifold_conv3d
-    from stgs_kernels.sparse_conv import custom_ops
 
-    monkeypatch.setattr(custom_ops, "_whole_rows", lambda t: whole_rows)
+    conv_plan_variant(whole_rows=whole_rows)
     gen = torch.Generator().manual_seed(9)
     pc = (-5.0, -5.0, -2.0, 5.0, 5.0, 2.0)
     m = torch.rand(1, 400, 3, generator=gen) * torch.tensor([10.0, 10.0, 4.0]) + torch.tensor(pc[:3])

@@ -48,22 +48,18 @@ def make(B, K, C_in, C_out, k, device, dtype=torch.float32, seed=None, spread=1.
 @pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 400, 8, 4, 5), (3, 50, 3, 3, 3),
                                              (1, 300, 40, 70, 3), (1, 200, 64, 64, 3)])
 def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_in, C_out, k, whole_rows, products,
-                                                     sizing, monkeypatch):
+                                                     sizing, conv_plan_variant):
     # whole_rows=False: the row gathers and scatters a thread per (row, channel), the GPU's, on the CPU too;
     # products: the gemm path's products by pair_rows_kernels wherever the rows are whole 4-vectors, or always by
     # the tile GEMMs (None: the device's choice)
     if products is not None:
         if algorithm != "gemm" or whole_rows is not None:
             pytest.skip("the gemm path's product kernels")
-        from stgs_kernels.sparse_conv import custom_ops
-
-        monkeypatch.setattr(custom_ops, "_row_products", lambda src: products == "rows" and src.shape[1] % 4 == 0)
+        conv_plan_variant(row_products=products == "rows")
     if whole_rows is not None:
         if device.type != "cpu":
             pytest.skip("the CPU runs the GPU's row kernels; the GPU runs them anyway")
-        from stgs_kernels.sparse_conv import custom_ops
-
-        monkeypatch.setattr(custom_ops, "_whole_rows", lambda t: whole_rows)
+        conv_plan_variant(whole_rows=whole_rows)
     m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30))
     nb = gaussian_neighbours(m, 0.5, PC, k)
     out = submanifold_conv3d(f, nb, w, bias, algorithm=algorithm)
@@ -505,11 +501,12 @@ def test_torch_compile_and_opcheck(device):
     fn = torch.compile(lambda a, b: submanifold_conv3d(a, nb, b), backend="aot_eager", fullgraph=True)
     assert_close(fn(f.detach(), w.detach()), submanifold_conv3d(f.detach(), nb, w.detach()), rtol=1e-6, atol=1e-6)
     # the custom op (rulebook as one Tensor[] argument): schema, fake tensor and autograd registration
-    from stgs_kernels.sparse_conv import op, rulebook
+    from stgs_kernels.sparse_conv import op, plan_conv, rulebook
+    from stgs_kernels.sparse_conv.plan import ALGORITHMS
 
-    for algorithm in op.ALGORITHMS.values():
+    for algorithm in ALGORITHMS:
         args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), rulebook.rulebook_tensors(nb),
-                list(nb.offset_bounds), algorithm)
+                list(nb.offset_bounds), plan_conv(device.type, algorithm).args())
         torch.library.opcheck(op.ops._subm_conv.op, args)
 
 

@@ -113,27 +113,19 @@ def test_strided_feature_grad_turns_the_vector_gradient_off():
     assert SO._vector_feature_grad(_CudaFeatures, 128, 16)
 
 
-def test_gemm_blocks_per_sm_sets_the_launch_size():
-    from stgs_kernels.sparse_conv import custom_ops as CO
-    from stgs_kernels.sparse_conv import gemm_kernels as GK
+@pytest.mark.parametrize("variant,field,value", [("gemm_blocks_per_sm=2", "blocks_per_sm", 2),
+                                                 ("gemm_tiles", "row_products", False)])
+def test_conv_variants_set_their_plan_field_and_restore_it(variant, field, value):
+    import dataclasses
 
-    before = GK.BLOCKS_PER_SM
-    undo = variants.apply("gemm_blocks_per_sm=2")
-    assert GK.BLOCKS_PER_SM == 2
-    assert CO._blocks(torch.empty(0), 7) == 7  # the CPU: a block per item, whatever the switch
+    from stgs_kernels.sparse_conv import plan_conv
+
+    before = plan_conv("cuda")
+    assert getattr(before, field) != value
+    undo = variants.apply(variant)
+    assert plan_conv("cuda") == dataclasses.replace(before, **{field: value})
     undo()
-    assert GK.BLOCKS_PER_SM == before
-
-
-def test_gemm_tiles_turns_the_row_products_off():
-    from stgs_kernels.sparse_conv import custom_ops as CO
-
-    rows = type("CudaRows", (), {"is_cuda": True, "shape": (10, 128)})
-    assert CO._row_products(rows)
-    undo = variants.apply("gemm_tiles")
-    assert not CO._row_products(rows)
-    undo()
-    assert CO._row_products(rows)
+    assert plan_conv("cuda") == before
 
 
 def test_backward_max_registers_swaps_the_row_kernels_and_restores_them():

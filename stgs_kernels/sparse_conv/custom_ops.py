@@ -15,42 +15,35 @@ from .._dispatch import registered_op
 from . import gemm_kernels as G
 from . import kernels as K
 from . import pair_rows_kernels as R
-
-IMPLICIT = 0
-PER_OFFSET = 1
-GEMM = 2
+from .plan import GEMM, IMPLICIT, ConvPlan
 
 PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
 
 _dense = _warp.dense
 
 
-def _whole_rows(t: torch.Tensor) -> bool:
-    """Whether the row gathers and scatters run a thread per row (the CPU) rather than per (row, channel)."""
-    return t.device.type == "cpu"
-
-
-def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch.Tensor, summed: tuple = ()) -> None:
-    """``kernels`` = (a thread per (row, channel), a thread per row: see :func:`_whole_rows`); on the CPU ranges
-    of the threads run on every core (``summed``: the output threads of several ranges add to)."""
+def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch.Tensor, plan: ConvPlan,
+                 summed: tuple = ()) -> None:
+    """``kernels`` = (a thread per (row, channel), a thread per row: ``plan.whole_rows``); on the CPU ranges of the
+    threads run on every core (``summed``: the output threads of several ranges add to)."""
     if rows * cols > 0:
-        whole = _whole_rows(like)
+        whole = plan.whole_rows
         _warp.launch(_warp.concrete_kernel(kernels[whole], like.dtype), rows if whole else rows * cols, inputs,
                      like=like, split="first", summed=summed)
 
 
-def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int) -> torch.Tensor:
+def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int, plan: ConvPlan) -> torch.Tensor:
     dst = src.new_zeros(num_rows, src.shape[1])
     # rows of several ranges may add to one output row (pairs of one voxel, Gaussians sharing a voxel)
     _launch_rows((K.scatter_rows_kernel, K.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
-                 [src, index, 0, dst], src, summed=("dst",))
+                 [src, index, 0, dst], src, plan, summed=("dst",))
     return dst
 
 
-def _gather_rows(src: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+def _gather_rows(src: torch.Tensor, index: torch.Tensor, plan: ConvPlan) -> torch.Tensor:
     dst = src.new_empty(index.shape[0], src.shape[1])
     _launch_rows((K.gather_rows_kernel, K.gather_whole_rows_kernel), index.shape[0], src.shape[1],
-                 [src, index, 0, dst], src)
+                 [src, index, 0, dst], src, plan)
     return dst
 
 
@@ -88,27 +81,21 @@ def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor,
     return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
 
 
-def _blocks(like: torch.Tensor, items: int) -> int:
-    """Blocks of a GEMM launch over at most ``items`` work items: on CUDA ``BLOCKS_PER_SM`` per multiprocessor
+def _blocks(like: torch.Tensor, items: int, plan: ConvPlan) -> int:
+    """Blocks of a GEMM launch over at most ``items`` work items: on CUDA ``plan.blocks_per_sm`` per multiprocessor
     (each loops over items), on the CPU one per item (the tables there hold exactly the rulebook's items)."""
     if like.device.type == "cpu":
         return items
-    return min(items, G.BLOCKS_PER_SM * int(_warp.device_of(like).sm_count))
-
-
-def _row_products(src: torch.Tensor) -> bool:
-    """Whether the products run ``pair_rows_kernels`` (a thread per 8 pairs and 8 channels: on CUDA, where the
-    source rows are whole 4-vectors) rather than the tile GEMMs of ``gemm_kernels``."""
-    return src.is_cuda and src.shape[1] % 4 == 0
+    return min(items, plan.blocks_per_sm * int(_warp.device_of(like).sm_count))
 
 
 def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tensor, r: "Rulebook",
-                   weight: torch.Tensor, transpose: bool, num_rows: int) -> torch.Tensor:
+                   weight: torch.Tensor, transpose: bool, num_rows: int, plan: ConvPlan) -> torch.Tensor:
     """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
-    one launch of ``pair_rows_kernels.pair_products_rows_kernel`` or ``gemm_kernels.pair_products_kernel``
-    (:func:`_row_products`); returns ``[num_rows, C_dst]``."""
+    one launch of ``pair_rows_kernels.pair_products_rows_kernel`` (``plan.row_products``, where the source rows
+    are whole 4-vectors) or ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
     out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
-    if _row_products(src):
+    if plan.row_products and src.shape[1] % 4 == 0:
         w = weight.transpose(1, 2) if transpose else weight
         k3, c_src, c_dst = w.shape
         if c_dst % R.CHANNELS_PER_THREAD:
@@ -121,7 +108,7 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
                          [src, gather, scatter, r.tile_offset, r.firsts[0], w, threads, out], like=src)
         return out
     w2, k_pad, n_tiles = _padded_weight(weight, transpose)
-    blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles)
+    blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles, plan)
     if blocks > 0:
         _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), blocks,
                      [src, gather, scatter, r.tile_offset, r.firsts[0], w2, k_pad, n_tiles, blocks, out], like=src,
@@ -129,8 +116,8 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
     return out
 
 
-def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook",
-                      weight: torch.Tensor) -> torch.Tensor:
+def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook", weight: torch.Tensor,
+                      plan: ConvPlan) -> torch.Tensor:
     """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
     launch of ``gemm_kernels.pair_weight_grad_kernel`` over the rulebook's ``gemm_chunks``; returns
     ``[k3, C_in, C_out]``."""
@@ -138,7 +125,7 @@ def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook"
     k_tiles = -(-c_in // G.WEIGHT_GRAD_TILE_K)
     n_tiles = -(-c_out // G.CHANNEL_TILE_N)
     grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
-    blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles)
+    blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles, plan)
     if blocks > 0:
         _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), blocks,
                      [table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, r.firsts[2], k_tiles, n_tiles, blocks,
@@ -177,78 +164,84 @@ def _chunk_count(bounds: Sequence[int]) -> int:
 
 @registered_op("stgs::submanifold_conv")
 def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torch.Tensor], bounds: Sequence[int],
-               algorithm: int) -> torch.Tensor:
+               plan: Sequence[int]) -> torch.Tensor:
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
     (``Rulebook`` order) so that autograd hands it to the backward; ``bounds``, the rulebook's host
-    ``offset_bounds``, only for the paths that slice the pairs on the host (empty for ``GEMM``)."""
+    ``offset_bounds``, only for the paths that slice the pairs on the host (empty for ``GEMM``); ``plan``: the
+    :class:`~.plan.ConvPlan` as its ``args()``."""
+    plan = ConvPlan.from_args(plan)
+    algorithm = plan.algorithm
     r = Rulebook(*rulebook)
     weight = weight.contiguous()  # torch.mm reads per-offset slices
     N = features.shape[0]
-    table = _scatter_rows(features, r.slot, N)  # voxel sums, one row per slot
+    table = _scatter_rows(features, r.slot, N, plan)  # voxel sums, one row per slot
     if algorithm == IMPLICIT:
         return _implicit(table, r.nbr, r.rows, weight, flip=False)
     if algorithm == GEMM:
-        return _pair_products(table, r.pair_in, r.pair_out, r, weight, transpose=False, num_rows=N)
+        return _pair_products(table, r.pair_in, r.pair_out, r, weight, transpose=False, num_rows=N, plan=plan)
     pair_out, pair_in = _listed(r, bounds)
-    y = _per_offset_products(_gather_rows(table, pair_in), weight, bounds, transpose=False)
-    return _scatter_rows(y, pair_out, N)
+    y = _per_offset_products(_gather_rows(table, pair_in, plan), weight, bounds, transpose=False)
+    return _scatter_rows(y, pair_out, N, plan)
 
 
 @_subm_conv.register_fake
-def _(features, weight, rulebook, bounds, algorithm):
+def _(features, weight, rulebook, bounds, plan):
     return features.new_empty(features.shape[0], weight.shape[2])
 
 
 @registered_op("stgs::submanifold_conv_backward")
 def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor,
                         rulebook: list[torch.Tensor], bounds: Sequence[int],
-                        algorithm: int) -> tuple[torch.Tensor, torch.Tensor]:
+                        plan: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    plan = ConvPlan.from_args(plan)
+    algorithm = plan.algorithm
     r = Rulebook(*rulebook)
     grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
     weight = weight.contiguous()
     N = features.shape[0]
-    table = _scatter_rows(features, r.slot, N)
+    table = _scatter_rows(features, r.slot, N, plan)
     if algorithm == GEMM:
-        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r, weight, transpose=True, num_rows=N)
-        grad_weight = _pair_weight_grad(table, grad_out, r, weight)
-        return _gather_rows(grad_table, r.slot), grad_weight
+        grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r, weight, transpose=True, num_rows=N,
+                                    plan=plan)
+        grad_weight = _pair_weight_grad(table, grad_out, r, weight, plan)
+        return _gather_rows(grad_table, r.slot, plan), grad_weight
     pair_out, pair_in = _listed(r, bounds)
-    x = _gather_rows(table, pair_in)  # [P, C_in]
-    gy = _gather_rows(grad_out, pair_out)  # [P, C_out]
+    x = _gather_rows(table, pair_in, plan)  # [P, C_in]
+    gy = _gather_rows(grad_out, pair_out, plan)  # [P, C_out]
     if algorithm == IMPLICIT:
-        grad_table = _implicit(_scatter_rows(grad_out, r.slot, N), r.nbr, r.representative,
+        grad_table = _implicit(_scatter_rows(grad_out, r.slot, N, plan), r.nbr, r.representative,
                                weight.transpose(1, 2).contiguous(), flip=True)
         grad_weight = torch.zeros_like(weight)
         _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
                      K.tile_threads(_chunk_count(bounds), weight.shape[1], weight.shape[2]),
                      [x, gy, r.chunks, grad_weight], like=x)
     else:
-        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N)
+        grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N, plan)
         grad_weight = torch.zeros_like(weight)
         for o in range(weight.shape[0]):
             a, b = bounds[o], bounds[o + 1]
             if b > a:
                 torch.mm(x[a:b].t(), gy[a:b], out=grad_weight[o])
-    return _gather_rows(grad_table, r.slot), grad_weight
+    return _gather_rows(grad_table, r.slot, plan), grad_weight
 
 
 @_subm_conv_backward.register_fake
-def _(grad_out, features, weight, rulebook, bounds, algorithm):
+def _(grad_out, features, weight, rulebook, bounds, plan):
     return torch.empty_like(features), torch.empty_like(weight)
 
 
 def _subm_setup(ctx, inputs, output):
-    features, weight, rulebook, bounds, algorithm = inputs
+    features, weight, rulebook, bounds, plan = inputs
     ctx.save_for_backward(features, weight, *rulebook)
-    ctx.bounds, ctx.algorithm = bounds, algorithm
+    ctx.bounds, ctx.plan = bounds, plan
 
 
 def _subm_grad(ctx, grad_out):
     features, weight, *rulebook = ctx.saved_tensors
-    gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.algorithm)
+    gf, gw = _subm_conv_backward(grad_out, features, weight, rulebook, ctx.bounds, ctx.plan)
     return (gf, gw, [None] * len(rulebook),  # rulebook
             None if ctx.bounds else [],  # bounds: torch takes an int list as one input, an empty one as a list
-            None)  # algorithm
+            None)  # plan
 
 
 _subm_conv.register_autograd(_subm_grad, setup_context=_subm_setup)

@@ -4,7 +4,7 @@ The rulebook (``rulebook.gaussian_neighbours``) groups the pairs (output row, in
 each offset's group to a multiple of ``PAIR_TILE`` with -1, so pair tile ``t`` (pairs ``t * PAIR_TILE ...``)
 belongs to one offset, ``tile_offset[t]``. How many tiles there are is read on the device (the rulebook's
 tables are sized for the most pairs its Gaussians could have, so that its build never waits for the GPU), so
-a launch starts a fixed number of blocks (``BLOCKS_PER_SM`` per multiprocessor) and each block loops over
+a launch starts a fixed number of blocks (``ConvPlan.blocks_per_sm`` per multiprocessor) and each block loops over
 work items. For each, a block of ``GEMM_THREADS`` threads
 
 - gathers its tile's input rows (``wp.tile_load_indexed``: a -1 row, or a column past the array, reads 0),
@@ -35,7 +35,6 @@ WEIGHT_GRAD_TILE_K = 64  # input channels of a weight-gradient tile
 WEIGHT_GRAD_PAIRS = 1024  # pairs one weight-gradient block sums before its atomic add
 GEMM_THREADS = 128  # threads of a block (cuBLASDx's thread count on CUDA)
 LAUNCH_BLOCK_DIM = GEMM_THREADS
-BLOCKS_PER_SM = 8  # blocks a launch starts per multiprocessor (each loops over work items)
 
 _TP = wp.constant(PAIR_TILE)
 _TK = wp.constant(CHANNEL_TILE_K)

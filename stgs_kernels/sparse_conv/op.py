@@ -21,6 +21,7 @@ import torch
 
 from .._checks import as_dtype, check_float, compute_dtype, empty_sum
 from . import custom_ops as ops
+from .plan import GEMM, ConvPlan, check_algorithm, plan_conv
 from .rulebook import (
     GaussianNeighbours,
     call_neighbours,
@@ -31,17 +32,10 @@ from .rulebook import (
     rulebook_tensors,
 )
 
-ALGORITHMS = {"implicit": ops.IMPLICIT, "per_offset": ops.PER_OFFSET, "gemm": ops.GEMM}
-
-
-def _check_algorithm(algorithm: Optional[str]) -> None:
-    if algorithm is not None and algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {sorted(ALGORITHMS)} or None (the device's default), "
-                         f"got {algorithm!r}")
-
 
 def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.Tensor,
-                       bias: Optional[torch.Tensor] = None, *, algorithm: Optional[str] = None) -> torch.Tensor:
+                       bias: Optional[torch.Tensor] = None, *, algorithm: Optional[str] = None,
+                       plan: Optional[ConvPlan] = None) -> torch.Tensor:
     """Submanifold sparse 3D convolution over Gaussians.
 
     ``out[i] = sum over offsets o of (sum of the features of the Gaussians in voxel(i) + d_o) @ weight[o]``
@@ -58,17 +52,19 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         algorithm: ``"gemm"`` (default on CUDA: tile GEMMs on gathered pair rows, one launch per product),
             ``"per_offset"`` (default on CPU: torch matmuls per kernel offset) or ``"implicit"`` (one Warp
             kernel over Gaussians and offsets), for testing and benchmarks.
+        plan: a :class:`~stgs_kernels.sparse_conv.ConvPlan` to run the call with (then without ``algorithm``, which
+            it holds); default: :func:`~stgs_kernels.sparse_conv.plan_conv`'s for the device and ``algorithm``.
 
     Returns ``[B, K, C_out]``, differentiable with respect to features, weight and bias.
     """
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
     check_rulebook(neighbours)
-    return _conv(features, neighbours, weight, bias, algorithm)
+    return _conv(features, neighbours, weight, bias, algorithm, plan)
 
 
 def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.Tensor, bias: Optional[torch.Tensor],
-          algorithm: Optional[str]) -> torch.Tensor:
+          algorithm: Optional[str], plan: Optional[ConvPlan] = None) -> torch.Tensor:
     """:func:`submanifold_conv3d` over a rulebook checked (or built in the call) before."""
     check_float("features", features)
     check_float("weight", weight)
@@ -87,20 +83,22 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
     for name, t in (("features", features), ("weight", weight), ("bias", bias)):
         if t is not None and t.device != neighbours.device:
             raise ValueError(f"{name} is on {t.device} but the neighbours are on {neighbours.device}")
-    _check_algorithm(algorithm)
-    if algorithm is None:
-        algo = ops.PER_OFFSET if features.device.type == "cpu" else ops.GEMM
-    else:
-        algo = ALGORITHMS[algorithm]
+    check_algorithm(algorithm)
+    if plan is None:
+        plan = plan_conv(features.device.type, algorithm)
+    elif not isinstance(plan, ConvPlan):
+        raise TypeError(f"plan must be a ConvPlan (stgs_kernels.sparse_conv.plan_conv), got {type(plan).__name__}")
+    elif algorithm is not None:
+        raise ValueError("a call given a plan takes its algorithm from the plan: leave algorithm out")
     dt = compute_dtype(features, weight)
     nb = neighbours
     if B * Kg * C_in * C_out == 0:  # no Gaussian or no channel: every product is a sum over nothing
         out = empty_sum((B, Kg, C_out), dt, features, weight)
     else:
         # the host bounds only for the paths that slice pairs on the host (on CUDA, reading them synchronises)
-        bounds = [] if algo == ops.GEMM else list(nb.offset_bounds)
+        bounds = [] if plan.algorithm == GEMM else list(nb.offset_bounds)
         out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb),
-                             bounds, algo).reshape(B, Kg, C_out)
+                             bounds, plan.args()).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * as_dtype(bias, dt)
     return out
@@ -122,7 +120,7 @@ class SubmanifoldConv3d(torch.nn.Module):
         super().__init__()
         k = check_kernel_size(kernel_size)
         check_grid(grid_size, pc_range)
-        _check_algorithm(algorithm)
+        check_algorithm(algorithm)
         self.algorithm = algorithm
         self.in_channels, self.out_channels, self.kernel_size = int(in_channels), int(out_channels), k
         self.grid_size, self.pc_range = grid_size, tuple(float(v) for v in pc_range)

@@ -9,14 +9,11 @@ takes (the way into calls that do not pass arguments through, such as the ``comp
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
-import threading
 from dataclasses import dataclass
 from typing import Optional
 
 from .. import _cpu_split
-from .._checks import bounded_cache
+from .._plans import Plans, check_flags, check_whole, plan_args
 from ..grid import GridSpec
 from .gather_kernels import gather_block
 
@@ -73,53 +70,29 @@ class SplatPlan:
     row_channels: int
 
     def __post_init__(self):
-        def whole(name, lo, hi):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
-                raise ValueError(f"SplatPlan.{name} must be an integer in [{lo}, {hi}], got {v!r}")
-
-        whole("chunk_size", 1, MAX_CHUNK)
-        whole("scatter_groups", 1, MAX_SCATTER_GROUPS)
-        whole("row_channels", 0, MAX_CHUNK)
+        check_whole(self, "chunk_size", 1, MAX_CHUNK)
+        check_whole(self, "scatter_groups", 1, MAX_SCATTER_GROUPS)
+        check_whole(self, "row_channels", 0, MAX_CHUNK)
         if self.tile not in (0, GATHER_TILE):
             raise ValueError(f"SplatPlan.tile must be 0 (scatter) or {GATHER_TILE} (gather), got {self.tile!r}")
-        whole("max_tiles", 1 if self.tile else 0, 2 ** 31 - 1)
-        for name in ("wide_backward", "fused_feature_grad", "backward_inputs_in_kernel"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"SplatPlan.{name} must be a bool, got {getattr(self, name)!r}")
+        check_whole(self, "max_tiles", 1 if self.tile else 0, 2 ** 31 - 1)
+        check_flags(self, "wide_backward", "fused_feature_grad", "backward_inputs_in_kernel")
 
     def args(self) -> tuple:
         """The plan as the registered ops take it: its fields as ints, in order."""
-        return tuple(int(getattr(self, f.name)) for f in dataclasses.fields(self))
+        return plan_args(self)
 
     @classmethod
     def from_args(cls, args) -> "SplatPlan":
         """The plan of :meth:`args`' ints (made once per distinct tuple)."""
-        key = tuple(int(a) for a in args)
-        return bounded_cache(_FROM_ARGS, key, lambda: cls(*(
-            bool(v) if f.type in ("bool", bool) else v for f, v in zip(dataclasses.fields(cls), key))))
+        return _PLANS.from_args(args)
 
 
-_FROM_ARGS: dict = {}
-_PLANS: dict = {}
-_overrides = threading.local()
-
-
-@contextlib.contextmanager
 def override_plan(**fields):
     """Within the block, every plan :func:`plan_splat` makes on this thread takes ``fields`` (names of
     :class:`SplatPlan`'s attributes) instead of its own choices: ``with override_plan(wide_backward=False): ...``.
     Nested blocks add to the outer ones' fields."""
-    names = {f.name for f in dataclasses.fields(SplatPlan)}
-    unknown = sorted(set(fields) - names)
-    if unknown:
-        raise ValueError(f"override_plan: unknown SplatPlan fields {unknown}; they are {sorted(names)}")
-    outer = getattr(_overrides, "fields", ())
-    _overrides.fields = tuple(sorted({**dict(outer), **fields}.items()))
-    try:
-        yield
-    finally:
-        _overrides.fields = outer
+    return _PLANS.override(**fields)
 
 
 def check_chunk_size(chunk_size) -> None:
@@ -147,23 +120,20 @@ def plan_splat(batch: int, gaussians: int, channels: int, grid: GridSpec, probab
     check_chunk_size(chunk_size)
     check_algorithm(algorithm)
     threads = _cpu_split.cpu_threads() if device_type == "cpu" else 0
-    overrides = getattr(_overrides, "fields", ())
-    key = (int(batch), int(gaussians), int(channels), tuple(grid.shape), bool(probabilistic), device_type,
-           None if chunk_size is None else int(chunk_size), algorithm, threads, overrides)
-    return bounded_cache(_PLANS, key, lambda: _make_plan(*key))
+    return _PLANS.get(int(batch), int(gaussians), int(channels), tuple(grid.shape), bool(probabilistic), device_type,
+                      None if chunk_size is None else int(chunk_size), algorithm, threads)
 
 
-def _make_plan(batch, gaussians, channels, shape, probabilistic, device_type, chunk_size, algorithm, threads,
-               overrides) -> SplatPlan:
+def _make_plan(batch, gaussians, channels, shape, probabilistic, device_type, chunk_size, algorithm,
+               threads) -> SplatPlan:
     cpu = device_type == "cpu"
     tile, max_tiles = forward_tiles(algorithm, device_type, threads, batch * gaussians, shape, batch,
                                     channels + (2 if probabilistic else 0))
-    plan = SplatPlan(
+    return SplatPlan(
         chunk_size=int(chunk_size) if chunk_size is not None else CHUNK_CPU if cpu else CHUNK_CUDA,
         tile=tile, max_tiles=max_tiles,
         scatter_groups=1 if cpu else max(1, min(channels + (2 if probabilistic else 0), MAX_SCATTER_GROUPS)),
         wide_backward=True, fused_feature_grad=cpu, backward_inputs_in_kernel=not cpu, row_channels=0 if cpu else 1)
-    return dataclasses.replace(plan, **dict(overrides)) if overrides else plan
 
 
 def forward_tiles(algorithm: str, device_type: str, threads: int, gaussians: int, shape, batch: int,
@@ -180,6 +150,9 @@ def forward_tiles(algorithm: str, device_type: str, threads: int, gaussians: int
     if tiles * GATHER_TILE ** 3 * gather_blocks(width) >= 2 ** 31 or gaussians * max_tiles >= 2 ** 31:
         return 0, 0
     return GATHER_TILE, max_tiles
+
+
+_PLANS = Plans(SplatPlan, _make_plan)
 
 
 def gather_max_tiles(device_type: str, gaussians: int) -> int:

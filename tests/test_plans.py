@@ -1,5 +1,5 @@
-"""The splat's plans: decided from sizes, device and options alone, once per key; variants chosen by a plan or by
-``override_plan``, never by patching a function."""
+"""The op families' plans: decided from sizes, device and options alone, once per key; variants chosen by a plan
+or by an override block, never by patching a function."""
 
 import dataclasses
 import threading
@@ -100,3 +100,36 @@ def test_a_given_plan_runs_the_call(device, mode, monkeypatch):
         splat_gaussians(*ins, GRID, mode=mode, plan=default.args())
     with pytest.raises(ValueError, match="from the plan"):
         splat_gaussians(*ins, GRID, mode=mode, plan=default, chunk_size=8)
+
+
+def test_conv_plans_per_device_and_a_given_plan_runs_the_call(device):
+    from stgs_kernels import gaussian_neighbours, submanifold_conv3d
+    from stgs_kernels.sparse_conv import ConvPlan, override_conv_plan, plan_conv
+    from stgs_kernels.sparse_conv import plan as CP
+
+    cpu, cuda = plan_conv("cpu"), plan_conv("cuda")
+    assert (cpu.algorithm, cuda.algorithm) == (CP.PER_OFFSET, CP.GEMM)
+    assert (cpu.whole_rows, cuda.whole_rows, cpu.row_products, cuda.row_products) == (True, False, False, True)
+    assert plan_conv("cuda", "implicit").algorithm == CP.IMPLICIT and plan_conv("cpu") is cpu
+    assert ConvPlan.from_args(cuda.args()) == cuda
+    with pytest.raises(ValueError, match="algorithm"):
+        plan_conv("cpu", "fast")
+    with pytest.raises(ValueError, match="blocks_per_sm"):
+        dataclasses.replace(cuda, blocks_per_sm=0)
+    with override_conv_plan(whole_rows=False):
+        assert plan_conv("cpu") == dataclasses.replace(cpu, whole_rows=False)
+    assert plan_conv("cpu") is cpu
+    gen = torch.Generator().manual_seed(4)
+    m = (torch.rand(1, 80, 3, generator=gen) * 3.8 - 1.9).to(device)
+    f = torch.randn(1, 80, 4, generator=gen).to(device)
+    w = torch.randn(27, 4, 6, generator=gen).to(device)
+    nb = gaussian_neighbours(m, 0.5, (-2, -2, -2, 2, 2, 2), 3)
+    want = submanifold_conv3d(f, nb, w)
+    for algorithm in CP.ALGORITHMS:
+        for whole_rows in (False, True):
+            plan = dataclasses.replace(plan_conv(device.type, algorithm), whole_rows=whole_rows)
+            assert_close(submanifold_conv3d(f, nb, w, plan=plan), want, rtol=1e-5, atol=1e-5, what=algorithm)
+    with pytest.raises(TypeError, match="ConvPlan"):
+        submanifold_conv3d(f, nb, w, plan=cpu.args())
+    with pytest.raises(ValueError, match="from the plan"):
+        submanifold_conv3d(f, nb, w, plan=cpu, algorithm="implicit")
