@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import time
-from unittest import mock
 
 import torch
 
@@ -100,8 +99,8 @@ def main():
         lambda *a: sample_multiview(*a, check_cameras=False), ins, device, repeats, warmup=2)
     # the same op with its rows taken as they come (the queries are in random order, as the model's Gaussians
     # are): what query_order's spatial order saves
-    from stgs_kernels.sampling import op
-    with mock.patch.object(op, "ORDER_MIN_ROWS", 1 << 62):
+    from stgs_kernels.sampling import override_sample_plan
+    with override_sample_plan(order_min_rows=1 << 62):
         results["warp, rows unordered"] = bench_impl(sample_multiview, ins, device, repeats, warmup=2)
     # the feature gradient formed the other way than the device's default: scattered with float atomics
     # (default on the CPU) or gathered per pixel from counting-sorted taps (default on CUDA)

@@ -4,14 +4,14 @@
 
 One process per variant (each switch is set before the first call, so kernels and recorded launches see it).
 Variants (``default`` sets nothing):
-  gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (``GATHER_CHUNK``)
+  gather_chunk=N    sorted tap slots per chunk of the sampling's gathered feature gradient (its plan's)
   gather_max_tiles=N  the splat's gathering forward bins Gaussians meeting up to N tiles, whatever K (its plan's
                     ``max_tiles`` instead of ``splat.plan.gather_max_tiles``' bound; larger ones are scattered on top)
   geometry_loop     the sampling backward's geometry kernel looping over each lane's share of a group's channels
                     instead of giving each lane one channel of every group
   point_slices=N    at most N threads (forward) / blocks (backward) per sampling query row instead of one per point
   rows_unordered    the sampling takes its query rows as they come, not in ``query_order``'s spatial order
-                    (``ORDER_MIN_ROWS`` out of reach; ``sample_multiview``, the ``daf_proj`` row)
+                    (its plan's ``order_min_rows`` out of reach; ``sample_multiview``, the ``daf_proj`` row)
   splat_two_pass    the splat backward without ``splat/backward_kernels.py``'s one pass: on CUDA in two passes
                     (geometry, then the feature gradient), on the CPU the geometry kernel adding the feature
                     gradient per voxel
@@ -59,6 +59,12 @@ def _splat_plan(**fields):
     return _entered(override_plan(**fields))
 
 
+def _sample_override(**fields):
+    from stgs_kernels.sampling import override_sample_plan
+
+    return override_sample_plan(**fields)
+
+
 def _conv_override(**fields):
     from stgs_kernels.sparse_conv import override_conv_plan
 
@@ -71,29 +77,15 @@ def apply(variant: str):
     if name == "default":
         return lambda: None
     if name == "gather_chunk":
-        from stgs_kernels.sampling import feature_grad_kernels as FK
-
-        old, FK.GATHER_CHUNK = FK.GATHER_CHUNK, _int_arg(name, value)
-        return lambda: setattr(FK, "GATHER_CHUNK", old)
+        return _entered(_sample_override(gather_chunk=_int_arg(name, value)))
     if name == "gather_max_tiles":
         return _splat_plan(max_tiles=_int_arg(name, value))
     if name == "geometry_loop":
-        from stgs_kernels.sampling import custom_ops as SO
-
-        old = SO._lane_channels
-        SO._lane_channels = lambda t, group_size: False
-        return lambda: setattr(SO, "_lane_channels", old)
+        return _entered(_sample_override(lane_channels=False))
     if name == "point_slices":
-        from stgs_kernels.sampling import custom_ops as SO
-
-        n, old = _int_arg(name, value), SO._point_slices
-        SO._point_slices = lambda t, points, rows, threads: min(n, old(t, points, rows, threads))
-        return lambda: setattr(SO, "_point_slices", old)
+        return _entered(_sample_override(point_slices=_int_arg(name, value)))
     if name == "rows_unordered":
-        from stgs_kernels.sampling import op as SP
-
-        old, SP.ORDER_MIN_ROWS = SP.ORDER_MIN_ROWS, 1 << 62
-        return lambda: setattr(SP, "ORDER_MIN_ROWS", old)
+        return _entered(_sample_override(order_min_rows=1 << 62))
     if name == "splat_two_pass":
         return _splat_plan(wide_backward=False)
     if name == "splat_chunk":
@@ -109,17 +101,9 @@ def apply(variant: str):
     if name == "finish_per_voxel":
         return _splat_plan(row_channels=0)
     if name == "strided_forward":
-        from stgs_kernels.sampling import custom_ops as SO
-
-        old = SO._vector_channels
-        SO._vector_channels = lambda t, channels, group_size: False
-        return lambda: setattr(SO, "_vector_channels", old)
+        return _entered(_sample_override(vector_forward=False))
     if name == "strided_feature_grad":
-        from stgs_kernels.sampling import custom_ops as SO
-
-        old = SO._vector_feature_grad
-        SO._vector_feature_grad = lambda grad_out, channels, group_size: False
-        return lambda: setattr(SO, "_vector_feature_grad", old)
+        return _entered(_sample_override(vector_feature_grad=False))
     if name == "gemm_blocks_per_sm":
         return _entered(_conv_override(blocks_per_sm=_int_arg(name, value)))
     if name == "gemm_tiles":

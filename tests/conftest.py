@@ -50,3 +50,12 @@ def conv_plan_variant():
     from stgs_kernels.sparse_conv import override_conv_plan
 
     yield from _variants(override_conv_plan)
+
+
+@pytest.fixture
+def sample_plan_variant():
+    """``sample_plan_variant(**fields)``: the same for the sampling's ``SamplePlan``
+    (``stgs_kernels.sampling.override_sample_plan``)."""
+    from stgs_kernels.sampling import override_sample_plan
+
+    yield from _variants(override_sample_plan)

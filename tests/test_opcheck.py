@@ -18,7 +18,6 @@ from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
 from stgs_kernels.sampling import custom_ops as sampling_ops
-from stgs_kernels.sampling import op as sampling_op
 from stgs_kernels.sparse_conv import custom_ops as conv_ops
 from stgs_kernels.splat import custom_ops as splat_ops
 from stgs_kernels.testing import surround_lidar2img
@@ -94,9 +93,11 @@ def _record(monkeypatch, device) -> dict:
                 calls.setdefault(_name, []).append(args)
                 return _real(*args, **kwargs)
             monkeypatch.setattr(module, name, spy)
-    monkeypatch.setattr(sampling_op, "ORDER_MIN_ROWS", 1)  # the small calls below order their rows too
-    for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls):
-        run(device)
+    from stgs_kernels.sampling import override_sample_plan
+
+    with override_sample_plan(order_min_rows=1):  # the small calls below order their rows too
+        for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls):
+            run(device)
     return calls
 
 

@@ -133,3 +133,33 @@ def test_conv_plans_per_device_and_a_given_plan_runs_the_call(device):
         submanifold_conv3d(f, nb, w, plan=cpu.args())
     with pytest.raises(ValueError, match="from the plan"):
         submanifold_conv3d(f, nb, w, plan=cpu, algorithm="implicit")
+
+
+def test_sample_plans_per_device_and_a_given_plan_runs_the_call(device):
+    from stgs_kernels import sample_multiview
+    from stgs_kernels.sampling import SamplePlan, override_sample_plan, plan_sample
+    from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
+
+    cpu, cuda = plan_sample("cpu"), plan_sample("cuda")
+    fields = ("block_forward", "point_slices", "serial_backward", "gather_feature_grad")
+    assert [getattr(cpu, f) for f in fields] == [True, 1, True, False]
+    assert [getattr(cuda, f) for f in fields] == [False, 0, False, True]
+    assert plan_sample("cpu", "gather").gather_feature_grad and not plan_sample("cuda", "scatter").gather_feature_grad
+    assert SamplePlan.from_args(cuda.args()) == cuda and plan_sample("cpu") is cpu
+    with pytest.raises(ValueError, match="feature_grad"):
+        plan_sample("cpu", "fast")
+    with override_sample_plan(order_min_rows=1):
+        assert plan_sample("cpu") == dataclasses.replace(cpu, order_min_rows=1)
+    assert plan_sample("cpu") is cpu
+    gen = torch.Generator().manual_seed(6)
+    levels = [t.float().to(device) for t in random_levels(1, 2, 8, [(8, 12), (4, 6)], generator=gen)]
+    pts = random_points(1, 40, 3, extent=6.0, generator=gen).float().to(device)
+    cams = surround_lidar2img(1, 2, (32, 48)).float().to(device)
+    w = torch.rand(1, 40, 3, 2, 2, 2, generator=gen).to(device)
+    want = sample_multiview(levels, pts, cams, (32, 48), w)
+    variant = dataclasses.replace(plan_sample(device.type), order_min_rows=1, gather_feature_grad=True)
+    assert_close(sample_multiview(levels, pts, cams, (32, 48), w, plan=variant), want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(TypeError, match="SamplePlan"):
+        sample_multiview(levels, pts, cams, (32, 48), w, plan=cpu.args())
+    with pytest.raises(ValueError, match="from the plan"):
+        sample_multiview(levels, pts, cams, (32, 48), w, plan=cpu, feature_grad="gather")

@@ -126,22 +126,10 @@ def test_only_the_gradients_asked_for(device, which):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=f"{which} grad {i}")
 
 
-def gpu_forward_layout(vector: bool):
-    """A stand-in for ``custom_ops._channel_layout`` giving the GPU's forward layout on the CPU: 4-vectors where
-    ``vector`` and C and the groups allow, else 4 channels strided by ceil(C / 4)."""
-    from stgs_kernels.sampling import kernels as K
-
-    def layout(t, c, group_size):
-        if vector and c % 4 == 0 and group_size % 4 == 0:
-            return K.sample_forward_vector_kernel, 4, c // 4
-        return K.sample_forward_kernel, 4, (c + 3) // 4
-    return layout
-
-
 @pytest.mark.parametrize("vector", [True, False])
 @pytest.mark.parametrize("sliced", [True, False])
 @pytest.mark.parametrize("C,G", [(8, 2), (12, 3), (5, 1), (3, 3), (1, 1), (128, 4), (130, 2), (48, 16), (64, 2)])
-def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector):
+def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector, sample_plan_variant):
     # the CUDA layouts run by the CPU backend, so that every CI run checks their indexing: the forward's
     # 4 channels a thread, strided by ceil(C / 4) (clamped copies never written) or as 4-vectors (where C and
     # C / G are multiples of 4: (8, 2), (128, 4), (64, 2)), and the backward's block of 32 lanes per query
@@ -153,9 +141,8 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector):
 
     from stgs_kernels.sampling import custom_ops
 
-    monkeypatch.setattr(custom_ops, "_channel_layout", gpu_forward_layout(vector))
-    monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p if sliced else 1)
-    monkeypatch.setattr(custom_ops, "_serial_backward", lambda t: False)
+    sample_plan_variant(block_forward=False, vector_forward=vector, point_slices=0 if sliced else 1,
+                        serial_backward=False)
     monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     assert custom_ops.BACKWARD_LANES == 32
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, C, G, "cpu", seed=22)
@@ -175,10 +162,14 @@ def test_gpu_channel_layout_on_the_cpu(monkeypatch, C, G, sliced, vector):
 
 
 def test_point_slices_stay_within_int32():
+    import dataclasses
+
+    from stgs_kernels.sampling import plan_sample
     from stgs_kernels.sampling.custom_ops import _point_slices
 
-    gpu = torch.empty(0, device="meta")  # any device but the CPU takes the GPU's layout
-    assert _point_slices(torch.empty(0), 13, 25_600, 32) == 1  # the CPU walks a row's points in one thread
+    gpu = plan_sample("cuda")
+    assert _point_slices(plan_sample("cpu"), 13, 25_600, 32) == 1  # the CPU walks a row's points in one thread
+    assert _point_slices(dataclasses.replace(gpu, point_slices=4), 13, 25_600, 32) == 4
     assert _point_slices(gpu, 13, 25_600, 32) == 13
     assert _point_slices(gpu, 13, 2 ** 31 // (13 * 32), 32) == 13
     assert _point_slices(gpu, 13, 2 ** 31 // (13 * 32) + 1, 32) == 1
@@ -220,7 +211,7 @@ def test_query_keys_match_the_reference(device, B, Q, dtype):
 
 @pytest.mark.parametrize("gpu_layout", [False, "strided", "vector"])
 @pytest.mark.parametrize("B,Q,P,N,C,G", [(2, 40, 3, 4, 8, 2), (1, 200, 2, 6, 12, 3), (3, 17, 1, 2, 5, 1)])
-def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout):
+def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_layout, sample_plan_variant):
     # the kernels take the rows in query_order's order: every row must still be computed once, with its
     # own batch's cameras and features, forward and every gradient (NaN points included); on the CPU also in
     # the GPU's layout (a thread and a block per point of a row, see test_gpu_channel_layout_on_the_cpu)
@@ -231,16 +222,13 @@ def test_rows_taken_in_spatial_order(monkeypatch, device, B, Q, P, N, C, G, gpu_
             pytest.skip("the GPU's layout is the default there")
         import warp as wp
 
-        from stgs_kernels.sampling import custom_ops
-
-        monkeypatch.setattr(custom_ops, "_channel_layout", gpu_forward_layout(gpu_layout == "vector"))
-        monkeypatch.setattr(custom_ops, "_point_slices", lambda t, p, *size: p)
+        sample_plan_variant(block_forward=False, vector_forward=gpu_layout == "vector", point_slices=0)
         monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-    monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+    sample_plan_variant(order_min_rows=1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, seed=24)
     with torch.no_grad():
         pts[0, 3] = float("nan")
-    assert op.query_order(pts).numel() == B * Q
+    assert op.query_order(pts, 1).numel() == B * Q
     out = sample_multiview(levels, pts, cams, IMG, w)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(6))
     grads = list(torch.autograd.grad(out, [pts, w, *levels], go.to(out)))
@@ -401,13 +389,12 @@ def test_poisoned_output_is_overwritten(device):
 
 
 @pytest.mark.parametrize("ordered", [False, True])
-def test_poisoned_gradient_buffers_are_overwritten(monkeypatch, device, ordered):
+def test_poisoned_gradient_buffers_are_overwritten(monkeypatch, device, ordered, sample_plan_variant):
     # the backward kernel writes every element of the point and weight gradients itself (they are allocated
     # uninitialised): poison them, with invisible samples and NaN points among the inputs
-    from stgs_kernels.sampling import op
 
     if ordered:
-        monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+        sample_plan_variant(order_min_rows=1)
     levels, pts, cams, w = make_inputs(2, 30, 3, 4, 8, 2, device, seed=25)
     with torch.no_grad():
         pts[1, 2] = float("nan")
@@ -520,8 +507,11 @@ def test_torch_compile_and_opcheck(device):
             cams.reshape(N, 16), flat.new_empty(0, 2), w.detach().reshape(B * Q * P * N, -1),
             torch.randperm(B * Q).to(device=flat.device, dtype=torch.int32), Q, P, N, 2,
             [float(IMG[0]), float(IMG[1])], 1e-5)
+    from stgs_kernels.sampling import plan_sample
+
     for feature_grad in ("scatter", "gather"):
-        torch.library.opcheck(torch.ops.stgs.sample_forward.default, (*args, feature_grad))
+        plan = plan_sample(device.type, feature_grad).args()
+        torch.library.opcheck(torch.ops.stgs.sample_forward.default, (*args, plan))
     torch.library.opcheck(torch.ops.stgs.project_points.default,
                           (pts.detach().reshape(-1, 3), cams.reshape(N, 16), N, [32.0, 48.0], 1e-5))
 
@@ -615,15 +605,14 @@ def test_inputs_on_two_devices_are_named(device, moved):
     (1, 40, 2, 3, 130, 2, SHAPES, True),
 ])
 @pytest.mark.parametrize("mode", ["scatter", "gather"])
-def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, shapes, ordered):
+def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, shapes, ordered, sample_plan_variant):
     # both ways of forming the feature gradient on every device ("auto" takes one per device): scattered with
     # float atomics, or summed per pixel from sorted tap entries; every element written (the buffer is
     # poisoned), NaN points and invisible samples among the inputs, rows in given and in spatial order; the
     # other gradients unchanged
-    from stgs_kernels.sampling import op
 
     if ordered:
-        monkeypatch.setattr(op, "ORDER_MIN_ROWS", 1)
+        sample_plan_variant(order_min_rows=1)
     levels, pts, cams, w = make_inputs(B, Q, P, N, C, G, device, shapes=shapes, seed=31)
     with torch.no_grad():
         pts[0, 0, 0] = float("nan")
@@ -644,17 +633,14 @@ def test_feature_gradient_modes(monkeypatch, device, mode, B, Q, P, N, C, G, sha
 
 
 @pytest.mark.parametrize("C,G", [(6, 6), (8, 2), (64, 2), (130, 2)])
-def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G):
+def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G, sample_plan_variant):
     # the geometry backward with a lane per channel of each group (groups of at most 32 channels on the GPU;
     # on the CPU's single lane only groups of one channel, forced on here) against the reference, and the
     # kernel each setting picks: every other case walks the lane's chunk of channels
     from stgs_kernels import _warp
     from stgs_kernels.sampling import backward_kernels as BK
-    from stgs_kernels.sampling import custom_ops as SO
-
-    if device.type == "cpu":
-        monkeypatch.setattr(SO, "_lane_channels", lambda t, group_size: group_size == 1)
-        monkeypatch.setattr(SO, "_serial_backward", lambda t: False)  # the GPU's tiled kernels
+    if device.type == "cpu":  # the GPU's tiled kernels
+        sample_plan_variant(lane_channels=C // G == 1, serial_backward=False)
     lane = C // G == 1 if device.type == "cpu" else C // G <= 32
     levels, pts, cams, w = make_inputs(2, 25, 3, 3, C, G, device, seed=41)
     used = []
@@ -675,18 +661,16 @@ def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G):
 @pytest.mark.parametrize("chunk", [1, 3, 64, 100_000])
 @pytest.mark.parametrize("C,shapes", [(130, [(1, 1), (3, 2)]), (6, [(6, 9), (1, 1)]), (136, [(1, 1), (3, 2)]),
                                       (8, [(6, 9), (1, 1)])])
-def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes):
+def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes, sample_plan_variant):
     # the gathered feature gradient walks the sorted taps in chunks: pixels whose run spans chunks (a 1x1 level
     # holds every visible sample's taps) are added into, the others stored; one slot per chunk, a chunk
     # boundary inside nearly every run, and one chunk for all taps must all give the reference's sums, in
     # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels); with C and C / G multiples
     # of 4 (136, 8) in the 4-vector kernel, on the CPU too
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import custom_ops as SO
     from stgs_kernels.sampling import feature_grad_kernels as FK
 
-    monkeypatch.setattr(FK, "GATHER_CHUNK", chunk)
-    monkeypatch.setattr(SO, "_vector_feature_grad", lambda g, c, group: c % 4 == 0 and group % 4 == 0)
+    sample_plan_variant(gather_chunk=chunk, vector_feature_grad=True)
     used = []
     real = _warp.concrete_kernel
     monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
@@ -704,17 +688,15 @@ def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes)
 
 
 @pytest.mark.parametrize("mode", ["scatter", "gather", "vectors"])
-def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode):
+def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode, sample_plan_variant):
     # float64 gradcheck of each feature gradient; "vectors": the gathered one and the forward in the GPU's
     # 4-vector kernels (8 channels in 2 groups allow them), on the CPU too
     from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
-    from stgs_kernels.sampling import custom_ops as SO
     from stgs_kernels.sampling import op
 
     if mode == "vectors":
         mode = "gather"
-        monkeypatch.setattr(SO, "_vector_feature_grad", lambda g, c, group: True)
-        monkeypatch.setattr(SO, "_channel_layout", gpu_forward_layout(True))
+        sample_plan_variant(vector_feature_grad=True, block_forward=False, vector_forward=True)
     levels, pts, cams, w = make_inputs(1, 3, 2, 3, 8, 2, device, shapes=[(4, 6), (2, 3)], dtype=torch.float64,
                                        extent=6.0, seed=1)
     def fn(p, weights, l0, l1):

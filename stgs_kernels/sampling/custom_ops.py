@@ -21,37 +21,32 @@ from . import feature_grad_kernels as FK
 from . import kernels as K
 from . import order_kernels as OK
 from . import projection_kernels as PK
+from .plan import SamplePlan
 
 _dense = _warp.dense
 _scalar = _warp.scalar
 
 
 def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
-    """Whether the GPU's forward reads the features as 4-vectors (``sample_forward_vector_kernel``): float32 /
-    float64 features with contiguous channels, C and the groups' sizes multiples of 4. The rows need not be
-    16-byte aligned (a view sliced out of a wider tensor): Warp 1.20's CUDA array loads check each address and
-    read a misaligned 4-vector as 4 scalars (1.19 reads every 4-vector so), so alignment only decides the speed."""
-    return (t.device.type == "cuda" and t.dtype in (torch.float32, torch.float64) and channels % 4 == 0
-            and group_size % 4 == 0 and t.stride(-1) == 1)
+    """Whether ``t`` may be read as 4-vectors of neighbouring channels: float32 / float64 with contiguous
+    channels, C and the groups' sizes multiples of 4. The rows need not be 16-byte aligned (a view sliced out of
+    a wider tensor): Warp 1.20's CUDA array loads check each address and read a misaligned 4-vector as 4 scalars
+    (1.19 reads every 4-vector so), so alignment only decides the speed."""
+    return (t.dtype in (torch.float32, torch.float64) and channels % 4 == 0 and group_size % 4 == 0
+            and t.stride(-1) == 1)
 
 
-def _vector_feature_grad(grad_out: torch.Tensor, channels: int, group_size: int) -> bool:
-    """Whether the gathered feature gradient reads ``grad_out`` and writes the gradient as 4-vectors
-    (``feature_grad_gather_vector_kernel``): where :func:`_vector_channels` would read ``grad_out`` so."""
-    return _vector_channels(grad_out, channels, group_size)
-
-
-def _channel_layout(t: torch.Tensor, channels: int, group_size: int) -> tuple:
+def _channel_layout(t: torch.Tensor, channels: int, group_size: int, plan: SamplePlan) -> tuple:
     """(forward kernel, channels per thread, threads per query row).
 
-    GPU: ``sample_forward_vector_kernel`` where :func:`_vector_channels` allows (a thread per 4 neighbouring
-    channels, one 16-byte load per tap), else ``sample_forward_kernel``, 4 channels a thread, strided by
-    ceil(C / 4); both sum in registers, and each projection serves 4 channels. Serial CPU:
-    ``sample_forward_block_kernel``, all channels in one thread, so that projection and taps are computed once
-    per sample."""
-    if t.device.type == "cpu":
+    ``plan.block_forward`` (the serial CPU's): ``sample_forward_block_kernel``, all channels in one thread, so
+    that projection and taps are computed once per sample. Otherwise ``sample_forward_vector_kernel`` where
+    ``plan.vector_forward`` and :func:`_vector_channels` allow (a thread per 4 neighbouring channels, one 16-byte
+    load per tap), else ``sample_forward_kernel``, 4 channels a thread, strided by ceil(C / 4); both sum in
+    registers, and each projection serves 4 channels."""
+    if plan.block_forward:
         return K.sample_forward_block_kernel, channels, 1
-    if _vector_channels(t, channels, group_size):
+    if plan.vector_forward and _vector_channels(t, channels, group_size):
         return K.sample_forward_vector_kernel, 4, channels // 4
     return K.sample_forward_kernel, 4, (channels + 3) // 4
 
@@ -59,49 +54,30 @@ def _channel_layout(t: torch.Tensor, channels: int, group_size: int) -> tuple:
 BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
 
 
-def _lane_channels(t: torch.Tensor, group_size: int) -> bool:
-    """Whether the geometry backward gives each lane one channel of every group (groups of at most a block's
-    lanes, on the GPU; the serial CPU's single lane walks every channel)."""
-    return t.device.type == "cuda" and group_size <= BACKWARD_LANES
-
-
-def _serial_backward(t: torch.Tensor) -> bool:
-    """Whether the backward runs the untiled one-lane kernels (the CPU's, whose launches are split across cores;
-    the tests also run the GPU's tiled ones on the CPU)."""
-    return t.device.type == "cpu"
-
-
-def _backward_kernel(feats: torch.Tensor, scatter: bool, group_size: int):
+def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
     """The backward kernel: with the feature-gradient scatter, or (the feature gradient gathered, or not
-    needed) the geometry alone, a lane per channel of each group where :func:`_lane_channels` says so; the
-    untiled one-lane kernels where :func:`_serial_backward` says so."""
-    if _serial_backward(feats):
+    needed) the geometry alone, a lane per channel of each group where ``plan.lane_channels`` says so and the
+    groups fit a block's lanes; the untiled one-lane kernels with ``plan.serial_backward``."""
+    if plan.serial_backward:
         return BK.sample_backward_serial_kernel if scatter else BK.sample_geometry_backward_serial_kernel
     if scatter:
         return BK.sample_backward_kernel
-    if _lane_channels(feats, group_size):
+    if plan.lane_channels and group_size <= BACKWARD_LANES:
         return BK.sample_geometry_lane_backward_kernel
     return BK.sample_geometry_backward_kernel
 
 
-def _point_slices(t: torch.Tensor, points_per_query: int, rows: int, threads_per_slice: int) -> int:
-    """Threads (forward) and blocks (backward) per query row: one per point on the GPU, where a row's walk over
-    all its points and cameras is long and the rows alone are too few to keep the GPU busy (the forward then adds
-    the points' sums atomically); one on the serial CPU (its forward layout stores, never adds), and wherever the
-    thread count would leave int32."""
-    if t.device.type == "cpu" or rows * points_per_query * threads_per_slice >= 2 ** 31:
+def _point_slices(plan: SamplePlan, points_per_query: int, rows: int, threads_per_slice: int) -> int:
+    """Threads (forward) and blocks (backward) per query row: ``plan.point_slices`` at most (0: one per point;
+    the forward then adds the points' sums atomically), and one wherever the thread count would leave int32."""
+    if plan.point_slices == 1 or rows * points_per_query * threads_per_slice >= 2 ** 31:
         return 1
-    return max(1, int(points_per_query))
-
-
-def _gathers_feature_grad(feats: torch.Tensor, feature_grad: str) -> bool:
-    if feature_grad == "auto":
-        feature_grad = "scatter" if feats.device.type == "cpu" else "gather"
-    return feature_grad == "gather" and feats.numel() > 0
+    return max(1, min(int(points_per_query), plan.point_slices or int(points_per_query)))
 
 
 def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights, num_queries: int,
-                           points_per_query: int, num_cams: int, num_groups: int, image_size, depth_eps: float):
+                           points_per_query: int, num_cams: int, num_groups: int, image_size, depth_eps: float,
+                           plan: SamplePlan):
     """dL/dfeats ``[B * N, S, C]`` with one integer atomic per tap instead of one float atomic per tap and
     channel (see ``feature_grad_kernels``): taps counted per pixel, sorted into per-pixel runs, summed in
     chunks of the sorted taps. No sync; the run buffers are sized for every tap of every sample (12 bytes each
@@ -132,8 +108,8 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     # zeroed: pixels no tap touches keep 0, runs spanning chunks are added into; contiguous, as the kernels
     # write a pixel's channels side by side
     grad_feats = torch.zeros(feats.shape, dtype=dt, device=dev)
-    chunk = FK.GATHER_CHUNK
-    if _vector_feature_grad(grad_out, C, C // max(1, num_groups)):
+    chunk = plan.gather_chunk
+    if plan.vector_feature_grad and _vector_channels(grad_out, C, C // max(1, num_groups)):
         kernel, per_chunk = FK.feature_grad_gather_vector_kernel, C // 4
     else:
         kernel, per_chunk = FK.feature_grad_gather_kernel, (C + 3) // 4
@@ -173,17 +149,18 @@ def _sample_forward(
     num_groups: int,
     image_size: Sequence[float],
     depth_eps: float,
-    feature_grad: str,
+    plan: Sequence[int],
 ) -> torch.Tensor:
     """feats [B*N, S, C], shapes [L, 2] int32, start [L] int32, points [R, 3], cams [B*N, 16], locs [R*N, 2],
     weights [R*N, L*G], order [B*Q] int32 (a permutation of the rows, or empty) -> out [B*Q, C]
-    (B*Q = R / points_per_query)."""
+    (B*Q = R / points_per_query); ``plan``: the :class:`~.plan.SamplePlan` as its ``args()``."""
+    plan = SamplePlan.from_args(plan)
     C = feats.shape[-1]
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
-    kernel, cpt, per_row = _channel_layout(feats, C, C // max(1, num_groups))
+    kernel, cpt, per_row = _channel_layout(feats, C, C // max(1, num_groups), plan)
     gpu_layout = kernel is not K.sample_forward_block_kernel
-    slices = _point_slices(feats, points_per_query, rows, per_row) if gpu_layout else 1
+    slices = _point_slices(plan, points_per_query, rows, per_row) if gpu_layout else 1
     # with several slices per row the kernel adds into out; otherwise it stores every element
     out = feats.new_zeros(rows, C, dtype=dt) if slices > 1 else feats.new_empty(rows, C, dtype=dt)
     if rows > 0:
@@ -204,7 +181,7 @@ def _sample_forward(
 
 @_sample_forward.register_fake
 def _(feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query, num_cams,
-      num_groups, image_size, depth_eps, feature_grad):
+      num_groups, image_size, depth_eps, plan):
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     return feats.new_empty(rows, feats.shape[-1], dtype=weights.dtype)
 
@@ -227,7 +204,7 @@ def _sample_backward(
     num_groups: int,
     image_size: Sequence[float],
     depth_eps: float,
-    feature_grad: str,
+    plan: Sequence[int],
     need_feats: bool,
     need_geometry: bool,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -240,19 +217,20 @@ def _sample_backward(
     # gradients is written by the kernel, the feature gradient is added to
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16, their gradient is
     # summed in dt and rounded to feats' dtype at the end
-    scatter = need_feats and not _gathers_feature_grad(feats, feature_grad)
+    plan = SamplePlan.from_args(plan)
+    scatter = need_feats and not (plan.gather_feature_grad and feats.numel() > 0)
     if need_feats and not scatter:
         grad_feats = _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, locs, weights,
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
-                                            depth_eps)
+                                            depth_eps, plan)
     else:
         grad_feats = torch.zeros_like(feats, dtype=dt) if scatter else feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
     if rows > 0 and (scatter or need_geometry):
-        kernel = _backward_kernel(feats, scatter, C // max(1, num_groups))
-        slices = _point_slices(feats, points_per_query, rows, BACKWARD_LANES)
-        serial = _serial_backward(feats)
+        kernel = _backward_kernel(plan, scatter, C // max(1, num_groups))
+        slices = _point_slices(plan, points_per_query, rows, BACKWARD_LANES)
+        serial = plan.serial_backward
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
             rows * slices,
@@ -274,7 +252,7 @@ def _sample_backward(
 
 @_sample_backward.register_fake
 def _(grad_out, feats, shapes, start, mode, points, cams, locs, weights, order, num_queries, points_per_query,
-      num_cams, num_groups, image_size, depth_eps, feature_grad, need_feats, need_geometry):
+      num_cams, num_groups, image_size, depth_eps, plan, need_feats, need_geometry):
     return ((torch.empty_like(feats) if need_feats else feats.new_empty(0, 0, 0)),
             *_geometry_grads(points, locs, weights, need_geometry, mode))
 
@@ -296,7 +274,7 @@ def _sample_grad(ctx, grad_out):
         gf = None
     if not need_geometry:
         gp = gl = gw = None
-    no_grad_rest = [None] * len(ctx.rest)  # num_queries ... feature_grad
+    no_grad_rest = [None] * len(ctx.rest)  # num_queries ... plan
     return (gf, None,  # shapes
             None,  # start
             None,  # mode

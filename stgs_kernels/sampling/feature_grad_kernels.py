@@ -33,9 +33,6 @@ import warp as wp
 from .._overloads import SCALARS, register
 from .kernels import bilinear_taps, locate
 
-# slots of the sorted taps per chunk of ``feature_grad_gather_kernel``
-GATHER_CHUNK = 64
-
 
 @wp.kernel(enable_backward=False)
 def tap_runs_kernel(

@@ -18,39 +18,36 @@ from .. import _warp
 from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from . import custom_ops as ops
-
-# how the backward forms the feature gradient: "scatter" (one float atomic per sample, level, tap and channel,
-# in the backward kernel) or "gather" (taps counting-sorted by pixel with one integer atomic each, then summed
-# per pixel and channel in chunks of the sorted taps: one write per pixel and chunk, feature_grad_kernels.py).
-# Same sums, up to float summation order.
-# "auto": gather on CUDA, where float atomics on the same pixels serialise; scatter on the serial CPU, where
-# atomics cost nothing and the sort is extra work.
-FEATURE_GRADS = ("auto", "scatter", "gather")
+from .plan import ORDER_MIN_ROWS, SamplePlan, check_feature_grad, plan_sample
 
 
-def _check_feature_grad(feature_grad) -> str:
-    if feature_grad not in FEATURE_GRADS:
-        raise ValueError(f"feature_grad must be one of {FEATURE_GRADS}, got {feature_grad!r}")
-    return feature_grad
+def _plan_of(plan: Optional[SamplePlan], device: torch.device, feature_grad: str) -> SamplePlan:
+    """The call's plan: ``plan`` as given (then ``feature_grad`` must be left at ``"auto"``: the plan holds it),
+    or :func:`~.plan.plan_sample`'s for the device and ``feature_grad``."""
+    check_feature_grad(feature_grad)
+    if plan is None:
+        return plan_sample(device.type, feature_grad)
+    if not isinstance(plan, SamplePlan):
+        raise TypeError(f"plan must be a SamplePlan (stgs_kernels.sampling.plan_sample), got {type(plan).__name__}")
+    if feature_grad != "auto":
+        raise ValueError("a call given a plan takes its feature_grad from the plan: leave feature_grad out")
+    return plan
 
 
 # ----------------------------------------------------------------------------------------------------
 # the order in which the kernels take the query rows
 
-# below this many query rows the kernels take them as they come (sorting would cost more than it saves)
-ORDER_MIN_ROWS = 1024
 
-
-def query_order(points: torch.Tensor) -> torch.Tensor:
+def query_order(points: torch.Tensor, min_rows: int = ORDER_MIN_ROWS) -> torch.Tensor:
     """``points [B, Q, P, 3]`` -> int32 ``[B * Q]``: the query rows sorted by batch, then along a 3D Z-order
     curve of the queries' mean points (1,024 cells a side over the batch's bounding box); empty below
-    :data:`ORDER_MIN_ROWS` rows. The kernels take rows in this order, so that the rows one block and its
-    neighbours walk lie close together and read neighbouring pixels: queries come in random order (the
+    ``min_rows`` rows (a plan's ``order_min_rows``). The kernels take rows in this order, so that the rows one
+    block and its neighbours walk lie close together and read neighbouring pixels: queries come in random order (the
     model's Gaussians do), and without it almost every tap misses the caches. It changes which thread
     computes a row, not the result (up to float summation order in the feature gradient). No sync: the keys
     are one kernel (``stgs::query_keys``), then one sort."""
     B, Q, P, _ = points.shape
-    if B * Q < ORDER_MIN_ROWS or P == 0:
+    if B * Q < min_rows or P == 0:
         return torch.empty(0, dtype=torch.int32, device=points.device)
     dt = compute_dtype(points)
     c = torch.nan_to_num(as_dtype(points.detach(), dt).mean(2), nan=0.0, posinf=0.0, neginf=0.0)  # [B, Q, 3]
@@ -284,6 +281,7 @@ def sample_multiview(
     depth_eps: float = DEPTH_EPS,
     check_cameras: bool = True,
     feature_grad: str = "auto",
+    plan: Optional[SamplePlan] = None,
 ) -> torch.Tensor:
     """Lift multi-camera multi-scale image features onto 3D query points (projection fused in).
 
@@ -307,6 +305,9 @@ def sample_multiview(
         feature_grad: how the backward forms the features' gradient: ``"scatter"`` (float atomics per tap and
             channel), ``"gather"`` (taps sorted by pixel, then summed per pixel and channel) or ``"auto"``
             (gather on CUDA, scatter on the CPU). The same sums up to float summation order.
+        plan: a :class:`~stgs_kernels.sampling.SamplePlan` to run the call with (then without ``feature_grad``,
+            which it holds); default: :func:`~stgs_kernels.sampling.plan_sample`'s for the device and
+            ``feature_grad``.
 
     Sampling is bilinear with align_corners=False (pixel centres at +0.5) and zeros outside a level, as
     ``grid_sample``. Visibility is :func:`project_points`'s. Points behind every camera, outside every
@@ -322,7 +323,7 @@ def sample_multiview(
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
     H, W = _check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
-    _check_feature_grad(feature_grad)
+    plan = _plan_of(plan, points.device, feature_grad)
     if tuple(flat.shape[:2]) != (B, N):
         raise ValueError(f"features have (B, N) = {tuple(flat.shape[:2])} but points/lidar2img give {(B, N)}")
     if flat.device != points.device:
@@ -335,8 +336,8 @@ def sample_multiview(
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_PROJECT,
         as_dtype(points, dt).reshape(B * Q * P, 3), as_dtype(lidar2img.detach(), dt).reshape(B * N, 16),
-        flat.new_empty(0, 2, dtype=dt), as_dtype(weights, dt).reshape(B * Q * P * N, L * G), query_order(points),
-        Q, P, N, G, [float(H), float(W)], float(depth_eps), feature_grad,
+        flat.new_empty(0, 2, dtype=dt), as_dtype(weights, dt).reshape(B * Q * P * N, L * G),
+        query_order(points, plan.order_min_rows), Q, P, N, G, [float(H), float(W)], float(depth_eps), plan.args(),
     )
     return out.reshape(B, Q, C)
 
@@ -349,13 +350,14 @@ def sample_locations(
     weights: torch.Tensor,
     *,
     feature_grad: str = "auto",
+    plan: Optional[SamplePlan] = None,
 ) -> torch.Tensor:
     """Sparse4D's deformable aggregation: ``features [B, N, S, C]``, ``locations [B, P, N, 2]`` normalised
     ``(u / W, v / H)``, ``weights [B, P, N, L, G]`` -> ``[B, P, C]``; a (point, camera) counts only where
     ``0 < u < 1`` and ``0 < v < 1`` (non-finite locations never count). Differentiable with respect to
-    features, locations and weights; ``feature_grad`` as in :func:`sample_multiview`."""
-    _check_feature_grad(feature_grad)
+    features, locations and weights; ``feature_grad`` and ``plan`` as in :func:`sample_multiview`."""
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
+    plan = _plan_of(plan, flat.device, feature_grad)
     check_float("sampling_location", locations)
     B, N, S, C = flat.shape
     if locations.dim() != 4 or locations.shape[0] != B or locations.shape[2] != N or locations.shape[3] != 2:
@@ -374,7 +376,7 @@ def sample_locations(
         _feature_rows(flat, dt), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         as_dtype(locations, dt).reshape(B * P * N, 2), as_dtype(weights, dt).reshape(B * P * N, L * G),
-        flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, feature_grad,
+        flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, plan.args(),
     )
     return out.reshape(B, P, C)
 
