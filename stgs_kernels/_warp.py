@@ -528,7 +528,8 @@ _cuda_launch = _recorded_launch
 # runs on a CPU of several threads), and on CUDA also the sampling's gathered feature gradient (the CPU scatters
 # it) and the sparse conv's GEMM tiles and row products
 _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
-                "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "sampling.kernels",
+                "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "splat.query_kernels",
+                "sampling.kernels",
                 "sampling.projection_kernels", "sampling.backward_kernels", "sampling.order_kernels",
                 "sparse_conv.kernels", "sparse_conv.table_kernels", "render.kernels")
 KERNEL_MODULES = {

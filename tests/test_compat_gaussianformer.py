@@ -227,3 +227,37 @@ def test_adapters_take_inputs_in_any_memory_layout(device, prob, layout):
         # signs, so the rounding error scales with the largest gradient, not with each element (a layout bug is
         # off by O(1))
         torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_voxel_rows_against_torch(device, dtype):
+    """``stgs::voxel_rows`` (the grid read at the query points) against a torch gather: points anywhere (outside
+    the grid, NaN, off the centres, several in one voxel), B = 2, every output element written (poisoned), its
+    gradient against torch's; float64 gradcheck."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    gen = torch.Generator().manual_seed(8)
+    B, C, N = 2, 5, 70
+    X, Y, Z = GRID.shape
+    rows = torch.randn(B, X * Y * Z, C, generator=gen, dtype=dtype).to(device).requires_grad_()
+    lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.origin) + torch.tensor(GRID.shape) * GRID.voxel_size
+    pts = (torch.rand(B, N, 3, generator=gen, dtype=dtype) * (hi - lo + 2) + lo - 1).to(device)
+    pts[0, 0] = float("nan")
+    pts[1, 1:4] = pts[1, 4]  # one voxel, four points
+    got = ops._voxel_rows(rows, pts, list(GRID.origin), GRID.voxel_size, list(GRID.shape))
+    cell = ((pts - lo.to(pts)) / GRID.voxel_size).floor()
+    inside = ((cell >= 0) & (cell < torch.tensor(GRID.shape).to(pts))).all(-1)
+    assert 0 < int(inside.sum()) < B * N
+    linear = torch.where(inside[..., None], cell, 0.0).long()
+    linear = (linear[..., 0] * Y + linear[..., 1]) * Z + linear[..., 2]
+    want = rows.gather(1, linear[..., None].expand(-1, -1, C)) * inside[..., None]
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    g = torch.randn(B, N, C, generator=gen, dtype=dtype).to(device)
+    (grad,) = torch.autograd.grad(got, rows, g)
+    (grad_want,) = torch.autograd.grad(want, rows, g)
+    torch.testing.assert_close(grad, grad_want, rtol=1e-6, atol=1e-6)
+    if dtype == torch.float64:
+        small = rows[:, :40].detach().clone().requires_grad_()
+        grid = GridSpec(origin=GRID.origin, voxel_size=GRID.voxel_size, shape=(1, 5, 8))
+        assert torch.autograd.gradcheck(
+            lambda r: ops._voxel_rows(r, pts, list(grid.origin), grid.voxel_size, list(grid.shape)), (small,))

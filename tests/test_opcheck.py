@@ -25,7 +25,7 @@ from stgs_kernels.testing import surround_lidar2img
 # module -> the names under which it holds its custom ops
 OPS = {
     splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_sqrt_det", "_sqrt_det_backward",
-                "_finite_rows", "_splat_grid", "_splat_grid_backward"],
+                "_finite_rows", "_splat_grid", "_splat_grid_backward", "_voxel_rows", "_voxel_rows_backward"],
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
@@ -47,6 +47,10 @@ def _splat_calls(device):
     splat_gaussians_cov(m, inv, o, f, grid).sum().backward()
     occ, sem = splat_gaussians_cov(m, inv, o, f, grid, mode="probabilistic")
     (occ.sum() + sem.sum()).backward()
+    from stgs_kernels.compat.gaussianformer import LocalAggregator
+
+    agg = LocalAggregator(3.0, *grid.shape, list(grid.origin), grid.voxel_size)
+    agg(grid.centers(device).reshape(1, -1, 3)[:, ::7], m, o, f, s.detach(), inv).sum().backward()
 
 
 def _sampling_calls(device):

@@ -26,8 +26,9 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .._checks import bounded_cache
+from .._checks import as_dtype, bounded_cache
 from ..grid import GridSpec
+from ..splat import custom_ops as ops
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
 
 
@@ -53,16 +54,6 @@ def _batched(t: torch.Tensor, rank: int) -> torch.Tensor:
     return t.unsqueeze(0) if t.dim() == rank - 1 else t
 
 
-_GRID_TABLES: dict = {}
-
-
-def _grid_tables(H: int, W: int, D: int, dtype: torch.dtype, device: torch.device):
-    """The grid's voxels per axis ``[H, W, D]`` (``dtype``) and the linear index's strides ``[W D, D, 1]`` (int64) on
-    ``device``, made once per grid shape, dtype and device (no host-to-device copy per call)."""
-    def make():
-        return (torch.tensor([H, W, D], dtype=dtype, device=device),
-                torch.tensor([W * D, D, 1], dtype=torch.int64, device=device))
-    return bounded_cache(_GRID_TABLES, (H, W, D, dtype, str(device)), make)
 
 
 class _Aggregator(nn.Module):
@@ -77,25 +68,22 @@ class _Aggregator(nn.Module):
         self.grid = GridSpec(origin=tuple(float(v) for v in pc_min), voxel_size=self.grid_size,
                              shape=(self.H, self.W, self.D))
 
-    def _voxel_index(self, pts: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``[B, N]`` linear voxel index (x-major, z fastest) of the voxel holding each query point, and ``[B, N]``
-        bool, whether it lies in the grid at all (the index is 0 where not). Worked out on every call, nothing
-        kept: on the CPU, points outside the grid or off the voxel centres raise ``ValueError``; on CUDA, where
-        that check would wait for the GPU, a point outside the grid reads 0 and one off the centres reads the
-        voxel holding it."""
+    def _check_points(self, pts: torch.Tensor) -> None:
+        """The query points checked on every call (nothing is kept between calls): they must not need a gradient,
+        and on the CPU they must be voxel centres of the grid (``ValueError`` otherwise). On CUDA, where reading
+        that back would wait for the GPU, a point outside the grid reads 0 and one off the centres reads the voxel
+        holding it (:meth:`_gather`)."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
+        if pts.device.type != "cpu":
+            return
         origin = self.pc_min.to(pts)
         cell = ((pts - origin) / self.grid_size).floor()
-        bounds, strides = _grid_tables(self.H, self.W, self.D, pts.dtype, pts.device)
-        inside = ((cell >= 0) & (cell < bounds)).all(-1)
-        if pts.device.type == "cpu":
-            if not bool(inside.all()):
-                raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
-            if bool(((pts - origin - (cell + 0.5) * self.grid_size).abs() > 1e-3 * self.grid_size).any()):
-                raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
-        linear = (torch.where(inside[..., None], cell, 0.0).long() * strides).sum(-1)
-        return linear, inside
+        bounds = torch.tensor([self.H, self.W, self.D], dtype=pts.dtype)
+        if not bool(((cell >= 0) & (cell < bounds)).all()):
+            raise ValueError("pts lie outside the grid given by pc_min, grid_size and H x W x D")
+        if bool(((pts - origin - (cell + 0.5) * self.grid_size).abs() > 1e-3 * self.grid_size).any()):
+            raise ValueError("pts must be voxel centres of the grid (pc_min + (index + 0.5) * grid_size)")
 
     def _inputs(self, pts, means3D, opacities, semantics, scales, cov3D):
         pts = _batched(pts, 3)
@@ -124,15 +112,15 @@ class _Aggregator(nn.Module):
         inv6 = _upper_triangle(cov3D)
         return pts, means3D, opacities, semantics, scales.detach(), inv6  # the splat takes the largest scale
 
-    @staticmethod
-    def _gather(rows: torch.Tensor, index: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    def _gather(self, rows: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
         """The splatted rows ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``, the voxels in the grid's order, as
-        ``splat_cov_rows`` returns them) at the query points' voxels (:meth:`_voxel_index`) -> ``[B, N, C]`` (or
-        ``[B, N]``), 0 at points outside the grid."""
-        linear, inside = index
-        if rows.dim() == 3:
-            return rows.gather(1, linear[..., None].expand(-1, -1, rows.shape[-1])) * inside[..., None]
-        return rows.gather(1, linear) * inside
+        ``splat_cov_rows`` returns them) at the voxels holding the query points ``pts [B, N, 3]`` -> ``[B, N, C]``
+        (or ``[B, N]``), 0 at points outside the grid: one op (``stgs::voxel_rows``) each way."""
+        g = self.grid
+        flat = rows.dim() == 2
+        out = ops._voxel_rows(rows[..., None] if flat else rows, as_dtype(pts.detach(), rows.dtype).contiguous(),
+                              list(g.origin), g.voxel_size, list(g.shape))
+        return out[..., 0] if flat else out
 
 
 class LocalAggregator(_Aggregator):
@@ -152,10 +140,10 @@ class LocalAggregator(_Aggregator):
         single = pts.dim() == 2 or pts.shape[0] == 1
         pts, means3D, opacities, semantics, scales, inv6 = self._inputs(
             pts, means3D, opacities, semantics, scales, cov3D)
-        idx = self._voxel_index(pts)
+        self._check_points(pts)
         rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
                               sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min)
-        out = self._gather(rows, idx)
+        out = self._gather(rows, pts)
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
 
@@ -177,7 +165,7 @@ class ProbLocalAggregator(_Aggregator):
     def forward(self, pts, means3D, opas, semantics, scales, cov3D):
         single = pts.dim() == 2 or pts.shape[0] == 1
         pts, means3D, opas, semantics, scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
-        idx = self._voxel_index(pts)
+        self._check_points(pts)
         C = semantics.shape[-1]
         # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
         fallback = _fallback_row(C, means3D.dtype if means3D.dtype == torch.float64 else torch.float32,
@@ -187,5 +175,5 @@ class ProbLocalAggregator(_Aggregator):
             sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
             fallback_semantics=fallback)
         density = sums[..., C + 1]  # sum g
-        out = (self._gather(sem, idx), self._gather(occ, idx), self._gather(density, idx))
+        out = (self._gather(sem, pts), self._gather(occ, pts), self._gather(density, pts))
         return tuple(o.squeeze(0) for o in out) if single else out

@@ -20,6 +20,7 @@ from . import backward_kernels as R
 from . import covariance_kernels as C
 from . import finish_kernels as F
 from . import gather_kernels as G
+from . import query_kernels as Q
 from . import scatter_kernels as K
 from . import support_kernels as S
 from . import weight_kernels as W
@@ -699,3 +700,59 @@ def _splat_grid_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
 
 
 _splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the grid read at query points (the compat aggregators')
+
+
+@registered_op("stgs::voxel_rows")
+def _voxel_rows(rows: torch.Tensor, pts: torch.Tensor, origin: Sequence[float], voxel: float,
+                shape: Sequence[int]) -> torch.Tensor:
+    """``rows [B, V, C]`` (the grid's voxels in its order, V = X Y Z), ``pts [B, N, 3]`` (of ``rows``' dtype) ->
+    ``[B, N, C]``: each point's row is that of the voxel holding it (``floor((p - origin) / voxel)``), zeros for a
+    point outside the grid or not finite. Differentiable with respect to ``rows``."""
+    B, V, C = rows.shape
+    N = pts.shape[1]
+    out = _empty(rows, B * N, C)
+    if B * N > 0:
+        _warp.launch(_warp.concrete_kernel(Q.voxel_rows_kernel, rows.dtype), B * N,
+                     [rows.reshape(B * V, C), pts.reshape(B * N, 3), V, N, _grid_arg(origin, voxel, shape, rows.dtype),
+                      out], like=rows)
+    return out.view(B, N, C)
+
+
+@_voxel_rows.register_fake
+def _(rows, pts, origin, voxel, shape):
+    return rows.new_empty(rows.shape[0], pts.shape[1], rows.shape[2])
+
+
+@registered_op("stgs::voxel_rows_backward")
+def _voxel_rows_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, origin: Sequence[float], voxel: float,
+                         shape: Sequence[int]) -> torch.Tensor:
+    B, N, C = grad.shape
+    grad_rows = grad.new_zeros(B * voxels, C)
+    if B * N > 0:
+        _warp.launch(_warp.concrete_kernel(Q.voxel_rows_backward_kernel, grad.dtype), B * N,
+                     [_dense(grad).reshape(B * N, C), pts.reshape(B * N, 3), voxels, N,
+                      _grid_arg(origin, voxel, shape, grad.dtype), grad_rows], like=grad)
+    return grad_rows.view(B, voxels, C)
+
+
+@_voxel_rows_backward.register_fake
+def _(grad, pts, voxels, origin, voxel, shape):
+    return grad.new_empty(grad.shape[0], voxels, grad.shape[2])
+
+
+def _voxel_rows_setup(ctx, inputs, output):
+    rows, pts, origin, voxel, shape = inputs
+    ctx.save_for_backward(pts)
+    ctx.args = (rows.shape[1], origin, voxel, shape)
+
+
+def _voxel_rows_grad(ctx, grad):
+    (pts,) = ctx.saved_tensors
+    return _voxel_rows_backward(grad, pts, *ctx.args), None, None, None, None  # pts and the grid
+
+
+_voxel_rows.register_autograd(_voxel_rows_grad, setup_context=_voxel_rows_setup)

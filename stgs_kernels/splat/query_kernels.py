@@ -1,0 +1,89 @@
+"""Warp kernels that read a splatted grid at query points: each point takes the row of the voxel holding it (zeros
+for a point outside the grid or not finite), and the gradient goes back to those rows.
+
+Generic in the float type (float32 in production, float64 for gradient checks).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from ..grid_kernels import GRIDS, cell_index, in_grid
+
+
+@wp.func
+def voxel_of_point(pts: wp.array2d(dtype=Any), i: int, grid: Any):
+    """Linear index of the voxel holding point ``i`` (``floor((p - origin) / voxel)`` per axis), or -1 outside the
+    grid or for a non-finite point."""
+    o = grid.origin
+    v = grid.voxel
+    zero = type(o[0])(0.0)
+    fx = wp.floor((pts[i, 0] - o[0]) / v[0])
+    fy = wp.floor((pts[i, 1] - o[1]) / v[1])
+    fz = wp.floor((pts[i, 2] - o[2]) / v[2])
+    n = grid.shape
+    inside = fx >= zero and fy >= zero and fz >= zero  # False for NaN
+    inside = inside and fx < type(o[0])(n[0]) and fy < type(o[0])(n[1]) and fz < type(o[0])(n[2])
+    cell = int(-1)
+    if inside:
+        x = int(fx)
+        y = int(fy)
+        z = int(fz)
+        if in_grid(grid, x, y, z):
+            cell = cell_index(grid, x, y, z)
+    return cell
+
+
+@wp.kernel(enable_backward=False)
+def voxel_rows_kernel(
+    rows: wp.array2d(dtype=Any),
+    pts: wp.array2d(dtype=Any),
+    voxels: int,
+    points: int,
+    grid: Any,
+    out: wp.array2d(dtype=Any),
+):
+    """``out[b * points + i] = rows[b * voxels + voxel of point b * points + i]``, zeros where it has none (one
+    thread per point)."""
+    i = wp.tid()
+    b = i / points
+    cell = voxel_of_point(pts, i, grid)
+    zero = type(rows[0, 0])(0.0)
+    for c in range(out.shape[1]):
+        if cell >= 0:
+            out[i, c] = rows[b * voxels + cell, c]
+        else:
+            out[i, c] = zero
+
+
+@wp.kernel(enable_backward=False)
+def voxel_rows_backward_kernel(
+    grad_out: wp.array2d(dtype=Any),
+    pts: wp.array2d(dtype=Any),
+    voxels: int,
+    points: int,
+    grid: Any,
+    grad_rows: wp.array2d(dtype=Any),
+):
+    """``grad_rows[b * voxels + voxel of point i] += grad_out[i]`` (atomic: points may share a voxel)."""
+    i = wp.tid()
+    b = i / points
+    cell = voxel_of_point(pts, i, grid)
+    if cell >= 0:
+        for c in range(grad_out.shape[1]):
+            wp.atomic_add(grad_rows, b * voxels + cell, c, grad_out[i, c])
+
+
+def _register_overloads() -> None:
+    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a2 = wp.array2d(dtype=scalar)
+        for kernel, arrays in ((voxel_rows_kernel, ("rows", "pts", "out")),
+                               (voxel_rows_backward_kernel, ("grad_out", "pts", "grad_rows"))):
+            register(kernel, scalar, {**{name: a2 for name in arrays}, "grid": GRIDS[scalar]})
+
+
+_register_overloads()
