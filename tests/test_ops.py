@@ -268,7 +268,7 @@ def test_func_vjp_matches_backward(case, device):
 @pytest.mark.parametrize("case", CASES, ids=repr)
 def test_inference_mode_and_no_grad_give_the_eager_outputs(case, device):
     """Under ``torch.inference_mode()`` (inputs made inside it too) and ``torch.no_grad()`` every op gives the
-    outputs of a call with gradients, and called twice, the same again."""
+    outputs of a call with gradients, and called twice, the same again (up to the GPU's atomic order)."""
     args, kwargs = case.make(device, torch.float32, 9, small=False)
     want = float_outputs(case.op(*args, **kwargs))
     for context in (torch.no_grad, torch.inference_mode):
@@ -276,7 +276,9 @@ def test_inference_mode_and_no_grad_give_the_eager_outputs(case, device):
             fresh = moved(args)  # under inference_mode: inference tensors
             for _ in range(2):
                 got = float_outputs(case.op(*fresh, **kwargs))
-                assert_close(got, tuple(w.detach() for w in want), 0, 0, what=f"{case.name} {context.__name__}")
+                # bit for bit on the CPU; on CUDA float atomics add in another order each call
+                tol = 0 if device.type == "cpu" else 1e-5
+                assert_close(got, tuple(w.detach() for w in want), tol, tol, what=f"{case.name} {context.__name__}")
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

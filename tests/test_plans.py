@@ -126,9 +126,12 @@ def test_conv_plans_per_device_and_a_given_plan_runs_the_call(device):
     nb = gaussian_neighbours(m, 0.5, (-2, -2, -2, 2, 2, 2), 3)
     want = submanifold_conv3d(f, nb, w)
     for algorithm in CP.ALGORITHMS:
-        for whole_rows in (False, True):
+        for whole_rows in (False, True) if device.type == "cpu" else (False,):
             plan = dataclasses.replace(plan_conv(device.type, algorithm), whole_rows=whole_rows)
             assert_close(submanifold_conv3d(f, nb, w, plan=plan), want, rtol=1e-5, atol=1e-5, what=algorithm)
+    if device.type == "cuda":
+        with pytest.raises(ValueError, match="whole_rows"):
+            submanifold_conv3d(f, nb, w, plan=dataclasses.replace(cuda, whole_rows=True))
     with pytest.raises(TypeError, match="ConvPlan"):
         submanifold_conv3d(f, nb, w, plan=cpu.args())
     with pytest.raises(ValueError, match="from the plan"):

@@ -213,8 +213,9 @@ def test_module_reads_its_weight_as_it_is_on_every_call(device):
     with torch.no_grad():
         first = layer(f, m, neighbours=nb)
     assert_close(first, expected(), rtol=1e-4, atol=1e-4)
+    tol = 0 if device.type == "cpu" else 1e-5  # CUDA's float atomics add in another order each call
     with torch.inference_mode():
-        assert_close(layer(f, m, neighbours=nb), first, rtol=0, atol=0, what="inference mode")
+        assert_close(layer(f, m, neighbours=nb), first, rtol=tol, atol=tol, what="inference mode")
     with torch.no_grad():
         layer.weight.mul_(-2.0)  # in place
         assert_close(layer(f, m, neighbours=nb), expected(), rtol=1e-4, atol=1e-4, what="written in place")

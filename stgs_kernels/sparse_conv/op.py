@@ -90,6 +90,8 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
         raise TypeError(f"plan must be a ConvPlan (stgs_kernels.sparse_conv.plan_conv), got {type(plan).__name__}")
     elif algorithm is not None:
         raise ValueError("a call given a plan takes its algorithm from the plan: leave algorithm out")
+    if plan.whole_rows and features.device.type != "cpu":
+        raise ValueError("ConvPlan.whole_rows is for the CPU (its row kernels add without atomics within a range)")
     dt = compute_dtype(features, weight)
     nb = neighbours
     if B * Kg * C_in * C_out == 0:  # no Gaussian or no channel: every product is a sum over nothing

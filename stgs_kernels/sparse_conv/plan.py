@@ -24,7 +24,8 @@ class ConvPlan:
             ``PER_OFFSET`` (1, torch matmuls per kernel offset: the CPU's) or ``GEMM`` (2, products over the
             rulebook's pair tiles in one launch: CUDA's).
         whole_rows: the row gathers and scatters run a thread per row (the CPU's: a thread per element spends more
-            on its index arithmetic than on the copy) rather than per (row, channel) (CUDA's).
+            on its index arithmetic than on the copy; CPU only, as its scatter adds without atomics) rather than
+            per (row, channel) (CUDA's).
         row_products: ``GEMM``'s products run ``pair_rows_kernels`` (a thread per 8 pairs and 8 channels, CUDA's)
             where the source rows are whole 4-vectors, rather than the tile GEMMs of ``gemm_kernels``.
         blocks_per_sm: blocks a tile-GEMM launch starts per multiprocessor on CUDA (each loops over work items).

@@ -82,7 +82,8 @@ class GaussianNeighbours:
     rows: torch.Tensor
     firsts: torch.Tensor
     counts: torch.Tensor
-    # offset_bounds as the CPU's build read them, for a call that torch.compile traces (it cannot read them)
+    # offset_bounds as last read outside torch.compile and CUDA-graph capture, for a call inside them (which
+    # cannot read them)
     _bounds: tuple = field(default=(), init=False, repr=False, compare=False)
 
     @property
@@ -92,11 +93,16 @@ class GaussianNeighbours:
     @property
     def offset_bounds(self) -> tuple:
         """``k3 + 1`` ints: the (padded) pairs of offset o are ``offset_bounds[o]:offset_bounds[o + 1]``, read
-        from ``firsts`` on every call (on CUDA, a synchronisation); under ``torch.compile`` the ones the CPU's
-        build read."""
-        if torch.compiler.is_compiling() and self._bounds:
+        from ``firsts`` on every call (on CUDA, a synchronisation). A call traced by ``torch.compile`` or captured
+        into a CUDA graph, which cannot read them, takes the ones last read outside (the CPU's build reads them):
+        make one call outside first. Bounds that no longer fit the tables cannot harm a kernel (they read the
+        tables bounds-checked)."""
+        t = self.firsts
+        if self._bounds and (torch.compiler.is_compiling() or (t.is_cuda and torch.cuda.is_current_stream_capturing())):
             return self._bounds
-        return tuple(self.firsts[0].tolist())
+        bounds = tuple(t[0].tolist())
+        object.__setattr__(self, "_bounds", bounds)
+        return bounds
 
     @property
     def pair_count(self) -> int:
