@@ -18,11 +18,15 @@ class _Seen(TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+# a registered op with a backward to try the dispatch paths on: |A|^1/2 of inverse covariance entries [N, 6]
+_OP = splat_ops._sqrt_det
+
+
 def _inputs(device, grad=False):
     gen = torch.Generator().manual_seed(0)
-    s = (torch.rand(5, 3, generator=gen) + 0.1).to(device)
-    r = torch.randn(5, 4, generator=gen).to(device)
-    return s.requires_grad_(grad), r.requires_grad_(grad)
+    a = torch.rand(5, 3, 3, generator=gen)
+    a = a @ a.transpose(1, 2) + torch.eye(3)
+    return a.flatten(1)[:, [0, 1, 2, 4, 5, 8]].contiguous().to(device).requires_grad_(grad)
 
 
 def test_eager_calls_and_their_backward_go_through_the_dispatcher(device):
@@ -48,31 +52,32 @@ def test_eager_calls_and_their_backward_go_through_the_dispatcher(device):
         loss = loss + agg(grid.centers(device).reshape(1, -1, 3), m, o, f, s.detach(), cov).square().sum()
         loss = loss + submanifold_conv3d(f, nb, w).square().sum()
         loss.backward()
-    want = {"stgs.inverse_covariance", "stgs.inverse_covariance_backward", "stgs.splat_grid",
-            "stgs.splat_grid_backward", "stgs.submanifold_conv", "stgs.submanifold_conv_backward"}
+    want = {"stgs.splat_gaussians_grid", "stgs.splat_gaussians_grid_backward", "stgs.splat_grid",
+            "stgs.splat_grid_backward", "stgs.voxel_rows", "stgs.voxel_rows_backward", "stgs.submanifold_conv",
+            "stgs.submanifold_conv_backward"}
     assert want <= {name.rsplit(".", 1)[0] for name in seen.ops}
     assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in (m, s, r, o, f, cov, w))
 
 
 def test_modes_and_subclasses_go_through_the_registered_op(device):
-    op = splat_ops._inverse_covariance
-    s, r = _inputs(device)
+    op = _OP
+    a = _inputs(device)
     with _Seen() as seen:
-        op(s, r, 1e-4)
-    assert any("stgs.inverse_covariance" in name for name in seen.ops)
+        op(a)
+    assert any("stgs.sqrt_det" in name for name in seen.ops)
     from torch._subclasses.fake_tensor import FakeTensorMode
 
     with FakeTensorMode() as mode:
-        fake = op(mode.from_tensor(s), mode.from_tensor(r), 1e-4)
-    assert tuple(fake.shape) == (5, 6)
-    compiled = torch.compile(lambda a, b: op(a, b, 1e-4), backend="aot_eager", fullgraph=True)
-    assert torch.equal(compiled(s, r), op(s, r, 1e-4))
+        fake = op(mode.from_tensor(a))
+    assert tuple(fake.shape) == (5,)
+    compiled = torch.compile(lambda x: op(x), backend="aot_eager", fullgraph=True)
+    assert torch.equal(compiled(a), op(a))
 
 
 def test_keyword_arguments_bind_as_positional_ones(device):
-    op = splat_ops._inverse_covariance
-    s, r = _inputs(device)
-    assert torch.equal(op(s, rotations=r, min_scale=1e-4), op(s, r, 1e-4))
+    op = _OP
+    a = _inputs(device)
+    assert torch.equal(op(inv_cov=a), op(a))
 
 
 def test_a_public_call_reaches_the_dispatcher_under_a_mode(device):
@@ -81,7 +86,7 @@ def test_a_public_call_reaches_the_dispatcher_under_a_mode(device):
     m, s, r, o, f = (torch.rand(1, 6, n, generator=gen).to(device) for n in (3, 3, 4, 1, 2))
     with _Seen() as seen:
         splat_gaussians(m, s + 0.2, r, o, f, grid)
-    assert {"stgs.inverse_covariance.default", "stgs.splat_grid.default"} <= set(seen.ops)
+    assert {"stgs.splat_gaussians_grid.default"} <= set(seen.ops)
 
 
 def test_an_op_without_a_backward_says_so_when_differentiated(device):
@@ -96,15 +101,15 @@ def test_an_op_without_a_backward_says_so_when_differentiated(device):
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")  # still used, so still served
 def test_tracing_and_function_modes_go_through_the_registered_op():
-    op = splat_ops._inverse_covariance
-    s, r = _inputs("cpu")
+    op = _OP
+    a = _inputs("cpu")
     with torch.device("cpu"), _Seen() as seen:  # a torch function mode
-        op(s, r, 1e-4)
-    assert any("stgs.inverse_covariance" in name for name in seen.ops)
-    traced = torch.jit.trace(lambda a, b: op(a, b, 1e-4), (s, r), check_trace=False)
-    assert "stgs::inverse_covariance" in str(traced.graph)
-    gm = torch.fx.symbolic_trace(lambda a, b: op(a, b, 1e-4))
-    assert any("inverse_covariance" in str(n.target) for n in gm.graph.nodes)
+        op(a)
+    assert any("stgs.sqrt_det" in name for name in seen.ops)
+    traced = torch.jit.trace(lambda x: op(x), (a,), check_trace=False)
+    assert "stgs::sqrt_det" in str(traced.graph)
+    gm = torch.fx.symbolic_trace(lambda x: op(x))
+    assert any("sqrt_det" in str(n.target) for n in gm.graph.nodes)
 
 
 def test_meta_tensors_give_shapes_through_the_fake_implementations():

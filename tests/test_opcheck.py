@@ -24,7 +24,7 @@ from stgs_kernels.testing import surround_lidar2img
 
 # module -> the names under which it holds its custom ops
 OPS = {
-    splat_ops: ["_inverse_covariance", "_inverse_covariance_backward", "_sqrt_det", "_sqrt_det_backward",
+    splat_ops: ["_splat_gaussians_grid", "_splat_gaussians_grid_backward", "_sqrt_det", "_sqrt_det_backward",
                 "_finite_rows", "_splat_grid", "_splat_grid_backward", "_voxel_rows", "_voxel_rows_backward"],
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
@@ -45,6 +45,7 @@ def _splat_calls(device):
     (occ.sum() + sem.sum()).backward()
     inv = torch.eye(3, device=device).expand(1, 12, 3, 3).contiguous().requires_grad_()
     splat_gaussians_cov(m, inv, o, f, grid).sum().backward()
+    splat_gaussians_cov(m, inv, o, f, grid, support="cube").sum().backward()  # its scales from the eigenvalues
     occ, sem = splat_gaussians_cov(m, inv, o, f, grid, mode="probabilistic")
     (occ.sum() + sem.sum()).backward()
     from stgs_kernels.compat.gaussianformer import LocalAggregator

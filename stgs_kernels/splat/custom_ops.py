@@ -16,6 +16,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
+from ..constants import MAX_SCALE
 from . import backward_kernels as R
 from . import covariance_kernels as C
 from . import finish_kernels as F
@@ -37,63 +38,29 @@ _grid_arg = _warp.grid_arg
 # inverse covariance from (scale, rotation)
 
 
-@registered_op("stgs::inverse_covariance")
-def _inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
+def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
+    """``scales [N, 3]``, ``rotations [N, 4]`` -> the inverse covariances' entries ``[N, 6]``
+    (``covariance_kernels.inverse_covariance_kernel``, scales clamped to ``[min_scale, MAX_SCALE]``)."""
     out = _empty(scales, scales.shape[0], 6)
     if scales.shape[0] > 0:
-        _warp.launch(
-            _warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype),
-            scales.shape[0],
-            [scales, rotations, _scalar(scales.dtype, min_scale), out],
-            like=scales,
-        )
+        _warp.launch(_warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype), scales.shape[0],
+                     [scales, rotations, _scalar(scales.dtype, min_scale), out], like=scales)
     return out
 
 
-@_inverse_covariance.register_fake
-def _(scales, rotations, min_scale):
-    return scales.new_empty(scales.shape[0], 6)
-
-
-@registered_op("stgs::inverse_covariance_backward")
-def _inverse_covariance_backward(
-    grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float
-) -> tuple[torch.Tensor, torch.Tensor]:
+def inverse_covariance_backward(grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor,
+                                min_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`inverse_covariance`'s ``scales`` and ``rotations`` from that of its output (the
+    kernel's adjoint, through the quaternion normalisation)."""
     grad_scales = torch.zeros_like(scales)
     grad_rotations = torch.zeros_like(rotations)
     n = scales.shape[0]
     if n > 0:
-        out = scales.new_empty(n, 6)
         ms = _scalar(scales.dtype, min_scale)
-        _warp.launch(
-            _warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype),
-            n,
-            [scales, rotations, ms, out],
-            like=scales,
-            adjoint=True,
-            adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), grad],
-        )
+        _warp.launch(_warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype), n,
+                     [scales, rotations, ms, scales.new_empty(n, 6)], like=scales, adjoint=True,
+                     adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), _dense(grad)])
     return grad_scales, grad_rotations
-
-
-@_inverse_covariance_backward.register_fake
-def _(grad, scales, rotations, min_scale):
-    return torch.empty_like(scales), torch.empty_like(rotations)
-
-
-def _inverse_covariance_setup(ctx, inputs, output):
-    scales, rotations, min_scale = inputs
-    ctx.save_for_backward(scales, rotations)
-    ctx.min_scale = min_scale
-
-
-def _inverse_covariance_grad(ctx, grad):
-    scales, rotations = ctx.saved_tensors
-    gs, gr = _inverse_covariance_backward(grad, scales, rotations, ctx.min_scale)
-    return gs, gr, None  # min_scale
-
-
-_inverse_covariance.register_autograd(_inverse_covariance_grad, setup_context=_inverse_covariance_setup)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -155,6 +122,11 @@ MAX_FINITE_ROWS = 5  # tensors finite_rows checks in one launch
 def _finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
     """``[N]`` bool: True where row n of every tensor of ``rows`` (1 to 5 tensors ``[N, w]`` of one float dtype)
     is finite. Not differentiable."""
+    return finite_rows(rows)
+
+
+def finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
+    """:func:`_finite_rows`' result, inside an op."""
     if not 1 <= len(rows) <= MAX_FINITE_ROWS:
         raise ValueError(f"finite_rows takes 1 to {MAX_FINITE_ROWS} tensors, got {len(rows)}")
     n = rows[0].shape[0]
@@ -543,6 +515,7 @@ def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros
 
 SPLAT_OUTPUTS = 9  # outputs of stgs::splat_grid: the three results, then six that its backward reads
 SplatOutputs = tuple[(torch.Tensor,) * SPLAT_OUTPUTS]
+GaussianSplatOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 1)]  # stgs::splat_gaussians_grid's
 
 
 @registered_op("stgs::splat_grid")
@@ -581,6 +554,16 @@ def _splat_grid(
     ``log_t [B, V]`` (probabilistic; else empty), the weights, geometry opacities and validity flags, the boxes and
     the chunk prefix sum.
     Differentiable with respect to means, inverse covariances, opacities, features and norm."""
+    return _splat_rows(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic,
+                       opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape,
+                       SplatPlan.from_args(plan), eps)
+
+
+def _splat_rows(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic: bool,
+                opacity_in_geometry: bool, support: int, sigma: float, min_cube_voxels: int, origin, voxel, shape,
+                plan: SplatPlan, eps: float) -> SplatOutputs:
+    """:func:`_splat_grid`'s outputs from its arguments (``plan`` the :class:`~.plan.SplatPlan` itself), inside an
+    op."""
     B, K, C = features.shape
     n = B * K
     m = means.reshape(n, 3).contiguous()
@@ -588,7 +571,6 @@ def _splat_grid(
     weights, geo, valid = _gaussian_weights(opacities.reshape(n), features.reshape(n, C), norm.reshape(-1),
                                             flags.reshape(-1), more, probabilistic,
                                             probabilistic and opacity_in_geometry)
-    plan = SplatPlan.from_args(plan)
     box, chunks = _splat_support(m, a, cube_radius, valid, support, sigma, min_cube_voxels, origin, voxel, shape,
                                  plan.chunk_size)
     width = C + 2 if probabilistic else C
@@ -602,8 +584,8 @@ def _splat_grid(
 
 
 @_splat_grid.register_fake
-def _(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic,
-      opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps):
+def _splat_grid_fake(means, inv_cov, opacities, features, norm, cube_radius, flags, more, fallback, probabilistic,
+                     opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps):
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
     new = features.new_empty
@@ -637,8 +619,16 @@ def _splat_grid_backward(
     them: ``geometry [9 B K]``, the means' gradient (the first ``3 B K``, ``[B K, 3]``) and the inverse
     covariances' (``[B K, 6]``) in one tensor (:func:`_splat_backward`), then the opacities', the features' and
     the norm's, each shaped as its input."""
+    return _splat_rows_backward(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities, features, norm, saved,
+                                probabilistic, opacity_in_geometry, origin, voxel, shape, SplatPlan.from_args(plan),
+                                eps)
+
+
+def _splat_rows_backward(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities, features, norm, saved,
+                         probabilistic: bool, opacity_in_geometry: bool, origin, voxel, shape, plan: SplatPlan,
+                         eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`_splat_grid_backward`'s gradients (``plan`` the :class:`~.plan.SplatPlan` itself), inside an op."""
     sums, log_t, weights, geo, valid, box, chunk_end = saved
-    plan = SplatPlan.from_args(plan)
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
     m = means.reshape(n, 3).contiguous()
@@ -756,3 +746,139 @@ def _voxel_rows_grad(ctx, grad):
 
 
 _voxel_rows.register_autograd(_voxel_rows_grad, setup_context=_voxel_rows_setup)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the whole splat of Gaussians given by (mean, scale, rotation), covariance included, one op each way
+
+CUBE_SUPPORT = 1  # the cube support's number in the ops' ``support`` argument (its index in ``op.SUPPORTS``)
+
+
+def _covariance_inputs(valid: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float):
+    """The scales and rotations ``[N, 3]``, ``[N, 4]`` the covariance kernels read: those of a dropped Gaussian
+    (``valid [N]`` False) replaced by 1 and the identity, so that its (zero) gradients stay finite; and the scales
+    clamped to ``[min_scale, MAX_SCALE]``, as the inverse covariance kernel clamps them."""
+    keep = valid[:, None]
+    s = torch.where(keep, scales.reshape(-1, 3), 1.0)
+    r = torch.where(keep, rotations.reshape(-1, 4), 0.0)  # the zero quaternion counts as the identity
+    return s, r, s.clamp(min_scale, MAX_SCALE)
+
+
+@registered_op("stgs::splat_gaussians_grid")
+def _splat_gaussians_grid(
+    means: torch.Tensor,
+    scales: torch.Tensor,
+    rotations: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    fallback: torch.Tensor,
+    min_scale: float,
+    probabilistic: bool,
+    opacity_in_geometry: bool,
+    support: int,
+    sigma: float,
+    min_cube_voxels: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    plan: Sequence[int],
+    eps: float,
+) -> GaussianSplatOutputs:
+    """:func:`_splat_grid` of Gaussians given by ``means [B, K, 3]``, ``scales [B, K, 3]`` and ``rotations [B, K,
+    4]``: a Gaussian with a non-finite mean, scale or rotation is dropped, the inverse covariance is made from
+    the scales clamped to ``[min_scale, MAX_SCALE]`` (``covariance_kernels``), the cube support's radius is those
+    scales and the probabilistic normaliser ``|Sigma|^-1/2`` their product's inverse, exactly. Returns
+    :func:`_splat_grid`'s outputs, then the inverse covariances ``[B K, 6]`` (which the backward reads).
+    Differentiable with respect to means, scales, rotations, opacities and features."""
+    n = means.shape[0] * means.shape[1]
+    valid = finite_rows([means.reshape(n, 3), scales.reshape(n, 3), rotations.reshape(n, 4)])
+    s, r, clamped = _covariance_inputs(valid, scales, rotations, min_scale)
+    inv_cov = inverse_covariance(s, r, min_scale)
+    none = means.new_empty(0)
+    radius = clamped if support == CUBE_SUPPORT else none.view(0, 1)  # the support kernel takes the largest
+    norm = 1.0 / clamped.prod(-1) if probabilistic else none
+    outputs = _splat_rows(means, inv_cov, opacities, features, norm, radius, valid, [], fallback, probabilistic,
+                          opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape,
+                          SplatPlan.from_args(plan), eps)
+    return (*outputs, inv_cov)
+
+
+@_splat_gaussians_grid.register_fake
+def _(means, scales, rotations, opacities, features, fallback, min_scale, probabilistic, opacity_in_geometry,
+      support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps):
+    outputs = _splat_grid_fake(means, means, opacities, features, means, means, means, [], fallback, probabilistic,
+                               opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps)
+    return (*outputs, means.new_empty(means.shape[0] * means.shape[1], 6))
+
+
+@registered_op("stgs::splat_gaussians_grid_backward")
+def _splat_gaussians_grid_backward(
+    grad_out: torch.Tensor,
+    grad_occupancy: torch.Tensor,
+    grad_sums: torch.Tensor,
+    means: torch.Tensor,
+    scales: torch.Tensor,
+    rotations: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    saved: list[torch.Tensor],
+    min_scale: float,
+    probabilistic: bool,
+    opacity_in_geometry: bool,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    plan: Sequence[int],
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_splat_gaussians_grid`'s means, scales, rotations, opacities and features from those of
+    its three results (an empty gradient: none), given its inputs and ``saved``: its outputs from the sums on
+    (the inverse covariances last)."""
+    *splat_saved, inv_cov = saved
+    valid = splat_saved[4]
+    n = means.shape[0] * means.shape[1]
+    s, r, clamped = _covariance_inputs(valid, scales, rotations, min_scale)
+    norm = 1.0 / clamped.prod(-1) if probabilistic else means.new_empty(0)
+    geometry, go, gf, gn = _splat_rows_backward(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities,
+                                                features, norm, splat_saved, probabilistic, opacity_in_geometry,
+                                                origin, voxel, shape, SplatPlan.from_args(plan), eps)
+    gs, gr = inverse_covariance_backward(geometry[3 * n:].view(n, 6), s, r, min_scale)
+    if probabilistic:
+        # norm = 1 / prod(clamped): d norm / d s_j = -norm / clamped_j inside the clamp's range (torch's clamp
+        # passes the gradient at its bounds too), 0 outside
+        inside = (s >= min_scale) & (s <= MAX_SCALE)
+        gs = gs - torch.where(inside, gn.reshape(n, 1) * norm.reshape(n, 1) / clamped, 0.0)
+    keep = valid[:, None]  # a dropped Gaussian's scales and rotations were replaced: no gradient reaches them
+    gs = torch.where(keep, gs, 0.0)
+    gr = torch.where(keep, gr, 0.0)
+    return geometry[:3 * n].view(means.shape), gs.view(scales.shape), gr.view(rotations.shape), go, gf
+
+
+@_splat_gaussians_grid_backward.register_fake
+def _(grad_out, grad_occupancy, grad_sums, means, scales, rotations, opacities, features, saved, min_scale,
+      probabilistic, opacity_in_geometry, origin, voxel, shape, plan, eps):
+    return (torch.empty_like(means), torch.empty_like(scales), torch.empty_like(rotations),
+            torch.empty_like(opacities), torch.empty_like(features))
+
+
+def _splat_gaussians_setup(ctx, inputs, output):
+    (means, scales, rotations, opacities, features, _fallback, min_scale, probabilistic, opacity_in_geometry,
+     _support, _sigma, _min_cube, origin, voxel, shape, plan, eps) = inputs
+    ctx.save_for_backward(means, scales, rotations, opacities, features, *output[2:])
+    ctx.mark_non_differentiable(*output[3:])  # as in _splat_grid_setup
+    ctx.args = (min_scale, probabilistic, opacity_in_geometry, origin, voxel, shape, plan, eps)
+    ctx.set_materialize_grads(False)
+
+
+def _splat_gaussians_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grads):
+    means, scales, rotations, opacities, features, sums, *saved = ctx.saved_tensors
+    none = means.new_empty(0)
+    grads = _splat_gaussians_grid_backward(
+        none if grad_out is None else grad_out, none if grad_occupancy is None else grad_occupancy,
+        none if grad_sums is None else grad_sums, means, scales, rotations, opacities, features,
+        [sums.detach(), *saved], *ctx.args)
+    return (*grads, None,  # fallback
+            *([None] * 11))  # the 11 settings
+
+
+_splat_gaussians_grid.register_autograd(_splat_gaussians_grad, setup_context=_splat_gaussians_setup)

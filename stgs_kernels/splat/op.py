@@ -19,7 +19,7 @@ from typing import Optional
 import torch
 
 from .._checks import as_dtype, bounded_cache, check_float, compute_dtype
-from ..constants import MAX_SCALE, MIN_SCALE, PROB_EPS
+from ..constants import MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
 from .plan import SplatPlan, check_algorithm, check_chunk_size, plan_splat
@@ -295,23 +295,13 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
     means, scales, rotations, features = (as_dtype(t, dt) for t in (means, scales, rotations, features))
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
-    valid = _finite_rows(means, scales, rotations)  # (the weights kernel checks opacities and features)
-    # means need no filling: dropped rows are never read by the kernels, and their gradient is the kernels'
-    # zero; nor opacities and features, which the weights kernel reads as 0 there; scales and rotations feed
-    # the inverse covariance and the normaliser, whose gradients would be NaN (0 * NaN) at a non-finite row
-    scales = _where_valid(scales, valid, 1.0)
-    rotations = _where_valid(rotations, valid, 0.0)  # the zero quaternion counts as the identity
-    N = B * K_
-    inv_cov = ops._inverse_covariance(scales.reshape(N, 3).contiguous(), rotations.reshape(N, 4).contiguous(),
-                                  float(min_scale))
-    cube_radius = sqrt_det = None
-    if support == "cube" or mode == "probabilistic":
-        clamped = scales.clamp(min_scale, MAX_SCALE)  # as the inverse covariance kernel clamps them
-        cube_radius = clamped.detach() if support == "cube" else None  # the support kernel takes the largest
-        sqrt_det = 1.0 / clamped.prod(-1) if mode == "probabilistic" else None  # |Sigma|^-1/2, exact
-    rows = _splat_core(means, inv_cov, opacities, features, valid, [], cube_radius=cube_radius, grid=grid,
-                       mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       min_cube_radius=min_cube_radius, fallback=fallback, plan=plan, sqrt_det=sqrt_det)
+    prob = mode == "probabilistic"
+    # one op each way for the whole call: the finiteness check, the inverse covariance and the splat
+    out, occupancy, sums, *_ = ops._splat_gaussians_grid(
+        means, scales, rotations, opacities, features, means.new_empty(0) if fallback is None else fallback,
+        float(min_scale), prob, bool(prob and opacity_in_geometry), SUPPORTS.index(support), float(sigma),
+        int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), plan.args(), PROB_EPS)
+    rows = (occupancy, out, sums) if prob else out
     return grid_layout(rows, grid, extras)
 
 
