@@ -37,11 +37,11 @@ def test_a_plan_is_made_once_per_key_and_only_from_it():
     assert plan_splat(1, 31, 4, GRID, False, "cuda") is not a
     # the public call takes it from the sizes: two calls on other values of the same shapes share one plan
     seen = []
-    real = ops._splat_grid
+    real = ops._splat_gaussians_grid
     for seed in (1, 2):
         ins = [t.detach() for t in random_gaussians(1, 30, 4, GRID, "cpu", seed=seed)]
         with pytest.MonkeyPatch.context() as mp:
-            mp.setattr(ops, "_splat_grid", lambda *args: seen.append(args[-2]) or real(*args))
+            mp.setattr(ops, "_splat_gaussians_grid", lambda *args: seen.append(args[-2]) or real(*args))
             splat_gaussians(*ins, GRID)
     assert seen[0] == seen[1] == a.args()
 
