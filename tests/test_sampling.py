@@ -481,7 +481,7 @@ def test_cuda_graph_replay_matches_eager(monkeypatch, mode):
             assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
     with pytest.raises(Exception) as info:
         with torch.cuda.graph(torch.cuda.CUDAGraph()):
-            sample_multiview(levels, pts, cams, IMG, w)
+            sample_multiview(levels, pts, cams, IMG, w, check_cameras=True)
     chain, e = [], info.value
     while e is not None:
         chain.append(str(e))
@@ -560,8 +560,11 @@ BAD_SAMPLING_INPUTS = {
     "non-finite shapes": (lambda lv, p, c, w: ((flatten_levels(lv)[0], p, c, IMG, w),
                                                {"spatial_shapes": [[float("nan"), 12], [4, 6]]}), ValueError,
                           "whole numbers"),
-    "non-finite camera": (lambda lv, p, c, w: ((lv, p, _nan_camera(c), IMG, w), {}), ValueError, "non-finite"),
-    "singular camera": (lambda lv, p, c, w: ((lv, p, _singular_camera(c), IMG, w), {}), ValueError, "singular"),
+    # checked on either device when asked (the default checks on the CPU only: on CUDA it would wait for the GPU)
+    "non-finite camera": (lambda lv, p, c, w: ((lv, p, _nan_camera(c), IMG, w), {"check_cameras": True}), ValueError,
+                          "non-finite"),
+    "singular camera": (lambda lv, p, c, w: ((lv, p, _singular_camera(c), IMG, w), {"check_cameras": True}),
+                        ValueError, "singular"),
 }
 
 
@@ -581,7 +584,10 @@ def test_bad_input_raises_clear_errors(device, case):
 def test_project_points_names_a_singular_camera(device):
     levels, pts, cams, w = _sampling_inputs(device)
     with pytest.raises(ValueError, match="singular"):
-        project_points(pts, _singular_camera(cams), IMG)
+        project_points(pts, _singular_camera(cams), IMG, check_cameras=True)
+    if device.type == "cpu":  # the default checks on the CPU
+        with pytest.raises(ValueError, match="singular"):
+            project_points(pts, _singular_camera(cams), IMG)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a second device")
@@ -768,13 +774,19 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
 
 def test_cameras_are_checked_on_every_call_whatever_wrote_them(device):
     """Nothing is remembered between calls: cameras written in place, through ``.data`` or through numpy after a
-    call that passed are refused on the next call, and unchecked ones (``check_cameras=False``) only hide points."""
+    call that passed are refused on the next call that checks (every CPU call, a CUDA call given
+    ``check_cameras=True``); unchecked ones (``check_cameras=False``, or the CUDA default) only hide points."""
     levels, pts, cams, w = make_inputs(1, 10, 2, 3, 8, 2, device, seed=50)
     want = sample_multiview(levels, pts, cams, IMG, w)
     kept = cams[0, 1, 0, 0].item()
     cams.data[0, 1, 0, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite"):
-        sample_multiview(levels, pts, cams, IMG, w)
+        sample_multiview(levels, pts, cams, IMG, w, check_cameras=True)
+    if device.type == "cpu":
+        with pytest.raises(ValueError, match="non-finite"):
+            sample_multiview(levels, pts, cams, IMG, w)
+    else:
+        assert torch.isfinite(sample_multiview(levels, pts, cams, IMG, w)).all()  # no read-back
     out = sample_multiview(levels, pts, cams, IMG, w, check_cameras=False)
     assert torch.isfinite(out).all()
     cams.data[0, 1, 0, 0] = kept

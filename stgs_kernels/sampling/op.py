@@ -70,7 +70,7 @@ def _check_image_size(image_size) -> tuple[int, int]:
     return H, W
 
 
-def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, int, int, int]:
+def _check_points_and_cameras(points, lidar2img, validate: Optional[bool]) -> tuple[int, int, int, int]:
     check_float("points", points)
     check_float("lidar2img", lidar2img)
     if points.dim() != 4 or points.shape[-1] != 3:
@@ -84,6 +84,8 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
         raise ValueError("lidar2img must hold at least one camera (N >= 1)")
     if lidar2img.device != points.device:
         raise ValueError(f"lidar2img is on {lidar2img.device} but points is on {points.device}")
+    if validate is None:  # checked where that costs no wait for a GPU
+        validate = lidar2img.device.type == "cpu"
     if validate and lidar2img.numel() > 0:
         check_cameras(lidar2img)
     return B, Q, P, lidar2img.shape[1]
@@ -91,8 +93,8 @@ def _check_points_and_cameras(points, lidar2img, validate: bool) -> tuple[int, i
 
 def check_cameras(lidar2img: torch.Tensor) -> None:
     """Raise ``ValueError`` for non-finite or singular ``lidar2img [..., 4, 4]`` (on CUDA, one GPU sync). The ops
-    call this on every call unless given ``check_cameras=False``; a model can call it once per batch and switch
-    theirs off. Unchecked, the kernels stay safe: a point that a non-finite camera projects is not visible in it."""
+    call this on every CPU call, and on CUDA calls given ``check_cameras=True``; a model can call it once per
+    batch. Unchecked, the kernels stay safe: a point that a non-finite camera projects is not visible in it."""
     if lidar2img.is_meta:
         return  # a meta tensor has no values to check (shape inference)
     if lidar2img.is_cuda and torch.cuda.is_current_stream_capturing():
@@ -241,7 +243,7 @@ def _feature_rows(flat: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
 
 
 def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Sequence[int], *,
-                   depth_eps: float = DEPTH_EPS, check_cameras: bool = True):
+                   depth_eps: float = DEPTH_EPS, check_cameras: Optional[bool] = None):
     """Project 3D points into every camera.
 
     Args:
@@ -249,7 +251,10 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
         lidar2img: ``[B, N, 4, 4]`` intrinsics @ extrinsics (after image augmentation).
         image_size: ``(H, W)`` of the images, pixels.
         depth_eps: smallest depth that counts as in front of a camera (GaussianFormer's 1e-5).
-        check_cameras: raise ``ValueError`` for non-finite or singular ``lidar2img`` (costs one GPU sync).
+        check_cameras: raise ``ValueError`` for non-finite or singular ``lidar2img``. None (default): on the CPU
+            (where it costs nothing), not on CUDA (it would wait for the GPU, and a CUDA graph capture forbids
+            that): there a point is not visible through a non-finite camera. True: on either device (on CUDA
+            one sync). False: never.
 
     Returns:
         ``pixels [B, Q, P, N, 2]``: ``(u, v) = (p_0, p_1) / max(p_2, depth_eps)`` with
@@ -279,7 +284,7 @@ def sample_multiview(
     spatial_shapes: Optional[Union[torch.Tensor, Sequence[Sequence[int]]]] = None,
     level_start_index: Optional[torch.Tensor] = None,
     depth_eps: float = DEPTH_EPS,
-    check_cameras: bool = True,
+    check_cameras: Optional[bool] = None,
     feature_grad: str = "auto",
     plan: Optional[SamplePlan] = None,
 ) -> torch.Tensor:
