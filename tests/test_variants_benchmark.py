@@ -12,62 +12,38 @@ class _Cuda:
     device = torch.device("cuda")  # a device object needs no GPU
 
 
-@pytest.mark.parametrize("variant,field,value", [("gather_chunk=3", "gather_chunk", 3),
-                                                 ("geometry_loop", "lane_channels", False),
-                                                 ("point_slices=4", "point_slices", 4),
-                                                 ("rows_unordered", "order_min_rows", 1 << 62),
-                                                 ("strided_forward", "vector_forward", False),
-                                                 ("strided_feature_grad", "vector_feature_grad", False)])
-def test_sampling_variants_set_their_plan_field_and_restore_it(variant, field, value):
-    import dataclasses
-
-    from stgs_kernels.sampling import plan_sample
-
-    before = plan_sample("cuda")
-    assert getattr(before, field) != value
-    undo = variants.apply(variant)
-    assert plan_sample("cuda") == dataclasses.replace(before, **{field: value})
-    undo()
-    assert plan_sample("cuda") == before
-
-
-def _splat_plan(device_type="cuda", channels=18):
+def _plan(family: str, device_type: str):
+    """The default plan of one family's call on ``device_type``: the splat's of 100 Gaussians of 18 channels."""
     from stgs_kernels import GridSpec
+    from stgs_kernels.sampling import plan_sample
+    from stgs_kernels.sparse_conv import plan_conv
     from stgs_kernels.splat import plan_splat
 
-    return plan_splat(1, 100, channels, GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8)), False,
-                      device_type)
+    if family == "splat":
+        return plan_splat(1, 100, 18, GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=1.0, shape=(8, 8, 8)), False,
+                          device_type)
+    return plan_sample(device_type) if family == "sample" else plan_conv(device_type)
 
 
-@pytest.mark.parametrize("variant,field,value", [("gather_max_tiles=500", "max_tiles", 500),
-                                                 ("splat_two_pass", "wide_backward", False),
-                                                 ("splat_chunk=64", "chunk_size", 64),
-                                                 ("finish_per_voxel", "row_channels", 0)])
-def test_splat_variants_set_their_plan_field_and_restore_it(variant, field, value):
-    before = {d: _splat_plan(d) for d in ("cuda", "cpu")}
-    assert getattr(before["cuda"], field) != value
-    undo = variants.apply(variant)
-    for d in ("cuda", "cpu"):
-        got = _splat_plan(d)
-        assert getattr(got, field) == value
-        assert got == __import__("dataclasses").replace(before[d], **{field: value})  # nothing else moves
-    undo()
-    assert {d: _splat_plan(d) for d in ("cuda", "cpu")} == before
-
-
-@pytest.mark.parametrize("variant,field,value", [("gemm_blocks_per_sm=2", "blocks_per_sm", 2),
-                                                 ("gemm_tiles", "row_products", False)])
-def test_conv_variants_set_their_plan_field_and_restore_it(variant, field, value):
+@pytest.mark.parametrize("family,variant,field,value", [
+    ("sample", "gather_chunk=3", "gather_chunk", 3), ("sample", "geometry_loop", "lane_channels", False),
+    ("sample", "point_slices=4", "point_slices", 4), ("sample", "rows_unordered", "order_min_rows", 1 << 62),
+    ("sample", "strided_forward", "vector_forward", False),
+    ("sample", "strided_feature_grad", "vector_feature_grad", False),
+    ("splat", "gather_max_tiles=500", "max_tiles", 500), ("splat", "splat_two_pass", "wide_backward", False),
+    ("splat", "splat_chunk=64", "chunk_size", 64), ("splat", "finish_per_voxel", "row_channels", 0),
+    ("conv", "gemm_blocks_per_sm=2", "blocks_per_sm", 2), ("conv", "gemm_tiles", "row_products", False)])
+def test_a_variant_sets_its_plan_field_and_restores_it(family, variant, field, value):
+    """Each variant changes its one field of the plans made while it holds, on both devices, and nothing else."""
     import dataclasses
 
-    from stgs_kernels.sparse_conv import plan_conv
-
-    before = plan_conv("cuda")
-    assert getattr(before, field) != value
+    before = {d: _plan(family, d) for d in ("cuda", "cpu")}
+    assert getattr(before["cuda"], field) != value
     undo = variants.apply(variant)
-    assert plan_conv("cuda") == dataclasses.replace(before, **{field: value})
+    assert {d: _plan(family, d) for d in before} == {d: dataclasses.replace(p, **{field: value})
+                                                     for d, p in before.items()}
     undo()
-    assert plan_conv("cuda") == before
+    assert {d: _plan(family, d) for d in before} == before
 
 
 def test_backward_max_registers_swaps_the_row_kernels_and_restores_them():
