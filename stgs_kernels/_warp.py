@@ -311,8 +311,6 @@ def _new_locks_after_fork() -> None:
     global _wp_launch_lock
     _module_locks.clear()
     _wp_launch_lock = threading.Lock()
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_new_locks_after_fork)
 
 
 # Taken around every CPU launch that goes through wp.launch (the ranges of a split launch run in several threads
@@ -322,6 +320,8 @@ if hasattr(os, "register_at_fork"):
 # launches go through wp.launch only when a thread records one; direct launches every time (on the CPU they
 # then take turns, split or not: they are kept for comparisons).
 _wp_launch_lock = threading.Lock()
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_locks_after_fork)
 
 
 def _direct_launch(kernel, dim, inputs, adj_inputs, dev, stream, adjoint, block_dim) -> None:
@@ -529,8 +529,7 @@ _cuda_launch = _recorded_launch
 # it) and the sparse conv's GEMM tiles and row products
 _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
                 "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "splat.query_kernels",
-                "sampling.kernels",
-                "sampling.projection_kernels", "sampling.backward_kernels", "sampling.order_kernels",
+                "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels", "sampling.order_kernels",
                 "sparse_conv.kernels", "sparse_conv.table_kernels", "render.kernels")
 KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
