@@ -129,3 +129,52 @@ def test_train_command_reads_nuscenes(tmp_path):
     assert main(["train", "tiny", "--info", info, "--data-root", str(tmp_path / "data"), "--steps", "1",
                  "--out", out, "--device", "cpu"]) == 0
     assert os.path.exists(os.path.join(out, "last.pt"))
+
+
+class _Payload:
+    """What a crafted info file holds: unpickling it calls ``os.system`` (the file a test checks for is the proof)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_an_info_file_that_would_run_code_is_refused(tmp_path):
+    """Info files are read by an unpickler that makes only containers, numbers, strings and numpy arrays: a file
+    that asks for anything else (here ``os.system``) is refused naming that global, and nothing runs."""
+    from stgs.config import STGSConfig
+    from stgs.data.nuscenes import NuScenesOccupancy
+
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.pkl"
+    with open(evil, "wb") as fh:
+        pickle.dump({"infos": _Payload(marker), "metadata": []}, fh)
+    cfg = STGSConfig.preset("tiny")
+    with pytest.raises(ValueError, match=r"evil\.pkl.*(posix|os)\.system.*refused"):
+        NuScenesOccupancy(cfg, str(evil), str(tmp_path))
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("protocol", [2, 4, pickle.HIGHEST_PROTOCOL])
+def test_info_files_holding_numpy_arrays_load(tmp_path, protocol):
+    """What GaussianFormer's info pickles hold loads as it was written: numpy arrays, scalars and dtypes inside
+    dicts, lists and tuples, in the protocols those files use."""
+    import collections
+
+    from stgs.data.nuscenes import load_info
+
+    content = {"infos": {"scene-1": [{"lidar2ego": np.eye(4), "timestamp": np.int64(7), "scale": np.float32(0.5),
+                                      "dtype": np.dtype("float32"), "tokens": ("a", "b"), "raw": b"\x00\x01",
+                                      "ordered": collections.OrderedDict(x=1.0)}]},
+               "metadata": [("scene-1", 0)]}
+    path = tmp_path / "infos.pkl"
+    with open(path, "wb") as fh:
+        pickle.dump(content, fh, protocol=protocol)
+    got = load_info(str(path))
+    frame, want = got["infos"]["scene-1"][0], content["infos"]["scene-1"][0]
+    assert np.array_equal(frame["lidar2ego"], want["lidar2ego"]) and frame["lidar2ego"].dtype == np.float64
+    assert frame["timestamp"] == 7 and frame["scale"] == np.float32(0.5) and frame["dtype"] == np.dtype("float32")
+    assert frame["tokens"] == ("a", "b") and frame["raw"] == b"\x00\x01" and frame["ordered"] == want["ordered"]
+    assert got["metadata"] == [("scene-1", 0)]

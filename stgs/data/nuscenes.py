@@ -87,6 +87,40 @@ def _load_image(path: str):
         raise ValueError(f"cannot read image {path}: {e}") from e
 
 
+# what GaussianFormer's / SurroundOcc's info pickles hold: containers, numbers, strings, numpy arrays, scalars and
+# dtypes (module, name) -> allowed; anything else a pickle asks for is refused before it can run
+_INFO_GLOBALS = {
+    ("builtins", name) for name in ("dict", "list", "tuple", "set", "frozenset", "str", "bytes", "bytearray", "int",
+                                    "float", "bool", "complex", "slice", "range")
+} | {("collections", "OrderedDict"), ("collections", "defaultdict"), ("_codecs", "encode")} | {
+    (module, name) for module in ("numpy.core.multiarray", "numpy._core.multiarray")
+    for name in ("_reconstruct", "scalar")
+} | {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.numeric", "_frombuffer"),
+     ("numpy._core.numeric", "_frombuffer")}
+
+
+class _InfoUnpickler(pickle.Unpickler):
+    """An unpickler that makes only what info files hold (``_INFO_GLOBALS``): a file that asks for anything else
+    (a function it would call: how a crafted pickle runs code) is refused naming the global it asked for."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in _INFO_GLOBALS:
+            raise pickle.UnpicklingError(f"it asks for {module}.{name}, which an info file never holds (refused: "
+                                         f"unpickling it could run code)")
+        return super().find_class(module, name)
+
+
+def load_info(path: str):
+    """The contents of an info pickle, read by :class:`_InfoUnpickler`: ``ValueError`` naming the file for one that
+    cannot be read, or that asks for anything but containers, numbers, strings and numpy arrays."""
+    try:
+        with open(path, "rb") as fh:
+            return _InfoUnpickler(fh).load()
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError, IndexError, KeyError,
+            AttributeError, ImportError) as e:
+        raise ValueError(f"cannot read info file {path}: {e}") from e
+
+
 class NuScenesOccupancy(torch.utils.data.Dataset):
     """Map-style dataset of clips (the batch format without B) from nuScenes + SurroundOcc files.
 
@@ -105,11 +139,7 @@ class NuScenesOccupancy(torch.utils.data.Dataset):
 
     def __init__(self, config, info_path: str, data_root: str, occ_root: Optional[str] = None, train: bool = False,
                  with_labels: bool = True, resize_range=(0.9, 1.1), flip: bool = True, seed: int = 0):
-        try:
-            with open(info_path, "rb") as fh:
-                data = pickle.load(fh)
-        except (OSError, pickle.UnpicklingError, EOFError) as e:
-            raise ValueError(f"cannot read info file {info_path}: {e}") from e
+        data = load_info(info_path)
         if not isinstance(data, dict) or "infos" not in data or "metadata" not in data:
             raise ValueError(f"{info_path} is not an occupancy info file (needs 'infos' and 'metadata')")
         if config.num_cams != len(CAMERAS):
