@@ -25,6 +25,10 @@ from .model import STGS
 from .streaming import load_checkpoint, remove_stale_temporaries, save_checkpoint
 
 
+class NonFiniteLoss(RuntimeError):
+    """Training stopped at a step whose loss or gradient is not finite (its update not applied, nothing saved)."""
+
+
 def learning_rate(step: int, total: int, config: STGSConfig) -> float:
     """The paper's schedule: linear warm-up over ``warmup_steps`` to ``lr``, then cosine decay to 0 at ``total``."""
     warm = max(1, min(config.warmup_steps, total // 2))
@@ -148,9 +152,12 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     use_amp = (torch.device(device).type == "cuda") if amp is None else bool(amp)
     progress = progress and rank == 0
 
+    saved = [step] if step > 0 else []  # the step the checkpoint holds (a resumed run's until it saves)
+
     def checkpoint():
         if rank == 0:
             save_checkpoint(ckpt, model, opt, step=step, losses=losses)
+        saved[:] = [step]
         if distributed:
             dist.barrier()
 
@@ -178,17 +185,25 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
             # setting
             with torch.autograd.set_multithreading_enabled(distributed and torch.autograd.is_multithreading_enabled()):
                 loss.backward()  # DDP averages the gradients over the ranks
-            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            opt.step()
-            step += 1
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             value = loss.detach()
             if distributed:
                 dist.all_reduce(value)
                 value /= world
-            losses.append(value.item())
+            loss_value, norm_value = value.item(), float(grad_norm)
+            if not (math.isfinite(loss_value) and math.isfinite(norm_value)):
+                # the update is not applied and nothing is saved: the checkpoint keeps the last good step
+                what = f"the loss is {loss_value}" if not math.isfinite(loss_value) else \
+                    f"the gradient's norm is {norm_value}"
+                held = f"{ckpt} keeps step {saved[0]}" if saved else "no checkpoint was written"
+                raise NonFiniteLoss(f"training stopped at step {step + 1}: {what} (the weights, the data or the "
+                                    f"learning rate have gone wrong); {held}")
+            opt.step()
+            step += 1
+            losses.append(loss_value)
             if log is not None:  # one JSON line per step: step, loss, learning rate, seconds since start
                 log.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr,
-                                      "seconds": round(time.time() - start, 3)}) + "\n")
+                                      "seconds": round(time.time() - start, 3)}, allow_nan=False) + "\n")
                 log.flush()
             bar.update(1)
             bar.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)

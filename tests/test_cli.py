@@ -250,3 +250,42 @@ def test_demo_says_when_the_model_has_not_learned(tmp_path, capsys):
     if m["iou"] == 0:  # one step: every voxel still empty
         assert "has not learned yet" in text and "--steps" in text
         assert m["mstcv"].startswith("undefined")
+
+
+def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(capsys, tmp_path, monkeypatch):
+    """A NaN loss at step 4 stops the run there (status 1, one line naming the step and the checkpoint's step),
+    applies no update and saves nothing: ``last.pt`` keeps step 2, the log holds valid JSON lines only. Resuming
+    from weights that are NaN stops at the first step and leaves the checkpoint as it was."""
+    import json
+
+    from stgs.model import STGS
+
+    calls = {"n": 0}
+    loss = STGS.loss
+
+    def nan_at_4(self, outputs, batch):
+        calls["n"] += 1
+        out = loss(self, outputs, batch)
+        return {**out, "total": out["total"] * float("nan")} if calls["n"] == 4 else out
+
+    monkeypatch.setattr(STGS, "loss", nan_at_4)
+    out = str(tmp_path / "run")
+    argv = ["train", "tiny", "--steps", "6", "--scenes", "1", "--frames", "3", "--out", out, "--quiet", "--device",
+            "cpu", "--ckpt-every", "2"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "step 4" in err[0] and "the loss is nan" in err[0] and "keeps step 2" in err[0], err
+    ckpt = os.path.join(out, "last.pt")
+    assert torch.load(ckpt, weights_only=False)["state"]["step"] == 2
+    lines = open(os.path.join(out, "train_log.jsonl")).read().splitlines()
+    assert [json.loads(line)["step"] for line in lines] == [1, 2, 3]  # strict JSON: no NaN anywhere
+    # weights gone NaN (an earlier run's): the resumed run stops at once and writes nothing
+    monkeypatch.setattr(STGS, "loss", loss)
+    state = torch.load(ckpt, weights_only=False)
+    state["model"] = {k: v * float("nan") if v.is_floating_point() else v for k, v in state["model"].items()}
+    torch.save(state, ckpt)
+    before = open(ckpt, "rb").read()
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "step 3" in err and "keeps step 2" in err, err
+    assert open(ckpt, "rb").read() == before
