@@ -339,12 +339,42 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM or SIGHUP (a cluster scheduler's notice, a closed terminal) taken as Ctrl-C is: a running training
+    saves its checkpoint on the way out."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _terminated(signum, frame):
+    raise Terminated(signum)
+
+
+def _terminate_like_interrupt():
+    """Install :func:`_terminated` for SIGTERM and SIGHUP (where the platform has them, from the main thread);
+    returns the handlers it replaced."""
+    import signal
+
+    replaced = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            try:
+                replaced[sig] = signal.signal(sig, _terminated)
+            except ValueError:  # not the main thread: the caller keeps its own handling
+                pass
+    return replaced
+
+
 # what a user's mistake raises: one line on stderr and exit status 2; anything else is a failed run (1)
 _USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
 
 
 def main(argv=None) -> int:
-    """Run the command line; returns the exit status (0 done, 1 failed run, 2 bad input, 130 interrupted).
+    """Run the command line; returns the exit status (0 done, 1 failed run, 2 bad input, 130 interrupted, 143 / 129
+    terminated by SIGTERM / SIGHUP, which a training takes as Ctrl-C: its checkpoint is saved).
 
     Errors end as one line ``stgs: error: ...`` on stderr; ``--debug`` shows the traceback instead."""
     p = _parser()
@@ -354,8 +384,14 @@ def main(argv=None) -> int:
 
     if not debug and hasattr(wp, "LOG_WARNING"):  # Warp's banner only with --debug (older Warp: always)
         wp.config.log_level = wp.LOG_WARNING
+    replaced = _terminate_like_interrupt()
     try:
         return args.fn(args)
+    except Terminated as e:
+        import signal
+
+        print(f"stgs: terminated by {signal.Signals(e.signum).name}", file=sys.stderr)
+        return 128 + e.signum
     except KeyboardInterrupt:
         print("stgs: interrupted", file=sys.stderr)
         return 130
@@ -369,6 +405,11 @@ def main(argv=None) -> int:
             raise
         print(f"stgs: error: {type(e).__name__}: {e} (run again with --debug for the traceback)", file=sys.stderr)
         return 1
+    finally:
+        import signal
+
+        for sig, handler in replaced.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -289,3 +289,31 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(cap
     err = capsys.readouterr().err
     assert "step 3" in err and "keeps step 2" in err, err
     assert open(ckpt, "rb").read() == before
+
+
+@pytest.mark.parametrize("signame,status", [("SIGTERM", 143), ("SIGHUP", 129)])
+def test_sigterm_and_sighup_save_the_checkpoint(tmp_path, signame, status):
+    """A real ``stgs train`` process sent SIGTERM (what a cluster scheduler sends before it kills a job) or SIGHUP
+    mid-run saves its checkpoint, says so and exits 128 + the signal's number."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    if not hasattr(signal, signame):
+        pytest.skip(f"no {signame} on this platform")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "stgs", "train", "tiny", "--steps", "100000", "--scenes", "1", "--frames", "3",
+           "--out", str(out), "--quiet", "--device", "cpu", "--ckpt-every", "100000"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "train_log.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and (not log.exists() or len(log.read_text().split()) < 2):
+        time.sleep(0.2)
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(getattr(signal, signame))
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == status, err
+    assert f"stgs: terminated by {signame}" in err and "checkpoint of step" in err and "Traceback" not in err, err
+    step = torch.load(out / "last.pt", weights_only=False)["state"]["step"]
+    assert step >= 2 and f"checkpoint of step {step}" in err
