@@ -22,6 +22,7 @@ from .data.synthetic import collate
 from .losses import balanced_class_weights
 from .metrics import OccupancyMetrics, TemporalConsistency
 from .model import STGS
+from .runlock import run_lock
 from .streaming import load_checkpoint, remove_stale_temporaries, save_checkpoint
 
 
@@ -108,6 +109,24 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
           ckpt_every: int = 50, resume: bool = True, progress: bool = True, seed: int = 0,
           max_seconds: Optional[float] = None, stop_after: Optional[int] = None,
           amp: Optional[bool] = None) -> dict:
+    """Train ``STGS(config)`` for ``steps`` steps on ``dataset``; returns ``{"model", "losses", "step"}`` (see
+    :func:`_train`). The run holds ``out_dir``'s lock while it runs (rank 0 of a DDP run): a second run into the
+    same folder raises :class:`~stgs.runlock.OutputInUse` naming the first one's pid and host."""
+    import torch.distributed as dist
+
+    os.makedirs(out_dir, exist_ok=True)
+    distributed = dist.is_available() and dist.is_initialized()
+    if distributed and dist.get_rank() != 0:
+        return _train(config, dataset, steps, out_dir, device, batch_size, ckpt_every, resume, progress, seed,
+                      max_seconds, stop_after, amp)
+    with run_lock(out_dir):
+        return _train(config, dataset, steps, out_dir, device, batch_size, ckpt_every, resume, progress, seed,
+                      max_seconds, stop_after, amp)
+
+
+def _train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str, batch_size: int, ckpt_every: int,
+           resume: bool, progress: bool, seed: int, max_seconds: Optional[float], stop_after: Optional[int],
+           amp: Optional[bool]) -> dict:
     """Train ``STGS(config)`` for ``steps`` steps on ``dataset``; returns ``{"model", "losses", "step"}``.
 
     ``seed`` seeds torch's global generator before the model is built (its initial weights) and fixes the
@@ -125,7 +144,7 @@ def train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str = "
     rank, world = (dist.get_rank(), dist.get_world_size()) if distributed else (0, 1)
     os.makedirs(out_dir, exist_ok=True)
     ckpt = os.path.join(out_dir, "last.pt")
-    if rank == 0:
+    if rank == 0:  # under the run's lock: no other run is saving here
         remove_stale_temporaries(ckpt)
     config = resolve_class_weights(config, dataset, progress and rank == 0)
     torch.manual_seed(seed)  # the initial weights depend on the seed alone (a resume loads them instead)

@@ -317,3 +317,54 @@ def test_sigterm_and_sighup_save_the_checkpoint(tmp_path, signame, status):
     assert f"stgs: terminated by {signame}" in err and "checkpoint of step" in err and "Traceback" not in err, err
     step = torch.load(out / "last.pt", weights_only=False)["state"]["step"]
     assert step >= 2 and f"checkpoint of step {step}" in err
+
+
+def test_a_second_run_into_the_same_out_is_refused(tmp_path):
+    """Two real ``stgs train`` processes into one ``--out``: the second refuses at once with one line naming the
+    first's pid and host (status 2), and the first goes on; once the first has ended, the folder is free again."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from stgs.runlock import fcntl
+
+    if fcntl is None:
+        pytest.skip("runs are not locked on this platform")
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "stgs", "train", "tiny", "--scenes", "1", "--frames", "3", "--out", str(out),
+           "--quiet", "--device", "cpu", "--ckpt-every", "100000"]
+    first = subprocess.Popen(cmd + ["--steps", "100000"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = out / "train_log.jsonl"
+    deadline = time.time() + 240
+    while time.time() < deadline and first.poll() is None and (not log.exists() or not log.read_text()):
+        time.sleep(0.2)
+    assert first.poll() is None, first.communicate()
+    second = subprocess.run(cmd + ["--steps", "3", "--seed", "1"], capture_output=True, text=True, timeout=240)
+    assert second.returncode == 2, second.stderr
+    lines = second.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"pid {first.pid} on {socket.gethostname()}" in lines[0] and "in use" in lines[0]
+    steps_before = len(log.read_text().splitlines())
+    time.sleep(2)
+    assert first.poll() is None and len(log.read_text().splitlines()) >= steps_before  # the first goes on
+    first.send_signal(signal.SIGTERM)
+    first.communicate(timeout=120)
+    third = subprocess.run(cmd + ["--steps", "1"], capture_output=True, text=True, timeout=240)
+    assert third.returncode == 0 and "took over" not in third.stderr, third.stderr
+
+
+def test_a_lock_left_by_a_run_that_is_gone_is_taken_over(tmp_path, capsys):
+    """A lock file naming a run that no longer holds the lock (killed with -9) is taken over with a line saying
+    so; a run that ends leaves the file naming nobody."""
+    from stgs.runlock import LOCK_NAME, fcntl
+
+    if fcntl is None:
+        pytest.skip("runs are not locked on this platform")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / LOCK_NAME).write_text("pid 999999 on elsewhere\n")
+    assert main(["train", "tiny", "--steps", "1", "--scenes", "1", "--frames", "3", "--out", str(out), "--quiet",
+                 "--device", "cpu"]) == 0
+    assert "took over" in capsys.readouterr().err and "pid 999999 on elsewhere" not in (out / LOCK_NAME).read_text()
+    assert (out / LOCK_NAME).read_text() == ""
