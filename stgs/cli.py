@@ -185,7 +185,11 @@ def train_cmd(args) -> int:
 def _config(name: str):
     from .config import STGSConfig
 
-    return STGSConfig.from_json(name) if name.endswith(".json") else STGSConfig.preset(name)
+    if name.endswith(".json"):
+        return STGSConfig.from_json(name)
+    if name.endswith((".yaml", ".yml")):
+        return STGSConfig.from_yaml(name)
+    return STGSConfig.preset(name)
 
 
 def _dataset(config, args, single_frame: bool = False):

@@ -57,11 +57,11 @@ def _flag(name, v):
     return v
 
 
-def _numbers(n, kind, positive=False):
+def _numbers(n, kind, positive=False, hi=None):
     def check(name, v):
         if not isinstance(v, (list, tuple)) or len(v) != n:
             raise ValueError(f"config: {name} must be a list of {n} numbers, got {v!r}")
-        item = _number(kind, 0, lo_open=True) if positive else _number(kind)
+        item = _number(kind, 0, hi, lo_open=True) if positive else _number(kind, hi=hi)
         return tuple(item(f"{name}[{i}]", x) for i, x in enumerate(v))
     return check
 
@@ -87,19 +87,21 @@ def _mapping(name, v):
     return v
 
 
+MAX_GAUSSIANS = 2 ** 24  # Gaussians a model may hold at most (GaussianFormer's largest configs hold 144,000)
 # how each field is checked (type, range, allowed values) when a config is made or loaded
 _FIELDS = dict(
-    pc_range=_numbers(6, float), voxel_size=_number(float, 0, lo_open=True), num_classes=_number(int, 2),
-    num_cams=_number(int, 1), image_size=_numbers(2, int, positive=True), encoder=_choice(), pretrained=_choice(),
+    pc_range=_numbers(6, float), voxel_size=_number(float, 0, lo_open=True), num_classes=_number(int, 2, 4096),
+    num_cams=_number(int, 1, 64), image_size=_numbers(2, int, positive=True, hi=16384), encoder=_choice(),
+    pretrained=_choice(),
     backbone_style=_choice("caffe", "pytorch"), fpn_start_level=_number(int, 0, 1),
     backbone_frozen_stages=_number(int, 0, 4), backbone_norm_eval=_flag,
-    backbone_lr_mult=_number(float, 0), num_gaussians=_number(int, 1), embed_dims=_number(int, 1),
-    num_blocks=_number(int, 1), num_levels=_number(int, 1), num_groups=_number(int, 1),
-    num_points=_number(int, 1), scale_range=_numbers(2, float, positive=True), kernel_size=_number(int, 1),
+    backbone_lr_mult=_number(float, 0), num_gaussians=_number(int, 1, MAX_GAUSSIANS), embed_dims=_number(int, 1, 8192),
+    num_blocks=_number(int, 1, 256), num_levels=_number(int, 1, 16), num_groups=_number(int, 1, 8192),
+    num_points=_number(int, 1, 1024), scale_range=_numbers(2, float, positive=True), kernel_size=_number(int, 1, 15),
     self_encoding=_flag, use_gga=_flag, use_vga=_flag, block_order=_block_order,
     splat_mode=_choice("additive", "probabilistic"), sigma=_number(float, 0, lo_open=True),
     empty_logit=_number(float), empty=_choice("gaussian", "logit"), empty_mean=_numbers(3, float),
-    empty_scale=_numbers(3, float, positive=True), num_frames=_number(int, 1), fusion=_choice(*FUSIONS),
+    empty_scale=_numbers(3, float, positive=True), num_frames=_number(int, 1, 1024), fusion=_choice(*FUSIONS),
     gtff=_choice("paper", "history"), history_backbone_grad=_flag, ce_weight=_number(float, 0),
     lovasz_weight=_number(float, 0), class_weights=_class_weights, lr=_number(float, 0, lo_open=True),
     weight_decay=_number(float, 0),
@@ -112,6 +114,14 @@ def _checked(name, value):
     if name == "kernel_size" and value % 2 == 0:
         raise ValueError(f"config: kernel_size must be odd, got {value}")
     return value
+
+
+def _settings(data, path: str) -> dict:
+    """``data`` read from a config file: it must be a mapping of settings (``ValueError`` otherwise)."""
+    if not isinstance(data, dict):
+        raise ValueError(f"config: {path} must hold a mapping of settings (name: value), got "
+                         f"{type(data).__name__} {data!r}"[:200])
+    return data
 
 
 @dataclass
@@ -239,8 +249,21 @@ class STGSConfig:
 
     @staticmethod
     def from_json(path: str) -> "STGSConfig":
+        """The config of a JSON file of settings (``ValueError`` ``config: ...`` for a duplicate key, a top level
+        that is no mapping, or a field out of range)."""
+        def pairs(items):
+            keys = [k for k, _ in items]
+            twice = sorted({k for k in keys if keys.count(k) > 1})
+            if twice:
+                raise ValueError(f"config: {path}: {twice} given more than once")
+            return dict(items)
+
         with open(path) as fh:
-            return STGSConfig.from_dict(json.load(fh))
+            try:
+                data = json.load(fh, object_pairs_hook=pairs)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"config: {path} is not valid JSON: {e}") from None
+        return STGSConfig.from_dict(_settings(data, path))
 
     def to_yaml(self, path: str) -> None:
         import yaml  # optional dependency
@@ -252,5 +275,19 @@ class STGSConfig:
     def from_yaml(path: str) -> "STGSConfig":
         import yaml
 
+        class Loader(yaml.SafeLoader):
+            """PyYAML's safe loader, refusing a key given twice (it would keep the last one silently)."""
+
+            def construct_mapping(self, node, deep=False):
+                keys = [self.construct_object(k, deep=deep) for k, _ in node.value]
+                twice = sorted({str(k) for k in keys if keys.count(k) > 1})
+                if twice:
+                    raise ValueError(f"config: {path}: {twice} given more than once")
+                return super().construct_mapping(node, deep=deep)
+
         with open(path) as fh:
-            return STGSConfig.from_dict(yaml.safe_load(fh))
+            try:
+                data = yaml.load(fh, Loader=Loader)  # noqa: S506 (a SafeLoader)
+            except yaml.YAMLError as e:
+                raise ValueError(f"config: {path} is not valid YAML: {e}") from None
+        return STGSConfig.from_dict(_settings(data, path))

@@ -235,7 +235,7 @@ def test_killed_saves_leave_nothing_behind_and_a_torn_log_line_is_dropped(tmp_pa
         fh.write('{"step": 3, "lo')
     resumed = train(cfg, data, 3, str(out), progress=False)
     assert resumed["step"] == 3 and resumed["losses"][:2] == first["losses"]
-    assert sorted(os.listdir(out)) == ["last.pt", "train_log.jsonl"]
+    assert sorted(os.listdir(out)) == [".stgs.lock", "last.pt", "train_log.jsonl"]  # the lock file names nobody
     assert [json.loads(line)["step"] for line in open(out / "train_log.jsonl")] == [1, 2, 3]
 
 

@@ -12,11 +12,12 @@ from stgs.streaming import load_checkpoint, save_checkpoint
 @pytest.mark.parametrize("field,value,words", [
     ("use_gga", "no", "use_gga must be true or false"),
     ("num_gaussians", "many", "num_gaussians must be an integer"),
-    ("num_gaussians", 0, "num_gaussians must be >= 1"),
+    ("num_gaussians", 0, r"num_gaussians must be in \[1, 16777216\]"),
+    ("num_gaussians", 10 ** 30, r"num_gaussians must be in \[1, 16777216\]"),
     ("num_gaussians", 2.5, "num_gaussians must be an integer"),
     ("lr", "fast", "lr must be a finite number"),
     ("lr", 0, "lr must be > 0"),
-    ("embed_dims", -16, "embed_dims must be >= 1"),
+    ("embed_dims", -16, r"embed_dims must be in \[1, 8192\]"),
     ("embed_dims", 18, "divisible by num_groups"),
     ("fusion", "sometimes", "fusion must be one of"),
     ("gtff", "both", "gtff must be one of"),
@@ -30,7 +31,7 @@ from stgs.streaming import load_checkpoint, save_checkpoint
     ("kernel_size", 4, "kernel_size must be odd"),
     ("sigma", float("nan"), "sigma must be a finite number"),
     ("block_order", ["ffn", "dance"], "block_order must be"),
-    ("num_frames", 0, "num_frames must be >= 1"),
+    ("num_frames", 0, r"num_frames must be in \[1, 1024\]"),
     ("extra", [], "extra must be a mapping"),
     ("class_weights", "rare", "class_weights must be one of"),
     ("class_weights", [1.0] * 3, "class_weights must have num_classes = 18 entries"),
@@ -84,3 +85,38 @@ def test_config_files_are_their_presets(preset):
     with open(path) as fh:
         saved = json.load(fh)
     assert saved == json.loads(json.dumps(STGSConfig.preset(preset).to_dict()))
+
+
+@pytest.mark.parametrize("suffix", [".json", ".yaml"])
+def test_config_files_duplicate_keys_and_non_mappings_are_named(tmp_path, suffix):
+    """A key given twice (which JSON and YAML readers would resolve silently to the last one) and a file whose top
+    level is not a mapping of settings are refused with one ``config: ...`` line naming the file."""
+    if suffix == ".yaml":
+        pytest.importorskip("yaml")
+    load = STGSConfig.from_json if suffix == ".json" else STGSConfig.from_yaml
+    path = tmp_path / f"cfg{suffix}"
+    path.write_text('{"num_gaussians": 300, "lr": 0.001, "num_gaussians": 400}' if suffix == ".json" else
+                    "num_gaussians: 300\nlr: 0.001\nnum_gaussians: 400\n")
+    with pytest.raises(ValueError, match=r"config: .*cfg.*\['num_gaussians'\] given more than once"):
+        load(str(path))
+    for top in ("5", "null", '"abc"', "[1, 2]"):
+        path.write_text(top)
+        with pytest.raises(ValueError, match=r"config: .*cfg.* must hold a mapping of settings"):
+            load(str(path))
+    path.write_text("{" if suffix == ".json" else "a: [")
+    with pytest.raises(ValueError, match=r"config: .*cfg.* is not valid"):
+        load(str(path))
+
+
+def test_the_command_line_takes_a_yaml_config(tmp_path, capsys):
+    pytest.importorskip("yaml")
+    from stgs.cli import main
+
+    path = tmp_path / "cfg.yaml"
+    STGSConfig.preset("tiny").to_yaml(str(path))
+    assert main(["train", str(path), "--steps", "1", "--scenes", "1", "--frames", "3", "--out",
+                 str(tmp_path / "run"), "--quiet", "--device", "cpu"]) == 0
+    path.write_text("num_gaussians: 300\nnum_gaussians: 400\n")
+    assert main(["train", str(path), "--steps", "1", "--out", str(tmp_path / "run2"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("stgs: error: config:") and "more than once" in err[-1]
