@@ -120,12 +120,60 @@ def load_checkpoint(path: str, config: Optional[STGSConfig] = None, optimizer: O
         raise ValueError(f"cannot read checkpoint {path}: {_load_failure(e)}") from e
     if not isinstance(payload, dict) or "config" not in payload or "model" not in payload:
         raise ValueError(f"{path} is not an ST-GS checkpoint")
-    saved = STGSConfig.from_dict(payload["config"], legacy=True)
+
+    def bad(field: str, why: str):
+        return ValueError(f"checkpoint {path}: its {field} {why}")
+
+    if not isinstance(payload["config"], dict):
+        raise bad("config", f"is a {type(payload['config']).__name__}, not a mapping of settings")
+    try:
+        saved = STGSConfig.from_dict(payload["config"], legacy=True)
+    except (ValueError, TypeError) as e:
+        raise bad("config", f"does not hold: {e}") from None
     if config is not None and config != saved:
         diff = sorted(k for k, v in config.to_dict().items() if saved.to_dict().get(k) != v)
         raise ValueError(f"checkpoint {path} was saved with another config (differs in {diff})")
+    state = payload.get("state") or {}
+    if not isinstance(state, dict):
+        raise bad("state", f"is a {type(state).__name__}, not a mapping")
+    step = state.get("step", 0)
+    if isinstance(step, bool) or not isinstance(step, int) or step < 0:
+        raise bad("step", f"is {step!r}, not a whole number >= 0")
+    losses = state.get("losses", [])
+    if not isinstance(losses, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                        for v in losses):
+        raise bad("losses", f"are {type(losses).__name__}, not a list of numbers")
+    if not isinstance(payload["model"], dict):
+        raise bad("model", f"is a {type(payload['model']).__name__}, not a state dict")
     model = STGS(saved)
-    model.load_state_dict(payload["model"])
+    # load_state_dict lists every missing, unexpected and misshaped tensor over several lines: one line instead
+    result = model.load_state_dict(payload["model"], strict=False) if _fits(model, payload["model"]) else None
+    if result is None or result.missing_keys or result.unexpected_keys:
+        raise bad("model", _mismatch(model, payload["model"]))
     if optimizer is not None and payload.get("optimizer") is not None:
-        optimizer.load_state_dict(payload["optimizer"])
-    return model, dict(payload.get("state") or {})
+        try:
+            optimizer.load_state_dict(payload["optimizer"])
+        except (ValueError, TypeError, KeyError, RuntimeError) as e:
+            raise bad("optimizer state", f"does not fit the model's parameters ({str(e).splitlines()[0]})") from None
+    return model, dict(state)
+
+
+def _fits(model: torch.nn.Module, tensors: dict) -> bool:
+    """Whether every tensor of ``tensors`` the model has is a tensor of the model's shape."""
+    own = model.state_dict()
+    return all(isinstance(v, torch.Tensor) and tuple(v.shape) == tuple(own[k].shape)
+               for k, v in tensors.items() if k in own)
+
+
+def _mismatch(model: torch.nn.Module, tensors: dict) -> str:
+    """One line saying how ``tensors`` differ from the model's state dict (the first few of each kind)."""
+    own = model.state_dict()
+    missing = sorted(set(own) - set(tensors))
+    unexpected = sorted(set(tensors) - set(own))
+    shaped = sorted(k for k in set(own) & set(tensors)
+                    if not isinstance(tensors[k], torch.Tensor) or tuple(tensors[k].shape) != tuple(own[k].shape))
+    parts = []
+    for what, keys in (("missing", missing), ("unexpected", unexpected), ("of another shape", shaped)):
+        if keys:
+            parts.append(f"{len(keys)} {what} ({', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''})")
+    return "does not fit the config's model: tensors " + "; ".join(parts)

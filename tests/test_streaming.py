@@ -139,3 +139,27 @@ def test_model_streaming_and_layers_work_under_inference_mode():
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     with torch.no_grad():
         torch.testing.assert_close(conv, layer(feats.clone(), means.clone()), rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("edit,words", [
+    (lambda p: p.update(config="tiny"), "config is a str"),
+    (lambda p: p["config"].update(num_gaussians="many"), "config does not hold: config: num_gaussians"),
+    (lambda p: p.update(state={"step": "3"}), "step is '3'"),
+    (lambda p: p.update(state={"step": 2, "losses": None}), "losses are NoneType"),
+    (lambda p: p.update(state=[1, 2]), "state is a list"),
+    (lambda p: p["model"].pop(next(iter(p["model"]))), "tensors 1 missing"),
+    (lambda p: p["model"].update({k: v[:1] for k, v in list(p["model"].items())[:1]}), "1 of another shape"),
+    (lambda p: p["model"].update(extra=torch.zeros(2)), r"1 unexpected \(extra\)"),
+])
+def test_checkpoint_fields_are_typed_when_loaded(tmp_path, edit, words):
+    """A checkpoint whose fields were crafted or changed (a config that is no mapping, a step or losses of
+    another type, tensors missing, extra or of another shape) is refused with one line naming the field."""
+    model = STGS(STGSConfig.preset("tiny"))
+    path = str(tmp_path / "c.pt")
+    save_checkpoint(path, model, step=2, losses=[1.0, 0.5])
+    payload = torch.load(path, weights_only=False)
+    edit(payload)
+    torch.save(payload, path)
+    with pytest.raises(ValueError, match=words) as info:
+        load_checkpoint(path)
+    assert "\n" not in str(info.value)
