@@ -60,3 +60,18 @@ def bounded_cache(table: dict, key, make):
             table.clear()
         value = table[key] = make()
     return value
+
+
+def check_image_size(image_size) -> tuple[int, int]:
+    """``image_size`` as ``(H, W)``: two whole positive numbers of pixels (``ValueError`` otherwise; a fractional
+    size is refused rather than cut)."""
+    try:
+        values = [float(v) for v in image_size]
+    except (TypeError, ValueError):
+        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
+    if len(values) != 2 or not all(math.isfinite(v) and v == int(v) for v in values):
+        raise ValueError(f"image_size must be (H, W), two whole numbers of pixels, got {image_size!r}")
+    H, W = (int(v) for v in values)
+    if H <= 0 or W <= 0:
+        raise ValueError(f"image_size must be positive, got {image_size!r}")
+    return H, W

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import torch
@@ -58,8 +59,11 @@ class GridSpec:
         """
         if len(pc_range) != 6:
             raise ValueError(f"GridSpec.from_pc_range: pc_range must have 6 entries, got {len(pc_range)}")
-        if not float(voxel_size) > 0.0:
-            raise ValueError(f"GridSpec.from_pc_range: voxel_size must be > 0, got {voxel_size!r}")
+        if not all(math.isfinite(float(v)) for v in pc_range):
+            raise ValueError(f"GridSpec.from_pc_range: pc_range must be 6 finite numbers, got {list(pc_range)}")
+        if not (float(voxel_size) > 0.0 and math.isfinite(float(voxel_size))):
+            raise ValueError(f"GridSpec.from_pc_range: voxel_size must be a positive finite number, got "
+                             f"{voxel_size!r}")
         shape = []
         for axis in range(3):
             n = (pc_range[axis + 3] - pc_range[axis]) / voxel_size

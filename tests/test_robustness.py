@@ -292,3 +292,55 @@ def test_second_derivatives_raise_naming_the_op(op):
         out = submanifold_conv3d(leaves[0], nb, leaves[1])
     with pytest.raises(RuntimeError, match=r"stgs::\w+backward is not differentiable \(no autograd formula"):
         _second_derivative(out, leaves)
+
+
+def test_non_finite_and_fractional_sizes_and_ranges_are_refused():
+    """NaN / inf / fractional sizes and ranges are refused naming the argument (they raised conversion errors or
+    were cut silently before)."""
+    from stgs_kernels import project_points
+    from stgs_kernels.render.op import render_voxels
+
+    for bad in ([float("nan"), -2, -2, 2, 2, 2], [-2, -2, -2, float("inf"), 2, 2]):
+        with pytest.raises(ValueError, match="pc_range must be 6 finite numbers"):
+            GridSpec.from_pc_range(bad, 0.5)
+    with pytest.raises(ValueError, match="voxel_size must be a positive finite number"):
+        GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], float("inf"))
+    feats, points, cams, weights = _sampling_inputs(Q=3, P=2)
+    for size in ((float("inf"), 48), (32.9, 48.9), (32, float("nan")), (32,)):
+        with pytest.raises(ValueError, match="image_size"):
+            project_points(points, cams, size)
+        with pytest.raises(ValueError, match="image_size"):
+            sample_multiview(feats, points, cams, size, weights)
+    grid = GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], 1.0)
+    labels = torch.full((1, *grid.shape), 17, dtype=torch.long)
+    with pytest.raises(ValueError, match="image_size"):
+        render_voxels(labels, grid, cams[:, :2].float(), (12.5, 16))
+
+
+def test_options_that_do_nothing_in_the_additive_mode_are_refused():
+    grid = GridSpec.from_pc_range([-2, -2, -2, 2, 2, 2], 0.5)
+    m, s, r, o, f = (torch.rand(1, 6, n) for n in (3, 3, 4, 1, 2))
+    for kwargs, name in (({"extras": True}, "extras"), ({"opacity_in_geometry": True}, "opacity_in_geometry")):
+        with pytest.raises(ValueError, match=f"{name} is for mode='probabilistic'"):
+            splat_gaussians(m, s + 0.2, r, o, f, grid, **kwargs)
+        with pytest.raises(ValueError, match=f"{name} is for mode='probabilistic'"):
+            splat_gaussians_cov(m, torch.eye(3).expand(1, 6, 3, 3), o, f, grid, **kwargs)
+    occ, sem, density, prob = splat_gaussians(m, s + 0.2, r, o, f, grid, mode="probabilistic", extras=True,
+                                              opacity_in_geometry=True)
+    assert density.shape == occ.shape == prob.shape
+
+
+def test_an_output_larger_than_the_device_memory_is_refused_before_allocating():
+    """A grid whose output alone needs more than the machine's memory is refused with the size it would need
+    (the allocation would run the machine out of memory before); a 16 TB one as well."""
+    from stgs_kernels.splat.op import _device_bytes
+
+    have = _device_bytes(torch.device("cpu"))
+    if not have:
+        pytest.skip("this platform does not tell its memory")
+    m, s, r, o, f = (torch.rand(1, 2, n) for n in (3, 3, 4, 1, 4))
+    side = int((have / (4 * 4)) ** (1 / 3)) + 50  # C = 4 float32 channels a voxel: just past the memory
+    for shape in ((side, side, side), (20000, 20000, 10000)):
+        grid = GridSpec(origin=(0.0, 0.0, 0.0), voxel_size=0.01, shape=shape)
+        with pytest.raises(ValueError, match=r"the output grid needs [0-9.]+ GiB .* but the cpu device has"):
+            splat_gaussians(m, s + 0.2, r, o, f, grid)

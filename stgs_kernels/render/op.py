@@ -10,6 +10,7 @@ from typing import Optional, Sequence
 
 import torch
 
+from .._checks import check_image_size
 from ..grid import GridSpec
 from . import custom_ops as ops
 
@@ -59,9 +60,7 @@ def render_voxels(labels: torch.Tensor, grid: GridSpec, lidar2img: torch.Tensor,
     if lidar2img.dim() != 4 or tuple(lidar2img.shape[-2:]) != (4, 4) or lidar2img.shape[0] != labels.shape[0]:
         raise ValueError(f"lidar2img must have shape [B, N, 4, 4] with B = {labels.shape[0]}, "
                          f"got {tuple(lidar2img.shape)}")
-    H, W = (int(v) for v in image_size)
-    if H <= 0 or W <= 0:
-        raise ValueError(f"image_size must be positive, got {image_size!r}")
+    H, W = check_image_size(image_size)
     B, N = lidar2img.shape[:2]
     inv = torch.linalg.inv(lidar2img.detach().double()).float().reshape(B * N, 16).contiguous()
     lab = labels.to(torch.int32).reshape(B, -1).contiguous()

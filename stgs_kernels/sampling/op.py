@@ -15,7 +15,7 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
-from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, compute_dtype, empty_sum
+from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, check_image_size, compute_dtype, empty_sum
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from . import custom_ops as ops
 from .plan import ORDER_MIN_ROWS, SamplePlan, check_feature_grad, plan_sample
@@ -58,16 +58,6 @@ def query_order(points: torch.Tensor, min_rows: int = ORDER_MIN_ROWS) -> torch.T
 
 # ----------------------------------------------------------------------------------------------------
 # input checks and layout
-
-
-def _check_image_size(image_size) -> tuple[int, int]:
-    try:
-        H, W = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise ValueError(f"image_size must be (H, W), got {image_size!r}") from None
-    if H <= 0 or W <= 0:
-        raise ValueError(f"image_size must be positive, got {image_size!r}")
-    return H, W
 
 
 def _check_points_and_cameras(points, lidar2img, validate: Optional[bool]) -> tuple[int, int, int, int]:
@@ -265,7 +255,7 @@ def project_points(points: torch.Tensor, lidar2img: torch.Tensor, image_size: Se
         Non-finite points give non-finite pixels and ``visible = False``.
     """
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
-    H, W = _check_image_size(image_size)
+    H, W = check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
     dt = compute_dtype(points, lidar2img)
     pts = as_dtype(points, dt).reshape(B * Q * P, 3)
@@ -326,7 +316,7 @@ def sample_multiview(
     """
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
-    H, W = _check_image_size(image_size)
+    H, W = check_image_size(image_size)
     depth_eps = check_depth_eps(depth_eps)
     plan = _plan_of(plan, points.device, feature_grad)
     if tuple(flat.shape[:2]) != (B, N):

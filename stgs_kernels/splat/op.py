@@ -14,6 +14,7 @@ gradients, gather passes (see the ``*_kernels.py`` modules beside this one).
 from __future__ import annotations
 
 import math
+import os
 from typing import Optional
 
 import torch
@@ -68,7 +69,48 @@ def _check_common(
     if not (isinstance(sigma, (int, float)) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a positive finite number, got {sigma!r}")
     dtype = compute_dtype(means, opacities, features, *others.values())
+    _check_output_fits(B, C, grid, mode, dtype, device)
     return B, K_, C, dtype
+
+
+_DEVICE_BYTES: dict = {}
+
+
+def _device_bytes(device: torch.device) -> int:
+    """The memory of ``device`` (0: unknown): a CUDA device's total, the CPU's physical memory (read once)."""
+    def read() -> int:
+        if device.type == "cuda":
+            return int(torch.cuda.get_device_properties(device).total_memory)
+        if device.type == "cpu" and hasattr(os, "sysconf"):
+            try:
+                return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+            except (ValueError, OSError):
+                return 0
+        return 0
+    return bounded_cache(_DEVICE_BYTES, str(device), read)
+
+
+def _check_output_fits(B: int, C: int, grid: GridSpec, mode: str, dtype: torch.dtype, device: torch.device) -> None:
+    """``ValueError`` with the size it would need where the outputs alone could not fit the device's memory
+    (additive ``[B, C, X, Y, Z]``; probabilistic the semantics, the sums and two ``[B, X, Y, Z]``), before anything
+    is allocated: an allocation that large would otherwise run the machine out of memory."""
+    if torch.compiler.is_compiling():  # (an eager call of the same shapes has been checked)
+        return
+    per_voxel = C if mode == "additive" else 2 * C + 4
+    need = B * grid.num_voxels * per_voxel * torch.empty(0, dtype=dtype).element_size()
+    have = _device_bytes(device)
+    if have and need > have:
+        raise ValueError(f"the output grid needs {need / 2 ** 30:.1f} GiB ({B} x {grid.num_voxels:,} voxels x "
+                         f"{per_voxel} values of {dtype}) but the {device.type} device has {have / 2 ** 30:.1f} GiB: "
+                         f"use a coarser grid, a smaller batch or fewer channels")
+
+
+def _check_mode_options(mode: str, opacity_in_geometry: bool, extras: bool = False) -> None:
+    """Options that do something in the probabilistic mode only are refused in the additive mode."""
+    if mode == "additive" and (opacity_in_geometry or extras):
+        name = "opacity_in_geometry" if opacity_in_geometry else "extras"
+        raise ValueError(f"{name} is for mode='probabilistic' only (the additive mode has no geometry term and no "
+                         f"extra outputs)")
 
 
 def _check_fallback(fallback, mode: str, C: int, device: torch.device, dtype: torch.dtype) -> Optional[torch.Tensor]:
@@ -289,6 +331,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma,
                                  {"scales": scales, "rotations": rotations})
     _check_min_cube_radius(min_cube_radius)
+    _check_mode_options(mode, opacity_in_geometry, extras)
     plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     if not (math.isfinite(min_scale) and min_scale > 0):
@@ -339,6 +382,7 @@ def splat_gaussians_cov(  # noqa: D417 (the shared arguments' descriptions are a
             when omitted it is computed from the smallest eigenvalue of ``inv_cov``. A Gaussian with an entry
             that is not finite is dropped.
     """
+    _check_mode_options(mode, opacity_in_geometry, extras)
     return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
                                       max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
                                       fallback_semantics=fallback_semantics, min_cube_radius=min_cube_radius,
@@ -388,6 +432,7 @@ def splat_cov_rows(
         others["max_scales"] = max_scales
     B, K_, C, dt = _check_common(means, opacities, features, grid, mode, support, sigma, others)
     _check_min_cube_radius(min_cube_radius)
+    _check_mode_options(mode, opacity_in_geometry)
     plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
