@@ -103,8 +103,8 @@ def demo(args) -> int:
     from .viz import birds_eye, camera_mosaic, line_plot, occupancy_render, write_png
 
     out = args.out
+    device = _device(args.device)  # before the folder is made: a bad device leaves nothing behind
     os.makedirs(out, exist_ok=True)
-    device = _device(args.device)
     cfg = STGSConfig.preset("demo")
     print(f"stgs demo: device {device}, seed {args.seed}")
     compile_first(device)
@@ -373,7 +373,7 @@ def _terminate_like_interrupt():
 
 
 # what a user's mistake raises: one line on stderr and exit status 2; anything else is a failed run (1)
-_USER_ERRORS = (ValueError, TypeError, FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+_USER_ERRORS = (ValueError, TypeError, OSError)  # OSError: a path the user gave (a file as --out, a full disk, ...)
 
 
 def main(argv=None) -> int:

@@ -12,6 +12,7 @@ have been seen, the oldest available frame stands in for the missing ones.
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 from typing import Optional
 
@@ -67,6 +68,11 @@ def save_checkpoint(path: str, model: STGS, optimizer: Optional[torch.optim.Opti
     try:
         torch.save(payload, tmp)
         os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # torch's writer reports a full disk as a RuntimeError of its own
+        free = shutil.disk_usage(folder).free
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise OSError(f"cannot write checkpoint {path}: {reason} ({free / 2 ** 20:.1f} MiB free on its disk; the "
+                      f"previous checkpoint, if any, is as it was)") from e
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)

@@ -57,11 +57,14 @@ def _open_log(path: str, step: int):
     line torn by a kill in the middle of its write."""
     kept = []
     if step > 0 and os.path.exists(path):
-        with open(path) as fh:
+        # a line that is not UTF-8 (a write cut or garbled) is dropped as a torn one is
+        with open(path, encoding="utf-8", errors="replace") as fh:
             for line in fh:
                 try:
                     record = json.loads(line)
                 except json.JSONDecodeError:
+                    continue
+                if "\ufffd" in line:
                     continue
                 if isinstance(record, dict) and isinstance(record.get("step"), int) and record["step"] <= step:
                     kept.append(line if line.endswith("\n") else line + "\n")

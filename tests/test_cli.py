@@ -368,3 +368,50 @@ def test_a_lock_left_by_a_run_that_is_gone_is_taken_over(tmp_path, capsys):
                  "--device", "cpu"]) == 0
     assert "took over" in capsys.readouterr().err and "pid 999999 on elsewhere" not in (out / LOCK_NAME).read_text()
     assert (out / LOCK_NAME).read_text() == ""
+
+
+def test_os_errors_on_the_output_path_are_one_line_and_status_2(capsys, tmp_path, monkeypatch):
+    """An ``--out`` that is a file, and a disk that fills during a save (torch's writer says only
+    ``unexpected pos``): one line naming the file and why, status 2, the previous checkpoint as it was."""
+    base = ["train", "tiny", "--scenes", "1", "--frames", "3", "--quiet", "--device", "cpu"]
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    assert main(base + ["--steps", "1", "--out", str(a_file)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("stgs: error:") and "a_file" in err[0], err
+    out = tmp_path / "run"
+    assert main(base + ["--steps", "2", "--out", str(out), "--ckpt-every", "1"]) == 0
+    before = (out / "last.pt").read_bytes()
+    capsys.readouterr()
+    from stgs import streaming
+
+    def full_disk(payload, path):
+        open(path, "wb").write(b"partial")
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 269696 vs 269584")
+
+    monkeypatch.setattr(streaming.torch, "save", full_disk)
+    assert main(base + ["--steps", "4", "--out", str(out), "--ckpt-every", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot write checkpoint" in err[0] and "last.pt" in err[0] and "MiB free" in err[0]
+    assert (out / "last.pt").read_bytes() == before
+    assert not [n for n in os.listdir(out) if n.endswith(".tmp")]
+
+
+def test_a_log_line_that_is_not_utf8_is_dropped_on_resume(tmp_path):
+    import json
+
+    out = tmp_path / "run"
+    argv = ["train", "tiny", "--scenes", "1", "--frames", "3", "--quiet", "--device", "cpu", "--out", str(out),
+            "--ckpt-every", "1"]
+    assert main(argv + ["--steps", "2"]) == 0
+    with open(out / "train_log.jsonl", "ab") as fh:
+        fh.write(b'{"step": 3, "loss": \xff\xfe}\n')
+    assert main(argv + ["--steps", "3"]) == 0
+    assert [json.loads(line)["step"] for line in (out / "train_log.jsonl").read_text().splitlines()] == [1, 2, 3]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_demo_on_a_missing_gpu_leaves_no_folder_behind(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--device", "cuda", "--out", str(out)]) == 2
+    assert not out.exists() and "no CUDA GPU" in capsys.readouterr().err

@@ -611,3 +611,12 @@ def test_changed_rulebook_is_checked_before_use(device, sizing):
     nb = dataclasses.replace(gaussian_neighbours(m, 0.5, PC, 3), nbr=gaussian_neighbours(m, 0.5, PC, 3).nbr.clone())
     for algorithm in ALGOS:
         assert_close(submanifold_conv3d(f, nb, w, algorithm=algorithm), expected, rtol=1e-5, atol=1e-5)
+
+
+def test_a_non_finite_pc_range_is_refused():
+    m = torch.zeros(1, 3, 3)
+    for bad in ([-1, -1, -1, float("inf"), 1, 1], [float("nan"), -1, -1, 1, 1, 1]):
+        with pytest.raises(ValueError, match="pc_range"):
+            gaussian_neighbours(m, 0.5, bad, 3)
+        with pytest.raises(ValueError, match="pc_range"):
+            SubmanifoldConv3d(2, 2, 3, grid_size=0.5, pc_range=bad)

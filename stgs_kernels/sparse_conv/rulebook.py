@@ -5,6 +5,7 @@ rulebook changed after its build still holds tables the convolution's kernels ca
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -136,7 +137,7 @@ def check_grid(grid_size, pc_range) -> tuple[tuple, tuple, tuple]:
         rng = tuple(float(x) for x in pc_range)
     except (TypeError, ValueError):
         raise ValueError(f"pc_range must be 6 numbers [x0, y0, z0, x1, y1, z1], got {pc_range!r}") from None
-    if len(rng) != 6 or not all(rng[i + 3] > rng[i] for i in range(3)):
+    if len(rng) != 6 or not all(math.isfinite(v) for v in rng) or not all(rng[i + 3] > rng[i] for i in range(3)):
         raise ValueError(f"pc_range must be [x0, y0, z0, x1, y1, z1] with x1 > x0 etc., got {pc_range!r}")
     # GaussianFormer's spatial shape: int((max - min) / grid_size) per axis
     shape = tuple(int((rng[i + 3] - rng[i]) / size[i] + 1e-6) for i in range(3))
