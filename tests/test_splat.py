@@ -944,3 +944,22 @@ def test_gpu_paths_on_the_cpu(monkeypatch, algorithm, wide, plan_variant):
                               torch.autograd.grad(weighted_sum(exp), ins64)):
             scale = e.abs().max().item() + 1e-12
             assert_close(g / scale, e / scale, rtol=1e-3, atol=2e-4, what=f"grad {name}")
+
+
+@pytest.mark.parametrize("scale", [1e-10, 1e19, 3e19, 1e37])
+def test_quaternions_of_any_norm_give_their_rotation(device, scale):
+    """A quaternion's rotation does not depend on its norm: float32 quaternions scaled by up to 1e37 (whose squares
+    overflow float32 from about 2e19) or down to 1e-10 give the inverse covariance of the unit quaternion, as
+    float64 does (they were drawn as the identity rotation before)."""
+    from stgs_kernels.splat.custom_ops import inverse_covariance
+
+    gen = torch.Generator().manual_seed(12)
+    s = (torch.rand(64, 3, generator=gen) * 0.5 + 0.2).to(device)
+    q = torch.randn(64, 4, generator=gen)
+    q = (q / q.norm(dim=-1, keepdim=True)).to(device)
+    want = inverse_covariance(s, q, 1e-4)
+    got = inverse_covariance(s, q * scale, 1e-4)
+    assert_close(got, want, rtol=1e-5, atol=1e-4, what=f"quaternions x {scale}")
+    want64 = ref.inverse_covariance(s.double().cpu(), q.double().cpu())
+    assert_close(ref.inverse_covariance(s.cpu(), (q * scale).cpu()).double(), want64, rtol=1e-5, atol=1e-4,
+                 what="reference")

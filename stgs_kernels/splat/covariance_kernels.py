@@ -31,14 +31,22 @@ def inverse_covariance_kernel(
     sx = wp.min(wp.max(scales[i, 0], min_scale), top)
     sy = wp.min(wp.max(scales[i, 1], min_scale), top)
     sz = wp.min(wp.max(scales[i, 2], min_scale), top)
-    qw = rotations[i, 0]
-    qx = rotations[i, 1]
-    qy = rotations[i, 2]
-    qz = rotations[i, 3]
+    # a quaternion whose squares would overflow (float32's do from a norm of about 2e19) or underflow is
+    # divided by its largest component first; the normalised result is the same, and others are taken as they
+    # are (the same rounding as a plain normalisation)
+    big = wp.max(wp.max(wp.abs(rotations[i, 0]), wp.abs(rotations[i, 1])),
+                 wp.max(wp.abs(rotations[i, 2]), wp.abs(rotations[i, 3])))
+    rescale = big > type(min_scale)(1.0e15) or (big < type(min_scale)(1.0e-15) and big > type(min_scale)(0.0))
+    unit = wp.where(rescale, big, one)
+    qw = rotations[i, 0] / unit
+    qx = rotations[i, 1] / unit
+    qy = rotations[i, 2] / unit
+    qz = rotations[i, 3] / unit
     # sqrt only of a safe value: its adjoint at 0 would be infinite (0 * inf = NaN for a zero quaternion)
     norm2 = qw * qw + qx * qx + qy * qy + qz * qz
-    valid = norm2 > type(min_scale)(QUAT_EPS * QUAT_EPS)
-    safe = wp.sqrt(wp.where(valid, norm2, one))
+    root = wp.sqrt(wp.where(norm2 > type(min_scale)(0.0), norm2, one))
+    valid = norm2 > type(min_scale)(0.0) and unit * root > type(min_scale)(QUAT_EPS)  # the norm, past eps
+    safe = wp.where(valid, root, one)
     w = wp.where(valid, qw / safe, one)
     x = wp.where(valid, qx / safe, type(min_scale)(0.0))
     y = wp.where(valid, qy / safe, type(min_scale)(0.0))

@@ -19,8 +19,10 @@ PAIRS_PER_GROUP = 1 << 20
 def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     """The rotation matrices ``[..., 3, 3]`` of quaternions ``q [..., 4]`` ``(w, x, y, z)``, normalised here (a
     quaternion of norm below 1e-12 counts as the identity), differentiable."""
+    big = q.abs().amax(-1, keepdim=True)  # divided by first: squares that cannot overflow in float32
+    q = q / torch.where(big > 0, big, torch.ones_like(big))
     norm = q.norm(dim=-1, keepdim=True)
-    ok = norm > 1e-12
+    ok = (norm * big > 1e-12) & (big > 0)
     identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
     q = torch.where(ok, q / torch.where(ok, norm, torch.ones_like(norm)), identity)
     w, x, y, z = q.unbind(-1)
