@@ -308,7 +308,10 @@ def test_sigterm_and_sighup_save_the_checkpoint(tmp_path, signame, status):
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = out / "train_log.jsonl"
     deadline = time.time() + 240
-    while time.time() < deadline and proc.poll() is None and (not log.exists() or len(log.read_text().split()) < 2):
+    def lines():
+        return len(log.read_text().splitlines()) if log.exists() else 0
+
+    while time.time() < deadline and proc.poll() is None and lines() < 2:
         time.sleep(0.2)
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(getattr(signal, signame))
