@@ -224,9 +224,12 @@ def _train(config: STGSConfig, dataset, steps: int, out_dir: str, device: str, b
             step += 1
             losses.append(loss_value)
             if log is not None:  # one JSON line per step: step, loss, learning rate, seconds since start
-                log.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr,
-                                      "seconds": round(time.time() - start, 3)}, allow_nan=False) + "\n")
-                log.flush()
+                try:
+                    log.write(json.dumps({"step": step, "loss": losses[-1], "lr": lr,
+                                          "seconds": round(time.time() - start, 3)}, allow_nan=False) + "\n")
+                    log.flush()
+                except OSError as e:  # a full disk: say which file (the OS's message names none)
+                    raise OSError(f"cannot write {log.name}: {e.strerror or e}") from e
             bar.update(1)
             bar.set_postfix(loss=f"{losses[-1]:.4f}", refresh=False)
             if step % ckpt_every == 0 or step == steps:

@@ -418,3 +418,35 @@ def test_demo_on_a_missing_gpu_leaves_no_folder_behind(tmp_path, capsys):
     out = tmp_path / "demo"
     assert main(["demo", "--device", "cuda", "--out", str(out)]) == 2
     assert not out.exists() and "no CUDA GPU" in capsys.readouterr().err
+
+
+def test_a_log_that_cannot_be_written_names_its_file(capsys, tmp_path, monkeypatch):
+    """A disk that fills while the per-step log is written: one line naming the log file, status 2."""
+    import errno
+
+    from stgs import train as train_module
+
+    real = train_module._open_log
+
+    def full(path, step):
+        fh = real(path, step)
+
+        class Full:
+            name = fh.name
+
+            def write(self, text):
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+            def flush(self):
+                pass
+
+            def close(self):
+                fh.close()
+        return Full()
+
+    monkeypatch.setattr(train_module, "_open_log", full)
+    out = tmp_path / "run"
+    assert main(["train", "tiny", "--steps", "2", "--scenes", "1", "--frames", "3", "--out", str(out), "--quiet",
+                 "--device", "cpu"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train_log.jsonl" in err[0] and "No space left" in err[0], err
