@@ -384,6 +384,8 @@ def main(argv=None) -> int:
     p = _parser()
     args = p.parse_args(argv)  # bad arguments: one line and status 2
     debug = getattr(args, "debug", False)
+    if debug:  # Warp's messages in full, its missing-driver warning on a machine without a GPU too
+        os.environ["STGS_DEBUG"] = "1"
     import warp as wp
 
     if not debug and hasattr(wp, "LOG_WARNING"):  # Warp's banner only with --debug (older Warp: always)

@@ -40,8 +40,52 @@ def ensure_init() -> None:
     if not _ready:
         # no effect if the user's code initialised Warp first (then its cache setting stands)
         wp.config.kernel_cache_dir = process_cache_dir(configured=wp.config.kernel_cache_dir)
-        wp.init()
+        if os.environ.get("STGS_DEBUG"):
+            wp.init()
+        else:
+            with _without_driver_warning():
+                wp.init()
         _ready = True
+
+
+# what Warp's native code prints on a machine without an NVIDIA driver, where it runs on the CPU as asked
+_DRIVER_WARNING = b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
+
+
+class _without_driver_warning:
+    """Within the block, the lines the process writes to its standard error (file descriptor 2, where Warp's
+    native code writes) are held back, then written out but for Warp's missing-driver warning: a machine without
+    a GPU runs the kernels on the CPU as asked, and need not be told so each time (``STGS_DEBUG=1`` shows it).
+    Where descriptor 2 cannot be redirected, nothing is held back."""
+
+    def __enter__(self):
+        import tempfile
+
+        self._saved = None
+        try:
+            sys.stderr.flush()
+            self._file = tempfile.TemporaryFile()
+            self._saved = os.dup(2)
+            os.dup2(self._file.fileno(), 2)
+        except (OSError, ValueError, AttributeError):
+            self._saved = None
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is None:
+            return False
+        try:
+            sys.stderr.flush()
+        except (OSError, ValueError, AttributeError):
+            pass
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        self._file.seek(0)
+        kept = [line for line in self._file.read().splitlines(keepends=True) if not line.startswith(_DRIVER_WARNING)]
+        self._file.close()
+        if kept:
+            os.write(2, b"".join(kept))
+        return False
 
 
 _devices: dict = {}

@@ -248,3 +248,24 @@ def test_torch_stream_finds_a_known_stream_by_its_raw_handle(monkeypatch):
     assert _warp.torch_stream(like) is first and built == [111, 222] and made == [111, 222]
     monkeypatch.setattr(_warp, "_raw_stream", None)  # a torch without the raw query: the stream object each time
     assert _warp.torch_stream(like) is first and built == [111, 222, 111] and made == [111, 222]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
+def test_no_missing_driver_warning_without_a_gpu_unless_debugging():
+    """On a machine without an NVIDIA driver the ops run on the CPU without Warp's missing-driver warning on
+    stderr; ``STGS_DEBUG=1`` shows it, and anything else written to stderr meanwhile still comes through."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import sys, torch\nfrom stgs_kernels import GridSpec, splat_gaussians\n"
+            "g = GridSpec.from_pc_range([-1, -1, -1, 1, 1, 1], 0.5)\n"
+            "splat_gaussians(torch.zeros(1, 2, 3), torch.ones(1, 2, 3), torch.randn(1, 2, 4), torch.ones(1, 2), "
+            "torch.ones(1, 2, 2), g)\nprint('still here', file=sys.stderr)\n")
+    env = {k: v for k, v in os.environ.items() if k != "STGS_DEBUG"}
+    quiet = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    loud = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**env, "STGS_DEBUG": "1"})
+    assert quiet.returncode == loud.returncode == 0, (quiet.stderr, loud.stderr)
+    assert "Could not find or load the NVIDIA CUDA driver" not in quiet.stderr and "still here" in quiet.stderr
+    assert "Could not find or load the NVIDIA CUDA driver" in loud.stderr
