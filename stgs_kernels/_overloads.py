@@ -16,17 +16,17 @@ HALF_STORAGE = (wp.float16, wp.bfloat16)
 _table: dict = {}
 
 
-def register(kernel, scalar, arg_types: dict, half_storage: str = "") -> None:
+def register(kernel, scalar, arg_types: dict, half_storage=()) -> None:
     """Instantiate ``kernel`` with the given argument types (those left out must be concrete already), under
-    ``scalar`` (``wp.float32`` or ``wp.float64``). ``half_storage`` names an array argument that may also be
-    stored in float16 / bfloat16: with float32, those instances are registered too, under
-    ``(wp.float32, storage)``."""
+    ``scalar`` (``wp.float32`` or ``wp.float64``). ``half_storage`` names an array argument (or a tuple of them)
+    that may also be stored in float16 / bfloat16: with float32, those instances are registered too, under
+    ``(wp.float32, storage)``, every named argument in that storage type."""
     _table[(kernel.key, scalar)] = wp.overload(kernel, arg_types)
-    if half_storage and scalar == wp.float32:
-        ndim = arg_types[half_storage].ndim
+    names = (half_storage,) if isinstance(half_storage, str) else tuple(half_storage)
+    if names and scalar == wp.float32:
         for storage in HALF_STORAGE:
-            _table[(kernel.key, (scalar, storage))] = wp.overload(
-                kernel, {**arg_types, half_storage: wp.array(dtype=storage, ndim=ndim)})
+            halves = {name: wp.array(dtype=storage, ndim=arg_types[name].ndim) for name in names}
+            _table[(kernel.key, (scalar, storage))] = wp.overload(kernel, {**arg_types, **halves})
 
 
 def concrete(kernel, scalar):

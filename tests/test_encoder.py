@@ -108,3 +108,36 @@ def test_fcos3d_layout_checkpoint_report(tmp_path):
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="cannot read"):
         load_encoder_checkpoint(ours, str(tmp_path / "junk.pth"))
+
+
+def test_dcn_encoder_runs_without_torchvision_and_equals_the_torchvision_backed_one(device, monkeypatch):
+    """The DCN layers on ``stgs_kernels.deform_conv2d`` (no torchvision needed) give the torchvision-backed
+    encoder's features and gradients to float32 tolerance, with offset branches that move the taps by pixels
+    (mmcv initialises them to zero, which would test only the plain convolution)."""
+    from stgs.model.encoder import ModulatedDeformConv2d, set_dcn_impl
+
+    torch.manual_seed(0)
+    enc = ResNetFPN("resnet50", 16, 4, dcn=True).to(device).eval()
+    for m in enc.modules():
+        if isinstance(m, ModulatedDeformConv2d):
+            torch.nn.init.normal_(m.conv_offset.weight, std=0.05)
+            torch.nn.init.normal_(m.conv_offset.bias, std=1.0)
+    images = torch.rand(2, 3, 64, 96, device=device)
+    import sys
+
+    monkeypatch.setitem(sys.modules, "torchvision", None)  # ours must not import it
+    monkeypatch.setitem(sys.modules, "torchvision.ops", None)
+    ours = enc(images)
+    grads = torch.autograd.grad(sum(f.square().mean() for f in ours), list(enc.parameters()), allow_unused=True)
+    monkeypatch.undo()
+    pytest.importorskip("torchvision")
+    assert set_dcn_impl(enc, "torchvision") == 6 + 3  # stages 3 and 4 of ResNet-50
+    theirs = enc(images)
+    want = torch.autograd.grad(sum(f.square().mean() for f in theirs), list(enc.parameters()), allow_unused=True)
+    for a, b in zip(ours, theirs):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * b.abs().max().item())
+    for a, b in zip(grads, want):
+        if b is not None:
+            torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3 * b.abs().max().item())
+    with pytest.raises(ValueError, match="impl"):
+        set_dcn_impl(enc, "mmcv")

@@ -15,6 +15,8 @@ from stgs_kernels import (
     submanifold_conv3d,
 )
 from stgs_kernels.compat.sparse4d import deformable_aggregation
+from stgs_kernels.deform_conv import custom_ops as deform_ops
+from stgs_kernels.deform_conv import deform_conv2d, override_deform_conv_plan
 from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
 from stgs_kernels.sampling import custom_ops as sampling_ops
@@ -29,6 +31,7 @@ OPS = {
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
+    deform_ops: ["_deform_conv2d", "_deform_conv2d_backward"],
 }
 
 
@@ -80,6 +83,18 @@ def _conv_calls(device):
         submanifold_conv3d(x, nb, w, algorithm=algorithm).square().sum().backward()
 
 
+def _deform_calls(device):
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(2, 4, 5, 6, generator=gen).to(device).requires_grad_()
+    offset = torch.randn(2, 36, 3, 3, generator=gen).to(device).requires_grad_()
+    mask = torch.rand(2, 18, 3, 3, generator=gen).to(device).requires_grad_()
+    w = torch.randn(4, 2, 3, 3, generator=gen).to(device).requires_grad_()  # groups = 2
+    b = torch.randn(4, generator=gen).to(device).requires_grad_()
+    deform_conv2d(x, offset, w, b, 2, 1, mask=mask).square().sum().backward()
+    with override_deform_conv_plan(chunk_elements=100):  # runs of one image's pixels
+        deform_conv2d(x, offset, w, None, 2, 1).square().sum().backward()
+
+
 def _render_calls(device):
     grid = GridSpec.from_pc_range([-4, -4, -2, 4, 4, 2], 1.0)
     labels = torch.full((1, *grid.shape), 17, dtype=torch.long, device=device)
@@ -101,7 +116,7 @@ def _record(monkeypatch, device) -> dict:
     from stgs_kernels.sampling import override_sample_plan
 
     with override_sample_plan(order_min_rows=1):  # the small calls below order their rows too
-        for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls):
+        for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls, _deform_calls):
             run(device)
     return calls
 

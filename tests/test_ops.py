@@ -16,6 +16,8 @@ from stgs_kernels import (
     submanifold_conv3d,
 )
 from stgs_kernels.compat.sparse4d import deformable_aggregation
+from stgs_kernels.deform_conv import deform_conv2d
+from stgs_kernels.deform_conv import reference as deform_ref
 from stgs_kernels.sampling import reference as sampling_ref
 from stgs_kernels.sparse_conv import reference as conv_ref
 from stgs_kernels.splat import reference as splat_ref
@@ -150,8 +152,42 @@ SUBM_CONV = OpCase(
          "integer features": (lambda a, k: ([a[0].detach().long(), a[1], a[2]], k), TypeError, "features")})
 
 
+def _make_deform(device, dtype, seed, small):
+    B, C, H, W, C_out, G = (1, 2, 4, 5, 2, 1) if small else (2, 6, 9, 11, 4, 2)
+    gen = _gen(seed)
+    x = torch.randn(B, C, H, W, generator=gen, dtype=torch.float64)
+    # stride 2, padding 1 on 3 x 3 taps: H_out = (H - 1) // 2 + 1; offsets of a few pixels, some taps outside
+    Ho, Wo = (H - 1) // 2 + 1, (W - 1) // 2 + 1
+    offset = torch.randn(B, 2 * G * 9, Ho, Wo, generator=gen, dtype=torch.float64) * 2.0
+    mask = torch.rand(B, G * 9, Ho, Wo, generator=gen, dtype=torch.float64)
+    weight = torch.randn(C_out, C // 2, 3, 3, generator=gen, dtype=torch.float64) / 3
+    bias = torch.randn(C_out, generator=gen, dtype=torch.float64)
+    mv = dict(device=device, dtype=dtype)
+    return ([t.to(**mv).requires_grad_() for t in (x, offset, weight, bias)],
+            {"stride": 2, "padding": 1, "mask": mask.to(**mv).requires_grad_()})
+
+
+def _deform(x, offset, weight, bias, stride, padding, mask):
+    return deform_conv2d(x, offset, weight, bias, stride, padding, mask=mask)
+
+
+def _deform_reference(x, offset, weight, bias, stride, padding, mask):
+    return deform_ref.deform_conv2d_reference(x, offset, weight, bias, stride, padding, mask=mask)
+
+
+def _deform_case():
+    def make(device, dtype, seed, small):
+        (x, offset, weight, bias), kw = _make_deform(device, dtype, seed, small)
+        return [x, offset, weight, bias, kw["stride"], kw["padding"], kw["mask"]], {}
+    return OpCase(
+        "deform_conv2d", make, _deform, _deform_reference,
+        bad={"offset channels": (lambda a, k: ([a[0], a[1][:, :5], *a[2:]], k), ValueError, "offset"),
+             "weight dtype": (lambda a, k: ([a[0], a[1], a[2].detach().double(), *a[3:]], k), TypeError, "weight"),
+             "stride": (lambda a, k: ([*a[:4], 0, *a[5:]], k), ValueError, "stride")})
+
+
 CASES = [_splat_case("additive", "ellipsoid"), _splat_case("probabilistic", "cube"), SPLAT_COV, SAMPLE_MULTIVIEW,
-         PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV]
+         PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV, _deform_case()]
 BAD = [(case, name) for case in CASES for name in case.bad]
 
 

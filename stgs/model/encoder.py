@@ -1,7 +1,7 @@
 """Image encoders giving L feature levels of D channels at strides 4, 8, 16, 32, ... (an FPN's output).
 
-``TinyImageEncoder`` is a small conv stack for tests and the synthetic world; ResNet backbones with DCN
-(the paper's) come with the torchvision-based encoder.
+``TinyImageEncoder`` is a small conv stack for tests and the synthetic world; ``ResNetFPN`` is the ResNet + FPN
+encoder, with DCNv2 on this library's ``deform_conv2d`` (the paper's ResNet-101-DCN).
 """
 
 from __future__ import annotations
@@ -82,11 +82,16 @@ class _Basic(nn.Module):
 
 class ModulatedDeformConv2d(nn.Module):
     """DCNv2 (mmcv's ``ModulatedDeformConv2dPack`` parameter layout: ``weight``, ``bias`` and ``conv_offset``
-    predicting 3 k^2 channels of offsets and masks), computed by ``torchvision.ops.deform_conv2d``."""
+    predicting 3 k^2 channels of offsets and masks, so its checkpoints load by name), computed by
+    ``stgs_kernels.deform_conv2d``; ``impl="torchvision"`` computes it by ``torchvision.ops.deform_conv2d`` instead
+    (the same function, for comparison)."""
 
-    def __init__(self, in_channels, out_channels, kernel_size=3, stride=1, padding=1):
+    IMPLS = ("stgs", "torchvision")
+
+    def __init__(self, in_channels, out_channels, kernel_size=3, stride=1, padding=1, impl: str = "stgs"):
         super().__init__()
         self.stride, self.padding = stride, padding
+        self.impl = impl
         self.weight = nn.Parameter(torch.empty(out_channels, in_channels, kernel_size, kernel_size))
         nn.init.kaiming_uniform_(self.weight, a=1)
         self.register_parameter("bias", None)
@@ -95,14 +100,30 @@ class ModulatedDeformConv2d(nn.Module):
         nn.init.zeros_(self.conv_offset.bias)
 
     def forward(self, x):
-        try:
-            from torchvision.ops import deform_conv2d
-        except ImportError as e:
-            raise ImportError("the DCN backbone needs torchvision (pip install torchvision)") from e
         o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
         offset = torch.cat([o1, o2], dim=1)
+        if self.impl == "stgs":
+            from stgs_kernels import deform_conv2d
+        elif self.impl == "torchvision":
+            try:
+                from torchvision.ops import deform_conv2d
+            except ImportError as e:
+                raise ImportError("impl='torchvision' needs torchvision (pip install torchvision)") from e
+        else:
+            raise ValueError(f"impl must be one of {self.IMPLS}, got {self.impl!r}")
         return deform_conv2d(x, offset, self.weight, self.bias, stride=self.stride, padding=self.padding,
                              mask=mask.sigmoid())
+
+
+def set_dcn_impl(module: nn.Module, impl: str) -> int:
+    """Set ``impl`` (``"stgs"`` or ``"torchvision"``) on every :class:`ModulatedDeformConv2d` inside ``module``;
+    returns how many there are."""
+    if impl not in ModulatedDeformConv2d.IMPLS:
+        raise ValueError(f"impl must be one of {ModulatedDeformConv2d.IMPLS}, got {impl!r}")
+    layers = [m for m in module.modules() if isinstance(m, ModulatedDeformConv2d)]
+    for m in layers:
+        m.impl = impl
+    return len(layers)
 
 
 RESNETS = {"resnet18": (_Basic, (2, 2, 2, 2)), "resnet50": (_Bottleneck, (3, 4, 6, 3)),

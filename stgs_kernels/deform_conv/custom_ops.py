@@ -1,0 +1,192 @@
+"""The registered torch ops of the modulated deformable convolution (``stgs::deform_conv2d`` and
+``stgs::deform_conv2d_backward``) with their fake tensors and autograd.
+
+Each takes the output pixels in chunks (:func:`.plan.chunks`): the Warp kernels (``kernels.py``) write a chunk's
+bilinear columns into one reused buffer and torch's matmul forms the products with the weight, so that no
+column buffer of the whole batch is ever made. The backward recomputes a chunk's columns for the weight's
+gradient instead of keeping them. Inputs arrive checked, contiguous and in their compute dtypes from the public
+function (``op.py``): ``x`` and ``weight`` in one dtype (float16 / bfloat16 allowed), offsets and mask in the
+compute dtype (float32 for half ``x``), empty ``mask`` / ``bias`` tensors for none.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+from .. import _warp
+from .._dispatch import registered_op
+from . import kernels as K
+from .plan import DeformConvPlan, chunks
+
+
+def _compute_dtype(x: torch.Tensor) -> torch.dtype:
+    return torch.float64 if x.dtype == torch.float64 else torch.float32
+
+
+def _kernel(kernel, x: torch.Tensor):
+    return _warp.concrete_kernel(kernel, _compute_dtype(x), x.dtype if x.dtype in _warp.HALF_DTYPES else None)
+
+
+def _taps(geometry, kh: int, kw: int, group_channels: int, out_w: int, b0: int, p0: int, n: int):
+    t = K.Taps()
+    (t.stride_h, t.stride_w, t.pad_h, t.pad_w, t.dil_h, t.dil_w, t.offset_groups) = (int(v) for v in geometry)
+    t.kh, t.kw, t.group_channels, t.out_w, t.b0, t.p0, t.n = kh, kw, group_channels, out_w, b0, p0, n
+    return t
+
+
+class _Shape:
+    """The sizes of a call, from its tensors."""
+
+    def __init__(self, x, offset, weight, geometry):
+        self.B, self.C, self.H, self.W = x.shape
+        self.Cout, cg_in, self.kh, self.kw = weight.shape
+        self.groups = self.C // cg_in
+        self.K = self.kh * self.kw
+        self.Ho, self.Wo = offset.shape[-2:]
+        self.P = self.Ho * self.Wo
+        self.G = int(geometry[6])
+        self.rows = self.C * self.K  # column rows
+        self.group_rows = cg_in * self.K  # column rows of one convolution group
+
+    def chunks(self, plan: DeformConvPlan):
+        return chunks(self.B, self.P, self.rows, plan.chunk_elements)
+
+    def buffer(self, like: torch.Tensor, plan: DeformConvPlan) -> torch.Tensor:
+        """The column buffer of the largest chunk."""
+        b0, nb, p0, n = next(iter(self.chunks(plan)))
+        return like.new_empty(nb * self.rows * n)
+
+    def taps(self, geometry, b0, p0, n):
+        return _taps(geometry, self.kh, self.kw, self.C // self.G, self.Wo, b0, p0, n)
+
+
+def _columns(x, offset, mask, s: _Shape, geometry, buf, b0, nb, p0, n) -> torch.Tensor:
+    """The chunk's columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
+    cols = buf[:nb * s.rows * n].view(nb, s.rows, n)
+    _warp.launch(_kernel(K.columns_kernel, x), nb * s.G * s.K * n,
+                 [x, offset, mask, s.taps(geometry, b0, p0, n), 0, cols], like=x,
+                 split="first")  # each column element stored by its tap's thread: on the CPU, on every core
+    return cols.view(nb, s.groups, s.group_rows, n)
+
+
+@registered_op("stgs::deform_conv2d")
+def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, weight: torch.Tensor,
+                   bias: torch.Tensor, geometry: Sequence[int], plan: Sequence[int]) -> torch.Tensor:
+    """x [B, C, H, W], offset [B, 2 G k^2, Ho, Wo], mask [B, G k^2, Ho, Wo] or empty, weight [Cout, C / groups,
+    kh, kw], bias [Cout] or empty -> [B, Cout, Ho, Wo]; ``geometry`` = (stride_h, stride_w, pad_h, pad_w, dil_h,
+    dil_w, G); ``plan``: the :class:`~.plan.DeformConvPlan` as its ``args()``."""
+    plan = DeformConvPlan.from_args(plan)
+    s = _Shape(x, offset, weight, geometry)
+    out = x.new_empty(s.B, s.Cout, s.Ho, s.Wo)
+    if out.numel() == 0:
+        return out
+    out3 = out.view(s.B, s.Cout, s.P)
+    w = weight.reshape(s.groups, s.Cout // s.groups, s.group_rows)
+    buf = s.buffer(x, plan)
+    with torch.autocast(x.device.type, enabled=False):
+        for b0, nb, p0, n in s.chunks(plan):
+            cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n)
+            if n == s.P:
+                torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
+            else:
+                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
+        if bias.numel() > 0:
+            out += bias.view(1, s.Cout, 1, 1)
+    return out
+
+
+@_deform_conv2d.register_fake
+def _(x, offset, mask, weight, bias, geometry, plan):
+    return x.new_empty(x.shape[0], weight.shape[0], offset.shape[-2], offset.shape[-1])
+
+
+def _empty4(t: torch.Tensor) -> torch.Tensor:
+    """The empty stand-in of an absent 4-D tensor (a mask, a gradient not asked for)."""
+    return t.new_empty(0, 0, 0, 0)
+
+
+def _has_mask(mask: torch.Tensor) -> bool:
+    return mask.shape[1] > 0  # a mask of an empty batch has its channels
+
+
+@registered_op("stgs::deform_conv2d_backward")
+def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor,
+                            weight: torch.Tensor, geometry: Sequence[int], plan: Sequence[int],
+                            need: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                                                          torch.Tensor]:
+    """Gradients of (x, offset, mask, weight, bias) of ``stgs::deform_conv2d``; ``need`` = which of (x, offset and
+    mask, weight, bias) to compute (the others are empty). Summed in the compute dtype, returned in each input's
+    dtype."""
+    plan = DeformConvPlan.from_args(plan)
+    need_x, need_geometry, need_weight, need_bias = (bool(v) for v in need)
+    s = _Shape(x, offset, weight, geometry)
+    dt = _compute_dtype(x)
+    grad_x = torch.zeros(x.shape, dtype=dt, device=x.device) if need_x else _empty4(x)
+    grad_offset = torch.empty_like(offset) if need_geometry else _empty4(offset)
+    grad_mask = torch.empty_like(mask) if need_geometry and _has_mask(mask) else _empty4(mask)
+    grad_weight = torch.zeros(weight.shape, dtype=dt, device=x.device) if need_weight else _empty4(weight)
+    grad_bias = weight.new_empty(0)
+    go3 = grad_out.reshape(s.B, s.Cout, s.P)
+    with torch.autocast(x.device.type, enabled=False):
+        if need_bias:
+            grad_bias = go3.sum((0, 2), dtype=dt).to(weight.dtype)
+        if grad_out.numel() > 0 and (need_x or need_geometry or need_weight):
+            w = weight.reshape(s.groups, s.Cout // s.groups, s.group_rows)
+            gw = grad_weight.view(s.groups, s.Cout // s.groups, s.group_rows) if need_weight else None
+            buf = s.buffer(x, plan)
+            grad_buf = s.buffer(x, plan) if need_x or need_geometry else None
+            kernel = _kernel(K.columns_backward_kernel, x)
+            for b0, nb, p0, n in s.chunks(plan):
+                go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
+                if need_weight:
+                    cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n)
+                    gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
+                if need_x or need_geometry:
+                    grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
+                    torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
+                    _warp.launch(kernel, nb * s.G * s.K * n,
+                                 [x, offset, mask, grad_cols.view(nb, s.rows, n), s.taps(geometry, b0, p0, n),
+                                  int(need_x), int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
+                                 # the CPU's taps on every core; taps of several ranges add into the same pixels
+                                 split="first", summed=("grad_x",) if need_x else ())
+        elif need_geometry:
+            grad_offset.zero_()
+            grad_mask.zero_()
+    return grad_x.to(x.dtype), grad_offset, grad_mask, grad_weight.to(weight.dtype), grad_bias
+
+
+@_deform_conv2d_backward.register_fake
+def _(grad_out, x, offset, mask, weight, geometry, plan, need):
+    need_x, need_geometry, need_weight, need_bias = (bool(v) for v in need)
+    return (torch.empty_like(x) if need_x else _empty4(x),
+            torch.empty_like(offset) if need_geometry else _empty4(offset),
+            torch.empty_like(mask) if need_geometry and _has_mask(mask) else _empty4(mask),
+            torch.empty_like(weight) if need_weight else _empty4(weight),
+            weight.new_empty(weight.shape[0] if need_bias else 0))
+
+
+def _setup(ctx, inputs, output):
+    x, offset, mask, weight, bias, geometry, plan = inputs
+    ctx.save_for_backward(x, offset, mask, weight)
+    ctx.args = (geometry, plan)
+    ctx.has_mask = _has_mask(mask)
+
+
+def _grad(ctx, grad_out):
+    x, offset, mask, weight = ctx.saved_tensors
+    need = ctx.needs_input_grad
+    need_geometry = bool(need[1] or need[2])
+    gx, goffset, gmask, gw, gb = _deform_conv2d_backward(
+        grad_out, x, offset, mask, weight, *ctx.args, [int(need[0]), int(need_geometry), int(need[3]), int(need[4])])
+    return (gx if need[0] else None,
+            goffset if need[1] else None,
+            gmask if need[2] and ctx.has_mask else None,
+            gw if need[3] else None,
+            gb if need[4] else None,
+            None,  # geometry
+            None)  # plan
+
+
+_deform_conv2d.register_autograd(_grad, setup_context=_setup)

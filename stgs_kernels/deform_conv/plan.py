@@ -1,0 +1,73 @@
+"""How a deformable convolution runs, decided once from its device: :class:`DeformConvPlan` (the pattern of
+``stgs_kernels._plans``: passed to the ops as ints, a variant by another plan or by
+:func:`override_deform_conv_plan`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .._plans import Plans, check_whole, plan_args
+
+# elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
+# each chunk's product fills the GPU, small enough that the buffer stays far below the whole batch's
+CHUNK_ELEMENTS = 2 ** 23
+
+
+@dataclass(frozen=True)
+class DeformConvPlan:
+    """How a deformable convolution runs. Every variant computes the same sums up to float summation order.
+
+    Attributes:
+        chunk_elements: the most elements of a chunk's column buffer ``[images, C k^2, pixels]``: the output
+            pixels are taken in chunks of whole images where ``C k^2 H_out W_out`` fits, else in runs of one
+            image's pixels (at least one pixel a chunk).
+    """
+
+    chunk_elements: int
+
+    def __post_init__(self):
+        check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
+
+    def args(self) -> tuple:
+        """The plan as the registered ops take it: its fields as ints, in order."""
+        return plan_args(self)
+
+    @classmethod
+    def from_args(cls, args) -> "DeformConvPlan":
+        """The plan of :meth:`args`' ints (made once per distinct tuple)."""
+        return _PLANS.from_args(args)
+
+
+def plan_deform_conv(device_type: str) -> DeformConvPlan:
+    """The plan of a deformable convolution on a device of type ``device_type``, made once per key, with the
+    fields of any :func:`override_deform_conv_plan` around the call."""
+    return _PLANS.get(device_type)
+
+
+def _make_plan(device_type: str) -> DeformConvPlan:
+    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS)
+
+
+_PLANS = Plans(DeformConvPlan, _make_plan)
+
+
+def override_deform_conv_plan(**fields):
+    """Within the block, every plan :func:`plan_deform_conv` makes on this thread takes ``fields`` (names of
+    :class:`DeformConvPlan`'s attributes): ``with override_deform_conv_plan(chunk_elements=4096): ...``."""
+    return _PLANS.override(**fields)
+
+
+def chunks(images: int, pixels: int, rows: int, chunk_elements: int):
+    """The chunks ``(b0, nb, p0, n)`` (images b0 .. b0 + nb - 1, output pixels p0 .. p0 + n - 1 of each) of
+    ``images`` images of ``pixels`` output pixels whose columns have ``rows`` rows, each of at most
+    ``chunk_elements`` column elements (or one pixel's column, where that is more)."""
+    per_image = rows * pixels
+    if per_image <= chunk_elements:
+        nb = max(1, chunk_elements // per_image)
+        for b0 in range(0, images, nb):
+            yield b0, min(nb, images - b0), 0, pixels
+        return
+    n = max(1, chunk_elements // rows)
+    for b0 in range(images):
+        for p0 in range(0, pixels, n):
+            yield b0, 1, p0, min(n, pixels - p0)

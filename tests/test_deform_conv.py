@@ -1,0 +1,205 @@
+"""The deformable convolution's edge cases on top of the shared op tests (test_ops.py): equality with
+torchvision's op over strides, paddings, dilations, groups and offset groups, with and without mask and bias;
+float64 against the float64 reference to 1e-9; every chunking of the output pixels alike; float16 / bfloat16
+against float64; taps outside the image and non-finite offsets; autocast; the module and its state dicts."""
+
+import math
+
+import pytest
+import torch
+
+from stgs_kernels import DeformConv2d, deform_conv2d
+from stgs_kernels.deform_conv import override_deform_conv_plan
+from stgs_kernels.deform_conv.reference import deform_conv2d_reference
+
+from helpers import weighted_sum
+
+# (stride, padding, dilation, groups, offset groups, kernel size, mask, bias)
+CONFIGS = [
+    ((1, 1), (1, 1), (1, 1), 1, 1, (3, 3), True, True),
+    ((2, 2), (1, 1), (1, 1), 1, 1, (3, 3), True, False),
+    ((1, 2), (0, 2), (2, 1), 2, 1, (3, 3), True, True),
+    ((1, 1), (2, 1), (1, 1), 1, 4, (3, 2), True, False),
+    ((2, 1), (1, 1), (1, 2), 2, 2, (1, 3), False, True),
+    ((3, 3), (0, 0), (1, 1), 4, 2, (2, 2), False, False),
+]
+IDS = [f"s{c[0]}-p{c[1]}-d{c[2]}-g{c[3]}-og{c[4]}-k{c[5]}-{'mask' if c[6] else 'v1'}" for c in CONFIGS]
+
+
+def _inputs(config, device, dtype=torch.float64, B=2, C=8, H=10, W=13, C_out=8, seed=0, spread=3.0):
+    stride, padding, dilation, groups, G, (kh, kw), use_mask, use_bias = config
+    gen = torch.Generator().manual_seed(seed)
+    Ho = (H + 2 * padding[0] - dilation[0] * (kh - 1) - 1) // stride[0] + 1
+    Wo = (W + 2 * padding[1] - dilation[1] * (kw - 1) - 1) // stride[1] + 1
+    t = {"input": torch.randn(B, C, H, W, generator=gen, dtype=torch.float64),
+         # offsets of a few pixels: taps off the image on every side, and fractions everywhere
+         "offset": torch.randn(B, 2 * G * kh * kw, Ho, Wo, generator=gen, dtype=torch.float64) * spread,
+         "weight": torch.randn(C_out, C // groups, kh, kw, generator=gen, dtype=torch.float64) / math.sqrt(C * kh * kw)}
+    if use_mask:
+        t["mask"] = torch.rand(B, G * kh * kw, Ho, Wo, generator=gen, dtype=torch.float64)
+    if use_bias:
+        t["bias"] = torch.randn(C_out, generator=gen, dtype=torch.float64)
+    t = {k: v.to(device=device, dtype=dtype).requires_grad_() for k, v in t.items()}
+    return t, dict(stride=stride, padding=padding, dilation=dilation)
+
+
+def _run(fn, t, geometry, seed=1):
+    out = fn(t["input"], t["offset"], t["weight"], t.get("bias"), mask=t.get("mask"), **geometry)
+    names = sorted(t)
+    grads = torch.autograd.grad(weighted_sum((out,), seed), [t[n] for n in names])
+    return out, dict(zip(names, grads))
+
+
+def _assert_all_close(got, want, rtol, atol, what):
+    out, grads = got
+    out_w, grads_w = want
+    torch.testing.assert_close(out, out_w.to(out), rtol=rtol, atol=atol, msg=lambda m: f"{what} output: {m}")
+    for name in grads_w:
+        g, w = grads[name], grads_w[name]
+        scale = max(1.0, w.abs().max().item())
+        torch.testing.assert_close(g, w.to(g), rtol=rtol, atol=atol * scale,
+                                   msg=lambda m, n=name: f"{what} grad {n}: {m}")
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=IDS)
+def test_matches_torchvision(config):
+    """The same call through torchvision's op (CPU, float64 and float32): output and every gradient."""
+    tv = pytest.importorskip("torchvision.ops")
+    for dtype, tol in ((torch.float64, 1e-10), (torch.float32, 2e-5)):
+        t, geometry = _inputs(config, "cpu", dtype)
+        _assert_all_close(_run(deform_conv2d, t, geometry), _run(tv.deform_conv2d, t, geometry), tol, tol,
+                          f"torchvision {dtype}")
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=IDS)
+def test_float64_matches_the_reference(config, device):
+    """float64 against the float64 reference at 1e-9 (a 0.1 % error in any tap cannot hide)."""
+    t, geometry = _inputs(config, device)
+    ref = {k: v.detach().cpu().requires_grad_() for k, v in t.items()}
+    _assert_all_close(_run(deform_conv2d, t, geometry), _run(deform_conv2d_reference, ref, geometry), 1e-9, 1e-9,
+                      "float64")
+
+
+@pytest.mark.parametrize("config", CONFIGS[:4], ids=IDS[:4])
+def test_gradcheck(config, device):
+    t, geometry = _inputs(config, device, B=1, C=4, H=5, W=6, C_out=2, spread=1.5)
+    names = sorted(t)
+
+    def fn(*values):
+        d = dict(zip(names, values))
+        return deform_conv2d(d["input"], d["offset"], d["weight"], d.get("bias"), mask=d.get("mask"), **geometry)
+    assert torch.autograd.gradcheck(fn, [t[n] for n in names])
+
+
+@pytest.mark.parametrize("chunk", [1, 50, 700, 5000, 2 ** 23])
+def test_every_chunking_gives_the_same_results(chunk, device):
+    """Runs of single pixels, of part of an image (a short last run), of whole images (a short last chunk)
+    and the whole batch: the same outputs and gradients, every output element written."""
+    t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=3, C=4, H=7, W=9)
+    want = _run(deform_conv2d, t, geometry)
+    if device.type == "cuda":
+        # poisoned memory for the outputs: the caching allocator hands out what was freed
+        torch.full((1 << 22,), float("nan"), device=device)
+    with override_deform_conv_plan(chunk_elements=chunk):
+        got = _run(deform_conv2d, t, geometry)
+    assert torch.isfinite(got[0]).all()
+    _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+@pytest.mark.parametrize("config", CONFIGS[:3], ids=IDS[:3])
+def test_half_precision_against_float64(config, dtype, device):
+    """float16 / bfloat16 input, weight and bias in, output and their gradients out in that dtype, offsets and
+    mask in float32 with float32 gradients; errors of the half storage's rounding, not of half sums (a sum
+    accumulated in half over C k^2 = 72 terms would be several times off)."""
+    t, geometry = _inputs(config, device, C=8, C_out=4)
+    half = {k: (v.detach().to(dtype) if k in ("input", "weight", "bias") else v.detach().float()).requires_grad_()
+            for k, v in t.items()}
+    ref = {k: v.detach().double().cpu().requires_grad_() for k, v in half.items()}  # the same rounded values
+    got = _run(deform_conv2d, half, geometry)
+    assert got[0].dtype == dtype
+    for k, g in got[1].items():
+        assert g.dtype == half[k].dtype, k
+    eps = {torch.float16: 2 ** -10, torch.bfloat16: 2 ** -7}[dtype]
+    _assert_all_close(got, _run(deform_conv2d_reference, ref, geometry), 8 * eps, 8 * eps, f"{dtype}")
+
+
+def test_taps_outside_and_non_finite_offsets_read_zero(device):
+    """Every tap far outside the image, or at a NaN / inf offset, reads zero and gets zero gradients; taps at the
+    image's edge agree with torchvision's convention (-1 < y < H)."""
+    t, geometry = _inputs(CONFIGS[0], device, B=1, C=2, H=5, W=6, C_out=2)
+    with torch.no_grad():
+        t["offset"][:, 0::2] = 100.0
+        t["offset"][:, 1, 0, 0] = float("nan")
+        t["offset"][:, 3, 0, 1] = float("inf")
+        t["offset"][:, 5, 1, 1] = -float("inf")
+    out, grads = _run(deform_conv2d, t, geometry)
+    torch.testing.assert_close(out, t["bias"].detach().view(1, -1, 1, 1).expand_as(out))
+    for name in ("input", "offset", "mask", "weight"):
+        assert torch.equal(grads[name], torch.zeros_like(grads[name])), name
+
+
+def test_empty_batch(device):
+    t, geometry = _inputs(CONFIGS[0], device, B=0)
+    out, grads = _run(deform_conv2d, t, geometry)
+    assert out.shape == (0, 8, 10, 13)
+    assert all(torch.equal(g, torch.zeros_like(g)) for g in grads.values())
+
+
+def test_autocast_runs_in_the_autocast_dtype():
+    t, geometry = _inputs(CONFIGS[0], "cpu", dtype=torch.float32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, grads = _run(deform_conv2d, t, geometry)
+    assert out.dtype == torch.bfloat16
+    assert all(g.dtype == torch.float32 for g in grads.values())
+    want = _run(deform_conv2d, t, geometry)
+    _assert_all_close((out, grads), want, 0.05, 0.05, "autocast")
+
+
+@pytest.mark.parametrize("bad,error,word", [
+    (lambda t: {**t, "input": t["input"][0]}, ValueError, "input"),
+    (lambda t: {**t, "offset": t["offset"][..., :-1]}, ValueError, "offset"),
+    (lambda t: {**t, "mask": t["mask"][:, :-1]}, ValueError, "mask"),
+    (lambda t: {**t, "bias": t["bias"][:-1]}, ValueError, "bias"),
+    (lambda t: {**t, "weight": t["weight"][:, :3]}, ValueError, "weight.shape[1]"),
+    (lambda t: {**t, "weight": t["weight"][:5], "bias": t["bias"][:5]}, ValueError, "out_channels"),
+    (lambda t: {**t, "input": t["input"].detach().int()}, TypeError, "input"),
+    (lambda t: {**t, "weight": t["weight"].detach().float()}, TypeError, "weight"),
+])
+def test_bad_input_is_named(bad, error, word):
+    t, geometry = _inputs(CONFIGS[2], "cpu")
+    t = bad(t)
+    with pytest.raises(error, match=word.replace("[", r"\[").replace("]", r"\]")):
+        deform_conv2d(t["input"], t["offset"], t["weight"], t.get("bias"), mask=t.get("mask"), **geometry)
+
+
+@pytest.mark.parametrize("geometry,word", [({"stride": 0}, "stride"), ({"padding": -1}, "padding"),
+                                           ({"dilation": (1, 2, 3)}, "dilation"), ({"padding": 1.5}, "padding")])
+def test_bad_geometry_is_named(geometry, word):
+    t, _ = _inputs(CONFIGS[0], "cpu")
+    with pytest.raises(ValueError, match=word):
+        deform_conv2d(t["input"], t["offset"], t["weight"], **geometry)
+
+
+def test_kernel_larger_than_the_input():
+    x = torch.randn(1, 2, 2, 2)
+    with pytest.raises(ValueError, match="does not fit"):
+        deform_conv2d(x, torch.zeros(1, 18, 1, 1), torch.randn(2, 2, 3, 3))
+
+
+def test_module_loads_torchvision_state_dicts():
+    tv = pytest.importorskip("torchvision.ops")
+    theirs = tv.DeformConv2d(8, 6, 3, stride=2, padding=1, dilation=1, groups=2)
+    ours = DeformConv2d(8, 6, 3, stride=2, padding=1, groups=2)
+    ours.load_state_dict(theirs.state_dict())
+    x = torch.randn(2, 8, 9, 10)
+    offset = torch.randn(2, 18, 5, 5)
+    mask = torch.rand(2, 9, 5, 5)
+    torch.testing.assert_close(ours(x, offset, mask), theirs(x, offset, mask), rtol=1e-5, atol=1e-5)
+    assert "kernel_size=(3, 3)" in repr(ours)
+    theirs.load_state_dict(DeformConv2d(8, 6, 3, groups=2).state_dict())
+
+
+def test_module_rejects_bad_sizes():
+    with pytest.raises(ValueError, match="groups"):
+        DeformConv2d(6, 4, 3, groups=4)
