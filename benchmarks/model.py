@@ -6,7 +6,8 @@
     python benchmarks/model.py --preset nuscenes --device cuda --backward-on-caller  # as `stgs train` steps
 
 Random images of the preset's size through the preset's encoder (nuscenes: ResNet-101-DCN + FPN, randomly
-initialised; DCN needs torchvision, ``--encoder resnet101`` runs without it), then the whole model
+initialised; its DCN layers on this library's ``deform_conv2d``, ``--dcn torchvision`` on torchvision's, ``--dcn both``
+one row each in one run), then the whole model
 (Gaussian queries, GISA, self-encoding, GATF over the preset's tau frames, splatting every block).
 Rows: ``clip`` = the model over a tau-frame clip (every frame encoded) and one training step on it;
 ``streaming frame`` = ``StreamingSTGS.step`` on a new frame with the cache full (one frame encoded: what a
@@ -47,6 +48,8 @@ def main():
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="override a config value, e.g. --set 'scale_range=[0.08, 0.64]' (repeatable)")
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast around the torch layers (CUDA)")
+    p.add_argument("--dcn", default="stgs", choices=["stgs", "torchvision", "both"],
+                   help="which op computes the DCN encoder's deformable convolutions (both: one row each, one run)")
     p.add_argument("--profile", action="store_true",
                    help="then profile two training steps and print where the time goes (torch.profiler)")
     backward_thread_argument(p, "the training step's backward")
@@ -101,25 +104,39 @@ def run(p, args):
         with autocast():
             stream.step(frame)
 
-    for _ in range(T):
-        stream_step()  # fill the cache
-    s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
-    s_mb = peak_extra_mb(stream_step, device)
-    model.train()
-    r = measure(infer, train_step, device, repeats, warmup=1)
+    from stgs.model.encoder import set_dcn_impl
+
+    impls = ["stgs", "torchvision"] if args.dcn == "both" else [args.dcn]
+    dcn_layers = 0
+    rows, table = {}, []
+    for impl in impls:
+        dcn_layers = set_dcn_impl(model, impl)
+        model.eval()
+        for _ in range(T):
+            stream_step()  # fill the cache
+        s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
+        s_mb = peak_extra_mb(stream_step, device)
+        model.train()
+        r = measure(infer, train_step, device, repeats, warmup=1)
+        rows[impl] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
+                      "streaming_frame_peak_extra_mb": s_mb}
+        tag = f" (DCN: {impl})" if dcn_layers else ""
+        table += [("clip" + (" (bf16)" if args.amp else "") + tag, r),
+                  ("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
+                                             "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})]
+        if not dcn_layers:
+            break
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "preset": args.preset, "amp": args.amp,
-               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **r,
-               "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all, "streaming_frame_peak_extra_mb": s_mb}
+               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **rows[impls[0]],
+               "dcn": impls[0] if dcn_layers else None, "dcn_rows": rows if dcn_layers else {}}
     print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, "
           f"{cfg.num_blocks} blocks, "
           f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "
           "'fwd' = inference over a tau-frame clip (streaming encodes only the new frame), "
           "'fwd+bwd' = one training step"
           + (", its backward on the calling thread" if args.backward_on_caller else ""))
-    print_table([("clip" + (" (bf16)" if args.amp else ""), r),
-                 ("streaming frame", {"forward_ms": s_ms, "forward_backward_ms": None,
-                                      "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})])
+    print_table(table, width=40)
     write_json(args.json, results)
     if args.profile:
         profile_steps(train_step, device)
