@@ -2,7 +2,7 @@
 
     python benchmarks/deform_conv.py                      # CPU, or CUDA when present
     python benchmarks/deform_conv.py --device cuda --json results/deform_conv_cuda.json
-    python benchmarks/deform_conv.py --precisions fp32,tf32,bf16 --chunks 4194304,8388608,16777216
+    python benchmarks/deform_conv.py --precisions fp32,bf16 --variants chunk_elements=4194304,conv_products=0
 
 Workload: the 3 x 3 DCN layers of the paper's ResNet-101-DCN (GaussianFormer's caffe-style backbone, the
 stride in the first 1 x 1 conv) at 6 cameras of 864 x 1600: ``stage3`` = 256 -> 256 channels at 54 x 100
@@ -17,17 +17,19 @@ them where its build has a kernel, else the row records why not).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import torch
 
 from stgs_kernels import deform_conv2d
-from stgs_kernels.deform_conv import override_deform_conv_plan
+from stgs_kernels.deform_conv import DeformConvPlan, override_deform_conv_plan
 
 from common import device_name, measure, print_table, write_json
 
 ROWS = {"stage3": (6, 256, 54, 100), "stage4": (6, 512, 27, 50)}
 SMALL = {"stage3": (2, 16, 12, 20), "stage4": (2, 32, 6, 10)}
+FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(DeformConvPlan)}
 DTYPES = {"fp32": torch.float32, "tf32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -67,8 +69,8 @@ def main():
     p.add_argument("--rows", default="stage3,stage4")
     p.add_argument("--precisions", default=None, help="comma list of fp32,tf32,bf16,fp16 (default: all on CUDA, "
                                                       "fp32 on the CPU)")
-    p.add_argument("--chunks", default="", help="comma list of DeformConvPlan.chunk_elements to time besides the "
-                                                "default")
+    p.add_argument("--variants", default="", help="comma list of DeformConvPlan fields FIELD=INT, each timed as a "
+                                                  "row besides the default plan")
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--no-torchvision", action="store_true")
@@ -96,18 +98,18 @@ def main():
             for precision in precisions:
                 _set_tf32(precision == "tf32")
                 inputs = make_inputs(B, C, H, W, device, DTYPES[precision])
-                impls = [("stgs", deform_conv2d, None)]
-                impls += [(f"stgs chunk={c}", deform_conv2d, int(c)) for c in args.chunks.split(",") if c]
+                impls = [("stgs", deform_conv2d, {})]
+                for v in filter(None, args.variants.split(",")):
+                    field, _, value = v.partition("=")
+                    flag = FIELD_TYPES.get(field) in ("bool", bool)
+                    impls.append((f"stgs {v}", deform_conv2d, {field: bool(int(value)) if flag else int(value)}))
                 if tv is not None:
-                    impls.append(("torchvision", tv.deform_conv2d, None))
-                for name, op, chunk in impls:
+                    impls.append(("torchvision", tv.deform_conv2d, {}))
+                for name, op, fields in impls:
                     label = f"{precision} {name}"
                     try:
-                        if chunk is None:
+                        with override_deform_conv_plan(**fields):
                             r = measure(*_calls(op, *inputs), device, repeats, warmup=2)
-                        else:
-                            with override_deform_conv_plan(chunk_elements=chunk):
-                                r = measure(*_calls(op, *inputs), device, repeats, warmup=2)
                     except (RuntimeError, NotImplementedError) as e:
                         print(f"{label}: {str(e).splitlines()[0]}")
                         results["rows"].append({"row": row, "impl": name, "precision": precision,

@@ -50,6 +50,8 @@ def main():
     p.add_argument("--amp", action="store_true", help="bfloat16 autocast around the torch layers (CUDA)")
     p.add_argument("--dcn", default="stgs", choices=["stgs", "torchvision", "both"],
                    help="which op computes the DCN encoder's deformable convolutions (both: one row each, one run)")
+    p.add_argument("--streaming-only", action="store_true",
+                   help="time only the streaming frame (no clip, no training step: e.g. nuScenes size on a CPU)")
     p.add_argument("--profile", action="store_true",
                    help="then profile two training steps and print where the time goes (torch.profiler)")
     backward_thread_argument(p, "the training step's backward")
@@ -117,12 +119,14 @@ def run(p, args):
         s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
         s_mb = peak_extra_mb(stream_step, device)
         model.train()
-        r = measure(infer, train_step, device, repeats, warmup=1)
+        r = (measure(infer, train_step, device, repeats, warmup=1) if not args.streaming_only else
+             {"forward_ms": None, "forward_backward_ms": None, "forward_peak_extra_mb": None,
+              "forward_backward_peak_extra_mb": None})
         rows[impl] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
                       "streaming_frame_peak_extra_mb": s_mb}
         tag = f" (DCN: {impl})" if dcn_layers else ""
-        table += [("clip" + (" (bf16)" if args.amp else "") + tag, r),
-                  ("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
+        table += [("clip" + (" (bf16)" if args.amp else "") + tag, r)] * (not args.streaming_only)
+        table += [("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
                                              "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})]
         if not dcn_layers:
             break

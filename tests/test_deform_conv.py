@@ -76,8 +76,10 @@ def test_float64_matches_the_reference(config, device):
     """float64 against the float64 reference at 1e-9 (a 0.1 % error in any tap cannot hide)."""
     t, geometry = _inputs(config, device)
     ref = {k: v.detach().cpu().requires_grad_() for k, v in t.items()}
-    _assert_all_close(_run(deform_conv2d, t, geometry), _run(deform_conv2d_reference, ref, geometry), 1e-9, 1e-9,
-                      "float64")
+    want = _run(deform_conv2d_reference, ref, geometry)
+    _assert_all_close(_run(deform_conv2d, t, geometry), want, 1e-9, 1e-9, "float64")
+    with override_deform_conv_plan(conv_products=False):
+        _assert_all_close(_run(deform_conv2d, t, geometry), want, 1e-9, 1e-9, "float64 by matmul")
 
 
 @pytest.mark.parametrize("config", CONFIGS[:4], ids=IDS[:4])
@@ -91,16 +93,18 @@ def test_gradcheck(config, device):
     assert torch.autograd.gradcheck(fn, [t[n] for n in names])
 
 
+@pytest.mark.parametrize("conv_products", [True, False])
 @pytest.mark.parametrize("chunk", [1, 50, 700, 5000, 2 ** 23])
-def test_every_chunking_gives_the_same_results(chunk, device):
+def test_every_chunking_gives_the_same_results(chunk, conv_products, device):
     """Runs of single pixels, of part of an image (a short last run), of whole images (a short last chunk)
-    and the whole batch: the same outputs and gradients, every output element written."""
+    and the whole batch, products by convolution or by matmul: the same outputs and gradients, every output
+    element written."""
     t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=3, C=4, H=7, W=9)
     want = _run(deform_conv2d, t, geometry)
     if device.type == "cuda":
         # poisoned memory for the outputs: the caching allocator hands out what was freed
         torch.full((1 << 22,), float("nan"), device=device)
-    with override_deform_conv_plan(chunk_elements=chunk):
+    with override_deform_conv_plan(chunk_elements=chunk, conv_products=conv_products):
         got = _run(deform_conv2d, t, geometry)
     assert torch.isfinite(got[0]).all()
     _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")

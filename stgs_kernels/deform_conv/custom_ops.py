@@ -58,6 +58,10 @@ class _Shape:
         b0, nb, p0, n = next(iter(self.chunks(plan)))
         return like.new_empty(nb * self.rows * n)
 
+    def weight_groups(self, weight: torch.Tensor) -> torch.Tensor:
+        """``weight`` as ``[groups, Cout / groups, C / groups * k^2]``."""
+        return weight.reshape(self.groups, self.Cout // self.groups, self.group_rows)
+
     def taps(self, geometry, b0, p0, n):
         return _taps(geometry, self.kh, self.kw, self.C // self.G, self.Wo, b0, p0, n)
 
@@ -83,15 +87,18 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
     if out.numel() == 0:
         return out
     out3 = out.view(s.B, s.Cout, s.P)
-    w = weight.reshape(s.groups, s.Cout // s.groups, s.group_rows)
     buf = s.buffer(x, plan)
     with torch.autocast(x.device.type, enabled=False):
         for b0, nb, p0, n in s.chunks(plan):
             cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n)
-            if n == s.P:
-                torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
+            if plan.conv_products:
+                out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
+                    cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1), groups=s.groups)
+            elif n == s.P:
+                torch.matmul(s.weight_groups(weight), cols,
+                             out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
             else:
-                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
+                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(s.weight_groups(weight), cols).view(nb, s.Cout, n)
         if bias.numel() > 0:
             out += bias.view(1, s.Cout, 1, 1)
     return out
@@ -133,22 +140,34 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
         if need_bias:
             grad_bias = go3.sum((0, 2), dtype=dt).to(weight.dtype)
         if grad_out.numel() > 0 and (need_x or need_geometry or need_weight):
-            w = weight.reshape(s.groups, s.Cout // s.groups, s.group_rows)
+            w = s.weight_groups(weight)
             gw = grad_weight.view(s.groups, s.Cout // s.groups, s.group_rows) if need_weight else None
             buf = s.buffer(x, plan)
-            grad_buf = s.buffer(x, plan) if need_x or need_geometry else None
+            grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
             kernel = _kernel(K.columns_backward_kernel, x)
             for b0, nb, p0, n in s.chunks(plan):
                 go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
-                if need_weight:
-                    cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n)
-                    gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
-                if need_x or need_geometry:
-                    grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
-                    torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
+                cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n) if need_weight else \
+                    buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)  # only its shape is read
+                grad_cols = None
+                if plan.conv_products:
+                    # one 1 x 1 convolution's backward: the columns' and the weight's gradients
+                    grad_cols, g, _ = torch.ops.aten.convolution_backward(
+                        go.view(nb, s.Cout, n), cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1),
+                        None, [1], [0], [1], False, [0], s.groups, [need_x or need_geometry, need_weight, False])
+                    if need_weight:
+                        gw += g.view_as(gw).to(dt)
+                else:
+                    if need_weight:
+                        gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
+                    if need_x or need_geometry:
+                        grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
+                        torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
+                if grad_cols is not None:
+                    grad_cols = grad_cols.reshape(nb, s.rows, n)
                     _warp.launch(kernel, nb * s.G * s.K * n,
-                                 [x, offset, mask, grad_cols.view(nb, s.rows, n), s.taps(geometry, b0, p0, n),
-                                  int(need_x), int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
+                                 [x, offset, mask, grad_cols, s.taps(geometry, b0, p0, n), int(need_x),
+                                  int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
                                  # the CPU's taps on every core; taps of several ranges add into the same pixels
                                  split="first", summed=("grad_x",) if need_x else ())
         elif need_geometry:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from .._plans import Plans, check_whole, plan_args
+from .._plans import Plans, check_flags, check_whole, plan_args
 
 # elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
 # each chunk's product fills the GPU, small enough that the buffer stays far below the whole batch's
@@ -21,12 +21,18 @@ class DeformConvPlan:
         chunk_elements: the most elements of a chunk's column buffer ``[images, C k^2, pixels]``: the output
             pixels are taken in chunks of whole images where ``C k^2 H_out W_out`` fits, else in runs of one
             image's pixels (at least one pixel a chunk).
+        conv_products: the products with the weight are 1 x 1 convolutions of the columns through torch's
+            convolution (cuDNN on CUDA: float32 products follow ``torch.backends.cudnn.allow_tf32``, on by default,
+            as every torch convolution's do) rather than torch's matmul (float32 products following
+            ``torch.backends.cuda.matmul.allow_tf32``, off by default).
     """
 
     chunk_elements: int
+    conv_products: bool
 
     def __post_init__(self):
         check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
+        check_flags(self, "conv_products")
 
     def args(self) -> tuple:
         """The plan as the registered ops take it: its fields as ints, in order."""
@@ -45,7 +51,7 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 
 
 def _make_plan(device_type: str) -> DeformConvPlan:
-    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS)
+    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=True)
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)
