@@ -141,3 +141,16 @@ def test_dcn_encoder_runs_without_torchvision_and_equals_the_torchvision_backed_
             torch.testing.assert_close(a, b, rtol=1e-3, atol=1e-3 * b.abs().max().item())
     with pytest.raises(ValueError, match="impl"):
         set_dcn_impl(enc, "mmcv")
+
+
+def test_mmcv_dcn_layer_state_dict_loads():
+    """mmcv's ``ModulatedDeformConv2dPack`` as mmdet's ResNet builds it (bias=False, one deform group) keeps
+    ``weight``, ``conv_offset.weight`` and ``conv_offset.bias``: they load strictly, by name and shape."""
+    from stgs.model.encoder import ModulatedDeformConv2d
+
+    state = {"weight": torch.randn(16, 16, 3, 3), "conv_offset.weight": torch.randn(27, 16, 3, 3) * 0.01,
+             "conv_offset.bias": torch.randn(27)}
+    layer = ModulatedDeformConv2d(16, 16, 3, 1, 1)
+    layer.load_state_dict(state, strict=True)
+    assert torch.equal(layer.conv_offset.bias, state["conv_offset.bias"])
+    assert layer(torch.randn(1, 16, 8, 8)).shape == (1, 16, 8, 8)
