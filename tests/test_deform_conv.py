@@ -110,6 +110,19 @@ def test_every_chunking_gives_the_same_results(chunk, conv_products, device):
     _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")
 
 
+@pytest.mark.parametrize("tap_channels", [0, 1, 3, 8])
+def test_every_channel_slicing_matches_the_reference(tap_channels, device):
+    """Threads taking all of a tap's channels, one, or slices of 3 (a short last one) or 8 (more than a group
+    has): float64 against the reference at 1e-9, offset and mask gradients summed over the slices."""
+    t, geometry = _inputs(CONFIGS[3], device)  # 4 offset groups of 2 channels
+    t2, geometry2 = _inputs(CONFIGS[0], device, C=7)  # one group of 7 channels
+    for tensors, geo in ((t, geometry), (t2, geometry2)):
+        ref = {k: v.detach().cpu().requires_grad_() for k, v in tensors.items()}
+        with override_deform_conv_plan(tap_channels=tap_channels):
+            got = _run(deform_conv2d, tensors, geo)
+        _assert_all_close(got, _run(deform_conv2d_reference, ref, geo), 1e-9, 1e-9, f"tap_channels {tap_channels}")
+
+
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("config", CONFIGS[:3], ids=IDS[:3])
 def test_half_precision_against_float64(config, dtype, device):

@@ -29,17 +29,20 @@ def _kernel(kernel, x: torch.Tensor):
     return _warp.concrete_kernel(kernel, _compute_dtype(x), x.dtype if x.dtype in _warp.HALF_DTYPES else None)
 
 
-def _taps(geometry, kh: int, kw: int, group_channels: int, out_w: int, b0: int, p0: int, n: int):
+def _taps(geometry, kh: int, kw: int, group_channels: int, slice_channels: int, out_w: int, b0: int, p0: int,
+          n: int):
     t = K.Taps()
     (t.stride_h, t.stride_w, t.pad_h, t.pad_w, t.dil_h, t.dil_w, t.offset_groups) = (int(v) for v in geometry)
     t.kh, t.kw, t.group_channels, t.out_w, t.b0, t.p0, t.n = kh, kw, group_channels, out_w, b0, p0, n
+    t.slice_channels = slice_channels
+    t.slices = -(-group_channels // slice_channels)
     return t
 
 
 class _Shape:
     """The sizes of a call, from its tensors."""
 
-    def __init__(self, x, offset, weight, geometry):
+    def __init__(self, x, offset, weight, geometry, plan: DeformConvPlan):
         self.B, self.C, self.H, self.W = x.shape
         self.Cout, cg_in, self.kh, self.kw = weight.shape
         self.groups = self.C // cg_in
@@ -49,6 +52,9 @@ class _Shape:
         self.G = int(geometry[6])
         self.rows = self.C * self.K  # column rows
         self.group_rows = cg_in * self.K  # column rows of one convolution group
+        group_channels = self.C // self.G
+        self.slice_channels = min(plan.tap_channels or group_channels, max(1, group_channels))
+        self.slices = -(-group_channels // self.slice_channels)  # threads per tap
 
     def chunks(self, plan: DeformConvPlan):
         return chunks(self.B, self.P, self.rows, plan.chunk_elements)
@@ -63,13 +69,13 @@ class _Shape:
         return weight.reshape(self.groups, self.Cout // self.groups, self.group_rows)
 
     def taps(self, geometry, b0, p0, n):
-        return _taps(geometry, self.kh, self.kw, self.C // self.G, self.Wo, b0, p0, n)
+        return _taps(geometry, self.kh, self.kw, self.C // self.G, self.slice_channels, self.Wo, b0, p0, n)
 
 
 def _columns(x, offset, mask, s: _Shape, geometry, buf, b0, nb, p0, n) -> torch.Tensor:
     """The chunk's columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
     cols = buf[:nb * s.rows * n].view(nb, s.rows, n)
-    _warp.launch(_kernel(K.columns_kernel, x), nb * s.G * s.K * n,
+    _warp.launch(_kernel(K.columns_kernel, x), nb * s.G * s.slices * s.K * n,
                  [x, offset, mask, s.taps(geometry, b0, p0, n), 0, cols], like=x,
                  split="first")  # each column element stored by its tap's thread: on the CPU, on every core
     return cols.view(nb, s.groups, s.group_rows, n)
@@ -82,7 +88,7 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
     kh, kw], bias [Cout] or empty -> [B, Cout, Ho, Wo]; ``geometry`` = (stride_h, stride_w, pad_h, pad_w, dil_h,
     dil_w, G); ``plan``: the :class:`~.plan.DeformConvPlan` as its ``args()``."""
     plan = DeformConvPlan.from_args(plan)
-    s = _Shape(x, offset, weight, geometry)
+    s = _Shape(x, offset, weight, geometry, plan)
     out = x.new_empty(s.B, s.Cout, s.Ho, s.Wo)
     if out.numel() == 0:
         return out
@@ -128,11 +134,13 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
     dtype."""
     plan = DeformConvPlan.from_args(plan)
     need_x, need_geometry, need_weight, need_bias = (bool(v) for v in need)
-    s = _Shape(x, offset, weight, geometry)
+    s = _Shape(x, offset, weight, geometry, plan)
     dt = _compute_dtype(x)
     grad_x = torch.zeros(x.shape, dtype=dt, device=x.device) if need_x else _empty4(x)
-    grad_offset = torch.empty_like(offset) if need_geometry else _empty4(offset)
-    grad_mask = torch.empty_like(mask) if need_geometry and _has_mask(mask) else _empty4(mask)
+    # stored by each tap's thread, or added by each of its slices
+    new = torch.empty_like if s.slices == 1 else torch.zeros_like
+    grad_offset = new(offset) if need_geometry else _empty4(offset)
+    grad_mask = new(mask) if need_geometry and _has_mask(mask) else _empty4(mask)
     grad_weight = torch.zeros(weight.shape, dtype=dt, device=x.device) if need_weight else _empty4(weight)
     grad_bias = weight.new_empty(0)
     go3 = grad_out.reshape(s.B, s.Cout, s.P)
@@ -165,11 +173,13 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
                         torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
                 if grad_cols is not None:
                     grad_cols = grad_cols.reshape(nb, s.rows, n)
-                    _warp.launch(kernel, nb * s.G * s.K * n,
+                    _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
                                  [x, offset, mask, grad_cols, s.taps(geometry, b0, p0, n), int(need_x),
                                   int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
                                  # the CPU's taps on every core; taps of several ranges add into the same pixels
-                                 split="first", summed=("grad_x",) if need_x else ())
+                                 # (and, with slices, into the same taps' gradients)
+                                 split="first", summed=(("grad_x",) if need_x else ()) + (
+                                     ("grad_offset", "grad_mask") if need_geometry and s.slices > 1 else ()))
         elif need_geometry:
             grad_offset.zero_()
             grad_mask.zero_()

@@ -38,6 +38,8 @@ class Taps:
     dil_w: int
     offset_groups: int
     group_channels: int  # C / offset_groups
+    slices: int  # threads per tap, each taking slice_channels of its group's channels
+    slice_channels: int
     out_w: int
     b0: int  # first image of the chunk
     p0: int  # first output pixel of the chunk
@@ -110,16 +112,21 @@ def columns_kernel(
     first: int,
     cols: wp.array3d(dtype=Any),
 ):
-    """cols[b - b0, c K + k, p - p0] = mask * bilinear(x[b, c], tap location) for every channel c of the tap's
-    offset group; one thread per tap of the chunk (pixel fastest), thread i is ``wp.tid() + first``."""
+    """cols[b - b0, c K + k, p - p0] = mask * bilinear(x[b, c], tap location) for the channels c of one slice of
+    the tap's offset group; ``t.slices`` threads per tap of the chunk (pixel fastest), thread i is
+    ``wp.tid() + first``."""
     tid = wp.tid() + first
     K = t.kh * t.kw
     q = tid % t.n
     rest = tid / t.n
     k = rest % K
     rest = rest / K
+    sl = rest % t.slices
+    rest = rest / t.slices
     g = rest % t.offset_groups
     bi = rest / t.offset_groups
+    c0 = sl * t.slice_channels
+    c1 = wp.min(c0 + t.slice_channels, t.group_channels)
     b = t.b0 + bi
     p = t.p0 + q
     oh = p / t.out_w
@@ -138,7 +145,7 @@ def columns_kernel(
     yb = clamp_index(y0 + 1, H)
     xa = clamp_index(x0, W)
     xb = clamp_index(x0 + 1, W)
-    for cg in range(t.group_channels):
+    for cg in range(c0, c1):
         c = g * t.group_channels + cg
         v = (w00 * type(y)(x[b, c, ya, xa]) + w01 * type(y)(x[b, c, ya, xb]) + w10 * type(y)(x[b, c, yb, xa])
              + w11 * type(y)(x[b, c, yb, xb]))
@@ -160,16 +167,21 @@ def columns_backward_kernel(
     grad_mask: wp.array4d(dtype=Any),
 ):
     """From dL/dcols of the chunk: adds dL/dx into ``grad_x`` (atomically, with ``need_input``) and writes the
-    taps' dL/doffset and dL/dmask (with ``need_geometry``; dL/dmask only where there is a mask). One thread per
-    tap of the chunk, as ``columns_kernel``; thread i is ``wp.tid() + first``."""
+    taps' dL/doffset and dL/dmask (with ``need_geometry``; dL/dmask only where there is a mask), stored by a tap's
+    one thread or, with several slices, added by each into zeroed gradients. Threads as ``columns_kernel``'s;
+    thread i is ``wp.tid() + first``."""
     tid = wp.tid() + first
     K = t.kh * t.kw
     q = tid % t.n
     rest = tid / t.n
     k = rest % K
     rest = rest / K
+    sl = rest % t.slices
+    rest = rest / t.slices
     g = rest % t.offset_groups
     bi = rest / t.offset_groups
+    c0 = sl * t.slice_channels
+    c1 = wp.min(c0 + t.slice_channels, t.group_channels)
     b = t.b0 + bi
     p = t.p0 + q
     oh = p / t.out_w
@@ -203,7 +215,7 @@ def columns_backward_kernel(
     gy = z
     gx = z
     gm = z
-    for cg in range(t.group_channels):
+    for cg in range(c0, c1):
         c = g * t.group_channels + cg
         gc = type(y)(grad_cols[bi, c * K + k, q])
         if need_input != 0:
@@ -226,10 +238,17 @@ def columns_backward_kernel(
             gx += gc * ((one - ly) * (v01 - v00) + ly * (v11 - v10))
     if need_geometry != 0:
         c = 2 * (g * K + k)
-        grad_offset[b, c, oh, ow] = gy * m
-        grad_offset[b, c + 1, oh, ow] = gx * m
-        if mask.shape[0] > 0:
-            grad_mask[b, g * K + k, oh, ow] = gm
+        if t.slices == 1:
+            grad_offset[b, c, oh, ow] = gy * m
+            grad_offset[b, c + 1, oh, ow] = gx * m
+            if mask.shape[0] > 0:
+                grad_mask[b, g * K + k, oh, ow] = gm
+        else:
+            # each slice adds its channels' share into the zeroed gradients
+            wp.atomic_add(grad_offset, b, c, oh, ow, gy * m)
+            wp.atomic_add(grad_offset, b, c + 1, oh, ow, gx * m)
+            if mask.shape[0] > 0:
+                wp.atomic_add(grad_mask, b, g * K + k, oh, ow, gm)
 
 
 def _register_overloads() -> None:

@@ -11,6 +11,7 @@ from .._plans import Plans, check_flags, check_whole, plan_args
 # elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
 # each chunk's product fills the GPU, small enough that the buffer stays far below the whole batch's
 CHUNK_ELEMENTS = 2 ** 23
+TAP_CHANNELS = 8  # channels a GPU thread takes of one tap
 
 
 @dataclass(frozen=True)
@@ -25,14 +26,20 @@ class DeformConvPlan:
             convolution (cuDNN on CUDA: float32 products follow ``torch.backends.cudnn.allow_tf32``, on by default,
             as every torch convolution's do) rather than torch's matmul (float32 products following
             ``torch.backends.cuda.matmul.allow_tf32``, off by default).
+        tap_channels: the channels of a tap's offset group that one thread reads and writes (0: all of them, one
+            thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
+            fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
+            offsets' and mask's gradients atomically.
     """
 
     chunk_elements: int
     conv_products: bool
+    tap_channels: int
 
     def __post_init__(self):
         check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
         check_flags(self, "conv_products")
+        check_whole(self, "tap_channels", 0, 2 ** 20)
 
     def args(self) -> tuple:
         """The plan as the registered ops take it: its fields as ints, in order."""
@@ -51,7 +58,8 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 
 
 def _make_plan(device_type: str) -> DeformConvPlan:
-    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=True)
+    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=True,
+                          tap_channels=0 if device_type == "cpu" else TAP_CHANNELS)
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)
