@@ -58,6 +58,20 @@ def _calls(op, x, offset, mask, weight, grad):
     return fwd, fwd_bwd
 
 
+def _profile(fwd, fwd_bwd, label: str) -> None:
+    from torch.profiler import ProfilerActivity, profile
+
+    fwd_bwd()
+    activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if torch.cuda.is_available() else [])
+    with profile(activities=activities) as prof:
+        fwd_bwd()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+    print(f"\n== {label}: one forward+backward of ours")
+    print(prof.key_averages().table(sort_by="self_device_time_total" if torch.cuda.is_available() else
+                                    "self_cpu_time_total", row_limit=14, max_name_column_width=60))
+
+
 def _set_tf32(on: bool):
     torch.backends.cuda.matmul.allow_tf32 = on
     torch.backends.cudnn.allow_tf32 = on
@@ -74,6 +88,8 @@ def main():
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--no-torchvision", action="store_true")
+    p.add_argument("--profile", action="store_true",
+                   help="then print the kernels of one forward+backward of ours per row and precision (torch.profiler)")
     p.add_argument("--json", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
@@ -118,6 +134,8 @@ def main():
                     table.append((label, r))
                     results["rows"].append({"row": row, "shape": [B, C, H, W], "impl": name, "precision": precision,
                                             **r})
+                if args.profile:
+                    _profile(*_calls(deform_conv2d, *inputs), f"{row} {precision}")
                 del inputs
             print(f"\n{row}: input {[B, C, H, W]}")
             print_table(table, width=34)

@@ -32,6 +32,9 @@ class OpCase:
     grad_rtol: float = 1e-3
     grad_atol: float = 1e-4
     gradcheck: bool = True
+    # gradcheck's tolerance between two backward runs of the same inputs: 0 unless the backward adds with float
+    # atomics on CUDA, whose order changes the last bits
+    nondet_tol: float = 0.0
     bad: dict = field(default_factory=dict)
 
     def __repr__(self) -> str:

@@ -90,7 +90,9 @@ def test_gradcheck(config, device):
     def fn(*values):
         d = dict(zip(names, values))
         return deform_conv2d(d["input"], d["offset"], d["weight"], d.get("bias"), mask=d.get("mask"), **geometry)
-    assert torch.autograd.gradcheck(fn, [t[n] for n in names])
+    # on CUDA the input, offset and mask gradients are added with float atomics: two backward runs differ in their
+    # last bits
+    assert torch.autograd.gradcheck(fn, [t[n] for n in names], nondet_tol=1e-12 if device.type == "cuda" else 0.0)
 
 
 @pytest.mark.parametrize("conv_products", [True, False])

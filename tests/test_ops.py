@@ -180,7 +180,7 @@ def _deform_case():
         (x, offset, weight, bias), kw = _make_deform(device, dtype, seed, small)
         return [x, offset, weight, bias, kw["stride"], kw["padding"], kw["mask"]], {}
     return OpCase(
-        "deform_conv2d", make, _deform, _deform_reference,
+        "deform_conv2d", make, _deform, _deform_reference, nondet_tol=1e-12,
         bad={"offset channels": (lambda a, k: ([a[0], a[1][:, :5], *a[2:]], k), ValueError, "offset"),
              "weight dtype": (lambda a, k: ([a[0], a[1], a[2].detach().double(), *a[3:]], k), TypeError, "weight"),
              "stride": (lambda a, k: ([*a[:4], 0, *a[5:]], k), ValueError, "stride")})
@@ -234,7 +234,8 @@ def test_gradcheck_float64(case, device):
         return float_outputs(case.op(*with_leaves(args, values), **kwargs))
 
     # fast_mode: the Jacobian checked along random directions, not column by column
-    assert torch.autograd.gradcheck(fn, tuple(leaves(args)), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True)
+    assert torch.autograd.gradcheck(fn, tuple(leaves(args)), eps=1e-6, atol=1e-5, rtol=1e-4, fast_mode=True,
+                                    nondet_tol=case.nondet_tol if device.type == "cuda" else 0.0)
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")

@@ -4,8 +4,9 @@ the module :class:`DeformConv2d`, around the registered ops of ``custom_ops.py``
 Signature, layouts and results are those of ``torchvision.ops.deform_conv2d`` (which mmcv's
 ``ModulatedDeformConv2d`` shares), so either drops in for the other. The convolution is computed without an im2col
 buffer of the whole batch: the output pixels are taken in chunks, each chunk's bilinear columns written by a Warp
-kernel into one reused buffer and multiplied with the weight by torch's matmul (cuBLAS on CUDA, tensor cores in
-float16 / bfloat16 and, where ``torch.backends.cuda.matmul.allow_tf32`` says so, in float32).
+kernel into one reused buffer and multiplied with the weight by torch (on CUDA cuBLAS's matmul: tensor cores in
+float16 / bfloat16 and, where ``torch.backends.cuda.matmul.allow_tf32`` says so, in float32; on the CPU oneDNN's
+1 x 1 convolution).
 """
 
 from __future__ import annotations

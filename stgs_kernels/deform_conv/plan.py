@@ -10,7 +10,7 @@ from .._plans import Plans, check_flags, check_whole, plan_args
 
 # elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
 # each chunk's product fills the GPU, small enough that the buffer stays far below the whole batch's
-CHUNK_ELEMENTS = 2 ** 23
+CHUNK_ELEMENTS = 2 ** 24
 TAP_CHANNELS = 8  # channels a GPU thread takes of one tap
 
 
@@ -23,9 +23,9 @@ class DeformConvPlan:
             pixels are taken in chunks of whole images where ``C k^2 H_out W_out`` fits, else in runs of one
             image's pixels (at least one pixel a chunk).
         conv_products: the products with the weight are 1 x 1 convolutions of the columns through torch's
-            convolution (cuDNN on CUDA: float32 products follow ``torch.backends.cudnn.allow_tf32``, on by default,
-            as every torch convolution's do) rather than torch's matmul (float32 products following
-            ``torch.backends.cuda.matmul.allow_tf32``, off by default).
+            convolution (the CPU's, where oneDNN's are faster than its matmul; on CUDA cuDNN's, whose float32
+            products follow ``torch.backends.cudnn.allow_tf32``) rather than torch's matmul (CUDA's: cuBLAS, float32
+            products following ``torch.backends.cuda.matmul.allow_tf32``, off by default, as torchvision's op).
         tap_channels: the channels of a tap's offset group that one thread reads and writes (0: all of them, one
             thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
             fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
@@ -58,7 +58,7 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 
 
 def _make_plan(device_type: str) -> DeformConvPlan:
-    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=True,
+    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=device_type == "cpu",
                           tap_channels=0 if device_type == "cpu" else TAP_CHANNELS)
 
 
