@@ -11,6 +11,7 @@ compute dtype (float32 for half ``x``), empty ``mask`` / ``bias`` tensors for no
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 import torch
@@ -29,8 +30,10 @@ def _kernel(kernel, x: torch.Tensor):
     return _warp.concrete_kernel(kernel, _compute_dtype(x), x.dtype if x.dtype in _warp.HALF_DTYPES else None)
 
 
-def _taps(geometry, kh: int, kw: int, group_channels: int, slice_channels: int, out_w: int, b0: int, p0: int,
+@functools.lru_cache(maxsize=1024)
+def _taps(geometry: tuple, kh: int, kw: int, group_channels: int, slice_channels: int, out_w: int, b0: int, p0: int,
           n: int):
+    """The kernels' ``Taps`` of one chunk (made once per distinct set of ints: the kernels only read it)."""
     t = K.Taps()
     (t.stride_h, t.stride_w, t.pad_h, t.pad_w, t.dil_h, t.dil_w, t.offset_groups) = (int(v) for v in geometry)
     t.kh, t.kw, t.group_channels, t.out_w, t.b0, t.p0, t.n = kh, kw, group_channels, out_w, b0, p0, n
@@ -69,7 +72,8 @@ class _Shape:
         return weight.reshape(self.groups, self.Cout // self.groups, self.group_rows)
 
     def taps(self, geometry, b0, p0, n):
-        return _taps(geometry, self.kh, self.kw, self.C // self.G, self.slice_channels, self.Wo, b0, p0, n)
+        return _taps(tuple(int(v) for v in geometry), self.kh, self.kw, self.C // self.G, self.slice_channels,
+                     self.Wo, b0, p0, n)
 
 
 def _columns(x, offset, mask, s: _Shape, geometry, buf, b0, nb, p0, n) -> torch.Tensor:
