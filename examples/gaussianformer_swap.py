@@ -18,15 +18,18 @@ import argparse
 
 import torch
 
+from stgs_kernels import quiet_warp
 from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
 from stgs_kernels.splat.reference import full_matrix, inverse_covariance
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="all of Warp's messages")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--gaussians", type=int, default=25_600)
     args = p.parse_args(argv)
+    quiet_warp(verbose=args.debug)  # Warp's banner and load lines only with --debug
     device = args.device
     H, W, D = 200, 200, 16
     pc_min, grid_size = [-50.0, -50.0, -5.0], 0.5

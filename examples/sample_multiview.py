@@ -13,14 +13,16 @@ import math
 
 import torch
 
-from stgs_kernels import project_points, sample_multiview
+from stgs_kernels import project_points, quiet_warp, sample_multiview
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="all of Warp's messages")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--queries", type=int, default=1000)
     args = p.parse_args(argv)
+    quiet_warp(verbose=args.debug)  # Warp's banner and load lines only with --debug
     device = args.device
     torch.manual_seed(0)
     B, N, C, G = 1, 6, 64, 4  # batch, cameras, channels, channel groups

@@ -16,13 +16,16 @@ import argparse
 
 import torch
 
+from stgs_kernels import quiet_warp
 from stgs_kernels.compat.sparse4d import DeformableAggregationFunction as DAF
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="all of Warp's messages")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     args = p.parse_args(argv)
+    quiet_warp(verbose=args.debug)  # Warp's banner and load lines only with --debug
     device = args.device
     torch.manual_seed(0)
     bs, N, C, G, num_pts = 2, 6, 128, 4, 1300

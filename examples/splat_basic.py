@@ -9,14 +9,16 @@ import argparse
 
 import torch
 
-from stgs_kernels import GridSpec, splat_gaussians
+from stgs_kernels import GridSpec, quiet_warp, splat_gaussians
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="all of Warp's messages")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     p.add_argument("--out", default="splat_basic.png", help="the picture (needs matplotlib)")
     args = p.parse_args(argv)
+    quiet_warp(verbose=args.debug)  # Warp's banner and load lines only with --debug
     device = args.device
     grid = GridSpec.from_pc_range([-10, -10, -2, 10, 10, 2], voxel_size=0.25)  # 80 x 80 x 16
 

@@ -13,13 +13,16 @@ import torch
 
 from stgs.data import SyntheticWorld
 from stgs.viz import birds_eye, camera_mosaic, write_png
+from stgs_kernels import quiet_warp
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--debug", action="store_true", help="all of Warp's messages")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", help="where the ray caster runs")
     p.add_argument("--out-dir", default=".")
     args = p.parse_args(argv)
+    quiet_warp(verbose=args.debug)  # Warp's banner and load lines only with --debug
     cams_png = os.path.join(args.out_dir, "synthetic_cameras.png")
     bev_png = os.path.join(args.out_dir, "synthetic_bev.png")
     world = SyntheticWorld(seed=0)

@@ -384,12 +384,9 @@ def main(argv=None) -> int:
     p = _parser()
     args = p.parse_args(argv)  # bad arguments: one line and status 2
     debug = getattr(args, "debug", False)
-    if debug:  # Warp's messages in full, its missing-driver warning on a machine without a GPU too
-        os.environ["STGS_DEBUG"] = "1"
-    import warp as wp
+    from stgs_kernels import quiet_warp
 
-    if not debug and hasattr(wp, "LOG_WARNING"):  # Warp's banner only with --debug (older Warp: always)
-        wp.config.log_level = wp.LOG_WARNING
+    quiet_warp(verbose=debug)  # Warp's banner only with --debug, its missing-driver warning too
     replaced = _terminate_like_interrupt()
     try:
         return args.fn(args)

@@ -4,7 +4,7 @@ This package knows nothing of the ST-GS model (``stgs``); it can be dropped into
 """
 
 from . import _warp  # noqa: F401  (configures Warp before any kernel module loads)
-from ._warp import compile_kernels
+from ._warp import compile_kernels, quiet_warp
 from .deform_conv import DeformConv2d, deform_conv2d
 from .grid import GridSpec
 from .sampling import project_points, sample_multiview
@@ -17,5 +17,5 @@ __version__ = "0.1.0"
 __all__ = [
     "GridSpec", "splat_gaussians", "splat_gaussians_cov", "project_points", "sample_multiview",
     "GaussianNeighbours", "gaussian_neighbours", "submanifold_conv3d", "SubmanifoldConv3d",
-    "deform_conv2d", "DeformConv2d", "quaternion_to_matrix", "compile_kernels", "__version__",
+    "deform_conv2d", "DeformConv2d", "quaternion_to_matrix", "compile_kernels", "quiet_warp", "__version__",
 ]

@@ -48,6 +48,16 @@ def ensure_init() -> None:
         _ready = True
 
 
+def quiet_warp(verbose: bool = False) -> None:
+    """For scripts (the command line, the examples): Warp's banner and its per-module load lines off, its warnings
+    and errors kept; with ``verbose`` all of Warp's messages, its missing-driver warning on a machine without a GPU
+    too (``STGS_DEBUG=1``). The library's own calls never change Warp's settings."""
+    if verbose:
+        os.environ["STGS_DEBUG"] = "1"
+    elif hasattr(wp, "LOG_WARNING"):  # older Warp: its banner always
+        wp.config.log_level = wp.LOG_WARNING
+
+
 # what Warp's native code prints on a machine without an NVIDIA driver, where it runs on the CPU as asked
 _DRIVER_WARNING = b"Warp CUDA warning: Could not find or load the NVIDIA CUDA driver"
 

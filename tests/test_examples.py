@@ -31,3 +31,19 @@ def test_example_runs(name, device, tmp_path, capsys, monkeypatch):
     out_args = ["--out-dir", str(tmp_path)] if name == "synthetic_world" else []
     module.main(["--device", device.type, *ARGS.get(name, []), *out_args])
     assert OUTPUT[name] in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("debug", [False, True])
+def test_examples_are_as_quiet_as_the_command_line(debug, tmp_path):
+    """In a fresh process an example prints what it computed and nothing of Warp's (no banner, no module-load
+    lines); ``--debug`` shows them."""
+    import subprocess
+    import sys
+
+    cmd = [sys.executable, os.path.join(EXAMPLES, "splat_basic.py"), "--device", "cpu", "--out", "none.png"]
+    res = subprocess.run(cmd + (["--debug"] if debug else []), capture_output=True, text=True, cwd=tmp_path,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr
+    text = res.stdout + res.stderr
+    assert "occupied voxels" in text
+    assert ("Warp " in text and "initialized" in text) == debug, text
