@@ -258,8 +258,30 @@ def ablate_cmd(args) -> int:
     return 0
 
 
+class _DefaultsFormatter(argparse.HelpFormatter):
+    """Help that ends each option with its default, unless the option's own text states it or it has none."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        default = action.default
+        if ("default" in text or default in (None, False, argparse.SUPPRESS) or not action.option_strings
+                or text == argparse.SUPPRESS):
+            return text
+        return f"{text} (default: {default})" if text else f"default: {default}"
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse, but a bad argument is one line on stderr (and exit status 2), not the usage block."""
+    """argparse, but a bad argument is one line on stderr (and exit status 2), not the usage block, and ``--help``
+    states every option's default."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("formatter_class", _DefaultsFormatter)
+        super().__init__(*args, **kwargs)
+
+    def add_argument(self, *args, **kwargs):
+        if kwargs.get("help") is None and kwargs.get("default") not in (None, False, argparse.SUPPRESS):
+            kwargs["help"] = "default: %(default)s"  # an option without a text still shows its default
+        return super().add_argument(*args, **kwargs)
 
     def error(self, message):
         self.exit(2, f"stgs: error: {message} (see {self.prog} --help)\n")

@@ -1,5 +1,6 @@
 """The command line and the training loop: demo smoke run, exact resume, learning-rate schedule."""
 
+import argparse
 import json
 import os
 
@@ -450,3 +451,18 @@ def test_a_log_that_cannot_be_written_names_its_file(capsys, tmp_path, monkeypat
                  "--device", "cpu"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "train_log.jsonl" in err[0] and "No space left" in err[0], err
+
+
+@pytest.mark.parametrize("command", ["demo", "train", "eval", "predict", "ablate"])
+def test_help_states_every_default(command, capsys):
+    """``stgs <command> --help`` names the default of every option that has one."""
+    from stgs.cli import _parser
+
+    parser = _parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    with pytest.raises(SystemExit):
+        sub.parse_args(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for action in sub._actions:
+        if action.option_strings and action.default not in (None, False, argparse.SUPPRESS):
+            assert f"default: {action.default}" in text or "default" in (action.help or ""), action.dest
