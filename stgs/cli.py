@@ -185,11 +185,22 @@ def train_cmd(args) -> int:
 def _config(name: str):
     from .config import STGSConfig
 
+    if name.endswith((".json", ".yaml", ".yml")) and not os.path.exists(name):
+        shipped = ", ".join(_shipped_configs()) or "examples"
+        raise FileNotFoundError(f"config: no file {name}; give a preset (nuscenes, synthetic, demo, tiny) or a config "
+                                f"file (the repository's configs/ holds {shipped})")
     if name.endswith(".json"):
         return STGSConfig.from_json(name)
     if name.endswith((".yaml", ".yml")):
         return STGSConfig.from_yaml(name)
     return STGSConfig.preset(name)
+
+
+def _shipped_configs() -> list:
+    """The config files in the repository's ``configs/`` (none in an installed package without it)."""
+    here = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+    return sorted(f"configs/{f}" for f in os.listdir(here) if f.endswith((".json", ".yaml"))) \
+        if os.path.isdir(here) else []
 
 
 def _dataset(config, args, single_frame: bool = False):

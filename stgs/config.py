@@ -226,7 +226,8 @@ class STGSConfig:
             return STGSConfig(pc_range=(-16.0, -16.0, -5.0, 16.0, 16.0, 3.0), voxel_size=1.0, image_size=(32, 48),
                               num_gaussians=300, embed_dims=16, num_blocks=2, num_levels=2, num_frames=2,
                               kernel_size=3, warmup_steps=5, lr=1e-3, encoder="tiny", **_SMALL)
-        raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic, demo or tiny")
+        raise ValueError(f"unknown preset {name!r}: choose nuscenes, synthetic, demo or tiny, or give a config "
+                             f"file (.json, or .yaml with PyYAML)")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

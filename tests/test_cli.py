@@ -162,8 +162,22 @@ def test_bad_arguments_are_one_line_and_status_2(capsys, argv, words):
     assert words in _one_line_error(capsys, argv)
 
 
+def test_a_directory_as_checkpoint_names_the_file_meant(capsys, tmp_path):
+    """A training's --out, its checkpoints folder, or an empty folder given as the checkpoint: one line, with the
+    file meant where there is one."""
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "checkpoints" / "last.pt").write_bytes(b"")
+    assert f"did you mean {run / 'checkpoints' / 'last.pt'}?" in _one_line_error(capsys, ["eval", "-", str(run)])
+    assert f"did you mean {run / 'checkpoints' / 'last.pt'}?" in _one_line_error(
+        capsys, ["predict", str(run / "checkpoints"), "--quiet"])
+    (tmp_path / "empty").mkdir()
+    assert "OUT/checkpoints/last.pt" in _one_line_error(capsys, ["eval", "-", str(tmp_path / "empty")])
+
+
 def test_expected_failures_are_one_line(capsys, tmp_path, monkeypatch):
-    assert "No such file" in _one_line_error(capsys, ["train", str(tmp_path / "missing.json"), "--quiet"])
+    missing = _one_line_error(capsys, ["train", str(tmp_path / "missing.json"), "--quiet"])
+    assert "no file" in missing and "nuscenes, synthetic, demo, tiny" in missing and "configs/synthetic.json" in missing
     assert "unknown preset" in _one_line_error(capsys, ["train", "huge", "--quiet"])
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({**STGSConfig.preset("tiny").to_dict(), "use_gga": "no"}))
