@@ -225,11 +225,12 @@ def eval_cmd(args) -> int:
 
     device = _device(args.device)
     config = None if args.config == "-" else _config(args.config)  # a checkpoint of another config is an error
-    model, _ = load_checkpoint(args.checkpoint, config=config, map_location=device)
+    model, state = load_checkpoint(args.checkpoint, config=config, map_location=device)
     m = evaluate(model.to(device), _dataset(model.config, args), device, progress=not args.quiet)
     m.pop("predictions")
     text = json.dumps(_in_words({k: v for k, v in m.items() if k != "per_scene"}), indent=1)
     print(text)
+    _hint_if_untrained(m, state)
     if args.json:
         with open(args.json, "w") as fh:
             fh.write(text + "\n")
@@ -242,7 +243,7 @@ def predict_cmd(args) -> int:
     from .streaming import load_checkpoint
 
     device = _device(args.device)
-    model, _ = load_checkpoint(args.checkpoint, map_location=device)
+    model, state = load_checkpoint(args.checkpoint, map_location=device)
     frames = _dataset(model.config, args, single_frame=True)
     res = predict(model, frames, args.out, device, save_logits=args.save_logits, pictures=args.pictures,
                   progress=not args.quiet, limit=args.limit)
@@ -254,7 +255,17 @@ def predict_cmd(args) -> int:
               f"mSTCV {_number_or_words(w['mstcv'])} (streaming, one frame at a time)")
         with open(os.path.join(args.out, "metrics.json"), "w") as fh:
             json.dump(w, fh, indent=1)
+        _hint_if_untrained(m, state)
     return 0
+
+
+def _hint_if_untrained(metrics: dict, state: dict) -> None:
+    """A line on stderr where the metrics say nothing was predicted (IoU and mIoU 0), with the checkpoint's step."""
+    if metrics.get("iou") == 0 and metrics.get("miou") == 0:
+        steps = state.get("step") if isinstance(state, dict) else None
+        trained = f"it was trained {steps} steps" if isinstance(steps, int) else "its training step is not recorded"
+        print(f"stgs: note: IoU and mIoU are 0, no voxel was predicted occupied: is the checkpoint trained? ({trained}; "
+              f"`stgs demo` trains one in about 10 minutes on a CPU)", file=sys.stderr)
 
 
 def ablate_cmd(args) -> int:

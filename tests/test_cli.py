@@ -480,3 +480,21 @@ def test_help_states_every_default(command, capsys):
     for action in sub._actions:
         if action.option_strings and action.default not in (None, False, argparse.SUPPRESS):
             assert f"default: {action.default}" in text or "default" in (action.help or ""), action.dest
+
+
+def test_eval_of_an_untrained_checkpoint_says_so(capsys, tmp_path, monkeypatch):
+    """Metrics of zero (nothing predicted occupied) come with a note naming the checkpoint's training steps."""
+    import stgs.train
+    from stgs import save_checkpoint
+    from stgs.model import STGS
+
+    path = tmp_path / "untrained.pt"
+    save_checkpoint(str(path), STGS(STGSConfig.preset("tiny")), step=0)
+    zeros = {"iou": 0.0, "miou": 0.0, "per_class": {}, "mstcv": 0.0, "predictions": []}
+    monkeypatch.setattr(stgs.train, "evaluate", lambda *a, **k: dict(zeros))
+    assert main(["eval", "-", str(path), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert "is the checkpoint trained?" in err and "trained 0 steps" in err
+    monkeypatch.setattr(stgs.train, "evaluate", lambda *a, **k: {**zeros, "iou": 0.3, "miou": 0.1})
+    assert main(["eval", "-", str(path), "--quiet"]) == 0
+    assert "is the checkpoint trained?" not in capsys.readouterr().err
