@@ -264,8 +264,8 @@ def _hint_if_untrained(metrics: dict, state: dict) -> None:
     if metrics.get("iou") == 0 and metrics.get("miou") == 0:
         steps = state.get("step") if isinstance(state, dict) else None
         trained = f"it was trained {steps} steps" if isinstance(steps, int) else "its training step is not recorded"
-        print(f"stgs: note: IoU and mIoU are 0, no voxel was predicted occupied: is the checkpoint trained? ({trained}; "
-              f"`stgs demo` trains one in about 10 minutes on a CPU)", file=sys.stderr)
+        print(f"stgs: note: IoU and mIoU are 0, no voxel was predicted occupied: is the checkpoint trained? "
+              f"({trained}; `stgs demo` trains one in about 10 minutes on a CPU)", file=sys.stderr)
 
 
 def ablate_cmd(args) -> int:
