@@ -77,12 +77,63 @@ def _to(batch: dict, device) -> dict:
     return {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
 
 
-def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0, unit: str = "step"):
-    """A tqdm bar on stderr (steps, rate, time left), shown only when ``enabled`` and stderr is a terminal."""
+PROGRESS_SECONDS = 30.0  # off a terminal, a progress line this often
+
+
+def progress_bar(total: int, desc: str, enabled: bool = True, initial: int = 0, unit: str = "step",
+                 interval: float = PROGRESS_SECONDS):
+    """Progress on stderr when ``enabled``: a tqdm bar (count, rate, time left) on a terminal; elsewhere (a log
+    file, CI) one line every ``interval`` seconds and one at the end (:class:`LogProgress`)."""
+    if enabled and not sys.stderr.isatty():
+        return LogProgress(total, desc, initial, unit, interval)
     from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=initial, desc=desc, unit=unit, dynamic_ncols=True, leave=True,
-                disable=not enabled or not sys.stderr.isatty())
+                disable=not enabled)
+
+
+class LogProgress:
+    """The part of tqdm's interface the loops use (``update``, ``set_postfix``, ``close``, a context), writing
+    ``desc: 40/180 steps, loss=0.8123, 3m12s, about 11m left`` lines to stderr every ``interval`` seconds."""
+
+    def __init__(self, total: int, desc: str, initial: int, unit: str, interval: float):
+        self.total, self.desc, self.n, self.unit, self.interval = total, desc, initial, unit, interval
+        self.first, self.shown, self.postfix = initial, initial, ""
+        self.start = self.last = time.time()
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        if time.time() - self.last >= self.interval:
+            self._line()
+
+    def set_postfix(self, refresh: bool = True, **values) -> None:
+        self.postfix = ", ".join(f"{k}={v}" for k, v in values.items())
+
+    def close(self) -> None:
+        if self.n != self.shown:  # the end, unless the last line showed it
+            self._line()
+
+    def _line(self) -> None:
+        self.last, self.shown = time.time(), self.n
+        spent = self.last - self.start
+        done = self.n - self.first
+        left = spent / done * (self.total - self.n) if done > 0 and self.total > self.n else 0.0
+        parts = [f"{self.desc}: {self.n}/{self.total} {self.unit}s", self.postfix, _duration(spent)]
+        if left > 0:
+            parts.append(f"about {_duration(left)} left")
+        print(", ".join(p for p in parts if p), file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+def _duration(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    return f"{m}m{s:02d}s" if m else f"{s}s"
 
 
 def label_counts(dataset, num_classes: int, progress: bool = False) -> torch.Tensor:
