@@ -104,6 +104,13 @@ def demo(args) -> int:
 
     out = args.out
     device = _device(args.device)  # before the folder is made: a bad device leaves nothing behind
+    settings = _demo_settings(args, device)
+    done = _finished_demo(out, settings)
+    if done is not None and not args.fresh:
+        print(f"stgs demo: {out} holds a finished run with these settings; its results (--fresh trains again):")
+        print(f"IoU {_number_or_words(done['iou'])}, mIoU {_number_or_words(done['miou'])}, "
+              f"mSTCV {_number_or_words(done['mstcv'])} after {done['steps']} steps; pictures in {out}/")
+        return 0
     os.makedirs(out, exist_ok=True)
     cfg = STGSConfig.preset("demo")
     print(f"stgs demo: device {device}, seed {args.seed}")
@@ -124,8 +131,6 @@ def demo(args) -> int:
     summary = _in_words({k: v for k, v in metrics.items() if k != "per_scene"})
     summary.update(steps=result["step"], seed=args.seed, train_seconds=round(train_seconds, 1),
                    final_loss=result["losses"][-1])
-    with open(os.path.join(out, "metrics.json"), "w") as fh:
-        json.dump(summary, fh, indent=1)
     grid = model.grid
     item = val_set[len(val_set) - 1]
     write_png(os.path.join(out, "cameras.png"), camera_mosaic(item["images"][-1]))
@@ -136,6 +141,9 @@ def demo(args) -> int:
     write_png(os.path.join(out, "occupancy_pred_vs_gt.png"), torch.cat(rows, dim=0))
     write_png(os.path.join(out, "bev_pred_vs_gt.png"), torch.cat([birds_eye(preds[-1]), birds_eye(item["labels"])], 1))
     write_png(os.path.join(out, "loss.png"), line_plot(result["losses"]))
+    # written last, with the settings: a later demo with the same ones reuses this run (all its files exist)
+    with open(os.path.join(out, "metrics.json"), "w") as fh:
+        json.dump({**summary, "settings": settings}, fh, indent=1)
     occupied = sum(int((p != cfg.num_classes - 1).sum()) for p in preds)
     print(f"done in {time.time() - t0:.0f} s ({train_seconds:.0f} s of training, {result['step']} steps): "
           f"IoU {_number_or_words(summary['iou'])}, mIoU {_number_or_words(summary['miou'])}, "
@@ -146,6 +154,33 @@ def demo(args) -> int:
         print(f"the model has not learned yet: after {result['step']} steps it predicts every voxel empty; "
               f"train it longer, e.g. stgs demo --steps {2 * max(result['step'], DEMO_STEPS)}")
     return 0
+
+
+DEMO_FILES = ("cameras.png", "occupancy_pred_vs_gt.png", "bev_pred_vs_gt.png", "loss.png",
+              os.path.join("checkpoints", "last.pt"))
+
+
+def _demo_settings(args, device) -> dict:
+    """What a demo's figures depend on (the README's promise: steps, seed and threads, on one device type)."""
+    from . import __version__
+
+    return {"steps": args.steps, "max_minutes": args.max_minutes or 0, "scenes": args.scenes, "frames": args.frames,
+            "seed": args.seed, "device": torch.device(device).type, "threads": torch.get_num_threads(),
+            "version": __version__}
+
+
+def _finished_demo(out: str, settings: dict):
+    """The metrics of a finished demo in ``out`` made with ``settings`` (every file written), else None."""
+    try:
+        with open(os.path.join(out, "metrics.json")) as fh:
+            done = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    if not isinstance(done, dict) or done.get("settings") != settings:
+        return None
+    if not all(os.path.isfile(os.path.join(out, f)) for f in DEMO_FILES):
+        return None
+    return done
 
 
 def train_cmd(args) -> int:
@@ -330,6 +365,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="stop training early (with a warning) once this much time is spent; off by default")
     d.add_argument("--scenes", type=positive, default=2)
     d.add_argument("--frames", type=_integer(2), default=6)
+    d.add_argument("--fresh", action="store_true",
+                   help="train again even where --out holds a finished run with the same settings (reused otherwise)")
     common(d, seed=True)
     d.set_defaults(fn=demo)
     t = sub.add_parser("train", help="train on the synthetic world, or on nuScenes + SurroundOcc with --info")

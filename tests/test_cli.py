@@ -22,6 +22,27 @@ def test_demo_writes_metrics_and_pictures(tmp_path):
     assert 0 <= m["iou"] <= 1 and m["steps"] == 2
 
 
+def test_a_second_demo_reuses_a_finished_run_and_fresh_trains_again(tmp_path, capsys):
+    """The same settings in the same --out: the finished run's figures, nothing trained; --fresh, other settings
+    or a file missing: trained again."""
+    out = str(tmp_path / "demo")
+    argv = ["demo", "--out", out, "--steps", "2", "--scenes", "1", "--frames", "3", "--quiet", "--device", "cpu"]
+    assert main(argv) == 0
+    first = json.load(open(os.path.join(out, "metrics.json")))
+    capsys.readouterr()
+    stamp = os.path.getmtime(os.path.join(out, "metrics.json"))
+    assert main(argv) == 0
+    said = capsys.readouterr().out
+    assert "holds a finished run" in said and f"IoU {first['iou']:.3f}"[:8] in said and "training" not in said
+    assert os.path.getmtime(os.path.join(out, "metrics.json")) == stamp
+    for again in (argv + ["--fresh"], argv[:4] + ["3"] + argv[5:]):
+        assert main(again) == 0
+        assert "training" in capsys.readouterr().out
+    os.remove(os.path.join(out, "loss.png"))
+    assert main(argv[:4] + ["3"] + argv[5:]) == 0
+    assert "training" in capsys.readouterr().out
+
+
 def test_resume_is_exact(tmp_path):
     cfg = STGSConfig.preset("tiny")
     data = SyntheticDataset(cfg, frames_per_scene=4)
