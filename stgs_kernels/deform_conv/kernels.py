@@ -98,9 +98,43 @@ def corner_weights(y: Any, x: Any, height: int, width: int):
 
 
 @wp.func
-def clamp_index(i: int, n: int):
-    """``i`` clamped to ``[0, n - 1]`` (a corner outside the image is read there with weight 0)."""
-    return wp.min(wp.max(i, 0), n - 1)
+def corner_indices(y0: int, x0: int, height: int, width: int):
+    """The rows (y0, y0 + 1) and columns (x0, x0 + 1) of the corners, clamped into the image (a corner outside is
+    read there with weight 0)."""
+    return (wp.min(wp.max(y0, 0), height - 1), wp.min(wp.max(y0 + 1, 0), height - 1),
+            wp.min(wp.max(x0, 0), width - 1), wp.min(wp.max(x0 + 1, 0), width - 1))
+
+
+@wp.func
+def thread_tap(t: Taps, tid: int):
+    """Thread ``tid``'s tap and channel slice: (image in the chunk, offset group, kernel position, pixel in the
+    chunk, first channel, end channel) of its group; pixels fastest, then kernel positions, slices, groups."""
+    K = t.kh * t.kw
+    q = tid % t.n
+    rest = tid / t.n
+    k = rest % K
+    rest = rest / K
+    sl = rest % t.slices
+    rest = rest / t.slices
+    c0 = sl * t.slice_channels
+    return rest / t.offset_groups, rest % t.offset_groups, k, q, c0, wp.min(c0 + t.slice_channels, t.group_channels)
+
+
+@wp.func
+def output_pixel(t: Taps, q: int):
+    """(row, column) of the chunk's output pixel ``q``."""
+    p = t.p0 + q
+    oh = p / t.out_w
+    return oh, p - oh * t.out_w
+
+
+@wp.func
+def tap_mask(mask: wp.array4d(dtype=Any), b: int, channel: int, oh: int, ow: int, like: Any):
+    """The tap's modulation: ``mask[b, channel, oh, ow]``, or 1 without a mask."""
+    m = type(like)(1.0)
+    if mask.shape[0] > 0:
+        m = mask[b, channel, oh, ow]
+    return m
 
 
 @wp.kernel(enable_backward=False)
@@ -115,36 +149,20 @@ def columns_kernel(
     """cols[b - b0, c K + k, p - p0] = mask * bilinear(x[b, c], tap location) for the channels c of one slice of
     the tap's offset group; ``t.slices`` threads per tap of the chunk (pixel fastest), thread i is
     ``wp.tid() + first``."""
-    tid = wp.tid() + first
     K = t.kh * t.kw
-    q = tid % t.n
-    rest = tid / t.n
-    k = rest % K
-    rest = rest / K
-    sl = rest % t.slices
-    rest = rest / t.slices
-    g = rest % t.offset_groups
-    bi = rest / t.offset_groups
-    c0 = sl * t.slice_channels
-    c1 = wp.min(c0 + t.slice_channels, t.group_channels)
+    bi, g, k, q, c0, c1 = thread_tap(t, wp.tid() + first)
     b = t.b0 + bi
-    p = t.p0 + q
-    oh = p / t.out_w
-    ow = p - oh * t.out_w
+    oh, ow = output_pixel(t, q)
     y, xx = tap_location(t, offset, b, g, k, oh, ow)
     H = x.shape[2]
     W = x.shape[3]
     w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
-    if mask.shape[0] > 0:
-        m = mask[b, g * K + k, oh, ow]
-        w00 *= m
-        w01 *= m
-        w10 *= m
-        w11 *= m
-    ya = clamp_index(y0, H)
-    yb = clamp_index(y0 + 1, H)
-    xa = clamp_index(x0, W)
-    xb = clamp_index(x0 + 1, W)
+    m = tap_mask(mask, b, g * K + k, oh, ow, y)
+    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
+    w00 *= m
+    w01 *= m
+    w10 *= m
+    w11 *= m
     for cg in range(c0, c1):
         c = g * t.group_channels + cg
         v = (w00 * type(y)(x[b, c, ya, xa]) + w01 * type(y)(x[b, c, ya, xb]) + w10 * type(y)(x[b, c, yb, xa])
@@ -170,34 +188,17 @@ def columns_backward_kernel(
     taps' dL/doffset and dL/dmask (with ``need_geometry``; dL/dmask only where there is a mask), stored by a tap's
     one thread or, with several slices, added by each into zeroed gradients. Threads as ``columns_kernel``'s;
     thread i is ``wp.tid() + first``."""
-    tid = wp.tid() + first
     K = t.kh * t.kw
-    q = tid % t.n
-    rest = tid / t.n
-    k = rest % K
-    rest = rest / K
-    sl = rest % t.slices
-    rest = rest / t.slices
-    g = rest % t.offset_groups
-    bi = rest / t.offset_groups
-    c0 = sl * t.slice_channels
-    c1 = wp.min(c0 + t.slice_channels, t.group_channels)
+    bi, g, k, q, c0, c1 = thread_tap(t, wp.tid() + first)
     b = t.b0 + bi
-    p = t.p0 + q
-    oh = p / t.out_w
-    ow = p - oh * t.out_w
+    oh, ow = output_pixel(t, q)
     y, xx = tap_location(t, offset, b, g, k, oh, ow)
     H = x.shape[2]
     W = x.shape[3]
     w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
+    m = tap_mask(mask, b, g * K + k, oh, ow, y)
+    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
     one = type(y)(1.0)
-    m = one
-    if mask.shape[0] > 0:
-        m = mask[b, g * K + k, oh, ow]
-    ya = clamp_index(y0, H)
-    yb = clamp_index(y0 + 1, H)
-    xa = clamp_index(x0, W)
-    xb = clamp_index(x0 + 1, W)
     # a corner's value counts in the coordinate gradient only where it is inside (its weight's support)
     z = type(y)(0.0)
     top = z
