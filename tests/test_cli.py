@@ -4,6 +4,7 @@ import argparse
 import json
 import os
 
+import pytest
 import torch
 
 from stgs.cli import main
@@ -12,6 +13,7 @@ from stgs.data import SyntheticDataset
 from stgs.train import learning_rate, train
 
 
+@pytest.mark.slow
 def test_demo_writes_metrics_and_pictures(tmp_path):
     out = str(tmp_path / "demo")
     assert main(["demo", "--out", out, "--steps", "2", "--scenes", "1", "--frames", "3", "--quiet",
@@ -22,6 +24,7 @@ def test_demo_writes_metrics_and_pictures(tmp_path):
     assert 0 <= m["iou"] <= 1 and m["steps"] == 2
 
 
+@pytest.mark.slow
 def test_a_second_demo_reuses_a_finished_run_and_fresh_trains_again(tmp_path, capsys):
     """The same settings in the same --out: the finished run's figures, nothing trained; --fresh, other settings
     or a file missing: trained again."""
@@ -153,7 +156,6 @@ def test_predict_streams_scenes_and_matches_clip_evaluation(tmp_path):
 # what the command line answers to mistakes, interrupts and repeated runs
 
 
-import pytest  # noqa: E402
 
 
 def _one_line_error(capsys, argv, status=2):
@@ -275,6 +277,7 @@ def test_killed_saves_leave_nothing_behind_and_a_torn_log_line_is_dropped(tmp_pa
     assert [json.loads(line)["step"] for line in open(out / "train_log.jsonl")] == [1, 2, 3]
 
 
+@pytest.mark.slow
 def test_demo_says_when_the_model_has_not_learned(tmp_path, capsys):
     out = str(tmp_path / "demo")
     assert main(["demo", "--out", out, "--steps", "1", "--scenes", "1", "--frames", "3", "--quiet",
@@ -327,6 +330,7 @@ def test_a_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(cap
     assert open(ckpt, "rb").read() == before
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("signame,status", [("SIGTERM", 143), ("SIGHUP", 129)])
 def test_sigterm_and_sighup_save_the_checkpoint(tmp_path, signame, status):
     """A real ``stgs train`` process sent SIGTERM (what a cluster scheduler sends before it kills a job) or SIGHUP
@@ -358,6 +362,7 @@ def test_sigterm_and_sighup_save_the_checkpoint(tmp_path, signame, status):
     assert step >= 2 and f"checkpoint of step {step}" in err
 
 
+@pytest.mark.slow
 def test_a_second_run_into_the_same_out_is_refused(tmp_path):
     """Two real ``stgs train`` processes into one ``--out``: the second refuses at once with one line naming the
     first's pid and host (status 2), and the first goes on; once the first has ended, the folder is free again."""
@@ -409,6 +414,7 @@ def test_a_lock_left_by_a_run_that_is_gone_is_taken_over(tmp_path, capsys):
     assert (out / LOCK_NAME).read_text() == ""
 
 
+@pytest.mark.slow
 def test_os_errors_on_the_output_path_are_one_line_and_status_2(capsys, tmp_path, monkeypatch):
     """An ``--out`` that is a file, and a disk that fills during a save (torch's writer says only
     ``unexpected pos``): one line naming the file and why, status 2, the previous checkpoint as it was."""
@@ -436,6 +442,7 @@ def test_os_errors_on_the_output_path_are_one_line_and_status_2(capsys, tmp_path
     assert not [n for n in os.listdir(out) if n.endswith(".tmp")]
 
 
+@pytest.mark.slow
 def test_a_log_line_that_is_not_utf8_is_dropped_on_resume(tmp_path):
     import json
 

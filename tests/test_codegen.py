@@ -10,6 +10,7 @@ _registers = load_benchmark("kernel_registers")
 MODULES, compile_module = _registers.MODULES, _registers.compile_module
 
 KERNEL_MODULES = list(MODULES)
+pytestmark = pytest.mark.slow  # nvcc-free CUDA code generation of every module: minutes on a cold kernel cache
 
 
 @pytest.mark.parametrize("name", KERNEL_MODULES)

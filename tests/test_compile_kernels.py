@@ -89,6 +89,7 @@ print(json.dumps({"unloaded": unloaded, "new": {k: v for k, v in new.items() if 
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("device", ["cpu"] + (["cuda"] if __import__("torch").cuda.is_available() else []))
 def test_compile_kernels_loads_what_the_ops_launch(device):
     run = subprocess.run([sys.executable, "-c", SCRIPT, device], capture_output=True, text=True, timeout=900)

@@ -130,6 +130,7 @@ def test_sampling_forward_on_several_cores_equals_one_core(cores, B, Q, P, N, C,
         assert torch.equal(got, want), n
 
 
+@pytest.mark.slow
 def test_a_fresh_process_whose_first_launch_is_split(tmp_path):
     """The first launch of a kernel in a process, split, and the first after ``wp.config.enable_cpu_blocks`` changed:
     each range's thread loads the module through Warp, which must not happen in two threads at once (it crashed
@@ -407,6 +408,7 @@ def test_cpu_threads_is_a_constant_to_torch_compile():
     torch.testing.assert_close(compiled(x), x * torch.get_num_threads())
 
 
+@pytest.mark.slow
 def test_import_leaves_torch_dynamo_unloaded():
     # torch._dynamo costs seconds to import; the package needs it only once a user compiles
     code = ("import sys, stgs_kernels, stgs_kernels.compat.gaussianformer, stgs_kernels.compat.sparse4d; "

@@ -3,6 +3,7 @@
 import os
 import socket
 
+import pytest
 import torch
 import torch.distributed as dist
 import torch.multiprocessing as mp
@@ -32,6 +33,7 @@ def _worker(rank, world, port, out, result_dir):
         dist.destroy_process_group()
 
 
+@pytest.mark.slow
 def test_two_process_gloo_training(tmp_path):
     out, res = str(tmp_path / "ckpt"), str(tmp_path)
     mp.spawn(_worker, args=(2, _free_port(), out, res), nprocs=2, join=True)

@@ -33,6 +33,7 @@ def test_example_runs(name, device, tmp_path, capsys, monkeypatch):
     assert OUTPUT[name] in capsys.readouterr().out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("debug", [False, True])
 def test_examples_are_as_quiet_as_the_command_line(debug, tmp_path):
     """In a fresh process an example prints what it computed and nothing of Warp's (no banner, no module-load

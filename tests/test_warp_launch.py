@@ -250,6 +250,7 @@ def test_torch_stream_finds_a_known_stream_by_its_raw_handle(monkeypatch):
     assert _warp.torch_stream(like) is first and built == [111, 222, 111] and made == [111, 222]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without a GPU")
 def test_no_missing_driver_warning_without_a_gpu_unless_debugging():
     """On a machine without an NVIDIA driver the ops run on the CPU without Warp's missing-driver warning on
