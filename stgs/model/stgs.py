@@ -31,7 +31,7 @@ from .gaussians import GaussianQueries, decode
 
 def build_encoder(config: STGSConfig):
     """``config.encoder``: ``tiny``, ``resnet18`` / ``resnet50`` / ``resnet101`` (+ ``-dcn``: DCNv2 in stages
-    3-4, needs torchvision) with an FPN of ``num_levels`` levels of ``embed_dims`` channels."""
+    3-4, on ``stgs_kernels.deform_conv2d``) with an FPN of ``num_levels`` levels of ``embed_dims`` channels."""
     name = config.encoder
     if name == "tiny":
         return TinyImageEncoder(config.embed_dims, config.num_levels)
