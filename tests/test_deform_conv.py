@@ -222,3 +222,20 @@ def test_module_loads_torchvision_state_dicts():
 def test_module_rejects_bad_sizes():
     with pytest.raises(ValueError, match="groups"):
         DeformConv2d(6, 4, 3, groups=4)
+
+
+@pytest.mark.parametrize("conv_products", [True, False])
+def test_a_frozen_weight_still_gives_the_input_and_offset_gradients(conv_products, device):
+    """The backward without the weight's gradient (a frozen layer: no columns recomputed) against the reference."""
+    t, geometry = _inputs(CONFIGS[2], device)
+    t["weight"].requires_grad_(False)
+    ref = {k: v.detach().cpu().requires_grad_(v.requires_grad) for k, v in t.items()}
+    with override_deform_conv_plan(conv_products=conv_products, chunk_elements=300):
+        names = [n for n in sorted(t) if t[n].requires_grad]
+        out = deform_conv2d(t["input"], t["offset"], t["weight"], t.get("bias"), mask=t.get("mask"), **geometry)
+        grads = torch.autograd.grad(weighted_sum((out,), 1), [t[n] for n in names])
+    want = deform_conv2d_reference(ref["input"], ref["offset"], ref["weight"], ref.get("bias"), mask=ref.get("mask"),
+                                   **geometry)
+    wants = torch.autograd.grad(weighted_sum((want,), 1), [ref[n] for n in names])
+    for n, g, w in zip(names, grads, wants):
+        torch.testing.assert_close(g, w.to(g), rtol=1e-9, atol=1e-9, msg=lambda m, n=n: f"{n}: {m}")

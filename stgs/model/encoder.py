@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from stgs_kernels import deform_conv2d as _deform_conv2d
+
 
 class TinyImageEncoder(nn.Module):
     """images ``[M, 3, H, W]`` in [0, 1] -> L tensors ``[M, D, H / 4 / 2^l, W / 4 / 2^l]``."""
@@ -103,7 +105,7 @@ class ModulatedDeformConv2d(nn.Module):
         o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
         offset = torch.cat([o1, o2], dim=1)
         if self.impl == "stgs":
-            from stgs_kernels import deform_conv2d
+            deform_conv2d = _deform_conv2d
         elif self.impl == "torchvision":
             try:
                 from torchvision.ops import deform_conv2d

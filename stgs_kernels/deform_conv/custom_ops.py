@@ -52,7 +52,8 @@ class _Shape:
         self.K = self.kh * self.kw
         self.Ho, self.Wo = offset.shape[-2:]
         self.P = self.Ho * self.Wo
-        self.G = int(geometry[6])
+        self.geometry = tuple(int(v) for v in geometry)
+        self.G = self.geometry[6]
         self.rows = self.C * self.K  # column rows
         self.group_rows = cg_in * self.K  # column rows of one convolution group
         group_channels = self.C // self.G
@@ -71,16 +72,15 @@ class _Shape:
         """``weight`` as ``[groups, Cout / groups, C / groups * k^2]``."""
         return weight.reshape(self.groups, self.Cout // self.groups, self.group_rows)
 
-    def taps(self, geometry, b0, p0, n):
-        return _taps(tuple(int(v) for v in geometry), self.kh, self.kw, self.C // self.G, self.slice_channels,
-                     self.Wo, b0, p0, n)
+    def taps(self, b0, p0, n):
+        return _taps(self.geometry, self.kh, self.kw, self.C // self.G, self.slice_channels, self.Wo, b0, p0, n)
 
 
-def _columns(x, offset, mask, s: _Shape, geometry, buf, b0, nb, p0, n) -> torch.Tensor:
+def _columns(x, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tensor:
     """The chunk's columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
     cols = buf[:nb * s.rows * n].view(nb, s.rows, n)
     _warp.launch(_kernel(K.columns_kernel, x), nb * s.G * s.slices * s.K * n,
-                 [x, offset, mask, s.taps(geometry, b0, p0, n), 0, cols], like=x,
+                 [x, offset, mask, s.taps(b0, p0, n), 0, cols], like=x,
                  split="first")  # each column element stored by its tap's thread: on the CPU, on every core
     return cols.view(nb, s.groups, s.group_rows, n)
 
@@ -98,17 +98,17 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
         return out
     out3 = out.view(s.B, s.Cout, s.P)
     buf = s.buffer(x, plan)
+    w = s.weight_groups(weight)
     with torch.autocast(x.device.type, enabled=False):
         for b0, nb, p0, n in s.chunks(plan):
-            cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n)
+            cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n)
             if plan.conv_products:
                 out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
                     cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1), groups=s.groups)
             elif n == s.P:
-                torch.matmul(s.weight_groups(weight), cols,
-                             out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
+                torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
             else:
-                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(s.weight_groups(weight), cols).view(nb, s.Cout, n)
+                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
         if bias.numel() > 0:
             out += bias.view(1, s.Cout, 1, 1)
     return out
@@ -154,13 +154,14 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
         if grad_out.numel() > 0 and (need_x or need_geometry or need_weight):
             w = s.weight_groups(weight)
             gw = grad_weight.view(s.groups, s.Cout // s.groups, s.group_rows) if need_weight else None
-            buf = s.buffer(x, plan)
+            # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
+            buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
             grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
             kernel = _kernel(K.columns_backward_kernel, x)
             for b0, nb, p0, n in s.chunks(plan):
                 go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
-                cols = _columns(x, offset, mask, s, geometry, buf, b0, nb, p0, n) if need_weight else \
-                    buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)  # only its shape is read
+                cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
+                    None if buf is None else buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
                 grad_cols = None
                 if plan.conv_products:
                     # one 1 x 1 convolution's backward: the columns' and the weight's gradients
@@ -178,7 +179,7 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
                 if grad_cols is not None:
                     grad_cols = grad_cols.reshape(nb, s.rows, n)
                     _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
-                                 [x, offset, mask, grad_cols, s.taps(geometry, b0, p0, n), int(need_x),
+                                 [x, offset, mask, grad_cols, s.taps(b0, p0, n), int(need_x),
                                   int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
                                  # the CPU's taps on every core; taps of several ranges add into the same pixels
                                  # (and, with slices, into the same taps' gradients)
