@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import statistics
+import sys
 import time
 
 import torch
@@ -128,8 +129,30 @@ def print_table(rows, label="impl", width=22) -> None:
               f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
 
 
+def provenance() -> dict:
+    """The command line, the commit (with ``+`` where the tree has uncommitted changes) and warp's version:
+    what the tables generated from a result file (``docs/tables.py``) cite beside its figures."""
+    import subprocess
+
+    import warp
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+        commit = commit + ("+" if dirty else "") if commit else None
+    except (OSError, subprocess.SubprocessError):
+        commit = None  # not a git checkout (the GPU machine's copy may be one; a packed tree is not)
+    commit = os.environ.get("STGS_COMMIT", commit)  # a copy of the tree without .git names its commit so
+    argv = [os.path.basename(sys.argv[0]), *sys.argv[1:]]
+    return {"command": " ".join(argv), "commit": commit, "warp": warp.config.version}
+
+
 def write_json(path, results) -> None:
+    """Write ``results`` with :func:`provenance`'s keys added (those already there are kept)."""
     if path:
         os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
         with open(path, "w") as fh:
-            json.dump(results, fh, indent=1)
+            json.dump({**provenance(), **results}, fh, indent=1)
