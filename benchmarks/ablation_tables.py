@@ -42,11 +42,17 @@ def fmt(c) -> str:
     return f"{mean:.2f}" if n == 1 else f"{mean:.2f} +- {half:.2f}"
 
 
-def tables(results: list) -> str:
+def tables(results: list, only=None) -> str:
+    """The Markdown tables of ``results`` (``stgs ablate``'s entries): Tables III, IV, V, the GTFF variant and II,
+    each left out where none of its rows ran, or only those whose names ``only`` lists (``"III"``, ``"IV"``, ``"V"``,
+    ``"GTFF"``, ``"II"``)."""
     s = summary(results)
     # the paper's "tight, tau = 3" row is gatf_t3 here
     if "gatf_t3" in s:
         s.setdefault("tight_t3", s["gatf_t3"])
+
+    def wanted(key, needs):  # a table is shown where a row of its own ran (not only the row it shares)
+        return (only is None or key in only) and any(n in s for n in needs)
 
     def block(title, names, labels, paper=True):
         lines = [f"### {title}", "", "| row | IoU | mIoU | paper IoU | paper mIoU |",
@@ -57,25 +63,30 @@ def tables(results: list) -> str:
                 lines.append(f"| {label} | {fmt(s[n]['iou'])} | {fmt(s[n]['miou'])} | {p[0]} | {p[1]} |")
         return "\n".join(lines) + "\n"
 
-    parts = [
-        block("Table III: GISA components (tau = 1)", ["baseline", "gga", "vga", "gisa"],
-              ["baseline (GaussianFormer key points)", "GGA only", "VGA only", "GISA (GGA + VGA + GSFA)"]),
-        block("Table IV: sequence length (ours: GISA + tight GATF; the paper's rows use its final model)",
-              ["gisa", "gatf_t2", "gatf_t3"], ["1", "2", "3"]),
-        block("Table V: fusion mode (tau = 3)", ["loose_t3", "tight_t3", "coupled_t3"], ["loose", "tight", "coupled"]),
+    blocks = [  # (key, title, rows, their labels, the rows that show it, the paper's columns)
+        ("III", "Table III: GISA components (tau = 1)", ["baseline", "gga", "vga", "gisa"],
+         ["baseline (GaussianFormer key points)", "GGA only", "VGA only", "GISA (GGA + VGA + GSFA)"],
+         ["baseline", "gga", "vga"], True),
+        ("IV", "Table IV: sequence length (ours: GISA + tight GATF; the paper's rows use its final model)",
+         ["gisa", "gatf_t2", "gatf_t3"], ["1", "2", "3"], ["gatf_t2", "gatf_t3"], True),
+        ("V", "Table V: fusion mode (tau = 3)", ["loose_t3", "tight_t3", "coupled_t3"], ["loose", "tight", "coupled"],
+         ["loose_t3", "coupled_t3"], True),
+        ("GTFF", "GTFF variant (tight, tau = 3; not in the paper)", ["gatf_t3", "history_t3"],
+         ['gtff="paper"', 'gtff="history"'], ["history_t3"], False),
     ]
-    if "history_t3" in s:
-        parts.append(block("GTFF variant (tight, tau = 3; not in the paper)", ["gatf_t3", "history_t3"],
-                           ['gtff="paper"', 'gtff="history"'], paper=False))
-    lines = ["### Table II: temporal consistency (lower is better)", "",
-             "| row | mSTCV | minSTCV | maxSTCV | paper mSTCV | paper minSTCV | paper maxSTCV |",
-             "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
-    for n in ("baseline", "gisa", "gatf_t3", "coupled_t3"):
-        if n in s:
-            p = [f"{x:.2f}" for x in PAPER_STCV[n]] if n in PAPER_STCV else ["-", "-", "-"]
-            lines.append(f"| {n} | {fmt(s[n]['mstcv'])} | {fmt(s[n]['minstcv'])} | {fmt(s[n]['maxstcv'])} | "
-                         f"{p[0]} | {p[1]} | {p[2]} |")
-    parts.append("\n".join(lines) + "\n")
+    parts = [block(title, names, labels, paper) for key, title, names, labels, needs, paper in blocks
+             if wanted(key, needs)]
+    stcv = ("baseline", "gisa", "gatf_t3", "coupled_t3")
+    if wanted("II", stcv):
+        lines = ["### Table II: temporal consistency (lower is better)", "",
+                 "| row | mSTCV | minSTCV | maxSTCV | paper mSTCV | paper minSTCV | paper maxSTCV |",
+                 "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
+        for n in stcv:
+            if n in s:
+                p = [f"{x:.2f}" for x in PAPER_STCV[n]] if n in PAPER_STCV else ["-", "-", "-"]
+                lines.append(f"| {n} | {fmt(s[n]['mstcv'])} | {fmt(s[n]['minstcv'])} | {fmt(s[n]['maxstcv'])} | "
+                             f"{p[0]} | {p[1]} | {p[2]} |")
+        parts.append("\n".join(lines) + "\n")
     return "\n".join(parts)
 
 

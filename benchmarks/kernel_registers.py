@@ -7,7 +7,7 @@ block size its op launches it with, and reads each kernel's register count from 
 EIATTR_REGCOUNT entries of its ``.nv.info`` section). The occupancy is the theoretical one of a Hopper SM
 (65,536 registers, 64 warps, 32 blocks; registers allocated per warp in units of 256), the figure Nsight
 Compute reports as "Theoretical Occupancy". Useful to see what a kernel change does to register pressure
-before a GPU run; its figures match Nsight Compute's on the same cubins (BENCHMARKS.md).
+before a GPU run; its figures matched Nsight Compute's on the same cubins.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ one row each in one run), then the whole model
 Rows: ``clip`` = the model over a tau-frame clip (every frame encoded) and one training step on it;
 ``streaming frame`` = ``StreamingSTGS.step`` on a new frame with the cache full (one frame encoded: what a
 car runs per frame). ``--backward-on-caller`` runs the training step's backward on the calling thread, as ``stgs
-train`` does in one process, instead of on autograd's CUDA device thread (README, "Training loops on CUDA").
+train`` does in one process, instead of on autograd's CUDA device thread (docs/cuda_graphs_and_compile.md).
 """
 
 from __future__ import annotations

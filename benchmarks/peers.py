@@ -206,8 +206,8 @@ def time_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
 def time_pending_graphs() -> None:
     """Time the graph replays of the calls ``time_impl`` left pending (each result gains ``"graphed"``) and print
     them. They come after every row's eager timing and agreement check because a failed capture can leave the
-    later calls of a peer's CUDA extension returning wrong outputs (BENCHMARKS.md, fourth GPU run), which would
-    void the figures measured after it."""
+    later calls of a peer's CUDA extension returning wrong outputs (seen in the fourth GPU run: BENCHMARKS.md's git
+    history), which would void the figures measured after it."""
     pending, PROFILE["pending"] = PROFILE["pending"], []
     if pending:
         print("\nCUDA graph replays of our calls, fwd / fwd+bwd ms (the kernels without the host's issuing):")

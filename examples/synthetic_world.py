@@ -12,7 +12,7 @@ import os
 import torch
 
 from stgs.data import SyntheticWorld
-from stgs.viz import birds_eye, camera_mosaic, write_png
+from stgs.viz import birds_eye, camera_figure, classes_in, figure, save, upscale
 from stgs_kernels import quiet_warp
 
 
@@ -27,9 +27,11 @@ def main(argv=None):
     bev_png = os.path.join(args.out_dir, "synthetic_bev.png")
     world = SyntheticWorld(seed=0)
     clip = world.clip(index=4, num_frames=3, device=args.device)
-    write_png(cams_png, camera_mosaic(clip["images"][-1]))
-    bevs = [birds_eye(world.labels(world.ego_pose(t * world.frame_dt), t * world.frame_dt)) for t in (2, 3, 4)]
-    write_png(bev_png, torch.cat(bevs, dim=1))
+    save(cams_png, camera_figure(clip["images"][-1], world.camera_names(), title=f"{clip['scene']}, frame 4"))
+    labels = [world.labels(world.ego_pose(t * world.frame_dt), t * world.frame_dt) for t in (2, 3, 4)]
+    panels = [(f"frame {t}", upscale(birds_eye(lab), 3)) for t, lab in zip((2, 3, 4), labels)]
+    save(bev_png, figure([panels], title="bird's-eye view of the labels (x ahead to the right, y left up)",
+                         key=classes_in(*labels)))
     counts = torch.bincount(clip["labels"].flatten(), minlength=18)
     print(f"scene {clip['scene']}: images {tuple(clip['images'].shape)}, labels {tuple(clip['labels'].shape)}, "
           f"{int((counts[:17]).sum())} occupied voxels; wrote {cams_png} and {bev_png}")

@@ -100,7 +100,7 @@ def demo(args) -> int:
     from .config import STGSConfig
     from .data import SyntheticDataset
     from .train import evaluate, train
-    from .viz import birds_eye, camera_mosaic, line_plot, occupancy_render, write_png
+    from .viz import birds_eye_figure, camera_figure, loss_plot, prediction_figure, save
 
     out = args.out
     device = _device(args.device)  # before the folder is made: a bad device leaves nothing behind
@@ -133,14 +133,17 @@ def demo(args) -> int:
                    final_loss=result["losses"][-1])
     grid = model.grid
     item = val_set[len(val_set) - 1]
-    write_png(os.path.join(out, "cameras.png"), camera_mosaic(item["images"][-1]))
-    rows = []
-    for i in range(max(0, len(val_set) - 3), len(val_set)):
-        gt = val_set[i]["labels"]
-        rows.append(torch.cat([occupancy_render(preds[i], grid), occupancy_render(gt, grid)], dim=1))
-    write_png(os.path.join(out, "occupancy_pred_vs_gt.png"), torch.cat(rows, dim=0))
-    write_png(os.path.join(out, "bev_pred_vs_gt.png"), torch.cat([birds_eye(preds[-1]), birds_eye(item["labels"])], 1))
-    write_png(os.path.join(out, "loss.png"), line_plot(result["losses"]))
+    save(os.path.join(out, "cameras.png"),
+         camera_figure(item["images"][-1], val_set.worlds[0].camera_names(),
+                       title="the surround cameras, last held-out frame"))
+    last = range(max(0, len(val_set) - 3), len(val_set))
+    save(os.path.join(out, "occupancy_pred_vs_gt.png"),
+         prediction_figure([(preds[i], val_set[i]["labels"]) for i in last], grid,
+                           [f"frame {val_set[i]['frame']}" for i in last],
+                           title=f"held-out scene after {result['step']} training steps"))
+    save(os.path.join(out, "bev_pred_vs_gt.png"),
+         birds_eye_figure(preds[-1], item["labels"], title=f"bird's-eye view, frame {item['frame']}"))
+    save(os.path.join(out, "loss.png"), loss_plot(result["losses"]))
     # written last, with the settings: a later demo with the same ones reuses this run (all its files exist)
     with open(os.path.join(out, "metrics.json"), "w") as fh:
         json.dump({**summary, "settings": settings}, fh, indent=1)
@@ -148,7 +151,7 @@ def demo(args) -> int:
     print(f"done in {time.time() - t0:.0f} s ({train_seconds:.0f} s of training, {result['step']} steps): "
           f"IoU {_number_or_words(summary['iou'])}, mIoU {_number_or_words(summary['miou'])}, "
           f"mSTCV {_number_or_words(summary['mstcv'])}")
-    print(f"wrote {out}/cameras.png, occupancy_pred_vs_gt.png (prediction left, ground truth right, 3 consecutive "
+    print(f"wrote {out}/cameras.png, occupancy_pred_vs_gt.png (prediction and ground truth, 3 consecutive "
           "frames), bev_pred_vs_gt.png, loss.png, metrics.json")
     if occupied == 0:
         print(f"the model has not learned yet: after {result['step']} steps it predicts every voxel empty; "

@@ -22,7 +22,7 @@ from .metrics import OccupancyMetrics, TemporalConsistency
 from .model import STGS
 from .streaming import StreamingSTGS
 from .train import progress_bar
-from .viz import occupancy_render, write_png
+from .viz import save, single_prediction_figure
 
 
 def single_frame_config(config):
@@ -68,7 +68,8 @@ def predict(model: STGS, frames, out_dir: str, device: str = "cpu", save_logits:
             os.replace(tmp, path)  # a reader never sees half a file
             files.append(path)
             if pictures:
-                write_png(path[:-4] + ".png", occupancy_render(pred.long(), grid))
+                save(path[:-4] + ".png", single_prediction_figure(
+                    pred.long(), grid, title=f"{item['scene']}, frame {int(item.get('frame', i))}"))
             if "labels" in item:
                 labelled = True
                 occ.update(pred.long()[None], item["labels"][None])

@@ -208,6 +208,17 @@ def test_forward_and_gradients_match_reference(case, device):
     assert_close(tuple(grads), tuple(want_grads), case.grad_rtol, case.grad_atol, what=f"{case.name} gradients")
 
 
+@pytest.mark.parametrize("case", CASES, ids=repr)
+def test_float64_matches_reference_to_1e9(case, device):
+    """The float64 op against the float64 reference at 1e-9: an error of 0.1 % in any term (a wrong weight, a
+    dropped tap, a sum in float32) cannot hide behind float32's tolerances."""
+    args, kwargs = case.make(device, torch.float64, 2, small=False)
+    outs, grads = gradients(case.op, args, kwargs)
+    want_outs, want_grads = _reference_of(case, args, kwargs)
+    assert_close(outs, want_outs, 1e-9, 1e-9, what=f"{case.name} float64 forward")
+    assert_close(tuple(grads), tuple(want_grads), 1e-9, 1e-9, what=f"{case.name} float64 gradients")
+
+
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("case", CASES, ids=repr)
 def test_any_memory_layout_matches_reference(case, layout, device):

@@ -238,7 +238,7 @@ def test_nan_max_scales_drop_the_gaussian():
 
 def test_probabilistic_mixture_float32_against_float64_on_wide_scales():
     # scales 0.01 - 1.8 m (aspect ratios up to 180), cube support, multiplier 4: float32 semantics stay within
-    # 1e-3 of the same function in float64 (relative to their maximum; the README gives the measured limit)
+    # 1e-3 of the same function in float64 (relative to their maximum), as docs/reliability.md states
     gen = torch.Generator().manual_seed(0)
     K, C = 600, 17
     grid = GridSpec.from_pc_range([-20, -20, -5, 20, 20, 3], 0.5)

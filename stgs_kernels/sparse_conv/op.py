@@ -10,7 +10,7 @@ compiles once per machine, about a minute, then loads from Warp's kernel cache);
 there) ``"per_offset"`` gathers the pairs per offset and multiplies them with torch's (multi-threaded)
 matmul, since Warp's CPU backend runs one thread; ``"implicit"``, a Warp kernel that multiplies each
 Gaussian's neighbour rows by the weight without materialising pairs (``kernels.py``), is slower than the
-GEMMs on a GPU and holds more memory (BENCHMARKS.md has the figures). Gathers and scatters are Warp kernels.
+GEMMs on a GPU and holds more memory (benchmarks/sparse_conv.py times each). Gathers and scatters are Warp kernels.
 """
 
 from __future__ import annotations
