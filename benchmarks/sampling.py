@@ -107,6 +107,9 @@ def main():
     other = "scatter" if device.type == "cuda" else "gather"
     results[f"warp, feature grad {other}ed"] = bench_impl(
         lambda *a: sample_multiview(*a, feature_grad=other), ins, device, repeats, warmup=2)
+    # bfloat16 features (an autocast FPN's output), read as stored: half the bytes of every tap
+    halves = ([[t.detach().to(torch.bfloat16).requires_grad_() for t in ins[0]], *ins[1:]])
+    results["warp, bfloat16 features"] = bench_impl(sample_multiview, halves, device, repeats, warmup=2)
     if device.type == "cuda":  # the op as a model captured whole as a CUDA graph sees it: no launch overhead
         results["warp, CUDA graph"] = bench_impl(lambda *a: sample_multiview(*a, check_cameras=False), ins, device,
                                                  repeats, warmup=2, graph=True)

@@ -89,6 +89,9 @@ def main():
         row = {"workload": key, **{k: v for k, v in w.items()}}
         fast = functools.partial(splat_gaussians, chunk_size=args.chunk_size, algorithm=args.algorithm)
         row["warp"] = bench_impl(fast, ins, grid, w["sigma"], device, repeats, warmup=2)
+        if key == "a":  # bfloat16 features: the output in bfloat16 too (sums in float32)
+            halves = [*ins[:4], ins[4].detach().to(torch.bfloat16).requires_grad_()]
+            row["warp, bfloat16 features"] = bench_impl(fast, halves, grid, w["sigma"], device, repeats, warmup=2)
         if key in ref_workloads:
             row["reference"] = bench_impl(reference.splat_gaussians, ins, grid, w["sigma"], device,
                                           args.reference_repeats, warmup=1)
@@ -96,8 +99,9 @@ def main():
         print(f"workload {key} done", file=sys.stderr, flush=True)
 
     print(f"\nsplatting on {name}, median of {repeats} (reference: {args.reference_repeats})")
-    print_table([(f"{row['workload']}  {impl}", row[impl]) for row in results["rows"] for impl in ("warp", "reference")
-                 if impl in row], label="workload  impl", width=20)
+    print_table([(f"{row['workload']}  {impl}", row[impl]) for row in results["rows"]
+                 for impl in ("warp", "warp, bfloat16 features", "reference") if impl in row],
+                label="workload  impl", width=32)
     write_json(args.json, results)
 
 

@@ -21,6 +21,16 @@ def compute_dtype(*tensors) -> torch.dtype:
     return torch.float64 if any(t is not None and t.dtype == torch.float64 for t in tensors) else torch.float32
 
 
+HALF = (torch.float16, torch.bfloat16)
+
+
+def result_dtype(payload: torch.Tensor, compute: torch.dtype) -> torch.dtype:
+    """The dtype of an op's outputs: the payload's (the features an op sums) where it is float16 / bfloat16 and
+    the op computes in float32 (sums in float32, rounded once at the end: torch's convention for half inputs),
+    else the compute dtype."""
+    return payload.dtype if payload.dtype in HALF and compute == torch.float32 else compute
+
+
 def as_dtype(t: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     """``t.to(dtype)``: ``t`` itself where it already has that dtype (as ``.to`` returns it then), without the cost
     of the call, which a public function pays for each of its inputs on every call."""

@@ -36,6 +36,12 @@ class OpCase:
     # atomics on CUDA, whose order changes the last bits
     nondet_tol: float = 0.0
     bad: dict = field(default_factory=dict)
+    # positions in ``args`` of the tensors (or lists of them) a user may pass in float16 / bfloat16: the payload
+    # the op sums, whose dtype its outputs take (geometry stays float32)
+    half: tuple = ()
+    # where an op stores an intermediate in half too (the deformable convolution's columns, read by half
+    # products), the outputs' extra absolute tolerance, in roundings u of their largest magnitude
+    half_intermediate: float = 0.0
 
     def __repr__(self) -> str:
         return self.name
@@ -96,6 +102,13 @@ def relaid(args, layout: str) -> list:
             out = t.clone()
         return out.requires_grad_(grad)
     return _map_tensors(args, relay)
+
+
+def halved(args, positions, dtype) -> list:
+    """``args`` with the tensors at ``positions`` (lists included) as fresh leaves in ``dtype``."""
+    def cast(t):
+        return t.detach().to(dtype).requires_grad_(t.requires_grad)
+    return [(_map_tensors([a], cast)[0] if i in positions else a) for i, a in enumerate(args)]
 
 
 def float_outputs(out) -> tuple:

@@ -24,7 +24,7 @@ from stgs_kernels.splat import reference as splat_ref
 from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
 
 from helpers import assert_close, assert_runs_agree, random_gaussians
-from op_tester import LAYOUTS, OpCase, float_outputs, gradients, leaves, moved, relaid, with_leaves
+from op_tester import LAYOUTS, OpCase, float_outputs, gradients, halved, leaves, moved, relaid, with_leaves
 
 GRID = GridSpec(origin=(-4.0, -3.0, -2.0), voxel_size=0.5, shape=(16, 12, 8))
 TINY = GridSpec(origin=(-1.0, -1.0, -1.0), voxel_size=0.5, shape=(4, 4, 3))  # gradcheck's small size
@@ -52,7 +52,7 @@ def _gaussians(device, dtype, seed, small):
 def _splat_case(mode, support):
     def make(device, dtype, seed, small):
         return [*_gaussians(device, dtype, seed, small), _grid(small)], {"mode": mode, "support": support}
-    return OpCase(f"splat_gaussians[{mode}, {support}]", make, splat_gaussians, splat_ref.splat_gaussians,
+    return OpCase(f"splat_gaussians[{mode}, {support}]", make, splat_gaussians, splat_ref.splat_gaussians, half=(4,),
                   bad={"scales width": (lambda a, k: ([a[0], a[1][..., :2], *a[2:]], k), ValueError, "scales"),
                        "sigma": (lambda a, k: (a, {**k, "sigma": -1.0}), ValueError, "sigma"),
                        "integer features": (lambda a, k: ([*a[:4], a[4].detach().int(), a[5]], k), TypeError,
@@ -65,7 +65,7 @@ def _make_cov(device, dtype, seed, small):
     return [m.requires_grad_(), inv.requires_grad_(), a.requires_grad_(), f.requires_grad_(), _grid(small)], {}
 
 
-SPLAT_COV = OpCase("splat_gaussians_cov", _make_cov, splat_gaussians_cov, splat_ref.splat_gaussians_cov,
+SPLAT_COV = OpCase("splat_gaussians_cov", _make_cov, splat_gaussians_cov, splat_ref.splat_gaussians_cov, half=(3,),
                    bad={"inv_cov width": (lambda a, k: ([a[0], a[1][..., :5], *a[2:]], k), ValueError, "inv_cov"),
                         "grid": (lambda a, k: ([*a[:4], (16, 12, 8)], k), TypeError, "grid")})
 
@@ -91,7 +91,7 @@ def _make_multiview(device, dtype, seed, small):
 
 
 SAMPLE_MULTIVIEW = OpCase(
-    "sample_multiview", _make_multiview, sample_multiview, sampling_ref.sample_multiview,
+    "sample_multiview", _make_multiview, sample_multiview, sampling_ref.sample_multiview, half=(0,),
     bad={"points rank": (lambda a, k: ([a[0], a[1][0], *a[2:]], k), ValueError, "points"),
          "image_size": (lambda a, k: ([*a[:3], (0, 48), a[4]], k), ValueError, "image_size"),
          "feature_grad": (lambda a, k: (a, {"feature_grad": "sum"}), ValueError, "feature_grad")})
@@ -123,7 +123,7 @@ def _make_locations(device, dtype, seed, small):
 
 
 SAMPLE_LOCATIONS = OpCase(
-    "deformable_aggregation", _make_locations, deformable_aggregation, sampling_ref.deformable_aggregation,
+    "deformable_aggregation", _make_locations, deformable_aggregation, sampling_ref.deformable_aggregation, half=(0,),
     bad={"v3 layout": (lambda a, k: ([a[0].flatten(1, 2), *a[1:]], k), ValueError, "layout"),
          "locations width": (lambda a, k: ([*a[:3], a[3][..., :1], a[4]], k), ValueError, "sampling_location")})
 
@@ -148,7 +148,7 @@ def _conv(features, means, weight):
 
 SUBM_CONV = OpCase(
     "submanifold_conv3d", _make_conv, _conv, lambda f, m, w: conv_ref.submanifold_conv3d(f, m, w, 0.5, PC),
-    bad={"weight shape": (lambda a, k: ([a[0], a[1], a[2][:8]], k), ValueError, "weight"),
+    half=(0, 2), bad={"weight shape": (lambda a, k: ([a[0], a[1], a[2][:8]], k), ValueError, "weight"),
          "integer features": (lambda a, k: ([a[0].detach().long(), a[1], a[2]], k), TypeError, "features")})
 
 
@@ -180,7 +180,7 @@ def _deform_case():
         (x, offset, weight, bias), kw = _make_deform(device, dtype, seed, small)
         return [x, offset, weight, bias, kw["stride"], kw["padding"], kw["mask"]], {}
     return OpCase(
-        "deform_conv2d", make, _deform, _deform_reference, nondet_tol=1e-12,
+        "deform_conv2d", make, _deform, _deform_reference, nondet_tol=1e-12, half=(0, 2, 3), half_intermediate=4.0,
         bad={"offset channels": (lambda a, k: ([a[0], a[1][:, :5], *a[2:]], k), ValueError, "offset"),
              "weight dtype": (lambda a, k: ([a[0], a[1], a[2].detach().double(), *a[3:]], k), TypeError, "weight"),
              "stride": (lambda a, k: ([*a[:4], 0, *a[5:]], k), ValueError, "stride")})
@@ -217,6 +217,82 @@ def test_float64_matches_reference_to_1e9(case, device):
     want_outs, want_grads = _reference_of(case, args, kwargs)
     assert_close(outs, want_outs, 1e-9, 1e-9, what=f"{case.name} float64 forward")
     assert_close(tuple(grads), tuple(want_grads), 1e-9, 1e-9, what=f"{case.name} float64 gradients")
+
+
+# float16 / bfloat16 and their unit roundoff (half the distance between neighbouring values, relative)
+HALVES = [pytest.param(torch.float16, 2.0 ** -11, id="float16"), pytest.param(torch.bfloat16, 2.0 ** -8, id="bfloat16")]
+
+
+@pytest.mark.parametrize("half, u", HALVES)
+@pytest.mark.parametrize("case", [c for c in CASES if c.half], ids=repr)
+def test_half_inputs_give_outputs_in_their_dtype_rounded_once(case, half, u, device):
+    """Half payloads (the tensors an op sums) give outputs in that dtype, each within one rounding (u relative) of
+    the float64 reference on the same half values, plus float32's own tolerance: sums in half would miss it. Every
+    gradient comes back in its input's dtype, as close as float32's tolerance and two roundings allow."""
+    args, kwargs = case.make(device, torch.float32, 4, small=False)
+    args = halved(args, case.half, half)
+    outs, grads = gradients(case.op, args, kwargs)
+    want_outs, want_grads = _reference_of(case, args, kwargs)
+    for i, (o, w) in enumerate(zip(outs, want_outs)):
+        assert o.dtype == half, f"{case.name} output {i} is {o.dtype}, not {half}"
+        scale = float(w.detach().abs().max()) or 1.0
+        assert_close(o, w, u + case.rtol, (case.atol + case.half_intermediate * u) * scale,
+                     what=f"{case.name} {half} output {i}")
+    for leaf, g, w in zip(leaves(args), grads, want_grads):
+        assert g.dtype == leaf.dtype, f"{case.name}: a gradient is {g.dtype} for an input of {leaf.dtype}"
+        scale = float(w.detach().abs().max()) or 1.0
+        assert_close(g, w, 2 * u + case.grad_rtol, (case.grad_atol + (2 + case.half_intermediate) * u) * scale,
+                     what=f"{case.name} {half} gradients")
+
+
+def _long_sums(family, device, dtype):
+    """Inputs whose outputs are sums of thousands of terms of about 1, and the function of them: where a half
+    accumulator would lose every term below its growing sum's spacing."""
+    gen = _gen(7)
+    if family == "splat":  # 2,048 broad Gaussians over one spot: each voxel there sums ~2,000 of them
+        K, C = 2048, 3
+        m = torch.randn(1, K, 3, generator=gen) * 0.05
+        s = torch.full((1, K, 3), 2.0)
+        r = torch.tensor([1.0, 0.0, 0.0, 0.0]).expand(1, K, 4)
+        a = torch.ones(1, K)
+        f = 1.0 + 0.1 * torch.rand(1, K, C, generator=gen)
+        grid = GridSpec(origin=(-1.0, -1.0, -1.0), voxel_size=0.5, shape=(4, 4, 4))
+        args = [m, s, r, a, f]
+        return args, 4, lambda *t: splat_gaussians(*t, grid)
+    if family == "sampling":  # 512 points per query, each seen by a camera or two, at 2 levels
+        Q, P, N, C = 4, 512, 3, 4
+        cams = surround_lidar2img(1, N, IMG, generator=gen)
+        pts = random_points(1, Q, P, extent=15.0, generator=gen)
+        levels = [1.0 + 0.1 * lv for lv in random_levels(1, N, C, SHAPES, generator=gen)]
+        w = torch.ones(1, Q, P, N, len(SHAPES), 1)
+        return [levels, pts, cams, IMG, w], 0, sample_multiview
+    # convolution: 27 offsets x 512 input channels per output
+    K, C_in, C_out = 64, 512, 2
+    m = torch.rand(1, K, 3, generator=gen) * 2.0 - 1.0
+    f = 1.0 + 0.1 * torch.rand(1, K, C_in, generator=gen)
+    w = torch.full((27, C_in, C_out), 1.0 / 64)
+    return [f, m, w], 0, _conv
+
+
+@pytest.mark.parametrize("half, u", HALVES)
+@pytest.mark.parametrize("family", ["splat", "sampling", "conv"])
+def test_long_sums_of_half_inputs_stay_within_one_rounding(family, half, u, device):
+    args, payload, fn = _long_sums(family, device, half)
+    args = [t.to(device) if isinstance(t, torch.Tensor) else t for t in args]
+    def to(t, dtype):
+        if isinstance(t, list):
+            return [to(x, dtype) for x in t]
+        return t.to(dtype) if isinstance(t, torch.Tensor) and t.is_floating_point() else t
+
+    args = [to(t, torch.float32) for t in args]  # geometry in float32, as a user's
+    args = [[x.to(device) for x in t] if isinstance(t, list) else t for t in args]
+    given = [to(t, half) if i == payload else t for i, t in enumerate(args)]
+    exact = [to(t, torch.float64) for t in given]  # the same half values, in float64
+    got, want = fn(*given), fn(*exact)
+    assert got.dtype == half
+    assert float(want.abs().max()) > 100, "the sums are meant to be long"
+    err = (got.double() - want).abs()
+    assert bool((err <= u * want.abs() + 1e-5 * want.abs().max()).all()), float(err.max())
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)

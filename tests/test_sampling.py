@@ -430,7 +430,7 @@ def test_non_contiguous_and_half_inputs(device):
     out = sample_multiview(nc_levels, nc_pts, cams, IMG, w.detach())
     assert_close(out, expected, rtol=1e-6, atol=1e-6)
     half = sample_multiview([t.detach().half() for t in levels], pts.detach(), cams, IMG, w.detach().half())
-    assert half.dtype == torch.float32
+    assert half.dtype == torch.float16  # the features' dtype (sums in float32, rounded once)
     assert_close(half, expected, rtol=1e-2, atol=2e-2)
 
 
@@ -760,12 +760,13 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
     grads = torch.autograd.grad(out, [pts, w, *half], go.to(out))
     monkeypatch.setattr(_warp, "concrete_kernel", real)
     assert storage in used  # the half-precision instances ran
-    assert out.dtype == torch.float32 and all(g.dtype == storage for g in grads[2:])
+    assert out.dtype == storage and all(g.dtype == storage for g in grads[2:])
     l64 = [t.detach().double().cpu().requires_grad_() for t in half]
     p64, w64 = pts.detach().double().cpu().requires_grad_(), w.detach().double().cpu().requires_grad_()
     exp = ref.sample_multiview(l64, p64, cams.double().cpu(), IMG, w64)
-    assert_close(out, exp, rtol=1e-4, atol=1e-5, what="forward")
-    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go)
+    u = 2.0 ** -11 if storage == torch.float16 else 2.0 ** -8  # the output is rounded once to the storage type
+    assert_close(out, exp, rtol=u + 1e-4, atol=1e-5, what="forward")
+    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go.to(out).double())
     for name, a, e in zip(["points", "weights"], grads, exp_grads):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
     for i, (a, e) in enumerate(zip(grads[2:], exp_grads[2:])):  # rounded once to the storage type

@@ -455,9 +455,9 @@ def test_non_contiguous_and_half_inputs(device):
     assert not mt.is_contiguous() and not ft.is_contiguous()
     assert_close(splat_gaussians(mt, s, r, a[..., None], ft, SMALL), expected, rtol=1e-6, atol=1e-6)
     half = splat_gaussians(m.half(), s.half(), r.half(), a.half(), f.half(), SMALL)
-    assert half.dtype == torch.float32
+    assert half.dtype == torch.float16  # the features' dtype: sums in float32, rounded once
     want = ref.splat_gaussians(*[t.detach().half().double().cpu() for t in (m, s, r, a, f)], SMALL)
-    assert_close(half, want, rtol=1e-4, atol=1e-5)
+    assert_close(half, want, rtol=2.0 ** -11 + 1e-4, atol=1e-5)
 
 
 def test_bad_values_are_dropped_or_clamped(device):

@@ -26,7 +26,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .._checks import as_dtype, bounded_cache
+from .._checks import as_dtype, bounded_cache, result_dtype
 from ..grid import GridSpec
 from ..splat import custom_ops as ops
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
@@ -143,7 +143,7 @@ class LocalAggregator(_Aggregator):
         self._check_points(pts)
         rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
                               sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min)
-        out = self._gather(rows, pts)
+        out = as_dtype(self._gather(rows, pts), result_dtype(semantics, rows.dtype))
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
 
@@ -175,5 +175,6 @@ class ProbLocalAggregator(_Aggregator):
             sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
             fallback_semantics=fallback)
         density = sums[..., C + 1]  # sum g
-        out = (self._gather(sem, pts), self._gather(occ, pts), self._gather(density, pts))
+        half = result_dtype(semantics, sem.dtype)
+        out = tuple(as_dtype(self._gather(t, pts), half) for t in (sem, occ, density))
         return tuple(o.squeeze(0) for o in out) if single else out

@@ -15,7 +15,16 @@ from typing import Optional, Sequence, Union
 import torch
 
 from .. import _warp
-from .._checks import as_dtype, bounded_cache, check_depth_eps, check_float, check_image_size, compute_dtype, empty_sum
+from .._checks import (
+    as_dtype,
+    bounded_cache,
+    check_depth_eps,
+    check_float,
+    check_image_size,
+    compute_dtype,
+    empty_sum,
+    result_dtype,
+)
 from ..constants import DEPTH_EPS, LOCATE_GIVEN, LOCATE_PROJECT
 from . import custom_ops as ops
 from .plan import ORDER_MIN_ROWS, SamplePlan, check_feature_grad, plan_sample
@@ -309,10 +318,12 @@ def sample_multiview(
     image or non-finite contribute nothing and get zero gradient; Q = 0 gives ``[B, 0, C]``.
 
     Returns:
-        ``[B, Q, C]`` (float32; float64 if any input is). Differentiable with respect to features,
-        points (through the projection) and weights; not with respect to lidar2img. float16 / bfloat16
-        features (autocast's FPN output) are read as stored, without a float32 copy, and summed in float32;
-        their gradient is summed in float32 and returned in their dtype.
+        ``[B, Q, C]`` in the features' dtype: float32 or float64 (float64 if any input is); for float16 /
+        bfloat16 features (autocast's FPN output) the same half dtype, the features read as stored (no float32
+        copy) and every sum run in float32, rounded once. Points, cameras and weights are used in float32 then
+        (geometry is ill-conditioned in half). Differentiable with respect to features, points (through the
+        projection) and weights, each gradient summed in float32 and returned in its input's dtype; not with
+        respect to lidar2img.
     """
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     B, Q, P, N = _check_points_and_cameras(points, lidar2img, check_cameras)
@@ -327,14 +338,14 @@ def sample_multiview(
     G = _check_weights(weights, B, Q, P, N, L, C, flat.device)
     dt = compute_dtype(flat, points, lidar2img, weights)
     if B * Q * P * C == 0:  # no query, no point or no channel: a sum over nothing
-        return empty_sum((B, Q, C), dt, flat, points, weights)
+        return empty_sum((B, Q, C), result_dtype(flat, dt), flat, points, weights)
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_PROJECT,
         as_dtype(points, dt).reshape(B * Q * P, 3), as_dtype(lidar2img.detach(), dt).reshape(B * N, 16),
         flat.new_empty(0, 2, dtype=dt), as_dtype(weights, dt).reshape(B * Q * P * N, L * G),
         query_order(points, plan.order_min_rows), Q, P, N, G, [float(H), float(W)], float(depth_eps), plan.args(),
     )
-    return out.reshape(B, Q, C)
+    return as_dtype(out.reshape(B, Q, C), result_dtype(flat, dt))
 
 
 def sample_locations(
@@ -350,7 +361,7 @@ def sample_locations(
     """Sparse4D's deformable aggregation: ``features [B, N, S, C]``, ``locations [B, P, N, 2]`` normalised
     ``(u / W, v / H)``, ``weights [B, P, N, L, G]`` -> ``[B, P, C]``; a (point, camera) counts only where
     ``0 < u < 1`` and ``0 < v < 1`` (non-finite locations never count). Differentiable with respect to
-    features, locations and weights; ``feature_grad`` and ``plan`` as in :func:`sample_multiview`."""
+    features, locations and weights; dtypes, ``feature_grad`` and ``plan`` as in :func:`sample_multiview`."""
     flat, table, start, L = _features_layout(features, spatial_shapes, level_start_index)
     plan = _plan_of(plan, flat.device, feature_grad)
     check_float("sampling_location", locations)
@@ -366,14 +377,14 @@ def sample_locations(
     G = _check_weights(weights[:, :, None], B, P, 1, N, L, C, flat.device)
     dt = compute_dtype(flat, locations, weights)
     if B * P * N * C == 0:  # no point, camera or channel: a sum over nothing
-        return empty_sum((B, P, C), dt, flat, locations, weights)
+        return empty_sum((B, P, C), result_dtype(flat, dt), flat, locations, weights)
     out = ops._sample_forward(
         _feature_rows(flat, dt), table, start, LOCATE_GIVEN,
         flat.new_empty(0, 3, dtype=dt), flat.new_empty(0, 16, dtype=dt),
         as_dtype(locations, dt).reshape(B * P * N, 2), as_dtype(weights, dt).reshape(B * P * N, L * G),
         flat.new_empty(0, dtype=torch.int32), P, 1, N, G, [1.0, 1.0], 0.0, plan.args(),
     )
-    return out.reshape(B, P, C)
+    return as_dtype(out.reshape(B, P, C), result_dtype(flat, dt))
 
 
 __all__ = ["project_points", "sample_multiview", "sample_locations", "flatten_levels", "unflatten_levels",

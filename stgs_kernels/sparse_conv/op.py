@@ -19,7 +19,7 @@ from typing import Optional, Sequence
 
 import torch
 
-from .._checks import as_dtype, check_float, compute_dtype, empty_sum
+from .._checks import as_dtype, check_float, compute_dtype, empty_sum, result_dtype
 from . import custom_ops as ops
 from .plan import GEMM, ConvPlan, check_algorithm, plan_conv
 from .rulebook import (
@@ -55,7 +55,9 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
         plan: a :class:`~stgs_kernels.sparse_conv.ConvPlan` to run the call with (then without ``algorithm``, which
             it holds); default: :func:`~stgs_kernels.sparse_conv.plan_conv`'s for the device and ``algorithm``.
 
-    Returns ``[B, K, C_out]``, differentiable with respect to features, weight and bias.
+    Returns ``[B, K, C_out]`` in the features' dtype (float32 or float64; for float16 / bfloat16 features the same
+    half dtype, the products summed in float32 and rounded once), differentiable with respect to features, weight
+    and bias, each gradient in its input's dtype.
     """
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
@@ -103,7 +105,7 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
                              bounds, plan.args()).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * as_dtype(bias, dt)
-    return out
+    return as_dtype(out, result_dtype(features, dt))
 
 
 class SubmanifoldConv3d(torch.nn.Module):

@@ -19,7 +19,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import as_dtype, bounded_cache, check_float, compute_dtype
+from .._checks import as_dtype, bounded_cache, check_float, compute_dtype, result_dtype
 from ..constants import MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
@@ -226,15 +226,15 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     return (occupancy, out, sums) if prob else out
 
 
-def grid_layout(rows, grid: GridSpec, extras: bool = False):
+def grid_layout(rows, grid: GridSpec, extras: bool = False, dtype: Optional[torch.dtype] = None):
     """:func:`_splat_core`'s rows in the public functions' layout: ``[B, C, X, Y, Z]`` (channels-last views) and
     ``[B, X, Y, Z]``; probabilistic ``(occupancy, semantics)``, with ``extras`` also ``density = sum g`` and
-    ``probability = sum p``."""
+    ``probability = sum p``; each output in ``dtype`` (default: the rows')."""
     X, Y, Z = grid.shape
     if isinstance(rows, torch.Tensor):
         B, _, C = rows.shape
-        return rows.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
-    occupancy, semantics, sums = rows
+        return as_dtype(rows, dtype or rows.dtype).reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
+    occupancy, semantics, sums = (as_dtype(t, dtype or t.dtype) for t in rows)
     B, _, C = semantics.shape
     occupancy = occupancy.reshape(B, X, Y, Z)
     semantics = semantics.reshape(B, X, Y, Z, C).permute(0, 4, 1, 2, 3)
@@ -281,9 +281,11 @@ _COMMON_DOC = """
             ``algorithm``, which it holds); default: :func:`~stgs_kernels.splat.plan_splat`'s for the call's sizes,
             device and options, decided once per distinct key.
 
-    Outputs are float32 (float64 if any input is float64; half inputs are computed in float32) and the
-    ``[B, C, X, Y, Z]`` tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call
-    ``.contiguous()`` if you need the other layout. Outputs are differentiable with respect to means, the
+    Outputs are in the features' dtype: float32 or float64 (float64 if any input is float64); for float16 /
+    bfloat16 features the same half dtype, every sum run in float32 and rounded once (the geometry, opacities and
+    features are used in float32 then: means and covariances are ill-conditioned in half). The ``[B, C, X, Y, Z]``
+    tensors are channels-last views (memory ``[B, X, Y, Z, C]``); call ``.contiguous()`` if you need the other
+    layout. Gradients come back in each input's dtype. Outputs are differentiable with respect to means, the
     covariance parameters, opacities and features (first order).
 
     Bad values: a Gaussian with any non-finite parameter, or (cov entry) an inverse covariance that is not
@@ -336,6 +338,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     if not (math.isfinite(min_scale) and min_scale > 0):
         raise ValueError(f"min_scale must be a positive finite number, got {min_scale!r}")
+    out_dtype = result_dtype(features, dt)
     means, scales, rotations, features = (as_dtype(t, dt) for t in (means, scales, rotations, features))
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
     prob = mode == "probabilistic"
@@ -345,7 +348,7 @@ def splat_gaussians(  # noqa: D417 (the shared arguments' descriptions are appen
         float(min_scale), prob, bool(prob and opacity_in_geometry), SUPPORTS.index(support), float(sigma),
         int(min_cube_radius), list(grid.origin), grid.voxel_size, list(grid.shape), plan.args(), PROB_EPS)
     rows = (occupancy, out, sums) if prob else out
-    return grid_layout(rows, grid, extras)
+    return grid_layout(rows, grid, extras, out_dtype)
 
 
 splat_gaussians.__doc__ += _COMMON_DOC
@@ -383,10 +386,11 @@ def splat_gaussians_cov(  # noqa: D417 (the shared arguments' descriptions are a
             that is not finite is dropped.
     """
     _check_mode_options(mode, opacity_in_geometry, extras)
-    return grid_layout(splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma,
-                                      max_scales=max_scales, opacity_in_geometry=opacity_in_geometry,
-                                      fallback_semantics=fallback_semantics, min_cube_radius=min_cube_radius,
-                                      chunk_size=chunk_size, algorithm=algorithm, plan=plan), grid, extras)
+    rows = splat_cov_rows(means, inv_cov, opacities, features, grid, mode, support, sigma, max_scales=max_scales,
+                          opacity_in_geometry=opacity_in_geometry, fallback_semantics=fallback_semantics,
+                          min_cube_radius=min_cube_radius, chunk_size=chunk_size, algorithm=algorithm, plan=plan)
+    computed = rows.dtype if isinstance(rows, torch.Tensor) else rows[0].dtype
+    return grid_layout(rows, grid, extras, result_dtype(features, computed))
 
 
 splat_gaussians_cov.__doc__ += _COMMON_DOC
