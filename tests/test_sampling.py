@@ -766,7 +766,7 @@ def test_half_precision_features_read_in_place(monkeypatch, device, storage, gat
     exp = ref.sample_multiview(l64, p64, cams.double().cpu(), IMG, w64)
     u = 2.0 ** -11 if storage == torch.float16 else 2.0 ** -8  # the output is rounded once to the storage type
     assert_close(out, exp, rtol=u + 1e-4, atol=1e-5, what="forward")
-    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go.to(out).double())
+    exp_grads = torch.autograd.grad(exp, [p64, w64, *l64], go.to(out.dtype).double())  # the same rounded gradient
     for name, a, e in zip(["points", "weights"], grads, exp_grads):
         assert_close(a, e, rtol=1e-3, atol=1e-4, what=name)
     for i, (a, e) in enumerate(zip(grads[2:], exp_grads[2:])):  # rounded once to the storage type
