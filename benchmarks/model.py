@@ -3,6 +3,7 @@
     python benchmarks/model.py --preset synthetic            # CPU, or CUDA when present
     python benchmarks/model.py --preset nuscenes --device cuda --json benchmarks/results/model_cuda.json
     python benchmarks/model.py --preset nuscenes --device cuda --amp   # bfloat16 autocast, as training on CUDA
+    python benchmarks/model.py --preset nuscenes --device cuda --amp both   # float32 and bfloat16 rows, one run
     python benchmarks/model.py --preset nuscenes --device cuda --backward-on-caller  # as `stgs train` steps
 
 Random images of the preset's size through the preset's encoder (nuscenes: ResNet-101-DCN + FPN, randomly
@@ -47,7 +48,9 @@ def main():
     p.add_argument("--encoder", default=None, help="override the preset's image encoder (e.g. resnet101)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=JSON",
                    help="override a config value, e.g. --set 'scale_range=[0.08, 0.64]' (repeatable)")
-    p.add_argument("--amp", action="store_true", help="bfloat16 autocast around the torch layers (CUDA)")
+    p.add_argument("--amp", nargs="?", const="on", default="off", choices=["off", "on", "both"],
+                   help="bfloat16 autocast around the torch layers (their outputs, and so the kernels' payloads, in "
+                        "bfloat16); both: a float32 row and a bfloat16 one in one run (default: off)")
     p.add_argument("--dcn", default="stgs", choices=["stgs", "torchvision", "both"],
                    help="which op computes the DCN encoder's deformable convolutions (both: one row each, one run)")
     p.add_argument("--streaming-only", action="store_true",
@@ -85,8 +88,11 @@ def run(p, args):
              "lidar2global": poses.to(device),
              "labels": torch.randint(0, cfg.num_classes, (1, *model.grid.shape), device=device)}
 
+    amp_modes = {"off": [False], "on": [True], "both": [False, True]}[args.amp]
+    use_amp = amp_modes[0]
+
     def autocast():
-        return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=args.amp)
+        return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_amp)
 
     def infer():
         with torch.no_grad(), autocast():
@@ -110,30 +116,38 @@ def run(p, args):
 
     impls = ["stgs", "torchvision"] if args.dcn == "both" else [args.dcn]
     dcn_layers = 0
-    rows, table = {}, []
-    for impl in impls:
-        dcn_layers = set_dcn_impl(model, impl)
-        model.eval()
-        for _ in range(T):
-            stream_step()  # fill the cache
-        s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
-        s_mb = peak_extra_mb(stream_step, device)
-        model.train()
-        r = (measure(infer, train_step, device, repeats, warmup=1) if not args.streaming_only else
-             {"forward_ms": None, "forward_backward_ms": None, "forward_peak_extra_mb": None,
-              "forward_backward_peak_extra_mb": None})
-        rows[impl] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
-                      "streaming_frame_peak_extra_mb": s_mb}
-        tag = f" (DCN: {impl})" if dcn_layers else ""
-        table += [("clip" + (" (bf16)" if args.amp else "") + tag, r)] * (not args.streaming_only)
-        table += [("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
-                                             "forward_peak_extra_mb": s_mb, "forward_backward_peak_extra_mb": None})]
-        if not dcn_layers:
-            break
+    amp_rows, table = {}, []
+    for use_amp in amp_modes:
+        rows = {}
+        for impl in impls:
+            dcn_layers = set_dcn_impl(model, impl)
+            model.eval()
+            stream.reset()  # a cache of the other precision is not reused
+            for _ in range(T):
+                stream_step()  # fill the cache
+            s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
+            s_mb = peak_extra_mb(stream_step, device)
+            model.train()
+            r = (measure(infer, train_step, device, repeats, warmup=1) if not args.streaming_only else
+                 {"forward_ms": None, "forward_backward_ms": None, "forward_peak_extra_mb": None,
+                  "forward_backward_peak_extra_mb": None})
+            rows[impl] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
+                          "streaming_frame_peak_extra_mb": s_mb}
+            tag = (" (bf16)" if use_amp else "") + (f" (DCN: {impl})" if dcn_layers else "")
+            table += [("clip" + tag, r)] * (not args.streaming_only)
+            table += [("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
+                                                 "forward_peak_extra_mb": s_mb,
+                                                 "forward_backward_peak_extra_mb": None})]
+            if not dcn_layers:
+                break
+        amp_rows["bfloat16 autocast" if use_amp else "float32"] = rows
+    first = next(iter(amp_rows.values()))
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-               "preset": args.preset, "amp": args.amp,
-               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **rows[impls[0]],
-               "dcn": impls[0] if dcn_layers else None, "dcn_rows": rows if dcn_layers else {}}
+               "preset": args.preset, "amp": args.amp != "off" if args.amp != "both" else "both",
+               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **first[impls[0]],
+               "dcn": impls[0] if dcn_layers else None, "dcn_rows": first if dcn_layers else {}}
+    if args.amp == "both":
+        results["amp_rows"] = amp_rows
     print(f"\nST-GS ({args.preset}, encoder {cfg.encoder}: K = {cfg.num_gaussians}, D = {cfg.embed_dims}, "
           f"{cfg.num_blocks} blocks, "
           f"tau = {T}, {N} cameras {H}x{W}) on {results['device']}, median of {repeats}; "

@@ -156,7 +156,7 @@ def peer_table(data: dict, memory: bool = False) -> str:
 
 
 def _label(path: list) -> str:
-    return ", ".join(str(p) for p in path if p not in ("rows", "impls", "dcn_rows")) or "-"
+    return ", ".join(str(p) for p in path if p not in ("rows", "impls", "dcn_rows", "amp_rows")) or "-"
 
 
 def measurements(data, path=None) -> list:
@@ -184,13 +184,17 @@ def results_table(data: dict, label: str = "") -> str:
     ``label`` names the file's top-level measurement (model.py's)."""
     rows = []
     found = measurements(data)
-    if data.get("dcn_rows"):
-        found = [(n, m) for n, m in found if m is not data]  # the top level copies its first DCN row
+    nested = data.get("dcn_rows") or data.get("amp_rows")
+    if nested:
+        found = [(n, m) for n, m in found if m is not data]  # the top level copies its first nested row
+        if data.get("amp_rows") and data.get("dcn_rows"):  # amp_rows hold the DCN rows again
+            found = [(n, m) for n, m in found if not n.startswith(tuple(data["dcn_rows"]))]
     for name, m in found:
         if name == "-":
             name = label or "-"
-        elif label and data.get("dcn_rows"):
-            name = f"{label}, DCN by {name}"
+        elif label and nested:
+            dcn = set(data.get("dcn_rows") or ()) if data.get("dcn") else set()
+            name = ", ".join([label] + [f"DCN by {p}" if p in dcn else p for p in name.split(", ")])
         cells = [name, _ms(m.get("forward_ms")), _ms(m.get("forward_backward_ms"))]
         cells.append(_ms(m.get("streaming_frame_ms")) if "streaming_frame_ms" in m else "-")
         cells.append(_ms(m.get("forward_backward_peak_extra_mb")))

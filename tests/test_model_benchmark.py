@@ -54,3 +54,38 @@ def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller
     assert seen == [False, False, False]  # the streaming frame, the clip's inference, its training step
     assert json.loads(out.read_text())["backward_on_caller"] is True
     assert torch.autograd.is_multithreading_enabled()
+
+
+def test_model_benchmark_times_float32_and_bfloat16_autocast_in_one_run(tmp_path, monkeypatch):
+    """--amp both: one row set per precision, the second's model calls under bfloat16 autocast (seen from inside
+    the model's forward), both in the JSON's amp_rows; the timing is stubbed out as above."""
+    inside = []
+
+    class Probe(model_bench.STGS):
+        def forward(self, *args, **kwargs):
+            inside.append(torch.is_autocast_enabled("cpu"))
+            return super().forward(*args, **kwargs)
+
+    def once(fn, *_args, **_kwargs):
+        fn()
+        return 1.0, [1.0]
+
+    def measure(fwd, fwd_bwd, *_args, **_kwargs):
+        once(fwd)
+        once(fwd_bwd)
+        return {"forward_ms": 1.0, "forward_backward_ms": 2.0, "forward_peak_extra_mb": None,
+                "forward_backward_peak_extra_mb": None}
+
+    monkeypatch.setattr(model_bench, "STGS", Probe)
+    monkeypatch.setattr(model_bench, "timed", once)
+    monkeypatch.setattr(model_bench, "peak_extra_mb", lambda fn, device: None)
+    monkeypatch.setattr(model_bench, "measure", measure)
+    out = tmp_path / "model.json"
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1",
+                                      "--amp", "both", "--json", str(out)])
+    model_bench.main()
+    rows = json.loads(out.read_text())["amp_rows"]
+    assert list(rows) == ["float32", "bfloat16 autocast"]
+    assert all(r["stgs"]["forward_backward_ms"] == 2.0 for r in rows.values())
+    assert inside and not inside[0] and inside[-1]  # float32 calls first, then autocast ones
+    assert sorted(set(inside)) == [False, True]
