@@ -22,6 +22,7 @@ import glob
 import json
 import os
 import sys
+import textwrap
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 DEMO = os.path.join(ROOT, "docs", "demo")
@@ -48,6 +49,11 @@ def _ratio(peer, ours) -> str:
     if not isinstance(peer, (int, float)) or not isinstance(ours, (int, float)) or ours <= 0:
         return "-"
     return f"{peer / ours:.1f}x"
+
+
+def _prose(text: str) -> str:
+    """A generated sentence wrapped at 120 characters, as the pages' hand-written lines are."""
+    return textwrap.fill(text, width=120, break_long_words=False, break_on_hyphens=False)
 
 
 def _table(head: list, rows: list, right_from: int = 1) -> str:
@@ -245,7 +251,7 @@ def group_block(entry: dict) -> str:
             f"commit {commit}: " + "; ".join(sources) + ".")
     if entry.get("note"):
         line += " " + entry["note"]
-    return body + "\n\n" + line
+    return body + "\n\n" + _prose(line)
 
 
 def benchmark_block(name: str, entry: dict) -> str:
@@ -261,13 +267,13 @@ def benchmark_block(name: str, entry: dict) -> str:
         import ablation_tables
 
         body = ablation_tables.tables(data, only=entry.get("tables")).strip()
-        return body + "\n\n" + f"From [`{entry['file']}`]({entry['file']})." + (
-            " " + entry["note"] if entry.get("note") else "")
+        return body + "\n\n" + _prose(f"From [`{entry['file']}`]({entry['file']})." + (
+            " " + entry["note"] if entry.get("note") else ""))
     elif kind == "deform_conv":
         body = deform_conv_table(data)
     else:
         body = results_table(data, entry.get("label", ""))
-    return body + "\n\n" + _source_line(entry, data)
+    return body + "\n\n" + _prose(_source_line(entry, data))
 
 
 # ------------------------------------------------------------------------------------------------ pages
