@@ -91,13 +91,14 @@ def apply(variant: str):
     if name == "splat_chunk":
         return _splat_plan(chunk_size=_int_arg(name, value))
     if name == "backward_max_registers":
-        from stgs_kernels.splat import backward_kernels as R
+        from stgs_kernels.splat import backward_kernels
 
-        n, old = _int_arg(name, value), dict(R.ROW_KERNELS)
-        capped = {w: R._splat_backward_rows_kernel(w, f"{k.key}_max{n}", max_registers=n) for w, k in old.items()}
-        R.register_row_kernels(capped.values())
-        R.ROW_KERNELS.update(capped)
-        return lambda: R.ROW_KERNELS.update(old)
+        n, old = _int_arg(name, value), dict(backward_kernels.ROW_KERNELS)
+        capped = {w: backward_kernels._splat_backward_rows_kernel(w, f"{k.key}_max{n}", max_registers=n)
+                  for w, k in old.items()}
+        backward_kernels.register_row_kernels(capped.values())
+        backward_kernels.ROW_KERNELS.update(capped)
+        return lambda: backward_kernels.ROW_KERNELS.update(old)
     if name == "finish_per_voxel":
         return _splat_plan(row_channels=0)
     if name == "strided_forward":

@@ -349,12 +349,12 @@ def test_an_output_larger_than_the_device_memory_is_refused_before_allocating():
 def test_progress_off_a_terminal_is_a_line_every_interval(capsys, monkeypatch):
     """With stderr not a terminal (a log, CI) progress is a line per interval and one at the end, naming the
     count, the postfix and the time left; nothing when progress is off."""
-    from stgs import train as T
+    from stgs import train
 
-    monkeypatch.setattr(T.sys.stderr, "isatty", lambda: False, raising=False)
+    monkeypatch.setattr(train.sys.stderr, "isatty", lambda: False, raising=False)
     clock = iter(range(0, 1000, 10))
-    monkeypatch.setattr(T.time, "time", lambda: float(next(clock)))
-    with T.progress_bar(6, "training", True, interval=25.0) as bar:
+    monkeypatch.setattr(train.time, "time", lambda: float(next(clock)))
+    with train.progress_bar(6, "training", True, interval=25.0) as bar:
         for _ in range(6):
             bar.update(1)
             bar.set_postfix(loss="0.5000", refresh=False)
@@ -362,6 +362,6 @@ def test_progress_off_a_terminal_is_a_line_every_interval(capsys, monkeypatch):
     # the fake clock moves 10 s a reading: a line once 25 s have passed since the last, and the end once
     assert lines == ["training: 3/6 steps, loss=0.5000, 40s, about 40s left",
                      "training: 6/6 steps, loss=0.5000, 1m20s"], lines
-    with T.progress_bar(6, "training", False) as bar:
+    with train.progress_bar(6, "training", False) as bar:
         bar.update(6)
     assert capsys.readouterr().err == ""

@@ -644,7 +644,7 @@ def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G, sample_pl
     # on the CPU's single lane only groups of one channel, forced on here) against the reference, and the
     # kernel each setting picks: every other case walks the lane's chunk of channels
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import backward_kernels as BK
+    from stgs_kernels.sampling import backward_kernels
     if device.type == "cpu":  # the GPU's tiled kernels
         sample_plan_variant(lane_channels=C // G == 1, serial_backward=False)
     lane = C // G == 1 if device.type == "cpu" else C // G <= 32
@@ -655,8 +655,8 @@ def test_geometry_backward_lane_per_channel(monkeypatch, device, C, G, sample_pl
     out = sample_multiview(levels, pts, cams, IMG, w, feature_grad="gather")
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(10))
     grads = torch.autograd.grad(out, [pts, w], go.to(out))
-    assert (BK.sample_geometry_lane_backward_kernel in used) == lane
-    assert (BK.sample_geometry_backward_kernel in used) == (not lane)
+    assert (backward_kernels.sample_geometry_lane_backward_kernel in used) == lane
+    assert (backward_kernels.sample_geometry_backward_kernel in used) == (not lane)
     l64, p64, c64, w64 = as_double_cpu(levels, pts, cams, w)
     exp = torch.autograd.grad(ref.sample_multiview(l64, p64, c64, IMG, w64), [p64, w64], go)
     for name, a, e in zip(["points", "weights"], grads, exp):
@@ -674,7 +674,7 @@ def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes,
     # every channel (130 = 4 * 33 - 2: the last thread holds two clamped channels); with C and C / G multiples
     # of 4 (136, 8) in the 4-vector kernel, on the CPU too
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import feature_grad_kernels as FK
+    from stgs_kernels.sampling import feature_grad_kernels
 
     sample_plan_variant(gather_chunk=chunk, vector_feature_grad=True)
     used = []
@@ -689,8 +689,8 @@ def test_gathered_feature_gradient_chunks(monkeypatch, device, chunk, C, shapes,
     assert exp[0].abs().sum() > 0
     for i, (a, e) in enumerate(zip(grads, exp)):
         assert_close(a, e, rtol=1e-4, atol=1e-4, what=f"features[{i}]")
-    vector = FK.feature_grad_gather_vector_kernel in used
-    assert vector == (C % 4 == 0) and vector != (FK.feature_grad_gather_kernel in used)
+    vector = feature_grad_kernels.feature_grad_gather_vector_kernel in used
+    assert vector == (C % 4 == 0) and vector != (feature_grad_kernels.feature_grad_gather_kernel in used)
 
 
 @pytest.mark.parametrize("mode", ["scatter", "gather", "vectors"])
@@ -724,8 +724,7 @@ def test_feature_gradient_modes_gradcheck(monkeypatch, device, mode, sample_plan
 def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypatch, device):
     # "auto" (the default) gathers on CUDA and scatters on the CPU: seen from the kernels that run
     from stgs_kernels import _warp
-    from stgs_kernels.sampling import backward_kernels as BK
-    from stgs_kernels.sampling import feature_grad_kernels as FK
+    from stgs_kernels.sampling import backward_kernels, feature_grad_kernels
 
     assert inspect.signature(sample_multiview).parameters["feature_grad"].default == "auto"
     levels, pts, cams, w = make_inputs(1, 20, 2, 3, 8, 2, device, seed=35)
@@ -733,9 +732,11 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
     real = _warp.concrete_kernel
     monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
     torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w).sum(), levels)
-    gathered = bool({FK.feature_grad_gather_kernel, FK.feature_grad_gather_vector_kernel} & set(used))
+    gathers = {feature_grad_kernels.feature_grad_gather_kernel, feature_grad_kernels.feature_grad_gather_vector_kernel}
+    gathered = bool(gathers & set(used))
     assert gathered == (device.type == "cuda")
-    scatter = BK.sample_backward_serial_kernel if device.type == "cpu" else BK.sample_backward_kernel
+    scatter = (backward_kernels.sample_backward_serial_kernel if device.type == "cpu"
+               else backward_kernels.sample_backward_kernel)
     assert (scatter in used) == (not gathered)
     with pytest.raises(ValueError, match="feature_grad must be one of"):
         torch.autograd.grad(sample_multiview(levels, pts, cams, IMG, w, feature_grad="fastest").sum(), levels)

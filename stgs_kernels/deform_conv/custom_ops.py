@@ -18,7 +18,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from . import kernels as K
+from . import kernels
 from .plan import DeformConvPlan, chunks
 
 
@@ -34,7 +34,7 @@ def _kernel(kernel, x: torch.Tensor):
 def _taps(geometry: tuple, kh: int, kw: int, group_channels: int, slice_channels: int, out_w: int, b0: int, p0: int,
           n: int):
     """The kernels' ``Taps`` of one chunk (made once per distinct set of ints: the kernels only read it)."""
-    t = K.Taps()
+    t = kernels.Taps()
     (t.stride_h, t.stride_w, t.pad_h, t.pad_w, t.dil_h, t.dil_w, t.offset_groups) = (int(v) for v in geometry)
     t.kh, t.kw, t.group_channels, t.out_w, t.b0, t.p0, t.n = kh, kw, group_channels, out_w, b0, p0, n
     t.slice_channels = slice_channels
@@ -79,7 +79,7 @@ class _Shape:
 def _columns(x, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tensor:
     """The chunk's columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
     cols = buf[:nb * s.rows * n].view(nb, s.rows, n)
-    _warp.launch(_kernel(K.columns_kernel, x), nb * s.G * s.slices * s.K * n,
+    _warp.launch(_kernel(kernels.columns_kernel, x), nb * s.G * s.slices * s.K * n,
                  [x, offset, mask, s.taps(b0, p0, n), 0, cols], like=x,
                  split="first")  # each column element stored by its tap's thread: on the CPU, on every core
     return cols.view(nb, s.groups, s.group_rows, n)
@@ -157,7 +157,7 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
             # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
             buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
             grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
-            kernel = _kernel(K.columns_backward_kernel, x)
+            kernel = _kernel(kernels.columns_backward_kernel, x)
             for b0, nb, p0, n in s.chunks(plan):
                 go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
                 cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \

@@ -10,7 +10,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from . import kernels as K
+from . import kernels
 
 
 @registered_op("stgs::raycast_voxels")
@@ -23,7 +23,7 @@ def _raycast(labels: torch.Tensor, inv_cams: torch.Tensor, num_cams: int, image_
     depth = torch.empty(images, H * W, dtype=torch.float32, device=labels.device)
     hit, face, cell = (torch.empty(images, H * W, dtype=torch.int32, device=labels.device) for _ in range(3))
     if images * H * W > 0:
-        _warp.launch(K.raycast_kernel, images * H * W,
+        _warp.launch(kernels.raycast_kernel, images * H * W,
                      [labels, inv_cams, int(num_cams), int(H), int(W),
                       _warp.grid_arg(origin, voxel, shape, torch.float32), int(empty_class),
                       float(max_depth), 0, depth, hit, face, cell], like=labels, split="first")

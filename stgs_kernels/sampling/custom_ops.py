@@ -16,11 +16,7 @@ import torch
 from .. import _warp
 from .._dispatch import registered_op
 from ..constants import LOCATE_GIVEN
-from . import backward_kernels as BK
-from . import feature_grad_kernels as FK
-from . import kernels as K
-from . import order_kernels as OK
-from . import projection_kernels as PK
+from . import backward_kernels, feature_grad_kernels, kernels, order_kernels, projection_kernels
 from .plan import SamplePlan
 
 _dense = _warp.dense
@@ -45,13 +41,13 @@ def _channel_layout(t: torch.Tensor, channels: int, group_size: int, plan: Sampl
     load per tap), else ``sample_forward_kernel``, 4 channels a thread, strided by ceil(C / 4); both sum in
     registers, and each projection serves 4 channels."""
     if plan.block_forward:
-        return K.sample_forward_block_kernel, channels, 1
+        return kernels.sample_forward_block_kernel, channels, 1
     if plan.vector_forward and _vector_channels(t, channels, group_size):
-        return K.sample_forward_vector_kernel, 4, channels // 4
-    return K.sample_forward_kernel, 4, (channels + 3) // 4
+        return kernels.sample_forward_vector_kernel, 4, channels // 4
+    return kernels.sample_forward_kernel, 4, (channels + 3) // 4
 
 
-BACKWARD_LANES = BK.LAUNCH_BLOCK_DIM
+BACKWARD_LANES = backward_kernels.LAUNCH_BLOCK_DIM
 
 
 def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
@@ -59,12 +55,14 @@ def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
     needed) the geometry alone, a lane per channel of each group where ``plan.lane_channels`` says so and the
     groups fit a block's lanes; the untiled one-lane kernels with ``plan.serial_backward``."""
     if plan.serial_backward:
-        return BK.sample_backward_serial_kernel if scatter else BK.sample_geometry_backward_serial_kernel
+        if scatter:
+            return backward_kernels.sample_backward_serial_kernel
+        return backward_kernels.sample_geometry_backward_serial_kernel
     if scatter:
-        return BK.sample_backward_kernel
+        return backward_kernels.sample_backward_kernel
     if plan.lane_channels and group_size <= BACKWARD_LANES:
-        return BK.sample_geometry_lane_backward_kernel
-    return BK.sample_geometry_backward_kernel
+        return backward_kernels.sample_geometry_lane_backward_kernel
+    return backward_kernels.sample_geometry_backward_kernel
 
 
 def _point_slices(plan: SamplePlan, points_per_query: int, rows: int, threads_per_slice: int) -> int:
@@ -93,7 +91,7 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     geometry = [shapes, start, int(mode), points, cams, locs, int(num_queries), int(points_per_query),
                 int(num_cams), int(n_pix), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
                 _scalar(dt, depth_eps)]
-    kernel = _warp.concrete_kernel(FK.tap_runs_kernel, dt)
+    kernel = _warp.concrete_kernel(feature_grad_kernels.tap_runs_kernel, dt)
     counts = torch.zeros(n_img * n_pix, dtype=torch.int32, device=dev)
     none = torch.empty(0, dtype=torch.int32, device=dev)
     _warp.launch(kernel, n_samples * n_levels, [*geometry, 0, counts, none, none, weights.new_empty(0)], like=feats)
@@ -110,9 +108,9 @@ def _gathered_feature_grad(grad_out, feats, shapes, start, mode, points, cams, l
     grad_feats = torch.zeros(feats.shape, dtype=dt, device=dev)
     chunk = plan.gather_chunk
     if plan.vector_feature_grad and _vector_channels(grad_out, C, C // max(1, num_groups)):
-        kernel, per_chunk = FK.feature_grad_gather_vector_kernel, C // 4
+        kernel, per_chunk = feature_grad_kernels.feature_grad_gather_vector_kernel, C // 4
     else:
-        kernel, per_chunk = FK.feature_grad_gather_kernel, (C + 3) // 4
+        kernel, per_chunk = feature_grad_kernels.feature_grad_gather_kernel, (C + 3) // 4
     _warp.launch(_warp.concrete_kernel(kernel, dt), -(-n_taps // chunk) * per_chunk,
                  [runs, entry_id, entry_pixel, entry_weight, weights, grad_out, int(points_per_query * num_cams),
                   int(n_levels), int(num_groups), chunk, grad_feats], like=feats)
@@ -159,7 +157,7 @@ def _sample_forward(
     rows = weights.shape[0] // max(1, num_cams * points_per_query)
     dt = weights.dtype  # the compute type; feats may be stored in float16 / bfloat16
     kernel, cpt, per_row = _channel_layout(feats, C, C // max(1, num_groups), plan)
-    gpu_layout = kernel is not K.sample_forward_block_kernel
+    gpu_layout = kernel is not kernels.sample_forward_block_kernel
     slices = _point_slices(plan, points_per_query, rows, per_row) if gpu_layout else 1
     # with several slices per row the kernel adds into out; otherwise it stores every element
     out = feats.new_zeros(rows, C, dtype=dt) if slices > 1 else feats.new_empty(rows, C, dtype=dt)
@@ -301,7 +299,7 @@ def _project(points: torch.Tensor, cams: torch.Tensor, num_cams: int, image_size
         dt = points.dtype
         batch = cams.shape[0] // num_cams
         _warp.launch(
-            _warp.concrete_kernel(PK.project_kernel, dt),
+            _warp.concrete_kernel(projection_kernels.project_kernel, dt),
             R * num_cams,
             [points, cams, R // batch, int(num_cams), _scalar(dt, 1.0 / image_size[1]),
              _scalar(dt, 1.0 / image_size[0]), _scalar(dt, depth_eps), 0, pixels, visible],
@@ -326,7 +324,7 @@ def _project_backward(grad_pixels: torch.Tensor, points: torch.Tensor, cams: tor
         dt = points.dtype
         batch = cams.shape[0] // num_cams
         _warp.launch(
-            _warp.concrete_kernel(PK.project_backward_kernel, dt),
+            _warp.concrete_kernel(projection_kernels.project_backward_kernel, dt),
             R,
             [points, cams, grad_pixels, R // batch, int(num_cams), _scalar(dt, depth_eps), 0,
              grad_points],
@@ -373,7 +371,7 @@ def _query_keys(centres: torch.Tensor, lo: torch.Tensor, span: torch.Tensor) -> 
     R = centres.shape[0]
     keys = torch.empty(R, dtype=torch.int64, device=centres.device)
     if R > 0:
-        _warp.launch(_warp.concrete_kernel(OK.query_keys_kernel, centres.dtype), R,
+        _warp.launch(_warp.concrete_kernel(order_kernels.query_keys_kernel, centres.dtype), R,
                      [centres, lo, span, R // lo.shape[0], keys], like=centres)
     return keys
 

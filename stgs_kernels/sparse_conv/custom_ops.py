@@ -12,9 +12,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from . import gemm_kernels as G
-from . import kernels as K
-from . import pair_rows_kernels as R
+from . import gemm_kernels, kernels, pair_rows_kernels
 from .plan import GEMM, IMPLICIT, ConvPlan
 
 PAIRS_PER_CHUNK = 256  # weight-gradient work item of the implicit path
@@ -35,23 +33,23 @@ def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch
 def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int, plan: ConvPlan) -> torch.Tensor:
     dst = src.new_zeros(num_rows, src.shape[1])
     # rows of several ranges may add to one output row (pairs of one voxel, Gaussians sharing a voxel)
-    _launch_rows((K.scatter_rows_kernel, K.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
+    _launch_rows((kernels.scatter_rows_kernel, kernels.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
                  [src, index, 0, dst], src, plan, summed=("dst",))
     return dst
 
 
 def _gather_rows(src: torch.Tensor, index: torch.Tensor, plan: ConvPlan) -> torch.Tensor:
     dst = src.new_empty(index.shape[0], src.shape[1])
-    _launch_rows((K.gather_rows_kernel, K.gather_whole_rows_kernel), index.shape[0], src.shape[1],
+    _launch_rows((kernels.gather_rows_kernel, kernels.gather_whole_rows_kernel), index.shape[0], src.shape[1],
                  [src, index, 0, dst], src, plan)
     return dst
 
 
 def _implicit(table, nbr, rows, weight, flip: bool) -> torch.Tensor:
     out = table.new_empty(rows.shape[0], weight.shape[2])
-    threads = K.tile_threads(rows.shape[0], weight.shape[2])
+    threads = kernels.tile_threads(rows.shape[0], weight.shape[2])
     if threads > 0:
-        _warp.launch(_warp.concrete_kernel(K.implicit_conv_kernel, table.dtype), threads,
+        _warp.launch(_warp.concrete_kernel(kernels.implicit_conv_kernel, table.dtype), threads,
                      [table, nbr, rows, weight, int(flip), out], like=table)
     return out
 
@@ -72,11 +70,11 @@ def _padded_weight(weight: torch.Tensor, transpose: bool) -> tuple[torch.Tensor,
     ``[k3 * K_pad, N_pad]`` table of ``gemm_kernels``; returns it, K_pad and the number of output tiles."""
     w = weight.transpose(1, 2) if transpose else weight
     k3, c_src, c_dst = w.shape
-    k_pad = -(-c_src // G.CHANNEL_TILE_K) * G.CHANNEL_TILE_K
-    n_tiles = -(-c_dst // G.CHANNEL_TILE_N)
-    if k_pad == c_src and n_tiles * G.CHANNEL_TILE_N == c_dst:  # whole tiles already (e.g. 128 channels)
+    k_pad = -(-c_src // gemm_kernels.CHANNEL_TILE_K) * gemm_kernels.CHANNEL_TILE_K
+    n_tiles = -(-c_dst // gemm_kernels.CHANNEL_TILE_N)
+    if k_pad == c_src and n_tiles * gemm_kernels.CHANNEL_TILE_N == c_dst:  # whole tiles already (e.g. 128 channels)
         return w.contiguous().reshape(k3 * k_pad, c_dst), k_pad, n_tiles
-    padded = w.new_zeros(k3, k_pad, n_tiles * G.CHANNEL_TILE_N)
+    padded = w.new_zeros(k3, k_pad, n_tiles * gemm_kernels.CHANNEL_TILE_N)
     padded[:, :c_src, :c_dst] = w
     return padded.reshape(k3 * k_pad, -1), k_pad, n_tiles
 
@@ -98,21 +96,22 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
     if plan.row_products and src.shape[1] % 4 == 0:
         w = weight.transpose(1, 2) if transpose else weight
         k3, c_src, c_dst = w.shape
-        if c_dst % R.CHANNELS_PER_THREAD:
-            w = torch.nn.functional.pad(w, (0, -c_dst % R.CHANNELS_PER_THREAD))
+        if c_dst % pair_rows_kernels.CHANNELS_PER_THREAD:
+            w = torch.nn.functional.pad(w, (0, -c_dst % pair_rows_kernels.CHANNELS_PER_THREAD))
         w = w.contiguous().reshape(k3 * c_src, -1)
-        threads = min(_warp.grid_stride_threads(src), r.tile_offset.shape[0] * (G.PAIR_TILE // R.PAIRS_PER_THREAD)
-                      * (w.shape[1] // R.CHANNELS_PER_THREAD))
+        per_tile = gemm_kernels.PAIR_TILE // pair_rows_kernels.PAIRS_PER_THREAD
+        threads = min(_warp.grid_stride_threads(src),
+                      r.tile_offset.shape[0] * per_tile * (w.shape[1] // pair_rows_kernels.CHANNELS_PER_THREAD))
         if threads > 0:
-            _warp.launch(_warp.concrete_kernel(R.pair_products_rows_kernel, src.dtype), threads,
+            _warp.launch(_warp.concrete_kernel(pair_rows_kernels.pair_products_rows_kernel, src.dtype), threads,
                          [src, gather, scatter, r.tile_offset, r.firsts[0], w, threads, out], like=src)
         return out
     w2, k_pad, n_tiles = _padded_weight(weight, transpose)
     blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles, plan)
     if blocks > 0:
-        _warp.launch(_warp.concrete_kernel(G.pair_products_kernel, src.dtype), blocks,
+        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_products_kernel, src.dtype), blocks,
                      [src, gather, scatter, r.tile_offset, r.firsts[0], w2, k_pad, n_tiles, blocks, out], like=src,
-                     block_dim=G.GEMM_THREADS)
+                     block_dim=gemm_kernels.GEMM_THREADS)
     return out
 
 
@@ -122,15 +121,15 @@ def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook"
     launch of ``gemm_kernels.pair_weight_grad_kernel`` over the rulebook's ``gemm_chunks``; returns
     ``[k3, C_in, C_out]``."""
     k3, c_in, c_out = weight.shape
-    k_tiles = -(-c_in // G.WEIGHT_GRAD_TILE_K)
-    n_tiles = -(-c_out // G.CHANNEL_TILE_N)
-    grad = weight.new_zeros(k3 * k_tiles * G.WEIGHT_GRAD_TILE_K, n_tiles * G.CHANNEL_TILE_N)
+    k_tiles = -(-c_in // gemm_kernels.WEIGHT_GRAD_TILE_K)
+    n_tiles = -(-c_out // gemm_kernels.CHANNEL_TILE_N)
+    grad = weight.new_zeros(k3 * k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, n_tiles * gemm_kernels.CHANNEL_TILE_N)
     blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles, plan)
     if blocks > 0:
-        _warp.launch(_warp.concrete_kernel(G.pair_weight_grad_kernel, table.dtype), blocks,
+        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_weight_grad_kernel, table.dtype), blocks,
                      [table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, r.firsts[2], k_tiles, n_tiles, blocks,
-                      grad], like=table, block_dim=G.GEMM_THREADS)
-    grad = grad.reshape(k3, k_tiles * G.WEIGHT_GRAD_TILE_K, -1)
+                      grad], like=table, block_dim=gemm_kernels.GEMM_THREADS)
+    grad = grad.reshape(k3, k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, -1)
     return grad if tuple(grad.shape) == (k3, c_in, c_out) else grad[:, :c_in, :c_out].contiguous()
 
 
@@ -212,8 +211,8 @@ def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: 
         grad_table = _implicit(_scatter_rows(grad_out, r.slot, N, plan), r.nbr, r.representative,
                                weight.transpose(1, 2).contiguous(), flip=True)
         grad_weight = torch.zeros_like(weight)
-        _warp.launch(_warp.concrete_kernel(K.weight_grad_kernel, x.dtype),
-                     K.tile_threads(_chunk_count(bounds), weight.shape[1], weight.shape[2]),
+        _warp.launch(_warp.concrete_kernel(kernels.weight_grad_kernel, x.dtype),
+                     kernels.tile_threads(_chunk_count(bounds), weight.shape[1], weight.shape[2]),
                      [x, gy, r.chunks, grad_weight], like=x)
     else:
         grad_table = _scatter_rows(_per_offset_products(gy, weight, bounds, transpose=True), pair_in, N, plan)

@@ -18,9 +18,7 @@ from .._checks import as_dtype, check_float, compute_dtype
 from .._overloads import concrete
 from ..grid import MAX_AXIS_VOXELS
 from . import custom_ops as ops
-from . import gemm_kernels as G
-from . import kernels as K
-from . import table_kernels as T
+from . import gemm_kernels, kernels, table_kernels
 from .custom_ops import PAIRS_PER_CHUNK
 
 FLAT_SCAN_MAX = 2 ** 31 - 1  # the most flags the rank table's sums over all offsets hold (int32)
@@ -215,7 +213,7 @@ def _exact(dev: torch.device) -> bool:
 def _key_type(cells: int):
     """The voxel keys' Warp type for ``cells`` cells (all batches): int32 where every cell's key is below the
     dropped Gaussians' (a sort of half the radix passes of int64's), else int64."""
-    return wp.int32 if cells < K.DROPPED[wp.int32] else wp.int64
+    return wp.int32 if cells < kernels.DROPPED[wp.int32] else wp.int64
 
 
 def _voxel_slots(m: torch.Tensor, per_batch: int, grid, cells: int, scalar, coords: torch.Tensor):
@@ -225,15 +223,15 @@ def _voxel_slots(m: torch.Tensor, per_batch: int, grid, cells: int, scalar, coor
     sorted stably with their permutation (``kernels.py``); the unused ones empty."""
     N, dev = m.shape[0], m.device
     if cells <= CELL_TABLE_MAX:
-        table = torch.full((cells,), K.DROPPED[wp.int32], dtype=torch.int32, device=dev)
+        table = torch.full((cells,), kernels.DROPPED[wp.int32], dtype=torch.int32, device=dev)
         # not split on the CPU: the atomic min of Warp's CPU code is a plain one
-        _warp.launch(concrete(K.voxel_cells_kernel, scalar), N, [m, per_batch, grid, coords, table], like=m)
+        _warp.launch(concrete(kernels.voxel_cells_kernel, scalar), N, [m, per_batch, grid, coords, table], like=m)
         return table, torch.empty(0, dtype=torch.int32, device=dev), torch.empty(0, dtype=torch.int64, device=dev), \
             wp.int32
     key = _key_type(cells)
     keys = torch.empty(N, dtype=torch.int32 if key == wp.int32 else torch.int64, device=dev)
-    _warp.launch(concrete(K.voxel_keys_kernel, (scalar, key)), N, [m, per_batch, grid, K.DROPPED[key], coords, keys],
-                 like=m)
+    _warp.launch(concrete(kernels.voxel_keys_kernel, (scalar, key)), N,
+                 [m, per_batch, grid, kernels.DROPPED[key], coords, keys], like=m)
     sorted_keys, order = torch.sort(keys, stable=True)  # each key's run starts with its lowest Gaussian
     return torch.empty(0, dtype=torch.int32, device=dev), sorted_keys, order, key
 
@@ -259,35 +257,35 @@ def _build(means: torch.Tensor, k: int, origin: tuple, size: tuple, shape: tuple
     slot, nbr, representative, rows, firsts, counts = (torch.empty if N > 0 else torch.zeros)(
         N * (k3 + 3) + 3 * (k3 + 1) + k3, dtype=torch.int32, device=dev).split([N, N * k3, N, N, 3 * (k3 + 1), k3])
     nbr, firsts = nbr.view(N, k3), firsts.view(3, k3 + 1)
-    sizes = (G.PAIR_TILE, PAIRS_PER_CHUNK, G.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
+    sizes = (gemm_kernels.PAIR_TILE, PAIRS_PER_CHUNK, gemm_kernels.WEIGHT_GRAD_PAIRS)  # a tile, the two kinds of run
     if N > 0:
         grid = _warp.grid_arg(origin, size, shape, dt)
         scalar = wp.float64 if dt == torch.float64 else wp.float32
         table, sorted_keys, order, key = _voxel_slots(m, Kg, grid, cells, scalar, coords)
-        _warp.launch(concrete(K.rulebook_kernel, (scalar, key)), N * k,
-                     [coords, table, sorted_keys, order, Kg, k, grid, K.DROPPED[key], 0, slot, nbr, rank,
+        _warp.launch(concrete(kernels.rulebook_kernel, (scalar, key)), N * k,
+                     [coords, table, sorted_keys, order, Kg, k, grid, kernels.DROPPED[key], 0, slot, nbr, rank,
                       representative, rows],
                      like=m, split="first")  # every output element stored by one thread: on the CPU, on every core
         if flat:
             rank.view(-1).cumsum_(0)
         else:
             rank.cumsum_(1)
-        _warp.launch(T.offset_tables_kernel, 1, [rank, flat, *sizes, counts, firsts], like=m,
-                     block_dim=T.SCAN_THREADS)
+        _warp.launch(table_kernels.offset_tables_kernel, 1, [rank, flat, *sizes, counts, firsts], like=m,
+                     block_dim=table_kernels.SCAN_THREADS)
     if _exact(dev):
         pairs, runs_a, runs_b = firsts[:, -1].tolist()
     else:  # every Gaussian at every offset: at most N pairs an offset, less than a tile of padding
-        per_offset = -(-N // G.PAIR_TILE) * G.PAIR_TILE
+        per_offset = -(-N // gemm_kernels.PAIR_TILE) * gemm_kernels.PAIR_TILE
         pairs = k3 * per_offset
         runs_a, runs_b = (k3 * -(-per_offset // s) for s in sizes[1:])
     lists = torch.full((2, pairs), -1, dtype=torch.int32, device=dev)
     pair_out, pair_in = lists[0], lists[1]
     # the tile and run tables in one allocation; entries past what firsts counts are never read
-    tables = torch.empty(pairs // G.PAIR_TILE + 3 * (runs_a + runs_b), dtype=torch.int32, device=dev)
-    tile_offset, chunks, gemm_chunks = tables.split([pairs // G.PAIR_TILE, 3 * runs_a, 3 * runs_b])
+    tables = torch.empty(pairs // gemm_kernels.PAIR_TILE + 3 * (runs_a + runs_b), dtype=torch.int32, device=dev)
+    tile_offset, chunks, gemm_chunks = tables.split([pairs // gemm_kernels.PAIR_TILE, 3 * runs_a, 3 * runs_b])
     chunks, gemm_chunks = chunks.view(3, runs_a), gemm_chunks.view(3, runs_b)
     if N > 0:
-        _warp.launch(K.pair_list_kernel, N * k3,
+        _warp.launch(kernels.pair_list_kernel, N * k3,
                      [nbr, rank, flat, firsts, *sizes, 0, pair_out, pair_in, tile_offset, chunks, gemm_chunks],
                      like=m, split="first")
     return GaussianNeighbours(B, Kg, k, shape, slot, nbr, representative, pair_out, pair_in, tile_offset, chunks,
@@ -308,10 +306,11 @@ def _runs(first: np.ndarray, end: np.ndarray, size: int) -> np.ndarray:
 def _expected_tables(counts: np.ndarray) -> tuple[np.ndarray, dict]:
     """What the build makes of the pair counts ``[k3]`` (host, int64): the ``[3, k3 + 1]`` table ``firsts``
     and the listed part of ``tile_offset``, ``chunks`` and ``gemm_chunks`` (the check of a changed rulebook)."""
-    tiles = -(-counts // G.PAIR_TILE)
-    bounds = np.concatenate([[0], np.cumsum(tiles * G.PAIR_TILE)])
+    tiles = -(-counts // gemm_kernels.PAIR_TILE)
+    bounds = np.concatenate([[0], np.cumsum(tiles * gemm_kernels.PAIR_TILE)])
     first, end = bounds[:-1], bounds[1:]
-    runs = {"chunks": _runs(first, end, PAIRS_PER_CHUNK), "gemm_chunks": _runs(first, end, G.WEIGHT_GRAD_PAIRS)}
+    runs = {"chunks": _runs(first, end, PAIRS_PER_CHUNK),
+            "gemm_chunks": _runs(first, end, gemm_kernels.WEIGHT_GRAD_PAIRS)}
     firsts = np.stack([bounds] + [np.concatenate([[0], np.bincount(r[2], minlength=counts.size).cumsum()])
                                   for r in runs.values()])
     return firsts, {"tile_offset": np.repeat(np.arange(counts.size), tiles), **runs}
@@ -352,8 +351,9 @@ def check_rulebook(nb: GaussianNeighbours) -> None:
     tiles = nb.tile_offset.shape[0] if nb.tile_offset.dim() == 1 else -1
     for f in ("pair_out", "pair_in"):
         t = getattr(nb, f)
-        if t.dim() != 1 or t.shape[0] != tiles * G.PAIR_TILE:
-            raise bad(f"{f} has shape {tuple(t.shape)}, not the [{tiles * G.PAIR_TILE}] of tile_offset's {tiles} tiles")
+        if t.dim() != 1 or t.shape[0] != tiles * gemm_kernels.PAIR_TILE:
+            raise bad(f"{f} has shape {tuple(t.shape)}, not the [{tiles * gemm_kernels.PAIR_TILE}] of tile_offset's "
+                      f"{tiles} tiles")
     for f in ("chunks", "gemm_chunks"):
         t = getattr(nb, f)
         if t.dim() != 2 or t.shape[0] != 3:

@@ -17,14 +17,16 @@ import torch
 from .. import _warp
 from .._dispatch import registered_op
 from ..constants import MAX_SCALE
-from . import backward_kernels as R
-from . import covariance_kernels as C
-from . import finish_kernels as F
-from . import gather_kernels as G
-from . import query_kernels as Q
-from . import scatter_kernels as K
-from . import support_kernels as S
-from . import weight_kernels as W
+from . import (
+    backward_kernels,
+    covariance_kernels,
+    finish_kernels,
+    gather_kernels,
+    query_kernels,
+    scatter_kernels,
+    support_kernels,
+    weight_kernels,
+)
 from .plan import SplatPlan, gather_blocks, num_tiles, weight_width
 
 _scalar = _warp.scalar
@@ -43,7 +45,7 @@ def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale:
     (``covariance_kernels.inverse_covariance_kernel``, scales clamped to ``[min_scale, MAX_SCALE]``)."""
     out = _empty(scales, scales.shape[0], 6)
     if scales.shape[0] > 0:
-        _warp.launch(_warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype), scales.shape[0],
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.inverse_covariance_kernel, scales.dtype), scales.shape[0],
                      [scales, rotations, _scalar(scales.dtype, min_scale), out], like=scales)
     return out
 
@@ -57,7 +59,7 @@ def inverse_covariance_backward(grad: torch.Tensor, scales: torch.Tensor, rotati
     n = scales.shape[0]
     if n > 0:
         ms = _scalar(scales.dtype, min_scale)
-        _warp.launch(_warp.concrete_kernel(C.inverse_covariance_kernel, scales.dtype), n,
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.inverse_covariance_kernel, scales.dtype), n,
                      [scales, rotations, ms, scales.new_empty(n, 6)], like=scales, adjoint=True,
                      adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), _dense(grad)])
     return grad_scales, grad_rotations
@@ -74,7 +76,7 @@ def _sqrt_det(inv_cov: torch.Tensor) -> torch.Tensor:
     out = _empty(inv_cov, n)
     if n > 0:
         dt = inv_cov.dtype
-        _warp.launch(_warp.concrete_kernel(C.sqrt_det_kernel, dt), n,
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.sqrt_det_kernel, dt), n,
                      [inv_cov, _scalar(dt, torch.finfo(dt).tiny), out], like=inv_cov)
     return out
 
@@ -90,7 +92,7 @@ def _sqrt_det_backward(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tenso
     out = _empty(inv_cov, *inv_cov.shape)
     if n > 0:
         dt = inv_cov.dtype
-        _warp.launch(_warp.concrete_kernel(C.sqrt_det_backward_kernel, dt), n,
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.sqrt_det_backward_kernel, dt), n,
                      [inv_cov, _scalar(dt, torch.finfo(dt).tiny), _dense(grad), out], like=inv_cov)
     return out
 
@@ -133,7 +135,8 @@ def finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
     valid = _empty_index(rows[0], torch.bool, n)
     if n > 0:
         slots = list(rows) + [rows[0].new_empty(n, 0)] * (MAX_FINITE_ROWS - len(rows))
-        _warp.launch(_warp.concrete_kernel(W.finite_rows_kernel, rows[0].dtype), n, [*slots, valid], like=rows[0])
+        _warp.launch(_warp.concrete_kernel(weight_kernels.finite_rows_kernel, rows[0].dtype), n, [*slots, valid],
+                     like=rows[0])
     return valid
 
 
@@ -161,7 +164,7 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
     valid = _empty_index(features, torch.bool, n)
     if n > 0:
         slots = list(more) + [features.new_empty(n, 0)] * (MAX_MORE_ROWS - len(more))
-        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_kernel, features.dtype), n,
+        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_kernel, features.dtype), n,
                      [opacities, features, norm, flags, *slots, int(probabilistic), int(opacity_in_geometry),
                       weights, geo, valid], like=features)
     return weights, geo, valid
@@ -187,7 +190,7 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
     if n > 0:
         channels = features.shape[1]  # at least one (the public functions check)
         per_thread = row_channels or channels
-        _warp.launch(_warp.concrete_kernel(W.gaussian_weights_backward_kernel, features.dtype),
+        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_backward_kernel, features.dtype),
                      _channel_block_threads(n, channels, per_thread),
                      [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
                       _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
@@ -222,7 +225,7 @@ def _splat_support(
     if n > 0:
         dt = means.dtype
         _warp.launch(
-            _warp.concrete_kernel(S.support_kernel, means.dtype),
+            _warp.concrete_kernel(support_kernels.support_kernel, means.dtype),
             n,
             [
                 means,
@@ -283,7 +286,7 @@ def _splat_forward(
     groups = min(plan.scatter_groups, channels)
     threads = _scatter_threads(feats, scatter_end, chunk_size, batch * num_voxels)
     _warp.launch(
-        _warp.concrete_kernel(K.splat_forward_kernel, means.dtype),
+        _warp.concrete_kernel(scatter_kernels.splat_forward_kernel, means.dtype),
         threads,
         [
             means,
@@ -346,7 +349,7 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid, shape,
     tile_count, cursor = counters[0], counters[1]
     large_chunks = torch.empty(n, dtype=torch.int64, device=dev)
     lists = torch.empty(n * max_tiles, dtype=torch.int32, device=dev)
-    bins = _warp.concrete_kernel(G.tile_bins_kernel, means.dtype)
+    bins = _warp.concrete_kernel(gather_kernels.tile_bins_kernel, means.dtype)
     binning = [box, chunks, n // batch, grid, int(tile), int(max_tiles)]
     _warp.launch(bins, n, [*binning, 0, tile_count, tile_count, cursor, large_chunks, lists], like=feats)
     tile_end = torch.cumsum(tile_count, 0, dtype=torch.int32)
@@ -355,7 +358,7 @@ def _gather(means, inv_cov, feats, geo_opacity, box, chunks, batch, grid, shape,
     lin = _empty(feats, batch, num_voxels, channels)
     log_t = _empty(feats, batch, num_voxels)
     _warp.launch(
-        _warp.concrete_kernel(G.SUMMING_KERNELS[G.gather_block(channels)], means.dtype),
+        _warp.concrete_kernel(gather_kernels.SUMMING_KERNELS[gather_kernels.gather_block(channels)], means.dtype),
         n_tiles * tile ** 3 * gather_blocks(channels),
         [means, inv_cov, feats, geo_opacity, box, lists, tile_count, tile_end, grid, int(tile), int(with_log), 0,
          lin, log_t],
@@ -381,7 +384,7 @@ def _probabilistic_finish(lin: torch.Tensor, log_t: torch.Tensor, eps: float, fa
     if v > 0:
         dt = lin.dtype
         per_thread = plan.row_channels or channels
-        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_kernel, dt),
+        _warp.launch(_warp.concrete_kernel(finish_kernels.probabilistic_finish_kernel, dt),
                      _channel_block_threads(v, channels, per_thread),
                      [lin, log_t, _scalar(dt, eps), fallback, per_thread, 0, occupancy, semantics], like=lin,
                      split="first")  # each voxel's elements stored by its threads: on the CPU, on every core
@@ -399,7 +402,7 @@ def _probabilistic_finish_backward(grad_occupancy: torch.Tensor, grad_semantics:
     if lin.shape[0] > 0:
         dt = lin.dtype
         per_thread = plan.row_channels or width
-        _warp.launch(_warp.concrete_kernel(F.probabilistic_finish_backward_kernel, dt),
+        _warp.launch(_warp.concrete_kernel(finish_kernels.probabilistic_finish_backward_kernel, dt),
                      _channel_block_threads(lin.shape[0], width, per_thread),
                      [lin, log_t, _scalar(dt, eps), _dense(grad_occupancy), _warp.dense_rows(grad_semantics),
                       _warp.dense_rows(grad_sums), per_thread, 0, grad_lin, grad_log_t], like=lin, split="first")
@@ -449,7 +452,7 @@ def _splat_backward(
     scalars = [n // batch, grid, int(chunk_size), int(with_log)]
     outputs = [grad_means, grad_inv_cov, grad_feats, grad_geo]
     width = feats.shape[1]  # the weights' channels, padded to whole blocks
-    if width in R.ROW_KERNELS and plan.wide_backward:
+    if width in backward_kernels.ROW_KERNELS and plan.wide_backward:
         # the output gradient's rows padded with zeros to the kernel's vector width, as the weights are, and read as
         # 4-vectors, so contiguous (a [B, C, X, Y, Z]-laid-out or broadcast gradient is neither): rows that wide
         # already and contiguous (as the probabilistic finish's backward writes them) are read as they are
@@ -461,7 +464,7 @@ def _splat_backward(
             padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1]))
                       if width > grad_lin.shape[-1] else grad_lin.contiguous())
         _warp.launch(
-            _warp.concrete_kernel(R.ROW_KERNELS[width], means.dtype), threads,
+            _warp.concrete_kernel(backward_kernels.ROW_KERNELS[width], means.dtype), threads,
             [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
             like=feats, split="first", summed=summed,
         )
@@ -472,13 +475,13 @@ def _splat_backward(
         _backward_inputs(grad_lin, None, geometry, rows)
     fused = plan.fused_feature_grad
     _warp.launch(
-        _warp.concrete_kernel(K.splat_backward_geometry_kernel, means.dtype), threads,
+        _warp.concrete_kernel(scatter_kernels.splat_backward_geometry_kernel, means.dtype), threads,
         [means, inv_cov, feats, geo_opacity, *walk, grad_lin, grad_log, *scalars, int(fused), threads, 0, *outputs],
         like=feats, split="first", summed=summed,
     )
     if not fused:
         _warp.launch(
-            _warp.concrete_kernel(K.splat_backward_feature_kernel, means.dtype),
+            _warp.concrete_kernel(scatter_kernels.splat_backward_feature_kernel, means.dtype),
             threads,
             [means, inv_cov, *walk, grad_lin, n // batch, grid, int(chunk_size), threads, 0, grad_feats],
             like=feats,
@@ -505,7 +508,7 @@ def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros
         zeros_a.zero_()
         zeros_b.zero_()
     elif total > 0:
-        _warp.launch(_warp.concrete_kernel(R.backward_inputs_kernel, grad_lin.dtype), total,
+        _warp.launch(_warp.concrete_kernel(backward_kernels.backward_inputs_kernel, grad_lin.dtype), total,
                      [grad_lin, rows, zeros_a, zeros_b], like=grad_lin)
 
 
@@ -706,7 +709,7 @@ def _voxel_rows(rows: torch.Tensor, pts: torch.Tensor, origin: Sequence[float], 
     N = pts.shape[1]
     out = _empty(rows, B * N, C)
     if B * N > 0:
-        _warp.launch(_warp.concrete_kernel(Q.voxel_rows_kernel, rows.dtype), B * N,
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), B * N,
                      [rows.reshape(B * V, C), pts.reshape(B * N, 3), V, N, _grid_arg(origin, voxel, shape, rows.dtype),
                       out], like=rows)
     return out.view(B, N, C)
@@ -723,7 +726,7 @@ def _voxel_rows_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, ori
     B, N, C = grad.shape
     grad_rows = grad.new_zeros(B * voxels, C)
     if B * N > 0:
-        _warp.launch(_warp.concrete_kernel(Q.voxel_rows_backward_kernel, grad.dtype), B * N,
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), B * N,
                      [_dense(grad).reshape(B * N, C), pts.reshape(B * N, 3), voxels, N,
                       _grid_arg(origin, voxel, shape, grad.dtype), grad_rows], like=grad)
     return grad_rows.view(B, voxels, C)
