@@ -223,6 +223,16 @@ def deform_conv_table(data: dict) -> str:
     return _table(["layer, implementation", *precisions], rows)
 
 
+def accuracy_table(data: dict) -> str:
+    """``benchmarks/accuracy.py``'s JSON: per op, per payload dtype, the largest relative difference of its outputs
+    and of its gradients from float64, beside each dtype's unit roundoff (one rounding)."""
+    dtypes = list(data["roundoff"])
+    rows = [[name, *(f"{r[d]['output']:.1e} / {r[d]['gradients']:.1e}" for d in dtypes)]
+            for name, r in data["rows"].items()]
+    rows.append(["one rounding (unit roundoff)", *(f"{data['roundoff'][d]:.1e}" for d in dtypes)])
+    return _table(["op: output / gradients", *dtypes], rows)
+
+
 def _load_current(path: str = CURRENT) -> dict:
     with open(path) as fh:
         return json.load(fh)
@@ -269,6 +279,8 @@ def benchmark_block(name: str, entry: dict) -> str:
         body = ablation_tables.tables(data, only=entry.get("tables")).strip()
         return body + "\n\n" + _prose(f"From [`{entry['file']}`]({entry['file']})." + (
             " " + entry["note"] if entry.get("note") else ""))
+    elif kind == "accuracy":
+        body = accuracy_table(data)
     elif kind == "deform_conv":
         body = deform_conv_table(data)
     else:
