@@ -27,14 +27,10 @@ def test_backward_thread_follows_the_option_and_sets_the_callers_setting_back():
         assert not torch.autograd.is_multithreading_enabled()
 
 
-def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller(tmp_path, monkeypatch):
-    """--backward-on-caller: the training step (and every other timed call) runs with autograd's multithreading
-    off, the JSON says so, and the process's setting is back on afterwards. The timing itself is stubbed out
-    (each timed function runs once, its setting recorded), so the test runs the synthetic model a few times."""
-    seen = []
-
+def _run_once_instead_of_timing(monkeypatch, record=lambda: None):
+    """The benchmark's timing stubbed out: every timed function runs once (``record()`` noted before each)."""
     def once(fn, *_args, **_kwargs):
-        seen.append(torch.autograd.is_multithreading_enabled())
+        record()
         fn()
         return 1.0, [1.0]
 
@@ -47,6 +43,14 @@ def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller
     monkeypatch.setattr(model_bench, "timed", once)
     monkeypatch.setattr(model_bench, "peak_extra_mb", lambda fn, device: None)
     monkeypatch.setattr(model_bench, "measure", measure)
+
+
+def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller(tmp_path, monkeypatch):
+    """--backward-on-caller: the training step (and every other timed call) runs with autograd's multithreading
+    off, the JSON says so, and the process's setting is back on afterwards. The timing itself is stubbed out
+    (each timed function runs once, its setting recorded), so the test runs the synthetic model a few times."""
+    seen = []
+    _run_once_instead_of_timing(monkeypatch, lambda: seen.append(torch.autograd.is_multithreading_enabled()))
     out = tmp_path / "model.json"
     monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "synthetic", "--device", "cpu", "--repeats", "1",
                                       "--backward-on-caller", "--json", str(out)])
@@ -66,20 +70,8 @@ def test_model_benchmark_times_float32_and_bfloat16_autocast_in_one_run(tmp_path
             inside.append(torch.is_autocast_enabled("cpu"))
             return super().forward(*args, **kwargs)
 
-    def once(fn, *_args, **_kwargs):
-        fn()
-        return 1.0, [1.0]
-
-    def measure(fwd, fwd_bwd, *_args, **_kwargs):
-        once(fwd)
-        once(fwd_bwd)
-        return {"forward_ms": 1.0, "forward_backward_ms": 2.0, "forward_peak_extra_mb": None,
-                "forward_backward_peak_extra_mb": None}
-
     monkeypatch.setattr(model_bench, "STGS", Probe)
-    monkeypatch.setattr(model_bench, "timed", once)
-    monkeypatch.setattr(model_bench, "peak_extra_mb", lambda fn, device: None)
-    monkeypatch.setattr(model_bench, "measure", measure)
+    _run_once_instead_of_timing(monkeypatch)
     out = tmp_path / "model.json"
     monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1",
                                       "--amp", "both", "--json", str(out)])
