@@ -162,7 +162,12 @@ def run_with_grads(fn, wrt, grads):
 # call timelines are written; by --profiler-range: the impls
 # given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays, of
 # the calls left in "pending" until every row's eager timing and agreement are done
-PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None}
+PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None, "half": False}
+
+
+def half_leaf(t: torch.Tensor, dtype=torch.bfloat16) -> torch.Tensor:
+    """``t``'s values as a fresh leaf in ``dtype`` (a payload of the ``--half`` rows)."""
+    return t.detach().to(dtype).requires_grad_()
 
 
 def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
@@ -423,6 +428,11 @@ def splat_row(w, grid, device, peers, repeats, small):
             continue
         row["impls"][name] = time_impl(fn, wrt, output_grads(fn), device, repeats,
                                        label=f"{w['mode']}_{K}_{name.replace('.', '_')}")
+    if PROFILE["half"]:  # bfloat16 semantics (an autocast head's), the outputs in bfloat16
+        sem_h = half_leaf(sem)
+        fn = lambda: ours(pts, means, opac, sem_h, scales, inv_cov)  # noqa: E731
+        row["impls"]["compat bfloat16"] = time_impl(fn, [means, opac, sem_h, inv_cov], output_grads(fn), device,
+                                                    repeats, label=f"{w['mode']}_{K}_compat_bfloat16")
     if peer is not None:
         grads = output_grads(peer)
         row["agreement"] = agreement(impls["compat"], peer, wrt, names, grads, out_names)
@@ -519,6 +529,16 @@ def sampling_rows(w, device, peers, repeats, small, with_projection):
     for name, fn in impls:
         row["impls"][name] = time_impl(fn, wrt, grads, device, repeats,
                                        label=("daf_proj_" if with_projection else "daf_") + name.replace(".", "_"))
+    if PROFILE["half"]:  # bfloat16 features (an autocast FPN's), read as stored; the peer has float32 only
+        feat_h = half_leaf(feat)
+        if with_projection:
+            name, fn = "sample_multiview bfloat16", lambda: sample_multiview(
+                feat_h, pts, cams, image, weights, spatial_shapes=table, level_start_index=start, check_cameras=False)
+        else:
+            name, fn = "compat.sparse4d bfloat16", lambda: DeformableAggregationFunction.apply(
+                feat_h, table, start, locs, daf_weights)
+        row["impls"][name] = time_impl(fn, [feat_h, *wrt[1:]], grads, device, repeats,
+                                       label=("daf_proj_" if with_projection else "daf_") + "bfloat16")
     if have_peer:
         row["agreement"] = agreement(impls[1][1], peer, wrt, names, grads, out_names)
     return row
@@ -567,6 +587,19 @@ def subm_row(w, grid, device, peers, repeats, small):
         row["impls"][name] = time_impl(fn, [feats, layer.weight], grads, device, repeats)
     for name, fn in impls.items():
         row["impls"][name] = time_impl(fn, wrt, grads, device, repeats, label="subm_" + name.replace(" ", "_"))
+    if PROFILE["half"]:  # float16 features, as spconv's fp16 path takes them (its weight in float16 too)
+        feats_h = half_leaf(feats, torch.float16)
+        fn = lambda: conv(feats_h, means)  # noqa: E731
+        row["impls"]["SubmanifoldConv3d float16"] = time_impl(fn, [feats_h, conv.weight], grads, device, repeats,
+                                                              label="subm_float16")
+        if "spconv" in peers:
+            sp = peers["spconv"]
+            layer_h = sp.SubMConv3d(C, C, 5, bias=False).to(device).half()
+            with torch.no_grad():
+                layer_h.weight.copy_(conv.weight.reshape(layer_h.weight.shape))
+            def fn():
+                return layer_h(sp.SparseConvTensor(feats_h[0], indices, list(grid.shape), 1)).features[None]
+            row["impls"]["spconv float16"] = time_impl(fn, [feats_h, layer_h.weight], grads, device, repeats)
     for name, (layer, fn) in peer_fns.items():
         ours_out, ours_grad = run_with_grads(impls["SubmanifoldConv3d"], wrt, grads)
         peer_out, peer_grad = run_with_grads(fn, [feats, layer.weight], grads)
@@ -664,6 +697,9 @@ def main(argv=None):
                         "kind inside cudaProfilerStart/Stop and an NVTX range (for ncu --profile-from-start off)")
     p.add_argument("--direct-launches", action="store_true",
                    help="launch every kernel through one wp.launch per call (to compare with recorded launches)")
+    p.add_argument("--half", action="store_true",
+                   help="also time our drop-ins with half payloads (bfloat16 semantics and image features, float16 "
+                        "conv features) and spconv's float16 path")
     p.add_argument("--recorded-launches", action="store_true",
                    help="launch every kernel by replaying its recorded launch, on CUDA too")
     backward_thread_argument(p, "every impl's backward, peers' too,")
@@ -683,6 +719,7 @@ def run(p, args):
     PROFILE["timeline"] = args.timeline
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
     PROFILE["graphs"] = args.cuda_graphs
+    PROFILE["half"] = args.half
     # both switches change this process only
     if args.direct_launches or args.recorded_launches:
         from stgs_kernels import _warp

@@ -113,6 +113,15 @@ def test_smoke_run_times_our_rows_without_peers(tmp_path):
         peers.main(["--device", "cpu", "--rows", "splat_z"])
 
 
+def test_half_rows_time_our_drop_ins_with_half_payloads(tmp_path):
+    res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a,daf,daf_proj,subm", "--half"])
+    impls = {name: set(row["impls"]) for name, row in res["rows"].items()}
+    assert "compat bfloat16" in impls["splat_a"] and "compat.sparse4d bfloat16" in impls["daf"]
+    assert "sample_multiview bfloat16" in impls["daf_proj"] and "SubmanifoldConv3d float16" in impls["subm"]
+    assert not any("float16" in n or "bfloat16" in n for n in peers.main(
+        ["--device", "cpu", "--small", "--repeats", "1", "--rows", "daf"])["rows"]["daf"]["impls"])
+
+
 def _impl(fwd, fwd_bwd, mb=None):
     return {"forward_ms": fwd, "forward_backward_ms": fwd_bwd, "forward_backward_peak_extra_mb": mb}
 
