@@ -220,11 +220,8 @@ class SyntheticWorld:
         named = {0: "front", 45: "front-left", 60: "front-left", 90: "left", 120: "back-left", 135: "back-left",
                  180: "back", 225: "back-right", 240: "back-right", 270: "right", 300: "front-right",
                  315: "front-right"}
-        names = []
-        for n in range(self.num_cams):
-            deg = 360 * n / self.num_cams
-            names.append(named.get(int(deg), f"{deg:.0f} deg left") if deg == int(deg) else f"{deg:.0f} deg left")
-        return names
+        headings = (360 * n / self.num_cams for n in range(self.num_cams))
+        return [named.get(deg, f"{deg:g} deg left") for deg in headings]
 
     def frame(self, index: int, device: Optional[torch.device] = None) -> dict:
         """One frame: images ``[N, 3, H, W]``, lidar2img, lidar2global ``[4, 4]``, labels ``[X, Y, Z]``."""
