@@ -2,7 +2,8 @@
 
 Same constructors and forward signatures, computed by :func:`stgs_kernels.splat_gaussians_cov` with
 GaussianFormer's cube support, on CPU or CUDA, without their limits: any batch size (``pts [B, N, 3]``),
-any channel count, Gaussians partly outside the grid. Swap the import::
+any channel count, Gaussians partly outside the grid. Outputs take the semantics' dtype (float16 / bfloat16
+semantics: sums in float32, rounded once). Swap the import::
 
     # from model.head.localagg.local_aggregate import LocalAggregator
     from stgs_kernels.compat.gaussianformer import LocalAggregator
