@@ -143,7 +143,7 @@ def run(p, args):
         amp_rows["bfloat16 autocast" if use_amp else "float32"] = rows
     first = next(iter(amp_rows.values()))
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
-               "preset": args.preset, "amp": args.amp != "off" if args.amp != "both" else "both",
+               "preset": args.preset, "amp": {"off": False, "on": True, "both": "both"}[args.amp],
                "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **first[impls[0]],
                "dcn": impls[0] if dcn_layers else None, "dcn_rows": first if dcn_layers else {}}
     if args.amp == "both":

@@ -574,15 +574,18 @@ def subm_row(w, grid, device, peers, repeats, small):
     row = {"K": K, "C": C, "impls": {}}
     grads = output_grads(impls["SubmanifoldConv3d"])
     peer_fns = {}
+
+    def spconv_call(sp, x, dtype=torch.float32):
+        """A peer layer holding our weight (as its own leaf, its gradient compared with ours) and its call on
+        ``x``, in ``dtype``."""
+        layer = sp.SubMConv3d(C, C, 5, bias=False).to(device=device, dtype=dtype)
+        with torch.no_grad():
+            layer.weight.copy_(conv.weight.reshape(layer.weight.shape))
+        return layer, lambda: layer(sp.SparseConvTensor(x[0], indices, list(grid.shape), 1)).features[None]
+
     for name in ("spconv", "spconv_triton"):
         if name in peers:
-            sp = peers[name]
-            layer = sp.SubMConv3d(C, C, 5, bias=False).to(device)
-            with torch.no_grad():
-                layer.weight.copy_(conv.weight.reshape(layer.weight.shape))
-            # the peer's weight is its own leaf; its gradient is compared with ours
-            peer_fns[name] = (layer, lambda sp=sp, layer=layer: layer(
-                sp.SparseConvTensor(feats[0], indices, list(grid.shape), 1)).features[None])
+            peer_fns[name] = spconv_call(peers[name], feats)
     for name, (layer, fn) in peer_fns.items():
         row["impls"][name] = time_impl(fn, [feats, layer.weight], grads, device, repeats)
     for name, fn in impls.items():
@@ -593,12 +596,7 @@ def subm_row(w, grid, device, peers, repeats, small):
         row["impls"]["SubmanifoldConv3d float16"] = time_impl(fn, [feats_h, conv.weight], grads, device, repeats,
                                                               label="subm_float16")
         if "spconv" in peers:
-            sp = peers["spconv"]
-            layer_h = sp.SubMConv3d(C, C, 5, bias=False).to(device).half()
-            with torch.no_grad():
-                layer_h.weight.copy_(conv.weight.reshape(layer_h.weight.shape))
-            def fn():
-                return layer_h(sp.SparseConvTensor(feats_h[0], indices, list(grid.shape), 1)).features[None]
+            layer_h, fn = spconv_call(peers["spconv"], feats_h, torch.float16)
             row["impls"]["spconv float16"] = time_impl(fn, [feats_h, layer_h.weight], grads, device, repeats)
     for name, (layer, fn) in peer_fns.items():
         ours_out, ours_grad = run_with_grads(impls["SubmanifoldConv3d"], wrt, grads)

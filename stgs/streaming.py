@@ -120,13 +120,18 @@ def load_checkpoint(path: str, config: Optional[STGSConfig] = None, optimizer: O
     The file is read with ``torch.load(weights_only=True)``: a checkpoint holds tensors, numbers, strings and
     containers of them only, so a file that would run code when unpickled is refused, not run. Any file that
     cannot be read so (missing, truncated, not a checkpoint) raises ``ValueError`` naming it; a directory raises
-    one that names the checkpoints inside it (``stgs train`` writes ``DIR/last.pt``)."""
+    one that names the checkpoints inside it (``stgs train`` writes ``DIR/last.pt``, ``stgs demo``
+    ``DIR/checkpoints/last.pt``)."""
     if os.path.isdir(path):
         found = sorted(f for f in os.listdir(path) if f.endswith(".pt"))
-        run = os.path.join(path, "checkpoints", "last.pt")  # a training's --out
-        guess = os.path.join(path, "last.pt" if "last.pt" in found else found[-1]) if found else \
-            run if os.path.isfile(run) else None
-        hint = f"; did you mean {guess}?" if guess else "; stgs train writes its checkpoints as OUT/checkpoints/last.pt"
+        run = os.path.join(path, "checkpoints", "last.pt")  # a demo's --out
+        guess = None
+        if found:
+            guess = os.path.join(path, "last.pt" if "last.pt" in found else found[-1])
+        elif os.path.isfile(run):
+            guess = run
+        hint = (f"; did you mean {guess}?" if guess else
+                "; stgs train writes its checkpoint as OUT/last.pt, stgs demo as OUT/checkpoints/last.pt")
         raise ValueError(f"cannot read checkpoint {path}: it is a directory{hint}")
     try:
         payload = torch.load(path, map_location=map_location, weights_only=True)

@@ -241,6 +241,11 @@ def occupancy_render(labels: torch.Tensor, grid, image_size=(240, 360)) -> torch
 EMPTY_NOTE = "nothing predicted: every voxel is empty\n(an untrained model? train it longer)"
 
 
+def _noted_if_empty(image, pred: torch.Tensor):
+    """``image`` of the prediction ``pred``, with :data:`EMPTY_NOTE` on it where ``pred`` is empty everywhere."""
+    return note(image, EMPTY_NOTE) if not bool((pred != EMPTY).any()) else image
+
+
 def camera_figure(images: torch.Tensor, names: Sequence[str], order: Sequence[int] = (1, 0, 5, 2, 3, 4),
                   title: str = "the surround cameras", scale: int = 3) -> Image.Image:
     """``[N, 3, H, W]`` surround images as two titled rows (front-left, front, front-right over back-left, back,
@@ -257,8 +262,7 @@ def prediction_figure(pairs: Sequence[tuple], grid, row_labels: Sequence[str], t
     on its panel."""
     rows = []
     for pred, gt in pairs:
-        p_img = occupancy_render(pred, grid, image_size)
-        p_img = note(p_img, EMPTY_NOTE) if not bool((pred != EMPTY).any()) else p_img
+        p_img = _noted_if_empty(occupancy_render(pred, grid, image_size), pred)
         rows.append([("prediction", p_img), ("ground truth", occupancy_render(gt, grid, image_size))])
     key = classes_in(*[t for pair in pairs for t in pair])
     return figure(rows, title=title, row_labels=row_labels, key=key,
@@ -268,8 +272,7 @@ def prediction_figure(pairs: Sequence[tuple], grid, row_labels: Sequence[str], t
 def birds_eye_figure(pred: torch.Tensor, gt: torch.Tensor, title: str, scale: int = 4) -> Image.Image:
     """Bird's-eye views of a prediction and its ground truth (the highest occupied voxel per column, darker where
     lower), side by side under their titles, with a colour key; an empty prediction says so on its panel."""
-    p_img = upscale(birds_eye(pred), scale)
-    p_img = note(p_img, EMPTY_NOTE) if not bool((pred != EMPTY).any()) else p_img
+    p_img = _noted_if_empty(upscale(birds_eye(pred), scale), pred)
     return figure([[("prediction", p_img), ("ground truth", upscale(birds_eye(gt), scale))]], title=title,
                   key=classes_in(pred, gt), caption="x (ahead) to the right, y (left) up, the ego at the centre; "
                                                     "darker = lower")
@@ -277,6 +280,5 @@ def birds_eye_figure(pred: torch.Tensor, gt: torch.Tensor, title: str, scale: in
 
 def single_prediction_figure(pred: torch.Tensor, grid, title: str, image_size=(240, 360)) -> Image.Image:
     """One prediction's 3D view under ``title`` with its colour key (``stgs predict --pictures``)."""
-    img = occupancy_render(pred, grid, image_size)
-    img = note(img, EMPTY_NOTE) if not bool((pred != EMPTY).any()) else img
+    img = _noted_if_empty(occupancy_render(pred, grid, image_size), pred)
     return figure([[("prediction", img)]], title=title, key=classes_in(pred))

@@ -16,7 +16,7 @@ import torch
 import warp as wp
 
 from . import _cpu_split
-from ._checks import bounded_cache
+from ._checks import HALF, bounded_cache
 from ._overloads import concrete
 
 _ready = False
@@ -197,8 +197,8 @@ def _grid_struct(origin, voxel, shape, dtype: torch.dtype):
     return bounded_cache(_grids, key, make)
 
 
-_HALF = {torch.float16: wp.float16, torch.bfloat16: wp.bfloat16}
-HALF_DTYPES = tuple(_HALF)  # torch dtypes that kernels registered with ``half_storage`` read as stored
+HALF_DTYPES = HALF  # torch dtypes that kernels registered with ``half_storage`` read as stored
+_HALF = dict(zip(HALF, (wp.float16, wp.bfloat16)))  # their Warp storage types
 
 
 def concrete_kernel(kernel, dtype: torch.dtype, storage: Optional[torch.dtype] = None):

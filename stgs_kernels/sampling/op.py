@@ -14,7 +14,6 @@ from typing import Optional, Sequence, Union
 
 import torch
 
-from .. import _warp
 from .._checks import (
     as_dtype,
     bounded_cache,
@@ -220,18 +219,13 @@ def _check_weights(weights, B, Q, P, N, L, C, device) -> int:
     return G
 
 
-def _feature_storage(flat: torch.Tensor, dt: torch.dtype) -> torch.dtype:
-    """The dtype the kernels read the features in: float16 / bfloat16 features stay so (half the bytes, no
-    copy per call; summed in float32) unless the op computes in float64; anything else is read in ``dt``."""
-    return flat.dtype if flat.dtype in _warp.HALF_DTYPES and dt == torch.float32 else dt
-
-
 def _feature_rows(flat: torch.Tensor, dt: torch.dtype) -> torch.Tensor:
-    """``[B, N, S, C]`` -> the kernels' ``[B * N, S, C]`` in the storage dtype (:func:`_feature_storage`), copied
+    """``[B, N, S, C]`` -> the kernels' ``[B * N, S, C]`` in the storage dtype, copied
     where the channels are not contiguous (a transposed ``[B, N, C, S]`` view, say): the kernels read a tap's
     channels together, and one copy costs less than reading each of them from another cache line."""
     B, N, S, C = flat.shape
-    t = flat.to(_feature_storage(flat, dt))
+    # half features stay so (half the bytes, no copy per call; summed in float32), the outputs' dtype rule
+    t = flat.to(result_dtype(flat, dt))
     if t.stride(-1) != 1 and C > 1:
         t = t.contiguous()
     return t.reshape(B * N, S, C)
