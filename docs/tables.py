@@ -167,7 +167,7 @@ def peer_table(data: dict, memory: bool = False) -> str:
 
 
 def _label(path: list) -> str:
-    return ", ".join(str(p) for p in path if p not in ("rows", "impls", "dcn_rows", "amp_rows")) or "-"
+    return ", ".join(str(p) for p in path if p not in ("rows", "impls", "dcn_rows")) or "-"
 
 
 def measurements(data, path=None) -> list:
@@ -190,28 +190,30 @@ def measurements(data, path=None) -> list:
     return found
 
 
-def results_table(data: dict, label: str = "") -> str:
-    """Every measurement of a benchmark's JSON: forward, forward+backward (ms), peak memory (MB) where recorded;
-    ``label`` names the file's top-level measurement (model.py's)."""
+HEAD = ["measurement", "forward ms", "forward+backward ms", "streaming frame ms", "peak MB (fwd+bwd)"]
+
+
+def _cells(name: str, m: dict) -> list:
+    return [name, _ms(m.get("forward_ms")), _ms(m.get("forward_backward_ms")),
+            _ms(m.get("streaming_frame_ms")) if "streaming_frame_ms" in m else "-",
+            _ms(m.get("forward_backward_peak_extra_mb"))]
+
+
+def results_table(data: dict) -> str:
+    """Every measurement of a benchmark's JSON: forward, forward+backward (ms), peak memory (MB) where recorded."""
+    return _table(HEAD, [_cells(name, m) for name, m in measurements(data)])
+
+
+def model_table(data: dict, label: str) -> str:
+    """``benchmarks/model.py``'s JSON: a row per precision (``--amp both``) and DCN implementation (``--dcn both``),
+    named after ``label``; the file's top level repeats its first row and is not shown again."""
+    precisions = data.get("amp_rows") or {"": data.get("dcn_rows") or {"": data}}
     rows = []
-    found = measurements(data)
-    nested = data.get("dcn_rows") or data.get("amp_rows")
-    if nested:
-        found = [(n, m) for n, m in found if m is not data]  # the top level copies its first nested row
-        if data.get("amp_rows") and data.get("dcn_rows"):  # amp_rows hold the DCN rows again
-            found = [(n, m) for n, m in found if not n.startswith(tuple(data["dcn_rows"]))]
-    for name, m in found:
-        if name == "-":
-            name = label or "-"
-        elif label and nested:
-            dcn = set(data.get("dcn_rows") or ()) if data.get("dcn") else set()
-            name = ", ".join([label] + [f"DCN by {p}" if p in dcn else p for p in name.split(", ")])
-        cells = [name, _ms(m.get("forward_ms")), _ms(m.get("forward_backward_ms"))]
-        cells.append(_ms(m.get("streaming_frame_ms")) if "streaming_frame_ms" in m else "-")
-        cells.append(_ms(m.get("forward_backward_peak_extra_mb")))
-        rows.append(cells)
-    return _table(["measurement", "forward ms", "forward+backward ms", "streaming frame ms", "peak MB (fwd+bwd)"],
-                  rows)
+    for precision, impls in precisions.items():
+        for impl, m in impls.items():
+            dcn = f"DCN by {impl}" if impl and data.get("dcn") else ""
+            rows.append(_cells(", ".join(p for p in (label, precision, dcn) if p), m))
+    return _table(HEAD, rows)
 
 
 def deform_conv_table(data: dict) -> str:
@@ -288,8 +290,10 @@ def benchmark_block(name: str, entry: dict) -> str:
         body = accuracy_table(data)
     elif kind == "deform_conv":
         body = deform_conv_table(data)
+    elif kind == "model":
+        body = model_table(data, entry.get("label", "model"))
     else:
-        body = results_table(data, entry.get("label", ""))
+        body = results_table(data)
     return body + "\n\n" + _prose(_source_line(entry, data))
 
 
