@@ -1,5 +1,7 @@
 """Warp kernels for the inverse covariances of Gaussians: ``A = R diag(1/s^2) R^T`` from scales and
-quaternions, and the probabilistic mode's normaliser ``|A|^(1/2)`` with its gradient.
+quaternions (with which Gaussians count, the normaliser and the cube radius in the same pass:
+``gaussian_covariance_kernel``), and the probabilistic mode's normaliser ``|A|^(1/2)`` of a given ``A`` with its
+gradient.
 
 ``A`` is stored as its 6 unique entries ``(xx, xy, xz, yy, yz, zz)``. Every kernel is generic in the float
 type (float32 in production, float64 for gradient checks).
@@ -15,33 +17,26 @@ from .._overloads import SCALARS, register
 from ..constants import MAX_SCALE, QUAT_EPS
 
 
-@wp.kernel
-def inverse_covariance_kernel(
-    scales: wp.array2d(dtype=Any),
-    rotations: wp.array2d(dtype=Any),
-    min_scale: Any,
-    inv_cov: wp.array2d(dtype=Any),
-):
-    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped to
-    [min_scale, MAX_SCALE]."""
-    i = wp.tid()
+@wp.func
+def inverse_covariance_entries(sx: Any, sy: Any, sz: Any, qw: Any, qx: Any, qy: Any, qz: Any, min_scale: Any):
+    """The 6 entries of ``A = R diag(1/s^2) R^T``, R from the normalised quaternion (w, x, y, z), s clamped to
+    [min_scale, MAX_SCALE]; then the clamped scales."""
     one = type(min_scale)(1.0)
     two = type(min_scale)(2.0)
     top = type(min_scale)(MAX_SCALE)
-    sx = wp.min(wp.max(scales[i, 0], min_scale), top)
-    sy = wp.min(wp.max(scales[i, 1], min_scale), top)
-    sz = wp.min(wp.max(scales[i, 2], min_scale), top)
+    sx = wp.min(wp.max(sx, min_scale), top)
+    sy = wp.min(wp.max(sy, min_scale), top)
+    sz = wp.min(wp.max(sz, min_scale), top)
     # a quaternion whose squares would overflow (float32's do from a norm of about 2e19) or underflow is
     # divided by its largest component first; the normalised result is the same, and others are taken as they
     # are (the same rounding as a plain normalisation)
-    big = wp.max(wp.max(wp.abs(rotations[i, 0]), wp.abs(rotations[i, 1])),
-                 wp.max(wp.abs(rotations[i, 2]), wp.abs(rotations[i, 3])))
+    big = wp.max(wp.max(wp.abs(qw), wp.abs(qx)), wp.max(wp.abs(qy), wp.abs(qz)))
     rescale = big > type(min_scale)(1.0e15) or (big < type(min_scale)(1.0e-15) and big > type(min_scale)(0.0))
     unit = wp.where(rescale, big, one)
-    qw = rotations[i, 0] / unit
-    qx = rotations[i, 1] / unit
-    qy = rotations[i, 2] / unit
-    qz = rotations[i, 3] / unit
+    qw = qw / unit
+    qx = qx / unit
+    qy = qy / unit
+    qz = qz / unit
     # sqrt only of a safe value: its adjoint at 0 would be infinite (0 * inf = NaN for a zero quaternion)
     norm2 = qw * qw + qx * qx + qy * qy + qz * qz
     root = wp.sqrt(wp.where(norm2 > type(min_scale)(0.0), norm2, one))
@@ -63,12 +58,85 @@ def inverse_covariance_kernel(
     ix = one / (sx * sx)
     iy = one / (sy * sy)
     iz = one / (sz * sz)
-    inv_cov[i, 0] = r00 * r00 * ix + r01 * r01 * iy + r02 * r02 * iz
-    inv_cov[i, 1] = r00 * r10 * ix + r01 * r11 * iy + r02 * r12 * iz
-    inv_cov[i, 2] = r00 * r20 * ix + r01 * r21 * iy + r02 * r22 * iz
-    inv_cov[i, 3] = r10 * r10 * ix + r11 * r11 * iy + r12 * r12 * iz
-    inv_cov[i, 4] = r10 * r20 * ix + r11 * r21 * iy + r12 * r22 * iz
-    inv_cov[i, 5] = r20 * r20 * ix + r21 * r21 * iy + r22 * r22 * iz
+    return (r00 * r00 * ix + r01 * r01 * iy + r02 * r02 * iz,
+            r00 * r10 * ix + r01 * r11 * iy + r02 * r12 * iz,
+            r00 * r20 * ix + r01 * r21 * iy + r02 * r22 * iz,
+            r10 * r10 * ix + r11 * r11 * iy + r12 * r12 * iz,
+            r10 * r20 * ix + r11 * r21 * iy + r12 * r22 * iz,
+            r20 * r20 * ix + r21 * r21 * iy + r22 * r22 * iz,
+            sx, sy, sz)
+
+
+@wp.kernel
+def inverse_covariance_kernel(
+    scales: wp.array2d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    min_scale: Any,
+    inv_cov: wp.array2d(dtype=Any),
+):
+    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped to
+    [min_scale, MAX_SCALE]."""
+    i = wp.tid()
+    a0, a1, a2, a3, a4, a5, sx, sy, sz = inverse_covariance_entries(
+        scales[i, 0], scales[i, 1], scales[i, 2], rotations[i, 0], rotations[i, 1], rotations[i, 2], rotations[i, 3],
+        min_scale)
+    inv_cov[i, 0] = a0
+    inv_cov[i, 1] = a1
+    inv_cov[i, 2] = a2
+    inv_cov[i, 3] = a3
+    inv_cov[i, 4] = a4
+    inv_cov[i, 5] = a5
+
+
+@wp.kernel
+def gaussian_covariance_kernel(
+    means: wp.array2d(dtype=Any),
+    scales: wp.array2d(dtype=Any),
+    rotations: wp.array2d(dtype=Any),
+    flags: wp.array(dtype=wp.bool),
+    min_scale: Any,
+    inv_cov: wp.array2d(dtype=Any),
+    norm: wp.array(dtype=Any),
+    radius: wp.array2d(dtype=Any),
+    valid: wp.array(dtype=wp.bool),
+):
+    """Gaussian i of ``means [N, 3]``, ``scales [N, 3]``, ``rotations [N, 4]``: whether it counts (``flags[i]``, or
+    with ``flags`` empty every value of its mean, scales and rotation finite, then stored in ``valid``, unless
+    that is empty); its inverse covariance's entries ``inv_cov [N, 6]`` (:func:`inverse_covariance_entries`; a
+    Gaussian that does not count gets that of unit scales and the identity, so that its zero gradients stay
+    finite); and where those arrays are not empty, the probabilistic normaliser ``norm [N] = |Sigma|^-1/2 = 1 /
+    (sx sy sz)`` and the cube support's radius ``radius [N, 3]``, both of the clamped scales. Launched with
+    ``adjoint`` (``flags`` given, ``valid`` empty), it adds the gradients of the scales and rotations, zero for a
+    Gaussian that does not count."""
+    i = wp.tid()
+    ok = True
+    if flags.shape[0] > 0:
+        ok = flags[i]
+    else:
+        ok = (wp.isfinite(means[i, 0]) and wp.isfinite(means[i, 1]) and wp.isfinite(means[i, 2])
+              and wp.isfinite(scales[i, 0]) and wp.isfinite(scales[i, 1]) and wp.isfinite(scales[i, 2])
+              and wp.isfinite(rotations[i, 0]) and wp.isfinite(rotations[i, 1]) and wp.isfinite(rotations[i, 2])
+              and wp.isfinite(rotations[i, 3]))
+    if valid.shape[0] > 0:
+        valid[i] = ok
+    one = type(min_scale)(1.0)
+    zero = type(min_scale)(0.0)
+    a0, a1, a2, a3, a4, a5, sx, sy, sz = inverse_covariance_entries(
+        wp.where(ok, scales[i, 0], one), wp.where(ok, scales[i, 1], one), wp.where(ok, scales[i, 2], one),
+        wp.where(ok, rotations[i, 0], zero), wp.where(ok, rotations[i, 1], zero), wp.where(ok, rotations[i, 2], zero),
+        wp.where(ok, rotations[i, 3], zero), min_scale)  # the zero quaternion counts as the identity
+    inv_cov[i, 0] = a0
+    inv_cov[i, 1] = a1
+    inv_cov[i, 2] = a2
+    inv_cov[i, 3] = a3
+    inv_cov[i, 4] = a4
+    inv_cov[i, 5] = a5
+    if norm.shape[0] > 0:
+        norm[i] = one / (sx * sy * sz)
+    if radius.shape[0] > 0:
+        radius[i, 0] = sx
+        radius[i, 1] = sy
+        radius[i, 2] = sz
 
 
 @wp.func
@@ -125,6 +193,9 @@ def _register_overloads() -> None:
         a2 = wp.array2d(dtype=scalar)
         register(inverse_covariance_kernel, scalar,
                  {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
+        register(gaussian_covariance_kernel, scalar,
+                 {"means": a2, "scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2, "norm": a1,
+                  "radius": a2})
         register(sqrt_det_kernel, scalar, {"inv_cov": a2, "tiny": scalar, "out": a1})
         register(sqrt_det_backward_kernel, scalar, {"inv_cov": a2, "tiny": scalar, "grad": a1, "grad_inv_cov": a2})
 

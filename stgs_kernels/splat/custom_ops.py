@@ -16,7 +16,6 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from ..constants import MAX_SCALE
 from . import (
     backward_kernels,
     covariance_kernels,
@@ -50,18 +49,42 @@ def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale:
     return out
 
 
-def inverse_covariance_backward(grad: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor,
-                                min_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gradients of :func:`inverse_covariance`'s ``scales`` and ``rotations`` from that of its output (the
-    kernel's adjoint, through the quaternion normalisation)."""
+def gaussian_covariance(means: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float,
+                        probabilistic: bool, cube: bool) -> tuple[torch.Tensor, ...]:
+    """``means [N, 3]``, ``scales [N, 3]``, ``rotations [N, 4]`` -> ``valid [N]`` bool (every value of the Gaussian's
+    mean, scales and rotation finite), the inverse covariances' entries ``[N, 6]``, with ``probabilistic`` the
+    normaliser ``|Sigma|^-1/2`` ``[N]`` and with ``cube`` the cube support's radius ``[N, 3]`` (each empty
+    otherwise): one launch of ``covariance_kernels.gaussian_covariance_kernel``, scales clamped to
+    ``[min_scale, MAX_SCALE]``. Its gradient: :func:`gaussian_covariance_backward`."""
+    n = means.shape[0]
+    valid = _empty_index(means, torch.bool, n)
+    inv_cov = _empty(scales, n, 6)
+    norm = _empty(scales, n if probabilistic else 0)
+    radius = _empty(scales, n if cube else 0, 3)
+    if n > 0:
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.gaussian_covariance_kernel, scales.dtype), n,
+                     [means, scales, rotations, valid[:0], _scalar(scales.dtype, min_scale), inv_cov, norm, radius,
+                      valid], like=scales)
+    return valid, inv_cov, norm, radius
+
+
+def gaussian_covariance_backward(grad_inv_cov: torch.Tensor, grad_norm: torch.Tensor, means: torch.Tensor,
+                                 scales: torch.Tensor, rotations: torch.Tensor, valid: torch.Tensor,
+                                 min_scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradients of the scales and rotations (``[N, 3]``, ``[N, 4]``) from those of :func:`gaussian_covariance`'s
+    inverse covariances ``[N, 6]`` and normalisers ``[N]`` (empty: none), through the clamp and the quaternion
+    normalisation; zero for a Gaussian whose ``valid`` (the one the splat used) is False. The kernel's adjoint."""
+    n = scales.shape[0]
     grad_scales = torch.zeros_like(scales)
     grad_rotations = torch.zeros_like(rotations)
-    n = scales.shape[0]
     if n > 0:
-        ms = _scalar(scales.dtype, min_scale)
-        _warp.launch(_warp.concrete_kernel(covariance_kernels.inverse_covariance_kernel, scales.dtype), n,
-                     [scales, rotations, ms, scales.new_empty(n, 6)], like=scales, adjoint=True,
-                     adj_inputs=[grad_scales, grad_rotations, _scalar(scales.dtype, 0.0), _dense(grad)])
+        dt = scales.dtype
+        norm = _empty(scales, grad_norm.shape[0])
+        _warp.launch(_warp.concrete_kernel(covariance_kernels.gaussian_covariance_kernel, dt), n,
+                     [means, scales, rotations, valid, _scalar(dt, min_scale), _empty(scales, n, 6), norm,
+                      _empty(scales, 0, 3), valid[:0]], like=scales, adjoint=True,
+                     adj_inputs=[None, grad_scales, grad_rotations, None, _scalar(dt, 0.0), _dense(grad_inv_cov),
+                                 _dense(grad_norm), None, None])
     return grad_scales, grad_rotations
 
 
@@ -518,7 +541,7 @@ def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros
 
 SPLAT_OUTPUTS = 9  # outputs of stgs::splat_grid: the three results, then six that its backward reads
 SplatOutputs = tuple[(torch.Tensor,) * SPLAT_OUTPUTS]
-GaussianSplatOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 1)]  # stgs::splat_gaussians_grid's
+GaussianSplatOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 2)]  # stgs::splat_gaussians_grid's
 
 
 @registered_op("stgs::splat_grid")
@@ -757,16 +780,6 @@ _voxel_rows.register_autograd(_voxel_rows_grad, setup_context=_voxel_rows_setup)
 CUBE_SUPPORT = 1  # the cube support's number in the ops' ``support`` argument (its index in ``op.SUPPORTS``)
 
 
-def _covariance_inputs(valid: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float):
-    """The scales and rotations ``[N, 3]``, ``[N, 4]`` the covariance kernels read: those of a dropped Gaussian
-    (``valid [N]`` False) replaced by 1 and the identity, so that its (zero) gradients stay finite; and the scales
-    clamped to ``[min_scale, MAX_SCALE]``, as the inverse covariance kernel clamps them."""
-    keep = valid[:, None]
-    s = torch.where(keep, scales.reshape(-1, 3), 1.0)
-    r = torch.where(keep, rotations.reshape(-1, 4), 0.0)  # the zero quaternion counts as the identity
-    return s, r, s.clamp(min_scale, MAX_SCALE)
-
-
 @registered_op("stgs::splat_gaussians_grid")
 def _splat_gaussians_grid(
     means: torch.Tensor,
@@ -791,19 +804,17 @@ def _splat_gaussians_grid(
     4]``: a Gaussian with a non-finite mean, scale or rotation is dropped, the inverse covariance is made from
     the scales clamped to ``[min_scale, MAX_SCALE]`` (``covariance_kernels``), the cube support's radius is those
     scales and the probabilistic normaliser ``|Sigma|^-1/2`` their product's inverse, exactly. Returns
-    :func:`_splat_grid`'s outputs, then the inverse covariances ``[B K, 6]`` (which the backward reads).
+    :func:`_splat_grid`'s outputs, then the inverse covariances ``[B K, 6]`` and the normalisers ``[B K]``
+    (probabilistic; else empty), which the backward reads.
     Differentiable with respect to means, scales, rotations, opacities and features."""
     n = means.shape[0] * means.shape[1]
-    valid = finite_rows([means.reshape(n, 3), scales.reshape(n, 3), rotations.reshape(n, 4)])
-    s, r, clamped = _covariance_inputs(valid, scales, rotations, min_scale)
-    inv_cov = inverse_covariance(s, r, min_scale)
-    none = means.new_empty(0)
-    radius = clamped if support == CUBE_SUPPORT else none.view(0, 1)  # the support kernel takes the largest
-    norm = 1.0 / clamped.prod(-1) if probabilistic else none
+    valid, inv_cov, norm, radius = gaussian_covariance(means.reshape(n, 3), scales.reshape(n, 3),
+                                                       rotations.reshape(n, 4), min_scale, probabilistic,
+                                                       support == CUBE_SUPPORT)
     outputs = _splat_rows(means, inv_cov, opacities, features, norm, radius, valid, [], fallback, probabilistic,
                           opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape,
                           SplatPlan.from_args(plan), eps)
-    return (*outputs, inv_cov)
+    return (*outputs, inv_cov, norm)
 
 
 @_splat_gaussians_grid.register_fake
@@ -811,7 +822,8 @@ def _(means, scales, rotations, opacities, features, fallback, min_scale, probab
       support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps):
     outputs = _splat_grid_fake(means, means, opacities, features, means, means, means, [], fallback, probabilistic,
                                opacity_in_geometry, support, sigma, min_cube_voxels, origin, voxel, shape, plan, eps)
-    return (*outputs, means.new_empty(means.shape[0] * means.shape[1], 6))
+    n = means.shape[0] * means.shape[1]
+    return (*outputs, means.new_empty(n, 6), means.new_empty(n if probabilistic else 0))
 
 
 @registered_op("stgs::splat_gaussians_grid_backward")
@@ -836,24 +848,15 @@ def _splat_gaussians_grid_backward(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_splat_gaussians_grid`'s means, scales, rotations, opacities and features from those of
     its three results (an empty gradient: none), given its inputs and ``saved``: its outputs from the sums on
-    (the inverse covariances last)."""
-    *splat_saved, inv_cov = saved
+    (the inverse covariances and the normalisers last)."""
+    *splat_saved, inv_cov, norm = saved
     valid = splat_saved[4]
     n = means.shape[0] * means.shape[1]
-    s, r, clamped = _covariance_inputs(valid, scales, rotations, min_scale)
-    norm = 1.0 / clamped.prod(-1) if probabilistic else means.new_empty(0)
     geometry, go, gf, gn = _splat_rows_backward(grad_out, grad_occupancy, grad_sums, means, inv_cov, opacities,
                                                 features, norm, splat_saved, probabilistic, opacity_in_geometry,
                                                 origin, voxel, shape, SplatPlan.from_args(plan), eps)
-    gs, gr = inverse_covariance_backward(geometry[3 * n:].view(n, 6), s, r, min_scale)
-    if probabilistic:
-        # norm = 1 / prod(clamped): d norm / d s_j = -norm / clamped_j inside the clamp's range (torch's clamp
-        # passes the gradient at its bounds too), 0 outside
-        inside = (s >= min_scale) & (s <= MAX_SCALE)
-        gs = gs - torch.where(inside, gn.reshape(n, 1) * norm.reshape(n, 1) / clamped, 0.0)
-    keep = valid[:, None]  # a dropped Gaussian's scales and rotations were replaced: no gradient reaches them
-    gs = torch.where(keep, gs, 0.0)
-    gr = torch.where(keep, gr, 0.0)
+    gs, gr = gaussian_covariance_backward(geometry[3 * n:].view(n, 6), gn.reshape(-1), means.reshape(n, 3),
+                                          scales.reshape(n, 3), rotations.reshape(n, 4), valid, min_scale)
     return geometry[:3 * n].view(means.shape), gs.view(scales.shape), gr.view(rotations.shape), go, gf
 
 
