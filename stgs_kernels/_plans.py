@@ -16,8 +16,12 @@ from ._checks import bounded_cache
 
 
 def plan_args(plan) -> tuple:
-    """A plan's fields as the registered ops take them: ints, in order."""
-    return tuple(int(getattr(plan, f.name)) for f in dataclasses.fields(plan))
+    """A plan's fields as the registered ops take them: ints, in order (made once per plan object: plans are
+    frozen, so the tuple is kept beside the fields, outside the dataclass's own ones)."""
+    args = plan.__dict__.get("_args")
+    if args is None:
+        args = plan.__dict__["_args"] = tuple(int(getattr(plan, f.name)) for f in dataclasses.fields(plan))
+    return args
 
 
 class Plans:

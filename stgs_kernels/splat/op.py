@@ -97,7 +97,7 @@ def _check_output_fits(B: int, C: int, grid: GridSpec, mode: str, dtype: torch.d
     if torch.compiler.is_compiling():  # (an eager call of the same shapes has been checked)
         return
     per_voxel = C if mode == "additive" else 2 * C + 4
-    need = B * grid.num_voxels * per_voxel * torch.empty(0, dtype=dtype).element_size()
+    need = B * grid.num_voxels * per_voxel * dtype.itemsize
     have = _device_bytes(device)
     if have and need > have:
         raise ValueError(f"the output grid needs {need / 2 ** 30:.1f} GiB ({B} x {grid.num_voxels:,} voxels x "
