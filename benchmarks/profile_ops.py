@@ -1,10 +1,11 @@
 """Where the time of one op call goes: GPU kernel time (torch.profiler) against host and wall time.
 
     python benchmarks/profile_ops.py splat [--workload a] [--mode additive] [--support ellipsoid]
+    python benchmarks/profile_ops.py compat [--row splat_a]  # the GaussianFormer drop-in, as peers.py runs it
     python benchmarks/profile_ops.py sampling
     python benchmarks/profile_ops.py sparse_conv      # the convolution, rulebook built once
     python benchmarks/profile_ops.py rulebook         # the rulebook build itself
-    ... [--device cuda|cpu] [--calls 50] [--out DIR]   (DIR: chrome traces)
+    ... [--device cuda|cpu] [--calls 50] [--backward-on-caller] [--out DIR]   (DIR: chrome traces)
 
 Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py). For the forward
 and the forward+backward it prints, per call:
@@ -12,7 +13,9 @@ and the forward+backward it prints, per call:
   host    ms to issue a call when calls are queued back to back (no synchronisation in between);
   kernels ms of GPU kernel time (device-side profiler events only: Warp's kernels and torch's);
 then the profiler's table. host ~ wall with kernels << wall means the call is host-bound. On the CPU only
-wall and host are printed (the kernels run on the calling thread).
+wall and host are printed (the kernels run on the calling thread). In autograd's default mode a CUDA backward runs
+on autograd's device thread; ``--backward-on-caller`` runs it on the calling thread instead
+(``torch.autograd.set_multithreading_enabled(False)``).
 """
 
 from __future__ import annotations
@@ -42,6 +45,28 @@ def splat_case(args, device):
 
     return (f"splat, workload {args.workload}, {args.mode}, {args.support} support, {args.algorithm or 'auto'} "
             "forward", call, list(ins))
+
+
+def compat_case(args, device):
+    from splat import PC_RANGE
+
+    from stgs_kernels import GridSpec
+    from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
+
+    from peers import ROWS, splat_inputs
+
+    w = ROWS[args.row][1]
+    grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
+    pts, (means, opac, sem, inv_cov), scales = splat_inputs(w["K"], w["scale"], grid, device)
+    prob = w["mode"] == "probabilistic"
+    agg = (ProbLocalAggregator if prob else LocalAggregator)(w["sigma"], *grid.shape, list(grid.origin),
+                                                             grid.voxel_size).to(device)
+
+    def call():
+        out = agg(pts, means, opac, sem, scales, inv_cov)
+        return out[0] if prob else out
+
+    return f"compat {'Prob' if prob else ''}LocalAggregator, peers.py row {args.row}", call, [means, opac, sem, inv_cov]
 
 
 def sampling_case(args, device):
@@ -75,7 +100,8 @@ def rulebook_case(args, device):
     return "rulebook build (gaussian_neighbours), K = 25600, kernel 5", lambda: gaussian_neighbours(m, 0.5, PC, 5), []
 
 
-CASES = {"splat": splat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case, "rulebook": rulebook_case}
+CASES = {"splat": splat_case, "compat": compat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case,
+         "rulebook": rulebook_case}
 
 
 def main():
@@ -88,11 +114,18 @@ def main():
     p.add_argument("--algorithm", default=None,
                    help="splat: auto, scatter or gather; sparse_conv: implicit, per_offset or gemm "
                    "(default: the device's)")
+    p.add_argument("--row", default="splat_a", help="compat only: splat_a, splat_b, prob_a or prob_c")
     p.add_argument("--calls", type=int, default=50)
+    p.add_argument("--backward-on-caller", action="store_true",
+                   help="every backward on the calling thread (autograd's multithreading off)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
+    if args.backward_on_caller:
+        torch.autograd.set_multithreading_enabled(False)
     title, call, inputs = CASES[args.op](args, device)
+    if args.backward_on_caller:
+        title += ", backward on the calling thread"
     grad = None
 
     def fwd():

@@ -229,35 +229,61 @@ def test_adapters_take_inputs_in_any_memory_layout(device, prob, layout):
         torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
 
 
+@pytest.mark.parametrize("mode", ["additive", "probabilistic"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_voxel_rows_against_torch(device, dtype):
-    """``stgs::voxel_rows`` (the grid read at the query points) against a torch gather: points anywhere (outside
-    the grid, NaN, off the centres, several in one voxel), B = 2, every output element written (poisoned), its
-    gradient against torch's; float64 gradcheck."""
+def test_splat_read_at_query_points_against_torch(monkeypatch, device, dtype, mode):
+    """``splat_cov_rows(..., query=pts)`` (the splat read at the points in its op, ``stgs::splat_grid_query``) against
+    the grid rows of the same splat gathered by torch: points anywhere (outside the grid, NaN, off the centres,
+    several in one voxel), B = 2, every output element written (poisoned), the gradients of means, inverse
+    covariances, opacities and features against those through torch's gather; float64 gradcheck."""
     from stgs_kernels.splat import custom_ops as ops
+    from stgs_kernels.splat.op import splat_cov_rows
 
+    # every uninitialised output of the ops filled with NaN (floats) or -7 (indices)
+    monkeypatch.setattr(ops, "_empty", lambda like, *shape: like.new_full(shape, float("nan")))
+    monkeypatch.setattr(ops, "_empty_index", lambda like, dtype, *shape: torch.full(shape, -7, dtype=dtype,
+                                                                                    device=like.device))
     gen = torch.Generator().manual_seed(8)
-    B, C, N = 2, 5, 70
-    X, Y, Z = GRID.shape
-    rows = torch.randn(B, X * Y * Z, C, generator=gen, dtype=dtype).to(device).requires_grad_()
+    B, C, N, K = 2, 5, 70, 30
+    m, s, r, a, f = [t.detach().to(dtype) for t in random_gaussians(B, K, C, GRID, device, scale=(0.2, 0.6))]
+    inv = ref.inverse_covariance(s, r)
     lo, hi = torch.tensor(GRID.origin), torch.tensor(GRID.origin) + torch.tensor(GRID.shape) * GRID.voxel_size
     pts = (torch.rand(B, N, 3, generator=gen, dtype=dtype) * (hi - lo + 2) + lo - 1).to(device)
     pts[0, 0] = float("nan")
     pts[1, 1:4] = pts[1, 4]  # one voxel, four points
-    got = ops._voxel_rows(rows, pts, list(GRID.origin), GRID.voxel_size, list(GRID.shape))
+    X, Y, Z = GRID.shape
     cell = ((pts - lo.to(pts)) / GRID.voxel_size).floor()
     inside = ((cell >= 0) & (cell < torch.tensor(GRID.shape).to(pts))).all(-1)
     assert 0 < int(inside.sum()) < B * N
     linear = torch.where(inside[..., None], cell, 0.0).long()
     linear = (linear[..., 0] * Y + linear[..., 1]) * Z + linear[..., 2]
-    want = rows.gather(1, linear[..., None].expand(-1, -1, C)) * inside[..., None]
-    torch.testing.assert_close(got, want, rtol=0, atol=0)
-    g = torch.randn(B, N, C, generator=gen, dtype=dtype).to(device)
-    (grad,) = torch.autograd.grad(got, rows, g)
-    (grad_want,) = torch.autograd.grad(want, rows, g)
-    torch.testing.assert_close(grad, grad_want, rtol=1e-6, atol=1e-6)
+
+    def at_points(rows):
+        if rows.dim() == 2:
+            return rows.gather(1, linear) * inside
+        return rows.gather(1, linear[..., None].expand(-1, -1, rows.shape[-1])) * inside[..., None]
+
+    inputs = [t.clone().requires_grad_() for t in (m, inv, a, f)]
+    options = dict(mode=mode, support="cube", sigma=3.0, max_scales=s)
+    got = splat_cov_rows(*inputs[:4], GRID, **options, query=pts)
+    rows = splat_cov_rows(*inputs[:4], GRID, **options)
+    want = at_points(rows) if mode == "additive" else (at_points(rows[0]), at_points(rows[1]),
+                                                        at_points(rows[2][..., C + 1]))
+    got, want = (got,) if mode == "additive" else got, (want,) if mode == "additive" else want
+    for x, w in zip(got, want):
+        assert torch.isfinite(x).all()
+        torch.testing.assert_close(x, w, rtol=0, atol=0)
+    weights = [torch.randn(w.shape, generator=gen, dtype=dtype).to(device) for w in want]
+    grads = torch.autograd.grad(sum((x * g).sum() for x, g in zip(got, weights)), inputs)
+    grads_want = torch.autograd.grad(sum((w * g).sum() for w, g in zip(want, weights)), inputs)
+    for x, w in zip(grads, grads_want):
+        torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
     if dtype == torch.float64:
-        small = rows[:, :40].detach().clone().requires_grad_()
-        grid = GridSpec(origin=GRID.origin, voxel_size=GRID.voxel_size, shape=(1, 5, 8))
-        assert torch.autograd.gradcheck(
-            lambda r: ops._voxel_rows(r, pts, list(grid.origin), grid.voxel_size, list(grid.shape)), (small,))
+        few = [t[:1, :3].detach().clone().requires_grad_() for t in (m, inv, a, f)]
+        centres = GRID.centers(device).reshape(1, -1, 3).to(dtype)
+        near = centres[:, ((centres[0, :, None] - m[0, :3]).norm(dim=-1).min(-1).values < 1.0)]  # points they reach
+
+        def fn(*args):
+            return splat_cov_rows(*args, GRID, mode=mode, support="ellipsoid", sigma=3.0, query=near)
+
+        assert torch.autograd.gradcheck(fn, tuple(few), eps=1e-6, atol=1e-6, rtol=1e-4)

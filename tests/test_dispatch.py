@@ -52,9 +52,8 @@ def test_eager_calls_and_their_backward_go_through_the_dispatcher(device):
         loss = loss + agg(grid.centers(device).reshape(1, -1, 3), m, o, f, s.detach(), cov).square().sum()
         loss = loss + submanifold_conv3d(f, nb, w).square().sum()
         loss.backward()
-    want = {"stgs.splat_gaussians_grid", "stgs.splat_gaussians_grid_backward", "stgs.splat_grid",
-            "stgs.splat_grid_backward", "stgs.voxel_rows", "stgs.voxel_rows_backward", "stgs.submanifold_conv",
-            "stgs.submanifold_conv_backward"}
+    want = {"stgs.splat_gaussians_grid", "stgs.splat_gaussians_grid_backward", "stgs.splat_grid_query",
+            "stgs.splat_grid_query_backward", "stgs.submanifold_conv", "stgs.submanifold_conv_backward"}
     assert want <= {name.rsplit(".", 1)[0] for name in seen.ops}
     assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in (m, s, r, o, f, cov, w))
 

@@ -27,7 +27,8 @@ from stgs_kernels.testing import surround_lidar2img
 # module -> the names under which it holds its custom ops
 OPS = {
     splat_ops: ["_splat_gaussians_grid", "_splat_gaussians_grid_backward", "_sqrt_det", "_sqrt_det_backward",
-                "_finite_rows", "_splat_grid", "_splat_grid_backward", "_voxel_rows", "_voxel_rows_backward"],
+                "_splat_grid_query", "_splat_grid_query_backward",
+                "_finite_rows", "_splat_grid", "_splat_grid_backward"],
     sampling_ops: ["_sample_forward", "_sample_backward", "_project", "_project_backward", "_query_keys"],
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
@@ -55,6 +56,11 @@ def _splat_calls(device):
 
     agg = LocalAggregator(3.0, *grid.shape, list(grid.origin), grid.voxel_size)
     agg(grid.centers(device).reshape(1, -1, 3)[:, ::7], m, o, f, s.detach(), inv).sum().backward()
+    from stgs_kernels.compat.gaussianformer import ProbLocalAggregator
+
+    prob = ProbLocalAggregator(3.0, *grid.shape, list(grid.origin), grid.voxel_size)
+    sem, occ, density = prob(grid.centers(device).reshape(1, -1, 3)[:, ::5], m, o, f, s.detach(), inv)
+    (sem.sum() + occ.sum() + density.sum()).backward()
 
 
 def _sampling_calls(device):

@@ -29,7 +29,6 @@ import torch.nn as nn
 
 from .._checks import as_dtype, bounded_cache, result_dtype
 from ..grid import GridSpec
-from ..splat import custom_ops as ops
 from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
 
 
@@ -73,7 +72,7 @@ class _Aggregator(nn.Module):
         """The query points checked on every call (nothing is kept between calls): they must not need a gradient,
         and on the CPU they must be voxel centres of the grid (``ValueError`` otherwise). On CUDA, where reading
         that back would wait for the GPU, a point outside the grid reads 0 and one off the centres reads the voxel
-        holding it (:meth:`_gather`)."""
+        holding it (the splat is read at the points inside its op)."""
         if pts.requires_grad:
             raise ValueError("pts must not require grad (the voxel centres are fixed)")
         if pts.device.type != "cpu":
@@ -113,16 +112,6 @@ class _Aggregator(nn.Module):
         inv6 = _upper_triangle(cov3D)
         return pts, means3D, opacities, semantics, scales.detach(), inv6  # the splat takes the largest scale
 
-    def _gather(self, rows: torch.Tensor, pts: torch.Tensor) -> torch.Tensor:
-        """The splatted rows ``[B, X*Y*Z, C]`` (or ``[B, X*Y*Z]``, the voxels in the grid's order, as
-        ``splat_cov_rows`` returns them) at the voxels holding the query points ``pts [B, N, 3]`` -> ``[B, N, C]``
-        (or ``[B, N]``), 0 at points outside the grid: one op (``stgs::voxel_rows``) each way."""
-        g = self.grid
-        flat = rows.dim() == 2
-        out = ops._voxel_rows(rows[..., None] if flat else rows, as_dtype(pts.detach(), rows.dtype).contiguous(),
-                              list(g.origin), g.voxel_size, list(g.shape))
-        return out[..., 0] if flat else out
-
 
 class LocalAggregator(_Aggregator):
     """GaussianFormer's additive ``LocalAggregator(scale_multiplier, H, W, D, pc_min, grid_size)``.
@@ -143,8 +132,9 @@ class LocalAggregator(_Aggregator):
             pts, means3D, opacities, semantics, scales, cov3D)
         self._check_points(pts)
         rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
-                              sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min)
-        out = as_dtype(self._gather(rows, pts), result_dtype(semantics, rows.dtype))
+                              sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
+                              query=pts)
+        out = as_dtype(rows, result_dtype(semantics, rows.dtype))
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
 
@@ -171,11 +161,10 @@ class ProbLocalAggregator(_Aggregator):
         # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
         fallback = _fallback_row(C, means3D.dtype if means3D.dtype == torch.float64 else torch.float32,
                                  means3D.device)
-        occ, sem, sums = splat_cov_rows(
+        occ, sem, density = splat_cov_rows(
             means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
             sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
-            fallback_semantics=fallback)
-        density = sums[..., C + 1]  # sum g
+            fallback_semantics=fallback, query=pts)
         half = result_dtype(semantics, sem.dtype)
-        out = tuple(as_dtype(self._gather(t, pts), half) for t in (sem, occ, density))
+        out = tuple(as_dtype(t, half) for t in (sem, occ, density))
         return tuple(o.squeeze(0) for o in out) if single else out

@@ -1,10 +1,12 @@
-"""The registered torch custom ops of splatting (``stgs::inverse_covariance``, ``stgs::sqrt_det``,
-``stgs::finite_rows``, ``stgs::splat_grid`` and their backward ops) with their fake tensors and autograd: each only
-sizes its outputs and launches the Warp kernels of the ``*_kernels.py`` modules beside it (covariance, weights,
-support boxes, scatter, gather, finish). ``stgs::splat_grid`` is the whole splat, its steps (the functions
-``_gaussian_weights``, ``_splat_support``, ``_splat_forward``, ``_probabilistic_finish`` and their backward
-functions) in one op each way: a call costs one autograd node and one dispatch, however many kernels it launches.
-Inputs arrive checked and in the compute dtype from the public functions (``op.py``).
+"""The registered torch custom ops of splatting (``stgs::splat_gaussians_grid``, ``stgs::splat_grid``,
+``stgs::splat_grid_query``, ``stgs::sqrt_det``, ``stgs::finite_rows`` and their backward ops) with their fake tensors
+and autograd: each only sizes its outputs and launches the Warp kernels of the ``*_kernels.py`` modules beside it
+(covariance, weights, support boxes, scatter, gather, finish, query). ``stgs::splat_grid`` is the whole splat, its
+steps (the functions ``_gaussian_weights``, ``_splat_support``, ``_splat_forward``, ``_probabilistic_finish`` and
+their backward functions) in one op each way: a call costs one autograd node and one dispatch, however many kernels
+it launches; ``stgs::splat_gaussians_grid`` adds the covariances from scales and rotations, ``stgs::splat_grid_query``
+the read of the results at query points. Inputs arrive checked and in the compute dtype from the public functions
+(``op.py``).
 """
 
 from __future__ import annotations
@@ -95,6 +97,11 @@ def gaussian_covariance_backward(grad_inv_cov: torch.Tensor, grad_norm: torch.Te
 @registered_op("stgs::sqrt_det")
 def _sqrt_det(inv_cov: torch.Tensor) -> torch.Tensor:
     """``[N, 6]`` entries -> ``[N]`` ``sqrt(max(det A, tiny))``, tiny the dtype's smallest normal number."""
+    return _sqrt_det_rows(inv_cov)
+
+
+def _sqrt_det_rows(inv_cov: torch.Tensor) -> torch.Tensor:
+    """:func:`_sqrt_det`'s result, inside an op."""
     n = inv_cov.shape[0]
     out = _empty(inv_cov, n)
     if n > 0:
@@ -111,6 +118,12 @@ def _(inv_cov):
 
 @registered_op("stgs::sqrt_det_backward")
 def _sqrt_det_backward(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tensor:
+    """The gradient ``[N, 6]`` of :func:`_sqrt_det`'s entries from that of its output ``[N]``."""
+    return _sqrt_det_backward_rows(grad, inv_cov)
+
+
+def _sqrt_det_backward_rows(grad: torch.Tensor, inv_cov: torch.Tensor) -> torch.Tensor:
+    """:func:`_sqrt_det_backward`'s result, inside an op."""
     n = inv_cov.shape[0]
     out = _empty(inv_cov, *inv_cov.shape)
     if n > 0:
@@ -541,6 +554,7 @@ def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros
 
 SPLAT_OUTPUTS = 9  # outputs of stgs::splat_grid: the three results, then six that its backward reads
 SplatOutputs = tuple[(torch.Tensor,) * SPLAT_OUTPUTS]
+QueryOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 2)]  # stgs::splat_grid_query's
 GaussianSplatOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 2)]  # stgs::splat_gaussians_grid's
 
 
@@ -722,56 +736,72 @@ _splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)
 # the grid read at query points (the compat aggregators')
 
 
-@registered_op("stgs::voxel_rows")
-def _voxel_rows(rows: torch.Tensor, pts: torch.Tensor, origin: Sequence[float], voxel: float,
-                shape: Sequence[int]) -> torch.Tensor:
-    """``rows [B, V, C]`` (the grid's voxels in its order, V = X Y Z), ``pts [B, N, 3]`` (of ``rows``' dtype) ->
-    ``[B, N, C]``: each point's row is that of the voxel holding it (``floor((p - origin) / voxel)``), zeros for a
-    point outside the grid or not finite. Differentiable with respect to ``rows``."""
-    B, V, C = rows.shape
-    N = pts.shape[1]
-    out = _empty(rows, B * N, C)
-    if B * N > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), B * N,
-                     [rows.reshape(B * V, C), pts.reshape(B * N, 3), V, N, _grid_arg(origin, voxel, shape, rows.dtype),
-                      out], like=rows)
-    return out.view(B, N, C)
+def _query(rows: torch.Tensor, pts: torch.Tensor, voxels: int, grid) -> torch.Tensor:
+    """``rows [B V, C]`` (any strides) read at the voxels of ``pts [B N, 3]`` -> ``[B N, C]`` (zeros outside the
+    grid), inside an op."""
+    out = _empty(rows, pts.shape[0], rows.shape[1])
+    if pts.shape[0] > 0:
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), pts.shape[0],
+                     [rows, pts, voxels, pts.shape[0] // max(rows.shape[0] // voxels, 1), grid, out], like=rows)
+    return out
 
 
-@_voxel_rows.register_fake
-def _(rows, pts, origin, voxel, shape):
-    return rows.new_empty(rows.shape[0], pts.shape[1], rows.shape[2])
+def _query_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, grid, grad_rows: torch.Tensor) -> None:
+    """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output) into ``grad_rows [B V, C]`` (any strides)."""
+    if pts.shape[0] > 0:
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), pts.shape[0],
+                     [_dense(grad), pts, voxels, pts.shape[0] // max(grad_rows.shape[0] // voxels, 1), grid,
+                      grad_rows], like=grad)
 
 
-@registered_op("stgs::voxel_rows_backward")
-def _voxel_rows_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, origin: Sequence[float], voxel: float,
-                         shape: Sequence[int]) -> torch.Tensor:
-    B, N, C = grad.shape
-    grad_rows = grad.new_zeros(B * voxels, C)
-    if B * N > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), B * N,
-                     [_dense(grad).reshape(B * N, C), pts.reshape(B * N, 3), voxels, N,
-                      _grid_arg(origin, voxel, shape, grad.dtype), grad_rows], like=grad)
-    return grad_rows.view(B, voxels, C)
+# ----------------------------------------------------------------------------------------------------
+# the splat read at query points, one op each way (the compat aggregators')
 
 
-@_voxel_rows_backward.register_fake
-def _(grad, pts, voxels, origin, voxel, shape):
-    return grad.new_empty(grad.shape[0], voxels, grad.shape[2])
-
-
-def _voxel_rows_setup(ctx, inputs, output):
-    rows, pts, origin, voxel, shape = inputs
-    ctx.save_for_backward(pts)
-    ctx.args = (rows.shape[1], origin, voxel, shape)
-
-
-def _voxel_rows_grad(ctx, grad):
-    (pts,) = ctx.saved_tensors
-    return _voxel_rows_backward(grad, pts, *ctx.args), None, None, None, None  # pts and the grid
-
-
-_voxel_rows.register_autograd(_voxel_rows_grad, setup_context=_voxel_rows_setup)
+@registered_op("stgs::splat_grid_query")
+def _splat_grid_query(
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    cube_radius: torch.Tensor,
+    more: list[torch.Tensor],
+    fallback: torch.Tensor,
+    pts: torch.Tensor,
+    probabilistic: bool,
+    support: int,
+    sigma: float,
+    min_cube_voxels: int,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    plan: Sequence[int],
+    eps: float,
+) -> QueryOutputs:
+    """:func:`_splat_grid` (no flags, the opacity left out of the geometry term; in the probabilistic mode the
+    normaliser ``|A|^1/2`` computed from ``inv_cov [B K, 6]`` inside) read at the voxels holding the query points
+    ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid. Returns ``SPLAT_OUTPUTS``
+    + 2 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
+    ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``); then what the backward reads: the sums ``[B, V, C +
+    2]`` (probabilistic; else empty), the log-transmittance, the weights, geometry opacities, validity flags,
+    boxes, the chunk prefix sum and the normaliser (probabilistic; else empty). One op for what would otherwise
+    be the splat, the normaliser and a read of each result. Differentiable with respect to means, inverse
+    covariances, opacities and features."""
+    B, K, C = features.shape
+    n, v = B * K, shape[0] * shape[1] * shape[2]
+    a = inv_cov.reshape(n, 6).contiguous()
+    norm = _sqrt_det_rows(a) if probabilistic else a.new_empty(0)
+    out, occupancy, sums, log_t, *saved = _splat_rows(
+        means, a, opacities, features, norm, cube_radius, means.new_empty(0, dtype=torch.bool), more, fallback,
+        probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, SplatPlan.from_args(plan), eps)
+    grid = _grid_arg(origin, voxel, shape, features.dtype)
+    q = pts.reshape(-1, 3)
+    rows = _query(out.reshape(B * v, C), q, v, grid).view(B, -1, C)
+    if not probabilistic:  # (occupancy, sums and log_t are empty, each a tensor of its own)
+        return (rows, occupancy, means.new_empty(0), sums, log_t, *saved, norm)
+    occ = _query(occupancy.reshape(B * v, 1), q, v, grid).view(B, -1)
+    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], q, v, grid).view(B, -1)
+    return (rows, occ, density, sums, log_t, *saved, norm)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -888,3 +918,102 @@ def _splat_gaussians_grad(ctx, grad_out, grad_occupancy, grad_sums, *_saved_grad
 
 
 _splat_gaussians_grid.register_autograd(_splat_gaussians_grad, setup_context=_splat_gaussians_setup)
+
+
+@_splat_grid_query.register_fake
+def _(means, inv_cov, opacities, features, cube_radius, more, fallback, pts, probabilistic, support, sigma,
+      min_cube_voxels, origin, voxel, shape, plan, eps):
+    B, K, C = features.shape
+    N = pts.shape[1]
+    new = features.new_empty
+    grid_outputs = _splat_grid_fake(means, inv_cov, opacities, features, means, cube_radius, means, more, fallback,
+                                    probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, plan,
+                                    eps)
+    heads = (new(B, N, C), new(B, N), new(B, N)) if probabilistic else (new(B, N, C), new(0), new(0))
+    return (*heads, *grid_outputs[2:], new(B * K if probabilistic else 0))
+
+
+@registered_op("stgs::splat_grid_query_backward")
+def _splat_grid_query_backward(
+    grad_rows: torch.Tensor,
+    grad_occupancy: torch.Tensor,
+    grad_density: torch.Tensor,
+    means: torch.Tensor,
+    inv_cov: torch.Tensor,
+    opacities: torch.Tensor,
+    features: torch.Tensor,
+    pts: torch.Tensor,
+    saved: list[torch.Tensor],
+    probabilistic: bool,
+    origin: Sequence[float],
+    voxel: float,
+    shape: Sequence[int],
+    plan: Sequence[int],
+    eps: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gradients of :func:`_splat_grid_query`'s differentiable inputs from those of its three results at the points
+    (an empty gradient: none), given its inputs and ``saved``, its outputs from the sums on: ``geometry [9 B K]``
+    (the means' gradient, the first ``3 B K``, then the inverse covariances'), the opacities' and the features'."""
+    sums, log_t, weights, geo, valid, box, chunk_end, norm = saved
+    B, K, C = features.shape
+    n, v = B * K, shape[0] * shape[1] * shape[2]
+    grid = _grid_arg(origin, voxel, shape, features.dtype)
+    q = pts.reshape(-1, 3)
+    a = inv_cov.reshape(n, 6)
+    none = means.new_empty(0)
+
+    def to_grid(grad, width, rows=None):
+        # a result's gradient at the points added into its grid rows (zeros elsewhere); empty for none
+        if not grad.numel():
+            return none
+        rows = means.new_zeros(B * v, width) if rows is None else rows
+        _query_backward(grad.reshape(-1, width), q, v, grid, rows)
+        return rows
+
+    grad_out = to_grid(grad_rows, C)
+    grad_occ = to_grid(grad_occupancy, 1)
+    grad_sums = none
+    if grad_density.numel():
+        grad_sums = means.new_zeros(B * v, C + 2)
+        to_grid(grad_density, 1, grad_sums[:, C + 1:])
+    if not probabilistic and grad_out.numel():
+        grad_out = grad_out.view(B, v, C)
+    geometry, go, gf, gn = _splat_rows_backward(
+        grad_out, grad_occ.reshape(-1), grad_sums, means, a, opacities, features, norm,
+        [sums, log_t, weights, geo, valid, box, chunk_end], probabilistic, False, origin, voxel, shape,
+        SplatPlan.from_args(plan), eps)
+    if probabilistic:
+        geometry[3 * n:].view(n, 6).add_(_sqrt_det_backward_rows(gn, a))
+    return geometry, go.view(opacities.shape), gf.view(features.shape)
+
+
+@_splat_grid_query_backward.register_fake
+def _(grad_rows, grad_occupancy, grad_density, means, inv_cov, opacities, features, pts, saved, probabilistic,
+      origin, voxel, shape, plan, eps):
+    return (means.new_empty(9 * features.shape[0] * features.shape[1]), torch.empty_like(opacities),
+            torch.empty_like(features))
+
+
+def _splat_grid_query_setup(ctx, inputs, output):
+    (means, inv_cov, opacities, features, _radius, more, _fallback, pts, probabilistic, _support, _sigma, _min_cube,
+     origin, voxel, shape, plan, eps) = inputs
+    ctx.save_for_backward(means, inv_cov, opacities, features, pts, *output[3:])
+    ctx.mark_non_differentiable(*output[3:])  # what only the backward reads
+    ctx.args = (probabilistic, origin, voxel, shape, plan, eps)
+    ctx.num_more = len(more)
+    ctx.set_materialize_grads(False)  # the unread results' gradients stay None, not zeros
+
+
+def _splat_grid_query_grad(ctx, grad_rows, grad_occupancy, grad_density, *_saved_grads):
+    means, inv_cov, opacities, features, pts, *saved = ctx.saved_tensors
+    none = means.new_empty(0)
+    geometry, go, gf = _splat_grid_query_backward(
+        none if grad_rows is None else grad_rows, none if grad_occupancy is None else grad_occupancy,
+        none if grad_density is None else grad_density, means, inv_cov, opacities, features, pts, saved, *ctx.args)
+    n3 = means.numel()
+    return (geometry[:n3].view(means.shape), geometry[n3:].view(inv_cov.shape), go, gf, None,  # cube_radius
+            [None] * ctx.num_more, None, None,  # more, fallback, pts
+            *([None] * 9))  # the 9 settings
+
+
+_splat_grid_query.register_autograd(_splat_grid_query_grad, setup_context=_splat_grid_query_setup)

@@ -190,7 +190,7 @@ def _plan_of(plan: Optional[SplatPlan], B: int, K: int, C: int, grid: GridSpec, 
 
 
 def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_radius, grid, mode, support, sigma,
-                opacity_in_geometry, min_cube_radius, fallback, plan: SplatPlan, sqrt_det=None):
+                opacity_in_geometry, min_cube_radius, fallback, plan: SplatPlan, sqrt_det=None, query=None):
     """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
     [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts: cube support) or None; the other settings
@@ -203,7 +203,13 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
 
     Returns the outputs as rows of the grid's voxels in its order (V = X Y Z, x-major, z fastest): additive the
     sums ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics [B, V, C], sums [B, V, C + 2])``, the sums'
-    channels ``(sum p c, sum p, sum g)`` (:func:`grid_layout` makes the public layout)."""
+    channels ``(sum p c, sum p, sum g)`` (:func:`grid_layout` makes the public layout).
+
+    With ``query`` (``[B, N, 3]`` points of the compute dtype; no ``flags``, ``sqrt_det`` or
+    ``opacity_in_geometry``) the results are read at the voxels holding the points, zeros outside the grid, in the
+    same op: additive ``[B, N, C]``; probabilistic ``(occupancy [B, N], semantics [B, N, C], density [B, N])``."""
+    if query is not None and (flags is not None or sqrt_det is not None or opacity_in_geometry):
+        raise ValueError("a splat read at query points takes no flags, sqrt_det or opacity_in_geometry")
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -214,6 +220,12 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     more = [t.detach().reshape(N, math.prod(t.shape[2:])) for t in checked]
     # probabilistic: F = (p c, p, 1) with p = a (2 pi)^-3/2 |A|^1/2; additive: F = a c
     prob = mode == "probabilistic"
+    if query is not None:
+        out, occupancy, density, *_ = ops._splat_grid_query(
+            means, inv_cov, opacities, features, radius, more, none if fallback is None else fallback, query, prob,
+            SUPPORTS.index(support), float(sigma), int(min_cube_radius), list(grid.origin), grid.voxel_size,
+            list(grid.shape), plan.args(), PROB_EPS)
+        return (occupancy, out, density) if prob else out
     if prob and sqrt_det is None:
         # one kernel each way, in float64 inside (see covariance_kernels.sqrt_det_kernel)
         sqrt_det = ops._sqrt_det(inv_cov.reshape(N, 6).contiguous())
@@ -413,11 +425,17 @@ def splat_cov_rows(
     chunk_size: Optional[int] = None,
     algorithm: str = "auto",
     plan: Optional[SplatPlan] = None,
+    query: Optional[torch.Tensor] = None,
 ):
     """:func:`splat_gaussians_cov` (the same arguments but ``extras``) with its outputs as rows of the grid's voxels in
     its order, x-major, z fastest (V = X Y Z): additive ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics
     [B, V, C], sums [B, V, C + 2])``, the sums' channels ``(sum p c, sum p, sum g)``: what a caller that reads the
-    voxels in that order (the ``compat`` aggregators) takes without the public layout's views."""
+    voxels in that order (the ``compat`` aggregators) takes without the public layout's views.
+
+    With ``query``, points ``[B, N, 3]`` (no gradient flows to them; ``max_scales`` must be given for the cube
+    support, and ``opacity_in_geometry`` left False), the results are read at the voxels holding the points, zeros
+    at a point outside the grid, in the same op each way: additive ``[B, N, C]``; probabilistic ``(occupancy [B,
+    N], semantics [B, N, C], density [B, N])``, density ``sum g``."""
     if not isinstance(inv_cov, torch.Tensor):
         raise TypeError(f"inv_cov must be a torch.Tensor, got {type(inv_cov).__name__}")
     if inv_cov.dim() == 4:
@@ -459,6 +477,12 @@ def splat_cov_rows(
         cube_radius = max_scales.detach()
     else:
         cube_radius = None
+    if query is not None:
+        check_float("query", query)
+        if query.dim() != 3 or query.shape[0] != B or query.shape[-1] != 3 or query.device != means.device:
+            raise ValueError(f"query must have shape [B, N, 3] with B = {B}, on the means' device, got "
+                             f"{tuple(query.shape)} on {query.device}")
+        query = as_dtype(query.detach(), dt).contiguous()
     return _splat_core(means, inv6, opacities, features, flags, checked, cube_radius=cube_radius, grid=grid,
                        mode=mode, support=support, sigma=sigma, opacity_in_geometry=opacity_in_geometry,
-                       min_cube_radius=min_cube_radius, fallback=fallback, plan=plan)
+                       min_cube_radius=min_cube_radius, fallback=fallback, plan=plan, query=query)
