@@ -272,7 +272,9 @@ def test_splat_read_at_query_points_against_torch(monkeypatch, device, dtype, mo
     got, want = (got,) if mode == "additive" else got, (want,) if mode == "additive" else want
     for x, w in zip(got, want):
         assert torch.isfinite(x).all()
-        torch.testing.assert_close(x, w, rtol=0, atol=0)
+        # the same sums bit for bit on the CPU; on CUDA two calls' float atomics add in different orders
+        tol = 0.0 if device == "cpu" else 8 * torch.finfo(dtype).eps * w.abs().max().item()
+        torch.testing.assert_close(x, w, rtol=0, atol=tol)
     weights = [torch.randn(w.shape, generator=gen, dtype=dtype).to(device) for w in want]
     grads = torch.autograd.grad(sum((x * g).sum() for x, g in zip(got, weights)), inputs)
     grads_want = torch.autograd.grad(sum((w * g).sum() for w, g in zip(want, weights)), inputs)
