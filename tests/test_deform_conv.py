@@ -173,6 +173,13 @@ def test_autocast_runs_in_the_autocast_dtype():
     assert all(g.dtype == torch.float32 for g in grads.values())
     want = _run(deform_conv2d, t, geometry)
     _assert_all_close((out, grads), want, 0.05, 0.05, "autocast")
+    # the input already in the autocast dtype (a layer before it under autocast) beside float32 weight and bias
+    half = {**t, "input": t["input"].detach().bfloat16().requires_grad_()}
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, grads = _run(deform_conv2d, half, geometry)
+    assert out.dtype == torch.bfloat16 and grads["input"].dtype == torch.bfloat16
+    assert all(grads[n].dtype == torch.float32 for n in grads if n != "input")
+    _assert_all_close((out, grads), want, 0.05, 0.05, "autocast, half input")
 
 
 @pytest.mark.parametrize("bad,error,word", [

@@ -114,17 +114,18 @@ def deform_conv2d(input: torch.Tensor, offset: torch.Tensor, weight: torch.Tenso
     the autocast dtype. Locations are not clamped: a tap outside the image reads zero, a non-finite offset reads
     zero and gets a zero gradient.
     """
+    device = input.device.type if isinstance(input, torch.Tensor) else None
+    if device in ("cuda", "cpu") and torch.is_autocast_enabled(device) and isinstance(weight, torch.Tensor):
+        # cast before the checks: under autocast the layer before hands over its half output beside float32 weights
+        half = torch.get_autocast_dtype(device)
+        if input.dtype != torch.float64 and input.is_floating_point():
+            input, weight = input.to(half), weight.to(half)
+            bias = bias.to(half) if isinstance(bias, torch.Tensor) else bias
     (sh, sw), (ph, pw), (dh, dw), G = _check(input, offset, weight, bias, mask, stride, padding, dilation)
     if plan is None:
         plan = plan_deform_conv(input.device.type)
     elif not isinstance(plan, DeformConvPlan):
         raise TypeError(f"plan must be a DeformConvPlan, got {type(plan).__name__}")
-    device = input.device.type
-    if device in ("cuda", "cpu") and torch.is_autocast_enabled(device):
-        half = torch.get_autocast_dtype(device)
-        if input.dtype != torch.float64:
-            input, weight = input.to(half), weight.to(half)
-            bias = None if bias is None else bias.to(half)
     dt = torch.float64 if input.dtype == torch.float64 else torch.float32
     x = input.contiguous()
     offset = offset.to(dt).contiguous()
