@@ -29,13 +29,7 @@ import torch.nn as nn
 
 from .._checks import as_dtype, bounded_cache, result_dtype
 from ..grid import GridSpec
-from ..splat.op import UPPER_ENTRIES, matrix_entries, splat_cov_rows
-
-
-def _upper_triangle(m: torch.Tensor) -> torch.Tensor:
-    """``[..., 3, 3]`` -> its upper triangle ``[..., 6]`` in the splatting ops' order (xx, xy, xz, yy, yz, zz)."""
-    return matrix_entries(m, UPPER_ENTRIES)
-
+from ..splat.op import splat_cov_rows
 
 _FALLBACK_ROWS: dict = {}
 
@@ -109,8 +103,8 @@ class _Aggregator(nn.Module):
                                  f"got {shape}")
         if pts.shape[0] != means3D.shape[0]:
             raise ValueError(f"pts has batch size {pts.shape[0]} but means3D has {means3D.shape[0]}")
-        inv6 = _upper_triangle(cov3D)
-        return pts, means3D, opacities, semantics, scales.detach(), inv6  # the splat takes the largest scale
+        # the splat takes the largest scale, and reads cov3D's upper triangle inside its op
+        return pts, means3D, opacities, semantics, scales.detach(), cov3D
 
 
 class LocalAggregator(_Aggregator):
@@ -128,12 +122,12 @@ class LocalAggregator(_Aggregator):
 
     def forward(self, pts, means3D, opacities, semantics, scales, cov3D):
         single = pts.dim() == 2 or pts.shape[0] == 1
-        pts, means3D, opacities, semantics, scales, inv6 = self._inputs(
+        pts, means3D, opacities, semantics, scales, cov3D = self._inputs(
             pts, means3D, opacities, semantics, scales, cov3D)
         self._check_points(pts)
-        rows = splat_cov_rows(means3D, inv6, opacities, semantics, self.grid, mode="additive", support="cube",
+        rows = splat_cov_rows(means3D, cov3D, opacities, semantics, self.grid, mode="additive", support="cube",
                               sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
-                              query=pts)
+                              query=pts, upper_triangle=True)
         out = as_dtype(rows, result_dtype(semantics, rows.dtype))
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
         return out.squeeze(0) if single else out
@@ -155,16 +149,16 @@ class ProbLocalAggregator(_Aggregator):
 
     def forward(self, pts, means3D, opas, semantics, scales, cov3D):
         single = pts.dim() == 2 or pts.shape[0] == 1
-        pts, means3D, opas, semantics, scales, inv6 = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
+        pts, means3D, opas, semantics, scales, cov3D = self._inputs(pts, means3D, opas, semantics, scales, cov3D)
         self._check_points(pts)
         C = semantics.shape[-1]
         # GaussianFormer-2's semantics where no Gaussian counts, written by the splatting op's last kernel
         fallback = _fallback_row(C, means3D.dtype if means3D.dtype == torch.float64 else torch.float32,
                                  means3D.device)
         occ, sem, density = splat_cov_rows(
-            means3D, inv6, opas, semantics, self.grid, mode="probabilistic", support="cube",
+            means3D, cov3D, opas, semantics, self.grid, mode="probabilistic", support="cube",
             sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
-            fallback_semantics=fallback, query=pts)
+            fallback_semantics=fallback, query=pts, upper_triangle=True)
         half = result_dtype(semantics, sem.dtype)
         out = tuple(as_dtype(t, half) for t in (sem, occ, density))
         return tuple(o.squeeze(0) for o in out) if single else out

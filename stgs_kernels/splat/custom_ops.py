@@ -17,6 +17,7 @@ from typing import Optional, Sequence
 import torch
 
 from .. import _warp
+from .._checks import bounded_cache
 from .._dispatch import registered_op
 from . import (
     backward_kernels,
@@ -736,20 +737,37 @@ _splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)
 # the grid read at query points (the compat aggregators')
 
 
+_UPPER = (0, 1, 2, 4, 5, 8)  # the upper triangle of a flattened 3 x 3 matrix, in the entries' order
+_UPPER_INDEX: dict = {}
+
+
+def _entries(inv_cov: torch.Tensor, n: int) -> torch.Tensor:
+    """``[n, 6]`` inverse covariance entries from ``n`` rows of 6 entries or of 9 (a 3 x 3 matrix whose upper
+    triangle is taken), contiguous, inside an op."""
+    a = inv_cov.reshape(n, -1)
+    if a.shape[1] == 9:
+        index = bounded_cache(_UPPER_INDEX, a.device, lambda: torch.tensor(_UPPER, device=a.device))
+        a = a.index_select(1, index)
+    return a.contiguous()
+
+
 def _query(rows: torch.Tensor, pts: torch.Tensor, voxels: int, grid) -> torch.Tensor:
     """``rows [B V, C]`` (any strides) read at the voxels of ``pts [B N, 3]`` -> ``[B N, C]`` (zeros outside the
     grid), inside an op."""
     out = _empty(rows, pts.shape[0], rows.shape[1])
-    if pts.shape[0] > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), pts.shape[0],
+    if out.numel() >= 2 ** 31:  # a thread per element, indexed in 32 bits
+        raise ValueError(f"{pts.shape[0]:,} query points x {rows.shape[1]} channels exceed one launch (2^31 "
+                         f"elements): query fewer points at a time")
+    if out.numel() > 0:
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), out.numel(),
                      [rows, pts, voxels, pts.shape[0] // max(rows.shape[0] // voxels, 1), grid, out], like=rows)
     return out
 
 
 def _query_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, grid, grad_rows: torch.Tensor) -> None:
     """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output) into ``grad_rows [B V, C]`` (any strides)."""
-    if pts.shape[0] > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), pts.shape[0],
+    if grad.numel() > 0:
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), grad.numel(),
                      [_dense(grad), pts, voxels, pts.shape[0] // max(grad_rows.shape[0] // voxels, 1), grid,
                       grad_rows], like=grad)
 
@@ -779,7 +797,9 @@ def _splat_grid_query(
     eps: float,
 ) -> QueryOutputs:
     """:func:`_splat_grid` (no flags, the opacity left out of the geometry term; in the probabilistic mode the
-    normaliser ``|A|^1/2`` computed from ``inv_cov [B K, 6]`` inside) read at the voxels holding the query points
+    normaliser ``|A|^1/2`` computed from ``inv_cov`` inside: ``[B, K, 6]`` entries, or ``[B, K, 3, 3]`` matrices of
+    which the upper triangle is read and checked for finiteness, GaussianFormer's convention, with up to two
+    tensors in ``more`` then) read at the voxels holding the query points
     ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid. Returns ``SPLAT_OUTPUTS``
     + 2 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
     ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``); then what the backward reads: the sums ``[B, V, C +
@@ -789,7 +809,9 @@ def _splat_grid_query(
     covariances, opacities and features."""
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
-    a = inv_cov.reshape(n, 6).contiguous()
+    a = _entries(inv_cov, n)
+    if inv_cov.numel() == 9 * n:  # the upper triangle of matrices is checked for finiteness here, not by the caller
+        more = [*more, a]
     norm = _sqrt_det_rows(a) if probabilistic else a.new_empty(0)
     out, occupancy, sums, log_t, *saved = _splat_rows(
         means, a, opacities, features, norm, cube_radius, means.new_empty(0, dtype=torch.bool), more, fallback,
@@ -959,7 +981,7 @@ def _splat_grid_query_backward(
     n, v = B * K, shape[0] * shape[1] * shape[2]
     grid = _grid_arg(origin, voxel, shape, features.dtype)
     q = pts.reshape(-1, 3)
-    a = inv_cov.reshape(n, 6)
+    a = _entries(inv_cov, n)
     none = means.new_empty(0)
 
     def to_grid(grad, width, rows=None):
@@ -1011,7 +1033,12 @@ def _splat_grid_query_grad(ctx, grad_rows, grad_occupancy, grad_density, *_saved
         none if grad_rows is None else grad_rows, none if grad_occupancy is None else grad_occupancy,
         none if grad_density is None else grad_density, means, inv_cov, opacities, features, pts, saved, *ctx.args)
     n3 = means.numel()
-    return (geometry[:n3].view(means.shape), geometry[n3:].view(inv_cov.shape), go, gf, None,  # cube_radius
+    grad_inv_cov = geometry[n3:]
+    if inv_cov.numel() != grad_inv_cov.numel():  # 3 x 3 matrices: the gradient in their upper triangle, zeros below
+        n = grad_inv_cov.numel() // 6
+        index = bounded_cache(_UPPER_INDEX, means.device, lambda: torch.tensor(_UPPER, device=means.device))
+        grad_inv_cov = grad_inv_cov.new_zeros(n, 9).index_copy_(1, index, grad_inv_cov.view(n, 6))
+    return (geometry[:n3].view(means.shape), grad_inv_cov.view(inv_cov.shape), go, gf, None,  # cube_radius
             [None] * ctx.num_more, None, None,  # more, fallback, pts
             *([None] * 9))  # the 9 settings
 

@@ -426,6 +426,7 @@ def splat_cov_rows(
     algorithm: str = "auto",
     plan: Optional[SplatPlan] = None,
     query: Optional[torch.Tensor] = None,
+    upper_triangle: bool = False,
 ):
     """:func:`splat_gaussians_cov` (the same arguments but ``extras``) with its outputs as rows of the grid's voxels in
     its order, x-major, z fastest (V = X Y Z): additive ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics
@@ -435,10 +436,18 @@ def splat_cov_rows(
     With ``query``, points ``[B, N, 3]`` (no gradient flows to them; ``max_scales`` must be given for the cube
     support, and ``opacity_in_geometry`` left False), the results are read at the voxels holding the points, zeros
     at a point outside the grid, in the same op each way: additive ``[B, N, C]``; probabilistic ``(occupancy [B,
-    N], semantics [B, N, C], density [B, N])``, density ``sum g``."""
+    N], semantics [B, N, C], density [B, N])``, density ``sum g``. With ``query`` and ``upper_triangle``, the
+    ``[B, K, 3, 3]`` matrices' upper triangle is read as they are (GaussianFormer's convention), inside the op, and
+    their gradient lands there, zeros below."""
     if not isinstance(inv_cov, torch.Tensor):
         raise TypeError(f"inv_cov must be a torch.Tensor, got {type(inv_cov).__name__}")
-    if inv_cov.dim() == 4:
+    if upper_triangle:
+        if query is None or inv_cov.dim() != 4 or tuple(inv_cov.shape[-2:]) != (3, 3):
+            raise ValueError(f"upper_triangle reads [B, K, 3, 3] matrices and needs a query, got inv_cov of shape "
+                             f"{tuple(inv_cov.shape)}" + ("" if query is not None else " and no query"))
+        check_float("inv_cov", inv_cov)
+        inv6 = inv_cov  # the op takes the upper triangle, and checks it for finiteness
+    elif inv_cov.dim() == 4:
         if tuple(inv_cov.shape[-2:]) != (3, 3):
             raise ValueError(f"inv_cov must have shape [B, K, 3, 3] or [B, K, 6], got {tuple(inv_cov.shape)}")
         _check_tensor("inv_cov", inv_cov.flatten(2), 3, 9)
@@ -459,7 +468,8 @@ def splat_cov_rows(
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
-    checked = [means, inv6] + ([as_dtype(max_scales, dt)] if max_scales is not None else [])
+    checked = [means] + ([] if upper_triangle else [inv6]) + ([as_dtype(max_scales, dt)] if max_scales is not None
+                                                             else [])
     # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
     # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
     # reads its other values, and their gradients are the kernels' zeros (the normaliser's backward writes zeros

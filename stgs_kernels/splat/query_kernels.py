@@ -46,17 +46,18 @@ def voxel_rows_kernel(
     grid: Any,
     out: wp.array2d(dtype=Any),
 ):
-    """``out[b * points + i] = rows[b * voxels + voxel of point b * points + i]``, zeros where it has none (one
-    thread per point)."""
-    i = wp.tid()
-    b = i / points
+    """``out[b * points + i, c] = rows[b * voxels + voxel of point b * points + i, c]``, zero where the point has
+    no voxel; one thread per (point, channel), channels fastest, so that neighbouring threads read and write
+    neighbouring elements."""
+    t = wp.tid()
+    channels = out.shape[1]
+    i = t / channels
+    c = t - i * channels
     cell = voxel_of_point(pts, i, grid)
-    zero = type(rows[0, 0])(0.0)
-    for c in range(out.shape[1]):
-        if cell >= 0:
-            out[i, c] = rows[b * voxels + cell, c]
-        else:
-            out[i, c] = zero
+    if cell >= 0:
+        out[i, c] = rows[(i / points) * voxels + cell, c]
+    else:
+        out[i, c] = type(rows[0, 0])(0.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -68,13 +69,15 @@ def voxel_rows_backward_kernel(
     grid: Any,
     grad_rows: wp.array2d(dtype=Any),
 ):
-    """``grad_rows[b * voxels + voxel of point i] += grad_out[i]`` (atomic: points may share a voxel)."""
-    i = wp.tid()
-    b = i / points
+    """``grad_rows[b * voxels + voxel of point i, c] += grad_out[i, c]`` (atomic: points may share a voxel); one
+    thread per (point, channel), channels fastest."""
+    t = wp.tid()
+    channels = grad_out.shape[1]
+    i = t / channels
+    c = t - i * channels
     cell = voxel_of_point(pts, i, grid)
     if cell >= 0:
-        for c in range(grad_out.shape[1]):
-            wp.atomic_add(grad_rows, b * voxels + cell, c, grad_out[i, c])
+        wp.atomic_add(grad_rows, (i / points) * voxels + cell, c, grad_out[i, c])
 
 
 def _register_overloads() -> None:
