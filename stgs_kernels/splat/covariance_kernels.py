@@ -67,6 +67,17 @@ def inverse_covariance_entries(sx: Any, sy: Any, sz: Any, qw: Any, qx: Any, qy: 
             sx, sy, sz)
 
 
+@wp.func
+def store_entries(inv_cov: wp.array2d(dtype=Any), i: int, a0: Any, a1: Any, a2: Any, a3: Any, a4: Any, a5: Any):
+    """Row ``i`` of ``inv_cov`` set to the 6 entries."""
+    inv_cov[i, 0] = a0
+    inv_cov[i, 1] = a1
+    inv_cov[i, 2] = a2
+    inv_cov[i, 3] = a3
+    inv_cov[i, 4] = a4
+    inv_cov[i, 5] = a5
+
+
 @wp.kernel
 def inverse_covariance_kernel(
     scales: wp.array2d(dtype=Any),
@@ -80,12 +91,7 @@ def inverse_covariance_kernel(
     a0, a1, a2, a3, a4, a5, sx, sy, sz = inverse_covariance_entries(
         scales[i, 0], scales[i, 1], scales[i, 2], rotations[i, 0], rotations[i, 1], rotations[i, 2], rotations[i, 3],
         min_scale)
-    inv_cov[i, 0] = a0
-    inv_cov[i, 1] = a1
-    inv_cov[i, 2] = a2
-    inv_cov[i, 3] = a3
-    inv_cov[i, 4] = a4
-    inv_cov[i, 5] = a5
+    store_entries(inv_cov, i, a0, a1, a2, a3, a4, a5)
 
 
 @wp.kernel
@@ -125,12 +131,7 @@ def gaussian_covariance_kernel(
         wp.where(ok, scales[i, 0], one), wp.where(ok, scales[i, 1], one), wp.where(ok, scales[i, 2], one),
         wp.where(ok, rotations[i, 0], zero), wp.where(ok, rotations[i, 1], zero), wp.where(ok, rotations[i, 2], zero),
         wp.where(ok, rotations[i, 3], zero), min_scale)  # the zero quaternion counts as the identity
-    inv_cov[i, 0] = a0
-    inv_cov[i, 1] = a1
-    inv_cov[i, 2] = a2
-    inv_cov[i, 3] = a3
-    inv_cov[i, 4] = a4
-    inv_cov[i, 5] = a5
+    store_entries(inv_cov, i, a0, a1, a2, a3, a4, a5)
     if norm.shape[0] > 0:
         norm[i] = one / (sx * sy * sz)
     if radius.shape[0] > 0:
