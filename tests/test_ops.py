@@ -70,6 +70,56 @@ SPLAT_COV = OpCase("splat_gaussians_cov", _make_cov, splat_gaussians_cov, splat_
                         "grid": (lambda a, k: ([*a[:4], (16, 12, 8)], k), TypeError, "grid")})
 
 
+def _compat_case(prob):
+    """GaussianFormer's ``LocalAggregator`` / GaussianFormer-2's probabilistic one (``compat.gaussianformer``): the
+    splat of the inverse covariance's upper triangle with the cube support, read at voxel centres. The reference
+    mirrors the upper triangle and splats by ``splat_ref.splat_gaussians_cov``, then reads the voxels in torch."""
+    from stgs_kernels.compat.gaussianformer import LocalAggregator, ProbLocalAggregator
+
+    def make(device, dtype, seed, small):
+        m, s, r, a, f = [t.detach() for t in _gaussians(device, dtype, seed, small)]
+        cov = splat_ref.full_matrix(splat_ref.inverse_covariance(s.double(), r.double())).to(dtype)
+        cov = cov + torch.randn(cov.shape, generator=_gen(seed), dtype=dtype).to(device).tril(-1)  # never read
+        grid = _grid(small)
+        centres = grid.centers(device=device).to(dtype).reshape(-1, 3)
+        pts = centres[torch.randperm(centres.shape[0], generator=_gen(seed))[:40].to(device)]
+        return [pts.expand(2, -1, -1).contiguous(), m.requires_grad_(), a.requires_grad_(), f.requires_grad_(), s,
+                cov.requires_grad_(), grid], {}
+
+    def op(pts, means, opacities, features, scales, cov, grid):
+        cls = ProbLocalAggregator if prob else LocalAggregator
+        return cls(3.0, *grid.shape, list(grid.origin), grid.voxel_size)(pts, means, opacities, features, scales, cov)
+
+    def reference(pts, means, opacities, features, scales, cov, grid):
+        upper = cov.triu()
+        sym = upper + upper.triu(1).transpose(-1, -2)
+        C = features.shape[-1]
+        fallback = torch.full((C,), 1.0 / (C - 1), dtype=features.dtype)
+        fallback[-1] = 0.0
+        out = splat_ref.splat_gaussians_cov(means, sym, opacities, features, grid, "probabilistic" if prob else
+                                            "additive", "cube", 3.0, max_scales=scales.amax(-1), extras=prob,
+                                            fallback_semantics=fallback if prob else None)
+        cell = ((pts - torch.tensor(grid.origin, dtype=pts.dtype)) / grid.voxel_size).floor().long()
+        X, Y, Z = grid.shape
+        index = (cell[..., 0] * Y + cell[..., 1]) * Z + cell[..., 2]
+
+        def at(t):  # [B, (C,) X, Y, Z] at the points -> [B, N(, C)]
+            if t.dim() == 4:
+                return t.flatten(1).gather(1, index)
+            return t.flatten(2).gather(2, index[:, None].expand(-1, t.shape[1], -1)).transpose(1, 2)
+
+        if not prob:
+            return at(out)
+        occupancy, semantics, density, _ = out
+        return at(semantics), at(occupancy), at(density)
+
+    name = "compat.ProbLocalAggregator" if prob else "compat.LocalAggregator"
+    return OpCase(name, make, op, reference, half=(3,),
+                  bad={"pts need grad": (lambda a, k: ([a[0].detach().requires_grad_(), *a[1:]], k), ValueError,
+                                         "pts"),
+                       "cov3D shape": (lambda a, k: ([*a[:5], a[5][..., :2], a[6]], k), ValueError, "cov3D")})
+
+
 # ------------------------------------------------------------------------------------------------ sampling
 
 
@@ -186,8 +236,8 @@ def _deform_case():
              "stride": (lambda a, k: ([*a[:4], 0, *a[5:]], k), ValueError, "stride")})
 
 
-CASES = [_splat_case("additive", "ellipsoid"), _splat_case("probabilistic", "cube"), SPLAT_COV, SAMPLE_MULTIVIEW,
-         PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV, _deform_case()]
+CASES = [_splat_case("additive", "ellipsoid"), _splat_case("probabilistic", "cube"), SPLAT_COV, _compat_case(False),
+         _compat_case(True), SAMPLE_MULTIVIEW, PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV, _deform_case()]
 BAD = [(case, name) for case in CASES for name in case.bad]
 
 
