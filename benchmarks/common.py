@@ -58,6 +58,29 @@ def kernel_ms(prof, calls: int) -> float:
                if e.device_type == DeviceType.CUDA and not getattr(e, "is_user_annotation", False)) / calls / 1e3
 
 
+def host_and_kernel_ms(fn, device, calls: int = 20) -> dict:
+    """``{"host_ms", "kernel_ms"}`` per call of ``fn``: the host's time to issue ``calls`` calls back to back (no
+    synchronisation between them: what the call costs the calling thread when the GPU keeps up), and on CUDA the
+    GPU kernel time per call (:func:`kernel_ms`; None on the CPU, where the kernels run on the host)."""
+    fn()
+    sync(device)
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        fn()
+    host = (time.perf_counter() - t0) / calls * 1e3
+    sync(device)
+    kernels = None
+    if device.type == "cuda":
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU, ProfilerActivity.CUDA]) as prof:
+            for _ in range(calls):
+                fn()
+            sync(device)
+        kernels = kernel_ms(prof, calls)
+    return {"host_ms": host, "kernel_ms": kernels}
+
+
 def timed(fn, device, repeats, warmup):
     """Median and all run times (ms) of ``fn``: CUDA events on the GPU, wall time on the CPU."""
     for _ in range(warmup):

@@ -23,12 +23,14 @@ Rows (B = 1, nuScenes sizes: 200 x 200 x 16 voxels of 0.5 m, 18 channels; ``--sm
   subm       submanifold conv 128 -> 128, kernel 5, 25,600 Gaussians in distinct voxels, rulebook built per call
 Each impl: forward (no grad) and forward+backward medians (CUDA events), peak memory above the inputs, and
 its agreement with the peer: ``max |ours - peer| / max |peer|`` for the output(s) and every input gradient,
-from one call of each on the same inputs and output gradients. ``--host-profile DIR`` and ``--timeline DIR`` write
-where each impl's time goes: cProfile and kernel tables, and a traced call's host ops, launches and GPU kernels in
-time order with the GPU's idle time in it.
+from one call of each on the same inputs and output gradients. ``--host-times`` adds each impl's host time per call
+(calls issued back to back) and, on CUDA, its GPU kernel time per call. ``--host-profile DIR`` and ``--timeline
+DIR`` write where each impl's time goes: cProfile and kernel tables, and a traced call's host ops, launches and GPU
+kernels in time order with the GPU's idle time in it.
 
-On CUDA, autograd runs a backward on its own device thread while the calling thread waits, and a host that has
-been waiting runs its Python code slower for a while after; ``--backward-on-caller`` times every impl with the
+On CUDA, autograd runs a backward on its own device thread, on another core than the forward's, and the Python
+objects both directions touch then move between the two cores' caches: every torch call and launch on the host
+path costs more than on one thread (``docs/design.md``). ``--backward-on-caller`` times every impl with the
 backward on the calling thread instead (``torch.autograd.set_multithreading_enabled(False)``, what a training
 loop can set; ``stgs train`` does).
 """
@@ -64,6 +66,7 @@ from common import (
     backward_thread,
     backward_thread_argument,
     device_name,
+    host_and_kernel_ms,
     measure,
     measure_graphed,
     repeats_of,
@@ -162,7 +165,7 @@ def run_with_grads(fn, wrt, grads):
 # call timelines are written; by --profiler-range: the impls
 # given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays, of
 # the calls left in "pending" until every row's eager timing and agreement are done
-PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None, "half": False}
+PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None, "half": False, "host": False}
 
 
 def half_leaf(t: torch.Tensor, dtype=torch.bfloat16) -> torch.Tensor:
@@ -179,6 +182,9 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         return run_with_grads(fn, wrt, grads)
 
     row = measure(fwd, fwd_bwd, device, repeats, warmup)
+    if PROFILE["host"]:
+        row["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
+                                                                                 ("forward_backward", fwd_bwd))}
     # ours only (the peers' calls are labelled "..._peer", or not at all), timed at the end of the run (see
     # time_pending_graphs)
     if PROFILE["graphs"] and device.type == "cuda" and label and not label.endswith("_peer"):
@@ -622,6 +628,12 @@ def print_row(name, row) -> None:
         mb = r["forward_backward_peak_extra_mb"]
         print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
               + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
+        if "host" in r:
+            h = r["host"]
+            kernels = ("" if h["forward"]["kernel_ms"] is None else
+                       f", kernels {h['forward']['kernel_ms']:.2f} / {h['forward_backward']['kernel_ms']:.2f}")
+            print(f"  {'':<20} host {h['forward']['host_ms']:.2f} / {h['forward_backward']['host_ms']:.2f} ms a call"
+                  + kernels)
     if "agreement" in row:
         print("  agreement (max |ours - peer| / max |peer|):", {k: (f"{v:.1e}" if isinstance(v, float) else v)
                                                              for k, v in row["agreement"].items()})
@@ -688,6 +700,9 @@ def main(argv=None):
     p.add_argument("--timeline", default=None, metavar="DIR",
                    help="a folder for each impl's timeline of one warm call of each kind: its host ops, launches and "
                         "GPU kernels in time order, and how long the GPU sat idle in it")
+    p.add_argument("--host-times", action="store_true",
+                   help="also measure each impl's host time per call (calls issued back to back) and, on CUDA, its "
+                        "GPU kernel time per call (torch.profiler)")
     p.add_argument("--cuda-graphs", action="store_true",
                    help="also time each impl's calls as CUDA-graph replays (the kernels without the host's issuing)")
     p.add_argument("--profiler-range", default="", metavar="IMPLS",
@@ -718,6 +733,7 @@ def run(p, args):
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
     PROFILE["graphs"] = args.cuda_graphs
     PROFILE["half"] = args.half
+    PROFILE["host"] = args.host_times
     # both switches change this process only
     if args.direct_launches or args.recorded_launches:
         from stgs_kernels import _warp

@@ -122,6 +122,16 @@ def test_half_rows_time_our_drop_ins_with_half_payloads(tmp_path):
         ["--device", "cpu", "--small", "--repeats", "1", "--rows", "daf"])["rows"]["daf"]["impls"])
 
 
+def test_host_times_give_each_impl_its_host_time_per_call(tmp_path, capsys):
+    res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a", "--host-times"])
+    for impl in res["rows"]["splat_a"]["impls"].values():
+        for kind in ("forward", "forward_backward"):
+            assert impl["host"][kind]["host_ms"] > 0 and impl["host"][kind]["kernel_ms"] is None  # (no GPU here)
+    assert "host " in capsys.readouterr().out
+    assert "host" not in peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a"])[
+        "rows"]["splat_a"]["impls"]["compat"]
+
+
 def _impl(fwd, fwd_bwd, mb=None):
     return {"forward_ms": fwd, "forward_backward_ms": fwd_bwd, "forward_backward_peak_extra_mb": mb}
 
