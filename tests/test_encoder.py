@@ -143,6 +143,26 @@ def test_dcn_encoder_runs_without_torchvision_and_equals_the_torchvision_backed_
         set_dcn_impl(enc, "mmcv")
 
 
+def test_dcn_encoder_under_bfloat16_autocast():
+    """Under autocast (what ``stgs train`` runs on CUDA, here the CPU's) the convolution before each DCN layer hands
+    it bfloat16 features beside its float32 weights: the layers run in bfloat16, and every parameter gets a float32
+    gradient within 10 % (in norm) of the float32 run's."""
+    torch.manual_seed(0)
+    enc = ResNetFPN("resnet50", 16, 4, dcn=True).eval()
+    images = torch.rand(1, 3, 64, 96)
+    want = torch.autograd.grad(sum(f.float().square().mean() for f in enc(images)), list(enc.parameters()),
+                               allow_unused=True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        levels = enc(images)
+    assert all(f.dtype == torch.bfloat16 for f in levels)
+    got = torch.autograd.grad(sum(f.float().square().mean() for f in levels), list(enc.parameters()),
+                              allow_unused=True)
+    for a, b in zip(got, want):
+        if b is not None:  # through 50 layers in bfloat16: near as a whole, not element by element
+            assert a.dtype == torch.float32
+            assert (a - b).norm() <= 0.1 * b.norm()
+
+
 def test_mmcv_dcn_layer_state_dict_loads():
     """mmcv's ``ModulatedDeformConv2dPack`` as mmdet's ResNet builds it (bias=False, one deform group) keeps
     ``weight``, ``conv_offset.weight`` and ``conv_offset.bias``: they load strictly, by name and shape."""
