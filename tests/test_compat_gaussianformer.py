@@ -280,6 +280,12 @@ def test_splat_read_at_query_points_against_torch(monkeypatch, device, dtype, mo
     grads_want = torch.autograd.grad(sum((w * g).sum() for w, g in zip(want, weights)), inputs)
     for x, w in zip(grads, grads_want):
         torch.testing.assert_close(x, w, rtol=1e-5, atol=1e-5 * w.abs().max().item())
+    with pytest.raises(ValueError, match="max_scales"):
+        splat_cov_rows(*inputs[:4], GRID, mode=mode, support="cube", query=pts)
+    with pytest.raises(ValueError, match="query must have shape"):
+        splat_cov_rows(*inputs[:4], GRID, **options, query=pts[0])
+    with pytest.raises(ValueError, match="upper_triangle"):
+        splat_cov_rows(*inputs[:4], GRID, **options, upper_triangle=True)
     if dtype == torch.float64:
         few = [t[:1, :3].detach().clone().requires_grad_() for t in (m, inv, a, f)]
         centres = GRID.centers(device).reshape(1, -1, 3).to(dtype)

@@ -489,6 +489,9 @@ def splat_cov_rows(
         cube_radius = None
     if query is not None:
         check_float("query", query)
+        if (support == "cube" and flags is not None) or opacity_in_geometry:
+            raise ValueError("a splat read at query points takes the cube support's max_scales and no "
+                             "opacity_in_geometry")
         if query.dim() != 3 or query.shape[0] != B or query.shape[-1] != 3 or query.device != means.device:
             raise ValueError(f"query must have shape [B, N, 3] with B = {B}, on the means' device, got "
                              f"{tuple(query.shape)} on {query.device}")
