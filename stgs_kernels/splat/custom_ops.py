@@ -737,7 +737,7 @@ _splat_grid.register_autograd(_splat_grid_grad, setup_context=_splat_grid_setup)
 # the grid read at query points (the compat aggregators')
 
 
-_UPPER = (0, 1, 2, 4, 5, 8)  # the upper triangle of a flattened 3 x 3 matrix, in the entries' order
+UPPER_ENTRIES = (0, 1, 2, 4, 5, 8)  # the upper triangle of a flattened 3 x 3 matrix, in the entries' order
 _UPPER_INDEX: dict = {}
 
 
@@ -746,7 +746,7 @@ def _entries(inv_cov: torch.Tensor, n: int) -> torch.Tensor:
     triangle is taken), contiguous, inside an op."""
     a = inv_cov.reshape(n, -1)
     if a.shape[1] == 9:
-        index = bounded_cache(_UPPER_INDEX, a.device, lambda: torch.tensor(_UPPER, device=a.device))
+        index = bounded_cache(_UPPER_INDEX, a.device, lambda: torch.tensor(UPPER_ENTRIES, device=a.device))
         a = a.index_select(1, index)
     return a.contiguous()
 
@@ -1036,7 +1036,7 @@ def _splat_grid_query_grad(ctx, grad_rows, grad_occupancy, grad_density, *_saved
     grad_inv_cov = geometry[n3:]
     if inv_cov.numel() != grad_inv_cov.numel():  # 3 x 3 matrices: the gradient in their upper triangle, zeros below
         n = grad_inv_cov.numel() // 6
-        index = bounded_cache(_UPPER_INDEX, means.device, lambda: torch.tensor(_UPPER, device=means.device))
+        index = bounded_cache(_UPPER_INDEX, means.device, lambda: torch.tensor(UPPER_ENTRIES, device=means.device))
         grad_inv_cov = grad_inv_cov.new_zeros(n, 9).index_copy_(1, index, grad_inv_cov.view(n, 6))
     return (geometry[:n3].view(means.shape), grad_inv_cov.view(inv_cov.shape), go, gf, None,  # cube_radius
             [None] * ctx.num_more, None, None,  # more, fallback, pts

@@ -156,7 +156,7 @@ def _where_valid(t: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Ten
 
 # positions of (xx, xy, xz, yy, yz, zz) in a flattened 3 x 3 matrix: its upper triangle, and the same entries
 # mirrored into the lower one
-UPPER_ENTRIES = (0, 1, 2, 4, 5, 8)
+UPPER_ENTRIES = ops.UPPER_ENTRIES
 LOWER_ENTRIES = (0, 3, 6, 4, 7, 8)
 _ENTRY_INDEX: dict = {}
 
