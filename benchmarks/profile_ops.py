@@ -5,7 +5,7 @@
     python benchmarks/profile_ops.py sampling
     python benchmarks/profile_ops.py sparse_conv      # the convolution, rulebook built once
     python benchmarks/profile_ops.py rulebook         # the rulebook build itself
-    ... [--device cuda|cpu] [--calls 50] [--backward-on-caller] [--out DIR]   (DIR: chrome traces)
+    ... [--device cuda|cpu] [--calls 50] [--backward-on-caller] [--one-core] [--out DIR]   (DIR: chrome traces)
 
 Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py). For the forward
 and the forward+backward it prints, per call:
@@ -15,7 +15,9 @@ and the forward+backward it prints, per call:
 then the profiler's table. host ~ wall with kernels << wall means the call is host-bound. On the CPU only
 wall and host are printed (the kernels run on the calling thread). In autograd's default mode a CUDA backward runs
 on autograd's device thread; ``--backward-on-caller`` runs it on the calling thread instead
-(``torch.autograd.set_multithreading_enabled(False)``).
+(``torch.autograd.set_multithreading_enabled(False)``), and ``--one-core`` keeps the process on one core (the
+device thread then shares the forward's caches): how much of the default mode's extra host time is its backward
+running on another core.
 """
 
 from __future__ import annotations
@@ -118,14 +120,24 @@ def main():
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--backward-on-caller", action="store_true",
                    help="every backward on the calling thread (autograd's multithreading off)")
+    p.add_argument("--one-core", action="store_true",
+                   help="the process and every thread it starts (autograd's device threads too) on one core: the "
+                        "default mode's backward then shares the forward's caches (Linux)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
     device = torch.device(args.device)
+    if args.one_core:
+        if not hasattr(os, "sched_setaffinity"):
+            p.error("--one-core needs os.sched_setaffinity (Linux)")
+        # before any thread starts: the threads made later inherit the mask
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     if args.backward_on_caller:
         torch.autograd.set_multithreading_enabled(False)
     title, call, inputs = CASES[args.op](args, device)
     if args.backward_on_caller:
         title += ", backward on the calling thread"
+    if args.one_core:
+        title += ", on one core"
     grad = None
 
     def fwd():
