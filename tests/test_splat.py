@@ -7,7 +7,7 @@ import torch
 
 from stgs_kernels import GridSpec, splat_gaussians, splat_gaussians_cov
 from stgs_kernels.splat import reference as ref
-from stgs_kernels.splat.custom_ops import _splat_support, inverse_covariance
+from stgs_kernels.splat.custom_ops import _splat_support, gaussian_covariance
 
 from helpers import as_tuple, assert_close, random_gaussians, weighted_sum
 
@@ -400,7 +400,8 @@ def test_inverse_covariance_and_support_rows_all_written(device, monkeypatch):
     _poison(monkeypatch)
     m, s, r, a, f = random_gaussians(1, 257, 1, ODD, device)
     n = 257
-    inv = inverse_covariance(s.detach().reshape(n, 3), r.detach().reshape(n, 4), 1e-4)
+    inv = gaussian_covariance(m.detach().reshape(n, 3), s.detach().reshape(n, 3), r.detach().reshape(n, 4), 1e-4,
+                              False, False)[1]
     assert_close(inv, ref.inverse_covariance(s.detach().double().cpu(), r.detach().double().cpu()).reshape(n, 6),
                  rtol=1e-5, atol=1e-4, what="inverse covariance")  # entries reach 1 / 0.1^2 = 100 (float32)
     radius = s.detach().amax(-1).reshape(n)
@@ -951,14 +952,13 @@ def test_quaternions_of_any_norm_give_their_rotation(device, scale):
     """A quaternion's rotation does not depend on its norm: float32 quaternions scaled by up to 1e37 (whose squares
     overflow float32 from about 2e19) or down to 1e-10 give the inverse covariance of the unit quaternion, as
     float64 does (they were drawn as the identity rotation before)."""
-    from stgs_kernels.splat.custom_ops import inverse_covariance
-
     gen = torch.Generator().manual_seed(12)
     s = (torch.rand(64, 3, generator=gen) * 0.5 + 0.2).to(device)
     q = torch.randn(64, 4, generator=gen)
     q = (q / q.norm(dim=-1, keepdim=True)).to(device)
-    want = inverse_covariance(s, q, 1e-4)
-    got = inverse_covariance(s, q * scale, 1e-4)
+    m = torch.zeros_like(s)
+    want = gaussian_covariance(m, s, q, 1e-4, False, False)[1]
+    got = gaussian_covariance(m, s, q * scale, 1e-4, False, False)[1]
     assert_close(got, want, rtol=1e-5, atol=1e-4, what=f"quaternions x {scale}")
     want64 = ref.inverse_covariance(s.double().cpu(), q.double().cpu())
     assert_close(ref.inverse_covariance(s.cpu(), (q * scale).cpu()).double(), want64, rtol=1e-5, atol=1e-4,

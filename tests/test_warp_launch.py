@@ -19,6 +19,17 @@ def recorded_everywhere(monkeypatch):
     monkeypatch.setattr(_warp, "_cpu_launch", _warp._recorded_launch)
 
 
+@wp.kernel
+def _inverse_covariance_kernel(scales: wp.array2d(dtype=float), rotations: wp.array2d(dtype=float), min_scale: float,
+                               inv_cov: wp.array2d(dtype=float)):
+    """The entries of A = R diag(1/s^2) R^T (``covariance_kernels``' function): a real kernel of four arguments."""
+    i = wp.tid()
+    a0, a1, a2, a3, a4, a5, sx, sy, sz = K.inverse_covariance_entries(
+        scales[i, 0], scales[i, 1], scales[i, 2], rotations[i, 0], rotations[i, 1], rotations[i, 2], rotations[i, 3],
+        min_scale)
+    K.store_entries(inv_cov, i, a0, a1, a2, a3, a4, a5)
+
+
 def _inverse_covariance(n, seed, device="cpu"):
     gen = torch.Generator().manual_seed(seed)
     s = torch.rand(n, 3, generator=gen) + 0.1
@@ -28,7 +39,7 @@ def _inverse_covariance(n, seed, device="cpu"):
 
 
 def test_replayed_launches_match_fresh_ones(device):
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     dev = _warp.device_of(torch.zeros(1, device=device))
     # the same and new sizes (one past a CUDA block of 256), new tensors each time
     for n, seed in [(7, 0), (7, 1), (33, 2), (1, 3), (300, 4), (33, 5)]:
@@ -45,7 +56,7 @@ def test_replays_run_on_torchs_current_stream(device):
     """A replay queued on a side stream runs after the torch work queued before it on that stream."""
     if device.type != "cuda":
         pytest.skip("streams are CUDA's")
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     side = torch.cuda.Stream()
     for seed in range(3):
         s, r, out = _inverse_covariance(1 << 16, seed, device)
@@ -61,7 +72,7 @@ def test_replays_run_on_torchs_current_stream(device):
 
 
 def test_a_replay_with_wrong_arguments_is_refused(device):
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     s, r, out = _inverse_covariance(5, 0, device)
     _warp.launch(kernel, 5, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)  # recorded
     with pytest.raises(TypeError, match="rank"):
@@ -71,7 +82,7 @@ def test_a_replay_with_wrong_arguments_is_refused(device):
 
 
 def test_a_replay_with_a_wrong_dtype_is_refused(device):
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     s, r, out = _inverse_covariance(5, 0, device)
     with pytest.raises(TypeError, match="float32"):  # the first (recording) launch checks too
         _warp.launch(kernel, 5, [s.double(), r, _warp.scalar(torch.float32, 1e-4), out], like=s)
@@ -82,7 +93,7 @@ def test_a_replay_with_a_wrong_dtype_is_refused(device):
 
 def test_replays_take_broadcast_strided_tensors_and_new_scalars(device):
     """Views with other strides, broadcast (zero-stride) inputs and a changed scalar all reach the kernel."""
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     s, r, out = _inverse_covariance(6, 0, device)
     _warp.launch(kernel, 6, [s, r, _warp.scalar(torch.float32, 1e-4), out], like=s)
     cases = [
@@ -112,7 +123,7 @@ def test_cuda_parameter_addresses_let_descriptors_be_written_in_place():
     table a CUDA launch builds)."""
     from warp._src.context import _build_cuda_kernel_params
 
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     s, r, out = _inverse_covariance(4, 0)
     inputs = [s, r, _warp.scalar(torch.float32, 1e-4), out]
     entry = _warp._Recorded(kernel, 4, inputs, None, _warp.device_of(s), False, 0, [])
@@ -128,7 +139,7 @@ def test_a_first_launch_with_broadcast_inputs(device, monkeypatch):
     """The launch that records takes broadcast (zero-stride) inputs too: their compact copies live until it is
     queued."""
     monkeypatch.setattr(_warp._recorded, "table", {}, raising=False)  # nothing recorded yet in this thread
-    kernel = _warp.concrete_kernel(K.inverse_covariance_kernel, torch.float32)
+    kernel = _inverse_covariance_kernel
     n = 1 << 15
     s = (torch.rand(1, 3) + 0.1).to(device).expand(n, 3)
     r = torch.randn(1, 4).to(device).expand(n, 4)
@@ -206,7 +217,7 @@ def test_tensors_passed_to_arrays_of_vectors(device, monkeypatch, launch):
         monkeypatch.setattr(_warp, "_cuda_launch", _warp._direct_launch)
         monkeypatch.setattr(_warp, "_cpu_launch", _warp._direct_launch)
     assert _warp.lanes(_scale_vectors_kernel.adj.args[0].type) == 4
-    assert _warp.lanes(K.inverse_covariance_kernel.adj.args[0].type) == 1
+    assert _warp.lanes(_inverse_covariance_kernel.adj.args[0].type) == 1
     gen = torch.Generator().manual_seed(3)
     wide = torch.randn(9, 12, generator=gen).to(device)
     # new sizes, a view whose rows are 12 floats apart, and the first size again

@@ -79,22 +79,6 @@ def store_entries(inv_cov: wp.array2d(dtype=Any), i: int, a0: Any, a1: Any, a2: 
 
 
 @wp.kernel
-def inverse_covariance_kernel(
-    scales: wp.array2d(dtype=Any),
-    rotations: wp.array2d(dtype=Any),
-    min_scale: Any,
-    inv_cov: wp.array2d(dtype=Any),
-):
-    """A = R diag(1/s^2) R^T with R from the normalised quaternion (w, x, y, z); s clamped to
-    [min_scale, MAX_SCALE]."""
-    i = wp.tid()
-    a0, a1, a2, a3, a4, a5, sx, sy, sz = inverse_covariance_entries(
-        scales[i, 0], scales[i, 1], scales[i, 2], rotations[i, 0], rotations[i, 1], rotations[i, 2], rotations[i, 3],
-        min_scale)
-    store_entries(inv_cov, i, a0, a1, a2, a3, a4, a5)
-
-
-@wp.kernel
 def gaussian_covariance_kernel(
     means: wp.array2d(dtype=Any),
     scales: wp.array2d(dtype=Any),
@@ -192,8 +176,6 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a1 = wp.array(dtype=scalar)
         a2 = wp.array2d(dtype=scalar)
-        register(inverse_covariance_kernel, scalar,
-                 {"scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2})
         register(gaussian_covariance_kernel, scalar,
                  {"means": a2, "scales": a2, "rotations": a2, "min_scale": scalar, "inv_cov": a2, "norm": a1,
                   "radius": a2})

@@ -42,16 +42,6 @@ _grid_arg = _warp.grid_arg
 # inverse covariance from (scale, rotation)
 
 
-def inverse_covariance(scales: torch.Tensor, rotations: torch.Tensor, min_scale: float) -> torch.Tensor:
-    """``scales [N, 3]``, ``rotations [N, 4]`` -> the inverse covariances' entries ``[N, 6]``
-    (``covariance_kernels.inverse_covariance_kernel``, scales clamped to ``[min_scale, MAX_SCALE]``)."""
-    out = _empty(scales, scales.shape[0], 6)
-    if scales.shape[0] > 0:
-        _warp.launch(_warp.concrete_kernel(covariance_kernels.inverse_covariance_kernel, scales.dtype), scales.shape[0],
-                     [scales, rotations, _scalar(scales.dtype, min_scale), out], like=scales)
-    return out
-
-
 def gaussian_covariance(means: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor, min_scale: float,
                         probabilistic: bool, cube: bool) -> tuple[torch.Tensor, ...]:
     """``means [N, 3]``, ``scales [N, 3]``, ``rotations [N, 4]`` -> ``valid [N]`` bool (every value of the Gaussian's
@@ -161,11 +151,6 @@ MAX_FINITE_ROWS = 5  # tensors finite_rows checks in one launch
 def _finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
     """``[N]`` bool: True where row n of every tensor of ``rows`` (1 to 5 tensors ``[N, w]`` of one float dtype)
     is finite. Not differentiable."""
-    return finite_rows(rows)
-
-
-def finite_rows(rows: list[torch.Tensor]) -> torch.Tensor:
-    """:func:`_finite_rows`' result, inside an op."""
     if not 1 <= len(rows) <= MAX_FINITE_ROWS:
         raise ValueError(f"finite_rows takes 1 to {MAX_FINITE_ROWS} tensors, got {len(rows)}")
     n = rows[0].shape[0]
