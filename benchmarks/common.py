@@ -58,17 +58,23 @@ def kernel_ms(prof, calls: int) -> float:
                if e.device_type == DeviceType.CUDA and not getattr(e, "is_user_annotation", False)) / calls / 1e3
 
 
-def host_and_kernel_ms(fn, device, calls: int = 20) -> dict:
-    """``{"host_ms", "kernel_ms"}`` per call of ``fn``: the host's time to issue ``calls`` calls back to back (no
-    synchronisation between them: what the call costs the calling thread when the GPU keeps up), and on CUDA the
-    GPU kernel time per call (:func:`kernel_ms`; None on the CPU, where the kernels run on the host)."""
-    fn()
+def host_ms(fn, device, calls: int) -> float:
+    """The host's ms per call to issue ``calls`` calls of ``fn`` back to back (no synchronisation between them: what
+    a call costs the calling thread when the GPU keeps up); synchronised before and after."""
     sync(device)
     t0 = time.perf_counter()
     for _ in range(calls):
         fn()
     host = (time.perf_counter() - t0) / calls * 1e3
     sync(device)
+    return host
+
+
+def host_and_kernel_ms(fn, device, calls: int = 20) -> dict:
+    """``{"host_ms", "kernel_ms"}`` per call of ``fn``: :func:`host_ms`, and on CUDA the GPU kernel time per call
+    (:func:`kernel_ms`; None on the CPU, where the kernels run on the host)."""
+    fn()
+    host = host_ms(fn, device, calls)
     kernels = None
     if device.type == "cuda":
         from torch.profiler import ProfilerActivity, profile

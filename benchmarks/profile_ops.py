@@ -28,7 +28,7 @@ import time
 
 import torch
 
-from common import kernel_ms, sync
+from common import host_ms, kernel_ms, sync
 
 
 def splat_case(args, device):
@@ -165,11 +165,7 @@ def main():
             fn()
             sync(device)
         wall = (time.perf_counter() - t0) / n * 1e3
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        host = (time.perf_counter() - t0) / n * 1e3
-        sync(device)
+        host = host_ms(fn, device, n)
         line = f"\n== {name} ({title}) on {device}: wall {wall:.3f} ms, host {host:.3f} ms"
         with profile(activities=activities) as prof:
             for _ in range(10):

@@ -736,25 +736,25 @@ def _entries(inv_cov: torch.Tensor, n: int) -> torch.Tensor:
     return a.contiguous()
 
 
-def _query(rows: torch.Tensor, pts: torch.Tensor, voxels: int, grid) -> torch.Tensor:
-    """``rows [B V, C]`` (any strides) read at the voxels of ``pts [B N, 3]`` -> ``[B N, C]`` (zeros outside the
-    grid), inside an op."""
+def _query(rows: torch.Tensor, pts: torch.Tensor, voxels: int, points: int, grid) -> torch.Tensor:
+    """``rows [B V, C]`` (any strides, V = ``voxels``) read at the voxels of ``pts [B N, 3]`` (N = ``points``) ->
+    ``[B N, C]`` (zeros outside the grid), inside an op."""
     out = _empty(rows, pts.shape[0], rows.shape[1])
     if out.numel() >= 2 ** 31:  # a thread per element, indexed in 32 bits
         raise ValueError(f"{pts.shape[0]:,} query points x {rows.shape[1]} channels exceed one launch (2^31 "
                          f"elements): query fewer points at a time")
     if out.numel() > 0:
         _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), out.numel(),
-                     [rows, pts, voxels, pts.shape[0] // max(rows.shape[0] // voxels, 1), grid, out], like=rows)
+                     [rows, pts, voxels, points, grid, out], like=rows)
     return out
 
 
-def _query_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, grid, grad_rows: torch.Tensor) -> None:
+def _query_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, points: int, grid,
+                    grad_rows: torch.Tensor) -> None:
     """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output) into ``grad_rows [B V, C]`` (any strides)."""
     if grad.numel() > 0:
         _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), grad.numel(),
-                     [_dense(grad), pts, voxels, pts.shape[0] // max(grad_rows.shape[0] // voxels, 1), grid,
-                      grad_rows], like=grad)
+                     [_dense(grad), pts, voxels, points, grid, grad_rows], like=grad)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -803,11 +803,12 @@ def _splat_grid_query(
         probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, SplatPlan.from_args(plan), eps)
     grid = _grid_arg(origin, voxel, shape, features.dtype)
     q = pts.reshape(-1, 3)
-    rows = _query(out.reshape(B * v, C), q, v, grid).view(B, -1, C)
+    N = pts.shape[1]
+    rows = _query(out.reshape(B * v, C), q, v, N, grid).view(B, N, C)
     if not probabilistic:  # (occupancy, sums and log_t are empty, each a tensor of its own)
         return (rows, occupancy, means.new_empty(0), sums, log_t, *saved, norm)
-    occ = _query(occupancy.reshape(B * v, 1), q, v, grid).view(B, -1)
-    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], q, v, grid).view(B, -1)
+    occ = _query(occupancy.reshape(B * v, 1), q, v, N, grid).view(B, N)
+    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], q, v, N, grid).view(B, N)
     return (rows, occ, density, sums, log_t, *saved, norm)
 
 
@@ -974,7 +975,7 @@ def _splat_grid_query_backward(
         if not grad.numel():
             return none
         rows = means.new_zeros(B * v, width) if rows is None else rows
-        _query_backward(grad.reshape(-1, width), q, v, grid, rows)
+        _query_backward(grad.reshape(-1, width), q, v, pts.shape[1], grid, rows)
         return rows
 
     grad_out = to_grid(grad_rows, C)

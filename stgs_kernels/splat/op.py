@@ -205,11 +205,10 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     sums ``[B, V, C]``; probabilistic ``(occupancy [B, V], semantics [B, V, C], sums [B, V, C + 2])``, the sums'
     channels ``(sum p c, sum p, sum g)`` (:func:`grid_layout` makes the public layout).
 
-    With ``query`` (``[B, N, 3]`` points of the compute dtype; no ``flags``, ``sqrt_det`` or
-    ``opacity_in_geometry``) the results are read at the voxels holding the points, zeros outside the grid, in the
-    same op: additive ``[B, N, C]``; probabilistic ``(occupancy [B, N], semantics [B, N, C], density [B, N])``."""
-    if query is not None and (flags is not None or sqrt_det is not None or opacity_in_geometry):
-        raise ValueError("a splat read at query points takes no flags, sqrt_det or opacity_in_geometry")
+    With ``query`` (``[B, N, 3]`` points of the compute dtype; the caller leaves out ``flags``, ``sqrt_det`` and
+    ``opacity_in_geometry``, which :func:`splat_cov_rows` checks) the results are read at the voxels holding the
+    points, zeros outside the grid, in the same op: additive ``[B, N, C]``; probabilistic ``(occupancy [B, N],
+    semantics [B, N, C], density [B, N])``."""
     B, K_, C = features.shape
     N = B * K_
     dt = features.dtype
@@ -468,8 +467,9 @@ def splat_cov_rows(
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
-    checked = [means] + ([] if upper_triangle else [inv6]) + ([as_dtype(max_scales, dt)] if max_scales is not None
-                                                             else [])
+    checked = [means] if upper_triangle else [means, inv6]
+    if max_scales is not None:
+        checked.append(as_dtype(max_scales, dt))
     # nothing needs filling for the kernels: the weights kernel drops a Gaussian with any non-finite value of these,
     # its opacity or features (reading them as 0 there), the support kernel gives it an empty box, so no kernel
     # reads its other values, and their gradients are the kernels' zeros (the normaliser's backward writes zeros
