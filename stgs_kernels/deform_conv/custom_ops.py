@@ -128,6 +128,29 @@ def _has_mask(mask: torch.Tensor) -> bool:
     return mask.shape[1] > 0  # a mask of an empty batch has its channels
 
 
+def _gathers(plan: DeformConvPlan, s: _Shape) -> bool:
+    """Whether the input's gradient is gathered (the plan says so, and the entries' indices fit int32)."""
+    return plan.gathered_input_grad and 4 * s.B * s.G * s.K * s.P < 2 ** 31
+
+
+def _input_grad_entries(offset: torch.Tensor, mask: torch.Tensor, s: _Shape):
+    """The taps' corners sorted by the input pixel they read: (starts [B G H W + 1], entry taps [E], entry weights
+    [E]) of ``kernels.sorted_entries_kernel``, E = 4 B G k^2 H_out W_out."""
+    taps = s.B * s.G * s.K * s.P
+    dt = offset.dtype
+    keys = torch.empty(4 * taps, dtype=torch.int32, device=offset.device)
+    weights = torch.empty(4 * taps, dtype=dt, device=offset.device)
+    _warp.launch(_warp.concrete_kernel(kernels.corner_entries_kernel, dt), taps,
+                 [offset, mask, s.taps(0, 0, s.P), s.H, s.W, 0, keys, weights], like=offset, split="first")
+    keys, order = torch.sort(keys, stable=True)  # within a pixel, its taps in entry order
+    starts = torch.empty(s.B * s.G * s.H * s.W + 1, dtype=torch.int32, device=offset.device)
+    entry_taps = torch.empty_like(keys)
+    entry_weights = torch.empty_like(weights)
+    _warp.launch(_warp.concrete_kernel(kernels.sorted_entries_kernel, dt), 4 * taps + 1,
+                 [keys, order, weights, s.K * s.P, 0, starts, entry_taps, entry_weights], like=offset, split="first")
+    return starts, entry_taps, entry_weights
+
+
 @registered_op("stgs::deform_conv2d_backward")
 def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor,
                             weight: torch.Tensor, geometry: Sequence[int], plan: Sequence[int],
@@ -158,6 +181,7 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
             buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
             grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
             kernel = _kernel(kernels.columns_backward_kernel, x)
+            entries = _input_grad_entries(offset, mask, s) if need_x and _gathers(plan, s) else None
             for b0, nb, p0, n in s.chunks(plan):
                 go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
                 cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
@@ -178,13 +202,20 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
                         torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
                 if grad_cols is not None:
                     grad_cols = grad_cols.reshape(nb, s.rows, n)
-                    _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
-                                 [x, offset, mask, grad_cols, s.taps(b0, p0, n), int(need_x),
-                                  int(need_geometry), 0, grad_x, grad_offset, grad_mask], like=x,
-                                 # the CPU's taps on every core; taps of several ranges add into the same pixels
-                                 # (and, with slices, into the same taps' gradients)
-                                 split="first", summed=(("grad_x",) if need_x else ()) + (
-                                     ("grad_offset", "grad_mask") if need_geometry and s.slices > 1 else ()))
+                    taps = s.taps(b0, p0, n)
+                    atomic_x = need_x and entries is None
+                    if atomic_x or need_geometry:
+                        _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
+                                     [x, offset, mask, grad_cols, taps, int(atomic_x), int(need_geometry), 0, grad_x,
+                                      grad_offset, grad_mask], like=x,
+                                     # the CPU's taps on every core; taps of several ranges add into the same pixels
+                                     # (and, with slices, into the same taps' gradients)
+                                     split="first", summed=(("grad_x",) if atomic_x else ()) + (
+                                         ("grad_offset", "grad_mask") if need_geometry and s.slices > 1 else ()))
+                    if entries is not None:
+                        # each thread adds into its own input pixels' channels
+                        _warp.launch(_kernel(kernels.input_grad_kernel, x), nb * s.G * s.slices * s.H * s.W,
+                                     [grad_cols, *entries, taps, 0, grad_x], like=x, split="first")
         elif need_geometry:
             grad_offset.zero_()
             grad_mask.zero_()

@@ -252,6 +252,131 @@ def columns_backward_kernel(
                 wp.atomic_add(grad_mask, b, g * K + k, oh, ow, gm)
 
 
+@wp.func
+def entry_tap(t: Taps, tap: int):
+    """Tap ``tap`` of the whole batch in the input gradient's entry order, kernel positions fastest, then output
+    pixels, offset groups and images: (b, g, k, p)."""
+    K = t.kh * t.kw
+    P = t.n
+    k = tap % K
+    rest = tap / K
+    p = rest % P
+    rest = rest / P
+    return rest / t.offset_groups, rest % t.offset_groups, k, p
+
+
+@wp.kernel(enable_backward=False)
+def corner_entries_kernel(
+    offset: wp.array4d(dtype=Any),
+    mask: wp.array4d(dtype=Any),
+    t: Taps,
+    height: int,
+    width: int,
+    first: int,
+    keys: wp.array(dtype=wp.int32),
+    weights: wp.array(dtype=Any),
+):
+    """The input gradient's entries: for every tap of the batch (``t`` spans it: ``t.b0 = t.p0 = 0``, ``t.n`` the
+    output pixels of an image; thread i is tap ``wp.tid() + first`` of :func:`entry_tap`'s order) and each of its
+    four corners (entry 4 tap + corner, corners in ``corner_weights``' order): the input pixel it reads,
+    ``keys[e] = (b G + g) H W + y W + x``, and its bilinear weight times the mask, ``weights[e]``. A corner of weight
+    zero (outside the image, or a tap outside) gets the key ``B G H W``, which sorts after every pixel's."""
+    tap = wp.tid() + first
+    b, g, k, p = entry_tap(t, tap)
+    oh = p / t.out_w
+    ow = p - oh * t.out_w
+    y, xx = tap_location(t, offset, b, g, k, oh, ow)
+    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, height, width)
+    m = tap_mask(mask, b, g * (t.kh * t.kw) + k, oh, ow, y)
+    none = offset.shape[0] * t.offset_groups * height * width
+    plane = (b * t.offset_groups + g) * height * width
+    z = type(y)(0.0)
+    e = 4 * tap
+    keys[e] = wp.where(w00 != z, plane + y0 * width + x0, none)
+    keys[e + 1] = wp.where(w01 != z, plane + y0 * width + x0 + 1, none)
+    keys[e + 2] = wp.where(w10 != z, plane + (y0 + 1) * width + x0, none)
+    keys[e + 3] = wp.where(w11 != z, plane + (y0 + 1) * width + x0 + 1, none)
+    weights[e] = w00 * m
+    weights[e + 1] = w01 * m
+    weights[e + 2] = w10 * m
+    weights[e + 3] = w11 * m
+
+
+@wp.kernel(enable_backward=False)
+def sorted_entries_kernel(
+    keys: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int64),
+    weights: wp.array(dtype=Any),
+    plane_taps: int,
+    first: int,
+    starts: wp.array(dtype=wp.int32),
+    entry_taps: wp.array(dtype=wp.int32),
+    entry_weights: wp.array(dtype=Any),
+):
+    """From the entries sorted by key (``keys`` sorted, ``order`` the stable sort's permutation, E entries; thread i
+    is ``wp.tid() + first`` for i in [0, E]): each input pixel's run of entries, ``[starts[r], starts[r + 1])`` for
+    pixel key r (``starts`` of ``B G H W + 1`` entries, every one written once), and per sorted entry its tap's
+    (kernel position, output pixel) as ``p K + k`` (``plane_taps`` = K times the output pixels of an image) and its
+    weight."""
+    i = wp.tid() + first
+    E = keys.shape[0]
+    rows = starts.shape[0] - 1
+    previous = -1
+    if i > 0:
+        previous = wp.min(keys[i - 1], rows)
+    current = rows
+    if i < E:
+        current = wp.min(keys[i], rows)
+        source = int(order[i])
+        entry_taps[i] = (source / 4) % plane_taps
+        entry_weights[i] = weights[source]
+    for r in range(previous + 1, current + 1):
+        starts[r] = i
+
+
+@wp.kernel(enable_backward=False)
+def input_grad_kernel(
+    grad_cols: wp.array3d(dtype=Any),
+    starts: wp.array(dtype=wp.int32),
+    entry_taps: wp.array(dtype=wp.int32),
+    entry_weights: wp.array(dtype=Any),
+    t: Taps,
+    first: int,
+    grad_x: wp.array4d(dtype=Any),
+):
+    """Adds the chunk's share of dL/dx into ``grad_x`` by gathering, without atomics: one thread per (image in the
+    chunk, offset group, channel slice, input pixel), input pixels fastest (thread i is ``wp.tid() + first``),
+    summing over the pixel's sorted entries (``sorted_entries_kernel``) whose output pixel is in the chunk
+    ``weight * dL/dcols[b - b0, c K + k, p - p0]`` for each channel c of its slice."""
+    K = t.kh * t.kw
+    H = grad_x.shape[2]
+    W = grad_x.shape[3]
+    i = wp.tid() + first
+    pixel = i % (H * W)
+    rest = i / (H * W)
+    sl = rest % t.slices
+    rest = rest / t.slices
+    g = rest % t.offset_groups
+    bi = rest / t.offset_groups
+    b = t.b0 + bi
+    row = (b * t.offset_groups + g) * H * W + pixel
+    e0 = starts[row]
+    e1 = starts[row + 1]
+    y = pixel / W
+    xx = pixel - y * W
+    c0 = sl * t.slice_channels
+    c1 = wp.min(c0 + t.slice_channels, t.group_channels)
+    for cg in range(c0, c1):
+        c = g * t.group_channels + cg
+        acc = entry_weights.dtype(0.0)
+        for e in range(e0, e1):
+            kp = entry_taps[e]
+            q = kp / K - t.p0
+            if q >= 0 and q < t.n:
+                acc += entry_weights[e] * type(acc)(grad_cols[bi, c * K + kp % K, q])
+        grad_x[b, c, y, xx] += grad_x.dtype(acc)
+
+
 def _register_overloads() -> None:
     """Instantiate the kernels for float32 and float64, and for float32 arithmetic on float16 / bfloat16
     storage of the input and the columns (see ``stgs_kernels._overloads``)."""
@@ -263,6 +388,11 @@ def _register_overloads() -> None:
         register(columns_backward_kernel, scalar,
                  {"x": a4, "offset": a4, "mask": a4, "grad_cols": a3, "grad_x": a4, "grad_offset": a4,
                   "grad_mask": a4}, half_storage=("x", "grad_cols"))
+        a1 = wp.array(dtype=scalar)
+        register(corner_entries_kernel, scalar, {"offset": a4, "mask": a4, "weights": a1})
+        register(sorted_entries_kernel, scalar, {"weights": a1, "entry_weights": a1})
+        register(input_grad_kernel, scalar, {"grad_cols": a3, "entry_weights": a1, "grad_x": a4},
+                 half_storage="grad_cols")
 
 
 _register_overloads()

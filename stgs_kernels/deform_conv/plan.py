@@ -30,15 +30,21 @@ class DeformConvPlan:
             thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
             fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
             offsets' and mask's gradients atomically.
+        gathered_input_grad: the input's gradient is gathered, each input pixel summing the taps that read it
+            (found once a call by sorting the taps' corners by pixel; the GPU's: its sums come out in the same
+            order every run), rather than added by each tap into the four pixels it reads (with float atomics on
+            the GPU; the CPU's, where the gathers' scattered reads cost more than its plain adds); calls of 2^29
+            taps or more add.
     """
 
     chunk_elements: int
     conv_products: bool
     tap_channels: int
+    gathered_input_grad: bool
 
     def __post_init__(self):
         check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
-        check_flags(self, "conv_products")
+        check_flags(self, "conv_products", "gathered_input_grad")
         check_whole(self, "tap_channels", 0, 2 ** 20)
 
     def args(self) -> tuple:
@@ -59,7 +65,8 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 
 def _make_plan(device_type: str) -> DeformConvPlan:
     return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=device_type == "cpu",
-                          tap_channels=0 if device_type == "cpu" else TAP_CHANNELS)
+                          tap_channels=0 if device_type == "cpu" else TAP_CHANNELS,
+                          gathered_input_grad=device_type != "cpu")
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)
