@@ -580,7 +580,7 @@ _cuda_launch = _recorded_launch
 
 # the kernel modules each device's default paths launch: the CPU's (the splat's gathering forward among them: it
 # runs on a CPU of several threads), and on CUDA also the sampling's gathered feature gradient (the CPU scatters
-# it) and the sparse conv's GEMM tiles and row products
+# it), the sparse conv's GEMM tiles and row products, and the deformable convolution's channels-last path
 _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
                 "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "splat.query_kernels",
                 "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels",
@@ -589,7 +589,8 @@ _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weig
 KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
     "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels",
-                            "sparse_conv.pair_rows_kernels"),
+                            "sparse_conv.pair_rows_kernels", "deform_conv.channels_last_kernels",
+                            "deform_conv.geometry_kernels"),
 }
 
 

@@ -71,15 +71,15 @@ def test_matches_torchvision(config):
                           f"torchvision {dtype}")
 
 
-@pytest.mark.parametrize("gathered", [False, True], ids=["added", "gathered"])
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("config", CONFIGS, ids=IDS)
-def test_float64_matches_the_reference(config, gathered, device):
-    """float64 against the float64 reference at 1e-9 (a 0.1 % error in any tap cannot hide), the input's
-    gradient added by the taps or gathered by the input pixels."""
+def test_float64_matches_the_reference(config, channels_last, device):
+    """float64 against the float64 reference at 1e-9 (a 0.1 % error in any tap cannot hide), in both layouts
+    (channels last: the input's gradient gathered by the input pixels)."""
     t, geometry = _inputs(config, device)
     ref = {k: v.detach().cpu().requires_grad_() for k, v in t.items()}
     want = _run(deform_conv2d_reference, ref, geometry)
-    with override_deform_conv_plan(gathered_input_grad=gathered):
+    with override_deform_conv_plan(channels_last=channels_last):
         got = _run(deform_conv2d, t, geometry)
     _assert_all_close(got, want, 1e-9, 1e-9, "float64")
     with override_deform_conv_plan(conv_products=False):
@@ -99,43 +99,44 @@ def test_gradcheck(config, device):
     assert torch.autograd.gradcheck(fn, [t[n] for n in names], nondet_tol=1e-12 if device.type == "cuda" else 0.0)
 
 
-@pytest.mark.parametrize("gathered", [False, True], ids=["added", "gathered"])
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("conv_products", [True, False])
 @pytest.mark.parametrize("chunk", [1, 50, 700, 5000, 2 ** 23])
-def test_every_chunking_gives_the_same_results(chunk, conv_products, gathered, device):
+def test_every_chunking_gives_the_same_results(chunk, conv_products, channels_last, device):
     """Runs of single pixels, of part of an image (a short last run), of whole images (a short last chunk)
-    and the whole batch, products by convolution or by matmul, the input's gradient added or gathered (each
-    chunk gathering its own taps' share): the same outputs and gradients, every output element written."""
+    and the whole batch, products by convolution or by matmul, in both layouts (channels last: each chunk
+    gathering its own taps' share of the input's gradient): the same outputs and gradients, every output
+    element written."""
     t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=3, C=4, H=7, W=9)
     want = _run(deform_conv2d, t, geometry)
     if device.type == "cuda":
         # poisoned memory for the outputs: the caching allocator hands out what was freed
         torch.full((1 << 22,), float("nan"), device=device)
-    with override_deform_conv_plan(chunk_elements=chunk, conv_products=conv_products, gathered_input_grad=gathered):
+    with override_deform_conv_plan(chunk_elements=chunk, conv_products=conv_products, channels_last=channels_last):
         got = _run(deform_conv2d, t, geometry)
     assert torch.isfinite(got[0]).all()
     _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")
 
 
-@pytest.mark.parametrize("gathered", [False, True], ids=["added", "gathered"])
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("tap_channels", [0, 1, 3, 8])
-def test_every_channel_slicing_matches_the_reference(tap_channels, gathered, device):
+def test_every_channel_slicing_matches_the_reference(tap_channels, channels_last, device):
     """Threads taking all of a tap's (or an input pixel's) channels, one, or slices of 3 (a short last one) or 8
-    (more than a group has): float64 against the reference at 1e-9, offset and mask gradients summed over the
-    slices."""
+    (more than a group has), and channels last (a block's lanes over the channels, whatever tap_channels says):
+    float64 against the reference at 1e-9, offset and mask gradients summed over the slices."""
     t, geometry = _inputs(CONFIGS[3], device)  # 4 offset groups of 2 channels
     t2, geometry2 = _inputs(CONFIGS[0], device, C=7)  # one group of 7 channels
     for tensors, geo in ((t, geometry), (t2, geometry2)):
         ref = {k: v.detach().cpu().requires_grad_() for k, v in tensors.items()}
-        with override_deform_conv_plan(tap_channels=tap_channels, gathered_input_grad=gathered):
+        with override_deform_conv_plan(tap_channels=tap_channels, channels_last=channels_last):
             got = _run(deform_conv2d, tensors, geo)
         _assert_all_close(got, _run(deform_conv2d_reference, ref, geo), 1e-9, 1e-9, f"tap_channels {tap_channels}")
 
 
-@pytest.mark.parametrize("gathered", [False, True], ids=["added", "gathered"])
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("config", CONFIGS[:3], ids=IDS[:3])
-def test_half_precision_against_float64(config, dtype, gathered, device):
+def test_half_precision_against_float64(config, dtype, channels_last, device):
     """float16 / bfloat16 input, weight and bias in, output and their gradients out in that dtype, offsets and
     mask in float32 with float32 gradients; errors of the half storage's rounding, not of half sums (a sum
     accumulated in half over C k^2 = 72 terms would be several times off)."""
@@ -143,7 +144,7 @@ def test_half_precision_against_float64(config, dtype, gathered, device):
     half = {k: (v.detach().to(dtype) if k in ("input", "weight", "bias") else v.detach().float()).requires_grad_()
             for k, v in t.items()}
     ref = {k: v.detach().double().cpu().requires_grad_() for k, v in half.items()}  # the same rounded values
-    with override_deform_conv_plan(gathered_input_grad=gathered):
+    with override_deform_conv_plan(channels_last=channels_last):
         got = _run(deform_conv2d, half, geometry)
     assert got[0].dtype == dtype
     for k, g in got[1].items():
@@ -152,9 +153,9 @@ def test_half_precision_against_float64(config, dtype, gathered, device):
     _assert_all_close(got, _run(deform_conv2d_reference, ref, geometry), 8 * eps, 8 * eps, f"{dtype}")
 
 
-@pytest.mark.parametrize("gathered", [False, True], ids=["added", "gathered"])
-def test_taps_outside_and_non_finite_offsets_read_zero(gathered, device):
-    """Every tap far outside the image, or at a NaN / inf offset, reads zero and gets zero gradients (gathered:
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+def test_taps_outside_and_non_finite_offsets_read_zero(channels_last, device):
+    """Every tap far outside the image, or at a NaN / inf offset, reads zero and gets zero gradients (channels last:
     no input pixel has an entry); taps at the image's edge agree with torchvision's convention (-1 < y < H)."""
     t, geometry = _inputs(CONFIGS[0], device, B=1, C=2, H=5, W=6, C_out=2)
     with torch.no_grad():
@@ -162,24 +163,28 @@ def test_taps_outside_and_non_finite_offsets_read_zero(gathered, device):
         t["offset"][:, 1, 0, 0] = float("nan")
         t["offset"][:, 3, 0, 1] = float("inf")
         t["offset"][:, 5, 1, 1] = -float("inf")
-    with override_deform_conv_plan(gathered_input_grad=gathered):
+    with override_deform_conv_plan(channels_last=channels_last):
         out, grads = _run(deform_conv2d, t, geometry)
     torch.testing.assert_close(out, t["bias"].detach().view(1, -1, 1, 1).expand_as(out))
     for name in ("input", "offset", "mask", "weight"):
         assert torch.equal(grads[name], torch.zeros_like(grads[name])), name
 
 
-def test_gathered_input_gradient_is_the_same_every_run(device):
-    """The gathered input gradient sums each pixel's taps in one order: two backward runs agree bit for bit (the
-    added one, on CUDA, differs in its last bits from run to run), and it agrees with the added one."""
-    t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=2, C=16, H=24, W=31, C_out=8, spread=1.0)
-    with override_deform_conv_plan(gathered_input_grad=True):
-        first = _run(deform_conv2d, t, geometry)[1]["input"]
-        second = _run(deform_conv2d, t, geometry)[1]["input"]
-    with override_deform_conv_plan(gathered_input_grad=False):
-        added = _run(deform_conv2d, t, geometry)[1]["input"]
-    assert torch.equal(first, second)
-    torch.testing.assert_close(first, added, rtol=1e-5, atol=1e-6)
+def test_channels_last_gradients_are_the_same_every_run(device):
+    """Channels last, every gradient is summed in one order (the input's gathered per pixel, the offsets' and
+    mask's by a block reduction): two backward runs agree bit for bit (channels first, on CUDA, the atomics'
+    sums differ in their last bits from run to run), and agree with the channels-first ones."""
+    t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=2, C=48, H=24, W=31, C_out=8, spread=1.0)
+    with override_deform_conv_plan(channels_last=True):
+        first = _run(deform_conv2d, t, geometry)[1]
+        second = _run(deform_conv2d, t, geometry)[1]
+    with override_deform_conv_plan(channels_last=False):
+        other = _run(deform_conv2d, t, geometry)[1]
+    for name in first:
+        assert torch.equal(first[name], second[name]), name
+        scale = other[name].abs().max().item()  # float32 sums over 1,488 pixels, in another order
+        torch.testing.assert_close(first[name], other[name], rtol=1e-5, atol=1e-5 * scale,
+                                   msg=lambda m, n=name: f"{n}: {m}")
 
 
 def test_empty_batch(device):

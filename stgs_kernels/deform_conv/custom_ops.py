@@ -1,10 +1,13 @@
 """The registered torch ops of the modulated deformable convolution (``stgs::deform_conv2d`` and
 ``stgs::deform_conv2d_backward``) with their fake tensors and autograd.
 
-Each takes the output pixels in chunks (:func:`.plan.chunks`): the Warp kernels (``kernels.py``) write a chunk's
-bilinear columns into one reused buffer and torch's matmul forms the products with the weight, so that no
-column buffer of the whole batch is ever made. The backward recomputes a chunk's columns for the weight's
-gradient instead of keeping them. Inputs arrive checked, contiguous and in their compute dtypes from the public
+Each takes the output pixels in chunks (:func:`.plan.chunks`): the Warp kernels write a chunk's bilinear columns
+into one reused buffer and torch's matmul forms the products with the weight, so that no column buffer of the
+whole batch is ever made. The backward recomputes a chunk's columns for the weight's gradient instead of keeping
+them. Two layouts (``DeformConvPlan.channels_last``): channels first, as the input (``kernels.py``: columns
+``[images, C k^2, pixels]``, each tap adding into the input's gradient), or channels last (``channels_last_kernels.py``
+and ``geometry_kernels.py``: the input copied channels last, columns ``[images, pixels, C k^2]``, the input's
+gradient gathered per input pixel). Inputs arrive checked, contiguous and in their compute dtypes from the public
 function (``op.py``): ``x`` and ``weight`` in one dtype (float16 / bfloat16 allowed), offsets and mask in the
 compute dtype (float32 for half ``x``), empty ``mask`` / ``bias`` tensors for none.
 """
@@ -18,7 +21,7 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from . import kernels
+from . import channels_last_kernels, geometry_kernels, kernels
 from .plan import DeformConvPlan, chunks
 
 
@@ -59,6 +62,9 @@ class _Shape:
         group_channels = self.C // self.G
         self.slice_channels = min(plan.tap_channels or group_channels, max(1, group_channels))
         self.slices = -(-group_channels // self.slice_channels)  # threads per tap
+        self.Cg, self.Mg = cg_in, self.Cout // self.groups  # input and output channels of a convolution group
+        # the channels-last path indexes the taps' corners with int32
+        self.channels_last = plan.channels_last and 4 * self.B * self.G * self.K * self.P < 2 ** 31
 
     def chunks(self, plan: DeformConvPlan):
         return chunks(self.B, self.P, self.rows, plan.chunk_elements)
@@ -69,15 +75,38 @@ class _Shape:
         return like.new_empty(nb * self.rows * n)
 
     def weight_groups(self, weight: torch.Tensor) -> torch.Tensor:
-        """``weight`` as ``[groups, Cout / groups, C / groups * k^2]``."""
-        return weight.reshape(self.groups, self.Cout // self.groups, self.group_rows)
+        """``weight`` as ``[groups, Cout / groups, C / groups * k^2]``, each row's columns ordered (channel, k):
+        the channels-first columns' rows. Channels last: ordered (k, channel), a copy."""
+        if self.channels_last:
+            return weight.reshape(self.groups, self.Mg, self.Cg, self.K).transpose(2, 3).reshape(
+                self.groups, self.Mg, self.group_rows)
+        return weight.reshape(self.groups, self.Mg, self.group_rows)
+
+    def weight_of_groups(self, grad: torch.Tensor) -> torch.Tensor:
+        """The weight's layout ``[Cout, C / groups, kh, kw]`` of a gradient laid out as :meth:`weight_groups`."""
+        if self.channels_last:
+            grad = grad.view(self.groups, self.Mg, self.K, self.Cg).transpose(2, 3)
+        return grad.reshape(self.Cout, self.Cg, self.kh, self.kw)
 
     def taps(self, b0, p0, n):
         return _taps(self.geometry, self.kh, self.kw, self.C // self.G, self.slice_channels, self.Wo, b0, p0, n)
 
 
+def _group_columns(cols: torch.Tensor, s: _Shape, gr: int) -> torch.Tensor:
+    """Convolution group ``gr``'s channels-last columns ``[nb, n, C / groups * k^2]`` (a view)."""
+    return cols[:, :, gr * s.group_rows:(gr + 1) * s.group_rows]
+
+
+def _columns_last(xl, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tensor:
+    """The chunk's channels-last columns ``[nb, n, C k^2]`` in ``buf``, from the channels-last input ``xl``."""
+    cols = buf[:nb * s.rows * n].view(nb, n, s.rows)
+    _warp.launch(_kernel(channels_last_kernels.channels_last_columns_kernel, xl), nb * n * s.K * s.C,
+                 [xl, offset, mask, s.taps(b0, p0, n), s.Cg, 0, cols], like=xl, split="first")
+    return cols
+
+
 def _columns(x, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tensor:
-    """The chunk's columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
+    """The chunk's channels-first columns ``[nb, groups, C / groups * k^2, n]`` in ``buf``."""
     cols = buf[:nb * s.rows * n].view(nb, s.rows, n)
     _warp.launch(_kernel(kernels.columns_kernel, x), nb * s.G * s.slices * s.K * n,
                  [x, offset, mask, s.taps(b0, p0, n), 0, cols], like=x,
@@ -97,21 +126,41 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
     if out.numel() == 0:
         return out
     out3 = out.view(s.B, s.Cout, s.P)
-    buf = s.buffer(x, plan)
-    w = s.weight_groups(weight)
     with torch.autocast(x.device.type, enabled=False):
-        for b0, nb, p0, n in s.chunks(plan):
-            cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n)
-            if plan.conv_products:
-                out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
-                    cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1), groups=s.groups)
-            elif n == s.P:
-                torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Cout // s.groups, n))
-            else:
-                out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
+        (_forward_last if s.channels_last else _forward_first)(x, offset, mask, weight, s, plan, out3)
         if bias.numel() > 0:
             out += bias.view(1, s.Cout, 1, 1)
     return out
+
+
+def _forward_first(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
+    """The forward's products, channels first: ``out3 [B, Cout, P]`` written chunk by chunk."""
+    buf = s.buffer(x, plan)
+    w = s.weight_groups(weight)
+    for b0, nb, p0, n in s.chunks(plan):
+        cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n)
+        if plan.conv_products:
+            out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
+                cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1), groups=s.groups)
+        elif n == s.P:
+            torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Mg, n))
+        else:
+            out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
+
+
+def _forward_last(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
+    """The forward's products, channels last: ``out3 [B, Cout, P]`` written chunk by chunk."""
+    buf = s.buffer(x, plan)
+    w = s.weight_groups(weight)
+    xl = x.permute(0, 2, 3, 1).contiguous()
+    for b0, nb, p0, n in s.chunks(plan):
+        cols = _columns_last(xl, offset, mask, s, buf, b0, nb, p0, n)
+        if s.groups == 1 and n == s.P:
+            torch.matmul(w[0], cols.transpose(1, 2), out=out3[b0:b0 + nb])
+            continue
+        for gr in range(s.groups):
+            out3[b0:b0 + nb, gr * s.Mg:(gr + 1) * s.Mg, p0:p0 + n] = torch.matmul(
+                w[gr], _group_columns(cols, s, gr).transpose(1, 2))
 
 
 @_deform_conv2d.register_fake
@@ -128,25 +177,20 @@ def _has_mask(mask: torch.Tensor) -> bool:
     return mask.shape[1] > 0  # a mask of an empty batch has its channels
 
 
-def _gathers(plan: DeformConvPlan, s: _Shape) -> bool:
-    """Whether the input's gradient is gathered (the plan says so, and the entries' indices fit int32)."""
-    return plan.gathered_input_grad and 4 * s.B * s.G * s.K * s.P < 2 ** 31
-
-
 def _input_grad_entries(offset: torch.Tensor, mask: torch.Tensor, s: _Shape):
     """The taps' corners sorted by the input pixel they read: (starts [B G H W + 1], entry taps [E], entry weights
-    [E]) of ``kernels.sorted_entries_kernel``, E = 4 B G k^2 H_out W_out."""
+    [E]) of ``channels_last_kernels.sorted_entries_kernel``, E = 4 B G k^2 H_out W_out."""
     taps = s.B * s.G * s.K * s.P
     dt = offset.dtype
     keys = torch.empty(4 * taps, dtype=torch.int32, device=offset.device)
     weights = torch.empty(4 * taps, dtype=dt, device=offset.device)
-    _warp.launch(_warp.concrete_kernel(kernels.corner_entries_kernel, dt), taps,
+    _warp.launch(_warp.concrete_kernel(channels_last_kernels.corner_entries_kernel, dt), taps,
                  [offset, mask, s.taps(0, 0, s.P), s.H, s.W, 0, keys, weights], like=offset, split="first")
     keys, order = torch.sort(keys, stable=True)  # within a pixel, its taps in entry order
     starts = torch.empty(s.B * s.G * s.H * s.W + 1, dtype=torch.int32, device=offset.device)
     entry_taps = torch.empty_like(keys)
     entry_weights = torch.empty_like(weights)
-    _warp.launch(_warp.concrete_kernel(kernels.sorted_entries_kernel, dt), 4 * taps + 1,
+    _warp.launch(_warp.concrete_kernel(channels_last_kernels.sorted_entries_kernel, dt), 4 * taps + 1,
                  [keys, order, weights, s.K * s.P, 0, starts, entry_taps, entry_weights], like=offset, split="first")
     return starts, entry_taps, entry_weights
 
@@ -163,63 +207,108 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
     need_x, need_geometry, need_weight, need_bias = (bool(v) for v in need)
     s = _Shape(x, offset, weight, geometry, plan)
     dt = _compute_dtype(x)
-    grad_x = torch.zeros(x.shape, dtype=dt, device=x.device) if need_x else _empty4(x)
-    # stored by each tap's thread, or added by each of its slices
-    new = torch.empty_like if s.slices == 1 else torch.zeros_like
+    # stored by each tap's thread (channels last: by its block), or added by each of its slices
+    new = torch.empty_like if s.slices == 1 or s.channels_last else torch.zeros_like
     grad_offset = new(offset) if need_geometry else _empty4(offset)
     grad_mask = new(mask) if need_geometry and _has_mask(mask) else _empty4(mask)
-    grad_weight = torch.zeros(weight.shape, dtype=dt, device=x.device) if need_weight else _empty4(weight)
+    grad_x = _empty4(x)
+    grad_weight = _empty4(weight)
     grad_bias = weight.new_empty(0)
     go3 = grad_out.reshape(s.B, s.Cout, s.P)
     with torch.autocast(x.device.type, enabled=False):
         if need_bias:
             grad_bias = go3.sum((0, 2), dtype=dt).to(weight.dtype)
         if grad_out.numel() > 0 and (need_x or need_geometry or need_weight):
-            w = s.weight_groups(weight)
-            gw = grad_weight.view(s.groups, s.Cout // s.groups, s.group_rows) if need_weight else None
-            # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
-            buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
-            grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
-            kernel = _kernel(kernels.columns_backward_kernel, x)
-            entries = _input_grad_entries(offset, mask, s) if need_x and _gathers(plan, s) else None
-            for b0, nb, p0, n in s.chunks(plan):
-                go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Cout // s.groups, n)
-                cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
-                    None if buf is None else buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
-                grad_cols = None
-                if plan.conv_products:
-                    # one 1 x 1 convolution's backward: the columns' and the weight's gradients
-                    grad_cols, g, _ = torch.ops.aten.convolution_backward(
-                        go.view(nb, s.Cout, n), cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1),
-                        None, [1], [0], [1], False, [0], s.groups, [need_x or need_geometry, need_weight, False])
-                    if need_weight:
-                        gw += g.view_as(gw).to(dt)
-                else:
-                    if need_weight:
-                        gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
-                    if need_x or need_geometry:
-                        grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
-                        torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
-                if grad_cols is not None:
-                    grad_cols = grad_cols.reshape(nb, s.rows, n)
-                    taps = s.taps(b0, p0, n)
-                    atomic_x = need_x and entries is None
-                    if atomic_x or need_geometry:
-                        _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
-                                     [x, offset, mask, grad_cols, taps, int(atomic_x), int(need_geometry), 0, grad_x,
-                                      grad_offset, grad_mask], like=x,
-                                     # the CPU's taps on every core; taps of several ranges add into the same pixels
-                                     # (and, with slices, into the same taps' gradients)
-                                     split="first", summed=(("grad_x",) if atomic_x else ()) + (
-                                         ("grad_offset", "grad_mask") if need_geometry and s.slices > 1 else ()))
-                    if entries is not None:
-                        # each thread adds into its own input pixels' channels
-                        _warp.launch(_kernel(kernels.input_grad_kernel, x), nb * s.G * s.slices * s.H * s.W,
-                                     [grad_cols, *entries, taps, 0, grad_x], like=x, split="first")
-        elif need_geometry:
+            grad_x, grad_weight = (_backward_last if s.channels_last else _backward_first)(
+                go3, x, offset, mask, weight, s, plan, (need_x, need_geometry, need_weight), grad_offset, grad_mask)
+        else:
+            grad_x = torch.zeros_like(x) if need_x else grad_x
+            grad_weight = torch.zeros_like(weight) if need_weight else grad_weight
             grad_offset.zero_()
             grad_mask.zero_()
     return grad_x.to(x.dtype), grad_offset, grad_mask, grad_weight.to(weight.dtype), grad_bias
+
+
+def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, need, grad_offset, grad_mask):
+    """The channels-first backward: (dL/dx, dL/dweight) in the compute dtype (empty where not needed), the
+    offsets' and mask's gradients written into ``grad_offset`` / ``grad_mask`` (with ``need[1]``)."""
+    need_x, need_geometry, need_weight = need
+    dt = _compute_dtype(x)
+    grad_x = torch.zeros(x.shape, dtype=dt, device=x.device) if need_x else _empty4(x)
+    grad_weight = torch.zeros(weight.shape, dtype=dt, device=x.device) if need_weight else _empty4(weight)
+    w = s.weight_groups(weight)
+    gw = grad_weight.view(s.groups, s.Mg, s.group_rows) if need_weight else None
+    # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
+    buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
+    grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
+    kernel = _kernel(kernels.columns_backward_kernel, x)
+    for b0, nb, p0, n in s.chunks(plan):
+        go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Mg, n)
+        cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
+            None if buf is None else buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
+        grad_cols = None
+        if plan.conv_products:
+            # one 1 x 1 convolution's backward: the columns' and the weight's gradients
+            grad_cols, g, _ = torch.ops.aten.convolution_backward(
+                go.view(nb, s.Cout, n), cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1),
+                None, [1], [0], [1], False, [0], s.groups, [need_x or need_geometry, need_weight, False])
+            if need_weight:
+                gw += g.view_as(gw).to(dt)
+        else:
+            if need_weight:
+                gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
+            if need_x or need_geometry:
+                grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
+                torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
+        if grad_cols is not None:
+            grad_cols = grad_cols.reshape(nb, s.rows, n)
+            _warp.launch(kernel, nb * s.G * s.slices * s.K * n,
+                         [x, offset, mask, grad_cols, s.taps(b0, p0, n), int(need_x), int(need_geometry), 0, grad_x,
+                          grad_offset, grad_mask], like=x,
+                         # the CPU's taps on every core; taps of several ranges add into the same pixels (and, with
+                         # slices, into the same taps' gradients)
+                         split="first", summed=(("grad_x",) if need_x else ()) + (
+                             ("grad_offset", "grad_mask") if need_geometry and s.slices > 1 else ()))
+    return grad_x, grad_weight
+
+
+def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, need, grad_offset, grad_mask):
+    """The channels-last backward: as :func:`_backward_first`; the input's gradient gathered per input pixel
+    (channels last, then laid out as the input)."""
+    need_x, need_geometry, need_weight = need
+    dt = _compute_dtype(x)
+    xl = x.permute(0, 2, 3, 1).contiguous()
+    w = s.weight_groups(weight)
+    grad_xl = x.new_zeros(s.B, s.H, s.W, s.C, dtype=dt) if need_x else None
+    entries = _input_grad_entries(offset, mask, s) if need_x else None
+    gw = torch.zeros(s.groups, s.Mg, s.group_rows, dtype=dt, device=x.device) if need_weight else None
+    buf = s.buffer(x, plan) if need_weight else None
+    grad_buf = s.buffer(x, plan) if need_x or need_geometry else None
+    for b0, nb, p0, n in s.chunks(plan):
+        go = go3[b0:b0 + nb, :, p0:p0 + n]
+        cols = _columns_last(xl, offset, mask, s, buf, b0, nb, p0, n) if need_weight else None
+        grad_cols = None if grad_buf is None else grad_buf[:nb * s.rows * n].view(nb, n, s.rows)
+        for gr in range(s.groups):
+            go_g = go[:, gr * s.Mg:(gr + 1) * s.Mg]  # [nb, Mg, n]
+            if need_weight:
+                gw[gr] += torch.matmul(go_g, _group_columns(cols, s, gr)).sum(0, dtype=dt)
+            if grad_cols is None:
+                continue
+            if s.groups == 1:
+                torch.matmul(go_g.transpose(1, 2), w[0], out=grad_cols)
+            else:
+                _group_columns(grad_cols, s, gr).copy_(torch.matmul(go_g.transpose(1, 2), w[gr]))
+        taps = s.taps(b0, p0, n)
+        if need_geometry:
+            _warp.launch(_kernel(geometry_kernels.geometry_grad_kernel, x), nb * n * s.G * s.K,
+                         [xl, offset, mask, grad_cols, taps, s.Cg, 0, grad_offset, grad_mask], like=x,
+                         block_dim=geometry_kernels.LAUNCH_BLOCK_DIM)
+        if need_x:
+            # each thread adds into its own element: on the CPU, on every core
+            _warp.launch(_kernel(channels_last_kernels.gathered_input_grad_kernel, x), nb * s.H * s.W * s.C,
+                         [grad_cols, *entries, taps, s.Cg, 0, grad_xl], like=x, split="first")
+    grad_x = grad_xl.permute(0, 3, 1, 2).contiguous() if need_x else _empty4(x)
+    return grad_x, s.weight_of_groups(gw) if need_weight else _empty4(weight)
 
 
 @_deform_conv2d_backward.register_fake

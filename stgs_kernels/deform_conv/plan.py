@@ -30,21 +30,24 @@ class DeformConvPlan:
             thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
             fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
             offsets' and mask's gradients atomically.
-        gathered_input_grad: the input's gradient is gathered, each input pixel summing the taps that read it
-            (found once a call by sorting the taps' corners by pixel; the GPU's: its sums come out in the same
-            order every run), rather than added by each tap into the four pixels it reads (with float atomics on
-            the GPU; the CPU's, where the gathers' scattered reads cost more than its plain adds); calls of 2^29
-            taps or more add.
+        channels_last: the GPU's layout: the input read channels last (a copy), the columns ``[images, pixels,
+            C k^2]`` with channels fastest, so that a warp's threads read and write neighbouring channels of one
+            tap; the offsets' and mask's gradients summed over a tap's channels by a warp reduction, and the
+            input's gradient gathered per input pixel from the taps' corners sorted by the pixel they read (no
+            float atomics: the same sums every run). ``tap_channels`` and ``conv_products`` then play no part.
+            Else (the CPU's) the columns are ``[images, C k^2, pixels]`` as the input is laid out, and each tap
+            adds into the input's gradient (plain adds on the CPU, float atomics on the GPU). Calls of 2^29 taps
+            or more take the channels-first layout.
     """
 
     chunk_elements: int
     conv_products: bool
     tap_channels: int
-    gathered_input_grad: bool
+    channels_last: bool
 
     def __post_init__(self):
         check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
-        check_flags(self, "conv_products", "gathered_input_grad")
+        check_flags(self, "conv_products", "channels_last")
         check_whole(self, "tap_channels", 0, 2 ** 20)
 
     def args(self) -> tuple:
@@ -66,7 +69,7 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 def _make_plan(device_type: str) -> DeformConvPlan:
     return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=device_type == "cpu",
                           tap_channels=0 if device_type == "cpu" else TAP_CHANNELS,
-                          gathered_input_grad=device_type != "cpu")
+                          channels_last=device_type != "cpu")
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)

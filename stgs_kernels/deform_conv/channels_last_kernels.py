@@ -1,0 +1,204 @@
+"""Warp kernels of the deformable convolution's channels-last path (``DeformConvPlan.channels_last``, the GPU's):
+the columns with channels fastest, and the input's gradient gathered per input pixel from the taps' corners
+sorted by the pixel they read, with no float atomics.
+
+Taps and their geometry as in ``kernels.py``. Layouts:
+  xl      [B, H, W, C]          the input, channels last (a copy)
+  cols    [nb, n, C k^2]        the columns of images b0 .. b0 + nb - 1 and output pixels p0 .. p0 + n - 1: row
+                                q = p - p0, column ``column(c, k) = ((c / Cg) k^2 + k) Cg + c % Cg`` for channel c
+                                of convolution group c / Cg (Cg = C / groups) at kernel position k (each group's
+                                columns contiguous, its rows of the weight ordered (k, channel))
+  grad_xl [B, H, W, C]          the input's gradient, channels last
+A GPU thread takes one channel of one tap (or of one input pixel), channels fastest: a warp's threads read and
+write neighbouring channels of one tap's corners, in one line each, and share its location and weights.
+``x``, ``cols`` and the columns' gradient may be stored in float16 / bfloat16 with float32 arithmetic.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from .kernels import Taps, corner_indices, corner_weights, output_pixel, tap_location, tap_mask
+
+
+@wp.func
+def column(t: Taps, c: int, k: int, conv_channels: int):
+    """The column of channel ``c`` at kernel position ``k`` (``conv_channels`` = C / groups)."""
+    group = c / conv_channels
+    return (group * (t.kh * t.kw) + k) * conv_channels + c - group * conv_channels
+
+
+@wp.kernel(enable_backward=False)
+def channels_last_columns_kernel(
+    xl: wp.array4d(dtype=Any),
+    offset: wp.array4d(dtype=Any),
+    mask: wp.array4d(dtype=Any),
+    t: Taps,
+    conv_channels: int,
+    first: int,
+    cols: wp.array3d(dtype=Any),
+):
+    """cols[b - b0, p - p0, column(c, k)] = mask * bilinear(xl[b, :, :, c], tap location): one thread per (image in
+    the chunk, output pixel, kernel position, channel), channels fastest; thread i is ``wp.tid() + first``."""
+    K = t.kh * t.kw
+    C = xl.shape[3]
+    i = wp.tid() + first
+    c = i % C
+    rest = i / C
+    k = rest % K
+    rest = rest / K
+    q = rest % t.n
+    bi = rest / t.n
+    b = t.b0 + bi
+    g = c / t.group_channels
+    oh, ow = output_pixel(t, q)
+    y, xx = tap_location(t, offset, b, g, k, oh, ow)
+    H = xl.shape[1]
+    W = xl.shape[2]
+    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
+    m = tap_mask(mask, b, g * K + k, oh, ow, y)
+    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
+    v = (w00 * type(y)(xl[b, ya, xa, c]) + w01 * type(y)(xl[b, ya, xb, c]) + w10 * type(y)(xl[b, yb, xa, c])
+         + w11 * type(y)(xl[b, yb, xb, c]))
+    cols[bi, q, column(t, c, k, conv_channels)] = cols.dtype(v * m)
+
+
+@wp.func
+def entry_tap(t: Taps, tap: int):
+    """Tap ``tap`` of the whole batch in the input gradient's entry order, kernel positions fastest, then output
+    pixels, offset groups and images: (b, g, k, p)."""
+    K = t.kh * t.kw
+    P = t.n
+    k = tap % K
+    rest = tap / K
+    p = rest % P
+    rest = rest / P
+    return rest / t.offset_groups, rest % t.offset_groups, k, p
+
+
+@wp.kernel(enable_backward=False)
+def corner_entries_kernel(
+    offset: wp.array4d(dtype=Any),
+    mask: wp.array4d(dtype=Any),
+    t: Taps,
+    height: int,
+    width: int,
+    first: int,
+    keys: wp.array(dtype=wp.int32),
+    weights: wp.array(dtype=Any),
+):
+    """The input gradient's entries: for every tap of the batch (``t`` spans it: ``t.b0 = t.p0 = 0``, ``t.n`` the
+    output pixels of an image; thread i is tap ``wp.tid() + first`` of :func:`entry_tap`'s order) and each of its
+    four corners (entry 4 tap + corner, corners in ``corner_weights``' order): the input pixel it reads,
+    ``keys[e] = (b G + g) H W + y W + x``, and its bilinear weight times the mask, ``weights[e]``. A corner of weight
+    zero (outside the image, or a tap outside) gets the key ``B G H W``, which sorts after every pixel's."""
+    tap = wp.tid() + first
+    b, g, k, p = entry_tap(t, tap)
+    oh = p / t.out_w
+    ow = p - oh * t.out_w
+    y, xx = tap_location(t, offset, b, g, k, oh, ow)
+    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, height, width)
+    m = tap_mask(mask, b, g * (t.kh * t.kw) + k, oh, ow, y)
+    none = offset.shape[0] * t.offset_groups * height * width
+    plane = (b * t.offset_groups + g) * height * width
+    z = type(y)(0.0)
+    e = 4 * tap
+    keys[e] = wp.where(w00 != z, plane + y0 * width + x0, none)
+    keys[e + 1] = wp.where(w01 != z, plane + y0 * width + x0 + 1, none)
+    keys[e + 2] = wp.where(w10 != z, plane + (y0 + 1) * width + x0, none)
+    keys[e + 3] = wp.where(w11 != z, plane + (y0 + 1) * width + x0 + 1, none)
+    weights[e] = w00 * m
+    weights[e + 1] = w01 * m
+    weights[e + 2] = w10 * m
+    weights[e + 3] = w11 * m
+
+
+@wp.kernel(enable_backward=False)
+def sorted_entries_kernel(
+    keys: wp.array(dtype=wp.int32),
+    order: wp.array(dtype=wp.int64),
+    weights: wp.array(dtype=Any),
+    plane_taps: int,
+    first: int,
+    starts: wp.array(dtype=wp.int32),
+    entry_taps: wp.array(dtype=wp.int32),
+    entry_weights: wp.array(dtype=Any),
+):
+    """From the entries sorted by key (``keys`` sorted, ``order`` the stable sort's permutation, E entries; thread i
+    is ``wp.tid() + first`` for i in [0, E]): each input pixel's run of entries, ``[starts[r], starts[r + 1])`` for
+    pixel key r (``starts`` of ``B G H W + 1`` entries, every one written once), and per sorted entry its tap's
+    (kernel position, output pixel) as ``p K + k`` (``plane_taps`` = K times the output pixels of an image) and its
+    weight."""
+    i = wp.tid() + first
+    E = keys.shape[0]
+    rows = starts.shape[0] - 1
+    previous = -1
+    if i > 0:
+        previous = wp.min(keys[i - 1], rows)
+    current = rows
+    if i < E:
+        current = wp.min(keys[i], rows)
+        source = int(order[i])
+        entry_taps[i] = (source / 4) % plane_taps
+        entry_weights[i] = weights[source]
+    for r in range(previous + 1, current + 1):
+        starts[r] = i
+
+
+@wp.kernel(enable_backward=False)
+def gathered_input_grad_kernel(
+    grad_cols: wp.array3d(dtype=Any),
+    starts: wp.array(dtype=wp.int32),
+    entry_taps: wp.array(dtype=wp.int32),
+    entry_weights: wp.array(dtype=Any),
+    t: Taps,
+    conv_channels: int,
+    first: int,
+    grad_xl: wp.array4d(dtype=Any),
+):
+    """Adds the chunk's share of dL/dx into ``grad_xl`` by gathering: one thread per (image in the chunk, input
+    pixel, channel), channels fastest (thread i is ``wp.tid() + first``), summing over the pixel's sorted entries
+    (``sorted_entries_kernel``) whose output pixel is in the chunk ``weight * dL/dcols[b - b0, p - p0,
+    column(c, k)]``. A warp's channels share the pixel's entries and read one line of the columns' gradient
+    each; each thread adds to its own element only."""
+    K = t.kh * t.kw
+    H = grad_xl.shape[1]
+    W = grad_xl.shape[2]
+    C = grad_xl.shape[3]
+    i = wp.tid() + first
+    c = i % C
+    rest = i / C
+    pixel = rest % (H * W)
+    bi = rest / (H * W)
+    b = t.b0 + bi
+    g = c / t.group_channels
+    row = (b * t.offset_groups + g) * H * W + pixel
+    acc = entry_weights.dtype(0.0)
+    for e in range(starts[row], starts[row + 1]):
+        kp = entry_taps[e]
+        q = kp / K - t.p0
+        if q >= 0 and q < t.n:
+            acc += entry_weights[e] * type(acc)(grad_cols[bi, q, column(t, c, kp - (kp / K) * K, conv_channels)])
+    y = pixel / W
+    grad_xl[b, y, pixel - y * W, c] += grad_xl.dtype(acc)
+
+
+def _register_overloads() -> None:
+    """Instantiate the kernels for float32 and float64, and for float32 arithmetic on float16 / bfloat16
+    storage of the input and the columns (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a1 = wp.array(dtype=scalar)
+        a3 = wp.array3d(dtype=scalar)
+        a4 = wp.array4d(dtype=scalar)
+        register(channels_last_columns_kernel, scalar, {"xl": a4, "offset": a4, "mask": a4, "cols": a3},
+                 half_storage=("xl", "cols"))
+        register(corner_entries_kernel, scalar, {"offset": a4, "mask": a4, "weights": a1})
+        register(sorted_entries_kernel, scalar, {"weights": a1, "entry_weights": a1})
+        register(gathered_input_grad_kernel, scalar, {"grad_cols": a3, "entry_weights": a1, "grad_xl": a4},
+                 half_storage="grad_cols")
+
+
+_register_overloads()

@@ -1,0 +1,96 @@
+"""Warp kernel of the channels-last path's offset and mask gradients (``DeformConvPlan.channels_last``): one block
+per tap, its lanes over the tap's channels, a tile reduction for the sums.
+
+Layouts as in ``channels_last_kernels.py``. Lane ``l`` of a block of ``wp.block_dim()`` lanes (32 on the GPU: a
+warp reading neighbouring channels of one tap's corners and columns' gradient in one line each; on the CPU one lane
+for all channels) takes channels l, l + lanes, ... of the tap's offset group; the block adds the lanes' shares
+with a tile reduction (a warp shuffle on the GPU) and lane 0 writes them, so no atomics are needed.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import warp as wp
+
+from .._overloads import SCALARS, register
+from .channels_last_kernels import column
+from .kernels import Taps, corner_indices, corner_weights, output_pixel, tap_location, tap_mask
+
+LAUNCH_BLOCK_DIM = 32  # lanes of a tap's block on the GPU
+
+
+@wp.kernel(enable_backward=False)
+def geometry_grad_kernel(
+    xl: wp.array4d(dtype=Any),
+    offset: wp.array4d(dtype=Any),
+    mask: wp.array4d(dtype=Any),
+    grad_cols: wp.array3d(dtype=Any),
+    t: Taps,
+    conv_channels: int,
+    first: int,
+    grad_offset: wp.array4d(dtype=Any),
+    grad_mask: wp.array4d(dtype=Any),
+):
+    """From dL/dcols of the chunk: the taps' dL/doffset and dL/dmask (only where there is a mask), each stored by
+    lane 0 of its tap's block. Launched tiled, one block per (image in the chunk, output pixel, offset group,
+    kernel position), kernel positions fastest; block i is ``wp.tid()``'s block + ``first``."""
+    block, lane = wp.tid()
+    lanes = wp.block_dim()
+    K = t.kh * t.kw
+    tap = block + first
+    k = tap % K
+    rest = tap / K
+    g = rest % t.offset_groups
+    rest = rest / t.offset_groups
+    q = rest % t.n
+    bi = rest / t.n
+    b = t.b0 + bi
+    oh, ow = output_pixel(t, q)
+    y, xx = tap_location(t, offset, b, g, k, oh, ow)
+    H = xl.shape[1]
+    W = xl.shape[2]
+    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
+    m = tap_mask(mask, b, g * K + k, oh, ow, y)
+    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
+    one = type(y)(1.0)
+    z = type(y)(0.0)
+    # a corner's value counts in the coordinate gradient only where it is inside (its weight's support)
+    top = wp.where(y0 >= 0, one, z)
+    bottom = wp.where(y0 + 1 < H and y0 >= -1, one, z)
+    left = wp.where(x0 >= 0, one, z)
+    right = wp.where(x0 + 1 < W and x0 >= -1, one, z)
+    gy = z
+    gx = z
+    gm = z
+    for cg in range(lane, t.group_channels, lanes):
+        c = g * t.group_channels + cg
+        gc = type(y)(grad_cols[bi, q, column(t, c, k, conv_channels)])
+        v00 = type(y)(xl[b, ya, xa, c]) * top * left
+        v01 = type(y)(xl[b, ya, xb, c]) * top * right
+        v10 = type(y)(xl[b, yb, xa, c]) * bottom * left
+        v11 = type(y)(xl[b, yb, xb, c]) * bottom * right
+        gm += gc * (w00 * v00 + w01 * v01 + w10 * v10 + w11 * v11)
+        gy += gc * ((one - lx) * (v10 - v00) + lx * (v11 - v01))
+        gx += gc * ((one - ly) * (v01 - v00) + ly * (v11 - v10))
+    total = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gy, gx, gm), preserve_type=True)), 0)
+    if lane == 0:
+        c = 2 * (g * K + k)
+        grad_offset[b, c, oh, ow] = total[0] * m
+        grad_offset[b, c + 1, oh, ow] = total[1] * m
+        if mask.shape[0] > 0:
+            grad_mask[b, g * K + k, oh, ow] = total[2]
+
+
+def _register_overloads() -> None:
+    """Instantiate the kernel for float32 and float64, and for float32 arithmetic on float16 / bfloat16 storage of
+    the input and the columns' gradient (see ``stgs_kernels._overloads``)."""
+    for scalar in SCALARS:
+        a3 = wp.array3d(dtype=scalar)
+        a4 = wp.array4d(dtype=scalar)
+        register(geometry_grad_kernel, scalar,
+                 {"xl": a4, "offset": a4, "mask": a4, "grad_cols": a3, "grad_offset": a4, "grad_mask": a4},
+                 half_storage=("xl", "grad_cols"))
+
+
+_register_overloads()
