@@ -96,9 +96,11 @@ def _deform_calls(device):
     mask = torch.rand(2, 18, 3, 3, generator=gen).to(device).requires_grad_()
     w = torch.randn(4, 2, 3, 3, generator=gen).to(device).requires_grad_()  # groups = 2
     b = torch.randn(4, generator=gen).to(device).requires_grad_()
-    deform_conv2d(x, offset, w, b, 2, 1, mask=mask).square().sum().backward()
-    with override_deform_conv_plan(chunk_elements=100):  # runs of one image's pixels
-        deform_conv2d(x, offset, w, None, 2, 1).square().sum().backward()
+    for channels_last in (False, True):  # either layout on either device
+        with override_deform_conv_plan(channels_last=channels_last):
+            deform_conv2d(x, offset, w, b, 2, 1, mask=mask).square().sum().backward()
+            with override_deform_conv_plan(chunk_elements=100):  # runs of one image's pixels
+                deform_conv2d(x, offset, w, None, 2, 1).square().sum().backward()
 
 
 def _render_calls(device):
@@ -146,8 +148,11 @@ def test_opcheck(monkeypatch, device, name):
     op = getattr(torch.ops.stgs, _op_name(module, name)).default
     seen = set()
     for args in calls[name]:
-        key = tuple(a if not isinstance(a, torch.Tensor) else (tuple(a.shape), a.dtype) for a in args
-                    if not isinstance(a, list))
+        # a call's key: its tensors' shapes and dtypes and its other arguments (plans among them), lists of
+        # tensors by their length
+        key = tuple((tuple(a.shape), a.dtype) if isinstance(a, torch.Tensor) else
+                    len(a) if isinstance(a, list) and a and isinstance(a[0], torch.Tensor) else
+                    tuple(a) if isinstance(a, list) else a for a in args)
         if key in seen:
             continue
         seen.add(key)

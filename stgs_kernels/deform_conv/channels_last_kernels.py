@@ -41,19 +41,22 @@ def channels_last_columns_kernel(
     first: int,
     cols: wp.array3d(dtype=Any),
 ):
-    """cols[b - b0, p - p0, column(c, k)] = mask * bilinear(xl[b, :, :, c], tap location): one thread per (image in
-    the chunk, output pixel, kernel position, channel), channels fastest; thread i is ``wp.tid() + first``."""
+    """cols[b - b0, p - p0, column(c, k)] = mask * bilinear(xl[b, :, :, c], tap location): ``t.slices`` threads
+    (lanes) per tap (image in the chunk, output pixel, kernel position, offset group), lanes fastest, then offset
+    groups, kernel positions and pixels; lane l takes channels l, l + slices, ... of the tap's group, so that a
+    warp's lanes read and write neighbouring channels while each computes the tap's location once. Thread i is
+    ``wp.tid() + first``."""
     K = t.kh * t.kw
-    C = xl.shape[3]
     i = wp.tid() + first
-    c = i % C
-    rest = i / C
+    lane = i % t.slices
+    rest = i / t.slices
+    g = rest % t.offset_groups
+    rest = rest / t.offset_groups
     k = rest % K
     rest = rest / K
     q = rest % t.n
     bi = rest / t.n
     b = t.b0 + bi
-    g = c / t.group_channels
     oh, ow = output_pixel(t, q)
     y, xx = tap_location(t, offset, b, g, k, oh, ow)
     H = xl.shape[1]
@@ -61,9 +64,15 @@ def channels_last_columns_kernel(
     w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
     m = tap_mask(mask, b, g * K + k, oh, ow, y)
     ya, yb, xa, xb = corner_indices(y0, x0, H, W)
-    v = (w00 * type(y)(xl[b, ya, xa, c]) + w01 * type(y)(xl[b, ya, xb, c]) + w10 * type(y)(xl[b, yb, xa, c])
-         + w11 * type(y)(xl[b, yb, xb, c]))
-    cols[bi, q, column(t, c, k, conv_channels)] = cols.dtype(v * m)
+    w00 *= m
+    w01 *= m
+    w10 *= m
+    w11 *= m
+    for cg in range(lane, t.group_channels, t.slices):
+        c = g * t.group_channels + cg
+        v = (w00 * type(y)(xl[b, ya, xa, c]) + w01 * type(y)(xl[b, ya, xb, c]) + w10 * type(y)(xl[b, yb, xa, c])
+             + w11 * type(y)(xl[b, yb, xb, c]))
+        cols[bi, q, column(t, c, k, conv_channels)] = cols.dtype(v)
 
 
 @wp.func
@@ -121,17 +130,17 @@ def sorted_entries_kernel(
     keys: wp.array(dtype=wp.int32),
     order: wp.array(dtype=wp.int64),
     weights: wp.array(dtype=Any),
-    plane_taps: int,
     first: int,
+    t: Taps,
     starts: wp.array(dtype=wp.int32),
-    entry_taps: wp.array(dtype=wp.int32),
+    entry_pixels: wp.array(dtype=wp.int32),
+    entry_positions: wp.array(dtype=wp.int32),
     entry_weights: wp.array(dtype=Any),
 ):
     """From the entries sorted by key (``keys`` sorted, ``order`` the stable sort's permutation, E entries; thread i
     is ``wp.tid() + first`` for i in [0, E]): each input pixel's run of entries, ``[starts[r], starts[r + 1])`` for
     pixel key r (``starts`` of ``B G H W + 1`` entries, every one written once), and per sorted entry its tap's
-    (kernel position, output pixel) as ``p K + k`` (``plane_taps`` = K times the output pixels of an image) and its
-    weight."""
+    output pixel p, kernel position k and weight (``t`` the whole batch's, as ``corner_entries_kernel``'s)."""
     i = wp.tid() + first
     E = keys.shape[0]
     rows = starts.shape[0] - 1
@@ -142,7 +151,9 @@ def sorted_entries_kernel(
     if i < E:
         current = wp.min(keys[i], rows)
         source = int(order[i])
-        entry_taps[i] = (source / 4) % plane_taps
+        b, g, k, p = entry_tap(t, source / 4)
+        entry_pixels[i] = p
+        entry_positions[i] = k
         entry_weights[i] = weights[source]
     for r in range(previous + 1, current + 1):
         starts[r] = i
@@ -152,38 +163,44 @@ def sorted_entries_kernel(
 def gathered_input_grad_kernel(
     grad_cols: wp.array3d(dtype=Any),
     starts: wp.array(dtype=wp.int32),
-    entry_taps: wp.array(dtype=wp.int32),
+    entry_pixels: wp.array(dtype=wp.int32),
+    entry_positions: wp.array(dtype=wp.int32),
     entry_weights: wp.array(dtype=Any),
     t: Taps,
     conv_channels: int,
     first: int,
     grad_xl: wp.array4d(dtype=Any),
 ):
-    """Adds the chunk's share of dL/dx into ``grad_xl`` by gathering: one thread per (image in the chunk, input
-    pixel, channel), channels fastest (thread i is ``wp.tid() + first``), summing over the pixel's sorted entries
-    (``sorted_entries_kernel``) whose output pixel is in the chunk ``weight * dL/dcols[b - b0, p - p0,
-    column(c, k)]``. A warp's channels share the pixel's entries and read one line of the columns' gradient
-    each; each thread adds to its own element only."""
-    K = t.kh * t.kw
+    """Adds the chunk's share of dL/dx into ``grad_xl`` by gathering: ``t.slices`` threads (lanes) per (image in
+    the chunk, input pixel, offset group), lanes fastest (thread i is ``wp.tid() + first``); lane l takes channels
+    l, l + slices, ... of the group, summing over the pixel's sorted entries (``sorted_entries_kernel``) whose
+    output pixel is in the chunk ``weight * dL/dcols[b - b0, p - p0, column(c, k)]``. A warp's lanes share the
+    pixel's entries and read neighbouring channels of the columns' gradient; each thread adds to its own elements
+    only."""
     H = grad_xl.shape[1]
     W = grad_xl.shape[2]
-    C = grad_xl.shape[3]
     i = wp.tid() + first
-    c = i % C
-    rest = i / C
+    lane = i % t.slices
+    rest = i / t.slices
+    g = rest % t.offset_groups
+    rest = rest / t.offset_groups
     pixel = rest % (H * W)
     bi = rest / (H * W)
     b = t.b0 + bi
-    g = c / t.group_channels
     row = (b * t.offset_groups + g) * H * W + pixel
-    acc = entry_weights.dtype(0.0)
-    for e in range(starts[row], starts[row + 1]):
-        kp = entry_taps[e]
-        q = kp / K - t.p0
-        if q >= 0 and q < t.n:
-            acc += entry_weights[e] * type(acc)(grad_cols[bi, q, column(t, c, kp - (kp / K) * K, conv_channels)])
+    e0 = starts[row]
+    e1 = starts[row + 1]
     y = pixel / W
-    grad_xl[b, y, pixel - y * W, c] += grad_xl.dtype(acc)
+    xx = pixel - y * W
+    for cg in range(lane, t.group_channels, t.slices):
+        c = g * t.group_channels + cg
+        base = column(t, c, 0, conv_channels)  # the channel's column at kernel position k is base + k Cg
+        acc = entry_weights.dtype(0.0)
+        for e in range(e0, e1):
+            q = entry_pixels[e] - t.p0
+            if q >= 0 and q < t.n:
+                acc += entry_weights[e] * type(acc)(grad_cols[bi, q, base + entry_positions[e] * conv_channels])
+        grad_xl[b, y, xx, c] += grad_xl.dtype(acc)
 
 
 def _register_overloads() -> None:

@@ -100,7 +100,7 @@ def _group_columns(cols: torch.Tensor, s: _Shape, gr: int) -> torch.Tensor:
 def _columns_last(xl, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tensor:
     """The chunk's channels-last columns ``[nb, n, C k^2]`` in ``buf``, from the channels-last input ``xl``."""
     cols = buf[:nb * s.rows * n].view(nb, n, s.rows)
-    _warp.launch(_kernel(channels_last_kernels.channels_last_columns_kernel, xl), nb * n * s.K * s.C,
+    _warp.launch(_kernel(channels_last_kernels.channels_last_columns_kernel, xl), nb * n * s.K * s.G * s.slices,
                  [xl, offset, mask, s.taps(b0, p0, n), s.Cg, 0, cols], like=xl, split="first")
     return cols
 
@@ -178,8 +178,9 @@ def _has_mask(mask: torch.Tensor) -> bool:
 
 
 def _input_grad_entries(offset: torch.Tensor, mask: torch.Tensor, s: _Shape):
-    """The taps' corners sorted by the input pixel they read: (starts [B G H W + 1], entry taps [E], entry weights
-    [E]) of ``channels_last_kernels.sorted_entries_kernel``, E = 4 B G k^2 H_out W_out."""
+    """The taps' corners sorted by the input pixel they read: (starts [B G H W + 1], entry output pixels [E], entry
+    kernel positions [E], entry weights [E]) of ``channels_last_kernels.sorted_entries_kernel``, E = 4 B G k^2
+    H_out W_out."""
     taps = s.B * s.G * s.K * s.P
     dt = offset.dtype
     keys = torch.empty(4 * taps, dtype=torch.int32, device=offset.device)
@@ -188,11 +189,13 @@ def _input_grad_entries(offset: torch.Tensor, mask: torch.Tensor, s: _Shape):
                  [offset, mask, s.taps(0, 0, s.P), s.H, s.W, 0, keys, weights], like=offset, split="first")
     keys, order = torch.sort(keys, stable=True)  # within a pixel, its taps in entry order
     starts = torch.empty(s.B * s.G * s.H * s.W + 1, dtype=torch.int32, device=offset.device)
-    entry_taps = torch.empty_like(keys)
+    entry_pixels = torch.empty_like(keys)
+    entry_positions = torch.empty_like(keys)
     entry_weights = torch.empty_like(weights)
     _warp.launch(_warp.concrete_kernel(channels_last_kernels.sorted_entries_kernel, dt), 4 * taps + 1,
-                 [keys, order, weights, s.K * s.P, 0, starts, entry_taps, entry_weights], like=offset, split="first")
-    return starts, entry_taps, entry_weights
+                 [keys, order, weights, 0, s.taps(0, 0, s.P), starts, entry_pixels, entry_positions, entry_weights],
+                 like=offset, split="first")
+    return starts, entry_pixels, entry_positions, entry_weights
 
 
 @registered_op("stgs::deform_conv2d_backward")
@@ -305,10 +308,10 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
                          block_dim=geometry_kernels.LAUNCH_BLOCK_DIM)
         if need_x:
             # each thread adds into its own element: on the CPU, on every core
-            _warp.launch(_kernel(channels_last_kernels.gathered_input_grad_kernel, x), nb * s.H * s.W * s.C,
+            _warp.launch(_kernel(channels_last_kernels.gathered_input_grad_kernel, x), nb * s.H * s.W * s.G * s.slices,
                          [grad_cols, *entries, taps, s.Cg, 0, grad_xl], like=x, split="first")
     grad_x = grad_xl.permute(0, 3, 1, 2).contiguous() if need_x else _empty4(x)
-    return grad_x, s.weight_of_groups(gw) if need_weight else _empty4(weight)
+    return grad_x, s.weight_of_groups(gw).contiguous() if need_weight else _empty4(weight)
 
 
 @_deform_conv2d_backward.register_fake

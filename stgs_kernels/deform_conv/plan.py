@@ -34,7 +34,9 @@ class DeformConvPlan:
             C k^2]`` with channels fastest, so that a warp's threads read and write neighbouring channels of one
             tap; the offsets' and mask's gradients summed over a tap's channels by a warp reduction, and the
             input's gradient gathered per input pixel from the taps' corners sorted by the pixel they read (no
-            float atomics: the same sums every run). ``tap_channels`` and ``conv_products`` then play no part.
+            float atomics: the same sums every run); ``tap_channels`` then sets a tap's lanes (``ceil(group
+            channels / tap_channels)`` threads, lane l taking channels l, l + lanes, ...), and the products are
+            torch's matmul whatever ``conv_products`` says.
             Else (the CPU's) the columns are ``[images, C k^2, pixels]`` as the input is laid out, and each tap
             adds into the input's gradient (plain adds on the CPU, float atomics on the GPU). Calls of 2^29 taps
             or more take the channels-first layout.
