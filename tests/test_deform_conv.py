@@ -187,6 +187,19 @@ def test_channels_last_gradients_are_the_same_every_run(device):
                                    msg=lambda m, n=name: f"{n}: {m}")
 
 
+def test_deterministic_algorithms_take_the_channels_last_layout():
+    from stgs_kernels.deform_conv import plan_deform_conv
+
+    assert not plan_deform_conv("cuda").channels_last and not plan_deform_conv("cpu").channels_last
+    torch.use_deterministic_algorithms(True)
+    try:
+        assert plan_deform_conv("cuda").channels_last
+        assert not plan_deform_conv("cpu").channels_last  # the CPU's adds run in a fixed order already
+    finally:
+        torch.use_deterministic_algorithms(False)
+    assert not plan_deform_conv("cuda").channels_last
+
+
 def test_empty_batch(device):
     t, geometry = _inputs(CONFIGS[0], device, B=0)
     out, grads = _run(deform_conv2d, t, geometry)

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import torch
+
 from .._plans import Plans, check_flags, check_whole, plan_args
 
 # elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
@@ -30,16 +32,17 @@ class DeformConvPlan:
             thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
             fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
             offsets' and mask's gradients atomically.
-        channels_last: the GPU's layout: the input read channels last (a copy), the columns ``[images, pixels,
-            C k^2]`` with channels fastest, so that a warp's threads read and write neighbouring channels of one
-            tap; the offsets' and mask's gradients summed over a tap's channels by a warp reduction, and the
-            input's gradient gathered per input pixel from the taps' corners sorted by the pixel they read (no
-            float atomics: the same sums every run); ``tap_channels`` then sets a tap's lanes (``ceil(group
-            channels / tap_channels)`` threads, lane l taking channels l, l + lanes, ...), and the products are
-            torch's matmul whatever ``conv_products`` says.
-            Else (the CPU's) the columns are ``[images, C k^2, pixels]`` as the input is laid out, and each tap
-            adds into the input's gradient (plain adds on the CPU, float atomics on the GPU). Calls of 2^29 taps
-            or more take the channels-first layout.
+        channels_last: the input read channels last (a copy), the columns ``[images, pixels, C k^2]`` with
+            channels fastest, so that a warp's threads read and write neighbouring channels of one tap; the
+            offsets' and mask's gradients summed over a tap's channels by a warp reduction, and the input's
+            gradient gathered per input pixel from the taps' corners sorted by the pixel they read: no float
+            atomics, so the same sums every run (CUDA's plan under ``torch.use_deterministic_algorithms``; about
+            as fast as the channels-first layout, with the input's copies and the sorted corners in memory
+            besides). ``tap_channels`` then sets a tap's lanes (``ceil(group channels / tap_channels)`` threads,
+            lane l taking channels l, l + lanes, ...), and the products are torch's matmul whatever
+            ``conv_products`` says. Else the columns are ``[images, C k^2, pixels]`` as the input is laid out, and
+            each tap adds into the input's gradient (plain adds in a fixed order on the CPU, float atomics on the
+            GPU). Calls of 2^29 taps or more take the channels-first layout.
     """
 
     chunk_elements: int
@@ -63,15 +66,17 @@ class DeformConvPlan:
 
 
 def plan_deform_conv(device_type: str) -> DeformConvPlan:
-    """The plan of a deformable convolution on a device of type ``device_type``, made once per key, with the
-    fields of any :func:`override_deform_conv_plan` around the call."""
-    return _PLANS.get(device_type)
+    """The plan of a deformable convolution on a device of type ``device_type``, made once per key (the device
+    type, and whether ``torch.use_deterministic_algorithms`` is on: then CUDA takes the channels-last layout,
+    whose gradients have no float atomics), with the fields of any :func:`override_deform_conv_plan` around the
+    call."""
+    return _PLANS.get(device_type, torch.are_deterministic_algorithms_enabled())
 
 
-def _make_plan(device_type: str) -> DeformConvPlan:
-    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=device_type == "cpu",
-                          tap_channels=0 if device_type == "cpu" else TAP_CHANNELS,
-                          channels_last=device_type != "cpu")
+def _make_plan(device_type: str, deterministic: bool) -> DeformConvPlan:
+    cpu = device_type == "cpu"
+    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=cpu, tap_channels=0 if cpu else TAP_CHANNELS,
+                          channels_last=deterministic and not cpu)
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)
