@@ -2,7 +2,7 @@
 
     python benchmarks/deform_conv.py                      # CPU, or CUDA when present
     python benchmarks/deform_conv.py --device cuda --json results/deform_conv_cuda.json
-    python benchmarks/deform_conv.py --precisions fp32,bf16 --variants chunk_elements=4194304,conv_products=0
+    python benchmarks/deform_conv.py --precisions fp32,bf16 --variants chunk_bytes=16777216,conv_products=0
 
 Workload: the 3 x 3 DCN layers of the paper's ResNet-101-DCN (GaussianFormer's caffe-style backbone, the
 stride in the first 1 x 1 conv) at 6 cameras of 864 x 1600: ``stage3`` = 256 -> 256 channels at 54 x 100

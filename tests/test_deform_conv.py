@@ -101,7 +101,7 @@ def test_gradcheck(config, device):
 
 @pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("conv_products", [True, False])
-@pytest.mark.parametrize("chunk", [1, 50, 700, 5000, 2 ** 23])
+@pytest.mark.parametrize("chunk", [4, 200, 2800, 20000, 2 ** 25])  # bytes: 1 .. 2^23 float32 elements
 def test_every_chunking_gives_the_same_results(chunk, conv_products, channels_last, device):
     """Runs of single pixels, of part of an image (a short last run), of whole images (a short last chunk)
     and the whole batch, products by convolution or by matmul, in both layouts (channels last: each chunk
@@ -112,7 +112,7 @@ def test_every_chunking_gives_the_same_results(chunk, conv_products, channels_la
     if device.type == "cuda":
         # poisoned memory for the outputs: the caching allocator hands out what was freed
         torch.full((1 << 22,), float("nan"), device=device)
-    with override_deform_conv_plan(chunk_elements=chunk, conv_products=conv_products, channels_last=channels_last):
+    with override_deform_conv_plan(chunk_bytes=chunk, conv_products=conv_products, channels_last=channels_last):
         got = _run(deform_conv2d, t, geometry)
     assert torch.isfinite(got[0]).all()
     _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")
@@ -279,7 +279,7 @@ def test_a_frozen_weight_still_gives_the_input_and_offset_gradients(conv_product
     t, geometry = _inputs(CONFIGS[2], device)
     t["weight"].requires_grad_(False)
     ref = {k: v.detach().cpu().requires_grad_(v.requires_grad) for k, v in t.items()}
-    with override_deform_conv_plan(conv_products=conv_products, chunk_elements=300):
+    with override_deform_conv_plan(conv_products=conv_products, chunk_bytes=2400):
         names = [n for n in sorted(t) if t[n].requires_grad]
         out = deform_conv2d(t["input"], t["offset"], t["weight"], t.get("bias"), mask=t.get("mask"), **geometry)
         grads = torch.autograd.grad(weighted_sum((out,), 1), [t[n] for n in names])

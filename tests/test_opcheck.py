@@ -99,7 +99,7 @@ def _deform_calls(device):
     for channels_last in (False, True):  # either layout on either device
         with override_deform_conv_plan(channels_last=channels_last):
             deform_conv2d(x, offset, w, b, 2, 1, mask=mask).square().sum().backward()
-            with override_deform_conv_plan(chunk_elements=100):  # runs of one image's pixels
+            with override_deform_conv_plan(chunk_bytes=400):  # runs of one image's pixels
                 deform_conv2d(x, offset, w, None, 2, 1).square().sum().backward()
 
 

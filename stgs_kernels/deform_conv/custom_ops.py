@@ -65,13 +65,12 @@ class _Shape:
         self.Cg, self.Mg = cg_in, self.Cout // self.groups  # input and output channels of a convolution group
         # the channels-last path indexes the taps' corners with int32
         self.channels_last = plan.channels_last and 4 * self.B * self.G * self.K * self.P < 2 ** 31
+        elements = min(2 ** 31 - 1, max(1, plan.chunk_bytes // x.element_size()))
+        self.chunks = tuple(chunks(self.B, self.P, self.rows, elements))  # (b0, nb, p0, n) each
 
-    def chunks(self, plan: DeformConvPlan):
-        return chunks(self.B, self.P, self.rows, plan.chunk_elements)
-
-    def buffer(self, like: torch.Tensor, plan: DeformConvPlan) -> torch.Tensor:
+    def buffer(self, like: torch.Tensor) -> torch.Tensor:
         """The column buffer of the largest chunk."""
-        b0, nb, p0, n = next(iter(self.chunks(plan)))
+        b0, nb, p0, n = self.chunks[0]
         return like.new_empty(nb * self.rows * n)
 
     def weight_groups(self, weight: torch.Tensor) -> torch.Tensor:
@@ -135,9 +134,9 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
 
 def _forward_first(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
     """The forward's products, channels first: ``out3 [B, Cout, P]`` written chunk by chunk."""
-    buf = s.buffer(x, plan)
+    buf = s.buffer(x)
     w = s.weight_groups(weight)
-    for b0, nb, p0, n in s.chunks(plan):
+    for b0, nb, p0, n in s.chunks:
         cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n)
         if plan.conv_products:
             out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
@@ -150,10 +149,10 @@ def _forward_first(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out
 
 def _forward_last(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
     """The forward's products, channels last: ``out3 [B, Cout, P]`` written chunk by chunk."""
-    buf = s.buffer(x, plan)
+    buf = s.buffer(x)
     w = s.weight_groups(weight)
     xl = x.permute(0, 2, 3, 1).contiguous()
-    for b0, nb, p0, n in s.chunks(plan):
+    for b0, nb, p0, n in s.chunks:
         cols = _columns_last(xl, offset, mask, s, buf, b0, nb, p0, n)
         if s.groups == 1 and n == s.P:
             torch.matmul(w[0], cols.transpose(1, 2), out=out3[b0:b0 + nb])
@@ -232,6 +231,17 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
     return grad_x.to(x.dtype), grad_offset, grad_mask, grad_weight.to(weight.dtype), grad_bias
 
 
+def _add_products(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
+    """``acc += (a @ b).sum(0)`` in ``acc``'s dtype (``a``, ``b`` batched over their first dimension, images):
+    one fused multiply-add for a single image in ``acc``'s dtype."""
+    if a.shape[0] == 1 and a.dtype == acc.dtype:
+        (acc.addmm_ if acc.dim() == 2 else acc.baddbmm_)(a[0], b[0])
+    elif a.shape[0] == 1:
+        acc += torch.matmul(a[0], b[0])
+    else:
+        acc += torch.matmul(a, b).sum(0, dtype=acc.dtype)
+
+
 def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, need, grad_offset, grad_mask):
     """The channels-first backward: (dL/dx, dL/dweight) in the compute dtype (empty where not needed), the
     offsets' and mask's gradients written into ``grad_offset`` / ``grad_mask`` (with ``need[1]``)."""
@@ -242,10 +252,10 @@ def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPla
     w = s.weight_groups(weight)
     gw = grad_weight.view(s.groups, s.Mg, s.group_rows) if need_weight else None
     # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
-    buf = s.buffer(x, plan) if need_weight or plan.conv_products else None
-    grad_buf = s.buffer(x, plan) if (need_x or need_geometry) and not plan.conv_products else None
+    buf = s.buffer(x) if need_weight or plan.conv_products else None
+    grad_buf = s.buffer(x) if (need_x or need_geometry) and not plan.conv_products else None
     kernel = _kernel(kernels.columns_backward_kernel, x)
-    for b0, nb, p0, n in s.chunks(plan):
+    for b0, nb, p0, n in s.chunks:
         go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Mg, n)
         cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
             None if buf is None else buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
@@ -259,7 +269,7 @@ def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPla
                 gw += g.view_as(gw).to(dt)
         else:
             if need_weight:
-                gw += torch.matmul(go, cols.transpose(-1, -2)).sum(0, dtype=dt)
+                _add_products(gw, go, cols.transpose(-1, -2))
             if need_x or need_geometry:
                 grad_cols = grad_buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
                 torch.matmul(w.transpose(-1, -2), go, out=grad_cols)
@@ -285,16 +295,16 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
     grad_xl = x.new_zeros(s.B, s.H, s.W, s.C, dtype=dt) if need_x else None
     entries = _input_grad_entries(offset, mask, s) if need_x else None
     gw = torch.zeros(s.groups, s.Mg, s.group_rows, dtype=dt, device=x.device) if need_weight else None
-    buf = s.buffer(x, plan) if need_weight else None
-    grad_buf = s.buffer(x, plan) if need_x or need_geometry else None
-    for b0, nb, p0, n in s.chunks(plan):
+    buf = s.buffer(x) if need_weight else None
+    grad_buf = s.buffer(x) if need_x or need_geometry else None
+    for b0, nb, p0, n in s.chunks:
         go = go3[b0:b0 + nb, :, p0:p0 + n]
         cols = _columns_last(xl, offset, mask, s, buf, b0, nb, p0, n) if need_weight else None
         grad_cols = None if grad_buf is None else grad_buf[:nb * s.rows * n].view(nb, n, s.rows)
         for gr in range(s.groups):
             go_g = go[:, gr * s.Mg:(gr + 1) * s.Mg]  # [nb, Mg, n]
             if need_weight:
-                gw[gr] += torch.matmul(go_g, _group_columns(cols, s, gr)).sum(0, dtype=dt)
+                _add_products(gw[gr], go_g, _group_columns(cols, s, gr))
             if grad_cols is None:
                 continue
             if s.groups == 1:

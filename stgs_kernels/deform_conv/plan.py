@@ -10,9 +10,9 @@ import torch
 
 from .._plans import Plans, check_flags, check_whole, plan_args
 
-# elements of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
+# bytes of the column buffer of one chunk of output pixels (the products' right-hand side): large enough that
 # each chunk's product fills the GPU, small enough that the buffer stays far below the whole batch's
-CHUNK_ELEMENTS = 2 ** 24
+CHUNK_BYTES = 2 ** 26
 TAP_CHANNELS = 8  # channels a GPU thread takes of one tap
 
 
@@ -21,9 +21,10 @@ class DeformConvPlan:
     """How a deformable convolution runs. Every variant computes the same sums up to float summation order.
 
     Attributes:
-        chunk_elements: the most elements of a chunk's column buffer ``[images, C k^2, pixels]``: the output
-            pixels are taken in chunks of whole images where ``C k^2 H_out W_out`` fits, else in runs of one
-            image's pixels (at least one pixel a chunk).
+        chunk_bytes: the most bytes of a chunk's column buffer (``[images, C k^2, pixels]`` in the input's dtype:
+            half precision takes twice the pixels of float32 a chunk): the output pixels are taken in chunks of
+            whole images where ``C k^2 H_out W_out`` fits, else in runs of one image's pixels (at least one pixel
+            a chunk).
         conv_products: the products with the weight are 1 x 1 convolutions of the columns through torch's
             convolution (the CPU's, where oneDNN's are faster than its matmul; on CUDA cuDNN's, whose float32
             products follow ``torch.backends.cudnn.allow_tf32``) rather than torch's matmul (CUDA's: cuBLAS, float32
@@ -45,13 +46,13 @@ class DeformConvPlan:
             GPU). Calls of 2^29 taps or more take the channels-first layout.
     """
 
-    chunk_elements: int
+    chunk_bytes: int
     conv_products: bool
     tap_channels: int
     channels_last: bool
 
     def __post_init__(self):
-        check_whole(self, "chunk_elements", 1, 2 ** 31 - 1)
+        check_whole(self, "chunk_bytes", 1, 2 ** 40)
         check_flags(self, "conv_products", "channels_last")
         check_whole(self, "tap_channels", 0, 2 ** 20)
 
@@ -75,7 +76,7 @@ def plan_deform_conv(device_type: str) -> DeformConvPlan:
 
 def _make_plan(device_type: str, deterministic: bool) -> DeformConvPlan:
     cpu = device_type == "cpu"
-    return DeformConvPlan(chunk_elements=CHUNK_ELEMENTS, conv_products=cpu, tap_channels=0 if cpu else TAP_CHANNELS,
+    return DeformConvPlan(chunk_bytes=CHUNK_BYTES, conv_products=cpu, tap_channels=0 if cpu else TAP_CHANNELS,
                           channels_last=deterministic and not cpu)
 
 
@@ -84,7 +85,7 @@ _PLANS = Plans(DeformConvPlan, _make_plan)
 
 def override_deform_conv_plan(**fields):
     """Within the block, every plan :func:`plan_deform_conv` makes on this thread takes ``fields`` (names of
-    :class:`DeformConvPlan`'s attributes): ``with override_deform_conv_plan(chunk_elements=4096): ...``."""
+    :class:`DeformConvPlan`'s attributes): ``with override_deform_conv_plan(chunk_bytes=2 ** 20): ...``."""
     return _PLANS.override(**fields)
 
 
