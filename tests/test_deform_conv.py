@@ -200,6 +200,21 @@ def test_deterministic_algorithms_take_the_channels_last_layout():
     assert not plan_deform_conv("cuda").channels_last
 
 
+def test_calls_of_2_to_the_29_taps_take_the_channels_first_layout():
+    """The channels-last path indexes the taps' four corners with int32: a call with more falls back (sizes only,
+    read from meta tensors)."""
+    from stgs_kernels.deform_conv import DeformConvPlan
+    from stgs_kernels.deform_conv.custom_ops import _Shape
+
+    plan = DeformConvPlan(chunk_bytes=2 ** 26, conv_products=False, tap_channels=8, channels_last=True)
+    weight = torch.empty(2, 1, 3, 3, device="meta")
+    geometry = (1, 1, 1, 1, 1, 1, 1)
+    for side, last in ((8192, False), (4096, True)):  # 4 x 9 x side^2 corners: 2.4e9 and 6.0e8
+        x = torch.empty(1, 1, side, side, device="meta")
+        offset = torch.empty(1, 18, side, side, device="meta")
+        assert _Shape(x, offset, weight, geometry, plan).channels_last is last, side
+
+
 def test_empty_batch(device):
     t, geometry = _inputs(CONFIGS[0], device, B=0)
     out, grads = _run(deform_conv2d, t, geometry)
