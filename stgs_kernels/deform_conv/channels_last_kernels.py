@@ -21,7 +21,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
-from .kernels import Taps, corner_indices, corner_weights, output_pixel, tap_location, tap_mask
+from .kernels import Taps, tap_bilinear
 
 
 @wp.func
@@ -57,21 +57,16 @@ def channels_last_columns_kernel(
     q = rest % t.n
     bi = rest / t.n
     b = t.b0 + bi
-    oh, ow = output_pixel(t, q)
-    y, xx = tap_location(t, offset, b, g, k, oh, ow)
-    H = xl.shape[1]
-    W = xl.shape[2]
-    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
-    m = tap_mask(mask, b, g * K + k, oh, ow, y)
-    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
+    oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx = tap_bilinear(t, offset, mask, b, g, k, q,
+                                                                                 xl.shape[1], xl.shape[2])
     w00 *= m
     w01 *= m
     w10 *= m
     w11 *= m
     for cg in range(lane, t.group_channels, t.slices):
         c = g * t.group_channels + cg
-        v = (w00 * type(y)(xl[b, ya, xa, c]) + w01 * type(y)(xl[b, ya, xb, c]) + w10 * type(y)(xl[b, yb, xa, c])
-             + w11 * type(y)(xl[b, yb, xb, c]))
+        v = (w00 * type(m)(xl[b, ya, xa, c]) + w01 * type(m)(xl[b, ya, xb, c]) + w10 * type(m)(xl[b, yb, xa, c])
+             + w11 * type(m)(xl[b, yb, xb, c]))
         cols[bi, q, column(t, c, k, conv_channels)] = cols.dtype(v)
 
 
@@ -106,14 +101,11 @@ def corner_entries_kernel(
     zero (outside the image, or a tap outside) gets the key ``B G H W``, which sorts after every pixel's."""
     tap = wp.tid() + first
     b, g, k, p = entry_tap(t, tap)
-    oh = p / t.out_w
-    ow = p - oh * t.out_w
-    y, xx = tap_location(t, offset, b, g, k, oh, ow)
-    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, height, width)
-    m = tap_mask(mask, b, g * (t.kh * t.kw) + k, oh, ow, y)
+    oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx = tap_bilinear(t, offset, mask, b, g, k, p, height,
+                                                                                 width)
     none = offset.shape[0] * t.offset_groups * height * width
     plane = (b * t.offset_groups + g) * height * width
-    z = type(y)(0.0)
+    z = type(m)(0.0)
     e = 4 * tap
     keys[e] = wp.where(w00 != z, plane + y0 * width + x0, none)
     keys[e + 1] = wp.where(w01 != z, plane + y0 * width + x0 + 1, none)

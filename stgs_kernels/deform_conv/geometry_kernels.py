@@ -15,7 +15,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from .channels_last_kernels import column
-from .kernels import Taps, corner_indices, corner_weights, output_pixel, tap_location, tap_mask
+from .kernels import Taps, corner_support, geometry_terms, tap_bilinear
 
 LAUNCH_BLOCK_DIM = 32  # lanes of a tap's block on the GPU
 
@@ -46,33 +46,22 @@ def geometry_grad_kernel(
     q = rest % t.n
     bi = rest / t.n
     b = t.b0 + bi
-    oh, ow = output_pixel(t, q)
-    y, xx = tap_location(t, offset, b, g, k, oh, ow)
     H = xl.shape[1]
     W = xl.shape[2]
-    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
-    m = tap_mask(mask, b, g * K + k, oh, ow, y)
-    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
-    one = type(y)(1.0)
-    z = type(y)(0.0)
-    # a corner's value counts in the coordinate gradient only where it is inside (its weight's support)
-    top = wp.where(y0 >= 0, one, z)
-    bottom = wp.where(y0 + 1 < H and y0 >= -1, one, z)
-    left = wp.where(x0 >= 0, one, z)
-    right = wp.where(x0 + 1 < W and x0 >= -1, one, z)
-    gy = z
-    gx = z
-    gm = z
+    oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx = tap_bilinear(t, offset, mask, b, g, k, q, H, W)
+    top, bottom, left, right = corner_support(y0, x0, H, W, type(m)(1.0))
+    gy = type(m)(0.0)
+    gx = type(m)(0.0)
+    gm = type(m)(0.0)
     for cg in range(lane, t.group_channels, lanes):
         c = g * t.group_channels + cg
-        gc = type(y)(grad_cols[bi, q, column(t, c, k, conv_channels)])
-        v00 = type(y)(xl[b, ya, xa, c]) * top * left
-        v01 = type(y)(xl[b, ya, xb, c]) * top * right
-        v10 = type(y)(xl[b, yb, xa, c]) * bottom * left
-        v11 = type(y)(xl[b, yb, xb, c]) * bottom * right
-        gm += gc * (w00 * v00 + w01 * v01 + w10 * v10 + w11 * v11)
-        gy += gc * ((one - lx) * (v10 - v00) + lx * (v11 - v01))
-        gx += gc * ((one - ly) * (v01 - v00) + ly * (v11 - v10))
+        dm, dy, dx = geometry_terms(
+            type(m)(grad_cols[bi, q, column(t, c, k, conv_channels)]), type(m)(xl[b, ya, xa, c]) * top * left,
+            type(m)(xl[b, ya, xb, c]) * top * right, type(m)(xl[b, yb, xa, c]) * bottom * left,
+            type(m)(xl[b, yb, xb, c]) * bottom * right, w00, w01, w10, w11, ly, lx)
+        gm += dm
+        gy += dy
+        gx += dx
     total = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gy, gx, gm), preserve_type=True)), 0)
     if lane == 0:
         c = 2 * (g * K + k)

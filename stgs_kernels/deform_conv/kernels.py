@@ -137,6 +137,39 @@ def tap_mask(mask: wp.array4d(dtype=Any), b: int, channel: int, oh: int, ow: int
     return m
 
 
+@wp.func
+def tap_bilinear(t: Taps, offset: wp.array4d(dtype=Any), mask: wp.array4d(dtype=Any), b: int, g: int, k: int, q: int,
+                 height: int, width: int):
+    """What a tap's bilinear read needs: its output pixel (oh, ow), the corner weights w00 .. w11 (without the mask),
+    its modulation m, the corners' clamped rows and columns (ya, yb, xa, xb), (y0, x0) and the fractions (ly,
+    lx) (:func:`corner_weights`, :func:`corner_indices`)."""
+    oh, ow = output_pixel(t, q)
+    y, xx = tap_location(t, offset, b, g, k, oh, ow)
+    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, height, width)
+    m = tap_mask(mask, b, g * (t.kh * t.kw) + k, oh, ow, y)
+    ya, yb, xa, xb = corner_indices(y0, x0, height, width)
+    return oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx
+
+
+@wp.func
+def corner_support(y0: int, x0: int, height: int, width: int, one: Any):
+    """(top, bottom, left, right): 1 where that side's corners count in the coordinate gradient (inside the image:
+    the support of their weights), else 0."""
+    z = one - one
+    return (wp.where(y0 >= 0, one, z), wp.where(y0 + 1 < height and y0 >= -1, one, z), wp.where(x0 >= 0, one, z),
+            wp.where(x0 + 1 < width and x0 >= -1, one, z))
+
+
+@wp.func
+def geometry_terms(gc: Any, v00: Any, v01: Any, v10: Any, v11: Any, w00: Any, w01: Any, w10: Any, w11: Any, ly: Any,
+                   lx: Any):
+    """One channel's share of a tap's (dL/dmask, dL/dy / m, dL/dx / m): ``gc`` its dL/dcol, ``v..`` the corners'
+    values times their support (:func:`corner_support`), ``w..`` the corner weights, (ly, lx) the fractions."""
+    one = type(ly)(1.0)
+    return (gc * (w00 * v00 + w01 * v01 + w10 * v10 + w11 * v11), gc * ((one - lx) * (v10 - v00) + lx * (v11 - v01)),
+            gc * ((one - ly) * (v01 - v00) + ly * (v11 - v10)))
+
+
 @wp.kernel(enable_backward=False)
 def columns_kernel(
     x: wp.array4d(dtype=Any),
@@ -152,21 +185,16 @@ def columns_kernel(
     K = t.kh * t.kw
     bi, g, k, q, c0, c1 = thread_tap(t, wp.tid() + first)
     b = t.b0 + bi
-    oh, ow = output_pixel(t, q)
-    y, xx = tap_location(t, offset, b, g, k, oh, ow)
-    H = x.shape[2]
-    W = x.shape[3]
-    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
-    m = tap_mask(mask, b, g * K + k, oh, ow, y)
-    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
+    oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx = tap_bilinear(t, offset, mask, b, g, k, q,
+                                                                                 x.shape[2], x.shape[3])
     w00 *= m
     w01 *= m
     w10 *= m
     w11 *= m
     for cg in range(c0, c1):
         c = g * t.group_channels + cg
-        v = (w00 * type(y)(x[b, c, ya, xa]) + w01 * type(y)(x[b, c, ya, xb]) + w10 * type(y)(x[b, c, yb, xa])
-             + w11 * type(y)(x[b, c, yb, xb]))
+        v = (w00 * type(m)(x[b, c, ya, xa]) + w01 * type(m)(x[b, c, ya, xb]) + w10 * type(m)(x[b, c, yb, xa])
+             + w11 * type(m)(x[b, c, yb, xb]))
         cols[bi, c * K + k, q] = cols.dtype(v)
 
 
@@ -191,34 +219,17 @@ def columns_backward_kernel(
     K = t.kh * t.kw
     bi, g, k, q, c0, c1 = thread_tap(t, wp.tid() + first)
     b = t.b0 + bi
-    oh, ow = output_pixel(t, q)
-    y, xx = tap_location(t, offset, b, g, k, oh, ow)
     H = x.shape[2]
     W = x.shape[3]
-    w00, w01, w10, w11, y0, x0, ly, lx = corner_weights(y, xx, H, W)
-    m = tap_mask(mask, b, g * K + k, oh, ow, y)
-    ya, yb, xa, xb = corner_indices(y0, x0, H, W)
-    one = type(y)(1.0)
-    # a corner's value counts in the coordinate gradient only where it is inside (its weight's support)
-    z = type(y)(0.0)
-    top = z
-    bottom = z
-    left = z
-    right = z
-    if y0 >= 0:
-        top = one
-    if y0 + 1 < H and y0 >= -1:
-        bottom = one
-    if x0 >= 0:
-        left = one
-    if x0 + 1 < W and x0 >= -1:
-        right = one
-    gy = z
-    gx = z
-    gm = z
+    oh, ow, w00, w01, w10, w11, m, ya, yb, xa, xb, y0, x0, ly, lx = tap_bilinear(t, offset, mask, b, g, k, q, H, W)
+    top, bottom, left, right = corner_support(y0, x0, H, W, type(m)(1.0))
+    gy = type(m)(0.0)
+    gx = type(m)(0.0)
+    gm = type(m)(0.0)
+    z = type(m)(0.0)
     for cg in range(c0, c1):
         c = g * t.group_channels + cg
-        gc = type(y)(grad_cols[bi, c * K + k, q])
+        gc = type(m)(grad_cols[bi, c * K + k, q])
         if need_input != 0:
             gcm = gc * m
             if w00 != z:
@@ -230,13 +241,13 @@ def columns_backward_kernel(
             if w11 != z:
                 wp.atomic_add(grad_x, b, c, yb, xb, grad_x.dtype(gcm * w11))
         if need_geometry != 0:
-            v00 = type(y)(x[b, c, ya, xa]) * top * left
-            v01 = type(y)(x[b, c, ya, xb]) * top * right
-            v10 = type(y)(x[b, c, yb, xa]) * bottom * left
-            v11 = type(y)(x[b, c, yb, xb]) * bottom * right
-            gm += gc * (w00 * v00 + w01 * v01 + w10 * v10 + w11 * v11)
-            gy += gc * ((one - lx) * (v10 - v00) + lx * (v11 - v01))
-            gx += gc * ((one - ly) * (v01 - v00) + ly * (v11 - v10))
+            dm, dy, dx = geometry_terms(
+                gc, type(m)(x[b, c, ya, xa]) * top * left, type(m)(x[b, c, ya, xb]) * top * right,
+                type(m)(x[b, c, yb, xa]) * bottom * left, type(m)(x[b, c, yb, xb]) * bottom * right,
+                w00, w01, w10, w11, ly, lx)
+            gm += dm
+            gy += dy
+            gx += dx
     if need_geometry != 0:
         c = 2 * (g * K + k)
         if t.slices == 1:
