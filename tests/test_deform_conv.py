@@ -86,17 +86,20 @@ def test_float64_matches_the_reference(config, channels_last, device):
         _assert_all_close(_run(deform_conv2d, t, geometry), want, 1e-9, 1e-9, "float64 by matmul")
 
 
+@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
 @pytest.mark.parametrize("config", CONFIGS[:4], ids=IDS[:4])
-def test_gradcheck(config, device):
+def test_gradcheck(config, channels_last, device):
     t, geometry = _inputs(config, device, B=1, C=4, H=5, W=6, C_out=2, spread=1.5)
     names = sorted(t)
 
     def fn(*values):
         d = dict(zip(names, values))
         return deform_conv2d(d["input"], d["offset"], d["weight"], d.get("bias"), mask=d.get("mask"), **geometry)
-    # on CUDA the input, offset and mask gradients are added with float atomics: two backward runs differ in their
-    # last bits
-    assert torch.autograd.gradcheck(fn, [t[n] for n in names], nondet_tol=1e-12 if device.type == "cuda" else 0.0)
+    # channels first on CUDA the input, offset and mask gradients are added with float atomics: two backward runs
+    # differ in their last bits
+    tol = 1e-12 if device.type == "cuda" and not channels_last else 0.0
+    with override_deform_conv_plan(channels_last=channels_last):
+        assert torch.autograd.gradcheck(fn, [t[n] for n in names], nondet_tol=tol)
 
 
 @pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
