@@ -82,10 +82,11 @@ class _Shape:
         return weight.reshape(self.groups, self.Mg, self.group_rows)
 
     def weight_of_groups(self, grad: torch.Tensor) -> torch.Tensor:
-        """The weight's layout ``[Cout, C / groups, kh, kw]`` of a gradient laid out as :meth:`weight_groups`."""
+        """The weight's layout ``[Cout, C / groups, kh, kw]`` (contiguous, as the op's fake says) of a gradient laid
+        out as :meth:`weight_groups`."""
         if self.channels_last:
             grad = grad.view(self.groups, self.Mg, self.K, self.Cg).transpose(2, 3)
-        return grad.reshape(self.Cout, self.Cg, self.kh, self.kw)
+        return grad.reshape(self.Cout, self.Cg, self.kh, self.kw).contiguous()
 
     def taps(self, b0, p0, n):
         return _taps(self.geometry, self.kh, self.kw, self.C // self.G, self.slice_channels, self.Wo, b0, p0, n)
@@ -320,8 +321,9 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
             # each thread adds into its own element: on the CPU, on every core
             _warp.launch(_kernel(channels_last_kernels.gathered_input_grad_kernel, x), nb * s.H * s.W * s.G * s.slices,
                          [grad_cols, *entries, taps, s.Cg, 0, grad_xl], like=x, split="first")
-    grad_x = grad_xl.permute(0, 3, 1, 2).contiguous() if need_x else _empty4(x)
-    return grad_x, s.weight_of_groups(gw).contiguous() if need_weight else _empty4(weight)
+    # laid out as the input and in its dtype in one pass
+    grad_x = grad_xl.permute(0, 3, 1, 2).to(x.dtype, memory_format=torch.contiguous_format) if need_x else _empty4(x)
+    return grad_x, s.weight_of_groups(gw) if need_weight else _empty4(weight)
 
 
 @_deform_conv2d_backward.register_fake
