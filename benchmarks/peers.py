@@ -52,6 +52,7 @@ import torch
 from stgs_kernels import (
     GridSpec,
     SubmanifoldConv3d,
+    cuda_graphs,
     gaussian_neighbours,
     sample_multiview,
     splat_gaussians_cov,
@@ -165,7 +166,8 @@ def run_with_grads(fn, wrt, grads):
 # call timelines are written; by --profiler-range: the impls
 # given one more call of each kind inside cudaProfilerStart/Stop; by --cuda-graphs: also time graph replays, of
 # the calls left in "pending" until every row's eager timing and agreement are done
-PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None, "half": False, "host": False}
+PROFILE = {"dir": None, "range": (), "graphs": False, "pending": [], "timeline": None, "half": False, "host": False,
+           "graphed_ops": False}
 
 
 def half_leaf(t: torch.Tensor, dtype=torch.bfloat16) -> torch.Tensor:
@@ -185,6 +187,8 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
     if PROFILE["host"]:
         row["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
                                                                                  ("forward_backward", fwd_bwd))}
+    if PROFILE["graphed_ops"] and device.type == "cuda" and label and not label.endswith("_peer"):
+        row["graphed_ops"] = time_graphed_ops(fn, wrt, grads, device, repeats, warmup)
     # ours only (the peers' calls are labelled "..._peer", or not at all), timed at the end of the run (see
     # time_pending_graphs)
     if PROFILE["graphs"] and device.type == "cuda" and label and not label.endswith("_peer"):
@@ -200,6 +204,30 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
             timeline(call, device, os.path.join(PROFILE["timeline"], f"{label}.{kind}.timeline.txt"))
     return row
+
+
+def time_graphed_ops(fn, wrt, grads, device, repeats, warmup) -> dict:
+    """The same calls with every op of ours in them replayed as a CUDA graph (``stgs_kernels.cuda_graphs``),
+    still in autograd's default mode: medians, host and kernel ms (with ``--host-times``), and the largest
+    difference of any output or gradient from the eager call's, relative to its scale."""
+    def fwd():
+        with torch.no_grad(), cuda_graphs():
+            return fn()
+
+    def fwd_bwd():
+        with cuda_graphs():
+            return run_with_grads(fn, wrt, grads)
+
+    eager_out, eager_grads = run_with_grads(fn, wrt, grads)
+    r = measure(fwd, fwd_bwd, device, repeats, warmup)
+    outs, got = fwd_bwd()
+    r["difference_from_eager"] = max(
+        [relative_error(a, b) for a, b in zip(_tuple(outs), _tuple(eager_out)) if isinstance(a, torch.Tensor)]
+        + [relative_error(a, b) for a, b in zip(got, eager_grads) if a is not None and b is not None])
+    if PROFILE["host"]:
+        r["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
+                                                                               ("forward_backward", fwd_bwd))}
+    return r
 
 
 def time_graphed(fwd, fwd_bwd, device, repeats, warmup) -> dict:
@@ -628,6 +656,15 @@ def print_row(name, row) -> None:
         mb = r["forward_backward_peak_extra_mb"]
         print(f"  {impl:<20} {r['forward_ms']:9.2f} / {r['forward_backward_ms']:9.2f} ms"
               + (f"  {mb:8.1f} MB" if mb is not None else "") + ratio)
+        for g in ([r["graphed_ops"]] if "graphed_ops" in r else []):
+            ratio = ("" if peer is None else f"   peer / ours: {peer['forward_ms'] / g['forward_ms']:.2f}x fwd, "
+                     f"{peer['forward_backward_ms'] / g['forward_backward_ms']:.2f}x fwd+bwd")
+            print(f"  {'  graphed ops':<20} {g['forward_ms']:9.2f} / {g['forward_backward_ms']:9.2f} ms"
+                  f"  (differs from eager by {g['difference_from_eager']:.1e})" + ratio)
+            if "host" in g:
+                h = g["host"]
+                print(f"  {'':<20} host {h['forward']['host_ms']:.2f} / {h['forward_backward']['host_ms']:.2f} ms "
+                      f"a call, kernels {h['forward']['kernel_ms']:.2f} / {h['forward_backward']['kernel_ms']:.2f}")
         if "host" in r:
             h = r["host"]
             kernels = ("" if h["forward"]["kernel_ms"] is None else
@@ -705,6 +742,9 @@ def main(argv=None):
                         "GPU kernel time per call (torch.profiler)")
     p.add_argument("--cuda-graphs", action="store_true",
                    help="also time each impl's calls as CUDA-graph replays (the kernels without the host's issuing)")
+    p.add_argument("--graphed-ops", action="store_true",
+                   help="also time each impl of ours with its ops replayed as CUDA graphs (stgs_kernels.cuda_graphs), "
+                        "in the same autograd mode, and its difference from the eager call")
     p.add_argument("--profiler-range", default="", metavar="IMPLS",
                    help="comma list of impls (e.g. compat,peer) given, after their timing, one more call of each "
                         "kind inside cudaProfilerStart/Stop and an NVTX range (for ncu --profile-from-start off)")
@@ -732,6 +772,7 @@ def run(p, args):
     PROFILE["timeline"] = args.timeline
     PROFILE["range"] = tuple(n for n in args.profiler_range.split(",") if n)
     PROFILE["graphs"] = args.cuda_graphs
+    PROFILE["graphed_ops"] = args.graphed_ops
     PROFILE["half"] = args.half
     PROFILE["host"] = args.host_times
     # both switches change this process only
@@ -754,7 +795,7 @@ def run(p, args):
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "repeats": repeats, "small": args.small, "direct_launches": args.direct_launches,
                "recorded_launches": args.recorded_launches,
-               "cuda_graphs": args.cuda_graphs,
+               "cuda_graphs": args.cuda_graphs, "graphed_ops": args.graphed_ops,
                "backward_on_caller": args.backward_on_caller, "skipped": skipped, "rows": {}}
     print(f"peers on {results['device']} (torch {results['torch']}), medians of {repeats}; fwd / fwd+bwd ms, "
           "peak MB above the inputs (fwd+bwd)"

@@ -17,6 +17,8 @@ import typing
 
 import torch
 
+from . import _graphs
+
 _LIST_HINTS = (list[torch.Tensor], typing.List[torch.Tensor], typing.Sequence[torch.Tensor])
 
 
@@ -38,6 +40,7 @@ class RegisteredOp:
         self._lists = _list_positions(fn)
         self.__doc__ = fn.__doc__
         self.__wrapped__ = fn
+        self._backward = self._setup = None
         self._function = self._make_function(None, None)
 
     def register_fake(self, fake):
@@ -47,6 +50,7 @@ class RegisteredOp:
         """``backward(ctx, *grad_outputs)`` and ``setup_context(ctx, inputs, output)`` as for
         ``torch.library.register_autograd``; a tensor list input's gradient is returned as a list of None."""
         self.op.register_autograd(backward, setup_context=setup_context)
+        self._backward, self._setup = backward, setup_context
         self._function = self._make_function(backward, setup_context)
 
     def _make_function(self, backward, setup_context):
@@ -94,6 +98,10 @@ class RegisteredOp:
             if any(isinstance(t, torch.Tensor) and t.requires_grad for t in args[i]):
                 # the Function does not track tensors inside lists; the custom op's own autograd does
                 return self.op(*args)
+        if _graphs.enabled():
+            out = _graphs.call(self, args)
+            if out is not _graphs.EAGER:
+                return out
         return self._function.apply(*args)
 
 

@@ -3,11 +3,12 @@ too): surround camera rigs, random 3D points and feature levels, and the capture
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
 
-__all__ = ["surround_lidar2img", "random_points", "random_levels", "capture_cuda_graph"]
+__all__ = ["surround_lidar2img", "random_points", "random_levels", "capture_cuda_graph", "cpu_graph_replay"]
 
 
 def surround_lidar2img(B, N, image_size, fov_deg=70.0, height=1.5, jitter=0.0, generator=None, dtype=torch.float64):
@@ -59,3 +60,48 @@ def capture_cuda_graph(fn, warmup=3):
     with torch.cuda.graph(graph):
         outputs = fn()
     return graph.replay, outputs
+
+
+class _RerunGraph:
+    """The CPU stand-in for a CUDA graph of ``fn()``: a replay reruns ``fn`` and copies its results into the
+    tensors the capture returned, so they are overwritten in place as a CUDA graph's are."""
+
+    def __init__(self, fn, device, pool=None):
+        fn()  # the warm-up call, as the CUDA kind makes
+        self.fn = fn
+        self.outputs = fn()
+
+    def pool(self):
+        return None
+
+    def replay(self) -> None:
+        from ._graphs import _settings
+
+        _settings.capturing = True  # the ops inside run as they are, as a CUDA graph's kernels do
+        try:
+            new = self.fn()
+        finally:
+            _settings.capturing = False
+        if isinstance(new, torch.Tensor):
+            self.outputs.copy_(new)
+            return
+        for old, value in zip(self.outputs, new):
+            if isinstance(old, torch.Tensor):
+                old.copy_(value)
+
+
+@contextlib.contextmanager
+def cpu_graph_replay():
+    """Within the block, :func:`stgs_kernels.cuda_graphs` takes CPU calls too, each "graph" a rerun of the call into
+    the same buffers: the caching, leasing and copying that CUDA graphs go through, tested without a GPU."""
+    from ._graphs import GRAPH_KINDS
+
+    before = GRAPH_KINDS.get("cpu")
+    GRAPH_KINDS["cpu"] = _RerunGraph
+    try:
+        yield
+    finally:
+        if before is None:
+            GRAPH_KINDS.pop("cpu", None)
+        else:
+            GRAPH_KINDS["cpu"] = before
