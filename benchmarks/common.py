@@ -43,6 +43,16 @@ def backward_thread(args):
     return torch.autograd.set_multithreading_enabled(not args.backward_on_caller)
 
 
+def with_graphed_ops(fn, max_instances: int = 2):
+    """``fn`` with every op of this library inside it replayed as a CUDA graph (``stgs_kernels.cuda_graphs``)."""
+    from stgs_kernels import cuda_graphs
+
+    def call(*args, **kwargs):
+        with cuda_graphs(max_instances=max_instances):
+            return fn(*args, **kwargs)
+    return call
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -25,7 +25,7 @@ import torch
 from stgs_kernels import deform_conv2d
 from stgs_kernels.deform_conv import DeformConvPlan, override_deform_conv_plan
 
-from common import device_name, measure, print_table, write_json
+from common import device_name, measure, print_table, with_graphed_ops, write_json
 
 ROWS = {"stage3": (6, 256, 54, 100), "stage4": (6, 512, 27, 50)}
 SMALL = {"stage3": (2, 16, 12, 20), "stage4": (2, 32, 6, 10)}
@@ -85,6 +85,8 @@ def main():
                                                       "fp32 on the CPU)")
     p.add_argument("--variants", default="", help="comma list of DeformConvPlan fields FIELD=INT, each timed as a "
                                                   "row besides the default plan")
+    p.add_argument("--graphed-ops", action="store_true",
+                   help="also time our op replayed as CUDA graphs (stgs_kernels.cuda_graphs), a row of its own")
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
     p.add_argument("--small", action="store_true", help="small sizes (a smoke run)")
     p.add_argument("--no-torchvision", action="store_true")
@@ -119,6 +121,8 @@ def main():
                     field, _, value = v.partition("=")
                     flag = FIELD_TYPES.get(field) in ("bool", bool)
                     impls.append((f"stgs {v}", deform_conv2d, {field: bool(int(value)) if flag else int(value)}))
+                if args.graphed_ops and cuda:
+                    impls.append(("stgs graphed ops", with_graphed_ops(deform_conv2d), {}))
                 if tv is not None:
                     impls.append(("torchvision", tv.deform_conv2d, {}))
                 for name, op, fields in impls:

@@ -36,6 +36,7 @@ from common import (
     peak_extra_mb,
     print_table,
     timed,
+    with_graphed_ops,
     write_json,
 )
 
@@ -57,6 +58,9 @@ def main():
                    help="time only the streaming frame (no clip, no training step: e.g. nuScenes size on a CPU)")
     p.add_argument("--profile", action="store_true",
                    help="then profile two training steps and print where the time goes (torch.profiler)")
+    p.add_argument("--graphed-ops", type=int, default=0, metavar="N",
+                   help="also time every row with this library's ops replayed as CUDA graphs "
+                        "(stgs_kernels.cuda_graphs(max_instances=N): N calls of one shape in flight per step)")
     backward_thread_argument(p, "the training step's backward")
     p.add_argument("--json", default=None)
     args = p.parse_args()
@@ -115,31 +119,35 @@ def run(p, args):
     from stgs.model.encoder import set_dcn_impl
 
     impls = ["stgs", "torchvision"] if args.dcn == "both" else [args.dcn]
+    plain = {"infer": infer, "train_step": train_step, "stream_step": stream_step}
+    graphed = {name: with_graphed_ops(fn, args.graphed_ops) for name, fn in plain.items()} if args.graphed_ops else {}
     dcn_layers = 0
     amp_rows, table = {}, []
     for use_amp in amp_modes:
         rows = {}
-        for impl in impls:
+        for impl, calls in [(i, c) for i in impls for c in ([plain, graphed] if graphed else [plain])]:
             dcn_layers = set_dcn_impl(model, impl)
+            if not dcn_layers and impl != impls[0]:
+                continue  # no DCN layers: the other impl would time the same model again
             model.eval()
             stream.reset()  # a cache of the other precision is not reused
             for _ in range(T):
-                stream_step()  # fill the cache
-            s_ms, s_all = timed(stream_step, device, repeats, warmup=1)
-            s_mb = peak_extra_mb(stream_step, device)
+                calls["stream_step"]()  # fill the cache
+            s_ms, s_all = timed(calls["stream_step"], device, repeats, warmup=1)
+            s_mb = peak_extra_mb(calls["stream_step"], device)
             model.train()
-            r = (measure(infer, train_step, device, repeats, warmup=1) if not args.streaming_only else
-                 {"forward_ms": None, "forward_backward_ms": None, "forward_peak_extra_mb": None,
-                  "forward_backward_peak_extra_mb": None})
-            rows[impl] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
-                          "streaming_frame_peak_extra_mb": s_mb}
-            tag = (" (bf16)" if use_amp else "") + (f" (DCN: {impl})" if dcn_layers else "")
+            r = (measure(calls["infer"], calls["train_step"], device, repeats, warmup=1) if not args.streaming_only
+                 else {"forward_ms": None, "forward_backward_ms": None, "forward_peak_extra_mb": None,
+                       "forward_backward_peak_extra_mb": None})
+            key = impl + (" graphed ops" if calls is graphed else "")
+            rows[key] = {**r, "streaming_frame_ms": s_ms, "streaming_frame_all_ms": s_all,
+                         "streaming_frame_peak_extra_mb": s_mb}
+            tag = ((" (bf16)" if use_amp else "") + (f" (DCN: {impl})" if dcn_layers else "")
+                   + (" (graphed ops)" if calls is graphed else ""))
             table += [("clip" + tag, r)] * (not args.streaming_only)
             table += [("streaming frame" + tag, {"forward_ms": s_ms, "forward_backward_ms": None,
                                                  "forward_peak_extra_mb": s_mb,
                                                  "forward_backward_peak_extra_mb": None})]
-            if not dcn_layers:
-                break
         amp_rows["bfloat16 autocast" if use_amp else "float32"] = rows
     first = next(iter(amp_rows.values()))
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),

@@ -94,11 +94,18 @@ def _count(name: str) -> None:
 # a CPU kind that reruns the call into the same buffers, so that the bookkeeping here is tested without a GPU.
 
 class _CudaGraph:
-    """A CUDA graph of ``fn()``, captured on a side stream after one warm-up call there."""
+    """A CUDA graph of ``fn()``, captured on a side stream after one warm-up call there. One capture at a time
+    in the process: two threads capturing at once would meet on the side stream, or one's work would land in the
+    other's capture."""
 
     _streams: dict = {}
+    _capture_lock = threading.Lock()
 
     def __init__(self, fn, device: torch.device, pool=None):
+        with self._capture_lock:
+            self._capture(fn, device, pool)
+
+    def _capture(self, fn, device: torch.device, pool) -> None:
         stream = self._streams.get(device.index)
         if stream is None:
             stream = self._streams.setdefault(device.index, torch.cuda.Stream(device))
@@ -441,6 +448,7 @@ def _reset_after_fork() -> None:
     _lock = threading.Lock()
     _entries.clear()
     _CudaGraph._streams.clear()
+    _CudaGraph._capture_lock = threading.Lock()
 
 
 if hasattr(os, "register_at_fork"):

@@ -277,3 +277,36 @@ def test_every_op_family_replays_as_it_runs(device, graphs, family):
         torch.testing.assert_close(o2, o1, **tol)
         for a, b in zip(g1, g2):
             torch.testing.assert_close(b, a, **tol)
+
+
+@pytest.mark.parametrize("max_instances", [1, 8])
+def test_the_model_trains_through_graphs_as_it_does_eagerly(device, graphs, max_instances):
+    from stgs.config import STGSConfig
+    from stgs.model import STGS
+
+    from test_model import tiny_batch
+
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg).to(device).double()
+    batch = {k: v.to(device).double() if isinstance(v, torch.Tensor) and v.is_floating_point() else
+             v.to(device) if isinstance(v, torch.Tensor) else v for k, v in tiny_batch(cfg).items()}
+
+    def step():
+        model.zero_grad()
+        loss = model.loss(model(batch), batch)["total"]
+        loss.backward()
+        return loss.detach(), [p.grad.clone() for p in model.parameters() if p.grad is not None]
+
+    want = step()
+    before = _graphs.graph_counts()
+    with graphs(max_instances=max_instances):
+        for _ in range(3):
+            got = step()
+    c = counts_since(before)
+    assert c["replays"] > 0 and c["backward_replays"] > 0 and c["failures"] == 0
+    tol = dict(rtol=0, atol=0) if device.type == "cpu" else dict(rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(got[0], want[0], **tol)
+    assert len(got[1]) == len(want[1])
+    for a, b in zip(got[1], want[1]):
+        torch.testing.assert_close(a, b, **tol)
