@@ -281,10 +281,10 @@ def test_every_op_family_replays_as_it_runs(device, graphs, family):
 
 @pytest.mark.parametrize("max_instances", [1, 8])
 def test_the_model_trains_through_graphs_as_it_does_eagerly(device, graphs, max_instances):
+    from test_model import tiny_batch
+
     from stgs.config import STGSConfig
     from stgs.model import STGS
-
-    from test_model import tiny_batch
 
     torch.manual_seed(0)
     cfg = STGSConfig.preset("tiny")
