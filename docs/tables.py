@@ -166,6 +166,30 @@ def peer_table(data: dict, memory: bool = False) -> str:
     return _table(head, rows)
 
 
+def peer_graphed_table(data: dict) -> str:
+    """``benchmarks/peers.py --graphed-ops --host-times``'s JSON: the peer, our drop-in eagerly and with its ops
+    replayed as CUDA graphs, the ratio for the latter, and its host and kernel ms a call (forward+backward)."""
+    rows = []
+    for key, label, peer_name, ours_name in PEER_ROWS:
+        row = data["rows"].get(key)
+        if row is None or peer_name not in row["impls"] or "graphed_ops" not in row["impls"].get(ours_name, {}):
+            continue
+        peer, ours = row["impls"][peer_name], row["impls"][ours_name]
+        g = ours["graphed_ops"]
+        host = g.get("host", {}).get("forward_backward", {})
+        sizes = {k: v for k, v in row.items() if isinstance(v, int)}
+        rows.append([label.format(**sizes),
+                     f"{_ms(peer['forward_ms'])} / {_ms(peer['forward_backward_ms'])}",
+                     f"{_ms(ours['forward_ms'])} / {_ms(ours['forward_backward_ms'])}",
+                     f"{_ms(g['forward_ms'])} / {_ms(g['forward_backward_ms'])}",
+                     f"{_ratio(peer['forward_ms'], g['forward_ms'])} / "
+                     f"{_ratio(peer['forward_backward_ms'], g['forward_backward_ms'])}",
+                     f"{_ms(host.get('host_ms'))} / {_ms(host.get('kernel_ms'))}",
+                     f"{g['difference_from_eager']:.1e}"])
+    return _table(["workload (nuScenes size)", "peer ms", "ours ms", "ours, graphed ops ms", "peer / graphed",
+                   "graphed fwd+bwd: host / kernels ms", "graphed vs eager"], rows)
+
+
 def _label(path: list) -> str:
     return ", ".join(str(p) for p in path if p not in ("rows", "impls", "dcn_rows")) or "-"
 
@@ -279,6 +303,8 @@ def benchmark_block(name: str, entry: dict) -> str:
     kind = entry.get("kind", "results")
     if kind == "peers":
         body = peer_table(data, memory=entry.get("memory", False))
+    elif kind == "peers_graphed":
+        body = peer_graphed_table(data)
     elif kind == "ablation":
         sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
         import ablation_tables
