@@ -47,9 +47,10 @@ _settings = _Settings()
 def cuda_graphs(enabled: bool = True, *, max_instances: int = DEFAULT_MAX_INSTANCES):
     """Within the block, on this thread, CUDA calls of this library's ops replay CUDA graphs (see the module's
     docstring): the first call of a key runs eagerly, the second captures the key's graph, later ones replay it.
-    ``enabled=False`` turns graphs off within the block (inside an enclosing one, say). ``max_instances`` (>= 1): instances per key, i.e. calls of one key whose backward may be pending at once.
-    Graphs and their memory stay cached after the block, for the next one; :func:`clear_cuda_graphs` frees them.
-    CPU calls, ``torch.compile`` and calls whose tensor lists need gradients run as they are."""
+    ``enabled=False`` turns graphs off within the block (inside an enclosing one, say). ``max_instances`` (>= 1):
+    instances per key, i.e. calls of one key whose backward may be pending at once. Graphs and their memory stay
+    cached after the block, for the next one; :func:`clear_cuda_graphs` frees them. CPU calls, ``torch.compile``
+    and calls whose tensor lists need gradients run as they are."""
     if isinstance(max_instances, bool) or not isinstance(max_instances, int) or max_instances < 1:
         raise ValueError(f"max_instances must be an integer >= 1, got {max_instances!r}")
     before = _settings.enabled, _settings.max_instances
