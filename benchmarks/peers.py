@@ -188,7 +188,7 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
         row["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
                                                                                  ("forward_backward", fwd_bwd))}
     if PROFILE["graphed_ops"] and device.type == "cuda" and label and not label.endswith("_peer"):
-        row["graphed_ops"] = time_graphed_ops(fn, wrt, grads, device, repeats, warmup)
+        row["graphed_ops"] = time_graphed_ops(fn, wrt, grads, device, repeats, warmup, label)
     # ours only (the peers' calls are labelled "..._peer", or not at all), timed at the end of the run (see
     # time_pending_graphs)
     if PROFILE["graphs"] and device.type == "cuda" and label and not label.endswith("_peer"):
@@ -206,7 +206,7 @@ def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
     return row
 
 
-def time_graphed_ops(fn, wrt, grads, device, repeats, warmup) -> dict:
+def time_graphed_ops(fn, wrt, grads, device, repeats, warmup, label=None) -> dict:
     """The same calls with every op of ours in them replayed as a CUDA graph (``stgs_kernels.cuda_graphs``),
     still in autograd's default mode: medians, host and kernel ms (with ``--host-times``), and the largest
     difference of any output or gradient from the eager call's, relative to its scale."""
@@ -227,6 +227,9 @@ def time_graphed_ops(fn, wrt, grads, device, repeats, warmup) -> dict:
     if PROFILE["host"]:
         r["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
                                                                                ("forward_backward", fwd_bwd))}
+    if PROFILE["dir"] and label:
+        for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
+            profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.graphed.{kind}.txt"))
     return r
 
 
