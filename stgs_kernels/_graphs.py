@@ -168,9 +168,9 @@ def _static(x):
 
 
 def _fill(static, x) -> None:
-    """Copies the tensors of ``x`` into the buffers ``static`` (not where a tensor is its buffer already)."""
+    """Copies the tensors of ``x`` into the buffers ``static`` (not where a tensor is its buffer already, or empty)."""
     if isinstance(x, torch.Tensor):
-        if x.data_ptr() != static.data_ptr() or x.stride() != static.stride():
+        if x.numel() and (x.data_ptr() != static.data_ptr() or x.stride() != static.stride()):
             static.copy_(x)
     elif isinstance(x, (list, tuple)):
         for s, y in zip(static, x):
@@ -226,6 +226,8 @@ class _Instance:
         self.outputs: tuple = ()
         self.single = False  # the op returns one tensor, not a tuple
         self.kept: tuple = ()  # per output: returned as it is (non-differentiable state), not copied
+        self.copied: tuple = ()  # the positions of the other outputs
+        self.zeros: dict = {}  # per kept output, the zero gradient an op that materialises gradients is given
         self.context: Optional[_RecordingContext] = None
         self.backwards: dict = {}
         self.leased = False
@@ -305,7 +307,9 @@ def _capture(op, inst: _Instance, args, device, needs_grad: tuple) -> None:
     out = inst.graph.outputs
     inst.single = isinstance(out, torch.Tensor)
     inst.outputs = (out,) if inst.single else tuple(out)
-    if op._setup is not None and any(needs_grad):
+    if op._setup is not None:
+        # what the op saves and marks, also where no gradient is needed: its non-differentiable outputs are state
+        # for its backward, which the caller never reads, and so are not copied out
         ctx = _RecordingContext(needs_grad)
         op._setup(ctx, inst.args, out)
         inst.context = ctx
@@ -313,10 +317,16 @@ def _capture(op, inst: _Instance, args, device, needs_grad: tuple) -> None:
         inst.kept = tuple(id(o) in marked for o in inst.outputs)
     else:
         inst.kept = (False,) * len(inst.outputs)
+    inst.copied = tuple(i for i, kept in enumerate(inst.kept) if not kept)
+
+
+def _copy(t: torch.Tensor) -> torch.Tensor:
+    """A result the caller owns: a copy (an empty tensor has nothing to overwrite, so it is handed out as it is)."""
+    return t.clone() if t.numel() else t.detach()
 
 
 def _results(inst: _Instance) -> tuple:
-    return tuple(o.detach() if kept else o.clone() for o, kept in zip(inst.outputs, inst.kept))
+    return tuple(o.detach() if kept else _copy(o) for o, kept in zip(inst.outputs, inst.kept))
 
 
 def call(op, args: tuple):
@@ -363,8 +373,14 @@ def call(op, args: tuple):
         inst.runs += 1
         _count("replays")
         if any(needs_grad):
-            out = _Replay.apply(_Call(op, inst), *args)
-            return out
+            # through autograd only the inputs that need a gradient and the outputs copied out: the fewer a
+            # Function's inputs and outputs, the less its apply costs
+            wrt = tuple(i for i, need in enumerate(needs_grad) if need)
+            copies = _Replay.apply(_Call(op, inst, wrt), *(args[i] for i in wrt))
+            out = [o.detach() for o in inst.outputs]
+            for i, t in zip(inst.copied, copies):
+                out[i] = t
+            return out[0] if inst.single else tuple(out)
         out = _results(inst)
     finally:
         if not any(needs_grad):
@@ -375,10 +391,10 @@ def call(op, args: tuple):
 class _Call:
     """What :class:`_Replay` needs of a call: the op and its leased instance, as it was when the call ran."""
 
-    __slots__ = ("op", "inst", "runs")
+    __slots__ = ("op", "inst", "runs", "wrt")
 
-    def __init__(self, op, inst: _Instance):
-        self.op, self.inst, self.runs = op, inst, inst.runs
+    def __init__(self, op, inst: _Instance, wrt: tuple):
+        self.op, self.inst, self.runs, self.wrt = op, inst, inst.runs, wrt
 
 
 class _Replay(torch.autograd.Function):
@@ -386,14 +402,12 @@ class _Replay(torch.autograd.Function):
     backward replays the instance's backward graph for the output gradients' layouts (captured on first need)."""
 
     @staticmethod
-    def forward(ctx, c: _Call, *args):
+    def forward(ctx, c: _Call, *tensors):
         inst = c.inst
-        out = _results(inst)
         ctx.call = c
         ctx.lease = _Lease(inst)
-        ctx.mark_non_differentiable(*(o for o, kept in zip(out, inst.kept) if kept))
         ctx.set_materialize_grads(inst.context.materialize_grads)
-        return out[0] if inst.single else out
+        return tuple(_copy(inst.outputs[i]) for i in inst.copied)
 
     @staticmethod
     def backward(ctx, *grads):
@@ -403,12 +417,24 @@ class _Replay(torch.autograd.Function):
             raise RuntimeError(f"{op.name}: backward through a call replayed as a CUDA graph whose graph has run "
                                f"again since (retain_graph=True, then another forward); run that call outside "
                                f"stgs_kernels.cuda_graphs(), or backward before the next forward")
+        # the op's backward takes a gradient per output: the kept ones get none (or zeros, where the op asks
+        # for materialised gradients)
+        full = [None] * len(inst.outputs)
+        for i, g in zip(inst.copied, grads):
+            full[i] = g
+        if inst.context.materialize_grads:
+            for i, kept in enumerate(inst.kept):
+                if kept:
+                    if i not in inst.zeros:
+                        inst.zeros[i] = torch.zeros_like(inst.outputs[i])
+                    full[i] = inst.zeros[i]
         if torch.is_grad_enabled():  # create_graph: as the eager backward would (which raises for these ops)
-            out = op._backward(inst.context, *grads)
+            out = op._backward(inst.context, *full)
+            out = out if isinstance(out, tuple) else (out,)
+            out = tuple(out[i] for i in c.wrt)
         else:
-            out = _replay_backward(op, inst, grads)
+            out = _replay_backward(op, inst, tuple(full), c.wrt)
         ctx.lease.release()
-        out = out if isinstance(out, tuple) else (out,)
         return (None, *(None if isinstance(g, list) else g for g in out))
 
     @staticmethod
@@ -417,7 +443,8 @@ class _Replay(torch.autograd.Function):
                                   f"tensors); use reverse mode (backward, torch.func.grad / vjp)")
 
 
-def _replay_backward(op, inst: _Instance, grads: tuple):
+def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
+    """The gradients of the op's inputs at ``wrt`` (copies) from ``grads``, one per output (None: none)."""
     key = tuple(None if g is None else _meta(g) for g in grads)
     graph = inst.backwards.get(key)
     if graph is None:
@@ -441,7 +468,8 @@ def _replay_backward(op, inst: _Instance, grads: tuple):
         _fill(tuple(s for s in graph.statics if s is not None), tuple(g for g in grads if g is not None))
     graph.replay()
     _count("backward_replays")
-    return tuple(g.clone() if isinstance(g, torch.Tensor) else g for g in graph.outputs)
+    out = graph.outputs
+    return tuple(out[i].clone() if isinstance(out[i], torch.Tensor) else out[i] for i in wrt)
 
 
 def _reset_after_fork() -> None:
