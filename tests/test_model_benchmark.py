@@ -1,9 +1,10 @@
-"""benchmarks/model.py and the shared ``--backward-on-caller`` option of the timing scripts."""
+"""benchmarks/model.py, amp_training.py and the shared ``--backward-on-caller`` option of the timing scripts."""
 
 import argparse
 import json
 import sys
 
+import pytest
 import torch
 
 from helpers import load_benchmark
@@ -81,3 +82,46 @@ def test_model_benchmark_times_float32_and_bfloat16_autocast_in_one_run(tmp_path
     assert all(r["stgs"]["forward_backward_ms"] == 2.0 for r in rows.values())
     assert inside and not inside[0] and inside[-1]  # float32 calls first, then autocast ones
     assert sorted(set(inside)) == [False, True]
+
+
+def test_model_benchmark_times_each_row_again_with_graphed_ops(tmp_path, monkeypatch):
+    """--graphed-ops N: every row a second time, its calls inside ``stgs_kernels.cuda_graphs(max_instances=N)``
+    (seen from inside the model's forward), as a row of its own in the JSON; the timing is stubbed out as above."""
+    from stgs_kernels import _graphs
+
+    inside = []
+
+    class Probe(model_bench.STGS):
+        def forward(self, *args, **kwargs):
+            inside.append((_graphs.enabled(), _graphs._settings.max_instances))
+            return super().forward(*args, **kwargs)
+
+    monkeypatch.setattr(model_bench, "STGS", Probe)
+    _run_once_instead_of_timing(monkeypatch)
+    out = tmp_path / "model.json"
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1",
+                                      "--graphed-ops", "3", "--json", str(out)])
+    model_bench.main()
+    rows = json.loads(out.read_text())["dcn_rows"] or {}
+    assert (False, 2) in inside and (True, 3) in inside
+    assert inside.index((True, 3)) > inside.index((False, 2))  # the eager rows first
+    assert not _graphs.enabled()
+    if rows:
+        assert "stgs graphed ops" in rows
+
+
+def test_amp_training_trains_both_ways_and_reports_the_difference(tmp_path):
+    """benchmarks/amp_training.py: two runs from one seed (float32, then bfloat16 autocast), each evaluated on the
+    same held-out scenes; the JSON has both and their difference."""
+    amp = load_benchmark("amp_training")
+    out = tmp_path / "amp.json"
+    results = amp.main(["--preset", "tiny", "--device", "cpu", "--steps", "2", "--train-scenes", "1",
+                        "--val-scenes", "1", "--frames", "2", "--out", str(tmp_path / "runs"), "--json", str(out)])
+    saved = json.loads(out.read_text())
+    assert list(saved["rows"]) == ["float32", "bfloat16 autocast"]
+    a, b = saved["rows"]["float32"], saved["rows"]["bfloat16 autocast"]
+    assert saved["iou_difference"] == pytest.approx(b["iou"] - a["iou"])
+    assert results["miou_difference"] == pytest.approx(b["miou"] - a["miou"])
+    assert a["final_loss"] != b["final_loss"]  # the second run really ran under autocast
+    with pytest.raises(SystemExit):
+        amp.main(["--steps", "0"])

@@ -244,3 +244,23 @@ def test_backward_on_caller_holds_for_the_run_and_is_set_back(tmp_path, monkeypa
     res = peers.main(["--device", "cpu", "--small", "--repeats", "1", "--rows", "splat_a"])
     assert seen == [False, True] and not res["backward_on_caller"]
     assert peers.markdown_table(res).startswith("| row | peer |")
+
+
+def test_graphed_ops_rows_agree_with_the_eager_call():
+    """--graphed-ops: the call timed again inside ``cuda_graphs`` (here the CPU stand-in), with its difference
+    from the eager call, which must be none for the same kernels on the same inputs."""
+    from stgs_kernels.testing import cpu_graph_replay
+
+    grid = peers.grid_for(small=True)
+    pts, (means, opac, sem, inv_cov), scales = peers.splat_inputs(60, (0.1, 0.4), grid, torch.device("cpu"))
+    X, Y, Z = grid.shape
+    agg = peers.LocalAggregator(3.0, X, Y, Z, list(grid.origin), grid.voxel_size)
+
+    def fn():
+        return agg(pts, means, opac, sem, scales, inv_cov)
+
+    with cpu_graph_replay():
+        r = peers.time_graphed_ops(fn, [means, opac, sem, inv_cov], peers.output_grads(fn), torch.device("cpu"),
+                                   repeats=2, warmup=1)
+    assert r["difference_from_eager"] == 0.0
+    assert r["forward_ms"] > 0 and r["forward_backward_ms"] > 0
