@@ -66,6 +66,18 @@ def enabled() -> bool:
     return _settings.enabled and not _settings.capturing
 
 
+@contextlib.contextmanager
+def ops_as_they_are():
+    """Within the block, on this thread, registered ops run eagerly: inside a capture, its warm-up and a backward
+    run on a graphed call's saved state (a graph inside a graph would copy that state in again)."""
+    before = _settings.capturing
+    _settings.capturing = True
+    try:
+        yield
+    finally:
+        _settings.capturing = before
+
+
 _lock = threading.Lock()
 _entries: dict = {}  # key -> _Entry, in least-recently-used order
 _counts = {"eager": 0, "captures": 0, "replays": 0, "backward_captures": 0, "backward_replays": 0, "failures": 0}
@@ -299,11 +311,8 @@ def _capture(op, inst: _Instance, args, device, needs_grad: tuple) -> None:
             out = op.op(*inst.args)
         return out
 
-    _settings.capturing = True
-    try:
+    with ops_as_they_are():
         inst.graph = kind(run, device)
-    finally:
-        _settings.capturing = False
     out = inst.graph.outputs
     inst.single = isinstance(out, torch.Tensor)
     inst.outputs = (out,) if inst.single else tuple(out)
@@ -376,7 +385,11 @@ def call(op, args: tuple):
             # through autograd only the inputs that need a gradient and the outputs copied out: the fewer a
             # Function's inputs and outputs, the less its apply costs
             wrt = tuple(i for i, need in enumerate(needs_grad) if need)
-            copies = _Replay.apply(_Call(op, inst, wrt), *(args[i] for i in wrt))
+            try:
+                copies = _Replay.apply(_Call(op, inst, wrt), *(args[i] for i in wrt))
+            except BaseException:
+                inst.leased = False
+                raise
             out = [o.detach() for o in inst.outputs]
             for i, t in zip(inst.copied, copies):
                 out[i] = t
@@ -444,11 +457,18 @@ class _Replay(torch.autograd.Function):
 
 
 def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
-    """The gradients of the op's inputs at ``wrt`` (copies) from ``grads``, one per output (None: none)."""
+    """The gradients of the op's inputs at ``wrt`` (copies) from ``grads``, one per output (None: none). A
+    backward whose capture fails runs eagerly on the instance's saved state, for this key from then on."""
     key = tuple(None if g is None else _meta(g) for g in grads)
-    graph = inst.backwards.get(key)
+    graph = inst.backwards.get(key, _UNSEEN)
     if graph is None:
-        statics = tuple(None if g is None else _static(g) for g in grads)
+        with ops_as_they_are():
+            out = op._backward(inst.context, *grads)
+        out = out if isinstance(out, tuple) else (out,)
+        return tuple(out[i] for i in wrt)
+    if graph is _UNSEEN:
+        zeros = tuple(inst.zeros.values())  # never written: the graph may read them where they are
+        statics = tuple(None if g is None else g if any(g is z for z in zeros) else _static(g) for g in grads)
         _fill(tuple(s for s in statics if s is not None), tuple(g for g in grads if g is not None))
         device = next(t.device for t in inst.outputs)
 
@@ -456,11 +476,16 @@ def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
             out = op._backward(inst.context, *statics)
             return out if isinstance(out, tuple) else (out,)
 
-        _settings.capturing = True
         try:
-            graph = GRAPH_KINDS[device.type](run, device, pool=inst.graph.pool())
-        finally:
-            _settings.capturing = False
+            with ops_as_they_are():
+                graph = GRAPH_KINDS[device.type](run, device, pool=inst.graph.pool())
+        except Exception as e:  # noqa: BLE001 (any capture failure: eager from now on, said once)
+            inst.backwards[key] = None
+            _count("failures")
+            warnings.warn(f"{op.name}: its backward was not captured as a CUDA graph, runs eagerly for calls of "
+                          f"this key ({f'{type(e).__name__}: {e}'.splitlines()[0][:200]})", RuntimeWarning,
+                          stacklevel=2)
+            return _replay_backward(op, inst, grads, wrt)
         graph.statics = statics
         inst.backwards[key] = graph
         _count("backward_captures")
@@ -470,6 +495,9 @@ def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
     _count("backward_replays")
     out = graph.outputs
     return tuple(out[i].clone() if isinstance(out[i], torch.Tensor) else out[i] for i in wrt)
+
+
+_UNSEEN = object()  # a backward key not captured yet
 
 
 def _reset_after_fork() -> None:

@@ -75,13 +75,10 @@ class _RerunGraph:
         return None
 
     def replay(self) -> None:
-        from ._graphs import _settings
+        from ._graphs import ops_as_they_are
 
-        _settings.capturing = True  # the ops inside run as they are, as a CUDA graph's kernels do
-        try:
+        with ops_as_they_are():  # the ops inside run as they are, as a CUDA graph's kernels do
             new = self.fn()
-        finally:
-            _settings.capturing = False
         if isinstance(new, torch.Tensor):
             self.outputs.copy_(new)
             return

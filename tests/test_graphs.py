@@ -310,3 +310,25 @@ def test_the_model_trains_through_graphs_as_it_does_eagerly(device, graphs, max_
     assert len(got[1]) == len(want[1])
     for a, b in zip(got[1], want[1]):
         torch.testing.assert_close(a, b, **tol)
+
+
+def test_a_failed_backward_capture_runs_the_backward_eagerly(device, graphs, monkeypatch):
+    made = []
+
+    def forward_only(fn, dev, pool=None):
+        made.append(fn)
+        if len(made) > 1:  # the forward's capture goes through; the backward's is refused
+            raise RuntimeError("operation not permitted when stream is capturing")
+        return kind(fn, dev, pool)
+
+    leaves = splat_leaves(device, 0)
+    want = out_and_grads(splat, leaves)
+    with graphs():
+        kind = _graphs.GRAPH_KINDS[device.type]
+        monkeypatch.setitem(_graphs.GRAPH_KINDS, device.type, forward_only)
+        splat(leaves)  # first sight of the key
+        with pytest.warns(RuntimeWarning, match="its backward was not captured"):
+            got = [out_and_grads(splat, leaves) for _ in range(3)]
+    assert len(made) == 2  # one refusal, then eager backwards without asking again
+    for g in got:
+        assert_same((want[0], *want[1]), (g[0], *g[1]), device)
