@@ -86,7 +86,7 @@ class _Aggregator(nn.Module):
         scales = _batched(scales, 3)
         cov3D = _batched(cov3D, 4)
         if opacities.dim() == means3D.dim() and opacities.shape[-1] == 1:
-            opacities = opacities[..., 0]
+            opacities = opacities.squeeze(-1)  # a view each way (select's backward would zero a copy)
         opacities = _batched(opacities, 2)
         if pts.dim() != 3 or pts.shape[-1] != 3:
             raise ValueError(f"pts must have shape [N, 3] or [B, N, 3], got {tuple(pts.shape)}")
