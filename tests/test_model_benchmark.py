@@ -61,23 +61,29 @@ def test_model_benchmark_times_its_training_step_with_the_backward_on_the_caller
     assert torch.autograd.is_multithreading_enabled()
 
 
-def test_model_benchmark_times_float32_and_bfloat16_autocast_in_one_run(tmp_path, monkeypatch):
-    """--amp both: one row set per precision, the second's model calls under bfloat16 autocast (seen from inside
-    the model's forward), both in the JSON's amp_rows; the timing is stubbed out as above."""
-    inside = []
-
+def _run_probed(monkeypatch, tmp_path, record, *options) -> dict:
+    """model.py on the tiny preset with ``options``, its timing stubbed out as above and ``record()`` called inside
+    every forward of the model; returns its JSON."""
     class Probe(model_bench.STGS):
         def forward(self, *args, **kwargs):
-            inside.append(torch.is_autocast_enabled("cpu"))
+            record()
             return super().forward(*args, **kwargs)
 
     monkeypatch.setattr(model_bench, "STGS", Probe)
     _run_once_instead_of_timing(monkeypatch)
     out = tmp_path / "model.json"
-    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1",
-                                      "--amp", "both", "--json", str(out)])
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1", *options,
+                                      "--json", str(out)])
     model_bench.main()
-    rows = json.loads(out.read_text())["amp_rows"]
+    return json.loads(out.read_text())
+
+
+def test_model_benchmark_times_float32_and_bfloat16_autocast_in_one_run(tmp_path, monkeypatch):
+    """--amp both: one row set per precision, the second's model calls under bfloat16 autocast (seen from inside
+    the model's forward), both in the JSON's amp_rows; the timing is stubbed out as above."""
+    inside = []
+    rows = _run_probed(monkeypatch, tmp_path, lambda: inside.append(torch.is_autocast_enabled("cpu")),
+                       "--amp", "both")["amp_rows"]
     assert list(rows) == ["float32", "bfloat16 autocast"]
     assert all(r["stgs"]["forward_backward_ms"] == 2.0 for r in rows.values())
     assert inside and not inside[0] and inside[-1]  # float32 calls first, then autocast ones
@@ -90,19 +96,9 @@ def test_model_benchmark_times_each_row_again_with_graphed_ops(tmp_path, monkeyp
     from stgs_kernels import _graphs
 
     inside = []
-
-    class Probe(model_bench.STGS):
-        def forward(self, *args, **kwargs):
-            inside.append((_graphs.enabled(), _graphs._settings.max_instances))
-            return super().forward(*args, **kwargs)
-
-    monkeypatch.setattr(model_bench, "STGS", Probe)
-    _run_once_instead_of_timing(monkeypatch)
-    out = tmp_path / "model.json"
-    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--repeats", "1",
-                                      "--graphed-ops", "3", "--json", str(out)])
-    model_bench.main()
-    rows = json.loads(out.read_text())["dcn_rows"] or {}
+    rows = _run_probed(monkeypatch, tmp_path, lambda: inside.append((_graphs.enabled(),
+                                                                      _graphs._settings.max_instances)),
+                       "--graphed-ops", "3")["dcn_rows"] or {}
     assert (False, 2) in inside and (True, 3) in inside
     assert inside.index((True, 3)) > inside.index((False, 2))  # the eager rows first
     assert not _graphs.enabled()
