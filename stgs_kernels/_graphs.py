@@ -250,6 +250,7 @@ class _Entry:
     def __init__(self):
         self.instances: list = []
         self.failed: Optional[str] = None
+        self.said_full = False  # whether a call that found every instance leased has been warned about
 
     def leased(self) -> bool:
         return any(i.leased for i in self.instances)
@@ -361,6 +362,12 @@ def call(op, args: tuple):
         inst = entry.lease(_settings.max_instances)
     if inst is None:
         _count("eager")
+        if not entry.said_full:
+            entry.said_full = True
+            warnings.warn(f"{op.name}: more calls of one key awaited their backward at once than "
+                          f"max_instances={_settings.max_instances} allows; the extra ones run eagerly (raise "
+                          f"max_instances in cuda_graphs() to the number of such calls in a step)", RuntimeWarning,
+                          stacklevel=3)
         return EAGER
     try:
         if inst.graph is None:

@@ -4,6 +4,7 @@ overlapping calls and stale backwards are handled, failed captures fall back. On
 
 import contextlib
 import threading
+import warnings
 
 import pytest
 import torch
@@ -92,11 +93,15 @@ def test_overlapping_calls_before_one_backward(device, graphs, max_instances):
 
     eager = out_and_grads(lambda _: three(), a + b + c)
     before = _graphs.graph_counts()
-    with graphs(max_instances=max_instances):
+    with graphs(max_instances=max_instances), warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
         out_and_grads(lambda _: three(), a + b + c)  # first sight of the key, and captures
         got = out_and_grads(lambda _: three(), a + b + c)
+        got = out_and_grads(lambda _: three(), a + b + c)
     assert_same((eager[0], *eager[1]), (got[0], *got[1]), device)
-    assert counts_since(before)["eager"] >= 1  # with one instance, the overlapping calls ran eagerly
+    assert counts_since(before)["eager"] >= 1  # with fewer instances than calls, the extra ones ran eagerly
+    full = [w for w in said if "max_instances" in str(w.message)]
+    assert len(full) == 1 and "stgs::" in str(full[0].message)  # said once
 
 
 def test_a_freed_call_gives_back_its_instance(device, graphs):
