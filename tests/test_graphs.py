@@ -337,3 +337,20 @@ def test_a_failed_backward_capture_runs_the_backward_eagerly(device, graphs, mon
     assert len(made) == 2  # one refusal, then eager backwards without asking again
     for g in got:
         assert_same((want[0], *want[1]), (g[0], *g[1]), device)
+
+
+def test_clearing_frees_what_the_graphs_hold(device, graphs):
+    if device.type != "cuda":
+        pytest.skip("what graphs hold is CUDA memory")
+    import gc
+
+    leaves = splat_leaves(device, 0, K=500)
+    with graphs():
+        for _ in range(3):
+            out_and_grads(splat, leaves)
+    torch.cuda.synchronize(device)
+    held = torch.cuda.memory_allocated(device)
+    sk.clear_cuda_graphs()
+    gc.collect()
+    assert torch.cuda.memory_allocated(device) < held
+    assert not _graphs._entries
