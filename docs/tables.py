@@ -264,6 +264,16 @@ def accuracy_table(data: dict) -> str:
     return _table(["op: output / gradients", *dtypes], rows)
 
 
+def amp_training_table(data: dict) -> str:
+    """``benchmarks/amp_training.py``'s JSON: the held-out IoU and mIoU (percent) of each precision's run, its last
+    training loss and its wall time, then the difference of the two."""
+    rows = [[name, f"{100 * r['iou']:.2f}", f"{100 * r['miou']:.2f}", f"{r['final_loss']:.3f}",
+             f"{r['seconds'] / 60:.0f} min"] for name, r in data["rows"].items()]
+    rows.append(["bfloat16 autocast - float32", f"{100 * data['iou_difference']:+.2f}",
+                 f"{100 * data['miou_difference']:+.2f}", "", ""])
+    return _table(["run", "IoU %", "mIoU %", "last loss", "wall time"], rows)
+
+
 def _load_current(path: str = CURRENT) -> dict:
     with open(path) as fh:
         return json.load(fh)
@@ -314,6 +324,8 @@ def benchmark_block(name: str, entry: dict) -> str:
             " " + entry["note"] if entry.get("note") else ""))
     elif kind == "accuracy":
         body = accuracy_table(data)
+    elif kind == "amp_training":
+        body = amp_training_table(data)
     elif kind == "deform_conv":
         body = deform_conv_table(data)
     elif kind == "model":

@@ -7,7 +7,8 @@ the custom op and whose ``setup_context`` and ``backward`` are the op's own. The
 op alone gets wrong: forward-mode AD (``torch.func.jvp``, dual tensors) would return zero or missing tangents and
 ``vmap`` would loop silently; through the Function both raise an error naming the op, and ``torch.func.grad`` /
 ``vjp`` get the op's reverse-mode derivative. Under ``torch.compile`` and ``torch.jit.trace`` the custom op is
-called directly (they record it, with its registered autograd).
+called directly (they record it, with its registered autograd). Inside ``stgs_kernels.cuda_graphs()`` a CUDA call
+may instead replay a graph of the op, forward and backward (:mod:`._graphs`).
 """
 
 from __future__ import annotations
