@@ -168,12 +168,9 @@ def print_table(rows, label="impl", width=22) -> None:
               f"{fmt(r['forward_peak_extra_mb']):>10}{fmt(r['forward_backward_peak_extra_mb']):>12}")
 
 
-def provenance() -> dict:
-    """The command line, the commit (with ``+`` where the tree has uncommitted changes) and warp's version:
-    what the tables generated from a result file (``docs/tables.py``) cite beside its figures."""
+def _tree_commit():
+    """The commit of this checkout (with ``+`` where the tree has uncommitted changes), or None."""
     import subprocess
-
-    import warp
 
     here = os.path.dirname(os.path.abspath(__file__))
     try:
@@ -181,10 +178,22 @@ def provenance() -> dict:
                                 text=True, timeout=10).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
                                capture_output=True, text=True, timeout=10).stdout.strip()
-        commit = commit + ("+" if dirty else "") if commit else None
+        return commit + ("+" if dirty else "") if commit else None
     except (OSError, subprocess.SubprocessError):
-        commit = None  # not a git checkout (the GPU machine's copy may be one; a packed tree is not)
-    commit = os.environ.get("STGS_COMMIT", commit)  # a copy of the tree without .git names its commit so
+        return None  # not a git checkout (the GPU machine's copy may be one; a packed tree is not)
+
+
+# read when the process starts, so that a long run's file names the tree it ran, not one committed during it
+_START_COMMIT = _tree_commit()
+
+
+def provenance() -> dict:
+    """The command line, the commit the process started from (with ``+`` where the tree had uncommitted changes)
+    and warp's version: what the tables generated from a result file (``docs/tables.py``) cite beside its
+    figures."""
+    import warp
+
+    commit = os.environ.get("STGS_COMMIT", _START_COMMIT)  # a copy of the tree without .git names its commit so
     argv = [os.path.basename(sys.argv[0]), *sys.argv[1:]]
     return {"command": " ".join(argv), "commit": commit, "warp": warp.config.version}
 
