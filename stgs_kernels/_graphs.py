@@ -186,17 +186,8 @@ def _fill(static, x) -> None:
             static.copy_(x)
     elif isinstance(x, (list, tuple)):
         for s, y in zip(static, x):
-            _fill(s, y)
-
-
-def _flat_tensors(args) -> list:
-    out = []
-    for a in args:
-        if isinstance(a, torch.Tensor):
-            out.append(a)
-        elif isinstance(a, (list, tuple)):
-            out.extend(t for t in a if isinstance(t, torch.Tensor))
-    return out
+            if s is not None:
+                _fill(s, y)
 
 
 # ------------------------------------------------------------------------------------------------ instances
@@ -286,8 +277,10 @@ class _Lease:
         self.release()
 
 
-def _entry_for(key) -> Optional[_Entry]:
-    """The key's entry (made most recently used), or None the first time the key is seen (it is then recorded)."""
+def _lease_for(key, max_instances: int) -> tuple:
+    """``(entry, instance)`` for a call of ``key``: the key's entry (made most recently used) and an instance leased
+    from it; ``(None, None)`` the first time the key is seen (it is then recorded), ``(entry, None)`` where the
+    key's capture failed or every instance is leased."""
     with _lock:
         entry = _entries.pop(key, None)
         if entry is None:
@@ -297,9 +290,13 @@ def _entry_for(key) -> Optional[_Entry]:
                 if old is None:
                     break
                 del _entries[old]
-            return None
+            _counts["eager"] += 1
+            return None, None
         _entries[key] = entry
-        return entry
+        inst = None if entry.failed is not None else entry.lease(max_instances)
+        if inst is None:
+            _counts["eager"] += 1
+        return entry, inst
 
 
 def _capture(op, inst: _Instance, args, device, needs_grad: tuple) -> None:
@@ -335,8 +332,20 @@ def _copy(t: torch.Tensor) -> torch.Tensor:
     return t.clone() if t.numel() else t.detach()
 
 
-def _results(inst: _Instance) -> tuple:
-    return tuple(o.detach() if kept else _copy(o) for o, kept in zip(inst.outputs, inst.kept))
+def _results(inst: _Instance, copies=None):
+    """The call's outputs, as the op returns them: the kept ones as the instance's buffers, the others its
+    ``copies`` (made here without)."""
+    if copies is None:
+        copies = [_copy(inst.outputs[i]) for i in inst.copied]
+    out = [o.detach() if kept else None for o, kept in zip(inst.outputs, inst.kept)]
+    for i, t in zip(inst.copied, copies):
+        out[i] = t
+    return out[0] if inst.single else tuple(out)
+
+
+def _why(e: Exception) -> str:
+    """A failed capture's error in one line, for its warning."""
+    return f"{type(e).__name__}: {e}".splitlines()[0][:200]
 
 
 def call(op, args: tuple):
@@ -347,22 +356,17 @@ def call(op, args: tuple):
         return EAGER
     grad = torch.is_grad_enabled()
     needs_grad = tuple(grad and isinstance(a, torch.Tensor) and a.requires_grad for a in args)
-    if any(needs_grad) and op._setup is None:
+    wrt = tuple(i for i, need in enumerate(needs_grad) if need)  # the inputs that need a gradient
+    if wrt and op._setup is None:
         return EAGER  # the eager call raises the op's own error
     try:
         key = (op.name, tuple(_meta(a) for a in args), _modes(device))
         hash(key)
     except TypeError:  # an argument that cannot be a key: never graphed
         return EAGER
-    entry = _entry_for(key)
-    if entry is None or entry.failed is not None:
-        _count("eager")
-        return EAGER
-    with _lock:
-        inst = entry.lease(_settings.max_instances)
+    entry, inst = _lease_for(key, _settings.max_instances)
     if inst is None:
-        _count("eager")
-        if not entry.said_full:
+        if entry is not None and entry.failed is None and not entry.said_full:
             entry.said_full = True
             warnings.warn(f"{op.name}: more calls of one key awaited their backward at once than "
                           f"max_instances={_settings.max_instances} allows; the extra ones run eagerly (raise "
@@ -374,12 +378,12 @@ def call(op, args: tuple):
             try:
                 _capture(op, inst, args, device, needs_grad)
             except Exception as e:  # noqa: BLE001 (any capture failure: eager from now on, said once)
-                entry.failed = f"{type(e).__name__}: {e}"
+                entry.failed = _why(e)
                 with _lock:
                     entry.instances.remove(inst)
                 _count("failures")
                 warnings.warn(f"{op.name}: not captured as a CUDA graph, runs eagerly for calls of this key "
-                              f"({entry.failed.splitlines()[0][:200]})", RuntimeWarning, stacklevel=3)
+                              f"({entry.failed})", RuntimeWarning, stacklevel=3)
                 inst.leased = False
                 return EAGER
             _count("captures")
@@ -388,24 +392,18 @@ def call(op, args: tuple):
         inst.graph.replay()
         inst.runs += 1
         _count("replays")
-        if any(needs_grad):
-            # through autograd only the inputs that need a gradient and the outputs copied out: the fewer a
-            # Function's inputs and outputs, the less its apply costs
-            wrt = tuple(i for i, need in enumerate(needs_grad) if need)
-            try:
-                copies = _Replay.apply(_Call(op, inst, wrt), *(args[i] for i in wrt))
-            except BaseException:
-                inst.leased = False
-                raise
-            out = [o.detach() for o in inst.outputs]
-            for i, t in zip(inst.copied, copies):
-                out[i] = t
-            return out[0] if inst.single else tuple(out)
-        out = _results(inst)
-    finally:
-        if not any(needs_grad):
+        if not wrt:
+            return _results(inst)
+        # through autograd only the inputs that need a gradient and the outputs copied out: the fewer a
+        # Function's inputs and outputs, the less its apply costs
+        try:
+            return _results(inst, _Replay.apply(_Call(op, inst, wrt), *(args[i] for i in wrt)))
+        except BaseException:
             inst.leased = False
-    return out[0] if inst.single else out
+            raise
+    finally:
+        if not wrt:
+            inst.leased = False
 
 
 class _Call:
@@ -449,9 +447,7 @@ class _Replay(torch.autograd.Function):
                         inst.zeros[i] = torch.zeros_like(inst.outputs[i])
                     full[i] = inst.zeros[i]
         if torch.is_grad_enabled():  # create_graph: as the eager backward would (which raises for these ops)
-            out = op._backward(inst.context, *full)
-            out = out if isinstance(out, tuple) else (out,)
-            out = tuple(out[i] for i in c.wrt)
+            out = _eager_backward(op, inst, tuple(full), c.wrt)
         else:
             out = _replay_backward(op, inst, tuple(full), c.wrt)
         ctx.lease.release()
@@ -463,20 +459,25 @@ class _Replay(torch.autograd.Function):
                                   f"tensors); use reverse mode (backward, torch.func.grad / vjp)")
 
 
+def _eager_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
+    """The op's backward run as it is on the instance's saved state: the gradients of its inputs at ``wrt``."""
+    with ops_as_they_are():
+        out = op._backward(inst.context, *grads)
+    out = out if isinstance(out, tuple) else (out,)
+    return tuple(out[i] for i in wrt)
+
+
 def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
     """The gradients of the op's inputs at ``wrt`` (copies) from ``grads``, one per output (None: none). A
     backward whose capture fails runs eagerly on the instance's saved state, for this key from then on."""
     key = tuple(None if g is None else _meta(g) for g in grads)
     graph = inst.backwards.get(key, _UNSEEN)
     if graph is None:
-        with ops_as_they_are():
-            out = op._backward(inst.context, *grads)
-        out = out if isinstance(out, tuple) else (out,)
-        return tuple(out[i] for i in wrt)
+        return _eager_backward(op, inst, grads, wrt)
     if graph is _UNSEEN:
         zeros = tuple(inst.zeros.values())  # never written: the graph may read them where they are
         statics = tuple(None if g is None else g if any(g is z for z in zeros) else _static(g) for g in grads)
-        _fill(tuple(s for s in statics if s is not None), tuple(g for g in grads if g is not None))
+        _fill(statics, grads)
         device = next(t.device for t in inst.outputs)
 
         def run():
@@ -490,18 +491,17 @@ def _replay_backward(op, inst: _Instance, grads: tuple, wrt: tuple) -> tuple:
             inst.backwards[key] = None
             _count("failures")
             warnings.warn(f"{op.name}: its backward was not captured as a CUDA graph, runs eagerly for calls of "
-                          f"this key ({f'{type(e).__name__}: {e}'.splitlines()[0][:200]})", RuntimeWarning,
-                          stacklevel=2)
-            return _replay_backward(op, inst, grads, wrt)
+                          f"this key ({_why(e)})", RuntimeWarning, stacklevel=2)
+            return _eager_backward(op, inst, grads, wrt)
         graph.statics = statics
         inst.backwards[key] = graph
         _count("backward_captures")
     else:
-        _fill(tuple(s for s in graph.statics if s is not None), tuple(g for g in grads if g is not None))
+        _fill(graph.statics, grads)
     graph.replay()
     _count("backward_replays")
     out = graph.outputs
-    return tuple(out[i].clone() if isinstance(out[i], torch.Tensor) else out[i] for i in wrt)
+    return tuple(_copy(out[i]) if isinstance(out[i], torch.Tensor) else out[i] for i in wrt)
 
 
 _UNSEEN = object()  # a backward key not captured yet
