@@ -52,7 +52,6 @@ import torch
 from stgs_kernels import (
     GridSpec,
     SubmanifoldConv3d,
-    cuda_graphs,
     gaussian_neighbours,
     sample_multiview,
     splat_gaussians_cov,
@@ -72,6 +71,7 @@ from common import (
     measure_graphed,
     repeats_of,
     run_arguments,
+    with_graphed_ops,
     write_json,
 )
 
@@ -175,18 +175,26 @@ def half_leaf(t: torch.Tensor, dtype=torch.bfloat16) -> torch.Tensor:
     return t.detach().to(dtype).requires_grad_()
 
 
-def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
+def _calls(fn, wrt, grads) -> tuple:
+    """``fn``'s two timed calls: the forward without grad, the forward+backward of :func:`run_with_grads`."""
     def fwd():
         with torch.no_grad():
             return fn()
 
     def fwd_bwd():
         return run_with_grads(fn, wrt, grads)
+    return fwd, fwd_bwd
 
+
+def _host_times(fwd, fwd_bwd, device) -> dict:
+    return {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd), ("forward_backward", fwd_bwd))}
+
+
+def time_impl(fn, wrt, grads, device, repeats, warmup=2, label=None) -> dict:
+    fwd, fwd_bwd = _calls(fn, wrt, grads)
     row = measure(fwd, fwd_bwd, device, repeats, warmup)
     if PROFILE["host"]:
-        row["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
-                                                                                 ("forward_backward", fwd_bwd))}
+        row["host"] = _host_times(fwd, fwd_bwd, device)
     if PROFILE["graphed_ops"] and device.type == "cuda" and label and not label.endswith("_peer"):
         row["graphed_ops"] = time_graphed_ops(fn, wrt, grads, device, repeats, warmup, label)
     # ours only (the peers' calls are labelled "..._peer", or not at all), timed at the end of the run (see
@@ -210,14 +218,7 @@ def time_graphed_ops(fn, wrt, grads, device, repeats, warmup, label=None) -> dic
     """The same calls with every op of ours in them replayed as a CUDA graph (``stgs_kernels.cuda_graphs``),
     still in autograd's default mode: medians, host and kernel ms (with ``--host-times``), and the largest
     difference of any output or gradient from the eager call's, relative to its scale."""
-    def fwd():
-        with torch.no_grad(), cuda_graphs():
-            return fn()
-
-    def fwd_bwd():
-        with cuda_graphs():
-            return run_with_grads(fn, wrt, grads)
-
+    fwd, fwd_bwd = (with_graphed_ops(call) for call in _calls(fn, wrt, grads))
     eager_out, eager_grads = run_with_grads(fn, wrt, grads)
     r = measure(fwd, fwd_bwd, device, repeats, warmup)
     outs, got = fwd_bwd()
@@ -225,8 +226,7 @@ def time_graphed_ops(fn, wrt, grads, device, repeats, warmup, label=None) -> dic
         [relative_error(a, b) for a, b in zip(_tuple(outs), _tuple(eager_out)) if isinstance(a, torch.Tensor)]
         + [relative_error(a, b) for a, b in zip(got, eager_grads) if a is not None and b is not None])
     if PROFILE["host"]:
-        r["host"] = {kind: host_and_kernel_ms(call, device) for kind, call in (("forward", fwd),
-                                                                               ("forward_backward", fwd_bwd))}
+        r["host"] = _host_times(fwd, fwd_bwd, device)
     if PROFILE["dir"] and label:
         for kind, call in (("fwd", fwd), ("fwd_bwd", fwd_bwd)):
             profile_host(call, device, os.path.join(PROFILE["dir"], f"{label}.graphed.{kind}.txt"))
