@@ -295,3 +295,17 @@ def test_splat_read_at_query_points_against_torch(monkeypatch, device, dtype, mo
             return splat_cov_rows(*args, GRID, mode=mode, support="ellipsoid", sigma=3.0, query=near)
 
         assert torch.autograd.gradcheck(fn, tuple(few), eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_query_rows_past_32_bits_raise():
+    """The points' grid rows are 32-bit: batch entries x voxels of 2^31 or more raise ``ValueError`` before any
+    launch, rather than wrapping around into other rows."""
+    from stgs_kernels._warp import grid_arg
+    from stgs_kernels.splat import custom_ops as ops
+
+    pts = (torch.tensor(GRID.origin) + 0.5 * GRID.voxel_size).expand(4, 3).contiguous()  # the first voxel
+    grid = grid_arg(GRID.origin, GRID.voxel_size, GRID.shape, torch.float32)
+    cells = ops._point_rows(pts, 2 ** 29 - 1, 1, grid)  # four grids of 2^29 - 1 voxels: rows below 2^31
+    assert cells.dtype == torch.int32 and cells.tolist() == [b * (2 ** 29 - 1) for b in range(4)]
+    with pytest.raises(ValueError, match="32-bit rows"):
+        ops._point_rows(pts, 2 ** 29, 1, grid)

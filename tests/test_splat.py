@@ -176,7 +176,7 @@ def test_backward_inputs_kernel_against_torch(device, dtype, monkeypatch):
 @pytest.mark.parametrize("mode", MODES + ["probabilistic, opacity in geometry"])
 @pytest.mark.parametrize("support", SUPPORTS)
 def test_gradcheck_float64(device, mode, support, wide, plan_variant):
-    # wide: the backward in one pass (splat_backward_wide_kernel, the default up to 24 channels); not wide:
+    # wide: the backward in one pass (backward_kernels.ROW_KERNELS, the default up to 24 channels); not wide:
     # the paths of more channels (two passes on CUDA, the feature gradient added per voxel on the CPU)
     plan_variant(wide_backward=wide)
     grid = GridSpec(origin=(-1.5, -1.5, -1.0), voxel_size=0.5, shape=(6, 6, 4))
@@ -700,7 +700,7 @@ def _bin_as_the_gpu(plan_variant, grid, device):
 def test_gather_matches_reference(device, monkeypatch, mode, support, B, K, C, grid, scale, plan_variant):
     # TILED mixes binned Gaussians with ones whose box meets more than 27 tiles (scattered on top), WIDE_TILED
     # with ones past 125 (the CPU's bound); ODD's and the tiled grids' axes are no multiple of the tile (partial
-    # tiles); C covers one block of 4 channels, one of 24 and several (47, the last one partial)
+    # tiles); C covers one block of 4 channels, one of 20 and several of 24 (47, the last one partial)
     _bin_as_the_gpu(plan_variant, grid, device)
     ins = random_gaussians(B, K, C, grid, device, scale=scale, seed=K)
     out = splat_gaussians(*ins, grid, mode=mode, support=support, algorithm="gather")

@@ -6,7 +6,7 @@ and for each voxel ``v`` of it, with ``g = g_n(v)`` and the output gradient's ro
 ``dL/dF[n] += g G_v``, ``dL/dg = G_v . F[n] (- grad_log[b, v] o / (1 - o g))``, and from that the mean's, the
 inverse covariance's and the geometry opacity's gradients; each sum is added once per chunk with atomics.
 
-The rows hold the kernel's width of channels (4 or 24, the weights' blocks of ``gather_kernels.gather_block``):
+The rows hold the kernel's width of channels (4, 20 or 24, the weights' blocks of ``gather_kernels.gather_block``):
 the weights are stored padded with zeros to that width (``custom_ops.weight_width``) and the output gradient is
 handed padded the same way, both read as 4-vectors; the Gaussian's mean, inverse covariance and box are read as
 one 3-, 6- and 6-vector. Each scalar is then one load at a fixed offset from its row's address, where a scalar
@@ -28,7 +28,7 @@ import warp as wp
 
 from .._overloads import SCALARS, register
 from ..grid_kernels import GRIDS, cell_index
-from .gather_kernels import BOX, GATHER_BLOCK, GATHER_WIDE_BLOCK
+from .gather_kernels import BOX, GATHER_BLOCK, GATHER_BLOCK_20, GATHER_WIDE_BLOCK
 from .scatter_kernels import (
     add_geometry_grads,
     chunk_first_voxel,
@@ -149,9 +149,11 @@ def backward_inputs_kernel(
 
 
 splat_backward_rows_kernel = _splat_backward_rows_kernel(GATHER_BLOCK, "splat_backward_rows_kernel")
+splat_backward_20_kernel = _splat_backward_rows_kernel(GATHER_BLOCK_20, "splat_backward_20_kernel")
 splat_backward_wide_kernel = _splat_backward_rows_kernel(GATHER_WIDE_BLOCK, "splat_backward_wide_kernel")
 # the one-pass backward of each row width (the weights' width, ``custom_ops.weight_width``)
-ROW_KERNELS = {GATHER_BLOCK: splat_backward_rows_kernel, GATHER_WIDE_BLOCK: splat_backward_wide_kernel}
+ROW_KERNELS = {GATHER_BLOCK: splat_backward_rows_kernel, GATHER_BLOCK_20: splat_backward_20_kernel,
+               GATHER_WIDE_BLOCK: splat_backward_wide_kernel}
 
 
 def register_row_kernels(kernels) -> None:

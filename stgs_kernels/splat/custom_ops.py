@@ -540,7 +540,7 @@ def _backward_inputs(grad_lin: torch.Tensor, rows: Optional[torch.Tensor], zeros
 
 SPLAT_OUTPUTS = 9  # outputs of stgs::splat_grid: the three results, then six that its backward reads
 SplatOutputs = tuple[(torch.Tensor,) * SPLAT_OUTPUTS]
-QueryOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 2)]  # stgs::splat_grid_query's
+QueryOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 3)]  # stgs::splat_grid_query's
 GaussianSplatOutputs = tuple[(torch.Tensor,) * (SPLAT_OUTPUTS + 2)]  # stgs::splat_gaussians_grid's
 
 
@@ -736,25 +736,38 @@ def _entries(inv_cov: torch.Tensor, n: int) -> torch.Tensor:
     return a.contiguous()
 
 
-def _query(rows: torch.Tensor, pts: torch.Tensor, voxels: int, points: int, grid) -> torch.Tensor:
-    """``rows [B V, C]`` (any strides, V = ``voxels``) read at the voxels of ``pts [B N, 3]`` (N = ``points``) ->
-    ``[B N, C]`` (zeros outside the grid), inside an op."""
-    out = _empty(rows, pts.shape[0], rows.shape[1])
+def _point_rows(pts: torch.Tensor, voxels: int, points: int, grid) -> torch.Tensor:
+    """The grid row of each of ``pts [B N, 3]`` (N = ``points``, V = ``voxels``): ``b V + voxel`` of the voxel
+    holding it, -1 outside the grid -> ``[B N]`` int32, inside an op."""
+    batch = pts.shape[0] // max(points, 1)
+    if batch * voxels >= 2 ** 31:
+        raise ValueError(f"{batch} grids of {voxels:,} voxels exceed the query's 32-bit rows (2^31): query fewer "
+                         f"batch entries at a time")
+    cells = _empty_index(pts, torch.int32, pts.shape[0])
+    if cells.numel() > 0:
+        _warp.launch(_warp.concrete_kernel(query_kernels.point_rows_kernel, pts.dtype), cells.numel(),
+                     [pts, voxels, points, grid, cells], like=pts)
+    return cells
+
+
+def _query(rows: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
+    """``rows [B V, C]`` (any strides) read at ``cells [B N]`` (:func:`_point_rows`) -> ``[B N, C]`` (zeros where a
+    cell is -1), inside an op."""
+    out = _empty(rows, cells.shape[0], rows.shape[1])
     if out.numel() >= 2 ** 31:  # a thread per element, indexed in 32 bits
-        raise ValueError(f"{pts.shape[0]:,} query points x {rows.shape[1]} channels exceed one launch (2^31 "
+        raise ValueError(f"{cells.shape[0]:,} query points x {rows.shape[1]} channels exceed one launch (2^31 "
                          f"elements): query fewer points at a time")
     if out.numel() > 0:
         _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), out.numel(),
-                     [rows, pts, voxels, points, grid, out], like=rows)
+                     [rows, cells, out], like=rows)
     return out
 
 
-def _query_backward(grad: torch.Tensor, pts: torch.Tensor, voxels: int, points: int, grid,
-                    grad_rows: torch.Tensor) -> None:
+def _query_backward(grad: torch.Tensor, cells: torch.Tensor, grad_rows: torch.Tensor) -> None:
     """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output) into ``grad_rows [B V, C]`` (any strides)."""
     if grad.numel() > 0:
         _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), grad.numel(),
-                     [_dense(grad), pts, voxels, points, grid, grad_rows], like=grad)
+                     [_dense(grad), cells, grad_rows], like=grad)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -786,11 +799,12 @@ def _splat_grid_query(
     which the upper triangle is read and checked for finiteness, GaussianFormer's convention, with up to two
     tensors in ``more`` then) read at the voxels holding the query points
     ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid. Returns ``SPLAT_OUTPUTS``
-    + 2 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
+    + 3 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
     ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``); then what the backward reads: the sums ``[B, V, C +
     2]`` (probabilistic; else empty), the log-transmittance, the weights, geometry opacities, validity flags,
-    boxes, the chunk prefix sum and the normaliser (probabilistic; else empty). One op for what would otherwise
-    be the splat, the normaliser and a read of each result. Differentiable with respect to means, inverse
+    boxes, the chunk prefix sum, the normaliser (probabilistic; else empty) and the grid row of each point
+    ``[B N]`` int32 (:func:`_point_rows`). One op for what would otherwise be the splat, the normaliser and a read
+    of each result. Differentiable with respect to means, inverse
     covariances, opacities and features."""
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
@@ -801,15 +815,14 @@ def _splat_grid_query(
     out, occupancy, sums, log_t, *saved = _splat_rows(
         means, a, opacities, features, norm, cube_radius, means.new_empty(0, dtype=torch.bool), more, fallback,
         probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, SplatPlan.from_args(plan), eps)
-    grid = _grid_arg(origin, voxel, shape, features.dtype)
-    q = pts.reshape(-1, 3)
     N = pts.shape[1]
-    rows = _query(out.reshape(B * v, C), q, v, N, grid).view(B, N, C)
+    cells = _point_rows(pts.reshape(-1, 3), v, N, _grid_arg(origin, voxel, shape, features.dtype))
+    rows = _query(out.reshape(B * v, C), cells).view(B, N, C)
     if not probabilistic:  # (occupancy, sums and log_t are empty, each a tensor of its own)
-        return (rows, occupancy, means.new_empty(0), sums, log_t, *saved, norm)
-    occ = _query(occupancy.reshape(B * v, 1), q, v, N, grid).view(B, N)
-    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], q, v, N, grid).view(B, N)
-    return (rows, occ, density, sums, log_t, *saved, norm)
+        return (rows, occupancy, means.new_empty(0), sums, log_t, *saved, norm, cells)
+    occ = _query(occupancy.reshape(B * v, 1), cells).view(B, N)
+    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], cells).view(B, N)
+    return (rows, occ, density, sums, log_t, *saved, norm, cells)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -938,7 +951,7 @@ def _(means, inv_cov, opacities, features, cube_radius, more, fallback, pts, pro
                                     probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, plan,
                                     eps)
     heads = (new(B, N, C), new(B, N), new(B, N)) if probabilistic else (new(B, N, C), new(0), new(0))
-    return (*heads, *grid_outputs[2:], new(B * K if probabilistic else 0))
+    return (*heads, *grid_outputs[2:], new(B * K if probabilistic else 0), new(B * N, dtype=torch.int32))
 
 
 @registered_op("stgs::splat_grid_query_backward")
@@ -950,7 +963,6 @@ def _splat_grid_query_backward(
     inv_cov: torch.Tensor,
     opacities: torch.Tensor,
     features: torch.Tensor,
-    pts: torch.Tensor,
     saved: list[torch.Tensor],
     probabilistic: bool,
     origin: Sequence[float],
@@ -960,32 +972,35 @@ def _splat_grid_query_backward(
     eps: float,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_splat_grid_query`'s differentiable inputs from those of its three results at the points
-    (an empty gradient: none), given its inputs and ``saved``, its outputs from the sums on: ``geometry [9 B K]``
+    (an empty gradient: none), given its inputs and ``saved``, its outputs from the sums on (the points' grid rows
+    last): ``geometry [9 B K]``
     (the means' gradient, the first ``3 B K``, then the inverse covariances'), the opacities' and the features'."""
-    sums, log_t, weights, geo, valid, box, chunk_end, norm = saved
+    sums, log_t, weights, geo, valid, box, chunk_end, norm, cells = saved
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
-    grid = _grid_arg(origin, voxel, shape, features.dtype)
-    q = pts.reshape(-1, 3)
     a = _entries(inv_cov, n)
     none = means.new_empty(0)
 
-    def to_grid(grad, width, rows=None):
-        # a result's gradient at the points added into its grid rows (zeros elsewhere); empty for none
-        if not grad.numel():
-            return none
-        rows = means.new_zeros(B * v, width) if rows is None else rows
-        _query_backward(grad.reshape(-1, width), q, v, pts.shape[1], grid, rows)
+    def to_grid(grad, rows):
+        # a result's gradient at the points added into its grid rows (zeros elsewhere)
+        _query_backward(grad.reshape(cells.shape[0], -1), cells, rows)
         return rows
 
-    grad_out = to_grid(grad_rows, C)
-    grad_occ = to_grid(grad_occupancy, 1)
-    grad_sums = none
+    grad_out = grad_occ = grad_sums = none
+    if grad_rows.numel():
+        if probabilistic:
+            grad_out = to_grid(grad_rows, means.new_zeros(B * v, C))
+        else:
+            # straight into rows as wide as the weights, zeros past the C channels: the backward reads them as
+            # they are, with no padded copy
+            padded = means.new_zeros(B, v, weights.shape[1])
+            to_grid(grad_rows, padded.view(B * v, -1)[:, :C])
+            grad_out = padded
+    if grad_occupancy.numel():
+        grad_occ = to_grid(grad_occupancy, means.new_zeros(B * v, 1))
     if grad_density.numel():
         grad_sums = means.new_zeros(B * v, C + 2)
-        to_grid(grad_density, 1, grad_sums[:, C + 1:])
-    if not probabilistic and grad_out.numel():
-        grad_out = grad_out.view(B, v, C)
+        to_grid(grad_density, grad_sums[:, C + 1:])
     geometry, go, gf, gn = _splat_rows_backward(
         grad_out, grad_occ.reshape(-1), grad_sums, means, a, opacities, features, norm,
         [sums, log_t, weights, geo, valid, box, chunk_end], probabilistic, False, origin, voxel, shape,
@@ -996,16 +1011,16 @@ def _splat_grid_query_backward(
 
 
 @_splat_grid_query_backward.register_fake
-def _(grad_rows, grad_occupancy, grad_density, means, inv_cov, opacities, features, pts, saved, probabilistic,
+def _(grad_rows, grad_occupancy, grad_density, means, inv_cov, opacities, features, saved, probabilistic,
       origin, voxel, shape, plan, eps):
     return (means.new_empty(9 * features.shape[0] * features.shape[1]), torch.empty_like(opacities),
             torch.empty_like(features))
 
 
 def _splat_grid_query_setup(ctx, inputs, output):
-    (means, inv_cov, opacities, features, _radius, more, _fallback, pts, probabilistic, _support, _sigma, _min_cube,
-     origin, voxel, shape, plan, eps) = inputs
-    ctx.save_for_backward(means, inv_cov, opacities, features, pts, *output[3:])
+    (means, inv_cov, opacities, features, _radius, more, _fallback, _pts, probabilistic, _support, _sigma,
+     _min_cube, origin, voxel, shape, plan, eps) = inputs
+    ctx.save_for_backward(means, inv_cov, opacities, features, *output[3:])
     ctx.mark_non_differentiable(*output[3:])  # what only the backward reads
     ctx.args = (probabilistic, origin, voxel, shape, plan, eps)
     ctx.num_more = len(more)
@@ -1013,11 +1028,11 @@ def _splat_grid_query_setup(ctx, inputs, output):
 
 
 def _splat_grid_query_grad(ctx, grad_rows, grad_occupancy, grad_density, *_saved_grads):
-    means, inv_cov, opacities, features, pts, *saved = ctx.saved_tensors
+    means, inv_cov, opacities, features, *saved = ctx.saved_tensors
     none = means.new_empty(0)
     geometry, go, gf = _splat_grid_query_backward(
         none if grad_rows is None else grad_rows, none if grad_occupancy is None else grad_occupancy,
-        none if grad_density is None else grad_density, means, inv_cov, opacities, features, pts, saved, *ctx.args)
+        none if grad_density is None else grad_density, means, inv_cov, opacities, features, saved, *ctx.args)
     n3 = means.numel()
     grad_inv_cov = geometry[n3:]
     if inv_cov.numel() != grad_inv_cov.numel():  # 3 x 3 matrices: the gradient in their upper triangle, zeros below

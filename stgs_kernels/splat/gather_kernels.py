@@ -101,9 +101,10 @@ def tile_bins_kernel(
 
 
 def _splat_gather_kernel(block: int, name: str):
-    """The summing kernel for blocks of ``block`` channels (a compile-time width): ``splat_gather_kernel`` (4) and
-    ``splat_gather_wide_kernel`` (24, for the usual 18-20 channels: each voxel evaluates its Gaussians once for
-    all channels instead of once per block of 4)."""
+    """The summing kernel for blocks of ``block`` channels (a compile-time width): ``splat_gather_kernel`` (4),
+    ``splat_gather_20_kernel`` (20, for GaussianFormer's 18 channels and the probabilistic mode's 20: each voxel
+    evaluates its Gaussians once for all channels instead of once per block of 4) and ``splat_gather_wide_kernel``
+    (24, for 21 to 24 channels and blocks of more)."""
 
     def splat_gather(
         means: wp.array2d(dtype=Any),
@@ -197,13 +198,16 @@ def _splat_gather_kernel(block: int, name: str):
 
 
 GATHER_BLOCK = 4
+GATHER_BLOCK_20 = 20
 GATHER_WIDE_BLOCK = 24
 splat_gather_kernel = _splat_gather_kernel(GATHER_BLOCK, "splat_gather_kernel")
+splat_gather_20_kernel = _splat_gather_kernel(GATHER_BLOCK_20, "splat_gather_20_kernel")
 splat_gather_wide_kernel = _splat_gather_kernel(GATHER_WIDE_BLOCK, "splat_gather_wide_kernel")
 
 
 # the summing kernel of each block width
-SUMMING_KERNELS = {GATHER_BLOCK: splat_gather_kernel, GATHER_WIDE_BLOCK: splat_gather_wide_kernel}
+SUMMING_KERNELS = {GATHER_BLOCK: splat_gather_kernel, GATHER_BLOCK_20: splat_gather_20_kernel,
+                   GATHER_WIDE_BLOCK: splat_gather_wide_kernel}
 
 
 # a support box (first voxel and size per axis) read as one vector
@@ -211,9 +215,11 @@ BOX = wp.types.vector(6, wp.int32)
 
 
 def gather_block(channels: int) -> int:
-    """Channels a summing thread holds: 4 up to 4 channels, else 24 (one block for GaussianFormer's 18 channels
-    and the probabilistic mode's 20)."""
-    return GATHER_BLOCK if channels <= GATHER_BLOCK else GATHER_WIDE_BLOCK
+    """Channels a summing thread holds: 4 up to 4 channels, 20 up to 20 (one block for GaussianFormer's 18 channels
+    and the probabilistic mode's 20, the rows the backward reads a sixth narrower than 24), else 24."""
+    if channels <= GATHER_BLOCK:
+        return GATHER_BLOCK
+    return GATHER_BLOCK_20 if channels <= GATHER_BLOCK_20 else GATHER_WIDE_BLOCK
 
 
 def _register_overloads() -> None:

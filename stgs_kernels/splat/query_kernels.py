@@ -1,5 +1,6 @@
 """Warp kernels that read a splatted grid at query points: each point takes the row of the voxel holding it (zeros
-for a point outside the grid or not finite), and the gradient goes back to those rows.
+for a point outside the grid or not finite), and the gradient goes back to those rows. The row of each point is
+found once (``point_rows_kernel``) and read by every kernel that reads or writes the rows.
 
 Generic in the float type (float32 in production, float64 for gradient checks).
 """
@@ -38,24 +39,38 @@ def voxel_of_point(pts: wp.array2d(dtype=Any), i: int, grid: Any):
 
 
 @wp.kernel(enable_backward=False)
-def voxel_rows_kernel(
-    rows: wp.array2d(dtype=Any),
+def point_rows_kernel(
     pts: wp.array2d(dtype=Any),
     voxels: int,
     points: int,
     grid: Any,
+    cells: wp.array(dtype=wp.int32),
+):
+    """``cells[i]`` = the row ``b * voxels + voxel`` of the voxel holding point ``i`` (of batch entry ``b = i /
+    points``), -1 where the point has none; one thread per point. The rows kernels read it instead of each
+    (point, channel) thread finding the voxel again (three divisions and a floor per element)."""
+    i = wp.tid()
+    cell = voxel_of_point(pts, i, grid)
+    if cell >= 0:
+        cell = (i / points) * voxels + cell
+    cells[i] = cell
+
+
+@wp.kernel(enable_backward=False)
+def voxel_rows_kernel(
+    rows: wp.array2d(dtype=Any),
+    cells: wp.array(dtype=wp.int32),
     out: wp.array2d(dtype=Any),
 ):
-    """``out[b * points + i, c] = rows[b * voxels + voxel of point b * points + i, c]``, zero where the point has
-    no voxel; one thread per (point, channel), channels fastest, so that neighbouring threads read and write
-    neighbouring elements."""
+    """``out[i, c] = rows[cells[i], c]``, zero where ``cells[i] < 0``; one thread per (point, channel), channels
+    fastest, so that neighbouring threads read and write neighbouring elements."""
     t = wp.tid()
     channels = out.shape[1]
     i = t / channels
     c = t - i * channels
-    cell = voxel_of_point(pts, i, grid)
-    if cell >= 0:
-        out[i, c] = rows[(i / points) * voxels + cell, c]
+    r = cells[i]
+    if r >= 0:
+        out[i, c] = rows[r, c]
     else:
         out[i, c] = type(rows[0, 0])(0.0)
 
@@ -63,30 +78,27 @@ def voxel_rows_kernel(
 @wp.kernel(enable_backward=False)
 def voxel_rows_backward_kernel(
     grad_out: wp.array2d(dtype=Any),
-    pts: wp.array2d(dtype=Any),
-    voxels: int,
-    points: int,
-    grid: Any,
+    cells: wp.array(dtype=wp.int32),
     grad_rows: wp.array2d(dtype=Any),
 ):
-    """``grad_rows[b * voxels + voxel of point i, c] += grad_out[i, c]`` (atomic: points may share a voxel); one
+    """``grad_rows[cells[i], c] += grad_out[i, c]`` where ``cells[i] >= 0`` (atomic: points may share a voxel); one
     thread per (point, channel), channels fastest."""
     t = wp.tid()
     channels = grad_out.shape[1]
     i = t / channels
     c = t - i * channels
-    cell = voxel_of_point(pts, i, grid)
-    if cell >= 0:
-        wp.atomic_add(grad_rows, (i / points) * voxels + cell, c, grad_out[i, c])
+    r = cells[i]
+    if r >= 0:
+        wp.atomic_add(grad_rows, r, c, grad_out[i, c])
 
 
 def _register_overloads() -> None:
     """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
-        for kernel, arrays in ((voxel_rows_kernel, ("rows", "pts", "out")),
-                               (voxel_rows_backward_kernel, ("grad_out", "pts", "grad_rows"))):
-            register(kernel, scalar, {**{name: a2 for name in arrays}, "grid": GRIDS[scalar]})
+        register(point_rows_kernel, scalar, {"pts": a2, "grid": GRIDS[scalar]})
+        register(voxel_rows_kernel, scalar, {"rows": a2, "out": a2})
+        register(voxel_rows_backward_kernel, scalar, {"grad_out": a2, "grad_rows": a2})
 
 
 _register_overloads()
