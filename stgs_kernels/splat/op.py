@@ -279,7 +279,7 @@ _COMMON_DOC = """
         extras: probabilistic only: also return ``density = sum_i g_i`` and ``probability = sum_i p_i``, both
             ``[B, X, Y, Z]`` (GaussianFormer-2's ``density`` and normaliser).
         chunk_size: voxels per work item of the scattering passes, an integer in ``[1, 2**20]`` (tuning only;
-            default 256 on the CPU, 32 on CUDA).
+            default 256 on the CPU, 64 on CUDA).
         algorithm: how the forward pass sums: ``"scatter"``: each Gaussian adds into the voxels of its box with
             atomics; ``"gather"``: Gaussians are binned into tiles of 4 x 4 x 4 voxels and each voxel sums, in
             registers, the Gaussians of its tile whose box holds it (a Gaussian whose box meets more tiles than
