@@ -15,8 +15,6 @@ Variants (``default`` sets nothing):
   splat_two_pass    the splat backward without ``splat/backward_kernels.py``'s one pass: on CUDA in two passes
                     (geometry, then the feature gradient), on the CPU the geometry kernel adding the feature
                     gradient per voxel
-  splat_own_order   the splat's one-pass backward walks the Gaussians in their own order, not in the Morton order
-                    of their boxes (its plan's ``spatial_order``)
   splat_chunk=N     voxels per work item of the splat's scattering passes and backward (its plan's ``chunk_size``)
   backward_max_registers=N  the splat's one-pass backward kernels compiled with at most N registers a thread
                     (``cuda_max_registers``) instead of as many as the compiler takes
@@ -90,8 +88,6 @@ def apply(variant: str):
         return _entered(_sample_override(order_min_rows=1 << 62))
     if name == "splat_two_pass":
         return _splat_plan(wide_backward=False)
-    if name == "splat_own_order":
-        return _splat_plan(spatial_order=False)
     if name == "splat_chunk":
         return _splat_plan(chunk_size=_int_arg(name, value))
     if name == "backward_max_registers":
@@ -114,7 +110,7 @@ def apply(variant: str):
     if name == "gemm_tiles":
         return _entered(_conv_override(row_products=False))
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
-                     "point_slices=N, rows_unordered, splat_two_pass, splat_own_order, splat_chunk=N, "
+                     "point_slices=N, rows_unordered, splat_two_pass, splat_chunk=N, "
                      "backward_max_registers=N, finish_per_voxel, strided_forward, strided_feature_grad, "
                      "gemm_blocks_per_sm=N, gemm_tiles")
 

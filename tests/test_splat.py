@@ -136,15 +136,14 @@ def test_backward_inputs_either_way_against_reference(device, mode, channels, in
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
 
 
-@pytest.mark.parametrize("spatial", [True, False])
 @pytest.mark.parametrize("channels", [4, 18, 24])
 @pytest.mark.parametrize("mode", MODES)
-def test_backward_in_spatial_order_against_reference(device, mode, channels, spatial, monkeypatch, plan_variant):
-    """The one-pass backward walking the Gaussians in the Morton order of their boxes (CUDA's default) and in their
-    own order (the CPU's), each row width (4, 20, 24), two batch entries, every buffer poisoned: float32 gradients
-    against the float64 reference, and the float64 op's at 1e-9, where a Gaussian missed or walked twice shows."""
+def test_one_pass_backward_of_each_row_width_against_reference(device, mode, channels, monkeypatch, plan_variant):
+    """The one-pass backward of each row width (4, 20, 24 channels; the probabilistic mode adds 2), two batch
+    entries, several chunks a Gaussian, some partial, every buffer poisoned: float32 gradients against the float64
+    reference, and the float64 op's at 1e-9, where a voxel missed or walked twice shows."""
     _poison(monkeypatch)
-    plan_variant(spatial_order=spatial, chunk_size=7)  # several chunks a Gaussian, some partial
+    plan_variant(chunk_size=7)
     ins = random_gaussians(2, 50, channels, SMALL, device, seed=13, scale=(0.1, 0.9))
     ins64 = [t.detach().double().cpu().requires_grad_() for t in ins]
     expected = torch.autograd.grad(weighted_sum(ref.splat_gaussians(*ins64, SMALL, mode=mode)), ins64)
@@ -155,28 +154,6 @@ def test_backward_in_spatial_order_against_reference(device, mode, channels, spa
         rel = (g.double().cpu() - e).norm() / e.norm()
         assert rel < 1e-4, f"grad {name}: relative error {rel:.2e}"
         assert_close(g64.cpu(), e, rtol=1e-9, atol=1e-9 * e.abs().max().item(), what=f"float64 grad {name}")
-
-
-def test_spatial_order_is_a_permutation_by_batch_then_morton(device):
-    """``_spatial_order``: every Gaussian once, batch entries in turn, neighbours in the grid near each other in
-    the order (a Morton curve), and the chunk prefix sum taken in that order."""
-    from stgs_kernels.splat import custom_ops as ops
-
-    gen = torch.Generator().manual_seed(3)
-    n, per_batch = 300, 100
-    box = torch.cat([torch.randint(0, 40, (n, 3), generator=gen), torch.randint(0, 5, (n, 3), generator=gen)], 1)
-    chunks = torch.randint(0, 4, (n,), generator=gen)
-    box, chunk_end = box.to(torch.int32).to(device), torch.cumsum(chunks, 0).to(device)
-    order, order_end = ops._spatial_order(box, chunk_end, per_batch)
-    order, order_end = order.cpu(), order_end.cpu()
-    assert sorted(order.tolist()) == list(range(n))
-    assert (order // per_batch).diff().ge(0).all(), "batch entries in turn"
-    assert torch.equal(order_end, torch.cumsum(chunks[order], 0))
-    centre = (box[:, :3] + box[:, 3:] // 2).cpu()
-    def morton(c):
-        return sum(((int(c[a]) >> bit) & 1) << (3 * bit + 2 - a) for a in range(3) for bit in range(10))
-    keys = [(int(i) // per_batch, morton(centre[i])) for i in order]
-    assert keys == sorted(keys)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -17,9 +17,7 @@ quarter of the L1 traffic. The padded channels are zero in both rows, so they ad
 not stored.
 
 On the GPU the padded rows of the output gradient and the zeroed sums the kernels add into come from one launch
-of ``backward_inputs_kernel``, and the one pass walks the Gaussians in the Morton order of their boxes
-(``spatial_keys_kernel``, sorted by torch, then ``ordered_chunks_kernel``): the Gaussians of neighbouring threads
-then overlap, and a block's threads read many of the same gradient rows, from cache.
+of ``backward_inputs_kernel``.
 """
 
 from __future__ import annotations
@@ -52,7 +50,6 @@ def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None
         geo_opacity: wp.array(dtype=Any),
         box: wp.array2d(dtype=Any),
         chunk_end: wp.array(dtype=wp.int64),
-        order: wp.array(dtype=wp.int64),
         grad_lin: wp.array3d(dtype=Any),
         grad_log: wp.array2d(dtype=Any),
         gaussians_per_batch: int,
@@ -68,9 +65,7 @@ def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None
         grad_geo_opacity: wp.array(dtype=Any),
     ):
         """Gradients of mean, inverse covariance, weights (their first ``channels`` channels) and geometry
-        opacity, one chunk per work item, the chunks of the Gaussians ``order[p]`` (``p`` = 0, 1, ...; the
-        Gaussians' own order where ``order`` is empty) laid end to end (``chunk_end``, the inclusive prefix sum of
-        their chunk counts in that order): ``means [N, 1]`` 3-vectors, ``inv_cov [N, 1]`` 6-vectors, ``box [N, 1]``
+        opacity, one chunk per work item: ``means [N, 1]`` 3-vectors, ``inv_cov [N, 1]`` 6-vectors, ``box [N, 1]``
         int32 6-vectors, ``feats [N, width / 4]`` and ``grad_lin [B, V, width / 4]`` 4-vectors (zero past the
         channels);
         ``grad_feats [N, >= channels]`` scalars. Thread i is ``wp.tid() + first`` of ``num_threads``."""
@@ -80,14 +75,11 @@ def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None
         total = chunk_end[n_gauss - 1]
         chunk = wp.int64(tid)
         while chunk < total:
-            p = find_gaussian(chunk_end, chunk, n_gauss)
-            n = p
-            if order.shape[0] > 0:
-                n = int(order[p])
+            n = find_gaussian(chunk_end, chunk, n_gauss)
             bx = box[n, 0]
             sy = bx[4]
             sz = bx[5]
-            start = chunk_first_voxel(chunk_end, p, chunk, chunk_size)
+            start = chunk_first_voxel(chunk_end, n, chunk, chunk_size)
             stop = wp.min(start + chunk_size, bx[3] * sy * sz)
             cell = wp.vec3i(start / (sz * sy), (start / sz) % sy, start % sz)
             b = n / gaussians_per_batch
@@ -122,40 +114,6 @@ def _splat_backward_rows_kernel(width: int, name: str, max_registers: int | None
 
     options = {} if max_registers is None else {"cuda_max_registers": max_registers}
     return wp.kernel(splat_backward_rows, enable_backward=False, name=name, **options)
-
-
-@wp.func
-def spread_bits(v: int):
-    """The low 10 bits of ``v`` spread to every third bit (bit i to bit 3 i): one axis of a Morton code."""
-    x = v & 0x3FF
-    x = (x | (x << 16)) & 0x030000FF
-    x = (x | (x << 8)) & 0x0300F00F
-    x = (x | (x << 4)) & 0x030C30C3
-    return (x | (x << 2)) & 0x09249249
-
-
-@wp.kernel(enable_backward=False)
-def spatial_keys_kernel(box: wp.array2d(dtype=wp.int32), gaussians_per_batch: int, keys: wp.array(dtype=wp.int64)):
-    """``keys[n]``: Gaussian n's batch entry above the Morton code of its box's centre voxel (10 bits per axis:
-    larger grids wrap around, which only costs locality), so that sorting the keys puts Gaussians of overlapping
-    boxes side by side."""
-    n = wp.tid()
-    code = spread_bits(box[n, 0] + box[n, 3] / 2) << 2
-    code = code | (spread_bits(box[n, 1] + box[n, 4] / 2) << 1) | spread_bits(box[n, 2] + box[n, 5] / 2)
-    keys[n] = (wp.int64(n / gaussians_per_batch) << wp.int64(32)) | wp.int64(code)
-
-
-@wp.kernel(enable_backward=False)
-def ordered_chunks_kernel(chunk_end: wp.array(dtype=wp.int64), order: wp.array(dtype=wp.int64),
-                          counts: wp.array(dtype=wp.int64)):
-    """``counts[p]``: the chunk count of Gaussian ``order[p]``, from the prefix sum ``chunk_end`` of the counts in
-    the Gaussians' own order."""
-    p = wp.tid()
-    n = int(order[p])
-    first = wp.int64(0)
-    if n > 0:
-        first = chunk_end[n - 1]
-    counts[p] = chunk_end[n] - first
 
 
 @wp.kernel(enable_backward=False)

@@ -485,12 +485,9 @@ def _splat_backward(
         else:
             padded = (torch.nn.functional.pad(grad_lin, (0, width - grad_lin.shape[-1]))
                       if width > grad_lin.shape[-1] else grad_lin.contiguous())
-        order, order_end = _spatial_order(box, chunk_end, n // batch) if plan.spatial_order else (
-            chunk_end[:0], chunk_end)
         _warp.launch(
             _warp.concrete_kernel(backward_kernels.ROW_KERNELS[width], means.dtype), threads,
-            [means, inv_cov, feats, geo_opacity, box, order_end, order, padded, grad_log, *scalars, channels, threads,
-             0, *outputs],
+            [means, inv_cov, feats, geo_opacity, *walk, padded, grad_log, *scalars, channels, threads, 0, *outputs],
             like=feats, split="first", summed=summed,
         )
         return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
@@ -514,19 +511,6 @@ def _splat_backward(
             summed=summed[2:3],
         )
     return grad_means, grad_inv_cov, grad_feats, grad_geo, geometry
-
-
-def _spatial_order(box: torch.Tensor, chunk_end: torch.Tensor, gaussians_per_batch: int):
-    """The Gaussians in the Morton order of their boxes' centres, batch entry first: ``order [N]`` int64 and the
-    inclusive prefix sum ``order_end [N]`` of their chunk counts in that order (from ``chunk_end``, the one in
-    their own order), inside an op."""
-    n = box.shape[0]
-    keys = _empty_index(box, torch.int64, n)
-    _warp.launch(backward_kernels.spatial_keys_kernel, n, [box, gaussians_per_batch, keys], like=box)
-    order = torch.argsort(keys)
-    counts = _empty_index(box, torch.int64, n)
-    _warp.launch(backward_kernels.ordered_chunks_kernel, n, [chunk_end, order, counts], like=box)
-    return order, torch.cumsum(counts, 0)
 
 
 # the most elements backward_inputs_kernel stores per output (a thread each, 32-bit indices); more go through torch

@@ -58,9 +58,6 @@ class SplatPlan:
         row_channels: channels a thread of the per-channel kernels takes (the weights' backward, the probabilistic
             finish): 0, all of its row (the CPU's: no index arithmetic per channel), or that many (CUDA's 1: its
             threads then read and write a row side by side).
-        spatial_order: the one-pass backward walks the Gaussians' chunks in the Morton order of their boxes'
-            centres (CUDA's), so that the threads of a block read overlapping gradient rows and share them in
-            cache, rather than in the Gaussians' own order (the CPU's).
     """
 
     chunk_size: int
@@ -71,7 +68,6 @@ class SplatPlan:
     fused_feature_grad: bool
     backward_inputs_in_kernel: bool
     row_channels: int
-    spatial_order: bool
 
     def __post_init__(self):
         check_whole(self, "chunk_size", 1, MAX_CHUNK)
@@ -80,7 +76,7 @@ class SplatPlan:
         if self.tile not in (0, GATHER_TILE):
             raise ValueError(f"SplatPlan.tile must be 0 (scatter) or {GATHER_TILE} (gather), got {self.tile!r}")
         check_whole(self, "max_tiles", 1 if self.tile else 0, 2 ** 31 - 1)
-        check_flags(self, "wide_backward", "fused_feature_grad", "backward_inputs_in_kernel", "spatial_order")
+        check_flags(self, "wide_backward", "fused_feature_grad", "backward_inputs_in_kernel")
 
     def args(self) -> tuple:
         """The plan as the registered ops take it: its fields as ints, in order."""
@@ -137,8 +133,7 @@ def _make_plan(batch, gaussians, channels, shape, probabilistic, device_type, ch
         chunk_size=int(chunk_size) if chunk_size is not None else CHUNK_CPU if cpu else CHUNK_CUDA,
         tile=tile, max_tiles=max_tiles,
         scatter_groups=1 if cpu else max(1, min(channels + (2 if probabilistic else 0), MAX_SCATTER_GROUPS)),
-        wide_backward=True, fused_feature_grad=cpu, backward_inputs_in_kernel=not cpu, row_channels=0 if cpu else 1,
-        spatial_order=not cpu)
+        wide_backward=True, fused_feature_grad=cpu, backward_inputs_in_kernel=not cpu, row_channels=0 if cpu else 1)
 
 
 def forward_tiles(algorithm: str, device_type: str, threads: int, gaussians: int, shape, batch: int,
