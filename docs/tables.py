@@ -166,12 +166,13 @@ def peer_table(data: dict, memory: bool = False) -> str:
     return _table(head, rows)
 
 
-def peer_graphed_table(data: dict) -> str:
+def peer_graphed_table(data: dict, only=None) -> str:
     """``benchmarks/peers.py --graphed-ops --host-times``'s JSON: the peer, our drop-in eagerly and with its ops
-    replayed as CUDA graphs, the ratio for the latter, and its host and kernel ms a call (forward+backward)."""
+    replayed as CUDA graphs, the ratio for the latter, and its host and kernel ms a call (forward+backward);
+    ``only``: the rows to show (all by default)."""
     rows = []
     for key, label, peer_name, ours_name in PEER_ROWS:
-        row = data["rows"].get(key)
+        row = None if only is not None and key not in only else data["rows"].get(key)
         if row is None or peer_name not in row["impls"] or "graphed_ops" not in row["impls"].get(ours_name, {}):
             continue
         peer, ours = row["impls"][peer_name], row["impls"][ours_name]
@@ -314,7 +315,7 @@ def benchmark_block(name: str, entry: dict) -> str:
     if kind == "peers":
         body = peer_table(data, memory=entry.get("memory", False))
     elif kind == "peers_graphed":
-        body = peer_graphed_table(data)
+        body = peer_graphed_table(data, entry.get("rows"))
     elif kind == "ablation":
         sys.path.insert(0, os.path.join(ROOT, "benchmarks"))
         import ablation_tables
