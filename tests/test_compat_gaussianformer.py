@@ -309,3 +309,46 @@ def test_query_rows_past_32_bits_raise():
     assert cells.dtype == torch.int32 and cells.tolist() == [b * (2 ** 29 - 1) for b in range(4)]
     with pytest.raises(ValueError, match="32-bit rows"):
         ops._point_rows(pts, 2 ** 29, 1, grid)
+
+
+@pytest.mark.parametrize("half", [torch.bfloat16, torch.float16])
+@pytest.mark.parametrize("prob", [False, True])
+def test_half_semantics_are_read_and_written_as_stored(monkeypatch, device, prob, half):
+    """Half semantics reach the weights kernel as stored (no float32 copy), the results at the points are written
+    in their dtype and their gradient read in it (no float32 round trip of either): the same values as the
+    float32 semantics of the same half values with their results rounded once, the gradients too (on CUDA within
+    one rounding: float atomics add in any order)."""
+    from stgs_kernels.splat import custom_ops as ops
+
+    seen = []
+    for name in ("_gaussian_weights", "_query_backward"):
+        real = getattr(ops, name)
+
+        def spy(*args, _real=real, _name=name, **kw):
+            seen.append((_name, args[1].dtype if _name == "_gaussian_weights" else args[0].dtype))
+            return _real(*args, **kw)
+        monkeypatch.setattr(ops, name, spy)
+    m, s, r, a, f = random_gaussians(1, 40, 18, GRID, device, scale=(0.2, 0.7), seed=21)
+    inv = ref.full_matrix(ref.inverse_covariance(s, r)).detach()
+    X, Y, Z = GRID.shape
+    idx = torch.stack(torch.meshgrid(torch.arange(X), torch.arange(Y), torch.arange(Z), indexing="ij"), -1)
+    pts = (torch.tensor(PC_MIN) + (idx.reshape(1, -1, 3).float() + 0.5) * VOX).to(device)
+    agg = (ProbLocalAggregator if prob else LocalAggregator)(3.0, H, W, D, PC_MIN, VOX).to(device)
+    sem_h = f.detach().to(half).requires_grad_()
+    sem_f = sem_h.detach().float().requires_grad_()
+    outs_h = agg(pts, m.detach(), a.detach(), sem_h, s.detach(), inv)
+    assert ("_gaussian_weights", half) in seen
+    outs_f = agg(pts, m.detach(), a.detach(), sem_f, s.detach(), inv)
+    outs_h, outs_f = (outs_h, outs_f) if prob else ((outs_h,), (outs_f,))
+    gen = torch.Generator().manual_seed(2)
+    weights = [torch.randn(o.shape, generator=gen).to(device) for o in outs_f]
+    for oh, of in zip(outs_h, outs_f):
+        assert oh.dtype == half
+        ulp = 0 if device == "cpu" else 2 ** -7 * of.abs().max().item()
+        torch.testing.assert_close(oh.float(), of.to(half).float(), rtol=0, atol=ulp)
+    gh, = torch.autograd.grad(sum((o * w.to(half)).sum() for o, w in zip(outs_h, weights)), sem_h)
+    gf, = torch.autograd.grad(sum((o * w.to(half).float()).sum() for o, w in zip(outs_f, weights)), sem_f)
+    assert ("_query_backward", half) in seen
+    assert gh.dtype == half
+    ulp = 0 if device == "cpu" else 2 ** -7 * gf.abs().max().item()
+    torch.testing.assert_close(gh.float(), gf.to(half).float(), rtol=0, atol=ulp)

@@ -174,20 +174,21 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
                       more: list[torch.Tensor], probabilistic: bool,
                       opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``weights [N, P]``, ``geo [N]`` and ``valid [N]`` bool of ``weight_kernels.gaussian_weights_kernel`` from
-    ``opacities [N]``, ``features [N, C]``, ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty:
+    ``opacities [N]``, ``features [N, C]`` (of the opacities' dtype, or float16 / bfloat16 beside float32 ones),
+    ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty:
     none) and up to 3 tensors ``more`` (``[N, w]``, read for their finiteness only), every element stored. The
     weights' first C channels (C + 2 probabilistic) are followed by zeros up to ``P = weight_width(C or C + 2)``, the
     whole blocks the gathering kernel reads. Its gradient: :func:`_gaussian_weights_backward`."""
     if len(more) > MAX_MORE_ROWS:
         raise ValueError(f"gaussian_weights checks at most {MAX_MORE_ROWS} more tensors, got {len(more)}")
     n, channels = features.shape
-    weights = _empty(features, n, weight_width(channels + (2 if probabilistic else 0)))
-    geo = _empty(features, n)
-    valid = _empty_index(features, torch.bool, n)
+    weights = _empty(opacities, n, weight_width(channels + (2 if probabilistic else 0)))
+    geo = _empty(opacities, n)
+    valid = _empty_index(opacities, torch.bool, n)
     if n > 0:
-        slots = list(more) + [features.new_empty(n, 0)] * (MAX_MORE_ROWS - len(more))
-        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_kernel, features.dtype), n,
-                     [opacities, features, norm, flags, *slots, int(probabilistic), int(opacity_in_geometry),
+        slots = list(more) + [opacities.new_empty(n, 0)] * (MAX_MORE_ROWS - len(more))
+        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_kernel, opacities.dtype, features.dtype),
+                     n, [opacities, features, norm, flags, *slots, int(probabilistic), int(opacity_in_geometry),
                       weights, geo, valid], like=features)
     return weights, geo, valid
 
@@ -204,7 +205,7 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
                                row_channels: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of opacities, features and norm (zeros where not probabilistic) from those of
     :func:`_gaussian_weights`' weights and geometry opacities, ``row_channels`` channels a thread (0: a row's
-    all; :class:`~.plan.SplatPlan`)."""
+    all; :class:`~.plan.SplatPlan`); the features' gradient in their dtype."""
     n = features.shape[0]
     grad_opacities = _empty(opacities, n)
     grad_features = _empty(features, *features.shape)
@@ -212,7 +213,8 @@ def _gaussian_weights_backward(grad_weights: torch.Tensor, grad_geo: torch.Tenso
     if n > 0:
         channels = features.shape[1]  # at least one (the public functions check)
         per_thread = row_channels or channels
-        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_backward_kernel, features.dtype),
+        _warp.launch(_warp.concrete_kernel(weight_kernels.gaussian_weights_backward_kernel, opacities.dtype,
+                                           features.dtype),
                      _channel_block_threads(n, channels, per_thread),
                      [opacities, features, norm, valid, int(probabilistic), int(opacity_in_geometry), per_thread,
                       _dense(grad_weights), _dense(grad_geo), grad_opacities, grad_features, grad_norm],
@@ -672,7 +674,7 @@ def _splat_rows_backward(grad_out, grad_occupancy, grad_sums, means, inv_cov, op
         grad_lin = grad_lin.view(B, v, -1)
         grad_log = grad_log.view(B, v)
     else:
-        grad_lin = grad_out if grad_out.numel() else features.new_zeros(B, v, C)
+        grad_lin = grad_out if grad_out.numel() else means.new_zeros(B, v, C)
         grad_log = log_t.new_empty(0, 0)  # unread without the log-transmittance
     *_, gw, gg, geometry = _splat_backward(grad_lin, grad_log, m, a, weights, geo, box, chunk_end, B, origin, voxel,
                                            shape, plan, probabilistic, C + 2 if probabilistic else C)
@@ -750,23 +752,25 @@ def _point_rows(pts: torch.Tensor, voxels: int, points: int, grid) -> torch.Tens
     return cells
 
 
-def _query(rows: torch.Tensor, cells: torch.Tensor) -> torch.Tensor:
-    """``rows [B V, C]`` (any strides) read at ``cells [B N]`` (:func:`_point_rows`) -> ``[B N, C]`` (zeros where a
-    cell is -1), inside an op."""
-    out = _empty(rows, cells.shape[0], rows.shape[1])
+def _query(rows: torch.Tensor, cells: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``rows [B V, C]`` (any strides) read at ``cells [B N]`` (:func:`_point_rows`) -> ``[B N, C]`` of ``like``'s
+    dtype (the rows' own, or float16 / bfloat16 beside float32 rows; zeros where a cell is -1), inside an op."""
+    out = _empty(like, cells.shape[0], rows.shape[1])
     if out.numel() >= 2 ** 31:  # a thread per element, indexed in 32 bits
         raise ValueError(f"{cells.shape[0]:,} query points x {rows.shape[1]} channels exceed one launch (2^31 "
                          f"elements): query fewer points at a time")
     if out.numel() > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype), out.numel(),
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_kernel, rows.dtype, out.dtype), out.numel(),
                      [rows, cells, out], like=rows)
     return out
 
 
 def _query_backward(grad: torch.Tensor, cells: torch.Tensor, grad_rows: torch.Tensor) -> None:
-    """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output) into ``grad_rows [B V, C]`` (any strides)."""
+    """Adds ``grad [B N, C]`` (the gradient of :func:`_query`'s output, in its dtype) into ``grad_rows [B V, C]``
+    (any strides)."""
     if grad.numel() > 0:
-        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad.dtype), grad.numel(),
+        _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad_rows.dtype, grad.dtype),
+                     grad.numel(),
                      [_dense(grad), cells, grad_rows], like=grad)
 
 
@@ -798,7 +802,9 @@ def _splat_grid_query(
     normaliser ``|A|^1/2`` computed from ``inv_cov`` inside: ``[B, K, 6]`` entries, or ``[B, K, 3, 3]`` matrices of
     which the upper triangle is read and checked for finiteness, GaussianFormer's convention, with up to two
     tensors in ``more`` then) read at the voxels holding the query points
-    ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid. Returns ``SPLAT_OUTPUTS``
+    ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid; ``features`` may be float16 /
+    bfloat16 beside float32 geometry, read as stored, and the results at the points then come in their dtype
+    (float32 sums, rounded once). Returns ``SPLAT_OUTPUTS``
     + 3 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
     ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``); then what the backward reads: the sums ``[B, V, C +
     2]`` (probabilistic; else empty), the log-transmittance, the weights, geometry opacities, validity flags,
@@ -816,12 +822,13 @@ def _splat_grid_query(
         means, a, opacities, features, norm, cube_radius, means.new_empty(0, dtype=torch.bool), more, fallback,
         probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, SplatPlan.from_args(plan), eps)
     N = pts.shape[1]
-    cells = _point_rows(pts.reshape(-1, 3), v, N, _grid_arg(origin, voxel, shape, features.dtype))
-    rows = _query(out.reshape(B * v, C), cells).view(B, N, C)
+    cells = _point_rows(pts.reshape(-1, 3), v, N, _grid_arg(origin, voxel, shape, means.dtype))
+    # the results at the points in the features' dtype (half features: float32 sums rounded once, here)
+    rows = _query(out.reshape(B * v, C), cells, features).view(B, N, C)
     if not probabilistic:  # (occupancy, sums and log_t are empty, each a tensor of its own)
         return (rows, occupancy, means.new_empty(0), sums, log_t, *saved, norm, cells)
-    occ = _query(occupancy.reshape(B * v, 1), cells).view(B, N)
-    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], cells).view(B, N)
+    occ = _query(occupancy.reshape(B * v, 1), cells, features).view(B, N)
+    density = _query(sums.reshape(B * v, C + 2)[:, C + 1:], cells, features).view(B, N)
     return (rows, occ, density, sums, log_t, *saved, norm, cells)
 
 
@@ -947,11 +954,13 @@ def _(means, inv_cov, opacities, features, cube_radius, more, fallback, pts, pro
     B, K, C = features.shape
     N = pts.shape[1]
     new = features.new_empty
-    grid_outputs = _splat_grid_fake(means, inv_cov, opacities, features, means, cube_radius, means, more, fallback,
+    computed = means.new_empty(B, K, C)  # the grid's outputs are in the compute dtype, whatever the features'
+    grid_outputs = _splat_grid_fake(means, inv_cov, opacities, computed, means, cube_radius, means, more, fallback,
                                     probabilistic, False, support, sigma, min_cube_voxels, origin, voxel, shape, plan,
                                     eps)
     heads = (new(B, N, C), new(B, N), new(B, N)) if probabilistic else (new(B, N, C), new(0), new(0))
-    return (*heads, *grid_outputs[2:], new(B * K if probabilistic else 0), new(B * N, dtype=torch.int32))
+    return (*heads, *grid_outputs[2:], means.new_empty(B * K if probabilistic else 0),
+            means.new_empty(B * N, dtype=torch.int32))
 
 
 @registered_op("stgs::splat_grid_query_backward")

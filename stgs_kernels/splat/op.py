@@ -19,7 +19,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import as_dtype, bounded_cache, check_float, compute_dtype, result_dtype
+from .._checks import HALF, as_dtype, bounded_cache, check_float, compute_dtype, result_dtype
 from ..constants import MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
@@ -192,7 +192,8 @@ def _plan_of(plan: Optional[SplatPlan], B: int, K: int, C: int, grid: GridSpec, 
 def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_radius, grid, mode, support, sigma,
                 opacity_in_geometry, min_cube_radius, fallback, plan: SplatPlan, sqrt_det=None, query=None):
     """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
-    dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]``, ``cube_radius
+    dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]`` (with ``query``
+    also float16 / bfloat16), ``cube_radius
     [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts: cube support) or None; the other settings
     as the public functions take them, ``plan`` the call's (:func:`_plan_of`). A Gaussian is dropped where ``flags
     [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors ``checked`` (up to 3,
@@ -211,7 +212,7 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
     semantics [B, N, C], density [B, N])``."""
     B, K_, C = features.shape
     N = B * K_
-    dt = features.dtype
+    dt = means.dtype  # the compute dtype (features may be half with a query)
     none = means.new_empty(0)  # each input the op does not use (never written: one tensor serves them all)
     # the support kernel reads the cube radius only for cube support
     radius = none.view(0, 1) if cube_radius is None else as_dtype(cube_radius.reshape(N, -1).detach(), dt).contiguous()
@@ -465,7 +466,9 @@ def splat_cov_rows(
     _check_mode_options(mode, opacity_in_geometry)
     plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
-    means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), as_dtype(features, dt)
+    # read at query points, half features go to the op as they are (read as stored, results in their dtype)
+    keep = query is not None and features.dtype in HALF and dt == torch.float32
+    means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), features if keep else as_dtype(features, dt)
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
     checked = [means] if upper_triangle else [means, inv6]
     if max_scales is not None:

@@ -2,7 +2,8 @@
 for a point outside the grid or not finite), and the gradient goes back to those rows. The row of each point is
 found once (``point_rows_kernel``) and read by every kernel that reads or writes the rows.
 
-Generic in the float type (float32 in production, float64 for gradient checks).
+Generic in the float type (float32 in production, float64 for gradient checks); the rows read out, and their
+gradient read back, may also be float16 / bfloat16 (the grid's rows stay float32).
 """
 
 from __future__ import annotations
@@ -70,9 +71,9 @@ def voxel_rows_kernel(
     c = t - i * channels
     r = cells[i]
     if r >= 0:
-        out[i, c] = rows[r, c]
+        out[i, c] = out.dtype(rows[r, c])
     else:
-        out[i, c] = type(rows[0, 0])(0.0)
+        out[i, c] = out.dtype(0.0)
 
 
 @wp.kernel(enable_backward=False)
@@ -89,7 +90,7 @@ def voxel_rows_backward_kernel(
     c = t - i * channels
     r = cells[i]
     if r >= 0:
-        wp.atomic_add(grad_rows, r, c, grad_out[i, c])
+        wp.atomic_add(grad_rows, r, c, grad_rows.dtype(grad_out[i, c]))
 
 
 def _register_overloads() -> None:
@@ -97,8 +98,8 @@ def _register_overloads() -> None:
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         register(point_rows_kernel, scalar, {"pts": a2, "grid": GRIDS[scalar]})
-        register(voxel_rows_kernel, scalar, {"rows": a2, "out": a2})
-        register(voxel_rows_backward_kernel, scalar, {"grad_out": a2, "grad_rows": a2})
+        register(voxel_rows_kernel, scalar, {"rows": a2, "out": a2}, half_storage="out")
+        register(voxel_rows_backward_kernel, scalar, {"grad_out": a2, "grad_rows": a2}, half_storage="grad_out")
 
 
 _register_overloads()

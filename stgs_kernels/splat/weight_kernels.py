@@ -11,7 +11,8 @@ one adds into the voxels it touches.
   opacity enters the geometry term, else 1. The rows F of dropped Gaussians are 0, whatever their inputs.
 * :func:`gaussian_weights_backward_kernel`: its gradient, exactly 0 for dropped Gaussians (never ``0 * NaN``).
 
-One thread per Gaussian (the gradient: per Gaussian and block of channels); generic in the float type.
+One thread per Gaussian (the gradient: per Gaussian and block of channels); generic in the float type, the features
+(and their gradient) also read and written as float16 / bfloat16 beside float32 sums.
 """
 
 from __future__ import annotations
@@ -106,7 +107,7 @@ def gaussian_weights_kernel(
         weights[n, n_chan + 1] = wp.where(ok, one, zero)
         used = n_chan + 2
     for c in range(n_chan):
-        weights[n, c] = wp.where(ok, w * features[n, c], zero)
+        weights[n, c] = wp.where(ok, w * opacities.dtype(features[n, c]), zero)
     for c in range(used, weights.shape[1]):
         weights[n, c] = zero
     geo[n] = wp.where(opacity_in_geometry != 0, a, one)
@@ -141,12 +142,12 @@ def gaussian_weights_backward_kernel(
     a, s = opacity_and_density(opacities, norm, ok, probabilistic, n)  # w = a s, so d w / d a = s
     w = a * s
     for c in range(c0, c1):
-        grad_features[n, c] = wp.where(ok, w * grad_weights[n, c], zero)
+        grad_features[n, c] = grad_features.dtype(wp.where(ok, w * grad_weights[n, c], zero))
     if c0 == 0:
         # d loss / d w = sum_c gF_c c_c (+ gF_C, the probability channel)
         gw = zero
         for c in range(n_chan):
-            gw += wp.where(ok, grad_weights[n, c] * features[n, c], zero)
+            gw += wp.where(ok, grad_weights[n, c] * opacities.dtype(features[n, c]), zero)
         if probabilistic != 0:
             gw += wp.where(ok, grad_weights[n, n_chan], zero)
             grad_norm[n] = wp.where(ok, gw * a * opacities.dtype(GAUSS_NORM_3D), zero)
@@ -164,10 +165,11 @@ def _register_overloads() -> None:
         register(finite_rows_kernel, scalar, {"a": a2, "b": a2, "c": a2, "d": a2, "e": a2})
         register(gaussian_weights_kernel, scalar,
                  {"opacities": a1, "features": a2, "norm": a1, "more_a": a2, "more_b": a2, "more_c": a2,
-                  "weights": a2, "geo": a1})
+                  "weights": a2, "geo": a1}, half_storage="features")
         register(gaussian_weights_backward_kernel, scalar,
                  {"opacities": a1, "features": a2, "norm": a1, "per_thread": int, "grad_weights": a2, "grad_geo": a1,
-                  "grad_opacities": a1, "grad_features": a2, "grad_norm": a1})
+                  "grad_opacities": a1, "grad_features": a2, "grad_norm": a1},
+                 half_storage=("features", "grad_features"))
 
 
 _register_overloads()
