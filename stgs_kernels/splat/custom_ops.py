@@ -175,10 +175,10 @@ def _gaussian_weights(opacities: torch.Tensor, features: torch.Tensor, norm: tor
                       opacity_in_geometry: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``weights [N, P]``, ``geo [N]`` and ``valid [N]`` bool of ``weight_kernels.gaussian_weights_kernel`` from
     ``opacities [N]``, ``features [N, C]`` (of the opacities' dtype, or float16 / bfloat16 beside float32 ones),
-    ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty:
-    none) and up to 3 tensors ``more`` (``[N, w]``, read for their finiteness only), every element stored. The
-    weights' first C channels (C + 2 probabilistic) are followed by zeros up to ``P = weight_width(C or C + 2)``, the
-    whole blocks the gathering kernel reads. Its gradient: :func:`_gaussian_weights_backward`."""
+    ``norm [N]`` (probabilistic; else empty), ``flags [N]`` bool (or empty: none) and up to 3 tensors ``more``
+    (``[N, w]``, read for their finiteness only), every element stored, in the opacities' dtype. The weights' first
+    C channels (C + 2 probabilistic) are followed by zeros up to ``P = weight_width(C or C + 2)``, the whole blocks
+    the gathering kernel reads. Its gradient: :func:`_gaussian_weights_backward`."""
     if len(more) > MAX_MORE_ROWS:
         raise ValueError(f"gaussian_weights checks at most {MAX_MORE_ROWS} more tensors, got {len(more)}")
     n, channels = features.shape
@@ -770,8 +770,7 @@ def _query_backward(grad: torch.Tensor, cells: torch.Tensor, grad_rows: torch.Te
     (any strides)."""
     if grad.numel() > 0:
         _warp.launch(_warp.concrete_kernel(query_kernels.voxel_rows_backward_kernel, grad_rows.dtype, grad.dtype),
-                     grad.numel(),
-                     [_dense(grad), cells, grad_rows], like=grad)
+                     grad.numel(), [_dense(grad), cells, grad_rows], like=grad)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -804,14 +803,13 @@ def _splat_grid_query(
     tensors in ``more`` then) read at the voxels holding the query points
     ``pts [B, N, 3]`` (of the means' dtype), zeros at a point outside the grid; ``features`` may be float16 /
     bfloat16 beside float32 geometry, read as stored, and the results at the points then come in their dtype
-    (float32 sums, rounded once). Returns ``SPLAT_OUTPUTS``
-    + 3 tensors: additive the sums ``[B, N, C]``, then two empty ones; probabilistic ``semantics [B, N, C]``,
-    ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``); then what the backward reads: the sums ``[B, V, C +
-    2]`` (probabilistic; else empty), the log-transmittance, the weights, geometry opacities, validity flags,
-    boxes, the chunk prefix sum, the normaliser (probabilistic; else empty) and the grid row of each point
-    ``[B N]`` int32 (:func:`_point_rows`). One op for what would otherwise be the splat, the normaliser and a read
-    of each result. Differentiable with respect to means, inverse
-    covariances, opacities and features."""
+    (float32 sums, rounded once). Returns ``SPLAT_OUTPUTS`` + 3 tensors: additive the sums ``[B, N, C]``, then two
+    empty ones; probabilistic ``semantics [B, N, C]``, ``occupancy [B, N]`` and ``density [B, N]`` (``sum g``);
+    then what the backward reads: the sums ``[B, V, C + 2]`` (probabilistic; else empty), the log-transmittance,
+    the weights, geometry opacities, validity flags, boxes, the chunk prefix sum, the normaliser (probabilistic;
+    else empty) and the grid row of each point ``[B N]`` int32 (:func:`_point_rows`). One op for what would
+    otherwise be the splat, the normaliser and a read of each result. Differentiable with respect to means,
+    inverse covariances, opacities and features."""
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]
     a = _entries(inv_cov, n)
@@ -982,8 +980,8 @@ def _splat_grid_query_backward(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Gradients of :func:`_splat_grid_query`'s differentiable inputs from those of its three results at the points
     (an empty gradient: none), given its inputs and ``saved``, its outputs from the sums on (the points' grid rows
-    last): ``geometry [9 B K]``
-    (the means' gradient, the first ``3 B K``, then the inverse covariances'), the opacities' and the features'."""
+    last): ``geometry [9 B K]`` (the means' gradient, the first ``3 B K``, then the inverse covariances'), the
+    opacities' and the features' (in their dtype)."""
     sums, log_t, weights, geo, valid, box, chunk_end, norm, cells = saved
     B, K, C = features.shape
     n, v = B * K, shape[0] * shape[1] * shape[2]

@@ -193,11 +193,11 @@ def _splat_core(means, inv_cov, opacities, features, flags, checked, *, cube_rad
                 opacity_in_geometry, min_cube_radius, fallback, plan: SplatPlan, sqrt_det=None, query=None):
     """The splat shared by both public functions (one op, ``stgs::splat_grid``), on checked inputs of the compute
     dtype: ``means [B, K, 3]``, ``inv_cov [B, K, 6]``, ``opacities [B, K]``, ``features [B, K, C]`` (with ``query``
-    also float16 / bfloat16), ``cube_radius
-    [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts: cube support) or None; the other settings
-    as the public functions take them, ``plan`` the call's (:func:`_plan_of`). A Gaussian is dropped where ``flags
-    [B, K]`` (bool, or None) is False or any value of its opacity, features or of the tensors ``checked`` (up to 3,
-    ``[B, K, ...]``) is not finite (the weights kernel decides; a dropped Gaussian's inputs may hold anything).
+    also float16 / bfloat16), ``cube_radius [B, K]`` or ``[B, K, 3]`` (the scales, the largest of which counts:
+    cube support) or None; the other settings as the public functions take them, ``plan`` the call's
+    (:func:`_plan_of`). A Gaussian is dropped where ``flags [B, K]`` (bool, or None) is False or any value of its
+    opacity, features or of the tensors ``checked`` (up to 3, ``[B, K, ...]``) is not finite (the weights kernel
+    decides; a dropped Gaussian's inputs may hold anything).
     ``sqrt_det`` ``[B, K]``: ``|Sigma|^-1/2`` of each Gaussian where the caller knows it exactly (from the scales);
     otherwise it is computed from ``inv_cov``. ``fallback``: the checked ``fallback_semantics`` (``[C]``, the
     compute dtype) or None.
