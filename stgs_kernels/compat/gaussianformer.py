@@ -27,7 +27,7 @@ from typing import Sequence
 import torch
 import torch.nn as nn
 
-from .._checks import as_dtype, bounded_cache, result_dtype
+from .._checks import bounded_cache
 from ..grid import GridSpec
 from ..splat.op import splat_cov_rows
 
@@ -128,9 +128,9 @@ class LocalAggregator(_Aggregator):
         rows = splat_cov_rows(means3D, cov3D, opacities, semantics, self.grid, mode="additive", support="cube",
                               sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
                               query=pts, upper_triangle=True)
-        out = as_dtype(rows, result_dtype(semantics, rows.dtype))
+        # (in the semantics' dtype already: half semantics are read and the results written as stored)
         # squeeze, not out[0]: its backward is a view of the gradient, where select's zeroes a [1, N, C] copy
-        return out.squeeze(0) if single else out
+        return rows.squeeze(0) if single else rows
 
 
 class ProbLocalAggregator(_Aggregator):
@@ -159,6 +159,5 @@ class ProbLocalAggregator(_Aggregator):
             means3D, cov3D, opas, semantics, self.grid, mode="probabilistic", support="cube",
             sigma=self.scale_multiplier, max_scales=scales, min_cube_radius=self.radii_min,
             fallback_semantics=fallback, query=pts, upper_triangle=True)
-        half = result_dtype(semantics, sem.dtype)
-        out = tuple(as_dtype(t, half) for t in (sem, occ, density))
+        out = (sem, occ, density)  # in the semantics' dtype, as the additive aggregator's
         return tuple(o.squeeze(0) for o in out) if single else out

@@ -19,7 +19,7 @@ from typing import Optional
 
 import torch
 
-from .._checks import HALF, as_dtype, bounded_cache, check_float, compute_dtype, result_dtype
+from .._checks import as_dtype, bounded_cache, check_float, compute_dtype, result_dtype
 from ..constants import MIN_SCALE, PROB_EPS
 from ..grid import GridSpec
 from . import custom_ops as ops
@@ -436,7 +436,9 @@ def splat_cov_rows(
     With ``query``, points ``[B, N, 3]`` (no gradient flows to them; ``max_scales`` must be given for the cube
     support, and ``opacity_in_geometry`` left False), the results are read at the voxels holding the points, zeros
     at a point outside the grid, in the same op each way: additive ``[B, N, C]``; probabilistic ``(occupancy [B,
-    N], semantics [B, N, C], density [B, N])``, density ``sum g``. With ``query`` and ``upper_triangle``, the
+    N], semantics [B, N, C], density [B, N])``, density ``sum g``, in the features' dtype where they are float16 /
+    bfloat16 (float32 sums rounded once; without ``query`` the rows stay in the compute dtype, which the caller
+    rounds as it lays them out). With ``query`` and ``upper_triangle``, the
     ``[B, K, 3, 3]`` matrices' upper triangle is read as they are (GaussianFormer's convention), inside the op, and
     their gradient lands there, zeros below."""
     if not isinstance(inv_cov, torch.Tensor):
@@ -467,7 +469,7 @@ def splat_cov_rows(
     plan = _plan_of(plan, B, K_, C, grid, mode, means.device, chunk_size, algorithm)
     fallback = _check_fallback(fallback_semantics, mode, C, means.device, dt)
     # read at query points, half features go to the op as they are (read as stored, results in their dtype)
-    keep = query is not None and features.dtype in HALF and dt == torch.float32
+    keep = query is not None and result_dtype(features, dt) != dt
     means, inv6, features = as_dtype(means, dt), as_dtype(inv6, dt), features if keep else as_dtype(features, dt)
     opacities = as_dtype(_per_gaussian(opacities, B, K_), dt)
     checked = [means] if upper_triangle else [means, inv6]
