@@ -26,6 +26,8 @@ Variants (``default`` sets nothing):
   gemm_blocks_per_sm=N  the sparse conv's GEMM launches start N blocks per multiprocessor (``ConvPlan.blocks_per_sm``)
   gemm_tiles        the sparse conv's products by the tile GEMMs (``gemm_kernels``) on CUDA too, instead of
                     ``pair_rows_kernels``' thread per 8 pairs and 8 channels
+  half_tiles        the sparse conv's half features read as stored, their products by the tile GEMMs on tensor
+                    cores (``ConvPlan.half_products``), instead of computed with in float32
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -109,10 +111,12 @@ def apply(variant: str):
         return _entered(_conv_override(blocks_per_sm=_int_arg(name, value)))
     if name == "gemm_tiles":
         return _entered(_conv_override(row_products=False))
+    if name == "half_tiles":
+        return _entered(_conv_override(half_products=True))
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
                      "point_slices=N, rows_unordered, splat_two_pass, splat_chunk=N, "
                      "backward_max_registers=N, finish_per_voxel, strided_forward, strided_feature_grad, "
-                     "gemm_blocks_per_sm=N, gemm_tiles")
+                     "gemm_blocks_per_sm=N, gemm_tiles, half_tiles")
 
 
 def main(argv=None):

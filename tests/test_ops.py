@@ -325,8 +325,11 @@ def _long_sums(family, device, dtype):
 
 
 @pytest.mark.parametrize("half, u", HALVES)
-@pytest.mark.parametrize("family", ["splat", "sampling", "conv"])
-def test_long_sums_of_half_inputs_stay_within_one_rounding(family, half, u, device):
+@pytest.mark.parametrize("family", ["splat", "sampling", "conv", "conv_tiles"])
+def test_long_sums_of_half_inputs_stay_within_one_rounding(family, half, u, device, conv_plan_variant):
+    if family == "conv_tiles":  # the half products of the tile GEMMs (ConvPlan.half_products), on either device
+        conv_plan_variant(algorithm=2, half_products=True)
+        family = "conv"
     args, payload, fn = _long_sums(family, device, half)
     args = [t.to(device) if isinstance(t, torch.Tensor) else t for t in args]
     def to(t, dtype):

@@ -74,6 +74,36 @@ def test_forward_and_gradients_match_dense_reference(device, algorithm, B, K, C_
         assert_close(a, e, rtol=1e-4, atol=1e-4, what=name)
 
 
+@pytest.mark.parametrize("row_products", [False, True])  # (the float32 products' choice: half ones take the tiles)
+@pytest.mark.parametrize("half, u", [(torch.float16, 2.0 ** -11), (torch.bfloat16, 2.0 ** -8)])
+@pytest.mark.parametrize("B,K,C_in,C_out,k", [(1, 1, 1, 1, 1), (2, 300, 5, 7, 3), (1, 300, 40, 70, 3),
+                                             (1, 200, 64, 64, 5)])
+def test_half_features_on_the_tile_gemms_round_once(device, half, u, B, K, C_in, C_out, k, row_products,
+                                                    conv_plan_variant):
+    """Half features read as stored by the tile GEMMs (``ConvPlan.half_products``, on either device): the
+    output in their dtype and every gradient in its input's, within a rounding or two of the float64 reference on
+    the same half values (the voxel sums and the weight rounded to the features' dtype once, the products summed
+    in float32), where products summed in half would be off by many."""
+    conv_plan_variant(algorithm=2, half_products=True, row_products=row_products)
+    m, f, w, bias = make(B, K, C_in, C_out, k, device, duplicates=min(K // 4, 30), seed=K + C_in)
+    fh = f.detach().to(half).requires_grad_()
+    nb = gaussian_neighbours(m, 0.5, PC, k)
+    out = submanifold_conv3d(fh, nb, w, bias)
+    assert out.dtype == half and out.shape == (B, K, C_out)
+    # the reference on the values the products read: the features as given, the weight rounded to their dtype
+    ins = [fh.detach().double().cpu().requires_grad_(), w.detach().to(half).double().cpu().requires_grad_(),
+           bias.detach().double().cpu().requires_grad_()]
+    exp = ref.submanifold_conv3d(ins[0], m.double().cpu(), ins[1], 0.5, PC, ins[2])
+    scale = float(exp.detach().abs().max()) + 1e-30
+    # the voxel sums (of Gaussians sharing a voxel) and the output each rounded once
+    assert_close(out, exp, rtol=2 * u, atol=2 * u * scale, what=f"{half} forward")
+    go = torch.randn(out.shape, dtype=torch.float64).to(half).double()
+    grads = torch.autograd.grad(out, [fh, w, bias], go.to(device, half))
+    assert [g.dtype for g in grads] == [half, torch.float32, torch.float32]
+    for name, a, e in zip(["features", "weight", "bias"], grads, torch.autograd.grad(exp, ins, go)):
+        assert_close(a, e, rtol=3 * u, atol=3 * u * (float(e.detach().abs().max()) + 1e-30), what=f"{half} {name}")
+
+
 def test_inputs_exercise_duplicates_empty_and_borders():
     m, *_ = make(2, 300, 1, 1, 3, "cpu", seed=0, duplicates=30)
     nb = gaussian_neighbours(m, 0.5, PC, 3)

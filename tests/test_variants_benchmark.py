@@ -32,7 +32,8 @@ def _plan(family: str, device_type: str):
     ("sample", "strided_feature_grad", "vector_feature_grad", False),
     ("splat", "gather_max_tiles=500", "max_tiles", 500), ("splat", "splat_two_pass", "wide_backward", False),
     ("splat", "splat_chunk=48", "chunk_size", 48), ("splat", "finish_per_voxel", "row_channels", 0),
-    ("conv", "gemm_blocks_per_sm=2", "blocks_per_sm", 2), ("conv", "gemm_tiles", "row_products", False)])
+    ("conv", "gemm_blocks_per_sm=2", "blocks_per_sm", 2), ("conv", "gemm_tiles", "row_products", False),
+    ("conv", "half_tiles", "half_products", True)])
 def test_a_variant_sets_its_plan_field_and_restores_it(family, variant, field, value):
     """Each variant changes its one field of the plans made while it holds, on both devices, and nothing else."""
     import dataclasses

@@ -21,20 +21,23 @@ _dense = _warp.dense
 
 
 def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch.Tensor, plan: ConvPlan,
-                 summed: tuple = ()) -> None:
+                 summed: tuple = (), storage=None) -> None:
     """``kernels`` = (a thread per (row, channel), a thread per row: ``plan.whole_rows``); on the CPU ranges of the
-    threads run on every core (``summed``: the output threads of several ranges add to)."""
+    threads run on every core (``summed``: the output threads of several ranges add to). ``storage``: the half
+    dtype of the inputs the kernel's half instance reads (``like`` then float32)."""
     if rows * cols > 0:
         whole = plan.whole_rows
-        _warp.launch(_warp.concrete_kernel(kernels[whole], like.dtype), rows if whole else rows * cols, inputs,
-                     like=like, split="first", summed=summed)
+        _warp.launch(_warp.concrete_kernel(kernels[whole], like.dtype, storage), rows if whole else rows * cols,
+                     inputs, like=like, split="first", summed=summed)
 
 
 def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int, plan: ConvPlan) -> torch.Tensor:
-    dst = src.new_zeros(num_rows, src.shape[1])
+    """``dst[index[r]] += src[r]`` into zeros of ``num_rows`` rows, float32 ones for a half ``src``."""
+    storage = src.dtype if src.dtype in _warp.HALF_DTYPES else None
+    dst = src.new_zeros(num_rows, src.shape[1], dtype=torch.float32 if storage else src.dtype)
     # rows of several ranges may add to one output row (pairs of one voxel, Gaussians sharing a voxel)
     _launch_rows((kernels.scatter_rows_kernel, kernels.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
-                 [src, index, 0, dst], src, plan, summed=("dst",))
+                 [src, index, 0, dst], dst, plan, summed=("dst",), storage=storage)
     return dst
 
 
@@ -91,9 +94,12 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
                    weight: torch.Tensor, transpose: bool, num_rows: int, plan: ConvPlan) -> torch.Tensor:
     """``out[scatter[p]] += src[gather[p]] @ weight[o(p)]`` (or ``weight[o]^T``) over the padded pair tiles:
     one launch of ``pair_rows_kernels.pair_products_rows_kernel`` (``plan.row_products``, where the source rows
-    are whole 4-vectors) or ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``."""
-    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2])
-    if plan.row_products and src.shape[1] % 4 == 0:
+    are whole 4-vectors) or ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``. Half ``src``
+    and ``weight`` (one dtype) are multiplied as stored by the tile GEMMs into a float32 ``out``."""
+    storage = src.dtype if src.dtype in _warp.HALF_DTYPES else None
+    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2],
+                        dtype=torch.float32 if storage else src.dtype)
+    if plan.row_products and storage is None and src.shape[1] % 4 == 0:
         w = weight.transpose(1, 2) if transpose else weight
         k3, c_src, c_dst = w.shape
         if c_dst % pair_rows_kernels.CHANNELS_PER_THREAD:
@@ -109,7 +115,7 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
     w2, k_pad, n_tiles = _padded_weight(weight, transpose)
     blocks = _blocks(src, r.tile_offset.shape[0] * n_tiles, plan)
     if blocks > 0:
-        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_products_kernel, src.dtype), blocks,
+        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_products_kernel, out.dtype, storage), blocks,
                      [src, gather, scatter, r.tile_offset, r.firsts[0], w2, k_pad, n_tiles, blocks, out], like=src,
                      block_dim=gemm_kernels.GEMM_THREADS)
     return out
@@ -119,14 +125,16 @@ def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook"
                       plan: ConvPlan) -> torch.Tensor:
     """``grad_weight[o] = sum over pairs p of offset o of table[pair_in[p]]^T grad_out[pair_out[p]]``, one
     launch of ``gemm_kernels.pair_weight_grad_kernel`` over the rulebook's ``gemm_chunks``; returns
-    ``[k3, C_in, C_out]``."""
+    ``[k3, C_in, C_out]`` (float32 for a half ``table`` and ``grad_out``, one dtype, multiplied as stored)."""
     k3, c_in, c_out = weight.shape
     k_tiles = -(-c_in // gemm_kernels.WEIGHT_GRAD_TILE_K)
     n_tiles = -(-c_out // gemm_kernels.CHANNEL_TILE_N)
-    grad = weight.new_zeros(k3 * k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, n_tiles * gemm_kernels.CHANNEL_TILE_N)
+    storage = table.dtype if table.dtype in _warp.HALF_DTYPES else None
+    grad = table.new_zeros(k3 * k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, n_tiles * gemm_kernels.CHANNEL_TILE_N,
+                           dtype=torch.float32 if storage else table.dtype)
     blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles, plan)
     if blocks > 0:
-        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_weight_grad_kernel, table.dtype), blocks,
+        _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_weight_grad_kernel, grad.dtype, storage), blocks,
                      [table, grad_out, r.pair_in, r.pair_out, r.gemm_chunks, r.firsts[2], k_tiles, n_tiles, blocks,
                       grad], like=table, block_dim=gemm_kernels.GEMM_THREADS)
     grad = grad.reshape(k3, k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, -1)
@@ -167,12 +175,16 @@ def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torc
     """features [N, C_in], weight [k3, C_in, C_out] -> [N, C_out] (no bias). Takes the whole rulebook
     (``Rulebook`` order) so that autograd hands it to the backward; ``bounds``, the rulebook's host
     ``offset_bounds``, only for the paths that slice the pairs on the host (empty for ``GEMM``); ``plan``: the
-    :class:`~.plan.ConvPlan` as its ``args()``."""
+    :class:`~.plan.ConvPlan` as its ``args()``. Half features with ``plan.half_products`` give a float32
+    output (see :func:`_half_operands`); otherwise features and weight come in one dtype, the output's."""
     plan = ConvPlan.from_args(plan)
     algorithm = plan.algorithm
     r = Rulebook(*rulebook)
     weight = weight.contiguous()  # torch.mm reads per-offset slices
     N = features.shape[0]
+    if reads_half(features, plan):
+        table, weight = _half_operands(features, weight, r, plan)
+        return _pair_products(table, r.pair_in, r.pair_out, r, weight, transpose=False, num_rows=N, plan=plan)
     table = _scatter_rows(features, r.slot, N, plan)  # voxel sums, one row per slot
     if algorithm == IMPLICIT:
         return _implicit(table, r.nbr, r.rows, weight, flip=False)
@@ -183,21 +195,41 @@ def _subm_conv(features: torch.Tensor, weight: torch.Tensor, rulebook: list[torc
     return _scatter_rows(y, pair_out, N, plan)
 
 
+def reads_half(features: torch.Tensor, plan: ConvPlan) -> bool:
+    """Whether a call of ``plan`` reads half ``features`` as stored (``ConvPlan.half_products``)."""
+    return plan.half_products and plan.algorithm == GEMM and features.dtype in _warp.HALF_DTYPES
+
+
+def _half_operands(features: torch.Tensor, weight: torch.Tensor, r: "Rulebook", plan: ConvPlan):
+    """The tile GEMMs' operands of half ``features``: their voxel sums (summed in float32, rounded once to the
+    features' dtype) and the weight rounded to that dtype."""
+    table = _scatter_rows(features, r.slot, features.shape[0], plan).to(features.dtype)
+    return table, weight.to(features.dtype)
+
+
 @_subm_conv.register_fake
 def _(features, weight, rulebook, bounds, plan):
-    return features.new_empty(features.shape[0], weight.shape[2])
+    half = reads_half(features, ConvPlan.from_args(plan))
+    return features.new_empty(features.shape[0], weight.shape[2], dtype=torch.float32 if half else None)
 
 
 @registered_op("stgs::submanifold_conv_backward")
 def _subm_conv_backward(grad_out: torch.Tensor, features: torch.Tensor, weight: torch.Tensor,
                         rulebook: list[torch.Tensor], bounds: Sequence[int],
                         plan: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """The gradients of :func:`_subm_conv` with respect to features and weight, each in its input's dtype."""
     plan = ConvPlan.from_args(plan)
     algorithm = plan.algorithm
     r = Rulebook(*rulebook)
     grad_out = _dense(grad_out)  # read by several kernels: compact a broadcast gradient once
     weight = weight.contiguous()
     N = features.shape[0]
+    if reads_half(features, plan):  # the products of the half operands, summed in float32
+        table, w = _half_operands(features, weight, r, plan)
+        gy = grad_out.to(features.dtype)
+        grad_table = _pair_products(gy, r.pair_out, r.pair_in, r, w, transpose=True, num_rows=N, plan=plan)
+        grad_weight = _pair_weight_grad(table, gy, r, w, plan)
+        return _gather_rows(grad_table, r.slot, plan).to(features.dtype), grad_weight.to(weight.dtype)
     table = _scatter_rows(features, r.slot, N, plan)
     if algorithm == GEMM:
         grad_table = _pair_products(grad_out, r.pair_out, r.pair_in, r, weight, transpose=True, num_rows=N,

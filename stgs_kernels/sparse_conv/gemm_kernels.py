@@ -15,7 +15,9 @@ work items. For each, a block of ``GEMM_THREADS`` threads
 
 Weights come padded to ``[k^3 * K_pad, N_pad]`` (``K_pad``, ``N_pad`` multiples of ``CHANNEL_TILE_K`` /
 ``CHANNEL_TILE_N``, zeros in the padding), so that a weight tile never reaches into the next offset's rows.
-All of the convolution's products are one launch each, whatever the number of offsets: the forward
+Rows and weights in float16 or bfloat16 are multiplied as stored into float32 tiles (the half instances: tensor cores
+on CUDA), so a half convolution reads half the bytes and rounds once, at the end. All of the convolution's products
+are one launch each, whatever the number of offsets: the forward
 (``out += table[in] @ W[o]``), the transposed product of the backward (``grad_table += grad_out[out] @
 W[o]^T``, the same kernel with the roles of the rows swapped) and the weight gradient.
 """
@@ -128,11 +130,12 @@ def pair_weight_grad_kernel(
 
 
 def _register_overloads() -> None:
-    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    """Instantiate every generic kernel for float32 and float64, and for float16 / bfloat16 rows and weights summed
+    into float32 (tensor cores on CUDA; see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
-        register(pair_products_kernel, scalar, {"src": a2, "weight": a2, "dst": a2})
-        register(pair_weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a2})
+        register(pair_products_kernel, scalar, {"src": a2, "weight": a2, "dst": a2}, half_storage=("src", "weight"))
+        register(pair_weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a2}, half_storage=("x", "gy"))
 
 
 _register_overloads()

@@ -267,7 +267,7 @@ def scatter_whole_rows_kernel(
     j = index[r]
     if j >= 0 and j < dst.shape[0]:
         for c in range(src.shape[1]):
-            dst[j, c] = dst[j, c] + src[r, c]  # a plain read-modify-write: Warp's ``+=`` on an array is atomic
+            dst[j, c] = dst[j, c] + dst.dtype(src[r, c])  # a plain read-modify-write: Warp's ``+=`` is atomic
 
 
 @wp.kernel(enable_backward=False)
@@ -304,11 +304,11 @@ def scatter_rows_kernel(
     dst: wp.array2d(dtype=Any),
 ):
     """dst[index[r], c] += src[r, c] for every row r with index[r] >= 0 (one thread per (row, channel); thread i
-    is ``wp.tid() + first``)."""
+    is ``wp.tid() + first``). A half ``src`` (the half instances) is added into a float32 ``dst``."""
     r, c = row_channel(wp.tid() + first, src.shape[1])
     j = index[r]
     if j >= 0 and j < dst.shape[0]:
-        wp.atomic_add(dst, j, c, src[r, c])
+        wp.atomic_add(dst, j, c, dst.dtype(src[r, c]))
 
 
 @wp.kernel(enable_backward=False)
@@ -429,7 +429,8 @@ def weight_grad_kernel(
 
 
 def _register_overloads() -> None:
-    """Instantiate every generic kernel for float32 and float64 (see ``stgs_kernels._overloads``)."""
+    """Instantiate every generic kernel for float32 and float64, the voxel sums also for half features added into
+    float32 (see ``stgs_kernels._overloads``)."""
     for scalar in SCALARS:
         a2 = wp.array2d(dtype=scalar)
         a3 = wp.array3d(dtype=scalar)
@@ -438,9 +439,9 @@ def _register_overloads() -> None:
             register(voxel_keys_kernel, (scalar, key), {"means": a2, "grid": GRIDS[scalar], "keys": keys})
             register(rulebook_kernel, (scalar, key), {"grid": GRIDS[scalar], "sorted_keys": keys})
         register(voxel_cells_kernel, scalar, {"means": a2, "grid": GRIDS[scalar]})
-        register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(scatter_rows_kernel, scalar, {"src": a2, "dst": a2}, half_storage="src")
         register(gather_rows_kernel, scalar, {"src": a2, "dst": a2})
-        register(scatter_whole_rows_kernel, scalar, {"src": a2, "dst": a2})
+        register(scatter_whole_rows_kernel, scalar, {"src": a2, "dst": a2}, half_storage="src")
         register(gather_whole_rows_kernel, scalar, {"src": a2, "dst": a2})
         register(implicit_conv_kernel, scalar, {"table": a2, "weight": a3, "out": a2})
         register(weight_grad_kernel, scalar, {"x": a2, "gy": a2, "grad_weight": a3})

@@ -57,7 +57,9 @@ def submanifold_conv3d(features: torch.Tensor, neighbours: GaussianNeighbours, w
 
     Returns ``[B, K, C_out]`` in the features' dtype (float32 or float64; for float16 / bfloat16 features the same
     half dtype, the products summed in float32 and rounded once), differentiable with respect to features, weight
-    and bias, each gradient in its input's dtype.
+    and bias, each gradient in its input's dtype. Half features are computed with in float32 by default; a plan
+    with ``half_products`` reads them as stored and multiplies them on tensor cores (on CUDA) with the weight
+    rounded to their dtype, as autocast rounds it.
     """
     if not isinstance(neighbours, GaussianNeighbours):
         raise TypeError(f"neighbours must come from gaussian_neighbours(), got {type(neighbours).__name__}")
@@ -101,8 +103,10 @@ def _conv(features: torch.Tensor, neighbours: GaussianNeighbours, weight: torch.
     else:
         # the host bounds only for the paths that slice pairs on the host (on CUDA, reading them synchronises)
         bounds = [] if plan.algorithm == GEMM else list(nb.offset_bounds)
-        out = ops._subm_conv(as_dtype(features, dt).reshape(B * Kg, C_in), as_dtype(weight, dt), rulebook_tensors(nb),
-                             bounds, plan.args()).reshape(B, Kg, C_out)
+        # half features the plan reads as stored (their products summed into float32); else in the compute dtype
+        stored = dt == torch.float32 and ops.reads_half(features, plan)
+        out = ops._subm_conv((features if stored else as_dtype(features, dt)).reshape(B * Kg, C_in),
+                             as_dtype(weight, dt), rulebook_tensors(nb), bounds, plan.args()).reshape(B, Kg, C_out)
     if bias is not None:
         out = out + (nb.slot >= 0).reshape(B, Kg, 1).to(dt) * as_dtype(bias, dt)
     return as_dtype(out, result_dtype(features, dt))

@@ -29,17 +29,23 @@ class ConvPlan:
         row_products: ``GEMM``'s products run ``pair_rows_kernels`` (a thread per 8 pairs and 8 channels, CUDA's)
             where the source rows are whole 4-vectors, rather than the tile GEMMs of ``gemm_kernels``.
         blocks_per_sm: blocks a tile-GEMM launch starts per multiprocessor on CUDA (each loops over work items).
+        half_products: ``GEMM`` reads float16 / bfloat16 features as stored and multiplies them by the tile GEMMs
+            (tensor cores on CUDA; ``row_products`` then applies to other dtypes only): their voxel sums rounded
+            once to their dtype, the weight rounded to it (as autocast does), the products summed in float32, the
+            output left in float32 for the op to round. Off (the default: the float32 row products ran faster on
+            an H100), half features are computed with in float32.
     """
 
     algorithm: int
     whole_rows: bool
     row_products: bool
     blocks_per_sm: int
+    half_products: bool = False
 
     def __post_init__(self):
         check_whole(self, "algorithm", IMPLICIT, GEMM)
         check_whole(self, "blocks_per_sm", 1, 1024)
-        check_flags(self, "whole_rows", "row_products")
+        check_flags(self, "whole_rows", "row_products", "half_products")
 
     def args(self) -> tuple:
         """The plan as the registered ops take it: its fields as ints, in order."""
@@ -68,6 +74,7 @@ def plan_conv(device_type: str, algorithm: Optional[str] = None) -> ConvPlan:
 def _make_plan(device_type: str, algorithm: Optional[str]) -> ConvPlan:
     cpu = device_type == "cpu"
     algo = ALGORITHMS[algorithm] if algorithm is not None else PER_OFFSET if cpu else GEMM
+    # half features too: on an H100 the float32 row products ran faster than the half tile GEMMs (half_products)
     return ConvPlan(algorithm=algo, whole_rows=cpu, row_products=not cpu, blocks_per_sm=BLOCKS_PER_SM)
 
 
