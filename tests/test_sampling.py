@@ -744,23 +744,39 @@ def test_feature_gradient_auto_picks_per_device_and_bad_setting_raises(monkeypat
 
 @pytest.mark.parametrize("storage", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("gather", [False, True])
-def test_half_precision_features_read_in_place(monkeypatch, device, storage, gather):
+@pytest.mark.parametrize("layout", ["device", "gpu", "gpu_unsliced"])
+@pytest.mark.parametrize("C,G", [(8, 2), (16, 2), (24, 1)])
+def test_half_precision_features_read_in_place(monkeypatch, device, storage, gather, layout, C, G,
+                                               sample_plan_variant):
     # float16 / bfloat16 features are read as stored (no float32 copy) and summed in float32: the result is the
-    # reference's on the same (rounded) values, to float32 accuracy; their gradient comes back in their dtype
-    from stgs_kernels import _warp
+    # reference's on the same (rounded) values, to float32 accuracy; their gradient comes back in their dtype.
+    # layout "gpu": the CUDA forward layouts on either device (a thread per point adding its sums, or, unsliced,
+    # one per query row storing them), groups of 8 channels (16, 2), (24, 1) read as 8-vectors (16 bytes)
+    import warp as wp
 
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import kernels
+
+    if layout != "device":
+        if device.type != "cpu":
+            pytest.skip("CUDA runs its own layouts as the device one")
+        sample_plan_variant(block_forward=False, vector_forward=True, point_slices=0 if layout == "gpu" else 1,
+                            serial_backward=False)
+        monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
     mode = "gather" if gather else "scatter"
-    levels, pts, cams, w = make_inputs(2, 40, 3, 4, 8, 2, device, seed=33)
+    levels, pts, cams, w = make_inputs(2, 40, 3, 4, C, G, device, seed=33)
     half = [t.detach().to(storage).requires_grad_() for t in levels]
     used = []
     real = _warp.concrete_kernel
     monkeypatch.setattr(_warp, "concrete_kernel",
-                        lambda k, dt, storage=None: used.append(storage) or real(k, dt, storage))
+                        lambda k, dt, storage=None: used.append((k, storage)) or real(k, dt, storage))
     out = sample_multiview(half, pts, cams, IMG, w, feature_grad=mode)
     go = torch.randn(out.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(9))
     grads = torch.autograd.grad(out, [pts, w, *half], go.to(out))
     monkeypatch.setattr(_warp, "concrete_kernel", real)
-    assert storage in used  # the half-precision instances ran
+    assert storage in [st for _, st in used]  # the half-precision instances ran
+    eights = (layout != "device" or device.type == "cuda") and C // G % 8 == 0
+    assert ((kernels.sample_forward_half_vector_kernel, storage) in used) == eights
     assert out.dtype == storage and all(g.dtype == storage for g in grads[2:])
     l64 = [t.detach().double().cpu().requires_grad_() for t in half]
     p64, w64 = pts.detach().double().cpu().requires_grad_(), w.detach().double().cpu().requires_grad_()

@@ -32,16 +32,25 @@ def _vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
             and t.stride(-1) == 1)
 
 
+def _half_vector_channels(t: torch.Tensor, channels: int, group_size: int) -> bool:
+    """Whether half ``t`` may be read as 8-vectors of neighbouring channels (16 bytes, one load where aligned):
+    float16 / bfloat16 with contiguous channels, C and the groups' sizes multiples of 8."""
+    return (t.dtype in _warp.HALF_DTYPES and channels % 8 == 0 and group_size % 8 == 0 and t.stride(-1) == 1)
+
+
 def _channel_layout(t: torch.Tensor, channels: int, group_size: int, plan: SamplePlan) -> tuple:
     """(forward kernel, channels per thread, threads per query row).
 
     ``plan.block_forward`` (the serial CPU's): ``sample_forward_block_kernel``, all channels in one thread, so
     that projection and taps are computed once per sample. Otherwise ``sample_forward_vector_kernel`` where
     ``plan.vector_forward`` and :func:`_vector_channels` allow (a thread per 4 neighbouring channels, one 16-byte
-    load per tap), else ``sample_forward_kernel``, 4 channels a thread, strided by ceil(C / 4); both sum in
-    registers, and each projection serves 4 channels."""
+    load per tap; ``sample_forward_half_vector_kernel``, 8 channels a thread, for half features where
+    :func:`_half_vector_channels` allows), else ``sample_forward_kernel``, 4 channels a thread, strided by
+    ceil(C / 4); all sum in registers, and each projection serves 4 (8) channels."""
     if plan.block_forward:
         return kernels.sample_forward_block_kernel, channels, 1
+    if plan.vector_forward and _half_vector_channels(t, channels, group_size):
+        return kernels.sample_forward_half_vector_kernel, 8, channels // 8
     if plan.vector_forward and _vector_channels(t, channels, group_size):
         return kernels.sample_forward_vector_kernel, 4, channels // 4
     return kernels.sample_forward_kernel, 4, (channels + 3) // 4

@@ -26,7 +26,7 @@ from typing import Any
 import warp as wp
 
 from .. import constants
-from .._overloads import SCALARS, register
+from .._overloads import HALF_STORAGE, SCALARS, register
 
 LOCATE_PROJECT = wp.constant(constants.LOCATE_PROJECT)
 LOCATE_GIVEN = wp.constant(constants.LOCATE_GIVEN)
@@ -224,6 +224,19 @@ def tap_vector(feats: wp.array3d(dtype=Any), image: int, i: int, t: int, zero: A
     return feats[image, i, t]
 
 
+# 8 neighbouring float32 sums of the half layout (its features are 8-vectors of float16 / bfloat16: 16 bytes)
+VEC8 = wp.types.vector(8, wp.float32)
+
+
+@wp.func
+def tap_vector8(feats: wp.array3d(dtype=Any), image: int, i: int, t: int):
+    """The 8-vector t of pixel i of half features (one 16-byte load) in float32, zeros where the tap is outside
+    its level (``i < 0``)."""
+    if i < 0:
+        return VEC8()
+    return VEC8(feats[image, i, t])
+
+
 @wp.func
 def block_channels(tid: int, n_chan: int, channels_per_thread: int, queries_per_batch: int,
                    order: wp.array(dtype=wp.int32)):
@@ -245,16 +258,19 @@ def group_weights(weights: wp.array2d(dtype=Any), sample: int, level: int, num_g
                      weights[sample, base + c[2] / group_size], weights[sample, base + c[3] / group_size])
 
 
-STRIDED, VECTOR, BLOCK = "strided", "vector", "block"
+STRIDED, VECTOR, HALF_VECTOR, BLOCK = "strided", "vector", "half_vector", "block"
 
 
 def _sample_forward_kernel(layout: str, name: str):
     """The forward kernel of one channel layout, a compile-time switch: ``sample_forward_kernel`` (strided,
     the GPU's for any C), ``sample_forward_vector_kernel`` (4-vectors, the GPU's where C and the groups are
-    multiples of 4) and ``sample_forward_block_kernel`` (blocks, the serial CPU's) each hold only their own
-    layout's registers."""
+    multiples of 4), ``sample_forward_half_vector_kernel`` (8-vectors of half features, the GPU's for them where
+    C and the groups are multiples of 8) and ``sample_forward_block_kernel`` (blocks, the serial CPU's) each hold
+    only their own layout's registers."""
     strided_layout = layout == STRIDED
-    vector_layout = layout == VECTOR
+    half_layout = layout == HALF_VECTOR
+    vector_layout = layout == VECTOR or half_layout
+    lanes = 8 if half_layout else 4  # channels a thread of the vector layouts owns
 
     def sample_forward(
         feats: wp.array3d(dtype=Any),
@@ -286,7 +302,8 @@ def _sample_forward_kernel(layout: str, name: str):
         Vectors (:func:`vector_channels`, the GPU where C and C / G are multiples of 4): ``feats`` and ``out`` are
         arrays of 4-vectors ``[B * N, S, C / 4]`` / ``[B * Q, C / 4]``, one thread per (query row, slice, 4
         neighbouring channels of one group): a tap is one 16-byte load and a level one weight, a quarter of
-        the strided layout's load instructions (the sums in registers as there).
+        the strided layout's load instructions (the sums in registers as there). The half layout is the same
+        with 8-vectors: 8 channels of float16 / bfloat16 features a 16-byte load, summed into float32 ones.
         With one slice a thread stores its sums; with more (a row's points spread over ``point_slices`` threads,
         so that many more, shorter walks share the GPU) it adds them to ``out`` atomically (zero it first).
         Blocks (:func:`block_channels`, the serial CPU; ``point_slices`` must be 1): one thread per (query row,
@@ -295,14 +312,18 @@ def _sample_forward_kernel(layout: str, name: str):
         first``). Rows are taken in ``order`` (:func:`ordered_row`)."""
         n_chan = out.shape[1]
         if wp.static(vector_layout):
-            n_chan = 4 * out.shape[1]
+            n_chan = wp.static(lanes) * out.shape[1]
         n_pix = feats.shape[1]
         n_levels = shapes.shape[0]
         group_size = n_chan / num_groups
         zero = type(inv_w)(0.0)
         tid = wp.tid() + first
         piece = int(0)
-        if wp.static(vector_layout):
+        if wp.static(half_layout):
+            row, piece, b, t = vector_channels(tid, out.shape[1], point_slices, queries_per_batch, order)
+            group = (8 * t) / group_size
+            acc8 = VEC8()
+        elif wp.static(vector_layout):
             row, piece, b, t = vector_channels(tid, out.shape[1], point_slices, queries_per_batch, order)
             group = (4 * t) / group_size
             acc4 = wp.vector(zero, zero, zero, zero)
@@ -323,7 +344,13 @@ def _sample_forward_kernel(layout: str, name: str):
                 if vis:
                     for level in range(n_levels):
                         idx, bw, lh, lw = bilinear_taps(xn, yn, shapes, start, level, n_pix)
-                        if wp.static(vector_layout):
+                        if wp.static(half_layout):
+                            v8 = bw[0] * tap_vector8(feats, image, idx[0], t)
+                            v8 += bw[1] * tap_vector8(feats, image, idx[1], t)
+                            v8 += bw[2] * tap_vector8(feats, image, idx[2], t)
+                            v8 += bw[3] * tap_vector8(feats, image, idx[3], t)
+                            acc8 += weights[sample, level * num_groups + group] * v8
+                        elif wp.static(vector_layout):
                             v4 = bw[0] * tap_vector(feats, image, idx[0], t, zero)
                             v4 += bw[1] * tap_vector(feats, image, idx[1], t, zero)
                             v4 += bw[2] * tap_vector(feats, image, idx[2], t, zero)
@@ -344,7 +371,12 @@ def _sample_forward_kernel(layout: str, name: str):
                                     v = wp.dot(bw, tap_channel(feats, image, j, c, zero))
                                     # a plain read-modify-write: Warp's ``+=`` on an array is atomic
                                     out[row, c] = out[row, c] + wt * v
-        if wp.static(vector_layout):
+        if wp.static(half_layout):
+            if point_slices == 1:
+                out[row, t] = acc8
+            else:
+                wp.atomic_add(out, row, t, acc8)
+        elif wp.static(vector_layout):
             if point_slices == 1:
                 out[row, t] = acc4
             else:
@@ -362,6 +394,7 @@ def _sample_forward_kernel(layout: str, name: str):
 
 sample_forward_kernel = _sample_forward_kernel(STRIDED, "sample_forward_kernel")
 sample_forward_vector_kernel = _sample_forward_kernel(VECTOR, "sample_forward_vector_kernel")
+sample_forward_half_vector_kernel = _sample_forward_kernel(HALF_VECTOR, "sample_forward_half_vector_kernel")
 sample_forward_block_kernel = _sample_forward_kernel(BLOCK, "sample_forward_block_kernel")
 
 
@@ -375,10 +408,15 @@ def _register_overloads() -> None:
         # features may be stored in half precision (summed in float32)
         for kernel in (sample_forward_kernel, sample_forward_block_kernel):
             register(kernel, scalar, {"feats": a3, "out": a2, **common}, half_storage="feats")
-        # float32 / float64 features only: half-precision 4-vectors (8 bytes) would not load in one access
+        # float32 / float64 features; half ones as 8-vectors (16 bytes, one load like 4 float32) summed in float32
         v4 = wp.types.vector(4, scalar)
         register(sample_forward_vector_kernel, scalar,
                  {"feats": wp.array3d(dtype=v4), "out": wp.array2d(dtype=v4), **common})
+        if scalar == wp.float32:
+            for storage in HALF_STORAGE:  # registered as _overloads' half instances are: (float32, storage)
+                register(sample_forward_half_vector_kernel, (scalar, storage),
+                         {"feats": wp.array3d(dtype=wp.types.vector(8, storage)), "out": wp.array2d(dtype=VEC8),
+                          **common})
 
 
 _register_overloads()

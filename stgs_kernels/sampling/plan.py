@@ -28,8 +28,9 @@ class SamplePlan:
         block_forward: the forward gives a thread all channels of a sample (the CPU's: projection and taps
             computed once per sample) rather than 4 channels (CUDA's layouts).
         vector_forward: with 4 channels a thread, they are 4 neighbouring channels read as one 4-vector where the
-            features allow it (float32 / float64, contiguous channels, C and the groups' sizes multiples of 4),
-            rather than 4 channels strided by ceil(C / 4).
+            features allow it (float32 / float64, contiguous channels, C and the groups' sizes multiples of 4;
+            float16 / bfloat16 ones 8 channels a thread as one 8-vector, where those are multiples of 8), rather
+            than 4 channels strided by ceil(C / 4).
         point_slices: threads (forward) and blocks (backward) per query row at most: 0, one per point (CUDA's,
             where a row's walk over its points and cameras is long and the rows alone too few to fill the GPU);
             1 (the CPU's).
