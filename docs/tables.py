@@ -122,6 +122,7 @@ PEER_ROWS = (
     ("subm", "the same, our rulebook reused (spconv 2.3.8)", "spconv", "rulebook reused"),
     # peers.py --half: our drop-ins with half payloads beside the peer's float32 (spconv's float16)
     ("splat_a", "additive splat, bfloat16 semantics (GaussianFormer float32)", "peer", "compat bfloat16"),
+    ("prob_a", "probabilistic splat, bfloat16 semantics (GaussianFormer-2 float32)", "peer", "compat bfloat16"),
     ("daf", "deformable aggregation, bfloat16 features (Sparse4D float32)", "peer", "compat.sparse4d bfloat16"),
     ("daf_proj", "the same from 3D points, bfloat16 features", "peer", "sample_multiview bfloat16"),
     ("subm", "submanifold conv, float16 (spconv 2.3.8 float16)", "spconv float16", "SubmanifoldConv3d float16"),
