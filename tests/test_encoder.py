@@ -10,6 +10,8 @@ from stgs.model import STGS
 from stgs.model.encoder import ResNetFPN, load_encoder_checkpoint
 from stgs.train import parameter_groups
 
+from helpers import assert_close
+
 
 @pytest.mark.parametrize("style,conv1,conv2", [("pytorch", 1, 2), ("caffe", 2, 1)])
 def test_stride_placement_of_the_two_styles(style, conv1, conv2):
@@ -161,6 +163,30 @@ def test_dcn_encoder_under_bfloat16_autocast():
         if b is not None:  # through 50 layers in bfloat16: near as a whole, not element by element
             assert a.dtype == torch.float32
             assert (a - b).norm() <= 0.1 * b.norm()
+
+
+@pytest.mark.parametrize("dcn", [False, True])
+def test_channels_last_backbone_computes_the_same(dcn):
+    """The backbone on channels-last activations (the CPU's default for inference) gives the contiguous run's
+    levels up to float32 rounding, laid out channels last; by default a run with gradients stays contiguous."""
+    torch.manual_seed(0)
+    enc = ResNetFPN("resnet50", 16, 4, dcn=dcn).eval()
+    images = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        runs = {}
+        for layout in (False, True, None):  # None: the default, channels last for inference on the CPU
+            enc.channels_last = layout
+            runs[layout] = enc(images)
+    for layout, levels in runs.items():
+        assert all(f.is_contiguous(memory_format=torch.channels_last) == (layout is not False) for f in levels)
+        for a, b in zip(levels, runs[False]):
+            assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()), what=f"levels, channels_last={layout}")
+    enc.channels_last = None
+    levels = enc(images)  # gradients on: contiguous, as training runs
+    assert all(f.is_contiguous() for f in levels)
+    assert_close(levels[0], runs[False][0], rtol=1e-5, atol=1e-6 * float(levels[0].abs().max()), what="train")
+    with pytest.raises(ValueError, match="channels_last"):
+        ResNetFPN("resnet18", 16, 4, channels_last="yes")
 
 
 def test_mmcv_dcn_layer_state_dict_loads():

@@ -6,6 +6,8 @@ encoder, with DCNv2 on this library's ``deform_conv2d`` (the paper's ResNet-101-
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from torch import nn
 
@@ -113,8 +115,17 @@ class ModulatedDeformConv2d(nn.Module):
                 raise ImportError("impl='torchvision' needs torchvision (pip install torchvision)") from e
         else:
             raise ValueError(f"impl must be one of {self.IMPLS}, got {self.impl!r}")
-        return deform_conv2d(x, offset, self.weight, self.bias, stride=self.stride, padding=self.padding,
-                             mask=mask.sigmoid())
+        out = deform_conv2d(x, offset, self.weight, self.bias, stride=self.stride, padding=self.padding,
+                            mask=mask.sigmoid())
+        # in the input's memory format, as torch's convolutions give it (a channels-last backbone stays so)
+        return out.contiguous(memory_format=_memory_format(x))
+
+
+def _memory_format(x: torch.Tensor) -> torch.memory_format:
+    """``torch.channels_last`` for a 4D tensor laid out so (and not also contiguous), else contiguous."""
+    if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return torch.channels_last
+    return torch.contiguous_format
 
 
 def set_dcn_impl(module: nn.Module, impl: str) -> int:
@@ -145,6 +156,11 @@ class ResNetFPN(nn.Module):
     * ``frozen_stages`` = n > 0 freezes the stem and stages 1..n (no gradients, batch norm in eval mode);
       ``norm_eval=True`` keeps every backbone batch norm in eval mode with frozen affine parameters (both as
       GaussianFormer trains from FCOS3D: ``frozen_stages=1``, ``norm_eval=True``).
+    * ``channels_last``: the backbone and neck compute on channels-last activations, on which torch's CPU
+      convolutions run faster; the levels come back as ``[M, D, H/s, W/s]`` either way, laid out as computed.
+      None (default): so for inference on the CPU (gradients off). Its outputs equal the contiguous run's to
+      float32 rounding, but its float32 parameter gradients came within only about 1e-3 of float64's in tests
+      (1e-6 contiguous), so training stays contiguous unless asked.
 
     Images: ``[M, 3, H, W]`` RGB in [0, 1], normalised inside with ImageNet mean / std (the same numbers as
     GaussianFormer's ``img_norm_cfg`` on 0-255 images). Parameter names: ``backbone.*`` as torchvision's /
@@ -154,8 +170,12 @@ class ResNetFPN(nn.Module):
     """
 
     def __init__(self, depth: str = "resnet50", embed_dims: int = 128, num_levels: int = 4, dcn: bool = False,
-                 style: str = "pytorch", fpn_start_level: int = 0, frozen_stages: int = 0, norm_eval: bool = False):
+                 style: str = "pytorch", fpn_start_level: int = 0, frozen_stages: int = 0, norm_eval: bool = False,
+                 channels_last: Optional[bool] = None):
         super().__init__()
+        if channels_last not in (None, True, False):
+            raise ValueError(f"channels_last must be None, True or False, got {channels_last!r}")
+        self.channels_last = channels_last
         if depth not in RESNETS:
             raise ValueError(f"depth must be one of {sorted(RESNETS)}, got {depth!r}")
         if style not in ("pytorch", "caffe"):
@@ -223,7 +243,13 @@ class ResNetFPN(nn.Module):
 
     def forward(self, images: torch.Tensor) -> list:
         b = self.backbone
-        x = b.maxpool(b.relu(b.bn1(b.conv1((images - self.mean) / self.std))))
+        x = (images - self.mean) / self.std
+        channels_last = getattr(self, "channels_last", None)  # (a module pickled before it had the option)
+        if channels_last is None:
+            channels_last = images.device.type == "cpu" and not torch.is_grad_enabled()
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        x = b.maxpool(b.relu(b.bn1(b.conv1(x))))
         feats = []
         for i in range(min(4, self.start_level + self.num_levels)):
             x = getattr(b, f"layer{i + 1}")(x)
