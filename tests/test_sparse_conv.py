@@ -539,6 +539,11 @@ def test_torch_compile_and_opcheck(device):
         args = (f.detach().reshape(60, 3).requires_grad_(), w.detach().requires_grad_(), rulebook.rulebook_tensors(nb),
                 list(nb.offset_bounds), plan_conv(device.type, algorithm).args())
         torch.library.opcheck(op.ops._subm_conv.op, args)
+    # half features on the tile GEMMs: a float32 output from half features, the weight's gradient in its dtype
+    half_plan = dataclasses.replace(plan_conv(device.type, "gemm"), half_products=True)
+    args = (f.detach().reshape(60, 3).to(torch.bfloat16).requires_grad_(), w.detach().requires_grad_(),
+            rulebook.rulebook_tensors(nb), [], half_plan.args())
+    torch.library.opcheck(op.ops._subm_conv.op, args)
 
 
 def test_bad_input(device):
