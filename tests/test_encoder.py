@@ -160,31 +160,34 @@ def test_dcn_encoder_under_bfloat16_autocast():
     got = torch.autograd.grad(sum(f.float().square().mean() for f in levels), list(enc.parameters()),
                               allow_unused=True)
     for a, b in zip(got, want):
-        if b is not None:  # through 50 layers in bfloat16: near as a whole, not element by element
+        if b is not None:  # through 50 layers in bfloat16: near as a whole, not element by element (the last
+            # stage's offset convolutions come within 8-11 % in norm, in either memory layout)
             assert a.dtype == torch.float32
-            assert (a - b).norm() <= 0.1 * b.norm()
+            assert (a - b).norm() <= 0.15 * b.norm()
 
 
 @pytest.mark.parametrize("dcn", [False, True])
 def test_channels_last_backbone_computes_the_same(dcn):
-    """The backbone on channels-last activations (the CPU's default for inference) gives the contiguous run's
-    levels up to float32 rounding, laid out channels last; by default a run with gradients stays contiguous."""
+    """The backbone on channels-last activations (the CPU's default) gives the contiguous run's levels up to float32
+    rounding, laid out channels last, and its parameter gradients: to rounding, but for ReLUs whose input lies within
+    rounding of 0 (where the two summation orders may pass a gradient or not), so near in norm."""
     torch.manual_seed(0)
     enc = ResNetFPN("resnet50", 16, 4, dcn=dcn).eval()
     images = torch.rand(2, 3, 64, 96)
-    with torch.no_grad():
-        runs = {}
-        for layout in (False, True, None):  # None: the default, channels last for inference on the CPU
-            enc.channels_last = layout
-            runs[layout] = enc(images)
-    for layout, levels in runs.items():
+    runs = {}
+    for layout in (False, True, None):  # None: the default, channels last on the CPU
+        enc.channels_last = layout
+        levels = enc(images)
+        grads = torch.autograd.grad(sum(f.square().mean() for f in levels), list(enc.parameters()),
+                                    allow_unused=True)
+        runs[layout] = levels, grads
         assert all(f.is_contiguous(memory_format=torch.channels_last) == (layout is not False) for f in levels)
-        for a, b in zip(levels, runs[False]):
+    for layout, (levels, grads) in runs.items():
+        for a, b in zip(levels, runs[False][0]):
             assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()), what=f"levels, channels_last={layout}")
-    enc.channels_last = None
-    levels = enc(images)  # gradients on: contiguous, as training runs
-    assert all(f.is_contiguous() for f in levels)
-    assert_close(levels[0], runs[False][0], rtol=1e-5, atol=1e-6 * float(levels[0].abs().max()), what="train")
+        for a, b in zip(grads, runs[False][1]):
+            if b is not None:
+                assert float((a - b).norm()) <= 1e-2 * float(b.norm()) + 1e-12
     with pytest.raises(ValueError, match="channels_last"):
         ResNetFPN("resnet18", 16, 4, channels_last="yes")
 

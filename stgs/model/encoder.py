@@ -158,9 +158,9 @@ class ResNetFPN(nn.Module):
       GaussianFormer trains from FCOS3D: ``frozen_stages=1``, ``norm_eval=True``).
     * ``channels_last``: the backbone and neck compute on channels-last activations, on which torch's CPU
       convolutions run faster; the levels come back as ``[M, D, H/s, W/s]`` either way, laid out as computed.
-      None (default): so for inference on the CPU (gradients off). Its outputs equal the contiguous run's to
-      float32 rounding, but its float32 parameter gradients came within only about 1e-3 of float64's in tests
-      (1e-6 contiguous), so training stays contiguous unless asked.
+      None (default): so on the CPU. The two layouts sum in different orders, so they agree to float32 rounding,
+      except that a ReLU whose input lies within that rounding of 0 may pass its gradient in one and not the
+      other (both are gradients of the function there).
 
     Images: ``[M, 3, H, W]`` RGB in [0, 1], normalised inside with ImageNet mean / std (the same numbers as
     GaussianFormer's ``img_norm_cfg`` on 0-255 images). Parameter names: ``backbone.*`` as torchvision's /
@@ -245,9 +245,7 @@ class ResNetFPN(nn.Module):
         b = self.backbone
         x = (images - self.mean) / self.std
         channels_last = getattr(self, "channels_last", None)  # (a module pickled before it had the option)
-        if channels_last is None:
-            channels_last = images.device.type == "cpu" and not torch.is_grad_enabled()
-        if channels_last:
+        if channels_last if channels_last is not None else images.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
         x = b.maxpool(b.relu(b.bn1(b.conv1(x))))
         feats = []
