@@ -192,6 +192,52 @@ def test_channels_last_backbone_computes_the_same(dcn):
         ResNetFPN("resnet18", 16, 4, channels_last="yes")
 
 
+@pytest.mark.parametrize("dcn", [False, True])
+@pytest.mark.parametrize("depth", ["resnet18", "resnet50"])
+def test_frozen_batch_norms_folded_into_their_convolutions(monkeypatch, depth, dcn):
+    """Batch norms in eval mode are folded into the convolutions before them on every call: in float64 the same
+    levels and gradients as the layers run one after the other (to rounding), whichever mode the rest is in, and a
+    statistic written through ``.data`` is seen on the next call."""
+    from stgs.model import encoder
+
+    if dcn and depth == "resnet18":
+        pytest.skip("DCN is wired into bottleneck ResNets only")
+    torch.manual_seed(1)
+    enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=True).double()
+    for m in enc.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):  # statistics and affine maps that are not the identity
+            m.running_mean.normal_(0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.2)
+        if isinstance(m, encoder.ModulatedDeformConv2d):
+            m.conv_offset.weight.data.normal_(0, 0.05)
+    images = torch.rand(2, 3, 64, 96, dtype=torch.float64)
+
+    def levels_and_grads():
+        levels = enc(images)
+        loss = sum((f * torch.linspace(-1, 1, f.shape[1], dtype=f.dtype).reshape(1, -1, 1, 1)).square().mean()
+                   for f in levels)
+        params = [p for p in enc.parameters() if p.requires_grad]
+        return levels, torch.autograd.grad(loss, params)
+
+    for mode in (False, True):  # eval, and training with the backbone's batch norms kept in eval (norm_eval)
+        enc.train(mode)
+        got = levels_and_grads()
+        with monkeypatch.context() as mp:
+            mp.setattr(encoder, "_conv_bn", lambda conv, bn, x: bn(conv(x)))
+            want = levels_and_grads()
+        for a, b in zip([*got[0], *got[1]], [*want[0], *want[1]]):
+            assert_close(a, b, rtol=1e-10, atol=1e-12 * float(b.abs().max()), what=f"train={mode}")
+    before = enc(images)[0]
+    enc.backbone.bn1.running_var.data.mul_(4.0)  # (no version counter moves)
+    after = enc(images)[0]
+    with monkeypatch.context() as mp:
+        mp.setattr(encoder, "_conv_bn", lambda conv, bn, x: bn(conv(x)))
+        assert_close(after, enc(images)[0], rtol=1e-10, atol=1e-12, what="after a .data write")
+    assert not torch.allclose(before, after)
+
+
 def test_mmcv_dcn_layer_state_dict_loads():
     """mmcv's ``ModulatedDeformConv2dPack`` as mmdet's ResNet builds it (bias=False, one deform group) keeps
     ``weight``, ``conv_offset.weight`` and ``conv_offset.bias``: they load strictly, by name and shape."""

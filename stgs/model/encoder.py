@@ -40,6 +40,38 @@ class TinyImageEncoder(nn.Module):
 # ResNet + FPN (plain torch; parameter names follow torchvision / mmdet so checkpoints load by name)
 
 
+def _shortcut(downsample: Optional[nn.Module], x: torch.Tensor) -> torch.Tensor:
+    """A block's identity path: ``x``, or its downsampling (a convolution and a batch norm, folded as
+    :func:`_conv_bn` folds them)."""
+    if downsample is None:
+        return x
+    if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
+        return _conv_bn(downsample[0], downsample[1], x)
+    return downsample(x)
+
+
+def _conv_bn(conv: nn.Module, bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``bn(conv(x))``. A batch norm in eval mode (frozen, as ``norm_eval`` keeps the backbone's) is an affine map
+    per channel, so it is folded into the convolution's weight and bias on every call: the same function, one
+    pass over the activations fewer (nothing is kept between calls, so weight updates are always seen)."""
+    plain = isinstance(conv, nn.Conv2d) and conv.padding_mode == "zeros"
+    if (bn.training or not isinstance(bn, (nn.BatchNorm2d, nn.SyncBatchNorm)) or bn.running_mean is None
+            or bn.running_var is None or not (plain or isinstance(conv, ModulatedDeformConv2d))):
+        return bn(conv(x))  # batch statistics, or layers swapped for others: as they are
+    scale = torch.rsqrt(bn.running_var + bn.eps)
+    if bn.weight is not None:
+        scale = scale * bn.weight
+    shift = -bn.running_mean * scale
+    if bn.bias is not None:
+        shift = shift + bn.bias
+    if conv.bias is not None:
+        shift = shift + conv.bias * scale
+    weight = conv.weight * scale.reshape(-1, 1, 1, 1)
+    if isinstance(conv, ModulatedDeformConv2d):
+        return conv(x, weight=weight, bias=shift)
+    return nn.functional.conv2d(x, weight, shift, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
 class _Bottleneck(nn.Module):
     expansion = 4
 
@@ -58,10 +90,10 @@ class _Bottleneck(nn.Module):
         self.downsample = downsample
 
     def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        x = self.relu(self.bn1(self.conv1(x)))
-        x = self.relu(self.bn2(self.conv2(x)))
-        return self.relu(self.bn3(self.conv3(x)) + idt)
+        idt = _shortcut(self.downsample, x)
+        x = self.relu(_conv_bn(self.conv1, self.bn1, x))
+        x = self.relu(_conv_bn(self.conv2, self.bn2, x))
+        return self.relu(_conv_bn(self.conv3, self.bn3, x) + idt)
 
 
 class _Basic(nn.Module):
@@ -79,9 +111,9 @@ class _Basic(nn.Module):
         self.downsample = downsample
 
     def forward(self, x):
-        idt = x if self.downsample is None else self.downsample(x)
-        x = self.relu(self.bn1(self.conv1(x)))
-        return self.relu(self.bn2(self.conv2(x)) + idt)
+        idt = _shortcut(self.downsample, x)
+        x = self.relu(_conv_bn(self.conv1, self.bn1, x))
+        return self.relu(_conv_bn(self.conv2, self.bn2, x) + idt)
 
 
 class ModulatedDeformConv2d(nn.Module):
@@ -103,7 +135,9 @@ class ModulatedDeformConv2d(nn.Module):
         nn.init.zeros_(self.conv_offset.weight)
         nn.init.zeros_(self.conv_offset.bias)
 
-    def forward(self, x):
+    def forward(self, x, weight: Optional[torch.Tensor] = None, bias: Optional[torch.Tensor] = None):
+        """``x [M, C_in, H, W]`` -> ``[M, C_out, H', W']``; ``weight`` / ``bias`` in place of the layer's own (a
+        batch norm after it folded in), the offsets and mask from its ``conv_offset`` either way."""
         o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
         offset = torch.cat([o1, o2], dim=1)
         if self.impl == "stgs":
@@ -115,7 +149,8 @@ class ModulatedDeformConv2d(nn.Module):
                 raise ImportError("impl='torchvision' needs torchvision (pip install torchvision)") from e
         else:
             raise ValueError(f"impl must be one of {self.IMPLS}, got {self.impl!r}")
-        out = deform_conv2d(x, offset, self.weight, self.bias, stride=self.stride, padding=self.padding,
+        out = deform_conv2d(x, offset, self.weight if weight is None else weight,
+                            self.bias if bias is None else bias, stride=self.stride, padding=self.padding,
                             mask=mask.sigmoid())
         # in the input's memory format, as torch's convolutions give it (a channels-last backbone stays so)
         return out.contiguous(memory_format=_memory_format(x))
@@ -247,7 +282,7 @@ class ResNetFPN(nn.Module):
         channels_last = getattr(self, "channels_last", None)  # (a module pickled before it had the option)
         if channels_last if channels_last is not None else images.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
-        x = b.maxpool(b.relu(b.bn1(b.conv1(x))))
+        x = b.maxpool(b.relu(_conv_bn(b.conv1, b.bn1, x)))
         feats = []
         for i in range(min(4, self.start_level + self.num_levels)):
             x = getattr(b, f"layer{i + 1}")(x)
