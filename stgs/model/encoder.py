@@ -53,7 +53,8 @@ def _shortcut(downsample: Optional[nn.Module], x: torch.Tensor) -> torch.Tensor:
 def _conv_bn(conv: nn.Module, bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """``bn(conv(x))``. A batch norm in eval mode (frozen, as ``norm_eval`` keeps the backbone's) is an affine map
     per channel, so it is folded into the convolution's weight and bias on every call: the same function, one
-    pass over the activations fewer (nothing is kept between calls, so weight updates are always seen)."""
+    pass over the activations fewer (nothing is kept between calls, so weight updates are always seen). The two
+    modules' own ``__call__`` (and so their hooks) is skipped then."""
     plain = isinstance(conv, nn.Conv2d) and conv.padding_mode == "zeros"
     if (bn.training or not isinstance(bn, (nn.BatchNorm2d, nn.SyncBatchNorm)) or bn.running_mean is None
             or bn.running_var is None or not (plain or isinstance(conv, ModulatedDeformConv2d))):
