@@ -31,10 +31,17 @@ def _launch_rows(kernels: tuple, rows: int, cols: int, inputs: list, like: torch
                      inputs, like=like, split="first", summed=summed)
 
 
+def _storage(t: torch.Tensor) -> tuple:
+    """(the half dtype ``t`` is stored in, or None; the dtype sums of it are made in: float32 for half ``t``, which
+    the kernels' half instances read as stored, else its own)."""
+    half = t.dtype in _warp.HALF_DTYPES
+    return (t.dtype, torch.float32) if half else (None, t.dtype)
+
+
 def _scatter_rows(src: torch.Tensor, index: torch.Tensor, num_rows: int, plan: ConvPlan) -> torch.Tensor:
     """``dst[index[r]] += src[r]`` into zeros of ``num_rows`` rows, float32 ones for a half ``src``."""
-    storage = src.dtype if src.dtype in _warp.HALF_DTYPES else None
-    dst = src.new_zeros(num_rows, src.shape[1], dtype=torch.float32 if storage else src.dtype)
+    storage, sums = _storage(src)
+    dst = src.new_zeros(num_rows, src.shape[1], dtype=sums)
     # rows of several ranges may add to one output row (pairs of one voxel, Gaussians sharing a voxel)
     _launch_rows((kernels.scatter_rows_kernel, kernels.scatter_whole_rows_kernel), src.shape[0], src.shape[1],
                  [src, index, 0, dst], dst, plan, summed=("dst",), storage=storage)
@@ -96,9 +103,8 @@ def _pair_products(src: torch.Tensor, gather: torch.Tensor, scatter: torch.Tenso
     one launch of ``pair_rows_kernels.pair_products_rows_kernel`` (``plan.row_products``, where the source rows
     are whole 4-vectors) or ``gemm_kernels.pair_products_kernel``; returns ``[num_rows, C_dst]``. Half ``src``
     and ``weight`` (one dtype) are multiplied as stored by the tile GEMMs into a float32 ``out``."""
-    storage = src.dtype if src.dtype in _warp.HALF_DTYPES else None
-    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2],
-                        dtype=torch.float32 if storage else src.dtype)
+    storage, sums = _storage(src)
+    out = src.new_zeros(num_rows, weight.shape[1] if transpose else weight.shape[2], dtype=sums)
     if plan.row_products and storage is None and src.shape[1] % 4 == 0:
         w = weight.transpose(1, 2) if transpose else weight
         k3, c_src, c_dst = w.shape
@@ -129,9 +135,9 @@ def _pair_weight_grad(table: torch.Tensor, grad_out: torch.Tensor, r: "Rulebook"
     k3, c_in, c_out = weight.shape
     k_tiles = -(-c_in // gemm_kernels.WEIGHT_GRAD_TILE_K)
     n_tiles = -(-c_out // gemm_kernels.CHANNEL_TILE_N)
-    storage = table.dtype if table.dtype in _warp.HALF_DTYPES else None
+    storage, sums = _storage(table)
     grad = table.new_zeros(k3 * k_tiles * gemm_kernels.WEIGHT_GRAD_TILE_K, n_tiles * gemm_kernels.CHANNEL_TILE_N,
-                           dtype=torch.float32 if storage else table.dtype)
+                           dtype=sums)
     blocks = _blocks(table, r.gemm_chunks.shape[1] * k_tiles * n_tiles, plan)
     if blocks > 0:
         _warp.launch(_warp.concrete_kernel(gemm_kernels.pair_weight_grad_kernel, grad.dtype, storage), blocks,

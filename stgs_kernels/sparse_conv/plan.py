@@ -32,8 +32,8 @@ class ConvPlan:
         half_products: ``GEMM`` reads float16 / bfloat16 features as stored and multiplies them by the tile GEMMs
             (tensor cores on CUDA; ``row_products`` then applies to other dtypes only): their voxel sums rounded
             once to their dtype, the weight rounded to it (as autocast does), the products summed in float32, the
-            output left in float32 for the op to round. Off (the default: the float32 row products ran faster on
-            an H100), half features are computed with in float32.
+            output left in float32 for the op to round. Off (the default, the faster of the two: see
+            docs/sparse_conv.md), half features are computed with in float32.
     """
 
     algorithm: int
@@ -74,7 +74,7 @@ def plan_conv(device_type: str, algorithm: Optional[str] = None) -> ConvPlan:
 def _make_plan(device_type: str, algorithm: Optional[str]) -> ConvPlan:
     cpu = device_type == "cpu"
     algo = ALGORITHMS[algorithm] if algorithm is not None else PER_OFFSET if cpu else GEMM
-    # half features too: on an H100 the float32 row products ran faster than the half tile GEMMs (half_products)
+    # half features too take the float32 row products by default (half_products is the tile-GEMM alternative)
     return ConvPlan(algorithm=algo, whole_rows=cpu, row_products=not cpu, blocks_per_sm=BLOCKS_PER_SM)
 
 
