@@ -590,7 +590,7 @@ KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
     "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels",
                             "sparse_conv.pair_rows_kernels", "deform_conv.channels_last_kernels",
-                            "deform_conv.geometry_kernels"),
+                            "deform_conv.geometry_kernels", "deform_conv.tap_grad_kernels"),
 }
 
 

@@ -23,6 +23,12 @@ CONFIGS = [
     ((2, 1), (1, 1), (1, 2), 2, 2, (1, 3), False, True),
     ((3, 3), (0, 0), (1, 1), 4, 2, (2, 2), False, False),
 ]
+# the plan's layouts: channels first; channels last, the columns by single channels and the input's gradient
+# gathered per pixel (the deterministic plan's), or both by runs of 4 channels, the input's gradient by each tap's
+# atomics (where C / groups and C / offset_groups are multiples of 4)
+LAYOUTS = {"channels_first": dict(channels_last=False),
+           "channels_last": dict(channels_last=True, input_grad_atomics=False, column_runs=False),
+           "channels_last_atomics": dict(channels_last=True, input_grad_atomics=True, column_runs=True)}
 IDS = [f"s{c[0]}-p{c[1]}-d{c[2]}-g{c[3]}-og{c[4]}-k{c[5]}-{'mask' if c[6] else 'v1'}" for c in CONFIGS]
 
 
@@ -71,41 +77,41 @@ def test_matches_torchvision(config):
                           f"torchvision {dtype}")
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("config", CONFIGS, ids=IDS)
-def test_float64_matches_the_reference(config, channels_last, device):
+def test_float64_matches_the_reference(config, layout, device):
     """float64 against the float64 reference at 1e-9 (a 0.1 % error in any tap cannot hide), in both layouts
     (channels last: the input's gradient gathered by the input pixels)."""
     t, geometry = _inputs(config, device)
     ref = {k: v.detach().cpu().requires_grad_() for k, v in t.items()}
     want = _run(deform_conv2d_reference, ref, geometry)
-    with override_deform_conv_plan(channels_last=channels_last):
+    with override_deform_conv_plan(**LAYOUTS[layout]):
         got = _run(deform_conv2d, t, geometry)
     _assert_all_close(got, want, 1e-9, 1e-9, "float64")
     with override_deform_conv_plan(conv_products=False):
         _assert_all_close(_run(deform_conv2d, t, geometry), want, 1e-9, 1e-9, "float64 by matmul")
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("config", CONFIGS[:4], ids=IDS[:4])
-def test_gradcheck(config, channels_last, device):
+def test_gradcheck(config, layout, device):
     t, geometry = _inputs(config, device, B=1, C=4, H=5, W=6, C_out=2, spread=1.5)
     names = sorted(t)
 
     def fn(*values):
         d = dict(zip(names, values))
         return deform_conv2d(d["input"], d["offset"], d["weight"], d.get("bias"), mask=d.get("mask"), **geometry)
-    # channels first on CUDA the input, offset and mask gradients are added with float atomics: two backward runs
-    # differ in their last bits
-    tol = 1e-12 if device.type == "cuda" and not channels_last else 0.0
-    with override_deform_conv_plan(channels_last=channels_last):
+    # on CUDA the input's gradient is added with float atomics (channels first also the offsets' and mask's), but
+    # for the channels-last gather: two backward runs differ in their last bits
+    tol = 1e-12 if device.type == "cuda" and layout != "channels_last" else 0.0
+    with override_deform_conv_plan(**LAYOUTS[layout]):
         assert torch.autograd.gradcheck(fn, [t[n] for n in names], nondet_tol=tol)
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("conv_products", [True, False])
 @pytest.mark.parametrize("chunk", [4, 200, 2800, 20000, 2 ** 25])  # bytes: 1 .. 2^23 float32 elements
-def test_every_chunking_gives_the_same_results(chunk, conv_products, channels_last, device):
+def test_every_chunking_gives_the_same_results(chunk, conv_products, layout, device):
     """Runs of single pixels, of part of an image (a short last run), of whole images (a short last chunk)
     and the whole batch, products by convolution or by matmul, in both layouts (channels last: each chunk
     gathering its own taps' share of the input's gradient): the same outputs and gradients, every output
@@ -115,15 +121,15 @@ def test_every_chunking_gives_the_same_results(chunk, conv_products, channels_la
     if device.type == "cuda":
         # poisoned memory for the outputs: the caching allocator hands out what was freed
         torch.full((1 << 22,), float("nan"), device=device)
-    with override_deform_conv_plan(chunk_bytes=chunk, conv_products=conv_products, channels_last=channels_last):
+    with override_deform_conv_plan(chunk_bytes=chunk, conv_products=conv_products, **LAYOUTS[layout]):
         got = _run(deform_conv2d, t, geometry)
     assert torch.isfinite(got[0]).all()
     _assert_all_close(got, want, 1e-5, 1e-6, f"chunk {chunk}")
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("tap_channels", [0, 1, 3, 8])
-def test_every_channel_slicing_matches_the_reference(tap_channels, channels_last, device):
+def test_every_channel_slicing_matches_the_reference(tap_channels, layout, device):
     """Threads taking all of a tap's (or an input pixel's) channels, one, or slices of 3 (a short last one) or 8
     (more than a group has), and channels last (a block's lanes over the channels, whatever tap_channels says):
     float64 against the reference at 1e-9, offset and mask gradients summed over the slices."""
@@ -131,15 +137,15 @@ def test_every_channel_slicing_matches_the_reference(tap_channels, channels_last
     t2, geometry2 = _inputs(CONFIGS[0], device, C=7)  # one group of 7 channels
     for tensors, geo in ((t, geometry), (t2, geometry2)):
         ref = {k: v.detach().cpu().requires_grad_() for k, v in tensors.items()}
-        with override_deform_conv_plan(tap_channels=tap_channels, channels_last=channels_last):
+        with override_deform_conv_plan(tap_channels=tap_channels, **LAYOUTS[layout]):
             got = _run(deform_conv2d, tensors, geo)
         _assert_all_close(got, _run(deform_conv2d_reference, ref, geo), 1e-9, 1e-9, f"tap_channels {tap_channels}")
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
+@pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
 @pytest.mark.parametrize("config", CONFIGS[:3], ids=IDS[:3])
-def test_half_precision_against_float64(config, dtype, channels_last, device):
+def test_half_precision_against_float64(config, dtype, layout, device):
     """float16 / bfloat16 input, weight and bias in, output and their gradients out in that dtype, offsets and
     mask in float32 with float32 gradients; errors of the half storage's rounding, not of half sums (a sum
     accumulated in half over C k^2 = 72 terms would be several times off)."""
@@ -147,7 +153,7 @@ def test_half_precision_against_float64(config, dtype, channels_last, device):
     half = {k: (v.detach().to(dtype) if k in ("input", "weight", "bias") else v.detach().float()).requires_grad_()
             for k, v in t.items()}
     ref = {k: v.detach().double().cpu().requires_grad_() for k, v in half.items()}  # the same rounded values
-    with override_deform_conv_plan(channels_last=channels_last):
+    with override_deform_conv_plan(**LAYOUTS[layout]):
         got = _run(deform_conv2d, half, geometry)
     assert got[0].dtype == dtype
     for k, g in got[1].items():
@@ -156,8 +162,8 @@ def test_half_precision_against_float64(config, dtype, channels_last, device):
     _assert_all_close(got, _run(deform_conv2d_reference, ref, geometry), 8 * eps, 8 * eps, f"{dtype}")
 
 
-@pytest.mark.parametrize("channels_last", [False, True], ids=["channels_first", "channels_last"])
-def test_taps_outside_and_non_finite_offsets_read_zero(channels_last, device):
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_taps_outside_and_non_finite_offsets_read_zero(layout, device):
     """Every tap far outside the image, or at a NaN / inf offset, reads zero and gets zero gradients (channels last:
     no input pixel has an entry); taps at the image's edge agree with torchvision's convention (-1 < y < H)."""
     t, geometry = _inputs(CONFIGS[0], device, B=1, C=2, H=5, W=6, C_out=2)
@@ -166,7 +172,7 @@ def test_taps_outside_and_non_finite_offsets_read_zero(channels_last, device):
         t["offset"][:, 1, 0, 0] = float("nan")
         t["offset"][:, 3, 0, 1] = float("inf")
         t["offset"][:, 5, 1, 1] = -float("inf")
-    with override_deform_conv_plan(channels_last=channels_last):
+    with override_deform_conv_plan(**LAYOUTS[layout]):
         out, grads = _run(deform_conv2d, t, geometry)
     torch.testing.assert_close(out, t["bias"].detach().view(1, -1, 1, 1).expand_as(out))
     for name in ("input", "offset", "mask", "weight"):
@@ -178,7 +184,7 @@ def test_channels_last_gradients_are_the_same_every_run(device):
     mask's by a block reduction): two backward runs agree bit for bit (channels first, on CUDA, the atomics'
     sums differ in their last bits from run to run), and agree with the channels-first ones."""
     t, geometry = _inputs(CONFIGS[0], device, dtype=torch.float32, B=2, C=48, H=24, W=31, C_out=8, spread=1.0)
-    with override_deform_conv_plan(channels_last=True):
+    with override_deform_conv_plan(**LAYOUTS["channels_last"]):
         first = _run(deform_conv2d, t, geometry)[1]
         second = _run(deform_conv2d, t, geometry)[1]
     with override_deform_conv_plan(channels_last=False):
@@ -191,16 +197,40 @@ def test_channels_last_gradients_are_the_same_every_run(device):
 
 
 def test_deterministic_algorithms_take_the_channels_last_layout():
+    """CUDA: channels last with the input's gradient by atomics (the convolution-like plan: channels first), under
+    deterministic algorithms channels last with it gathered, either way; the CPU channels first."""
     from stgs_kernels.deform_conv import plan_deform_conv
 
-    assert not plan_deform_conv("cuda").channels_last and not plan_deform_conv("cpu").channels_last
+    def layouts(device):
+        return [(p.channels_last, p.input_grad_atomics) for p in (plan_deform_conv(device),
+                                                                   plan_deform_conv(device, as_convolution=True))]
+    assert layouts("cuda") == [(True, True), (False, True)] and not plan_deform_conv("cpu").channels_last
     torch.use_deterministic_algorithms(True)
     try:
-        assert plan_deform_conv("cuda").channels_last
+        assert layouts("cuda") == [(True, False), (True, False)]
         assert not plan_deform_conv("cpu").channels_last  # the CPU's adds run in a fixed order already
     finally:
         torch.use_deterministic_algorithms(False)
-    assert not plan_deform_conv("cuda").channels_last
+    assert layouts("cuda") == [(True, True), (False, True)]
+
+
+def test_input_grad_atomics_take_runs_of_4_channels():
+    """The channels-last input gradient by 4-channel atomics where every convolution group's and offset group's
+    channels come in runs of 4, else gathered (sizes only, from meta tensors)."""
+    from stgs_kernels.deform_conv import DeformConvPlan
+    from stgs_kernels.deform_conv.custom_ops import _Shape
+
+    plan = DeformConvPlan(chunk_bytes=2 ** 26, conv_products=False, tap_channels=8, channels_last=True,
+                          input_grad_atomics=True)
+    for C, groups, G, atomics in ((8, 1, 1, True), (8, 2, 1, True), (8, 1, 2, True), (8, 4, 1, False),
+                                  (8, 1, 4, False), (12, 1, 1, True), (6, 1, 1, False)):
+        x = torch.empty(1, C, 5, 5, device="meta")
+        weight = torch.empty(4, C // groups, 3, 3, device="meta")
+        offset = torch.empty(1, 18 * G, 5, 5, device="meta")
+        assert _Shape(x, offset, weight, (1, 1, 1, 1, 1, 1, G), plan).tap_atomics is atomics, (C, groups, G)
+    off = DeformConvPlan(chunk_bytes=2 ** 26, conv_products=False, tap_channels=8, channels_last=True)
+    assert not _Shape(x.new_empty(1, 8, 5, 5), offset[:, :18], weight.new_empty(4, 8, 3, 3), (1, 1, 1, 1, 1, 1, 1),
+                      off).tap_atomics
 
 
 def test_calls_of_2_to_the_29_taps_take_the_channels_first_layout():
@@ -306,3 +336,42 @@ def test_a_frozen_weight_still_gives_the_input_and_offset_gradients(conv_product
     wants = torch.autograd.grad(weighted_sum((want,), 1), [ref[n] for n in names])
     for n, g, w in zip(names, grads, wants):
         torch.testing.assert_close(g, w.to(g), rtol=1e-9, atol=1e-9, msg=lambda m, n=n: f"{n}: {m}")
+
+
+@pytest.mark.parametrize("tf32", [False, True])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_as_convolution_plans_take_cudnns_precision(tf32, dtype, device, monkeypatch):
+    """``plan_deform_conv(..., as_convolution=True)`` (the encoder's DCN layers): on CUDA the float32 products run
+    through cuDNN's convolution where ``torch.backends.cudnn.allow_tf32`` is on (then within TF32 rounding of the
+    float64 reference), else as the default plan's; float64, and the CPU (whose products are convolutions
+    anyway), as ever."""
+    from stgs_kernels.deform_conv import plan_deform_conv
+
+    plan = plan_deform_conv(device.type, as_convolution=True)
+    assert plan.tf32_convolution == (device.type == "cuda") and not plan_deform_conv(device.type).tf32_convolution
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", tf32)
+    conv1d, calls = torch.nn.functional.conv1d, []
+    monkeypatch.setattr(torch.nn.functional, "conv1d", lambda *a, **k: calls.append(1) or conv1d(*a, **k))
+    t, geometry = _inputs(CONFIGS[0], device, dtype=dtype, C=16, C_out=24)
+    got = _run(lambda *a, **k: deform_conv2d(*a, **k, plan=plan), t, geometry)
+    convolutions = device.type == "cpu" or (tf32 and dtype == torch.float32)
+    assert bool(calls) == convolutions
+    ref = {k: v.detach().double().cpu().requires_grad_() for k, v in t.items()}
+    tol = 1e-9 if dtype == torch.float64 else 1e-2 if convolutions and device.type == "cuda" else 1e-4
+    _assert_all_close(got, _run(deform_conv2d_reference, ref, geometry), tol, tol, f"tf32={tf32}")
+
+
+@pytest.mark.parametrize("layout", LAYOUTS)
+def test_channels_last_input_is_read_in_place(layout, device):
+    """A channels-last input (a channels-last backbone's activations) gives the contiguous input's output and
+    gradients (float64, to rounding), the output and the input's gradient laid out channels last as well."""
+    t, geometry = _inputs(CONFIGS[0], device, C=8, C_out=12)
+    last = {k: (v.detach().contiguous(memory_format=torch.channels_last) if k == "input" else v.detach())
+            .requires_grad_() for k, v in t.items()}
+    assert not last["input"].is_contiguous()
+    with override_deform_conv_plan(**LAYOUTS[layout]):
+        want = _run(deform_conv2d, t, geometry)
+        got = _run(deform_conv2d, last, geometry)
+    assert got[0].is_contiguous(memory_format=torch.channels_last) and not got[0].is_contiguous()
+    assert got[1]["input"].is_contiguous(memory_format=torch.channels_last)
+    _assert_all_close(got, want, 1e-12, 1e-12, "channels-last input")

@@ -167,21 +167,23 @@ def test_dcn_encoder_under_bfloat16_autocast():
 
 
 @pytest.mark.parametrize("dcn", [False, True])
-def test_channels_last_backbone_computes_the_same(dcn):
+def test_channels_last_backbone_computes_the_same(device, monkeypatch, dcn):
     """The backbone on channels-last activations (the CPU's default) gives the contiguous run's levels up to float32
     rounding, laid out channels last, and its parameter gradients: to rounding, but for ReLUs whose input lies within
     rounding of 0 (where the two summation orders may pass a gradient or not), so near in norm."""
+    monkeypatch.setattr(torch.backends.cudnn, "allow_tf32", False)  # CUDA: float32 products, as the CPU's
     torch.manual_seed(0)
-    enc = ResNetFPN("resnet50", 16, 4, dcn=dcn).eval()
-    images = torch.rand(2, 3, 64, 96)
+    enc = ResNetFPN("resnet50", 16, 4, dcn=dcn).to(device).eval()
+    images = torch.rand(2, 3, 64, 96, device=device)
     runs = {}
-    for layout in (False, True, None):  # None: the default, channels last on the CPU
+    for layout in (False, True, None):  # None: the default, channels last on the CPU only
         enc.channels_last = layout
         levels = enc(images)
         grads = torch.autograd.grad(sum(f.square().mean() for f in levels), list(enc.parameters()),
                                     allow_unused=True)
         runs[layout] = levels, grads
-        assert all(f.is_contiguous(memory_format=torch.channels_last) == (layout is not False) for f in levels)
+        last = layout if layout is not None else device.type == "cpu"
+        assert all(f.is_contiguous(memory_format=torch.channels_last) == last for f in levels)
     for layout, (levels, grads) in runs.items():
         for a, b in zip(levels, runs[False][0]):
             assert_close(a, b, rtol=1e-4, atol=1e-5 * float(b.abs().max()), what=f"levels, channels_last={layout}")
@@ -194,7 +196,7 @@ def test_channels_last_backbone_computes_the_same(dcn):
 
 @pytest.mark.parametrize("dcn", [False, True])
 @pytest.mark.parametrize("depth", ["resnet18", "resnet50"])
-def test_frozen_batch_norms_folded_into_their_convolutions(monkeypatch, depth, dcn):
+def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, depth, dcn):
     """Batch norms in eval mode are folded into the convolutions before them on every call: in float64 the same
     levels and gradients as the layers run one after the other (to rounding), whichever mode the rest is in, and a
     statistic written through ``.data`` is seen on the next call."""
@@ -203,7 +205,7 @@ def test_frozen_batch_norms_folded_into_their_convolutions(monkeypatch, depth, d
     if dcn and depth == "resnet18":
         pytest.skip("DCN is wired into bottleneck ResNets only")
     torch.manual_seed(1)
-    enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=True).double()
+    enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=True).double().to(device)
     for m in enc.modules():
         if isinstance(m, torch.nn.BatchNorm2d):  # statistics and affine maps that are not the identity
             m.running_mean.normal_(0, 0.3)
@@ -212,12 +214,12 @@ def test_frozen_batch_norms_folded_into_their_convolutions(monkeypatch, depth, d
             m.bias.data.normal_(0, 0.2)
         if isinstance(m, encoder.ModulatedDeformConv2d):
             m.conv_offset.weight.data.normal_(0, 0.05)
-    images = torch.rand(2, 3, 64, 96, dtype=torch.float64)
+    images = torch.rand(2, 3, 64, 96, dtype=torch.float64, device=device)
 
     def levels_and_grads():
         levels = enc(images)
-        loss = sum((f * torch.linspace(-1, 1, f.shape[1], dtype=f.dtype).reshape(1, -1, 1, 1)).square().mean()
-                   for f in levels)
+        loss = sum((f * torch.linspace(-1, 1, f.shape[1], dtype=f.dtype, device=f.device).reshape(1, -1, 1, 1))
+                   .square().mean() for f in levels)
         params = [p for p in enc.parameters() if p.requires_grad]
         return levels, torch.autograd.grad(loss, params)
 

@@ -96,11 +96,18 @@ def _deform_calls(device):
     mask = torch.rand(2, 18, 3, 3, generator=gen).to(device).requires_grad_()
     w = torch.randn(4, 2, 3, 3, generator=gen).to(device).requires_grad_()  # groups = 2
     b = torch.randn(4, generator=gen).to(device).requires_grad_()
-    for channels_last in (False, True):  # either layout on either device
-        with override_deform_conv_plan(channels_last=channels_last):
-            deform_conv2d(x, offset, w, b, 2, 1, mask=mask).square().sum().backward()
+    w1 = torch.randn(4, 4, 3, 3, generator=gen).to(device).requires_grad_()  # groups = 1: runs of 4 channels
+    offset1 = torch.randn(2, 18, 5, 6, generator=gen).to(device).requires_grad_()  # stride 1
+    mask1 = torch.rand(2, 9, 5, 6, generator=gen).to(device).requires_grad_()
+    # either layout on either device, channels last with the input's gradient gathered or by 4-channel atomics
+    for channels_last, atomics in ((False, False), (True, False), (True, True)):
+        with override_deform_conv_plan(channels_last=channels_last, input_grad_atomics=atomics):
+            deform_conv2d(x, offset, w1 if atomics else w, b, 2, 1, mask=mask).square().sum().backward()
             with override_deform_conv_plan(chunk_bytes=400):  # runs of one image's pixels
-                deform_conv2d(x, offset, w, None, 2, 1).square().sum().backward()
+                deform_conv2d(x, offset, w1 if atomics else w, None, 2, 1).square().sum().backward()
+            # a channels-last input: the output and the input's gradient laid out so
+            deform_conv2d(x.contiguous(memory_format=torch.channels_last), offset1, w1 if atomics else w, b, 1, 1,
+                          mask=mask1).square().sum().backward()
 
 
 def _render_calls(device):

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from stgs_kernels import deform_conv2d as _deform_conv2d
+from stgs_kernels.deform_conv import plan_deform_conv
 
 
 class TinyImageEncoder(nn.Module):
@@ -121,7 +122,9 @@ class ModulatedDeformConv2d(nn.Module):
     """DCNv2 (mmcv's ``ModulatedDeformConv2dPack`` parameter layout: ``weight``, ``bias`` and ``conv_offset``
     predicting 3 k^2 channels of offsets and masks, so its checkpoints load by name), computed by
     ``stgs_kernels.deform_conv2d``; ``impl="torchvision"`` computes it by ``torchvision.ops.deform_conv2d`` instead
-    (the same function, for comparison)."""
+    (the same function, for comparison). Ours forms float32 products at the precision torch gives the convolutions
+    around it (``plan_deform_conv(..., as_convolution=True)``: on CUDA TF32 while
+    ``torch.backends.cudnn.allow_tf32`` is on, torch's default), torchvision's at its matmul's (float32)."""
 
     IMPLS = ("stgs", "torchvision")
 
@@ -141,19 +144,21 @@ class ModulatedDeformConv2d(nn.Module):
         batch norm after it folded in), the offsets and mask from its ``conv_offset`` either way."""
         o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
         offset = torch.cat([o1, o2], dim=1)
+        weight = self.weight if weight is None else weight
+        bias = self.bias if bias is None else bias
         if self.impl == "stgs":
-            deform_conv2d = _deform_conv2d
-        elif self.impl == "torchvision":
-            try:
-                from torchvision.ops import deform_conv2d
-            except ImportError as e:
-                raise ImportError("impl='torchvision' needs torchvision (pip install torchvision)") from e
-        else:
+            # float32 products at the precision of the convolutions around it (TF32 on CUDA by default); the
+            # output in the input's memory format (a channels-last backbone stays so)
+            return _deform_conv2d(x, offset, weight, bias, stride=self.stride, padding=self.padding,
+                                  mask=mask.sigmoid(), plan=plan_deform_conv(x.device.type, as_convolution=True))
+        if self.impl != "torchvision":
             raise ValueError(f"impl must be one of {self.IMPLS}, got {self.impl!r}")
-        out = deform_conv2d(x, offset, self.weight if weight is None else weight,
-                            self.bias if bias is None else bias, stride=self.stride, padding=self.padding,
-                            mask=mask.sigmoid())
-        # in the input's memory format, as torch's convolutions give it (a channels-last backbone stays so)
+        try:
+            from torchvision.ops import deform_conv2d
+        except ImportError as e:
+            raise ImportError("impl='torchvision' needs torchvision (pip install torchvision)") from e
+        out = deform_conv2d(x, offset, weight, bias, stride=self.stride, padding=self.padding, mask=mask.sigmoid())
+        # in the input's memory format, as torch's convolutions (and ours) give it
         return out.contiguous(memory_format=_memory_format(x))
 
 

@@ -31,6 +31,13 @@ def column(t: Taps, c: int, k: int, conv_channels: int):
     return (group * (t.kh * t.kw) + k) * conv_channels + c - group * conv_channels
 
 
+@wp.func
+def run4(a: wp.array4d(dtype=Any), b: int, y: int, x: int, c: int, like: Any):
+    """``a[b, y, x, c .. c + 3]`` as a 4-vector of ``like``'s type."""
+    return wp.vector(type(like)(a[b, y, x, c]), type(like)(a[b, y, x, c + 1]), type(like)(a[b, y, x, c + 2]),
+                     type(like)(a[b, y, x, c + 3]))
+
+
 @wp.kernel(enable_backward=False)
 def channels_last_columns_kernel(
     xl: wp.array4d(dtype=Any),
@@ -38,14 +45,16 @@ def channels_last_columns_kernel(
     mask: wp.array4d(dtype=Any),
     t: Taps,
     conv_channels: int,
+    runs: int,
     first: int,
     cols: wp.array3d(dtype=Any),
 ):
     """cols[b - b0, p - p0, column(c, k)] = mask * bilinear(xl[b, :, :, c], tap location): ``t.slices`` threads
     (lanes) per tap (image in the chunk, output pixel, kernel position, offset group), lanes fastest, then offset
     groups, kernel positions and pixels; lane l takes channels l, l + slices, ... of the tap's group, so that a
-    warp's lanes read and write neighbouring channels while each computes the tap's location once. Thread i is
-    ``wp.tid() + first``."""
+    warp's lanes read and write neighbouring channels while each computes the tap's location once. With ``runs``
+    (C / groups and C / offset_groups multiples of 4) lane l takes the runs of 4 channels l, l + slices, ...
+    instead: one column index and set of corner addresses per 4 channels. Thread i is ``wp.tid() + first``."""
     K = t.kh * t.kw
     i = wp.tid() + first
     lane = i % t.slices
@@ -63,11 +72,22 @@ def channels_last_columns_kernel(
     w01 *= m
     w10 *= m
     w11 *= m
-    for cg in range(lane, t.group_channels, t.slices):
-        c = g * t.group_channels + cg
-        v = (w00 * type(m)(xl[b, ya, xa, c]) + w01 * type(m)(xl[b, ya, xb, c]) + w10 * type(m)(xl[b, yb, xa, c])
-             + w11 * type(m)(xl[b, yb, xb, c]))
-        cols[bi, q, column(t, c, k, conv_channels)] = cols.dtype(v)
+    if runs != 0:
+        for r in range(lane, t.group_channels / 4, t.slices):
+            c = g * t.group_channels + 4 * r
+            v4 = (w00 * run4(xl, b, ya, xa, c, m) + w01 * run4(xl, b, ya, xb, c, m)
+                  + w10 * run4(xl, b, yb, xa, c, m) + w11 * run4(xl, b, yb, xb, c, m))
+            col = column(t, c, k, conv_channels)  # the run's columns are neighbours
+            cols[bi, q, col] = cols.dtype(v4[0])
+            cols[bi, q, col + 1] = cols.dtype(v4[1])
+            cols[bi, q, col + 2] = cols.dtype(v4[2])
+            cols[bi, q, col + 3] = cols.dtype(v4[3])
+    else:
+        for cg in range(lane, t.group_channels, t.slices):
+            c1 = g * t.group_channels + cg
+            v = (w00 * type(m)(xl[b, ya, xa, c1]) + w01 * type(m)(xl[b, ya, xb, c1])
+                 + w10 * type(m)(xl[b, yb, xa, c1]) + w11 * type(m)(xl[b, yb, xb, c1]))
+            cols[bi, q, column(t, c1, k, conv_channels)] = cols.dtype(v)
 
 
 @wp.func

@@ -5,9 +5,11 @@ Each takes the output pixels in chunks (:func:`.plan.chunks`): the Warp kernels 
 into one reused buffer and torch's matmul forms the products with the weight, so that no column buffer of the
 whole batch is ever made. The backward recomputes a chunk's columns for the weight's gradient instead of keeping
 them. Two layouts (``DeformConvPlan.channels_last``): channels first, as the input (``kernels.py``: columns
-``[images, C k^2, pixels]``, each tap adding into the input's gradient), or channels last (``channels_last_kernels.py``
-and ``geometry_kernels.py``: the input copied channels last, columns ``[images, pixels, C k^2]``, the input's
-gradient gathered per input pixel). Inputs arrive checked, contiguous and in their compute dtypes from the public
+``[images, C k^2, pixels]``, each tap adding into the input's gradient), or channels last (``channels_last_kernels.py``,
+``geometry_kernels.py`` and ``tap_grad_kernels.py``: the input read channels last, a copy unless it is laid out so,
+columns ``[images, pixels, C k^2]``, the input's gradient gathered per input pixel or added by each tap's 4-channel
+atomics). Inputs arrive checked, contiguous (``x`` contiguous or channels last: the output and its gradient then
+laid out as ``x``) and in their compute dtypes from the public
 function (``op.py``): ``x`` and ``weight`` in one dtype (float16 / bfloat16 allowed), offsets and mask in the
 compute dtype (float32 for half ``x``), empty ``mask`` / ``bias`` tensors for none.
 """
@@ -21,8 +23,16 @@ import torch
 
 from .. import _warp
 from .._dispatch import registered_op
-from . import channels_last_kernels, geometry_kernels, kernels
+from . import channels_last_kernels, geometry_kernels, kernels, tap_grad_kernels
 from .plan import DeformConvPlan, chunks
+
+
+def memory_format(x: torch.Tensor) -> torch.memory_format:
+    """``torch.channels_last`` for a 4-D tensor laid out so (and not also contiguous), else contiguous: the layout
+    the ops keep for the output and the input's gradient."""
+    if x.dim() == 4 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return torch.channels_last
+    return torch.contiguous_format
 
 
 def _compute_dtype(x: torch.Tensor) -> torch.dtype:
@@ -46,7 +56,8 @@ def _taps(geometry: tuple, kh: int, kw: int, group_channels: int, slice_channels
 
 
 class _Shape:
-    """The sizes of a call, from its tensors."""
+    """The sizes of a call, from its tensors, and which of the plan's ways apply to them (every choice the op's
+    paths read)."""
 
     def __init__(self, x, offset, weight, geometry, plan: DeformConvPlan):
         self.B, self.C, self.H, self.W = x.shape
@@ -65,6 +76,13 @@ class _Shape:
         self.Cg, self.Mg = cg_in, self.Cout // self.groups  # input and output channels of a convolution group
         # the channels-last path indexes the taps' corners with int32
         self.channels_last = plan.channels_last and 4 * self.B * self.G * self.K * self.P < 2 ** 31
+        # channels last: the input's gradient by each tap's vector atomics (its runs of 4 channels contiguous)
+        runs = cg_in % 4 == 0 and group_channels % 4 == 0  # every group's channels in runs of 4
+        self.tap_atomics = self.channels_last and plan.input_grad_atomics and runs
+        self.column_runs = plan.column_runs and runs
+        # the products as 1 x 1 convolutions (channels first): as planned, or for TF32 float32 products on CUDA
+        self.conv_products = plan.conv_products or (
+            plan.tf32_convolution and x.is_cuda and x.dtype == torch.float32 and torch.backends.cudnn.allow_tf32)
         elements = min(2 ** 31 - 1, max(1, plan.chunk_bytes // x.element_size()))
         self.chunks = tuple(chunks(self.B, self.P, self.rows, elements))  # (b0, nb, p0, n) each
 
@@ -101,7 +119,7 @@ def _columns_last(xl, offset, mask, s: _Shape, buf, b0, nb, p0, n) -> torch.Tens
     """The chunk's channels-last columns ``[nb, n, C k^2]`` in ``buf``, from the channels-last input ``xl``."""
     cols = buf[:nb * s.rows * n].view(nb, n, s.rows)
     _warp.launch(_kernel(channels_last_kernels.channels_last_columns_kernel, xl), nb * n * s.K * s.G * s.slices,
-                 [xl, offset, mask, s.taps(b0, p0, n), s.Cg, 0, cols], like=xl, split="first")
+                 [xl, offset, mask, s.taps(b0, p0, n), s.Cg, int(s.column_runs), 0, cols], like=xl, split="first")
     return cols
 
 
@@ -122,33 +140,33 @@ def _deform_conv2d(x: torch.Tensor, offset: torch.Tensor, mask: torch.Tensor, we
     dil_w, G); ``plan``: the :class:`~.plan.DeformConvPlan` as its ``args()``."""
     plan = DeformConvPlan.from_args(plan)
     s = _Shape(x, offset, weight, geometry, plan)
-    out = x.new_empty(s.B, s.Cout, s.Ho, s.Wo)
+    out = _output(x, offset, weight)
     if out.numel() == 0:
         return out
     out3 = out.view(s.B, s.Cout, s.P)
     with torch.autocast(x.device.type, enabled=False):
-        (_forward_last if s.channels_last else _forward_first)(x, offset, mask, weight, s, plan, out3)
+        (_forward_last if s.channels_last else _forward_first)(x, offset, mask, weight, s, out3)
         if bias.numel() > 0:
             out += bias.view(1, s.Cout, 1, 1)
     return out
 
 
-def _forward_first(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
+def _forward_first(x, offset, mask, weight, s: _Shape, out3) -> None:
     """The forward's products, channels first: ``out3 [B, Cout, P]`` written chunk by chunk."""
     buf = s.buffer(x)
     w = s.weight_groups(weight)
     for b0, nb, p0, n in s.chunks:
         cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n)
-        if plan.conv_products:
+        if s.conv_products:
             out3[b0:b0 + nb, :, p0:p0 + n] = torch.nn.functional.conv1d(
                 cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1), groups=s.groups)
-        elif n == s.P:
+        elif n == s.P and out3.is_contiguous():
             torch.matmul(w, cols, out=out3[b0:b0 + nb].view(nb, s.groups, s.Mg, n))
         else:
             out3[b0:b0 + nb, :, p0:p0 + n] = torch.matmul(w, cols).view(nb, s.Cout, n)
 
 
-def _forward_last(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3) -> None:
+def _forward_last(x, offset, mask, weight, s: _Shape, out3) -> None:
     """The forward's products, channels last: ``out3 [B, Cout, P]`` written chunk by chunk."""
     buf = s.buffer(x)
     w = s.weight_groups(weight)
@@ -156,16 +174,25 @@ def _forward_last(x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, out3
     for b0, nb, p0, n in s.chunks:
         cols = _columns_last(xl, offset, mask, s, buf, b0, nb, p0, n)
         if s.groups == 1 and n == s.P:
-            torch.matmul(w[0], cols.transpose(1, 2), out=out3[b0:b0 + nb])
+            if out3.is_contiguous():
+                torch.matmul(w[0], cols.transpose(1, 2), out=out3[b0:b0 + nb])
+            else:  # a channels-last output: [B, P, Cout] contiguous
+                torch.matmul(cols, w[0].t(), out=out3[b0:b0 + nb].transpose(1, 2))
             continue
         for gr in range(s.groups):
             out3[b0:b0 + nb, gr * s.Mg:(gr + 1) * s.Mg, p0:p0 + n] = torch.matmul(
                 w[gr], _group_columns(cols, s, gr).transpose(1, 2))
 
 
+def _output(x, offset, weight) -> torch.Tensor:
+    """The forward's output ``[B, Cout, Ho, Wo]``, laid out as ``x`` (channels last or contiguous)."""
+    return torch.empty((x.shape[0], weight.shape[0], offset.shape[-2], offset.shape[-1]), dtype=x.dtype,
+                       device=x.device, memory_format=memory_format(x))
+
+
 @_deform_conv2d.register_fake
 def _(x, offset, mask, weight, bias, geometry, plan):
-    return x.new_empty(x.shape[0], weight.shape[0], offset.shape[-2], offset.shape[-1])
+    return _output(x, offset, weight)
 
 
 def _empty4(t: torch.Tensor) -> torch.Tensor:
@@ -223,13 +250,14 @@ def _deform_conv2d_backward(grad_out: torch.Tensor, x: torch.Tensor, offset: tor
             grad_bias = go3.sum((0, 2), dtype=dt).to(weight.dtype)
         if grad_out.numel() > 0 and (need_x or need_geometry or need_weight):
             grad_x, grad_weight = (_backward_last if s.channels_last else _backward_first)(
-                go3, x, offset, mask, weight, s, plan, (need_x, need_geometry, need_weight), grad_offset, grad_mask)
+                go3, x, offset, mask, weight, s, (need_x, need_geometry, need_weight), grad_offset, grad_mask)
         else:
             grad_x = torch.zeros_like(x) if need_x else grad_x
             grad_weight = torch.zeros_like(weight) if need_weight else grad_weight
             grad_offset.zero_()
             grad_mask.zero_()
-    return grad_x.to(x.dtype), grad_offset, grad_mask, grad_weight.to(weight.dtype), grad_bias
+    return grad_x.to(x.dtype, memory_format=memory_format(x)), grad_offset, grad_mask, grad_weight.to(weight.dtype), \
+        grad_bias
 
 
 def _add_products(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
@@ -243,25 +271,25 @@ def _add_products(acc: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> None:
         acc += torch.matmul(a, b).sum(0, dtype=acc.dtype)
 
 
-def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, need, grad_offset, grad_mask):
+def _backward_first(go3, x, offset, mask, weight, s: _Shape, need, grad_offset, grad_mask):
     """The channels-first backward: (dL/dx, dL/dweight) in the compute dtype (empty where not needed), the
     offsets' and mask's gradients written into ``grad_offset`` / ``grad_mask`` (with ``need[1]``)."""
     need_x, need_geometry, need_weight = need
     dt = _compute_dtype(x)
-    grad_x = torch.zeros(x.shape, dtype=dt, device=x.device) if need_x else _empty4(x)
+    grad_x = torch.zeros_like(x, dtype=dt, memory_format=memory_format(x)) if need_x else _empty4(x)
     grad_weight = torch.zeros(weight.shape, dtype=dt, device=x.device) if need_weight else _empty4(weight)
     w = s.weight_groups(weight)
     gw = grad_weight.view(s.groups, s.Mg, s.group_rows) if need_weight else None
     # the columns' buffer: filled for the weight's gradient, else only its shape is read (by the convolution)
-    buf = s.buffer(x) if need_weight or plan.conv_products else None
-    grad_buf = s.buffer(x) if (need_x or need_geometry) and not plan.conv_products else None
+    buf = s.buffer(x) if need_weight or s.conv_products else None
+    grad_buf = s.buffer(x) if (need_x or need_geometry) and not s.conv_products else None
     kernel = _kernel(kernels.columns_backward_kernel, x)
     for b0, nb, p0, n in s.chunks:
         go = go3[b0:b0 + nb, :, p0:p0 + n].reshape(nb, s.groups, s.Mg, n)
         cols = _columns(x, offset, mask, s, buf, b0, nb, p0, n) if need_weight else \
             None if buf is None else buf[:nb * s.rows * n].view(nb, s.groups, s.group_rows, n)
         grad_cols = None
-        if plan.conv_products:
+        if s.conv_products:
             # one 1 x 1 convolution's backward: the columns' and the weight's gradients
             grad_cols, g, _ = torch.ops.aten.convolution_backward(
                 go.view(nb, s.Cout, n), cols.view(nb, s.rows, n), weight.view(s.Cout, s.group_rows, 1),
@@ -286,7 +314,7 @@ def _backward_first(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPla
     return grad_x, grad_weight
 
 
-def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan, need, grad_offset, grad_mask):
+def _backward_last(go3, x, offset, mask, weight, s: _Shape, need, grad_offset, grad_mask):
     """The channels-last backward: as :func:`_backward_first`; the input's gradient gathered per input pixel
     (channels last, then laid out as the input)."""
     need_x, need_geometry, need_weight = need
@@ -294,7 +322,7 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
     xl = x.permute(0, 2, 3, 1).contiguous()
     w = s.weight_groups(weight)
     grad_xl = x.new_zeros(s.B, s.H, s.W, s.C, dtype=dt) if need_x else None
-    entries = _input_grad_entries(offset, mask, s) if need_x else None
+    entries = _input_grad_entries(offset, mask, s) if need_x and not s.tap_atomics else None
     gw = torch.zeros(s.groups, s.Mg, s.group_rows, dtype=dt, device=x.device) if need_weight else None
     buf = s.buffer(x) if need_weight else None
     grad_buf = s.buffer(x) if need_x or need_geometry else None
@@ -313,6 +341,12 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
             else:
                 _group_columns(grad_cols, s, gr).copy_(torch.matmul(go_g.transpose(1, 2), w[gr]))
         taps = s.taps(b0, p0, n)
+        if s.tap_atomics:
+            _warp.launch(_kernel(tap_grad_kernels.tap_grads_kernel, x), nb * n * s.G * s.K,
+                         [xl, offset, mask, grad_cols, taps, s.Cg, int(need_x), int(need_geometry), 0,
+                          grad_xl if need_x else _empty4(grad_offset), grad_offset, grad_mask], like=x,
+                         block_dim=tap_grad_kernels.LAUNCH_BLOCK_DIM)
+            continue
         if need_geometry:
             _warp.launch(_kernel(geometry_kernels.geometry_grad_kernel, x), nb * n * s.G * s.K,
                          [xl, offset, mask, grad_cols, taps, s.Cg, 0, grad_offset, grad_mask], like=x,
@@ -322,7 +356,7 @@ def _backward_last(go3, x, offset, mask, weight, s: _Shape, plan: DeformConvPlan
             _warp.launch(_kernel(channels_last_kernels.gathered_input_grad_kernel, x), nb * s.H * s.W * s.G * s.slices,
                          [grad_cols, *entries, taps, s.Cg, 0, grad_xl], like=x, split="first")
     # laid out as the input and in its dtype in one pass
-    grad_x = grad_xl.permute(0, 3, 1, 2).to(x.dtype, memory_format=torch.contiguous_format) if need_x else _empty4(x)
+    grad_x = grad_xl.permute(0, 3, 1, 2).to(x.dtype, memory_format=memory_format(x)) if need_x else _empty4(x)
     return grad_x, s.weight_of_groups(gw) if need_weight else _empty4(weight)
 
 

@@ -20,6 +20,33 @@ from .kernels import Taps, corner_support, geometry_terms, tap_bilinear
 LAUNCH_BLOCK_DIM = 32  # lanes of a tap's block on the GPU
 
 
+@wp.func
+def block_tap(t: Taps, tap: int):
+    """The tap of a tiled launch's block ``tap`` (kernel positions fastest, then offset groups, output pixels and
+    images): (image in the chunk, offset group, kernel position, pixel in the chunk)."""
+    K = t.kh * t.kw
+    k = tap % K
+    rest = tap / K
+    g = rest % t.offset_groups
+    rest = rest / t.offset_groups
+    return rest / t.n, g, k, rest % t.n
+
+
+@wp.func
+def store_geometry_grad(t: Taps, lane: int, b: int, g: int, k: int, oh: int, ow: int, m: Any, gy: Any, gx: Any,
+                        gm: Any, grad_offset: wp.array4d(dtype=Any), grad_mask: wp.array4d(dtype=Any),
+                        has_mask: int):
+    """Sums the block's lanes' shares (gy, gx, gm) of a tap's dL/dy / m, dL/dx / m and dL/dmask with a tile
+    reduction (every lane of the block must call it); lane 0 stores dL/doffset and, with ``has_mask``, dL/dmask."""
+    total = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gy, gx, gm), preserve_type=True)), 0)
+    if lane == 0:
+        c = 2 * (g * (t.kh * t.kw) + k)
+        grad_offset[b, c, oh, ow] = total[0] * m
+        grad_offset[b, c + 1, oh, ow] = total[1] * m
+        if has_mask != 0:
+            grad_mask[b, g * (t.kh * t.kw) + k, oh, ow] = total[2]
+
+
 @wp.kernel(enable_backward=False)
 def geometry_grad_kernel(
     xl: wp.array4d(dtype=Any),
@@ -37,14 +64,7 @@ def geometry_grad_kernel(
     kernel position), kernel positions fastest; block i is ``wp.tid()``'s block + ``first``."""
     block, lane = wp.tid()
     lanes = wp.block_dim()
-    K = t.kh * t.kw
-    tap = block + first
-    k = tap % K
-    rest = tap / K
-    g = rest % t.offset_groups
-    rest = rest / t.offset_groups
-    q = rest % t.n
-    bi = rest / t.n
+    bi, g, k, q = block_tap(t, block + first)
     b = t.b0 + bi
     H = xl.shape[1]
     W = xl.shape[2]
@@ -62,13 +82,7 @@ def geometry_grad_kernel(
         gm += dm
         gy += dy
         gx += dx
-    total = wp.tile_extract(wp.tile_sum(wp.tile(wp.vector(gy, gx, gm), preserve_type=True)), 0)
-    if lane == 0:
-        c = 2 * (g * K + k)
-        grad_offset[b, c, oh, ow] = total[0] * m
-        grad_offset[b, c + 1, oh, ow] = total[1] * m
-        if mask.shape[0] > 0:
-            grad_mask[b, g * K + k, oh, ow] = total[2]
+    store_geometry_grad(t, lane, b, g, k, oh, ow, m, gy, gx, gm, grad_offset, grad_mask, mask.shape[0])
 
 
 def _register_overloads() -> None:

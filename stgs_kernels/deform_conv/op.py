@@ -107,8 +107,9 @@ def deform_conv2d(input: torch.Tensor, offset: torch.Tensor, weight: torch.Tenso
         plan: a :class:`~stgs_kernels.deform_conv.DeformConvPlan` to run the call with; default:
             :func:`~stgs_kernels.deform_conv.plan_deform_conv`'s for the device.
 
-    Returns ``[B, C_out, H_out, W_out]`` in ``input``'s dtype, differentiable with respect to input, offset,
-    mask, weight and bias. Sums run in float32 (float64 for float64 input); float16 / bfloat16 input, weight and
+    Returns ``[B, C_out, H_out, W_out]`` in ``input``'s dtype and memory format (channels last for a channels-last
+    input, which is read in place; its gradient comes back laid out so too), differentiable with respect to input,
+    offset, mask, weight and bias. Sums run in float32 (float64 for float64 input); float16 / bfloat16 input, weight and
     bias are read and written as they are, while offsets and mask, which place the taps, are used in float32
     (their gradients come back in their own dtype). Under ``torch.autocast`` input, weight and bias are cast to
     the autocast dtype. Locations are not clamped: a tap outside the image reads zero, a non-finite offset reads
@@ -127,7 +128,7 @@ def deform_conv2d(input: torch.Tensor, offset: torch.Tensor, weight: torch.Tenso
     elif not isinstance(plan, DeformConvPlan):
         raise TypeError(f"plan must be a DeformConvPlan, got {type(plan).__name__}")
     dt = torch.float64 if input.dtype == torch.float64 else torch.float32
-    x = input.contiguous()
+    x = input.contiguous(memory_format=ops.memory_format(input))  # a channels-last input read as it is
     offset = offset.to(dt).contiguous()
     mask_t = x.new_empty(0, 0, 0, 0, dtype=dt) if mask is None else mask.to(dt).contiguous()
     bias_t = weight.new_empty(0) if bias is None else bias.contiguous()

@@ -33,27 +33,43 @@ class DeformConvPlan:
             thread per tap, the CPU's: each range of threads is one core's); fewer give the GPU threads enough to
             fill it (a chunk has ``k^2 x pixels`` taps), the backward then adding each thread's share of the
             offsets' and mask's gradients atomically.
-        channels_last: the input read channels last (a copy), the columns ``[images, pixels, C k^2]`` with
-            channels fastest, so that a warp's threads read and write neighbouring channels of one tap; the
-            offsets' and mask's gradients summed over a tap's channels by a warp reduction, and the input's
-            gradient gathered per input pixel from the taps' corners sorted by the pixel they read: no float
-            atomics, so the same sums every run (CUDA's plan under ``torch.use_deterministic_algorithms``; about
-            as fast as the channels-first layout, with the input's copies and the sorted corners in memory
-            besides). ``tap_channels`` then sets a tap's lanes (``ceil(group channels / tap_channels)`` threads,
-            lane l taking channels l, l + lanes, ...), and the products are torch's matmul whatever
-            ``conv_products`` says. Else the columns are ``[images, C k^2, pixels]`` as the input is laid out, and
-            each tap adds into the input's gradient (plain adds in a fixed order on the CPU, float atomics on the
-            GPU). Calls of 2^29 taps or more take the channels-first layout.
+        channels_last: the input read channels last (a copy, unless it is laid out so), the columns ``[images,
+            pixels, C k^2]`` with channels fastest, so that a warp's threads read and write neighbouring channels
+            of one tap; the input's gradient either added by each tap with its offsets' and mask's gradients summed
+            by a block reduction (``input_grad_atomics``, CUDA's default) or gathered per input pixel from the taps'
+            corners sorted by the pixel they read, the offsets' and mask's gradients by a warp reduction: no float
+            atomics, so the same sums every run (CUDA's plan under ``torch.use_deterministic_algorithms``; about as
+            fast as the channels-first layout, with the sorted corners in memory besides). ``tap_channels`` then
+            sets a tap's lanes (``ceil(group channels / tap_channels)`` threads, lane l taking channels l, l +
+            lanes, ... or the runs of 4 channels l, l + lanes, ... with ``column_runs``), and the products are
+            torch's matmul whatever ``conv_products`` says. Else the columns are ``[images, C k^2, pixels]`` as the
+            input is laid out, and each tap adds into the input's gradient (plain adds in a fixed order on the CPU,
+            float atomics on the GPU). Calls of 2^29 taps or more take the channels-first layout.
+        input_grad_atomics: channels last: each tap adds its share of the input's gradient into the four pixels it
+            reads, 4 channels a float atomic (``tap_grad_kernels.py``: one 16-byte vector atomic on sm_90), in one
+            pass with the offsets' and mask's gradients, instead of the input's gradient gathered per pixel from the
+            sorted corners; the sums' order then varies between runs, so never under
+            ``torch.use_deterministic_algorithms``. Taken where C / groups and C / offset_groups are multiples of
+            4 (else gathered).
+        column_runs: channels last: a thread writes the columns of runs of 4 neighbouring channels of its tap (where
+            C / groups and C / offset_groups are multiples of 4) rather than of single channels.
+        tf32_convolution: float32 products on CUDA as ``conv_products`` wherever ``torch.backends.cudnn.allow_tf32``
+            is on at the call (torch's default): on TF32 tensor cores, as torch's own float32 convolutions run,
+            for a deformable convolution among them (``plan_deform_conv(..., as_convolution=True)``, the DCN
+            layers of ``stgs.model.encoder``); elsewhere the products as ``conv_products`` says.
     """
 
     chunk_bytes: int
     conv_products: bool
     tap_channels: int
     channels_last: bool
+    tf32_convolution: bool = False
+    input_grad_atomics: bool = False
+    column_runs: bool = False
 
     def __post_init__(self):
         check_whole(self, "chunk_bytes", 1, 2 ** 40)
-        check_flags(self, "conv_products", "channels_last")
+        check_flags(self, "conv_products", "channels_last", "tf32_convolution", "input_grad_atomics", "column_runs")
         check_whole(self, "tap_channels", 0, 2 ** 20)
 
     def args(self) -> tuple:
@@ -66,18 +82,26 @@ class DeformConvPlan:
         return _PLANS.from_args(args)
 
 
-def plan_deform_conv(device_type: str) -> DeformConvPlan:
+def plan_deform_conv(device_type: str, as_convolution: bool = False) -> DeformConvPlan:
     """The plan of a deformable convolution on a device of type ``device_type``, made once per key (the device
-    type, and whether ``torch.use_deterministic_algorithms`` is on: then CUDA takes the channels-last layout,
-    whose gradients have no float atomics), with the fields of any :func:`override_deform_conv_plan` around the
-    call."""
-    return _PLANS.get(device_type, torch.are_deterministic_algorithms_enabled())
+    type, ``as_convolution``, and whether ``torch.use_deterministic_algorithms`` is on), with the fields of any
+    :func:`override_deform_conv_plan` around the call.
+
+    On CUDA the channels-last layout, its input's gradient by 4-channel atomics (under deterministic algorithms
+    gathered per pixel instead: no float atomics). ``as_convolution`` (a DCN layer among torch's convolutions, as
+    the encoder's): the channels-first layout instead, its float32 products at the precision torch gives its
+    convolutions (``DeformConvPlan.tf32_convolution``: TF32 on CUDA by default) rather than torchvision's op's
+    (its matmul's: float32), and no copies of a backbone's contiguous activations. The CPU: channels first,
+    products by oneDNN's convolutions."""
+    return _PLANS.get(device_type, bool(as_convolution), torch.are_deterministic_algorithms_enabled())
 
 
-def _make_plan(device_type: str, deterministic: bool) -> DeformConvPlan:
+def _make_plan(device_type: str, as_convolution: bool, deterministic: bool) -> DeformConvPlan:
     cpu = device_type == "cpu"
     return DeformConvPlan(chunk_bytes=CHUNK_BYTES, conv_products=cpu, tap_channels=0 if cpu else TAP_CHANNELS,
-                          channels_last=deterministic and not cpu)
+                          channels_last=not cpu and (deterministic or not as_convolution),
+                          tf32_convolution=as_convolution and not cpu,
+                          input_grad_atomics=not deterministic and not cpu, column_runs=True)
 
 
 _PLANS = Plans(DeformConvPlan, _make_plan)
