@@ -53,6 +53,22 @@ def with_graphed_ops(fn, max_instances: int = 2):
     return call
 
 
+def plan_fields(cls, items) -> dict:
+    """Fields of the plan dataclass ``cls`` from ``FIELD=INT`` strings (bool fields as 0 / 1), for a plan override;
+    ``ValueError`` naming the fields where one is unknown or not an integer."""
+    import dataclasses
+
+    types = {f.name: f.type for f in dataclasses.fields(cls)}
+    fields = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in types or not value.lstrip("-").isdigit():
+            raise ValueError(f"{cls.__name__} fields are given as FIELD=INT with FIELD one of {sorted(types)}, "
+                             f"got {item!r}")
+        fields[key] = bool(int(value)) if types[key] in ("bool", bool) else int(value)
+    return fields
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)

@@ -17,7 +17,6 @@ them where its build has a kernel, else the row records why not).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import time
 
 import torch
@@ -25,11 +24,10 @@ import torch
 from stgs_kernels import deform_conv2d
 from stgs_kernels.deform_conv import DeformConvPlan, override_deform_conv_plan
 
-from common import device_name, measure, print_table, with_graphed_ops, write_json
+from common import device_name, host_and_kernel_ms, measure, plan_fields, print_table, with_graphed_ops, write_json
 
 ROWS = {"stage3": (6, 256, 54, 100), "stage4": (6, 512, 27, 50)}
 SMALL = {"stage3": (2, 16, 12, 20), "stage4": (2, 32, 6, 10)}
-FIELD_TYPES = {f.name: f.type for f in dataclasses.fields(DeformConvPlan)}
 DTYPES = {"fp32": torch.float32, "tf32": torch.float32, "bf16": torch.bfloat16, "fp16": torch.float16}
 
 
@@ -83,8 +81,8 @@ def main():
     p.add_argument("--rows", default="stage3,stage4")
     p.add_argument("--precisions", default=None, help="comma list of fp32,tf32,bf16,fp16 (default: all on CUDA, "
                                                       "fp32 on the CPU)")
-    p.add_argument("--variants", default="", help="comma list of DeformConvPlan fields FIELD=INT, each timed as a "
-                                                  "row besides the default plan")
+    p.add_argument("--variants", default="", help="comma list of DeformConvPlan fields FIELD=INT (several joined by "
+                                                  "+), each timed as a row besides the default plan")
     p.add_argument("--graphed-ops", action="store_true",
                    help="also time our op replayed as CUDA graphs (stgs_kernels.cuda_graphs), a row of its own")
     p.add_argument("--repeats", type=int, default=None, help="timed runs (default 20 on CUDA, 2 on the CPU)")
@@ -92,8 +90,14 @@ def main():
     p.add_argument("--no-torchvision", action="store_true")
     p.add_argument("--profile", action="store_true",
                    help="then print the kernels of one forward+backward of ours per row and precision (torch.profiler)")
+    p.add_argument("--host-times", action="store_true",
+                   help="also the host's time to issue one call and the GPU's kernel time for it, per row")
     p.add_argument("--json", default=None)
     args = p.parse_args()
+    try:
+        variants = [(v, plan_fields(DeformConvPlan, v.split("+"))) for v in filter(None, args.variants.split(","))]
+    except ValueError as e:
+        p.error(f"--variants: {e}")
     device = torch.device(args.device)
     cuda = device.type == "cuda"
     repeats = args.repeats or (20 if cuda else 2)
@@ -117,10 +121,7 @@ def main():
                 _set_tf32(precision == "tf32")
                 inputs = make_inputs(B, C, H, W, device, DTYPES[precision])
                 impls = [("stgs", deform_conv2d, {})]
-                for v in filter(None, args.variants.split(",")):
-                    field, _, value = v.partition("=")
-                    flag = FIELD_TYPES.get(field) in ("bool", bool)
-                    impls.append((f"stgs {v}", deform_conv2d, {field: bool(int(value)) if flag else int(value)}))
+                impls += [(f"stgs {v}", deform_conv2d, fields) for v, fields in variants]
                 if args.graphed_ops and cuda:
                     impls.append(("stgs graphed ops", with_graphed_ops(deform_conv2d), {}))
                 if tv is not None:
@@ -135,11 +136,22 @@ def main():
                         results["rows"].append({"row": row, "impl": name, "precision": precision,
                                                 "error": str(e).splitlines()[0]})
                         continue
+                    if args.host_times:
+                        with override_deform_conv_plan(**fields):
+                            fwd, fwd_bwd = _calls(op, *inputs)
+                            r["host"] = {"forward": host_and_kernel_ms(fwd, device),
+                                         "forward_backward": host_and_kernel_ms(fwd_bwd, device)}
+                        print(f"{label}: host / kernels ms, " + ", ".join(
+                            f"{kind} " + " / ".join("-" if v is None else f"{v:.2f}" for v in times.values())
+                            for kind, times in r["host"].items()))
                     table.append((label, r))
                     results["rows"].append({"row": row, "shape": [B, C, H, W], "impl": name, "precision": precision,
                                             **r})
                 if args.profile:
-                    _profile(*_calls(deform_conv2d, *inputs), f"{row} {precision}")
+                    for name, op, fields in impls:
+                        if name.startswith("stgs") and "graphed" not in name:
+                            with override_deform_conv_plan(**fields):
+                                _profile(*_calls(op, *inputs), f"{row} {precision} {name}")
                 del inputs
             print(f"\n{row}: input {[B, C, H, W]}")
             print_table(table, width=34)

@@ -34,6 +34,7 @@ from common import (
     device_name,
     measure,
     peak_extra_mb,
+    plan_fields,
     print_table,
     timed,
     with_graphed_ops,
@@ -57,15 +58,32 @@ def main():
     p.add_argument("--streaming-only", action="store_true",
                    help="time only the streaming frame (no clip, no training step: e.g. nuScenes size on a CPU)")
     p.add_argument("--profile", action="store_true",
-                   help="then profile two training steps and print where the time goes (torch.profiler)")
+                   help="then profile two streaming frames and two training steps (the last rows' precision and DCN) "
+                        "and print where the time goes (torch.profiler)")
     p.add_argument("--graphed-ops", type=int, default=0, metavar="N",
                    help="also time every row with this library's ops replayed as CUDA graphs "
                         "(stgs_kernels.cuda_graphs(max_instances=N): N calls of one shape in flight per step)")
+    p.add_argument("--channels-last", default="default", choices=["default", "on", "off"],
+                   help="the ResNet encoder's activations channels last (on), contiguous (off), or as ResNetFPN "
+                        "chooses by default (channels last on the CPU)")
+    p.add_argument("--dcn-plan", action="append", default=[], metavar="FIELD=INT",
+                   help="a DeformConvPlan field for every deformable convolution of the run, e.g. conv_products=1 "
+                        "(stgs_kernels.deform_conv.override_deform_conv_plan; repeatable)")
     backward_thread_argument(p, "the training step's backward")
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    with backward_thread(args):
+    with backward_thread(args), _dcn_plan(p, args.dcn_plan):
         run(p, args)
+
+
+def _dcn_plan(p, items):
+    """The ``--dcn-plan`` fields as an override of every deformable convolution plan made on this thread."""
+    from stgs_kernels.deform_conv import DeformConvPlan, override_deform_conv_plan
+
+    try:
+        return override_deform_conv_plan(**plan_fields(DeformConvPlan, items))
+    except ValueError as e:
+        p.error(f"--dcn-plan: {e}")
 
 
 def run(p, args):
@@ -83,6 +101,10 @@ def run(p, args):
         setattr(cfg, key, tuple(value) if isinstance(value, list) else value)
     torch.manual_seed(0)
     model = STGS(cfg).to(device)
+    if args.channels_last != "default":
+        if not hasattr(model.encoder, "channels_last"):
+            p.error(f"--channels-last: the {cfg.encoder} encoder has no layout option")
+        model.encoder.channels_last = args.channels_last == "on"
     T, N, (H, W) = cfg.num_frames, cfg.num_cams, cfg.image_size
     poses = torch.eye(4).repeat(1, T, 1, 1)
     poses[0, :, 0, 3] = torch.arange(T, dtype=torch.float32) * 4.0
@@ -152,7 +174,8 @@ def run(p, args):
     first = next(iter(amp_rows.values()))
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "preset": args.preset, "amp": {"off": False, "on": True, "both": "both"}[args.amp],
-               "backward_on_caller": args.backward_on_caller, "config": cfg.to_dict(), **first[impls[0]],
+               "backward_on_caller": args.backward_on_caller, "channels_last": args.channels_last,
+               "dcn_plan": args.dcn_plan, "config": cfg.to_dict(), **first[impls[0]],
                "dcn": impls[0] if dcn_layers else None, "dcn_rows": first if dcn_layers else {}}
     if args.amp == "both":
         results["amp_rows"] = amp_rows
@@ -165,12 +188,17 @@ def run(p, args):
     print_table(table, width=40)
     write_json(args.json, results)
     if args.profile:
-        profile_steps(train_step, device)
+        stream.reset()
+        for _ in range(T):
+            stream_step()  # the cache full, as timed
+        profile_steps(stream_step, device, what="streaming frames")
+        if not args.streaming_only:
+            profile_steps(train_step, device)
 
 
-def profile_steps(step, device, steps: int = 2) -> None:
-    """Print the ops and kernels of ``steps`` training steps, sorted by GPU time (CPU time on the CPU), and
-    the total GPU kernel time per step against the wall time."""
+def profile_steps(step, device, steps: int = 2, what: str = "training steps") -> None:
+    """Print the ops and kernels of ``steps`` calls of ``step`` (training steps, or ``what``), sorted by GPU time
+    (CPU time on the CPU), and the total GPU kernel time per call against the wall time."""
     from torch.profiler import ProfilerActivity, profile
 
     from common import kernel_ms, sync
@@ -186,9 +214,9 @@ def profile_steps(step, device, steps: int = 2) -> None:
         sync(device)
     wall = (time.perf_counter() - t0) / steps * 1e3
     events = prof.key_averages()
-    line = f"\n== profile of {steps} training steps: wall {wall:.1f} ms per step (profiler on)"
+    line = f"\n== profile of {steps} {what}: wall {wall:.1f} ms per call (profiler on)"
     if cuda:
-        line += f", GPU kernels {kernel_ms(prof, steps):.1f} ms per step"
+        line += f", GPU kernels {kernel_ms(prof, steps):.1f} ms per call"
     print(line)
     print(events.table(sort_by="self_device_time_total" if cuda else "self_cpu_time_total", row_limit=40,
                        max_name_column_width=70))
