@@ -194,18 +194,20 @@ def test_channels_last_backbone_computes_the_same(device, monkeypatch, dcn):
         ResNetFPN("resnet18", 16, 4, channels_last="yes")
 
 
+@pytest.mark.parametrize("norm_eval", [True, False])
 @pytest.mark.parametrize("dcn", [False, True])
 @pytest.mark.parametrize("depth", ["resnet18", "resnet50"])
-def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, depth, dcn):
+def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, depth, dcn, norm_eval):
     """Batch norms in eval mode are folded into the convolutions before them on every call: in float64 the same
-    levels and gradients as the layers run one after the other (to rounding), whichever mode the rest is in, and a
-    statistic written through ``.data`` is seen on the next call."""
+    levels and gradients as the layers run one after the other (to rounding), whichever mode the rest is in
+    (``norm_eval=False``: the norms' own parameters get gradients in eval mode, batch statistics in training), and
+    a statistic written through ``.data`` is seen on the next call."""
     from stgs.model import encoder
 
     if dcn and depth == "resnet18":
         pytest.skip("DCN is wired into bottleneck ResNets only")
     torch.manual_seed(1)
-    enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=True).double().to(device)
+    enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=norm_eval).double().to(device)
     for m in enc.modules():
         if isinstance(m, torch.nn.BatchNorm2d):  # statistics and affine maps that are not the identity
             m.running_mean.normal_(0, 0.3)
@@ -214,6 +216,7 @@ def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, 
             m.bias.data.normal_(0, 0.2)
         if isinstance(m, encoder.ModulatedDeformConv2d):
             m.conv_offset.weight.data.normal_(0, 0.05)
+    enc.backbone.layer1[0].bn2.eps = 1e-2  # norms computed apart from the others (another eps)
     images = torch.rand(2, 3, 64, 96, dtype=torch.float64, device=device)
 
     def levels_and_grads():
@@ -227,15 +230,16 @@ def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, 
         enc.train(mode)
         got = levels_and_grads()
         with monkeypatch.context() as mp:
-            mp.setattr(encoder, "_conv_bn", lambda conv, bn, x: bn(conv(x)))
+            mp.setattr(encoder, "_conv_bn", lambda conv, bn, x, folds=None: bn(conv(x)))
             want = levels_and_grads()
         for a, b in zip([*got[0], *got[1]], [*want[0], *want[1]]):
             assert_close(a, b, rtol=1e-10, atol=1e-12 * float(b.abs().max()), what=f"train={mode}")
+    enc.eval()
     before = enc(images)[0]
     enc.backbone.bn1.running_var.data.mul_(4.0)  # (no version counter moves)
     after = enc(images)[0]
     with monkeypatch.context() as mp:
-        mp.setattr(encoder, "_conv_bn", lambda conv, bn, x: bn(conv(x)))
+        mp.setattr(encoder, "_conv_bn", lambda conv, bn, x, folds=None: bn(conv(x)))
         assert_close(after, enc(images)[0], rtol=1e-10, atol=1e-12, what="after a .data write")
     assert not torch.allclose(before, after)
 

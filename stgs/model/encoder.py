@@ -41,37 +41,67 @@ class TinyImageEncoder(nn.Module):
 # ResNet + FPN (plain torch; parameter names follow torchvision / mmdet so checkpoints load by name)
 
 
-def _shortcut(downsample: Optional[nn.Module], x: torch.Tensor) -> torch.Tensor:
+def _shortcut(downsample: Optional[nn.Module], x: torch.Tensor, folds: Optional[dict] = None) -> torch.Tensor:
     """A block's identity path: ``x``, or its downsampling (a convolution and a batch norm, folded as
     :func:`_conv_bn` folds them)."""
     if downsample is None:
         return x
     if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
-        return _conv_bn(downsample[0], downsample[1], x)
+        return _conv_bn(downsample[0], downsample[1], x, folds)
     return downsample(x)
 
 
-def _conv_bn(conv: nn.Module, bn: nn.Module, x: torch.Tensor) -> torch.Tensor:
+def _foldable(conv: nn.Module, bn: nn.Module) -> bool:
+    """Whether ``bn(conv(x))`` is folded into one convolution: a batch norm in eval mode with running statistics
+    after a zero-padded ``nn.Conv2d`` or a :class:`ModulatedDeformConv2d` (anything else runs as it is)."""
+    plain = isinstance(conv, nn.Conv2d) and conv.padding_mode == "zeros"
+    return (not bn.training and isinstance(bn, (nn.BatchNorm2d, nn.SyncBatchNorm)) and bn.running_mean is not None
+            and bn.running_var is not None and (plain or isinstance(conv, ModulatedDeformConv2d)))
+
+
+def _norm_affines(norms: list) -> dict:
+    """``{bn: (scale, shift)}``: the per-channel affine map ``bn`` applies in eval mode, for every batch norm of
+    ``norms`` at once. Norms alike (dtype, device, eps, which affine parameters) are computed together on their
+    concatenated statistics and split after, a dozen ops for a whole backbone instead of several per layer (on
+    the GPU each op is a launch and a dispatch of its own); the values are those of one norm at a time."""
+    groups: dict = {}
+    for bn in norms:
+        key = (bn.running_var.dtype, bn.running_var.device, float(bn.eps), bn.weight is not None, bn.bias is not None)
+        groups.setdefault(key, []).append(bn)
+    out = {}
+    for (_, _, eps, has_weight, has_bias), bns in groups.items():
+        sizes = [bn.running_var.numel() for bn in bns]
+        scale = torch.rsqrt(torch.cat([bn.running_var for bn in bns]) + eps)
+        if has_weight:
+            scale = scale * torch.cat([bn.weight for bn in bns])
+        shift = -torch.cat([bn.running_mean for bn in bns]) * scale
+        if has_bias:
+            shift = shift + torch.cat([bn.bias for bn in bns])
+        out.update(zip(bns, zip(scale.split(sizes), shift.split(sizes))))
+    return out
+
+
+def _conv_bn(conv: nn.Module, bn: nn.Module, x: torch.Tensor, folds: Optional[dict] = None) -> torch.Tensor:
     """``bn(conv(x))``. A batch norm in eval mode (frozen, as ``norm_eval`` keeps the backbone's) is an affine map
     per channel, so it is folded into the convolution's weight and bias on every call: the same function, one
-    pass over the activations fewer (nothing is kept between calls, so weight updates are always seen). The two
-    modules' own ``__call__`` (and so their hooks) is skipped then."""
-    plain = isinstance(conv, nn.Conv2d) and conv.padding_mode == "zeros"
-    if (bn.training or not isinstance(bn, (nn.BatchNorm2d, nn.SyncBatchNorm)) or bn.running_mean is None
-            or bn.running_var is None or not (plain or isinstance(conv, ModulatedDeformConv2d))):
+    pass over the activations fewer (nothing is kept between calls, so weight updates are always seen). ``folds``:
+    the backbone's maps computed at once by :func:`_norm_affines` for this call (``bn``'s is computed here when it
+    is not among them). The two modules' own ``__call__`` (and so their hooks) is skipped then."""
+    if not _foldable(conv, bn):
         return bn(conv(x))  # batch statistics, or layers swapped for others: as they are
-    scale = torch.rsqrt(bn.running_var + bn.eps)
-    if bn.weight is not None:
-        scale = scale * bn.weight
-    shift = -bn.running_mean * scale
-    if bn.bias is not None:
-        shift = shift + bn.bias
+    scale, shift = folds[bn] if folds is not None and bn in folds else _norm_affines([bn])[bn]
     if conv.bias is not None:
         shift = shift + conv.bias * scale
     weight = conv.weight * scale.reshape(-1, 1, 1, 1)
     if isinstance(conv, ModulatedDeformConv2d):
         return conv(x, weight=weight, bias=shift)
     return nn.functional.conv2d(x, weight, shift, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+
+def _downsample_pair(downsample: Optional[nn.Module]):
+    """The (convolution, batch norm) pair of a block's downsampling, as :func:`_shortcut` folds it (none else)."""
+    if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
+        yield downsample[0], downsample[1]
 
 
 class _Bottleneck(nn.Module):
@@ -91,11 +121,16 @@ class _Bottleneck(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.downsample = downsample
 
-    def forward(self, x):
-        idt = _shortcut(self.downsample, x)
-        x = self.relu(_conv_bn(self.conv1, self.bn1, x))
-        x = self.relu(_conv_bn(self.conv2, self.bn2, x))
-        return self.relu(_conv_bn(self.conv3, self.bn3, x) + idt)
+    def forward(self, x, folds: Optional[dict] = None):
+        idt = _shortcut(self.downsample, x, folds)
+        x = self.relu(_conv_bn(self.conv1, self.bn1, x, folds))
+        x = self.relu(_conv_bn(self.conv2, self.bn2, x, folds))
+        return self.relu(_conv_bn(self.conv3, self.bn3, x, folds) + idt)
+
+    def norm_pairs(self):
+        """The (convolution, batch norm) pairs :meth:`forward` passes to :func:`_conv_bn`."""
+        yield from ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3))
+        yield from _downsample_pair(self.downsample)
 
 
 class _Basic(nn.Module):
@@ -112,10 +147,32 @@ class _Basic(nn.Module):
         self.relu = nn.ReLU(inplace=True)
         self.downsample = downsample
 
-    def forward(self, x):
-        idt = _shortcut(self.downsample, x)
-        x = self.relu(_conv_bn(self.conv1, self.bn1, x))
-        return self.relu(_conv_bn(self.conv2, self.bn2, x) + idt)
+    def forward(self, x, folds: Optional[dict] = None):
+        idt = _shortcut(self.downsample, x, folds)
+        x = self.relu(_conv_bn(self.conv1, self.bn1, x, folds))
+        return self.relu(_conv_bn(self.conv2, self.bn2, x, folds) + idt)
+
+    def norm_pairs(self):
+        """The (convolution, batch norm) pairs :meth:`forward` passes to :func:`_conv_bn`."""
+        yield from ((self.conv1, self.bn1), (self.conv2, self.bn2))
+        yield from _downsample_pair(self.downsample)
+
+
+_BLOCKS = (_Bottleneck, _Basic)
+
+
+class _Stage(nn.Sequential):
+    """A ResNet stage: its blocks in order, each given the call's folded batch norms (:func:`_norm_affines`);
+    a module put in a block's place is called as it is."""
+
+    def forward(self, x, folds: Optional[dict] = None):
+        for blk in self:
+            x = blk(x, folds) if isinstance(blk, _BLOCKS) else blk(x)
+        return x
+
+    def norm_pairs(self):
+        """The (convolution, batch norm) pairs of its blocks."""
+        return [pair for blk in self if isinstance(blk, _BLOCKS) for pair in blk.norm_pairs()]
 
 
 class ModulatedDeformConv2d(nn.Module):
@@ -245,7 +302,7 @@ class ResNetFPN(nn.Module):
             stage = [block(inplanes, planes, stride, down, use_dcn, style)]
             inplanes = planes * block.expansion
             stage += [block(inplanes, planes, 1, None, use_dcn, style) for _ in range(1, n)]
-            setattr(b, f"layer{i + 1}", nn.Sequential(*stage))
+            setattr(b, f"layer{i + 1}", _Stage(*stage))
             channels.append(inplanes)
         self.num_levels, self.start_level = num_levels, fpn_start_level
         self.frozen_stages, self.norm_eval = frozen_stages, norm_eval
@@ -288,10 +345,15 @@ class ResNetFPN(nn.Module):
         channels_last = getattr(self, "channels_last", None)  # (a module pickled before it had the option)
         if channels_last if channels_last is not None else images.device.type == "cpu":
             x = x.contiguous(memory_format=torch.channels_last)
-        x = b.maxpool(b.relu(_conv_bn(b.conv1, b.bn1, x)))
+        stages = [getattr(b, f"layer{i + 1}") for i in range(min(4, self.start_level + self.num_levels))]
+        # the eval-mode batch norms' affine maps for this call, all at once (then folded layer by layer)
+        pairs = [(b.conv1, b.bn1), *(pair for stage in stages if isinstance(stage, _Stage)
+                                     for pair in stage.norm_pairs())]
+        folds = _norm_affines([bn for conv, bn in pairs if _foldable(conv, bn)])
+        x = b.maxpool(b.relu(_conv_bn(b.conv1, b.bn1, x, folds)))
         feats = []
-        for i in range(min(4, self.start_level + self.num_levels)):
-            x = getattr(b, f"layer{i + 1}")(x)
+        for stage in stages:
+            x = stage(x, folds) if isinstance(stage, _Stage) else stage(x)
             feats.append(x)
         feats = feats[self.start_level:]
         lat = [conv(f) for conv, f in zip(self.neck.lateral_convs, feats)]
