@@ -16,6 +16,8 @@ from torch import nn
 from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.sampling import flatten_levels
 
+from .gatf import align_points
+
 
 class FlatFeatures(NamedTuple):
     """One frame's feature pyramid flattened once (``[B, N, sum H_l W_l, D]`` + level shapes), so that every
@@ -32,6 +34,43 @@ class FlatFeatures(NamedTuple):
     def of(levels: Sequence[torch.Tensor]) -> "FlatFeatures":
         flat, shapes = flatten_levels(list(levels))
         return FlatFeatures(flat, shapes)
+
+
+class Frames(NamedTuple):
+    """A clip's T frames for the temporal fusion, stacked frame-major so that one attention call reads them all:
+    ``features`` (:class:`FlatFeatures` of ``[T * B, N, S, D]``, frame t of batch item b at row ``t * B + b``),
+    ``lidar2img [T * B, N, 4, 4]`` in the same order and ``transforms [T - 1, B, 4, 4]`` from the current frame's
+    LiDAR frame into each history frame's; frames oldest first, the current frame last."""
+
+    features: FlatFeatures
+    lidar2img: torch.Tensor
+    transforms: torch.Tensor
+
+    @property
+    def num_frames(self) -> int:
+        return self.transforms.shape[0] + 1
+
+    @staticmethod
+    def of(levels: Sequence[torch.Tensor], lidar2img: torch.Tensor, transforms: torch.Tensor) -> "Frames":
+        """From the model's levels (``[B, T, N, D, h, w]`` each), ``lidar2img [B, T, N, 4, 4]`` and the
+        current-to-frame ``transforms [B, T, 4, 4]``: the levels flattened into one tensor (one copy, as one
+        frame's :meth:`FlatFeatures.of`)."""
+        flat = torch.cat([f.transpose(0, 1).flatten(4).transpose(-1, -2) for f in levels], dim=3)  # [T, B, N, S, D]
+        features = FlatFeatures(flat.flatten(0, 1), [tuple(f.shape[-2:]) for f in levels])
+        return Frames(features, lidar2img.transpose(0, 1).flatten(0, 1), transforms.transpose(0, 1)[:-1])
+
+    def current(self) -> FlatFeatures:
+        """The current frame's features, ``[B, N, S, D]`` (a contiguous slice, no copy)."""
+        B = self.transforms.shape[1]
+        return FlatFeatures(self.features.flat[-B:], self.features.shapes)
+
+    def points(self, points: torch.Tensor) -> torch.Tensor:
+        """The current frame's points ``[B, K, M, 3]`` moved into every frame (eq. 14), ``[T * B, K, M, 3]`` in
+        the frames' order (the current frame's as they are)."""
+        H, B = self.transforms.shape[:2]
+        moved = align_points(points.expand(H, *points.shape).reshape(H * B, *points.shape[1:]),
+                             self.transforms.reshape(H * B, 4, 4))
+        return torch.cat([moved, points], dim=0)
 
 
 def masked_group_softmax(logits: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
@@ -54,7 +93,10 @@ class GaussianCrossAttention(nn.Module):
 
     forward(queries ``[B, K, D]``, points ``[B, K, M, 3]``, features (list of ``[B, N, D, H_l, W_l]``, or
     :class:`FlatFeatures`),
-    lidar2img ``[B, N, 4, 4]``, image_size ``(H, W)``) -> ``[B, K, D]``.
+    lidar2img ``[B, N, 4, 4]``, image_size ``(H, W)``) -> ``[B, K, D]``. With ``frames=T`` the same queries read T
+    frames in one call: points ``[T * B, K, M, 3]``, features (:class:`FlatFeatures` ``[T * B, N, S, D]``) and
+    lidar2img ``[T * B, N, 4, 4]`` frame-major (:class:`Frames`' order) -> ``[T * B, K, D]``, frame t's rows what
+    a call on that frame alone gives.
     """
 
     def __init__(self, embed_dims: int = 128, num_groups: int = 4, num_levels: int = 4, num_points: int = 9,
@@ -73,9 +115,12 @@ class GaussianCrossAttention(nn.Module):
         self.drop = nn.Dropout(dropout)
 
     def forward(self, queries: torch.Tensor, points: torch.Tensor, features: Sequence[torch.Tensor],
-                lidar2img: torch.Tensor, image_size, check_cameras: bool = True) -> torch.Tensor:
+                lidar2img: torch.Tensor, image_size, check_cameras: bool = True, frames: int = 1) -> torch.Tensor:
         B, K, _ = queries.shape
         N = lidar2img.shape[1]
+        if frames < 1 or points.shape[0] != frames * B or lidar2img.shape[0] != frames * B:
+            raise ValueError(f"points and lidar2img must hold frames * B = {frames} * {B} rows, got "
+                             f"{points.shape[0]} and {lidar2img.shape[0]}")
         flat = isinstance(features, FlatFeatures)
         if (features.num_levels if flat else len(features)) != self.L:
             raise ValueError(f"expected {self.L} feature levels, got "
@@ -86,14 +131,16 @@ class GaussianCrossAttention(nn.Module):
         # the weights of fc(query + camera embedding), the fc being linear: fc(query) per query plus
         # W @ camera embedding per camera, summed with broadcasting straight into the [B, K, M, N, L, G] layout
         # (rather than the fc over all B K N (query, camera) rows and a permuted copy of its output)
-        per_query = self.weights_fc(queries).reshape(B, K, M, 1, L, G)
+        # (fc(query) once for every frame: frames share the queries)
+        per_query = self.weights_fc(queries).reshape(1, B, K, M, 1, L, G)
         if self.camera_encoder is not None:
-            cam = self.camera_encoder(lidar2img[:, :, :3].reshape(B, N, 12).to(queries.dtype))  # [B, N, D]
-            per_cam = nn.functional.linear(cam, self.weights_fc.weight).reshape(B, 1, N, M, L, G)
-            per_cam = per_cam.transpose(2, 3).contiguous()  # [B, 1, M, N, L, G], small: the sum comes out contiguous
-            logits = per_query + per_cam
+            cam = self.camera_encoder(lidar2img[:, :, :3].reshape(frames * B, N, 12).to(queries.dtype))
+            per_cam = nn.functional.linear(cam, self.weights_fc.weight).reshape(frames, B, 1, N, M, L, G)
+            # [T, B, 1, M, N, L, G], small: the sum comes out contiguous
+            per_cam = per_cam.transpose(3, 4).contiguous()
+            logits = (per_query + per_cam).reshape(frames * B, K, M, N, L, G)
         else:
-            logits = per_query.expand(B, K, M, N, L, G)
+            logits = per_query.expand(frames, B, K, M, N, L, G).flatten(0, 1)
         _, visible = project_points(points, lidar2img, image_size, check_cameras=check_cameras)
         weights = masked_group_softmax(logits, visible)
         if flat:
@@ -101,4 +148,7 @@ class GaussianCrossAttention(nn.Module):
                                        spatial_shapes=features.shapes, check_cameras=False)
         else:
             sampled = sample_multiview(list(features), points, lidar2img, image_size, weights, check_cameras=False)
-        return queries + self.drop(self.output_proj(sampled))
+        out = self.drop(self.output_proj(sampled))
+        if frames == 1:
+            return queries + out
+        return (queries + out.reshape(frames, B, K, -1)).reshape(frames * B, K, -1)

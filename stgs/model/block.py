@@ -14,8 +14,7 @@ from torch import nn
 
 from stgs_kernels import GridSpec, SubmanifoldConv3d, splat_gaussians
 
-from .attention import GaussianCrossAttention
-from .gatf import align_points
+from .attention import Frames, GaussianCrossAttention
 from .gaussians import Refinement, decode
 from .gisa import ReferencePoints
 
@@ -36,7 +35,7 @@ class FFN(nn.Module):
 
 class STGSBlock(nn.Module):
     """forward(embeddings ``[B, K, D]``, raw Gaussians ``[B, K, 11 + S]``, features (L levels of
-    ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size, history=None, gtff=None)
+    ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size, history=None (:class:`Frames`), gtff=None)
     -> (embeddings, raw, reference points). See :meth:`attend` for the temporal fusion."""
 
     def __init__(self, embed_dims: int = 128, num_semantic: int = 17, num_groups: int = 4, num_levels: int = 4,
@@ -59,20 +58,20 @@ class STGSBlock(nn.Module):
         self.norms = nn.ModuleDict({op: nn.LayerNorm(embed_dims) for op in ("cross_attention", "ffn", "self_encoding")
                                     if op in self.order})
 
-    def attend(self, embeddings, points, features, lidar2img, image_size, history=None, gtff=None,
-               check_cameras: bool = True):
-        """The cross-attention step; with ``history`` (one ``(features, lidar2img, current_to_frame)`` per history
-        frame, oldest first) and a ``gtff`` module, the same attention reads every history frame at the
-        reference points moved into it (eq. 14) and GTFF fuses the frames (GATF)."""
+    def attend(self, embeddings, points, features, lidar2img, image_size, history: Optional[Frames] = None,
+               gtff=None, check_cameras: bool = True):
+        """The cross-attention step; with ``history`` (the clip's :class:`Frames`, the current frame last) and a
+        ``gtff`` module, the same attention reads every frame at the reference points moved into it (eq. 14), all
+        frames in one call, and GTFF fuses them (GATF)."""
         norm = self.norms["cross_attention"]
-        current = norm(self.cross_attention(embeddings, points, features, lidar2img, image_size,
-                                            check_cameras=check_cameras))
-        if gtff is None or not history:
-            return current
+        if gtff is None or history is None or history.num_frames == 1:
+            return norm(self.cross_attention(embeddings, points, features, lidar2img, image_size,
+                                             check_cameras=check_cameras))
         # every frame's GISA-updated embedding (eq. 4 with the points moved into that frame), then GTFF
-        frames = [norm(self.cross_attention(embeddings, align_points(points, transform), f, l2i, image_size,
-                                            check_cameras=check_cameras)) for f, l2i, transform in history]
-        return gtff(torch.stack(frames + [current], dim=1))
+        T, (B, K, D) = history.num_frames, embeddings.shape
+        frames = norm(self.cross_attention(embeddings, history.points(points), history.features, history.lidar2img,
+                                           image_size, check_cameras=check_cameras, frames=T))
+        return gtff(frames.reshape(T, B, K, D).transpose(0, 1))
 
     def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
                 check_cameras: bool = True):

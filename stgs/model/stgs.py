@@ -22,7 +22,7 @@ from stgs_kernels.sampling import check_cameras
 
 from ..config import STGSConfig
 from ..losses import occupancy_loss
-from .attention import FlatFeatures
+from .attention import FlatFeatures, Frames
 from .block import SplatHead, STGSBlock
 from .encoder import ResNetFPN, TinyImageEncoder, load_encoder_checkpoint
 from .gatf import GTFF, current_to_history
@@ -111,11 +111,13 @@ class STGS(nn.Module):
         images, l2i = batch["images"], batch["lidar2img"]
         B, T = images.shape[:2]
         feats = features if features is not None else self.encode(images)
-        current = FlatFeatures.of([f[:, -1] for f in feats])  # flattened once, read by every block
         history = None
         if T > 1 and (self.gtff is not None or self.loose_gtff is not None):
             transforms = current_to_history(batch["lidar2global"].double()).to(images.dtype)
-            history = [(FlatFeatures.of([f[:, t] for f in feats]), l2i[:, t], transforms[:, t]) for t in range(T - 1)]
+            history = Frames.of(feats, l2i, transforms)  # every frame flattened once, read by every block
+            current = history.current()
+        else:
+            current = FlatFeatures.of([f[:, -1] for f in feats])
         raw, emb = self.queries(B)
         per_block, points = [], None
         for i, block in enumerate(self.blocks):
