@@ -2,9 +2,10 @@
 
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from stgs.model.block import SplatHead, STGSBlock
-from stgs.model.gaussians import GaussianQueries
+from stgs.model.gaussians import GaussianQueries, decode, encode_means, range_bounds
 from stgs_kernels import GridSpec, splat_gaussians
 from stgs_kernels.testing import surround_lidar2img
 
@@ -78,3 +79,50 @@ def test_empty_gaussian_head_learns_its_scalar_and_rejects_bad_settings():
         SplatHead(grid, PC, (0.08, 0.64), mode="probabilistic", empty="gaussian")
     with pytest.raises(ValueError, match="scales > 0"):
         SplatHead(grid, PC, (0.08, 0.64), empty="gaussian", empty_scale=(1.0, 0.0, 1.0))
+
+
+class _HostValues(TorchDispatchMode):
+    """Counts the ops that on CUDA copy host values to the device or read device values back (each of which
+    waits for the GPU): tensors made from Python numbers, and scalars read from tensors."""
+
+    NAMES = ("aten.lift_fresh", "aten._local_scalar_dense")
+
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if str(func.overloadpacket) in self.NAMES:
+            self.seen.append(str(func.overloadpacket))
+        return func(*args, **(kwargs or {}))
+
+
+def test_blocks_and_head_copy_no_host_values(device):
+    """A block's and the head's forward and backward make no tensor of host numbers and read no value back: on
+    CUDA each would wait for the GPU (their ranges are buffers on the device, ``range_bounds``)."""
+    torch.manual_seed(0)
+    B, K, D, N, img = 1, 60, 16, 6, (32, 48)
+    cams = surround_lidar2img(B, N, img).float().to(device)
+    feats = [torch.randn(B, N, D, h, w, device=device) for h, w in [(8, 12), (4, 6)]]
+    block = STGSBlock(D, num_semantic=5, num_groups=4, num_levels=2, num_points=9, pc_range=PC,
+                      kernel_size=3).to(device)
+    head = SplatHead(GridSpec.from_pc_range(PC, 0.5), PC, (0.08, 0.64)).to(device)
+    raw, emb = GaussianQueries(K, D, num_semantic=5).to(device)(B)
+    counter = _HostValues()
+    with counter:
+        _, raw2, _ = block(emb, raw, feats, cams, img, check_cameras=False)
+        head(raw2).square().mean().backward()
+    assert counter.seen == []
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_decode_with_range_bounds_equals_decode_with_numbers(dtype):
+    """``range_bounds`` gives :func:`decode` and :func:`encode_means` the values its 6 numbers give, bit for bit in
+    float32 and float64 (a range that float32 cannot hold exactly), and refuses another count."""
+    pc = (-40.0, -40.0, -1.0, 40.0, 40.0, 5.4)
+    raw = torch.randn(2, 30, 16, dtype=dtype)
+    assert torch.equal(decode(raw, range_bounds(pc), (0.1, 0.6)).means, decode(raw, pc, (0.1, 0.6)).means)
+    means = decode(raw, pc, (0.1, 0.6)).means
+    assert torch.equal(encode_means(means, range_bounds(pc)), encode_means(means, pc))
+    with pytest.raises(ValueError, match="6 numbers"):
+        range_bounds(pc[:4])

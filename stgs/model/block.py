@@ -15,7 +15,7 @@ from torch import nn
 from stgs_kernels import GridSpec, SubmanifoldConv3d, splat_gaussians
 
 from .attention import Frames, GaussianCrossAttention
-from .gaussians import Refinement, decode
+from .gaussians import Refinement, decode, range_bounds
 from .gisa import ReferencePoints
 
 DEFAULT_ORDER = ("cross_attention", "ffn", "self_encoding", "refine")
@@ -48,6 +48,7 @@ class STGSBlock(nn.Module):
         if unknown:
             raise ValueError(f"unknown block operations {sorted(unknown)}; choose from {DEFAULT_ORDER}")
         self.pc_range, self.scale_range = tuple(pc_range), tuple(scale_range)
+        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
         self.order = tuple(op for op in order if op != "self_encoding" or self_encoding)
         self.points = ReferencePoints(embed_dims, num_points, use_gga=use_gga, use_vga=use_vga)
         self.cross_attention = GaussianCrossAttention(embed_dims, num_groups, num_levels, num_points)
@@ -76,7 +77,7 @@ class STGSBlock(nn.Module):
     def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
                 check_cameras: bool = True):
         points = None
-        g = decode(raw, self.pc_range, self.scale_range)
+        g = decode(raw, self.pc_bounds, self.scale_range)
         for op in self.order:
             if op == "cross_attention":
                 points, _ = self.points(embeddings, g.means, g.scales, g.rotations)
@@ -88,7 +89,7 @@ class STGSBlock(nn.Module):
                 embeddings = self.norms[op](embeddings + self.self_encoding(embeddings, g.means.detach()))
             else:
                 raw = self.refine(embeddings, raw, g.means)
-                g = decode(raw, self.pc_range, self.scale_range)
+                g = decode(raw, self.pc_bounds, self.scale_range)
         return embeddings, raw, points
 
 
@@ -122,6 +123,7 @@ class SplatHead(nn.Module):
             raise ValueError(f"empty_mean and empty_scale must be 3 numbers, scales > 0; "
                              f"got {empty_mean}, {empty_scale}")
         self.grid, self.pc_range, self.scale_range = grid, tuple(pc_range), tuple(scale_range)
+        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
         self.mode, self.sigma = mode, sigma
         self.empty_mode = empty
         self.empty = nn.Parameter(torch.tensor(float(empty_logit)))
@@ -139,7 +141,7 @@ class SplatHead(nn.Module):
         return self.empty.expand(batch, 1, *self.grid.shape)
 
     def forward(self, raw: torch.Tensor) -> torch.Tensor:
-        g = decode(raw, self.pc_range, self.scale_range)
+        g = decode(raw, self.pc_bounds, self.scale_range)
         if self.mode == "additive":
             sem = splat_gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics, self.grid,
                                   sigma=self.sigma)

@@ -33,21 +33,37 @@ def _logit(p: torch.Tensor, eps: float = 1e-4) -> torch.Tensor:
     return torch.log(p / (1 - p))
 
 
-def decode(raw: torch.Tensor, pc_range: Sequence[float], scale_range: Sequence[float]) -> Gaussians:
+def range_bounds(pc_range: Sequence[float]) -> torch.Tensor:
+    """``pc_range`` (x, y, z min, then max) as the float64 ``[2, 3]`` tensor (min; max) that :func:`decode` and
+    :func:`encode_means` take in its place: a module keeps it as a buffer on its device, so that no call copies
+    the numbers to the GPU (such a copy waits for the GPU to finish its queued work)."""
+    if len(pc_range) != 6:
+        raise ValueError(f"pc_range must hold 6 numbers (x, y, z min, then max), got {len(pc_range)}")
+    return torch.tensor([float(v) for v in pc_range], dtype=torch.float64).reshape(2, 3)
+
+
+def _bounds(pc_range, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(min, max) ``[3]`` each in ``like``'s dtype and device, from 6 numbers or a :func:`range_bounds` tensor."""
+    if isinstance(pc_range, torch.Tensor):
+        bounds = pc_range.to(device=like.device, dtype=like.dtype)  # no copy on the device it lives on
+        return bounds[0], bounds[1]
+    return like.new_tensor(pc_range[:3]), like.new_tensor(pc_range[3:])
+
+
+def decode(raw: torch.Tensor, pc_range, scale_range: Sequence[float]) -> Gaussians:
     """The Gaussians of the raw properties ``raw [B, K, 11 + C]``: means squashed into ``pc_range``, scales into
-    ``scale_range``, rotations normalised, opacities through a sigmoid, the features as they are."""
-    lo = raw.new_tensor(pc_range[:3])
-    hi = raw.new_tensor(pc_range[3:])
+    ``scale_range``, rotations normalised, opacities through a sigmoid, the features as they are. ``pc_range``:
+    6 numbers, or their :func:`range_bounds` tensor (what the model's modules pass: no host-to-device copy)."""
+    lo, hi = _bounds(pc_range, raw)
     means = lo + (hi - lo) * torch.sigmoid(raw[..., 0:3])
     scales = scale_range[0] + (scale_range[1] - scale_range[0]) * torch.sigmoid(raw[..., 3:6])
     rotations = torch.nn.functional.normalize(raw[..., 6:10], dim=-1, eps=1e-12)
     return Gaussians(means, scales, rotations, torch.sigmoid(raw[..., 10]), raw[..., RAW_GEOMETRY:])
 
 
-def encode_means(means: torch.Tensor, pc_range: Sequence[float]) -> torch.Tensor:
-    """Inverse of the mean part of :func:`decode` (clamped just inside the range)."""
-    lo = means.new_tensor(pc_range[:3])
-    hi = means.new_tensor(pc_range[3:])
+def encode_means(means: torch.Tensor, pc_range) -> torch.Tensor:
+    """Inverse of the mean part of :func:`decode` (clamped just inside the range); ``pc_range`` as there."""
+    lo, hi = _bounds(pc_range, means)
     return _logit((means - lo) / (hi - lo))
 
 
@@ -80,6 +96,7 @@ class Refinement(nn.Module):
                  max_delta: Sequence[float] = (4.0, 4.0, 1.0)):
         super().__init__()
         self.pc_range = tuple(pc_range)
+        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
         self.register_buffer("max_delta", torch.tensor(max_delta, dtype=torch.float32), persistent=False)
         self.mlp = nn.Sequential(nn.Linear(embed_dims, embed_dims), nn.ReLU(inplace=True),
                                  nn.Linear(embed_dims, embed_dims), nn.ReLU(inplace=True),
@@ -89,4 +106,4 @@ class Refinement(nn.Module):
         """-> the refined raw Gaussians ``[B, K, 11 + S]``."""
         out = self.mlp(embeddings)
         new_means = means + torch.tanh(out[..., 0:3]) * self.max_delta.to(out.dtype)
-        return torch.cat([encode_means(new_means, self.pc_range), out[..., 3:]], dim=-1)
+        return torch.cat([encode_means(new_means, self.pc_bounds), out[..., 3:]], dim=-1)

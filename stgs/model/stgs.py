@@ -129,10 +129,10 @@ class STGS(nn.Module):
             last = self.blocks[-1]
             emb = last.attend(emb, points, current, l2i[:, -1], self.config.image_size, history, self.loose_gtff,
                               check_cameras=False)
-            g = decode(raw, self.config.pc_range, self.config.scale_range)
+            g = decode(raw, self.head.pc_bounds, self.config.scale_range)
             raw = last.refine(emb, raw, g.means)
             per_block.append(self.head(raw))
-        g = decode(raw, self.config.pc_range, self.config.scale_range)
+        g = decode(raw, self.head.pc_bounds, self.config.scale_range)
         return {"logits": per_block[-1], "logits_per_block": per_block,
                 "gaussians": {"means": g.means, "scales": g.scales, "rotations": g.rotations,
                               "opacities": g.opacities, "semantics": g.semantics}}

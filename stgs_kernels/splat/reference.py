@@ -23,7 +23,7 @@ def quaternion_to_matrix(q: torch.Tensor) -> torch.Tensor:
     q = q / torch.where(big > 0, big, torch.ones_like(big))
     norm = q.norm(dim=-1, keepdim=True)
     ok = (norm * big > 1e-12) & (big > 0)
-    identity = torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=q.dtype, device=q.device)
+    identity = torch.eye(1, 4, dtype=q.dtype, device=q.device)[0]  # made on q's device: no host-to-device copy
     q = torch.where(ok, q / torch.where(ok, norm, torch.ones_like(norm)), identity)
     w, x, y, z = q.unbind(-1)
     rows = [
