@@ -114,20 +114,32 @@ def lovasz_softmax(probs: torch.Tensor, labels: torch.Tensor, classes: str = "pr
     return (per_class * present).sum() / present.sum().clamp_min(1.0)
 
 
+def class_weight_tensor(class_weights: Optional[Sequence[float]], num_classes: int, device=None,
+                        dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """The ``[num_classes]`` weights :func:`occupancy_loss` takes as its ``class_weights``: these, or by
+    default GaussianFormer's (for the 18 nuScenes classes; otherwise all 1). Made once and passed on, they spare
+    each call a copy of host numbers to the device (on CUDA such a copy waits for the GPU)."""
+    if class_weights is None:
+        class_weights = GAUSSIANFORMER_CLASS_WEIGHTS if num_classes == NUM_CLASSES else [1.0] * num_classes
+    return torch.as_tensor(class_weights, dtype=dtype, device=device)
+
+
 def occupancy_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: Optional[Sequence[float]] = None,
                    ce_weight: float = 10.0, lovasz_weight: float = 1.0, ignore_label: int = IGNORE,
                    lovasz_ignore: int = EMPTY) -> dict:
     """logits ``[B, C, X, Y, Z]``, labels ``[B, X, Y, Z]`` -> ``{"ce", "lovasz", "total"}``.
 
     Voxels labelled ``ignore_label`` (0) count nowhere; the Lovasz term also leaves out voxels labelled
-    ``lovasz_ignore`` (17, empty), as GaussianFormer. ``class_weights`` default to GaussianFormer's.
+    ``lovasz_ignore`` (17, empty), as GaussianFormer. ``class_weights`` (C numbers, or a tensor such as
+    :func:`class_weight_tensor` makes) default to GaussianFormer's.
     """
     C = logits.shape[1]
     if labels.shape != logits.shape[:1] + logits.shape[2:]:
         raise ValueError(f"labels {tuple(labels.shape)} do not match logits {tuple(logits.shape)} without C")
-    if class_weights is None:
-        class_weights = GAUSSIANFORMER_CLASS_WEIGHTS if C == NUM_CLASSES else [1.0] * C
-    w = torch.as_tensor(class_weights, dtype=logits.dtype, device=logits.device)
+    if isinstance(class_weights, torch.Tensor):
+        w = class_weights.to(device=logits.device, dtype=logits.dtype)
+    else:
+        w = class_weight_tensor(class_weights, C, logits.device, logits.dtype)
     if w.numel() != C:
         raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
     flat = logits.movedim(1, -1).reshape(-1, C)

@@ -136,3 +136,30 @@ def test_history_frames_skip_the_backbone_gradient_by_default(history_grad):
     model.loss(out, batch)["total"].backward()
     assert images.grad[:, -1].abs().sum() > 0
     assert (images.grad[:, :-1].abs().sum() > 0) == history_grad
+
+
+def test_loss_class_weights_follow_the_config_and_survive_inference_mode():
+    """The loss's class weights, made once per config value: a loss first computed under inference_mode does not
+    break a training step's backward, and a changed ``config.class_weights`` is used on the next call (each
+    the loss ``occupancy_loss`` gives with the weights passed as numbers)."""
+    from stgs.losses import occupancy_loss
+
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg)
+    batch = tiny_batch(cfg)
+    with torch.inference_mode():
+        model.loss(model(batch), batch)
+    out = model(batch)
+    model.loss(out, batch)["total"].backward()  # the weights made under inference_mode are plain tensors
+
+    def by_numbers(weights):
+        return sum(occupancy_loss(lg.float(), batch["labels"], class_weights=weights, ce_weight=cfg.ce_weight,
+                                  lovasz_weight=cfg.lovasz_weight)["total"] for lg in out["logits_per_block"])
+
+    with torch.no_grad():
+        assert torch.equal(model.loss(out, batch)["total"], by_numbers(None))
+        model.config.class_weights = [float(i + 1) for i in range(18)]
+        got = model.loss(out, batch)["total"]
+        assert torch.equal(got, by_numbers(model.config.class_weights))
+        assert not torch.equal(got, by_numbers(None))

@@ -21,7 +21,7 @@ from stgs_kernels import GridSpec
 from stgs_kernels.sampling import check_cameras
 
 from ..config import STGSConfig
-from ..losses import occupancy_loss
+from ..losses import class_weight_tensor, occupancy_loss
 from .attention import FlatFeatures, Frames
 from .block import SplatHead, STGSBlock
 from .encoder import ResNetFPN, TinyImageEncoder, load_encoder_checkpoint
@@ -137,6 +137,16 @@ class STGS(nn.Module):
                 "gaussians": {"means": g.means, "scales": g.scales, "rotations": g.rotations,
                               "opacities": g.opacities, "semantics": g.semantics}}
 
+    def _class_weights(self, weights, logits: torch.Tensor) -> torch.Tensor:
+        """The loss's class weights on the logits' device, made once per config value and device (not copied from
+        the host on every call: on CUDA that copy waits for the GPU)."""
+        key = (None if weights is None else tuple(float(w) for w in weights), logits.shape[1], logits.device)
+        memo = getattr(self, "_class_weight_memo", None)
+        if memo is None or memo[0] != key:
+            with torch.inference_mode(False):  # a plain tensor, which later training steps may save for backward
+                memo = self._class_weight_memo = (key, class_weight_tensor(weights, logits.shape[1], logits.device))
+        return memo[1]
+
     def loss(self, outputs: dict, batch: dict) -> dict:
         """Per-block occupancy losses and their sum, always in float32 (also after a bfloat16 autocast forward)."""
         labels = batch["labels"]
@@ -147,7 +157,8 @@ class STGS(nn.Module):
         weights = None if weights == "gaussianformer" else weights
         total, parts = 0.0, {}
         for i, logits in enumerate(outputs["logits_per_block"]):
-            l_ = occupancy_loss(logits.float(), labels, class_weights=weights, ce_weight=self.config.ce_weight,
+            l_ = occupancy_loss(logits.float(), labels, class_weights=self._class_weights(weights, logits),
+                                ce_weight=self.config.ce_weight,
                                 lovasz_weight=self.config.lovasz_weight)
             parts[f"block{i}"] = l_["total"].detach()
             total = total + l_["total"]
