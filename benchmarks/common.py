@@ -69,6 +69,80 @@ def plan_fields(cls, items) -> dict:
     return fields
 
 
+# ops that touch host values: a tensor made from host numbers, a value read back, an output sized by values
+# (boolean indexing and the like); on CUDA those whose tensors live on the GPU wait for it
+_HOST_VALUE_OPS = {"aten.lift_fresh": "host numbers to a tensor", "aten._local_scalar_dense": "value read back",
+                   "aten.nonzero": "size read back", "aten.masked_select": "size read back",
+                   "aten.unique": "size read back", "aten._unique2": "size read back"}
+
+
+def count_ops(fn, packages=("stgs", "stgs_kernels")) -> dict:
+    """Run ``fn()`` once, counting the ops it dispatches to torch's kernels (the host's work per op on a GPU):
+    ``{"ops": n, "by_file": {file: n}, "host_values": {"what at file:line (function)": n}}``, each op put at the
+    first frame of its Python stack inside ``packages``, else at ``(outside the packages)``: there go the ops of a
+    backward that a script calls, run by autograd's engine (those of this library's backward formulas run
+    Python code inside it). ``host_values`` counts the ops that touch host values (``_HOST_VALUE_OPS``, boolean
+    indexing, copies from the host to a GPU); those marked ``[GPU]`` ran on GPU tensors, and each waited for
+    the GPU to finish its queued work."""
+    from collections import Counter
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    roots = tuple(os.sep + name + os.sep for name in packages)
+
+    def site():
+        frame = sys._getframe(2)
+        while frame is not None:
+            path = frame.f_code.co_filename
+            for root in roots:
+                if root in path:
+                    rel = root[1:] + path.rsplit(root, 1)[1]
+                    return rel, f"{rel}:{frame.f_lineno} ({frame.f_code.co_name})"
+            frame = frame.f_back
+        return "(outside the packages)", "(outside the packages)"
+
+    def on_gpu(values):
+        return any(isinstance(v, torch.Tensor) and v.is_cuda for v in values)
+
+    class Count(TorchDispatchMode):
+        def __init__(self):
+            super().__init__()
+            self.by_file, self.host_values = Counter(), Counter()
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            kwargs = kwargs or {}
+            name = str(func.overloadpacket)
+            file, line = site()
+            self.by_file[file] += 1
+            out = func(*args, **kwargs)
+            what, gpu = _HOST_VALUE_OPS.get(name), on_gpu(args)
+            if what is None and name in ("aten.index", "aten.index_put", "aten.index_put_") and any(
+                    isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or ())):
+                what = "boolean index (size read back)"
+            if what is None and name in ("aten._to_copy", "aten.copy_") and not gpu and on_gpu([out]):
+                what, gpu = "host to GPU copy", True
+            if what is not None:
+                self.host_values[("[GPU] " if gpu else "") + f"{what} at {line}"] += 1
+            return out
+
+    counter = Count()
+    with counter:
+        fn()
+    return {"ops": sum(counter.by_file.values()), "by_file": dict(counter.by_file.most_common()),
+            "host_values": dict(counter.host_values.most_common())}
+
+
+def print_op_counts(name: str, counts: dict, files: int = 12) -> None:
+    """Print a :func:`count_ops` result: the total, the ``files`` busiest files and every op on host values."""
+    waits = sum(n for line, n in counts["host_values"].items() if line.startswith("[GPU]"))
+    print(f"\n== {name}: {counts['ops']} ops dispatched; {sum(counts['host_values'].values())} on host values, "
+          f"{waits} of them waiting for a GPU")
+    for file, n in list(counts["by_file"].items())[:files]:
+        print(f"  {n:7d}  {file}")
+    for line, n in counts["host_values"].items():
+        print(f"  {n:7d}  {line}")
+
+
 def sync(device):
     if device.type == "cuda":
         torch.cuda.synchronize(device)

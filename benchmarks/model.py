@@ -5,6 +5,7 @@
     python benchmarks/model.py --preset nuscenes --device cuda --amp   # bfloat16 autocast, as training on CUDA
     python benchmarks/model.py --preset nuscenes --device cuda --amp both   # float32 and bfloat16 rows, one run
     python benchmarks/model.py --preset nuscenes --device cuda --backward-on-caller  # as `stgs train` steps
+    python benchmarks/model.py --preset nuscenes --device cpu --set 'image_size=[64, 96]' --count-ops  # host work
 
 Random images of the preset's size through the preset's encoder (nuscenes: ResNet-101-DCN + FPN, randomly
 initialised; its DCN layers on this library's ``deform_conv2d``, ``--dcn torchvision`` on torchvision's, ``--dcn both``
@@ -31,10 +32,12 @@ from stgs_kernels.testing import surround_lidar2img
 from common import (
     backward_thread,
     backward_thread_argument,
+    count_ops,
     device_name,
     measure,
     peak_extra_mb,
     plan_fields,
+    print_op_counts,
     print_table,
     timed,
     with_graphed_ops,
@@ -69,6 +72,11 @@ def main():
     p.add_argument("--dcn-plan", action="append", default=[], metavar="FIELD=INT",
                    help="a DeformConvPlan field for every deformable convolution of the run, e.g. conv_products=1 "
                         "(stgs_kernels.deform_conv.override_deform_conv_plan; repeatable)")
+    p.add_argument("--count-ops", action="store_true",
+                   help="instead of timing, count the ops a streaming frame and a training step dispatch (the host's "
+                        "work per op on a GPU), by file, and the ops on host values (host numbers made tensors, values "
+                        "read back: on CUDA each waits for the GPU); on any device, e.g. --device cpu --set "
+                        "'image_size=[64, 96]'")
     backward_thread_argument(p, "the training step's backward")
     p.add_argument("--json", default=None)
     args = p.parse_args()
@@ -140,6 +148,10 @@ def run(p, args):
 
     from stgs.model.encoder import set_dcn_impl
 
+    if args.count_ops:
+        count_steps(args, stream, stream_step, train_step, model, T)
+        return
+
     impls = ["stgs", "torchvision"] if args.dcn == "both" else [args.dcn]
     plain = {"infer": infer, "train_step": train_step, "stream_step": stream_step}
     graphed = {name: with_graphed_ops(fn, args.graphed_ops) for name, fn in plain.items()} if args.graphed_ops else {}
@@ -194,6 +206,23 @@ def run(p, args):
         profile_steps(stream_step, device, what="streaming frames")
         if not args.streaming_only:
             profile_steps(train_step, device)
+
+
+def count_steps(args, stream, stream_step, train_step, model, frames: int) -> None:
+    """``--count-ops``: the ops of one streaming frame (its cache full) and of one training step (after one
+    untimed step), printed and written to ``--json``."""
+    model.eval()
+    for _ in range(frames):
+        stream_step()
+    results = {"preset": args.preset, "device": args.device, "amp": args.amp, "set": args.set,
+               "streaming_frame": count_ops(stream_step)}
+    print_op_counts("streaming frame", results["streaming_frame"])
+    if not args.streaming_only:
+        model.train()
+        train_step()
+        results["training_step"] = count_ops(train_step)
+        print_op_counts("training step", results["training_step"])
+    write_json(args.json, results)
 
 
 def profile_steps(step, device, steps: int = 2, what: str = "training steps") -> None:

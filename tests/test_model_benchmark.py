@@ -121,3 +121,37 @@ def test_amp_training_trains_both_ways_and_reports_the_difference(tmp_path):
     assert a["final_loss"] != b["final_loss"]  # the second run really ran under autocast
     with pytest.raises(SystemExit):
         amp.main(["--steps", "0"])
+
+
+def test_count_ops_counts_ops_by_file_and_the_ops_on_host_values():
+    """count_ops counts every dispatched op once, puts it at its file in the packages (else outside them), and
+    lists the ops on host values (a tensor of host numbers, a value read back, a boolean index) with their lines."""
+    x = torch.randn(5, requires_grad=True)
+
+    def fn():
+        y = (x * 2).sin()
+        y[y > 0].sum().backward()
+        return torch.tensor([1.0, 2.0]).sum().item()
+
+    counts = common.count_ops(fn, packages=("tests",))
+    assert counts["ops"] == sum(counts["by_file"].values()) >= 9  # mul, sin, gt, index, sum, their backward, ...
+    assert list(counts["by_file"]) == ["tests/test_model_benchmark.py"]
+    lines = "\n".join(counts["host_values"])
+    assert "host numbers to a tensor at tests/test_model_benchmark.py" in lines
+    assert "value read back at tests/test_model_benchmark.py" in lines
+    assert "boolean index" in lines and "[GPU]" not in lines  # nothing here lives on a GPU
+    elsewhere = common.count_ops(fn, packages=("no_such_package",))
+    assert elsewhere["by_file"] == {"(outside the packages)": counts["ops"]}
+
+
+def test_model_benchmark_counts_the_ops_of_a_frame_and_a_step(tmp_path, monkeypatch, capsys):
+    """--count-ops: no timing; the streaming frame's and the training step's op counts printed and written."""
+    out = tmp_path / "ops.json"
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--count-ops",
+                                      "--json", str(out)])
+    model_bench.main()
+    got = json.loads(out.read_text())
+    for row in ("streaming_frame", "training_step"):
+        assert got[row]["ops"] == sum(got[row]["by_file"].values()) > 100
+    assert got["training_step"]["by_file"]["(outside the packages)"] > 0  # the step's backward
+    assert "streaming frame:" in capsys.readouterr().out
