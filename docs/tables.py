@@ -276,6 +276,25 @@ def amp_training_table(data: dict) -> str:
     return _table(["run", "IoU %", "mIoU %", "last loss", "wall time"], rows)
 
 
+def op_count_table(entry: dict) -> str:
+    """``benchmarks/model.py --count-ops`` JSON files (``entry["files"]``: ``{label: path}``), a row each: the ops a
+    streaming frame and a training step dispatch, and how many of them touch host values."""
+    rows, sources = [], []
+    for label, path in entry["files"].items():
+        data = _read({"file": path})
+        cells = [label]
+        for row in ("streaming_frame", "training_step"):
+            counts = data.get(row)
+            cells += [f"{counts['ops']:,}", f"{sum(counts['host_values'].values()):,}"] if counts else ["-", "-"]
+        rows.append(cells)
+        sources.append(f"{label}: `{data.get('command', '?')}` at {data.get('commit', '?')} ([json]({path}))")
+    body = _table(["tree", "streaming frame: ops", "on host values", "training step: ops", "on host values"], rows)
+    line = "Counted on the CPU (the counts do not depend on the device or the image size): " + "; ".join(sources) + "."
+    if entry.get("note"):
+        line += " " + entry["note"]
+    return body + "\n\n" + _prose(line)
+
+
 def _load_current(path: str = CURRENT) -> dict:
     with open(path) as fh:
         return json.load(fh)
@@ -311,6 +330,8 @@ def benchmark_block(name: str, entry: dict) -> str:
     """The table (and its source line) of one entry of ``results/current.json``."""
     if entry.get("kind") == "group":
         return group_block(entry)
+    if entry.get("kind") == "op_counts":
+        return op_count_table(entry)
     data = _read(entry)
     kind = entry.get("kind", "results")
     if kind == "peers":

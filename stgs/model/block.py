@@ -76,9 +76,10 @@ class STGSBlock(nn.Module):
 
     def forward(self, embeddings, raw, features, lidar2img, image_size, history=None, gtff=None,
                 check_cameras: bool = True):
-        points = None
-        g = decode(raw, self.pc_bounds, self.scale_range)
+        points, g = None, None
         for op in self.order:
+            if g is None and op != "ffn":
+                g = decode(raw, self.pc_bounds, self.scale_range)  # when an op reads it (not after the last refine)
             if op == "cross_attention":
                 points, _ = self.points(embeddings, g.means, g.scales, g.rotations)
                 embeddings = self.attend(embeddings, points, features, lidar2img, image_size, history, gtff,
@@ -89,7 +90,7 @@ class STGSBlock(nn.Module):
                 embeddings = self.norms[op](embeddings + self.self_encoding(embeddings, g.means.detach()))
             else:
                 raw = self.refine(embeddings, raw, g.means)
-                g = decode(raw, self.pc_bounds, self.scale_range)
+                g = None
         return embeddings, raw, points
 
 
