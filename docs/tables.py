@@ -289,7 +289,7 @@ def op_count_table(entry: dict) -> str:
         rows.append(cells)
         sources.append(f"{label}: `{data.get('command', '?')}` at {data.get('commit', '?')} ([json]({path}))")
     body = _table(["tree", "streaming frame: ops", "on host values", "training step: ops", "on host values"], rows)
-    line = "Counted on the CPU (the counts do not depend on the device or the image size): " + "; ".join(sources) + "."
+    line = "Counted on the CPU: " + "; ".join(sources) + "."
     if entry.get("note"):
         line += " " + entry["note"]
     return body + "\n\n" + _prose(line)
