@@ -99,6 +99,9 @@ grep -h "^==" "$work"/profile_*.txt
 want attention && { timeout ${T_BENCH:-150} python3 benchmarks/attention.py --device cuda --preset nuscenes \
   "${reps[@]:0:2}" --json "$work/attention_cuda.json" 2>&1 | tee "$work/bench_attention.log" | grep -v "^Module"; pack; }
 amps=("" --amp); want amp || amps=("")
+# the model's ops on CUDA first (fast): which of them wait for the GPU, with the plans CUDA takes
+want model && { timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes --set 'image_size=[64, 96]' \
+  --count-ops --json "$work/model_ops_cuda.json" 2>&1 | tee -a "$work/bench_model.log" | grep "^=="; pack; }
 want model && for amp in "${amps[@]}"; do
   timeout ${T_MODEL:-150} python3 benchmarks/model.py --preset nuscenes $amp --profile "${mreps[@]}" --json "$work/model_cuda${amp}.json" 2>&1 \
     | tee -a "$work/bench_model.log" | grep -A4 "^ST-GS\|^== profile"
