@@ -18,9 +18,12 @@ from typing import Optional
 
 import torch
 
+from stgs_kernels.sampling import check_cameras
+
 from . import __version__
 from .config import STGSConfig
 from .model import STGS
+from .model.gatf import check_rigid
 
 
 class StreamingSTGS:
@@ -45,6 +48,10 @@ class StreamingSTGS:
         if scene != self._scene:
             self.reset()
             self._scene = scene
+        # the new frame's cameras and pose checked before its encoder is queued (on a GPU each check reads values
+        # back, which would wait for that work); the cached frames were checked when they came
+        check_cameras(frame["lidar2img"])
+        check_rigid(frame["lidar2global"])
         feats = self.model.encode(frame["images"])
         self._cache.append((feats, frame["lidar2img"], frame["lidar2global"]))
         tau = self.model.config.num_frames
@@ -54,7 +61,7 @@ class StreamingSTGS:
         batch = {"images": frame["images"].expand(-1, tau, -1, -1, -1, -1),
                  "lidar2img": torch.cat([w[1] for w in window], dim=1),
                  "lidar2global": torch.cat([w[2] for w in window], dim=1)}
-        return self.model(batch, features=levels)["logits"]
+        return self.model(batch, features=levels, check=False)["logits"]
 
 
 def save_checkpoint(path: str, model: STGS, optimizer: Optional[torch.optim.Optimizer] = None, **state) -> None:

@@ -163,3 +163,41 @@ def test_checkpoint_fields_are_typed_when_loaded(tmp_path, edit, words):
     with pytest.raises(ValueError, match=words) as info:
         load_checkpoint(path)
     assert "\n" not in str(info.value)
+
+
+def test_cameras_and_poses_are_checked_before_the_encoder_is_queued(monkeypatch):
+    """On a GPU a check of the cameras or the poses reads values back, waiting for the work queued before it, so the
+    model checks them before it encodes the images and a streaming step checks each new frame before encoding it
+    (the model then skips its own checks); a bad camera or pose in a new frame is still refused."""
+    from stgs import streaming
+    from stgs.model import gatf
+    from stgs.model import stgs as stgs_module
+
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg).eval()
+    world = world_for(cfg)
+    events = []
+    model.encoder.register_forward_pre_hook(lambda m, i: events.append("encode"))
+    for module, name in ((stgs_module, "check_cameras"), (streaming, "check_cameras"), (gatf, "check_rigid"),
+                         (streaming, "check_rigid")):
+        real = getattr(module, name)
+        monkeypatch.setattr(module, name, lambda *a, _real=real, _name=name, **k: (events.append(_name), _real(*a, **k)))
+    with torch.no_grad():
+        model(as_batch(world.clip(2, cfg.num_frames, scene="a")))
+    assert events == ["check_cameras", "check_rigid", "encode"]
+    events.clear()
+    stream = StreamingSTGS(model)
+    for t in range(2):
+        stream.step(as_batch(world.clip(t, 1, scene="a")))
+    assert events == ["check_cameras", "check_rigid", "encode"] * 2
+    bad_camera = as_batch(world.clip(2, 1, scene="a"))
+    bad_camera["lidar2img"] = bad_camera["lidar2img"].clone()
+    bad_camera["lidar2img"][0, 0, 1] = float("nan")
+    with pytest.raises(ValueError, match="non-finite"):
+        stream.step(bad_camera)
+    bad_pose = as_batch(world.clip(2, 1, scene="a"))
+    bad_pose["lidar2global"] = bad_pose["lidar2global"].clone()
+    bad_pose["lidar2global"][0, 0, 0, 0] = 2.0
+    with pytest.raises(ValueError, match="rigid"):
+        stream.step(bad_pose)

@@ -28,10 +28,12 @@ def check_rigid(pose: torch.Tensor, name: str = "lidar2global", tol: float = 1e-
         raise ValueError(f"{name} must be rigid transforms (orthonormal rotation, det +1, last row 0 0 0 1)")
 
 
-def current_to_history(lidar2global: torch.Tensor) -> torch.Tensor:
+def current_to_history(lidar2global: torch.Tensor, check: bool = True) -> torch.Tensor:
     """``[B, T, 4, 4]`` poses -> ``[B, T, 4, 4]`` transforms T^{tau -> t} from the current (last) frame's LiDAR
-    frame into each frame t's (identity for the current frame)."""
-    check_rigid(lidar2global)
+    frame into each frame t's (identity for the current frame). The poses are checked by :func:`check_rigid`
+    unless ``check=False`` (a caller that checked them already: on a GPU the check waits for it)."""
+    if check:
+        check_rigid(lidar2global)
     current = lidar2global[:, -1:]
     return torch.linalg.solve(lidar2global, current.expand_as(lidar2global))
 

@@ -89,7 +89,6 @@ class STGS(nn.Module):
             raise ValueError(f"the config fuses {c.num_frames} frames, the batch has {T}")
         if tuple(batch["lidar2img"].shape[:3]) != (B, T, N):
             raise ValueError(f"lidar2img must be [B, T, N, 4, 4] = [{B}, {T}, {N}, 4, 4]")
-        check_cameras(batch["lidar2img"])  # once here; the attention ops then skip theirs (no GPU sync each)
 
     def encode(self, images: torch.Tensor) -> list:
         """``[B, T, N, 3, H, W]`` -> L levels of ``[B, T, N, D, h, w]``. Under autograd the history frames
@@ -106,14 +105,22 @@ class STGS(nn.Module):
         return [torch.cat([p.reshape(B, T - 1, N, *p.shape[1:]), c.reshape(B, 1, N, *c.shape[1:])], dim=1)
                 for p, c in zip(past, now)]
 
-    def forward(self, batch: dict, features: list = None) -> dict:
+    def forward(self, batch: dict, features: list = None, check: bool = True) -> dict:
+        """The batch (``features``: its frames' levels, when encoded already) -> logits per block and Gaussians.
+        The cameras and poses are checked first (``check_cameras``, ``check_rigid``: on a GPU each reads values
+        back, so they come before any of the call's work is queued); ``check=False`` skips them for a caller that
+        checked them before queueing work of its own (as :class:`~stgs.streaming.StreamingSTGS` does)."""
         self._check(batch)
         images, l2i = batch["images"], batch["lidar2img"]
         B, T = images.shape[:2]
+        temporal = T > 1 and (self.gtff is not None or self.loose_gtff is not None)
+        if check:
+            check_cameras(l2i)  # once here; the attention ops then skip theirs
+        transforms = current_to_history(batch["lidar2global"].double(), check=check).to(images.dtype) \
+            if temporal else None
         feats = features if features is not None else self.encode(images)
         history = None
-        if T > 1 and (self.gtff is not None or self.loose_gtff is not None):
-            transforms = current_to_history(batch["lidar2global"].double()).to(images.dtype)
+        if temporal:
             history = Frames.of(feats, l2i, transforms)  # every frame flattened once, read by every block
             current = history.current()
         else:
