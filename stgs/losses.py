@@ -131,23 +131,40 @@ def occupancy_loss(logits: torch.Tensor, labels: torch.Tensor, class_weights: Op
 
     Voxels labelled ``ignore_label`` (0) count nowhere; the Lovasz term also leaves out voxels labelled
     ``lovasz_ignore`` (17, empty), as GaussianFormer. ``class_weights`` (C numbers, or a tensor such as
-    :func:`class_weight_tensor` makes) default to GaussianFormer's.
+    :func:`class_weight_tensor` makes) default to GaussianFormer's. On a GPU the count of the Lovasz term's voxels
+    is read back (one wait for the GPU); :func:`occupancy_losses` reads it once for several logits.
     """
-    C = logits.shape[1]
-    if labels.shape != logits.shape[:1] + logits.shape[2:]:
-        raise ValueError(f"labels {tuple(labels.shape)} do not match logits {tuple(logits.shape)} without C")
-    if isinstance(class_weights, torch.Tensor):
-        w = class_weights.to(device=logits.device, dtype=logits.dtype)
-    else:
-        w = class_weight_tensor(class_weights, C, logits.device, logits.dtype)
-    if w.numel() != C:
-        raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
-    flat = logits.movedim(1, -1).reshape(-1, C)
+    return occupancy_losses([logits], labels, class_weights, ce_weight, lovasz_weight, ignore_label, lovasz_ignore)[0]
+
+
+def occupancy_losses(logits: Sequence[torch.Tensor], labels: torch.Tensor,
+                     class_weights: Optional[Sequence[float]] = None, ce_weight: float = 10.0,
+                     lovasz_weight: float = 1.0, ignore_label: int = IGNORE, lovasz_ignore: int = EMPTY) -> list:
+    """:func:`occupancy_loss` of each of several logits of one batch (a model's blocks), ``[B, C, X, Y, Z]`` each,
+    against the same labels: the voxels the Lovasz term reads are found once for all of them (on a GPU one
+    read-back of their count instead of one per logits). -> a list of ``{"ce", "lovasz", "total"}``."""
+    if len(logits) == 0:
+        return []
+    C = logits[0].shape[1]
+    for lg in logits:
+        if labels.shape != lg.shape[:1] + lg.shape[2:] or lg.shape[1] != C:
+            raise ValueError(f"labels {tuple(labels.shape)} do not match logits {tuple(lg.shape)} without C")
     lab = labels.reshape(-1).long()
     keep = lab != ignore_label
-    # the weighted mean over the kept voxels, 0 when none is kept (no test that would wait for the GPU)
-    ce_sum = F.cross_entropy(flat, lab, weight=w, ignore_index=ignore_label, reduction="sum")
-    ce = ce_sum / (w[lab.clamp(0, C - 1)] * keep).sum().clamp_min(torch.finfo(w.dtype).tiny)
-    lk = keep & (lab != lovasz_ignore)
-    lovasz = lovasz_softmax(flat[lk].softmax(-1), lab[lk])
-    return {"ce": ce, "lovasz": lovasz, "total": ce_weight * ce + lovasz_weight * lovasz}
+    lovasz_voxels = torch.nonzero(keep & (lab != lovasz_ignore)).squeeze(1)  # the one read-back
+    lovasz_labels = lab.index_select(0, lovasz_voxels)
+    out = []
+    for lg in logits:
+        if isinstance(class_weights, torch.Tensor):
+            w = class_weights.to(device=lg.device, dtype=lg.dtype)
+        else:
+            w = class_weight_tensor(class_weights, C, lg.device, lg.dtype)
+        if w.numel() != C:
+            raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
+        flat = lg.movedim(1, -1).reshape(-1, C)
+        # the weighted mean over the kept voxels, 0 when none is kept (no test that would wait for the GPU)
+        ce_sum = F.cross_entropy(flat, lab, weight=w, ignore_index=ignore_label, reduction="sum")
+        ce = ce_sum / (w[lab.clamp(0, C - 1)] * keep).sum().clamp_min(torch.finfo(w.dtype).tiny)
+        lovasz = lovasz_softmax(flat.index_select(0, lovasz_voxels).softmax(-1), lovasz_labels)
+        out.append({"ce": ce, "lovasz": lovasz, "total": ce_weight * ce + lovasz_weight * lovasz})
+    return out

@@ -21,7 +21,7 @@ from stgs_kernels import GridSpec
 from stgs_kernels.sampling import check_cameras
 
 from ..config import STGSConfig
-from ..losses import class_weight_tensor, occupancy_loss
+from ..losses import class_weight_tensor, occupancy_losses
 from .attention import FlatFeatures, Frames
 from .block import SplatHead, STGSBlock
 from .encoder import ResNetFPN, TinyImageEncoder, load_encoder_checkpoint
@@ -163,10 +163,10 @@ class STGS(nn.Module):
                              "stgs.train.train (or stgs.train.resolve_class_weights) before the model is built")
         weights = None if weights == "gaussianformer" else weights
         total, parts = 0.0, {}
-        for i, logits in enumerate(outputs["logits_per_block"]):
-            l_ = occupancy_loss(logits.float(), labels, class_weights=self._class_weights(weights, logits),
-                                ce_weight=self.config.ce_weight,
-                                lovasz_weight=self.config.lovasz_weight)
+        per_block = [logits.float() for logits in outputs["logits_per_block"]]
+        losses = occupancy_losses(per_block, labels, class_weights=self._class_weights(weights, per_block[0]),
+                                  ce_weight=self.config.ce_weight, lovasz_weight=self.config.lovasz_weight)
+        for i, l_ in enumerate(losses):
             parts[f"block{i}"] = l_["total"].detach()
             total = total + l_["total"]
         return {"total": total, **parts}
