@@ -181,8 +181,10 @@ def test_cameras_and_poses_are_checked_before_the_encoder_is_queued(monkeypatch)
     model.encoder.register_forward_pre_hook(lambda m, i: events.append("encode"))
     for module, name in ((stgs_module, "check_cameras"), (streaming, "check_cameras"), (gatf, "check_rigid"),
                          (streaming, "check_rigid")):
-        real = getattr(module, name)
-        monkeypatch.setattr(module, name, lambda *a, _real=real, _name=name, **k: (events.append(_name), _real(*a, **k)))
+        def noted(*args, _real=getattr(module, name), _name=name, **kwargs):
+            events.append(_name)
+            return _real(*args, **kwargs)
+        monkeypatch.setattr(module, name, noted)
     with torch.no_grad():
         model(as_batch(world.clip(2, cfg.num_frames, scene="a")))
     assert events == ["check_cameras", "check_rigid", "encode"]
