@@ -163,3 +163,48 @@ def test_loss_class_weights_follow_the_config_and_survive_inference_mode():
         got = model.loss(out, batch)["total"]
         assert torch.equal(got, by_numbers(model.config.class_weights))
         assert not torch.equal(got, by_numbers(None))
+
+
+def test_model_touches_host_values_only_where_it_means_to():
+    """A training step and a streaming step of the model touch host values (tensors of host numbers, values read
+    back, output sizes read back: on CUDA each waits for the GPU) only in the checks made once per batch, the loss's
+    one read-back of its Lovasz voxels, and code that reads host tensors on every device (the sampling's level
+    shapes; the loss's CPU-only label check and CPU sort). A new host value elsewhere in the model fails here."""
+    from stgs.streaming import StreamingSTGS
+
+    from helpers import load_benchmark
+
+    count_ops = load_benchmark("common").count_ops
+    allowed = {("stgs/model/gatf.py", "check_rigid"), ("stgs_kernels/sampling/op.py", "_features_layout"),
+               ("stgs/losses.py", "occupancy_losses"), ("stgs/losses.py", "lovasz_softmax"),
+               ("stgs/losses.py", "_descending_order")}
+
+    def sites(counts):
+        """``{(file, function): n}`` of a count's host values (its lines read "what at file:line (function)")."""
+        out = {}
+        for line, n in counts["host_values"].items():
+            where = line.rsplit(" at ", 1)[1]
+            key = (where.split(":")[0], where.rsplit("(", 1)[1].rstrip(")"))
+            out[key] = out.get(key, 0) + n
+        return out
+
+    torch.manual_seed(0)
+    cfg = STGSConfig.preset("tiny")
+    model = STGS(cfg)
+    batch = tiny_batch(cfg)
+
+    def step():
+        model.loss(model(batch), batch)["total"].backward()
+
+    step()
+    train = sites(count_ops(step))
+    assert set(train) <= allowed, set(train) - allowed
+    assert train[("stgs/losses.py", "occupancy_losses")] == 1  # one read-back for every block's loss
+    stream = StreamingSTGS(model.eval())
+    frame = {k: batch[k][:, :1] for k in ("images", "lidar2img", "lidar2global")}
+    frame["scene"] = ["a"]
+    stream.step(frame)
+    with torch.no_grad():
+        frame_sites = sites(count_ops(lambda: stream.step(frame)))
+    assert set(frame_sites) <= allowed - {("stgs/losses.py", f) for f in ("occupancy_losses", "lovasz_softmax",
+                                                                          "_descending_order")}, frame_sites
