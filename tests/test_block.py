@@ -126,3 +126,26 @@ def test_decode_with_range_bounds_equals_decode_with_numbers(dtype):
     assert torch.equal(encode_means(means, range_bounds(pc)), encode_means(means, pc))
     with pytest.raises(ValueError, match="6 numbers"):
         range_bounds(pc[:4])
+
+
+def test_a_block_pickled_before_its_range_buffer_gets_one_when_unpickled():
+    """A block, head or refinement pickled whole before it kept ``pc_bounds`` gets the buffer when unpickled and
+    computes as a new one (pickled modules of older versions keep working)."""
+    import pickle
+
+    torch.manual_seed(0)
+    B, K, D, N, img = 1, 40, 16, 6, (32, 48)
+    cams = surround_lidar2img(B, N, img).float()
+    feats = [torch.randn(B, N, D, h, w) for h, w in [(8, 12), (4, 6)]]
+    block = STGSBlock(D, num_semantic=5, num_groups=4, num_levels=2, num_points=9, pc_range=PC, kernel_size=3)
+    head = SplatHead(GridSpec.from_pc_range(PC, 1.0), PC, (0.08, 0.64))
+    raw, emb = GaussianQueries(K, D, num_semantic=5)(B)
+    want = head(block(emb, raw, feats, cams, img)[1])
+    old = []
+    for module in (block, head, block.refine):
+        copy = pickle.loads(pickle.dumps(module))
+        del copy._buffers["pc_bounds"]  # as a module pickled before the buffer existed
+        old.append(pickle.loads(pickle.dumps(copy)))
+    old_block, old_head, _ = old
+    assert all("pc_bounds" in m._buffers for m in (*old, old_block.refine))
+    assert torch.equal(old_head(old_block(emb, raw, feats, cams, img)[1]), want)

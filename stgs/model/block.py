@@ -15,7 +15,7 @@ from torch import nn
 from stgs_kernels import GridSpec, SubmanifoldConv3d, splat_gaussians
 
 from .attention import Frames, GaussianCrossAttention
-from .gaussians import Refinement, decode, range_bounds
+from .gaussians import RangeBounds, Refinement, decode
 from .gisa import ReferencePoints
 
 DEFAULT_ORDER = ("cross_attention", "ffn", "self_encoding", "refine")
@@ -33,7 +33,7 @@ class FFN(nn.Module):
         return x + self.net(x)
 
 
-class STGSBlock(nn.Module):
+class STGSBlock(RangeBounds, nn.Module):
     """forward(embeddings ``[B, K, D]``, raw Gaussians ``[B, K, 11 + S]``, features (L levels of
     ``[B, N, D, H_l, W_l]``), lidar2img ``[B, N, 4, 4]``, image_size, history=None (:class:`Frames`), gtff=None)
     -> (embeddings, raw, reference points). See :meth:`attend` for the temporal fusion."""
@@ -48,7 +48,7 @@ class STGSBlock(nn.Module):
         if unknown:
             raise ValueError(f"unknown block operations {sorted(unknown)}; choose from {DEFAULT_ORDER}")
         self.pc_range, self.scale_range = tuple(pc_range), tuple(scale_range)
-        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
+        self.keep_bounds()
         self.order = tuple(op for op in order if op != "self_encoding" or self_encoding)
         self.points = ReferencePoints(embed_dims, num_points, use_gga=use_gga, use_vga=use_vga)
         self.cross_attention = GaussianCrossAttention(embed_dims, num_groups, num_levels, num_points)
@@ -94,7 +94,7 @@ class STGSBlock(nn.Module):
         return embeddings, raw, points
 
 
-class SplatHead(nn.Module):
+class SplatHead(RangeBounds, nn.Module):
     """Gaussians -> occupancy logits ``[B, S + 1, X, Y, Z]``: the S semantic channels splatted (additive mode,
     paper eq. 1, or GaussianFormer-2's probabilistic mode) and the empty class last.
 
@@ -124,7 +124,7 @@ class SplatHead(nn.Module):
             raise ValueError(f"empty_mean and empty_scale must be 3 numbers, scales > 0; "
                              f"got {empty_mean}, {empty_scale}")
         self.grid, self.pc_range, self.scale_range = grid, tuple(pc_range), tuple(scale_range)
-        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
+        self.keep_bounds()
         self.mode, self.sigma = mode, sigma
         self.empty_mode = empty
         self.empty = nn.Parameter(torch.tensor(float(empty_logit)))

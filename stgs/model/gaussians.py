@@ -42,6 +42,19 @@ def range_bounds(pc_range: Sequence[float]) -> torch.Tensor:
     return torch.tensor([float(v) for v in pc_range], dtype=torch.float64).reshape(2, 3)
 
 
+class RangeBounds:
+    """For modules with a ``pc_range``: :meth:`keep_bounds` registers its :func:`range_bounds` as the buffer
+    ``pc_bounds`` (not saved in state dicts), and a module pickled before it had one gets it when unpickled."""
+
+    def keep_bounds(self) -> None:
+        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
+
+    def __setstate__(self, state):
+        super().__setstate__(state)
+        if "pc_bounds" not in self._buffers:
+            self.keep_bounds()
+
+
 def _bounds(pc_range, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(min, max) ``[3]`` each in ``like``'s dtype and device, from 6 numbers or a :func:`range_bounds` tensor."""
     if isinstance(pc_range, torch.Tensor):
@@ -87,7 +100,7 @@ class GaussianQueries(nn.Module):
         return self.raw[None].expand(batch, -1, -1), self.embedding[None].expand(batch, -1, -1)
 
 
-class Refinement(nn.Module):
+class Refinement(RangeBounds, nn.Module):
     """GS head: an MLP decodes each embedding into new Gaussian properties. The mean moves by a metric delta
     bounded per axis (``tanh * max_delta``, GaussianFormer's [4, 4, 1] m by default); scale, rotation,
     opacity and semantics are predicted anew."""
@@ -96,7 +109,7 @@ class Refinement(nn.Module):
                  max_delta: Sequence[float] = (4.0, 4.0, 1.0)):
         super().__init__()
         self.pc_range = tuple(pc_range)
-        self.register_buffer("pc_bounds", range_bounds(self.pc_range), persistent=False)
+        self.keep_bounds()
         self.register_buffer("max_delta", torch.tensor(max_delta, dtype=torch.float32), persistent=False)
         self.mlp = nn.Sequential(nn.Linear(embed_dims, embed_dims), nn.ReLU(inplace=True),
                                  nn.Linear(embed_dims, embed_dims), nn.ReLU(inplace=True),
