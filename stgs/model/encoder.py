@@ -46,9 +46,8 @@ def _shortcut(downsample: Optional[nn.Module], x: torch.Tensor, folds: Optional[
     :func:`_conv_bn` folds them)."""
     if downsample is None:
         return x
-    if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
-        return _conv_bn(downsample[0], downsample[1], x, folds)
-    return downsample(x)
+    pair = _downsample_pair(downsample)
+    return _conv_bn(*pair, x, folds) if pair is not None else downsample(x)
 
 
 def _foldable(conv: nn.Module, bn: nn.Module) -> bool:
@@ -98,10 +97,12 @@ def _conv_bn(conv: nn.Module, bn: nn.Module, x: torch.Tensor, folds: Optional[di
     return nn.functional.conv2d(x, weight, shift, conv.stride, conv.padding, conv.dilation, conv.groups)
 
 
-def _downsample_pair(downsample: Optional[nn.Module]):
-    """The (convolution, batch norm) pair of a block's downsampling, as :func:`_shortcut` folds it (none else)."""
+def _downsample_pair(downsample: Optional[nn.Module]) -> Optional[tuple]:
+    """The (convolution, batch norm) of a block's downsampling, which :func:`_shortcut` folds; None for another
+    module (or none)."""
     if isinstance(downsample, nn.Sequential) and len(downsample) == 2:
-        yield downsample[0], downsample[1]
+        return downsample[0], downsample[1]
+    return None
 
 
 class _Bottleneck(nn.Module):
@@ -129,8 +130,8 @@ class _Bottleneck(nn.Module):
 
     def norm_pairs(self):
         """The (convolution, batch norm) pairs :meth:`forward` passes to :func:`_conv_bn`."""
-        yield from ((self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3))
-        yield from _downsample_pair(self.downsample)
+        pair = _downsample_pair(self.downsample)
+        return [(self.conv1, self.bn1), (self.conv2, self.bn2), (self.conv3, self.bn3)] + ([pair] if pair else [])
 
 
 class _Basic(nn.Module):
@@ -154,8 +155,8 @@ class _Basic(nn.Module):
 
     def norm_pairs(self):
         """The (convolution, batch norm) pairs :meth:`forward` passes to :func:`_conv_bn`."""
-        yield from ((self.conv1, self.bn1), (self.conv2, self.bn2))
-        yield from _downsample_pair(self.downsample)
+        pair = _downsample_pair(self.downsample)
+        return [(self.conv1, self.bn1), (self.conv2, self.bn2)] + ([pair] if pair else [])
 
 
 _BLOCKS = (_Bottleneck, _Basic)
