@@ -153,18 +153,22 @@ def occupancy_losses(logits: Sequence[torch.Tensor], labels: torch.Tensor,
     keep = lab != ignore_label
     lovasz_voxels = torch.nonzero(keep & (lab != lovasz_ignore)).squeeze(1)  # the one read-back
     lovasz_labels = lab.index_select(0, lovasz_voxels)
+    weights = {}  # (device, dtype) -> the class weights and the kept voxels' total weight, made once for each
     out = []
     for lg in logits:
-        if isinstance(class_weights, torch.Tensor):
-            w = class_weights.to(device=lg.device, dtype=lg.dtype)
-        else:
-            w = class_weight_tensor(class_weights, C, lg.device, lg.dtype)
-        if w.numel() != C:
-            raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
+        key = (lg.device, lg.dtype)
+        if key not in weights:
+            if isinstance(class_weights, torch.Tensor):
+                w = class_weights.to(device=lg.device, dtype=lg.dtype)
+            else:
+                w = class_weight_tensor(class_weights, C, lg.device, lg.dtype)
+            if w.numel() != C:
+                raise ValueError(f"class_weights has {w.numel()} entries for {C} classes")
+            weights[key] = w, (w[lab.clamp(0, C - 1)] * keep).sum().clamp_min(torch.finfo(w.dtype).tiny)
+        w, kept_weight = weights[key]
         flat = lg.movedim(1, -1).reshape(-1, C)
         # the weighted mean over the kept voxels, 0 when none is kept (no test that would wait for the GPU)
-        ce_sum = F.cross_entropy(flat, lab, weight=w, ignore_index=ignore_label, reduction="sum")
-        ce = ce_sum / (w[lab.clamp(0, C - 1)] * keep).sum().clamp_min(torch.finfo(w.dtype).tiny)
+        ce = F.cross_entropy(flat, lab, weight=w, ignore_index=ignore_label, reduction="sum") / kept_weight
         lovasz = lovasz_softmax(flat.index_select(0, lovasz_voxels).softmax(-1), lovasz_labels)
         out.append({"ce": ce, "lovasz": lovasz, "total": ce_weight * ce + lovasz_weight * lovasz})
     return out
