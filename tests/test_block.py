@@ -2,12 +2,13 @@
 
 import pytest
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 from stgs.model.block import SplatHead, STGSBlock
 from stgs.model.gaussians import GaussianQueries, decode, encode_means, range_bounds
 from stgs_kernels import GridSpec, splat_gaussians
 from stgs_kernels.testing import surround_lidar2img
+
+from helpers import load_benchmark
 
 PC = (-8.0, -8.0, -2.0, 8.0, 8.0, 2.0)
 
@@ -81,22 +82,6 @@ def test_empty_gaussian_head_learns_its_scalar_and_rejects_bad_settings():
         SplatHead(grid, PC, (0.08, 0.64), empty="gaussian", empty_scale=(1.0, 0.0, 1.0))
 
 
-class _HostValues(TorchDispatchMode):
-    """Counts the ops that on CUDA copy host values to the device or read device values back (each of which
-    waits for the GPU): tensors made from Python numbers, and scalars read from tensors."""
-
-    NAMES = ("aten.lift_fresh", "aten._local_scalar_dense")
-
-    def __init__(self):
-        super().__init__()
-        self.seen = []
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        if str(func.overloadpacket) in self.NAMES:
-            self.seen.append(str(func.overloadpacket))
-        return func(*args, **(kwargs or {}))
-
-
 def test_blocks_and_head_copy_no_host_values(device):
     """A block's and the head's forward and backward make no tensor of host numbers and read no value back: on
     CUDA each would wait for the GPU (their ranges are buffers on the device, ``range_bounds``)."""
@@ -108,11 +93,11 @@ def test_blocks_and_head_copy_no_host_values(device):
                       kernel_size=3).to(device)
     head = SplatHead(GridSpec.from_pc_range(PC, 0.5), PC, (0.08, 0.64)).to(device)
     raw, emb = GaussianQueries(K, D, num_semantic=5).to(device)(B)
-    counter = _HostValues()
-    with counter:
+    def step():
         _, raw2, _ = block(emb, raw, feats, cams, img, check_cameras=False)
         head(raw2).square().mean().backward()
-    assert counter.seen == []
+
+    assert load_benchmark("common").count_ops(step)["host_values"] == {}
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -212,16 +212,9 @@ def test_loss_benchmark_smoke_run_and_label_grids():
 def test_occupancy_losses_equal_one_loss_per_logits_with_one_read_back():
     """occupancy_losses gives each logits the loss occupancy_loss gives it, values and gradients bit for bit, and
     finds the Lovasz term's voxels once for all of them (one ``nonzero``: on a GPU one read-back)."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
     from stgs.losses import occupancy_losses
 
-    class Nonzeros(TorchDispatchMode):
-        count = 0
-
-        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-            Nonzeros.count += str(func.overloadpacket) == "aten.nonzero"
-            return func(*args, **(kwargs or {}))
+    from helpers import load_benchmark
 
     gen = torch.Generator().manual_seed(5)
     labels = torch.randint(0, 18, (2, 6, 5, 4), generator=gen)
@@ -229,9 +222,13 @@ def test_occupancy_losses_equal_one_loss_per_logits_with_one_read_back():
     labels[1, :, :2] = 17
     logits = [torch.randn(2, 18, 6, 5, 4, generator=gen, requires_grad=True) for _ in range(3)]
     weights = [float(i % 5 + 1) for i in range(18)]
-    with Nonzeros():
-        got = occupancy_losses(logits, labels, class_weights=weights)
-    assert Nonzeros.count == 1
+    got = []
+
+    def losses():
+        got.extend(occupancy_losses(logits, labels, class_weights=weights))
+
+    counts = load_benchmark("common").count_ops(losses)
+    assert [n for line, n in counts["host_values"].items() if line.startswith("size read back")] == [1]
     for lg, g in zip(logits, got):
         want = occupancy_loss(lg, labels, class_weights=weights)
         for key in ("ce", "lovasz", "total"):
