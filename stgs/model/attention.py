@@ -128,10 +128,10 @@ class GaussianCrossAttention(nn.Module):
         if points.shape[2] != self.M:
             raise ValueError(f"expected {self.M} reference points per Gaussian, got {points.shape[2]}")
         M, L, G = self.M, self.L, self.G
-        # the weights of fc(query + camera embedding), the fc being linear: fc(query) per query plus
-        # W @ camera embedding per camera, summed with broadcasting straight into the [B, K, M, N, L, G] layout
-        # (rather than the fc over all B K N (query, camera) rows and a permuted copy of its output)
-        # (fc(query) once for every frame: frames share the queries)
+        # the weights of fc(query + camera embedding), the fc being linear: fc(query) per query (once for all
+        # frames, which share the queries) plus W @ camera embedding per frame and camera, summed with broadcasting
+        # straight into the [T * B, K, M, N, L, G] layout (rather than the fc over all (query, camera) rows and a
+        # permuted copy of its output)
         per_query = self.weights_fc(queries).reshape(1, B, K, M, 1, L, G)
         if self.camera_encoder is not None:
             cam = self.camera_encoder(lidar2img[:, :, :3].reshape(frames * B, N, 12).to(queries.dtype))
