@@ -71,3 +71,17 @@ def test_gradcheck_float64(device):
     gen = torch.Generator().manual_seed(2)
     q = torch.randn(5, 4, generator=gen, dtype=torch.float64).to(device).requires_grad_()
     assert torch.autograd.gradcheck(quaternion_to_matrix, (q,))
+
+
+def test_gradients_at_the_identity_axes_ties_and_zero(device):
+    """float64 gradcheck where components are exactly 0 or tie for the largest (the identity the model starts
+    from, half turns, equal components, either sign), and a zero quaternion's gradient is finite and zero."""
+    special = torch.tensor([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 2.0], [-1.0, 0.0, 0.0, 0.0], [0.5, 0.5, 0.0, 0.0],
+                            [1.0, -1.0, 1.0, -1.0], [0.0, 3.0, -3.0, 0.0]], dtype=torch.float64, device=device)
+    q = special.clone().requires_grad_()
+    assert torch.autograd.gradcheck(quaternion_to_matrix, (q,))
+    zero = torch.zeros(3, 4, dtype=torch.float64, device=device, requires_grad=True)
+    R = quaternion_to_matrix(zero)
+    R.sum().backward()
+    assert torch.equal(R, torch.eye(3, dtype=torch.float64, device=device).expand(3, 3, 3))
+    assert torch.equal(zero.grad, torch.zeros_like(zero))
