@@ -72,6 +72,9 @@ def plan_fields(cls, items) -> dict:
 # ops that touch host values: a tensor made from host numbers, a value read back, an output sized by values
 # (boolean indexing and the like); on CUDA those whose tensors live on the GPU wait for it
 _HOST_VALUE_OPS = {"aten.lift_fresh": "host numbers to a tensor", "aten._local_scalar_dense": "value read back",
+                   "aten.equal": "value read back",
+                   # the error check of torch.linalg's solve, inv, cholesky, ... (their _ex forms have none)
+                   "aten._linalg_check_errors": "value read back (linalg error check)",
                    "aten.nonzero": "size read back", "aten.masked_select": "size read back",
                    "aten.unique": "size read back", "aten._unique2": "size read back"}
 

@@ -131,6 +131,8 @@ def test_count_ops_counts_ops_by_file_and_the_ops_on_host_values():
     def fn():
         y = (x * 2).sin()
         y[y > 0].sum().backward()
+        torch.linalg.solve(torch.eye(2), x[:2].detach())  # its error check reads a value back; solve_ex's has none
+        torch.linalg.solve_ex(torch.eye(2), x[:2].detach())
         return torch.tensor([1.0, 2.0]).sum().item()
 
     counts = common.count_ops(fn, packages=("tests",))
@@ -140,6 +142,7 @@ def test_count_ops_counts_ops_by_file_and_the_ops_on_host_values():
     assert "host numbers to a tensor at tests/test_model_benchmark.py" in lines
     assert "value read back at tests/test_model_benchmark.py" in lines
     assert "boolean index" in lines and "[GPU]" not in lines  # nothing here lives on a GPU
+    assert sum(n for line, n in counts["host_values"].items() if "linalg error check" in line) == 1
     elsewhere = common.count_ops(fn, packages=("no_such_package",))
     assert elsewhere["by_file"] == {"(outside the packages)": counts["ops"]}
 

@@ -35,7 +35,9 @@ def current_to_history(lidar2global: torch.Tensor, check: bool = True) -> torch.
     if check:
         check_rigid(lidar2global)
     current = lidar2global[:, -1:]
-    return torch.linalg.solve(lidar2global, current.expand_as(lidar2global))
+    # solve_ex: rigid transforms are never singular, and solve's error check would read a value back (on a GPU a
+    # wait for every queued kernel, the backbone's included)
+    return torch.linalg.solve_ex(lidar2global, current.expand_as(lidar2global)).result
 
 
 def align_points(points: torch.Tensor, transform: torch.Tensor) -> torch.Tensor:
