@@ -28,6 +28,9 @@ Variants (``default`` sets nothing):
                     ``pair_rows_kernels``' thread per 8 pairs and 8 channels
   half_tiles        the sparse conv's half features read as stored, their products by the tile GEMMs on tensor
                     cores (``ConvPlan.half_products``), instead of computed with in float32
+  vector_backward   the sampling backward's geometry in the forward's vector layout, a warp per point summing by
+                    shuffles (``SamplePlan.vector_backward``), the feature gradient still gathered;
+                    ``vector_backward=scatter``: with the feature gradient by vector atomics in the same pass
 To time an earlier tree in the same session, put its package first on ``PYTHONPATH``
 (``git archive <commit> stgs_kernels | tar -x -C DIR``, then ``PYTHONPATH=DIR python benchmarks/variants.py default
 ...``): this script and ``peers.py`` use only the public ops.
@@ -113,10 +116,15 @@ def apply(variant: str):
         return _entered(_conv_override(row_products=False))
     if name == "half_tiles":
         return _entered(_conv_override(half_products=True))
+    if name == "vector_backward":
+        if value not in ("", "scatter"):
+            raise ValueError(f"variant vector_backward takes no value or =scatter, got {value!r}")
+        scatter = {"gather_feature_grad": False} if value else {}
+        return _entered(_sample_override(vector_backward=True, **scatter))
     raise ValueError(f"unknown variant {variant!r}: default, gather_chunk=N, gather_max_tiles=N, geometry_loop, "
                      "point_slices=N, rows_unordered, splat_two_pass, splat_chunk=N, "
                      "backward_max_registers=N, finish_per_voxel, strided_forward, strided_feature_grad, "
-                     "gemm_blocks_per_sm=N, gemm_tiles, half_tiles")
+                     "gemm_blocks_per_sm=N, gemm_tiles, half_tiles, vector_backward[=scatter]")
 
 
 def main(argv=None):

@@ -580,7 +580,8 @@ _cuda_launch = _recorded_launch
 
 # the kernel modules each device's default paths launch: the CPU's (the splat's gathering forward among them: it
 # runs on a CPU of several threads), and on CUDA also the sampling's gathered feature gradient (the CPU scatters
-# it), the sparse conv's GEMM tiles and row products, and the deformable convolution's channels-last path
+# it), the sparse conv's GEMM tiles and row products, and the deformable convolution's channels-last path; and the
+# sampling's vector backward, which a plan's variant picks (``SamplePlan.vector_backward``)
 _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weight_kernels", "splat.scatter_kernels",
                 "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "splat.query_kernels",
                 "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels",
@@ -590,7 +591,8 @@ KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
     "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels",
                             "sparse_conv.pair_rows_kernels", "deform_conv.channels_last_kernels",
-                            "deform_conv.geometry_kernels", "deform_conv.tap_grad_kernels"),
+                            "deform_conv.geometry_kernels", "deform_conv.tap_grad_kernels",
+                            "sampling.vector_backward_kernels"),
 }
 
 

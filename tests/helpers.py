@@ -1,4 +1,4 @@
-"""Random Gaussians and comparison helpers shared by the kernel tests."""
+"""Random Gaussians, multi-view sampling inputs and comparison helpers shared by the kernel tests."""
 
 import importlib
 import os
@@ -7,6 +7,7 @@ import sys
 import torch
 
 from stgs_kernels import GridSpec
+from stgs_kernels.testing import random_levels, random_points, surround_lidar2img
 
 
 def random_gaussians(B, K, C, grid: GridSpec, device, dtype=torch.float32, scale=(0.1, 0.7), margin=1.0, seed=None):
@@ -76,3 +77,28 @@ def assert_runs_agree(actual, expected, device, rtol, atol, what="", rel_norm=1e
         a, e = a.detach().double().cpu(), e.detach().double().cpu()
         gap = (a - e).norm().item()
         assert gap <= rel_norm * e.norm().item() + atol, f"{what}[{i}]: |a - b| = {gap:.3e}, |b| = {e.norm():.3e}"
+
+
+# multi-view sampling inputs (tests/test_sampling*.py)
+IMG = (32, 48)
+SHAPES = [(8, 12), (4, 6), (3, 3)]
+
+
+def make_inputs(B, Q, P, N, C, G, device, shapes=SHAPES, dtype=torch.float32, seed=None, extent=20.0):
+    """(levels [B, N, C, H_l, W_l] each, points [B, Q, P, 3], lidar2img [B, N, 4, 4], weights [B, Q, P, N, L, G])
+    on ``device`` in ``dtype``, all but the cameras requiring grad: surround cameras of an ``IMG`` image, points
+    within ``extent`` metres (some behind or beside every camera)."""
+    gen = torch.Generator().manual_seed(seed) if seed is not None else None
+    cams = surround_lidar2img(B, N, IMG, jitter=0.3, generator=gen)
+    pts = random_points(B, Q, P, extent=extent, generator=gen)
+    levels = random_levels(B, N, C, shapes, generator=gen)
+    w = torch.rand(B, Q, P, N, len(shapes), G, generator=gen, dtype=torch.float64)
+    move = dict(device=device, dtype=dtype)
+    return ([t.to(**move).requires_grad_() for t in levels], pts.to(**move).requires_grad_(), cams.to(**move),
+            w.to(**move).requires_grad_())
+
+
+def as_double_cpu(levels, pts, cams, w):
+    """The inputs of :func:`make_inputs` as float64 CPU copies (fresh leaves), for the reference."""
+    return [t.detach().double().cpu().requires_grad_() for t in levels], pts.detach().double().cpu().requires_grad_(), \
+        cams.double().cpu(), w.detach().double().cpu().requires_grad_()

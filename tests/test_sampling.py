@@ -9,28 +9,9 @@ from stgs_kernels import project_points, sample_multiview
 from stgs_kernels.sampling import flatten_levels
 from stgs_kernels.sampling import reference as ref
 from stgs_kernels.sampling.op import unflatten_levels
-from stgs_kernels.testing import capture_cuda_graph, random_levels, random_points, surround_lidar2img
+from stgs_kernels.testing import capture_cuda_graph, surround_lidar2img
 
-from helpers import assert_close
-
-IMG = (32, 48)
-SHAPES = [(8, 12), (4, 6), (3, 3)]
-
-
-def make_inputs(B, Q, P, N, C, G, device, shapes=SHAPES, dtype=torch.float32, seed=None, extent=20.0):
-    gen = torch.Generator().manual_seed(seed) if seed is not None else None
-    cams = surround_lidar2img(B, N, IMG, jitter=0.3, generator=gen)
-    pts = random_points(B, Q, P, extent=extent, generator=gen)
-    levels = random_levels(B, N, C, shapes, generator=gen)
-    w = torch.rand(B, Q, P, N, len(shapes), G, generator=gen, dtype=torch.float64)
-    move = dict(device=device, dtype=dtype)
-    return ([t.to(**move).requires_grad_() for t in levels], pts.to(**move).requires_grad_(), cams.to(**move),
-            w.to(**move).requires_grad_())
-
-
-def as_double_cpu(levels, pts, cams, w):
-    return [t.detach().double().cpu().requires_grad_() for t in levels], pts.detach().double().cpu().requires_grad_(), \
-        cams.double().cpu(), w.detach().double().cpu().requires_grad_()
+from helpers import IMG, SHAPES, as_double_cpu, assert_close, make_inputs
 
 
 @pytest.mark.parametrize("B,Q,P,N,C,G,shapes", [

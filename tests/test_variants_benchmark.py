@@ -33,7 +33,7 @@ def _plan(family: str, device_type: str):
     ("splat", "gather_max_tiles=500", "max_tiles", 500), ("splat", "splat_two_pass", "wide_backward", False),
     ("splat", "splat_chunk=48", "chunk_size", 48), ("splat", "finish_per_voxel", "row_channels", 0),
     ("conv", "gemm_blocks_per_sm=2", "blocks_per_sm", 2), ("conv", "gemm_tiles", "row_products", False),
-    ("conv", "half_tiles", "half_products", True)])
+    ("conv", "half_tiles", "half_products", True), ("sample", "vector_backward", "vector_backward", True)])
 def test_a_variant_sets_its_plan_field_and_restores_it(family, variant, field, value):
     """Each variant changes its one field of the plans made while it holds, on both devices, and nothing else."""
     import dataclasses
@@ -72,8 +72,20 @@ def test_backward_max_registers_swaps_the_row_kernels_and_restores_them():
     assert R.ROW_KERNELS == before
 
 
+def test_vector_backward_scatter_also_scatters_the_feature_gradient():
+    """``vector_backward=scatter``: the vector backward with the feature gradient by its atomics, not gathered."""
+    import dataclasses
+
+    before = {d: _plan("sample", d) for d in ("cuda", "cpu")}
+    undo = variants.apply("vector_backward=scatter")
+    assert {d: _plan("sample", d) for d in before} == {
+        d: dataclasses.replace(p, vector_backward=True, gather_feature_grad=False) for d, p in before.items()}
+    undo()
+    assert {d: _plan("sample", d) for d in before} == before
+
+
 @pytest.mark.parametrize("bad", ["gather_chunk", "gather_chunk=0", "gather_chunk=x", "point_slices=-1", "chunk=4",
-                                 "backward_max_registers=0", "splat_chunk=x"])
+                                 "backward_max_registers=0", "splat_chunk=x", "vector_backward=gather"])
 def test_bad_variants_are_refused(bad):
     with pytest.raises(ValueError, match="variant"):
         variants.apply(bad)

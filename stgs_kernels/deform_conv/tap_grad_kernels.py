@@ -18,6 +18,7 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
+from .._vector_atomics import add4_snippet
 from .channels_last_kernels import column, run4
 from .geometry_kernels import block_tap, store_geometry_grad
 from .kernels import Taps, corner_support, geometry_terms, tap_bilinear
@@ -27,17 +28,7 @@ RUN = 4  # channels per atomic
 
 # a[b, y, x, c .. c + 3] += v: one 16-byte reduction on sm_90+, four scalar atomics on older GPUs, plain adds on the
 # CPU (whose blocks run one after another)
-_ADD4_SNIPPET = """
-float* p = wp::address(a, b, y, x, c);
-#if defined(__CUDA_ARCH__) && __CUDA_ARCH__ >= 900
-asm volatile("red.global.add.v4.f32 [%0], {%1, %2, %3, %4};"
-             :: "l"(p), "f"(v.c[0]), "f"(v.c[1]), "f"(v.c[2]), "f"(v.c[3]) : "memory");
-#elif defined(__CUDA_ARCH__)
-atomicAdd(p, v.c[0]); atomicAdd(p + 1, v.c[1]); atomicAdd(p + 2, v.c[2]); atomicAdd(p + 3, v.c[3]);
-#else
-p[0] += v.c[0]; p[1] += v.c[1]; p[2] += v.c[2]; p[3] += v.c[3];
-#endif
-"""
+_ADD4_SNIPPET = add4_snippet("wp::address(a, b, y, x, c)")
 
 
 @wp.func_native(_ADD4_SNIPPET)

@@ -2,7 +2,8 @@
 ``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the query rows' sort
 keys ``stgs::query_keys``) with their fake tensors and autograd: each sizes its outputs and launches the Warp
 kernels (the forward in ``kernels.py``, the projection in ``projection_kernels.py``, the backward in
-``backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``, the keys in
+``backward_kernels.py`` or ``vector_backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``,
+the keys in
 ``order_kernels.py``).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
@@ -16,7 +17,14 @@ import torch
 from .. import _warp
 from .._dispatch import registered_op
 from ..constants import LOCATE_GIVEN
-from . import backward_kernels, feature_grad_kernels, kernels, order_kernels, projection_kernels
+from . import (
+    backward_kernels,
+    feature_grad_kernels,
+    kernels,
+    order_kernels,
+    projection_kernels,
+    vector_backward_kernels,
+)
 from .plan import SamplePlan
 
 _dense = _warp.dense
@@ -57,6 +65,7 @@ def _channel_layout(t: torch.Tensor, channels: int, group_size: int, plan: Sampl
 
 
 BACKWARD_LANES = backward_kernels.LAUNCH_BLOCK_DIM
+VECTOR_BACKWARD_LANES = 32  # threads of a point in the vector backward on CUDA: a warp (vector_backward_kernels)
 
 
 def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
@@ -72,6 +81,24 @@ def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
     if plan.lane_channels and group_size <= BACKWARD_LANES:
         return backward_kernels.sample_geometry_lane_backward_kernel
     return backward_kernels.sample_geometry_backward_kernel
+
+
+def _vector_backward(plan: SamplePlan, feats: torch.Tensor, channels: int, group_size: int, scatter: bool):
+    """The kernel of ``plan.vector_backward`` for these features, or None where it does not apply: C and the
+    groups' sizes multiples of the vector (4 channels, 8 of half features) and a group's vectors a power of two
+    or at least 32 (the lanes of a group must be an aligned segment of a warp, or the whole warp)."""
+    if not plan.vector_backward:
+        return None
+    half = _half_vector_channels(feats, channels, group_size)
+    if not half and not _vector_channels(feats, channels, group_size):
+        return None
+    runs = group_size // (8 if half else 4)
+    if runs < 32 and runs & (runs - 1):
+        return None
+    k = vector_backward_kernels
+    if half:
+        return k.sample_half_vector_backward_kernel if scatter else k.sample_half_vector_geometry_backward_kernel
+    return k.sample_vector_backward_kernel if scatter else k.sample_vector_geometry_backward_kernel
 
 
 def _point_slices(plan: SamplePlan, points_per_query: int, rows: int, threads_per_slice: int) -> int:
@@ -231,10 +258,24 @@ def _sample_backward(
                                             num_queries, points_per_query, num_cams, num_groups, image_size,
                                             depth_eps, plan)
     else:
-        grad_feats = torch.zeros_like(feats, dtype=dt) if scatter else feats.new_empty(0, 0, 0, dtype=dt)
+        # contiguous: the vector backward adds 16-byte runs of 4 channels, which must be aligned
+        grad_feats = torch.zeros(feats.shape, dtype=dt, device=feats.device) if scatter else \
+            feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
-    if rows > 0 and (scatter or need_geometry):
+    vector = _vector_backward(plan, feats, C, C // max(1, num_groups), scatter) if rows > 0 else None
+    if vector is not None and (scatter or need_geometry):
+        # a warp per (row, slice) on CUDA, a thread on the CPU
+        lanes = 1 if feats.device.type == "cpu" else VECTOR_BACKWARD_LANES
+        slices = _point_slices(plan, points_per_query, rows, lanes)
+        _warp.launch(
+            _warp.concrete_kernel(vector, dt, feats.dtype), rows * slices * lanes,
+            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
+             int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups),
+             int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
+             _scalar(dt, depth_eps), 0, grad_feats, grad_weights, grad_points, grad_locs],
+            like=feats, split="first", summed=("grad_feats",) if scatter else ())
+    elif rows > 0 and (scatter or need_geometry):
         kernel = _backward_kernel(plan, scatter, C // max(1, num_groups))
         slices = _point_slices(plan, points_per_query, rows, BACKWARD_LANES)
         serial = plan.serial_backward

@@ -44,6 +44,13 @@ class SamplePlan:
         gather_chunk: sorted taps per chunk of the gathered feature gradient.
         order_min_rows: calls of fewer query rows take them as they come rather than in ``query_order``'s
             spatial order.
+        vector_backward: the backward in the forward's vector layout (``vector_backward_kernels.py``): on CUDA a
+            warp per point, each lane 4 neighbouring channels (8 of half features) read as one vector, the
+            groups' sums by warp shuffles (no shared memory, no barrier, blocks of 4 warps), and without
+            ``gather_feature_grad`` the feature gradient added by each lane's 4-channel vector atomics in the same
+            pass; on the CPU a thread per point. Where C and the groups' sizes are multiples of the vector and a
+            group's vectors a power of two or at least 32 (else the kernels above). Off by default until a GPU
+            run has timed it against the tiled kernels.
     """
 
     block_forward: bool
@@ -55,10 +62,11 @@ class SamplePlan:
     vector_feature_grad: bool
     gather_chunk: int
     order_min_rows: int
+    vector_backward: bool = False
 
     def __post_init__(self):
         check_flags(self, "block_forward", "vector_forward", "serial_backward", "lane_channels",
-                    "gather_feature_grad", "vector_feature_grad")
+                    "gather_feature_grad", "vector_feature_grad", "vector_backward")
         check_whole(self, "point_slices", 0, 2 ** 20)
         check_whole(self, "gather_chunk", 1, 2 ** 20)
         check_whole(self, "order_min_rows", 0, 2 ** 62)
