@@ -76,7 +76,8 @@ _HOST_VALUE_OPS = {"aten.lift_fresh": "host numbers to a tensor", "aten._local_s
                    # the error check of torch.linalg's solve, inv, cholesky, ... (their _ex forms have none)
                    "aten._linalg_check_errors": "value read back (linalg error check)",
                    "aten.nonzero": "size read back", "aten.masked_select": "size read back",
-                   "aten.unique": "size read back", "aten._unique2": "size read back"}
+                   "aten.unique": "size read back", "aten._unique2": "size read back",
+                   "aten.bincount": "size read back", "aten.argwhere": "size read back"}
 
 
 def count_ops(fn, packages=("stgs", "stgs_kernels")) -> dict:
@@ -85,7 +86,7 @@ def count_ops(fn, packages=("stgs", "stgs_kernels")) -> dict:
     first frame of its Python stack inside ``packages``, else at ``(outside the packages)``: there go the ops of a
     backward that a script calls, run by autograd's engine (those of this library's backward formulas run
     Python code inside it). ``host_values`` counts the ops that touch host values (``_HOST_VALUE_OPS``, boolean
-    indexing, copies from the host to a GPU); those marked ``[GPU]`` ran on GPU tensors, and each waited for
+    indexing, copies between the host and a GPU); those marked ``[GPU]`` ran on GPU tensors, and each waited for
     the GPU to finish its queued work."""
     from collections import Counter
 
@@ -119,11 +120,16 @@ def count_ops(fn, packages=("stgs", "stgs_kernels")) -> dict:
             self.by_file[file] += 1
             out = func(*args, **kwargs)
             what, gpu = _HOST_VALUE_OPS.get(name), on_gpu(args)
+            if what is None and name == "aten.repeat_interleave" and "Tensor" in str(func) and kwargs.get(
+                    "output_size") is None:
+                what = "size read back"  # repeats given as a tensor, the output's size not
             if what is None and name in ("aten.index", "aten.index_put", "aten.index_put_") and any(
                     isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in (args[1] or ())):
                 what = "boolean index (size read back)"
             if what is None and name in ("aten._to_copy", "aten.copy_") and not gpu and on_gpu([out]):
                 what, gpu = "host to GPU copy", True
+            if what is None and name == "aten._to_copy" and gpu and not on_gpu([out]):
+                what = "GPU to host copy"  # .cpu(), .tolist(), .to("cpu"): a wait for the GPU
             if what is not None:
                 self.host_values[("[GPU] " if gpu else "") + f"{what} at {line}"] += 1
             return out

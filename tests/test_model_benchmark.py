@@ -133,6 +133,8 @@ def test_count_ops_counts_ops_by_file_and_the_ops_on_host_values():
         y[y > 0].sum().backward()
         torch.linalg.solve(torch.eye(2), x[:2].detach())  # its error check reads a value back; solve_ex's has none
         torch.linalg.solve_ex(torch.eye(2), x[:2].detach())
+        torch.tensor([1, 2]).repeat_interleave(torch.tensor([2, 1]))  # its size read back (no output_size)
+        torch.tensor([1, 2]).repeat_interleave(2)  # none
         return torch.tensor([1.0, 2.0]).sum().item()
 
     counts = common.count_ops(fn, packages=("tests",))
@@ -143,8 +145,23 @@ def test_count_ops_counts_ops_by_file_and_the_ops_on_host_values():
     assert "value read back at tests/test_model_benchmark.py" in lines
     assert "boolean index" in lines and "[GPU]" not in lines  # nothing here lives on a GPU
     assert sum(n for line, n in counts["host_values"].items() if "linalg error check" in line) == 1
+    assert sum(n for line, n in counts["host_values"].items() if line.startswith("size read back")) == 1
     elsewhere = common.count_ops(fn, packages=("no_such_package",))
     assert elsewhere["by_file"] == {"(outside the packages)": counts["ops"]}
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_count_ops_marks_the_copies_between_host_and_gpu():
+    """On a GPU the copies each way are marked as waits: a host tensor sent to the GPU and a GPU tensor brought
+    back (``.cpu()``, ``.tolist()``)."""
+    def fn():
+        y = torch.ones(3).cuda() * 2
+        y.cpu()
+        return y.tolist()
+
+    lines = "\n".join(common.count_ops(fn, packages=("tests",))["host_values"])
+    assert "[GPU] host to GPU copy at tests/test_model_benchmark.py" in lines
+    assert lines.count("[GPU] GPU to host copy at tests/test_model_benchmark.py") >= 1
 
 
 def test_model_benchmark_counts_the_ops_of_a_frame_and_a_step(tmp_path, monkeypatch, capsys):
