@@ -209,3 +209,19 @@ def test_vector_backward_gradcheck_float64(device, sample_plan_variant):
                                        seed=80, extent=6.0)
     assert torch.autograd.gradcheck(lambda p, ww, *lv: sample_multiview(list(lv), p, cams, IMG, ww),
                                     (pts, w, *levels), eps=1e-6, atol=1e-7, nondet_tol=1e-12)
+
+
+def test_vector_backward_leaves_launches_past_int32_to_the_other_kernels():
+    # a warp per query row: a launch of 2^31 threads or more would wrap wp.tid(), so such calls take the tiled
+    # kernels (which take a block per row) instead
+    from stgs_kernels.sampling import custom_ops
+    from stgs_kernels.sampling.plan import override_sample_plan, plan_sample
+
+    feats = torch.zeros(1, 4, 64)
+    with override_sample_plan(vector_backward=True):
+        plan = plan_sample("cuda")
+    k = custom_ops._vector_backward(plan, feats, 64, 32, True, 2 ** 31 - 1)
+    assert k is not None
+    assert custom_ops._vector_backward(plan, feats, 64, 32, True, 2 ** 31) is None
+    assert custom_ops._vector_backward(plan_sample("cuda"), feats, 64, 32, True, 32) is None  # off by default
+

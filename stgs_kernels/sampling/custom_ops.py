@@ -83,11 +83,13 @@ def _backward_kernel(plan: SamplePlan, scatter: bool, group_size: int):
     return backward_kernels.sample_geometry_backward_kernel
 
 
-def _vector_backward(plan: SamplePlan, feats: torch.Tensor, channels: int, group_size: int, scatter: bool):
+def _vector_backward(plan: SamplePlan, feats: torch.Tensor, channels: int, group_size: int, scatter: bool,
+                     threads: int):
     """The kernel of ``plan.vector_backward`` for these features, or None where it does not apply: C and the
-    groups' sizes multiples of the vector (4 channels, 8 of half features) and a group's vectors a power of two
-    or at least 32 (the lanes of a group must be an aligned segment of a warp, or the whole warp)."""
-    if not plan.vector_backward:
+    groups' sizes multiples of the vector (4 channels, 8 of half features), a group's vectors a power of two
+    or at least 32 (the lanes of a group must be an aligned segment of a warp, or the whole warp), and the
+    ``threads`` of its launch (a warp per query row on CUDA) within int32."""
+    if not plan.vector_backward or threads >= 2 ** 31:
         return None
     half = _half_vector_channels(feats, channels, group_size)
     if not half and not _vector_channels(feats, channels, group_size):
@@ -263,10 +265,10 @@ def _sample_backward(
             feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
-    vector = _vector_backward(plan, feats, C, C // max(1, num_groups), scatter) if rows > 0 else None
+    # the vector backward: a warp per (row, slice) on CUDA, a thread on the CPU
+    lanes = 1 if feats.device.type == "cpu" else VECTOR_BACKWARD_LANES
+    vector = _vector_backward(plan, feats, C, C // max(1, num_groups), scatter, rows * lanes) if rows > 0 else None
     if vector is not None and (scatter or need_geometry):
-        # a warp per (row, slice) on CUDA, a thread on the CPU
-        lanes = 1 if feats.device.type == "cpu" else VECTOR_BACKWARD_LANES
         slices = _point_slices(plan, points_per_query, rows, lanes)
         _warp.launch(
             _warp.concrete_kernel(vector, dt, feats.dtype), rows * slices * lanes,
