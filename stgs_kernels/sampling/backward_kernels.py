@@ -39,6 +39,34 @@ LAUNCH_BLOCK_DIM = 32
 GROUPS_PER_REDUCTION = 4
 
 
+@wp.func
+def clear_invisible(need_geometry: int, mode: int, lane: int, lanes: int, n_weights: int, sample: int, zero: Any,
+                    grad_weights: wp.array2d(dtype=Any), grad_locs: wp.array2d(dtype=Any)):
+    """An invisible sample's gradients (with ``need_geometry``): its ``n_weights`` weights' (lane ``lane`` of
+    ``lanes`` writing every ``lanes``-th) and, for given locations, its location's (lane 0), all 0."""
+    if need_geometry != 0:
+        for i in range(lane, n_weights, lanes):
+            grad_weights[sample, i] = zero
+        if mode == LOCATE_GIVEN and lane == 0:
+            grad_locs[sample, 0] = zero
+            grad_locs[sample, 1] = zero
+
+
+@wp.func
+def point_grad(cams: wp.array2d(dtype=Any), image: int, points: wp.array2d(dtype=Any), r: int, gx: Any, gy: Any,
+               inv_w: Any, inv_h: Any):
+    """dL/d(point ``r``) of a sample's dL/d(xn, yn) through camera ``image``'s projection: xn = (pu / d) / W, so
+    d xn / d X_i = (M[0, i] - u M[2, i]) / (d W), likewise for yn."""
+    pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
+    u = pu / d
+    v = pv / d
+    su = gx * inv_w / d
+    sv = gy * inv_h / d
+    return wp.vector(su * (cams[image, 0] - u * cams[image, 8]) + sv * (cams[image, 4] - v * cams[image, 8]),
+                     su * (cams[image, 1] - u * cams[image, 9]) + sv * (cams[image, 5] - v * cams[image, 9]),
+                     su * (cams[image, 2] - u * cams[image, 10]) + sv * (cams[image, 6] - v * cams[image, 10]))
+
+
 def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str, serial: bool = False):
     """The backward kernel with the feature-gradient scatter compiled in or left out (``scatter_features``, a
     compile-time switch: the geometry-only kernel holds fewer registers, and serves frames whose features
@@ -110,12 +138,8 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str, seri
                 # vis is the same in every lane: the tile reductions below are reached by the whole block
                 xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
                 if not vis:
-                    if need_geometry != 0:
-                        for i in range(lane, n_levels * num_groups, lanes):
-                            grad_weights[sample, i] = zero
-                        if mode == LOCATE_GIVEN and lane == 0:
-                            grad_locs[sample, 0] = zero
-                            grad_locs[sample, 1] = zero
+                    clear_invisible(need_geometry, mode, lane, lanes, n_levels * num_groups, sample, zero, grad_weights,
+                                    grad_locs)
                     continue
                 gx = zero  # this lane's share of dL/d(xn, yn)
                 gy = zero
@@ -177,15 +201,9 @@ def _backward_kernel(scatter_features: bool, lane_channel: bool, name: str, seri
                             grad_locs[sample, 0] = gxy[0]
                             grad_locs[sample, 1] = gxy[1]
                     else:
-                        # xn = (pu / d) / W: d xn / d X_i = (M[0, i] - u M[2, i]) / (d W), likewise for yn
-                        pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
-                        u = pu / d
-                        v = pv / d
-                        su = gxy[0] * inv_w / d
-                        sv = gxy[1] * inv_h / d
+                        g3 = point_grad(cams, image, points, r, gxy[0], gxy[1], inv_w, inv_h)
                         for i in range(3):
-                            gp[i] += su * (cams[image, i] - u * cams[image, 8 + i]) + sv * (
-                                cams[image, 4 + i] - v * cams[image, 8 + i])
+                            gp[i] += g3[i]
             if need_geometry != 0 and mode != LOCATE_GIVEN and lane == 0:
                 for i in range(3):
                     grad_points[r, i] = gp[i]

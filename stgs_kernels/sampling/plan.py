@@ -46,7 +46,7 @@ class SamplePlan:
             spatial order.
         vector_backward: the backward in the forward's vector layout (``vector_backward_kernels.py``): on CUDA a
             warp per point, each lane 4 neighbouring channels (8 of half features) read as one vector, the
-            groups' sums by warp shuffles (no shared memory, no barrier, blocks of 4 warps), and without
+            groups' sums by warp shuffles (no shared memory, no barrier), and without
             ``gather_feature_grad`` the feature gradient added by each lane's 4-channel vector atomics in the same
             pass; on the CPU a thread per point. Where C and the groups' sizes are multiples of the vector and a
             group's vectors a power of two or at least 32 (else the kernels above). Off by default until a GPU

@@ -10,7 +10,7 @@ sample and level a lane
 
 - sums its runs' dot products with dL/dout of the four taps (everything the weight and location gradients need is
   linear in them), and the lanes of a group add theirs by xor shuffles (``segment_sum``): no shared memory and no
-  barrier, so that blocks of several warps keep the SMs full; and
+  barrier; and
 - with ``scatter`` adds ``weight * tap weight * dL/dout`` of its runs into the feature gradient by 4-channel vector
   atomics (``add4_3d``; other rows' samples hit the same pixels), in the same pass as the geometry.
 
@@ -29,9 +29,12 @@ import warp as wp
 
 from .._overloads import HALF_STORAGE, SCALARS, register
 from .._vector_atomics import add4_3d, segment_sum, warp_lanes
-from .kernels import LOCATE_GIVEN, VEC8, bilinear_taps, locate, point_slice, project, tap_vector, tap_vector8
+from .backward_kernels import clear_invisible, point_grad
+from .kernels import LOCATE_GIVEN, VEC8, bilinear_taps, locate, point_slice, tap_vector, tap_vector8
 
-LAUNCH_BLOCK_DIM = 128  # 4 warps, i.e. 4 points, a CUDA block (an untiled launch)
+# one warp, i.e. one point, a CUDA block (an untiled launch): with ~100 registers a thread, blocks of one warp let
+# the most warps reside (the SM's register file, not its 32-block limit, bounds them)
+LAUNCH_BLOCK_DIM = 32
 
 
 @wp.func
@@ -103,12 +106,8 @@ def _vector_backward_kernel(half: bool, scatter: bool, name: str):
                 # vis is the same in every lane of a warp: the shuffles below are reached by all of them
                 xn, yn, vis = locate(mode, points, cams, locs, r, image, sample, inv_w, inv_h, depth_eps)
                 if not vis:
-                    if need_geometry != 0:
-                        for i in range(lane, n_levels * num_groups, lanes):
-                            grad_weights[sample, i] = zero
-                        if mode == LOCATE_GIVEN and lane == 0:
-                            grad_locs[sample, 0] = zero
-                            grad_locs[sample, 1] = zero
+                    clear_invisible(need_geometry, mode, lane, lanes, n_levels * num_groups, sample, zero, grad_weights,
+                                    grad_locs)
                     continue
                 gx = zero  # this lane's share of dL/d(xn, yn)
                 gy = zero
@@ -165,15 +164,9 @@ def _vector_backward_kernel(half: bool, scatter: bool, name: str):
                             grad_locs[sample, 0] = gx
                             grad_locs[sample, 1] = gy
                     else:
-                        # xn = (pu / d) / W: d xn / d X_i = (M[0, i] - u M[2, i]) / (d W), likewise for yn
-                        pu, pv, d = project(cams, image, points[r, 0], points[r, 1], points[r, 2])
-                        u = pu / d
-                        v = pv / d
-                        su = gx * inv_w / d
-                        sv = gy * inv_h / d
+                        g3 = point_grad(cams, image, points, r, gx, gy, inv_w, inv_h)
                         for i in range(3):
-                            gp[i] += su * (cams[image, i] - u * cams[image, 8 + i]) + sv * (
-                                cams[image, 4 + i] - v * cams[image, 8 + i])
+                            gp[i] += g3[i]
             if need_geometry != 0 and mode != LOCATE_GIVEN and lane == 0:
                 for i in range(3):
                     grad_points[r, i] = gp[i]
