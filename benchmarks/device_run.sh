@@ -15,7 +15,7 @@
 # call of our drop-ins and the peers (peers.py --profiler-range compat,peer) with Nsight Compute into ncu.txt
 # (NCU_KERNELS: the kernel-name regex, NCU_SECTIONS: its sections; T_NCU seconds).
 # SKIP="splat model ..." leaves out the named ops' benchmarks and profiles (tests, floors, splat, sampling,
-# sparse_conv, attention, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
+# sparse_conv, deform_conv (its profiles), attention, model, amp = the model's bf16 run), e.g. those whose code did not change since the last run.
 set -uo pipefail
 quick=0
 if [ "${1:-}" = quick ]; then quick=1; shift; fi
@@ -94,6 +94,11 @@ want sparse_conv && { timeout ${T_BENCH:-150} python3 benchmarks/sparse_conv.py 
   --json "$work/sparse_conv_cuda.json" 2>&1 | tee "$work/bench_sparse_conv.log"; pack; }
 for op in splat sampling sparse_conv; do
   want $op && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py $op > "$work/profile_$op.txt" 2>&1; pack; }
+done
+# the deformable convolution's stage-3 layer in both precisions (its bf16 forward+backward was host-bound)
+for dt in fp32 bf16; do
+  want deform_conv && { timeout ${T_BENCH:-150} python3 benchmarks/profile_ops.py deform_conv --dtype $dt \
+    > "$work/profile_deform_conv_$dt.txt" 2>&1; pack; }
 done
 grep -h "^==" "$work"/profile_*.txt
 want attention && { timeout ${T_BENCH:-150} python3 benchmarks/attention.py --device cuda --preset nuscenes \

@@ -5,9 +5,11 @@
     python benchmarks/profile_ops.py sampling
     python benchmarks/profile_ops.py sparse_conv      # the convolution, rulebook built once
     python benchmarks/profile_ops.py rulebook         # the rulebook build itself
+    python benchmarks/profile_ops.py deform_conv [--row stage3] [--dtype bf16]   # benchmarks/deform_conv.py's layer
     ... [--device cuda|cpu] [--calls 50] [--backward-on-caller] [--one-core] [--out DIR]   (DIR: chrome traces)
 
-Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py). For the forward
+Each op runs on its benchmark's workload (benchmarks/splat.py, sampling.py, sparse_conv.py, deform_conv.py). For
+the forward
 and the forward+backward it prints, per call:
   wall    ms with a synchronisation after every call (what a lone call costs);
   host    ms to issue a call when calls are queued back to back (no synchronisation in between);
@@ -29,6 +31,14 @@ import time
 import torch
 
 from common import host_ms, kernel_ms, sync
+
+
+def _row(args, rows, default: str) -> str:
+    """``--row`` (``default`` when not given), which must name one of ``rows``."""
+    row = args.row or default
+    if row not in rows:
+        raise SystemExit(f"--row must be one of {', '.join(rows)} for {args.op}, got {row!r}")
+    return row
 
 
 def splat_case(args, device):
@@ -57,7 +67,8 @@ def compat_case(args, device):
 
     from peers import ROWS, splat_inputs
 
-    w = ROWS[args.row][1]
+    row = _row(args, ROWS, "splat_a")
+    w = ROWS[row][1]
     grid = GridSpec.from_pc_range(PC_RANGE, 0.5)
     pts, (means, opac, sem, inv_cov), scales = splat_inputs(w["K"], w["scale"], grid, device)
     prob = w["mode"] == "probabilistic"
@@ -68,7 +79,7 @@ def compat_case(args, device):
         out = agg(pts, means, opac, sem, scales, inv_cov)
         return out[0] if prob else out
 
-    return f"compat {'Prob' if prob else ''}LocalAggregator, peers.py row {args.row}", call, [means, opac, sem, inv_cov]
+    return f"compat {'Prob' if prob else ''}LocalAggregator, peers.py row {row}", call, [means, opac, sem, inv_cov]
 
 
 def sampling_case(args, device):
@@ -102,8 +113,19 @@ def rulebook_case(args, device):
     return "rulebook build (gaussian_neighbours), K = 25600, kernel 5", lambda: gaussian_neighbours(m, 0.5, PC, 5), []
 
 
+def deform_conv_case(args, device):
+    from deform_conv import DTYPES, ROWS, make_inputs
+
+    from stgs_kernels import deform_conv2d
+
+    row = _row(args, ROWS, "stage3")
+    x, offset, mask, weight, _ = make_inputs(*ROWS[row], device, DTYPES[args.dtype])
+    return (f"deform_conv2d, {row} {tuple(x.shape)} in {args.dtype}, the device's plan",
+            lambda: deform_conv2d(x, offset, weight, None, 1, 1, mask=mask), [x, offset, mask, weight])
+
+
 CASES = {"splat": splat_case, "compat": compat_case, "sampling": sampling_case, "sparse_conv": sparse_conv_case,
-         "rulebook": rulebook_case}
+         "rulebook": rulebook_case, "deform_conv": deform_conv_case}
 
 
 def main():
@@ -116,7 +138,10 @@ def main():
     p.add_argument("--algorithm", default=None,
                    help="splat: auto, scatter or gather; sparse_conv: implicit, per_offset or gemm "
                    "(default: the device's)")
-    p.add_argument("--row", default="splat_a", help="compat only: splat_a, splat_b, prob_a or prob_c")
+    p.add_argument("--row", default=None, help="compat: splat_a (default), splat_b, prob_a or prob_c; deform_conv: "
+                   "stage3 (default) or stage4")
+    p.add_argument("--dtype", default="fp32", choices=["fp32", "bf16", "fp16"],
+                   help="deform_conv only: the input's and weight's dtype")
     p.add_argument("--calls", type=int, default=50)
     p.add_argument("--backward-on-caller", action="store_true",
                    help="every backward on the calling thread (autograd's multithreading off)")
