@@ -15,8 +15,9 @@ Layouts (all contiguous, flattened by the op):
   weights [R * N, L * G]
   out     [B * Q, C]
   order   [B * Q] int32     the order in which threads take the query rows (empty: as they are)
-Channel c belongs to group c / (C / G). The backward kernels are in ``backward_kernels.py`` and
-``feature_grad_kernels.py``, the projection alone (``project_points``) in ``projection_kernels.py``.
+Channel c belongs to group c / (C / G). The backward kernels are in ``backward_kernels.py``,
+``vector_backward_kernels.py`` and ``feature_grad_kernels.py``, the projection alone (``project_points``) in
+``projection_kernels.py``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Warp kernels of the sampling backward in the forward's vector layout (``SamplePlan.vector_backward``).
 
 Layouts as in ``kernels.py``; ``feats`` and ``grad_out`` are read as arrays of W-vectors (W = 4 neighbouring
-channels of float32 / float64 features, 8 of float16 / bfloat16 ones: one 16-byte load each, as
-``sample_forward_vector_kernel`` reads them). On CUDA a warp (32 consecutive threads) owns one (query row, point),
+channels of float32 / float64 features, 8 of float16 / bfloat16 ones: one load each, of 16 bytes but for float64,
+as ``sample_forward_vector_kernel`` reads them). On CUDA a warp (32 consecutive threads) owns one (query row, point),
 or one slice of its points (``kernels.point_slice``), and walks its samples (point p, camera n) and levels; lane i
 takes the vector runs of one group: with R runs a group, the warp's lanes cover ``32 / R`` groups at once, lane i
 run ``i mod R`` of group ``i / R`` (groups of more than 32 runs: every lane loops over its share). For every visible
