@@ -72,6 +72,9 @@ def main():
     p.add_argument("--dcn-plan", action="append", default=[], metavar="FIELD=INT",
                    help="a DeformConvPlan field for every deformable convolution of the run, e.g. conv_products=1 "
                         "(stgs_kernels.deform_conv.override_deform_conv_plan; repeatable)")
+    p.add_argument("--sample-plan", action="append", default=[], metavar="FIELD=INT",
+                   help="a SamplePlan field for every multi-view sampling of the run, e.g. vector_backward=1 "
+                        "(stgs_kernels.sampling.override_sample_plan; repeatable)")
     p.add_argument("--count-ops", action="store_true",
                    help="instead of timing, count the ops a streaming frame and a training step dispatch (the host's "
                         "work per op on a GPU), by file, and the ops on host values (host numbers made tensors, values "
@@ -80,7 +83,7 @@ def main():
     backward_thread_argument(p, "the training step's backward")
     p.add_argument("--json", default=None)
     args = p.parse_args()
-    with backward_thread(args), _dcn_plan(p, args.dcn_plan):
+    with backward_thread(args), _dcn_plan(p, args.dcn_plan), _sample_plan(p, args.sample_plan):
         run(p, args)
 
 
@@ -92,6 +95,17 @@ def _dcn_plan(p, items):
         return override_deform_conv_plan(**plan_fields(DeformConvPlan, items))
     except ValueError as e:
         p.error(f"--dcn-plan: {e}")
+
+
+def _sample_plan(p, items):
+    """The ``--sample-plan`` fields as an override of every sampling plan made on this thread (a call's backward
+    runs with its forward's plan, on whichever thread)."""
+    from stgs_kernels.sampling import SamplePlan, override_sample_plan
+
+    try:
+        return override_sample_plan(**plan_fields(SamplePlan, items))
+    except ValueError as e:
+        p.error(f"--sample-plan: {e}")
 
 
 def run(p, args):
@@ -187,7 +201,7 @@ def run(p, args):
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "preset": args.preset, "amp": {"off": False, "on": True, "both": "both"}[args.amp],
                "backward_on_caller": args.backward_on_caller, "channels_last": args.channels_last,
-               "dcn_plan": args.dcn_plan, "config": cfg.to_dict(), **first[impls[0]],
+               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "config": cfg.to_dict(), **first[impls[0]],
                "dcn": impls[0] if dcn_layers else None, "dcn_rows": first if dcn_layers else {}}
     if args.amp == "both":
         results["amp_rows"] = amp_rows
@@ -215,7 +229,7 @@ def count_steps(args, stream, stream_step, train_step, model, frames: int) -> No
     for _ in range(frames):
         stream_step()
     results = {"preset": args.preset, "device": args.device, "amp": args.amp, "set": args.set,
-               "streaming_frame": count_ops(stream_step)}
+               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "streaming_frame": count_ops(stream_step)}
     print_op_counts("streaming frame", results["streaming_frame"])
     if not args.streaming_only:
         model.train()

@@ -164,6 +164,31 @@ def test_count_ops_marks_the_copies_between_host_and_gpu():
     assert lines.count("[GPU] GPU to host copy at tests/test_model_benchmark.py") >= 1
 
 
+def test_model_benchmark_plan_fields_reach_the_ops(tmp_path, monkeypatch):
+    """--sample-plan / --dcn-plan: the fields hold for every plan the run makes (the sampling's backward runs the
+    vector kernel), are recorded, and a bad field is refused naming the flag."""
+    from stgs_kernels import _warp
+    from stgs_kernels.sampling import vector_backward_kernels
+
+    used = []
+    real = _warp.concrete_kernel
+    monkeypatch.setattr(_warp, "concrete_kernel", lambda k, *a, **kw: used.append(k) or real(k, *a, **kw))
+    out = tmp_path / "ops.json"
+    monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--count-ops",
+                                      "--sample-plan", "vector_backward=1", "--sample-plan", "gather_feature_grad=0",
+                                      "--dcn-plan", "chunk_bytes=4096", "--json", str(out)])
+    model_bench.main()
+    got = json.loads(out.read_text())
+    assert got["sample_plan"] == ["vector_backward=1", "gather_feature_grad=0"]
+    assert got["dcn_plan"] == ["chunk_bytes=4096"]
+    assert any(k in used for k in (vector_backward_kernels.sample_vector_backward_kernel,
+                                   vector_backward_kernels.sample_vector_geometry_backward_kernel))
+    for flag, bad in (("--sample-plan", "vector_backwards=1"), ("--dcn-plan", "chunk_bytes=x")):
+        monkeypatch.setattr(sys, "argv", ["model.py", "--preset", "tiny", "--device", "cpu", "--count-ops", flag, bad])
+        with pytest.raises(SystemExit):
+            model_bench.main()
+
+
 def test_model_benchmark_counts_the_ops_of_a_frame_and_a_step(tmp_path, monkeypatch, capsys):
     """--count-ops: no timing; the streaming frame's and the training step's op counts printed and written."""
     out = tmp_path / "ops.json"
