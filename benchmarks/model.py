@@ -60,6 +60,10 @@ def main():
                    help="which op computes the DCN encoder's deformable convolutions (both: one row each, one run)")
     p.add_argument("--streaming-only", action="store_true",
                    help="time only the streaming frame (no clip, no training step: e.g. nuScenes size on a CPU)")
+    p.add_argument("--fuse-norms", action="store_true",
+                   help="the streaming frame with the frozen batch norms fused into their convolutions once "
+                        "(stgs.model.encoder.fuse_frozen_norms, as stgs predict and eval run); implies "
+                        "--streaming-only (a fused model trains other parameters)")
     p.add_argument("--profile", action="store_true",
                    help="then profile two streaming frames and two training steps (the last rows' precision and DCN) "
                         "and print where the time goes (torch.profiler)")
@@ -127,6 +131,13 @@ def run(p, args):
         if not hasattr(model.encoder, "channels_last"):
             p.error(f"--channels-last: the {cfg.encoder} encoder has no layout option")
         model.encoder.channels_last = args.channels_last == "on"
+    fused_norms = None
+    if args.fuse_norms:
+        from stgs.model.encoder import fuse_frozen_norms
+
+        args.streaming_only = True
+        fused_norms = fuse_frozen_norms(model.eval())
+        print(f"{fused_norms} batch norms fused into their convolutions", flush=True)
     T, N, (H, W) = cfg.num_frames, cfg.num_cams, cfg.image_size
     poses = torch.eye(4).repeat(1, T, 1, 1)
     poses[0, :, 0, 3] = torch.arange(T, dtype=torch.float32) * 4.0
@@ -201,7 +212,8 @@ def run(p, args):
     results = {"device": device_name(device), "torch": torch.__version__, "date": time.strftime("%Y-%m-%d"),
                "preset": args.preset, "amp": {"off": False, "on": True, "both": "both"}[args.amp],
                "backward_on_caller": args.backward_on_caller, "channels_last": args.channels_last,
-               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "config": cfg.to_dict(), **first[impls[0]],
+               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "fused_norms": fused_norms,
+               "config": cfg.to_dict(), **first[impls[0]],
                "dcn": impls[0] if dcn_layers else None, "dcn_rows": first if dcn_layers else {}}
     if args.amp == "both":
         results["amp_rows"] = amp_rows
@@ -229,7 +241,8 @@ def count_steps(args, stream, stream_step, train_step, model, frames: int) -> No
     for _ in range(frames):
         stream_step()
     results = {"preset": args.preset, "device": args.device, "amp": args.amp, "set": args.set,
-               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "streaming_frame": count_ops(stream_step)}
+               "dcn_plan": args.dcn_plan, "sample_plan": args.sample_plan, "fuse_norms": args.fuse_norms,
+               "streaming_frame": count_ops(stream_step)}
     print_op_counts("streaming frame", results["streaming_frame"])
     if not args.streaming_only:
         model.train()

@@ -264,6 +264,7 @@ def eval_cmd(args) -> int:
     device = _device(args.device)
     config = None if args.config == "-" else _config(args.config)  # a checkpoint of another config is an error
     model, state = load_checkpoint(args.checkpoint, config=config, map_location=device)
+    _fuse_for_inference(model)
     m = evaluate(model.to(device), _dataset(model.config, args), device, progress=not args.quiet)
     m.pop("predictions")
     text = json.dumps(_in_words({k: v for k, v in m.items() if k != "per_scene"}), indent=1)
@@ -275,6 +276,14 @@ def eval_cmd(args) -> int:
     return 0
 
 
+def _fuse_for_inference(model) -> None:
+    """A loaded model that only infers: its encoder's frozen batch norms fused into their convolutions once (the
+    same outputs to the bit, fewer ops a frame)."""
+    from .model.encoder import fuse_frozen_norms
+
+    fuse_frozen_norms(model.eval())
+
+
 def predict_cmd(args) -> int:
     """``stgs predict``: occupancy of a checkpoint for some frames (and pictures); returns the exit status."""
     from .predict import predict
@@ -282,6 +291,7 @@ def predict_cmd(args) -> int:
 
     device = _device(args.device)
     model, state = load_checkpoint(args.checkpoint, map_location=device)
+    _fuse_for_inference(model)
     frames = _dataset(model.config, args, single_frame=True)
     res = predict(model, frames, args.out, device, save_logits=args.save_logits, pictures=args.pictures,
                   progress=not args.quiet, limit=args.limit)

@@ -244,6 +244,53 @@ def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, 
     assert not torch.allclose(before, after)
 
 
+@pytest.mark.parametrize("dcn", [False, True])
+@pytest.mark.parametrize("depth", ["resnet18", "resnet50"])
+def test_fused_frozen_norms_give_the_same_levels_to_the_bit(device, depth, dcn):
+    """fuse_frozen_norms folds each eval-mode batch norm into its convolution once: the same levels bit for bit as
+    the per-call folding (the same arithmetic), in float32, fewer ops a call (the two a convolution that folding
+    took), every batch norm gone and every folded convolution with a bias; a second call fuses nothing; norms in
+    training mode (batch statistics) are left alone."""
+    from stgs.model import encoder
+
+    from helpers import load_benchmark
+
+    if dcn and depth == "resnet18":
+        pytest.skip("DCN is wired into bottleneck ResNets only")
+    torch.manual_seed(2)
+    enc = ResNetFPN(depth, 8, 4, dcn=dcn).to(device)
+    for m in enc.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.2)
+        if isinstance(m, encoder.ModulatedDeformConv2d):
+            m.conv_offset.weight.data.normal_(0, 0.05)
+    images = torch.rand(2, 3, 64, 96, device=device)
+    norms = sum(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())
+    assert encoder.fuse_frozen_norms(enc.train()) == 0  # training mode: batch statistics, nothing to fold
+    enc.eval()
+    count_ops = load_benchmark("common").count_ops
+    with torch.no_grad():
+        want = enc(images)
+        ops_before = count_ops(lambda: enc(images))["ops"]
+        assert encoder.fuse_frozen_norms(enc) == norms
+        got = enc(images)
+        ops_after = count_ops(lambda: enc(images))["ops"]
+    for a, b in zip(got, want):
+        assert torch.equal(a, b)
+    assert ops_after <= ops_before - 2 * norms
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())
+    convs = [m for m in enc.backbone.modules() if isinstance(m, (torch.nn.Conv2d, encoder.ModulatedDeformConv2d))
+             and not (isinstance(m, torch.nn.Conv2d) and m.out_channels == 27)]  # (the DCN offsets' own conv)
+    assert all(c.bias is not None for c in convs)
+    assert encoder.fuse_frozen_norms(enc) == 0
+    nested = torch.nn.Sequential(torch.nn.Identity(), ResNetFPN("resnet18", 8, 4)).eval()  # found inside a model
+    assert encoder.fuse_frozen_norms(nested) == sum(isinstance(m, torch.nn.Identity) for m in nested.modules()) - 1
+    assert encoder.fuse_frozen_norms(STGS(STGSConfig.preset("tiny")).eval()) == 0  # the tiny encoder has no norms
+
+
 def test_mmcv_dcn_layer_state_dict_loads():
     """mmcv's ``ModulatedDeformConv2dPack`` as mmdet's ResNet builds it (bias=False, one deform group) keeps
     ``weight``, ``conv_offset.weight`` and ``conv_offset.bias``: they load strictly, by name and shape."""

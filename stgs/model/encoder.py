@@ -366,6 +366,43 @@ class ResNetFPN(nn.Module):
         return outs
 
 
+def fuse_frozen_norms(module: nn.Module) -> int:
+    """Fold every eval-mode batch norm of the :class:`ResNetFPN` encoders inside ``module`` (an encoder, or the
+    whole model) into the convolution before it, once, for inference: each such convolution gets the folded weight
+    and a bias, and its batch norm becomes ``nn.Identity``. Returns how many pairs were fused (0 on a second call).
+
+    The outputs stay the same to the bit: the encoder folds the same batch norms the same way on every call (see
+    :func:`_conv_bn`); fused, a call skips that work (two ops a convolution, a launch each on a GPU). Batch norms in
+    training mode (batch statistics) are left as they are. A fused model's state dict has the convolutions' biases
+    and no batch norms, so its checkpoints load into fused models only; training it trains the folded weights, a
+    different parametrisation from the batch norm's."""
+    fused = 0
+    for encoder in [m for m in module.modules() if isinstance(m, ResNetFPN)]:
+        b = encoder.backbone
+        owners = [(b, "conv1", "bn1")]
+        for stage in (getattr(b, f"layer{i}") for i in range(1, 5)):
+            for blk in stage if isinstance(stage, _Stage) else ():
+                if isinstance(blk, _BLOCKS):
+                    n = 3 if isinstance(blk, _Bottleneck) else 2
+                    owners += [(blk, f"conv{i}", f"bn{i}") for i in range(1, n + 1)]
+                    if _downsample_pair(blk.downsample) is not None:
+                        owners.append((blk.downsample, "0", "1"))
+        owners = [o for o in owners if _foldable(getattr(o[0], o[1]), getattr(o[0], o[2]))]
+        affines = _norm_affines([getattr(owner, bn) for owner, _, bn in owners])
+        with torch.no_grad():
+            for owner, conv_name, bn_name in owners:
+                conv = getattr(owner, conv_name)
+                scale, shift = affines[getattr(owner, bn_name)]
+                if conv.bias is not None:
+                    shift = shift + conv.bias * scale
+                trainable = conv.weight.requires_grad
+                conv.weight = nn.Parameter(conv.weight * scale.reshape(-1, 1, 1, 1), requires_grad=trainable)
+                conv.bias = nn.Parameter(shift.to(conv.weight.dtype), requires_grad=trainable)
+                setattr(owner, bn_name, nn.Identity())
+                fused += 1
+    return fused
+
+
 class _ConvWrap(nn.Module):
     def __init__(self, cin, cout, k, stride=1):
         super().__init__()
