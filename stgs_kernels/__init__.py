@@ -7,6 +7,7 @@ from . import _warp  # noqa: F401  (configures Warp before any kernel module loa
 from ._graphs import clear_cuda_graphs, cuda_graphs
 from ._warp import compile_kernels, quiet_warp
 from .deform_conv import DeformConv2d, deform_conv2d
+from .frames import frame_offsets
 from .grid import GridSpec
 from .sampling import project_points, sample_multiview
 from .sparse_conv import GaussianNeighbours, SubmanifoldConv3d, gaussian_neighbours, submanifold_conv3d
@@ -18,6 +19,6 @@ __version__ = "0.1.0"
 __all__ = [
     "GridSpec", "splat_gaussians", "splat_gaussians_cov", "project_points", "sample_multiview",
     "GaussianNeighbours", "gaussian_neighbours", "submanifold_conv3d", "SubmanifoldConv3d",
-    "deform_conv2d", "DeformConv2d", "quaternion_to_matrix", "compile_kernels", "quiet_warp", "cuda_graphs",
-    "clear_cuda_graphs", "__version__",
+    "deform_conv2d", "DeformConv2d", "quaternion_to_matrix", "frame_offsets", "compile_kernels", "quiet_warp",
+    "cuda_graphs", "clear_cuda_graphs", "__version__",
 ]

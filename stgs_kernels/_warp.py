@@ -586,7 +586,7 @@ _CPU_MODULES = ("splat.covariance_kernels", "splat.support_kernels", "splat.weig
                 "splat.gather_kernels", "splat.backward_kernels", "splat.finish_kernels", "splat.query_kernels",
                 "sampling.kernels", "sampling.projection_kernels", "sampling.backward_kernels",
                 "sampling.order_kernels", "sparse_conv.kernels", "sparse_conv.table_kernels", "render.kernels",
-                "deform_conv.kernels")
+                "deform_conv.kernels", "frames.kernels")
 KERNEL_MODULES = {
     "cpu": _CPU_MODULES,
     "cuda": _CPU_MODULES + ("sampling.feature_grad_kernels", "sparse_conv.gemm_kernels",

@@ -17,6 +17,8 @@ from stgs_kernels import (
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.deform_conv import custom_ops as deform_ops
 from stgs_kernels.deform_conv import deform_conv2d, override_deform_conv_plan
+from stgs_kernels.frames import frame_offsets
+from stgs_kernels.frames import op as frames_ops
 from stgs_kernels.render import custom_ops as render_ops
 from stgs_kernels.render import op as render_op
 from stgs_kernels.sampling import custom_ops as sampling_ops
@@ -33,6 +35,7 @@ OPS = {
     conv_ops: ["_subm_conv", "_subm_conv_backward"],
     render_ops: ["_raycast"],
     deform_ops: ["_deform_conv2d", "_deform_conv2d_backward"],
+    frames_ops: ["_frame_offsets", "_frame_offsets_backward"],
 }
 
 
@@ -71,6 +74,12 @@ def _sampling_calls(device):
     cams = surround_lidar2img(1, 2, (24, 32), dtype=torch.float32).to(device)
     for feature_grad in ("scatter", "gather"):
         sample_multiview(levels, points, cams, (24, 32), weights, feature_grad=feature_grad).square().sum().backward()
+    from stgs_kernels.sampling import override_sample_plan
+
+    wide = [torch.randn(1, 2, 8, h, w, generator=gen).to(device).requires_grad_() for h, w in [(6, 8), (3, 4)]]
+    with override_sample_plan(vector_backward=True):  # the vector backward (groups of 4 channels), both ways
+        for feature_grad in ("scatter", "gather"):
+            sample_multiview(wide, points, cams, (24, 32), weights, feature_grad=feature_grad).square().sum().backward()
     pixels, _ = project_points(points, cams, (24, 32))
     pixels.square().sum().backward()
     flat = torch.randn(1, 2, 30, 4, generator=gen).to(device).requires_grad_()
@@ -110,6 +119,14 @@ def _deform_calls(device):
                           mask=mask1).square().sum().backward()
 
 
+def _frames_calls(device):
+    gen = torch.Generator().manual_seed(4)
+    local, scales, rotations = (torch.randn(1, 5, *shape, generator=gen).to(device).requires_grad_()
+                                for shape in ((3, 3), (3,), (4,)))
+    frame_offsets(local, scales, rotations).square().sum().backward()
+    frame_offsets(local.detach(), scales, rotations).square().sum().backward()  # no gradient for the points
+
+
 def _render_calls(device):
     grid = GridSpec.from_pc_range([-4, -4, -2, 4, 4, 2], 1.0)
     labels = torch.full((1, *grid.shape), 17, dtype=torch.long, device=device)
@@ -131,7 +148,7 @@ def _record(monkeypatch, device) -> dict:
     from stgs_kernels.sampling import override_sample_plan
 
     with override_sample_plan(order_min_rows=1):  # the small calls below order their rows too
-        for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls, _deform_calls):
+        for run in (_splat_calls, _sampling_calls, _conv_calls, _render_calls, _deform_calls, _frames_calls):
             run(device)
     return calls
 

@@ -8,6 +8,7 @@ import torch
 
 from stgs_kernels import (
     GridSpec,
+    frame_offsets,
     gaussian_neighbours,
     project_points,
     sample_multiview,
@@ -18,6 +19,7 @@ from stgs_kernels import (
 from stgs_kernels.compat.sparse4d import deformable_aggregation
 from stgs_kernels.deform_conv import deform_conv2d
 from stgs_kernels.deform_conv import reference as deform_ref
+from stgs_kernels.frames import reference as frames_ref
 from stgs_kernels.sampling import reference as sampling_ref
 from stgs_kernels.sparse_conv import reference as conv_ref
 from stgs_kernels.splat import reference as splat_ref
@@ -236,8 +238,25 @@ def _deform_case():
              "stride": (lambda a, k: ([*a[:4], 0, *a[5:]], k), ValueError, "stride")})
 
 
+def _make_frames(device, dtype, seed, small):
+    B, K, M = (1, 3, 2) if small else (2, 40, 9)
+    gen = _gen(seed)
+    local = torch.randn(B, K, M, 3, generator=gen, dtype=torch.float64)
+    scales = torch.rand(B, K, 3, generator=gen, dtype=torch.float64) + 0.1
+    rotations = torch.randn(B, K, 4, generator=gen, dtype=torch.float64)
+    mv = dict(device=device, dtype=dtype)
+    return [t.to(**mv).requires_grad_() for t in (local, scales, rotations)], {}
+
+
+FRAME_OFFSETS = OpCase(
+    "frame_offsets", _make_frames, frame_offsets, frames_ref.frame_offsets, half=(0, 1, 2),
+    bad={"local width": (lambda a, k: ([a[0][..., :2], *a[1:]], k), ValueError, "local"),
+         "scales shape": (lambda a, k: ([a[0], a[1][..., :1, :], a[2]], k), ValueError, "scales"),
+         "integer rotations": (lambda a, k: ([a[0], a[1], a[2].detach().int()], k), TypeError, "rotations")})
+
 CASES = [_splat_case("additive", "ellipsoid"), _splat_case("probabilistic", "cube"), SPLAT_COV, _compat_case(False),
-         _compat_case(True), SAMPLE_MULTIVIEW, PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV, _deform_case()]
+         _compat_case(True), SAMPLE_MULTIVIEW, PROJECT_POINTS, SAMPLE_LOCATIONS, SUBM_CONV, _deform_case(),
+         FRAME_OFFSETS]
 BAD = [(case, name) for case in CASES for name in case.bad]
 
 

@@ -18,7 +18,7 @@ import math
 import torch
 from torch import nn
 
-from stgs_kernels import quaternion_to_matrix
+from stgs_kernels import frame_offsets
 
 
 def gga_pattern(num_points: int) -> torch.Tensor:
@@ -56,9 +56,9 @@ def azimuth_rotation(means: torch.Tensor) -> torch.Tensor:
 
 def rotate_scaled(local: torch.Tensor, scales: torch.Tensor, rotations: torch.Tensor) -> torch.Tensor:
     """``R S p`` for local points ``[B, K, M, 3]`` of Gaussians with scales ``[B, K, 3]`` and rotations
-    ``[B, K, 4]``: the Gaussian's frame to the LiDAR frame (offsets, not yet moved to the mean)."""
-    R = quaternion_to_matrix(rotations)  # [B, K, 3, 3]
-    return ((local * scales[..., None, :])[..., None, :] * R[..., None, :, :]).sum(-1)
+    ``[B, K, 4]``: the Gaussian's frame to the LiDAR frame (offsets, not yet moved to the mean); one kernel
+    (``stgs_kernels.frame_offsets``) where ``R @ (S p)`` in torch would take some 60 ops."""
+    return frame_offsets(local, scales, rotations)
 
 
 class GaussianGuidedOffsets(nn.Module):
