@@ -194,6 +194,20 @@ def test_channels_last_backbone_computes_the_same(device, monkeypatch, dcn):
         ResNetFPN("resnet18", 16, 4, channels_last="yes")
 
 
+def _randomise_norms_and_offsets(enc):
+    """Batch norms with statistics and affine maps that are not the identity, DCN offsets that are not zero."""
+    from stgs.model import encoder
+
+    for m in enc.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.normal_(0, 0.3)
+            m.running_var.uniform_(0.5, 2.0)
+            m.weight.data.uniform_(0.5, 1.5)
+            m.bias.data.normal_(0, 0.2)
+        if isinstance(m, encoder.ModulatedDeformConv2d):
+            m.conv_offset.weight.data.normal_(0, 0.05)
+
+
 @pytest.mark.parametrize("norm_eval", [True, False])
 @pytest.mark.parametrize("dcn", [False, True])
 @pytest.mark.parametrize("depth", ["resnet18", "resnet50"])
@@ -208,14 +222,7 @@ def test_frozen_batch_norms_folded_into_their_convolutions(device, monkeypatch, 
         pytest.skip("DCN is wired into bottleneck ResNets only")
     torch.manual_seed(1)
     enc = ResNetFPN(depth, 8, 4, dcn=dcn, norm_eval=norm_eval).double().to(device)
-    for m in enc.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):  # statistics and affine maps that are not the identity
-            m.running_mean.normal_(0, 0.3)
-            m.running_var.uniform_(0.5, 2.0)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.normal_(0, 0.2)
-        if isinstance(m, encoder.ModulatedDeformConv2d):
-            m.conv_offset.weight.data.normal_(0, 0.05)
+    _randomise_norms_and_offsets(enc)
     enc.backbone.layer1[0].bn2.eps = 1e-2  # norms computed apart from the others (another eps)
     images = torch.rand(2, 3, 64, 96, dtype=torch.float64, device=device)
 
@@ -259,14 +266,7 @@ def test_fused_frozen_norms_give_the_same_levels_to_the_bit(device, depth, dcn):
         pytest.skip("DCN is wired into bottleneck ResNets only")
     torch.manual_seed(2)
     enc = ResNetFPN(depth, 8, 4, dcn=dcn).to(device)
-    for m in enc.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.normal_(0, 0.3)
-            m.running_var.uniform_(0.5, 2.0)
-            m.weight.data.uniform_(0.5, 1.5)
-            m.bias.data.normal_(0, 0.2)
-        if isinstance(m, encoder.ModulatedDeformConv2d):
-            m.conv_offset.weight.data.normal_(0, 0.05)
+    _randomise_norms_and_offsets(enc)
     images = torch.rand(2, 3, 64, 96, device=device)
     norms = sum(isinstance(m, torch.nn.BatchNorm2d) for m in enc.modules())
     assert encoder.fuse_frozen_norms(enc.train()) == 0  # training mode: batch statistics, nothing to fold
