@@ -200,8 +200,10 @@ class ModulatedDeformConv2d(nn.Module):
     def forward(self, x, weight: Optional[torch.Tensor] = None, bias: Optional[torch.Tensor] = None):
         """``x [M, C_in, H, W]`` -> ``[M, C_out, H', W']``; ``weight`` / ``bias`` in place of the layer's own (a
         batch norm after it folded in), the offsets and mask from its ``conv_offset`` either way."""
-        o1, o2, mask = torch.chunk(self.conv_offset(x), 3, dim=1)
-        offset = torch.cat([o1, o2], dim=1)
+        # mmcv's layout: offsets in the first two thirds of conv_offset's channels, the mask logits in the last
+        # (its chunk-then-cat of the first two is that slice; the op makes it contiguous as it reads it)
+        om = self.conv_offset(x)
+        offset, mask = om.split([om.shape[1] // 3 * 2, om.shape[1] // 3], dim=1)
         weight = self.weight if weight is None else weight
         bias = self.bias if bias is None else bias
         if self.impl == "stgs":
