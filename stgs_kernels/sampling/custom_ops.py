@@ -2,9 +2,8 @@
 ``stgs::sample_backward``, ``stgs::project_points``, ``stgs::project_points_backward``, and the query rows' sort
 keys ``stgs::query_keys``) with their fake tensors and autograd: each sizes its outputs and launches the Warp
 kernels (the forward in ``kernels.py``, the projection in ``projection_kernels.py``, the backward in
-``backward_kernels.py`` or ``vector_backward_kernels.py``, the gathered feature gradient in ``feature_grad_kernels.py``,
-the keys in
-``order_kernels.py``).
+``backward_kernels.py`` or ``vector_backward_kernels.py``, the gathered feature gradient in
+``feature_grad_kernels.py``, the keys in ``order_kernels.py``).
 Inputs arrive checked, flattened and in the compute dtype from the public functions (``op.py``).
 """
 
@@ -265,33 +264,28 @@ def _sample_backward(
             feats.new_empty(0, 0, 0, dtype=dt)
     grad_points, grad_locs, grad_weights = _geometry_grads(points, locs, weights, need_geometry, mode)
     rows, C = grad_out.shape
-    # the vector backward: a warp per (row, slice) on CUDA, a thread on the CPU
-    lanes = 1 if feats.device.type == "cpu" else VECTOR_BACKWARD_LANES
-    vector = _vector_backward(plan, feats, C, C // max(1, num_groups), scatter, rows * lanes) if rows > 0 else None
-    if vector is not None and (scatter or need_geometry):
-        slices = _point_slices(plan, points_per_query, rows, lanes)
-        _warp.launch(
-            _warp.concrete_kernel(vector, dt, feats.dtype), rows * slices * lanes,
-            [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
-             int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups),
-             int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
-             _scalar(dt, depth_eps), 0, grad_feats, grad_weights, grad_points, grad_locs],
-            like=feats, split="first", summed=("grad_feats",) if scatter else ())
-    elif rows > 0 and (scatter or need_geometry):
-        kernel = _backward_kernel(plan, scatter, C // max(1, num_groups))
-        slices = _point_slices(plan, points_per_query, rows, BACKWARD_LANES)
-        serial = plan.serial_backward
+    if rows > 0 and (scatter or need_geometry):
+        # the vector backward (a warp per (row, slice) on CUDA, a thread on the CPU; untiled, split on the CPU),
+        # else the tiled kernels (a block per (row, slice); the CPU's serial ones split), or the serial ones
+        lanes = 1 if feats.device.type == "cpu" else VECTOR_BACKWARD_LANES  # threads a (row, slice) takes
+        kernel = _vector_backward(plan, feats, C, C // max(1, num_groups), scatter, rows * lanes)
+        per_slice, block_dim, split = lanes, 0, True
+        if kernel is None:
+            kernel = _backward_kernel(plan, scatter, C // max(1, num_groups))
+            lanes, per_slice, split = 1, BACKWARD_LANES, plan.serial_backward
+            block_dim = 0 if plan.serial_backward else BACKWARD_LANES
+        slices = _point_slices(plan, points_per_query, rows, per_slice)
         _warp.launch(
             _warp.concrete_kernel(kernel, dt, feats.dtype),
-            rows * slices,
+            rows * slices * lanes,
             [feats, shapes, start, int(mode), points, cams, locs, weights, grad_out, order,
              int(num_queries), int(points_per_query), slices, int(num_cams), int(num_groups),
              int(need_geometry), _scalar(dt, 1.0 / image_size[1]), _scalar(dt, 1.0 / image_size[0]),
              _scalar(dt, depth_eps), 0, grad_feats, grad_weights, grad_points, grad_locs],
             like=feats,
-            block_dim=0 if serial else BACKWARD_LANES,
-            # the CPU's rows on every core; rows of several ranges scatter into the same pixels
-            split="first" if serial else None,
+            block_dim=block_dim,
+            # on the CPU ranges of rows on every core; rows of several ranges scatter into the same pixels
+            split="first" if split else None,
             summed=("grad_feats",) if scatter else (),
         )
     elif need_geometry:
