@@ -342,6 +342,14 @@ class ResNetFPN(nn.Module):
                 m.eval()
         return self
 
+    def norm_pairs(self, stages=None) -> list:
+        """The (convolution, batch norm) pairs the backbone passes to :func:`_conv_bn`: the stem's and those of
+        ``stages`` (default: all four)."""
+        b = self.backbone
+        stages = [getattr(b, f"layer{i}") for i in range(1, 5)] if stages is None else stages
+        return [(b.conv1, b.bn1), *(pair for stage in stages if isinstance(stage, _Stage)
+                                    for pair in stage.norm_pairs())]
+
     def forward(self, images: torch.Tensor) -> list:
         b = self.backbone
         x = (images - self.mean) / self.std
@@ -350,9 +358,7 @@ class ResNetFPN(nn.Module):
             x = x.contiguous(memory_format=torch.channels_last)
         stages = [getattr(b, f"layer{i + 1}") for i in range(min(4, self.start_level + self.num_levels))]
         # the eval-mode batch norms' affine maps for this call, all at once (then folded layer by layer)
-        pairs = [(b.conv1, b.bn1), *(pair for stage in stages if isinstance(stage, _Stage)
-                                     for pair in stage.norm_pairs())]
-        folds = _norm_affines([bn for conv, bn in pairs if _foldable(conv, bn)])
+        folds = _norm_affines([bn for conv, bn in self.norm_pairs(stages) if _foldable(conv, bn)])
         x = b.maxpool(b.relu(_conv_bn(b.conv1, b.bn1, x, folds)))
         feats = []
         for stage in stages:
@@ -380,27 +386,20 @@ def fuse_frozen_norms(module: nn.Module) -> int:
     different parametrisation from the batch norm's."""
     fused = 0
     for encoder in [m for m in module.modules() if isinstance(m, ResNetFPN)]:
-        b = encoder.backbone
-        owners = [(b, "conv1", "bn1")]
-        for stage in (getattr(b, f"layer{i}") for i in range(1, 5)):
-            for blk in stage if isinstance(stage, _Stage) else ():
-                if isinstance(blk, _BLOCKS):
-                    n = 3 if isinstance(blk, _Bottleneck) else 2
-                    owners += [(blk, f"conv{i}", f"bn{i}") for i in range(1, n + 1)]
-                    if _downsample_pair(blk.downsample) is not None:
-                        owners.append((blk.downsample, "0", "1"))
-        owners = [o for o in owners if _foldable(getattr(o[0], o[1]), getattr(o[0], o[2]))]
-        affines = _norm_affines([getattr(owner, bn) for owner, _, bn in owners])
+        pairs = [(conv, bn) for conv, bn in encoder.norm_pairs() if _foldable(conv, bn)]
+        # where each batch norm hangs, to put an identity in its place
+        parents = {id(child): (parent, name) for parent in encoder.backbone.modules()
+                   for name, child in parent.named_children()}
+        affines = _norm_affines([bn for _, bn in pairs])
         with torch.no_grad():
-            for owner, conv_name, bn_name in owners:
-                conv = getattr(owner, conv_name)
-                scale, shift = affines[getattr(owner, bn_name)]
+            for conv, bn in pairs:
+                scale, shift = affines[bn]
                 if conv.bias is not None:
                     shift = shift + conv.bias * scale
                 trainable = conv.weight.requires_grad
                 conv.weight = nn.Parameter(conv.weight * scale.reshape(-1, 1, 1, 1), requires_grad=trainable)
                 conv.bias = nn.Parameter(shift.to(conv.weight.dtype), requires_grad=trainable)
-                setattr(owner, bn_name, nn.Identity())
+                setattr(*parents[id(bn)], nn.Identity())
                 fused += 1
     return fused
 
