@@ -2,9 +2,9 @@
 scales and rotated by its quaternion into the frame its mean lives in.
 
 Layouts (contiguous, flattened by the op): ``local [G * M, 3]`` (M points a Gaussian, point-major), ``scales
-[G, 3]``, ``rotations [G, 4]`` ``(w, x, y, z)``, ``out [G * M, 3]``. The quaternion is normalised as
-``stgs_kernels.quaternion_to_matrix`` does: divided by its largest magnitude first (squares that cannot overflow),
-and one of norm below 1e-12 (or zero) counts as the identity and gets no gradient.
+[G, 3]``, ``rotations [G, 4]`` ``(w, x, y, z)``, ``out [G * M, 3]``. The quaternion is normalised as the splat's
+covariance kernel normalises it (``splat.covariance_kernels.unit_quaternion``): one of norm below 1e-12, or zero,
+counts as the identity and gets no gradient.
 """
 
 from __future__ import annotations
@@ -14,39 +14,14 @@ from typing import Any
 import warp as wp
 
 from .._overloads import SCALARS, register
+from ..splat.covariance_kernels import rotation_matrix, unit_quaternion
 
 
 @wp.func
-def unit_quaternion(rotations: wp.array2d(dtype=Any), g: int):
-    """(w, x, y, z) of Gaussian g's quaternion normalised, its norm (0 where it counts as the identity), and
-    whether it is a rotation of its own (not the identity stand-in)."""
-    zero = rotations.dtype(0.0)
-    one = rotations.dtype(1.0)
-    w = rotations[g, 0]
-    x = rotations[g, 1]
-    y = rotations[g, 2]
-    z = rotations[g, 3]
-    big = wp.max(wp.max(wp.abs(w), wp.abs(x)), wp.max(wp.abs(y), wp.abs(z)))
-    safe = wp.where(big > zero, big, one)
-    w = w / safe
-    x = x / safe
-    y = y / safe
-    z = z / safe
-    n = wp.sqrt(w * w + x * x + y * y + z * z)
-    ok = big > zero and n * big > rotations.dtype(1e-12)
-    if not ok:
-        return one, zero, zero, zero, zero, False
-    return w / n, x / n, y / n, z / n, n * big, True
-
-
-@wp.func
-def rotation(w: Any, x: Any, y: Any, z: Any):
-    """The rotation matrix of the unit quaternion (w, x, y, z)."""
-    one = type(w)(1.0)
-    two = type(w)(2.0)
-    return wp.matrix(one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
-                     two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
-                     two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3))
+def gaussian_rotation(rotations: wp.array2d(dtype=Any), g: int):
+    """Gaussian g's quaternion normalised (``covariance_kernels.unit_quaternion``, as the splat reads it): (w, x,
+    y, z, its norm, whether it counts)."""
+    return unit_quaternion(rotations[g, 0], rotations[g, 1], rotations[g, 2], rotations[g, 3])
 
 
 @wp.kernel(enable_backward=False)
@@ -56,8 +31,8 @@ def frame_offsets_kernel(local: wp.array2d(dtype=Any), scales: wp.array2d(dtype=
     """out[i] = R(q_g) (s_g * local[i]) for point i of Gaussian g = i / M; thread i is ``wp.tid() + first``."""
     i = wp.tid() + first
     g = i / points_per_gaussian
-    w, x, y, z, norm, ok = unit_quaternion(rotations, g)
-    R = rotation(w, x, y, z)
+    w, x, y, z, norm, ok = gaussian_rotation(rotations, g)
+    R = rotation_matrix(w, x, y, z)
     p = wp.vector(scales[g, 0] * local[i, 0], scales[g, 1] * local[i, 1], scales[g, 2] * local[i, 2])
     v = R @ p
     out[i, 0] = v[0]
@@ -75,8 +50,8 @@ def frame_offsets_backward_kernel(local: wp.array2d(dtype=Any), scales: wp.array
     stores dL/dlocal of each (with ``need_local``), dL/dscales and dL/drotations of the Gaussian (every element of
     the latter two; a quaternion counted as the identity gets 0)."""
     g = wp.tid() + first
-    w, x, y, z, norm, ok = unit_quaternion(rotations, g)
-    R = rotation(w, x, y, z)
+    w, x, y, z, norm, ok = gaussian_rotation(rotations, g)
+    R = rotation_matrix(w, x, y, z)
     zero = rotations.dtype(0.0)
     s = wp.vector(scales[g, 0], scales[g, 1], scales[g, 2])
     gs = wp.vector(zero, zero, zero)

@@ -18,43 +18,60 @@ from ..constants import MAX_SCALE, QUAT_EPS
 
 
 @wp.func
-def inverse_covariance_entries(sx: Any, sy: Any, sz: Any, qw: Any, qx: Any, qy: Any, qz: Any, min_scale: Any):
-    """The 6 entries of ``A = R diag(1/s^2) R^T``, R from the normalised quaternion (w, x, y, z), s clamped to
-    [min_scale, MAX_SCALE]; then the clamped scales."""
-    one = type(min_scale)(1.0)
-    two = type(min_scale)(2.0)
-    top = type(min_scale)(MAX_SCALE)
-    sx = wp.min(wp.max(sx, min_scale), top)
-    sy = wp.min(wp.max(sy, min_scale), top)
-    sz = wp.min(wp.max(sz, min_scale), top)
+def unit_quaternion(qw: Any, qx: Any, qy: Any, qz: Any):
+    """(w, x, y, z) of the quaternion normalised, its norm and whether it counts (a norm past QUAT_EPS; else the
+    identity (1, 0, 0, 0) stands in, with a norm of 1). Safe under Warp's adjoints: no division by 0 and no sqrt
+    of 0 (whose adjoint would be infinite, and 0 * inf = NaN for a zero quaternion)."""
+    one = type(qw)(1.0)
+    zero = type(qw)(0.0)
     # a quaternion whose squares would overflow (float32's do from a norm of about 2e19) or underflow is
     # divided by its largest component first; the normalised result is the same, and others are taken as they
     # are (the same rounding as a plain normalisation)
     big = wp.max(wp.max(wp.abs(qw), wp.abs(qx)), wp.max(wp.abs(qy), wp.abs(qz)))
-    rescale = big > type(min_scale)(1.0e15) or (big < type(min_scale)(1.0e-15) and big > type(min_scale)(0.0))
+    rescale = big > type(qw)(1.0e15) or (big < type(qw)(1.0e-15) and big > zero)
     unit = wp.where(rescale, big, one)
     qw = qw / unit
     qx = qx / unit
     qy = qy / unit
     qz = qz / unit
-    # sqrt only of a safe value: its adjoint at 0 would be infinite (0 * inf = NaN for a zero quaternion)
     norm2 = qw * qw + qx * qx + qy * qy + qz * qz
-    root = wp.sqrt(wp.where(norm2 > type(min_scale)(0.0), norm2, one))
-    valid = norm2 > type(min_scale)(0.0) and unit * root > type(min_scale)(QUAT_EPS)  # the norm, past eps
+    root = wp.sqrt(wp.where(norm2 > zero, norm2, one))
+    valid = norm2 > zero and unit * root > type(qw)(QUAT_EPS)  # the norm, past eps
     safe = wp.where(valid, root, one)
-    w = wp.where(valid, qw / safe, one)
-    x = wp.where(valid, qx / safe, type(min_scale)(0.0))
-    y = wp.where(valid, qy / safe, type(min_scale)(0.0))
-    z = wp.where(valid, qz / safe, type(min_scale)(0.0))
-    r00 = one - two * (y * y + z * z)
-    r01 = two * (x * y - w * z)
-    r02 = two * (x * z + w * y)
-    r10 = two * (x * y + w * z)
-    r11 = one - two * (x * x + z * z)
-    r12 = two * (y * z - w * x)
-    r20 = two * (x * z - w * y)
-    r21 = two * (y * z + w * x)
-    r22 = one - two * (x * x + y * y)
+    return (wp.where(valid, qw / safe, one), wp.where(valid, qx / safe, zero), wp.where(valid, qy / safe, zero),
+            wp.where(valid, qz / safe, zero), wp.where(valid, unit * root, one), valid)
+
+
+@wp.func
+def rotation_matrix(w: Any, x: Any, y: Any, z: Any):
+    """The rotation matrix of the unit quaternion (w, x, y, z)."""
+    one = type(w)(1.0)
+    two = type(w)(2.0)
+    return wp.matrix(one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
+                     two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
+                     two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y), shape=(3, 3))
+
+
+@wp.func
+def inverse_covariance_entries(sx: Any, sy: Any, sz: Any, qw: Any, qx: Any, qy: Any, qz: Any, min_scale: Any):
+    """The 6 entries of ``A = R diag(1/s^2) R^T``, R from the normalised quaternion (w, x, y, z)
+    (:func:`unit_quaternion`), s clamped to [min_scale, MAX_SCALE]; then the clamped scales."""
+    one = type(min_scale)(1.0)
+    top = type(min_scale)(MAX_SCALE)
+    sx = wp.min(wp.max(sx, min_scale), top)
+    sy = wp.min(wp.max(sy, min_scale), top)
+    sz = wp.min(wp.max(sz, min_scale), top)
+    w, x, y, z, norm, valid = unit_quaternion(qw, qx, qy, qz)
+    R = rotation_matrix(w, x, y, z)
+    r00 = R[0, 0]
+    r01 = R[0, 1]
+    r02 = R[0, 2]
+    r10 = R[1, 0]
+    r11 = R[1, 1]
+    r12 = R[1, 2]
+    r20 = R[2, 0]
+    r21 = R[2, 1]
+    r22 = R[2, 2]
     ix = one / (sx * sx)
     iy = one / (sy * sy)
     iz = one / (sz * sz)
