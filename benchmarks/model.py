@@ -91,25 +91,25 @@ def main():
         run(p, args)
 
 
+def _plan_override(p, flag: str, cls, override, items):
+    """The ``flag`` fields (``FIELD=INT`` of the plan class ``cls``) as an ``override`` of every such plan made on
+    this thread (a call's backward runs with its forward's plan, on whichever thread)."""
+    try:
+        return override(**plan_fields(cls, items))
+    except ValueError as e:
+        p.error(f"{flag}: {e}")
+
+
 def _dcn_plan(p, items):
-    """The ``--dcn-plan`` fields as an override of every deformable convolution plan made on this thread."""
     from stgs_kernels.deform_conv import DeformConvPlan, override_deform_conv_plan
 
-    try:
-        return override_deform_conv_plan(**plan_fields(DeformConvPlan, items))
-    except ValueError as e:
-        p.error(f"--dcn-plan: {e}")
+    return _plan_override(p, "--dcn-plan", DeformConvPlan, override_deform_conv_plan, items)
 
 
 def _sample_plan(p, items):
-    """The ``--sample-plan`` fields as an override of every sampling plan made on this thread (a call's backward
-    runs with its forward's plan, on whichever thread)."""
     from stgs_kernels.sampling import SamplePlan, override_sample_plan
 
-    try:
-        return override_sample_plan(**plan_fields(SamplePlan, items))
-    except ValueError as e:
-        p.error(f"--sample-plan: {e}")
+    return _plan_override(p, "--sample-plan", SamplePlan, override_sample_plan, items)
 
 
 def run(p, args):
