@@ -185,9 +185,10 @@ def test_vector_backward_of_given_locations_matches_the_default(device, sample_p
     gen = torch.Generator().manual_seed(78)
     levels = [t.to(device) for t in random_levels(2, 3, 64, SHAPES, generator=gen)]
     flat, table, start = DeformableAggregationFunction.feature_maps_format(levels)
-    loc = (torch.rand(2, 50, 3, 13, 2, generator=gen) * 1.2 - 0.1).to(device)
-    wd = torch.rand(2, 50, 3, 13, len(SHAPES), 8, generator=gen).to(device)
-    args = [flat, table, start, loc.reshape(2, 50 * 13, 3, 2), wd.reshape(2, 50 * 13, 3, len(SHAPES), 8)]
+    P = 50 * 13  # 50 anchors of 13 points
+    loc = (torch.rand(2, P, 3, 2, generator=gen) * 1.2 - 0.1).to(device)  # some outside (0, 1)
+    wd = torch.rand(2, P, 3, len(SHAPES), 8, generator=gen).to(device)
+    args = [flat, table, start, loc, wd]
 
     def grads():
         ins = [a.detach().requires_grad_() if a.is_floating_point() else a for a in args]
